@@ -1,0 +1,1 @@
+"""Learned triggers (PPO with Stable-Baselines3)."""

@@ -1,0 +1,1 @@
+"""Analytic triggering rules of the paper as SB3-style policies."""

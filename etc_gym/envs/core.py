@@ -1,0 +1,241 @@
+"""The one batched update-or-hold step shared by the single env, the vector env and the evaluator.
+
+State of a batch of ``B`` episodes (:class:`BatchState`), configuration validated in one place
+(:class:`EnvConfig`), and :func:`step_batch`, a pure function of both and the actions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from etc_gym.envs.observation import ObservationCodec
+from etc_gym.plants import get_plant
+from etc_gym.plants.numeric import Plant
+from etc_gym.simulate import integrate_held
+
+__all__ = ["EnvConfig", "BatchState", "StepOutput", "EventTriggeredCore", "validate_actions", "REWARD_TERMS"]
+
+REWARD_TERMS = ("update", "state", "failure")
+"""Names of the reward terms reported in ``info["reward_terms"]``."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of an event-triggered environment, validated in one place.
+
+    :param plant: plant name (``"example1"``, ``"example2"``, ``"mip"`` or a registered user plant).
+    :param dt: check period in seconds (plant default if None).
+    :param horizon: episode length in seconds (plant default if None).
+    :param substeps: RK4 steps per check period.
+    :param update_cost: reward cost of one control update.
+    :param state_cost: weight of ``int |x|^2 dt`` in the reward.
+    :param failure_penalty: reward cost of leaving the domain.
+    :param manifold_order: order of ``h^a`` (plant default if None); the exact manifold is used
+        for ``V`` and the threshold wherever it is known.
+    :param sigma: threshold parameter of the paper's rule reported in ``info`` (paper's value if None).
+    :param violation_tolerance: relative tolerance: a step violates stability when
+        ``V_after > V_before (1 + tol) + 1e-12``.
+    """
+
+    plant: str = "example1"
+    dt: float | None = None
+    horizon: float | None = None
+    substeps: int = 1
+    update_cost: float = 0.01
+    state_cost: float = 1.0
+    failure_penalty: float = 10.0
+    manifold_order: int | None = None
+    sigma: float | None = None
+    violation_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "horizon", "sigma"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
+        if not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
+        for name in ("update_cost", "state_cost", "failure_penalty", "violation_tolerance"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+        if self.manifold_order is not None and (
+            not isinstance(self.manifold_order, (int, np.integer)) or self.manifold_order < 2
+        ):
+            raise ValueError(f"manifold_order must be an integer >= 2 or None, got {self.manifold_order!r}")
+
+    def resolved(self, plant: Plant) -> EnvConfig:
+        """This configuration with the plant's defaults filled in."""
+        spec = plant.spec
+        return replace(
+            self,
+            dt=float(spec.dt if self.dt is None else self.dt),
+            horizon=float(spec.horizon if self.horizon is None else self.horizon),
+            manifold_order=plant.manifold_order,
+            sigma=float(plant.paper_sigma if self.sigma is None else self.sigma),
+        )
+
+
+@dataclass
+class BatchState:
+    """Mutable state of ``B`` episodes.
+
+    :param state: plant state ``x(t)``, ``(B, n)``.
+    :param held_state: state at the last update ``x(t_i)``, ``(B, n)``.
+    :param held_input: the held control ``u = K(x(t_i))``, ``(B, m)``.
+    :param time: simulated time, ``(B,)``.
+    :param last_event_time: time of the last update, ``(B,)``.
+    :param steps: check periods elapsed, ``(B,)``.
+    """
+
+    state: np.ndarray
+    held_state: np.ndarray
+    held_input: np.ndarray
+    time: np.ndarray
+    last_event_time: np.ndarray
+    steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+@dataclass
+class StepOutput:
+    """Batched result of one check period (arrays of shape ``(B,)`` unless noted)."""
+
+    observation: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    info: dict[str, np.ndarray | dict[str, np.ndarray]]
+
+
+def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
+    """Actions as an int array of shape ``(batch,)``, or a clear error.
+
+    :raises ValueError: if an action is not 0 (hold) or 1 (update), or the shape is wrong.
+    """
+    arr = np.asarray(actions)
+    if arr.shape == () and batch == 1:
+        arr = arr.reshape(1)
+    if arr.shape != (batch,):
+        raise ValueError(f"expected {batch} action(s) of shape ({batch},), got shape {arr.shape}")
+    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"actions must be 0 (hold) or 1 (update), got {actions!r}")
+    as_int = arr.astype(np.int64)
+    if not np.all((as_int == 0) | (as_int == 1)) or not np.all(as_int == arr):
+        raise ValueError(f"actions must be 0 (hold the last control) or 1 (update it), got {actions!r}")
+    return as_int
+
+
+class EventTriggeredCore:
+    """Plant, configuration and the batched step function.
+
+    :param config: validated settings (:class:`EnvConfig`).
+    """
+
+    def __init__(self, config: EnvConfig) -> None:
+        plant = get_plant(config.plant, config.manifold_order)
+        self.plant = plant
+        self.config = config.resolved(plant)
+        self.dt = self.config.dt
+        self.horizon = self.config.horizon
+        self.max_steps = int(math.ceil(self.horizon / self.dt - 1e-9))
+        self.codec = ObservationCodec(plant, self.horizon, self.dt)
+        self.observation_space = self.codec.space
+        self._p1 = plant.reduced_exponent + 1
+
+    # -- initial states ----------------------------------------------------------------------
+    def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
+        """``x0`` as a float array of shape ``(n,)`` inside the domain, or a clear error."""
+        x0 = np.asarray(x0, dtype=float)
+        n = self.plant.n
+        if x0.shape != (n,):
+            raise ValueError(f"initial_state for plant {self.plant.name!r} must have shape ({n},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"initial_state must be finite, got {x0.tolist()}")
+        if not self.plant.in_domain(x0[None, :])[0]:
+            raise ValueError(
+                f"initial_state {x0.tolist()} is outside the domain of {self.plant.name!r}: box "
+                f"({self.plant.domain_low.tolist()}, {self.plant.domain_high.tolist()})"
+                + (
+                    f", |y| <= {self.plant.spec.yw_domain[0]:.4g}, |w| <= {self.plant.spec.yw_domain[1]:.4g}"
+                    if self.plant.spec.yw_domain
+                    else ""
+                )
+            )
+        return x0
+
+    def initial_batch(self, x0: np.ndarray) -> BatchState:
+        """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``."""
+        x0 = np.array(x0, dtype=float)
+        batch = x0.shape[0]
+        return BatchState(
+            state=x0,
+            held_state=x0.copy(),
+            held_input=self.plant.control(x0),
+            time=np.zeros(batch),
+            last_event_time=np.zeros(batch),
+            steps=np.zeros(batch, dtype=np.int64),
+        )
+
+    def observe(self, batch: BatchState) -> np.ndarray:
+        """Observations of the batch, ``(B, 2 n + 4)`` float32."""
+        return self.codec.encode(batch.state, batch.held_state, batch.time - batch.last_event_time)
+
+    def threshold(self, state: np.ndarray) -> np.ndarray:
+        """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
+        y, w = self.plant.to_yw(state)
+        return self.config.sigma * (np.linalg.norm(w, axis=-1) + np.linalg.norm(y, axis=-1) ** self._p1)
+
+    # -- the step ------------------------------------------------------------------------------
+    def step(self, batch: BatchState, actions: np.ndarray) -> StepOutput:
+        """Advance every episode by one check period; mutates ``batch`` in place.
+
+        Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value.
+        """
+        plant = self.plant
+        cfg = self.config
+        update = validate_actions(actions, batch.state.shape[0]).astype(bool)
+        v_before = plant.lyapunov(batch.state)
+        inter_event = np.where(update, batch.time - batch.last_event_time, np.nan)
+        if update.any():
+            new_input = plant.control(batch.state[update])
+            batch.held_input[update] = new_input
+            batch.held_state[update] = batch.state[update]
+            batch.last_event_time[update] = batch.time[update]
+        result = integrate_held(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
+        batch.state = result.state
+        batch.time = batch.time + self.dt
+        batch.steps = batch.steps + 1
+        v_after = plant.lyapunov(batch.state)
+        with np.errstate(invalid="ignore"):
+            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+        terminated = result.failed
+        truncated = ~terminated & (batch.steps >= self.max_steps)
+        terms = {
+            "update": -cfg.update_cost * update.astype(float),
+            "state": -cfg.state_cost * result.state_cost,
+            "failure": -cfg.failure_penalty * terminated.astype(float),
+        }
+        reward = terms["update"] + terms["state"] + terms["failure"]
+        y, v = plant.to_yv(batch.state)
+        _, v_held = plant.to_yv(batch.held_state)
+        info = {
+            "updated": update,
+            "time": batch.time.copy(),
+            "inter_event_time": inter_event,
+            "error_norm": np.linalg.norm(batch.held_state - batch.state, axis=-1),
+            "error_v_norm": np.linalg.norm(v_held - v, axis=-1),
+            "threshold": self.threshold(batch.state),
+            "lyapunov_before": v_before,
+            "lyapunov_after": v_after,
+            "stability_violation": violation,
+            "failed": terminated.copy(),
+            "non_finite": result.non_finite,
+            "state_cost": result.state_cost,
+            "reward_terms": terms,
+        }
+        return StepOutput(
+            observation=self.observe(batch), reward=reward, terminated=terminated, truncated=truncated, info=info
+        )

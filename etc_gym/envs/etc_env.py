@@ -1,0 +1,194 @@
+"""The update-or-hold environment, one class for every plant."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from etc_gym.envs.core import BatchState, EnvConfig, EventTriggeredCore
+
+__all__ = ["EventTriggeredEnv", "RESET_OPTIONS"]
+
+RESET_OPTIONS = ("initial_state", "initial_set", "index")
+"""Keys accepted in ``reset(options=...)``."""
+
+
+def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
+    """Element ``index`` of a batched info dict, as Python scalars."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if key == "inter_event_time":
+            if info["updated"][index]:
+                out[key] = float(value[index])
+        elif isinstance(value, dict):
+            out[key] = {k: float(v[index]) for k, v in value.items()}
+        elif value.dtype == bool:
+            out[key] = bool(value[index])
+        else:
+            out[key] = float(value[index])
+    return out
+
+
+class EventTriggeredEnv(gym.Env):
+    """Decide, at every check instant, whether a fixed stabilizing controller's output is updated.
+
+    ## Description
+
+    The plants are the nonlinear systems with center manifolds of Saradagi et al.,
+    "Event-triggered Control for Nonlinear Systems with Center Manifolds": ``"example1"``
+    (eq. ``example_1_origin``, exact manifold ``v = y^2``), ``"example2"`` (eq. ``sys_ex2``,
+    approximate manifolds) and ``"mip"`` (the Mobile Inverted Pendulum robot, eq.
+    ``lin_model1`` with controller ``part_control``).  The controller is never learned: the agent
+    decides only *when* its output ``u = K(x)`` is recomputed from the current state.  Between
+    updates the input is held (zero-order hold) and the plant is integrated with a fixed-step RK4
+    method (``substeps`` steps per check period ``dt``).
+
+    ## Action Space
+
+    ``Discrete(2)``: ``0`` holds the last control value, ``1`` recomputes it from the current
+    state ``x(t_k)`` and then holds the new value over ``[t_k, t_k + dt]``.  ``reset`` computes
+    the first control value from the initial state: ``t_0`` is always an event.
+
+    ## Observation Space
+
+    A float32 ``Box`` of ``2 n + 4`` entries (``n`` states):
+
+    | index | observation | min | max |
+    |---|---|---|---|
+    | 0 .. n-1 | state ``x(t)`` | ``-observation_bound`` | ``observation_bound`` |
+    | n .. 2n-1 | error ``e = x(t_i) - x(t)`` since the last update ``t_i`` | ``-2 bound`` | ``2 bound`` |
+    | 2n | time since the last update [s] | 0 | ``horizon + dt`` |
+    | 2n+1 | ``log10(|e_v| + 1e-12)`` | -12 | 6 |
+    | 2n+2 | ``log10(|w| + |y|^(p+1) + 1e-12)`` | -12 | 6 |
+    | 2n+3 | ``log10(|(y; w)| + 1e-12)`` | -12 | 6 |
+
+    ``(y; v) = M^{-1} x`` are the paper's coordinates and ``w = v - h(y)`` (exact ``h`` where
+    known, else ``h^a`` of order ``manifold_order``).  The physical entries are stored as they
+    are, so ``env.unwrapped.codec.decode(obs)`` recovers the state and the error, and the analytic
+    rules of ``baselines`` act on observations alone.
+
+    ## Rewards
+
+    ``r = -update_cost * [update] - state_cost * int_{t_k}^{t_k+dt} |x|^2 dt - failure_penalty * [failure]``.
+    Each term is reported in ``info["reward_terms"]`` under ``"update"``, ``"state"``, ``"failure"``.
+
+    ## Starting State
+
+    By default drawn from the plant's documented distribution (``self.np_random``): Example 1, a
+    point at a uniform angle and radius uniform in [0.05, 0.15] (the paper's circle has radius
+    0.1); Example 2, a random direction scaled by (0.4, 0.1, 0.1) times U(0.1, 1) times sqrt(3);
+    MIP, upright at rest at a position uniform in the disc of radius 3 m with a uniform heading.
+    ``reset(options={"initial_state": x0})`` starts at ``x0``; ``reset(options={"initial_set":
+    "paper", "index": i})`` at row ``i`` of one of the paper's sets (``index`` random if omitted).
+
+    ## Episode End
+
+    * Termination: the state leaves the plant's domain (Example 1: the paper's ``S_1``,
+      ``|y| <= 1/sqrt(6)``, ``|w| <= 1/6``; Example 2: ``|x|_inf < 1``; MIP: ``x1, x2`` in
+      (-1, 1), ``|pitch| < pi/2``, rates bounded) or becomes non-finite.
+    * Truncation: at the horizon (in seconds; Example 1: 25 s, Example 2: 20 s, MIP: 50 s).
+
+    ## Info
+
+    Every step: ``updated``, ``time``, ``inter_event_time`` (present only when an update at this
+    check instant ends an inter-event interval: its length in seconds), ``error_norm`` ``|e|``, ``error_v_norm`` ``|e_v|``, ``threshold``
+    ``sigma (|w| + |y|^(p+1))``, ``lyapunov_before`` and ``lyapunov_after`` (``V = |y| +
+    sqrt(w' P w)``, eq. ``lyap_prop2``), ``stability_violation`` (``V`` grew by more than
+    ``violation_tolerance`` relative plus 1e-12), ``failed``, ``non_finite``, ``state_cost`` and
+    ``reward_terms``.
+
+    ## Arguments
+
+    ``gymnasium.make("etc_gym:etc_gym/CenterManifoldExample1-v0", dt=0.003, horizon=25.0,
+    substeps=1, update_cost=0.01, state_cost=1.0, failure_penalty=10.0, manifold_order=None,
+    sigma=None, violation_tolerance=1e-6)``; every argument of :class:`EnvConfig` is accepted.
+    Default check periods: Example 1, 3 ms (the paper's rule has inter-event times of 30 ms and
+    more); Example 2, 10 ms; MIP, 2 ms.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": [], "render_fps": 30}
+
+    def __init__(self, plant: str = "example1", render_mode: str | None = None, **kwargs: Any) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering is provided), got {render_mode!r}")
+        self.config = EnvConfig(plant=plant, **kwargs)
+        self.core = EventTriggeredCore(self.config)
+        self.plant = self.core.plant
+        self.codec = self.core.codec
+        self.action_space = spaces.Discrete(2)
+        self.observation_space = self.core.observation_space
+        self.render_mode = None
+        self._batch: BatchState | None = None
+
+    @property
+    def dt(self) -> float:
+        """Check period in seconds."""
+        return self.core.dt
+
+    @property
+    def horizon(self) -> float:
+        """Episode length in seconds."""
+        return self.core.horizon
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        x0 = self._initial_state(options or {})
+        self._batch = self.core.initial_batch(x0[None, :])
+        info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
+        return self.core.observe(self._batch)[0], info
+
+    def _initial_state(self, options: dict[str, Any]) -> np.ndarray:
+        unknown = set(options) - set(RESET_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(RESET_OPTIONS)}")
+        if "initial_state" in options:
+            if "initial_set" in options or "index" in options:
+                raise ValueError("give either 'initial_state' or 'initial_set' (with optional 'index'), not both")
+            return self.core.check_initial_state(options["initial_state"])
+        if "initial_set" in options:
+            sets = self.plant.spec.initial_sets
+            name = options["initial_set"]
+            if name not in sets:
+                raise ValueError(f"unknown initial_set {name!r} for plant {self.plant.name!r}; allowed: {sorted(sets)}")
+            rows = np.asarray(sets[name])
+            index = options.get("index")
+            if index is None:
+                index = int(self.np_random.integers(len(rows)))
+            if not isinstance(index, (int, np.integer)) or not 0 <= index < len(rows):
+                raise ValueError(f"index must be an integer in [0, {len(rows) - 1}] for set {name!r}, got {index!r}")
+            return self.core.check_initial_state(rows[index])
+        if "index" in options:
+            raise ValueError("'index' needs 'initial_set'")
+        return self.core.check_initial_state(self.plant.initial_state(self.np_random))
+
+    def step(self, action):
+        if self._batch is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action) and not (np.ndim(action) == 0 and action in (0, 1)):
+            raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
+        out = self.core.step(self._batch, np.asarray([action]).reshape(1))
+        info = scalar_info(out.info)
+        return (
+            out.observation[0],
+            float(out.reward[0]),
+            bool(out.terminated[0]),
+            bool(out.truncated[0]),
+            info,
+        )
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current plant state ``x`` (float64 copy)."""
+        if self._batch is None:
+            raise RuntimeError("call reset() first")
+        return self._batch.state[0].copy()
+
+    def render(self) -> None:
+        return None

@@ -1,0 +1,105 @@
+"""The observation encoding shared by every environment, analytic rule and user.
+
+Layout for a plant with ``n`` states (``d = 2 n + 4`` entries, float32):
+
+=========  ===============================  ============================================
+index      meaning                          range
+=========  ===============================  ============================================
+0..n-1     state ``x(t)`` (physical)        ``+- observation_bound``
+n..2n-1    error ``e = x(t_i) - x(t)``      ``+- 2 observation_bound``
+2n         time since the last update [s]   ``[0, horizon + dt]``
+2n+1       ``log10(|e_v| + 1e-12)``         ``[-12, 6]``
+2n+2       ``log10(|w| + |y|^(p+1) + 1e-12)``  ``[-12, 6]``
+2n+3       ``log10(|(y; w)| + 1e-12)``       ``[-12, 6]``
+=========  ===============================  ============================================
+
+``t_i`` is the last update instant, ``(y; v) = M^{-1} x`` and ``w = v - h(y)`` with the plant's
+default manifold (exact where known).  The first ``2 n + 1`` entries are the physical values
+themselves, so :func:`ObservationCodec.decode` recovers the state, the error and the time since
+the update exactly (to float32 precision); the three logarithmic features put the quantities
+that decide an event, which live between 1e-6 and 1e-2 near the origin, on a scale a neural
+network can use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+
+from etc_gym.plants.numeric import Plant
+
+__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR"]
+
+LOG_FLOOR = 1e-12
+_LOG_LOW, _LOG_HIGH = -12.0, 6.0
+
+
+@dataclass
+class DecodedObservation:
+    """The physical content of a (batch of) observation(s)."""
+
+    state: np.ndarray
+    error: np.ndarray
+    time_since_update: np.ndarray
+
+    @property
+    def held_state(self) -> np.ndarray:
+        """``x(t_i)``, the state the held control was computed from."""
+        return self.state + self.error
+
+
+class ObservationCodec:
+    """Encode and decode observations for one plant.
+
+    :param plant: the numeric plant.
+    :param horizon: episode length in seconds (bounds the time-since-update entry).
+    :param dt: check period in seconds.
+    """
+
+    def __init__(self, plant: Plant, horizon: float, dt: float) -> None:
+        self.plant = plant
+        self.n = plant.n
+        self.dim = 2 * plant.n + 4
+        bound = plant.observation_bound
+        high = np.concatenate([bound, 2 * bound, [horizon + dt], np.full(3, _LOG_HIGH)]).astype(np.float32)
+        low = np.concatenate([-bound, -2 * bound, [0.0], np.full(3, _LOG_LOW)]).astype(np.float32)
+        self.space = spaces.Box(low=low, high=high, dtype=np.float32)
+        self._p1 = plant.reduced_exponent + 1
+
+    def features(self, state: np.ndarray, held_state: np.ndarray) -> np.ndarray:
+        """The three logarithmic features, shape ``(..., 3)``."""
+        plant = self.plant
+        y, w = plant.to_yw(state)
+        _, v_held = plant.to_yv(held_state)
+        _, v = plant.to_yv(state)
+        e_v = np.linalg.norm(v_held - v, axis=-1)
+        y_norm = np.linalg.norm(y, axis=-1)
+        w_norm = np.linalg.norm(w, axis=-1)
+        threshold_scale = w_norm + y_norm**self._p1
+        yw_norm = np.sqrt(y_norm**2 + w_norm**2)
+        raw = np.stack([e_v, threshold_scale, yw_norm], axis=-1)
+        return np.clip(np.log10(raw + LOG_FLOOR), _LOG_LOW, _LOG_HIGH)
+
+    def encode(self, state: np.ndarray, held_state: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
+        """Observation(s) of shape ``(..., 2 n + 4)`` as float32."""
+        state = np.asarray(state, dtype=float)
+        held_state = np.asarray(held_state, dtype=float)
+        tau = np.asarray(time_since_update, dtype=float)[..., None]
+        obs = np.concatenate([state, held_state - state, tau, self.features(state, held_state)], axis=-1)
+        return obs.astype(np.float32)
+
+    def decode(self, observation: np.ndarray) -> DecodedObservation:
+        """Recover state, error and time since update from observation(s).
+
+        :raises ValueError: if the last axis does not have the plant's observation length.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        if obs.shape[-1] != self.dim:
+            raise ValueError(
+                f"observation for plant {self.plant.name!r} must have {self.dim} entries on its last axis, "
+                f"got shape {obs.shape}"
+            )
+        n = self.n
+        return DecodedObservation(state=obs[..., :n], error=obs[..., n : 2 * n], time_since_update=obs[..., 2 * n])

@@ -1,0 +1,130 @@
+"""Example 3 of the paper: the Mobile Inverted Pendulum robot (eq. ``lin_model1``).
+
+States ``x = (tanh(x sin th - y cos th), tanh(x cos th + y sin th), alpha, alpha', v, th')`` with
+``x1, x2`` in ``(-1, 1)``.  The equations are those of ``shared/REFERENCE.md`` section 3 (a
+Lagrange derivation; the printed ones differ in terms that vanish in the linearization), with
+its default constants; the controller is the paper's ``part_control``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import sympy as sp
+
+from etc_gym.plants.symbolic import PlantSpec
+
+__all__ = ["mip_spec", "MIP_CONSTANTS", "PART_CONTROL_GAINS", "pose_to_state", "paper_initial_states"]
+
+MIP_CONSTANTS: dict[str, float] = {
+    "b1": 0.321653,  # Ixx - Izz + Mb l^2   [kg m^2]
+    "b2": 0.340403,  # Iyy + Mb l^2         [kg m^2]
+    "b3": 6.506509,  # Mb + 2 Mw + 2 Iwa/r^2 [kg]
+    "b4": 0.171467,  # Izz + 2 Iwd + 2 d^2 (Mw + Iwa/r^2) [kg m^2]
+    "b5": 0.789560,  # Mb l                 [kg m]
+    "b": 0.2,  # half axle length d [m]
+    "r": 0.25,  # wheel radius [m]
+    "a_g": 9.81,  # gravity [m/s^2]
+}
+"""Default robot constants (REFERENCE.md section 3); they reproduce the paper's linearization."""
+
+PART_CONTROL_GAINS = np.array(
+    [
+        [0.0, 0.1091, 7.0089, 1.0014, 0.4302, 0.0],
+        [-0.09645, 0.0, 0.0, 0.0, 0.0, -0.1929],
+    ]
+)
+"""The paper's controller ``part_control``: ``u = PART_CONTROL_GAINS @ x``."""
+
+
+def pose_to_state(x: float, y: float, theta: float) -> np.ndarray:
+    """MIP state at rest and upright at planar pose ``(x, y, theta)``."""
+    return np.array(
+        [
+            math.tanh(x * math.sin(theta) - y * math.cos(theta)),
+            math.tanh(x * math.cos(theta) + y * math.sin(theta)),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ]
+    )
+
+
+def paper_initial_states() -> np.ndarray:
+    """The paper's start ``(x, y, theta) = (2, 2, pi/2)``, upright and at rest."""
+    return pose_to_state(2.0, 2.0, math.pi / 2)[None, :]
+
+
+def _circle_states() -> np.ndarray:
+    """Ten poses at the paper's distance 2 sqrt(2) m, angles 2 pi k / 10, heading pi/2.
+
+    The paper uses "ten initial conditions inside a circle of radius 3 m" without listing them;
+    this deterministic set is our choice (docs/paper_notes.md).
+    """
+    radius = 2 * math.sqrt(2)
+    rows = [
+        pose_to_state(radius * math.cos(2 * math.pi * k / 10), radius * math.sin(2 * math.pi * k / 10), math.pi / 2)
+        for k in range(10)
+    ]
+    return np.array(rows)
+
+
+def _sample(rng: np.random.Generator) -> np.ndarray:
+    """Position uniform in the disc of radius 3 m, heading uniform, upright and at rest."""
+    radius = 3.0 * math.sqrt(rng.uniform(0.0, 1.0))
+    angle = rng.uniform(0.0, 2 * math.pi)
+    heading = rng.uniform(0.0, 2 * math.pi)
+    return pose_to_state(radius * math.cos(angle), radius * math.sin(angle), heading)
+
+
+def mip_spec(**constants: float) -> PlantSpec:
+    """The symbolic MIP robot with the paper's controller; keyword arguments override constants."""
+    unknown = set(constants) - set(MIP_CONSTANTS)
+    if unknown:
+        raise ValueError(f"unknown MIP constants {sorted(unknown)}; allowed: {sorted(MIP_CONSTANTS)}")
+    c = {**MIP_CONSTANTS, **constants}
+    b1, b2, b3, b4, b5, b, r, a_g = (sp.Float(c[name], 17) for name in ("b1", "b2", "b3", "b4", "b5", "b", "r", "a_g"))
+    x1, x2, x3, x4, x5, x6 = xs = sp.symbols("x1:7")
+    u1, u2 = us = sp.symbols("u1 u2")
+    m1 = 2 * (b2 * b3 - b5**2 * sp.cos(x3) ** 2)
+    m2 = b4 + b1 * sp.sin(x3) ** 2
+    f = sp.Matrix(
+        [
+            (1 - x1**2) * sp.atanh(x2) * x6,
+            (1 - x2**2) * (-sp.atanh(x1) * x6 + x5),
+            x4,
+            (sp.sin(2 * x3) * ((b1 * b3 - b5**2) * x6**2 - b5**2 * x4**2) + 2 * b3 * b5 * a_g * sp.sin(x3)) / m1
+            - 2 * (b3 * r + b5 * sp.cos(x3)) / (r * m1) * u1,
+            (
+                sp.sin(2 * x3) * (-b1 * b5 * sp.cos(x3) * x6**2 - b5**2 * a_g)
+                + 2 * b2 * b5 * sp.sin(x3) * (x4**2 + x6**2)
+            )
+            / m1
+            + 2 * (b2 + b5 * r * sp.cos(x3)) / (r * m1) * u1,
+            (-b1 * sp.sin(2 * x3) * x4 * x6 - b5 * sp.sin(x3) * x5 * x6) / m2 + b / (r * m2) * u2,
+        ]
+    )
+    gains = sp.Matrix(
+        PART_CONTROL_GAINS.shape[0], PART_CONTROL_GAINS.shape[1], [sp.Float(g, 17) for g in PART_CONTROL_GAINS.ravel()]
+    )
+    return PlantSpec(
+        name="mip",
+        states=xs,
+        inputs=us,
+        vector_field=f,
+        controller=gains * sp.Matrix(xs),
+        domain_low=(-1.0, -1.0, -math.pi / 2, -20.0, -10.0, -20.0),
+        domain_high=(1.0, 1.0, math.pi / 2, 20.0, 10.0, 20.0),
+        observation_bound=(1.5, 1.5, 2.0, 40.0, 20.0, 40.0),
+        s_f=0.5,
+        paper_sigma=1e-4,
+        manifold_order=3,
+        dt=0.002,
+        horizon=50.0,
+        initial_sets={"paper": paper_initial_states(), "paper_circle": _circle_states()},
+        sample_initial_state=_sample,
+        state_labels=("x1=tanh(lateral)", "x2=tanh(longitudinal)", "pitch", "pitch rate", "velocity", "yaw rate"),
+        description="Mobile Inverted Pendulum robot (lin_model1) under the paper's controller part_control.",
+    )
