@@ -1,0 +1,188 @@
+"""The update-or-hold environment: registration, checkers, determinism, behaviour, bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from scipy.integrate import solve_ivp
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import etc_gym
+from etc_gym.envs.etc_env import EventTriggeredEnv
+
+IDS = list(etc_gym.ENV_IDS)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_make_and_both_env_checkers(env_id):
+    env = gym.make(env_id)
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)
+    env.close()
+
+
+def test_make_works_in_a_fresh_interpreter_without_import():
+    code = (
+        "import gymnasium as gym\n"
+        f"for i in {IDS!r}:\n"
+        "    env = gym.make('etc_gym:' + i)\n"
+        "    obs, _ = env.reset(seed=0)\n"
+        "    assert env.observation_space.contains(obs)\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_identical_seeds_give_identical_trajectories(env_id):
+    def rollout(seed):
+        env = gym.make(env_id, horizon=0.5)
+        obs, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        observations, rewards = [obs], []
+        done = False
+        while not done:
+            obs, reward, term, trunc, _ = env.step(int(rng.integers(2)))
+            observations.append(obs)
+            rewards.append(reward)
+            done = term or trunc
+        return np.array(observations), np.array(rewards)
+
+    obs_a, rew_a = rollout(3)
+    obs_b, rew_b = rollout(3)
+    obs_c, _ = rollout(4)
+    assert np.array_equal(obs_a, obs_b) and np.array_equal(rew_a, rew_b)
+    assert not np.array_equal(obs_a[0], obs_c[0])
+
+
+@pytest.mark.parametrize("name", ["example1", "example2", "mip"])
+def test_always_update_is_close_to_continuous_control(name):
+    """With an update at every check period the sampled loop tracks u = K(x(t)) to O(dt)."""
+    env = EventTriggeredEnv(plant=name, horizon=5.0)
+    obs, _ = env.reset(seed=0, options={"initial_set": "paper", "index": 0})
+    plant = env.plant
+    x0 = env.state
+    done = False
+    states = [x0]
+    while not done:
+        _, _, term, trunc, _ = env.step(1)
+        states.append(env.state)
+        done = term or trunc
+    assert not term
+    times = env.dt * np.arange(len(states))
+
+    def closed_loop(_t, x):
+        return plant.vector_field(x[None], plant.control(x[None]))[0]
+
+    ref = solve_ivp(closed_loop, (0, times[-1]), x0, t_eval=times, rtol=1e-10, atol=1e-12, method="LSODA").y.T
+    scale = np.max(np.abs(ref), axis=0) + 1e-12
+    rel_err = np.max(np.abs(np.array(states) - ref) / scale)
+    assert rel_err < 0.05, rel_err
+
+
+def test_always_hold_on_example1_ends_in_failure():
+    """Holding u = -2 v0 forever drives v to the open-loop equilibrium near 1/2, outside S_1."""
+    env = EventTriggeredEnv(plant="example1")
+    env.reset(seed=0, options={"initial_set": "paper", "index": 0})
+    done, steps = False, 0
+    while not done:
+        _, reward, term, trunc, info = env.step(0)
+        steps += 1
+        done = term or trunc
+    assert term and not trunc
+    assert info["failed"] and info["reward_terms"]["failure"] == -env.config.failure_penalty
+    assert steps * env.dt < env.horizon
+
+
+def test_info_reports_every_term_and_the_reward_is_their_sum():
+    env = EventTriggeredEnv(plant="example1", update_cost=0.5, state_cost=2.0)
+    env.reset(seed=1)
+    _, reward, _, _, info = env.step(1)
+    assert info["updated"] and "inter_event_time" in info
+    assert info["inter_event_time"] == 0.0  # reset at t0 is an event; update again at t0
+    terms = info["reward_terms"]
+    assert set(terms) == {"update", "state", "failure"}
+    assert reward == pytest.approx(sum(terms.values()))
+    assert terms["update"] == -0.5
+    assert terms["state"] == pytest.approx(-2.0 * info["state_cost"])
+    _, _, _, _, info2 = env.step(0)
+    assert not info2["updated"] and "inter_event_time" not in info2
+    for _ in range(3):
+        env.step(0)
+    _, _, _, _, info3 = env.step(1)
+    assert info3["inter_event_time"] == pytest.approx(5 * env.dt)
+    for key in ("time", "error_norm", "threshold", "lyapunov_before", "lyapunov_after", "stability_violation"):
+        assert key in info3
+
+
+def test_observation_decodes_to_state_and_error():
+    env = EventTriggeredEnv(plant="example2")
+    obs, _ = env.reset(seed=2)
+    for _ in range(7):
+        obs, *_ = env.step(0)
+    decoded = env.codec.decode(obs)
+    assert np.allclose(decoded.state, env.state, rtol=1e-6, atol=1e-9)
+    held = env._batch.held_state[0]
+    assert np.allclose(decoded.held_state, held, rtol=1e-6, atol=1e-8)
+    assert decoded.time_since_update == pytest.approx(7 * env.dt, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input
+
+
+@pytest.mark.parametrize("action", [2, -1, 0.5, "1", None, np.array([0, 1]), True])
+def test_bad_action_is_rejected(action):
+    env = EventTriggeredEnv(plant="example1")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="0 \\(hold"):
+        env.step(action)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"dt": 0.0}, "dt must be a positive"),
+        ({"dt": -1e-3}, "dt must be a positive"),
+        ({"horizon": 0}, "horizon must be a positive"),
+        ({"horizon": float("nan")}, "horizon must be a positive"),
+        ({"substeps": 0}, "substeps must be a positive integer"),
+        ({"update_cost": -1.0}, "update_cost must be a non-negative"),
+        ({"sigma": -0.1}, "sigma must be a positive"),
+        ({"manifold_order": 1}, "manifold_order must be an integer >= 2"),
+        ({"plant": "cartpole"}, "unknown plant 'cartpole'; known plants: \\['example1', 'example2', 'mip'"),
+        ({"not_an_option": 1}, "unexpected keyword argument"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        EventTriggeredEnv(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ({"initial_state": [0.1, 0.0, 0.0]}, "must have shape \\(2,\\)"),
+        ({"initial_state": [0.9, 0.0]}, "outside the domain"),
+        ({"initial_state": [np.nan, 0.0]}, "must be finite"),
+        ({"initial_set": "nope"}, "unknown initial_set 'nope'.*allowed: \\['paper'\\]"),
+        ({"initial_set": "paper", "index": 10}, "index must be an integer in \\[0, 9\\]"),
+        ({"seed_me": 1}, "unknown reset option.*allowed"),
+    ],
+)
+def test_bad_reset_options(options, match):
+    env = EventTriggeredEnv(plant="example1")
+    with pytest.raises(ValueError, match=match):
+        env.reset(seed=0, options=options)
+
+
+def test_step_before_reset_is_an_error():
+    with pytest.raises(RuntimeError, match="reset"):
+        EventTriggeredEnv(plant="example1").step(1)
