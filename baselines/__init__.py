@@ -1,1 +1,89 @@
-"""Analytic triggering rules of the paper as SB3-style policies."""
+"""Analytic triggering rules of the paper as SB3-style policies.
+
+    >>> from etc_gym.plants import get_plant
+    >>> from baselines import make_rule, RULES
+    >>> rule = make_rule("sigma_sf", get_plant("example1"))          # the paper's rule, sigma = 1/16
+    >>> rule = make_rule("sigma_sf", get_plant("example2"), manifold="approximate", order=4)
+    >>> rule = make_rule("time_triggered", get_plant("example1"), period=0.03)
+    >>> actions, _ = rule.predict(observations)                         # (B, d) -> (B,)
+
+Names (:data:`RULES`) and their parameters:
+
+================  =====================================================================
+``trig_4_simple``  ``sigma``, ``manifold`` ("exact" / "approximate" / "v"), ``order``
+``sigma_sf``       ``sigma``, ``manifold``, ``order``, ``dead_zone_radius``, ``s_y`` (for "v")
+``remark_prop_3``  ``sigma``, ``manifold``, ``order``, ``p_e`` (>= 1)
+``imp2``           ``sigma``, ``manifold``, ``order``, ``r_s``
+``trig_4``         ``sigma``, ``manifold``, ``order``, ``alpha_d``, ``beta_g``, ``radius``
+``time_triggered`` ``period``
+``always``         (none)
+``never``          (none)
+================  =====================================================================
+
+``sigma=None`` is the paper's value for the plant (``plant.paper_sigma``), ``sigma="bound"``
+the admissible bound of the rule's proposition.  See :mod:`baselines.rules`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from baselines.liss import LissConstants, estimate_liss_constants
+from baselines.rules import (
+    MANIFOLD_CHOICES,
+    AlwaysUpdate,
+    Imp2,
+    NeverUpdate,
+    RemarkProp3,
+    SigmaSF,
+    ThresholdRule,
+    TimeTriggered,
+    Trig4,
+    Trig4Simple,
+    TriggeringRule,
+)
+from etc_gym.plants import get_plant
+from etc_gym.plants.numeric import Plant
+
+__all__ = [
+    "RULES",
+    "RULE_CLASSES",
+    "make_rule",
+    "TriggeringRule",
+    "ThresholdRule",
+    "Trig4Simple",
+    "SigmaSF",
+    "RemarkProp3",
+    "Imp2",
+    "Trig4",
+    "TimeTriggered",
+    "AlwaysUpdate",
+    "NeverUpdate",
+    "MANIFOLD_CHOICES",
+    "LissConstants",
+    "estimate_liss_constants",
+]
+
+RULE_CLASSES: dict[str, type[TriggeringRule]] = {
+    cls.name: cls for cls in (Trig4Simple, SigmaSF, RemarkProp3, Imp2, Trig4, TimeTriggered, AlwaysUpdate, NeverUpdate)
+}
+RULES: tuple[str, ...] = tuple(RULE_CLASSES)
+"""Names accepted by :func:`make_rule`."""
+
+
+def make_rule(name: str, plant: Plant | str, **params: Any) -> TriggeringRule:
+    """The triggering rule called ``name`` for ``plant`` (a :class:`Plant` or a plant name).
+
+    :raises ValueError: for an unknown rule name (listing the known ones) or bad parameters.
+    """
+    if name not in RULE_CLASSES:
+        raise ValueError(f"unknown triggering rule {name!r}; known rules: {list(RULES)}")
+    if isinstance(plant, str):
+        plant = get_plant(plant)
+    cls = RULE_CLASSES[name]
+    try:
+        return cls(plant, **params)
+    except TypeError as exc:
+        if "unexpected keyword" in str(exc) or "missing" in str(exc):
+            raise ValueError(f"bad parameters for rule {name!r}: {exc}") from exc
+        raise
