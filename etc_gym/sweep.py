@@ -309,10 +309,21 @@ def _failure_record(trial: Trial, error: str, trace: str = "", wall_time: float 
     }
 
 
+def _json_safe(value: Any) -> Any:
+    """``value`` with NaN and infinities as None, so the JSON is standard (readable by any tool)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def write_record(out_dir: Path | str, record: dict[str, Any]) -> Path:
-    """Write a trial record atomically; returns its path."""
+    """Write a trial record atomically (NaN metrics as null); returns its path."""
     path = record_path(out_dir, Trial.from_dict(record["trial"]))
-    _atomic_write_text(path, json.dumps(record, indent=2, sort_keys=True, allow_nan=True) + "\n")
+    _atomic_write_text(path, json.dumps(_json_safe(record), indent=2, sort_keys=True, allow_nan=False) + "\n")
     return path
 
 
@@ -320,7 +331,8 @@ def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) 
     """Run one trial and return its record; never raises for a failure of the trial itself.
 
     The record holds the trial, ``status`` (``"ok"`` or ``"failed"``), ``metrics`` (see
-    :data:`METRICS`), ``error`` and ``traceback`` on failure, and the wall time. With
+    :data:`METRICS`; an undefined one, such as the minimum inter-event time without two updates, is
+    None), ``error`` and ``traceback`` on failure, and the wall time. With
     ``out_dir``, the record is also written atomically to ``<out_dir>/trials/<trial_id>.json``
     and trial artefacts (a PPO model) go to ``<out_dir>/trials/<trial_id>/``.
 
@@ -352,6 +364,7 @@ def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) 
         record = _failure_record(
             trial, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - start
         )
+    record = _json_safe(record)  # the same record in memory, on disk and through Ray
     if out_dir is not None:
         write_record(out_dir, record)
     return record
@@ -412,7 +425,7 @@ def _tune_trainable(config: dict[str, Any]) -> None:
     record = run_trial(config["trial"], config["out_dir"])
     # The record travels back as one JSON string so Tune does not flatten or alter it; the
     # driver writes it too, so it lands in ``out_dir`` even when this node cannot see that folder.
-    tune.report({"record": json.dumps(record, allow_nan=True), "ok": record["status"] == "ok"})
+    tune.report({"record": json.dumps(_json_safe(record)), "ok": record["status"] == "ok"})
 
 
 def _run_ray(
@@ -594,8 +607,8 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
     Rows are sorted by plant, kind, policy, sigma and update cost. A row has the
     :data:`KEY_COLUMNS`, ``trials``, ``ok``, ``failed``, ``seeds`` (of the ``ok`` trials) and,
-    for every metric ``m`` of :data:`METRICS`, ``m_mean`` and ``m_std`` (population std over the
-    ``ok`` trials; 0 for one trial, NaN for none).
+    for every metric ``m`` of :data:`METRICS`, ``m_mean`` and ``m_std`` over the ``ok`` trials
+    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none).
     """
     import numpy as np
 
@@ -613,9 +626,9 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             seeds=" ".join(str(r["trial"]["seed"]) for r in ok if r["trial"]["seed"] is not None),
         )
         for name in METRICS:
-            values = np.array([r["metrics"][name] for r in ok], dtype=float)
+            values = np.array([r["metrics"][name] for r in ok], dtype=float)  # null -> NaN
             row[f"{name}_mean"] = float(values.mean()) if values.size else math.nan
-            row[f"{name}_std"] = float(values.std()) if values.size else math.nan
+            row[f"{name}_std"] = float(values.std(ddof=1)) if values.size > 1 else math.nan
         rows.append(row)
 
     def order(row: dict[str, Any]) -> tuple:
@@ -683,8 +696,12 @@ def write_table(rows: Sequence[dict[str, Any]], out_dir: Path | str, stem: str =
         writer.writerow({k: "" if v is None else v for k, v in row.items()})
     csv_path, json_path = out_dir / f"{stem}.csv", out_dir / f"{stem}.json"
     _atomic_write_text(csv_path, buffer.getvalue())
-    _atomic_write_text(json_path, json.dumps(list(rows), indent=2, allow_nan=True) + "\n")
+    _atomic_write_text(json_path, json.dumps(_json_safe(list(rows)), indent=2, allow_nan=False) + "\n")
     return csv_path, json_path
+
+
+def _zero_if_nan(value: float) -> float:
+    return 0.0 if math.isnan(value) else value
 
 
 _AXIS_LABELS = {
@@ -721,8 +738,8 @@ def plot_pareto(
             ax.errorbar(
                 xs,
                 ys,
-                xerr=[r[f"{x_metric}_std"] for r in series],
-                yerr=[r[f"{y_metric}_std"] for r in series],
+                xerr=[_zero_if_nan(r[f"{x_metric}_std"]) for r in series],
+                yerr=[_zero_if_nan(r[f"{y_metric}_std"]) for r in series],
                 marker="o" if learned else "s",
                 linestyle="-" if learned else "--",
                 capsize=3,

@@ -1,0 +1,267 @@
+"""Sweeps: grid expansion, per-trial records, failure isolation, resuming, local and Ray backends.
+
+One tiny sweep (Example 1, the paper's rule at two thresholds, short horizon, two held-out
+states, plus a trial made to fail) runs once in local worker processes and once through Ray Tune
+on a Ray instance started here with two CPUs; both must give the same merged table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from etc_gym import sweep
+from etc_gym.sweep import Trial, expand_grid, merge_records, run_trials
+
+PAPER_SIGMA_EXAMPLE1 = 1.0 / 16.0  # the paper's Example 1 threshold (section "Simulations")
+HORIZON = 1.0
+EVAL_STATES = 2
+
+
+def _tiny_grid() -> list[Trial]:
+    return expand_grid(
+        ["example1"],
+        rules=["sigma_sf"],
+        sigma_factors=[0.5, 2.0],
+        update_costs=[],
+        horizon=HORIZON,
+        eval_states=EVAL_STATES,
+    )
+
+
+def _failing_trial() -> Trial:
+    # A negative threshold passes the grid object but the rule rejects it when the trial runs.
+    return Trial("analytic", "example1", rule="sigma_sf", sigma=-1.0, horizon=HORIZON, eval_states=EVAL_STATES)
+
+
+TRIALS = [*_tiny_grid(), _failing_trial()]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep_local")
+    return out, run_trials(TRIALS, out, backend="local", workers=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray", reason='Ray is not installed (pip install "etc-gym[ray]")')
+    pytest.importorskip("ray.tune", reason='Ray Tune is not installed (pip install "etc-gym[ray]")')
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _same(a, b) -> bool:
+    """Equal rows, NaN equal to NaN."""
+    if a.keys() != b.keys():
+        return False
+    for key in a:
+        x, y = a[key], b[key]
+        if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
+            continue
+        if x != y:
+            return False
+    return True
+
+
+# -- the grid ------------------------------------------------------------------------------------
+def test_grid_is_plants_x_rules_x_sigmas_plus_plants_x_costs_x_seeds():
+    trials = expand_grid(
+        ["example1", "example2"],
+        seeds=[0, 1, 2],
+        update_costs=[0.01, 0.1],
+        rules=["sigma_sf"],
+        sigma_factors=[0.5, 1.0],
+        sigmas=[0.02],
+        timesteps=100,
+    )
+    analytic = [t for t in trials if t.kind == "analytic"]
+    ppo = [t for t in trials if t.kind == "ppo"]
+    assert len(analytic) == 2 * 3  # plants x (two factors + one absolute sigma)
+    assert len(ppo) == 2 * 2 * 3  # plants x costs x seeds
+    # factors multiply the paper's sigma of each plant (1/16 for Example 1, 0.03 for Example 2)
+    assert sorted(t.sigma for t in analytic if t.plant == "example1") == pytest.approx(
+        [0.02, PAPER_SIGMA_EXAMPLE1 / 2, PAPER_SIGMA_EXAMPLE1]
+    )
+    assert sorted(t.sigma for t in analytic if t.plant == "example2") == pytest.approx([0.015, 0.02, 0.03])
+    assert all(t.seed is None and t.update_cost is None for t in analytic)
+    assert {(t.plant, t.update_cost, t.seed) for t in ppo} == {
+        (p, c, s) for p in ("example1", "example2") for c in (0.01, 0.1) for s in (0, 1, 2)
+    }
+    assert len({t.trial_id for t in trials}) == len(trials)
+
+
+def test_trial_ids_are_stable_and_cover_every_setting():
+    a = Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100)
+    assert a.trial_id == Trial.from_dict(json.loads(json.dumps(a.to_dict()))).trial_id
+    changed = [
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=200),
+        Trial("ppo", "example1", seed=1, update_cost=0.01, timesteps=100),
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, horizon=2.0),
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, eval_seed=7),
+    ]
+    assert a.trial_id not in {t.trial_id for t in changed}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"plants": ["nope"], "rules": ["sigma_sf"], "sigma_factors": [1.0]}, "known plants"),
+        ({"plants": ["example1"], "rules": ["sigma_sf"], "sigma_factors": [0.0]}, "sigma_factors"),
+        ({"plants": ["example1"], "rules": ["sigma_sf"]}, "sigma"),
+        ({"plants": ["example1"]}, "empty"),
+        ({"plants": ["example1"], "update_costs": [-1.0]}, "update_costs"),
+        ({"plants": ["example1"], "update_costs": [0.1], "seeds": [1, 1]}, "distinct"),
+    ],
+)
+def test_bad_grids_are_refused_with_a_clear_message(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        expand_grid(**kwargs)
+
+
+# -- running, failures, resuming ----------------------------------------------------------------------
+def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
+    out, result = local_sweep
+    assert result.ran == [t.trial_id for t in TRIALS] and result.skipped == []
+    status = {r["trial_id"]: r["status"] for r in result.records}
+    assert status == {t.trial_id: ("failed" if t.sigma < 0 else "ok") for t in TRIALS}
+    (failed,) = result.failed
+    assert "sigma" in failed["error"] and "-1" in failed["error"] and failed["traceback"]
+    for trial in TRIALS:  # one atomic file per trial, no temporary file left behind
+        on_disk = json.loads(sweep.record_path(out, trial).read_text())
+        assert on_disk["trial"] == trial.to_dict() and on_disk["status"] == status[trial.trial_id]
+    assert not [p for p in (out / "trials").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_trial_metrics_are_the_evaluator_s_on_the_held_out_states(local_sweep):
+    """What a worker process reports equals the evaluator run here on the same rule and states."""
+    from baselines import make_rule
+    from etc_gym.evaluation import evaluate
+    from etc_gym.plants import get_plant
+
+    _, result = local_sweep
+    plant = get_plant("example1")
+    for record in result.records:
+        trial = Trial.from_dict(record["trial"])
+        if record["status"] != "ok":
+            continue
+        direct = evaluate(
+            make_rule("sigma_sf", plant, sigma=trial.sigma), plant, EVAL_STATES, horizon=HORIZON, seed=trial.eval_seed
+        )
+        assert direct.horizon == HORIZON and len(direct.episodes) == EVAL_STATES
+        for name in sweep.METRICS:
+            expected = direct.aggregate[name]
+            got = record["metrics"][name]
+            assert (got is None and math.isnan(expected)) or got == pytest.approx(expected, rel=1e-12), name
+
+
+def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep):
+    out, first = local_sweep
+    ok_ids = [r["trial_id"] for r in first.records if r["status"] == "ok"]
+    stamps = {i: (out / "trials" / f"{i}.json").stat().st_mtime_ns for i in ok_ids}
+    again = run_trials(TRIALS, out, backend="local", workers=1, progress=False)
+    assert again.skipped == ok_ids
+    assert again.ran == [_failing_trial().trial_id]
+    assert {i: (out / "trials" / f"{i}.json").stat().st_mtime_ns for i in ok_ids} == stamps
+    assert [r for r in again.records if r["status"] == "ok"] == [r for r in first.records if r["status"] == "ok"]
+
+
+def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, tmp_path):
+    _, local = local_sweep
+    result = run_trials(TRIALS, tmp_path, backend="ray", progress=False)
+    assert len(result.failed) == 1 and result.failed[0]["trial_id"] == _failing_trial().trial_id
+    local_rows, ray_rows = merge_records(local.records), merge_records(result.records)
+    assert len(local_rows) == len(ray_rows) == len(TRIALS)
+    assert all(_same(a, b) for a, b in zip(local_rows, ray_rows))
+    # the driver wrote every record where the local backend would have
+    assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
+
+
+# -- merged table --------------------------------------------------------------------------------
+def _record(seed: int, updates: float, cost_ratio: float, status: str = "ok") -> dict:
+    trial = Trial("ppo", "example1", seed=seed, update_cost=0.05, timesteps=10)
+    metrics = dict.fromkeys(sweep.METRICS, 1.0) | {"updates_mean": updates, "cost_ratio_mean": cost_ratio}
+    return {
+        "trial_id": trial.trial_id,
+        "trial": trial.to_dict(),
+        "status": status,
+        "metrics": metrics if status == "ok" else {},
+        "error": None if status == "ok" else "boom",
+    }
+
+
+def test_merged_rows_give_mean_and_sample_std_over_seeds():
+    rows = merge_records(
+        [_record(0, 10.0, 1.0), _record(1, 14.0, 1.2), _record(2, 12.0, 1.1), _record(3, 0.0, 0.0, status="failed")]
+    )
+    (row,) = rows
+    assert (row["trials"], row["ok"], row["failed"], row["seeds"]) == (4, 3, 1, "0 1 2")
+    assert row["updates_mean_mean"] == pytest.approx(12.0)
+    assert row["updates_mean_std"] == pytest.approx(2.0)  # sqrt(((-2)^2 + 2^2 + 0) / (3 - 1))
+    assert row["cost_ratio_mean_std"] == pytest.approx(0.1)
+    assert "12 ± 2" in sweep.format_table(rows)
+    single = merge_records([_record(0, 10.0, 1.0)])[0]
+    assert math.isnan(single["updates_mean_std"])
+
+
+def test_table_and_plots_are_written(local_sweep, tmp_path):
+    import csv
+
+    _, result = local_sweep
+    rows = merge_records(result.records)
+    csv_path, json_path = sweep.write_table(rows, tmp_path)
+    with open(csv_path) as handle:
+        assert len(list(csv.DictReader(handle))) == len(rows)
+    assert len(json.loads(json_path.read_text())) == len(rows)
+    (png,) = sweep.plot_pareto(rows, tmp_path)
+    assert png.name == "pareto_example1.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# -- command line -------------------------------------------------------------------------------------
+def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
+    out, _ = local_sweep
+    code = sweep.main(
+        [
+            "--plants",
+            "example1",
+            "--rules",
+            "sigma_sf",
+            "--sigma-factors",
+            "0.5",
+            "2",
+            "--update-costs",
+            "--horizon",
+            str(HORIZON),
+            "--eval-states",
+            str(EVAL_STATES),
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert "0 trials run, 2 skipped" in printed
+    assert (out / "merged.csv").exists() and (out / "pareto_example1.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--plants", "nope"], "unknown plant"),
+        (["--rules", "always", "--update-costs"], "cannot be swept over sigma"),
+        (["--address", "auto"], "--backend ray"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_a_message(argv, message, capsys, tmp_path):
+    assert sweep.main([*argv, "--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "trials").exists()
+
+
+def test_unknown_trial_fields_are_refused():
+    with pytest.raises(ValueError, match="unknown trial fields"):
+        Trial.from_dict(Trial("ppo", "example1", seed=0, update_cost=0.1, timesteps=5).to_dict() | {"lr": 1})
