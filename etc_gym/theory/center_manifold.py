@@ -1,6 +1,6 @@
-"""Center-manifold series solver (sympy).
+"""Center-manifold series solver on truncated Taylor polynomials.
 
-Given a closed loop already in the paper's ``(y; v)`` form (eq. ``final_tranf``)::
+Given a closed loop in the paper's ``(y; v)`` form (eq. ``final_tranf``)::
 
     y' = A1 y + g1(y, v)
     v' = A_K v + g2(y, v)
@@ -17,26 +17,373 @@ the equation is linear in ``h_d``::
     R(y; h) = F_v(y, h(y)) - Dh(y) F_y(y, h(y))
 
 because every nonlinear term is at least quadratic and ``h = O(|y|^2)``.  With ``A1 = 0`` (the
-paper's Assumption 2) this is simply ``h_d = -A_K^{-1} [R]_d``.
+paper's Assumption 2) this is simply ``h_d = -A_K^{-1} [R]_d``; for any other ``A1`` whose
+eigenvalues have zero real part the linear map on the left is invertible (its eigenvalues are
+``lambda(A_K) - <a, mu(A1)>`` with ``Re lambda(A_K) < 0``), so ``h_d`` is unique.
 
 The reduced dynamics (eq. ``dynamics_center``) ``y' = F_y(y, h(y))`` is then correct to degree
-``N + 1``; its lowest nonzero degree is the exponent ``p`` of Assumption 2.
+``N + 1``; its lowest nonzero nonlinear degree is the exponent ``p`` of Assumption 2.
+
+How it is fast
+--------------
+Nothing here calls ``sympy.series``.  The closed loop is expanded *once* into a truncated
+multivariate Taylor polynomial by walking its expression tree (:func:`taylor_polynomials`):
+sums and products are truncated polynomial arithmetic, and an analytic function ``g`` of an
+argument ``c + p(s)`` (``c`` its constant term) becomes ``sum_k g^(k)(c) / k! p^k``.  The
+truncation is *weighted*: ``y`` has weight 1 and ``v`` weight 2, because on the manifold
+``v = h(y) = O(|y|^2)``, so a monomial ``y^a v^b`` contributes only from degree ``a + 2|b|`` on.
+Coefficients are exact fractions while the plant's numbers are rational and Python floats
+otherwise; the solver works on dictionaries ``{exponents: coefficient}`` and converts to sympy
+only at the end.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from fractions import Fraction
+from functools import lru_cache
 
+import numpy as np
 import sympy as sp
 
-__all__ = ["CenterManifoldSeries", "ReducedDynamicsDegenerate", "solve_center_manifold", "homogeneous_part"]
+__all__ = [
+    "CenterManifoldSeries",
+    "ReducedDynamicsDegenerate",
+    "NotAnalyticError",
+    "TruncatedRing",
+    "Coefficient",
+    "solve_center_manifold",
+    "solve_center_manifold_polynomial",
+    "taylor_polynomials",
+    "homogeneous_part",
+    "polynomial_to_sympy",
+    "coefficient_to_sympy",
+]
 
-_EPS = sp.Symbol("_epsilon_scale", positive=True)
+Coefficient = Fraction | float
+"""A Taylor coefficient: exact while the plant's numbers are rational, a float otherwise."""
+
+Polynomial = dict[tuple[int, ...], Coefficient]
+"""A truncated polynomial: exponent tuple -> nonzero coefficient."""
 
 
 class ReducedDynamicsDegenerate(ValueError):
     """The reduced dynamics vanish up to the requested order: a higher order is needed."""
+
+
+class NotAnalyticError(ValueError):
+    """An expression has no Taylor series at the origin (or uses a construct we cannot expand)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Truncated polynomial arithmetic
+
+
+@dataclass(frozen=True)
+class TruncatedRing:
+    """Polynomials in ``len(weights)`` variables, truncated above weighted degree ``max_weight``.
+
+    :param weights: positive integer weight of each variable.
+    :param max_weight: terms of weighted degree above this are dropped.
+    """
+
+    weights: tuple[int, ...]
+    max_weight: int
+
+    @property
+    def nvars(self) -> int:
+        return len(self.weights)
+
+    def weight(self, mono: tuple[int, ...]) -> int:
+        return sum(w * a for w, a in zip(self.weights, mono))
+
+    def constant(self, value: Coefficient) -> Polynomial:
+        return {(0,) * self.nvars: value} if value != 0 else {}
+
+    def variable(self, index: int) -> Polynomial:
+        mono = [0] * self.nvars
+        mono[index] = 1
+        return {tuple(mono): Fraction(1)} if self.weights[index] <= self.max_weight else {}
+
+    def linear(self, coefficients: Sequence[Coefficient]) -> Polynomial:
+        """``sum_i coefficients[i] s_i``."""
+        out: Polynomial = {}
+        for i, c in enumerate(coefficients):
+            if c != 0 and self.weights[i] <= self.max_weight:
+                mono = [0] * self.nvars
+                mono[i] = 1
+                out[tuple(mono)] = c
+        return out
+
+    def add(self, p: Polynomial, q: Polynomial, scale: Coefficient = 1) -> Polynomial:
+        out = dict(p)
+        for m, c in q.items():
+            value = out.get(m, 0) + scale * c
+            if value == 0:
+                out.pop(m, None)
+            else:
+                out[m] = value
+        return out
+
+    def scale(self, p: Polynomial, factor: Coefficient) -> Polynomial:
+        if factor == 0:
+            return {}
+        return {m: c * factor for m, c in p.items()}
+
+    def mul(self, p: Polynomial, q: Polynomial) -> Polynomial:
+        if not p or not q:
+            return {}
+        if len(p) < len(q):
+            p, q = q, p
+        limit = self.max_weight
+        weight = self.weight
+        q_items = sorted(((weight(m), m, c) for m, c in q.items()), key=lambda t: t[0])
+        out: Polynomial = {}
+        for m1, c1 in p.items():
+            w1 = weight(m1)
+            for w2, m2, c2 in q_items:
+                if w1 + w2 > limit:
+                    break
+                m = tuple(a + b for a, b in zip(m1, m2))
+                out[m] = out.get(m, 0) + c1 * c2
+        return {m: c for m, c in out.items() if c != 0}
+
+    def power(self, p: Polynomial, exponent: int) -> Polynomial:
+        result = self.constant(Fraction(1))
+        base = p
+        while exponent:
+            if exponent & 1:
+                result = self.mul(result, base)
+            exponent >>= 1
+            if exponent:
+                base = self.mul(base, base)
+        return result
+
+    def split_constant(self, p: Polynomial) -> tuple[Coefficient, Polynomial]:
+        zero = (0,) * self.nvars
+        rest = dict(p)
+        return rest.pop(zero, Fraction(0)), rest
+
+    def min_weight(self, p: Polynomial) -> int:
+        return min((self.weight(m) for m in p), default=self.max_weight + 1)
+
+    def compose_series(self, coefficients: Sequence[Coefficient], p: Polynomial) -> Polynomial:
+        """``sum_k coefficients[k] p^k`` by Horner's rule (``p`` without constant term)."""
+        result = self.constant(coefficients[-1])
+        for c in reversed(coefficients[:-1]):
+            result = self.add(self.mul(result, p), self.constant(c))
+        return result
+
+    def homogeneous(self, p: Polynomial, degree: int) -> Polynomial:
+        return {m: c for m, c in p.items() if self.weight(m) == degree}
+
+    def truncate(self, p: Polynomial, max_weight: int) -> Polynomial:
+        return {m: c for m, c in p.items() if self.weight(m) <= max_weight}
+
+
+def _is_exact(value: Coefficient) -> bool:
+    return isinstance(value, Fraction)
+
+
+def _number(expr: sp.Expr) -> Coefficient:
+    """A sympy number as a :data:`Coefficient` (exact when rational)."""
+    if expr.is_Rational:
+        return Fraction(int(expr.p), int(expr.q))
+    value = complex(sp.N(expr, 30))
+    if not (math.isfinite(value.real) and math.isfinite(value.imag)) or abs(value.imag) > 1e-12 * max(
+        1.0, abs(value.real)
+    ):
+        raise NotAnalyticError(f"the constant {expr} is not a finite real number")
+    return float(value.real)
+
+
+def coefficient_to_sympy(value: Coefficient) -> sp.Expr:
+    """A coefficient as a sympy number (``Rational`` when exact, else ``Float``)."""
+    if isinstance(value, Fraction):
+        return sp.Rational(value.numerator, value.denominator)
+    return sp.Float(float(value))
+
+
+_NOT_SMOOTH = (
+    sp.Abs,
+    sp.sign,
+    sp.Heaviside,
+    sp.Piecewise,
+    sp.Min,
+    sp.Max,
+    sp.floor,
+    sp.ceiling,
+    sp.frac,
+    sp.re,
+    sp.im,
+    sp.arg,
+    sp.DiracDelta,
+)
+
+
+@lru_cache(maxsize=4096)
+def _univariate_coefficients(func: type, point: Coefficient, count: int) -> tuple[Coefficient, ...]:
+    """Taylor coefficients ``g^(k)(point) / k!``, ``k < count``, of a one-argument sympy function."""
+    t = sp.Dummy("t")
+    at = coefficient_to_sympy(point) if _is_exact(point) else sp.Float(point, 30)
+    expr = func(t)
+    out: list[Coefficient] = []
+    for k in range(count):
+        value = expr.subs(t, at)
+        if value.has(sp.zoo, sp.oo, -sp.oo, sp.nan) or not value.is_number:
+            raise NotAnalyticError(f"{func.__name__} has no Taylor series at {at} (derivative {k} is {value})")
+        out.append(_number(value / sp.factorial(k)))
+        if k + 1 < count:
+            expr = sp.diff(expr, t)
+    return tuple(out)
+
+
+def _power_coefficients(point: Coefficient, exponent: sp.Expr, count: int) -> list[Coefficient]:
+    """Taylor coefficients of ``t^exponent`` at ``t = point != 0``: ``binom(exponent, k) point^(exponent-k)``."""
+    at = coefficient_to_sympy(point) if _is_exact(point) else sp.Float(point, 30)
+    if not exponent.is_integer and at.is_negative:
+        raise NotAnalyticError(f"t**{exponent} is not real near t = {at}")
+    return [_number(sp.binomial(exponent, k) * at ** (exponent - k)) for k in range(count)]
+
+
+class _TaylorEvaluator:
+    """Evaluates sympy expressions into truncated polynomials (memoized per subexpression)."""
+
+    def __init__(self, ring: TruncatedRing, leaves: Mapping[sp.Symbol, Polynomial]) -> None:
+        self.ring = ring
+        self.memo: dict[sp.Expr, Polynomial] = dict(leaves)
+
+    def __call__(self, expr: sp.Expr) -> Polynomial:
+        expr = sp.sympify(expr)
+        cached = self.memo.get(expr)
+        if cached is not None:
+            return cached
+        result = self._evaluate(expr)
+        self.memo[expr] = result
+        return result
+
+    def _series_of(self, argument: Polynomial) -> tuple[Coefficient, Polynomial, int]:
+        c, p = self.ring.split_constant(argument)
+        if not p:
+            return c, p, 1
+        return c, p, self.ring.max_weight // self.ring.min_weight(p) + 1
+
+    def _evaluate(self, expr: sp.Expr) -> Polynomial:
+        ring = self.ring
+        if expr.is_Symbol:
+            raise NotAnalyticError(f"unknown symbol {expr} (not a state or an input)")
+        if expr.is_number:
+            return ring.constant(_number(expr))
+        if expr.is_Add:
+            out: Polynomial = {}
+            for arg in expr.args:
+                out = ring.add(out, self(arg))
+            return out
+        if expr.is_Mul:
+            out = ring.constant(Fraction(1))
+            for arg in expr.args:
+                out = ring.mul(out, self(arg))
+                if not out:
+                    break
+            return out
+        if expr.is_Pow:
+            base, exponent = expr.args
+            if exponent.is_Integer and exponent >= 0:
+                return ring.power(self(base), int(exponent))
+            if exponent.is_number:
+                c, p, count = self._series_of(self(base))
+                if c == 0:
+                    raise NotAnalyticError(f"{expr} has no Taylor series at the origin (its base vanishes there)")
+                coefficients = _power_coefficients(c, exponent, count)
+                return ring.compose_series(coefficients, p)
+            return self(sp.exp(exponent * sp.log(base)))
+        if isinstance(expr, _NOT_SMOOTH):
+            raise NotAnalyticError(
+                f"{expr} is not smooth at the origin ({type(expr).__name__}): the center-manifold "
+                "series needs a vector field with a Taylor expansion at the origin"
+            )
+        if isinstance(expr, sp.Function) and len(expr.args) == 1:
+            c, p, count = self._series_of(self(expr.args[0]))
+            coefficients = _univariate_coefficients(expr.func, c, count)
+            return ring.compose_series(list(coefficients), p)
+        if isinstance(expr, sp.Function):
+            return self._multivariate_function(expr)
+        raise NotAnalyticError(f"cannot expand {expr} ({type(expr).__name__}) in a Taylor series")
+
+    def _multivariate_function(self, expr: sp.Function) -> Polynomial:
+        """``g(c + p)`` for a function of several arguments: ``sum_alpha D^alpha g(c) / alpha! p^alpha``."""
+        ring = self.ring
+        parts = [ring.split_constant(self(a)) for a in expr.args]
+        dummies = sp.symbols(f"_t0:{len(parts)}", cls=sp.Dummy)
+        at = {d: (coefficient_to_sympy(c) if _is_exact(c) else sp.Float(c, 30)) for d, (c, _) in zip(dummies, parts)}
+        generic = expr.func(*dummies)
+        min_w = [ring.min_weight(p) for _, p in parts]
+        out: Polynomial = {}
+        ranges = [range(ring.max_weight // w + 1) if p else range(1) for w, (_, p) in zip(min_w, parts)]
+        for alpha in itertools.product(*ranges):
+            if sum(a * w for a, w in zip(alpha, min_w) if a) > ring.max_weight:
+                continue
+            derivative = generic
+            for d, a in zip(dummies, alpha):
+                if a:
+                    derivative = sp.diff(derivative, d, a)
+            value = derivative.subs(at)
+            if value.has(sp.zoo, sp.oo, -sp.oo, sp.nan) or not value.is_number:
+                raise NotAnalyticError(f"{expr} has no Taylor series at the origin")
+            coefficient = _number(value / sp.prod([sp.factorial(a) for a in alpha]))
+            if coefficient == 0:
+                continue
+            term = ring.constant(coefficient)
+            for a, (_, p) in zip(alpha, parts):
+                if a:
+                    term = ring.mul(term, ring.power(p, a))
+            out = ring.add(out, term)
+        return out
+
+
+def taylor_polynomials(
+    exprs: Iterable[sp.Expr],
+    ring: TruncatedRing,
+    leaves: Mapping[sp.Symbol, Polynomial],
+) -> list[Polynomial]:
+    """Truncated Taylor polynomials of ``exprs`` after substituting each symbol by its polynomial.
+
+    :param exprs: sympy expressions in the symbols of ``leaves``.
+    :param ring: the truncation (variables, weights, maximal weighted degree).
+    :param leaves: polynomial substituted for each symbol (e.g. ``x = M s``: one linear
+        polynomial per state; an input may map to the controller's polynomial).
+    :raises NotAnalyticError: for a non-smooth construct or a function without a Taylor series
+        at the expansion point.
+    """
+    evaluate = _TaylorEvaluator(ring, leaves)
+    return [evaluate(e) for e in exprs]
+
+
+def polynomial_to_sympy(p: Polynomial, symbols: Sequence[sp.Symbol]) -> sp.Expr:
+    """The polynomial as a sympy expression in ``symbols``."""
+    terms = []
+    for mono, c in sorted(p.items()):
+        term = coefficient_to_sympy(c)
+        for s, a in zip(symbols, mono):
+            if a:
+                term = term * s**a
+        terms.append(term)
+    return sp.Add(*terms)
+
+
+def homogeneous_part(expr: sp.Expr, y: tuple[sp.Symbol, ...], degree: int) -> sp.Expr:
+    """Degree-``degree`` homogeneous part of the Taylor expansion of ``expr`` in ``y`` at 0."""
+    ring = TruncatedRing((1,) * len(y), degree)
+    leaves = {s: ring.variable(i) for i, s in enumerate(y)}
+    (poly,) = taylor_polynomials([expr], ring, leaves)
+    return polynomial_to_sympy(ring.homogeneous(poly, degree), y)
+
+
+# ---------------------------------------------------------------------------------------------
+# The series solver
 
 
 @dataclass(frozen=True)
@@ -49,18 +396,22 @@ class CenterManifoldSeries:
     :param order: the highest degree solved for.
     :param reduced_parts: homogeneous parts of the reduced vector field ``F_y(y, h(y))``, degrees
         ``1 .. order + 1``.
+    :param zero_tolerance: coefficients of the reduced dynamics at most this large in magnitude
+        count as zero when finding the exponent (``0`` for exact coefficients; a small multiple of
+        the closed loop's coefficient scale when they are floats).
     """
 
     y: tuple[sp.Symbol, ...]
     parts: dict[int, sp.Matrix]
     order: int
     reduced_parts: dict[int, sp.Matrix]
+    zero_tolerance: float = 0.0
 
     def manifold(self, order: int | None = None) -> sp.Matrix:
         """``h^a(y)`` truncated at ``order`` (default: all solved degrees)."""
         order = self.order if order is None else order
         if order > self.order:
-            raise ValueError(f"manifold order {order} > solved order {self.order}")
+            raise ValueError(f"manifold order {order} > solved order {self.order}; analyse with a higher order")
         dim = next(iter(self.parts.values())).shape[0]
         total = sp.zeros(dim, 1)
         for d in range(2, order + 1):
@@ -76,29 +427,224 @@ class CenterManifoldSeries:
             total += self.reduced_parts.get(d, sp.zeros(k, 1))
         return total
 
+    def _is_zero(self, expr: sp.Expr) -> bool:
+        expr = sp.expand(expr)
+        if expr == 0:
+            return True
+        coefficients = sp.Poly(expr, *self.y).coeffs()
+        return all(abs(complex(c)) <= self.zero_tolerance for c in coefficients)
+
     @property
     def exponent(self) -> int:
-        """Lowest degree ``p`` with a nonzero term in the reduced dynamics (Assumption 2)."""
+        """Lowest degree ``p >= 2`` with a nonzero term in the reduced dynamics (Assumption 2).
+
+        The linear part ``A1 y`` (zero under Assumption 2) is not counted.
+
+        :raises ReducedDynamicsDegenerate: every nonlinear term up to degree ``order + 1`` vanishes.
+        """
         for d in sorted(self.reduced_parts):
-            if any(sp.simplify(c) != 0 for c in self.reduced_parts[d]):
+            if d >= 2 and not all(self._is_zero(c) for c in self.reduced_parts[d]):
                 return d
         raise ReducedDynamicsDegenerate(
-            f"the reduced dynamics vanish up to degree {self.order + 1}; ask for a higher manifold order"
+            f"the reduced dynamics on the center manifold have no nonzero term up to degree "
+            f"{self.order + 1} (center-manifold order {self.order}), so the exponent p of the "
+            f"paper's Assumption 2 and the stability of the origin are not decided at this order; "
+            f"ask for a higher manifold order (e.g. manifold_order={self.order + 2})"
         )
 
 
-def homogeneous_part(expr: sp.Expr, y: tuple[sp.Symbol, ...], degree: int) -> sp.Expr:
-    """Degree-``degree`` homogeneous part of the Taylor expansion of ``expr`` in ``y`` at 0."""
-    scaled = expr.xreplace({yi: _EPS * yi for yi in y})
-    if scaled.is_polynomial(_EPS):
-        poly = sp.Poly(sp.expand(scaled), _EPS)
-        return sp.expand(poly.coeff_monomial(_EPS**degree))
-    series = sp.series(scaled, _EPS, 0, degree + 1).removeO()
-    return sp.expand(sp.expand(series).coeff(_EPS, degree))
+@dataclass(frozen=True)
+class PolynomialSeries:
+    """The solver's raw result: coefficient dictionaries per degree (see :func:`solve_center_manifold_polynomial`)."""
+
+    k: int
+    order: int
+    parts: dict[int, list[Polynomial]]
+    reduced_parts: dict[int, list[Polynomial]]
+
+    def to_sympy(self, y: tuple[sp.Symbol, ...], zero_tolerance: float = 0.0) -> CenterManifoldSeries:
+        return CenterManifoldSeries(
+            y=y,
+            parts={d: sp.Matrix([polynomial_to_sympy(p, y) for p in ps]) for d, ps in self.parts.items()},
+            order=self.order,
+            reduced_parts={
+                d: sp.Matrix([polynomial_to_sympy(p, y) for p in ps]) for d, ps in self.reduced_parts.items()
+            },
+            zero_tolerance=zero_tolerance,
+        )
 
 
-def _monomials(y: tuple[sp.Symbol, ...], degree: int) -> list[sp.Expr]:
-    return [sp.Mul(*combo) for combo in itertools.combinations_with_replacement(y, degree)]
+def _monomials(k: int, degree: int) -> list[tuple[int, ...]]:
+    out = []
+    for combo in itertools.combinations_with_replacement(range(k), degree):
+        mono = [0] * k
+        for i in combo:
+            mono[i] += 1
+        out.append(tuple(mono))
+    return out
+
+
+def _all_exact(values: Iterable[Coefficient]) -> bool:
+    return all(_is_exact(v) for v in values)
+
+
+def _solve_linear(matrix: list[list[Coefficient]], rhs: list[list[Coefficient]]) -> list[list[Coefficient]]:
+    """``matrix^{-1} rhs`` (columns of ``rhs``), exactly when every number is a fraction."""
+    flat = [v for row in matrix for v in row] + [v for row in rhs for v in row]
+    if _all_exact(flat):
+        a = sp.Matrix([[coefficient_to_sympy(v) for v in row] for row in matrix])
+        b = sp.Matrix([[coefficient_to_sympy(v) for v in row] for row in rhs])
+        x = a.LUsolve(b)
+        return [[Fraction(int(v.p), int(v.q)) for v in x.row(i)] for i in range(x.rows)]
+    x = np.linalg.solve(np.array(matrix, dtype=float), np.array(rhs, dtype=float))
+    return [[float(v) for v in row] for row in x]
+
+
+def _compose(field: Sequence[Polynomial], k: int, h: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
+    """``F(y, h(y))`` for polynomials ``F`` in ``(y; v)`` (``k`` center variables first)."""
+    power_cache: dict[tuple[int, ...], Polynomial] = {(0,) * len(h): ring_y.constant(Fraction(1))}
+
+    def h_power(b: tuple[int, ...]) -> Polynomial:
+        cached = power_cache.get(b)
+        if cached is None:
+            j = max(i for i, e in enumerate(b) if e)
+            smaller = list(b)
+            smaller[j] -= 1
+            cached = ring_y.mul(h_power(tuple(smaller)), h[j])
+            power_cache[b] = cached
+        return cached
+
+    out = []
+    limit = ring_y.max_weight
+    for component in field:
+        total: Polynomial = {}
+        for mono, c in component.items():
+            a, b = mono[:k], mono[k:]
+            if sum(a) + 2 * sum(b) > limit:
+                continue
+            hb = h_power(b)
+            for m, cm in hb.items():
+                new = tuple(x + y for x, y in zip(a, m))
+                if sum(new) <= limit:
+                    value = total.get(new, 0) + c * cm
+                    total[new] = value
+        out.append({m: c for m, c in total.items() if c != 0})
+    return out
+
+
+def _jacobian_times(h: Sequence[Polynomial], vector: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
+    """``Dh(y) vector(y)`` for polynomials in ``y``."""
+    k = ring_y.nvars
+    out = []
+    for component in h:
+        total: Polynomial = {}
+        for l_index in range(k):
+            derivative: Polynomial = {}
+            for mono, c in component.items():
+                if mono[l_index]:
+                    m = list(mono)
+                    m[l_index] -= 1
+                    derivative[tuple(m)] = c * mono[l_index]
+            total = ring_y.add(total, ring_y.mul(derivative, vector[l_index]))
+        out.append(total)
+    return out
+
+
+def solve_center_manifold_polynomial(
+    field: Sequence[Polynomial],
+    k: int,
+    a1: Sequence[Sequence[Coefficient]],
+    a_k: Sequence[Sequence[Coefficient]],
+    order: int,
+) -> PolynomialSeries:
+    """Solve eq. ``partial`` on a closed loop given as truncated Taylor polynomials.
+
+    :param field: ``n`` polynomials in ``(y; v)`` (``k`` center variables first), the closed
+        loop ``(F_y; F_v)``, correct at least up to weighted degree ``order + 1`` with weights
+        ``1`` for ``y`` and ``2`` for ``v``.  Its linear part must be ``diag(A1, A_K)``.
+    :param k: number of center variables.
+    :param a1: the ``k x k`` matrix ``A1`` (eigenvalues with zero real part).
+    :param a_k: the Hurwitz matrix ``A_K``.
+    :param order: highest degree of ``h`` (at least 2).
+    :returns: ``h_2 .. h_order`` and the reduced dynamics' parts of degree ``1 .. order + 1``.
+    """
+    if order < 2:
+        raise ValueError(f"manifold order must be at least 2, got {order}")
+    n = len(field)
+    dim_v = n - k
+    f_y, f_v = list(field[:k]), list(field[k:])
+    a1_zero = all(v == 0 for row in a1 for v in row)
+    h: list[Polynomial] = [{} for _ in range(dim_v)]
+    parts: dict[int, list[Polynomial]] = {}
+    if a1_zero:
+        identity = [[Fraction(int(i == j)) for j in range(dim_v)] for i in range(dim_v)]
+        a_k_inv = _solve_linear([list(r) for r in a_k], identity)
+    for d in range(2, order + 1):
+        ring_y = TruncatedRing((1,) * k, d)
+        sub_y = _compose(f_y, k, h, ring_y)
+        sub_v = _compose(f_v, k, h, ring_y)
+        dh_fy = _jacobian_times(h, sub_y, ring_y)
+        residual = [ring_y.add(sv, dv, -1) for sv, dv in zip(sub_v, dh_fy)]
+        rhs = [ring_y.homogeneous(r, d) for r in residual]
+        monomials = _monomials(k, d)
+        if a1_zero:
+            h_d: list[Polynomial] = [{} for _ in range(dim_v)]
+            for mono in monomials:
+                r = [rhs[i].get(mono, 0) for i in range(dim_v)]
+                if all(v == 0 for v in r):
+                    continue
+                for i in range(dim_v):
+                    value = -sum(a_k_inv[i][j] * r[j] for j in range(dim_v))
+                    if value != 0:
+                        h_d[i][mono] = value
+        else:
+            h_d = _solve_homological(rhs, monomials, a1, a_k, k, dim_v)
+        parts[d] = h_d
+        h = [ring_y.add(hi, hdi) for hi, hdi in zip(h, h_d)]
+    ring_y = TruncatedRing((1,) * k, order + 1)
+    reduced_full = _compose(f_y, k, h, ring_y)
+    reduced_parts = {d: [ring_y.homogeneous(r, d) for r in reduced_full] for d in range(1, order + 2)}
+    return PolynomialSeries(k=k, order=order, parts=parts, reduced_parts=reduced_parts)
+
+
+def _solve_homological(
+    rhs: list[Polynomial],
+    monomials: list[tuple[int, ...]],
+    a1: Sequence[Sequence[Coefficient]],
+    a_k: Sequence[Sequence[Coefficient]],
+    k: int,
+    dim_v: int,
+) -> list[Polynomial]:
+    """Solve ``A_K h_d - Dh_d A1 y = -rhs`` for a homogeneous ``h_d`` (general ``A1``)."""
+    index = {m: j for j, m in enumerate(monomials)}
+    size = dim_v * len(monomials)
+    matrix: list[list[Coefficient]] = [[Fraction(0)] * size for _ in range(size)]
+    for i in range(dim_v):
+        for j, mono in enumerate(monomials):
+            col = i * len(monomials) + j
+            for r in range(dim_v):
+                matrix[r * len(monomials) + j][col] += a_k[r][i]
+            # - d/dy_l (y^mono) (A1 y)_l = - mono_l y^(mono - e_l) sum_s A1[l][s] y_s
+            for l_index in range(k):
+                if not mono[l_index]:
+                    continue
+                for s in range(k):
+                    if a1[l_index][s] == 0:
+                        continue
+                    target = list(mono)
+                    target[l_index] -= 1
+                    target[s] += 1
+                    row = i * len(monomials) + index[tuple(target)]
+                    matrix[row][col] -= mono[l_index] * a1[l_index][s]
+    b = [[Fraction(0) - rhs[i].get(m, 0)] for i in range(dim_v) for m in monomials]
+    solution = _solve_linear(matrix, b)
+    out: list[Polynomial] = [{} for _ in range(dim_v)]
+    for i in range(dim_v):
+        for j, mono in enumerate(monomials):
+            value = solution[i * len(monomials) + j][0]
+            if value != 0:
+                out[i][mono] = value
+    return out
 
 
 def solve_center_manifold(
@@ -110,7 +656,7 @@ def solve_center_manifold(
     a_k: sp.Matrix,
     order: int,
 ) -> CenterManifoldSeries:
-    """Solve the invariance equation ``partial`` for ``h`` to degree ``order``.
+    """Solve the invariance equation ``partial`` for ``h`` to degree ``order`` (sympy in and out).
 
     :param y: center coordinates, ``k`` symbols.
     :param v: stable coordinates, ``n - k`` symbols.
@@ -123,46 +669,17 @@ def solve_center_manifold(
     """
     if order < 2:
         raise ValueError(f"manifold order must be at least 2, got {order}")
-    y = tuple(y)
-    v = tuple(v)
-    dim_v = len(v)
-    a_k = sp.Matrix(a_k)
-    a1 = sp.Matrix(a1)
-    a1_zero = all(entry == 0 for entry in a1)
-    a_k_inv = a_k.inv() if a1_zero else None
-    h = sp.zeros(dim_v, 1)
-    parts: dict[int, sp.Matrix] = {}
-    for d in range(2, order + 1):
-        substituted_v = f_v.xreplace(dict(zip(v, h)))
-        substituted_y = f_y.xreplace(dict(zip(v, h)))
-        jac = h.jacobian(sp.Matrix(y)) if h.free_symbols else sp.zeros(dim_v, len(y))
-        residual = substituted_v - jac * substituted_y
-        rhs = sp.Matrix([homogeneous_part(r, y, d) for r in residual])
-        if a1_zero:
-            h_d = (-a_k_inv * rhs).applyfunc(sp.expand)
-        else:
-            h_d = _solve_homological(y, rhs, a1, a_k, d)
-        parts[d] = h_d
-        h = (h + h_d).applyfunc(sp.expand)
-    reduced_full = f_y.xreplace(dict(zip(v, h)))
-    reduced_parts = {d: sp.Matrix([homogeneous_part(r, y, d) for r in reduced_full]) for d in range(1, order + 2)}
-    return CenterManifoldSeries(y=y, parts=parts, order=order, reduced_parts=reduced_parts)
+    y, v = tuple(y), tuple(v)
+    k = len(y)
+    ring = TruncatedRing((1,) * k + (2,) * len(v), order + 1)
+    leaves = {s: ring.variable(i) for i, s in enumerate((*y, *v))}
+    field = taylor_polynomials([*f_y, *f_v], ring, leaves)
+    a1_c = [[_number(sp.sympify(e)) for e in sp.Matrix(a1).row(i)] for i in range(k)]
+    a_k_c = [[_number(sp.sympify(e)) for e in sp.Matrix(a_k).row(i)] for i in range(len(v))]
+    raw = solve_center_manifold_polynomial(field, k, a1_c, a_k_c, order)
+    exact = all(_is_exact(c) for p in field for c in p.values())
+    return raw.to_sympy(y, 0.0 if exact else 1e-9 * _scale(field))
 
 
-def _solve_homological(
-    y: tuple[sp.Symbol, ...], rhs: sp.Matrix, a1: sp.Matrix, a_k: sp.Matrix, degree: int
-) -> sp.Matrix:
-    """Solve ``A_K h_d - Dh_d A1 y = -rhs`` for a homogeneous ``h_d`` (general ``A1``)."""
-    monomials = _monomials(y, degree)
-    dim_v = a_k.shape[0]
-    coeffs = sp.symbols(f"_c0:{dim_v * len(monomials)}")
-    h_d = sp.Matrix([sum(coeffs[i * len(monomials) + j] * m for j, m in enumerate(monomials)) for i in range(dim_v)])
-    lhs = a_k * h_d - h_d.jacobian(sp.Matrix(y)) * (a1 * sp.Matrix(y)) + rhs
-    equations = []
-    for component in lhs:
-        poly = sp.Poly(sp.expand(component), *y)
-        equations.extend(poly.coeffs())
-    solution = sp.solve(equations, coeffs, dict=True)
-    if not solution:
-        raise ValueError(f"homological equation at degree {degree} has no solution (resonance)")
-    return h_d.xreplace(solution[0]).applyfunc(sp.expand)
+def _scale(field: Sequence[Polynomial]) -> float:
+    return max([1.0, *(abs(float(c)) for p in field for c in p.values())])
