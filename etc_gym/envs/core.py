@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -16,10 +17,21 @@ from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
 from etc_gym.simulate import integrate_held
 
-__all__ = ["EnvConfig", "BatchState", "StepOutput", "EventTriggeredCore", "validate_actions", "REWARD_TERMS"]
+__all__ = [
+    "EnvConfig",
+    "BatchState",
+    "StepOutput",
+    "EventTriggeredCore",
+    "validate_actions",
+    "REWARD_TERMS",
+    "RESET_OPTIONS",
+]
 
 REWARD_TERMS = ("update", "state", "failure")
 """Names of the reward terms reported in ``info["reward_terms"]``."""
+
+RESET_OPTIONS = ("initial_state", "initial_set", "index")
+"""Keys accepted in ``reset(options=...)`` by every environment."""
 
 
 @dataclass(frozen=True)
@@ -166,6 +178,40 @@ class EventTriggeredCore:
             )
         return x0
 
+    def sample_initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> np.ndarray:
+        """The initial state of one episode, as every environment draws it.
+
+        :param rng: the episode's random stream (``env.np_random``); used only when ``options``
+            leave a choice (the default distribution, or a random row of an initial set).
+        :param options: ``reset`` options: ``{"initial_state": x0}``, ``{"initial_set": name,
+            "index": i}`` (``index`` random if omitted) or nothing (the plant's distribution).
+        :raises ValueError: for an unknown option, a bad combination, an unknown set, a bad index or
+            an initial state outside the domain.
+        """
+        options = options or {}
+        unknown = set(options) - set(RESET_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(RESET_OPTIONS)}")
+        if "initial_state" in options:
+            if "initial_set" in options or "index" in options:
+                raise ValueError("give either 'initial_state' or 'initial_set' (with optional 'index'), not both")
+            return self.check_initial_state(options["initial_state"])
+        if "initial_set" in options:
+            sets = self.plant.spec.initial_sets
+            name = options["initial_set"]
+            if name not in sets:
+                raise ValueError(f"unknown initial_set {name!r} for plant {self.plant.name!r}; allowed: {sorted(sets)}")
+            rows = np.asarray(sets[name])
+            index = options.get("index")
+            if index is None:
+                index = int(rng.integers(len(rows)))
+            if not isinstance(index, (int, np.integer)) or not 0 <= index < len(rows):
+                raise ValueError(f"index must be an integer in [0, {len(rows) - 1}] for set {name!r}, got {index!r}")
+            return self.check_initial_state(rows[index])
+        if "index" in options:
+            raise ValueError("'index' needs 'initial_set'")
+        return self.check_initial_state(self.plant.initial_state(rng))
+
     def initial_batch(self, x0: np.ndarray) -> BatchState:
         """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``."""
         x0 = np.array(x0, dtype=float)
@@ -178,6 +224,16 @@ class EventTriggeredCore:
             last_event_time=np.zeros(batch),
             steps=np.zeros(batch, dtype=np.int64),
         )
+
+    def reset_episodes(self, batch: BatchState, index: np.ndarray, x0: np.ndarray) -> None:
+        """Start fresh episodes at ``x0`` (``(len(index), n)``) in rows ``index`` of ``batch``, in place.
+
+        Each restarted row is exactly what :meth:`initial_batch` would give for its ``x0``.
+        """
+        x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
+        fresh = self.initial_batch(x0)
+        for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+            getattr(batch, name)[index] = getattr(fresh, name)
 
     def observe(self, batch: BatchState) -> np.ndarray:
         """Observations of the batch, ``(B, 2 n + 4)`` float32."""

@@ -8,12 +8,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etc_gym.envs.core import BatchState, EnvConfig, EventTriggeredCore
+from etc_gym.envs.core import RESET_OPTIONS, BatchState, EnvConfig, EventTriggeredCore
 
 __all__ = ["EventTriggeredEnv", "RESET_OPTIONS"]
-
-RESET_OPTIONS = ("initial_state", "initial_set", "index")
-"""Keys accepted in ``reset(options=...)``."""
 
 
 def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
@@ -145,28 +142,7 @@ class EventTriggeredEnv(gym.Env):
         return self.core.observe(self._batch)[0], info
 
     def _initial_state(self, options: dict[str, Any]) -> np.ndarray:
-        unknown = set(options) - set(RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(RESET_OPTIONS)}")
-        if "initial_state" in options:
-            if "initial_set" in options or "index" in options:
-                raise ValueError("give either 'initial_state' or 'initial_set' (with optional 'index'), not both")
-            return self.core.check_initial_state(options["initial_state"])
-        if "initial_set" in options:
-            sets = self.plant.spec.initial_sets
-            name = options["initial_set"]
-            if name not in sets:
-                raise ValueError(f"unknown initial_set {name!r} for plant {self.plant.name!r}; allowed: {sorted(sets)}")
-            rows = np.asarray(sets[name])
-            index = options.get("index")
-            if index is None:
-                index = int(self.np_random.integers(len(rows)))
-            if not isinstance(index, (int, np.integer)) or not 0 <= index < len(rows):
-                raise ValueError(f"index must be an integer in [0, {len(rows) - 1}] for set {name!r}, got {index!r}")
-            return self.core.check_initial_state(rows[index])
-        if "index" in options:
-            raise ValueError("'index' needs 'initial_set'")
-        return self.core.check_initial_state(self.plant.initial_state(self.np_random))
+        return self.core.sample_initial_state(self.np_random, options)
 
     def step(self, action):
         if self._batch is None:

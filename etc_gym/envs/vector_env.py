@@ -1,0 +1,353 @@
+"""The natively batched update-or-hold environment (a ``gymnasium.vector.VectorEnv``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from etc_gym.envs.core import BatchState, EnvConfig, EventTriggeredCore, validate_actions
+
+__all__ = ["EventTriggeredVectorEnv"]
+
+_STEP_INFO_SKIP_WHEN_ABSENT = "inter_event_time"
+
+
+class EventTriggeredVectorEnv(VectorEnv):
+    """``num_envs`` update-or-hold episodes advanced together by one call of the shared step.
+
+    Every sub-environment is exactly :class:`~etc_gym.envs.etc_env.EventTriggeredEnv`: the same
+    :meth:`EventTriggeredCore.step <etc_gym.envs.core.EventTriggeredCore.step>` advances the whole
+    batch, so for the same seeds and actions this env and ``gymnasium.vector.SyncVectorEnv`` of
+    single envs give the same observations, rewards, terminations, truncations and infos, step for
+    step, across autoresets.
+
+    ## Spaces
+
+    ``single_action_space`` is ``Discrete(2)`` (0 hold, 1 update), ``action_space``
+    ``MultiDiscrete([2] * num_envs)``; ``single_observation_space`` is the single env's float32
+    ``Box`` (layout in :mod:`etc_gym.envs.observation`), ``observation_space`` its batch.
+
+    ## Seeding
+
+    Sub-env ``i`` has its own random stream, used only to draw its initial states.
+    ``reset(seed=s)`` seeds it with ``s + i``; ``reset(seed=[s_0, ..., s_{N-1}])`` with ``s_i``
+    (``None`` keeps the stream); exactly as ``SyncVectorEnv`` seeds its sub-envs.
+
+    ## Autoreset and info
+
+    ``autoreset_mode`` follows Gymnasium 1.x (``metadata["autoreset_mode"]``):
+
+    * ``NEXT_STEP`` (default): the step after an episode ends returns the new episode's first
+      observation, reward 0, ``terminated = truncated = False`` and the reset info for that
+      sub-env; its action is ignored.
+    * ``SAME_STEP``: an ending episode is reset in the same step; its last observation and info
+      are in ``info["final_obs"]`` (object array) and ``info["final_info"]``, masked by
+      ``info["_final_obs"]`` and ``info["_final_info"]``; the returned observation and top-level
+      info are those of the new episode.
+    * ``DISABLED``: no autoreset; restart ended episodes with ``reset(options={"reset_mask": m})``.
+
+    ``info`` is a dict of arrays of length ``num_envs`` with a boolean mask ``info["_key"]`` for
+    every key, as ``SyncVectorEnv`` builds it from the single env's info: the step keys of
+    :class:`~etc_gym.envs.etc_env.EventTriggeredEnv` (``reward_terms`` a nested dict with its own
+    masks; ``inter_event_time`` masked to the sub-envs where an update ended an interval) and, for
+    the sub-envs that were just reset, the reset keys ``time``, ``lyapunov``, ``initial_state``.
+    Entries whose mask is False are 0; a key no sub-env has is left out.
+
+    ## Arguments
+
+    ``gymnasium.make_vec("etc_gym/CenterManifoldExample1-v0", num_envs=1024)`` returns this env
+    (the ids' ``vector_entry_point``); so does ``EventTriggeredVectorEnv("example1", num_envs=1024,
+    max_episode_steps=None, autoreset_mode=AutoresetMode.NEXT_STEP, **env_config)`` with every
+    argument of :class:`~etc_gym.envs.core.EnvConfig`.  ``max_episode_steps`` adds a step limit
+    (truncation, as Gymnasium's ``TimeLimit``) on top of the horizon.
+
+    :param plant: plant name.
+    :param num_envs: number of sub-environments.
+    :param max_episode_steps: optional limit on the steps of an episode (``None``: the horizon only).
+    :param autoreset_mode: an :class:`gymnasium.vector.AutoresetMode` or its value.
+    :param render_mode: must be None (no rendering).
+    :param kwargs: further :class:`~etc_gym.envs.core.EnvConfig` settings.
+    """
+
+    metadata = {"render_modes": [], "render_fps": 30, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        plant: str = "example1",
+        num_envs: int = 1,
+        max_episode_steps: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering is provided), got {render_mode!r}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, (int, np.integer))
+            or max_episode_steps < 1
+        ):
+            raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
+        try:
+            mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else AutoresetMode(autoreset_mode)
+        except ValueError:
+            allowed = [m.value for m in AutoresetMode]
+            raise ValueError(f"autoreset_mode must be one of {allowed}, got {autoreset_mode!r}") from None
+        self.config = EnvConfig(plant=plant, **kwargs)
+        self.core = EventTriggeredCore(self.config)
+        self.plant = self.core.plant
+        self.codec = self.core.codec
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.render_mode = None
+        self.single_action_space = spaces.Discrete(2)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.single_observation_space = self.core.observation_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self._rng_seeds: list[int | None] = [None] * self.num_envs
+        self._batch: BatchState | None = None
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        self._ones = np.ones(self.num_envs, dtype=bool)
+
+    # -- properties ----------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Check period in seconds."""
+        return self.core.dt
+
+    @property
+    def horizon(self) -> float:
+        """Episode length in seconds."""
+        return self.core.horizon
+
+    @property
+    def np_random(self) -> tuple[np.random.Generator, ...]:
+        """The sub-envs' random streams (as ``SyncVectorEnv.np_random``)."""
+        return tuple(self._rng(i) for i in range(self.num_envs))
+
+    @property
+    def np_random_seed(self) -> tuple[int | None, ...]:
+        """The seeds of the sub-envs' random streams (as ``SyncVectorEnv.np_random_seed``)."""
+        for i in range(self.num_envs):
+            self._rng(i)
+        return tuple(self._rng_seeds)
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current plant states ``(num_envs, n)`` (float64 copy)."""
+        if self._batch is None:
+            raise RuntimeError("call reset() first")
+        return np.array(self._batch.state)
+
+    def _rng(self, i: int) -> np.random.Generator:
+        if self._rngs[i] is None:
+            self._rngs[i], self._rng_seeds[i] = seeding.np_random()
+        return self._rngs[i]
+
+    # -- reset -----------------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start new episodes (all of them, or those in ``options["reset_mask"]``).
+
+        :param seed: ``None``, an int ``s`` (sub-env ``i`` gets ``s + i``) or one seed per sub-env.
+        :param options: the single env's reset options (same for every sub-env), plus
+            ``"reset_mask"``: a boolean array of shape ``(num_envs,)`` selecting the sub-envs to reset.
+        :raises ValueError: for a seed list of the wrong length or a bad ``reset_mask``.
+        """
+        n_envs = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n_envs
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(n_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n_envs:
+                raise ValueError(f"seed must be None, an int or a list of {n_envs} seeds, got {len(seeds)} seeds")
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if mask is None:
+            mask = self._ones
+        else:
+            if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (n_envs,):
+                raise ValueError(f"options['reset_mask'] must be a bool numpy array of shape ({n_envs},), got {mask!r}")
+            if not mask.any():
+                raise ValueError("options['reset_mask'] must select at least one sub-env")
+            if self._batch is None and not mask.all():
+                raise ValueError("the first reset must reset every sub-env (no reset_mask, or an all-True one)")
+        index = np.flatnonzero(mask)
+        for i in index:
+            if seeds[i] is not None:
+                self._rngs[i], self._rng_seeds[i] = seeding.np_random(int(seeds[i]))
+        x0 = self._draw_initial_states(index, options)
+        if self._batch is None or index.size == n_envs:
+            self._batch = self.core.initial_batch(x0)
+        else:
+            self.core.reset_episodes(self._batch, index, x0)
+        self._needs_reset = self._needs_reset & ~mask
+        obs = self.core.observe(self._batch)
+        info = self._reset_info(index, x0)
+        return obs, info
+
+    def _draw_initial_states(self, index: np.ndarray, options: dict[str, Any] | None = None) -> np.ndarray:
+        """One initial state per sub-env in ``index``, from each one's own stream (as the single env)."""
+        sample = self.core.sample_initial_state
+        return np.array([sample(self._rng(int(i)), options) for i in index], dtype=float).reshape(
+            len(index), self.plant.n
+        )
+
+    def _reset_info(self, index: np.ndarray, x0: np.ndarray) -> dict[str, Any]:
+        """The single env's reset info of the sub-envs ``index``, batched with masks."""
+        n_envs = self.num_envs
+        mask = np.zeros(n_envs, dtype=bool)
+        mask[index] = True
+        lyapunov = np.zeros(n_envs)
+        lyapunov[index] = self.plant.lyapunov(x0)
+        initial_state = np.zeros((n_envs, self.plant.n))
+        initial_state[index] = x0
+        return {
+            "time": np.zeros(n_envs),
+            "_time": mask,
+            "lyapunov": lyapunov,
+            "_lyapunov": mask.copy(),
+            "initial_state": initial_state,
+            "_initial_state": mask.copy(),
+        }
+
+    # -- step --------------------------------------------------------------------------------------
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Advance every sub-env by one check period (see the class docstring for autoreset).
+
+        :param actions: ``(num_envs,)`` array of 0 (hold) and 1 (update).
+        :raises ValueError: for actions of the wrong shape or values other than 0 and 1.
+        :raises RuntimeError: before ``reset``, or (``DISABLED`` mode) when stepping an ended episode.
+        """
+        batch = self._batch
+        if batch is None:
+            raise RuntimeError("call reset() before step()")
+        n_envs = self.num_envs
+        actions = validate_actions(actions, n_envs)
+        mode = self.autoreset_mode
+        pending = self._needs_reset
+        any_pending = bool(pending.any())
+        if any_pending and mode is AutoresetMode.DISABLED:
+            raise RuntimeError(
+                f"sub-env(s) {np.flatnonzero(pending).tolist()} ended; with autoreset_mode DISABLED restart them "
+                "with reset(options={'reset_mask': mask}) before stepping"
+            )
+        if any_pending:
+            # NEXT_STEP: these sub-envs are reset instead of stepped; their action is not used.
+            actions = np.where(pending, 0, actions)
+        out = self.core.step(batch, actions)
+        obs, reward, terminated, truncated = out.observation, out.reward, out.terminated, out.truncated
+        if self.max_episode_steps is not None:
+            truncated = truncated | (batch.steps >= self.max_episode_steps)
+        done = terminated | truncated
+        if not any_pending and (mode is not AutoresetMode.SAME_STEP or not done.any()):
+            info = _batched_step_info(out.info, None)
+            self._needs_reset = done
+            return obs, reward, terminated, truncated, info
+
+        if mode is AutoresetMode.NEXT_STEP:
+            reset_rows = pending
+            info = _batched_step_info(out.info, ~reset_rows)
+            reward = np.where(reset_rows, 0.0, reward)
+            terminated = terminated & ~reset_rows
+            truncated = truncated & ~reset_rows
+            self._needs_reset = terminated | truncated
+        elif mode is AutoresetMode.SAME_STEP:
+            reset_rows = done
+            info = _batched_step_info(out.info, ~reset_rows)
+            final_obs = np.full(n_envs, None, dtype=object)
+            for i in np.flatnonzero(done):
+                final_obs[i] = obs[i].copy()
+            info["final_obs"] = final_obs
+            info["_final_obs"] = done.copy()
+            info["final_info"] = _batched_step_info(out.info, done)
+            info["_final_info"] = done.copy()
+            self._needs_reset = np.zeros(n_envs, dtype=bool)
+        else:  # DISABLED with no pending reset
+            info = _batched_step_info(out.info, None)
+            self._needs_reset = done
+            return obs, reward, terminated, truncated, info
+
+        index = np.flatnonzero(reset_rows)
+        x0 = self._draw_initial_states(index)
+        self.core.reset_episodes(batch, index, x0)
+        obs = obs.copy()
+        obs[index] = self.core.observe(_rows(batch, index))
+        _merge(info, self._reset_info(index, x0))
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> None:
+        return None
+
+
+def _rows(batch: BatchState, index: np.ndarray) -> BatchState:
+    """The episodes ``index`` of ``batch`` as a batch of their own (copies)."""
+    return BatchState(
+        state=batch.state[index],
+        held_state=batch.held_state[index],
+        held_input=batch.held_input[index],
+        time=batch.time[index],
+        last_event_time=batch.last_event_time[index],
+        steps=batch.steps[index],
+    )
+
+
+def _batched_step_info(
+    info: dict[str, Any], present: np.ndarray | None, updated: np.ndarray | None = None
+) -> dict[str, Any]:
+    """The core's info in Gymnasium's batched convention, for the sub-envs where ``present``.
+
+    ``present=None`` means every sub-env.  As ``SyncVectorEnv`` builds it from the single env:
+    every key has a mask ``_key``; ``inter_event_time`` exists only where an update ended an
+    interval; masked-out entries are 0; a key no sub-env has is left out.
+    """
+    out: dict[str, Any] = {}
+    if updated is None:
+        updated = info["updated"]
+    for key, value in info.items():
+        if isinstance(value, dict):
+            nested = _batched_step_info(value, present, updated) if present is None or present.any() else {}
+            if nested:
+                out[key] = nested
+                out["_" + key] = np.ones(updated.shape[0], dtype=bool) if present is None else present.copy()
+            continue
+        if key == _STEP_INFO_SKIP_WHEN_ABSENT:
+            mask = updated.copy() if present is None else updated & present
+        else:
+            mask = np.ones(updated.shape[0], dtype=bool) if present is None else present.copy()
+        if key == _STEP_INFO_SKIP_WHEN_ABSENT or present is not None:
+            if not mask.any():
+                continue
+            value = np.where(mask, value, np.zeros((), dtype=value.dtype))
+        out[key] = value
+        out["_" + key] = mask
+    return out
+
+
+def _merge(info: dict[str, Any], extra: dict[str, Any]) -> None:
+    """Add the masked entries of ``extra`` to ``info`` in place (keys in both are combined by mask)."""
+    for key, value in extra.items():
+        if key.startswith("_"):
+            continue
+        mask = extra["_" + key]
+        if key in info:
+            own_mask = info["_" + key]
+            where = mask.reshape(mask.shape + (1,) * (np.ndim(value) - 1))
+            info[key] = np.where(where, value, info[key])
+            info["_" + key] = own_mask | mask
+        else:
+            info[key] = value
+            info["_" + key] = mask
