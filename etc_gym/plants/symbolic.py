@@ -66,7 +66,7 @@ __all__ = [
     "clear_memory_cache",
 ]
 
-_CENTER_TOL = 1e-9
+_CENTER_TOL = 1e-6  # |Re lambda| below this (times max|A_cl|, at least 1) is on the imaginary axis
 _CACHE_VERSION = 2  # bump when the analysis or the cache format changes
 _NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -547,7 +547,9 @@ def _split(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[
     n = a.shape[0]
     a_cl = a + b @ k_gain
     eigenvalues = np.linalg.eigvals(a_cl)
-    center = np.abs(eigenvalues.real) < _CENTER_TOL
+    # Relative tolerance: a nilpotent block of size j computed in floats has eigenvalues ~ eps^(1/j).
+    tol = _CENTER_TOL * max(1.0, float(np.max(np.abs(a_cl))))
+    center = np.abs(eigenvalues.real) < tol
     shown = np.round(eigenvalues, 6).tolist()
     if not center.any():
         if np.all(eigenvalues.real < 0):
@@ -576,7 +578,7 @@ def _split(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[
             f"plant {name!r}: every closed-loop eigenvalue is on the imaginary axis ({shown}); the paper needs a "
             "stable part z of dimension at least 1 for its triggering rules"
         )
-    w_center = _left_invariant_rows(a_cl, lambda lam: abs(lam.real) < _CENTER_TOL)
+    w_center = _left_invariant_rows(a_cl, lambda lam: abs(lam.real) < tol)
     if w_center.shape[0] != k:
         raise PlantError(f"plant {name!r}: could not separate the center subspace of the closed loop")
     driven = np.max(np.abs(w_center @ b))
@@ -671,14 +673,8 @@ def _closed_loop_taylor(
     return closed, a1, a_k
 
 
-def _warn_once(key: tuple, message: str, category: type[Warning]) -> None:
-    if key in _WARNED:
-        return
-    _WARNED.add(key)
+def _warn(message: str, category: type[Warning]) -> None:
     warnings.warn(message, category, stacklevel=4)
-
-
-_WARNED: set[tuple] = set()
 
 
 def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]:
@@ -690,8 +686,7 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     polynomial = spec.is_polynomial
     taylor_degree = None if polynomial else order + 1
     if not polynomial:
-        _warn_once(
-            (spec.fingerprint(), order),
+        _warn(
             f"plant {spec.name!r} is not polynomial: its closed loop is expanded in a Taylor series to degree "
             f"{order + 1} (weighted: y counts 1, v counts 2) for the center manifold of order {order} and the "
             f"reduced dynamics to degree {order + 1}; the environment itself integrates the exact equations",
@@ -810,13 +805,21 @@ def _check_exact_manifold(
 
 
 def _check_stability(analysis: PlantAnalysis, order: int) -> None:
+    if not analysis.a1_is_zero:
+        _warn(
+            f"plant {analysis.spec_name!r}: A1 = {analysis.A1.tolist()} is not zero (the center part has linear "
+            "dynamics y' = A1 y); the manifold and the reduced dynamics are computed, and p is the degree of their "
+            "leading nonlinear term, but the paper's Assumption 2 needs A1 = 0: its thresholds are not certified "
+            "and the leading term alone does not decide stability",
+            ReducedDynamicsWarning,
+        )
+        return
     if analysis.reduced_stable:
         return
     shown = [f"{c:.6g} y^{analysis.reduced_exponent}" for c in analysis.reduced_leading]
     if analysis.k > 1:
         shown = [str(c) for c in analysis.series.reduced_parts[analysis.reduced_exponent]]
-    _warn_once(
-        ("stability", analysis.spec.fingerprint(), order),
+    _warn(
         f"plant {analysis.spec_name!r}: the leading term of the reduced dynamics y' = {shown} (degree "
         f"{analysis.reduced_exponent}) does not make y = 0 asymptotically stable (Assumption 2 needs an odd p with "
         "y' g_p(y) < 0): the closed loop is not locally asymptotically stable and the paper's thresholds are "
