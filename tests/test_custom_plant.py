@@ -1,0 +1,234 @@
+"""Bring your own plant: define_plant / register_plant, the env checkers, the evaluator, PPO, and speed.
+
+The plant is the textbook center-manifold example y' = y z, z' = -z + a y^2 (a = -1) with the
+input on the stable part: y' = y z, z' = z + u - y^2, u = -2 z.  Its numbers are derived by hand
+in the tests (never copied from the library's output).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sympy as sp
+
+from etc_gym.custom import define_plant, env_name_for, register_plant, registered_plants, unregister_plant
+from etc_gym.plants import get_plant
+from etc_gym.plants.symbolic import PlantError, analyze, clear_memory_cache
+
+PLANT_CODE = """
+import sympy as sp
+from etc_gym.custom import define_plant, register_plant
+
+y, z, u = sp.symbols("y z u")
+SPEC = define_plant(
+    "{name}",
+    states=[y, z],
+    inputs=[u],
+    vector_field=[y * z, z + u - y**2],
+    gains=[[0, -2]],
+    domain=0.5,
+    manifold_order=6,
+    dt=0.05,
+    horizon=5.0,
+)
+ENV_ID = register_plant(SPEC, id_prefix={prefix!r})
+"""
+
+
+def _define(name: str = "textbook_cm", **kw):
+    y, z, u = sp.symbols("y z u")
+    args = dict(
+        states=[y, z],
+        inputs=[u],
+        vector_field=[y * z, z + u - y**2],
+        gains=[[0, -2]],
+        domain=0.5,
+        manifold_order=6,
+        dt=0.05,
+        horizon=5.0,
+    )
+    args.update(kw)
+    return define_plant(name, **args)
+
+
+@pytest.fixture(scope="module")
+def env_id(tmp_path_factory):
+    patch = pytest.MonkeyPatch()
+    patch.setenv("ETC_GYM_CACHE", str(tmp_path_factory.mktemp("cache")))
+    spec = _define()
+    env_id = register_plant(spec)
+    yield env_id
+    unregister_plant(env_id)
+    patch.undo()
+
+
+def test_ids_and_analysis_of_a_user_plant(env_id):
+    assert env_id == "etc_gym/TextbookCm-v0"
+    assert registered_plants()[env_id] == "textbook_cm"
+    plant = get_plant("textbook_cm")
+    a = plant.analysis
+    # By hand: A = [[0, 0], [0, 1]], B = [0; 1], K = [0, -2]; T = I, E = 0; A_K = -1.
+    assert np.allclose(a.A, [[0, 0], [0, 1]]) and np.allclose(a.B, [[0], [1]]) and np.allclose(a.K, [[0, -2]])
+    assert np.allclose(a.M, np.eye(2)) and np.allclose(a.A_K, [[-1]])
+    # Manifold h = -y^2 - 2 y^4 - 12 y^6 (hand recursion, see test_center_manifold_checks), p = 3, c = -1.
+    y = a.y_symbols[0]
+    assert sp.expand(a.series.manifold(6)[0] - (-(y**2) - 2 * y**4 - 12 * y**6)) == 0
+    assert plant.reduced_exponent == 3 and a.reduced_leading[0] == pytest.approx(-1.0)
+    # P from -2 P = -1: P = 1/2.  B2 K1 = [0, -2], |P B2 K1| = 1:
+    # sigma_sf bound (1 - 1/2) * 1 / (2 * 1) = 1/4;  trig_4_simple bound 1 / (4 * 1) = 1/4.
+    assert np.allclose(a.P, [[0.5]])
+    assert plant.sigma_bound_sigma_sf == pytest.approx(0.25, rel=1e-12)
+    assert plant.sigma_bound_trig_4_simple == pytest.approx(0.25, rel=1e-12)
+    assert plant.paper_sigma == pytest.approx(0.25)  # no sigma given: the admissible bound
+    assert plant.spec.initial_sets["default"].shape == (10, 2)
+
+
+def test_both_env_checkers_and_make_vec(env_id):
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id)
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(gym.make(env_id))
+    vec = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
+    obs, _ = vec.reset(seed=0)
+    assert type(vec).__name__ == "EventTriggeredVectorEnv" and obs.shape == (3, 2 * 2 + 4)
+    obs, reward, terminated, truncated, _ = vec.step(np.ones(3, dtype=np.int64))
+    assert obs.shape == (3, 8) and reward.shape == (3,)
+    # gymnasium.make keywords override the registered defaults
+    assert gym.make(env_id, update_cost=0.5).unwrapped.config.update_cost == 0.5
+
+
+def test_baseline_rule_on_the_user_plant(env_id):
+    from baselines import make_rule
+    from etc_gym.evaluation import evaluate
+
+    rule = make_rule("sigma_sf", get_plant("textbook_cm"))
+    result = evaluate(rule, "textbook_cm", "default")
+    always = evaluate(make_rule("always", get_plant("textbook_cm")), "textbook_cm", "default", reference=False)
+    x0 = get_plant("textbook_cm").spec.initial_sets["default"]
+    for ep, ep_always in zip(result.episodes, always.episodes):
+        assert not ep.failed
+        assert ep.updates < ep_always.updates / 3  # the rule saves most updates ...
+        assert ep.final_norm < np.linalg.norm(x0[ep.index])  # ... and the state still decays
+
+
+def test_ppo_learns_to_save_updates(env_id):
+    """With update_cost 1 and no other cost, never updating is optimal; a few seconds of PPO must
+    lower the probability of action 1 (update) from about 1/2."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    torch.set_num_threads(1)
+    kwargs = dict(update_cost=1.0, state_cost=0.0, failure_penalty=0.0, horizon=1.0)
+    venv = DummyVecEnv([lambda: gym.make(env_id, **kwargs)] * 4)
+    venv.seed(0)
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=4, learning_rate=3e-3, seed=0, device="cpu")
+    obs = venv.reset()
+
+    def update_probability() -> float:
+        with torch.no_grad():
+            dist = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0])
+            return float(dist.distribution.probs[:, 1].mean())
+
+    before = update_probability()
+    start = time.perf_counter()
+    model.learn(total_timesteps=768)
+    elapsed = time.perf_counter() - start
+    after = update_probability()
+    print(f"P(update) before {before:.3f}, after {after:.3f}, {elapsed:.1f} s")
+    assert 0.3 < before < 0.7
+    assert after < before - 0.2, (before, after)
+    assert elapsed < 60
+
+
+def test_cached_analysis_round_trip_and_in_process_speed(env_id):
+    spec = get_plant("textbook_cm").spec
+    fresh = analyze(spec, 6, use_cache=False)
+    clear_memory_cache()
+    start = time.perf_counter()
+    from_disk = analyze(spec, 6)  # the disk cache written by the fixture's first analysis
+    disk_time = time.perf_counter() - start
+    for d in fresh.series.parts:
+        assert fresh.series.parts[d] == from_disk.series.parts[d]
+    for d in fresh.series.reduced_parts:
+        assert fresh.series.reduced_parts[d] == from_disk.series.reduced_parts[d]
+    for key in ("A", "B", "K", "T", "E", "M", "M_inv", "A_K", "P", "K1"):
+        assert np.array_equal(getattr(fresh, key), getattr(from_disk, key)), key
+    assert disk_time < 0.2
+    gym.make(env_id)
+    start = time.perf_counter()
+    gym.make(env_id).reset(seed=0)
+    assert time.perf_counter() - start < 0.2
+
+
+def test_registration_errors(env_id):
+    spec = get_plant("textbook_cm").spec
+    assert register_plant(spec) == env_id  # same spec again: no-op
+    with pytest.raises(PlantError, match="built-in plant"):
+        register_plant(_define("mip", check=False))
+    y, z, u = sp.symbols("y z u")
+    other = define_plant(
+        "textbook_cm", states=[y, z], inputs=[u], vector_field=[y * z, z + u - 2 * y**2], gains=[[0, -2]], domain=0.5
+    )
+    with pytest.raises(PlantError, match="different plant is already registered"):
+        register_plant(other)
+    with pytest.raises(ValueError, match="update_cost"):
+        register_plant(spec, env_name="Other", update_cost=-1.0)
+    assert env_name_for("my_plant_2") == "MyPlant2"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"gains": None}, "exactly one of controller"),
+        ({"controller": [sp.Symbol("z")]}, "exactly one of controller"),
+        ({"gains": [[0, -2, 1]]}, r"gains must be an \(inputs x states\) = \(1, 2\) matrix"),
+        ({"domain": -1.0}, "domain must be positive"),
+        ({"domain": [[0.1, 0.1], [1.0, 1.0]]}, "must contain the origin"),
+        ({"vector_field": [sp.Symbol("y")]}, "vector_field must have exactly 2 entries"),
+        ({"initial_states": [[0.9, 0.0]]}, "outside the domain box"),
+    ],
+)
+def test_define_plant_errors(kwargs, message):
+    with pytest.raises(PlantError, match=message):
+        _define("bad_plant", check=False, **kwargs)
+
+
+def test_import_path_registration_in_a_fresh_process(tmp_path):
+    """``gym.make("module:Id-v0")`` imports the user's module, which registers on import; with the
+    disk cache warm, the analysis in that fresh process is read, not recomputed."""
+    (tmp_path / "user_plants.py").write_text(PLANT_CODE.format(name="fresh_textbook", prefix=None))
+    script = textwrap.dedent(
+        """
+        import json, time
+        t0 = time.perf_counter()
+        import gymnasium as gym
+        import etc_gym.plants.symbolic as symbolic
+        calls = []
+        original = symbolic._analyze_uncached
+        symbolic._analyze_uncached = lambda *a, **k: calls.append(1) or original(*a, **k)
+        t1 = time.perf_counter()
+        env = gym.make("user_plants:FreshTextbook-v0")
+        env.reset(seed=0)
+        t2 = time.perf_counter()
+        print(json.dumps({"imports": t1 - t0, "make": t2 - t1, "computed": len(calls)}))
+        """
+    )
+    env = {**os.environ, "ETC_GYM_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert runs[0]["computed"] == 1  # cold: analysed once
+    assert runs[1]["computed"] == 0  # warm: read from the disk cache
