@@ -1,0 +1,121 @@
+"""The settings of one PPO trigger training run, as a plain frozen dataclass.
+
+Each plant has its own module in this package (``example1.py``, ``example2.py``, ``mip.py``)
+defining ``HYPERPARAMS``, with a comment beside every choice that says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+__all__ = ["PPOHyperparams"]
+
+
+@dataclass(frozen=True)
+class PPOHyperparams:
+    """Everything that configures PPO training of a trigger for one plant.
+
+    :param plant: plant name.
+    :param total_timesteps: default training budget (environment steps summed over all envs).
+    :param update_cost: reward cost of one control update (``EnvConfig.update_cost``).
+    :param train_env: further :class:`~etc_gym.envs.core.EnvConfig` settings used for *training*
+        only (e.g. a shorter ``horizon``); evaluation always uses the plant's defaults.
+    :param n_envs: number of parallel training environments.
+    :param n_steps: rollout length per environment between PPO updates.
+    :param batch_size: minibatch size.
+    :param n_epochs: passes over each rollout.
+    :param learning_rate: Adam step size.
+    :param gamma: discount factor per check period.
+    :param gae_lambda: GAE parameter.
+    :param clip_range: PPO clipping parameter.
+    :param ent_coef: entropy bonus.
+    :param vf_coef: value-loss weight.
+    :param max_grad_norm: gradient clipping.
+    :param net_arch: hidden layer sizes of both the policy and the value network.
+    :param normalize_observation: keep running observation statistics (VecNormalize, saved
+        with the model and applied inside the loaded trigger).
+    :param normalize_reward: scale rewards by a running estimate of the return's standard
+        deviation (training only).
+    :param clip_observation: clip normalized observations to ``+-`` this value.
+    :param eval_freq: environment steps between evaluations on the validation states.
+    :param checkpoint_freq: environment steps between checkpoints.
+    :param eval_horizon: episode length of the validation runs (None: the plant's default;
+        shorter only to make tests fast).
+    :param n_validation_states: validation initial states (best-model selection).
+    :param n_test_states: random test initial states added to the plant's paper set for the
+        final comparison.
+    :param notes: free text shown in ``config.json``.
+    """
+
+    plant: str
+    total_timesteps: int
+    update_cost: float
+    train_env: dict[str, Any] = field(default_factory=dict)
+    n_envs: int = 16
+    n_steps: int = 256
+    batch_size: int = 1024
+    n_epochs: int = 4
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    normalize_observation: bool = True
+    normalize_reward: bool = True
+    clip_observation: float = 10.0
+    eval_freq: int = 50_000
+    checkpoint_freq: int = 25_000
+    eval_horizon: float | None = None
+    n_validation_states: int = 8
+    n_test_states: int = 10
+    notes: str = ""
+
+    def __post_init__(self) -> None:
+        positive_ints = ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_freq")
+        for name in (*positive_ints, "checkpoint_freq", "n_validation_states"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if isinstance(self.n_test_states, bool) or not isinstance(self.n_test_states, int) or self.n_test_states < 0:
+            raise ValueError(f"n_test_states must be a non-negative integer, got {self.n_test_states!r}")
+        if not math.isfinite(self.update_cost) or self.update_cost < 0:
+            raise ValueError(f"update_cost must be a non-negative finite number, got {self.update_cost!r}")
+        if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(
+                f"gamma must be in (0, 1) and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
+            )
+        for name in ("learning_rate", "clip_range", "max_grad_norm", "clip_observation"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        forbidden = {"plant", "update_cost"} & set(self.train_env)
+        if forbidden:
+            raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
+
+    def with_overrides(self, **overrides: Any) -> PPOHyperparams:
+        """A copy with the given fields replaced (``None`` values are ignored).
+
+        :raises ValueError: for a name that is not a field.
+        """
+        names = {f.name for f in fields(self)}
+        unknown = set(overrides) - names
+        if unknown:
+            raise ValueError(f"unknown hyperparameter(s) {sorted(unknown)}; allowed: {sorted(names)}")
+        return replace(self, **{k: v for k, v in overrides.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict of every field."""
+        data = asdict(self)
+        data["net_arch"] = list(self.net_arch)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOHyperparams:
+        """Inverse of :meth:`to_dict`."""
+        data = dict(data)
+        data["net_arch"] = tuple(data.get("net_arch", (64, 64)))
+        return cls(**data)

@@ -1,0 +1,127 @@
+"""Plots of a comparison (matplotlib, Agg backend): Pareto view, trajectories, learning curve.
+
+Every function writes one PNG atomically and returns its path.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_pareto", "plot_trajectories", "plot_learning_curve", "ParetoSeries"]
+
+ParetoSeries = dict[str, Any]
+"""``{"label": str, "updates": [...], "cost_ratio": [...], "params": [...]}``: one line of a Pareto plot."""
+
+
+def _figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(*args, **kwargs)
+
+
+def _save(fig: Any, path: Path | str) -> Path:
+    import matplotlib.pyplot as plt
+
+    from agents.trigger import atomic_write_bytes
+
+    buffer = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buffer, format="png", dpi=120)
+    plt.close(fig)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def plot_pareto(
+    path: Path | str,
+    plant: str,
+    points: dict[str, tuple[float, float]],
+    series: Sequence[ParetoSeries] = (),
+    failed: Sequence[str] = (),
+) -> Path:
+    """Updates per episode (log scale) against the cost ratio ``J / J_always``.
+
+    :param path: PNG file.
+    :param plant: plant name (title).
+    :param points: trigger name -> ``(updates, cost_ratio)``.
+    :param series: lines, e.g. the paper's rule over sigma, PPO over update costs.
+    :param failed: names of triggers with failures (drawn as crosses).
+    """
+    fig, ax = _figure(figsize=(7, 4.8))
+    for line in series:
+        updates = np.asarray(line["updates"], dtype=float)
+        ratio = np.asarray(line["cost_ratio"], dtype=float)
+        order = np.argsort(updates)
+        ax.plot(updates[order], ratio[order], "o-", ms=4, alpha=0.8, label=line["label"])
+        for u, r, p in zip(updates, ratio, line.get("params", [])):
+            ax.annotate(str(p), (u, r), fontsize=6, alpha=0.7, xytext=(2, 2), textcoords="offset points")
+    for name, (updates, ratio) in points.items():
+        if not (math.isfinite(updates) and math.isfinite(ratio)) or updates <= 0:
+            continue
+        marker = "x" if name in failed else ("*" if name.startswith("ppo") else "s")
+        ax.scatter([updates], [ratio], marker=marker, s=90 if marker == "*" else 40, zorder=5, label=name)
+    ax.set_xscale("log")
+    ax.axhline(1.1, color="grey", ls=":", lw=1, label="J = 1.1 J_always")
+    ax.set_xlabel("updates per episode (log)")
+    ax.set_ylabel("J / J_always")
+    ax.set_title(f"{plant}: updates against cost (held-out initial states)")
+    ax.legend(fontsize=7, loc="best")
+    return _save(fig, path)
+
+
+def plot_trajectories(
+    path: Path | str, plant: Any, results: dict[str, Any], names: Sequence[str], episode: int = 0
+) -> Path:
+    """States and inter-event times of one episode under each named trigger (side by side).
+
+    :param path: PNG file.
+    :param plant: the numeric plant (state labels).
+    :param results: trigger name -> ``EvaluationResult`` with trajectories recorded.
+    :param names: which triggers to draw.
+    :param episode: which episode.
+    """
+    names = [n for n in names if n in results]
+    fig, axes = _figure(2, len(names), figsize=(5.5 * len(names), 6), squeeze=False)
+    for col, name in enumerate(names):
+        record = results[name].records[episode]
+        top, bottom = axes[0, col], axes[1, col]
+        if record.trajectory is not None:
+            time = record.trajectory["time"]
+            for i, label in enumerate(plant.state_labels):
+                top.plot(time, record.trajectory["state"][:, i], lw=1, label=label)
+        top.set_title(f"{name}: {len(record.event_times)} updates")
+        top.set_xlabel("t [s]")
+        top.legend(fontsize=7)
+        times = np.asarray(record.event_times)
+        if times.size > 1:
+            bottom.plot(times[1:], np.diff(times) * 1e3, ".", ms=3)
+            bottom.set_yscale("log")
+        bottom.set_xlabel("t [s]")
+        bottom.set_ylabel("inter-event time [ms]")
+    fig.suptitle(
+        f"{plant.name}: initial state {np.round(results[names[0]].records[episode].initial_state, 4).tolist()}"
+    )
+    return _save(fig, path)
+
+
+def plot_learning_curve(path: Path | str, curve: Sequence[dict[str, Any]], plant: str) -> Path:
+    """Updates per validation episode and failures against training steps."""
+    fig, ax = _figure(figsize=(6.5, 4))
+    steps = [p["timesteps"] for p in curve]
+    ax.plot(steps, [p["updates_mean"] for p in curve], "o-", label="updates per episode")
+    ax.set_yscale("log")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("updates per validation episode")
+    twin = ax.twinx()
+    twin.plot(steps, [p["failures"] for p in curve], "r^--", label="failures")
+    twin.set_ylabel("failed validation episodes", color="r")
+    ax.set_title(f"{plant}: learning curve")
+    return _save(fig, path)

@@ -1,0 +1,346 @@
+"""Train a PPO trigger for one plant: the function behind ``python train.py``.
+
+    >>> from agents import train_trigger, load_trigger
+    >>> result = train_trigger("example1", out_dir="runs/demo", total_timesteps=200_000)
+    >>> trigger = load_trigger(result.best_path)          # a policy like any analytic rule
+
+A run folder holds ``config.json``, ``checkpoint.zip`` (resumable, atomic), ``best_trigger.zip``
+(best on the validation states), ``trigger.zip`` (last), ``learning_curve.csv`` and, when
+``tensorboard`` is importable and asked for, ``tensorboard/``.
+
+Held-out initial states: training draws its initial states from the plant's distribution with
+the environments' seeds (``seed + i``); the validation states (best-model selection) and the
+test states (the final comparison) are drawn from separate, fixed random streams
+(``numpy.random.SeedSequence`` with a spawn key, which no integer training seed produces), and
+the test states also include the plant's ``"paper"`` set.  Validation and test states are
+disjoint, so the reported comparison is not the one the best model was selected on.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
+from agents.checkpoint import RunState, load_checkpoint, restore_normalization
+from agents.envs import make_training_env
+from agents.hyperparams import PPOHyperparams, get_hyperparams
+from agents.trigger import LearnedTrigger, atomic_write_bytes
+
+__all__ = [
+    "TrainResult",
+    "ResumeError",
+    "train_trigger",
+    "validation_states",
+    "test_states",
+    "tensorboard_available",
+    "VALIDATION_STREAM",
+    "TEST_STREAM",
+    "HELD_OUT_SEED",
+]
+
+HELD_OUT_SEED = 2026
+"""Entropy of the held-out initial-state streams (the same states for every training seed)."""
+VALIDATION_STREAM = 1
+"""Spawn key of the validation stream."""
+TEST_STREAM = 2
+"""Spawn key of the test stream."""
+
+CHECKPOINT_FILE = "checkpoint.zip"
+BEST_FILE = "best_trigger.zip"
+FINAL_FILE = "trigger.zip"
+CURVE_FILE = "learning_curve.csv"
+CONFIG_FILE = "config.json"
+
+
+class ResumeError(ValueError):
+    """``resume=True`` but the run folder cannot be continued (no checkpoint, or another plant)."""
+
+
+def _held_out_draws(plant: Any, count: int, stream: int) -> np.ndarray:
+    rng = np.random.default_rng(np.random.SeedSequence(HELD_OUT_SEED, spawn_key=(stream,)))
+    return np.array([plant.initial_state(rng) for _ in range(count)], dtype=float).reshape(count, plant.n)
+
+
+def validation_states(plant: str, count: int) -> np.ndarray:
+    """``count`` validation initial states of ``plant`` (for best-model selection), ``(count, n)``."""
+    from etc_gym.plants import get_plant
+
+    return _held_out_draws(get_plant(plant), count, VALIDATION_STREAM)
+
+
+def test_states(plant: str, count: int) -> np.ndarray:
+    """The test initial states of ``plant``: its ``"paper"`` set followed by ``count`` random draws."""
+    from etc_gym.plants import get_plant
+
+    p = get_plant(plant)
+    paper = np.asarray(p.spec.initial_sets["paper"], dtype=float).reshape(-1, p.n)
+    return np.concatenate([paper, _held_out_draws(p, count, TEST_STREAM)])
+
+
+def tensorboard_available() -> bool:
+    """True if ``tensorboard`` can be imported (TensorBoard logs are optional)."""
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced.
+
+    :param run_dir: the run folder.
+    :param trigger_path: the last trigger.
+    :param best_path: the best trigger on the validation states (the last one if never evaluated).
+    :param timesteps: environment steps trained in total (all sessions).
+    :param train_seconds: wall-clock training seconds in total (all sessions, evaluations included).
+    :param curve: learning-curve points (see :data:`agents.callbacks.CURVE_FIELDS`).
+    :param hyperparams: the settings of the run.
+    :param interrupted: training stopped early (KeyboardInterrupt); the checkpoint is current.
+    """
+
+    run_dir: Path
+    trigger_path: Path
+    best_path: Path
+    timesteps: int
+    train_seconds: float
+    curve: list[dict[str, Any]] = field(default_factory=list)
+    hyperparams: PPOHyperparams | None = None
+    interrupted: bool = False
+
+    def trigger(self, best: bool = True) -> LearnedTrigger:
+        """Load the best (or last) trigger."""
+        from agents.trigger import load_trigger
+
+        return load_trigger(self.best_path if best else self.trigger_path)
+
+
+def _env_settings(hp: PPOHyperparams) -> dict[str, Any]:
+    return {"update_cost": hp.update_cost, **hp.train_env}
+
+
+def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
+    from etc_gym.envs.core import EnvConfig
+
+    defaults = EnvConfig(plant=hp.plant, **hp.train_env)
+    return {
+        "update_cost": hp.update_cost,
+        "state_cost": defaults.state_cost,
+        "failure_penalty": defaults.failure_penalty,
+    }
+
+
+def _build_env(hp: PPOHyperparams, seed: int) -> Any:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    venv = make_training_env(hp.plant, hp.n_envs, seed, **_env_settings(hp))
+    if hp.normalize_observation or hp.normalize_reward:
+        venv = VecNormalize(
+            venv,
+            norm_obs=hp.normalize_observation,
+            norm_reward=hp.normalize_reward,
+            clip_obs=hp.clip_observation,
+            gamma=hp.gamma,
+        )
+    return venv
+
+
+def _new_model(hp: PPOHyperparams, venv: Any, seed: int, tensorboard_dir: str | None, verbose: int) -> Any:
+    import torch
+    from stable_baselines3 import PPO
+
+    return PPO(
+        "MlpPolicy",
+        venv,
+        learning_rate=hp.learning_rate,
+        n_steps=hp.n_steps,
+        batch_size=hp.batch_size,
+        n_epochs=hp.n_epochs,
+        gamma=hp.gamma,
+        gae_lambda=hp.gae_lambda,
+        clip_range=hp.clip_range,
+        ent_coef=hp.ent_coef,
+        vf_coef=hp.vf_coef,
+        max_grad_norm=hp.max_grad_norm,
+        policy_kwargs={"net_arch": list(hp.net_arch), "activation_fn": torch.nn.Tanh},
+        tensorboard_log=tensorboard_dir,
+        seed=seed,
+        device="cpu",
+        verbose=verbose,
+    )
+
+
+def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str, Any]) -> None:
+    import stable_baselines3
+    import torch
+
+    config = {
+        "plant": hp.plant,
+        "seed": seed,
+        "hyperparams": hp.to_dict(),
+        "held_out": {"seed": HELD_OUT_SEED, "validation_stream": VALIDATION_STREAM, "test_stream": TEST_STREAM},
+        "versions": {
+            "python": platform.python_version(),
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+        },
+        **extra,
+    }
+    atomic_write_bytes(run_dir / CONFIG_FILE, json.dumps(config, indent=2).encode())
+
+
+def train_trigger(
+    plant: str = "example1",
+    out_dir: Path | str = "runs/example1",
+    total_timesteps: int | None = None,
+    seed: int = 0,
+    update_cost: float | None = None,
+    n_envs: int | None = None,
+    resume: bool = False,
+    progress_bar: bool = True,
+    tensorboard: bool = False,
+    hyperparams: PPOHyperparams | None = None,
+    verbose: int = 0,
+    callback: Any = None,
+) -> TrainResult:
+    """Train (or continue training) a PPO trigger for ``plant``.
+
+    :param plant: plant name (its hyperparameters come from :mod:`agents.hyperparams`).
+    :param out_dir: run folder.
+    :param total_timesteps: target number of environment steps (hyperparameter file if None);
+        with ``resume`` it counts the steps already trained.
+    :param seed: training seed (network initialization, sampling, training initial states).
+    :param update_cost: reward cost of one update (hyperparameter file if None).
+    :param n_envs: parallel environments (hyperparameter file if None).
+    :param resume: continue from ``out_dir/checkpoint.zip``: the step count, the learning curve,
+        the best score and the normalization statistics continue; the hyperparameters of the
+        checkpoint are kept (only ``total_timesteps`` may change).
+    :param progress_bar: show a tqdm bar.
+    :param tensorboard: write TensorBoard logs to ``out_dir/tensorboard`` (ignored, with a
+        message, if ``tensorboard`` is not installed).
+    :param hyperparams: use these instead of the plant's file (overrides above still apply).
+    :param verbose: SB3 verbosity.
+    :param callback: an extra SB3 callback.
+    :raises ValueError: unknown plant or bad settings.
+    :raises ResumeError: ``resume`` without a usable checkpoint.
+    """
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.logger import configure as configure_logger
+
+    from etc_gym.plants import get_plant
+
+    torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
+    run_dir = Path(out_dir)
+    checkpoint_path = run_dir / CHECKPOINT_FILE
+    get_plant(plant)  # unknown plant -> ValueError listing the known ones
+
+    if resume:
+        if not checkpoint_path.exists():
+            raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
+        checkpoint = load_checkpoint(checkpoint_path)
+        state = checkpoint.state
+        if state.plant != plant:
+            raise ResumeError(f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant!r}")
+        hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
+        seed = state.seed
+        state.sessions += 1
+    else:
+        hp = (hyperparams or get_hyperparams(plant)).with_overrides(
+            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs
+        )
+        if hp.plant != plant:
+            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant!r}")
+        if hp.batch_size > hp.n_steps * hp.n_envs:
+            hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
+        state = RunState(plant=plant, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
+        state.next_checkpoint = hp.checkpoint_freq
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _write_config(run_dir, hp, seed, {"sessions": state.sessions})
+
+    tensorboard_dir = None
+    if tensorboard:
+        if tensorboard_available():
+            tensorboard_dir = str(run_dir / "tensorboard")
+        else:
+            print("tensorboard is not installed: no TensorBoard logs (pip install tensorboard)")
+
+    venv = _build_env(hp, seed)
+    if resume:
+        model = PPO.load(io.BytesIO(checkpoint.model_bytes), env=venv, device="cpu", tensorboard_log=tensorboard_dir)
+        if hasattr(venv, "obs_rms"):
+            restore_normalization(venv, checkpoint.normalization)
+    else:
+        model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
+
+    session_start = time.perf_counter()
+    metadata = {"plant": plant, "seed": seed, "update_cost": hp.update_cost, "train_env": hp.train_env}
+    checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
+    evaluator = EvaluationCallback(
+        state,
+        plant,
+        validation_states(plant, hp.n_validation_states),
+        hp.eval_freq,
+        _score_weights(hp),
+        run_dir / BEST_FILE,
+        run_dir / CURVE_FILE,
+        metadata,
+        session_start=session_start,
+        horizon=hp.eval_horizon,
+    )
+    callbacks = [checkpointer, evaluator]
+    if progress_bar:
+        callbacks.append(ProgressBarCallback(hp.total_timesteps))
+    if callback is not None:
+        callbacks.append(callback)
+
+    remaining = hp.total_timesteps - model.num_timesteps
+    interrupted = False
+    if remaining > 0:
+        try:
+            model.learn(
+                total_timesteps=remaining,
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=not resume,
+                tb_log_name="ppo",
+                progress_bar=False,
+            )
+        except KeyboardInterrupt:
+            interrupted = True
+    if remaining <= 0:  # nothing to train: callbacks still need the model and a logger
+        model.set_logger(configure_logger(None, []))
+        for cb in (checkpointer, evaluator):
+            cb.init_callback(model)
+    # A final evaluation so the last trigger is scored too (skipped if this step was just evaluated).
+    if not interrupted and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
+        evaluator.evaluate_now()
+    checkpointer.save()
+    final = LearnedTrigger.from_model(
+        model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
+    )
+    final.save(run_dir / FINAL_FILE)
+    best_path = run_dir / BEST_FILE
+    if not best_path.exists():
+        final.save(best_path)
+    write_curve_csv(run_dir / CURVE_FILE, state.curve)
+    venv.close()
+    return TrainResult(
+        run_dir=run_dir,
+        trigger_path=run_dir / FINAL_FILE,
+        best_path=best_path,
+        timesteps=int(model.num_timesteps),
+        train_seconds=float(state.train_seconds),
+        curve=list(state.curve),
+        hyperparams=hp,
+        interrupted=interrupted,
+    )

@@ -1,0 +1,274 @@
+"""A trained PPO trigger as a policy like any analytic rule, and its one-file save format.
+
+A trigger file is a zip archive written atomically (temporary file in the same folder, then
+``os.replace``) holding:
+
+* ``trigger.json``: format name and version, plant, observation size, training settings;
+* ``model.zip``: the Stable-Baselines3 PPO model (``PPO.save``);
+* ``normalization.npz``: the observation statistics of ``VecNormalize`` (mean, variance,
+  epsilon, clip), absent when the model was trained without observation normalization.
+
+:func:`load_trigger` reads it back into a :class:`LearnedTrigger`, whose ``predict`` takes raw
+observations (as the env and the analytic rules of :mod:`baselines` see them) and applies the
+normalization inside.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "TRIGGER_FORMAT",
+    "TRIGGER_FORMAT_VERSION",
+    "TriggerFileError",
+    "LearnedTrigger",
+    "load_trigger",
+    "atomic_write_bytes",
+    "write_archive",
+    "read_archive",
+]
+
+TRIGGER_FORMAT = "etc-gym-ppo-trigger"
+TRIGGER_FORMAT_VERSION = 1
+
+
+class TriggerFileError(ValueError):
+    """A trigger or checkpoint file is missing, corrupt, or made for another plant."""
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_archive(path: Path | str, members: Mapping[str, bytes]) -> Path:
+    """Atomically write a zip archive of named byte strings."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def read_archive(path: Path | str, required: tuple[str, ...]) -> dict[str, bytes]:
+    """Every member of the zip archive at ``path``.
+
+    :raises TriggerFileError: if the file is missing, not a zip archive, or lacks a required member.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise TriggerFileError(f"no such file: {path}")
+    if not path.is_file():
+        raise TriggerFileError(f"{path} is not a file")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = {name: archive.read(name) for name in archive.namelist()}
+    except (zipfile.BadZipFile, OSError, EOFError, zipfile.LargeZipFile) as exc:
+        raise TriggerFileError(f"{path} is not a readable trigger file (corrupt or not a zip archive): {exc}") from exc
+    missing = [name for name in required if name not in members]
+    if missing:
+        raise TriggerFileError(f"{path} is not an etc-gym trigger file: it lacks {missing}")
+    return members
+
+
+class LearnedTrigger:
+    """A trained PPO trigger with the SB3 policy signature of the analytic rules.
+
+    ``predict(observation)`` takes *raw* observations of the plant's env (shape ``(d,)`` or
+    ``(B, d)``), normalizes them with the statistics saved at training time, and returns the
+    actions (1 = update the control now).  Build one with :func:`load_trigger` or
+    :meth:`from_model`.
+
+    :param model: the SB3 PPO model.
+    :param plant: plant name the trigger was trained for.
+    :param obs_mean: observation mean of the normalization (None: no normalization).
+    :param obs_var: observation variance of the normalization.
+    :param epsilon: VecNormalize's epsilon.
+    :param clip: clip of the normalized observation.
+    :param metadata: training settings (kept in ``trigger.json``).
+    """
+
+    name = "ppo"
+
+    def __init__(
+        self,
+        model: Any,
+        plant: str,
+        obs_mean: np.ndarray | None = None,
+        obs_var: np.ndarray | None = None,
+        epsilon: float = 1e-8,
+        clip: float = 10.0,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.model = model
+        self.plant_name = plant
+        self.observation_dim = int(model.observation_space.shape[0])
+        self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64).copy()
+        self.obs_var = None if obs_var is None else np.asarray(obs_var, dtype=np.float64).copy()
+        self.epsilon = float(epsilon)
+        self.clip = float(clip)
+        self.metadata = dict(metadata or {})
+
+    @classmethod
+    def from_model(
+        cls, model: Any, plant: str, vec_normalize: Any = None, metadata: dict | None = None
+    ) -> LearnedTrigger:
+        """Wrap a PPO model and (optionally) the ``VecNormalize`` it was trained with (its statistics are copied)."""
+        if vec_normalize is not None and getattr(vec_normalize, "norm_obs", False):
+            rms = vec_normalize.obs_rms
+            return cls(model, plant, rms.mean, rms.var, vec_normalize.epsilon, vec_normalize.clip_obs, metadata)
+        return cls(model, plant, metadata=metadata)
+
+    def normalize(self, observation: np.ndarray) -> np.ndarray:
+        """The observation as the network saw it in training (float32)."""
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.obs_mean is not None:
+            obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
+        return obs.astype(np.float32)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """Actions for one raw observation ``(d,)`` (returns shape ``()``) or a batch ``(B, d)`` (returns ``(B,)``).
+
+        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
+        """
+        obs = np.asarray(observation)
+        d = self.observation_dim
+        if obs.ndim not in (1, 2) or obs.shape[-1] != d:
+            raise ValueError(
+                f"ppo trigger for plant {self.plant_name!r}: observation must have shape ({d},) or (B, {d}), "
+                f"got {obs.shape}"
+            )
+        actions, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
+        actions = np.asarray(actions, dtype=np.int64)
+        return (actions.reshape(()) if obs.ndim == 1 else actions.reshape(-1)), state
+
+    def describe(self) -> dict[str, Any]:
+        """Name and training settings (for tables and JSON)."""
+        keys = ("update_cost", "seed", "timesteps")
+        return {"rule": self.name, **{k: self.metadata[k] for k in keys if k in self.metadata}}
+
+    def save(self, path: Path | str) -> Path:
+        """Write the trigger to one file, atomically; returns the path."""
+        model_bytes = io.BytesIO()
+        self.model.save(model_bytes)
+        meta = {
+            "format": TRIGGER_FORMAT,
+            "version": TRIGGER_FORMAT_VERSION,
+            "plant": self.plant_name,
+            "observation_dim": self.observation_dim,
+            **{k: v for k, v in self.metadata.items() if k not in ("format", "version", "plant", "observation_dim")},
+        }
+        members = {"trigger.json": json.dumps(meta, indent=2).encode(), "model.zip": model_bytes.getvalue()}
+        if self.obs_mean is not None:
+            buffer = io.BytesIO()
+            np.savez(buffer, mean=self.obs_mean, var=self.obs_var, epsilon=self.epsilon, clip=self.clip)
+            members["normalization.npz"] = buffer.getvalue()
+        return write_archive(path, members)
+
+    def __repr__(self) -> str:
+        return f"LearnedTrigger({self.plant_name!r}, {self.describe()})"
+
+
+def _load_ppo(data: bytes, source: Path) -> Any:
+    from stable_baselines3 import PPO
+
+    try:
+        return PPO.load(io.BytesIO(data), device="cpu")
+    except Exception as exc:  # SB3 raises many kinds of errors for a damaged archive
+        raise TriggerFileError(
+            f"{source}: the PPO model inside cannot be loaded ({type(exc).__name__}: {exc})"
+        ) from exc
+
+
+def check_compatible(observation_dim: int, trained_for: str, plant: str | None, source: Path) -> None:
+    """Raise :class:`TriggerFileError` if a model made for ``trained_for`` cannot act on ``plant``."""
+    if plant is None:
+        return
+    from etc_gym.plants import get_plant
+
+    expected = 2 * get_plant(plant).n + 4
+    if observation_dim != expected or (trained_for and trained_for != plant):
+        raise TriggerFileError(
+            f"{source} was trained for plant {trained_for or '?'!r} (observations of {observation_dim} entries); "
+            f"it cannot act on plant {plant!r} (observations of {expected} entries)"
+        )
+
+
+def load_trigger(path: Path | str, plant: str | None = None) -> LearnedTrigger:
+    """Load a trigger saved by :meth:`LearnedTrigger.save` (or a plain SB3 PPO ``.zip``, without normalization).
+
+    :param path: the trigger file.
+    :param plant: if given, the plant the trigger must act on: a trigger trained for another
+        plant (or another observation size) is refused.
+    :raises TriggerFileError: if the file is missing, corrupt, or incompatible with ``plant``.
+    """
+    path = Path(path)
+    members = read_archive(path, required=())
+    if "trigger.json" not in members:
+        if "data" in members and "policy.pth" in members:  # a plain SB3 model archive
+            if plant is None:
+                raise TriggerFileError(f"{path} is a plain SB3 model: say which plant it acts on")
+            model = _load_ppo(path.read_bytes(), path)
+            check_compatible(int(model.observation_space.shape[0]), "", plant, path)
+            return LearnedTrigger(model, plant, metadata={"source": "sb3"})
+        raise TriggerFileError(f"{path} is not an etc-gym trigger file (no trigger.json inside)")
+    try:
+        meta = json.loads(members["trigger.json"])
+        if meta.get("format") != TRIGGER_FORMAT:
+            raise ValueError(f"format is {meta.get('format')!r}, expected {TRIGGER_FORMAT!r}")
+        trained_for = str(meta["plant"])
+        observation_dim = int(meta["observation_dim"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise TriggerFileError(f"{path}: trigger.json is corrupt ({exc})") from exc
+    if meta.get("version", 0) > TRIGGER_FORMAT_VERSION:
+        raise TriggerFileError(f"{path} was written by a newer etc-gym (format version {meta['version']})")
+    check_compatible(observation_dim, trained_for, plant, path)
+    if "model.zip" not in members:
+        raise TriggerFileError(f"{path} is corrupt: it lacks model.zip")
+    model = _load_ppo(members["model.zip"], path)
+    if int(model.observation_space.shape[0]) != observation_dim:
+        raise TriggerFileError(f"{path} is corrupt: the model's observation size disagrees with trigger.json")
+    norm: dict[str, Any] = {}
+    if "normalization.npz" in members:
+        try:
+            with np.load(io.BytesIO(members["normalization.npz"])) as stats:
+                norm = {
+                    "obs_mean": stats["mean"],
+                    "obs_var": stats["var"],
+                    "epsilon": float(stats["epsilon"]),
+                    "clip": float(stats["clip"]),
+                }
+        except Exception as exc:
+            raise TriggerFileError(f"{path}: normalization.npz is corrupt ({exc})") from exc
+        if norm["obs_mean"].shape != (observation_dim,):
+            raise TriggerFileError(f"{path} is corrupt: normalization statistics have the wrong size")
+    return LearnedTrigger(model, trained_for, metadata=meta, **norm)
