@@ -44,10 +44,10 @@ Metrics (per episode in ``result.episodes``, :class:`EpisodeMetrics`; pooled in 
 * inter-event times: differences of consecutive update instants (the open interval after the last
   update is not counted); ``inter_event_min/mean/median/max``, and a histogram
   (``result.aggregate["histogram"]``: common edges, pooled and per-episode counts).
-* Zeno-like behaviour: ``zeno_run`` is the longest run of consecutive inter-event times equal to
-  the *floor period* (the check period ``dt``, the smallest possible interval at check instants;
-  in continuous monitoring, the dwell floor of :mod:`etc_gym.exact_events`), equality within
-  ``1e-6 dt``; ``zeno_like`` is ``zeno_run >= zeno_min_run`` (default 10).
+* Zeno-like behaviour: ``zeno_run`` is the longest run of consecutive inter-event times at the
+  *floor period*: the check period ``dt`` (the smallest interval possible at check instants,
+  equality within ``1e-6 dt``), or in continuous monitoring at or below the ``zeno_floor`` of
+  :mod:`etc_gym.exact_events`; ``zeno_like`` is ``zeno_run >= zeno_min_run`` (default 10).
 * stability: ``violations`` counts the check periods over which ``V = |y| + sqrt(w'Pw)`` grew
   (the environment's ``stability_violation``, relative tolerance ``EnvConfig.violation_tolerance``),
   ``violation_rate = violations / steps``; ``failed`` is True when the state left the domain.
@@ -194,7 +194,8 @@ def episode_metrics(
     """
     intervals = record.inter_event_times
     stats = inter_event_stats(intervals)
-    at_floor = np.abs(intervals - record.floor_period) <= _FLOOR_RTOL * record.floor_period + 1e-12
+    # At check instants no interval is shorter than dt, so "<= floor" is "== dt".
+    at_floor = intervals <= record.floor_period * (1.0 + _FLOOR_RTOL) + 1e-12
     zeno_run = _longest_run(at_floor)
     updates = int(len(record.event_times))
     ratio = math.nan

@@ -58,7 +58,7 @@ def example2_spec() -> PlantSpec:
         s_f=0.5,
         paper_sigma=0.03,
         manifold_order=2,
-        dt=0.01,
+        dt=0.002,
         horizon=20.0,
         initial_sets={
             "paper": np.array([PAPER_P1, PAPER_P2]),

@@ -1,0 +1,301 @@
+"""Continuous monitoring: event times found exactly with ``solve_ivp`` event functions.
+
+The paper simulates its triggering rules by integrating the held-input ODE and stopping when
+the rule's condition becomes true.  :func:`simulate_exact` does the same: between events it
+integrates ``x' = f(x, K(x(t_i)))`` with :func:`scipy.integrate.solve_ivp` (DOP853, tight
+tolerances) and a terminal event on the rule's triggering function
+``rule.trigger_function(x, x(t_i), t - t_i)`` crossing zero upwards; at the event the control is
+updated and a new segment starts.  Inter-event statistics therefore do not depend on any check
+period.  A second terminal event stops the episode when the state leaves the plant's domain.
+
+Special cases: a :class:`~baselines.rules.TimeTriggered` rule integrates segments of exactly one
+period; :class:`~baselines.rules.AlwaysUpdate` is the continuous controller ``u = K(x(t))``
+(no events: its record has the single update at ``t_0``); :class:`~baselines.rules.NeverUpdate`
+holds ``K(x_0)`` to the horizon.
+
+The result has the same structure as :func:`etc_gym.evaluation.evaluate` (an
+:class:`~etc_gym.evaluation.EvaluationResult` with ``mode="continuous"``), so the same tables and
+files come out.  Quantities the environment measures per check period are measured on a
+sampling grid of period ``sample_period`` (default: the plant's check period) using the
+solver's dense output: ``V`` growth (``violations``, ``steps`` = grid intervals) and, with
+``record_trajectory``, the states for plots.  ``J = int |x|^2 dt`` is integrated as an extra ODE
+state.  The Zeno floor is ``zeno_floor`` (default 1e-6 s): inter-event times at or below it count
+towards ``zeno_run``; ``max_events`` bounds the number of events per episode (a Zeno-like rule
+is stopped there and the record says so in ``truncated_by_max_events``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from tqdm.auto import tqdm
+
+from etc_gym.evaluation import (
+    ZENO_MIN_RUN,
+    EpisodeRecord,
+    EvaluationResult,
+    aggregate_metrics,
+    episode_metrics,
+    policy_description,
+    resolve_initial_states,
+)
+from etc_gym.plants import get_plant
+from etc_gym.plants.numeric import Plant
+
+__all__ = ["simulate_exact", "evaluate_exact", "domain_margin"]
+
+
+def domain_margin(plant: Plant, x: np.ndarray) -> np.ndarray:
+    """Signed distance-like margin to the edge of the plant's domain (positive inside), ``(B,)``."""
+    x = np.atleast_2d(x)
+    margin = np.minimum(np.min(x - plant.domain_low, axis=-1), np.min(plant.domain_high - x, axis=-1))
+    if plant.spec.yw_domain is not None:
+        y, w = plant.to_yw(x)
+        margin = np.minimum(margin, plant.spec.yw_domain[0] - np.linalg.norm(y, axis=-1))
+        margin = np.minimum(margin, plant.spec.yw_domain[1] - np.linalg.norm(w, axis=-1))
+    return margin
+
+
+_SCALAR_FIELDS: dict[int, Any] = {}
+
+
+def _scalar_vector_field(plant: Plant) -> Any:
+    """``f(x, u)`` compiled for one state (``math`` module): the solver calls it with scalars, and
+    the batched :meth:`Plant.vector_field` costs more in array overhead than in arithmetic there."""
+    key = id(plant)
+    if key not in _SCALAR_FIELDS:
+        import sympy as sp
+
+        spec = plant.spec
+        compiled = sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math", cse=True)
+        _SCALAR_FIELDS[key] = (plant, compiled)
+    return _SCALAR_FIELDS[key][1]
+
+
+def _rule_kind(rule: Any) -> str:
+    from baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
+
+    if isinstance(rule, AlwaysUpdate):
+        return "continuous"
+    if isinstance(rule, NeverUpdate):
+        return "never"
+    if isinstance(rule, TimeTriggered):
+        return "periodic"
+    if not hasattr(rule, "trigger_function"):
+        raise TypeError(
+            "continuous monitoring needs an analytic rule with trigger_function(x, x_held, time_since_update); "
+            f"got {type(rule)!r} (use etc_gym.evaluation.evaluate for learned policies)"
+        )
+    return "event"
+
+
+def simulate_exact(
+    rule: Any,
+    plant: Plant,
+    x0: np.ndarray,
+    horizon: float,
+    sample_period: float | None = None,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    zeno_floor: float = 1e-6,
+    max_events: int = 100_000,
+    violation_tolerance: float = 1e-6,
+    record_trajectory: bool = False,
+) -> EpisodeRecord:
+    """One episode of ``rule`` with exact event detection.
+
+    :param rule: an analytic rule (see :mod:`baselines.rules`).
+    :param plant: the numeric plant.
+    :param x0: initial state ``(n,)``.
+    :param horizon: episode length in seconds.
+    :param sample_period: grid for ``V``-growth counts and trajectories (plant's ``dt`` if None).
+    :param rtol: solver relative tolerance.
+    :param atol: solver absolute tolerance.
+    :param zeno_floor: inter-event times at or below this count as Zeno-like.
+    :param max_events: stop the episode after this many events.
+    :param violation_tolerance: relative tolerance of the ``V``-growth test (as the environment's).
+    :param record_trajectory: keep the grid samples (``time``, ``state``, ``held_state``).
+    """
+    kind = _rule_kind(rule)
+    x0 = np.asarray(x0, dtype=float)
+    n = plant.n
+    if x0.shape != (n,):
+        raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+    if not (horizon > 0 and math.isfinite(horizon)):
+        raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
+    sample_period = float(plant.spec.dt if sample_period is None else sample_period)
+    if not sample_period > 0:
+        raise ValueError(f"sample_period must be positive, got {sample_period!r}")
+    grid = np.arange(0.0, horizon + 0.5 * sample_period, sample_period)
+    grid = grid[grid <= horizon + 1e-12]
+    grid_states = np.full((grid.size, n), np.nan)
+    grid_held = np.full((grid.size, n), np.nan)
+
+    field = _scalar_vector_field(plant)
+    out = np.empty(n + 1)
+
+    def make_rhs(u: np.ndarray | None):
+        if u is None:
+
+            def rhs(_t: float, z: np.ndarray) -> np.ndarray:
+                x = z[:n]
+                out[:n] = field(*x, *plant.control(x[None, :])[0])
+                out[n] = x @ x
+                return out.copy()
+
+        else:
+            u_args = [float(v) for v in u]
+
+            def rhs(_t: float, z: np.ndarray) -> np.ndarray:
+                x = z[:n]
+                out[:n] = field(*x.tolist(), *u_args)
+                out[n] = x @ x
+                return out.copy()
+
+        return rhs
+
+    def leave_domain(_t: float, z: np.ndarray) -> float:
+        return float(domain_margin(plant, z[None, :n])[0])
+
+    leave_domain.terminal = True
+    leave_domain.direction = -1
+
+    t = 0.0
+    z = np.append(x0, 0.0)
+    event_times = [0.0]
+    next_sample = 0  # first grid point not yet sampled
+    failed = False
+    truncated = False
+    while t < horizon:
+        x_held = z[:n].copy()
+        t_i = t
+        if kind == "continuous":
+            rhs, t_end, events = make_rhs(None), horizon, [leave_domain]
+        else:
+            rhs = make_rhs(plant.control(x_held[None, :])[0])
+            t_end = min(horizon, t_i + rule.period) if kind == "periodic" else horizon
+            events = [leave_domain]
+            if kind == "event":
+
+                def trigger(tt: float, zz: np.ndarray, _xh=x_held, _ti=t_i) -> float:
+                    return float(rule.trigger_function(zz[None, :n], _xh[None, :], np.array([tt - _ti]))[0])
+
+                trigger.terminal = True
+                trigger.direction = 1
+                events = [trigger, leave_domain]
+        sol = solve_ivp(rhs, (t, t_end), z, method="DOP853", rtol=rtol, atol=atol, events=events, dense_output=True)
+        if sol.status == -1:
+            raise RuntimeError(f"solve_ivp failed at t={t:.6g}: {sol.message}")
+        t_stop = float(sol.t[-1])
+        # grid samples inside this segment
+        next_sample_end = int(np.searchsorted(grid, t_stop + 1e-12, side="right"))
+        if next_sample_end > next_sample:
+            times = np.clip(grid[next_sample:next_sample_end], t, t_stop)
+            grid_states[next_sample:next_sample_end] = sol.sol(times)[:n].T
+            grid_held[next_sample:next_sample_end] = x_held
+            next_sample = next_sample_end
+        z = sol.y[:, -1].copy()
+        t = t_stop
+        domain_hit = len(sol.t_events[-1]) > 0
+        if domain_hit or not np.all(np.isfinite(z)):
+            failed = True
+            break
+        if kind == "periodic" and t < horizon - 1e-12:
+            event_times.append(t)
+        elif kind == "event" and len(sol.t_events[0]) > 0:
+            event_times.append(t)
+        if len(event_times) > max_events:
+            truncated = True
+            break
+        if kind in ("continuous", "never"):
+            break
+    duration = t
+    valid = ~np.isnan(grid_states[:, 0])
+    v = plant.lyapunov(grid_states[valid])
+    growth = v[1:] > v[:-1] * (1.0 + violation_tolerance) + 1e-12
+    trajectory = None
+    if record_trajectory:
+        trajectory = {"time": grid[valid], "state": grid_states[valid], "held_state": grid_held[valid]}
+    record = EpisodeRecord(
+        initial_state=x0.copy(),
+        event_times=np.array(event_times),
+        floor_period=zeno_floor,
+        duration=duration,
+        steps=int(max(valid.sum() - 1, 0)),
+        violations=int(growth.sum()),
+        failed=failed,
+        cost=float(z[n]),
+        final_state=z[:n].copy(),
+        trajectory=trajectory,
+    )
+    record.truncated_by_max_events = truncated  # type: ignore[attr-defined]
+    return record
+
+
+def evaluate_exact(
+    rule: Any,
+    plant: Plant | str,
+    initial_states: np.ndarray | str | int,
+    horizon: float | None = None,
+    sample_period: float | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    reference: bool = True,
+    record_trajectory: bool = False,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    zeno_floor: float = 1e-6,
+    max_events: int = 100_000,
+    zeno_min_run: int = ZENO_MIN_RUN,
+) -> EvaluationResult:
+    """:func:`etc_gym.evaluation.evaluate` with continuous monitoring (exact event times).
+
+    ``reference`` runs the continuous controller from the same states for ``cost_ratio``.
+    Other parameters as in :func:`simulate_exact` and :func:`etc_gym.evaluation.evaluate`.
+    """
+    from baselines.rules import AlwaysUpdate
+
+    if isinstance(plant, str):
+        plant = get_plant(plant)
+    horizon = float(plant.spec.horizon if horizon is None else horizon)
+    sample_period = float(plant.spec.dt if sample_period is None else sample_period)
+    x0 = resolve_initial_states(plant, initial_states, seed)
+    opts = dict(sample_period=sample_period, rtol=rtol, atol=atol, zeno_floor=zeno_floor, max_events=max_events)
+    records = []
+    for row in tqdm(x0, disable=not progress, desc=f"{plant.name} exact", leave=False):
+        if not plant.in_domain(row[None, :])[0]:
+            raise ValueError(f"initial state {row.tolist()} is outside the domain of {plant.name!r}")
+        records.append(simulate_exact(rule, plant, row, horizon, record_trajectory=record_trajectory, **opts))
+    ref_costs: list[float | None] = [None] * len(records)
+    if reference:
+        if isinstance(rule, AlwaysUpdate):
+            ref_costs = [r.cost for r in records]
+        else:
+            always = AlwaysUpdate(plant)
+            ref_costs = [simulate_exact(always, plant, row, horizon, **opts).cost for row in x0]
+    episodes = [episode_metrics(r, i, ref_costs[i], zeno_min_run) for i, r in enumerate(records)]
+    aggregate = aggregate_metrics(records, episodes)
+    aggregate["truncated_by_max_events"] = int(sum(getattr(r, "truncated_by_max_events", False) for r in records))
+    return EvaluationResult(
+        policy=policy_description(rule),
+        plant=plant.name,
+        mode="continuous",
+        dt=sample_period,
+        horizon=horizon,
+        episodes=episodes,
+        aggregate=aggregate,
+        records=records,
+        settings={
+            "rtol": rtol,
+            "atol": atol,
+            "zeno_floor": zeno_floor,
+            "max_events": max_events,
+            "sample_period": sample_period,
+            "seed": seed,
+            "reference": reference,
+            "zeno_min_run": zeno_min_run,
+        },
+    )
