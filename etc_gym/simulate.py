@@ -34,12 +34,15 @@ class HeldStepResult:
 
 
 def rk4_substep(plant: Plant, x: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
-    """One classical Runge-Kutta step of length ``h`` with ``u`` held, batched over ``x``."""
-    k1 = plant.vector_field(x, u)
-    k2 = plant.vector_field(x + (0.5 * h) * k1, u)
-    k3 = plant.vector_field(x + (0.5 * h) * k2, u)
-    k4 = plant.vector_field(x + h * k3, u)
-    return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    """One classical Runge-Kutta step of length ``h`` with ``u`` held, batched over ``x`` (``(..., n)``).
+
+    Evaluates the plant's generated RK4 step (:attr:`Plant.kernels.substep`), the function
+    :func:`integrate_held` uses.
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    out = plant.kernels.substep(*[x[..., i] for i in range(plant.n)], *[u[..., j] for j in range(plant.m)], h)
+    return np.stack(np.broadcast_arrays(*out[: plant.n]), axis=-1)
 
 
 def integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
@@ -48,28 +51,49 @@ def integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, subste
     ``substeps`` RK4 steps of ``dt / substeps``.  A batch element that leaves the domain stops at
     the first substep outside it (its state is reported there, its cost up to there).
     """
+    with np.errstate(all="ignore"):
+        return _integrate_held(plant, np.asarray(x, dtype=float), np.asarray(u, dtype=float), dt, substeps)
+
+
+def _integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
+    """:func:`integrate_held` for float arrays, to be called with floating-point errors ignored."""
+    n = plant.n
+    kernel = plant.kernels.substep
     h = dt / substeps
-    alive = np.ones(x.shape[0], dtype=bool)
-    failed = np.zeros(x.shape[0], dtype=bool)
-    non_finite = np.zeros(x.shape[0], dtype=bool)
-    cost = np.zeros(x.shape[0])
-    sq_prev = np.einsum("bi,bi->b", x, x)
+    scalars = (h,)
+    cost = None
+    alive = None  # None while every element is alive and finite (the common case, no masks needed)
     for _ in range(substeps):
-        with np.errstate(all="ignore"):
-            x_new = rk4_substep(plant, x, u, h)
+        out = kernel.rows((x, u), scalars)
+        x_new = np.asarray(out[:n]).T
+        inside = np.asarray(out[n], dtype=bool)
+        increment = out[n + 1]  # h/2 (|x|^2 + |x_new|^2): the trapezoidal rule on this substep
+        if alive is None and inside.all():
+            x = x_new
+            cost = increment if cost is None else cost + increment
+            continue
+        if alive is None:
+            alive = np.ones(x.shape[0], dtype=bool)
+            failed = np.zeros(x.shape[0], dtype=bool)
+            non_finite = np.zeros(x.shape[0], dtype=bool)
+            if cost is None:
+                cost = np.zeros(x.shape[0])
         finite = np.all(np.isfinite(x_new), axis=-1)
         if not finite.all():
             non_finite |= alive & ~finite
             x_new = np.where(finite[:, None], x_new, x)
-        inside = plant.in_domain(x_new) & finite
+            sq = np.einsum("bi,bi->b", x, x)
+            increment = np.where(finite, increment, (0.5 * h) * (sq + sq))
         x_new = np.where(alive[:, None], x_new, x)
-        sq_new = np.einsum("bi,bi->b", x_new, x_new)
-        cost = cost + np.where(alive, 0.5 * h * (sq_prev + sq_new), 0.0)
+        cost = cost + np.where(alive, increment, 0.0)
         failed |= alive & ~inside
         alive &= inside
-        x, sq_prev = x_new, sq_new
+        x = x_new
         if not alive.any():
             break
+    if alive is None:
+        failed = np.zeros(x.shape[0], dtype=bool)
+        non_finite = np.zeros(x.shape[0], dtype=bool)
     return HeldStepResult(state=x, state_cost=cost, failed=failed, non_finite=non_finite)
 
 

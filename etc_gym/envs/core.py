@@ -15,7 +15,7 @@ import numpy as np
 from etc_gym.envs.observation import ObservationCodec
 from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
-from etc_gym.simulate import integrate_held
+from etc_gym.simulate import _integrate_held
 
 __all__ = [
     "EnvConfig",
@@ -101,6 +101,10 @@ class BatchState:
     :param time: simulated time, ``(B,)``.
     :param last_event_time: time of the last update, ``(B,)``.
     :param steps: check periods elapsed, ``(B,)``.
+    :param cache: values the core derived from ``state`` (``V`` at the end of the last step, reused
+        as the next step's ``V`` before), valid only for the very array object they were computed
+        from: assigning a new ``state`` invalidates them; after editing ``state`` in place, call
+        ``cache.clear()``.
     """
 
     state: np.ndarray
@@ -109,6 +113,7 @@ class BatchState:
     time: np.ndarray
     last_event_time: np.ndarray
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass
@@ -138,6 +143,14 @@ def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
     if not np.all((as_int == 0) | (as_int == 1)) or not np.all(as_int == arr):
         raise ValueError(f"actions must be 0 (hold the last control) or 1 (update it), got {actions!r}")
     return as_int
+
+
+def _update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
+    """``validate_actions(actions, batch)`` as a bool mask, with a fast path for integer arrays."""
+    if isinstance(actions, np.ndarray) and actions.shape == (batch,) and actions.dtype.kind in "iu":
+        if not np.count_nonzero(actions.astype(np.uint64, copy=False) > 1):
+            return actions != 0
+    return validate_actions(actions, batch).astype(bool)
 
 
 class EventTriggeredCore:
@@ -231,9 +244,14 @@ class EventTriggeredCore:
         Each restarted row is exactly what :meth:`initial_batch` would give for its ``x0``.
         """
         x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
+        cached = self._cached_lyapunov(batch)
         fresh = self.initial_batch(x0)
         for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
             getattr(batch, name)[index] = getattr(fresh, name)
+        if cached is not None:
+            lyapunov = cached.copy()
+            lyapunov[index] = self.plant.lyapunov(x0)
+            batch.cache["lyapunov"] = (batch.state, lyapunov)
 
     def observe(self, batch: BatchState) -> np.ndarray:
         """Observations of the batch, ``(B, 2 n + 4)`` float32."""
@@ -241,10 +259,17 @@ class EventTriggeredCore:
 
     def threshold(self, state: np.ndarray) -> np.ndarray:
         """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
-        y, w = self.plant.to_yw(state)
-        return self.config.sigma * (np.linalg.norm(w, axis=-1) + np.linalg.norm(y, axis=-1) ** self._p1)
+        state = np.asarray(state, dtype=float)
+        columns = [state[..., i] for i in range(self.plant.n)]
+        with np.errstate(all="ignore"):
+            return self.config.sigma * self.plant.kernels.diagnostics(*columns, *columns)[3]
 
     # -- the step ------------------------------------------------------------------------------
+    @staticmethod
+    def _cached_lyapunov(batch: BatchState) -> np.ndarray | None:
+        entry = batch.cache.get("lyapunov")
+        return entry[1] if entry is not None and entry[0] is batch.state else None
+
     def step(self, batch: BatchState, actions: np.ndarray) -> StepOutput:
         """Advance every episode by one check period; mutates ``batch`` in place.
 
@@ -252,38 +277,63 @@ class EventTriggeredCore:
         """
         plant = self.plant
         cfg = self.config
-        update = validate_actions(actions, batch.state.shape[0]).astype(bool)
-        v_before = plant.lyapunov(batch.state)
-        inter_event = np.where(update, batch.time - batch.last_event_time, np.nan)
-        if update.any():
-            new_input = plant.control(batch.state[update])
-            batch.held_input[update] = new_input
-            batch.held_state[update] = batch.state[update]
-            batch.last_event_time[update] = batch.time[update]
-        result = integrate_held(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
-        batch.state = result.state
-        batch.time = batch.time + self.dt
-        batch.steps = batch.steps + 1
-        v_after = plant.lyapunov(batch.state)
-        with np.errstate(invalid="ignore"):
+        n_batch = batch.state.shape[0]
+        update = _update_mask(actions, n_batch)
+        kernels = plant.kernels
+        with np.errstate(all="ignore"):
+            v_before = self._cached_lyapunov(batch)
+            if v_before is None:
+                v_before = kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
+            n_update = np.count_nonzero(update)
+            if n_update:
+                # Computing K(x) on every row and selecting is cheaper than masked indexing; it is
+                # the same elementwise function, so the updated rows get the same values either way.
+                control = np.asarray(kernels.control.rows((batch.state,))).T
+            if n_update == n_batch:
+                inter_event = batch.time - batch.last_event_time
+                batch.held_state = batch.state.copy()
+                batch.held_input = control
+                batch.last_event_time = batch.time.copy()
+            elif n_update:
+                column = update[:, None]
+                inter_event = np.where(update, batch.time - batch.last_event_time, np.nan)
+                batch.held_input = np.where(column, control, batch.held_input)
+                batch.held_state = np.where(column, batch.state, batch.held_state)
+                batch.last_event_time = np.where(update, batch.time, batch.last_event_time)
+            else:
+                inter_event = np.full(n_batch, np.nan)
+            result = _integrate_held(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
+            batch.state = result.state
+            batch.time = batch.time + self.dt
+            batch.steps = batch.steps + 1
+            v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.rows(
+                (batch.state, batch.held_state)
+            )
+            batch.cache["lyapunov"] = (batch.state, v_after.copy())
             violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+            observation = self.codec.assemble(
+                batch.state,
+                batch.held_state,
+                batch.time - batch.last_event_time,
+                error_v_norm,
+                threshold_scale,
+                yw_norm,
+            )
         terminated = result.failed
         truncated = ~terminated & (batch.steps >= self.max_steps)
         terms = {
-            "update": -cfg.update_cost * update.astype(float),
+            "update": -cfg.update_cost * update,
             "state": -cfg.state_cost * result.state_cost,
-            "failure": -cfg.failure_penalty * terminated.astype(float),
+            "failure": -cfg.failure_penalty * terminated,
         }
         reward = terms["update"] + terms["state"] + terms["failure"]
-        y, v = plant.to_yv(batch.state)
-        _, v_held = plant.to_yv(batch.held_state)
         info = {
             "updated": update,
             "time": batch.time.copy(),
             "inter_event_time": inter_event,
-            "error_norm": np.linalg.norm(batch.held_state - batch.state, axis=-1),
-            "error_v_norm": np.linalg.norm(v_held - v, axis=-1),
-            "threshold": self.threshold(batch.state),
+            "error_norm": error_norm,
+            "error_v_norm": error_v_norm,
+            "threshold": cfg.sigma * threshold_scale,
             "lyapunov_before": v_before,
             "lyapunov_after": v_after,
             "stability_violation": violation,
@@ -292,6 +342,4 @@ class EventTriggeredCore:
             "state_cost": result.state_cost,
             "reward_terms": terms,
         }
-        return StepOutput(
-            observation=self.observe(batch), reward=reward, terminated=terminated, truncated=truncated, info=info
-        )
+        return StepOutput(observation=observation, reward=reward, terminated=terminated, truncated=truncated, info=info)

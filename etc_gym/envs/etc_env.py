@@ -18,14 +18,13 @@ def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in info.items():
         if key == "inter_event_time":
-            if info["updated"][index]:
-                out[key] = float(value[index])
+            if info["updated"].item(index):
+                out[key] = float(value.item(index))
         elif isinstance(value, dict):
-            out[key] = {k: float(v[index]) for k, v in value.items()}
-        elif value.dtype == bool:
-            out[key] = bool(value[index])
+            out[key] = {k: float(v.item(index)) for k, v in value.items()}
         else:
-            out[key] = float(value[index])
+            item = value.item(index)  # a Python bool for bool arrays, else a number
+            out[key] = item if type(item) is bool else float(item)
     return out
 
 
@@ -147,7 +146,9 @@ class EventTriggeredEnv(gym.Env):
     def step(self, action):
         if self._batch is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action) and not (np.ndim(action) == 0 and action in (0, 1)):
+        if not (type(action) is int and 0 <= action <= 1) and not (
+            self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
+        ):
             raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
         out = self.core.step(self._batch, np.asarray([action]).reshape(1))
         info = scalar_info(out.info)

@@ -68,27 +68,62 @@ class ObservationCodec:
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)
         self._p1 = plant.reduced_exponent + 1
 
+    def _diagnostics(self, state: np.ndarray, held_state: np.ndarray) -> tuple:
+        """``(V, |e|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` from the plant's generated function."""
+        n = self.n
+        state, held_state = np.broadcast_arrays(state, held_state)
+        with np.errstate(all="ignore"):
+            return self.plant.kernels.diagnostics(
+                *[state[..., i] for i in range(n)], *[held_state[..., i] for i in range(n)]
+            )
+
     def features(self, state: np.ndarray, held_state: np.ndarray) -> np.ndarray:
         """The three logarithmic features, shape ``(..., 3)``."""
-        plant = self.plant
-        y, w = plant.to_yw(state)
-        _, v_held = plant.to_yv(held_state)
-        _, v = plant.to_yv(state)
-        e_v = np.linalg.norm(v_held - v, axis=-1)
-        y_norm = np.linalg.norm(y, axis=-1)
-        w_norm = np.linalg.norm(w, axis=-1)
-        threshold_scale = w_norm + y_norm**self._p1
-        yw_norm = np.sqrt(y_norm**2 + w_norm**2)
-        raw = np.stack([e_v, threshold_scale, yw_norm], axis=-1)
-        return np.clip(np.log10(raw + LOG_FLOOR), _LOG_LOW, _LOG_HIGH)
+        state = np.asarray(state, dtype=float)
+        held_state = np.asarray(held_state, dtype=float)
+        _, _, e_v, threshold_scale, yw_norm = self._diagnostics(state, held_state)
+        raw = np.stack(np.broadcast_arrays(e_v, threshold_scale, yw_norm), axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.clip(np.log10(raw + LOG_FLOOR), _LOG_LOW, _LOG_HIGH)
 
     def encode(self, state: np.ndarray, held_state: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         """Observation(s) of shape ``(..., 2 n + 4)`` as float32."""
         state = np.asarray(state, dtype=float)
         held_state = np.asarray(held_state, dtype=float)
-        tau = np.asarray(time_since_update, dtype=float)[..., None]
-        obs = np.concatenate([state, held_state - state, tau, self.features(state, held_state)], axis=-1)
-        return obs.astype(np.float32)
+        tau = np.asarray(time_since_update, dtype=float)
+        shape = np.broadcast_shapes(state.shape[:-1], held_state.shape[:-1], tau.shape)
+        state = np.broadcast_to(state, shape + (self.n,)).reshape(-1, self.n)
+        held_state = np.broadcast_to(held_state, shape + (self.n,)).reshape(-1, self.n)
+        tau = np.broadcast_to(tau, shape).reshape(-1)
+        _, _, e_v, threshold_scale, yw_norm = self.plant.kernels.diagnostics.rows((state, held_state))
+        obs = self.assemble(state, held_state, tau, e_v, threshold_scale, yw_norm)
+        return obs.reshape(shape + (self.dim,))
+
+    def assemble(
+        self,
+        state: np.ndarray,
+        held_state: np.ndarray,
+        time_since_update: np.ndarray,
+        error_v_norm: np.ndarray,
+        threshold_scale: np.ndarray,
+        yw_norm: np.ndarray,
+    ) -> np.ndarray:
+        """Observations ``(B, 2 n + 4)`` float32 from states ``(B, n)`` and precomputed norms ``(B,)``.
+
+        The step of :class:`~etc_gym.envs.core.EventTriggeredCore` computes the norms once (for the
+        info too) and builds the observation here; :meth:`encode` does both.
+        """
+        n = self.n
+        obs = np.empty((state.shape[0], self.dim), dtype=np.float32)
+        obs[:, :n] = state
+        obs[:, n : 2 * n] = held_state - state
+        obs[:, 2 * n] = time_since_update
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logs = np.log10(np.array([error_v_norm, threshold_scale, yw_norm], dtype=float) + LOG_FLOOR)
+        np.maximum(logs, _LOG_LOW, out=logs)
+        np.minimum(logs, _LOG_HIGH, out=logs)
+        obs[:, 2 * n + 1 :] = logs.T
+        return obs
 
     def decode(self, observation: np.ndarray) -> DecodedObservation:
         """Recover state, error and time since update from observation(s).

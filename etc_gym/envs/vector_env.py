@@ -236,7 +236,6 @@ class EventTriggeredVectorEnv(VectorEnv):
         if batch is None:
             raise RuntimeError("call reset() before step()")
         n_envs = self.num_envs
-        actions = validate_actions(actions, n_envs)
         mode = self.autoreset_mode
         pending = self._needs_reset
         any_pending = bool(pending.any())
@@ -247,7 +246,7 @@ class EventTriggeredVectorEnv(VectorEnv):
             )
         if any_pending:
             # NEXT_STEP: these sub-envs are reset instead of stepped; their action is not used.
-            actions = np.where(pending, 0, actions)
+            actions = np.where(pending, 0, validate_actions(actions, n_envs))
         out = self.core.step(batch, actions)
         obs, reward, terminated, truncated = out.observation, out.reward, out.terminated, out.truncated
         if self.max_episode_steps is not None:
@@ -305,35 +304,44 @@ def _rows(batch: BatchState, index: np.ndarray) -> BatchState:
     )
 
 
-def _batched_step_info(
-    info: dict[str, Any], present: np.ndarray | None, updated: np.ndarray | None = None
-) -> dict[str, Any]:
+def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict[str, Any]:
     """The core's info in Gymnasium's batched convention, for the sub-envs where ``present``.
 
     ``present=None`` means every sub-env.  As ``SyncVectorEnv`` builds it from the single env:
     every key has a mask ``_key``; ``inter_event_time`` exists only where an update ended an
     interval; masked-out entries are 0; a key no sub-env has is left out.
     """
+    updated = info["updated"]
+    n_envs = updated.shape[0]
+    if present is not None and not present.any():
+        return {}
+    keys = [key for key in info if key != "reward_terms"]
+    terms = info["reward_terms"]
+    # One block for every mask (rows are independent arrays to the user).
+    masks = np.ones((len(keys) + len(terms) + 1, n_envs), dtype=bool)
+    if present is not None:
+        masks &= present
     out: dict[str, Any] = {}
-    if updated is None:
-        updated = info["updated"]
-    for key, value in info.items():
-        if isinstance(value, dict):
-            nested = _batched_step_info(value, present, updated) if present is None or present.any() else {}
-            if nested:
-                out[key] = nested
-                out["_" + key] = np.ones(updated.shape[0], dtype=bool) if present is None else present.copy()
-            continue
-        if key == _STEP_INFO_SKIP_WHEN_ABSENT:
-            mask = updated.copy() if present is None else updated & present
-        else:
-            mask = np.ones(updated.shape[0], dtype=bool) if present is None else present.copy()
-        if key == _STEP_INFO_SKIP_WHEN_ABSENT or present is not None:
-            if not mask.any():
-                continue
-            value = np.where(mask, value, np.zeros((), dtype=value.dtype))
-        out[key] = value
-        out["_" + key] = mask
+    row = 0
+    for group, target in ((keys, None), (list(terms), "reward_terms")):
+        source = info if target is None else terms
+        dest = out if target is None else {}
+        for key in group:
+            value = source[key]
+            mask = masks[row]
+            row += 1
+            if key == _STEP_INFO_SKIP_WHEN_ABSENT:
+                mask &= updated
+                if not mask.any():
+                    continue
+                value = np.where(mask, value, 0.0)
+            elif present is not None:
+                value = np.where(mask, value, np.zeros((), dtype=value.dtype))
+            dest[key] = value
+            dest["_" + key] = mask
+        if target is not None:
+            out[target] = dest
+            out["_" + target] = masks[row]
     return out
 
 
