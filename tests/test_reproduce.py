@@ -1,0 +1,57 @@
+"""The one-command reproduction, in --quick mode: every figure's rows, files and plots appear, and
+the table's numbers are the ones in the per-run results."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from etc_gym.reproduce import main, reproduce
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro")
+    return out, reproduce(out, quick=True, workers=1)
+
+
+def test_quick_reproduction_writes_table_numbers_and_figures(quick):
+    out, summary = quick
+    figures = {row["figure"] for row in summary["rows"]}
+    assert any("Example1" in f for f in figures) and any("Example_2" in f for f in figures)
+    assert any("MIP" in f for f in figures)
+    for name in ("reproduction.json", "reproduction.csv"):
+        assert (out / name).exists()
+    data = json.loads((out / "reproduction.json").read_text())
+    assert data["quick"] is True and len(data["rows"]) == len(summary["rows"])
+    rows = list(csv.reader((out / "reproduction.csv").open()))
+    assert rows[0] == ["figure", "quantity", "paper", "ours", "note"]
+    assert len(rows) == len(summary["rows"]) + 1
+    assert len(summary["figures"]) == 13
+    for fig in summary["figures"]:
+        assert (out / fig).stat().st_size > 5000  # a real PNG, not an empty canvas
+    assert not list(out.rglob("*.tmp*"))
+    # the paper's values sit beside ours
+    by_quantity = {r["quantity"]: r for r in summary["rows"]}
+    assert by_quantity["MIETs (min inter-event time, 10 starts)"]["paper"] == "30.3 ms"
+    assert by_quantity["mean inter-event time, h^a_3, P2"]["paper"] == "0.2014 s"
+
+
+def test_table_values_come_from_the_runs(quick):
+    out, summary = quick
+    runs = summary["runs"]
+    miet = runs["ex1_event"]["aggregate"]["inter_event_min"]
+    row = next(r for r in summary["rows"] if r["quantity"].startswith("MIETs (min"))
+    assert row["ours"] == f"{1e3 * miet:.1f} ms"
+    # the time-triggered comparison ran at period MIETs
+    assert math.isclose(runs["ex1_time"]["policy"]["period"], miet)
+    assert (out / "runs" / "ex1_event.json").exists()
+
+
+def test_cli_rejects_bad_workers(capsys):
+    with pytest.raises(SystemExit):
+        main(["--workers", "0"])
+    assert "--workers" in capsys.readouterr().err
