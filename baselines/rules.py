@@ -51,6 +51,11 @@ __all__ = [
 MANIFOLD_CHOICES = ("exact", "approximate", "v")
 
 
+def _norm(a: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis."""
+    return np.sqrt(np.einsum("...i,...i->...", a, a))
+
+
 def _check_sigma(plant: Plant, sigma: float | str | None, bound: Callable[[], float]) -> float:
     if sigma is None:
         return float(plant.paper_sigma)
@@ -81,6 +86,14 @@ class TriggeringRule:
         self.plant = plant
         # horizon/dt only bound the observation space; decoding does not use them.
         self.codec = ObservationCodec(plant, horizon=1.0, dt=1.0)
+        # (y; v) = M^{-1} x directly: continuous monitoring calls the rule on one state at a
+        # time, where a bare matrix product is much cheaper than the batched plant helpers.
+        self._m_inv_t = np.ascontiguousarray(plant.analysis.M_inv.T)
+        self._k = plant.k
+
+    def _to_yv(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = x @ self._m_inv_t
+        return s[..., : self._k], s[..., self._k :]
 
     # -- physical interface ------------------------------------------------------------------
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
@@ -176,16 +189,15 @@ class ThresholdRule(TriggeringRule):
     # -- coordinates -------------------------------------------------------------------------
     def _yw(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(y, w)`` with the rule's manifold knowledge (``w = v`` for ``manifold="v"``)."""
-        y, v = self.plant.to_yv(x)
+        y, v = self._to_yv(x)
         if self.manifold_knowledge == "v":
             return y, v
         return y, v - self.plant.manifold(y, None if self.manifold_knowledge == "exact" else self.order)
 
     def _errors(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(e_y, e_v)`` in the ``(y; v)`` coordinates."""
-        y, v = self.plant.to_yv(x)
-        yh, vh = self.plant.to_yv(x_held)
-        return yh - y, vh - v
+        e_y, e_v = self._to_yv(x_held - x)
+        return e_y, e_v
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         """The error norm the rule compares, ``(B,)``."""
@@ -233,11 +245,11 @@ class Trig4Simple(ThresholdRule):
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         e_y, e_v = self._errors(x, x_held)
-        return np.sqrt(np.sum(e_y**2, axis=-1) + np.sum(e_v**2, axis=-1))
+        return np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
         y, w = self._yw(x)
-        y_norm, w_norm = np.linalg.norm(y, axis=-1), np.linalg.norm(w, axis=-1)
+        y_norm, w_norm = _norm(y), _norm(w)
         if self.manifold_knowledge == "exact":
             return self.sigma * np.sqrt(y_norm**2 + w_norm**2)
         return self.sigma * (y_norm + w_norm)
@@ -297,17 +309,17 @@ class SigmaSF(ThresholdRule):
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         _, e_v = self._errors(x, x_held)
-        return np.linalg.norm(e_v, axis=-1)
+        return _norm(e_v)
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
         y, w = self._yw(x)
-        return self.sigma * (np.linalg.norm(w, axis=-1) + np.linalg.norm(y, axis=-1) ** self.exponent)
+        return self.sigma * (_norm(w) + _norm(y) ** self.exponent)
 
     def dead_zone_margin(self, x: np.ndarray) -> np.ndarray | None:
         if self.dead_zone_radius is None:
             return None
-        y, _ = self.plant.to_yv(x)
-        return np.linalg.norm(y, axis=-1) - self.dead_zone_radius
+        y, _ = self._to_yv(x)
+        return _norm(y) - self.dead_zone_radius
 
     def describe(self) -> dict[str, Any]:
         out = super().describe()
@@ -382,15 +394,15 @@ class Imp2(ThresholdRule):
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         e_y, e_v = self._errors(x, x_held)
-        return np.sqrt(np.sum(e_y**2, axis=-1) + np.sum(e_v**2, axis=-1))
+        return np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
         y, w = self._yw(x)
-        return self.sigma * (np.linalg.norm(w, axis=-1) + np.linalg.norm(y, axis=-1) ** (self.p + 1))
+        return self.sigma * (_norm(w) + _norm(y) ** (self.p + 1))
 
     def dead_zone_margin(self, x: np.ndarray) -> np.ndarray:
         y, w = self._yw(x)
-        return np.sqrt(np.sum(y**2, axis=-1) + np.sum(w**2, axis=-1)) - self.ball_radius
+        return np.sqrt(_norm(y) ** 2 + _norm(w) ** 2) - self.ball_radius
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "r_s": self.r_s, "ball_radius": self.ball_radius}
@@ -440,11 +452,11 @@ class Trig4(ThresholdRule):
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         e_y, e_v = self._errors(x, x_held)
-        return np.asarray(self.beta_g(np.sqrt(np.sum(e_y**2, axis=-1) + np.sum(e_v**2, axis=-1))), dtype=float)
+        return np.asarray(self.beta_g(np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)), dtype=float)
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
         y, w = self._yw(x)
-        return self.sigma * np.asarray(self.alpha_d(np.linalg.norm(y, axis=-1), np.linalg.norm(w, axis=-1)))
+        return self.sigma * np.asarray(self.alpha_d(_norm(y), _norm(w)))
 
     def describe(self) -> dict[str, Any]:
         out = super().describe()
