@@ -176,7 +176,10 @@ def define_plant(
         eq. ``sigma_sf``).
     :param s_f: the constant ``s_f`` in ``(0, 1)`` of eq. ``sigma_sf``.
     :param lyapunov_q: ``Q`` of the Lyapunov equation ``A_K' P + P A_K = -Q`` (identity if None).
-    :param initial_states: an ``(N, n)`` array, stored as the initial set ``"default"``.
+    :param initial_states: the plant's reference initial states, an ``(N, n)`` array, stored as the
+        initial set ``"default"`` and also as ``"paper"`` (the name under which etc-gym's tools
+        look up every plant's reference set).  Default: ten seeded draws from the initial-state
+        distribution.
     :param initial_sets: further named ``(N, n)`` initial sets.
     :param sample_initial_state: draws one initial state from a ``numpy.random.Generator``
         (default: a random direction, scaled to 5 % .. 25 % of the domain).
@@ -213,11 +216,14 @@ def define_plant(
     low, high = _domain(domain, n)
     sets = dict(initial_sets or {})
     if initial_states is not None:
-        if "default" in sets:
-            raise PlantError("initial_states is stored as the set 'default'; do not also pass initial_sets['default']")
+        if "default" in sets or "paper" in sets:
+            raise PlantError("initial_states is stored as the sets 'default' and 'paper'; do not also pass those names")
         sets["default"] = np.atleast_2d(np.asarray(initial_states, dtype=float))
     else:
         sets.setdefault("default", _default_initial_set(low, high, sample_initial_state))
+    # etc-gym's tools (PPO test states, sweeps, LISS estimates) take every plant's reference set
+    # under the name of the built-ins' sets, "paper": alias it.
+    sets.setdefault("paper", sets["default"])
     spec = PlantSpec(
         name=name,
         states=states,

@@ -232,3 +232,19 @@ def test_import_path_registration_in_a_fresh_process(tmp_path):
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
     assert runs[0]["computed"] == 1  # cold: analysed once
     assert runs[1]["computed"] == 0  # warm: read from the disk cache
+
+
+def test_tutorial_in_the_docs_runs(tmp_path):
+    """docs/custom_plants.md's twenty-line example runs as printed (with a smaller PPO budget) and
+    prints the hand-derived h^a = -y^2 - 2 y^4, p = 3 and sigma bound 1/4 it claims."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "custom_plants.md").read_text()
+    block = text.split("<!-- tutorial", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    assert "total_timesteps=100_000" in block and "num_envs=16" in block
+    code = "import torch\ntorch.set_num_threads(1)\n" + block.replace("total_timesteps=100_000", "total_timesteps=256")
+    code = code.replace("num_envs=16", "num_envs=4")
+    env = {**os.environ, "ETC_GYM_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines()[0] == "Matrix([[-2*y**4 - y**2]]) 3 0.25"
