@@ -247,6 +247,9 @@ class PlantKernels:
         checks = []
         for i, x in enumerate(xs):
             lo, hi = float(plant.domain_low[i]), float(plant.domain_high[i])
+            if math.isfinite(hi) and lo == -hi:
+                checks.append(f"(abs({x}) < {hi!r})")  # a symmetric box: one comparison (NaN fails it)
+                continue
             if math.isfinite(lo):
                 checks.append(f"({x} > {lo!r})")
             if math.isfinite(hi):
