@@ -42,6 +42,8 @@ class _KernelPrinter(NumPyPrinter):
 
     def _print_Float(self, expr: sp.Float) -> str:
         value = float(expr)
+        if not math.isfinite(value):
+            return f"float('{value}')"
         return repr(value) if value >= 0 else f"({value!r})"
 
     def _print_Rational(self, expr: sp.Rational) -> str:
@@ -175,8 +177,8 @@ class Kernel:
                 args += a.ravel().tolist()
             try:
                 out = self.scalar_fn(*args, *scalars)
-            except (ArithmeticError, ValueError):
-                pass
+            except (ArithmeticError, ValueError, TypeError):
+                pass  # e.g. a division by zero: numpy gives inf/nan, as for any other batch size
             else:
                 return list(np.array(out, dtype=float).reshape(self.n_out, 1))
         columns: list[np.ndarray] = []
