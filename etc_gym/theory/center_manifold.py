@@ -228,6 +228,16 @@ _NOT_SMOOTH = (
 def _univariate_coefficients(func: type, point: Coefficient, count: int) -> tuple[Coefficient, ...]:
     """Taylor coefficients ``g^(k)(point) / k!``, ``k < count``, of a one-argument sympy function."""
     t = sp.Dummy("t")
+    if point == 0 and hasattr(func, "taylor_term"):
+        # sympy's own Maclaurin terms (sin, cos, exp, atanh, tanh, atan, ...): much faster than
+        # differentiating repeatedly, whose expressions grow with every derivative.
+        try:
+            terms = [sp.sympify(func.taylor_term(k, t)) for k in range(count)]
+            values = [sp.expand(term / t**k) for k, term in enumerate(terms)]
+            if all(v.is_number for v in values):
+                return tuple(_number(v) for v in values)
+        except (TypeError, ValueError, NotImplementedError, AttributeError):
+            pass
     at = coefficient_to_sympy(point) if _is_exact(point) else sp.Float(point, 30)
     expr = func(t)
     out: list[Coefficient] = []
