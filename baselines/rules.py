@@ -448,7 +448,10 @@ class Trig4(ThresholdRule):
         self.beta_g = beta_g if beta_g is not None else self.liss.beta_g
 
     def _sigma_bound(self) -> float:
-        return self.plant.sigma_bound_trig_4_simple
+        raise ValueError(
+            "trig_4 has no computed sigma bound: eq. trig_4 guarantees V' <= -(1 - sigma) alpha_D for every "
+            "sigma in (0, 1); pass a number"
+        )
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         e_y, e_v = self._errors(x, x_held)

@@ -330,7 +330,7 @@ class EvaluationResult:
     :param policy: description of the policy (name and parameters).
     :param plant: plant name.
     :param mode: ``"check_instants"`` (environment, period ``dt``) or ``"continuous"`` (exact events).
-    :param dt: check period (``None`` in continuous mode... the V-sampling period there).
+    :param dt: check period (in continuous mode: the sampling grid on which ``V`` growth is counted).
     :param horizon: episode length.
     :param episodes: :class:`EpisodeMetrics` per episode.
     :param aggregate: pooled metrics (see :func:`aggregate_metrics`).

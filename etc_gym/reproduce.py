@@ -83,13 +83,21 @@ class Job:
 
 def run_job(job: Job) -> EvaluationResult:
     """Run one :class:`Job` (in this process)."""
-    warnings.filterwarnings("ignore", category=RuntimeWarning)
-    warnings.filterwarnings("ignore", message=".*not polynomial.*")
     from baselines import make_rule
     from etc_gym.exact_events import evaluate_exact
     from etc_gym.plants import get_plant
 
-    plant = get_plant(job.plant)
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        # overflow in rejected solver trial steps, the MIP's Taylor-series notice
+        warnings.filterwarnings("ignore", category=RuntimeWarning)
+        warnings.filterwarnings("ignore", message=".*not polynomial.*")
+        result = _run_job(job, get_plant(job.plant), make_rule, evaluate_exact)
+    result.settings["wall_time_s"] = time.perf_counter() - start
+    return result
+
+
+def _run_job(job: Job, plant: Any, make_rule: Any, evaluate_exact: Any) -> EvaluationResult:
     rule = make_rule(job.rule, plant, **job.params)
     initial = job.initial if isinstance(job.initial, str) else np.array(job.initial, dtype=float)
     if job.mode == "continuous":

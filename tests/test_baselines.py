@@ -123,6 +123,7 @@ def test_sigma_sf_v_variant_dead_zone(ex1):
         ("time_triggered", {}, "bad parameters"),
         ("always", {"sigma": 0.1}, "bad parameters"),
         ("trig_4", {"sigma": 1.5}, r"\(0, 1\)"),
+        ("trig_4", {"sigma": "bound"}, "no computed sigma bound"),
     ],
 )
 def test_bad_parameters_raise_clear_errors(ex1, name, params, match):
