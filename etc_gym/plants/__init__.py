@@ -31,10 +31,16 @@ PLANT_SPECS: dict[str, Callable[[], PlantSpec]] = {
 """Factories of the known plants, by name (user plants are added by :func:`register_spec`)."""
 
 _USER_SPECS: dict[str, PlantSpec] = {}
+_BUILTIN_SPECS: dict[str, PlantSpec] = {}
 
 
 def register_spec(spec: PlantSpec) -> None:
-    """Make a user-defined plant known by ``spec.name`` (to :func:`get_plant` and the envs)."""
+    """Make a user-defined plant known by ``spec.name`` (to :func:`get_plant` and the envs).
+
+    :raises ValueError: if the name is one of the built-in plants'.
+    """
+    if spec.name in PLANT_SPECS:
+        raise ValueError(f"plant name {spec.name!r} is taken by a built-in plant; choose another name")
     _USER_SPECS[spec.name] = spec
 
 
@@ -48,7 +54,9 @@ def get_spec(name: str) -> PlantSpec:
     if name not in PLANT_SPECS:
         known = sorted([*PLANT_SPECS, *_USER_SPECS])
         raise ValueError(f"unknown plant {name!r}; known plants: {known}")
-    return PLANT_SPECS[name]()
+    if name not in _BUILTIN_SPECS:  # building the sympy model costs up to 0.3 s: do it once
+        _BUILTIN_SPECS[name] = PLANT_SPECS[name]()
+    return _BUILTIN_SPECS[name]
 
 
 def get_plant(name: str, manifold_order: int | None = None) -> Plant:
