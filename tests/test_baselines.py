@@ -173,9 +173,10 @@ def test_sb3_evaluate_policy_accepts_a_rule():
     from etc_gym.envs.etc_env import EventTriggeredEnv
 
     env = EventTriggeredEnv(plant="example1", horizon=0.3)
-    rule = make_rule("sigma_sf", env.unwrapped.core.plant if hasattr(env.unwrapped, "core") else "example1")
-    mean, std = evaluate_policy(rule, env, n_eval_episodes=2, warn=False)
-    assert np.isfinite(mean) and np.isfinite(std)
+    rule = make_rule("sigma_sf", "example1")
+    rewards, lengths = evaluate_policy(rule, env, n_eval_episodes=2, warn=False, return_episode_rewards=True)
+    assert lengths == [100, 100]  # 0.3 s at 3 ms, no failure
+    assert all(np.isfinite(rewards))
 
 
 @pytest.mark.parametrize(
