@@ -52,7 +52,8 @@ Metrics (per episode in ``result.episodes``, :class:`EpisodeMetrics`; pooled in 
   (the environment's ``stability_violation``, relative tolerance ``EnvConfig.violation_tolerance``),
   ``violation_rate = violations / steps``; ``failed`` is True when the state left the domain.
 * ``cost`` ``J = int_0^T |x|^2 dt``; ``cost_ratio = J / J_always`` with ``J_always`` from an
-  always-update run from the same initial state (NaN when ``reference=False``).
+  always-update run from the same initial state (NaN when ``reference=False``; a failed episode's
+  ``J`` covers only its shorter duration).
 * ``final_norm`` = ``|x(T)|`` (at the failure instant for a failed episode).
 
 Writing: :meth:`EvaluationResult.to_json` and :meth:`EvaluationResult.to_csv` write atomically.
