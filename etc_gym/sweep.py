@@ -30,6 +30,7 @@ import json
 import math
 import multiprocessing
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -79,11 +80,16 @@ class Trial:
     :param sigma: threshold of the analytic rule (absolute value); ``None`` for PPO.
     :param update_cost: reward cost of one update during PPO training; ``None`` for analytic rules.
     :param timesteps: PPO training budget; ``None`` for analytic rules.
-    :param eval_states: held-out initial states every trial is evaluated on: a number of seeded
-        draws from the plant's distribution, or the name of one of ``plant.spec.initial_sets``.
-    :param eval_seed: seed of those draws (the same states for every trial of a plant, so every
-        point of a Pareto plot is measured on the same episodes; distinct from training seeds).
-    :param horizon: evaluation (and training) episode length in seconds; plant default if None.
+    :param eval_states: number of random test states added to the plant's ``"paper"`` set: every
+        trial is evaluated on ``agents.comparison_initial_states(plant, eval_states)``, the PPO pipeline's test
+        states (never used in training or model selection), so every point of a Pareto plot is
+        measured on the same episodes.
+    :param horizon: evaluation episode length in seconds (plant default if None); PPO training
+        episodes follow the plant's hyperparameter file.
+    :param hyperparams: PPO only: :class:`agents.PPOHyperparams` fields that replace the plant's
+        hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
+        are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
+        id changes when the file does and a Ray worker trains exactly what the driver planned.
     """
 
     kind: str
@@ -93,9 +99,9 @@ class Trial:
     sigma: float | None = None
     update_cost: float | None = None
     timesteps: int | None = None
-    eval_states: int | str = 8
-    eval_seed: int = 2026
+    eval_states: int = 10
     horizon: float | None = None
+    hyperparams: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -112,12 +118,19 @@ class Trial:
                 raise ValueError("a PPO trial needs a seed, an update_cost and timesteps")
             if self.rule is not None or self.sigma is not None:
                 raise ValueError("a PPO trial takes no rule or sigma")
-        if isinstance(self.eval_states, bool) or not (
-            (isinstance(self.eval_states, int) and self.eval_states >= 1) or isinstance(self.eval_states, str)
-        ):
+            forbidden = {"plant", "update_cost", "total_timesteps"} & set(self.hyperparams)
+            if forbidden:
+                raise ValueError(f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own")
+        if self.kind == "analytic" and self.hyperparams:
+            raise ValueError("an analytic trial takes no PPO hyperparams")
+        if isinstance(self.eval_states, bool) or not isinstance(self.eval_states, int) or self.eval_states < 0:
             raise ValueError(
-                f"eval_states must be a positive number of states or an initial-set name, got {self.eval_states!r}"
+                f"eval_states must be a non-negative number of random test states, got {self.eval_states!r}"
             )
+        if self.horizon is not None and not (
+            isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0
+        ):
+            raise ValueError(f"horizon must be a positive number of seconds or None, got {self.horizon!r}")
 
     # Trials go to worker processes and Ray as plain dicts.
     def to_dict(self) -> dict[str, Any]:
@@ -150,35 +163,47 @@ class Trial:
         return f"{self.plant}-{point}-{digest}"
 
     @property
-    def group(self) -> tuple:
-        """Key of the merged-table row: the trial without its seed."""
-        return (self.kind, self.plant, self.policy, self.sigma, self.update_cost, self.timesteps)
+    def group(self) -> str:
+        """Key of the merged-table row: every setting but the seed."""
+        return json.dumps({k: v for k, v in self.to_dict().items() if k != "seed"}, sort_keys=True)
+
+
+_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes")
+"""PPO hyperparameters a trial does not carry: its own fields, and free text."""
+
+
+def _tidy(value: float) -> float:
+    """``value`` to 12 significant digits (0.3 * 0.01 is 0.003, not 0.0030000000000000005)."""
+    return float(f"{float(value):.12g}")
 
 
 def expand_grid(
     plants: Sequence[str],
     seeds: Sequence[int] = (0,),
     update_costs: Sequence[float] = (),
+    update_cost_factors: Sequence[float] = (),
     rules: Sequence[str] = (),
     sigma_factors: Sequence[float] = (),
     sigmas: Sequence[float] = (),
-    timesteps: int = 20_000,
-    eval_states: int | str = 8,
-    eval_seed: int = 2026,
+    timesteps: int | None = None,
+    eval_states: int = 10,
     horizon: float | None = None,
+    hyperparams: dict[str, Any] | None = None,
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
     :param plants: plant names.
     :param seeds: PPO training seeds.
-    :param update_costs: PPO update costs (empty: no PPO trials).
+    :param update_costs: absolute PPO update costs, for every plant.
+    :param update_cost_factors: PPO update costs as multiples of each plant's hyperparameter-file
+        cost (no costs at all: no PPO trials).
     :param rules: analytic rule names (empty: no analytic trials).
     :param sigma_factors: thresholds as multiples of each plant's paper sigma.
     :param sigmas: absolute thresholds, used for every plant (besides ``sigma_factors``).
-    :param timesteps: PPO training budget per trial.
-    :param eval_states: held-out initial states per trial (count of seeded draws, or a set name).
-    :param eval_seed: seed of the held-out initial states.
-    :param horizon: episode length in seconds (plant default if None).
+    :param timesteps: PPO training budget per trial (the plant's hyperparameter file if None).
+    :param eval_states: random test states added to each plant's paper set for evaluation.
+    :param horizon: evaluation episode length in seconds (plant default if None).
+    :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
     :raises ValueError: on an unknown plant, an empty grid or a non-positive number.
     """
     from etc_gym.plants import get_spec
@@ -187,21 +212,33 @@ def expand_grid(
         raise ValueError("a sweep needs at least one plant")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {list(seeds)}")
-    for name, values in (("update_costs", update_costs), ("sigma_factors", sigma_factors), ("sigmas", sigmas)):
+    for name, values in (
+        ("update_costs", update_costs),
+        ("update_cost_factors", update_cost_factors),
+        ("sigma_factors", sigma_factors),
+        ("sigmas", sigmas),
+    ):
         bad = [v for v in values if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0)]
-        if bad or (name != "update_costs" and any(v == 0 for v in values)):
-            allowed = "non-negative" if name == "update_costs" else "positive"
+        if bad or (name.startswith("sigma") and any(v == 0 for v in values)):
+            allowed = "positive" if name.startswith("sigma") else "non-negative"
             raise ValueError(f"{name} must be {allowed} finite numbers, got {list(values)}")
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
     if rules and not (sigma_factors or sigmas):
         raise ValueError("analytic rules need thresholds: give sigma_factors or sigmas")
-    if update_costs and not seeds:
+    ppo = bool(update_costs or update_cost_factors)
+    if ppo and not seeds:
         raise ValueError("PPO trials need at least one seed")
-    if update_costs and (not isinstance(timesteps, int) or timesteps < 1):
-        raise ValueError(f"timesteps must be a positive integer, got {timesteps!r}")
+    if (
+        ppo
+        and timesteps is not None
+        and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1)
+    ):
+        raise ValueError(f"timesteps must be a positive integer or None, got {timesteps!r}")
+    if ppo:
+        from agents.hyperparams import get_hyperparams
 
-    common = {"eval_states": eval_states, "eval_seed": eval_seed, "horizon": horizon}
+    common = {"eval_states": eval_states, "horizon": horizon}
     trials: list[Trial] = []
     for plant in plants:
         spec = get_spec(plant)  # unknown plant -> ValueError naming the known ones
@@ -210,14 +247,29 @@ def expand_grid(
             from etc_gym.plants import get_plant
 
             paper_sigma = get_plant(plant).paper_sigma
-        plant_sigmas = sorted({float(f) * float(paper_sigma) for f in sigma_factors} | {float(s) for s in sigmas})
+        plant_sigmas = sorted({_tidy(f * paper_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
         for rule in rules:
             for sigma in plant_sigmas:
                 trials.append(Trial("analytic", plant, rule=rule, sigma=sigma, **common))
-        for cost in update_costs:
+        if not ppo:
+            continue
+        # the plant's own file: the default budget, the scale of its update cost, every setting
+        file = get_hyperparams(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
+        budget = int(timesteps if timesteps is not None else file.total_timesteps)
+        resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
+        costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
+        for cost in costs:
             for seed in seeds:
                 trials.append(
-                    Trial("ppo", plant, seed=int(seed), update_cost=float(cost), timesteps=int(timesteps), **common)
+                    Trial(
+                        "ppo",
+                        plant,
+                        seed=int(seed),
+                        update_cost=cost,
+                        timesteps=budget,
+                        hyperparams=resolved,
+                        **common,
+                    )
                 )
     if not trials:
         raise ValueError("the grid is empty: give update costs (PPO) and/or rules with sigmas (analytic)")
@@ -247,10 +299,12 @@ the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definit
 
 
 def _evaluate(policy: Any, plant: Any, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
-    """Evaluate ``policy`` on the trial's held-out states with the project's one evaluator."""
+    """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
+    from agents import comparison_initial_states
     from etc_gym.evaluation import evaluate
 
-    result = evaluate(policy, plant, trial.eval_states, horizon=trial.horizon, seed=trial.eval_seed)
+    states = comparison_initial_states(plant.name, trial.eval_states)
+    result = evaluate(policy, plant, states, horizon=trial.horizon)
     if trial_dir is not None:
         trial_dir.mkdir(parents=True, exist_ok=True)
         result.to_json(trial_dir / "evaluation.json", include_events=False)
@@ -267,7 +321,29 @@ def _run_analytic(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
 
 
 def _run_ppo(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
-    raise NotImplementedError("waiting for agents")
+    """Train a PPO trigger with the trial's seed and update cost, then evaluate its best model."""
+    from agents import PPOHyperparams, get_hyperparams, train_trigger
+    from etc_gym.plants import get_plant
+
+    settings = {**get_hyperparams(trial.plant).to_dict(), **trial.hyperparams}
+    settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
+
+    with tempfile.TemporaryDirectory() as scratch:  # no out_dir: keep nothing
+        run_dir = trial_dir / "run" if trial_dir is not None else Path(scratch)
+        if trial_dir is not None and run_dir.exists():
+            shutil.rmtree(run_dir)  # an earlier, unfinished attempt: its best model must not be reused
+        trained = train_trigger(
+            trial.plant,
+            out_dir=run_dir,
+            total_timesteps=trial.timesteps,
+            seed=trial.seed,
+            update_cost=trial.update_cost,
+            hyperparams=PPOHyperparams.from_dict(settings),
+            progress_bar=False,
+        )
+        trigger = trained.trigger(best=True)
+    metrics = _evaluate(trigger, get_plant(trial.plant), trial, trial_dir)
+    return {**metrics, "timesteps_trained": trained.timesteps, "train_seconds": trained.train_seconds}
 
 
 RUNNERS: dict[str, Callable[[Trial, Path | None], dict[str, float]]] = {
@@ -304,6 +380,7 @@ def _failure_record(trial: Trial, error: str, trace: str = "", wall_time: float 
         "error": error,
         "traceback": trace,
         "metrics": {},
+        "details": {},
         "wall_time_s": wall_time,
         "host": os.uname().nodename,
     }
@@ -357,6 +434,7 @@ def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) 
             "error": None,
             "traceback": "",
             "metrics": {name: float(metrics[name]) for name in METRICS},
+            "details": {k: v for k, v in metrics.items() if k not in METRICS},
             "wall_time_s": time.perf_counter() - start,
             "host": os.uname().nodename,
         }
@@ -599,7 +677,7 @@ def load_records(out_dir: Path | str) -> list[dict[str, Any]]:
 # --------------------------------------------------------------------------------------------
 # Merged table and plots
 # --------------------------------------------------------------------------------------------
-KEY_COLUMNS = ("kind", "plant", "policy", "sigma", "update_cost", "timesteps")
+KEY_COLUMNS = ("kind", "plant", "policy", "sigma", "update_cost", "timesteps", "eval_states", "horizon")
 
 
 def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -612,13 +690,16 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """
     import numpy as np
 
-    groups: dict[tuple, list[dict[str, Any]]] = {}
+    groups: dict[str, list[dict[str, Any]]] = {}
     for record in records:
         groups.setdefault(Trial.from_dict(record["trial"]).group, []).append(record)
     rows = []
-    for key, members in groups.items():
+    for members in groups.values():
         ok = [r for r in members if r["status"] == "ok"]
-        row: dict[str, Any] = dict(zip(KEY_COLUMNS, key))
+        first = Trial.from_dict(members[0]["trial"])
+        row: dict[str, Any] = {
+            name: (first.policy if name == "policy" else getattr(first, name)) for name in KEY_COLUMNS
+        }
         row.update(
             trials=len(members),
             ok=len(ok),
@@ -747,6 +828,8 @@ def plot_pareto(
             )
             for r, x, y in zip(series, xs, ys):
                 note = f"c={r['update_cost']:.3g}" if learned else f"σ={r['sigma']:.3g}"
+                if r["failures_mean"]:  # a low cost can come from episodes cut short by failure
+                    note += f", {r['failures_mean']:.3g} failed"
                 ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.set_xlabel(_AXIS_LABELS.get(x_metric, x_metric))
         ax.set_ylabel(_AXIS_LABELS.get(y_metric, y_metric))
@@ -774,18 +857,29 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     grid.add_argument("--plants", nargs="+", default=["example1"], help="plant names (default: example1)")
     grid.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="PPO training seeds (default: 0 1 2)")
     grid.add_argument(
-        "--update-costs",
+        "--update-cost-factors",
         nargs="*",
         type=float,
-        default=[0.003, 0.01, 0.03],
-        help="PPO update costs; give the flag with no value for no PPO trials (default: 0.003 0.01 0.03)",
+        default=[0.3, 1.0, 3.0],
+        help="PPO update costs as multiples of each plant's hyperparameter-file cost; the flag with no value: "
+        "none (default: 0.3 1 3)",
     )
-    grid.add_argument("--timesteps", type=int, default=20_000, help="PPO training steps per trial (default: 20000)")
+    grid.add_argument("--update-costs", nargs="*", type=float, default=[], help="absolute PPO update costs")
+    grid.add_argument(
+        "--timesteps", type=int, default=None, help="PPO training steps per trial (default: the plant's file)"
+    )
+    grid.add_argument(
+        "--ppo-set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a PPO hyperparameter for every PPO trial, e.g. --ppo-set n_envs=4 (repeatable)",
+    )
     grid.add_argument(
         "--rules",
         nargs="*",
         default=["sigma_sf"],
-        help="analytic rules; give the flag with no value for no analytic trials (default: sigma_sf)",
+        help="analytic rules; the flag with no value: no analytic trials (default: sigma_sf)",
     )
     grid.add_argument(
         "--sigma-factors",
@@ -797,12 +891,11 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     grid.add_argument("--sigmas", nargs="*", type=float, default=[], help="absolute thresholds, for every plant")
     grid.add_argument(
         "--eval-states",
-        type=_count_or_name,
-        default=8,
-        help="held-out initial states per trial: a count of seeded draws or a set name such as paper (default: 8)",
+        type=int,
+        default=10,
+        help="random test states added to the paper's set for every evaluation (default: 10)",
     )
-    grid.add_argument("--eval-seed", type=int, default=2026, help="seed of the held-out initial states")
-    grid.add_argument("--horizon", type=float, default=None, help="episode length in seconds (plant default)")
+    grid.add_argument("--horizon", type=float, default=None, help="evaluation episode length in s (plant default)")
     run = parser.add_argument_group("execution")
     run.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray Tune")
     run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
@@ -810,11 +903,23 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     run.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Ray reserves per trial (default: 1)")
     run.add_argument("--out", default="runs/sweep", help="sweep folder (default: runs/sweep)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--dry-run", action="store_true", help="list the trials (and whether done) and exit")
     return parser
 
 
-def _count_or_name(text: str) -> int | str:
-    return int(text) if text.lstrip("-").isdigit() else text
+def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["n_envs=4", "net_arch=[32, 32]"]`` -> ``{"n_envs": 4, "net_arch": [32, 32]}`` (JSON values, else text)."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--ppo-set takes NAME=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        overrides[name.strip()] = value
+    return overrides
 
 
 def run_sweep(args: argparse.Namespace) -> int:
@@ -828,12 +933,13 @@ def run_sweep(args: argparse.Namespace) -> int:
             plants=args.plants,
             seeds=args.seeds,
             update_costs=args.update_costs,
+            update_cost_factors=args.update_cost_factors,
+            hyperparams=_parse_overrides(args.ppo_set),
             rules=args.rules,
             sigma_factors=args.sigma_factors,
             sigmas=args.sigmas,
             timesteps=args.timesteps,
             eval_states=args.eval_states,
-            eval_seed=args.eval_seed,
             horizon=args.horizon,
         )
         _check_rules(args.rules)
@@ -842,6 +948,11 @@ def run_sweep(args: argparse.Namespace) -> int:
         return 2
     out_dir = Path(args.out)
     print(f"sweep: {len(trials)} trials -> {out_dir.resolve()} (backend {args.backend})")
+    if args.dry_run:
+        for trial in trials:
+            previous = _read_record(record_path(out_dir, trial))
+            print(f"{trial.trial_id}  {previous['status'] if previous else 'to run'}")
+        return 0
     try:
         result = run_trials(
             trials,

@@ -1,8 +1,9 @@
 """Sweeps: grid expansion, per-trial records, failure isolation, resuming, local and Ray backends.
 
-One tiny sweep (Example 1, the paper's rule at two thresholds, short horizon, two held-out
-states, plus a trial made to fail) runs once in local worker processes and once through Ray Tune
-on a Ray instance started here with two CPUs; both must give the same merged table.
+One tiny sweep (Example 1: the paper's rule at two thresholds, PPO at one update cost with two
+seeds on a budget of 128 steps, a 1 s evaluation horizon on the paper's ten states, plus a trial
+made to fail) runs once in local worker processes and once through Ray Tune on a Ray instance
+started here with two CPUs; both must give the same merged table.
 """
 
 from __future__ import annotations
@@ -17,7 +18,15 @@ from etc_gym.sweep import Trial, expand_grid, merge_records, run_trials
 
 PAPER_SIGMA_EXAMPLE1 = 1.0 / 16.0  # the paper's Example 1 threshold (section "Simulations")
 HORIZON = 1.0
-EVAL_STATES = 2
+EVAL_STATES = 0  # the paper's set only
+TINY_PPO = {
+    "n_envs": 2,
+    "n_steps": 64,
+    "batch_size": 64,
+    "n_epochs": 1,
+    "eval_horizon": HORIZON,
+    "n_validation_states": 1,
+}
 
 
 def _tiny_grid() -> list[Trial]:
@@ -25,7 +34,10 @@ def _tiny_grid() -> list[Trial]:
         ["example1"],
         rules=["sigma_sf"],
         sigma_factors=[0.5, 2.0],
-        update_costs=[],
+        seeds=[0, 1],
+        update_costs=[0.01],
+        timesteps=128,
+        hyperparams=TINY_PPO,
         horizon=HORIZON,
         eval_states=EVAL_STATES,
     )
@@ -69,10 +81,12 @@ def _same(a, b) -> bool:
 
 # -- the grid ------------------------------------------------------------------------------------
 def test_grid_is_plants_x_rules_x_sigmas_plus_plants_x_costs_x_seeds():
+    from agents import get_hyperparams
+
     trials = expand_grid(
         ["example1", "example2"],
         seeds=[0, 1, 2],
-        update_costs=[0.01, 0.1],
+        update_cost_factors=[1.0, 10.0],
         rules=["sigma_sf"],
         sigma_factors=[0.5, 1.0],
         sigmas=[0.02],
@@ -82,15 +96,24 @@ def test_grid_is_plants_x_rules_x_sigmas_plus_plants_x_costs_x_seeds():
     ppo = [t for t in trials if t.kind == "ppo"]
     assert len(analytic) == 2 * 3  # plants x (two factors + one absolute sigma)
     assert len(ppo) == 2 * 2 * 3  # plants x costs x seeds
-    # factors multiply the paper's sigma of each plant (1/16 for Example 1, 0.03 for Example 2)
+    # sigma factors multiply the paper's sigma of each plant (1/16 for Example 1, 0.03 for Example 2)
     assert sorted(t.sigma for t in analytic if t.plant == "example1") == pytest.approx(
         [0.02, PAPER_SIGMA_EXAMPLE1 / 2, PAPER_SIGMA_EXAMPLE1]
     )
     assert sorted(t.sigma for t in analytic if t.plant == "example2") == pytest.approx([0.015, 0.02, 0.03])
     assert all(t.seed is None and t.update_cost is None for t in analytic)
-    assert {(t.plant, t.update_cost, t.seed) for t in ppo} == {
-        (p, c, s) for p in ("example1", "example2") for c in (0.01, 0.1) for s in (0, 1, 2)
+    # cost factors multiply the update cost of each plant's hyperparameter file
+    expected = {
+        (p, f * get_hyperparams(p).update_cost, s)
+        for p in ("example1", "example2")
+        for f in (1.0, 10.0)
+        for s in (0, 1, 2)
     }
+    got = {(t.plant, t.update_cost, t.seed) for t in ppo}
+    assert len(got) == len(expected) and all(
+        any(p == q and c == pytest.approx(d) and s == r for (q, d, r) in expected) for (p, c, s) in got
+    )
+    assert all(t.timesteps == 100 for t in ppo)
     assert len({t.trial_id for t in trials}) == len(trials)
 
 
@@ -101,7 +124,8 @@ def test_trial_ids_are_stable_and_cover_every_setting():
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=200),
         Trial("ppo", "example1", seed=1, update_cost=0.01, timesteps=100),
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, horizon=2.0),
-        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, eval_seed=7),
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, eval_states=3),
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, hyperparams={"n_envs": 2}),
     ]
     assert a.trial_id not in {t.trial_id for t in changed}
 
@@ -114,6 +138,7 @@ def test_trial_ids_are_stable_and_cover_every_setting():
         ({"plants": ["example1"], "rules": ["sigma_sf"]}, "sigma"),
         ({"plants": ["example1"]}, "empty"),
         ({"plants": ["example1"], "update_costs": [-1.0]}, "update_costs"),
+        ({"plants": ["example1"], "update_costs": [0.1], "hyperparams": {"n_env": 2}}, "unknown hyperparameter"),
         ({"plants": ["example1"], "update_costs": [0.1], "seeds": [1, 1]}, "distinct"),
     ],
 )
@@ -127,7 +152,7 @@ def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     out, result = local_sweep
     assert result.ran == [t.trial_id for t in TRIALS] and result.skipped == []
     status = {r["trial_id"]: r["status"] for r in result.records}
-    assert status == {t.trial_id: ("failed" if t.sigma < 0 else "ok") for t in TRIALS}
+    assert status == {t.trial_id: ("failed" if t == _failing_trial() else "ok") for t in TRIALS}
     (failed,) = result.failed
     assert "sigma" in failed["error"] and "-1" in failed["error"] and failed["traceback"]
     for trial in TRIALS:  # one atomic file per trial, no temporary file left behind
@@ -136,26 +161,35 @@ def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     assert not [p for p in (out / "trials").iterdir() if p.name.endswith(".tmp")]
 
 
-def test_trial_metrics_are_the_evaluator_s_on_the_held_out_states(local_sweep):
-    """What a worker process reports equals the evaluator run here on the same rule and states."""
+def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_sweep):
+    """What a worker process reports equals the evaluator run here: the analytic rule at the trial's
+    sigma, and the PPO trial's saved best trigger, on the PPO pipeline's held-out test states."""
+    from agents import comparison_initial_states, load_trigger
     from baselines import make_rule
     from etc_gym.evaluation import evaluate
     from etc_gym.plants import get_plant
 
-    _, result = local_sweep
+    out, result = local_sweep
     plant = get_plant("example1")
+    states = comparison_initial_states("example1", EVAL_STATES)
+    assert len(states) == 10  # the paper's ten initial conditions of Example 1
+    kinds = set()
     for record in result.records:
         trial = Trial.from_dict(record["trial"])
         if record["status"] != "ok":
             continue
-        direct = evaluate(
-            make_rule("sigma_sf", plant, sigma=trial.sigma), plant, EVAL_STATES, horizon=HORIZON, seed=trial.eval_seed
-        )
-        assert direct.horizon == HORIZON and len(direct.episodes) == EVAL_STATES
+        if trial.kind == "analytic":
+            policy = make_rule("sigma_sf", plant, sigma=trial.sigma)
+        else:
+            policy = load_trigger(out / "trials" / trial.trial_id / "run" / "best_trigger.zip", plant="example1")
+            assert record["details"]["timesteps_trained"] >= trial.timesteps
+        kinds.add(trial.kind)
+        direct = evaluate(policy, plant, states, horizon=HORIZON)
         for name in sweep.METRICS:
             expected = direct.aggregate[name]
             got = record["metrics"][name]
             assert (got is None and math.isnan(expected)) or got == pytest.approx(expected, rel=1e-12), name
+    assert kinds == {"analytic", "ppo"}
 
 
 def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep):
@@ -172,10 +206,13 @@ def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep
 def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, tmp_path):
     _, local = local_sweep
     result = run_trials(TRIALS, tmp_path, backend="ray", progress=False)
-    assert len(result.failed) == 1 and result.failed[0]["trial_id"] == _failing_trial().trial_id
+    assert [r["trial_id"] for r in result.failed] == [_failing_trial().trial_id], [r["error"] for r in result.failed]
     local_rows, ray_rows = merge_records(local.records), merge_records(result.records)
-    assert len(local_rows) == len(ray_rows) == len(TRIALS)
-    assert all(_same(a, b) for a, b in zip(local_rows, ray_rows))
+    assert len(local_rows) == len(ray_rows) == len(TRIALS) - 1  # the two PPO seeds share a row
+    (ppo_row,) = [r for r in ray_rows if r["kind"] == "ppo"]
+    assert (ppo_row["ok"], ppo_row["seeds"]) == (2, "0 1")
+    for a, b in zip(local_rows, ray_rows):
+        assert _same(a, b), (a, b)
     # the driver wrote every record where the local backend would have
     assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
 
@@ -221,30 +258,26 @@ def test_table_and_plots_are_written(local_sweep, tmp_path):
 
 
 # -- command line -------------------------------------------------------------------------------------
+def _tiny_argv(out) -> list[str]:
+    argv = ["--plants", "example1", "--rules", "sigma_sf", "--sigma-factors", "0.5", "2", "--seeds", "0", "1"]
+    argv += ["--update-cost-factors", "--update-costs", "0.01", "--timesteps", "128", "--horizon", str(HORIZON)]
+    argv += ["--eval-states", str(EVAL_STATES), "--out", str(out), "--no-progress"]
+    return argv + [f"--ppo-set={name}={json.dumps(value)}" for name, value in TINY_PPO.items()]
+
+
+def test_cli_dry_run_lists_the_grid_of_the_api(tmp_path, capsys):
+    assert sweep.main([*_tiny_argv(tmp_path), "--dry-run"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()[1:] if line.strip()]
+    assert listed == [t.trial_id for t in _tiny_grid()]
+    assert not (tmp_path / "trials").exists()
+
+
 def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
     out, _ = local_sweep
-    code = sweep.main(
-        [
-            "--plants",
-            "example1",
-            "--rules",
-            "sigma_sf",
-            "--sigma-factors",
-            "0.5",
-            "2",
-            "--update-costs",
-            "--horizon",
-            str(HORIZON),
-            "--eval-states",
-            str(EVAL_STATES),
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
+    code = sweep.main(_tiny_argv(out))
     printed = capsys.readouterr().out
     assert code == 0
-    assert "0 trials run, 2 skipped" in printed
+    assert "0 trials run, 4 skipped" in printed
     assert (out / "merged.csv").exists() and (out / "pareto_example1.png").exists()
 
 
@@ -252,7 +285,8 @@ def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
     ("argv", "message"),
     [
         (["--plants", "nope"], "unknown plant"),
-        (["--rules", "always", "--update-costs"], "cannot be swept over sigma"),
+        (["--rules", "always", "--update-cost-factors"], "cannot be swept over sigma"),
+        (["--ppo-set", "n_envs"], "NAME=VALUE"),
         (["--address", "auto"], "--backend ray"),
     ],
 )
