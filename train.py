@@ -74,11 +74,11 @@ def compare_and_report(trigger, plant: str, out_dir: Path, n_test_states: int, s
     import baselines
     from agents.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
     from agents.plots import plot_pareto, plot_trajectories
-    from agents.training import test_states
+    from agents.training import comparison_initial_states
     from etc_gym.evaluation import evaluate
     from etc_gym.plants import get_plant
 
-    states = test_states(plant, n_test_states)
+    states = comparison_initial_states(plant, n_test_states)
     # Time-triggered control at the learned trigger's average rate needs that rate first.
     ppo_rate = evaluate(trigger, plant, states, reference=False).aggregate["updates_per_second"]
     policies = {"ppo": trigger, **analytic_baselines(plant, ppo_updates_per_second=ppo_rate)}
@@ -104,8 +104,10 @@ def compare_and_report(trigger, plant: str, out_dir: Path, n_test_states: int, s
 def train_main(argv: list[str]) -> int:
     from agents import get_hyperparams, train_trigger
     from agents.plots import plot_learning_curve
+    from etc_gym.plants import get_plant
 
     args = parse_train_args(argv)
+    get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
     out_dir = run_folder(args)
     hp = get_hyperparams(args.plant)
     start = time.perf_counter()

@@ -13,7 +13,13 @@ vectorized training environments).
 """
 
 from agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams
-from agents.training import ResumeError, TrainResult, test_states, train_trigger, validation_states
+from agents.training import (
+    ResumeError,
+    TrainResult,
+    comparison_initial_states,
+    train_trigger,
+    validation_initial_states,
+)
 from agents.trigger import LearnedTrigger, TriggerFileError, load_trigger
 
 __all__ = [
@@ -26,6 +32,6 @@ __all__ = [
     "ResumeError",
     "TrainResult",
     "train_trigger",
-    "test_states",
-    "validation_states",
+    "comparison_initial_states",
+    "validation_initial_states",
 ]

@@ -194,9 +194,11 @@ class CheckpointCallback(BaseCallback):
         self.checkpoint_freq = checkpoint_freq
         self.session_start = time.perf_counter() if session_start is None else session_start
         self.seconds_before = state.train_seconds
+        self.last_rollout_start = 0
 
     def _on_rollout_start(self) -> None:
         # At the start of a rollout the model has been updated on every step counted so far.
+        self.last_rollout_start = self.num_timesteps
         if self.num_timesteps >= self.state.next_checkpoint:
             self.save()
 

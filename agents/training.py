@@ -38,8 +38,8 @@ __all__ = [
     "TrainResult",
     "ResumeError",
     "train_trigger",
-    "validation_states",
-    "test_states",
+    "validation_initial_states",
+    "comparison_initial_states",
     "tensorboard_available",
     "VALIDATION_STREAM",
     "TEST_STREAM",
@@ -69,14 +69,14 @@ def _held_out_draws(plant: Any, count: int, stream: int) -> np.ndarray:
     return np.array([plant.initial_state(rng) for _ in range(count)], dtype=float).reshape(count, plant.n)
 
 
-def validation_states(plant: str, count: int) -> np.ndarray:
+def validation_initial_states(plant: str, count: int) -> np.ndarray:
     """``count`` validation initial states of ``plant`` (for best-model selection), ``(count, n)``."""
     from etc_gym.plants import get_plant
 
     return _held_out_draws(get_plant(plant), count, VALIDATION_STREAM)
 
 
-def test_states(plant: str, count: int) -> np.ndarray:
+def comparison_initial_states(plant: str, count: int) -> np.ndarray:
     """The test initial states of ``plant``: its ``"paper"`` set followed by ``count`` random draws."""
     from etc_gym.plants import get_plant
 
@@ -284,12 +284,19 @@ def train_trigger(
         model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
 
     session_start = time.perf_counter()
-    metadata = {"plant": plant, "seed": seed, "update_cost": hp.update_cost, "train_env": hp.train_env}
+    train_dt = float(hp.train_env.get("dt") or get_plant(plant).spec.dt)
+    metadata = {
+        "plant": plant,
+        "seed": seed,
+        "update_cost": hp.update_cost,
+        "train_env": hp.train_env,
+        "train_dt": train_dt,
+    }
     checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
     evaluator = EvaluationCallback(
         state,
         plant,
-        validation_states(plant, hp.n_validation_states),
+        validation_initial_states(plant, hp.n_validation_states),
         hp.eval_freq,
         _score_weights(hp),
         run_dir / BEST_FILE,
@@ -316,7 +323,13 @@ def train_trigger(
                 progress_bar=False,
             )
         except KeyboardInterrupt:
+            # The steps of the unfinished rollout were never trained on: the run continues from
+            # the start of that rollout (network and optimizer are as they were there).
             interrupted = True
+            steps = checkpointer.last_rollout_start
+            model.num_timesteps = steps
+            state.curve = [p for p in state.curve if p["timesteps"] <= steps]
+            state.next_eval = (steps // hp.eval_freq + 1) * hp.eval_freq
     if remaining <= 0:  # nothing to train: callbacks still need the model and a logger
         model.set_logger(configure_logger(None, []))
         for cb in (checkpointer, evaluator):

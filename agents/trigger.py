@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -29,6 +30,8 @@ import numpy as np
 __all__ = [
     "TRIGGER_FORMAT",
     "TRIGGER_FORMAT_VERSION",
+    "DECISIONS",
+    "HAZARD_THRESHOLD",
     "TriggerFileError",
     "LearnedTrigger",
     "load_trigger",
@@ -39,6 +42,10 @@ __all__ = [
 
 TRIGGER_FORMAT = "etc-gym-ppo-trigger"
 TRIGGER_FORMAT_VERSION = 1
+DECISIONS = ("hazard", "argmax", "sample")
+"""How the stochastic policy is turned into a trigger (see :class:`LearnedTrigger`)."""
+HAZARD_THRESHOLD = math.log(2.0)
+"""Integrated hazard at which the ``"hazard"`` trigger fires: the median hold time."""
 
 
 class TriggerFileError(ValueError):
@@ -97,10 +104,25 @@ def read_archive(path: Path | str, required: tuple[str, ...]) -> dict[str, bytes
 class LearnedTrigger:
     """A trained PPO trigger with the SB3 policy signature of the analytic rules.
 
-    ``predict(observation)`` takes *raw* observations of the plant's env (shape ``(d,)`` or
-    ``(B, d)``), normalizes them with the statistics saved at training time, and returns the
-    actions (1 = update the control now).  Build one with :func:`load_trigger` or
-    :meth:`from_model`.
+    ``predict(observation, state, episode_start)`` takes *raw* observations of the plant's env
+    (shape ``(d,)`` or ``(B, d)``), normalizes them with the statistics saved at training time,
+    and returns the actions (1 = update the control now) and the trigger's state.  Build one with
+    :func:`load_trigger` or :meth:`from_model`.
+
+    How the stochastic policy becomes a trigger (``decision``):
+
+    * ``"hazard"`` (default): PPO learns a *hazard* policy: a small probability ``p`` of updating
+      at each training check period ``dt_train``, rising with the time since the last update.
+      Its arg-max (``p > 1/2``) may never fire, so the deterministic trigger fires instead when
+      the integrated hazard since the last update, ``H = sum -ln(1 - p) * (elapsed / dt_train)``,
+      reaches ``ln 2``: the median of the policy's own hold-time distribution.  ``H`` is the
+      trigger's recurrent state (``(B, 2)`` array: ``H`` and the time-since-update at the last
+      check), passed back in like an SB3 recurrent policy's (:func:`etc_gym.evaluation.evaluate`
+      does).  Counting elapsed time, not calls, makes it independent of the check period.
+      Without a state (``state=None`` and no ``episode_start``), one call integrates one
+      training period, which is the arg-max rule.
+    * ``"argmax"``: SB3's deterministic action.
+    * ``"sample"`` (or ``deterministic=False``): draws with the trigger's own seeded generator.
 
     :param model: the SB3 PPO model.
     :param plant: plant name the trigger was trained for.
@@ -108,7 +130,10 @@ class LearnedTrigger:
     :param obs_var: observation variance of the normalization.
     :param epsilon: VecNormalize's epsilon.
     :param clip: clip of the normalized observation.
-    :param metadata: training settings (kept in ``trigger.json``).
+    :param metadata: training settings (kept in ``trigger.json``; ``train_dt`` is the training
+        check period).
+    :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see above).
+    :param seed: seed of the ``"sample"`` draws.
     """
 
     name = "ppo"
@@ -122,7 +147,11 @@ class LearnedTrigger:
         epsilon: float = 1e-8,
         clip: float = 10.0,
         metadata: dict[str, Any] | None = None,
+        decision: str = "hazard",
+        seed: int = 0,
     ) -> None:
+        if decision not in DECISIONS:
+            raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
         self.model = model
         self.plant_name = plant
         self.observation_dim = int(model.observation_space.shape[0])
@@ -131,16 +160,26 @@ class LearnedTrigger:
         self.epsilon = float(epsilon)
         self.clip = float(clip)
         self.metadata = dict(metadata or {})
+        self.decision = decision
+        self.rng = np.random.default_rng(seed)
+        train_dt = self.metadata.get("train_dt")
+        if train_dt is None:
+            from etc_gym.plants import get_plant
+
+            train_dt = get_plant(plant).spec.dt
+        self.train_dt = float(train_dt)
 
     @classmethod
     def from_model(
-        cls, model: Any, plant: str, vec_normalize: Any = None, metadata: dict | None = None
+        cls, model: Any, plant: str, vec_normalize: Any = None, metadata: dict | None = None, **kwargs: Any
     ) -> LearnedTrigger:
         """Wrap a PPO model and (optionally) the ``VecNormalize`` it was trained with (its statistics are copied)."""
         if vec_normalize is not None and getattr(vec_normalize, "norm_obs", False):
             rms = vec_normalize.obs_rms
-            return cls(model, plant, rms.mean, rms.var, vec_normalize.epsilon, vec_normalize.clip_obs, metadata)
-        return cls(model, plant, metadata=metadata)
+            return cls(
+                model, plant, rms.mean, rms.var, vec_normalize.epsilon, vec_normalize.clip_obs, metadata, **kwargs
+            )
+        return cls(model, plant, metadata=metadata, **kwargs)
 
     def normalize(self, observation: np.ndarray) -> np.ndarray:
         """The observation as the network saw it in training (float32)."""
@@ -148,6 +187,14 @@ class LearnedTrigger:
         if self.obs_mean is not None:
             obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
         return obs.astype(np.float32)
+
+    def update_probability(self, observation: np.ndarray) -> np.ndarray:
+        """The policy's probability of updating at each raw observation of a batch ``(B, d)``, ``(B,)``."""
+        import torch
+
+        with torch.no_grad():
+            dist = self.model.policy.get_distribution(torch.as_tensor(self.normalize(observation)))
+            return dist.distribution.probs[:, 1].numpy().astype(np.float64)
 
     def predict(
         self,
@@ -158,6 +205,11 @@ class LearnedTrigger:
     ) -> tuple[np.ndarray, Any]:
         """Actions for one raw observation ``(d,)`` (returns shape ``()``) or a batch ``(B, d)`` (returns ``(B,)``).
 
+        :param observation: raw observation(s) of the plant's env.
+        :param state: the state returned by the previous call (``"hazard"`` decisions), or None.
+        :param episode_start: ``(B,)`` flags of episodes that start at this observation.
+        :param deterministic: False draws actions from the policy (``"sample"``).
+        :returns: actions and the new state.
         :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
         """
         obs = np.asarray(observation)
@@ -167,14 +219,48 @@ class LearnedTrigger:
                 f"ppo trigger for plant {self.plant_name!r}: observation must have shape ({d},) or (B, {d}), "
                 f"got {obs.shape}"
             )
-        actions, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
-        actions = np.asarray(actions, dtype=np.int64)
-        return (actions.reshape(()) if obs.ndim == 1 else actions.reshape(-1)), state
+        batch = obs.reshape(-1, d)
+        p = self.update_probability(batch)
+        new_state = state
+        if not deterministic or self.decision == "sample":
+            actions = self.rng.random(p.shape) < p
+        elif self.decision == "argmax":
+            actions = p > 0.5
+        else:
+            actions, new_state = self._hazard(batch, p, state, episode_start)
+        actions = actions.astype(np.int64)
+        return (actions.reshape(()) if obs.ndim == 1 else actions), new_state
+
+    def _hazard(
+        self, batch: np.ndarray, p: np.ndarray, state: Any, episode_start: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        tau = batch[:, self.observation_dim - 4].astype(np.float64)  # time since the last update
+        if state is None or np.shape(state) != (len(batch), 2):
+            hazard = np.zeros(len(batch))
+            last_tau = tau - self.train_dt  # no history: this call stands for one training period
+        else:
+            hazard, last_tau = np.array(state[:, 0], dtype=np.float64), np.array(state[:, 1], dtype=np.float64)
+        if episode_start is not None:
+            start = np.asarray(episode_start, dtype=bool).reshape(-1)
+            hazard[start] = 0.0
+            last_tau[start] = tau[start]
+        elapsed = np.maximum(tau - last_tau, 0.0)
+        rate = -np.log1p(-np.minimum(p, 1.0 - 1e-12)) / self.train_dt
+        hazard = hazard + rate * elapsed
+        fire = hazard >= HAZARD_THRESHOLD * (1.0 - 1e-9)  # not missed by rounding of the sum
+        hazard[fire] = 0.0
+        # After an update the next observation counts time from this instant.
+        last_tau = np.where(fire, 0.0, tau)
+        return fire, np.stack([hazard, last_tau], axis=1)
 
     def describe(self) -> dict[str, Any]:
         """Name and training settings (for tables and JSON)."""
-        keys = ("update_cost", "seed", "timesteps")
-        return {"rule": self.name, **{k: self.metadata[k] for k in keys if k in self.metadata}}
+        keys = ("update_cost", "seed", "timesteps", "train_dt")
+        return {
+            "rule": self.name,
+            "decision": self.decision,
+            **{k: self.metadata[k] for k in keys if k in self.metadata},
+        }
 
     def save(self, path: Path | str) -> Path:
         """Write the trigger to one file, atomically; returns the path."""
@@ -223,12 +309,14 @@ def check_compatible(observation_dim: int, trained_for: str, plant: str | None, 
         )
 
 
-def load_trigger(path: Path | str, plant: str | None = None) -> LearnedTrigger:
+def load_trigger(path: Path | str, plant: str | None = None, decision: str = "hazard", seed: int = 0) -> LearnedTrigger:
     """Load a trigger saved by :meth:`LearnedTrigger.save` (or a plain SB3 PPO ``.zip``, without normalization).
 
     :param path: the trigger file.
     :param plant: if given, the plant the trigger must act on: a trigger trained for another
         plant (or another observation size) is refused.
+    :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see :class:`LearnedTrigger`).
+    :param seed: seed of the ``"sample"`` draws.
     :raises TriggerFileError: if the file is missing, corrupt, or incompatible with ``plant``.
     """
     path = Path(path)
@@ -239,7 +327,7 @@ def load_trigger(path: Path | str, plant: str | None = None) -> LearnedTrigger:
                 raise TriggerFileError(f"{path} is a plain SB3 model: say which plant it acts on")
             model = _load_ppo(path.read_bytes(), path)
             check_compatible(int(model.observation_space.shape[0]), "", plant, path)
-            return LearnedTrigger(model, plant, metadata={"source": "sb3"})
+            return LearnedTrigger(model, plant, metadata={"source": "sb3"}, decision=decision, seed=seed)
         raise TriggerFileError(f"{path} is not an etc-gym trigger file (no trigger.json inside)")
     try:
         meta = json.loads(members["trigger.json"])
@@ -271,4 +359,4 @@ def load_trigger(path: Path | str, plant: str | None = None) -> LearnedTrigger:
             raise TriggerFileError(f"{path}: normalization.npz is corrupt ({exc})") from exc
         if norm["obs_mean"].shape != (observation_dim,):
             raise TriggerFileError(f"{path} is corrupt: normalization statistics have the wrong size")
-    return LearnedTrigger(model, trained_for, metadata=meta, **norm)
+    return LearnedTrigger(model, trained_for, metadata=meta, decision=decision, seed=seed, **norm)

@@ -12,13 +12,13 @@ from agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="example1",
-    # ~5 minutes on 2 shared cores with the batched env (about 3-5 k steps/s with evaluations).
-    total_timesteps=1_000_000,
-    # Per-step reward terms: an update costs update_cost; the state term state_cost * int |x|^2 dt
-    # is ~3e-5 per 3 ms at |x| = 0.1, so with state_cost = 1 every update would be worth a third
-    # of a second of state cost and PPO learns periods of more than 1 s (J doubles).  The ratio
-    # update_cost / state_cost = 1e-3 prices one update like 10 ms of the whole episode's J,
-    # which puts the optimum near periods of a few tenths of a second.
+    # About 5 minutes on 2 cores (PPO with the batched env runs at a few thousand steps/s).
+    total_timesteps=600_000,
+    # Reward scale: an update costs update_cost; the state term state_cost * int |x|^2 dt is
+    # ~1.5e-4 per 15 ms at |x| = 0.1 with state_cost = 1, so one update at 0.01 would be worth
+    # ~1 s of state cost and PPO learns hold times beyond 1 s with J up to 3x always-update
+    # (measured, state_cost 1 and 10).  state_cost = 100 makes one update worth ~0.7 training
+    # check periods of state cost: the learned hold times drop to ~1 s with J within a few %.
     update_cost=0.01,
     train_env={
         # Training uses a 5x coarser check period: the decisions that matter are hold times
@@ -31,7 +31,7 @@ HYPERPARAMS = PPOHyperparams(
         # 0.05-0.15) cover the states of a 25 s run: the center direction decays only as
         # y' = -y^3.  Truncation is bootstrapped by SB3 (not treated as termination).
         "horizon": 10.0,
-        "state_cost": 10.0,
+        "state_cost": 100.0,
         # A failure (leaving S_1) costs as much as 1000 updates.
         "failure_penalty": 10.0,
     },
@@ -51,6 +51,7 @@ HYPERPARAMS = PPOHyperparams(
     # (the returns are ~1e-2 in raw units).
     normalize_observation=True,
     normalize_reward=True,
+    # Each validation run is 8 episodes of 25 s at 3 ms (8334 lockstep steps, several seconds).
     eval_freq=100_000,
     checkpoint_freq=50_000,
     n_validation_states=8,

@@ -1,38 +1,26 @@
-"""PPO hyperparameters for Example 1 (eq. ``example_1_origin``, 2 states, exact manifold ``v = y^2``).
+"""PPO hyperparameters for the Mobile Inverted Pendulum robot (6 states, eq. ``lin_model1``).
 
-Scale of the problem (measured on the paper's ten initial states, 25 s, dt = 3 ms):
-always-update makes 8334 updates with ``J = int |x|^2 dt`` about 0.1 per episode; the paper's
-rule (``sigma_sf``, sigma = 1/16) about 580 updates; time-triggered control stays stable up to
-periods near 1 s (the unstable mode ``v' = v + u`` with ``u = -2 v(t_i)`` held is stable for
-periods below ln 3 s), so the target (at most half the paper's updates, ``J`` within 10 %)
-leaves room for a learned trigger.
+Scale (measured from the paper's start and 6 random starts, 50 s, dt = 2 ms): always-update
+makes 25000 updates with ``J`` about 13.5; the paper's rule at the paper's sigma = 1e-4 updates
+at almost every check instant (about 24800 updates).  Episodes are long (25000 steps), so
+training uses a coarser check period and shorter episodes.
 """
 
 from agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="mip",
-    # ~5 minutes on 2 shared cores with the batched env (about 3-5 k steps/s with evaluations).
-    total_timesteps=1_000_000,
-    # Per-step reward terms: an update costs update_cost; the state term state_cost * int |x|^2 dt
-    # is ~3e-5 per 3 ms at |x| = 0.1, so with state_cost = 1 every update would be worth a third
-    # of a second of state cost and PPO learns periods of more than 1 s (J doubles).  The ratio
-    # update_cost / state_cost = 1e-3 prices one update like 10 ms of the whole episode's J,
-    # which puts the optimum near periods of a few tenths of a second.
+    total_timesteps=600_000,
     update_cost=0.01,
     train_env={
-        # Training uses a 5x coarser check period: the decisions that matter are hold times
-        # of 0.1-1 s, i.e. 7-70 decisions at 15 ms instead of 33-330 at 3 ms, so credit
-        # assignment is easier and each simulated second costs 5x fewer steps.  The trigger
-        # acts on physical quantities (state, error, time since update, log features), so it
-        # runs at the plant's 3 ms check period in evaluation.
-        "dt": 0.015,
-        # Short episodes (10 s instead of 25 s) from the plant's initial distribution (radius
-        # 0.05-0.15) cover the states of a 25 s run: the center direction decays only as
-        # y' = -y^3.  Truncation is bootstrapped by SB3 (not treated as termination).
-        "horizon": 10.0,
-        "state_cost": 10.0,
-        # A failure (leaving S_1) costs as much as 1000 updates.
+        # 10x the plant's 2 ms: the closed-loop time constants are 0.5-2 s.
+        "dt": 0.02,
+        # 20 s episodes (1000 decisions) from the plant's initial distribution (upright, at rest,
+        # within 3 m): the approach to the origin, where most of J is made, happens in them.
+        "horizon": 20.0,
+        # J per 20 ms is ~5e-3 at the start: with state_cost 3 one update is worth less than a
+        # training period of state cost.
+        "state_cost": 3.0,
         "failure_penalty": 10.0,
     },
     n_envs=16,
@@ -40,20 +28,17 @@ HYPERPARAMS = PPOHyperparams(
     batch_size=1024,
     n_epochs=4,
     learning_rate=3e-4,
-    # Effective horizon 1 / (1 - gamma) = 100 steps of 15 ms = 1.5 s: longer than the useful
-    # hold times and than the ~3 s it takes a held input to lose the state.
+    # 1 / (1 - gamma) = 100 steps of 20 ms = 2 s.
     gamma=0.99,
     gae_lambda=0.95,
     ent_coef=0.0,
     net_arch=(64, 64),
-    # Raw states and errors live at 1e-3..1e-1 while the log features live at -12..0; running
-    # mean/std normalization puts every entry on the same scale.  Rewards are normalized too
-    # (the returns are ~1e-2 in raw units).
     normalize_observation=True,
     normalize_reward=True,
-    eval_freq=100_000,
+    # A validation run is 25000 lockstep steps: evaluate rarely.
+    eval_freq=200_000,
     checkpoint_freq=50_000,
-    n_validation_states=8,
-    n_test_states=10,
-    notes="dt 15 ms / 10 s episodes for training; evaluation at the plant's 3 ms / 25 s.",
+    n_validation_states=4,
+    n_test_states=6,
+    notes="dt 20 ms / 20 s episodes for training; evaluation at the plant's 2 ms / 50 s.",
 )
