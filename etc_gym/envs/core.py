@@ -148,7 +148,10 @@ def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
 def _update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
     """``validate_actions(actions, batch)`` as a bool mask, with a fast path for integer arrays."""
     if isinstance(actions, np.ndarray) and actions.shape == (batch,) and actions.dtype.kind in "iu":
-        if not np.count_nonzero(actions.astype(np.uint64, copy=False) > 1):
+        if batch <= 8:  # a few values: checking them in Python is cheaper than array operations
+            if all(a == 0 or a == 1 for a in actions.tolist()):
+                return actions != 0
+        elif not np.count_nonzero(actions.astype(np.uint64, copy=False) > 1):
             return actions != 0
     return validate_actions(actions, batch).astype(bool)
 

@@ -7,7 +7,7 @@ in the symbolic spec they were generated from (:mod:`etc_gym.plants.symbolic`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import cached_property
 from typing import Any
 
@@ -169,8 +169,12 @@ class Kernel:
     def __call__(self, *columns: Any) -> tuple:
         return self.array_fn(*columns)
 
-    def rows(self, arrays: tuple[np.ndarray, ...], scalars: tuple[float, ...] = ()) -> list[np.ndarray]:
-        """Evaluate on the columns of ``(B, k)`` arrays (and scalars); ``n_out`` arrays of shape ``(B,)``."""
+    def rows(self, arrays: tuple[np.ndarray, ...], scalars: tuple[float, ...] = ()) -> Sequence[np.ndarray]:
+        """Evaluate on the columns of ``(B, k)`` arrays (and scalars).
+
+        :returns: ``n_out`` arrays of shape ``(B,)`` (a list, or for ``B == 1`` the rows of one
+            ``(n_out, 1)`` float array; either way ``out[i]`` and ``out[i:j]`` work).
+        """
         if arrays[0].shape[0] == 1:
             args: list[Any] = []
             for a in arrays:
@@ -180,7 +184,7 @@ class Kernel:
             except (ArithmeticError, ValueError, TypeError):
                 pass  # e.g. a division by zero: numpy gives inf/nan, as for any other batch size
             else:
-                return list(np.array(out, dtype=float).reshape(self.n_out, 1))
+                return np.array(out, dtype=float).reshape(self.n_out, 1)
         columns: list[np.ndarray] = []
         for a in arrays:
             columns += list(a.T)
