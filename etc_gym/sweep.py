@@ -469,8 +469,10 @@ def _progress(total: int, desc: str) -> Any:
 def _run_local(trials: Sequence[Trial], out_dir: Path, handle: Callable[[dict[str, Any]], None], workers: int) -> None:
     """Run ``trials`` in ``workers`` spawned processes and ``handle`` each record as it arrives."""
     context = multiprocessing.get_context("spawn")  # no state (torch threads, plants) shared with us
-    with _single_threaded_children(), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = {pool.submit(run_trial, trial.to_dict(), str(out_dir)): trial for trial in trials}
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        with _single_threaded_children():  # workers start on submit
+            futures = {pool.submit(run_trial, trial.to_dict(), str(out_dir)): trial for trial in trials}
         for future in as_completed(futures):
             try:
                 record = future.result()
@@ -478,6 +480,15 @@ def _run_local(trials: Sequence[Trial], out_dir: Path, handle: Callable[[dict[st
                 record = _failure_record(futures[future], f"worker process failed: {type(exc).__name__}: {exc}")
                 write_record(out_dir, record)
             handle(record)
+    except BaseException:
+        # Ctrl-C: drop the queued trials and stop the running ones (their records are not written,
+        # so the next run does them again) instead of waiting for the whole queue.
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        raise
+    pool.shutdown(wait=True)
 
 
 @contextlib.contextmanager
@@ -558,9 +569,9 @@ def _run_ray(
                 verbose=0,
             ),
         )
-        for result in tuner.fit():
+        for result in tuner.fit():  # a trial with neither record nor error was stopped (Ctrl-C): run it next time
             trial = Trial.from_dict(result.config["trial"])
-            if trial.trial_id not in done:  # the worker itself died: Tune's error is all there is
+            if trial.trial_id not in done and result.error is not None:  # the worker died: Tune's error
                 done.add(trial.trial_id)
                 record = _failure_record(trial, f"ray trial failed: {result.error}")
                 write_record(out_dir, record)
@@ -574,7 +585,8 @@ def _run_ray(
 class SweepResult:
     """What :func:`run_trials` did.
 
-    :param records: the record of every trial of the sweep (run now or earlier), in grid order.
+    :param records: the record of every trial of the sweep (run now or earlier), in grid order
+        (without trials stopped before they finished).
     :param ran: ids of the trials run now.
     :param skipped: ids of the trials skipped because an ``ok`` record already existed.
     :param wall_time_s: wall time of this call.
@@ -661,7 +673,7 @@ def run_trials(
             if bar is not None:
                 bar.close()
     return SweepResult(
-        records=[records[i] for i in ids],
+        records=[records[i] for i in ids if i in records],  # a trial stopped by Ctrl-C under Ray has none
         ran=[t.trial_id for t in todo],
         skipped=skipped,
         wall_time_s=time.perf_counter() - start,
@@ -966,6 +978,10 @@ def run_sweep(args: argparse.Namespace) -> int:
     except (ValueError, RuntimeError, ConnectionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        done = sum(1 for t in trials if (_read_record(record_path(out_dir, t)) or {}).get("status") == "ok")
+        print(f"\ninterrupted: {done}/{len(trials)} trials done; run the same command to continue", file=sys.stderr)
+        return 130
     rows = merge_records(result.records)
     csv_path, json_path = write_table(rows, out_dir)
     plots = plot_pareto(rows, out_dir)
