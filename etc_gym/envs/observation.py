@@ -114,16 +114,21 @@ class ObservationCodec:
         info too) and builds the observation here; :meth:`encode` does both.
         """
         n = self.n
-        obs = np.empty((state.shape[0], self.dim), dtype=np.float32)
-        obs[:, :n] = state
-        obs[:, n : 2 * n] = held_state - state
-        obs[:, 2 * n] = time_since_update
+        # Rows of one float64 block, written contiguously, then one transposing cast to float32.
+        block = np.empty((self.dim, state.shape[0]))
+        block[:n] = state.T
+        np.subtract(held_state.T, state.T, out=block[n : 2 * n])
+        block[2 * n] = time_since_update
+        block[2 * n + 1] = error_v_norm
+        block[2 * n + 2] = threshold_scale
+        block[2 * n + 3] = yw_norm
+        logs = block[2 * n + 1 :]
+        logs += LOG_FLOOR
         with np.errstate(divide="ignore", invalid="ignore"):
-            logs = np.log10(np.array([error_v_norm, threshold_scale, yw_norm], dtype=float) + LOG_FLOOR)
+            np.log10(logs, out=logs)
         np.maximum(logs, _LOG_LOW, out=logs)
         np.minimum(logs, _LOG_HIGH, out=logs)
-        obs[:, 2 * n + 1 :] = logs.T
-        return obs
+        return np.ascontiguousarray(block.T, dtype=np.float32)
 
     def decode(self, observation: np.ndarray) -> DecodedObservation:
         """Recover state, error and time since update from observation(s).
