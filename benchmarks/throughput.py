@@ -111,8 +111,7 @@ def bench_single(plants: list[str], seconds: float, rounds: int) -> None:
 def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: int) -> None:
     print("\n== Batched environments, env-steps/s (NEXT_STEP autoreset, random actions) ==")
     print(
-        f"{'plant':<10}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}"
-        f"{'CartPoleVec':>14}{'ns/env-step':>13}{'ratio':>8}"
+        f"{'plant':<10}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}{'ns/env-step':>13}{'ratio':>8}"
     )
     target_ratio = None
     for n_envs in sizes:
