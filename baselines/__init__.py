@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from baselines.liss import LissConstants, estimate_liss_constants
+from etc_gym.theory.liss import LissConstants, estimate_liss_constants
 from baselines.rules import (
     MANIFOLD_CHOICES,
     AlwaysUpdate,

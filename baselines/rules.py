@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from baselines.liss import LissConstants, default_radius, estimate_liss_constants
+from etc_gym.theory.liss import LissConstants, default_radius, estimate_liss_constants
 from etc_gym.envs.observation import ObservationCodec
 from etc_gym.plants.numeric import Plant
 
@@ -263,7 +263,7 @@ class SigmaSF(ThresholdRule):
     with no triggering inside the dead zone ``S_4 = {|y| <= r_4}`` (eq. ``final_ball``).
 
     :param dead_zone_radius: ``r_4`` for ``manifold="v"``; None computes it from the paper's
-        definitions with constants estimated on the plant (:func:`baselines.liss.estimate_liss_constants`
+        definitions with constants estimated on the plant (:func:`etc_gym.theory.liss.estimate_liss_constants`
         in ``(y; v)`` coordinates, ``s_y``).
     :param s_y: the constant ``s_y`` of eq. ``final_ball`` (0.5, as the paper's Example 1).
     """
@@ -415,7 +415,7 @@ class Trig4(ThresholdRule):
     ``m = k_v k_1 + k_2 lmax(P) / sqrt(lmin(P)) + ||P B_2 K_1|| / sqrt(lmin(P))`` and
     ``alpha_D = k_6 |y|^p + (1 - s_f) lmin(Q) / (2 sqrt(lmax(P))) |w|`` (``alpha_4(|y|) = k_6 |y|^p``
     for ``V_1 = |y|``), with constants estimated on the plant
-    (:func:`baselines.liss.estimate_liss_constants`).  Pass ``alpha_d`` / ``beta_g`` to use
+    (:func:`etc_gym.theory.liss.estimate_liss_constants`).  Pass ``alpha_d`` / ``beta_g`` to use
     other class-K functions.
 
     :param alpha_d: ``alpha_d(|y|, |w|) -> (B,)`` (default: from the estimated constants).

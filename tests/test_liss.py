@@ -32,7 +32,8 @@ def test_example1_perturbations_match_hand_derivation():
 
 def test_example1_constants_on_s1():
     plant = get_plant("example1")
-    c = estimate_liss_constants(plant, 1 / math.sqrt(6), 1 / 6, e_max=0.0, samples=100_000, seed=1)
+    c = estimate_liss_constants(plant, y_max=1 / math.sqrt(6), w_max=1 / 6, e_max=1e-9, samples=100_000, seed=1)
+    # sup over the box of |y| and of 2 |w + y^2|: 1/sqrt(6) and 2 (1/6 + 1/6) = 2/3
     assert c.k1 == pytest.approx(1 / math.sqrt(6), rel=1e-2) and c.k1 <= 1 / math.sqrt(6) + 1e-12
     assert c.k2 == pytest.approx(2 / 3, rel=2e-2) and c.k2 <= 2 / 3 + 1e-12
     assert c.k5 == pytest.approx(1.0) and c.k6 == pytest.approx(1.0)  # g_1 = -y^3 exactly
@@ -42,7 +43,7 @@ def test_example1_constants_on_s1():
 def test_example1_tau1_from_the_proof():
     plant = get_plant("example1")
     k1, k2, delta, p, sigma = 1 / math.sqrt(6), 2 / 3, 1 / 6, 3, 1 / 16
-    c = estimate_liss_constants(plant, 1 / math.sqrt(6), 1 / 6, e_max=0.0, samples=2000, seed=2)
+    c = estimate_liss_constants(plant, y_max=1 / math.sqrt(6), w_max=1 / 6, samples=2000, seed=2)
     exact = type(c)(**{**c.as_dict(), "k1": k1, "k2": k2, "k5": 1.0, "k8": 2.0})
     bounds = inter_event_bounds(plant, sigma, exact, delta_yw=delta)
     # |A_c| = |A_K| = 1, |B2 K11| = 2
@@ -66,4 +67,6 @@ def test_example1_tau1_from_the_proof():
 
 def test_bad_region_is_rejected():
     with pytest.raises(ValueError, match="y_max > 0"):
-        estimate_liss_constants(get_plant("example1"), 0.0, 0.1)
+        estimate_liss_constants(get_plant("example1"), y_max=0.0, w_max=0.1)
+    with pytest.raises(ValueError, match="coordinates must be 'w' or 'v'"):
+        estimate_liss_constants(get_plant("example1"), coordinates="z")
