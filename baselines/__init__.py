@@ -28,7 +28,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from etc_gym.theory.liss import LissConstants, estimate_liss_constants
 from baselines.rules import (
     MANIFOLD_CHOICES,
     AlwaysUpdate,
@@ -44,6 +43,7 @@ from baselines.rules import (
 )
 from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
+from etc_gym.theory.liss import LissConstants, estimate_liss_constants
 
 __all__ = [
     "RULES",

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.theory.liss import LissConstants, default_radius, estimate_liss_constants
 from etc_gym.envs.observation import ObservationCodec
 from etc_gym.plants.numeric import Plant
+from etc_gym.theory.liss import LissConstants, default_radius, estimate_liss_constants
 
 __all__ = [
     "TriggeringRule",
