@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from etc_gym.plants.numeric import Plant
 
@@ -101,6 +100,8 @@ def solve_ivp_held(
     plant: Plant, x0: np.ndarray, u: np.ndarray, t_span: float, rtol: float = 1e-11, atol: float = 1e-13
 ) -> np.ndarray:
     """Reference solution of ``x' = f(x, u)`` with ``u`` held, by ``scipy.integrate.solve_ivp`` (DOP853)."""
+    from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s and only references need it
+
     u = np.asarray(u, dtype=float)
 
     def rhs(_t: float, state: np.ndarray) -> np.ndarray:

@@ -186,3 +186,15 @@ def test_bad_reset_options(options, match):
 def test_step_before_reset_is_an_error():
     with pytest.raises(RuntimeError, match="reset"):
         EventTriggeredEnv(plant="example1").step(1)
+
+
+def test_env_pickles_and_continues_identically():
+    import pickle
+
+    env = EventTriggeredEnv(plant="example2")
+    env.reset(seed=0)
+    env.step(0)
+    clone = pickle.loads(pickle.dumps(env))
+    for action in (1, 0, 0, 1):
+        a, b = env.step(action), clone.step(action)
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1]

@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
@@ -180,6 +181,9 @@ def make_sb3_vec_env(
     """
     name = plant_or_id.split(":", 1)[1] if plant_or_id.startswith("etc_gym:") else plant_or_id
     plant = PLANT_OF_ID.get(name, name)
+    if name in gym.registry and "plant" in gym.registry[name].kwargs:  # user ids from etc_gym.custom
+        env_kwargs = {**{k: v for k, v in gym.registry[name].kwargs.items() if k != "plant"}, **env_kwargs}
+        plant = gym.registry[name].kwargs["plant"]
     venv = EventTriggeredVectorEnv(
         plant,
         num_envs=num_envs,

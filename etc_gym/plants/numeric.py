@@ -383,6 +383,7 @@ class Plant:
     def __init__(self, spec: PlantSpec, manifold_order: int | None = None) -> None:
         self.spec = spec
         self.manifold_order = spec.manifold_order if manifold_order is None else int(manifold_order)
+        self._manifold_order_arg = manifold_order
         self.analysis = analyze(spec, self.manifold_order)
         self.n = len(spec.states)
         self.m = len(spec.inputs)
@@ -485,16 +486,28 @@ class Plant:
             return 0.25 * np.minimum(-self.domain_low, self.domain_high) * direction * rng.uniform(0.2, 1.0)
         return np.asarray(self.spec.sample_initial_state(rng), dtype=float)
 
+    def __reduce__(self):
+        # Generated functions do not pickle; a plant is rebuilt from its registered name.
+        from etc_gym.plants import get_plant
+
+        return (get_plant, (self.name, self._manifold_order_arg))
+
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
 
 
-_PLANT_CACHE: dict[tuple[str, int | None], Plant] = {}
+_PLANT_CACHE: dict[tuple[str, int | None, str], Plant] = {}
 
 
 def build_plant(spec: PlantSpec, manifold_order: int | None = None) -> Plant:
     """A :class:`Plant` for ``spec`` (memoized per spec and order)."""
-    key = (spec.fingerprint(), manifold_order)
+    # The equations' hash plus every environment fact: two specs with the same equations but
+    # different domains or defaults are different plants.
+    facts = (
+        spec.domain_low, spec.domain_high, spec.yw_domain, spec.observation_bound, spec.s_f,
+        spec.paper_sigma, spec.manifold_order, spec.dt, spec.horizon, id(spec.sample_initial_state),
+    )
+    key = (spec.fingerprint(), manifold_order, repr(facts))
     if key not in _PLANT_CACHE:
         _PLANT_CACHE[key] = Plant(spec, manifold_order)
     return _PLANT_CACHE[key]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import integrate, linalg
+from scipy import linalg
 
 __all__ = [
     "solve_finde",
@@ -66,6 +66,8 @@ def tau1_bound(sigma: float, a1: float, a2: float, a3: float, a4: float) -> floa
     """
     if sigma <= 0:
         raise ValueError(f"sigma must be positive, got {sigma}")
+    from scipy import integrate  # lazy: keeps environment creation fast
+
     value, _ = integrate.quad(lambda phi: 1.0 / (a1 + (a2 + a3) * phi + a4 * phi * phi), 0.0, sigma)
     return float(value)
 
