@@ -1013,7 +1013,8 @@ def _check_rules(rules: Sequence[str]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m etc_gym.sweep``: parse ``argv`` and :func:`run_sweep`."""
-    parser = add_sweep_arguments(argparse.ArgumentParser(prog="etc_gym.sweep", description=__doc__.split("\n\n")[0]))
+    prog = "train.py sweep" if Path(sys.argv[0]).name == "train.py" else "python -m etc_gym.sweep"
+    parser = add_sweep_arguments(argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0]))
     return run_sweep(parser.parse_args(argv))
 
 
