@@ -80,9 +80,12 @@ def compare_and_report(trigger, plant: str, out_dir: Path, n_test_states: int, s
 
     states = comparison_initial_states(plant, n_test_states)
     # Time-triggered control at the learned trigger's average rate needs that rate first.
-    ppo_rate = evaluate(trigger, plant, states, reference=False).aggregate["updates_per_second"]
+    learned = evaluate(trigger, plant, states, reference=False, record_trajectory=True)
+    ppo_rate = learned.aggregate["updates_per_second"]
     policies = {"ppo": trigger, **analytic_baselines(plant, ppo_updates_per_second=ppo_rate)}
-    comparison = compare(policies, plant, states, record=("ppo", PAPER_RULE), progress=progress)
+    comparison = compare(
+        policies, plant, states, record=("ppo", PAPER_RULE), progress=progress, known_results={"ppo": learned}
+    )
     print(comparison.table())
     paths = comparison.write(out_dir)
 

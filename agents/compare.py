@@ -191,6 +191,7 @@ def compare(
     horizon: float | None = None,
     record: tuple[str, ...] = (),
     progress: bool = False,
+    known_results: dict[str, Any] | None = None,
 ) -> Comparison:
     """Evaluate each policy from the same initial states; the always-update run is the cost reference.
 
@@ -200,6 +201,7 @@ def compare(
     :param horizon: episode length (plant default if None).
     :param record: names whose trajectories are kept (for plots).
     :param progress: a tqdm bar over the policies.
+    :param known_results: evaluation results already computed (same states and horizon), by name.
     """
     from tqdm.auto import tqdm
 
@@ -213,7 +215,9 @@ def compare(
     results: dict[str, Any] = {}
     rows = []
     for name, policy in tqdm(policies.items(), desc=f"evaluate ({plant})", disable=not progress, leave=False):
-        result = ref if policy is reference and name not in record else None
+        result = (known_results or {}).get(name)
+        if result is None and policy is reference and name not in record:
+            result = ref
         if result is None:
             result = evaluate(policy, plant, states, horizon=horizon, reference=False, record_trajectory=name in record)
         for episode, ref_cost in zip(result.episodes, ref_costs):

@@ -253,6 +253,15 @@ def train_trigger(
         if state.plant != plant:
             raise ResumeError(f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant!r}")
         hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
+        changed = {"update_cost": update_cost, "n_envs": n_envs}
+        for name, value in changed.items():
+            if value is not None and value != getattr(hp, name):
+                raise ResumeError(
+                    f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
+                    f"{name}={getattr(hp, name)!r} (only the number of timesteps can change)"
+                )
+        if seed not in (0, state.seed):  # 0 is the default: resuming keeps the run's seed
+            raise ResumeError(f"cannot resume with seed={seed}: the run in {run_dir} has seed {state.seed}")
         seed = state.seed
         state.sessions += 1
     else:
@@ -263,6 +272,10 @@ def train_trigger(
             raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant!r}")
         if hp.batch_size > hp.n_steps * hp.n_envs:
             hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
+        if checkpoint_path.exists():
+            print(
+                f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
+            )
         state = RunState(plant=plant, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
         state.next_checkpoint = hp.checkpoint_freq
     run_dir.mkdir(parents=True, exist_ok=True)

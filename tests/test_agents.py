@@ -199,6 +199,11 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     third = train_trigger("example1", out_dir=tmp_path, resume=True, total_timesteps=4096, progress_bar=False)
     assert third.timesteps == 4096
     assert [p["timesteps"] for p in third.curve] == [1024, 2048, 3072, 4096]
+    # Resuming keeps the run's settings: asking for others is an error, not a silent mix.
+    with pytest.raises(ResumeError, match="update_cost"):
+        train_trigger("example1", out_dir=tmp_path, resume=True, update_cost=0.5, progress_bar=False)
+    with pytest.raises(ResumeError, match="plant 'example1', not 'example2'"):
+        train_trigger("example2", out_dir=tmp_path, resume=True, progress_bar=False)
 
 
 def test_resume_errors(tmp_path):
