@@ -1,0 +1,249 @@
+"""Backends: local worker processes and Ray Tune trials, both calling :func:`~etc_gym.sweep.trials.run_trial`."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from etc_gym.sweep.grid import Trial
+from etc_gym.sweep.trials import (
+    THREAD_VARS,
+    failure_record,
+    json_safe,
+    read_record,
+    record_path,
+    run_trial,
+    write_record,
+)
+
+__all__ = ["SweepResult", "run_trials"]
+
+
+def _usable_cores() -> int:
+    """Cores this process may run on (the affinity mask, which containers and taskset narrow)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def _progress(total: int, desc: str) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="trial", disable=total == 0)
+
+
+def _run_local(trials: Sequence[Trial], out_dir: Path, handle: Callable[[dict[str, Any]], None], workers: int) -> None:
+    """Run ``trials`` in ``workers`` spawned processes and ``handle`` each record as it arrives."""
+    context = multiprocessing.get_context("spawn")  # no state (torch threads, plants) shared with us
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        with _single_threaded_children():  # workers start on submit
+            futures = {pool.submit(run_trial, trial.to_dict(), str(out_dir)): trial for trial in trials}
+        for future in as_completed(futures):
+            try:
+                record = future.result()
+            except Exception as exc:  # noqa: BLE001 - the worker died (crash, killed): record it
+                record = failure_record(futures[future], f"worker process failed: {type(exc).__name__}: {exc}")
+                write_record(out_dir, record)
+            handle(record)
+    except BaseException:
+        # Ctrl-C: drop the queued trials and stop the running ones (their records are not written,
+        # so the next run does them again) instead of waiting for the whole queue.
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        raise
+    pool.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Children started inside inherit one BLAS/OpenMP thread (set before they import numpy)."""
+    saved = {var: os.environ.get(var) for var in THREAD_VARS}
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    try:
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+def _tune_trainable(config: dict[str, Any]) -> None:
+    """Ray Tune function trainable: :func:`run_trial` and one report of its record."""
+    from ray import tune
+
+    record = run_trial(config["trial"], config["out_dir"])
+    # The record travels back as one JSON string so Tune does not flatten or alter it; the
+    # driver writes it too, so it lands in ``out_dir`` even when this node cannot see that folder.
+    tune.report({"record": json.dumps(json_safe(record)), "ok": record["status"] == "ok"})
+
+
+def _run_ray(
+    trials: Sequence[Trial],
+    out_dir: Path,
+    handle: Callable[[dict[str, Any]], None],
+    address: str | None,
+    cpus_per_trial: float,
+) -> None:
+    """Run ``trials`` as Ray Tune trials and ``handle`` each record as it arrives.
+
+    Uses the running Ray session if there is one, else connects to ``address`` (or starts Ray on
+    this machine when ``address`` is None) and shuts it down at the end.
+    """
+    try:
+        import ray
+        from ray import tune
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise RuntimeError('the ray backend needs Ray Tune: pip install "etc-gym[ray]"') from exc
+
+    done: set[str] = set()
+
+    class WriteRecords(tune.Callback):
+        """Writes each record on the driver the moment Tune reports it (resumable on interrupt)."""
+
+        def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict, **info: Any) -> None:
+            if "record" not in result:  # a result Tune fills in itself
+                return
+            record = json.loads(result["record"])
+            if record["trial_id"] not in done:
+                done.add(record["trial_id"])
+                write_record(out_dir, record)
+                handle(record)
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, include_dashboard=False)
+    try:
+        tuner = tune.Tuner(
+            tune.with_resources(_tune_trainable, {"cpu": cpus_per_trial}),
+            param_space={
+                "trial": tune.grid_search([trial.to_dict() for trial in trials]),
+                "out_dir": str(out_dir),
+            },
+            tune_config=tune.TuneConfig(
+                trial_dirname_creator=lambda t: Trial.from_dict(t.config["trial"]).trial_id,
+                reuse_actors=True,
+            ),
+            run_config=tune.RunConfig(
+                name=f"sweep-{time.strftime('%Y%m%d-%H%M%S')}",
+                storage_path=str(out_dir / "ray_results"),
+                failure_config=tune.FailureConfig(max_failures=0),
+                callbacks=[WriteRecords()],
+                verbose=0,
+            ),
+        )
+        for result in tuner.fit():  # a trial with neither record nor error was stopped (Ctrl-C): run it next time
+            trial = Trial.from_dict(result.config["trial"])
+            if trial.trial_id not in done and result.error is not None:  # the worker died: Tune's error
+                done.add(trial.trial_id)
+                record = failure_record(trial, f"ray trial failed: {result.error}")
+                write_record(out_dir, record)
+                handle(record)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_trials` did.
+
+    :param records: the record of every trial of the sweep (run now or earlier), in grid order
+        (without trials stopped before they finished).
+    :param ran: ids of the trials run now.
+    :param skipped: ids of the trials skipped because an ``ok`` record already existed.
+    :param wall_time_s: wall time of this call.
+    """
+
+    records: list[dict[str, Any]]
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        """Records of the failed trials."""
+        return [r for r in self.records if r["status"] != "ok"]
+
+
+def run_trials(
+    trials: Sequence[Trial],
+    out_dir: Path | str,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    cpus_per_trial: float = 1.0,
+    progress: bool = True,
+) -> SweepResult:
+    """Run every trial that has no ``ok`` record under ``out_dir`` yet.
+
+    :param trials: trials to run (:func:`expand_grid`).
+    :param out_dir: sweep folder; records go to ``<out_dir>/trials/``.
+    :param backend: ``"local"`` (worker processes) or ``"ray"`` (Ray Tune trials).
+    :param workers: local worker processes (default: one per core, at most one per trial).
+    :param address: Ray cluster address (``"auto"``, ``"ray://host:10001"``, ...); None starts
+        Ray on this machine unless a Ray session is already initialized.
+    :param cpus_per_trial: CPUs Ray reserves for each trial.
+    :param progress: show a progress bar.
+    :raises ValueError: on an unknown backend or a bad number of workers.
+    """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if not cpus_per_trial > 0:
+        raise ValueError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
+    ids = [t.trial_id for t in trials]
+    if len(set(ids)) != len(ids):
+        raise ValueError("duplicate trials in the sweep")
+    start = time.perf_counter()
+    out_dir = Path(out_dir).resolve()
+    (out_dir / "trials").mkdir(parents=True, exist_ok=True)
+
+    records: dict[str, dict[str, Any]] = {}
+    todo: list[Trial] = []
+    for trial in trials:
+        previous = read_record(record_path(out_dir, trial))
+        if previous is not None and previous.get("status") == "ok":
+            records[trial.trial_id] = previous
+        else:
+            todo.append(trial)
+    skipped = [t for t in ids if t in records]
+
+    if todo:
+        bar = _progress(len(todo), f"sweep ({backend})") if progress else None
+
+        def handle(record: dict[str, Any]) -> None:
+            records[record["trial_id"]] = record
+            if bar is not None:
+                bar.update(1)
+                if record["status"] != "ok":
+                    bar.write(f"trial {record['trial_id']} failed: {record['error']}")
+
+        try:
+            if backend == "local":
+                _run_local(todo, out_dir, handle, workers or min(_usable_cores(), len(todo)))
+            else:
+                _run_ray(todo, out_dir, handle, address, cpus_per_trial)
+        finally:
+            if bar is not None:
+                bar.close()
+    return SweepResult(
+        records=[records[i] for i in ids if i in records],  # a trial stopped by Ctrl-C under Ray has none
+        ran=[t.trial_id for t in todo],
+        skipped=skipped,
+        wall_time_s=time.perf_counter() - start,
+    )

@@ -1,0 +1,172 @@
+"""``python train.py sweep`` / ``python -m etc_gym.sweep``: the command line over the sweep API."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from etc_gym.sweep.backends import run_trials
+from etc_gym.sweep.grid import expand_grid
+from etc_gym.sweep.report import format_table, merge_records, plot_pareto, write_table
+from etc_gym.sweep.trials import read_record, record_path
+
+__all__ = ["add_sweep_arguments", "run_sweep", "main"]
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the sweep options to ``parser`` (used by ``train.py sweep`` and ``python -m etc_gym.sweep``)."""
+    grid = parser.add_argument_group("grid")
+    grid.add_argument("--plants", nargs="+", default=["example1"], help="plant names (default: example1)")
+    grid.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="PPO training seeds (default: 0 1 2)")
+    grid.add_argument(
+        "--update-cost-factors",
+        nargs="*",
+        type=float,
+        default=[0.3, 1.0, 3.0],
+        help="PPO update costs as multiples of each plant's hyperparameter-file cost; the flag with no value: "
+        "none (default: 0.3 1 3)",
+    )
+    grid.add_argument("--update-costs", nargs="*", type=float, default=[], help="absolute PPO update costs")
+    grid.add_argument(
+        "--timesteps", type=int, default=None, help="PPO training steps per trial (default: the plant's file)"
+    )
+    grid.add_argument(
+        "--ppo-set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a PPO hyperparameter for every PPO trial, e.g. --ppo-set n_envs=4 (repeatable)",
+    )
+    grid.add_argument(
+        "--rules",
+        nargs="*",
+        default=["sigma_sf"],
+        help="analytic rules; the flag with no value: no analytic trials (default: sigma_sf)",
+    )
+    grid.add_argument(
+        "--sigma-factors",
+        nargs="*",
+        type=float,
+        default=[0.25, 0.5, 1.0, 2.0, 4.0],
+        help="thresholds as multiples of each plant's paper sigma (default: 0.25 0.5 1 2 4)",
+    )
+    grid.add_argument("--sigmas", nargs="*", type=float, default=[], help="absolute thresholds, for every plant")
+    grid.add_argument(
+        "--eval-states",
+        type=int,
+        default=10,
+        help="random test states added to the paper's set for every evaluation (default: 10)",
+    )
+    grid.add_argument("--horizon", type=float, default=None, help="evaluation episode length in s (plant default)")
+    run = parser.add_argument_group("execution")
+    run.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray Tune")
+    run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    run.add_argument("--address", default=None, help="Ray cluster address, e.g. auto or ray://head:10001")
+    run.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Ray reserves per trial (default: 1)")
+    run.add_argument("--out", default="runs/sweep", help="sweep folder (default: runs/sweep)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--dry-run", action="store_true", help="list the trials (and whether done) and exit")
+    return parser
+
+
+def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["n_envs=4", "net_arch=[32, 32]"]`` -> ``{"n_envs": 4, "net_arch": [32, 32]}`` (JSON values, else text)."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--ppo-set takes NAME=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        overrides[name.strip()] = value
+    return overrides
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    """Run the sweep described by parsed :func:`add_sweep_arguments` options; returns an exit code
+    (0 when every trial is ``ok``, 1 when some failed, 2 on bad input)."""
+    if args.backend != "ray" and args.address is not None:
+        print("error: --address is only used with --backend ray", file=sys.stderr)
+        return 2
+    try:
+        trials = expand_grid(
+            plants=args.plants,
+            seeds=args.seeds,
+            update_costs=args.update_costs,
+            update_cost_factors=args.update_cost_factors,
+            hyperparams=_parse_overrides(args.ppo_set),
+            rules=args.rules,
+            sigma_factors=args.sigma_factors,
+            sigmas=args.sigmas,
+            timesteps=args.timesteps,
+            eval_states=args.eval_states,
+            horizon=args.horizon,
+        )
+        _check_rules(args.rules)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out)
+    print(f"sweep: {len(trials)} trials -> {out_dir.resolve()} (backend {args.backend})")
+    if args.dry_run:
+        for trial in trials:
+            previous = read_record(record_path(out_dir, trial))
+            print(f"{trial.trial_id}  {previous['status'] if previous else 'to run'}")
+        return 0
+    try:
+        result = run_trials(
+            trials,
+            out_dir,
+            backend=args.backend,
+            workers=args.workers,
+            address=args.address,
+            cpus_per_trial=args.cpus_per_trial,
+            progress=not args.no_progress,
+        )
+    except (ValueError, RuntimeError, ConnectionError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        done = sum(1 for t in trials if (read_record(record_path(out_dir, t)) or {}).get("status") == "ok")
+        print(f"\ninterrupted: {done}/{len(trials)} trials done; run the same command to continue", file=sys.stderr)
+        return 130
+    rows = merge_records(result.records)
+    csv_path, json_path = write_table(rows, out_dir)
+    plots = plot_pareto(rows, out_dir)
+    print(format_table(rows))
+    print(
+        f"\n{len(result.ran)} trials run, {len(result.skipped)} skipped (already done), "
+        f"{len(result.failed)} failed; wall time {result.wall_time_s:.1f} s"
+    )
+    for record in result.failed:
+        print(f"  FAILED {record['trial_id']}: {record['error']}")
+    print(f"table: {csv_path}, {json_path}")
+    print("plots: " + ", ".join(str(p) for p in plots))
+    return 1 if result.failed else 0
+
+
+def _check_rules(rules: Sequence[str]) -> None:
+    """Unknown rule names fail before any trial runs."""
+    if not rules:
+        return
+    try:
+        import baselines
+    except ImportError:  # pragma: no cover
+        return
+    sweepable = sorted(name for name, cls in baselines.RULE_CLASSES.items() if issubclass(cls, baselines.ThresholdRule))
+    unknown = [r for r in rules if r not in sweepable]
+    if unknown:
+        raise ValueError(f"rules {unknown} cannot be swept over sigma; rules with a threshold sigma: {sweepable}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m etc_gym.sweep``: parse ``argv`` and :func:`run_sweep`."""
+    prog = "train.py sweep" if Path(sys.argv[0]).name == "train.py" else "python -m etc_gym.sweep"
+    parser = add_sweep_arguments(argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0]))
+    return run_sweep(parser.parse_args(argv))

@@ -1,0 +1,227 @@
+"""The grid of a sweep: :class:`Trial` (one point, with a stable id) and :func:`expand_grid`."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+__all__ = ["KINDS", "Trial", "expand_grid"]
+
+
+KINDS = ("analytic", "ppo")
+"""Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One point of a sweep: everything needed to run it, and nothing else.
+
+    :param kind: ``"analytic"`` (evaluate ``rule`` at ``sigma``) or ``"ppo"`` (train PPO with
+        ``update_cost`` and ``seed`` for ``timesteps`` steps, then evaluate it).
+    :param plant: plant name.
+    :param seed: training seed (PPO); ``None`` for analytic rules, which are deterministic.
+    :param rule: analytic rule name (``baselines.make_rule``); ``None`` for PPO.
+    :param sigma: threshold of the analytic rule (absolute value); ``None`` for PPO.
+    :param update_cost: reward cost of one update during PPO training; ``None`` for analytic rules.
+    :param timesteps: PPO training budget; ``None`` for analytic rules.
+    :param eval_states: number of random test states added to the plant's ``"paper"`` set: every
+        trial is evaluated on ``agents.comparison_initial_states(plant, eval_states)``, the PPO pipeline's test
+        states (never used in training or model selection), so every point of a Pareto plot is
+        measured on the same episodes.
+    :param horizon: evaluation episode length in seconds (plant default if None); PPO training
+        episodes follow the plant's hyperparameter file.
+    :param hyperparams: PPO only: :class:`agents.PPOHyperparams` fields that replace the plant's
+        hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
+        are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
+        id changes when the file does and a Ray worker trains exactly what the driver planned.
+    """
+
+    kind: str
+    plant: str
+    seed: int | None = None
+    rule: str | None = None
+    sigma: float | None = None
+    update_cost: float | None = None
+    timesteps: int | None = None
+    eval_states: int = 10
+    horizon: float | None = None
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"trial kind must be one of {KINDS}, got {self.kind!r}")
+        if not isinstance(self.plant, str) or not self.plant:
+            raise ValueError(f"plant must be a plant name, got {self.plant!r}")
+        if self.kind == "analytic":
+            if self.rule is None or self.sigma is None:
+                raise ValueError("an analytic trial needs a rule and a sigma")
+            if self.update_cost is not None or self.timesteps is not None or self.seed is not None:
+                raise ValueError("an analytic trial takes no seed, update_cost or timesteps")
+        else:
+            if self.update_cost is None or self.timesteps is None or self.seed is None:
+                raise ValueError("a PPO trial needs a seed, an update_cost and timesteps")
+            if self.rule is not None or self.sigma is not None:
+                raise ValueError("a PPO trial takes no rule or sigma")
+            forbidden = {"plant", "update_cost", "total_timesteps"} & set(self.hyperparams)
+            if forbidden:
+                raise ValueError(f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own")
+        if self.kind == "analytic" and self.hyperparams:
+            raise ValueError("an analytic trial takes no PPO hyperparams")
+        if isinstance(self.eval_states, bool) or not isinstance(self.eval_states, int) or self.eval_states < 0:
+            raise ValueError(
+                f"eval_states must be a non-negative number of random test states, got {self.eval_states!r}"
+            )
+        if self.horizon is not None and not (
+            isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0
+        ):
+            raise ValueError(f"horizon must be a positive number of seconds or None, got {self.horizon!r}")
+
+    # Trials go to worker processes and Ray as plain dicts.
+    def to_dict(self) -> dict[str, Any]:
+        """The trial as a JSON-ready dict (inverse of :meth:`from_dict`)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Trial:
+        """A trial from :meth:`to_dict` output; unknown keys are an error."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown trial fields {sorted(unknown)}; allowed: {sorted(names)}")
+        return cls(**data)
+
+    @property
+    def policy(self) -> str:
+        """Label of the trigger: the rule name or ``"ppo"``."""
+        return self.rule if self.kind == "analytic" else "ppo"
+
+    @property
+    def trial_id(self) -> str:
+        """Readable, stable id; the hash covers every field, so a changed budget is a new trial."""
+        canonical = json.dumps(self.to_dict(), sort_keys=True)
+        digest = hashlib.sha1(canonical.encode()).hexdigest()[:8]
+        if self.kind == "analytic":
+            point = f"{self.rule}-sigma{self.sigma:.6g}"
+        else:
+            point = f"ppo-cost{self.update_cost:.6g}-seed{self.seed}"
+        return f"{self.plant}-{point}-{digest}"
+
+    @property
+    def group(self) -> str:
+        """Key of the merged-table row: every setting but the seed."""
+        return json.dumps({k: v for k, v in self.to_dict().items() if k != "seed"}, sort_keys=True)
+
+
+_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes")
+"""PPO hyperparameters a trial does not carry: its own fields, and free text."""
+
+
+def _tidy(value: float) -> float:
+    """``value`` to 12 significant digits (0.3 * 0.01 is 0.003, not 0.0030000000000000005)."""
+    return float(f"{float(value):.12g}")
+
+
+def expand_grid(
+    plants: Sequence[str],
+    seeds: Sequence[int] = (0,),
+    update_costs: Sequence[float] = (),
+    update_cost_factors: Sequence[float] = (),
+    rules: Sequence[str] = (),
+    sigma_factors: Sequence[float] = (),
+    sigmas: Sequence[float] = (),
+    timesteps: int | None = None,
+    eval_states: int = 10,
+    horizon: float | None = None,
+    hyperparams: dict[str, Any] | None = None,
+) -> list[Trial]:
+    """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
+
+    :param plants: plant names.
+    :param seeds: PPO training seeds.
+    :param update_costs: absolute PPO update costs, for every plant.
+    :param update_cost_factors: PPO update costs as multiples of each plant's hyperparameter-file
+        cost (no costs at all: no PPO trials).
+    :param rules: analytic rule names (empty: no analytic trials).
+    :param sigma_factors: thresholds as multiples of each plant's paper sigma.
+    :param sigmas: absolute thresholds, used for every plant (besides ``sigma_factors``).
+    :param timesteps: PPO training budget per trial (the plant's hyperparameter file if None).
+    :param eval_states: random test states added to each plant's paper set for evaluation.
+    :param horizon: evaluation episode length in seconds (plant default if None).
+    :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
+    :raises ValueError: on an unknown plant, an empty grid or a non-positive number.
+    """
+    from etc_gym.plants import get_spec
+
+    if not plants:
+        raise ValueError("a sweep needs at least one plant")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {list(seeds)}")
+    for name, values in (
+        ("update_costs", update_costs),
+        ("update_cost_factors", update_cost_factors),
+        ("sigma_factors", sigma_factors),
+        ("sigmas", sigmas),
+    ):
+        bad = [v for v in values if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0)]
+        if bad or (name.startswith("sigma") and any(v == 0 for v in values)):
+            allowed = "positive" if name.startswith("sigma") else "non-negative"
+            raise ValueError(f"{name} must be {allowed} finite numbers, got {list(values)}")
+    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
+    if rules and not (sigma_factors or sigmas):
+        raise ValueError("analytic rules need thresholds: give sigma_factors or sigmas")
+    ppo = bool(update_costs or update_cost_factors)
+    if ppo and not seeds:
+        raise ValueError("PPO trials need at least one seed")
+    if (
+        ppo
+        and timesteps is not None
+        and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1)
+    ):
+        raise ValueError(f"timesteps must be a positive integer or None, got {timesteps!r}")
+    if ppo:
+        from agents.hyperparams import get_hyperparams
+
+    common = {"eval_states": eval_states, "horizon": horizon}
+    trials: list[Trial] = []
+    for plant in plants:
+        spec = get_spec(plant)  # unknown plant -> ValueError naming the known ones
+        paper_sigma = spec.paper_sigma
+        if sigma_factors and paper_sigma is None:
+            from etc_gym.plants import get_plant
+
+            paper_sigma = get_plant(plant).paper_sigma
+        plant_sigmas = sorted({_tidy(f * paper_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
+        for rule in rules:
+            for sigma in plant_sigmas:
+                trials.append(Trial("analytic", plant, rule=rule, sigma=sigma, **common))
+        if not ppo:
+            continue
+        # the plant's own file: the default budget, the scale of its update cost, every setting
+        file = get_hyperparams(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
+        budget = int(timesteps if timesteps is not None else file.total_timesteps)
+        resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
+        costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
+        for cost in costs:
+            for seed in seeds:
+                trials.append(
+                    Trial(
+                        "ppo",
+                        plant,
+                        seed=int(seed),
+                        update_cost=cost,
+                        timesteps=budget,
+                        hyperparams=resolved,
+                        **common,
+                    )
+                )
+    if not trials:
+        raise ValueError("the grid is empty: give update costs (PPO) and/or rules with sigmas (analytic)")
+    ids = [t.trial_id for t in trials]
+    if len(set(ids)) != len(ids):
+        raise ValueError("the grid has duplicate trials (repeated rules, costs or sigmas)")
+    return trials

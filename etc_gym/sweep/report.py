@@ -1,0 +1,189 @@
+"""The merged table (mean and std over seeds), its CSV/JSON files and the Pareto plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from etc_gym.sweep.grid import KINDS, Trial
+from etc_gym.sweep.trials import METRICS, atomic_write_text, json_safe
+
+__all__ = ["KEY_COLUMNS", "TABLE_METRICS", "merge_records", "format_table", "write_table", "plot_pareto"]
+
+
+KEY_COLUMNS = ("kind", "plant", "policy", "sigma", "update_cost", "timesteps", "eval_states", "horizon")
+
+
+def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per trial without its seed: counts, and mean and std over seeds of each metric.
+
+    Rows are sorted by plant, kind, policy, sigma and update cost. A row has the
+    :data:`KEY_COLUMNS`, ``trials``, ``ok``, ``failed``, ``seeds`` (of the ``ok`` trials) and,
+    for every metric ``m`` of :data:`METRICS`, ``m_mean`` and ``m_std`` over the ``ok`` trials
+    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none).
+    """
+    import numpy as np
+
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for record in records:
+        groups.setdefault(Trial.from_dict(record["trial"]).group, []).append(record)
+    rows = []
+    for members in groups.values():
+        ok = [r for r in members if r["status"] == "ok"]
+        first = Trial.from_dict(members[0]["trial"])
+        row: dict[str, Any] = {
+            name: (first.policy if name == "policy" else getattr(first, name)) for name in KEY_COLUMNS
+        }
+        row.update(
+            trials=len(members),
+            ok=len(ok),
+            failed=len(members) - len(ok),
+            seeds=" ".join(str(r["trial"]["seed"]) for r in ok if r["trial"]["seed"] is not None),
+        )
+        for name in METRICS:
+            values = np.array([r["metrics"][name] for r in ok], dtype=float)  # null -> NaN
+            row[f"{name}_mean"] = float(values.mean()) if values.size else math.nan
+            row[f"{name}_std"] = float(values.std(ddof=1)) if values.size > 1 else math.nan
+        rows.append(row)
+
+    def order(row: dict[str, Any]) -> tuple:
+        return (
+            row["plant"],
+            KINDS.index(row["kind"]),
+            row["policy"],
+            row["sigma"] if row["sigma"] is not None else -1.0,
+            row["update_cost"] if row["update_cost"] is not None else -1.0,
+        )
+
+    return sorted(rows, key=order)
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+TABLE_METRICS = (
+    "updates_mean",
+    "inter_event_mean",
+    "inter_event_min",
+    "violation_rate",
+    "failures",
+    "cost_ratio_mean",
+)
+
+
+def format_table(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = TABLE_METRICS) -> str:
+    """The merged table as aligned text; each metric as ``mean ± std`` (std over seeds)."""
+    header = ["plant", "policy", "sigma", "cost/update", "seeds ok", "failed", *metrics]
+    lines = []
+    for row in rows:
+        cells = [
+            row["plant"],
+            row["policy"],
+            _cell(row["sigma"]),
+            _cell(row["update_cost"]),
+            f"{row['ok']}/{row['trials']}",
+            str(row["failed"]),
+        ]
+        for name in metrics:
+            mean, std = row[f"{name}_mean"], row[f"{name}_std"]
+            cells.append(_cell(mean) if row["ok"] < 2 else f"{_cell(mean)} ± {_cell(std)}")
+        lines.append(cells)
+    widths = [max(len(h), *(len(c[i]) for c in lines)) if lines else len(h) for i, h in enumerate(header)]
+    text = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]
+    text.append("  ".join("-" * w for w in widths))
+    text += ["  ".join(c.ljust(w) for c, w in zip(cells, widths)) for cells in lines]
+    return "\n".join(text)
+
+
+def write_table(rows: Sequence[dict[str, Any]], out_dir: Path | str, stem: str = "merged") -> tuple[Path, Path]:
+    """Write the merged table as ``<stem>.csv`` and ``<stem>.json`` (atomically); returns both paths."""
+    out_dir = Path(out_dir)
+    columns = list(rows[0]) if rows else list(KEY_COLUMNS)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    csv_path, json_path = out_dir / f"{stem}.csv", out_dir / f"{stem}.json"
+    atomic_write_text(csv_path, buffer.getvalue())
+    atomic_write_text(json_path, json.dumps(json_safe(list(rows)), indent=2, allow_nan=False) + "\n")
+    return csv_path, json_path
+
+
+def _zero_if_nan(value: float) -> float:
+    return 0.0 if math.isnan(value) else value
+
+
+_AXIS_LABELS = {
+    "updates_mean": "control updates per episode",
+    "updates_per_second": "control updates per second",
+    "cost_ratio_mean": "cost ratio J / J(always update)",
+    "cost_mean": "cost J = integral of |x|^2 dt",
+}
+
+
+def plot_pareto(
+    rows: Sequence[dict[str, Any]],
+    out_dir: Path | str,
+    x_metric: str = "updates_mean",
+    y_metric: str = "cost_ratio_mean",
+) -> list[Path]:
+    """One plot per plant of ``x_metric`` against ``y_metric``: analytic rules over sigma and
+    PPO over update costs, with error bars of one std over seeds. Returns the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for plant in sorted({r["plant"] for r in rows}):
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        plant_rows = [r for r in rows if r["plant"] == plant and r["ok"] > 0]
+        for policy in sorted({r["policy"] for r in plant_rows}):
+            series = [r for r in plant_rows if r["policy"] == policy]
+            learned = series[0]["kind"] == "ppo"
+            series.sort(key=lambda r: r["update_cost"] if learned else r["sigma"])
+            xs = [r[f"{x_metric}_mean"] for r in series]
+            ys = [r[f"{y_metric}_mean"] for r in series]
+            ax.errorbar(
+                xs,
+                ys,
+                xerr=[_zero_if_nan(r[f"{x_metric}_std"]) for r in series],
+                yerr=[_zero_if_nan(r[f"{y_metric}_std"]) for r in series],
+                marker="o" if learned else "s",
+                linestyle="-" if learned else "--",
+                capsize=3,
+                label="PPO (over update cost)" if learned else f"{policy} (over sigma)",
+            )
+            for r, x, y in zip(series, xs, ys):
+                note = f"c={r['update_cost']:.3g}" if learned else f"σ={r['sigma']:.3g}"
+                if r["failures_mean"]:  # a low cost can come from episodes cut short by failure
+                    note += f", {r['failures_mean']:.3g} failed"
+                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        ax.set_xlabel(_AXIS_LABELS.get(x_metric, x_metric))
+        ax.set_ylabel(_AXIS_LABELS.get(y_metric, y_metric))
+        ax.set_title(f"{plant}: updates against cost (error bars: std over seeds)")
+        ax.grid(True, alpha=0.3)
+        if plant_rows:
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = Path(out_dir) / f"pareto_{plant}.png"
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+        os.close(fd)
+        fig.savefig(tmp, dpi=120)
+        plt.close(fig)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths

@@ -1,0 +1,221 @@
+"""Running one trial, the same function in every backend, and its record on disk."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from etc_gym.sweep.grid import Trial
+
+__all__ = [
+    "METRICS",
+    "RUNNERS",
+    "run_trial",
+    "record_path",
+    "read_record",
+    "write_record",
+    "failure_record",
+    "load_records",
+    "json_safe",
+    "atomic_write_text",
+]
+
+
+RECORD_VERSION = 1
+
+
+METRICS: tuple[str, ...] = (
+    "updates_mean",
+    "updates_per_second",
+    "inter_event_min",
+    "inter_event_mean",
+    "violation_rate",
+    "zeno_episodes",
+    "failures",
+    "cost_mean",
+    "cost_ratio_mean",
+    "final_norm_max",
+)
+"""Metrics a trial reports: keys of ``etc_gym.evaluation.EvaluationResult.aggregate`` (pooled over
+the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions)."""
+
+
+def _evaluate(policy: Any, plant: Any, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+    """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
+    from agents import comparison_initial_states
+    from etc_gym.evaluation import evaluate
+
+    states = comparison_initial_states(plant.name, trial.eval_states)
+    result = evaluate(policy, plant, states, horizon=trial.horizon)
+    if trial_dir is not None:
+        trial_dir.mkdir(parents=True, exist_ok=True)
+        result.to_json(trial_dir / "evaluation.json", include_events=False)
+    return {name: result.aggregate[name] for name in METRICS}
+
+
+def _run_analytic(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+    """The paper's rule ``trial.rule`` at threshold ``trial.sigma``, evaluated."""
+    from baselines import make_rule
+    from etc_gym.plants import get_plant
+
+    plant = get_plant(trial.plant)
+    return _evaluate(make_rule(trial.rule, plant, sigma=trial.sigma), plant, trial, trial_dir)
+
+
+def _run_ppo(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+    """Train a PPO trigger with the trial's seed and update cost, then evaluate its best model."""
+    from agents import PPOHyperparams, get_hyperparams, train_trigger
+    from etc_gym.plants import get_plant
+
+    settings = {**get_hyperparams(trial.plant).to_dict(), **trial.hyperparams}
+    settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
+
+    with tempfile.TemporaryDirectory() as scratch:  # no out_dir: keep nothing
+        run_dir = trial_dir / "run" if trial_dir is not None else Path(scratch)
+        if trial_dir is not None and run_dir.exists():
+            shutil.rmtree(run_dir)  # an earlier, unfinished attempt: its best model must not be reused
+        trained = train_trigger(
+            trial.plant,
+            out_dir=run_dir,
+            total_timesteps=trial.timesteps,
+            seed=trial.seed,
+            update_cost=trial.update_cost,
+            hyperparams=PPOHyperparams.from_dict(settings),
+            progress_bar=False,
+        )
+        trigger = trained.trigger(best=True)
+    metrics = _evaluate(trigger, get_plant(trial.plant), trial, trial_dir)
+    return {**metrics, "timesteps_trained": trained.timesteps, "train_seconds": trained.train_seconds}
+
+
+RUNNERS: dict[str, Callable[[Trial, Path | None], dict[str, float]]] = {
+    "analytic": _run_analytic,
+    "ppo": _run_ppo,
+}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def record_path(out_dir: Path | str, trial: Trial) -> Path:
+    """Where the record of ``trial`` lives under ``out_dir``."""
+    return Path(out_dir) / "trials" / f"{trial.trial_id}.json"
+
+
+def failure_record(trial: Trial, error: str, trace: str = "", wall_time: float = 0.0) -> dict[str, Any]:
+    return {
+        "version": RECORD_VERSION,
+        "trial_id": trial.trial_id,
+        "trial": trial.to_dict(),
+        "status": "failed",
+        "error": error,
+        "traceback": trace,
+        "metrics": {},
+        "details": {},
+        "wall_time_s": wall_time,
+        "host": os.uname().nodename,
+    }
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with NaN and infinities as None, so the JSON is standard (readable by any tool)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def write_record(out_dir: Path | str, record: dict[str, Any]) -> Path:
+    """Write a trial record atomically (NaN metrics as null); returns its path."""
+    path = record_path(out_dir, Trial.from_dict(record["trial"]))
+    atomic_write_text(path, json.dumps(json_safe(record), indent=2, sort_keys=True, allow_nan=False) + "\n")
+    return path
+
+
+def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) -> dict[str, Any]:
+    """Run one trial and return its record; never raises for a failure of the trial itself.
+
+    The record holds the trial, ``status`` (``"ok"`` or ``"failed"``), ``metrics`` (see
+    :data:`METRICS`; an undefined one, such as the minimum inter-event time without two updates, is
+    None), ``error`` and ``traceback`` on failure, and the wall time. With
+    ``out_dir``, the record is also written atomically to ``<out_dir>/trials/<trial_id>.json``
+    and trial artefacts (a PPO model) go to ``<out_dir>/trials/<trial_id>/``.
+
+    :param trial: the trial, or its :meth:`Trial.to_dict`.
+    :param out_dir: sweep folder (absolute paths are safest: Ray changes the working directory).
+    """
+    if isinstance(trial, dict):
+        trial = Trial.from_dict(trial)
+    _limit_threads()
+    trial_dir = Path(out_dir) / "trials" / trial.trial_id if out_dir is not None else None
+    start = time.perf_counter()
+    try:
+        metrics = RUNNERS[trial.kind](trial, trial_dir)
+        missing = [name for name in METRICS if name not in metrics]
+        if missing:
+            raise RuntimeError(f"trial runner for {trial.kind!r} did not report {missing}")
+        record = {
+            "version": RECORD_VERSION,
+            "trial_id": trial.trial_id,
+            "trial": trial.to_dict(),
+            "status": "ok",
+            "error": None,
+            "traceback": "",
+            "metrics": {name: float(metrics[name]) for name in METRICS},
+            "details": {k: v for k, v in metrics.items() if k not in METRICS},
+            "wall_time_s": time.perf_counter() - start,
+            "host": os.uname().nodename,
+        }
+    except Exception as exc:  # noqa: BLE001 - a failed trial must not stop the sweep
+        record = failure_record(
+            trial, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - start
+        )
+    record = json_safe(record)  # the same record in memory, on disk and through Ray
+    if out_dir is not None:
+        write_record(out_dir, record)
+    return record
+
+
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _limit_threads() -> None:
+    """One torch thread per trial: the workers already use every core."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def read_record(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # missing or unreadable (an interrupted non-atomic copy): run it again
+
+
+def load_records(out_dir: Path | str) -> list[dict[str, Any]]:
+    """Every readable trial record under ``out_dir`` (sorted by trial id)."""
+    paths = sorted((Path(out_dir) / "trials").glob("*.json"))
+    return [r for r in (read_record(p) for p in paths) if r is not None]
