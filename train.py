@@ -51,7 +51,11 @@ class Args:
 
 
 def parse_train_args(argv: list[str]) -> Args:
-    parser = argparse.ArgumentParser(description="Train a PPO trigger, then compare it with the analytic rules.")
+    parser = argparse.ArgumentParser(
+        description="Train a PPO trigger, then compare it with the analytic rules.",
+        epilog="other commands: 'train.py evaluate --model FILE' (a saved trigger), 'train.py reproduce' "
+        "(the paper's experiments), 'train.py sweep' (grids of trials); each has --help",
+    )
     parser.add_argument("--plant", default=Args.plant, help="plant name (example1, example2, mip)")
     parser.add_argument("--timesteps", type=int, default=None, help="training steps (plant default if omitted)")
     parser.add_argument("--seed", type=int, default=Args.seed, help="training seed")

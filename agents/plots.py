@@ -56,23 +56,43 @@ def plot_pareto(
     :param failed: names of triggers with failures (drawn as crosses).
     """
     fig, ax = _figure(figsize=(7, 4.8))
+    top = 1.3  # J / J_always above this is off the chart (drawn at the edge with its value)
+    all_ratios: list[float] = []
     for line in series:
         updates = np.asarray(line["updates"], dtype=float)
         ratio = np.asarray(line["cost_ratio"], dtype=float)
+        shown = np.minimum(ratio, top)
         order = np.argsort(updates)
-        ax.plot(updates[order], ratio[order], "o-", ms=4, alpha=0.8, label=line["label"])
-        for u, r, p in zip(updates, ratio, line.get("params", [])):
-            ax.annotate(str(p), (u, r), fontsize=6, alpha=0.7, xytext=(2, 2), textcoords="offset points")
+        drawn = ax.plot(updates[order], shown[order], "o-", ms=4, alpha=0.8, label=line["label"])[0]
+        bad = np.asarray(line.get("failures", [0] * len(updates))) > 0
+        if bad.any():
+            ax.scatter(updates[bad], shown[bad], marker="x", s=60, color="red", zorder=6)
+        for u, r, shown_r, p in zip(updates, ratio, shown, line.get("params", [])):
+            text = str(p) if r <= top else f"{p} (J/J_al={r:.3g})"
+            ax.annotate(
+                text,
+                (u, shown_r),
+                fontsize=6,
+                alpha=0.8,
+                xytext=(2, 2),
+                textcoords="offset points",
+                color=drawn.get_color(),
+            )
+        all_ratios += list(ratio)
     for name, (updates, ratio) in points.items():
         if not (math.isfinite(updates) and math.isfinite(ratio)) or updates <= 0:
             continue
         marker = "x" if name in failed else ("*" if name.startswith("ppo") else "s")
-        ax.scatter([updates], [ratio], marker=marker, s=90 if marker == "*" else 40, zorder=5, label=name)
+        ax.scatter([updates], [min(ratio, top)], marker=marker, s=90 if marker == "*" else 40, zorder=5, label=name)
+        all_ratios.append(ratio)
+    finite = [r for r in all_ratios if math.isfinite(r)]
+    if finite:
+        ax.set_ylim(min(min(finite), 0.95) - 0.02, min(max(max(finite), 1.12), top) + 0.02)
     ax.set_xscale("log")
     ax.axhline(1.1, color="grey", ls=":", lw=1, label="J = 1.1 J_always")
     ax.set_xlabel("updates per episode (log)")
     ax.set_ylabel("J / J_always")
-    ax.set_title(f"{plant}: updates against cost (held-out initial states)")
+    ax.set_title(f"{plant}: updates against cost (held-out initial states; red x: failures)")
     ax.legend(fontsize=7, loc="best")
     return _save(fig, path)
 

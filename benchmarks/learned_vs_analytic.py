@@ -53,6 +53,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sigma-factors", nargs="+", type=float, default=list(SIGMA_FACTORS))
     parser.add_argument("--out", default="runs/benchmark_learned_vs_analytic")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
+    parser.add_argument("--replot", action="store_true", help="redraw the plots from <out>/results.json only")
     return parser.parse_args(argv)
 
 
@@ -103,7 +104,6 @@ def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str
     import baselines
     from agents.compare import PAPER_RULE
     from agents.hyperparams import get_hyperparams
-    from agents.plots import plot_pareto
     from agents.training import comparison_initial_states
     from etc_gym.evaluation import evaluate
     from etc_gym.plants import get_plant
@@ -116,23 +116,15 @@ def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str
     paper_row = row_of(f"{PAPER_RULE} (paper sigma)", paper, ref, {"kind": "paper"})
     rows = [row_of("always", always, ref, {"kind": "always"}), paper_row]
 
-    sigma_line = {"label": f"{PAPER_RULE} over sigma", "updates": [], "cost_ratio": [], "params": []}
     sigma = get_plant(plant).paper_sigma
     for factor in args.sigma_factors:
         if factor == 1.0:
-            result = paper
-        else:
-            result = evaluate(baselines.make_rule(PAPER_RULE, plant, sigma=factor * sigma), plant, states, **ev)
-        r = row_of(f"{PAPER_RULE} sigma x{factor:g}", result, ref, {"kind": "sigma_sweep", "sigma": factor * sigma})
-        if factor != 1.0:
-            rows.append(r)
-        sigma_line["updates"].append(r["updates"])
-        sigma_line["cost_ratio"].append(r["cost_ratio_mean"])
-        sigma_line["params"].append(f"x{factor:g}")
+            continue
+        result = evaluate(baselines.make_rule(PAPER_RULE, plant, sigma=factor * sigma), plant, states, **ev)
+        extra = {"kind": "sigma_sweep", "sigma": factor * sigma, "sigma_factor": factor}
+        rows.append(row_of(f"{PAPER_RULE} sigma x{factor:g}", result, ref, extra))
 
-    ppo_line = {"label": "PPO over update cost (mean over seeds)", "updates": [], "cost_ratio": [], "params": []}
     for cost in args.costs:
-        per_seed = []
         for seed in args.seeds:
             trigger, seconds, steps = train_or_reuse(plant, cost, seed, args.timesteps, out, args.progress)
             learned = evaluate(trigger, plant, states, **ev)
@@ -155,16 +147,49 @@ def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str
             r["target_cost_10pct"] = r["cost_ratio_mean"] <= 1.1
             r["target_met"] = r["target_half_updates"] and r["target_no_failures"] and r["target_cost_10pct"]
             rows += [r, tt]
-            per_seed.append(r)
             print(format_rows(plant, [r, tt]), flush=True)
-        ppo_line["updates"].append(float(np.mean([r["updates"] for r in per_seed])))
-        ppo_line["cost_ratio"].append(float(np.mean([r["cost_ratio_mean"] for r in per_seed])))
-        ppo_line["params"].append(f"c={cost:g}")
+    pareto = draw_pareto(out, plant, rows)
+    return {"plant": plant, "rows": rows, "pareto": pareto, "states": states.tolist()}
 
-    points = {paper_row["trigger"]: (paper_row["updates"], paper_row["cost_ratio_mean"])}
-    failed = [r["trigger"] for r in rows if r["failures"]]
-    plot_pareto(out / f"pareto_{plant}.png", plant, points, [sigma_line, ppo_line], failed)
-    return {"plant": plant, "rows": rows, "pareto": [sigma_line, ppo_line], "states": states.tolist()}
+
+def draw_pareto(out: Path, plant: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``pareto_<plant>.png``: the paper's rule over sigma, PPO and time-triggered over update costs."""
+    from agents.plots import plot_pareto
+
+    def line(label: str, groups: dict[Any, list[dict[str, Any]]], fmt: str) -> dict[str, Any]:
+        keys = sorted(groups)
+        return {
+            "label": label,
+            "params": [fmt.format(k) for k in keys],
+            "updates": [float(np.mean([r["updates"] for r in groups[k]])) for k in keys],
+            "cost_ratio": [float(np.mean([r["cost_ratio_mean"] for r in groups[k]])) for k in keys],
+            "failures": [int(sum(r["failures"] for r in groups[k])) for k in keys],
+        }
+
+    def grouped(kind: str, key: str) -> dict[Any, list[dict[str, Any]]]:
+        groups: dict[Any, list[dict[str, Any]]] = {}
+        for r in rows:
+            if r["kind"] == kind:
+                groups.setdefault(r[key], []).append(r)
+        return groups
+
+    from etc_gym.plants import get_plant
+
+    paper_sigma = get_plant(plant).paper_sigma
+    for r in rows:
+        if r["kind"] == "sigma_sweep" and "sigma_factor" not in r:  # results written before the field existed
+            r["sigma_factor"] = round(r["sigma"] / paper_sigma, 6)
+    sigma_rows = grouped("sigma_sweep", "sigma_factor")
+    paper = [r for r in rows if r["kind"] == "paper"]
+    sigma_rows[1.0] = paper
+    series = [
+        line("sigma_sf over sigma (x paper sigma)", sigma_rows, "x{:g}"),
+        line("PPO over update cost (mean over seeds)", grouped("ppo", "update_cost"), "c={:g}"),
+        line("time-triggered at PPO's rate", grouped("time_triggered", "update_cost"), "c={:g}"),
+    ]
+    points = {f"{paper[0]['trigger']}": (paper[0]["updates"], paper[0]["cost_ratio_mean"])}
+    plot_pareto(out / f"pareto_{plant}.png", plant, points, series)
+    return series
 
 
 COLUMNS = (
@@ -233,6 +258,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     args = parse_args(argv)
     out = Path(args.out)
+    if args.replot:
+        for p in json.loads((out / "results.json").read_text())["plants"]:
+            draw_pareto(out, p["plant"], p["rows"])
+        return 0
     start = time.perf_counter()
     plants = []
     for plant in args.plants:

@@ -1,9 +1,9 @@
 """PPO hyperparameters for Example 2 (eq. ``sys_ex2``, 3 states, approximate manifolds only).
 
-Scale (measured on 16 held-out-style initial states, 20 s, dt = 10 ms): always-update makes
-2000 updates with ``J`` about 0.28; the paper's rule (``sigma_sf``, sigma = 0.03, ``h^a_2``)
-about 630 updates with mean inter-event time ~32 ms; time-triggered control with a 0.5 s period
-is still stable with ``J`` within 1 %.
+Scale (the 20 comparison states, 20 s at the plant's 2 ms check period): always-update makes
+10000 updates; the paper's rule (``sigma_sf``, sigma = 0.03, ``h^a_2``) about 720 updates with
+mean inter-event time ~28 ms; time-triggered control with a 0.5 s period is still stable with
+``J`` within 1 % (measured at 10 ms).
 """
 
 from agents.hyperparams.base import PPOHyperparams
@@ -13,7 +13,7 @@ HYPERPARAMS = PPOHyperparams(
     total_timesteps=600_000,
     update_cost=0.01,
     train_env={
-        # Twice the plant's 10 ms: hold times that matter are 0.1-1 s (5-50 decisions).
+        # 10x the plant's 2 ms: hold times that matter are 0.1-1 s (5-50 decisions).
         "dt": 0.02,
         # 10 s episodes from the plant's initial distribution (between the paper's P1 and P2).
         "horizon": 10.0,
@@ -38,5 +38,5 @@ HYPERPARAMS = PPOHyperparams(
     checkpoint_freq=50_000,
     n_validation_states=8,
     n_test_states=10,
-    notes="dt 20 ms / 10 s episodes for training; evaluation at the plant's 10 ms / 20 s.",
+    notes="dt 20 ms / 10 s episodes for training; evaluation at the plant's 2 ms / 20 s.",
 )
