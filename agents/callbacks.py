@@ -196,6 +196,9 @@ class CheckpointCallback(BaseCallback):
         self.seconds_before = state.train_seconds
         self.last_rollout_start = 0
 
+    def _on_training_start(self) -> None:
+        self.last_rollout_start = self.model.num_timesteps
+
     def _on_rollout_start(self) -> None:
         # At the start of a rollout the model has been updated on every step counted so far.
         self.last_rollout_start = self.num_timesteps

@@ -183,6 +183,10 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     before = [p["timesteps"] for p in first.curve]
     assert before == [1024, 2048]
 
+    # Interrupted again at once: nothing is lost or invented, the run is still at 2048 steps.
+    again = train_trigger("example1", out_dir=tmp_path, resume=True, progress_bar=False, callback=InterruptAt(0))
+    assert again.interrupted and again.timesteps == 2048 and again.curve == first.curve
+
     second = train_trigger("example1", out_dir=tmp_path, resume=True, progress_bar=False)
     assert not second.interrupted
     assert second.timesteps == 3072

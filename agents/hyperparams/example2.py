@@ -1,6 +1,6 @@
 """PPO hyperparameters for Example 2 (eq. ``sys_ex2``, 3 states, approximate manifolds only).
 
-Scale (the 20 comparison states, 20 s at the plant's 2 ms check period): always-update makes
+Scale (the 12 comparison states, 20 s at the plant's 2 ms check period): always-update makes
 10000 updates; the paper's rule (``sigma_sf``, sigma = 0.03, ``h^a_2``) about 720 updates with
 mean inter-event time ~28 ms; time-triggered control with a 0.5 s period is still stable with
 ``J`` within 1 % (measured at 10 ms).
