@@ -12,7 +12,9 @@ from agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="example1",
-    # About 5 minutes on 2 cores (PPO with the batched env runs at a few thousand steps/s).
+    # Measured: 92 s of training on an idle machine (~6500 steps/s, 16 batched envs), 12.7 min with
+    # the machine loaded ~6x.  The validation curve plateaus at ~24 updates per episode after
+    # 300k steps (a 1.5M-step run stayed at 23.8-24.1), so more steps buy nothing here.
     total_timesteps=600_000,
     # Reward scale: an update costs update_cost; the state term state_cost * int |x|^2 dt is
     # ~1.5e-4 per 15 ms at |x| = 0.1 with state_cost = 1, so one update at 0.01 would be worth
