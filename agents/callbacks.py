@@ -19,7 +19,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from agents.checkpoint import RunState, save_checkpoint
-from agents.trigger import LearnedTrigger, atomic_write_bytes
+from agents.trigger import LearnedTrigger
+from etc_gym.atomic import atomic_write_bytes
 
 __all__ = ["ProgressBarCallback", "EvaluationCallback", "CheckpointCallback", "CURVE_FIELDS", "write_curve_csv"]
 

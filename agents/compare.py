@@ -147,7 +147,7 @@ class Comparison:
 
     def write(self, out_dir: Path | str, stem: str = "comparison") -> dict[str, Path]:
         """Write ``<stem>.json`` and ``<stem>.csv`` (atomically); returns the paths."""
-        from agents.trigger import atomic_write_bytes
+        from etc_gym.atomic import atomic_write_bytes
 
         out_dir = Path(out_dir)
         paths = {

@@ -5,7 +5,6 @@ Every function writes one PNG atomically and returns its path.
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,13 +30,12 @@ def _figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
 def _save(fig: Any, path: Path | str) -> Path:
     import matplotlib.pyplot as plt
 
-    from agents.trigger import atomic_write_bytes
+    from etc_gym.atomic import atomic_savefig
 
-    buffer = io.BytesIO()
     fig.tight_layout()
-    fig.savefig(buffer, format="png", dpi=120)
+    path = atomic_savefig(fig, path, dpi=120)
     plt.close(fig)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return path
 
 
 def plot_pareto(

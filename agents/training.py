@@ -32,7 +32,8 @@ from agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBar
 from agents.checkpoint import RunState, load_checkpoint, restore_normalization
 from agents.envs import make_training_env
 from agents.hyperparams import PPOHyperparams, get_hyperparams
-from agents.trigger import LearnedTrigger, atomic_write_bytes
+from agents.trigger import LearnedTrigger
+from etc_gym.atomic import atomic_write_bytes
 
 __all__ = [
     "TrainResult",

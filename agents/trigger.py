@@ -18,14 +18,14 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from etc_gym.atomic import atomic_write_bytes
 
 __all__ = [
     "TRIGGER_FORMAT",
@@ -35,7 +35,6 @@ __all__ = [
     "TriggerFileError",
     "LearnedTrigger",
     "load_trigger",
-    "atomic_write_bytes",
     "write_archive",
     "read_archive",
 ]
@@ -51,24 +50,6 @@ HAZARD_THRESHOLD = math.log(2.0)
 class TriggerFileError(ValueError):
     """A trigger or checkpoint file is missing, corrupt, or made for another plant."""
 
-
-def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def write_archive(path: Path | str, members: Mapping[str, bytes]) -> Path:

@@ -226,7 +226,7 @@ def format_rows(plant: str, rows: list[dict[str, Any]]) -> str:
 
 
 def write_outputs(out: Path, plants: list[dict[str, Any]], args: argparse.Namespace, seconds: float) -> str:
-    from agents.trigger import atomic_write_bytes
+    from etc_gym.atomic import atomic_write_bytes
 
     table = [f"{'plant':<9} {HEADER}"]
     for p in plants:

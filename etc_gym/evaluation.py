@@ -66,7 +66,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,6 +73,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from etc_gym.atomic import atomic_write_text
 from etc_gym.envs.core import EnvConfig, EventTriggeredCore
 from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
@@ -88,7 +88,6 @@ __all__ = [
     "inter_event_stats",
     "resolve_initial_states",
     "policy_description",
-    "atomic_write_text",
     "ZENO_MIN_RUN",
 ]
 
@@ -275,21 +274,6 @@ def aggregate_metrics(
 # ---------------------------------------------------------------------------------------------
 # Result object
 # ---------------------------------------------------------------------------------------------
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temporary file in the same directory, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
 
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):

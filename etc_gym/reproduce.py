@@ -40,7 +40,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from etc_gym.evaluation import EvaluationResult, atomic_write_text, evaluate, inter_event_stats
+from etc_gym.atomic import atomic_savefig, atomic_write_text
+from etc_gym.evaluation import EvaluationResult, evaluate, inter_event_stats
 
 __all__ = ["Job", "run_job", "reproduce", "main", "MIP_HORIZON"]
 
@@ -509,11 +510,9 @@ def _plots(out: Path, r: dict[str, EvaluationResult]) -> list[Path]:
 
     def save(fig: Any, name: str) -> None:
         path = out / name
-        tmp = out / f".{name}.tmp.png"
         fig.tight_layout()
-        fig.savefig(tmp, dpi=110)
+        atomic_savefig(fig, path, dpi=110)
         plt.close(fig)
-        os.replace(tmp, path)
         paths.append(path)
 
     # Example 1 -----------------------------------------------------------------------------

@@ -25,7 +25,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -999,11 +998,9 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
 
 
 def _atomic_write(path: Path, text: str) -> None:
+    from etc_gym.atomic import atomic_write_text
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as handle:
-            handle.write(text)
-            tmp = handle.name
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     except OSError:  # read-only home: the in-memory cache still works
         pass

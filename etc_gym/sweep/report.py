@@ -6,14 +6,13 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from etc_gym.atomic import atomic_savefig, atomic_write_text
 from etc_gym.sweep.grid import KINDS, Trial
-from etc_gym.sweep.trials import METRICS, atomic_write_text, json_safe
+from etc_gym.sweep.trials import METRICS, json_safe
 
 __all__ = ["KEY_COLUMNS", "TABLE_METRICS", "merge_records", "format_table", "write_table", "plot_pareto"]
 
@@ -180,10 +179,7 @@ def plot_pareto(
             ax.legend(fontsize=8)
         fig.tight_layout()
         path = Path(out_dir) / f"pareto_{plant}.png"
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-        os.close(fd)
-        fig.savefig(tmp, dpi=120)
+        atomic_savefig(fig, path, dpi=120)
         plt.close(fig)
-        os.replace(tmp, path)
         paths.append(path)
     return paths

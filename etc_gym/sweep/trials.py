@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from etc_gym.atomic import atomic_write_text
 from etc_gym.sweep.grid import Trial
 
 __all__ = [
@@ -26,7 +27,6 @@ __all__ = [
     "failure_record",
     "load_records",
     "json_safe",
-    "atomic_write_text",
 ]
 
 
@@ -102,19 +102,6 @@ RUNNERS: dict[str, Callable[[Trial, Path | None], dict[str, float]]] = {
     "ppo": _run_ppo,
 }
 
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def record_path(out_dir: Path | str, trial: Trial) -> Path:
