@@ -515,6 +515,18 @@ def _plots(out: Path, r: dict[str, EvaluationResult]) -> list[Path]:
         plt.close(fig)
         paths.append(path)
 
+    def error_and_threshold(
+        rule: Any, trajectory: dict, lw: float, error_label: str, threshold_label: str, title: str, name: str
+    ) -> None:
+        """The rule's error measure and threshold along a recorded trajectory (as the paper's figures)."""
+        error = rule.error_measure(trajectory["state"], trajectory["held_state"])
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.semilogy(trajectory["time"], error + 1e-16, lw=lw, label=error_label)
+        ax.semilogy(trajectory["time"], rule.threshold(trajectory["state"]), lw=1, label=threshold_label)
+        ax.set(xlabel="t [s]", title=title)
+        ax.legend()
+        save(fig, name)
+
     # Example 1 -----------------------------------------------------------------------------
     p1 = get_plant("example1")
     rule1 = make_rule("sigma_sf", p1)
@@ -530,14 +542,10 @@ def _plots(out: Path, r: dict[str, EvaluationResult]) -> list[Path]:
 
     rec = e1.records[0]
     tr = rec.trajectory
-    err = rule1.error_measure(tr["state"], tr["held_state"])
-    thr = rule1.threshold(tr["state"])
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(tr["time"], err + 1e-16, lw=0.7, label="|e_v|")
-    ax.semilogy(tr["time"], thr, lw=1, label="sigma (|w| + |y|^4)")
-    ax.set(xlabel="t [s]", title="Example 1: error and threshold (start k = 0)")
-    ax.legend()
-    save(fig, "example1_error_threshold.png")
+    error_and_threshold(
+        rule1, tr, 0.7, "|e_v|", "sigma (|w| + |y|^4)", "Example 1: error and threshold (start k = 0)",
+        "example1_error_threshold.png",
+    )
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, rec in enumerate(e1.records[:3]):
@@ -606,14 +614,10 @@ def _plots(out: Path, r: dict[str, EvaluationResult]) -> list[Path]:
     ax.set(xlabel="x1 = tanh(lateral)", ylabel="x2 = tanh(longitudinal)", title="MIP: position (robot frame)")
     ax.legend()
     save(fig, "mip_position.png")
-    err = rulem.error_measure(tr["state"], tr["held_state"])
-    thr = rulem.threshold(tr["state"])
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(tr["time"], err + 1e-16, lw=0.5, label="|e_p2| (sampled)")
-    ax.semilogy(tr["time"], thr, lw=1, label="1e-4 (|p2 - h^a(p1)| + |p1|^4)")
-    ax.set(xlabel="t [s]", title="MIP: error and threshold")
-    ax.legend()
-    save(fig, "mip_error_threshold.png")
+    error_and_threshold(
+        rulem, tr, 0.5, "|e_p2| (sampled)", "1e-4 (|p2 - h^a(p1)| + |p1|^4)", "MIP: error and threshold",
+        "mip_error_threshold.png",
+    )
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(tr["time"], tr["state"][:, 2], label="pitch alpha")
     ax.plot(tr["time"], tr["state"][:, 3], label="pitch rate")

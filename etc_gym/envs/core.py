@@ -171,7 +171,6 @@ class EventTriggeredCore:
         self.max_steps = int(math.ceil(self.horizon / self.dt - 1e-9))
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
-        self._p1 = plant.reduced_exponent + 1
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:

@@ -66,25 +66,6 @@ class ObservationCodec:
         high = np.concatenate([bound, 2 * bound, [horizon + dt], np.full(3, _LOG_HIGH)]).astype(np.float32)
         low = np.concatenate([-bound, -2 * bound, [0.0], np.full(3, _LOG_LOW)]).astype(np.float32)
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)
-        self._p1 = plant.reduced_exponent + 1
-
-    def _diagnostics(self, state: np.ndarray, held_state: np.ndarray) -> tuple:
-        """``(V, |e|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` from the plant's generated function."""
-        n = self.n
-        state, held_state = np.broadcast_arrays(state, held_state)
-        with np.errstate(all="ignore"):
-            return self.plant.kernels.diagnostics(
-                *[state[..., i] for i in range(n)], *[held_state[..., i] for i in range(n)]
-            )
-
-    def features(self, state: np.ndarray, held_state: np.ndarray) -> np.ndarray:
-        """The three logarithmic features, shape ``(..., 3)``."""
-        state = np.asarray(state, dtype=float)
-        held_state = np.asarray(held_state, dtype=float)
-        _, _, e_v, threshold_scale, yw_norm = self._diagnostics(state, held_state)
-        raw = np.stack(np.broadcast_arrays(e_v, threshold_scale, yw_norm), axis=-1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.clip(np.log10(raw + LOG_FLOOR), _LOG_LOW, _LOG_HIGH)
 
     def encode(self, state: np.ndarray, held_state: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         """Observation(s) of shape ``(..., 2 n + 4)`` as float32."""
