@@ -1,31 +1,37 @@
 """Learned triggers: PPO (Stable-Baselines3) deciding when the fixed controller's output is updated.
 
-    >>> from agents import train_trigger, load_trigger
-    >>> result = train_trigger("example1", out_dir="runs/example1_seed0")   # about 5 minutes
-    >>> trigger = load_trigger(result.best_path, plant="example1")
-    >>> actions, _ = trigger.predict(observations)      # raw observations, like any analytic rule
+Layer 6 of etc-gym (above :mod:`etc_gym.evaluation`); installed as ``etc_gym.agents`` from the
+repository's ``agents/`` folder::
 
-Modules: :mod:`agents.hyperparams` (one file per plant), :mod:`agents.training`
-(:func:`train_trigger`, held-out initial states), :mod:`agents.trigger` (:class:`LearnedTrigger`,
-the one-file save format, :func:`load_trigger`), :mod:`agents.callbacks` (progress bar,
-evaluation with best-model saving, atomic checkpoints), :mod:`agents.envs` (the one factory of
-vectorized training environments).
+    from etc_gym.agents import load_trigger, train_trigger
+    from etc_gym.plants import get_plant
+
+    result = train_trigger(get_plant("example1"), out_dir="runs/example1_seed0")   # a few minutes
+    trigger = load_trigger(result.best_path)             # the plant named in the file
+    actions, _ = trigger.predict(observations)           # raw observations, like any analytic rule
+
+Modules: :mod:`~etc_gym.agents.hyperparams` (one file per plant), :mod:`~etc_gym.agents.training`
+(:func:`train_trigger`, held-out initial states), :mod:`~etc_gym.agents.trigger`
+(:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`),
+:mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with best-model saving, atomic
+checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments).
 """
 
-from agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams
-from agents.training import (
+from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
+from etc_gym.agents.training import (
     ResumeError,
     TrainResult,
     comparison_initial_states,
     train_trigger,
     validation_initial_states,
 )
-from agents.trigger import LearnedTrigger, TriggerFileError, load_trigger
+from etc_gym.agents.trigger import LearnedTrigger, TriggerFileError, load_trigger
 
 __all__ = [
     "HYPERPARAMS",
     "PPOHyperparams",
     "get_hyperparams",
+    "hyperparams_for",
     "LearnedTrigger",
     "TriggerFileError",
     "load_trigger",

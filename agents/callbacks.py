@@ -18,9 +18,12 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
-from agents.checkpoint import RunState, save_checkpoint
-from agents.trigger import LearnedTrigger
+from etc_gym.agents.checkpoint import RunState, save_checkpoint
+from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.atomic import atomic_write_bytes
+from etc_gym.envs.config import EnvConfig
+from etc_gym.evaluation.runner import evaluate
+from etc_gym.plants.numeric import Plant
 
 __all__ = ["ProgressBarCallback", "EvaluationCallback", "CheckpointCallback", "CURVE_FIELDS", "write_curve_csv"]
 
@@ -83,7 +86,7 @@ class EvaluationCallback(BaseCallback):
     per episode; it is saved atomically to ``best_path``.
 
     :param state: the shared run state (the curve is appended to it).
-    :param plant: plant name.
+    :param plant: the plant.
     :param initial_states: validation initial states ``(N, n)``.
     :param eval_freq: environment steps between evaluations.
     :param weights: ``update_cost``, ``state_cost``, ``failure_penalty`` of the score.
@@ -98,7 +101,7 @@ class EvaluationCallback(BaseCallback):
     def __init__(
         self,
         state: RunState,
-        plant: str,
+        plant: Plant,
         initial_states: np.ndarray,
         eval_freq: int,
         weights: dict[str, float],
@@ -135,11 +138,9 @@ class EvaluationCallback(BaseCallback):
 
     def evaluate_now(self) -> dict[str, Any]:
         """Evaluate, append a curve point, save the trigger if it is the best; returns the point."""
-        from etc_gym.evaluation import evaluate
-
         eval_start = time.perf_counter()
         trigger = self.current_trigger()
-        result = evaluate(trigger, self.plant, self.initial_states, horizon=self.horizon, reference=True)
+        result = evaluate(trigger, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True)
         agg = result.aggregate
         w = self.weights
         score = -(

@@ -1,7 +1,7 @@
 """Atomic training checkpoints: the model (with its optimizer), the normalization statistics and the run state.
 
 A checkpoint is one zip archive written through a temporary file and ``os.replace``
-(:func:`agents.trigger.write_archive`), so an interrupted write never leaves a broken file:
+(:func:`etc_gym.agents.trigger.write_archive`), so an interrupted write never leaves a broken file:
 
 * ``model.zip``: ``PPO.save`` output (policy, value function, Adam state, ``num_timesteps``);
 * ``normalization.npz``: ``VecNormalize`` observation and return statistics;
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.trigger import TriggerFileError, read_archive, write_archive
+from etc_gym.agents.trigger import TriggerFileError, read_archive, write_archive
 
 __all__ = ["RunState", "Checkpoint", "save_checkpoint", "load_checkpoint", "restore_normalization", "CHECKPOINT_FORMAT"]
 

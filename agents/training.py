@@ -1,8 +1,12 @@
 """Train a PPO trigger for one plant: the function behind ``python train.py``.
 
-    >>> from agents import train_trigger, load_trigger
-    >>> result = train_trigger("example1", out_dir="runs/demo", total_timesteps=200_000)
-    >>> trigger = load_trigger(result.best_path)          # a policy like any analytic rule
+Usage::
+
+    from etc_gym.agents import train_trigger
+    from etc_gym.plants import get_plant
+
+    result = train_trigger(get_plant("example1"), out_dir="runs/demo", total_timesteps=200_000)
+    trigger = result.trigger()                          # a policy like any analytic rule
 
 A run folder holds ``config.json``, ``checkpoint.zip`` (resumable, atomic), ``best_trigger.zip``
 (best on the validation states), ``trigger.zip`` (last), ``learning_curve.csv`` and, when
@@ -12,7 +16,7 @@ Held-out initial states: training draws its initial states from the plant's dist
 the environments' seeds (``seed + i``); the validation states (best-model selection) and the
 test states (the final comparison) are drawn from separate, fixed random streams
 (``numpy.random.SeedSequence`` with a spawn key, which no integer training seed produces), and
-the test states also include the plant's ``"paper"`` set.  Validation and test states are
+the test states also include the plant's reference set (the paper's starts for its plants).  Validation and test states are
 disjoint, so the reported comparison is not the one the best model was selected on.
 """
 
@@ -27,13 +31,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import CallbackList
+from stable_baselines3.common.logger import configure as configure_logger
+from stable_baselines3.common.vec_env import VecNormalize
 
-from agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
-from agents.checkpoint import RunState, load_checkpoint, restore_normalization
-from agents.envs import make_training_env
-from agents.hyperparams import PPOHyperparams, get_hyperparams
-from agents.trigger import LearnedTrigger
+from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
+from etc_gym.agents.checkpoint import RunState, load_checkpoint, restore_normalization
+from etc_gym.agents.envs import make_training_env
+from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
+from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes
+from etc_gym.envs.config import EnvConfig
+from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "TrainResult",
@@ -65,25 +77,20 @@ class ResumeError(ValueError):
     """``resume=True`` but the run folder cannot be continued (no checkpoint, or another plant)."""
 
 
-def _held_out_draws(plant: Any, count: int, stream: int) -> np.ndarray:
+def _held_out_draws(plant: Plant, count: int, stream: int) -> np.ndarray:
     rng = np.random.default_rng(np.random.SeedSequence(HELD_OUT_SEED, spawn_key=(stream,)))
     return np.array([plant.initial_state(rng) for _ in range(count)], dtype=float).reshape(count, plant.n)
 
 
-def validation_initial_states(plant: str, count: int) -> np.ndarray:
+def validation_initial_states(plant: Plant, count: int) -> np.ndarray:
     """``count`` validation initial states of ``plant`` (for best-model selection), ``(count, n)``."""
-    from etc_gym.plants import get_plant
-
-    return _held_out_draws(get_plant(plant), count, VALIDATION_STREAM)
+    return _held_out_draws(plant, count, VALIDATION_STREAM)
 
 
-def comparison_initial_states(plant: str, count: int) -> np.ndarray:
-    """The test initial states of ``plant``: its ``"paper"`` set followed by ``count`` random draws."""
-    from etc_gym.plants import get_plant
-
-    p = get_plant(plant)
-    paper = np.asarray(p.spec.initial_sets["paper"], dtype=float).reshape(-1, p.n)
-    return np.concatenate([paper, _held_out_draws(p, count, TEST_STREAM)])
+def comparison_initial_states(plant: Plant, count: int) -> np.ndarray:
+    """The test initial states of ``plant``: its reference set followed by ``count`` random draws."""
+    reference = plant.initial_set("reference").reshape(-1, plant.n)
+    return np.concatenate([reference, _held_out_draws(plant, count, TEST_STREAM)])
 
 
 def tensorboard_available() -> bool:
@@ -104,7 +111,7 @@ class TrainResult:
     :param best_path: the best trigger on the validation states (the last one if never evaluated).
     :param timesteps: environment steps trained in total (all sessions).
     :param train_seconds: wall-clock training seconds in total (all sessions, evaluations included).
-    :param curve: learning-curve points (see :data:`agents.callbacks.CURVE_FIELDS`).
+    :param curve: learning-curve points (see :data:`etc_gym.agents.callbacks.CURVE_FIELDS`).
     :param hyperparams: the settings of the run.
     :param interrupted: training stopped early (KeyboardInterrupt); the checkpoint is current.
     """
@@ -118,11 +125,9 @@ class TrainResult:
     hyperparams: PPOHyperparams | None = None
     interrupted: bool = False
 
-    def trigger(self, best: bool = True) -> LearnedTrigger:
-        """Load the best (or last) trigger."""
-        from agents.trigger import load_trigger
-
-        return load_trigger(self.best_path if best else self.trigger_path)
+    def trigger(self, best: bool = True, plant: Plant | None = None) -> LearnedTrigger:
+        """Load the best (or last) trigger (for ``plant``; the trained plant's name if None)."""
+        return load_trigger(self.best_path if best else self.trigger_path, plant=plant)
 
 
 def _env_settings(hp: PPOHyperparams) -> dict[str, Any]:
@@ -130,9 +135,7 @@ def _env_settings(hp: PPOHyperparams) -> dict[str, Any]:
 
 
 def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
-    from etc_gym.envs.core import EnvConfig
-
-    defaults = EnvConfig(plant=hp.plant, **hp.train_env)
+    defaults = EnvConfig(**hp.train_env)
     return {
         "update_cost": hp.update_cost,
         "state_cost": defaults.state_cost,
@@ -140,10 +143,8 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
     }
 
 
-def _build_env(hp: PPOHyperparams, seed: int) -> Any:
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    venv = make_training_env(hp.plant, hp.n_envs, seed, **_env_settings(hp))
+def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
+    venv = make_training_env(plant, hp.n_envs, seed, **_env_settings(hp))
     if hp.normalize_observation or hp.normalize_reward:
         venv = VecNormalize(
             venv,
@@ -156,9 +157,6 @@ def _build_env(hp: PPOHyperparams, seed: int) -> Any:
 
 
 def _new_model(hp: PPOHyperparams, venv: Any, seed: int, tensorboard_dir: str | None, verbose: int) -> Any:
-    import torch
-    from stable_baselines3 import PPO
-
     return PPO(
         "MlpPolicy",
         venv,
@@ -181,9 +179,6 @@ def _new_model(hp: PPOHyperparams, venv: Any, seed: int, tensorboard_dir: str | 
 
 
 def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str, Any]) -> None:
-    import stable_baselines3
-    import torch
-
     config = {
         "plant": hp.plant,
         "seed": seed,
@@ -200,7 +195,7 @@ def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str,
 
 
 def train_trigger(
-    plant: str = "example1",
+    plant: Plant,
     out_dir: Path | str = "runs/example1",
     total_timesteps: int | None = None,
     seed: int = 0,
@@ -215,7 +210,8 @@ def train_trigger(
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
-    :param plant: plant name (its hyperparameters come from :mod:`agents.hyperparams`).
+    :param plant: the plant (its hyperparameters come from :func:`etc_gym.agents.hyperparams.hyperparams_for`
+        unless ``hyperparams`` is given).
     :param out_dir: run folder.
     :param total_timesteps: target number of environment steps (hyperparameter file if None);
         with ``resume`` it counts the steps already trained.
@@ -234,25 +230,21 @@ def train_trigger(
     :raises ValueError: unknown plant or bad settings.
     :raises ResumeError: ``resume`` without a usable checkpoint.
     """
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.logger import configure as configure_logger
-
-    from etc_gym.plants import get_plant
-
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
     torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
     run_dir = Path(out_dir)
     checkpoint_path = run_dir / CHECKPOINT_FILE
-    get_plant(plant)  # unknown plant -> ValueError listing the known ones
 
     if resume:
         if not checkpoint_path.exists():
             raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
         checkpoint = load_checkpoint(checkpoint_path)
         state = checkpoint.state
-        if state.plant != plant:
-            raise ResumeError(f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant!r}")
+        if state.plant != plant.name:
+            raise ResumeError(
+                f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
+            )
         hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
         changed = {"update_cost": update_cost, "n_envs": n_envs}
         for name, value in changed.items():
@@ -266,18 +258,18 @@ def train_trigger(
         seed = state.seed
         state.sessions += 1
     else:
-        hp = (hyperparams or get_hyperparams(plant)).with_overrides(
+        hp = (hyperparams or hyperparams_for(plant)).with_overrides(
             total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs
         )
-        if hp.plant != plant:
-            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant!r}")
+        if hp.plant != plant.name:
+            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
         if hp.batch_size > hp.n_steps * hp.n_envs:
             hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
         if checkpoint_path.exists():
             print(
                 f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
             )
-        state = RunState(plant=plant, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
+        state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
         state.next_checkpoint = hp.checkpoint_freq
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(run_dir, hp, seed, {"sessions": state.sessions})
@@ -289,7 +281,7 @@ def train_trigger(
         else:
             print("tensorboard is not installed: no TensorBoard logs (pip install tensorboard)")
 
-    venv = _build_env(hp, seed)
+    venv = _build_env(hp, plant, seed)
     if resume:
         model = PPO.load(io.BytesIO(checkpoint.model_bytes), env=venv, device="cpu", tensorboard_log=tensorboard_dir)
         if hasattr(venv, "obs_rms"):
@@ -298,9 +290,9 @@ def train_trigger(
         model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
 
     session_start = time.perf_counter()
-    train_dt = float(hp.train_env.get("dt") or get_plant(plant).spec.dt)
+    train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
     metadata = {
-        "plant": plant,
+        "plant": plant.name,
         "seed": seed,
         "update_cost": hp.update_cost,
         "train_env": hp.train_env,

@@ -9,7 +9,7 @@ A trigger file is a zip archive written atomically (temporary file in the same f
   epsilon, clip), absent when the model was trained without observation normalization.
 
 :func:`load_trigger` reads it back into a :class:`LearnedTrigger`, whose ``predict`` takes raw
-observations (as the env and the analytic rules of :mod:`baselines` see them) and applies the
+observations (as the env and the analytic rules of :mod:`etc_gym.baselines` see them) and applies the
 normalization inside.
 """
 
@@ -24,8 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from stable_baselines3 import PPO
 
 from etc_gym.atomic import atomic_write_bytes
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.registry import get_plant
 
 __all__ = [
     "TRIGGER_FORMAT",
@@ -49,7 +53,6 @@ HAZARD_THRESHOLD = math.log(2.0)
 
 class TriggerFileError(ValueError):
     """A trigger or checkpoint file is missing, corrupt, or made for another plant."""
-
 
 
 def write_archive(path: Path | str, members: Mapping[str, bytes]) -> Path:
@@ -106,7 +109,7 @@ class LearnedTrigger:
     * ``"sample"`` (or ``deterministic=False``): draws with the trigger's own seeded generator.
 
     :param model: the SB3 PPO model.
-    :param plant: plant name the trigger was trained for.
+    :param plant: the plant the trigger acts on.
     :param obs_mean: observation mean of the normalization (None: no normalization).
     :param obs_var: observation variance of the normalization.
     :param epsilon: VecNormalize's epsilon.
@@ -122,7 +125,7 @@ class LearnedTrigger:
     def __init__(
         self,
         model: Any,
-        plant: str,
+        plant: Plant,
         obs_mean: np.ndarray | None = None,
         obs_var: np.ndarray | None = None,
         epsilon: float = 1e-8,
@@ -133,8 +136,10 @@ class LearnedTrigger:
     ) -> None:
         if decision not in DECISIONS:
             raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
+        if not isinstance(plant, Plant):
+            raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
         self.model = model
-        self.plant_name = plant
+        self.plant = plant
         self.observation_dim = int(model.observation_space.shape[0])
         self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64).copy()
         self.obs_var = None if obs_var is None else np.asarray(obs_var, dtype=np.float64).copy()
@@ -144,15 +149,16 @@ class LearnedTrigger:
         self.decision = decision
         self.rng = np.random.default_rng(seed)
         train_dt = self.metadata.get("train_dt")
-        if train_dt is None:
-            from etc_gym.plants import get_plant
+        self.train_dt = float(plant.task.dt if train_dt is None else train_dt)
 
-            train_dt = get_plant(plant).spec.dt
-        self.train_dt = float(train_dt)
+    @property
+    def plant_name(self) -> str:
+        """Name of the plant the trigger acts on."""
+        return self.plant.name
 
     @classmethod
     def from_model(
-        cls, model: Any, plant: str, vec_normalize: Any = None, metadata: dict | None = None, **kwargs: Any
+        cls, model: Any, plant: Plant, vec_normalize: Any = None, metadata: dict | None = None, **kwargs: Any
     ) -> LearnedTrigger:
         """Wrap a PPO model and (optionally) the ``VecNormalize`` it was trained with (its statistics are copied)."""
         if vec_normalize is not None and getattr(vec_normalize, "norm_obs", False):
@@ -165,14 +171,12 @@ class LearnedTrigger:
     def normalize(self, observation: np.ndarray) -> np.ndarray:
         """The observation as the network saw it in training (float32)."""
         obs = np.asarray(observation, dtype=np.float64)
-        if self.obs_mean is not None:
+        if self.obs_mean is not None and self.obs_var is not None:
             obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
         return obs.astype(np.float32)
 
     def update_probability(self, observation: np.ndarray) -> np.ndarray:
         """The policy's probability of updating at each raw observation of a batch ``(B, d)``, ``(B,)``."""
-        import torch
-
         with torch.no_grad():
             dist = self.model.policy.get_distribution(torch.as_tensor(self.normalize(observation)))
             return dist.distribution.probs[:, 1].numpy().astype(np.float64)
@@ -255,7 +259,7 @@ class LearnedTrigger:
             **{k: v for k, v in self.metadata.items() if k not in ("format", "version", "plant", "observation_dim")},
         }
         members = {"trigger.json": json.dumps(meta, indent=2).encode(), "model.zip": model_bytes.getvalue()}
-        if self.obs_mean is not None:
+        if self.obs_mean is not None and self.obs_var is not None:
             buffer = io.BytesIO()
             np.savez(buffer, mean=self.obs_mean, var=self.obs_var, epsilon=self.epsilon, clip=self.clip)
             members["normalization.npz"] = buffer.getvalue()
@@ -266,8 +270,6 @@ class LearnedTrigger:
 
 
 def _load_ppo(data: bytes, source: Path) -> Any:
-    from stable_baselines3 import PPO
-
     try:
         return PPO.load(io.BytesIO(data), device="cpu")
     except Exception as exc:  # SB3 raises many kinds of errors for a damaged archive
@@ -276,26 +278,25 @@ def _load_ppo(data: bytes, source: Path) -> Any:
         ) from exc
 
 
-def check_compatible(observation_dim: int, trained_for: str, plant: str | None, source: Path) -> None:
+def check_compatible(observation_dim: int, trained_for: str, plant: Plant, source: Path) -> None:
     """Raise :class:`TriggerFileError` if a model made for ``trained_for`` cannot act on ``plant``."""
-    if plant is None:
-        return
-    from etc_gym.plants import get_plant
-
-    expected = 2 * get_plant(plant).n + 4
-    if observation_dim != expected or (trained_for and trained_for != plant):
+    expected = 2 * plant.n + 4
+    if observation_dim != expected or (trained_for and trained_for != plant.name):
         raise TriggerFileError(
             f"{source} was trained for plant {trained_for or '?'!r} (observations of {observation_dim} entries); "
-            f"it cannot act on plant {plant!r} (observations of {expected} entries)"
+            f"it cannot act on plant {plant.name!r} (observations of {expected} entries)"
         )
 
 
-def load_trigger(path: Path | str, plant: str | None = None, decision: str = "hazard", seed: int = 0) -> LearnedTrigger:
+def load_trigger(
+    path: Path | str, plant: Plant | None = None, decision: str = "hazard", seed: int = 0
+) -> LearnedTrigger:
     """Load a trigger saved by :meth:`LearnedTrigger.save` (or a plain SB3 PPO ``.zip``, without normalization).
 
     :param path: the trigger file.
-    :param plant: if given, the plant the trigger must act on: a trigger trained for another
-        plant (or another observation size) is refused.
+    :param plant: the plant the trigger must act on: a trigger trained for another plant (or
+        another observation size) is refused.  None: the plant named in the file, looked up in
+        :data:`etc_gym.plants.REGISTRY`.
     :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see :class:`LearnedTrigger`).
     :param seed: seed of the ``"sample"`` draws.
     :raises TriggerFileError: if the file is missing, corrupt, or incompatible with ``plant``.
@@ -320,6 +321,11 @@ def load_trigger(path: Path | str, plant: str | None = None, decision: str = "ha
         raise TriggerFileError(f"{path}: trigger.json is corrupt ({exc})") from exc
     if meta.get("version", 0) > TRIGGER_FORMAT_VERSION:
         raise TriggerFileError(f"{path} was written by a newer etc-gym (format version {meta['version']})")
+    if plant is None:
+        try:
+            plant = get_plant(trained_for)
+        except ValueError as exc:
+            raise TriggerFileError(f"{path} acts on plant {trained_for!r}, which is not known here: {exc}") from exc
     check_compatible(observation_dim, trained_for, plant, path)
     if "model.zip" not in members:
         raise TriggerFileError(f"{path} is corrupt: it lacks model.zip")
@@ -340,4 +346,4 @@ def load_trigger(path: Path | str, plant: str | None = None, decision: str = "ha
             raise TriggerFileError(f"{path}: normalization.npz is corrupt ({exc})") from exc
         if norm["obs_mean"].shape != (observation_dim,):
             raise TriggerFileError(f"{path} is corrupt: normalization statistics have the wrong size")
-    return LearnedTrigger(model, trained_for, metadata=meta, decision=decision, seed=seed, **norm)
+    return LearnedTrigger(model, plant, metadata=meta, decision=decision, seed=seed, **norm)

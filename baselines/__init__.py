@@ -1,7 +1,7 @@
 """Analytic triggering rules of the paper as SB3-style policies.
 
     >>> from etc_gym.plants import get_plant
-    >>> from baselines import make_rule, RULES
+    >>> from etc_gym.baselines import make_rule, RULES
     >>> rule = make_rule("sigma_sf", get_plant("example1"))          # the paper's rule, sigma = 1/16
     >>> rule = make_rule("sigma_sf", get_plant("example2"), manifold="approximate", order=4)
     >>> rule = make_rule("time_triggered", get_plant("example1"), period=0.03)
@@ -20,15 +20,17 @@ Names (:data:`RULES`) and their parameters:
 ``never``          (none)
 ================  =====================================================================
 
-``sigma=None`` is the paper's value for the plant (``plant.paper_sigma``), ``sigma="bound"``
-the admissible bound of the rule's proposition.  See :mod:`baselines.rules`.
+``sigma=None`` is the plant's reference value (``plant.reference_sigma``: the paper's for its
+plants), ``sigma="bound"``
+the admissible bound of the rule's proposition.  See :mod:`etc_gym.baselines.rules`.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from baselines.rules import (
+from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
+from etc_gym.baselines.rules import (
     MANIFOLD_CHOICES,
     AlwaysUpdate,
     Imp2,
@@ -41,9 +43,7 @@ from baselines.rules import (
     Trig4Simple,
     TriggeringRule,
 )
-from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
-from etc_gym.theory.liss import LissConstants, estimate_liss_constants
 
 __all__ = [
     "RULES",
@@ -71,15 +71,13 @@ RULES: tuple[str, ...] = tuple(RULE_CLASSES)
 """Names accepted by :func:`make_rule`."""
 
 
-def make_rule(name: str, plant: Plant | str, **params: Any) -> TriggeringRule:
-    """The triggering rule called ``name`` for ``plant`` (a :class:`Plant` or a plant name).
+def make_rule(name: str, plant: Plant, **params: Any) -> TriggeringRule:
+    """The triggering rule called ``name`` for ``plant``.
 
     :raises ValueError: for an unknown rule name (listing the known ones) or bad parameters.
     """
     if name not in RULE_CLASSES:
         raise ValueError(f"unknown triggering rule {name!r}; known rules: {list(RULES)}")
-    if isinstance(plant, str):
-        plant = get_plant(plant)
     cls = RULE_CLASSES[name]
     try:
         return cls(plant, **params)

@@ -8,8 +8,11 @@ returns ``(B,)``).  Action 1 means "update the control now".
 
 Each rule also exposes its *triggering function* on physical quantities,
 ``trigger_function(x, x_held, time_since_update) -> (B,)``: an event is due when it is
-``>= 0``.  :meth:`TriggeringRule.predict` applies it at the check instant, and
-:mod:`etc_gym.exact_events` finds its zero crossings with ``solve_ivp`` (continuous monitoring).
+``>= 0``.  :meth:`TriggeringRule.predict` applies it at the check instant.  Each rule declares
+how it is monitored continuously (:attr:`TriggeringRule.monitoring`): ``"event"`` (the zero
+crossings of the triggering function, found by :mod:`etc_gym.evaluation.continuous`),
+``"periodic"`` (every :attr:`TimeTriggered.period` seconds), ``"continuous"`` (the continuous
+controller) or ``"never"``.
 
 Errors follow the paper (section "Event-based control and measurement errors"):
 ``e_y = y(t_i) - y(t)``, ``e_v = v(t_i) - v(t)``, ``e = (e_y; e_v)``, all in the ``(y; v)``
@@ -30,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
+from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
 from etc_gym.envs.observation import ObservationCodec
 from etc_gym.plants.numeric import Plant
-from etc_gym.theory.liss import LissConstants, default_radius, estimate_liss_constants
 
 __all__ = [
     "TriggeringRule",
@@ -58,7 +61,7 @@ def _norm(a: np.ndarray) -> np.ndarray:
 
 def _check_sigma(plant: Plant, sigma: float | str | None, bound: Callable[[], float]) -> float:
     if sigma is None:
-        return float(plant.paper_sigma)
+        return float(plant.reference_sigma)
     if isinstance(sigma, str):
         if sigma != "bound":
             raise ValueError(f"sigma must be a positive number, None (paper's value) or 'bound', got {sigma!r}")
@@ -77,12 +80,14 @@ class TriggeringRule:
     """
 
     name = "rule"
-    #: True for rules whose continuous-monitoring version is the continuous controller.
-    continuous_control = False
+    #: How continuous monitoring runs the rule: "event", "periodic", "continuous" or "never".
+    monitoring = "event"
 
     def __init__(self, plant: Plant) -> None:
         if not isinstance(plant, Plant):
-            raise TypeError(f"plant must be an etc_gym Plant (use etc_gym.plants.get_plant), got {type(plant)!r}")
+            raise TypeError(
+                f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
+            )
         self.plant = plant
         # horizon/dt only bound the observation space; decoding does not use them.
         self.codec = ObservationCodec(plant, horizon=1.0, dt=1.0)
@@ -263,7 +268,7 @@ class SigmaSF(ThresholdRule):
     with no triggering inside the dead zone ``S_4 = {|y| <= r_4}`` (eq. ``final_ball``).
 
     :param dead_zone_radius: ``r_4`` for ``manifold="v"``; None computes it from the paper's
-        definitions with constants estimated on the plant (:func:`etc_gym.theory.liss.estimate_liss_constants`
+        definitions with constants estimated on the plant (:func:`etc_gym.baselines.liss.estimate_liss_constants`
         in ``(y; v)`` coordinates, ``s_y``).
     :param s_y: the constant ``s_y`` of eq. ``final_ball`` (0.5, as the paper's Example 1).
     """
@@ -415,7 +420,7 @@ class Trig4(ThresholdRule):
     ``m = k_v k_1 + k_2 lmax(P) / sqrt(lmin(P)) + ||P B_2 K_1|| / sqrt(lmin(P))`` and
     ``alpha_D = k_6 |y|^p + (1 - s_f) lmin(Q) / (2 sqrt(lmax(P))) |w|`` (``alpha_4(|y|) = k_6 |y|^p``
     for ``V_1 = |y|``), with constants estimated on the plant
-    (:func:`etc_gym.theory.liss.estimate_liss_constants`).  Pass ``alpha_d`` / ``beta_g`` to use
+    (:func:`etc_gym.baselines.liss.estimate_liss_constants`).  Pass ``alpha_d`` / ``beta_g`` to use
     other class-K functions.
 
     :param alpha_d: ``alpha_d(|y|, |w|) -> (B,)`` (default: from the estimated constants).
@@ -438,14 +443,17 @@ class Trig4(ThresholdRule):
         if sigma is not None and not isinstance(sigma, str) and isinstance(sigma, (int, float)) and sigma >= 1:
             raise ValueError(f"sigma of trig_4 must lie in (0, 1), got {sigma!r}")
         super().__init__(plant, sigma, manifold, order)
-        self.liss = None
+        self.liss: LissConstants | None = None
         if alpha_d is None or beta_g is None:
             order_arg = None if self.manifold_knowledge == "exact" else self.order
-            self.liss = estimate_liss_constants(
+            liss = estimate_liss_constants(
                 plant, radius=default_radius(plant) if radius is None else radius, order=order_arg
             )
-        self.alpha_d = alpha_d if alpha_d is not None else self.liss.alpha_d
-        self.beta_g = beta_g if beta_g is not None else self.liss.beta_g
+            self.liss = liss
+            alpha_d = alpha_d if alpha_d is not None else liss.alpha_d
+            beta_g = beta_g if beta_g is not None else liss.beta_g
+        self.alpha_d = alpha_d
+        self.beta_g = beta_g
 
     def _sigma_bound(self) -> float:
         raise ValueError(
@@ -479,6 +487,7 @@ class TimeTriggered(TriggeringRule):
     """
 
     name = "time_triggered"
+    monitoring = "periodic"
     _RTOL = 1e-6
 
     def __init__(self, plant: Plant, period: float) -> None:
@@ -503,7 +512,7 @@ class AlwaysUpdate(TriggeringRule):
     """Update at every check instant (continuous control in continuous monitoring)."""
 
     name = "always"
-    continuous_control = True
+    monitoring = "continuous"
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         return np.ones(np.atleast_2d(x).shape[0])
@@ -513,6 +522,7 @@ class NeverUpdate(TriggeringRule):
     """Never update after the first control value (computed at ``t_0`` by the environment)."""
 
     name = "never"
+    monitoring = "never"
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         return -np.ones(np.atleast_2d(x).shape[0])

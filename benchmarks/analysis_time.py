@@ -4,7 +4,7 @@
     python benchmarks/analysis_time.py --orders 2 4 --plants mip
 
 *cold*: a fresh interpreter with an empty cache directory (``ETC_GYM_CACHE`` set to a new
-temporary directory): :func:`etc_gym.plants.symbolic.analyze` does the whole analysis.
+temporary directory): :func:`etc_gym.plants.analysis.analyze` does the whole analysis.
 *warm*: a second fresh interpreter on the same directory: the analysis is read from disk.
 *make*: in that warm interpreter, ``gymnasium.make(id)`` plus ``reset`` for the plant's id at its
 default order (imports of the env modules included), and the same again in-process.
@@ -24,11 +24,10 @@ _CHILD = r"""
 import json, sys, time, warnings
 warnings.simplefilter("ignore")
 t0 = time.perf_counter()
-from etc_gym.plants import get_spec
-from etc_gym.plants.symbolic import analyze
+from etc_gym.plants import BUILTIN_PLANTS, analyze
 t1 = time.perf_counter()
 name, order, make = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
-spec = get_spec(name)
+spec, _task = BUILTIN_PLANTS[name]()
 t2 = time.perf_counter()
 analyze(spec, order)
 t3 = time.perf_counter()

@@ -14,7 +14,7 @@ import argparse
 import numpy as np
 
 from etc_gym.envs.etc_env import EventTriggeredEnv
-from etc_gym.simulate import solve_ivp_held
+from etc_gym.envs.integrator import solve_ivp_held
 
 
 def measure(name: str, pattern: str, steps: int, substeps: int) -> tuple[float, float]:

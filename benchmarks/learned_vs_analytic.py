@@ -57,13 +57,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def train_or_reuse(plant: str, cost: float, seed: int, timesteps: int | None, out: Path, progress: bool) -> Any:
+def train_or_reuse(plant: Any, cost: float, seed: int, timesteps: int | None, out: Path, progress: bool) -> Any:
     """A trained trigger for (plant, cost, seed) and its training seconds; an existing finished run is reused."""
-    from agents import get_hyperparams, load_trigger, train_trigger
-    from agents.checkpoint import load_checkpoint
+    from etc_gym.agents import get_hyperparams, load_trigger, train_trigger
+    from etc_gym.agents.checkpoint import load_checkpoint
 
-    run_dir = out / "runs" / f"{plant}_cost{cost:g}_seed{seed}"
-    target = timesteps or get_hyperparams(plant).total_timesteps
+    run_dir = out / "runs" / f"{plant.name}_cost{cost:g}_seed{seed}"
+    target = timesteps or get_hyperparams(plant.name).total_timesteps
     checkpoint = run_dir / "checkpoint.zip"
     if (run_dir / "best_trigger.zip").exists() and checkpoint.exists():
         state = load_checkpoint(checkpoint).state
@@ -79,7 +79,7 @@ def train_or_reuse(plant: str, cost: float, seed: int, timesteps: int | None, ou
         resume=checkpoint.exists(),
         progress_bar=progress,
     )
-    return result.trigger(best=True), result.train_seconds, result.timesteps
+    return result.trigger(best=True, plant=plant), result.train_seconds, result.timesteps
 
 
 def row_of(name: str, result: Any, reference_costs: np.ndarray, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -99,35 +99,36 @@ def row_of(name: str, result: Any, reference_costs: np.ndarray, extra: dict[str,
     }
 
 
-def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str, Any]:
+def benchmark_plant(name: str, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """Train, evaluate and compare on one plant; returns its rows and Pareto lines."""
-    import baselines
-    from agents.compare import PAPER_RULE
-    from agents.hyperparams import get_hyperparams
-    from agents.training import comparison_initial_states
+    from etc_gym import baselines
+    from etc_gym.agents.hyperparams import get_hyperparams
+    from etc_gym.agents.training import comparison_initial_states
     from etc_gym.evaluation import evaluate
+    from etc_gym.experiments.compare import PAPER_RULE
     from etc_gym.plants import get_plant
 
-    states = comparison_initial_states(plant, get_hyperparams(plant).n_test_states)
-    ev = dict(reference=False, progress=False)
-    always = evaluate(baselines.make_rule("always", plant), plant, states, **ev)
+    plant = get_plant(name)
+    states = comparison_initial_states(plant, get_hyperparams(name).n_test_states)
+    ev: dict[str, Any] = dict(reference=False, progress=False)
+    always = evaluate(baselines.make_rule("always", plant), states, **ev)
     ref = np.array([e.cost for e in always.episodes])
-    paper = evaluate(baselines.make_rule(PAPER_RULE, plant), plant, states, **ev)
+    paper = evaluate(baselines.make_rule(PAPER_RULE, plant), states, **ev)
     paper_row = row_of(f"{PAPER_RULE} (paper sigma)", paper, ref, {"kind": "paper"})
     rows = [row_of("always", always, ref, {"kind": "always"}), paper_row]
 
-    sigma = get_plant(plant).paper_sigma
+    sigma = plant.reference_sigma
     for factor in args.sigma_factors:
         if factor == 1.0:
             continue
-        result = evaluate(baselines.make_rule(PAPER_RULE, plant, sigma=factor * sigma), plant, states, **ev)
+        result = evaluate(baselines.make_rule(PAPER_RULE, plant, sigma=factor * sigma), states, **ev)
         extra = {"kind": "sigma_sweep", "sigma": factor * sigma, "sigma_factor": factor}
         rows.append(row_of(f"{PAPER_RULE} sigma x{factor:g}", result, ref, extra))
 
     for cost in args.costs:
         for seed in args.seeds:
             trigger, seconds, steps = train_or_reuse(plant, cost, seed, args.timesteps, out, args.progress)
-            learned = evaluate(trigger, plant, states, **ev)
+            learned = evaluate(trigger, states, **ev)
             r = row_of(
                 f"ppo cost={cost:g} seed={seed}",
                 learned,
@@ -135,7 +136,7 @@ def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str
                 {"kind": "ppo", "update_cost": cost, "seed": seed, "train_seconds": seconds, "timesteps": steps},
             )
             rate = learned.aggregate["updates_per_second"]
-            periodic = evaluate(baselines.make_rule("time_triggered", plant, period=1.0 / rate), plant, states, **ev)
+            periodic = evaluate(baselines.make_rule("time_triggered", plant, period=1.0 / rate), states, **ev)
             tt = row_of(
                 f"time-triggered @ppo rate (cost={cost:g} seed={seed})",
                 periodic,
@@ -148,13 +149,13 @@ def benchmark_plant(plant: str, args: argparse.Namespace, out: Path) -> dict[str
             r["target_met"] = r["target_half_updates"] and r["target_no_failures"] and r["target_cost_10pct"]
             rows += [r, tt]
             print(format_rows(plant, [r, tt]), flush=True)
-    pareto = draw_pareto(out, plant, rows)
-    return {"plant": plant, "rows": rows, "pareto": pareto, "states": states.tolist()}
+    pareto = draw_pareto(out, name, rows)
+    return {"plant": name, "rows": rows, "pareto": pareto, "states": states.tolist()}
 
 
 def draw_pareto(out: Path, plant: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """``pareto_<plant>.png``: the paper's rule over sigma, PPO and time-triggered over update costs."""
-    from agents.plots import plot_pareto
+    from etc_gym.experiments.plots import plot_pareto
 
     def line(label: str, groups: dict[Any, list[dict[str, Any]]], fmt: str) -> dict[str, Any]:
         keys = sorted(groups)
@@ -175,7 +176,7 @@ def draw_pareto(out: Path, plant: str, rows: list[dict[str, Any]]) -> list[dict[
 
     from etc_gym.plants import get_plant
 
-    paper_sigma = get_plant(plant).paper_sigma
+    paper_sigma = get_plant(plant).reference_sigma
     for r in rows:
         if r["kind"] == "sigma_sweep" and "sigma_factor" not in r:  # results written before the field existed
             r["sigma_factor"] = round(r["sigma"] / paper_sigma, 6)

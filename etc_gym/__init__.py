@@ -2,11 +2,16 @@
 
 Importing the package registers the Gymnasium ids listed in :data:`etc_gym.ENV_IDS`, so
 ``gymnasium.make("etc_gym:etc_gym/CenterManifoldExample1-v0")`` works in a fresh interpreter.
+
+Layers, each importing only those below it (``docs/architecture.md``): :mod:`etc_gym.theory`,
+:mod:`etc_gym.plants`, :mod:`etc_gym.envs`, :mod:`etc_gym.baselines` (analytic triggers),
+:mod:`etc_gym.evaluation`, :mod:`etc_gym.agents` (learned triggers), :mod:`etc_gym.experiments`,
+:mod:`etc_gym.cli`.
 """
 
-from etc_gym.registration import ENV_IDS, PLANT_OF_ID, register_envs
+from etc_gym._version import __version__
+from etc_gym.envs.registration import ENV_IDS, PLANT_OF_ID, register_envs
 
-__version__ = "0.1.0"
 __all__ = ["ENV_IDS", "PLANT_OF_ID", "register_envs", "__version__"]
 
 register_envs()

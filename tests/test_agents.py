@@ -10,8 +10,8 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-import baselines
-from agents import (
+from etc_gym import baselines
+from etc_gym.agents import (
     LearnedTrigger,
     ResumeError,
     TriggerFileError,
@@ -21,13 +21,16 @@ from agents import (
     train_trigger,
     validation_initial_states,
 )
-from agents.hyperparams import HYPERPARAMS
+from etc_gym.agents.hyperparams import HYPERPARAMS
+from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation import evaluate
 from etc_gym.plants import get_plant
 
 torch.set_num_threads(1)
 
 EVAL_HORIZON = 2.0  # seconds: the validation runs of these tests only
+EXAMPLE1 = get_plant("example1")
+EXAMPLE2 = get_plant("example2")
 
 
 def tiny(plant: str = "example1", **overrides):
@@ -51,16 +54,16 @@ def trained(tmp_path_factory):
     """A short Example 1 run (shared by the tests that only read its outputs)."""
     out = tmp_path_factory.mktemp("run")
     hp = tiny(total_timesteps=8192, n_envs=8, n_steps=128, batch_size=512, eval_freq=4096)
-    return train_trigger("example1", out_dir=out, hyperparams=hp, seed=0, progress_bar=False)
+    return train_trigger(EXAMPLE1, out_dir=out, hyperparams=hp, seed=0, progress_bar=False)
 
 
 def test_short_training_updates_less_than_always_without_failures(trained):
     """A few seconds of PPO already update less than always-update, at the same cost, never losing the state."""
     trigger = trained.trigger(best=True)
-    states = comparison_initial_states("example1", 4)
-    horizon = 3.0
-    learned = evaluate(trigger, "example1", states, horizon=horizon, reference=False)
-    always = evaluate(baselines.make_rule("always", "example1"), "example1", states, horizon=horizon, reference=False)
+    states = comparison_initial_states(EXAMPLE1, 4)
+    config = EnvConfig(horizon=3.0)
+    learned = evaluate(trigger, states, config=config, reference=False)
+    always = evaluate(baselines.make_rule("always", EXAMPLE1), states, config=config, reference=False)
     assert learned.aggregate["failures"] == 0
     assert learned.aggregate["updates"] < always.aggregate["updates"]
     cost_ratio = [e.cost / a.cost for e, a in zip(learned.episodes, always.episodes)]
@@ -84,9 +87,10 @@ def test_save_load_gives_identical_actions(trained, tmp_path):
     trigger = trained.trigger(best=False)
     assert trigger.obs_mean is not None  # the run normalized observations
     path = trigger.save(tmp_path / "copy.zip")
-    loaded = load_trigger(path, plant="example1")
+    loaded = load_trigger(path, plant=EXAMPLE1)
+    assert loaded.plant is EXAMPLE1 and loaded.plant_name == "example1"
     rng = np.random.default_rng(1)
-    plant = get_plant("example1")
+    plant = EXAMPLE1
     x = np.stack([plant.initial_state(rng) for _ in range(256)])
     x_held = x + rng.normal(scale=0.02, size=x.shape)
     from etc_gym.envs.observation import ObservationCodec
@@ -104,7 +108,7 @@ def test_save_load_gives_identical_actions(trained, tmp_path):
     single, _ = loaded.predict(obs[0])
     assert single.shape == () and single == a1[0]
     # Whole episodes (the hazard trigger carries a state from step to step): same update instants.
-    runs = [evaluate(t, "example1", "paper", horizon=1.0, reference=False) for t in (trigger, loaded)]
+    runs = [evaluate(t, "paper", config=EnvConfig(horizon=1.0), reference=False) for t in (trigger, loaded)]
     for r1, r2 in zip(*(r.records for r in runs)):
         np.testing.assert_array_equal(r1.event_times, r2.event_times)
 
@@ -149,14 +153,14 @@ def test_hazard_decision_fires_at_the_median_hold_time_whatever_the_check_period
     train_dt = 0.015
     median_periods = 10
     p = 1.0 - 2.0 ** (-1.0 / median_periods)  # P(no update in 10 periods) = 1/2
-    trigger = LearnedTrigger(ConstantModel(p), "example1", metadata={"train_dt": train_dt})
+    trigger = LearnedTrigger(ConstantModel(p), EXAMPLE1, metadata={"train_dt": train_dt})
     for check_dt in (train_dt, 0.003):
-        hold = evaluate(trigger, "example1", "paper", horizon=3.0, dt=check_dt, reference=False)
+        hold = evaluate(trigger, "paper", config=EnvConfig(horizon=3.0, dt=check_dt), reference=False)
         for record in hold.records:
             np.testing.assert_allclose(np.diff(record.event_times), median_periods * train_dt, atol=1e-9)
     # The arg-max of the same policy never updates (p < 1/2): that is why "hazard" is the default.
-    argmax = LearnedTrigger(ConstantModel(p), "example1", metadata={"train_dt": train_dt}, decision="argmax")
-    assert evaluate(argmax, "example1", "paper", horizon=1.0, reference=False).aggregate["updates"] == 10
+    argmax = LearnedTrigger(ConstantModel(p), EXAMPLE1, metadata={"train_dt": train_dt}, decision="argmax")
+    assert evaluate(argmax, "paper", config=EnvConfig(horizon=1.0), reference=False).aggregate["updates"] == 10
 
 
 class InterruptAt(BaseCallback):
@@ -175,7 +179,7 @@ class InterruptAt(BaseCallback):
 def test_resume_continues_step_count_and_learning_curve(tmp_path):
     hp = tiny(total_timesteps=3072, eval_freq=1024, checkpoint_freq=512)
     first = train_trigger(
-        "example1", out_dir=tmp_path, hyperparams=hp, seed=3, progress_bar=False, callback=InterruptAt(2100)
+        EXAMPLE1, out_dir=tmp_path, hyperparams=hp, seed=3, progress_bar=False, callback=InterruptAt(2100)
     )
     assert first.interrupted
     # Interrupted in the rollout that started at 2048 steps: the run continues from there.
@@ -184,10 +188,10 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     assert before == [1024, 2048]
 
     # Interrupted again at once: nothing is lost or invented, the run is still at 2048 steps.
-    again = train_trigger("example1", out_dir=tmp_path, resume=True, progress_bar=False, callback=InterruptAt(0))
+    again = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, progress_bar=False, callback=InterruptAt(0))
     assert again.interrupted and again.timesteps == 2048 and again.curve == first.curve
 
-    second = train_trigger("example1", out_dir=tmp_path, resume=True, progress_bar=False)
+    second = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, progress_bar=False)
     assert not second.interrupted
     assert second.timesteps == 3072
     after = [p["timesteps"] for p in second.curve]
@@ -200,19 +204,19 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     assert second.hyperparams.total_timesteps == 3072 and second.hyperparams.n_envs == 4
 
     # A longer budget on a second resume trains only the difference.
-    third = train_trigger("example1", out_dir=tmp_path, resume=True, total_timesteps=4096, progress_bar=False)
+    third = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, total_timesteps=4096, progress_bar=False)
     assert third.timesteps == 4096
     assert [p["timesteps"] for p in third.curve] == [1024, 2048, 3072, 4096]
     # Resuming keeps the run's settings: asking for others is an error, not a silent mix.
     with pytest.raises(ResumeError, match="update_cost"):
-        train_trigger("example1", out_dir=tmp_path, resume=True, update_cost=0.5, progress_bar=False)
+        train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, update_cost=0.5, progress_bar=False)
     with pytest.raises(ResumeError, match="plant 'example1', not 'example2'"):
-        train_trigger("example2", out_dir=tmp_path, resume=True, progress_bar=False)
+        train_trigger(EXAMPLE2, out_dir=tmp_path, resume=True, progress_bar=False)
 
 
 def test_resume_errors(tmp_path):
     with pytest.raises(ResumeError, match="no checkpoint"):
-        train_trigger("example1", out_dir=tmp_path / "empty", resume=True, progress_bar=False)
+        train_trigger(EXAMPLE1, out_dir=tmp_path / "empty", resume=True, progress_bar=False)
 
 
 def test_load_trigger_refuses_missing_corrupt_and_foreign_files(trained, tmp_path):
@@ -227,17 +231,17 @@ def test_load_trigger_refuses_missing_corrupt_and_foreign_files(trained, tmp_pat
     with pytest.raises(TriggerFileError):
         load_trigger(truncated)
     with pytest.raises(TriggerFileError, match="trained for plant 'example1'"):
-        load_trigger(trained.best_path, plant="example2")
+        load_trigger(trained.best_path, plant=EXAMPLE2)
     with pytest.raises(ValueError, match=r"shape \(8,\) or \(B, 8\)"):
         load_trigger(trained.best_path).predict(np.zeros((3, 10), dtype=np.float32))
 
 
 def test_held_out_states_are_disjoint_from_each_other_and_from_training_streams():
     """Validation and test states come from their own streams, not from any training seed's."""
-    plant = get_plant("example1")
-    val = validation_initial_states("example1", 8)
-    test = comparison_initial_states("example1", 10)
-    paper = np.asarray(plant.spec.initial_sets["paper"])
+    plant = EXAMPLE1
+    val = validation_initial_states(plant, 8)
+    test = comparison_initial_states(plant, 10)
+    paper = np.asarray(plant.initial_set("paper"))
     np.testing.assert_array_equal(test[: len(paper)], paper)
     assert not np.isin(val, test).any()
     # The training envs draw with seeds seed + i (Gymnasium seeding); none of the first draws
@@ -248,7 +252,7 @@ def test_held_out_states_are_disjoint_from_each_other_and_from_training_streams(
         assert not np.any(np.all(np.isclose(val, draw), axis=1))
         assert not np.any(np.all(np.isclose(test, draw), axis=1))
     # Fixed: the same states every call.
-    np.testing.assert_array_equal(val, validation_initial_states("example1", 8))
+    np.testing.assert_array_equal(val, validation_initial_states(plant, 8))
 
 
 @pytest.mark.parametrize("plant", sorted(HYPERPARAMS))
@@ -257,9 +261,7 @@ def test_hyperparameter_files_are_consistent(plant):
     assert hp.plant == plant
     assert hp.batch_size <= hp.n_steps * hp.n_envs and (hp.n_steps * hp.n_envs) % hp.batch_size == 0
     # Training settings are valid environment settings, and the evaluation is at the plant's defaults.
-    from etc_gym.envs.core import EnvConfig
-
-    EnvConfig(plant=plant, update_cost=hp.update_cost, **hp.train_env)
+    EnvConfig(update_cost=hp.update_cost, **hp.train_env).resolved(get_plant(plant))
     assert hp.eval_horizon is None
 
 
@@ -267,5 +269,5 @@ def test_learned_trigger_is_a_policy_like_the_rules(trained):
     """The evaluator treats the learned trigger exactly like an analytic rule."""
     trigger = trained.trigger()
     assert isinstance(trigger, LearnedTrigger)
-    result = evaluate(trigger, "example1", "paper", horizon=0.5, reference=False)
+    result = evaluate(trigger, "paper", config=EnvConfig(horizon=0.5), reference=False)
     assert result.policy["rule"] == "ppo" and result.aggregate["episodes"] == 10

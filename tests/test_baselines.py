@@ -10,9 +10,10 @@ import warnings
 import numpy as np
 import pytest
 
-from baselines import RULES, make_rule
-from baselines.rules import Imp2, SigmaSF, TimeTriggered, Trig4Simple
-from etc_gym.envs.core import EnvConfig, EventTriggeredCore
+from etc_gym.baselines import RULES, make_rule
+from etc_gym.baselines.rules import Imp2, SigmaSF, TimeTriggered, Trig4Simple
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.evaluation import evaluate
 from etc_gym.plants import get_plant
 
@@ -138,7 +139,7 @@ def test_exact_manifold_unavailable_for_example2(ex2):
 
 
 def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
-    core = EventTriggeredCore(EnvConfig(plant="example1"))
+    core = EventTriggeredCore(ex1)
     rng = np.random.default_rng(1)
     x, xh = _random_pairs(rng, 64, 0.1)
     obs = core.codec.encode(x, xh, rng.uniform(0, 0.1, 64))
@@ -157,7 +158,7 @@ def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
 
 
 def test_predict_uses_trigger_function_on_decoded_observation(ex1):
-    core = EventTriggeredCore(EnvConfig(plant="example1"))
+    core = EventTriggeredCore(ex1)
     rng = np.random.default_rng(2)
     x, xh = _random_pairs(rng, 500, 0.1)
     rule = make_rule("sigma_sf", ex1)
@@ -173,7 +174,7 @@ def test_sb3_evaluate_policy_accepts_a_rule():
     from etc_gym.envs.etc_env import EventTriggeredEnv
 
     env = EventTriggeredEnv(plant="example1", horizon=0.3)
-    rule = make_rule("sigma_sf", "example1")
+    rule = make_rule("sigma_sf", get_plant("example1"))
     rewards, lengths = evaluate_policy(rule, env, n_eval_episodes=2, warn=False, return_episode_rewards=True)
     assert lengths == [100, 100]  # 0.3 s at 3 ms, no failure
     assert all(np.isfinite(rewards))
@@ -187,8 +188,8 @@ def test_threshold_rules_keep_error_within_threshold_plus_one_step_drift(ex1, na
     """At every check instant k: |e|_k <= sigma thr_{k-1} + |c(x_k) - c(x_{k-1})| with c the rule's error
     coordinates (v for e_v, (y; v) for e): the rule resets e when it reaches the threshold."""
     rule = make_rule(name, ex1, **params)
-    starts = ex1.spec.initial_sets["paper"][:4]
-    result = evaluate(rule, ex1, starts, horizon=1.5, reference=False, record_trajectory=True)
+    starts = ex1.initial_set("paper")[:4]
+    result = evaluate(rule, starts, plant=ex1, config=EnvConfig(horizon=1.5), reference=False, record_trajectory=True)
     uses_full_error = isinstance(rule, (Trig4Simple, Imp2))
     for rec in result.records:
         tr = rec.trajectory
@@ -207,9 +208,11 @@ def test_remark_prop_3_with_large_p_e_is_zeno_like_but_sigma_sf_is_not(ex1):
     (after about 6 s from (0.1, 0)), |w| decays faster than e_v, whose drift along the manifold
     does not vanish, so events come at every check instant; with p_e = 1 the |y|^4 term keeps the
     inter-event times near sigma / 2 (docs/paper_notes.md)."""
-    start = get_plant("example1").spec.initial_sets["paper"][:1]
-    zeno = evaluate(make_rule("remark_prop_3", ex1, p_e=40), ex1, start, horizon=10.0, reference=False)
-    paper = evaluate(make_rule("sigma_sf", ex1), ex1, start, horizon=10.0, reference=False)
+    start = get_plant("example1").initial_set("paper")[:1]
+    zeno = evaluate(
+        make_rule("remark_prop_3", ex1, p_e=40), start, plant=ex1, config=EnvConfig(horizon=10.0), reference=False
+    )
+    paper = evaluate(make_rule("sigma_sf", ex1), start, plant=ex1, config=EnvConfig(horizon=10.0), reference=False)
     assert zeno.aggregate["zeno_episodes"] == 1
     assert zeno.aggregate["zeno_run_max"] >= 100
     assert zeno.aggregate["inter_event_min"] == pytest.approx(zeno.dt)
@@ -220,7 +223,7 @@ def test_remark_prop_3_with_large_p_e_is_zeno_like_but_sigma_sf_is_not(ex1):
 def test_time_triggered_rule_has_exact_period_in_env(ex1):
     period = 0.012  # 4 check periods of 3 ms
     rule = TimeTriggered(ex1, period)
-    result = evaluate(rule, ex1, "paper", horizon=0.6, reference=False)
+    result = evaluate(rule, "paper", plant=ex1, config=EnvConfig(horizon=0.6), reference=False)
     for rec in result.records:
         np.testing.assert_allclose(rec.inter_event_times, period, rtol=0, atol=1e-12)
 

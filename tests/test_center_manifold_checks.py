@@ -14,14 +14,16 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from etc_gym.plants.symbolic import (
+from etc_gym.plants import (
     NoCenterManifoldError,
     NonPolynomialWarning,
     NotHurwitzError,
+    Plant,
     PlantError,
     PlantSpec,
     ReducedDynamicsDegenerate,
     ReducedDynamicsWarning,
+    TaskDefaults,
     UncontrollableError,
     analyze,
 )
@@ -297,9 +299,7 @@ def test_non_smooth_and_non_equilibrium_plants():
         ({"states": "not_symbols"}, "states must be sympy Symbols"),
         ({"inputs": "clash"}, "both states and inputs"),
         ({"name": "1bad name"}, "name must start with a letter"),
-        ({"s_f": 1.5}, r"s_f must lie in \(0, 1\)"),
         ({"manifold_order": 1}, "manifold_order must be an integer of at least 2"),
-        ({"initial_sets": {"far": [[2.0, 0.0]]}}, "outside the domain box"),
         ({"lyapunov_q": ((1.0, 2.0), (0.0, 1.0))}, "symmetric"),
         ({"observation_bound": (0.1, 0.1)}, "must contain the domain"),
     ],
@@ -338,12 +338,35 @@ def _valid_defaults(y, v, u):
         controller=sp.Matrix([-2 * v]),
         domain_low=(-1.0, -1.0),
         domain_high=(1.0, 1.0),
-        initial_sets={},
         lyapunov_q=None,
         observation_bound=None,
-        s_f=0.5,
         manifold_order=4,
     )
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"s_f": 1.5}, r"s_f must lie in \(0, 1\)"),
+        ({"dt": -1.0}, "dt must be a positive finite number"),
+        ({"dt": 1.0, "horizon": 0.5}, "must be at least one check period"),
+        ({"reference_sigma": 0.0}, "reference_sigma must be a positive number"),
+        ({"initial_sets": {"a": [[0.0, np.nan]]}, "reference_set": "a"}, "finite"),
+        ({"initial_sets": {"a": [[0.1, 0.1]]}, "reference_set": "b"}, "reference_set 'b' is not one of"),
+    ],
+)
+def test_task_defaults_validation(kwargs, message):
+    with pytest.raises(PlantError, match=message):
+        TaskDefaults(**kwargs)
+
+
+def test_initial_sets_must_fit_the_model():
+    y, v, u = sp.symbols("y v u")
+    spec = PlantSpec(**_valid_defaults(y, v, u))
+    with pytest.raises(PlantError, match="outside the domain box"):
+        Plant(spec, TaskDefaults(initial_sets={"far": [[2.0, 0.0]]}, reference_set="far"))
+    with pytest.raises(PlantError, match=r"shape \(N, 2\)"):
+        Plant(spec, TaskDefaults(initial_sets={"wide": [[0.1, 0.1, 0.1]]}, reference_set="wide"))
 
 
 def test_bad_orders_are_rejected():

@@ -19,16 +19,16 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from etc_gym.custom import define_plant, env_name_for, register_plant, registered_plants, unregister_plant
-from etc_gym.plants import get_plant
-from etc_gym.plants.symbolic import PlantError, analyze, clear_memory_cache
+from etc_gym.envs.registration import env_name_for, register_plant, registered_plants, unregister_plant
+from etc_gym.plants import PlantError, analyze, clear_memory_cache, define_plant, get_plant
 
 PLANT_CODE = """
 import sympy as sp
-from etc_gym.custom import define_plant, register_plant
+from etc_gym.envs import register_plant
+from etc_gym.plants import define_plant
 
 y, z, u = sp.symbols("y z u")
-SPEC = define_plant(
+PLANT = define_plant(
     "{name}",
     states=[y, z],
     inputs=[u],
@@ -39,7 +39,7 @@ SPEC = define_plant(
     dt=0.05,
     horizon=5.0,
 )
-ENV_ID = register_plant(SPEC, id_prefix={prefix!r})
+ENV_ID = register_plant(PLANT, id_prefix={prefix!r})
 """
 
 
@@ -63,8 +63,8 @@ def _define(name: str = "textbook_cm", **kw):
 def env_id(tmp_path_factory):
     patch = pytest.MonkeyPatch()
     patch.setenv("ETC_GYM_CACHE", str(tmp_path_factory.mktemp("cache")))
-    spec = _define()
-    env_id = register_plant(spec)
+    plant = _define()
+    env_id = register_plant(plant)
     yield env_id
     unregister_plant(env_id)
     patch.undo()
@@ -87,10 +87,12 @@ def test_ids_and_analysis_of_a_user_plant(env_id):
     assert np.allclose(a.P, [[0.5]])
     assert plant.sigma_bound_sigma_sf == pytest.approx(0.25, rel=1e-12)
     assert plant.sigma_bound_trig_4_simple == pytest.approx(0.25, rel=1e-12)
-    assert plant.paper_sigma == pytest.approx(0.25)  # no sigma given: the admissible bound
-    assert plant.spec.initial_sets["default"].shape == (10, 2)
+    assert plant.reference_sigma == pytest.approx(0.25)  # no sigma given: the admissible bound
+    assert plant.initial_set("reference").shape == (10, 2)
+    assert plant.task.reference_set == "reference" and "paper" not in plant.task.initial_sets
 
 
+@pytest.mark.filterwarnings("error")  # an unexpected checker warning fails the test
 def test_both_env_checkers_and_make_vec(env_id):
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -108,13 +110,13 @@ def test_both_env_checkers_and_make_vec(env_id):
 
 
 def test_baseline_rule_on_the_user_plant(env_id):
-    from baselines import make_rule
+    from etc_gym.baselines import make_rule
     from etc_gym.evaluation import evaluate
 
     rule = make_rule("sigma_sf", get_plant("textbook_cm"))
-    result = evaluate(rule, "textbook_cm", "default")
-    always = evaluate(make_rule("always", get_plant("textbook_cm")), "textbook_cm", "default", reference=False)
-    x0 = get_plant("textbook_cm").spec.initial_sets["default"]
+    result = evaluate(rule, "reference")
+    always = evaluate(make_rule("always", get_plant("textbook_cm")), "reference", reference=False)
+    x0 = get_plant("textbook_cm").initial_set("reference")
     for ep, ep_always in zip(result.episodes, always.episodes):
         assert not ep.failed
         assert ep.updates < ep_always.updates / 3  # the rule saves most updates ...
@@ -172,10 +174,10 @@ def test_cached_analysis_round_trip_and_in_process_speed(env_id):
 
 
 def test_registration_errors(env_id):
-    spec = get_plant("textbook_cm").spec
-    assert register_plant(spec) == env_id  # same spec again: no-op
+    plant = get_plant("textbook_cm")
+    assert register_plant(plant) == env_id  # same plant again: no-op
     with pytest.raises(PlantError, match="built-in plant"):
-        register_plant(_define("mip", check=False))
+        register_plant(_define("mip"))
     y, z, u = sp.symbols("y z u")
     other = define_plant(
         "textbook_cm", states=[y, z], inputs=[u], vector_field=[y * z, z + u - 2 * y**2], gains=[[0, -2]], domain=0.5
@@ -183,7 +185,7 @@ def test_registration_errors(env_id):
     with pytest.raises(PlantError, match="different plant is already registered"):
         register_plant(other)
     with pytest.raises(ValueError, match="update_cost"):
-        register_plant(spec, env_name="Other", update_cost=-1.0)
+        register_plant(plant, env_name="Other", update_cost=-1.0)
     assert env_name_for("my_plant_2") == "MyPlant2"
 
 
@@ -201,7 +203,7 @@ def test_registration_errors(env_id):
 )
 def test_define_plant_errors(kwargs, message):
     with pytest.raises(PlantError, match=message):
-        _define("bad_plant", check=False, **kwargs)
+        _define("bad_plant", **kwargs)
 
 
 def test_import_path_registration_in_a_fresh_process(tmp_path):
@@ -213,10 +215,10 @@ def test_import_path_registration_in_a_fresh_process(tmp_path):
         import json, time
         t0 = time.perf_counter()
         import gymnasium as gym
-        import etc_gym.plants.symbolic as symbolic
+        import etc_gym.plants.analysis as analysis
         calls = []
-        original = symbolic._analyze_uncached
-        symbolic._analyze_uncached = lambda *a, **k: calls.append(1) or original(*a, **k)
+        original = analysis._analyze_uncached
+        analysis._analyze_uncached = lambda *a, **k: calls.append(1) or original(*a, **k)
         t1 = time.perf_counter()
         env = gym.make("user_plants:FreshTextbook-v0")
         env.reset(seed=0)
@@ -248,3 +250,61 @@ def test_tutorial_in_the_docs_runs(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines()[0] == "Matrix([[-2*y**4 - y**2]]) 3 0.25"
+
+
+def _vector_rollout(plant, seed: int = 3, steps: int = 40) -> np.ndarray:
+    """Observations of a user plant's batched env under a fixed action pattern (module level: picklable)."""
+    from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+
+    env = EventTriggeredVectorEnv(plant, num_envs=4, horizon=1.0)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for k in range(steps):
+        obs, *_ = env.step(np.array([k % 2, 1, 0, k % 3 == 0], dtype=np.int64))
+        out.append(obs)
+    return np.array(out)
+
+
+def test_unregistered_plant_object_works_everywhere():
+    """A plant made by define_plant and never registered: rules, the evaluator, the envs."""
+    from etc_gym.baselines import make_rule
+    from etc_gym.envs.etc_env import EventTriggeredEnv
+    from etc_gym.evaluation import evaluate
+
+    plant = _define("never_registered")
+    assert "never_registered" not in get_plant.__globals__["REGISTRY"].names()
+    result = evaluate(make_rule("sigma_sf", plant), "reference")
+    assert result.plant == "never_registered" and result.aggregate["episodes"] == 10
+    assert result.aggregate["failures"] == 0
+    # The paper's rule updates far less often than every check period (5 s at 50 ms: 100 checks).
+    assert result.aggregate["updates_mean"] < 50
+    env = EventTriggeredEnv(plant)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+
+
+def test_user_plant_vector_env_in_a_spawned_worker():
+    """The plant pickles by value: a spawned process (no registration there) steps the same env."""
+    import multiprocessing
+
+    plant = _define("spawned_textbook")
+    here = _vector_rollout(plant)
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        there = pool.apply(_vector_rollout, (plant,))
+    np.testing.assert_array_equal(here, there)
+
+
+def test_user_plant_vector_env_in_a_ray_worker():
+    ray = pytest.importorskip("ray")
+    plant = _define("ray_textbook")
+    here = _vector_rollout(plant)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    # Ray's workers cannot import this test module: ship its functions by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+    try:
+        there = ray.get(ray.remote(_vector_rollout).remote(plant))
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        ray.shutdown()
+    np.testing.assert_array_equal(here, there)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -21,8 +22,10 @@ IDS = list(etc_gym.ENV_IDS)
 @pytest.mark.parametrize("env_id", IDS)
 def test_make_and_both_env_checkers(env_id):
     env = gym.make(env_id)
-    gym_check_env(env.unwrapped, skip_render_check=True)
-    sb3_check_env(env.unwrapped, warn=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an unexpected checker warning fails the test
+        gym_check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env.unwrapped, warn=True)
     env.close()
 
 
@@ -158,7 +161,7 @@ def test_bad_action_is_rejected(action):
         ({"sigma": -0.1}, "sigma must be a positive"),
         ({"manifold_order": 1}, "manifold_order must be an integer >= 2"),
         ({"plant": "cartpole"}, "unknown plant 'cartpole'; known plants: \\['example1', 'example2', 'mip'"),
-        ({"not_an_option": 1}, "unexpected keyword argument"),
+        ({"not_an_option": 1}, r"unknown environment setting\(s\) \['not_an_option'\]; allowed: \['dt', 'horizon'"),
     ],
 )
 def test_bad_constructor_arguments(kwargs, match):
@@ -172,7 +175,7 @@ def test_bad_constructor_arguments(kwargs, match):
         ({"initial_state": [0.1, 0.0, 0.0]}, "must have shape \\(2,\\)"),
         ({"initial_state": [0.9, 0.0]}, "outside the domain"),
         ({"initial_state": [np.nan, 0.0]}, "must be finite"),
-        ({"initial_set": "nope"}, "unknown initial_set 'nope'.*allowed: \\['paper'\\]"),
+        ({"initial_set": "nope"}, "unknown initial_set 'nope'.*allowed: \\['paper', 'reference'\\]"),
         ({"initial_set": "paper", "index": 10}, "index must be an integer in \\[0, 9\\]"),
         ({"seed_me": 1}, "unknown reset option.*allowed"),
     ],

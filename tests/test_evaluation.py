@@ -10,8 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from baselines import make_rule
-from baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
+from etc_gym.baselines import make_rule
+from etc_gym.baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
+from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation import EpisodeRecord, aggregate_metrics, episode_metrics, evaluate, resolve_initial_states
 from etc_gym.plants import get_plant
 
@@ -76,7 +77,7 @@ def test_aggregate_pools_intervals_and_counts():
 def test_time_triggered_run_through_env_counts_by_hand(ex1):
     """dt = 3 ms, period 12 ms, horizon 0.3 s: 100 check instants, updates at steps 4, 8, ..., 96
     plus the initial one = 25 updates, every interval exactly 12 ms."""
-    result = evaluate(TimeTriggered(ex1, 0.012), ex1, "paper", horizon=0.3, dt=0.003)
+    result = evaluate(TimeTriggered(ex1, 0.012), "paper", plant=ex1, config=EnvConfig(horizon=0.3, dt=0.003))
     for ep, rec in zip(result.episodes, result.records):
         assert ep.steps == 100
         assert ep.updates == 25
@@ -86,21 +87,21 @@ def test_time_triggered_run_through_env_counts_by_hand(ex1):
 
 
 def test_always_and_never(ex1):
-    always = evaluate(AlwaysUpdate(ex1), ex1, "paper", horizon=0.3)
+    always = evaluate(AlwaysUpdate(ex1), "paper", plant=ex1, config=EnvConfig(horizon=0.3))
     for ep in always.episodes:
         assert ep.updates == 100  # one per check instant (the one at t_0 is the initial update)
         assert ep.cost_ratio == pytest.approx(1.0)
         assert ep.inter_event_min == pytest.approx(0.003) and ep.zeno_run == 99
-    never = evaluate(NeverUpdate(ex1), ex1, "paper", horizon=0.3)
+    never = evaluate(NeverUpdate(ex1), "paper", plant=ex1, config=EnvConfig(horizon=0.3))
     assert all(ep.updates == 1 and ep.inter_event_count == 0 for ep in never.episodes)
 
 
 def test_batched_and_single_evaluation_agree(ex1):
     rule = make_rule("sigma_sf", ex1)
-    starts = ex1.spec.initial_sets["paper"][:3]
-    batched = evaluate(rule, ex1, starts, horizon=1.0)
+    starts = ex1.initial_set("paper")[:3]
+    batched = evaluate(rule, starts, plant=ex1, config=EnvConfig(horizon=1.0))
     for i, x0 in enumerate(starts):
-        single = evaluate(rule, ex1, x0[None, :], horizon=1.0)
+        single = evaluate(rule, x0[None, :], plant=ex1, config=EnvConfig(horizon=1.0))
         np.testing.assert_allclose(single.records[0].event_times, batched.records[i].event_times, atol=1e-12)
         a, b = single.episodes[0], batched.episodes[i]
         assert a.updates == b.updates and a.violations == b.violations and a.failed == b.failed
@@ -126,7 +127,7 @@ class _LearnedLike:
 def test_any_sb3_like_policy_and_episodes_ending_at_different_times(ex1):
     policy = _LearnedLike()
     starts = np.array([[0.1, 0.0], [0.05, 0.05]])
-    result = evaluate(policy, ex1, starts, horizon=0.06, reference=False)
+    result = evaluate(policy, starts, plant=ex1, config=EnvConfig(horizon=0.06), reference=False)
     assert policy.calls[0][1].all() and not policy.calls[1][1].any()
     assert all(shape == (2, 8) for shape, _ in policy.calls)
     assert result.policy == {"policy": "_LearnedLike"}
@@ -134,12 +135,14 @@ def test_any_sb3_like_policy_and_episodes_ending_at_different_times(ex1):
     # S_1 at different times, the third lasts the horizon; the batch shrinks as episodes end and
     # each episode matches its own single run.
     starts = np.array([[0.4, 0.16], [0.05, 0.05], [0.1, 0.0]])
-    result = evaluate(NeverUpdate(ex1), ex1, starts, horizon=3.0, reference=False)
+    result = evaluate(NeverUpdate(ex1), starts, plant=ex1, config=EnvConfig(horizon=3.0), reference=False)
     durations = [ep.duration for ep in result.episodes]
     assert len(set(durations)) == 3
     assert [ep.failed for ep in result.episodes] == [True, True, False]
     for i, x0 in enumerate(starts):
-        single = evaluate(NeverUpdate(ex1), ex1, x0[None], horizon=3.0, reference=False).episodes[0]
+        single = evaluate(
+            NeverUpdate(ex1), x0[None], plant=ex1, config=EnvConfig(horizon=3.0), reference=False
+        ).episodes[0]
         assert single.duration == durations[i] and single.cost == pytest.approx(result.episodes[i].cost, rel=1e-12)
 
 
@@ -156,7 +159,7 @@ def test_initial_state_forms(ex1):
     with pytest.raises(ValueError, match="must be positive"):
         resolve_initial_states(ex1, 0)
     with pytest.raises(ValueError, match="outside the domain"):
-        evaluate(NeverUpdate(ex1), ex1, np.array([[0.9, 0.0]]), horizon=0.1)
+        evaluate(NeverUpdate(ex1), np.array([[0.9, 0.0]]), plant=ex1, config=EnvConfig(horizon=0.1))
 
 
 def test_bad_actions_and_policy(ex1):
@@ -165,15 +168,19 @@ def test_bad_actions_and_policy(ex1):
             return np.full(obs.shape[0], 2), None
 
     with pytest.raises(ValueError, match="actions must be 0"):
-        evaluate(Bad(), ex1, "paper", horizon=0.1)
+        evaluate(Bad(), "paper", plant=ex1, config=EnvConfig(horizon=0.1))
     with pytest.raises(TypeError, match="predict"):
-        evaluate(object(), ex1, "paper", horizon=0.1)
-    with pytest.raises(ValueError, match="env_kwargs"):
-        evaluate(NeverUpdate(ex1), ex1, "paper", env_kwargs={"dt": 0.1})
+        evaluate(object(), "paper", plant=ex1, config=EnvConfig(horizon=0.1))
+    with pytest.raises(ValueError, match="acts on plant"):  # a rule of Example 1 on Example 2
+        evaluate(NeverUpdate(ex1), "paper", plant=get_plant("example2"), config=EnvConfig(horizon=0.1))
+    with pytest.raises(ValueError, match="say which plant"):  # a policy with no plant of its own
+        evaluate(Bad(), "paper", config=EnvConfig(horizon=0.1))
+    with pytest.raises(ValueError, match="unknown environment setting"):
+        EnvConfig.from_kwargs({"plant": "example1"})
 
 
 def test_table_json_csv(ex1, tmp_path):
-    result = evaluate(make_rule("sigma_sf", ex1), ex1, "paper", horizon=0.5)
+    result = evaluate(make_rule("sigma_sf", ex1), "paper", plant=ex1, config=EnvConfig(horizon=0.5))
     text = result.table()
     assert "IET min [ms]" in text and text.count("\n") == 12
     path = result.to_json(tmp_path / "sub" / "r.json")

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from baselines import make_rule
-from baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
+from etc_gym.baselines import make_rule
+from etc_gym.baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.integrator import solve_ivp_held
 from etc_gym.evaluation import evaluate
-from etc_gym.exact_events import evaluate_exact, simulate_exact
+from etc_gym.evaluation.continuous import evaluate_exact, simulate_exact
 from etc_gym.plants import get_plant
-from etc_gym.simulate import solve_ivp_held
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +23,7 @@ def test_example1_paper_rule_no_failures_no_stability_violations(ex1):
     """Proposition second_new_proposition: under |e_v| >= sigma (|w| + |y|^4), sigma = 1/16, V
     decreases along every trajectory from the paper's ten starts (6 s here; the reproduction runs
     the paper's 25 s)."""
-    result = evaluate_exact(make_rule("sigma_sf", ex1), ex1, "paper", horizon=6.0, reference=False)
+    result = evaluate_exact(make_rule("sigma_sf", ex1), "paper", plant=ex1, horizon=6.0, reference=False)
     agg = result.aggregate
     assert agg["episodes"] == 10
     assert agg["failures"] == 0
@@ -58,7 +59,7 @@ def test_exact_events_are_zero_crossings_bracketed_by_check_instants(ex1):
     x_event = solve_ivp_held(ex1, x0, u0, t1)
     assert abs(rule.trigger_function(x_event[None], x0[None], np.array([t1]))[0]) < 1e-9
     dt = 1e-4
-    sampled = evaluate(rule, ex1, x0[None], horizon=0.2, dt=dt, reference=False)
+    sampled = evaluate(rule, x0[None], plant=ex1, config=EnvConfig(horizon=0.2, dt=dt), reference=False)
     ts = sampled.records[0].event_times[1]
     assert t1 - 1e-9 <= ts <= t1 + dt + 1e-9
 
@@ -86,7 +87,7 @@ def test_always_is_continuous_control_and_never_holds(ex1):
 
 
 def test_result_structure_and_reference(ex1, tmp_path):
-    result = evaluate_exact(make_rule("sigma_sf", ex1), ex1, "paper", horizon=0.5)
+    result = evaluate_exact(make_rule("sigma_sf", ex1), "paper", plant=ex1, horizon=0.5)
     assert result.mode == "continuous"
     assert all(0.9 < ep.cost_ratio < 1.1 for ep in result.episodes)
     result.to_json(tmp_path / "x.json")
@@ -99,5 +100,5 @@ def test_learned_policy_rejected_for_continuous_monitoring(ex1):
         def predict(self, obs, state=None, episode_start=None, deterministic=True):
             return np.zeros(len(obs), dtype=int), None
 
-    with pytest.raises(TypeError, match="trigger_function"):
+    with pytest.raises(TypeError, match="declares monitoring"):
         simulate_exact(Learned(), ex1, np.array([0.1, 0.0]), horizon=0.1)

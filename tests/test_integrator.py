@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from etc_gym.envs.etc_env import EventTriggeredEnv
-from etc_gym.simulate import solve_ivp_held
+from etc_gym.envs.integrator import solve_ivp_held
 
 # Relative error bound per episode (max over the episode, relative to the state's scale).
 TOLERANCE = {"example1": 1e-8, "example2": 1e-7, "mip": 1e-7}

@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
+from etc_gym.baselines.liss import estimate_liss_constants, inter_event_bounds, perturbations
 from etc_gym.plants import get_plant
-from etc_gym.theory.liss import estimate_liss_constants, inter_event_bounds, perturbations
 
 
 def test_example1_perturbations_match_hand_derivation():

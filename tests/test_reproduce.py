@@ -9,7 +9,8 @@ import math
 
 import pytest
 
-from etc_gym.reproduce import main, reproduce
+from etc_gym.cli import main as cli_main
+from etc_gym.experiments.reproduce import main, reproduce
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +31,17 @@ def test_quick_reproduction_writes_table_numbers_and_figures(quick):
     rows = list(csv.reader((out / "reproduction.csv").open()))
     assert rows[0] == ["figure", "quantity", "paper", "ours", "note"]
     assert len(rows) == len(summary["rows"]) + 1
-    assert len(summary["figures"]) == 13
+    # every figure named in the summary exists, is a PNG, and is not an empty canvas; no other
+    # PNG is left in the folder unnamed
+    assert summary["figures"] and data["figures"] == summary["figures"]
+    assert len(set(summary["figures"])) == len(summary["figures"])
     for fig in summary["figures"]:
-        assert (out / fig).stat().st_size > 5000  # a real PNG, not an empty canvas
+        path = out / fig
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+        assert path.stat().st_size > 5000, fig  # a real plot, not an empty canvas
+    assert {p.name for p in out.rglob("*.png")} == set(summary["figures"])
+    # every run of the table is on disk
+    assert {p.stem for p in (out / "runs").glob("*.json")} == {k.replace("^", "") for k in summary["runs"]}
     assert not list(out.rglob("*.tmp*"))
     # the paper's values sit beside ours
     by_quantity = {r["quantity"]: r for r in summary["rows"]}
@@ -51,7 +60,21 @@ def test_table_values_come_from_the_runs(quick):
     assert (out / "runs" / "ex1_event.json").exists()
 
 
-def test_cli_rejects_bad_workers(capsys):
-    with pytest.raises(SystemExit):
-        main(["--workers", "0"])
-    assert "--workers" in capsys.readouterr().err
+def test_cli_rejects_bad_workers(capsys, tmp_path):
+    argv = ["--workers", "0", "--out", str(tmp_path / "never")]
+    with pytest.raises(SystemExit) as exit_info:  # the subcommand's own parser exits (argparse)
+        main(argv)
+    assert exit_info.value.code == 2
+    assert cli_main(["reproduce", *argv]) == 2  # the command line returns the exit code
+    err = capsys.readouterr().err
+    assert err.count("error:") == 2 and "--workers" in err
+    assert not (tmp_path / "never").exists()
+
+
+def test_cli_writes_the_table_without_plots(tmp_path, capsys):
+    out = tmp_path / "noplots"
+    assert cli_main(["reproduce", "--quick", "--workers", "1", "--no-plots", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    data = json.loads((out / "reproduction.json").read_text())
+    assert data["quick"] is True and data["figures"] == [] and not list(out.rglob("*.png"))
+    assert all(row["quantity"] in printed for row in data["rows"])

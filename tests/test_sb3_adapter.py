@@ -14,6 +14,7 @@ import etc_gym
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.sb3_adapter import EventTriggeredSB3VecEnv, make_sb3_vec_env
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+from etc_gym.plants import get_plant
 
 
 @pytest.mark.parametrize("env_id", list(etc_gym.ENV_IDS))
@@ -59,6 +60,33 @@ def test_adapter_needs_same_step_autoreset_and_known_info_keys():
     single = gym.make("etc_gym/CenterManifoldExample2-v0").unwrapped
     assert venv.venv.autoreset_mode is AutoresetMode.SAME_STEP and venv.venv.plant.name == "example2"
     assert venv.get_attr("dt") == [single.dt] * 3
+
+
+def test_adapter_takes_a_plant_object_a_name_or_a_gymnasium_id_alike():
+    """A Plant object, its name and its registered id give the same batched episodes."""
+    plant = get_plant("example2")
+    venvs = [
+        make_sb3_vec_env(p, 3, seed=4, horizon=0.1)
+        for p in (plant, "example2", "etc_gym/CenterManifoldExample2-v0", "etc_gym:etc_gym/CenterManifoldExample2-v0")
+    ]
+    assert venvs[0].venv.plant is plant  # the object itself, not a copy looked up by name
+    assert all(v.venv.plant.fingerprint == plant.fingerprint for v in venvs)
+    first = venvs[0].reset()
+    for venv in venvs[1:]:
+        assert np.array_equal(venv.reset(), first)
+    rng = np.random.default_rng(2)
+    for _ in range(25):  # across an autoreset (the horizon is 0.1 s)
+        actions = rng.integers(0, 2, size=3)
+        expected = venvs[0].step(actions)
+        for venv in venvs[1:]:
+            got = venv.step(actions)
+            for x, y in zip(expected[:3], got[:3]):
+                assert np.array_equal(x, y)
+    # The plant is not an environment setting: EnvConfig refuses unknown names, listing the allowed ones.
+    with pytest.raises(ValueError, match="unknown environment setting"):
+        make_sb3_vec_env(plant, 2, manifold_orders=4)
+    with pytest.raises(TypeError, match="Plant or a plant name"):
+        make_sb3_vec_env(3.5, 2)
 
 
 def _evaluate(model: PPO, env_kwargs: dict, deterministic: bool, episodes: int = 6) -> tuple[float, float, int]:

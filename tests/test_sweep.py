@@ -13,12 +13,15 @@ import math
 
 import pytest
 
-from etc_gym import sweep
-from etc_gym.sweep import Trial, expand_grid, merge_records, run_trials
+from etc_gym.experiments import sweep
+from etc_gym.experiments.sweep import Trial, expand_grid, merge_records, run_trial, run_trials
+from etc_gym.plants import get_plant
 
 PAPER_SIGMA_EXAMPLE1 = 1.0 / 16.0  # the paper's Example 1 threshold (section "Simulations")
 HORIZON = 1.0
 EVAL_STATES = 0  # the paper's set only
+EXAMPLE1 = get_plant("example1")
+EXAMPLE2 = get_plant("example2")
 TINY_PPO = {
     "n_envs": 2,
     "n_steps": 64,
@@ -31,7 +34,7 @@ TINY_PPO = {
 
 def _tiny_grid() -> list[Trial]:
     return expand_grid(
-        ["example1"],
+        [EXAMPLE1],
         rules=["sigma_sf"],
         sigma_factors=[0.5, 2.0],
         seeds=[0, 1],
@@ -45,7 +48,15 @@ def _tiny_grid() -> list[Trial]:
 
 def _failing_trial() -> Trial:
     # A negative threshold passes the grid object but the rule rejects it when the trial runs.
-    return Trial("analytic", "example1", rule="sigma_sf", sigma=-1.0, horizon=HORIZON, eval_states=EVAL_STATES)
+    return Trial(
+        "analytic",
+        "example1",
+        model=EXAMPLE1.fingerprint,
+        rule="sigma_sf",
+        sigma=-1.0,
+        horizon=HORIZON,
+        eval_states=EVAL_STATES,
+    )
 
 
 TRIALS = [*_tiny_grid(), _failing_trial()]
@@ -54,7 +65,7 @@ TRIALS = [*_tiny_grid(), _failing_trial()]
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep_local")
-    return out, run_trials(TRIALS, out, backend="local", workers=2, progress=False)
+    return out, run_trials(TRIALS, [EXAMPLE1], out, backend="local", workers=2, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +92,10 @@ def _same(a, b) -> bool:
 
 # -- the grid ------------------------------------------------------------------------------------
 def test_grid_is_plants_x_rules_x_sigmas_plus_plants_x_costs_x_seeds():
-    from agents import get_hyperparams
+    from etc_gym.agents import get_hyperparams
 
     trials = expand_grid(
-        ["example1", "example2"],
+        [EXAMPLE1, EXAMPLE2],
         seeds=[0, 1, 2],
         update_cost_factors=[1.0, 10.0],
         rules=["sigma_sf"],
@@ -115,6 +126,9 @@ def test_grid_is_plants_x_rules_x_sigmas_plus_plants_x_costs_x_seeds():
     )
     assert all(t.timesteps == 100 for t in ppo)
     assert len({t.trial_id for t in trials}) == len(trials)
+    # every trial carries the fingerprint of its plant's model
+    plants = {"example1": EXAMPLE1, "example2": EXAMPLE2}
+    assert all(t.model == plants[t.plant].fingerprint and t.model for t in trials)
 
 
 def test_trial_ids_are_stable_and_cover_every_setting():
@@ -126,6 +140,7 @@ def test_trial_ids_are_stable_and_cover_every_setting():
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, horizon=2.0),
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, eval_states=3),
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, hyperparams={"n_envs": 2}),
+        Trial("ppo", "example1", model="another model", seed=0, update_cost=0.01, timesteps=100),
     ]
     assert a.trial_id not in {t.trial_id for t in changed}
 
@@ -133,18 +148,40 @@ def test_trial_ids_are_stable_and_cover_every_setting():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"plants": ["nope"], "rules": ["sigma_sf"], "sigma_factors": [1.0]}, "known plants"),
-        ({"plants": ["example1"], "rules": ["sigma_sf"], "sigma_factors": [0.0]}, "sigma_factors"),
-        ({"plants": ["example1"], "rules": ["sigma_sf"]}, "sigma"),
-        ({"plants": ["example1"]}, "empty"),
-        ({"plants": ["example1"], "update_costs": [-1.0]}, "update_costs"),
-        ({"plants": ["example1"], "update_costs": [0.1], "hyperparams": {"n_env": 2}}, "unknown hyperparameter"),
-        ({"plants": ["example1"], "update_costs": [0.1], "seeds": [1, 1]}, "distinct"),
+        ({"plants": [], "rules": ["sigma_sf"], "sigma_factors": [1.0]}, "at least one plant"),
+        ({"plants": [EXAMPLE1], "rules": ["sigma_sf"], "sigma_factors": [0.0]}, "sigma_factors"),
+        ({"plants": [EXAMPLE1], "rules": ["sigma_sf"]}, "sigma"),
+        ({"plants": [EXAMPLE1]}, "empty"),
+        ({"plants": [EXAMPLE1], "update_costs": [-1.0]}, "update_costs"),
+        ({"plants": [EXAMPLE1], "update_costs": [0.1], "hyperparams": {"n_env": 2}}, "unknown hyperparameter"),
+        ({"plants": [EXAMPLE1], "update_costs": [0.1], "seeds": [1, 1]}, "distinct"),
     ],
 )
 def test_bad_grids_are_refused_with_a_clear_message(kwargs, message):
     with pytest.raises(ValueError, match=message):
         expand_grid(**kwargs)
+
+
+def test_grid_takes_plant_objects_not_names():
+    # Names are resolved at the edge (the command line, get_plant); the grid takes Plant objects.
+    with pytest.raises(TypeError, match="Plant"):
+        expand_grid(["example1"], rules=["sigma_sf"], sigma_factors=[1.0])
+
+
+def test_a_trial_refuses_a_plant_of_another_name_or_model():
+    ok = Trial("analytic", "example1", model=EXAMPLE1.fingerprint, rule="sigma_sf", sigma=0.05, horizon=0.1)
+    for trial, plant in [
+        (ok, EXAMPLE2),  # another plant
+        (Trial(**(ok.to_dict() | {"model": "another model"})), EXAMPLE1),  # same name, another model
+    ]:
+        record = run_trial(trial, plant)
+        assert record["status"] == "failed" and "is for plant 'example1'" in record["error"]
+    assert run_trial(ok, EXAMPLE1)["status"] == "ok"
+
+
+def test_run_trials_needs_the_plant_object_of_every_trial(tmp_path):
+    with pytest.raises(ValueError, match="no plant object"):
+        run_trials(_tiny_grid(), [EXAMPLE2], tmp_path, progress=False)
 
 
 # -- running, failures, resuming ----------------------------------------------------------------------
@@ -164,14 +201,14 @@ def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
 def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_sweep):
     """What a worker process reports equals the evaluator run here: the analytic rule at the trial's
     sigma, and the PPO trial's saved best trigger, on the PPO pipeline's held-out test states."""
-    from agents import comparison_initial_states, load_trigger
-    from baselines import make_rule
+    from etc_gym.agents import comparison_initial_states, load_trigger
+    from etc_gym.baselines import make_rule
+    from etc_gym.envs.config import EnvConfig
     from etc_gym.evaluation import evaluate
-    from etc_gym.plants import get_plant
 
     out, result = local_sweep
-    plant = get_plant("example1")
-    states = comparison_initial_states("example1", EVAL_STATES)
+    plant = EXAMPLE1
+    states = comparison_initial_states(plant, EVAL_STATES)
     assert len(states) == 10  # the paper's ten initial conditions of Example 1
     kinds = set()
     for record in result.records:
@@ -181,10 +218,10 @@ def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_swe
         if trial.kind == "analytic":
             policy = make_rule("sigma_sf", plant, sigma=trial.sigma)
         else:
-            policy = load_trigger(out / "trials" / trial.trial_id / "run" / "best_trigger.zip", plant="example1")
+            policy = load_trigger(out / "trials" / trial.trial_id / "run" / "best_trigger.zip", plant=plant)
             assert record["details"]["timesteps_trained"] >= trial.timesteps
         kinds.add(trial.kind)
-        direct = evaluate(policy, plant, states, horizon=HORIZON)
+        direct = evaluate(policy, states, config=EnvConfig(horizon=HORIZON))
         for name in sweep.METRICS:
             expected = direct.aggregate[name]
             got = record["metrics"][name]
@@ -196,7 +233,7 @@ def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep
     out, first = local_sweep
     ok_ids = [r["trial_id"] for r in first.records if r["status"] == "ok"]
     stamps = {i: (out / "trials" / f"{i}.json").stat().st_mtime_ns for i in ok_ids}
-    again = run_trials(TRIALS, out, backend="local", workers=1, progress=False)
+    again = run_trials(TRIALS, [EXAMPLE1], out, backend="local", workers=1, progress=False)
     assert again.skipped == ok_ids
     assert again.ran == [_failing_trial().trial_id]
     assert {i: (out / "trials" / f"{i}.json").stat().st_mtime_ns for i in ok_ids} == stamps
@@ -205,7 +242,7 @@ def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep
 
 def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, tmp_path):
     _, local = local_sweep
-    result = run_trials(TRIALS, tmp_path, backend="ray", progress=False)
+    result = run_trials(TRIALS, [EXAMPLE1], tmp_path, backend="ray", progress=False)
     assert [r["trial_id"] for r in result.failed] == [_failing_trial().trial_id], [r["error"] for r in result.failed]
     local_rows, ray_rows = merge_records(local.records), merge_records(result.records)
     assert len(local_rows) == len(ray_rows) == len(TRIALS) - 1  # the two PPO seeds share a row

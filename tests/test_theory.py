@@ -55,13 +55,13 @@ def test_example1_theory_numbers():
     assert plant.sigma_bound_sigma_sf == pytest.approx(1 / 8, rel=1e-12)
     # trig_4_simple: lmin(Q) / (4 |P B K1|) = 2 / 8 = 1/4.
     assert plant.sigma_bound_trig_4_simple == pytest.approx(1 / 4, rel=1e-12)
-    assert plant.paper_sigma <= plant.sigma_bound_sigma_sf
+    assert plant.reference_sigma <= plant.sigma_bound_sigma_sf
 
 
 def test_example1_exact_manifold_from_the_series_solver():
     """Solving eq. partial to order 8 gives v = y^2 with every higher coefficient zero."""
+    from etc_gym.plants import analyze
     from etc_gym.plants.example1 import example1_spec
-    from etc_gym.plants.symbolic import analyze
 
     a = analyze(example1_spec(), 8)
     y = a.y_symbols[0]
@@ -73,8 +73,8 @@ def test_example1_exact_manifold_from_the_series_solver():
 
 
 def test_example2_manifold_matches_paper_and_reduced_dynamics_to_order_7():
+    from etc_gym.plants import analyze
     from etc_gym.plants.example2 import example2_spec
-    from etc_gym.plants.symbolic import analyze
 
     a = analyze(example2_spec(), 7)
     y = a.y_symbols[0]
@@ -105,7 +105,7 @@ def test_example2_sigma_bound_and_poles():
     b2k1 = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, -4.0]])
     expected = 0.5 * 1.0 / (2 * np.linalg.norm(p_hand @ b2k1[:, 1:], 2)) * math.sqrt(eig[0] / eig[1])
     assert get_plant("example2").sigma_bound_sigma_sf == pytest.approx(expected, rel=1e-12)
-    assert get_plant("example2").paper_sigma <= expected
+    assert get_plant("example2").reference_sigma <= expected
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from gymnasium.vector import AutoresetMode
 import etc_gym
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+from etc_gym.plants import get_plant
 
 IDS = list(etc_gym.ENV_IDS)
 PLANT = etc_gym.PLANT_OF_ID
@@ -144,7 +145,7 @@ def test_seeding_follows_sync_vector_env():
 def test_reset_options_apply_to_every_sub_env():
     native = EventTriggeredVectorEnv("example1", num_envs=4)
     obs, info = native.reset(seed=0, options={"initial_set": "paper", "index": 3})
-    x0 = native.plant.spec.initial_sets["paper"][3]
+    x0 = native.plant.initial_set("paper")[3]
     assert np.array_equal(native.state, np.tile(x0, (4, 1)))
     assert np.allclose(info["lyapunov"], native.plant.lyapunov(x0)) and info["_lyapunov"].all()
     with pytest.raises(ValueError, match="initial_set"):
@@ -189,3 +190,26 @@ def test_substeps_and_single_env_agree_with_batched_rows():
             assert info["lyapunov_after"][i] == inf["lyapunov_after"]
             if term or trunc:
                 env.reset()
+
+
+def test_a_plant_object_and_its_name_give_the_same_episodes():
+    """The env takes a Plant object (used as is) or a name; manifold_order picks the order of h^a."""
+    plant = get_plant("example2")
+    by_object = EventTriggeredVectorEnv(plant, num_envs=3, horizon=0.1)
+    by_name = EventTriggeredVectorEnv("example2", num_envs=3, horizon=0.1)
+    assert by_object.plant is plant and by_name.plant.fingerprint == plant.fingerprint
+    assert_identical(by_object.reset(seed=4), by_name.reset(seed=4))
+    for t, actions in enumerate(action_sequence(3, 30, 5)):
+        assert_identical(by_object.step(actions), by_name.step(actions), f"step {t}")
+    # another order of the approximate manifold: the same for an object and a name
+    order = 4 if plant.manifold_order != 4 else 6
+    other = EventTriggeredVectorEnv(plant, num_envs=2, manifold_order=order)
+    assert other.plant.manifold_order == order and other.plant.fingerprint != plant.fingerprint
+    single = EventTriggeredEnv("example2", manifold_order=order)
+    assert single.plant.fingerprint == other.plant.fingerprint
+    obs, _ = other.reset(seed=9)
+    assert np.array_equal(obs[0], single.reset(seed=9)[0])
+    with pytest.raises(TypeError, match="Plant or a plant name"):
+        EventTriggeredVectorEnv(42, num_envs=2)
+    with pytest.raises(ValueError, match="unknown environment setting"):
+        EventTriggeredVectorEnv(plant, num_envs=2, plant_name="example2")

@@ -8,7 +8,7 @@ periods below ln 3 s), so the target (at most half the paper's updates, ``J`` wi
 leaves room for a learned trigger.
 """
 
-from agents.hyperparams.base import PPOHyperparams
+from etc_gym.agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="example1",

@@ -6,7 +6,7 @@ mean inter-event time ~28 ms; time-triggered control with a 0.5 s period is stil
 ``J`` within 1 % (measured at 10 ms).
 """
 
-from agents.hyperparams.base import PPOHyperparams
+from etc_gym.agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="example2",

@@ -6,7 +6,7 @@ at almost every check instant (about 24800 updates).  Episodes are long (25000 s
 training uses a coarser check period and shorter episodes.
 """
 
-from agents.hyperparams.base import PPOHyperparams
+from etc_gym.agents.hyperparams.base import PPOHyperparams
 
 HYPERPARAMS = PPOHyperparams(
     plant="mip",

@@ -1,24 +1,23 @@
 """The one batched update-or-hold step shared by the single env, the vector env and the evaluator.
 
-State of a batch of ``B`` episodes (:class:`BatchState`), configuration validated in one place
-(:class:`EnvConfig`), and :func:`step_batch`, a pure function of both and the actions.
+:class:`EventTriggeredCore` holds a plant and a resolved :class:`~etc_gym.envs.config.EnvConfig`;
+:meth:`EventTriggeredCore.step` advances a :class:`BatchState` (the mutable state of ``B``
+episodes) by one check period in place and returns a :class:`StepOutput`.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.integrator import integrate_held_unchecked
 from etc_gym.envs.observation import ObservationCodec
-from etc_gym.plants import get_plant
 from etc_gym.plants.numeric import Plant
-from etc_gym.simulate import _integrate_held
 
 __all__ = [
-    "EnvConfig",
     "BatchState",
     "StepOutput",
     "EventTriggeredCore",
@@ -32,63 +31,6 @@ REWARD_TERMS = ("update", "state", "failure")
 
 RESET_OPTIONS = ("initial_state", "initial_set", "index")
 """Keys accepted in ``reset(options=...)`` by every environment."""
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Every setting of an event-triggered environment, validated in one place.
-
-    :param plant: plant name (``"example1"``, ``"example2"``, ``"mip"`` or a registered user plant).
-    :param dt: check period in seconds (plant default if None).
-    :param horizon: episode length in seconds (plant default if None).
-    :param substeps: RK4 steps per check period.
-    :param update_cost: reward cost of one control update.
-    :param state_cost: weight of ``int |x|^2 dt`` in the reward.
-    :param failure_penalty: reward cost of leaving the domain.
-    :param manifold_order: order of ``h^a`` (plant default if None); the exact manifold is used
-        for ``V`` and the threshold wherever it is known.
-    :param sigma: threshold parameter of the paper's rule reported in ``info`` (paper's value if None).
-    :param violation_tolerance: relative tolerance: a step violates stability when
-        ``V_after > V_before (1 + tol) + 1e-12``.
-    """
-
-    plant: str = "example1"
-    dt: float | None = None
-    horizon: float | None = None
-    substeps: int = 1
-    update_cost: float = 0.01
-    state_cost: float = 1.0
-    failure_penalty: float = 10.0
-    manifold_order: int | None = None
-    sigma: float | None = None
-    violation_tolerance: float = 1e-6
-
-    def __post_init__(self) -> None:
-        for name in ("dt", "horizon", "sigma"):
-            value = getattr(self, name)
-            if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0):
-                raise ValueError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
-        if not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
-            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
-        for name in ("update_cost", "state_cost", "failure_penalty", "violation_tolerance"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
-        if self.manifold_order is not None and (
-            not isinstance(self.manifold_order, (int, np.integer)) or self.manifold_order < 2
-        ):
-            raise ValueError(f"manifold_order must be an integer >= 2 or None, got {self.manifold_order!r}")
-
-    def resolved(self, plant: Plant) -> EnvConfig:
-        """This configuration with the plant's defaults filled in."""
-        spec = plant.spec
-        return replace(
-            self,
-            dt=float(spec.dt if self.dt is None else self.dt),
-            horizon=float(spec.horizon if self.horizon is None else self.horizon),
-            manifold_order=plant.manifold_order,
-            sigma=float(plant.paper_sigma if self.sigma is None else self.sigma),
-        )
 
 
 @dataclass
@@ -159,16 +101,22 @@ def _update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
 class EventTriggeredCore:
     """Plant, configuration and the batched step function.
 
-    :param config: validated settings (:class:`EnvConfig`).
+    :param plant: the plant.
+    :param config: settings (:class:`~etc_gym.envs.config.EnvConfig`; the plant's task
+        defaults fill those left None).
     """
 
-    def __init__(self, config: EnvConfig) -> None:
-        plant = get_plant(config.plant, config.manifold_order)
+    def __init__(self, plant: Plant, config: EnvConfig | None = None) -> None:
+        if not isinstance(plant, Plant):
+            raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
+        config = EnvConfig() if config is None else config
+        if not isinstance(config, EnvConfig):
+            raise TypeError(f"config must be an EnvConfig, got {type(config).__name__}")
         self.plant = plant
         self.config = config.resolved(plant)
-        self.dt = self.config.dt
-        self.horizon = self.config.horizon
-        self.max_steps = int(math.ceil(self.horizon / self.dt - 1e-9))
+        self.dt: float = float(self.config.dt)  # type: ignore[arg-type]
+        self.horizon: float = float(self.config.horizon)  # type: ignore[arg-type]
+        self.max_steps = self.config.max_steps
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
 
@@ -212,11 +160,12 @@ class EventTriggeredCore:
                 raise ValueError("give either 'initial_state' or 'initial_set' (with optional 'index'), not both")
             return self.check_initial_state(options["initial_state"])
         if "initial_set" in options:
-            sets = self.plant.spec.initial_sets
             name = options["initial_set"]
-            if name not in sets:
-                raise ValueError(f"unknown initial_set {name!r} for plant {self.plant.name!r}; allowed: {sorted(sets)}")
-            rows = np.asarray(sets[name])
+            sets = self.plant.task.initial_sets
+            if not isinstance(name, str) or (name not in sets and name != "reference"):
+                allowed = sorted({*sets, "reference"})
+                raise ValueError(f"unknown initial_set {name!r} for plant {self.plant.name!r}; allowed: {allowed}")
+            rows = self.plant.initial_set(name)
             index = options.get("index")
             if index is None:
                 index = int(rng.integers(len(rows)))
@@ -304,7 +253,7 @@ class EventTriggeredCore:
                 batch.last_event_time = np.where(update, batch.time, batch.last_event_time)
             else:
                 inter_event = np.full(n_batch, np.nan)
-            result = _integrate_held(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
+            result = integrate_held_unchecked(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
             batch.state = result.state
             batch.time = batch.time + self.dt
             batch.steps = batch.steps + 1

@@ -8,7 +8,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etc_gym.envs.core import RESET_OPTIONS, BatchState, EnvConfig, EventTriggeredCore
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import RESET_OPTIONS, BatchState, EventTriggeredCore
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.registry import resolve_plant
 
 __all__ = ["EventTriggeredEnv", "RESET_OPTIONS"]
 
@@ -64,7 +67,7 @@ class EventTriggeredEnv(gym.Env):
     ``(y; v) = M^{-1} x`` are the paper's coordinates and ``w = v - h(y)`` (exact ``h`` where
     known, else ``h^a`` of order ``manifold_order``).  The physical entries are stored as they
     are, so ``env.unwrapped.codec.decode(obs)`` recovers the state and the error, and the analytic
-    rules of ``baselines`` act on observations alone.
+    rules of ``etc_gym.baselines`` act on observations alone.
 
     ## Rewards
 
@@ -78,7 +81,8 @@ class EventTriggeredEnv(gym.Env):
     0.1); Example 2, a random direction scaled by (0.4, 0.1, 0.1) times U(0.1, 1) times sqrt(3);
     MIP, upright at rest at a position uniform in the disc of radius 3 m with a uniform heading.
     ``reset(options={"initial_state": x0})`` starts at ``x0``; ``reset(options={"initial_set":
-    "paper", "index": i})`` at row ``i`` of one of the paper's sets (``index`` random if omitted).
+    "paper", "index": i})`` at row ``i`` of an initial set of the plant (``"reference"`` for every
+    plant, ``"paper"`` and the others of the paper's plants; ``index`` random if omitted).
 
     ## Episode End
 
@@ -100,9 +104,12 @@ class EventTriggeredEnv(gym.Env):
 
     ``gymnasium.make("etc_gym:etc_gym/CenterManifoldExample1-v0", dt=0.003, horizon=25.0,
     substeps=1, update_cost=0.01, state_cost=1.0, failure_penalty=10.0, manifold_order=None,
-    sigma=None, violation_tolerance=1e-6)``; every argument of :class:`EnvConfig` is accepted.
-    Default check periods: Example 1, 3 ms (the paper's rule has inter-event times of 30 ms and
-    more); Example 2, 10 ms; MIP, 2 ms.
+    sigma=None, violation_tolerance=1e-6)``; every setting of
+    :class:`~etc_gym.envs.config.EnvConfig` is accepted, and ``manifold_order`` chooses the
+    plant's default order of ``h^a``.  ``plant`` is a plant name or a
+    :class:`~etc_gym.plants.numeric.Plant` object (``EventTriggeredEnv(plant, ...)``).  Default
+    check periods (the plant's task defaults): Example 1, 3 ms (the paper's rule has inter-event
+    times of 30 ms and more); Example 2, 2 ms; MIP, 2 ms.
 
     ## Version History
 
@@ -111,12 +118,18 @@ class EventTriggeredEnv(gym.Env):
 
     metadata = {"render_modes": [], "render_fps": 30}
 
-    def __init__(self, plant: str = "example1", render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        plant: str | Plant = "example1",
+        render_mode: str | None = None,
+        manifold_order: int | None = None,
+        **kwargs: Any,
+    ) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (no rendering is provided), got {render_mode!r}")
-        self.config = EnvConfig(plant=plant, **kwargs)
-        self.core = EventTriggeredCore(self.config)
-        self.plant = self.core.plant
+        self.plant = resolve_plant(plant, manifold_order)
+        self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(kwargs))
+        self.config = self.core.config
         self.codec = self.core.codec
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space

@@ -21,8 +21,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from etc_gym.envs.registration import ENTRY_POINT
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
-from etc_gym.registration import PLANT_OF_ID
+from etc_gym.plants.numeric import Plant
 
 __all__ = ["EventTriggeredSB3VecEnv", "make_sb3_vec_env"]
 
@@ -159,7 +160,7 @@ def _per_env_reset_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, 
 
 
 def make_sb3_vec_env(
-    plant_or_id: str = "example1",
+    plant: str | Plant = "example1",
     num_envs: int = 8,
     seed: int | None = None,
     info_keys: Sequence[str] = (),
@@ -168,22 +169,23 @@ def make_sb3_vec_env(
 ) -> EventTriggeredSB3VecEnv:
     """An SB3 ``VecEnv`` of ``num_envs`` batched episodes of one plant.
 
-    :param plant_or_id: a plant name (``"example1"``, ``"example2"``, ``"mip"``, a registered user
-        plant) or a registered Gymnasium id (``"etc_gym/CenterManifoldExample1-v0"``, with or
-        without the ``"etc_gym:"`` prefix).
+    :param plant: a :class:`~etc_gym.plants.numeric.Plant`, a plant name, or a registered
+        Gymnasium id of etc-gym (``"etc_gym/CenterManifoldExample1-v0"``, with or without the
+        ``"etc_gym:"`` prefix; the id's own kwargs apply, ``env_kwargs`` override them).
     :param num_envs: number of parallel episodes.
     :param seed: if given, sub-env ``i`` is seeded with ``seed + i`` at the first ``reset()``.
     :param info_keys: step-info keys copied into every sub-env's info dict (see
         :class:`EventTriggeredSB3VecEnv`).
     :param max_episode_steps: optional step limit on top of the horizon.
-    :param env_kwargs: :class:`~etc_gym.envs.core.EnvConfig` settings (``dt``, ``update_cost``, ...).
+    :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings (``dt``, ``update_cost``, ...).
     :raises ValueError: for an unknown plant or id, or bad settings.
     """
-    name = plant_or_id.split(":", 1)[1] if plant_or_id.startswith("etc_gym:") else plant_or_id
-    plant = PLANT_OF_ID.get(name, name)
-    if name in gym.registry and "plant" in gym.registry[name].kwargs:  # user ids from etc_gym.custom
-        env_kwargs = {**{k: v for k, v in gym.registry[name].kwargs.items() if k != "plant"}, **env_kwargs}
-        plant = gym.registry[name].kwargs["plant"]
+    if isinstance(plant, str):
+        env_id = plant.split(":", 1)[1] if plant.startswith("etc_gym:") else plant
+        if env_id in gym.registry and gym.registry[env_id].entry_point == ENTRY_POINT:
+            id_kwargs = dict(gym.registry[env_id].kwargs)
+            plant = id_kwargs.pop("plant")
+            env_kwargs = {**id_kwargs, **env_kwargs}
     venv = EventTriggeredVectorEnv(
         plant,
         num_envs=num_envs,

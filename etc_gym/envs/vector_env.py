@@ -10,7 +10,10 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from etc_gym.envs.core import BatchState, EnvConfig, EventTriggeredCore, validate_actions
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import BatchState, EventTriggeredCore, validate_actions
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.registry import resolve_plant
 
 __all__ = ["EventTriggeredVectorEnv"]
 
@@ -61,28 +64,31 @@ class EventTriggeredVectorEnv(VectorEnv):
     ## Arguments
 
     ``gymnasium.make_vec("etc_gym/CenterManifoldExample1-v0", num_envs=1024)`` returns this env
-    (the ids' ``vector_entry_point``); so does ``EventTriggeredVectorEnv("example1", num_envs=1024,
-    max_episode_steps=None, autoreset_mode=AutoresetMode.NEXT_STEP, **env_config)`` with every
-    argument of :class:`~etc_gym.envs.core.EnvConfig`.  ``max_episode_steps`` adds a step limit
+    (the ids' ``vector_entry_point``); so does ``EventTriggeredVectorEnv(plant, num_envs=1024,
+    max_episode_steps=None, autoreset_mode=AutoresetMode.NEXT_STEP, **env_config)`` with a plant
+    name or :class:`~etc_gym.plants.numeric.Plant` and every setting of
+    :class:`~etc_gym.envs.config.EnvConfig`.  ``max_episode_steps`` adds a step limit
     (truncation, as Gymnasium's ``TimeLimit``) on top of the horizon.
 
-    :param plant: plant name.
+    :param plant: plant name or :class:`~etc_gym.plants.numeric.Plant`.
     :param num_envs: number of sub-environments.
     :param max_episode_steps: optional limit on the steps of an episode (``None``: the horizon only).
     :param autoreset_mode: an :class:`gymnasium.vector.AutoresetMode` or its value.
     :param render_mode: must be None (no rendering).
-    :param kwargs: further :class:`~etc_gym.envs.core.EnvConfig` settings.
+    :param manifold_order: the plant's default order of ``h^a`` (the spec's if None).
+    :param kwargs: further :class:`~etc_gym.envs.config.EnvConfig` settings.
     """
 
     metadata = {"render_modes": [], "render_fps": 30, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(
         self,
-        plant: str = "example1",
+        plant: str | Plant = "example1",
         num_envs: int = 1,
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        manifold_order: int | None = None,
         **kwargs: Any,
     ) -> None:
         if render_mode is not None:
@@ -100,9 +106,9 @@ class EventTriggeredVectorEnv(VectorEnv):
         except ValueError:
             allowed = [m.value for m in AutoresetMode]
             raise ValueError(f"autoreset_mode must be one of {allowed}, got {autoreset_mode!r}") from None
-        self.config = EnvConfig(plant=plant, **kwargs)
-        self.core = EventTriggeredCore(self.config)
-        self.plant = self.core.plant
+        self.plant = resolve_plant(plant, manifold_order)
+        self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(kwargs))
+        self.config = self.core.config
         self.codec = self.core.codec
         self.num_envs = int(num_envs)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
@@ -130,13 +136,13 @@ class EventTriggeredVectorEnv(VectorEnv):
         """Episode length in seconds."""
         return self.core.horizon
 
-    @property
-    def np_random(self) -> tuple[np.random.Generator, ...]:
+    @property  # type: ignore[override, misc]  # one stream per sub-env, as SyncVectorEnv
+    def np_random(self) -> tuple[np.random.Generator, ...]:  # type: ignore[override]
         """The sub-envs' random streams (as ``SyncVectorEnv.np_random``)."""
         return tuple(self._rng(i) for i in range(self.num_envs))
 
-    @property
-    def np_random_seed(self) -> tuple[int | None, ...]:
+    @property  # type: ignore[override]  # one seed per sub-env, as SyncVectorEnv
+    def np_random_seed(self) -> tuple[int | None, ...]:  # type: ignore[override]
         """The seeds of the sub-envs' random streams (as ``SyncVectorEnv.np_random_seed``)."""
         for i in range(self.num_envs):
             self._rng(i)
@@ -150,9 +156,11 @@ class EventTriggeredVectorEnv(VectorEnv):
         return np.array(self._batch.state)
 
     def _rng(self, i: int) -> np.random.Generator:
-        if self._rngs[i] is None:
-            self._rngs[i], self._rng_seeds[i] = seeding.np_random()
-        return self._rngs[i]
+        rng = self._rngs[i]
+        if rng is None:
+            rng, self._rng_seeds[i] = seeding.np_random()
+            self._rngs[i] = rng
+        return rng
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(
@@ -170,10 +178,12 @@ class EventTriggeredVectorEnv(VectorEnv):
             seeds: list[int | None] = [None] * n_envs
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [int(seed) + i for i in range(n_envs)]
-        else:
+        elif isinstance(seed, (list, tuple)):
             seeds = list(seed)
             if len(seeds) != n_envs:
                 raise ValueError(f"seed must be None, an int or a list of {n_envs} seeds, got {len(seeds)} seeds")
+        else:
+            raise TypeError(f"seed must be None, an int or a list of {n_envs} ints or None, got {seed!r}")
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
         if mask is None:
@@ -187,8 +197,9 @@ class EventTriggeredVectorEnv(VectorEnv):
                 raise ValueError("the first reset must reset every sub-env (no reset_mask, or an all-True one)")
         index = np.flatnonzero(mask)
         for i in index:
-            if seeds[i] is not None:
-                self._rngs[i], self._rng_seeds[i] = seeding.np_random(int(seeds[i]))
+            seed_i = seeds[i]
+            if seed_i is not None:
+                self._rngs[i], self._rng_seeds[i] = seeding.np_random(int(seed_i))
         x0 = self._draw_initial_states(index, options)
         if self._batch is None or index.size == n_envs:
             self._batch = self.core.initial_batch(x0)

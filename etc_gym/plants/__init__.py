@@ -1,64 +1,49 @@
-"""The paper's plants, each defined once as a symbolic :class:`PlantSpec`."""
+"""Plants: the symbolic model, its analysis, the generated numeric functions, the registry of names.
 
-from __future__ import annotations
+Layer 2 of etc-gym (above :mod:`etc_gym.theory`): a :class:`PlantSpec` (equations) and its
+:class:`TaskDefaults` (check period, horizon, initial sets) become a :class:`Plant` (analysis plus
+batched functions).  The paper's plants are ``example1``, ``example2`` and ``mip``
+(:func:`get_plant`); :func:`define_plant` makes a user plant from sympy expressions.
+"""
 
-from collections.abc import Callable
-
-from etc_gym.plants.example1 import example1_spec
-from etc_gym.plants.example2 import example2_spec
-from etc_gym.plants.mip import mip_spec
-from etc_gym.plants.numeric import Plant, build_plant
-from etc_gym.plants.symbolic import PlantAnalysis, PlantError, PlantSpec, analyze
+from etc_gym.plants.analysis import analyze, clear_memory_cache
+from etc_gym.plants.cache import cache_dir
+from etc_gym.plants.define import define_plant
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.record import PlantAnalysis
+from etc_gym.plants.registry import BUILTIN_PLANTS, REGISTRY, PlantRegistry, get_plant, resolve_plant
+from etc_gym.plants.spec import (
+    NoCenterManifoldError,
+    NonPolynomialWarning,
+    NotHurwitzError,
+    PlantError,
+    PlantSpec,
+    ReducedDynamicsWarning,
+    UncontrollableError,
+)
+from etc_gym.plants.task import TaskDefaults
+from etc_gym.theory.center_manifold import NotAnalyticError, ReducedDynamicsDegenerate
 
 __all__ = [
-    "PLANT_SPECS",
+    "BUILTIN_PLANTS",
+    "REGISTRY",
+    "NoCenterManifoldError",
+    "NonPolynomialWarning",
+    "NotAnalyticError",
+    "NotHurwitzError",
     "Plant",
     "PlantAnalysis",
     "PlantError",
+    "PlantRegistry",
     "PlantSpec",
+    "ReducedDynamicsDegenerate",
+    "ReducedDynamicsWarning",
+    "TaskDefaults",
+    "UncontrollableError",
     "analyze",
-    "build_plant",
+    "cache_dir",
+    "clear_memory_cache",
+    "define_plant",
     "get_plant",
-    "get_spec",
-    "register_spec",
+    "resolve_plant",
 ]
-
-PLANT_SPECS: dict[str, Callable[[], PlantSpec]] = {
-    "example1": example1_spec,
-    "example2": example2_spec,
-    "mip": mip_spec,
-}
-"""Factories of the known plants, by name (user plants are added by :func:`register_spec`)."""
-
-_USER_SPECS: dict[str, PlantSpec] = {}
-_BUILTIN_SPECS: dict[str, PlantSpec] = {}
-
-
-def register_spec(spec: PlantSpec) -> None:
-    """Make a user-defined plant known by ``spec.name`` (to :func:`get_plant` and the envs).
-
-    :raises ValueError: if the name is one of the built-in plants'.
-    """
-    if spec.name in PLANT_SPECS:
-        raise ValueError(f"plant name {spec.name!r} is taken by a built-in plant; choose another name")
-    _USER_SPECS[spec.name] = spec
-
-
-def get_spec(name: str) -> PlantSpec:
-    """The :class:`PlantSpec` called ``name``.
-
-    :raises ValueError: for an unknown name, listing the known ones.
-    """
-    if name in _USER_SPECS:
-        return _USER_SPECS[name]
-    if name not in PLANT_SPECS:
-        known = sorted([*PLANT_SPECS, *_USER_SPECS])
-        raise ValueError(f"unknown plant {name!r}; known plants: {known}")
-    if name not in _BUILTIN_SPECS:  # building the sympy model costs up to 0.3 s: do it once
-        _BUILTIN_SPECS[name] = PLANT_SPECS[name]()
-    return _BUILTIN_SPECS[name]
-
-
-def get_plant(name: str, manifold_order: int | None = None) -> Plant:
-    """The numeric :class:`Plant` called ``name`` (analysis cached)."""
-    return build_plant(get_spec(name), manifold_order)

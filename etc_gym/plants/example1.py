@@ -15,9 +15,10 @@ import math
 import numpy as np
 import sympy as sp
 
-from etc_gym.plants.symbolic import PlantSpec
+from etc_gym.plants.spec import PlantSpec
+from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["example1_spec", "paper_initial_states"]
+__all__ = ["example1_spec", "example1_task", "paper_initial_states"]
 
 
 def paper_initial_states() -> np.ndarray:
@@ -33,6 +34,24 @@ def _sample(rng: np.random.Generator) -> np.ndarray:
     return radius * np.array([np.cos(angle), np.sin(angle)])
 
 
+def _exact_manifold(ys: tuple[sp.Symbol, ...]) -> sp.Matrix:
+    """The exact center manifold ``v = y^2``."""
+    return sp.Matrix([ys[0] ** 2])
+
+
+def example1_task() -> TaskDefaults:
+    """The paper's experiment: sigma = 1/16 (s_f = 3/4), ten starts, 25 s; checks every 3 ms."""
+    return TaskDefaults(
+        dt=0.003,
+        horizon=25.0,
+        initial_sets={"paper": paper_initial_states()},
+        reference_set="paper",
+        sample_initial_state=_sample,
+        reference_sigma=1 / 16,
+        s_f=0.75,
+    )
+
+
 def example1_spec() -> PlantSpec:
     """The symbolic plant of Example 1 with the paper's controller ``u = -2 v``."""
     y, v, u = sp.symbols("y v u")
@@ -46,16 +65,10 @@ def example1_spec() -> PlantSpec:
         domain_high=(0.41, 0.34),
         yw_domain=(1 / math.sqrt(6), 1 / 6),
         observation_bound=(1.0, 1.0),
-        exact_manifold=lambda ys: sp.Matrix([ys[0] ** 2]),
+        exact_manifold=_exact_manifold,
         # The paper's V = |y| + |w| is P = 1; with A_K = -1 that is Q = 2.
         lyapunov_q=((2.0,),),
-        s_f=0.75,
-        paper_sigma=1 / 16,
         manifold_order=2,
-        dt=0.003,
-        horizon=25.0,
-        initial_sets={"paper": paper_initial_states()},
-        sample_initial_state=_sample,
         state_labels=("y", "v"),
         description="Example 1 (example_1_origin): exact center manifold v = y^2, reduced dynamics y' = -y^3.",
     )

@@ -15,9 +15,10 @@ from __future__ import annotations
 import numpy as np
 import sympy as sp
 
-from etc_gym.plants.symbolic import PlantSpec
+from etc_gym.plants.spec import PlantSpec
+from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["example2_spec", "PAPER_P1", "PAPER_P2"]
+__all__ = ["example2_spec", "example2_task", "PAPER_P1", "PAPER_P2"]
 
 PAPER_P1 = np.array([0.04, 0.01, 0.01])
 """The paper's sample initial condition from the set P1 (close to the origin)."""
@@ -43,6 +44,23 @@ def _sample(rng: np.random.Generator) -> np.ndarray:
     return PAPER_P2 * np.sqrt(3) * direction * rng.uniform(0.1, 1.0)
 
 
+def example2_task() -> TaskDefaults:
+    """The paper's experiment: sigma = 0.03, the sets P1 and P2, 20 s; checks every 2 ms."""
+    return TaskDefaults(
+        dt=0.002,
+        horizon=20.0,
+        initial_sets={
+            "paper": np.array([PAPER_P1, PAPER_P2]),
+            "paper_p1": _set_around(PAPER_P1),
+            "paper_p2": _set_around(PAPER_P2),
+        },
+        reference_set="paper",
+        sample_initial_state=_sample,
+        reference_sigma=0.03,
+        s_f=0.5,
+    )
+
+
 def example2_spec() -> PlantSpec:
     """The symbolic plant of Example 2 with the paper's controller ``u = [1 -4] z``."""
     y, z1, z2, u = sp.symbols("y z1 z2 u")
@@ -55,17 +73,7 @@ def example2_spec() -> PlantSpec:
         domain_low=(-1.0, -1.0, -1.0),
         domain_high=(1.0, 1.0, 1.0),
         observation_bound=(2.0, 2.0, 2.0),
-        s_f=0.5,
-        paper_sigma=0.03,
         manifold_order=2,
-        dt=0.002,
-        horizon=20.0,
-        initial_sets={
-            "paper": np.array([PAPER_P1, PAPER_P2]),
-            "paper_p1": _set_around(PAPER_P1),
-            "paper_p2": _set_around(PAPER_P2),
-        },
-        sample_initial_state=_sample,
         state_labels=("y", "z1", "z2"),
         description="Example 2 (sys_ex2): approximate center manifolds h^a_1..h^a_3, reduced dynamics -5 y^3.",
     )

@@ -13,9 +13,10 @@ import math
 import numpy as np
 import sympy as sp
 
-from etc_gym.plants.symbolic import PlantSpec
+from etc_gym.plants.spec import PlantSpec
+from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["mip_spec", "MIP_CONSTANTS", "PART_CONTROL_GAINS", "pose_to_state", "paper_initial_states"]
+__all__ = ["mip_spec", "mip_task", "MIP_CONSTANTS", "PART_CONTROL_GAINS", "pose_to_state", "paper_initial_states"]
 
 MIP_CONSTANTS: dict[str, float] = {
     "b1": 0.321653,  # Ixx - Izz + Mb l^2   [kg m^2]
@@ -79,6 +80,19 @@ def _sample(rng: np.random.Generator) -> np.ndarray:
     return pose_to_state(radius * math.cos(angle), radius * math.sin(angle), heading)
 
 
+def mip_task() -> TaskDefaults:
+    """The paper's experiment: sigma = 1e-4 (s_f = 0.5), start (2, 2, pi/2), 50 s; checks every 2 ms."""
+    return TaskDefaults(
+        dt=0.002,
+        horizon=50.0,
+        initial_sets={"paper": paper_initial_states(), "paper_circle": _circle_states()},
+        reference_set="paper",
+        sample_initial_state=_sample,
+        reference_sigma=1e-4,
+        s_f=0.5,
+    )
+
+
 def mip_spec(**constants: float) -> PlantSpec:
     """The symbolic MIP robot with the paper's controller; keyword arguments override constants."""
     unknown = set(constants) - set(MIP_CONSTANTS)
@@ -118,13 +132,7 @@ def mip_spec(**constants: float) -> PlantSpec:
         domain_low=(-1.0, -1.0, -math.pi / 2, -20.0, -10.0, -20.0),
         domain_high=(1.0, 1.0, math.pi / 2, 20.0, 10.0, 20.0),
         observation_bound=(1.5, 1.5, 2.0, 40.0, 20.0, 40.0),
-        s_f=0.5,
-        paper_sigma=1e-4,
         manifold_order=3,
-        dt=0.002,
-        horizon=50.0,
-        initial_sets={"paper": paper_initial_states(), "paper_circle": _circle_states()},
-        sample_initial_state=_sample,
         state_labels=("x1=tanh(lateral)", "x2=tanh(longitudinal)", "pitch", "pitch rate", "velocity", "yaw rate"),
         description="Mobile Inverted Pendulum robot (lin_model1) under the paper's controller part_control.",
     )

@@ -1,363 +1,28 @@
-"""Numeric plant: fast functions on batched arrays, generated from a :class:`PlantSpec`.
+"""The numeric plant: the analysis plus fast functions on batched arrays, generated from a spec.
 
 Every environment, triggering rule and evaluator calls these functions; the equations exist only
-in the symbolic spec they were generated from (:mod:`etc_gym.plants.symbolic`).
+in the :class:`~etc_gym.plants.spec.PlantSpec` they were generated from.  A :class:`Plant` is an
+immutable value: it pickles by value (its spec and task defaults travel, the kernels are
+regenerated on the other side, the analysis comes from the content-keyed cache), so it works in
+spawned, forked and Ray worker processes whether or not its name is registered there.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 import sympy as sp
-from sympy.printing.numpy import NumPyPrinter
-from sympy.printing.precedence import precedence
 
-from etc_gym.plants.symbolic import PlantError, PlantSpec, analyze
+from etc_gym.plants.analysis import analyze
+from etc_gym.plants.kernels import PlantKernels
+from etc_gym.plants.record import PlantAnalysis
+from etc_gym.plants.spec import PlantError, PlantSpec
+from etc_gym.plants.task import TaskDefaults, default_initial_state
 
-__all__ = ["Plant", "PlantKernels", "Kernel", "build_plant"]
-
-
-class _KernelPrinter(NumPyPrinter):
-    """Python source for one expression that evaluates identically on floats and numpy arrays.
-
-    Only ``+ - * /``, ``abs`` and calls of names resolved at compile time appear: integer powers
-    are written as products (``y**3`` -> ``y*y*y``), so a Python float and a float64 array element
-    go through the same correctly rounded operations; every other function is a numpy ufunc in
-    both modes (``sqrt`` is ``math.sqrt`` on floats: both are correctly rounded).  Constants are
-    printed as exact ``repr`` of their double.
-    """
-
-    def __init__(self) -> None:
-        super().__init__({"fully_qualified_modules": True})
-        self.names: set[str] = set()
-
-    def _module_format(self, fqn: str, register: bool = True) -> str:
-        name = "_" + fqn.replace(".", "_")
-        self.names.add(fqn)
-        return name
-
-    def _print_Float(self, expr: sp.Float) -> str:
-        value = float(expr)
-        if not math.isfinite(value):
-            return f"float('{value}')"
-        return repr(value) if value >= 0 else f"({value!r})"
-
-    def _print_Rational(self, expr: sp.Rational) -> str:
-        return self._print_Float(sp.Float(expr, 30))
-
-    def _print_Integer(self, expr: sp.Integer) -> str:
-        return str(int(expr)) if expr >= 0 else f"({int(expr)})"
-
-    def _print_Pow(self, expr: sp.Pow, rational: bool = False) -> str:
-        base, exp = expr.base, expr.exp
-        b = self.parenthesize(base, precedence(expr), strict=False)
-        if exp.is_Integer:
-            k = int(exp)
-            if k == 0:
-                return "1.0"
-            product = b if abs(k) == 1 else "(" + "*".join([b] * abs(k)) + ")"
-            return product if k > 0 else f"(1.0/{product})"
-        if exp == sp.S.Half:
-            return f"{self._module_format('numpy.sqrt')}({self._print(base)})"
-        if exp == -sp.S.Half:
-            return f"(1.0/{self._module_format('numpy.sqrt')}({self._print(base)}))"
-        return f"{self._module_format('numpy.power')}({self._print(base)}, {self._print(sp.Float(exp, 30))})"
-
-
-def _resolve(fqn: str, scalar: bool) -> Any:
-    """The object a printed name stands for (``numpy.sqrt`` is ``math.sqrt`` on floats)."""
-    if scalar and fqn == "numpy.sqrt":
-        return math.sqrt
-    obj: Any = {"numpy": np, "math": math}[fqn.split(".")[0]]
-    for part in fqn.split(".")[1:]:
-        obj = getattr(obj, part)
-    return obj
-
-
-def _lincomb(row: np.ndarray, names: list[str]) -> str:
-    """``sum_j row[j] * names[j]`` as source, zero terms left out (``0.0`` if all are zero)."""
-    terms = []
-    for coef, name in zip(row.tolist(), names):
-        if coef == 0.0:
-            continue
-        if coef == 1.0:
-            terms.append(name)
-        elif coef == -1.0:
-            terms.append(f"(-{name})")
-        else:
-            terms.append(f"{coef!r}*{name}" if coef > 0 else f"({coef!r})*{name}")
-    return " + ".join(terms) if terms else "0.0"
-
-
-def _norm(names: list[str]) -> str:
-    """Euclidean norm of the named values as source (``abs`` for one value)."""
-    if len(names) == 1:
-        return f"abs({names[0]})"
-    return "_numpy_sqrt(" + " + ".join(f"{v}*{v}" for v in names) + ")"
-
-
-def _power(name: str, k: int) -> str:
-    return "(" + "*".join([name] * k) + ")" if k > 1 else name
-
-
-class _Source:
-    """Accumulates generated functions; compiled for arrays and for floats from the same text."""
-
-    def __init__(self) -> None:
-        self.printer = _KernelPrinter()
-        self.lines: list[str] = []
-
-    def expression_function(self, name: str, args: list[str], exprs: list[sp.Expr], symbols: list[sp.Symbol]) -> None:
-        """``def name(*args)`` returning ``exprs`` (in ``symbols`` = ``args``), with common subexpressions."""
-        rename = {s: sp.Symbol(a) for s, a in zip(symbols, args)}
-        exprs = [sp.sympify(e).xreplace(rename) for e in exprs]
-        replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_c"), order="none")
-        self.lines.append(f"def {name}({', '.join(args)}):")
-        for sym, value in replacements:
-            self.lines.append(f"    {sym} = {self.printer.doprint(value)}")
-        outs = []
-        for e in reduced:
-            if e.free_symbols:
-                outs.append(self.printer.doprint(e))
-            else:  # a constant output still has the inputs' shape
-                outs.append(f"_const({args[0]}, {float(e)!r})")
-        self.lines.append(f"    return ({', '.join(outs)},)")
-        self.lines.append("")
-
-    def raw(self, text: str) -> None:
-        self.lines.extend(text.splitlines())
-        self.lines.append("")
-
-    def compile(self, scalar: bool, namespace: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Execute the source with array (``scalar=False``) or float semantics; the function table."""
-        ns: dict[str, Any] = dict(namespace or {})
-        for fqn in self.printer.names | {"numpy.sqrt"}:
-            ns["_" + fqn.replace(".", "_")] = _resolve(fqn, scalar)
-        ns["_const"] = _const_scalar if scalar else _const_array
-        exec(compile("\n".join(self.lines), f"<etc_gym kernels {'float' if scalar else 'array'}>", "exec"), ns)
-        return ns
-
-
-def _const_scalar(_ref: Any, value: float) -> float:
-    return value
-
-
-def _const_array(ref: Any, value: float) -> np.ndarray:
-    return np.full(np.shape(ref), value)
-
-
-class Kernel:
-    """One generated function of component values, callable on arrays or (fast) on floats.
-
-    ``kernel(*columns)`` evaluates it on arrays of any common shape and returns a tuple of
-    outputs.  :meth:`rows` is the hot path of the environments: inputs ``(B, k)`` arrays and
-    scalars, outputs ``(B,)`` arrays; for ``B == 1`` it evaluates on Python floats (the same
-    source text, so bit-for-bit the same values as the array path), falling back to arrays when
-    floats raise (division by zero).
-    """
-
-    def __init__(self, name: str, array_fn: Callable[..., tuple], scalar_fn: Callable[..., tuple], n_out: int) -> None:
-        self.name = name
-        self.array_fn = array_fn
-        self.scalar_fn = scalar_fn
-        self.n_out = n_out
-
-    def __call__(self, *columns: Any) -> tuple:
-        return self.array_fn(*columns)
-
-    def rows(self, arrays: tuple[np.ndarray, ...], scalars: tuple[float, ...] = ()) -> Sequence[np.ndarray]:
-        """Evaluate on the columns of ``(B, k)`` arrays (and scalars).
-
-        :returns: ``n_out`` arrays of shape ``(B,)`` (a list, or for ``B == 1`` the rows of one
-            ``(n_out, 1)`` float array; either way ``out[i]`` and ``out[i:j]`` work).
-        """
-        if arrays[0].shape[0] == 1:
-            args: list[Any] = []
-            for a in arrays:
-                args += a.ravel().tolist()
-            try:
-                out = self.scalar_fn(*args, *scalars)
-            except (ArithmeticError, ValueError, TypeError):
-                pass  # e.g. a division by zero: numpy gives inf/nan, as for any other batch size
-            else:
-                return np.array(out, dtype=float).reshape(self.n_out, 1)
-        columns: list[np.ndarray] = []
-        for a in arrays:
-            columns += list(a.T)
-        return list(self.array_fn(*columns, *scalars))
-
-
-class PlantKernels:
-    """The generated component-wise functions of one plant (used by the simulator and the core).
-
-    Names of inputs: states ``x0..x{n-1}``, held states ``z0..``, inputs ``u0..``, coordinates
-    ``y0..``, ``v0..``, ``w0..``.  Functions (each a :class:`Kernel`):
-
-    * ``vector_field(x, u) -> f``; ``control(x) -> u``; ``to_yv(x) -> (y, v)``; ``from_yv(y, v) -> x``;
-    * ``to_yw(x) -> (y, w)`` (default manifold); ``lyapunov(x) -> (V,)``; ``inside(x) -> (ok,)``;
-    * ``substep(x, u, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4 step with
-      ``u`` held, its domain check and the trapezoidal state-cost increment;
-    * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
-    """
-
-    def __init__(self, plant: Plant) -> None:
-        self.plant = plant
-        spec, analysis = plant.spec, plant.analysis
-        n, m, k = plant.n, plant.m, plant.k
-        self._x = [f"x{i}" for i in range(n)]
-        self._z = [f"z{i}" for i in range(n)]
-        self._u = [f"u{i}" for i in range(m)]
-        self._y = [f"y{i}" for i in range(k)]
-        self._v = [f"v{i}" for i in range(n - k)]
-        self._w = [f"w{i}" for i in range(n - k)]
-        xs, zs, us, ys, vs, ws = self._x, self._z, self._u, self._y, self._v, self._w
-        src = _Source()
-        src.expression_function("_f", xs + us, list(spec.vector_field), [*spec.states, *spec.inputs])
-        src.expression_function("_control", xs, list(spec.controller), list(spec.states))
-        m_inv, m_mat = analysis.M_inv, analysis.M
-        src.raw(
-            f"def _to_yv({', '.join(xs)}):\n"
-            + "".join(f"    {c} = {_lincomb(m_inv[i], xs)}\n" for i, c in enumerate(ys + vs))
-            + f"    return ({', '.join(ys + vs)},)"
-        )
-        src.raw(
-            f"def _from_yv({', '.join(ys + vs)}):\n    return ("
-            + ", ".join(_lincomb(m_mat[i], ys + vs) for i in range(n))
-            + ",)"
-        )
-        self._src = src
-        self._manifold_names: dict[Any, str] = {}
-        default = plant._resolve_order("default")
-        self._manifold_function(default)
-        h_default = self._manifold_names[default]
-        r = plant._p_sqrt
-        p1 = plant.reduced_exponent + 1
-        src.raw(
-            f"def _to_yw({', '.join(xs)}):\n"
-            f"    {', '.join(ys + vs)}, = _to_yv({', '.join(xs)})\n"
-            f"    h = {h_default}({', '.join(ys)})\n"
-            + "".join(f"    {w} = {v} - h[{j}]\n" for j, (v, w) in enumerate(zip(vs, ws)))
-            + f"    return ({', '.join(ys + ws)},)"
-        )
-        src.raw(
-            f"def _lyapunov_yw({', '.join(ys + ws)}):\n"
-            f"    ny = {_norm(ys)}\n"
-            + "".join(f"    r{i} = {_lincomb(r[i], ws)}\n" for i in range(n - k))
-            + f"    return ny + {_norm([f'r{i}' for i in range(n - k)])}, ny"
-        )
-        src.raw(f"def _lyapunov({', '.join(xs)}):\n    return (_lyapunov_yw(*_to_yw({', '.join(xs)}))[0],)")
-        checks = []
-        for i, x in enumerate(xs):
-            lo, hi = float(plant.domain_low[i]), float(plant.domain_high[i])
-            if math.isfinite(hi) and lo == -hi:
-                checks.append(f"(abs({x}) < {hi!r})")  # a symmetric box: one comparison (NaN fails it)
-                continue
-            if math.isfinite(lo):
-                checks.append(f"({x} > {lo!r})")
-            if math.isfinite(hi):
-                checks.append(f"({x} < {hi!r})")
-            if not (math.isfinite(lo) and math.isfinite(hi)):
-                checks.append(f"({x} - {x} == 0.0)")
-        inside = f"def _inside({', '.join(xs)}):\n    ok = {' & '.join(checks)}\n"
-        if spec.yw_domain is not None:
-            inside += (
-                f"    {', '.join(ys + ws)}, = _to_yw({', '.join(xs)})\n"
-                f"    ok = ok & ({_norm(ys)} <= {float(spec.yw_domain[0])!r}) & ({_norm(ws)} <= {float(spec.yw_domain[1])!r})\n"
-            )
-        src.raw(inside + "    return (ok,)")
-        args = ", ".join(xs + us)
-
-        def stage(j: int, scale: str, prev: int) -> str:
-            shifted = ", ".join(f"{x} + {scale}*k{prev}_{i}" for i, x in enumerate(xs))
-            return f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({shifted}, {', '.join(us)})\n"
-
-        src.raw(
-            f"def _substep({args}, h):\n"
-            "    hh = 0.5*h\n"
-            f"    {', '.join(f'k1_{i}' for i in range(n))}, = _f({args})\n"
-            + stage(2, "hh", 1)
-            + stage(3, "hh", 2)
-            + stage(4, "h", 3)
-            + "    h6 = h/6.0\n"
-            + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
-            + f"    ok, = _inside({', '.join(f'n{i}' for i in range(n))})\n"
-            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
-            + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
-        )
-        es = [f"e{i}" for i in range(n)]
-        src.raw(
-            f"def _diagnostics({', '.join(xs + zs)}):\n"
-            f"    {', '.join(ys + ws)}, = _to_yw({', '.join(xs)})\n"
-            f"    V, ny = _lyapunov_yw({', '.join(ys + ws)})\n"
-            f"    nw = {_norm(ws)}\n"
-            + "".join(f"    {e} = {z} - {x}\n" for e, z, x in zip(es, zs, xs))
-            + "".join(f"    d{j} = {_lincomb(m_inv[k + j], es)}\n" for j in range(n - k))
-            + f"    return (V, {_norm(es)}, {_norm([f'd{j}' for j in range(n - k)])}, nw + {_power('ny', p1)},"
-            " _numpy_sqrt(ny*ny + nw*nw))"
-        )
-        self._compile()
-        self.vector_field = self._kernel("_f", n)
-        self.control = self._kernel("_control", m)
-        self.to_yv = self._kernel("_to_yv", n)
-        self.from_yv = self._kernel("_from_yv", n)
-        self.to_yw = self._kernel("_to_yw", n)
-        self.lyapunov = self._kernel("_lyapunov", 1)
-        self.inside = self._kernel("_inside", 1)
-        self.substep = self._kernel("_substep", n + 2)
-        self.diagnostics = self._kernel("_diagnostics", 5)
-        self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
-
-    def _compile(self) -> None:
-        self._array_ns = self._src.compile(scalar=False)
-        self._scalar_ns = self._src.compile(scalar=True)
-
-    def _kernel(self, name: str, n_out: int) -> Kernel:
-        return Kernel(name, self._array_ns[name], self._scalar_ns[name], n_out)
-
-    def _manifold_function(self, order: int | None) -> None:
-        if order in self._manifold_names:
-            return
-        name = "_manifold_exact" if order is None else f"_manifold_{order}"
-        plant = self.plant
-        if order is not None and order > plant.analysis.series.order:
-            expr = analyze(plant.spec, int(order)).manifold(order)
-        else:
-            expr = plant.analysis.manifold(order)
-        self._src.expression_function(name, self._y, list(expr), list(plant.analysis.y_symbols))
-        self._manifold_names[order] = name
-
-    def for_order(self, order: int | None) -> tuple[Kernel, Kernel, Kernel]:
-        """``(manifold(y), to_yw(x), lyapunov(x))`` for manifold ``order`` (``None``: exact), generated on demand."""
-        if order not in self._order_kernels:
-            if order == self.plant._resolve_order("default"):
-                h = self._manifold_names[order]
-                self._order_kernels[order] = (self._kernel(h, self.plant.n - self.plant.k), self.to_yw, self.lyapunov)
-            else:
-                self._manifold_function(order)
-                h = self._manifold_names[order]
-                tag = "exact" if order is None else str(order)
-                xs, ys, vs, ws = self._x, self._y, self._v, self._w
-                self._src.raw(
-                    f"def _to_yw_{tag}({', '.join(xs)}):\n"
-                    f"    {', '.join(ys + vs)}, = _to_yv({', '.join(xs)})\n"
-                    f"    h = {h}({', '.join(ys)})\n"
-                    + "".join(f"    {w} = {v} - h[{j}]\n" for j, (v, w) in enumerate(zip(vs, ws)))
-                    + f"    return ({', '.join(ys + ws)},)\n\n"
-                    f"def _lyapunov_{tag}({', '.join(xs)}):\n"
-                    f"    return (_lyapunov_yw(*_to_yw_{tag}({', '.join(xs)}))[0],)"
-                )
-                self._compile()
-                n, k = self.plant.n, self.plant.k
-                self._order_kernels[order] = (
-                    self._kernel(h, n - k),
-                    self._kernel(f"_to_yw_{tag}", n),
-                    self._kernel(f"_lyapunov_{tag}", 1),
-                )
-        return self._order_kernels[order]
+__all__ = ["Plant"]
 
 
 def _columns(x: np.ndarray) -> list[np.ndarray]:
@@ -373,18 +38,25 @@ def _stack(outputs: tuple) -> np.ndarray:
 class Plant:
     """Numeric plant: the analysis plus fast functions on batched arrays of shape ``(..., n)``.
 
-    Every environment, triggering rule and evaluator calls these functions; the equations exist
-    only in the :class:`PlantSpec` they were generated from.
-
-    :param spec: the symbolic plant.
+    :param spec: the symbolic model.
+    :param task: the task defaults (check period, horizon, initial sets, reference sigma);
+        ``TaskDefaults()`` if None.
     :param manifold_order: order of ``h^a`` used by default (``spec.manifold_order`` if None).
+    :raises PlantError: if the task's initial sets do not fit the model, or the analysis fails.
     """
 
-    def __init__(self, spec: PlantSpec, manifold_order: int | None = None) -> None:
+    def __init__(self, spec: PlantSpec, task: TaskDefaults | None = None, manifold_order: int | None = None) -> None:
+        if not isinstance(spec, PlantSpec):
+            raise TypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
+        task = TaskDefaults() if task is None else task
+        if not isinstance(task, TaskDefaults):
+            raise TypeError(f"task must be a TaskDefaults, got {type(task).__name__}")
+        task.check_against(spec)
         self.spec = spec
-        self.manifold_order = spec.manifold_order if manifold_order is None else int(manifold_order)
+        self.task = task
         self._manifold_order_arg = manifold_order
-        self.analysis = analyze(spec, self.manifold_order)
+        self.manifold_order = spec.manifold_order if manifold_order is None else int(manifold_order)
+        self.analysis: PlantAnalysis = analyze(spec, self.manifold_order)
         self.n = len(spec.states)
         self.m = len(spec.inputs)
         self.k = self.analysis.k
@@ -402,6 +74,28 @@ class Plant:
         self._p_sqrt = np.linalg.cholesky(self.analysis.P).T  # P = R^T R, sqrt(w'Pw) = |R w|
         self.kernels = PlantKernels(self)
         """Generated component-wise functions (:class:`PlantKernels`) behind every method below."""
+
+    def with_manifold_order(self, manifold_order: int | None) -> Plant:
+        """The same plant with another default order of ``h^a`` (``self`` if it is the same or None).
+
+        :raises ValueError: for an order that is not an integer of at least 2.
+        """
+        if manifold_order is None:
+            return self
+        if isinstance(manifold_order, bool) or not isinstance(manifold_order, (int, np.integer)) or manifold_order < 2:
+            raise ValueError(f"manifold_order must be an integer >= 2 or None, got {manifold_order!r}")
+        if int(manifold_order) == self.manifold_order:
+            return self
+        return Plant(self.spec, self.task, manifold_order)
+
+    @property
+    def fingerprint(self) -> str:
+        """Identity of the model: the spec's content hash and the manifold order."""
+        return f"{self.spec.fingerprint()}-order{self.manifold_order}"
+
+    def same_model(self, other: Any) -> bool:
+        """True when ``other`` is a :class:`Plant` with the same equations, analysis choices and order."""
+        return isinstance(other, Plant) and (other is self or other.fingerprint == self.fingerprint)
 
     # -- equations ---------------------------------------------------------------------------
     def vector_field(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -465,8 +159,8 @@ class Plant:
 
     @cached_property
     def sigma_bound_sigma_sf(self) -> float:
-        """Admissible ``sigma`` of eq. ``sigma_sf`` with the plant's ``s_f``."""
-        return self.analysis.sigma_bound_sigma_sf(self.spec.s_f)
+        """Admissible ``sigma`` of eq. ``sigma_sf`` with the task's ``s_f``."""
+        return self.analysis.sigma_bound_sigma_sf(self.task.s_f)
 
     @cached_property
     def sigma_bound_trig_4_simple(self) -> float:
@@ -474,40 +168,70 @@ class Plant:
         return self.analysis.sigma_bound_trig_4_simple()
 
     @property
-    def paper_sigma(self) -> float:
-        """The threshold the paper uses (falls back to the computed ``sigma_sf`` bound)."""
-        return self.spec.paper_sigma if self.spec.paper_sigma is not None else self.sigma_bound_sigma_sf
+    def reference_sigma(self) -> float:
+        """The threshold of the paper's rules used by default (task's value, else the ``sigma_sf`` bound)."""
+        sigma = self.task.reference_sigma
+        return float(sigma) if sigma is not None else self.sigma_bound_sigma_sf
 
+    # -- initial states ------------------------------------------------------------------------
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """One random initial state from the plant's documented distribution."""
-        if self.spec.sample_initial_state is None:
-            direction = rng.normal(size=self.n)
-            direction /= np.linalg.norm(direction)
-            return 0.25 * np.minimum(-self.domain_low, self.domain_high) * direction * rng.uniform(0.2, 1.0)
-        return np.asarray(self.spec.sample_initial_state(rng), dtype=float)
+        """One random initial state from the task's distribution."""
+        sampler = self.task.sample_initial_state
+        if sampler is None:
+            return default_initial_state(self.spec, rng)
+        return np.asarray(sampler(rng), dtype=float)
 
-    def __reduce__(self):
-        # Generated functions do not pickle; a plant is rebuilt from its registered name.
-        from etc_gym.plants import get_plant
+    def initial_set(self, name: str = "reference") -> np.ndarray:
+        """The initial set called ``name`` (``"reference"``: the task's reference set), ``(N, n)``.
 
-        return (get_plant, (self.name, self._manifold_order_arg))
+        :raises ValueError: for an unknown set name, listing the known ones.
+        """
+        sets = self.task.initial_sets
+        if name == "reference" and name not in sets and self.task.reference_set in sets:
+            name = self.task.reference_set
+        if name not in sets:
+            raise ValueError(f"unknown initial set {name!r} for plant {self.name!r}; known sets: {sorted(sets)}")
+        return np.array(sets[name], dtype=float)
+
+    # -- derived functions (generated once, on demand) -----------------------------------------
+    def manifold_jacobian(self, y: np.ndarray, order: int | None | str = "default") -> np.ndarray:
+        """``Dh(y)`` of the chosen manifold, differentiated symbolically; shape ``(..., n - k, k)``."""
+        resolved = self._resolve_order(order)
+        fn = self._jacobians.get(resolved)
+        if fn is None:
+            jac = self.analysis.manifold(resolved).jacobian(sp.Matrix(self.analysis.y_symbols))
+            fn = self._jacobians[resolved] = sp.lambdify(self.analysis.y_symbols, jac.tolist(), modules="numpy")
+        y = np.asarray(y, dtype=float)
+        out = fn(*np.moveaxis(y, -1, 0))
+        shape = y.shape[:-1]
+        return np.array(
+            [[np.broadcast_to(np.asarray(entry, dtype=float), shape) for entry in row] for row in out]
+        ).transpose(*range(2, 2 + len(shape)), 0, 1)
+
+    @cached_property
+    def _jacobians(self) -> dict[int | None, Callable[..., Any]]:
+        return {}
+
+    @cached_property
+    def scalar_vector_field(self) -> Callable[..., list[float]]:
+        """``f(x, u)`` compiled for one state with the ``math`` module: ``f(*x, *u) -> list``.
+
+        Adaptive solvers call it with scalars, where the batched :meth:`vector_field` costs more
+        in array overhead than in arithmetic.
+        """
+        spec = self.spec
+        return sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math", cse=True)
+
+    # -- value semantics -------------------------------------------------------------------------
+    def __reduce__(self) -> tuple[Callable[..., Plant], tuple[Any, ...]]:
+        # The generated functions do not pickle: a plant travels as its spec and task.
+        return (Plant, (self.spec, self.task, self._manifold_order_arg))
+
+    def __copy__(self) -> Plant:
+        return self  # immutable
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Plant:
+        return self  # immutable (gymnasium.make deep-copies an id's kwargs)
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
-
-
-_PLANT_CACHE: dict[tuple[str, int | None, str], Plant] = {}
-
-
-def build_plant(spec: PlantSpec, manifold_order: int | None = None) -> Plant:
-    """A :class:`Plant` for ``spec`` (memoized per spec and order)."""
-    # The equations' hash plus every environment fact: two specs with the same equations but
-    # different domains or defaults are different plants.
-    facts = (
-        spec.domain_low, spec.domain_high, spec.yw_domain, spec.observation_bound, spec.s_f,
-        spec.paper_sigma, spec.manifold_order, spec.dt, spec.horizon, id(spec.sample_initial_state),
-    )
-    key = (spec.fingerprint(), manifold_order, repr(facts))
-    if key not in _PLANT_CACHE:
-        _PLANT_CACHE[key] = Plant(spec, manifold_order)
-    return _PLANT_CACHE[key]

@@ -61,6 +61,9 @@ __all__ = [
     "homogeneous_part",
     "polynomial_to_sympy",
     "coefficient_to_sympy",
+    "to_coefficient",
+    "compose",
+    "jacobian_times",
 ]
 
 Coefficient = Fraction | float
@@ -200,6 +203,16 @@ def _number(expr: sp.Expr) -> Coefficient:
     return float(value.real)
 
 
+def to_coefficient(value: float) -> Coefficient:
+    """Exact fraction when ``value`` is a simple fraction (denominator <= 1000), else the float."""
+    if abs(value) < 1e-13:
+        return Fraction(0)
+    frac = Fraction(value).limit_denominator(1000)
+    if abs(float(frac) - value) <= 1e-12 * max(1.0, abs(value)):
+        return frac
+    return float(value)
+
+
 def coefficient_to_sympy(value: Coefficient) -> sp.Expr:
     """A coefficient as a sympy number (``Rational`` when exact, else ``Float``)."""
     if isinstance(value, Fraction):
@@ -317,8 +330,7 @@ class _TaylorEvaluator:
             )
         if isinstance(expr, sp.Function) and len(expr.args) == 1:
             c, p, count = self._series_of(self(expr.args[0]))
-            coefficients = _univariate_coefficients(expr.func, c, count)
-            return ring.compose_series(list(coefficients), p)
+            return ring.compose_series(list(_univariate_coefficients(expr.func, c, count)), p)
         if isinstance(expr, sp.Function):
             return self._multivariate_function(expr)
         raise NotAnalyticError(f"cannot expand {expr} ({type(expr).__name__}) in a Taylor series")
@@ -510,7 +522,7 @@ def _solve_linear(matrix: list[list[Coefficient]], rhs: list[list[Coefficient]])
     return [[float(v) for v in row] for row in x]
 
 
-def _compose(field: Sequence[Polynomial], k: int, h: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
+def compose(field: Sequence[Polynomial], k: int, h: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
     """``F(y, h(y))`` for polynomials ``F`` in ``(y; v)`` (``k`` center variables first)."""
     power_cache: dict[tuple[int, ...], Polynomial] = {(0,) * len(h): ring_y.constant(Fraction(1))}
 
@@ -542,7 +554,7 @@ def _compose(field: Sequence[Polynomial], k: int, h: Sequence[Polynomial], ring_
     return out
 
 
-def _jacobian_times(h: Sequence[Polynomial], vector: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
+def jacobian_times(h: Sequence[Polynomial], vector: Sequence[Polynomial], ring_y: TruncatedRing) -> list[Polynomial]:
     """``Dh(y) vector(y)`` for polynomials in ``y``."""
     k = ring_y.nvars
     out = []
@@ -587,13 +599,13 @@ def solve_center_manifold_polynomial(
     h: list[Polynomial] = [{} for _ in range(dim_v)]
     parts: dict[int, list[Polynomial]] = {}
     if a1_zero:
-        identity = [[Fraction(int(i == j)) for j in range(dim_v)] for i in range(dim_v)]
+        identity: list[list[Coefficient]] = [[Fraction(int(i == j)) for j in range(dim_v)] for i in range(dim_v)]
         a_k_inv = _solve_linear([list(r) for r in a_k], identity)
     for d in range(2, order + 1):
         ring_y = TruncatedRing((1,) * k, d)
-        sub_y = _compose(f_y, k, h, ring_y)
-        sub_v = _compose(f_v, k, h, ring_y)
-        dh_fy = _jacobian_times(h, sub_y, ring_y)
+        sub_y = compose(f_y, k, h, ring_y)
+        sub_v = compose(f_v, k, h, ring_y)
+        dh_fy = jacobian_times(h, sub_y, ring_y)
         residual = [ring_y.add(sv, dv, -1) for sv, dv in zip(sub_v, dh_fy)]
         rhs = [ring_y.homogeneous(r, d) for r in residual]
         monomials = _monomials(k, d)
@@ -612,7 +624,7 @@ def solve_center_manifold_polynomial(
         parts[d] = h_d
         h = [ring_y.add(hi, hdi) for hi, hdi in zip(h, h_d)]
     ring_y = TruncatedRing((1,) * k, order + 1)
-    reduced_full = _compose(f_y, k, h, ring_y)
+    reduced_full = compose(f_y, k, h, ring_y)
     reduced_parts = {d: [ring_y.homogeneous(r, d) for r in reduced_full] for d in range(1, order + 2)}
     return PolynomialSeries(k=k, order=order, parts=parts, reduced_parts=reduced_parts)
 

@@ -29,11 +29,9 @@ manifold (Example 1) the estimates converge to the paper's constants.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import sympy as sp
 
 from etc_gym.plants.numeric import Plant
 from etc_gym.theory.bounds import tau1_bound, tau3_bound
@@ -137,34 +135,15 @@ class LissConstants:
 
 
 def default_radius(plant: Plant) -> float:
-    """Radius of the region the paper's experiments visit: ``max |(y; w)|`` over the paper's initial set."""
-    x0 = np.asarray(plant.spec.initial_sets["paper"], dtype=float)
+    """Radius of the region the reference experiments visit: ``max |(y; w)|`` over the reference set."""
+    x0 = plant.initial_set("reference")
     y, w = plant.to_yw(x0)
     return float(np.max(np.sqrt(np.sum(y**2, axis=-1) + np.sum(w**2, axis=-1))))
 
 
-def _resolve_order(plant: Plant, order: int | None | str) -> int | None:
-    if order == "default":
-        return None if plant.analysis.exact_manifold is not None else plant.manifold_order
-    return order  # type: ignore[return-value]
-
-
-_JACOBIANS: dict[tuple[int, int | None], Callable[..., list]] = {}
-
-
 def manifold_jacobian(plant: Plant, y: np.ndarray, order: int | None | str = "default") -> np.ndarray:
-    """``Dh(y)`` of the chosen manifold, differentiated symbolically; shape ``(..., n - k, k)``."""
-    resolved = _resolve_order(plant, order)
-    key = (id(plant), resolved)
-    if key not in _JACOBIANS:
-        analysis = plant.analysis
-        jac = analysis.manifold(resolved).jacobian(sp.Matrix(analysis.y_symbols))
-        _JACOBIANS[key] = sp.lambdify(analysis.y_symbols, jac.tolist(), modules="numpy")
-    out = _JACOBIANS[key](*np.moveaxis(y, -1, 0))
-    shape = y.shape[:-1]
-    return np.array(
-        [[np.broadcast_to(np.asarray(entry, dtype=float), shape) for entry in row] for row in out]
-    ).transpose(*range(2, 2 + len(shape)), 0, 1)
+    """``Dh(y)`` of the chosen manifold; shape ``(..., n - k, k)`` (see :meth:`Plant.manifold_jacobian`)."""
+    return plant.manifold_jacobian(y, order)
 
 
 def reduced_dynamics(plant: Plant, y: np.ndarray, order: int | None | str = "default") -> np.ndarray:
@@ -252,7 +231,7 @@ def estimate_liss_constants(
         raise ValueError(
             f"need y_max > 0, w_max > 0, e_max > 0 and samples >= 10, got {y_max}, {w_max}, {e_max}, {samples}"
         )
-    s_f = plant.spec.s_f if s_f is None else float(s_f)
+    s_f = plant.task.s_f if s_f is None else float(s_f)
     rng = np.random.default_rng(seed)
     k, nv, p = plant.k, plant.n - plant.k, plant.reduced_exponent
     a = plant.analysis

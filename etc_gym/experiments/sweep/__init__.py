@@ -15,15 +15,15 @@ again skips every trial whose record says ``status = "ok"`` (failed trials are r
 seeds), written as CSV and JSON and printed; :func:`plot_pareto` draws updates against cost per
 plant, learned and analytic.
 
-Command line: ``python train.py sweep ...`` or ``python -m etc_gym.sweep ...`` (see
+Command line: ``python train.py sweep ...`` or ``etc-gym sweep ...`` (see
 ``docs/sweeps.md``).
 """
 
-from etc_gym.sweep.backends import SweepResult, run_trials
-from etc_gym.sweep.cli import add_sweep_arguments, main, run_sweep
-from etc_gym.sweep.grid import KINDS, Trial, expand_grid
-from etc_gym.sweep.report import format_table, merge_records, plot_pareto, write_table
-from etc_gym.sweep.trials import METRICS, load_records, record_path, run_trial, write_record
+from etc_gym.experiments.sweep.backends import SweepResult, run_trials
+from etc_gym.experiments.sweep.cli import add_sweep_arguments, main, run_sweep
+from etc_gym.experiments.sweep.grid import KINDS, Trial, expand_grid
+from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
+from etc_gym.experiments.sweep.trials import METRICS, load_records, record_path, run_trial, write_record
 
 __all__ = [
     "KINDS",

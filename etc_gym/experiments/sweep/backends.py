@@ -1,4 +1,4 @@
-"""Backends: local worker processes and Ray Tune trials, both calling :func:`~etc_gym.sweep.trials.run_trial`."""
+"""Backends: local worker processes and Ray Tune trials, both calling :func:`~etc_gym.experiments.sweep.trials.run_trial`."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from etc_gym.sweep.grid import Trial
-from etc_gym.sweep.trials import (
+from etc_gym.experiments.sweep.grid import Trial
+from etc_gym.experiments.sweep.trials import (
     THREAD_VARS,
     failure_record,
     json_safe,
@@ -23,6 +23,7 @@ from etc_gym.sweep.trials import (
     run_trial,
     write_record,
 )
+from etc_gym.plants.numeric import Plant
 
 __all__ = ["SweepResult", "run_trials"]
 
@@ -40,13 +41,21 @@ def _progress(total: int, desc: str) -> Any:
     return tqdm(total=total, desc=desc, unit="trial", disable=total == 0)
 
 
-def _run_local(trials: Sequence[Trial], out_dir: Path, handle: Callable[[dict[str, Any]], None], workers: int) -> None:
+def _run_local(
+    trials: Sequence[Trial],
+    plants: dict[str, Plant],
+    out_dir: Path,
+    handle: Callable[[dict[str, Any]], None],
+    workers: int,
+) -> None:
     """Run ``trials`` in ``workers`` spawned processes and ``handle`` each record as it arrives."""
     context = multiprocessing.get_context("spawn")  # no state (torch threads, plants) shared with us
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
     try:
         with _single_threaded_children():  # workers start on submit
-            futures = {pool.submit(run_trial, trial.to_dict(), str(out_dir)): trial for trial in trials}
+            futures = {
+                pool.submit(run_trial, trial.to_dict(), plants[trial.plant], str(out_dir)): trial for trial in trials
+            }
         for future in as_completed(futures):
             try:
                 record = future.result()
@@ -81,11 +90,11 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[var] = value
 
 
-def _tune_trainable(config: dict[str, Any]) -> None:
+def _tune_trainable(config: dict[str, Any], plants: dict[str, Plant]) -> None:
     """Ray Tune function trainable: :func:`run_trial` and one report of its record."""
     from ray import tune
 
-    record = run_trial(config["trial"], config["out_dir"])
+    record = run_trial(config["trial"], plants[config["trial"]["plant"]], config["out_dir"])
     # The record travels back as one JSON string so Tune does not flatten or alter it; the
     # driver writes it too, so it lands in ``out_dir`` even when this node cannot see that folder.
     tune.report({"record": json.dumps(json_safe(record)), "ok": record["status"] == "ok"})
@@ -93,6 +102,7 @@ def _tune_trainable(config: dict[str, Any]) -> None:
 
 def _run_ray(
     trials: Sequence[Trial],
+    plants: dict[str, Plant],
     out_dir: Path,
     handle: Callable[[dict[str, Any]], None],
     address: str | None,
@@ -128,7 +138,7 @@ def _run_ray(
         ray.init(address=address, include_dashboard=False)
     try:
         tuner = tune.Tuner(
-            tune.with_resources(_tune_trainable, {"cpu": cpus_per_trial}),
+            tune.with_resources(tune.with_parameters(_tune_trainable, plants=plants), {"cpu": cpus_per_trial}),
             param_space={
                 "trial": tune.grid_search([trial.to_dict() for trial in trials]),
                 "out_dir": str(out_dir),
@@ -145,7 +155,13 @@ def _run_ray(
                 verbose=0,
             ),
         )
-        for result in tuner.fit():  # a trial with neither record nor error was stopped (Ctrl-C): run it next time
+        results = tuner.fit()
+        # ResultGrid is a sequence by __len__/__getitem__ only (not typed as iterable), so index it.
+        # A trial with neither record nor error was stopped (Ctrl-C): run it next time.
+        for i in range(len(results)):
+            result = results[i]
+            if result.config is None:  # Tune gives every result of a Tuner its trial's config
+                raise RuntimeError(f"ray result {i} has no config: its trial is unknown")
             trial = Trial.from_dict(result.config["trial"])
             if trial.trial_id not in done and result.error is not None:  # the worker died: Tune's error
                 done.add(trial.trial_id)
@@ -181,6 +197,7 @@ class SweepResult:
 
 def run_trials(
     trials: Sequence[Trial],
+    plants: Sequence[Plant],
     out_dir: Path | str,
     backend: str = "local",
     workers: int | None = None,
@@ -191,6 +208,8 @@ def run_trials(
     """Run every trial that has no ``ok`` record under ``out_dir`` yet.
 
     :param trials: trials to run (:func:`expand_grid`).
+    :param plants: the plants of the trials (each trial names its plant; the objects travel to
+        the workers).
     :param out_dir: sweep folder; records go to ``<out_dir>/trials/``.
     :param backend: ``"local"`` (worker processes) or ``"ray"`` (Ray Tune trials).
     :param workers: local worker processes (default: one per core, at most one per trial).
@@ -209,6 +228,10 @@ def run_trials(
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
         raise ValueError("duplicate trials in the sweep")
+    by_name = {plant.name: plant for plant in plants}
+    missing = sorted({t.plant for t in trials} - set(by_name))
+    if missing:
+        raise ValueError(f"no plant object given for the trials of {missing}; pass them in plants=")
     start = time.perf_counter()
     out_dir = Path(out_dir).resolve()
     (out_dir / "trials").mkdir(parents=True, exist_ok=True)
@@ -235,9 +258,9 @@ def run_trials(
 
         try:
             if backend == "local":
-                _run_local(todo, out_dir, handle, workers or min(_usable_cores(), len(todo)))
+                _run_local(todo, by_name, out_dir, handle, workers or min(_usable_cores(), len(todo)))
             else:
-                _run_ray(todo, out_dir, handle, address, cpus_per_trial)
+                _run_ray(todo, by_name, out_dir, handle, address, cpus_per_trial)
         finally:
             if bar is not None:
                 bar.close()

@@ -4,10 +4,13 @@ Every policy is run by :func:`etc_gym.evaluation.evaluate` from the same held-ou
 at the plant's default check period and horizon; this module only assembles the results.  The
 always-update run is evaluated once and is the reference of every cost ratio.
 
-    >>> from agents.compare import compare, analytic_baselines
-    >>> policies = {"ppo": trigger, **analytic_baselines("example1", ppo_updates_per_second=2.0)}
-    >>> comparison = compare(policies, "example1", states)
-    >>> print(comparison.table()); comparison.write("runs/x")
+Usage::
+
+    from etc_gym.experiments.compare import analytic_baselines, compare
+
+    policies = {"ppo": trigger, **analytic_baselines(plant, ppo_updates_per_second=2.0)}
+    comparison = compare(policies, plant, states)
+    print(comparison.table()); comparison.write("runs/x")
 """
 
 from __future__ import annotations
@@ -21,6 +24,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
+
+from etc_gym import baselines
+from etc_gym.atomic import atomic_write_bytes
+from etc_gym.envs.config import EnvConfig
+from etc_gym.evaluation.runner import evaluate
+from etc_gym.plants.numeric import Plant
+from etc_gym.protocols import Trigger
 
 __all__ = [
     "ComparisonRow",
@@ -147,8 +158,6 @@ class Comparison:
 
     def write(self, out_dir: Path | str, stem: str = "comparison") -> dict[str, Path]:
         """Write ``<stem>.json`` and ``<stem>.csv`` (atomically); returns the paths."""
-        from etc_gym.atomic import atomic_write_bytes
-
         out_dir = Path(out_dir)
         paths = {
             "json": atomic_write_bytes(out_dir / f"{stem}.json", json.dumps(self.to_dict(), indent=1).encode()),
@@ -164,15 +173,13 @@ class Comparison:
         return paths
 
 
-def analytic_baselines(plant: str, ppo_updates_per_second: float | None = None) -> dict[str, Any]:
-    """Every analytic rule of :mod:`baselines` at its default (the paper's) parameters.
+def analytic_baselines(plant: Plant, ppo_updates_per_second: float | None = None) -> dict[str, Trigger]:
+    """Every analytic rule of :mod:`etc_gym.baselines` at its default (the paper's) parameters.
 
     Time-triggered control runs at the same average rate as the learned trigger when
     ``ppo_updates_per_second`` is given (label ``time_triggered@ppo_rate``), else it is left out.
     """
-    import baselines
-
-    policies: dict[str, Any] = {}
+    policies: dict[str, Trigger] = {}
     for name in baselines.RULES:
         if name == "time_triggered":
             if ppo_updates_per_second and ppo_updates_per_second > 0:
@@ -185,8 +192,8 @@ def analytic_baselines(plant: str, ppo_updates_per_second: float | None = None) 
 
 
 def compare(
-    policies: dict[str, Any],
-    plant: str,
+    policies: dict[str, Trigger],
+    plant: Plant,
     initial_states: np.ndarray,
     horizon: float | None = None,
     record: tuple[str, ...] = (),
@@ -196,30 +203,28 @@ def compare(
     """Evaluate each policy from the same initial states; the always-update run is the cost reference.
 
     :param policies: trigger name -> policy with the SB3 ``predict`` signature.
-    :param plant: plant name.
+    :param plant: the plant.
     :param initial_states: ``(N, n)`` held-out initial states.
     :param horizon: episode length (plant default if None).
     :param record: names whose trajectories are kept (for plots).
     :param progress: a tqdm bar over the policies.
     :param known_results: evaluation results already computed (same states and horizon), by name.
     """
-    from tqdm.auto import tqdm
-
-    import baselines
-    from etc_gym.evaluation import evaluate
-
     states = np.asarray(initial_states, dtype=float)
+    config = EnvConfig(horizon=horizon)
     reference = policies.get("always") or baselines.make_rule("always", plant)
-    ref = evaluate(reference, plant, states, horizon=horizon, reference=False)
+    ref = evaluate(reference, states, plant=plant, config=config, reference=False)
     ref_costs = np.array([e.cost for e in ref.episodes])
     results: dict[str, Any] = {}
     rows = []
-    for name, policy in tqdm(policies.items(), desc=f"evaluate ({plant})", disable=not progress, leave=False):
+    for name, policy in tqdm(policies.items(), desc=f"evaluate ({plant.name})", disable=not progress, leave=False):
         result = (known_results or {}).get(name)
         if result is None and policy is reference and name not in record:
             result = ref
         if result is None:
-            result = evaluate(policy, plant, states, horizon=horizon, reference=False, record_trajectory=name in record)
+            result = evaluate(
+                policy, states, plant=plant, config=config, reference=False, record_trajectory=name in record
+            )
         for episode, ref_cost in zip(result.episodes, ref_costs):
             episode.cost_ratio = float(episode.cost / ref_cost) if ref_cost > 0 else math.nan
         ratios = np.array([e.cost_ratio for e in result.episodes])
@@ -243,7 +248,7 @@ def compare(
             )
         )
     return Comparison(
-        plant=plant,
+        plant=plant.name,
         dt=ref.dt,
         horizon=ref.horizon,
         initial_states=states,
@@ -255,8 +260,8 @@ def compare(
 
 def pareto_series(
     label: str,
-    policies: dict[Any, Any],
-    plant: str,
+    policies: dict[Any, Trigger],
+    plant: Plant,
     initial_states: np.ndarray,
     reference_costs: np.ndarray,
     horizon: float | None = None,
@@ -265,11 +270,10 @@ def pareto_series(
 
     :returns: ``{"label", "params", "updates", "cost_ratio", "failures"}`` (means over episodes).
     """
-    from etc_gym.evaluation import evaluate
-
+    config = EnvConfig(horizon=horizon)
     line: dict[str, Any] = {"label": label, "params": [], "updates": [], "cost_ratio": [], "failures": []}
     for param, policy in policies.items():
-        result = evaluate(policy, plant, initial_states, horizon=horizon, reference=False)
+        result = evaluate(policy, initial_states, plant=plant, config=config, reference=False)
         costs = np.array([e.cost for e in result.episodes])
         line["params"].append(param)
         line["updates"].append(float(result.aggregate["updates_mean"]))

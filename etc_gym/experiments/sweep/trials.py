@@ -14,8 +14,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from etc_gym.agents import PPOHyperparams, comparison_initial_states, hyperparams_for, train_trigger
 from etc_gym.atomic import atomic_write_text
-from etc_gym.sweep.grid import Trial
+from etc_gym.baselines import make_rule
+from etc_gym.envs.config import EnvConfig
+from etc_gym.evaluation.runner import evaluate
+from etc_gym.experiments.sweep.grid import Trial
+from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "METRICS",
@@ -49,34 +54,28 @@ METRICS: tuple[str, ...] = (
 the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions)."""
 
 
-def _evaluate(policy: Any, plant: Any, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
     """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
-    from agents import comparison_initial_states
-    from etc_gym.evaluation import evaluate
-
-    states = comparison_initial_states(plant.name, trial.eval_states)
-    result = evaluate(policy, plant, states, horizon=trial.horizon)
+    states = comparison_initial_states(plant, trial.eval_states)
+    result = evaluate(policy, states, plant=plant, config=EnvConfig(horizon=trial.horizon))
     if trial_dir is not None:
         trial_dir.mkdir(parents=True, exist_ok=True)
         result.to_json(trial_dir / "evaluation.json", include_events=False)
     return {name: result.aggregate[name] for name in METRICS}
 
 
-def _run_analytic(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+def _run_analytic(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
     """The paper's rule ``trial.rule`` at threshold ``trial.sigma``, evaluated."""
-    from baselines import make_rule
-    from etc_gym.plants import get_plant
-
-    plant = get_plant(trial.plant)
+    if trial.rule is None:
+        raise ValueError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
     return _evaluate(make_rule(trial.rule, plant, sigma=trial.sigma), plant, trial, trial_dir)
 
 
-def _run_ppo(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
+def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
     """Train a PPO trigger with the trial's seed and update cost, then evaluate its best model."""
-    from agents import PPOHyperparams, get_hyperparams, train_trigger
-    from etc_gym.plants import get_plant
-
-    settings = {**get_hyperparams(trial.plant).to_dict(), **trial.hyperparams}
+    if trial.seed is None:
+        raise ValueError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
+    settings = {**hyperparams_for(plant).to_dict(), **trial.hyperparams}
     settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
 
     with tempfile.TemporaryDirectory() as scratch:  # no out_dir: keep nothing
@@ -84,7 +83,7 @@ def _run_ppo(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
         if trial_dir is not None and run_dir.exists():
             shutil.rmtree(run_dir)  # an earlier, unfinished attempt: its best model must not be reused
         trained = train_trigger(
-            trial.plant,
+            plant,
             out_dir=run_dir,
             total_timesteps=trial.timesteps,
             seed=trial.seed,
@@ -92,16 +91,15 @@ def _run_ppo(trial: Trial, trial_dir: Path | None) -> dict[str, float]:
             hyperparams=PPOHyperparams.from_dict(settings),
             progress_bar=False,
         )
-        trigger = trained.trigger(best=True)
-    metrics = _evaluate(trigger, get_plant(trial.plant), trial, trial_dir)
+        trigger = trained.trigger(best=True, plant=plant)
+    metrics = _evaluate(trigger, plant, trial, trial_dir)
     return {**metrics, "timesteps_trained": trained.timesteps, "train_seconds": trained.train_seconds}
 
 
-RUNNERS: dict[str, Callable[[Trial, Path | None], dict[str, float]]] = {
+RUNNERS: dict[str, Callable[[Trial, Plant, Path | None], dict[str, float]]] = {
     "analytic": _run_analytic,
     "ppo": _run_ppo,
 }
-
 
 
 def record_path(out_dir: Path | str, trial: Trial) -> Path:
@@ -142,7 +140,7 @@ def write_record(out_dir: Path | str, record: dict[str, Any]) -> Path:
     return path
 
 
-def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) -> dict[str, Any]:
+def run_trial(trial: Trial | dict[str, Any], plant: Plant, out_dir: Path | str | None = None) -> dict[str, Any]:
     """Run one trial and return its record; never raises for a failure of the trial itself.
 
     The record holds the trial, ``status`` (``"ok"`` or ``"failed"``), ``metrics`` (see
@@ -152,6 +150,7 @@ def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) 
     and trial artefacts (a PPO model) go to ``<out_dir>/trials/<trial_id>/``.
 
     :param trial: the trial, or its :meth:`Trial.to_dict`.
+    :param plant: the trial's plant (it travels with the work: pickled by value to worker processes).
     :param out_dir: sweep folder (absolute paths are safest: Ray changes the working directory).
     """
     if isinstance(trial, dict):
@@ -160,7 +159,9 @@ def run_trial(trial: Trial | dict[str, Any], out_dir: Path | str | None = None) 
     trial_dir = Path(out_dir) / "trials" / trial.trial_id if out_dir is not None else None
     start = time.perf_counter()
     try:
-        metrics = RUNNERS[trial.kind](trial, trial_dir)
+        if plant.name != trial.plant or (trial.model and plant.fingerprint != trial.model):
+            raise ValueError(f"trial {trial.trial_id} is for plant {trial.plant!r} ({trial.model}), not {plant!r}")
+        metrics = RUNNERS[trial.kind](trial, plant, trial_dir)
         missing = [name for name in METRICS if name not in metrics]
         if missing:
             raise RuntimeError(f"trial runner for {trial.kind!r} did not report {missing}")

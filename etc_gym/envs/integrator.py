@@ -12,7 +12,7 @@ import numpy as np
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["HeldStepResult", "integrate_held", "rk4_substep", "solve_ivp_held"]
+__all__ = ["HeldStepResult", "integrate_held", "integrate_held_unchecked", "rk4_substep", "solve_ivp_held"]
 
 
 @dataclass
@@ -51,11 +51,11 @@ def integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, subste
     the first substep outside it (its state is reported there, its cost up to there).
     """
     with np.errstate(all="ignore"):
-        return _integrate_held(plant, np.asarray(x, dtype=float), np.asarray(u, dtype=float), dt, substeps)
+        return integrate_held_unchecked(plant, np.asarray(x, dtype=float), np.asarray(u, dtype=float), dt, substeps)
 
 
-def _integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
-    """:func:`integrate_held` for float arrays, to be called with floating-point errors ignored."""
+def integrate_held_unchecked(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
+    """:func:`integrate_held` for float arrays, to be called with floating-point errors ignored (the hot path)."""
     n = plant.n
     kernel = plant.kernels.substep
     h = dt / substeps
@@ -93,6 +93,8 @@ def _integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, subst
     if alive is None:
         failed = np.zeros(x.shape[0], dtype=bool)
         non_finite = np.zeros(x.shape[0], dtype=bool)
+    if cost is None:  # substeps >= 1 always sets it; for the type checker
+        cost = np.zeros(x.shape[0])
     return HeldStepResult(state=x, state_cost=cost, failed=failed, non_finite=non_finite)
 
 
@@ -100,7 +102,7 @@ def solve_ivp_held(
     plant: Plant, x0: np.ndarray, u: np.ndarray, t_span: float, rtol: float = 1e-11, atol: float = 1e-13
 ) -> np.ndarray:
     """Reference solution of ``x' = f(x, u)`` with ``u`` held, by ``scipy.integrate.solve_ivp`` (DOP853)."""
-    from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s and only references need it
+    from scipy.integrate import solve_ivp  # lazy: it costs ~0.5 s at import and only references need it
 
     u = np.asarray(u, dtype=float)
 

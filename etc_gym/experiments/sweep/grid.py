@@ -7,7 +7,10 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, TypedDict
+
+from etc_gym.agents.hyperparams import hyperparams_for
+from etc_gym.plants.numeric import Plant
 
 __all__ = ["KINDS", "Trial", "expand_grid"]
 
@@ -16,25 +19,36 @@ KINDS = ("analytic", "ppo")
 """Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
 
 
+class _CommonFields(TypedDict):
+    """The :class:`Trial` fields shared by every trial of one plant in :func:`expand_grid`."""
+
+    model: str
+    eval_states: int
+    horizon: float | None
+
+
 @dataclass(frozen=True)
 class Trial:
     """One point of a sweep: everything needed to run it, and nothing else.
 
     :param kind: ``"analytic"`` (evaluate ``rule`` at ``sigma``) or ``"ppo"`` (train PPO with
         ``update_cost`` and ``seed`` for ``timesteps`` steps, then evaluate it).
-    :param plant: plant name.
+    :param plant: plant name (the plant object itself travels beside the trial, see
+        :func:`~etc_gym.experiments.sweep.trials.run_trial`).
+    :param model: the plant's :attr:`~etc_gym.plants.numeric.Plant.fingerprint` (its equations
+        and manifold order), so two models of the same name never share a record.
     :param seed: training seed (PPO); ``None`` for analytic rules, which are deterministic.
-    :param rule: analytic rule name (``baselines.make_rule``); ``None`` for PPO.
+    :param rule: analytic rule name (``etc_gym.baselines.make_rule``); ``None`` for PPO.
     :param sigma: threshold of the analytic rule (absolute value); ``None`` for PPO.
     :param update_cost: reward cost of one update during PPO training; ``None`` for analytic rules.
     :param timesteps: PPO training budget; ``None`` for analytic rules.
     :param eval_states: number of random test states added to the plant's ``"paper"`` set: every
-        trial is evaluated on ``agents.comparison_initial_states(plant, eval_states)``, the PPO pipeline's test
+        trial is evaluated on ``etc_gym.agents.comparison_initial_states(plant, eval_states)``, the PPO pipeline's test
         states (never used in training or model selection), so every point of a Pareto plot is
         measured on the same episodes.
     :param horizon: evaluation episode length in seconds (plant default if None); PPO training
         episodes follow the plant's hyperparameter file.
-    :param hyperparams: PPO only: :class:`agents.PPOHyperparams` fields that replace the plant's
+    :param hyperparams: PPO only: :class:`etc_gym.agents.PPOHyperparams` fields that replace the plant's
         hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
         are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
         id changes when the file does and a Ray worker trains exactly what the driver planned.
@@ -42,6 +56,7 @@ class Trial:
 
     kind: str
     plant: str
+    model: str = ""
     seed: int | None = None
     rule: str | None = None
     sigma: float | None = None
@@ -97,7 +112,10 @@ class Trial:
     @property
     def policy(self) -> str:
         """Label of the trigger: the rule name or ``"ppo"``."""
-        return self.rule if self.kind == "analytic" else "ppo"
+        if self.kind != "analytic":
+            return "ppo"
+        assert self.rule is not None  # __post_init__: an analytic trial has a rule
+        return self.rule
 
     @property
     def trial_id(self) -> str:
@@ -126,7 +144,7 @@ def _tidy(value: float) -> float:
 
 
 def expand_grid(
-    plants: Sequence[str],
+    plants: Sequence[Plant],
     seeds: Sequence[int] = (0,),
     update_costs: Sequence[float] = (),
     update_cost_factors: Sequence[float] = (),
@@ -140,22 +158,21 @@ def expand_grid(
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
-    :param plants: plant names.
+    :param plants: the plants.
     :param seeds: PPO training seeds.
     :param update_costs: absolute PPO update costs, for every plant.
     :param update_cost_factors: PPO update costs as multiples of each plant's hyperparameter-file
         cost (no costs at all: no PPO trials).
     :param rules: analytic rule names (empty: no analytic trials).
-    :param sigma_factors: thresholds as multiples of each plant's paper sigma.
+    :param sigma_factors: thresholds as multiples of each plant's reference sigma.
     :param sigmas: absolute thresholds, used for every plant (besides ``sigma_factors``).
     :param timesteps: PPO training budget per trial (the plant's hyperparameter file if None).
-    :param eval_states: random test states added to each plant's paper set for evaluation.
+    :param eval_states: random test states added to each plant's reference set for evaluation.
     :param horizon: evaluation episode length in seconds (plant default if None).
     :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
-    :raises ValueError: on an unknown plant, an empty grid or a non-positive number.
+    :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
+        non-positive number.
     """
-    from etc_gym.plants import get_spec
-
     if not plants:
         raise ValueError("a sweep needs at least one plant")
     if len(set(seeds)) != len(seeds):
@@ -183,26 +200,20 @@ def expand_grid(
         and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1)
     ):
         raise ValueError(f"timesteps must be a positive integer or None, got {timesteps!r}")
-    if ppo:
-        from agents.hyperparams import get_hyperparams
-
-    common = {"eval_states": eval_states, "horizon": horizon}
     trials: list[Trial] = []
     for plant in plants:
-        spec = get_spec(plant)  # unknown plant -> ValueError naming the known ones
-        paper_sigma = spec.paper_sigma
-        if sigma_factors and paper_sigma is None:
-            from etc_gym.plants import get_plant
-
-            paper_sigma = get_plant(plant).paper_sigma
-        plant_sigmas = sorted({_tidy(f * paper_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
+        if not isinstance(plant, Plant):
+            raise TypeError(f"plants must be etc_gym Plant objects, got {type(plant).__name__}")
+        reference_sigma = plant.reference_sigma
+        plant_sigmas = sorted({_tidy(f * reference_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
+        common: _CommonFields = {"model": plant.fingerprint, "eval_states": eval_states, "horizon": horizon}
         for rule in rules:
             for sigma in plant_sigmas:
-                trials.append(Trial("analytic", plant, rule=rule, sigma=sigma, **common))
+                trials.append(Trial("analytic", plant.name, rule=rule, sigma=sigma, **common))
         if not ppo:
             continue
         # the plant's own file: the default budget, the scale of its update cost, every setting
-        file = get_hyperparams(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
+        file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
         costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
@@ -211,7 +222,7 @@ def expand_grid(
                 trials.append(
                     Trial(
                         "ppo",
-                        plant,
+                        plant.name,
                         seed=int(seed),
                         update_cost=cost,
                         timesteps=budget,

@@ -1,4 +1,4 @@
-"""``python train.py sweep`` / ``python -m etc_gym.sweep``: the command line over the sweep API."""
+"""``python train.py sweep`` / ``etc-gym sweep``: the command line over the sweep API."""
 
 from __future__ import annotations
 
@@ -9,16 +9,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from etc_gym.sweep.backends import run_trials
-from etc_gym.sweep.grid import expand_grid
-from etc_gym.sweep.report import format_table, merge_records, plot_pareto, write_table
-from etc_gym.sweep.trials import read_record, record_path
+from etc_gym import baselines
+from etc_gym.experiments.sweep.backends import run_trials
+from etc_gym.experiments.sweep.grid import expand_grid
+from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
+from etc_gym.experiments.sweep.trials import read_record, record_path
+from etc_gym.plants.registry import get_plant
 
 __all__ = ["add_sweep_arguments", "run_sweep", "main"]
 
 
 def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the sweep options to ``parser`` (used by ``train.py sweep`` and ``python -m etc_gym.sweep``)."""
+    """Add the sweep options to ``parser`` (``train.py sweep`` and ``etc-gym sweep``)."""
     grid = parser.add_argument_group("grid")
     grid.add_argument("--plants", nargs="+", default=["example1"], help="plant names (default: example1)")
     grid.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="PPO training seeds (default: 0 1 2)")
@@ -52,14 +54,14 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         nargs="*",
         type=float,
         default=[0.25, 0.5, 1.0, 2.0, 4.0],
-        help="thresholds as multiples of each plant's paper sigma (default: 0.25 0.5 1 2 4)",
+        help="thresholds as multiples of each plant's reference sigma (the paper's for its plants; default: 0.25 0.5 1 2 4)",
     )
     grid.add_argument("--sigmas", nargs="*", type=float, default=[], help="absolute thresholds, for every plant")
     grid.add_argument(
         "--eval-states",
         type=int,
         default=10,
-        help="random test states added to the paper's set for every evaluation (default: 10)",
+        help="random test states added to each plant's reference set for every evaluation (default: 10)",
     )
     grid.add_argument("--horizon", type=float, default=None, help="evaluation episode length in s (plant default)")
     run = parser.add_argument_group("execution")
@@ -95,8 +97,9 @@ def run_sweep(args: argparse.Namespace) -> int:
         print("error: --address is only used with --backend ray", file=sys.stderr)
         return 2
     try:
+        plants = [get_plant(name) for name in args.plants]  # names end here: unknown -> the known ones
         trials = expand_grid(
-            plants=args.plants,
+            plants=plants,
             seeds=args.seeds,
             update_costs=args.update_costs,
             update_cost_factors=args.update_cost_factors,
@@ -122,6 +125,7 @@ def run_sweep(args: argparse.Namespace) -> int:
     try:
         result = run_trials(
             trials,
+            plants,
             out_dir,
             backend=args.backend,
             workers=args.workers,
@@ -155,18 +159,13 @@ def _check_rules(rules: Sequence[str]) -> None:
     """Unknown rule names fail before any trial runs."""
     if not rules:
         return
-    try:
-        import baselines
-    except ImportError:  # pragma: no cover
-        return
     sweepable = sorted(name for name, cls in baselines.RULE_CLASSES.items() if issubclass(cls, baselines.ThresholdRule))
     unknown = [r for r in rules if r not in sweepable]
     if unknown:
         raise ValueError(f"rules {unknown} cannot be swept over sigma; rules with a threshold sigma: {sweepable}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m etc_gym.sweep``: parse ``argv`` and :func:`run_sweep`."""
-    prog = "train.py sweep" if Path(sys.argv[0]).name == "train.py" else "python -m etc_gym.sweep"
+def main(argv: Sequence[str] | None = None, prog: str = "etc-gym sweep") -> int:
+    """The sweep command line: parse ``argv`` and :func:`run_sweep`."""
     parser = add_sweep_arguments(argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0]))
     return run_sweep(parser.parse_args(argv))

@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.atomic import atomic_savefig, atomic_write_text
-from etc_gym.sweep.grid import KINDS, Trial
-from etc_gym.sweep.trials import METRICS, json_safe
+from etc_gym.experiments.sweep.grid import KINDS, Trial
+from etc_gym.experiments.sweep.trials import METRICS, json_safe
 
 __all__ = ["KEY_COLUMNS", "TABLE_METRICS", "merge_records", "format_table", "write_table", "plot_pareto"]
 

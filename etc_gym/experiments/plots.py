@@ -11,6 +11,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+
+from etc_gym.atomic import atomic_savefig
 
 __all__ = ["plot_pareto", "plot_trajectories", "plot_learning_curve", "ParetoSeries"]
 
@@ -18,24 +21,17 @@ ParetoSeries = dict[str, Any]
 """``{"label": str, "updates": [...], "cost_ratio": [...], "params": [...]}``: one line of a Pareto plot."""
 
 
-def _figure(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt.subplots(*args, **kwargs)
+def _figure(
+    nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] = (6.4, 4.8), **kwargs: Any
+) -> tuple[Any, Any]:
+    """A figure drawn with the Agg canvas (no pyplot state, no backend switch)."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
 
 
 def _save(fig: Any, path: Path | str) -> Path:
-    import matplotlib.pyplot as plt
-
-    from etc_gym.atomic import atomic_savefig
-
     fig.tight_layout()
-    path = atomic_savefig(fig, path, dpi=120)
-    plt.close(fig)
-    return path
+    return atomic_savefig(fig, path, dpi=120)
 
 
 def plot_pareto(
@@ -77,12 +73,14 @@ def plot_pareto(
                 color=drawn.get_color(),
             )
         all_ratios += list(ratio)
-    for name, (updates, ratio) in points.items():
-        if not (math.isfinite(updates) and math.isfinite(ratio)) or updates <= 0:
+    for name, (point_updates, point_ratio) in points.items():
+        if not (math.isfinite(point_updates) and math.isfinite(point_ratio)) or point_updates <= 0:
             continue
         marker = "x" if name in failed else ("*" if name.startswith("ppo") else "s")
-        ax.scatter([updates], [min(ratio, top)], marker=marker, s=90 if marker == "*" else 40, zorder=5, label=name)
-        all_ratios.append(ratio)
+        ax.scatter(
+            [point_updates], [min(point_ratio, top)], marker=marker, s=90 if marker == "*" else 40, zorder=5, label=name
+        )
+        all_ratios.append(point_ratio)
     finite = [r for r in all_ratios if math.isfinite(r)]
     if finite:
         ax.set_ylim(min(min(finite), 0.95) - 0.02, min(max(max(finite), 1.12), top) + 0.02)

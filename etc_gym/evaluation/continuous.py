@@ -8,13 +8,13 @@ tolerances) and a terminal event on the rule's triggering function
 updated and a new segment starts.  Inter-event statistics therefore do not depend on any check
 period.  A second terminal event stops the episode when the state leaves the plant's domain.
 
-Special cases: a :class:`~baselines.rules.TimeTriggered` rule integrates segments of exactly one
-period; :class:`~baselines.rules.AlwaysUpdate` is the continuous controller ``u = K(x(t))``
-(no events: its record has the single update at ``t_0``); :class:`~baselines.rules.NeverUpdate`
-holds ``K(x_0)`` to the horizon.
+How a rule is monitored is its own declaration, ``rule.monitoring``: ``"event"`` (the triggering
+function's zero crossings), ``"periodic"`` (segments of exactly ``rule.period``), ``"continuous"``
+(the continuous controller ``u = K(x(t))``: no events, its record has the single update at
+``t_0``) or ``"never"`` (``K(x_0)`` held to the horizon).
 
 The result has the same structure as :func:`etc_gym.evaluation.evaluate` (an
-:class:`~etc_gym.evaluation.EvaluationResult` with ``mode="continuous"``), so the same tables and
+:class:`~etc_gym.evaluation.results.EvaluationResult` with ``mode="continuous"``), so the same tables and
 files come out.  Quantities the environment measures per check period are measured on a
 sampling grid of period ``sample_period`` (default: the plant's check period) using the
 solver's dense output: ``V`` growth (``violations``, ``steps`` = grid intervals) and, with
@@ -27,25 +27,28 @@ is stopped there and the record says so in ``truncated_by_max_events``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from scipy.integrate import solve_ivp
 from tqdm.auto import tqdm
 
-from etc_gym.evaluation import (
-    ZENO_MIN_RUN,
-    EpisodeRecord,
-    EvaluationResult,
-    aggregate_metrics,
-    episode_metrics,
-    policy_description,
-    resolve_initial_states,
-)
-from etc_gym.plants import get_plant
+from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
+from etc_gym.evaluation.results import EvaluationResult
+from etc_gym.evaluation.runner import policy_description, policy_plant, resolve_initial_states
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["simulate_exact", "evaluate_exact", "domain_margin"]
+__all__ = ["simulate_exact", "evaluate_exact", "domain_margin", "monitoring_kind", "MONITORING_KINDS"]
+
+MONITORING_KINDS = ("event", "periodic", "continuous", "never")
+"""The ways a rule can be monitored continuously (its ``monitoring`` attribute)."""
+
+
+class _ContinuousController:
+    """The reference of continuous monitoring: ``u = K(x(t))`` at every instant."""
+
+    monitoring = "continuous"
 
 
 def domain_margin(plant: Plant, x: np.ndarray) -> np.ndarray:
@@ -59,37 +62,29 @@ def domain_margin(plant: Plant, x: np.ndarray) -> np.ndarray:
     return margin
 
 
-_SCALAR_FIELDS: dict[int, Any] = {}
+def monitoring_kind(rule: Any) -> str:
+    """How ``rule`` is monitored: its ``monitoring`` attribute, checked.
 
-
-def _scalar_vector_field(plant: Plant) -> Any:
-    """``f(x, u)`` compiled for one state (``math`` module): the solver calls it with scalars, and
-    the batched :meth:`Plant.vector_field` costs more in array overhead than in arithmetic there."""
-    key = id(plant)
-    if key not in _SCALAR_FIELDS:
-        import sympy as sp
-
-        spec = plant.spec
-        compiled = sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math", cse=True)
-        _SCALAR_FIELDS[key] = (plant, compiled)
-    return _SCALAR_FIELDS[key][1]
-
-
-def _rule_kind(rule: Any) -> str:
-    from baselines.rules import AlwaysUpdate, NeverUpdate, TimeTriggered
-
-    if isinstance(rule, AlwaysUpdate):
-        return "continuous"
-    if isinstance(rule, NeverUpdate):
-        return "never"
-    if isinstance(rule, TimeTriggered):
-        return "periodic"
-    if not hasattr(rule, "trigger_function"):
+    :raises TypeError: a policy that declares no (known) monitoring, e.g. a learned trigger.
+    """
+    kind = getattr(rule, "monitoring", None)
+    if kind not in MONITORING_KINDS:
         raise TypeError(
-            "continuous monitoring needs an analytic rule with trigger_function(x, x_held, time_since_update); "
-            f"got {type(rule)!r} (use etc_gym.evaluation.evaluate for learned policies)"
+            f"continuous monitoring needs a rule that declares monitoring in {MONITORING_KINDS} (the analytic "
+            f"rules of etc_gym.baselines do); got {type(rule)!r} (use etc_gym.evaluation.evaluate for learned "
+            "policies)"
         )
-    return "event"
+    if kind == "event" and not hasattr(rule, "trigger_function"):
+        raise TypeError(f"{type(rule)!r} declares event monitoring but has no trigger_function(x, x_held, tau)")
+    return str(kind)
+
+
+def _terminal_event(fn: Callable[..., float], direction: int) -> Callable[..., float]:
+    """Mark ``fn`` as a terminal ``solve_ivp`` event crossing in ``direction`` (options are attributes)."""
+    event: Any = fn
+    event.terminal = True
+    event.direction = direction
+    return event
 
 
 def simulate_exact(
@@ -107,7 +102,7 @@ def simulate_exact(
 ) -> EpisodeRecord:
     """One episode of ``rule`` with exact event detection.
 
-    :param rule: an analytic rule (see :mod:`baselines.rules`).
+    :param rule: an analytic rule (see :mod:`etc_gym.baselines.rules`).
     :param plant: the numeric plant.
     :param x0: initial state ``(n,)``.
     :param horizon: episode length in seconds.
@@ -119,14 +114,14 @@ def simulate_exact(
     :param violation_tolerance: relative tolerance of the ``V``-growth test (as the environment's).
     :param record_trajectory: keep the grid samples (``time``, ``state``, ``held_state``).
     """
-    kind = _rule_kind(rule)
+    kind = monitoring_kind(rule)
     x0 = np.asarray(x0, dtype=float)
     n = plant.n
     if x0.shape != (n,):
         raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
     if not (horizon > 0 and math.isfinite(horizon)):
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
-    sample_period = float(plant.spec.dt if sample_period is None else sample_period)
+    sample_period = float(plant.task.dt if sample_period is None else sample_period)
     if not sample_period > 0:
         raise ValueError(f"sample_period must be positive, got {sample_period!r}")
     grid = np.arange(0.0, horizon + 0.5 * sample_period, sample_period)
@@ -134,7 +129,7 @@ def simulate_exact(
     grid_states = np.full((grid.size, n), np.nan)
     grid_held = np.full((grid.size, n), np.nan)
 
-    field = _scalar_vector_field(plant)
+    field = plant.scalar_vector_field
     out = np.empty(n + 1)
 
     def make_rhs(u: np.ndarray | None):
@@ -160,8 +155,7 @@ def simulate_exact(
     def leave_domain(_t: float, z: np.ndarray) -> float:
         return float(domain_margin(plant, z[None, :n])[0])
 
-    leave_domain.terminal = True
-    leave_domain.direction = -1
+    _terminal_event(leave_domain, -1)
 
     t = 0.0
     z = np.append(x0, 0.0)
@@ -172,6 +166,7 @@ def simulate_exact(
     while t < horizon:
         x_held = z[:n].copy()
         t_i = t
+        events: list[Callable[..., float]]
         if kind == "continuous":
             rhs, t_end, events = make_rhs(None), horizon, [leave_domain]
         else:
@@ -183,9 +178,7 @@ def simulate_exact(
                 def trigger(tt: float, zz: np.ndarray, _xh=x_held, _ti=t_i) -> float:
                     return float(rule.trigger_function(zz[None, :n], _xh[None, :], np.array([tt - _ti]))[0])
 
-                trigger.terminal = True
-                trigger.direction = 1
-                events = [trigger, leave_domain]
+                events = [_terminal_event(trigger, 1), leave_domain]
         sol = solve_ivp(rhs, (t, t_end), z, method="DOP853", rtol=rtol, atol=atol, events=events, dense_output=True)
         if sol.status == -1:
             raise RuntimeError(f"solve_ivp failed at t={t:.6g}: {sol.message}")
@@ -219,7 +212,7 @@ def simulate_exact(
     trajectory = None
     if record_trajectory:
         trajectory = {"time": grid[valid], "state": grid_states[valid], "held_state": grid_held[valid]}
-    record = EpisodeRecord(
+    return EpisodeRecord(
         initial_state=x0.copy(),
         event_times=np.array(event_times),
         floor_period=zeno_floor,
@@ -230,15 +223,15 @@ def simulate_exact(
         cost=float(z[n]),
         final_state=z[:n].copy(),
         trajectory=trajectory,
+        truncated_by_max_events=truncated,
     )
-    record.truncated_by_max_events = truncated  # type: ignore[attr-defined]
-    return record
 
 
 def evaluate_exact(
     rule: Any,
-    plant: Plant | str,
-    initial_states: np.ndarray | str | int,
+    initial_states: np.ndarray | str | int = "reference",
+    *,
+    plant: Plant | None = None,
     horizon: float | None = None,
     sample_period: float | None = None,
     seed: int = 0,
@@ -253,17 +246,17 @@ def evaluate_exact(
 ) -> EvaluationResult:
     """:func:`etc_gym.evaluation.evaluate` with continuous monitoring (exact event times).
 
-    ``reference`` runs the continuous controller from the same states for ``cost_ratio``.
-    Other parameters as in :func:`simulate_exact` and :func:`etc_gym.evaluation.evaluate`.
+    ``plant`` defaults to ``rule.plant``; ``horizon`` and ``sample_period`` to the plant's task
+    defaults.  ``reference`` runs the continuous controller from the same states for
+    ``cost_ratio``.  Other parameters as in :func:`simulate_exact`.
     """
-    from baselines.rules import AlwaysUpdate
-
-    if isinstance(plant, str):
-        plant = get_plant(plant)
-    horizon = float(plant.spec.horizon if horizon is None else horizon)
-    sample_period = float(plant.spec.dt if sample_period is None else sample_period)
+    plant = policy_plant(rule, plant)
+    horizon = float(plant.task.horizon if horizon is None else horizon)
+    sample_period = float(plant.task.dt if sample_period is None else sample_period)
     x0 = resolve_initial_states(plant, initial_states, seed)
-    opts = dict(sample_period=sample_period, rtol=rtol, atol=atol, zeno_floor=zeno_floor, max_events=max_events)
+    opts: dict[str, Any] = dict(
+        sample_period=sample_period, rtol=rtol, atol=atol, zeno_floor=zeno_floor, max_events=max_events
+    )
     records = []
     for row in tqdm(x0, disable=not progress, desc=f"{plant.name} exact", leave=False):
         if not plant.in_domain(row[None, :])[0]:
@@ -271,14 +264,14 @@ def evaluate_exact(
         records.append(simulate_exact(rule, plant, row, horizon, record_trajectory=record_trajectory, **opts))
     ref_costs: list[float | None] = [None] * len(records)
     if reference:
-        if isinstance(rule, AlwaysUpdate):
+        if monitoring_kind(rule) == "continuous":
             ref_costs = [r.cost for r in records]
         else:
-            always = AlwaysUpdate(plant)
-            ref_costs = [simulate_exact(always, plant, row, horizon, **opts).cost for row in x0]
+            continuous = _ContinuousController()
+            ref_costs = [simulate_exact(continuous, plant, row, horizon, **opts).cost for row in x0]
     episodes = [episode_metrics(r, i, ref_costs[i], zeno_min_run) for i, r in enumerate(records)]
     aggregate = aggregate_metrics(records, episodes)
-    aggregate["truncated_by_max_events"] = int(sum(getattr(r, "truncated_by_max_events", False) for r in records))
+    aggregate["truncated_by_max_events"] = int(sum(r.truncated_by_max_events for r in records))
     return EvaluationResult(
         policy=policy_description(rule),
         plant=plant.name,

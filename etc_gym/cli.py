@@ -1,0 +1,204 @@
+"""The command line of etc-gym: ``etc-gym train | evaluate | reproduce | sweep`` (also ``python train.py``).
+
+    etc-gym                                           # = etc-gym train: Example 1, a few minutes
+    etc-gym train --plant example2 --timesteps 500000 --seed 1 --update-cost 0.005
+    etc-gym train --resume                            # continue runs/example1_seed0 from its checkpoint
+    etc-gym evaluate --model runs/example1_seed0/best_trigger.zip
+    etc-gym reproduce                                 # the paper's experiments
+    etc-gym sweep --help                              # grids over plants, seeds, costs
+
+Everything a training run writes goes under ``runs/<plant>_seed<seed>/`` (or ``--out``): the
+checkpoint, the best and last triggers, the learning curve, ``comparison.{json,csv}`` and the
+plots ``pareto.png``, ``trajectories.png``, ``learning_curve.png``.  The work is done by
+library functions (:mod:`etc_gym.agents`, :mod:`etc_gym.experiments`); this module reads the
+command line, resolves names (plants, rules) and calls them in order.  Layer 8, the top.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from etc_gym import baselines
+from etc_gym.agents import ResumeError, TriggerFileError, hyperparams_for, load_trigger, train_trigger
+from etc_gym.agents.training import comparison_initial_states
+from etc_gym.evaluation import evaluate
+from etc_gym.experiments import reproduce, sweep
+from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
+from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
+from etc_gym.plants import Plant, get_plant
+from etc_gym.protocols import Trigger
+
+__all__ = ["main", "SUBCOMMANDS", "Args", "parse_train_args", "compare_and_report"]
+
+SUBCOMMANDS = ("train", "evaluate", "reproduce", "sweep")
+
+
+@dataclass
+class Args:
+    """Options of the training command (``python train.py [options]``)."""
+
+    plant: str = "example1"
+    """plant to train on (example1, example2, mip)"""
+    timesteps: int | None = None
+    """training steps (default: the plant's hyperparameter file)"""
+    seed: int = 0
+    """training seed"""
+    update_cost: float | None = None
+    """reward cost of one control update (default: the plant's hyperparameter file)"""
+    n_envs: int | None = None
+    """parallel training environments (default: the plant's hyperparameter file)"""
+    out: str | None = None
+    """run folder (default: runs/<plant>_seed<seed>)"""
+    resume: bool = False
+    """continue the run in the run folder from its last checkpoint"""
+    tensorboard: bool = False
+    """write TensorBoard logs (if tensorboard is installed)"""
+    sweep_baselines: bool = True
+    """add the paper's rule over sigma and time-triggered control over periods to the Pareto plot"""
+    progress: bool = True
+    """show progress bars"""
+
+
+def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
+    """The training options (``etc-gym train`` / ``python train.py``)."""
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Train a PPO trigger, then compare it with the analytic rules.",
+        epilog="other commands: 'evaluate --model FILE' (a saved trigger), 'reproduce' (the paper's "
+        "experiments), 'sweep' (grids of trials); each has --help",
+    )
+    parser.add_argument("--plant", default=Args.plant, help="plant name (example1, example2, mip)")
+    parser.add_argument("--timesteps", type=int, default=None, help="training steps (plant default if omitted)")
+    parser.add_argument("--seed", type=int, default=Args.seed, help="training seed")
+    parser.add_argument("--update-cost", type=float, default=None, help="reward cost of one update")
+    parser.add_argument("--n-envs", type=int, default=None, help="parallel training environments")
+    parser.add_argument("--out", default=None, help="run folder (default runs/<plant>_seed<seed>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    parser.add_argument("--tensorboard", action="store_true", help="TensorBoard logs (needs tensorboard)")
+    parser.add_argument("--no-sweep", dest="sweep_baselines", action="store_false", help="no sigma/period sweep")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    return Args(**vars(parser.parse_args(argv)))
+
+
+def run_folder(args: Args) -> Path:
+    """The run folder: ``--out`` or ``runs/<plant>_seed<seed>``."""
+    return Path(args.out) if args.out else Path("runs") / f"{args.plant}_seed{args.seed}"
+
+
+def compare_and_report(
+    trigger: Trigger, plant: Plant, out_dir: Path, n_test_states: int, sweep: bool, progress: bool
+) -> None:
+    """Evaluate the trigger and every analytic rule on the test states; print and write the results."""
+    states = comparison_initial_states(plant, n_test_states)
+    # Time-triggered control at the learned trigger's average rate needs that rate first.
+    learned = evaluate(trigger, states, plant=plant, reference=False, record_trajectory=True)
+    ppo_rate = learned.aggregate["updates_per_second"]
+    policies = {"ppo": trigger, **analytic_baselines(plant, ppo_updates_per_second=ppo_rate)}
+    comparison = compare(
+        policies, plant, states, record=("ppo", PAPER_RULE), progress=progress, known_results={"ppo": learned}
+    )
+    print(comparison.table())
+    paths = comparison.write(out_dir)
+
+    series = []
+    if sweep:
+        reference_costs = comparison.reference_costs
+        if reference_costs is None:
+            raise RuntimeError("the comparison has no reference costs for the Pareto lines")
+        sigma = plant.reference_sigma
+        sigmas: dict[str, Trigger] = {
+            f"{f:g}x": baselines.make_rule(PAPER_RULE, plant, sigma=f * sigma) for f in (0.25, 1, 4, 16)
+        }
+        series.append(pareto_series(f"{PAPER_RULE} over sigma", sigmas, plant, states, reference_costs))
+        mean_iet = comparison.row(PAPER_RULE).inter_event_mean_ms / 1e3
+        periods: dict[str, Trigger] = {
+            f"{f:g}x": baselines.make_rule("time_triggered", plant, period=f * mean_iet) for f in (1, 4, 16)
+        }
+        series.append(pareto_series("time-triggered over period", periods, plant, states, reference_costs))
+    points = {r.name: (r.updates_mean, r.cost_ratio_mean) for r in comparison.rows if r.name not in ("never",)}
+    failed = [r.name for r in comparison.rows if r.failures]
+    plot_pareto(out_dir / "pareto.png", plant.name, points, series, failed)
+    plot_trajectories(out_dir / "trajectories.png", plant, comparison.results, ("ppo", PAPER_RULE))
+    print(f"wrote {paths['json']}, {paths['csv']}, {out_dir / 'pareto.png'}, {out_dir / 'trajectories.png'}")
+
+
+def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
+    """``etc-gym train``: train, then compare with the analytic rules."""
+    args = parse_train_args(argv, prog)
+    plant = get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
+    out_dir = run_folder(args)
+    hp = hyperparams_for(plant)
+    start = time.perf_counter()
+    result = train_trigger(
+        plant,
+        out_dir=out_dir,
+        total_timesteps=args.timesteps,
+        seed=args.seed,
+        update_cost=args.update_cost,
+        n_envs=args.n_envs,
+        resume=args.resume,
+        progress_bar=args.progress,
+        tensorboard=args.tensorboard,
+    )
+    if result.interrupted:
+        print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")
+        return 130
+    print(
+        f"trained {result.timesteps} steps in {result.train_seconds:.0f} s (this session {time.perf_counter() - start:.0f} s)"
+        f"; best trigger: {result.best_path}"
+    )
+    if result.curve:
+        plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
+    compare_and_report(
+        result.trigger(best=True, plant=plant), plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress
+    )
+    return 0
+
+
+def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
+    """``etc-gym evaluate --model FILE``: compare a saved trigger with the rules."""
+    parser = argparse.ArgumentParser(prog=prog, description="Compare a saved trigger with the rules.")
+    parser.add_argument("--model", required=True, help="trigger file (best_trigger.zip or trigger.zip of a run)")
+    parser.add_argument("--plant", default=None, help="plant to evaluate on (default: the one it was trained for)")
+    parser.add_argument("--out", default=None, help="output folder (default: <model folder>/evaluation)")
+    parser.add_argument("--no-sweep", dest="sweep", action="store_false", help="no sigma/period sweep")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    args = parser.parse_args(argv)
+    plant = None if args.plant is None else get_plant(args.plant)
+    trigger = load_trigger(args.model, plant=plant)
+    plant = trigger.plant
+    out_dir = Path(args.out) if args.out else Path(args.model).parent / "evaluation"
+    n_test = hyperparams_for(plant).n_test_states
+    compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress)
+    return 0
+
+
+def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
+    """Run one command (``train`` when the first argument is no command); returns the exit code.
+
+    User errors (a bad plant, a missing or incompatible model file, a bad option, ...) print
+    ``error: ...`` and return 2; ``--help`` returns 0; Ctrl-C returns 130.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv.pop(0) if argv and argv[0] in SUBCOMMANDS else "train"
+    commands = {
+        "train": train_main,
+        "evaluate": evaluate_main,
+        "reproduce": reproduce.main,
+        "sweep": sweep.main,
+    }
+    try:
+        return int(commands[command](argv, prog=f"{prog} {command}") or 0)
+    except (TriggerFileError, ResumeError, ValueError, FileNotFoundError, PermissionError) as exc:
+        # A user error (bad plant, missing or incompatible model, ...): a message, not a traceback.
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # argparse: --help (0) or a bad option (2, message already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

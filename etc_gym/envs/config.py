@@ -1,0 +1,84 @@
+"""Every setting of an event-triggered environment, validated in one place: :class:`EnvConfig`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from etc_gym.plants.numeric import Plant
+
+__all__ = ["EnvConfig"]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of an event-triggered environment, validated in one place.
+
+    :param dt: check period in seconds (the plant's task default if None).
+    :param horizon: episode length in seconds (the plant's task default if None).
+    :param substeps: RK4 steps per check period.
+    :param update_cost: reward cost of one control update.
+    :param state_cost: weight of ``int |x|^2 dt`` in the reward.
+    :param failure_penalty: reward cost of leaving the domain.
+    :param sigma: threshold parameter of the paper's rule reported in ``info`` (the plant's
+        reference sigma, the paper's value for its plants, if None).
+    :param violation_tolerance: relative tolerance: a step violates stability when
+        ``V_after > V_before (1 + tol) + 1e-12``.
+    """
+
+    dt: float | None = None
+    horizon: float | None = None
+    substeps: int = 1
+    update_cost: float = 0.01
+    state_cost: float = 1.0
+    failure_penalty: float = 10.0
+    sigma: float | None = None
+    violation_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "horizon", "sigma"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
+        if not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
+        for name in ("update_cost", "state_cost", "failure_penalty", "violation_tolerance"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+
+    def resolved(self, plant: Plant) -> EnvConfig:
+        """This configuration with the plant's task defaults filled in (the one place they are read)."""
+        task = plant.task
+        return replace(
+            self,
+            dt=float(task.dt if self.dt is None else self.dt),
+            horizon=float(task.horizon if self.horizon is None else self.horizon),
+            sigma=float(plant.reference_sigma if self.sigma is None else self.sigma),
+        )
+
+    @property
+    def max_steps(self) -> int:
+        """Check periods per episode, ``ceil(horizon / dt)`` (needs a resolved configuration)."""
+        if self.dt is None or self.horizon is None:
+            raise ValueError("max_steps needs a resolved configuration (EnvConfig.resolved(plant))")
+        return int(math.ceil(self.horizon / self.dt - 1e-9))
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """The names of the settings."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvConfig:
+        """A configuration from keyword arguments, with an error that lists the allowed names.
+
+        :raises ValueError: for an unknown keyword or a bad value.
+        """
+        unknown = sorted(set(kwargs) - set(cls.field_names()))
+        if unknown:
+            raise ValueError(f"unknown environment setting(s) {unknown}; allowed: {list(cls.field_names())}")
+        return cls(**kwargs)

@@ -1,0 +1,38 @@
+"""Evaluation of triggering policies (layer 5, above :mod:`etc_gym.baselines`).
+
+* :mod:`~etc_gym.evaluation.runner`: :func:`evaluate`, any policy at check instants, in lockstep
+  through the environments' step;
+* :mod:`~etc_gym.evaluation.continuous`: :func:`evaluate_exact`, analytic rules with continuous
+  monitoring (exact event times);
+* :mod:`~etc_gym.evaluation.metrics`: episode records and the metrics computed from them;
+* :mod:`~etc_gym.evaluation.results`: :class:`EvaluationResult` (table, JSON, CSV).
+"""
+
+from etc_gym.evaluation.continuous import evaluate_exact, monitoring_kind, simulate_exact
+from etc_gym.evaluation.metrics import (
+    ZENO_MIN_RUN,
+    EpisodeMetrics,
+    EpisodeRecord,
+    aggregate_metrics,
+    episode_metrics,
+    inter_event_stats,
+)
+from etc_gym.evaluation.results import EvaluationResult
+from etc_gym.evaluation.runner import evaluate, policy_description, policy_plant, resolve_initial_states
+
+__all__ = [
+    "ZENO_MIN_RUN",
+    "EpisodeMetrics",
+    "EpisodeRecord",
+    "EvaluationResult",
+    "aggregate_metrics",
+    "episode_metrics",
+    "evaluate",
+    "evaluate_exact",
+    "inter_event_stats",
+    "monitoring_kind",
+    "policy_description",
+    "policy_plant",
+    "resolve_initial_states",
+    "simulate_exact",
+]

@@ -1,0 +1,288 @@
+"""One evaluator for every triggering policy: analytic rules, learned agents, anything with ``predict``.
+
+Usage::
+
+    from etc_gym.baselines import make_rule
+    from etc_gym.evaluation import evaluate
+    from etc_gym.plants import get_plant
+
+    rule = make_rule("sigma_sf", get_plant("example1"))
+    result = evaluate(rule, "paper")                 # the paper's ten starts; the plant is the rule's
+    print(result.table())
+    result.to_json("out/example1.json"); result.to_csv("out/example1.csv")
+    result.aggregate["inter_event_mean"], result.episodes[0].updates
+
+:func:`evaluate(policy, initial_states="reference", *, plant=None, config=None, seed=0, progress=False,
+reference=True, record_trajectory=False, deterministic=True, zeno_min_run=10) <evaluate>` ->
+:class:`~etc_gym.evaluation.results.EvaluationResult`.
+
+* ``policy``: any :class:`~etc_gym.protocols.Trigger`: the Stable-Baselines3 signature
+  ``predict(observation, state=None, episode_start=None, deterministic=True) -> (actions, state)``
+  on a batch of raw observations ``(B, d)`` (float32, the layout of
+  :mod:`etc_gym.envs.observation`), returning ``B`` actions in {0, 1} (1 = update now).  SB3
+  models work as they are (if trained behind ``VecNormalize``, normalize inside a wrapper).
+  Recurrent state is passed through; its arrays are subset along the batch axis when episodes end.
+* ``plant``: the :class:`~etc_gym.plants.numeric.Plant`; by default the policy's own
+  ``policy.plant`` (every rule and learned trigger of etc-gym has one).
+* ``initial_states``: an ``(N, n)`` array, the name of one of the plant's initial sets
+  (``"reference"`` for every plant, ``"paper"`` for the paper's), or an int ``N``: ``N`` seeded
+  draws from the plant's distribution (``plant.initial_state`` with ``default_rng(seed)``).
+* ``config``: an :class:`~etc_gym.envs.config.EnvConfig` (check period, horizon, substeps, ...;
+  the plant's task defaults where None).
+* ``reference``: also run an always-update policy from the same states to report the cost ratio.
+* ``record_trajectory``: keep the states at check instants (for plots) in ``result.records``.
+
+All ``N`` episodes run in lockstep through one :class:`~etc_gym.envs.core.EventTriggeredCore`
+(one ``(B, d)`` observation array per check instant); an episode that fails leaves the batch.
+The metrics are defined in :mod:`etc_gym.evaluation.metrics`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
+from etc_gym.evaluation.results import EvaluationResult
+from etc_gym.plants.numeric import Plant
+from etc_gym.protocols import Trigger
+
+__all__ = ["evaluate", "resolve_initial_states", "policy_description", "policy_plant"]
+
+
+def policy_description(policy: Any) -> dict[str, Any]:
+    """``policy.describe()`` if it has one, else its class name."""
+    if hasattr(policy, "describe"):
+        try:
+            return dict(policy.describe())
+        except Exception:  # a user object with an unrelated describe()
+            pass
+    return {"policy": type(policy).__name__}
+
+
+def policy_plant(policy: Any, plant: Plant | None) -> Plant:
+    """The plant an evaluation runs: ``plant``, else the policy's own ``policy.plant``.
+
+    :raises ValueError: neither is given, or they are different plants.
+    """
+    own = getattr(policy, "plant", None)
+    if plant is None:
+        if not isinstance(own, Plant):
+            raise ValueError(
+                f"say which plant to evaluate {type(policy).__name__} on (plant=...): it has no .plant of its own"
+            )
+        return own
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
+    if isinstance(own, Plant) and not own.same_model(plant):
+        raise ValueError(f"the policy acts on plant {own!r}, not on {plant!r}")
+    return plant
+
+
+def resolve_initial_states(plant: Plant, initial_states: np.ndarray | str | int, seed: int = 0) -> np.ndarray:
+    """``initial_states`` as an ``(N, n)`` array (see :func:`evaluate`).
+
+    :raises ValueError: unknown set name, non-positive count or wrong shape.
+    """
+    if isinstance(initial_states, str):
+        return plant.initial_set(initial_states)
+    if isinstance(initial_states, (int, np.integer)) and not isinstance(initial_states, bool):
+        if initial_states < 1:
+            raise ValueError(f"the number of random initial states must be positive, got {initial_states}")
+        rng = np.random.default_rng(seed)
+        return np.array([plant.initial_state(rng) for _ in range(int(initial_states))], dtype=float)
+    arr = np.asarray(initial_states, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != plant.n or arr.shape[0] == 0:
+        raise ValueError(
+            f"initial_states for plant {plant.name!r} must be an (N, {plant.n}) array, a set name or a count, "
+            f"got shape {arr.shape}"
+        )
+    return arr
+
+
+def _subset_state(state: Any, keep: np.ndarray, batch: int) -> Any:
+    """Recurrent policy state restricted to the kept episodes (first axis of length ``batch``)."""
+    if state is None:
+        return None
+    if isinstance(state, tuple):
+        return tuple(_subset_state(s, keep, batch) for s in state)
+    if isinstance(state, list):
+        return [_subset_state(s, keep, batch) for s in state]
+    if isinstance(state, np.ndarray):
+        for axis, size in enumerate(state.shape):
+            if size == batch:
+                return np.take(state, np.flatnonzero(keep), axis=axis)
+    return state
+
+
+def _as_actions(actions: Any, batch: int) -> np.ndarray:
+    arr = np.asarray(actions)
+    if arr.shape == (batch, 1):
+        arr = arr[:, 0]
+    if arr.shape == () and batch == 1:
+        arr = arr.reshape(1)
+    return arr
+
+
+class _AlwaysUpdate:
+    """The evaluator's own reference policy: update at every check instant."""
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        return np.ones(len(observation), dtype=np.int64), state
+
+
+def evaluate(
+    policy: Trigger,
+    initial_states: np.ndarray | str | int = "reference",
+    *,
+    plant: Plant | None = None,
+    config: EnvConfig | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    reference: bool = True,
+    record_trajectory: bool = False,
+    deterministic: bool = True,
+    zeno_min_run: int = ZENO_MIN_RUN,
+) -> EvaluationResult:
+    """Run ``policy`` from every initial state in lockstep and measure it (see the module docstring).
+
+    :param policy: object with ``predict(obs, state=None, episode_start=None, deterministic=True)``.
+    :param initial_states: ``(N, n)`` array, initial-set name, or number of seeded random draws.
+    :param plant: the plant (default: ``policy.plant``).
+    :param config: environment settings (check period, horizon, ...; the plant's defaults where None).
+    :param seed: seed of the random initial states.
+    :param progress: show a tqdm progress bar over check instants.
+    :param reference: run an always-update policy too, for ``cost_ratio``.
+    :param record_trajectory: keep states at check instants in ``result.records[i].trajectory``.
+    :param deterministic: passed to ``policy.predict``.
+    :param zeno_min_run: run length of check-period inter-event times that makes an episode Zeno-like.
+    :raises ValueError: bad initial states, settings, a plant other than the policy's, or actions
+        that are not 0/1.
+    :raises TypeError: a policy without ``predict``.
+    """
+    if not callable(getattr(policy, "predict", None)):
+        raise TypeError(f"policy must have a predict(observation, ...) method, got {type(policy)!r}")
+    plant = policy_plant(policy, plant)
+    config = EnvConfig() if config is None else config
+    core = EventTriggeredCore(plant, config)
+    x0 = resolve_initial_states(plant, initial_states, seed)
+    for row in x0:
+        core.check_initial_state(row)
+    records = _run_lockstep(policy, core, x0, progress, record_trajectory, deterministic)
+    reference_costs: list[float | None] = [None] * len(records)
+    if reference:
+        if getattr(policy, "monitoring", None) == "continuous":  # always-update: its own reference
+            reference_costs = [r.cost for r in records]
+        else:
+            ref = _run_lockstep(_AlwaysUpdate(), core, x0, False, False, True)
+            reference_costs = [r.cost for r in ref]
+    episodes = [episode_metrics(r, i, reference_costs[i], zeno_min_run) for i, r in enumerate(records)]
+    return EvaluationResult(
+        policy=policy_description(policy),
+        plant=plant.name,
+        mode="check_instants",
+        dt=core.dt,
+        horizon=core.horizon,
+        episodes=episodes,
+        aggregate=aggregate_metrics(records, episodes),
+        records=records,
+        settings={"config": asdict(config), "seed": seed, "reference": reference, "zeno_min_run": zeno_min_run},
+    )
+
+
+def _run_lockstep(
+    policy: Trigger,
+    core: EventTriggeredCore,
+    x0: np.ndarray,
+    progress: bool,
+    record_trajectory: bool,
+    deterministic: bool,
+) -> list[EpisodeRecord]:
+    """Run every episode to its end through ``core``; episodes that end leave the batch."""
+    n_episodes, n = x0.shape
+    max_steps = core.max_steps
+    dt = core.dt
+    updated = np.zeros((n_episodes, max_steps), dtype=bool)
+    violations = np.zeros(n_episodes, dtype=np.int64)
+    cost = np.zeros(n_episodes)
+    steps = np.zeros(n_episodes, dtype=np.int64)
+    failed = np.zeros(n_episodes, dtype=bool)
+    final_state = np.array(x0, dtype=float)
+    if record_trajectory:
+        traj_state = np.full((n_episodes, max_steps + 1, n), np.nan)
+        traj_held = np.full((n_episodes, max_steps + 1, n), np.nan)
+    batch = core.initial_batch(x0)
+    ids = np.arange(n_episodes)
+    obs = core.observe(batch)
+    episode_start = np.ones(n_episodes, dtype=bool)
+    state = None
+    bar = tqdm(total=max_steps, disable=not progress, desc=f"{core.plant.name}", leave=False)
+    try:
+        while ids.size:
+            k = int(batch.steps[0])  # lockstep: every live episode is at the same step
+            if record_trajectory:
+                traj_state[ids, k] = batch.state
+                traj_held[ids, k] = batch.held_state
+            actions, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+            out = core.step(batch, _as_actions(actions, ids.size))
+            info = out.info
+            updated[ids, k] = info["updated"]
+            violations[ids] += np.asarray(info["stability_violation"])
+            cost[ids] += np.asarray(info["state_cost"])
+            steps[ids] += 1
+            failed[ids] |= out.terminated
+            done = out.terminated | out.truncated
+            if done.any():
+                final_state[ids[done]] = batch.state[done]
+                keep = ~done
+                batch_size = ids.size
+                ids = ids[keep]
+                for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+                    setattr(batch, name, getattr(batch, name)[keep])
+                obs = out.observation[keep]
+                state = _subset_state(state, keep, batch_size)
+            else:
+                obs = out.observation
+            episode_start = np.zeros(ids.size, dtype=bool)
+            bar.update(1)
+    finally:
+        bar.close()
+    records = []
+    for i in range(n_episodes):
+        k_events = np.flatnonzero(updated[i, : steps[i]])
+        k_events = k_events[k_events > 0]
+        event_times = np.concatenate([[0.0], k_events * dt])
+        trajectory = None
+        if record_trajectory:
+            s = steps[i] + 1
+            trajectory = {
+                "time": np.arange(s) * dt,
+                "state": traj_state[i, :s].copy(),
+                "held_state": traj_held[i, :s].copy(),
+            }
+            trajectory["state"][-1] = final_state[i]
+            trajectory["held_state"][-1] = np.nan
+        records.append(
+            EpisodeRecord(
+                initial_state=x0[i].copy(),
+                event_times=event_times,
+                floor_period=dt,
+                duration=float(steps[i] * dt),
+                steps=int(steps[i]),
+                violations=int(violations[i]),
+                failed=bool(failed[i]),
+                cost=float(cost[i]),
+                final_state=final_state[i].copy(),
+                trajectory=trajectory,
+            )
+        )
+    return records

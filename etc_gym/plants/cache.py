@@ -1,0 +1,116 @@
+"""The on-disk cache of plant analyses: every number and polynomial coefficient, as JSON.
+
+A cache hit does no symbolic work at all (no linearization, no series, no sympy parsing).  Files
+live in ``$ETC_GYM_CACHE`` (default ``~/.cache/etc_gym``), one per spec fingerprint and order;
+they hold plain data only (numbers, exact fractions as ``"p/q"`` strings) and are written
+atomically.  An unreadable or stale file is ignored (the analysis is recomputed and rewritten).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from etc_gym.atomic import atomic_write_text
+from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
+from etc_gym.theory.center_manifold import Coefficient
+
+__all__ = ["ARRAY_KEYS", "cache_dir", "cache_path", "read_data", "write_data"]
+
+ARRAY_KEYS = ("A", "B", "K", "T", "A1", "A2", "B2", "K11", "K12", "A21", "A_K", "E", "M", "M_inv", "K1", "Q", "P")
+"""The matrices of an analysis, stored as nested lists."""
+
+
+def cache_dir() -> Path:
+    """Directory of the on-disk analysis cache (``$ETC_GYM_CACHE`` or ``~/.cache/etc_gym``)."""
+    return Path(os.environ.get("ETC_GYM_CACHE", Path.home() / ".cache" / "etc_gym"))
+
+
+def cache_path(spec: PlantSpec, order: int) -> Path:
+    """The cache file of ``spec``'s analysis at manifold ``order``."""
+    return cache_dir() / f"{spec.name}-{spec.fingerprint()}-order{order}.json"
+
+
+def _encode_coefficient(c: Coefficient) -> str | float:
+    return f"{c.numerator}/{c.denominator}" if isinstance(c, Fraction) else float(c)
+
+
+def _decode_coefficient(c: str | float) -> Coefficient:
+    return Fraction(c) if isinstance(c, str) else float(c)
+
+
+def _encode_parts(parts: dict[int, list[dict]]) -> dict[str, list[list]]:
+    return {
+        str(d): [[[list(mono), _encode_coefficient(c)] for mono, c in sorted(p.items())] for p in ps]
+        for d, ps in parts.items()
+    }
+
+
+def _decode_parts(data: dict[str, list[list]]) -> dict[int, list[dict]]:
+    return {int(d): [{tuple(mono): _decode_coefficient(c) for mono, c in p} for p in ps] for d, ps in data.items()}
+
+
+def _to_json(data: dict[str, Any]) -> str:
+    out: dict[str, Any] = {key: np.asarray(data[key], dtype=float).tolist() for key in ARRAY_KEYS}
+    eig = np.asarray(data["eigenvalues"], dtype=complex)
+    out.update(
+        version=SPEC_VERSION,
+        k=int(data["k"]),
+        eigenvalues_real=eig.real.tolist(),
+        eigenvalues_imag=eig.imag.tolist(),
+        reduced_exponent=int(data["reduced_exponent"]),
+        reduced_leading=np.asarray(data["reduced_leading"], dtype=float).tolist(),
+        is_polynomial=bool(data["is_polynomial"]),
+        taylor_degree=data["taylor_degree"],
+        zero_tolerance=float(data["zero_tolerance"]),
+        series_parts=_encode_parts(data["series_parts"]),
+        series_reduced=_encode_parts(data["series_reduced"]),
+    )
+    return json.dumps(out)
+
+
+def _from_json(spec: PlantSpec, text: str) -> dict[str, Any]:
+    raw = json.loads(text)
+    if raw.get("version") != SPEC_VERSION:
+        raise ValueError("stale cache format")
+    n, m = len(spec.states), len(spec.inputs)
+    data: dict[str, Any] = {key: np.array(raw[key], dtype=float) for key in ARRAY_KEYS}
+    data["A"] = data["A"].reshape(n, n)
+    data["B"] = data["B"].reshape(n, m)
+    data["K"] = data["K"].reshape(m, n)
+    data.update(
+        k=int(raw["k"]),
+        eigenvalues=np.array(raw["eigenvalues_real"]) + 1j * np.array(raw["eigenvalues_imag"]),
+        reduced_exponent=int(raw["reduced_exponent"]),
+        reduced_leading=np.asarray(raw["reduced_leading"], dtype=float),
+        is_polynomial=bool(raw["is_polynomial"]),
+        taylor_degree=raw["taylor_degree"],
+        zero_tolerance=float(raw["zero_tolerance"]),
+        series_parts=_decode_parts(raw["series_parts"]),
+        series_reduced=_decode_parts(raw["series_reduced"]),
+    )
+    return data
+
+
+def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
+    """The cached analysis data of ``spec`` at ``order``, or None (no file, unreadable or stale)."""
+    path = cache_path(spec, order)
+    if not path.exists():
+        return None
+    try:
+        return _from_json(spec, path.read_text())
+    except Exception:  # corrupt or stale cache file: the caller recomputes and overwrites it
+        return None
+
+
+def write_data(spec: PlantSpec, order: int, data: dict[str, Any]) -> None:
+    """Store the analysis data atomically (silently skipped on a read-only file system)."""
+    try:
+        atomic_write_text(cache_path(spec, order), _to_json(data))
+    except OSError:  # read-only home: the in-memory cache still works
+        pass

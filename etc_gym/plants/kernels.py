@@ -1,0 +1,183 @@
+"""The generated functions of one plant (:class:`PlantKernels`), used by the integrator and the core."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+from etc_gym.plants.analysis import analyze
+from etc_gym.plants.codegen import Kernel, Source, lincomb, norm_source, power_source
+
+if TYPE_CHECKING:
+    from etc_gym.plants.numeric import Plant
+
+__all__ = ["PlantKernels"]
+
+
+class PlantKernels:
+    """The generated component-wise functions of one plant (used by the simulator and the core).
+
+    Names of inputs: states ``x0..x{n-1}``, held states ``z0..``, inputs ``u0..``, coordinates
+    ``y0..``, ``v0..``, ``w0..``.  Functions (each a :class:`Kernel`):
+
+    * ``vector_field(x, u) -> f``; ``control(x) -> u``; ``to_yv(x) -> (y, v)``; ``from_yv(y, v) -> x``;
+    * ``to_yw(x) -> (y, w)`` (default manifold); ``lyapunov(x) -> (V,)``; ``inside(x) -> (ok,)``;
+    * ``substep(x, u, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4 step with
+      ``u`` held, its domain check and the trapezoidal state-cost increment;
+    * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
+    """
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+        spec, analysis = plant.spec, plant.analysis
+        n, m, k = plant.n, plant.m, plant.k
+        self._x = [f"x{i}" for i in range(n)]
+        self._z = [f"z{i}" for i in range(n)]
+        self._u = [f"u{i}" for i in range(m)]
+        self._y = [f"y{i}" for i in range(k)]
+        self._v = [f"v{i}" for i in range(n - k)]
+        self._w = [f"w{i}" for i in range(n - k)]
+        xs, zs, us, ys, vs, ws = self._x, self._z, self._u, self._y, self._v, self._w
+        src = Source()
+        src.expression_function("_f", xs + us, list(spec.vector_field), [*spec.states, *spec.inputs])
+        src.expression_function("_control", xs, list(spec.controller), list(spec.states))
+        m_inv, m_mat = analysis.M_inv, analysis.M
+        src.raw(
+            f"def _to_yv({', '.join(xs)}):\n"
+            + "".join(f"    {c} = {lincomb(m_inv[i], xs)}\n" for i, c in enumerate(ys + vs))
+            + f"    return ({', '.join(ys + vs)},)"
+        )
+        src.raw(
+            f"def _from_yv({', '.join(ys + vs)}):\n    return ("
+            + ", ".join(lincomb(m_mat[i], ys + vs) for i in range(n))
+            + ",)"
+        )
+        self._src = src
+        self._manifold_names: dict[Any, str] = {}
+        default = plant._resolve_order("default")
+        self._manifold_function(default)
+        h_default = self._manifold_names[default]
+        r = plant._p_sqrt
+        p1 = plant.reduced_exponent + 1
+        src.raw(
+            f"def _to_yw({', '.join(xs)}):\n"
+            f"    {', '.join(ys + vs)}, = _to_yv({', '.join(xs)})\n"
+            f"    h = {h_default}({', '.join(ys)})\n"
+            + "".join(f"    {w} = {v} - h[{j}]\n" for j, (v, w) in enumerate(zip(vs, ws)))
+            + f"    return ({', '.join(ys + ws)},)"
+        )
+        src.raw(
+            f"def _lyapunov_yw({', '.join(ys + ws)}):\n"
+            f"    ny = {norm_source(ys)}\n"
+            + "".join(f"    r{i} = {lincomb(r[i], ws)}\n" for i in range(n - k))
+            + f"    return ny + {norm_source([f'r{i}' for i in range(n - k)])}, ny"
+        )
+        src.raw(f"def _lyapunov({', '.join(xs)}):\n    return (_lyapunov_yw(*_to_yw({', '.join(xs)}))[0],)")
+        checks = []
+        for i, x in enumerate(xs):
+            lo, hi = float(plant.domain_low[i]), float(plant.domain_high[i])
+            if math.isfinite(hi) and lo == -hi:
+                checks.append(f"(abs({x}) < {hi!r})")  # a symmetric box: one comparison (NaN fails it)
+                continue
+            if math.isfinite(lo):
+                checks.append(f"({x} > {lo!r})")
+            if math.isfinite(hi):
+                checks.append(f"({x} < {hi!r})")
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                checks.append(f"({x} - {x} == 0.0)")
+        inside = f"def _inside({', '.join(xs)}):\n    ok = {' & '.join(checks)}\n"
+        if spec.yw_domain is not None:
+            inside += (
+                f"    {', '.join(ys + ws)}, = _to_yw({', '.join(xs)})\n"
+                f"    ok = ok & ({norm_source(ys)} <= {float(spec.yw_domain[0])!r}) & ({norm_source(ws)} <= {float(spec.yw_domain[1])!r})\n"
+            )
+        src.raw(inside + "    return (ok,)")
+        args = ", ".join(xs + us)
+
+        def stage(j: int, scale: str, prev: int) -> str:
+            shifted = ", ".join(f"{x} + {scale}*k{prev}_{i}" for i, x in enumerate(xs))
+            return f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({shifted}, {', '.join(us)})\n"
+
+        src.raw(
+            f"def _substep({args}, h):\n"
+            "    hh = 0.5*h\n"
+            f"    {', '.join(f'k1_{i}' for i in range(n))}, = _f({args})\n"
+            + stage(2, "hh", 1)
+            + stage(3, "hh", 2)
+            + stage(4, "h", 3)
+            + "    h6 = h/6.0\n"
+            + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
+            + f"    ok, = _inside({', '.join(f'n{i}' for i in range(n))})\n"
+            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
+            + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
+        )
+        es = [f"e{i}" for i in range(n)]
+        src.raw(
+            f"def _diagnostics({', '.join(xs + zs)}):\n"
+            f"    {', '.join(ys + ws)}, = _to_yw({', '.join(xs)})\n"
+            f"    V, ny = _lyapunov_yw({', '.join(ys + ws)})\n"
+            f"    nw = {norm_source(ws)}\n"
+            + "".join(f"    {e} = {z} - {x}\n" for e, z, x in zip(es, zs, xs))
+            + "".join(f"    d{j} = {lincomb(m_inv[k + j], es)}\n" for j in range(n - k))
+            + f"    return (V, {norm_source(es)}, {norm_source([f'd{j}' for j in range(n - k)])}, nw + {power_source('ny', p1)},"
+            " _numpy_sqrt(ny*ny + nw*nw))"
+        )
+        self._compile()
+        self.vector_field = self._kernel("_f", n)
+        self.control = self._kernel("_control", m)
+        self.to_yv = self._kernel("_to_yv", n)
+        self.from_yv = self._kernel("_from_yv", n)
+        self.to_yw = self._kernel("_to_yw", n)
+        self.lyapunov = self._kernel("_lyapunov", 1)
+        self.inside = self._kernel("_inside", 1)
+        self.substep = self._kernel("_substep", n + 2)
+        self.diagnostics = self._kernel("_diagnostics", 5)
+        self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
+
+    def _compile(self) -> None:
+        self._array_ns = self._src.compile(scalar=False)
+        self._scalar_ns = self._src.compile(scalar=True)
+
+    def _kernel(self, name: str, n_out: int) -> Kernel:
+        return Kernel(name, self._array_ns[name], self._scalar_ns[name], n_out)
+
+    def _manifold_function(self, order: int | None) -> None:
+        if order in self._manifold_names:
+            return
+        name = "_manifold_exact" if order is None else f"_manifold_{order}"
+        plant = self.plant
+        if order is not None and order > plant.analysis.series.order:
+            expr = analyze(plant.spec, int(order)).manifold(order)
+        else:
+            expr = plant.analysis.manifold(order)
+        self._src.expression_function(name, self._y, list(expr), list(plant.analysis.y_symbols))
+        self._manifold_names[order] = name
+
+    def for_order(self, order: int | None) -> tuple[Kernel, Kernel, Kernel]:
+        """``(manifold(y), to_yw(x), lyapunov(x))`` for manifold ``order`` (``None``: exact), generated on demand."""
+        if order not in self._order_kernels:
+            if order == self.plant._resolve_order("default"):
+                h = self._manifold_names[order]
+                self._order_kernels[order] = (self._kernel(h, self.plant.n - self.plant.k), self.to_yw, self.lyapunov)
+            else:
+                self._manifold_function(order)
+                h = self._manifold_names[order]
+                tag = "exact" if order is None else str(order)
+                xs, ys, vs, ws = self._x, self._y, self._v, self._w
+                self._src.raw(
+                    f"def _to_yw_{tag}({', '.join(xs)}):\n"
+                    f"    {', '.join(ys + vs)}, = _to_yv({', '.join(xs)})\n"
+                    f"    h = {h}({', '.join(ys)})\n"
+                    + "".join(f"    {w} = {v} - h[{j}]\n" for j, (v, w) in enumerate(zip(vs, ws)))
+                    + f"    return ({', '.join(ys + ws)},)\n\n"
+                    f"def _lyapunov_{tag}({', '.join(xs)}):\n"
+                    f"    return (_lyapunov_yw(*_to_yw_{tag}({', '.join(xs)}))[0],)"
+                )
+                self._compile()
+                n, k = self.plant.n, self.plant.k
+                self._order_kernels[order] = (
+                    self._kernel(h, n - k),
+                    self._kernel(f"_to_yw_{tag}", n),
+                    self._kernel(f"_lyapunov_{tag}", 1),
+                )
+        return self._order_kernels[order]

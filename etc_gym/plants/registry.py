@@ -1,0 +1,130 @@
+"""The one registry of plant names: the paper's plants and the user plants registered by name.
+
+Everything inside etc-gym passes :class:`~etc_gym.plants.numeric.Plant` objects; a name is looked
+up here only at the boundary (``gymnasium.make`` kwargs, the command line, a trigger file's
+plant field), through :func:`get_plant` or :func:`resolve_plant`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from etc_gym.plants.example1 import example1_spec, example1_task
+from etc_gym.plants.example2 import example2_spec, example2_task
+from etc_gym.plants.mip import mip_spec, mip_task
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.spec import PlantError, PlantSpec
+from etc_gym.plants.task import TaskDefaults
+
+__all__ = ["PlantRegistry", "REGISTRY", "BUILTIN_PLANTS", "get_plant", "resolve_plant"]
+
+PlantFactory = Callable[[], tuple[PlantSpec, TaskDefaults]]
+
+BUILTIN_PLANTS: dict[str, PlantFactory] = {
+    "example1": lambda: (example1_spec(), example1_task()),
+    "example2": lambda: (example2_spec(), example2_task()),
+    "mip": lambda: (mip_spec(), mip_task()),
+}
+"""The paper's plants by name: a factory of each one's model and task defaults."""
+
+
+class PlantRegistry:
+    """Plant names -> plants.  Built-in plants are built on first use (sympy work), once.
+
+    :param builtins: name -> factory of ``(spec, task)`` for the built-in plants.
+    """
+
+    def __init__(self, builtins: dict[str, PlantFactory]) -> None:
+        self._factories = dict(builtins)
+        self._user: dict[str, Plant] = {}
+        self._plants: dict[tuple[str, int | None], Plant] = {}
+
+    def names(self) -> list[str]:
+        """Every known plant name (built-in first)."""
+        return [*self._factories, *sorted(self._user)]
+
+    def is_builtin(self, name: str) -> bool:
+        """True for the paper's plants."""
+        return name in self._factories
+
+    def register(self, plant: Plant, *, overwrite: bool = False) -> None:
+        """Make a user plant known by ``plant.name``.
+
+        Registering the same model again is a no-op.
+
+        :raises PlantError: the name is a built-in plant's, or another model has it (unless ``overwrite``).
+        """
+        if not isinstance(plant, Plant):
+            raise TypeError(f"register needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}")
+        name = plant.name
+        if name in self._factories:
+            raise PlantError(
+                f"plant name {name!r} is a built-in plant ({sorted(self._factories)}); give your plant another name"
+            )
+        previous = self._user.get(name)
+        if previous is not None and not previous.same_model(plant) and not overwrite:
+            raise PlantError(
+                f"a different plant is already registered as {name!r}; rename yours or pass overwrite=True"
+            )
+        self._user[name] = plant
+        for key in [key for key in self._plants if key[0] == name]:
+            del self._plants[key]
+
+    def unregister(self, name: str) -> None:
+        """Forget a user plant (built-in plants cannot be removed).
+
+        :raises KeyError: ``name`` is not a registered user plant.
+        """
+        if name not in self._user:
+            raise KeyError(f"{name!r} is not a registered user plant; registered: {sorted(self._user)}")
+        del self._user[name]
+        for key in [key for key in self._plants if key[0] == name]:
+            del self._plants[key]
+
+    def get(self, name: str, manifold_order: int | None = None) -> Plant:
+        """The plant called ``name``, with default manifold order ``manifold_order`` (the spec's if None).
+
+        :raises ValueError: for an unknown name, listing the known ones.
+        """
+        if not isinstance(name, str):
+            raise TypeError(f"a plant name must be a string, got {type(name).__name__}")
+        key = (name, None if manifold_order is None else int(manifold_order))
+        plant = self._plants.get(key)
+        if plant is not None:
+            return plant
+        if name in self._user:
+            base = self._user[name]
+        elif name in self._factories:
+            built = self._plants.get((name, None))
+            if built is None:
+                spec, task = self._factories[name]()
+                built = self._plants[(name, None)] = Plant(spec, task)
+            base = built
+        else:
+            raise ValueError(f"unknown plant {name!r}; known plants: {self.names()}")
+        plant = self._plants[key] = base.with_manifold_order(manifold_order)
+        return plant
+
+
+REGISTRY = PlantRegistry(BUILTIN_PLANTS)
+"""The process's plant registry."""
+
+
+def get_plant(name: str, manifold_order: int | None = None) -> Plant:
+    """The plant called ``name`` (``"example1"``, ``"example2"``, ``"mip"`` or a registered user plant).
+
+    :raises ValueError: for an unknown name, listing the known ones.
+    """
+    return REGISTRY.get(name, manifold_order)
+
+
+def resolve_plant(plant: str | Plant, manifold_order: int | None = None) -> Plant:
+    """``plant`` itself (with ``manifold_order`` if given) or the plant of that name.
+
+    :raises TypeError: for anything else than a name or a :class:`Plant`.
+    """
+    if isinstance(plant, Plant):
+        return plant.with_manifold_order(manifold_order)
+    if isinstance(plant, str):
+        return get_plant(plant, manifold_order)
+    raise TypeError(f"plant must be a Plant or a plant name, got {type(plant).__name__}")

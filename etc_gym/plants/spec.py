@@ -1,0 +1,305 @@
+"""The symbolic model of a plant: :class:`PlantSpec` (equations, domain, analysis choices) and its errors.
+
+A :class:`PlantSpec` holds the plant as sympy expressions: the state and input symbols, the vector
+field ``f(x, u)``, the fixed controller ``u = K(x)``, the domain where the model is valid and the
+choices of the paper's analysis (``Q`` of the Lyapunov equation, a known exact manifold, the
+default order of ``h^a``).  Task settings (check period, horizon, initial states, reference
+thresholds) are not part of the model: they live in :class:`etc_gym.plants.task.TaskDefaults`.
+Bad input raises :class:`PlantError` naming the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sympy as sp
+
+__all__ = [
+    "PlantSpec",
+    "PlantError",
+    "NoCenterManifoldError",
+    "NotHurwitzError",
+    "UncontrollableError",
+    "NonPolynomialWarning",
+    "ReducedDynamicsWarning",
+    "SPEC_VERSION",
+    "center_symbols",
+    "stable_symbols",
+]
+
+SPEC_VERSION = 2  # part of every fingerprint: bump when the analysis or its cache format changes
+_NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+
+class PlantError(ValueError):
+    """A plant specification that is malformed or does not satisfy the paper's standing assumptions."""
+
+
+class NoCenterManifoldError(PlantError):
+    """The closed loop has no eigenvalue on the imaginary axis, so there is no center manifold."""
+
+
+class NotHurwitzError(PlantError):
+    """``A_K`` (the closed-loop stable part) has an eigenvalue with positive real part."""
+
+
+class UncontrollableError(PlantError):
+    """The center part is driven by the input, or ``(A2, B2)`` is not controllable."""
+
+
+class NonPolynomialWarning(UserWarning):
+    """The plant is not polynomial; its Taylor series is used to the degree named in the message."""
+
+
+class ReducedDynamicsWarning(UserWarning):
+    """The leading term of the reduced dynamics does not make the origin asymptotically stable."""
+
+
+def _as_column(value: object, length: int, what: str, allowed: str) -> sp.Matrix:
+    """A sympy column of ``length`` entries from a sequence, column or row, or a clear error."""
+    if isinstance(value, sp.MatrixBase):
+        matrix = sp.Matrix(value)
+    elif isinstance(value, np.ndarray):
+        matrix = sp.Matrix(value.tolist()) if value.ndim else sp.Matrix([value.item()])
+    elif isinstance(value, (list, tuple)):
+        try:
+            matrix = sp.Matrix(list(value))
+        except (TypeError, ValueError) as err:
+            raise PlantError(f"{what} must be a list of {length} sympy expressions ({allowed}); got {value!r}") from err
+    else:
+        matrix = sp.Matrix([sp.sympify(value)]) if length == 1 else None
+        if matrix is None:
+            raise PlantError(f"{what} must be a list of {length} sympy expressions ({allowed}); got {value!r}")
+    if matrix.shape not in ((length, 1), (1, length)):
+        raise PlantError(
+            f"{what} must have exactly {length} entries, one per {allowed}; got an array of shape {matrix.shape}"
+        )
+    return matrix.reshape(length, 1)
+
+
+@dataclass(frozen=True, eq=False)
+class PlantSpec:
+    """A plant with a center manifold, as sympy expressions: the model and the analysis choices.
+
+    :param name: short identifier: a letter, then letters, digits or ``_`` (used in ids, cache
+        files and messages).
+    :param states: the state symbols ``x``.
+    :param inputs: the input symbols ``u``.
+    :param vector_field: ``f(x, u)``, one expression per state.
+    :param controller: the fixed controller ``u = K(x)``, one expression per input (use
+        :meth:`linear_controller` for gains).
+    :param domain_low: lower corner of the open box of ``x`` in which the model is valid.
+    :param domain_high: upper corner of that box.
+    :param yw_domain: optional ``(|y| max, |w| max)``: a further validity region stated in the
+        paper's ``(y; w)`` coordinates (Example 1's set ``S_1``).
+    :param observation_bound: half-widths of the box used for the state part of observations;
+        must contain the domain (default: twice the domain's largest corner, per component).
+    :param exact_manifold: optional known center manifold, a function of the center symbols
+        ``y`` returning ``h(y)`` in the ``(y; v)`` coordinates :func:`analyze` reports.
+    :param lyapunov_q: ``Q`` of the Lyapunov equation (default identity).
+    :param manifold_order: default order of the center-manifold approximation ``h^a``.
+    :param state_labels: human-readable names of the states.
+    :param description: one-paragraph description for docs and messages.
+    """
+
+    name: str
+    states: tuple[sp.Symbol, ...]
+    inputs: tuple[sp.Symbol, ...]
+    vector_field: sp.Matrix
+    controller: sp.Matrix
+    domain_low: tuple[float, ...]
+    domain_high: tuple[float, ...]
+    yw_domain: tuple[float, float] | None = None
+    observation_bound: tuple[float, ...] | None = None
+    exact_manifold: Callable[[tuple[sp.Symbol, ...]], sp.Matrix] | None = None
+    lyapunov_q: tuple[tuple[float, ...], ...] | None = None
+    manifold_order: int = 4
+    state_labels: tuple[str, ...] | None = None
+    description: str = ""
+
+    def __post_init__(self) -> None:  # noqa: C901 - one check per field, in order
+        if not isinstance(self.name, str) or not _NAME_PATTERN.match(self.name):
+            raise PlantError(
+                f"name must start with a letter and contain only letters, digits and '_', got {self.name!r}"
+            )
+        states = self._symbols(self.states, "states")
+        inputs = self._symbols(self.inputs, "inputs")
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "inputs", inputs)
+        clash = set(states) & set(inputs)
+        if clash:
+            raise PlantError(f"symbols {sorted(map(str, clash))} are both states and inputs; use distinct symbols")
+        n, m = len(states), len(inputs)
+        f = _as_column(self.vector_field, n, "vector_field", "state")
+        k = _as_column(self.controller, m, "controller", "input")
+        object.__setattr__(self, "vector_field", f)
+        object.__setattr__(self, "controller", k)
+        allowed = set(states) | set(inputs)
+        extra = f.free_symbols - allowed
+        if extra:
+            raise PlantError(
+                f"vector_field uses symbols {sorted(map(str, extra))} that are neither states "
+                f"{[str(s) for s in states]} nor inputs {[str(s) for s in inputs]}; substitute numbers "
+                "for parameters (e.g. expr.subs({a: 2.0}))"
+            )
+        extra = k.free_symbols - set(states)
+        if extra:
+            raise PlantError(
+                f"controller uses symbols {sorted(map(str, extra))} that are not states "
+                f"{[str(s) for s in states]}; the controller must be a function of the state only"
+            )
+        low = self._vector(self.domain_low, n, "domain_low", allow_inf=True)
+        high = self._vector(self.domain_high, n, "domain_high", allow_inf=True)
+        object.__setattr__(self, "domain_low", low)
+        object.__setattr__(self, "domain_high", high)
+        bad = [str(s) for s, lo, hi in zip(states, low, high) if not lo < 0 < hi]
+        if bad:
+            raise PlantError(
+                f"the domain box must contain the origin in its interior (domain_low < 0 < domain_high); "
+                f"it does not for {bad}: low {list(low)}, high {list(high)}"
+            )
+        if self.yw_domain is not None:
+            yw = self._vector(self.yw_domain, 2, "yw_domain")
+            if min(yw) <= 0:
+                raise PlantError(f"yw_domain = (|y| max, |w| max) must be positive, got {yw}")
+            object.__setattr__(self, "yw_domain", yw)
+        if self.observation_bound is not None:
+            bound = self._vector(self.observation_bound, n, "observation_bound")
+            too_small = [str(s) for s, b, lo, hi in zip(states, bound, low, high) if b < max(-lo, hi)]
+            if too_small:
+                raise PlantError(f"observation_bound must contain the domain box; it does not for {too_small}")
+            object.__setattr__(self, "observation_bound", bound)
+        elif not all(map(math.isfinite, (*low, *high))):
+            raise PlantError("an unbounded domain needs an explicit finite observation_bound")
+        if self.lyapunov_q is not None:
+            q = np.asarray(self.lyapunov_q, dtype=float)
+            if q.ndim != 2 or q.shape[0] != q.shape[1] or not np.allclose(q, q.T) or not np.all(np.isfinite(q)):
+                raise PlantError(f"lyapunov_q must be a symmetric square matrix, got {self.lyapunov_q!r}")
+            if np.min(np.linalg.eigvalsh(q)) <= 0:
+                raise PlantError("lyapunov_q must be positive definite")
+            object.__setattr__(self, "lyapunov_q", tuple(tuple(float(v) for v in row) for row in q))
+        if not isinstance(self.manifold_order, (int, np.integer)) or self.manifold_order < 2:
+            raise PlantError(f"manifold_order must be an integer of at least 2, got {self.manifold_order!r}")
+        if self.exact_manifold is not None and not callable(self.exact_manifold):
+            raise PlantError("exact_manifold must be a function of the center symbols y returning h(y)")
+        if self.state_labels is not None:
+            labels = tuple(str(s) for s in self.state_labels)
+            if len(labels) != n:
+                raise PlantError(f"state_labels needs {n} entries, got {len(labels)}")
+            object.__setattr__(self, "state_labels", labels)
+
+    @staticmethod
+    def _symbols(value: object, what: str) -> tuple[sp.Symbol, ...]:
+        items = tuple(value) if isinstance(value, (list, tuple, sp.MatrixBase)) else (value,)
+        if not items:
+            raise PlantError(f"{what} must list at least one sympy Symbol")
+        bad = [s for s in items if not isinstance(s, sp.Symbol)]
+        if bad:
+            raise PlantError(f"{what} must be sympy Symbols (e.g. sympy.symbols('x1:3')), got {bad!r}")
+        if len(set(items)) != len(items):
+            raise PlantError(f"{what} contains a symbol twice: {[str(s) for s in items]}")
+        return items
+
+    @staticmethod
+    def _vector(value: object, length: int, what: str, allow_inf: bool = False) -> tuple[float, ...]:
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise PlantError(f"{what} must be {length} numbers, got {value!r}") from err
+        if arr.shape != (length,):
+            raise PlantError(f"{what} must have {length} entries (one per state), got shape {arr.shape}")
+        if np.any(np.isnan(arr)) or (not allow_inf and not np.all(np.isfinite(arr))):
+            raise PlantError(f"{what} must be finite numbers, got {arr.tolist()}")
+        return tuple(float(a) for a in arr)
+
+    @staticmethod
+    def linear_controller(gains: Any, states: Sequence[sp.Symbol]) -> sp.Matrix:
+        """``u = K x`` as sympy expressions, from an ``m x n`` gain matrix."""
+        matrix = sp.Matrix(gains)
+        if matrix.shape[1] != len(states):
+            raise PlantError(f"gains must have one column per state ({len(states)}), got shape {matrix.shape}")
+        return matrix * sp.Matrix(list(states))
+
+    def __reduce__(self) -> tuple[Callable[..., Any], tuple[Any, ...]]:
+        return reduce_by_value(self)
+
+    def __copy__(self) -> PlantSpec:
+        return self  # immutable
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> PlantSpec:
+        return self  # immutable (gymnasium.make deep-copies an id's kwargs)
+
+    @property
+    def is_polynomial(self) -> bool:
+        """True when ``f`` and ``K`` are polynomials in the states and inputs."""
+        symbols = (*self.states, *self.inputs)
+        return all(e.is_polynomial(*symbols) for e in (*self.vector_field, *self.controller))
+
+    def fingerprint(self) -> str:
+        """A hash of the equations and analysis settings (the cache key)."""
+        cached = self.__dict__.get("_fingerprint")
+        if cached is not None:
+            return cached
+        if self.exact_manifold is None:
+            exact = "none"
+        else:
+            try:
+                exact = sp.srepr(sp.Matrix(self.exact_manifold(center_symbols(len(self.states)))))
+            except Exception as err:  # analysis reports the problem; the key only needs to be stable
+                exact = f"error {type(err).__name__}"
+        text = "|".join(
+            [
+                str(SPEC_VERSION),
+                self.name,
+                sp.srepr(self.vector_field),
+                sp.srepr(self.controller),
+                sp.srepr(tuple(self.states)),
+                sp.srepr(tuple(self.inputs)),
+                repr(self.lyapunov_q),
+                exact,
+            ]
+        )
+        digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+        object.__setattr__(self, "_fingerprint", digest)
+        return digest
+
+
+def center_symbols(k: int) -> tuple[sp.Symbol, ...]:
+    return sp.symbols("y1:%d" % (k + 1)) if k > 1 else (sp.Symbol("y"),)
+
+
+def stable_symbols(count: int) -> tuple[sp.Symbol, ...]:
+    return sp.symbols("v1:%d" % (count + 1))
+
+
+def _restore(cls: type, fields: dict[str, Any]) -> Any:
+    obj: Any = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(obj, name, value)
+    return obj
+
+
+def reduce_by_value(obj: Any) -> tuple[Callable[..., Any], tuple[Any, ...]]:
+    """``__reduce__`` of a frozen spec object: its validated fields, with callables by value.
+
+    Functions (an exact manifold, an initial-state sampler) may be lambdas or closures defined in
+    a user's script; cloudpickle serializes them by value, so the object crosses into spawned and
+    Ray worker processes whatever the function is.
+    """
+    import cloudpickle
+
+    fields = {k: v for k, v in obj.__dict__.items() if not k.startswith("_")}
+    return _from_blob, (cloudpickle.dumps((type(obj), fields)),)
+
+
+def _from_blob(blob: bytes) -> Any:
+    import pickle
+
+    cls, fields = pickle.loads(blob)
+    return _restore(cls, fields)

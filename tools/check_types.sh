@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Layer contract (import-linter) and type check (mypy) on a staged install of etc-gym.
+#
+# The repository keeps agents/ and baselines/ at the top level while the wheel installs them as
+# etc_gym.agents and etc_gym.baselines; both tools read packages from the file system, so they run
+# on the package tree exactly as the wheel lays it out (pip install --target into a temp folder).
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+stage="$(mktemp -d)"
+trap 'rm -rf "$stage"' EXIT
+pip install --quiet --no-deps --no-build-isolation --target "$stage" "$root" 2>/dev/null
+cd "$stage"
+echo "== lint-imports (layers import only downward)"
+PYTHONPATH="$stage" lint-imports --no-cache "$root/pyproject.toml"
+echo "== mypy"
+mypy --config-file "$root/pyproject.toml" --cache-dir "$stage/.mypy_cache" -p etc_gym
