@@ -10,7 +10,17 @@ import numpy as np
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["EnvConfig"]
+__all__ = ["EnvConfig", "MAX_SUBSTEPS", "MAX_STEPS"]
+
+MAX_SUBSTEPS = 10_000
+"""Largest number of RK4 steps per check period (a larger one would make a step take seconds)."""
+MAX_STEPS = 10_000_000
+"""Largest number of check periods per episode."""
+
+
+def _is_number(value: Any) -> bool:
+    """A real number: Python or numpy ints and floats, not a bool (``dt=True`` is not 1 s)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -41,14 +51,28 @@ class EnvConfig:
     def __post_init__(self) -> None:
         for name in ("dt", "horizon", "sigma"):
             value = getattr(self, name)
-            if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0):
+            if value is not None and (not _is_number(value) or not math.isfinite(value) or value <= 0):
                 raise ValueError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
-        if not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
-            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
+            if value is not None:
+                object.__setattr__(self, name, float(value))
+        substeps = self.substeps
+        if (
+            isinstance(substeps, bool)
+            or not isinstance(substeps, (int, np.integer))
+            or not 1 <= substeps <= MAX_SUBSTEPS
+        ):
+            raise ValueError(f"substeps must be an integer from 1 to {MAX_SUBSTEPS}, got {substeps!r}")
+        object.__setattr__(self, "substeps", int(substeps))
         for name in ("update_cost", "state_cost", "failure_penalty", "violation_tolerance"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            if not _is_number(value) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.dt is not None and self.horizon is not None and self.horizon / self.dt > MAX_STEPS:
+            raise ValueError(
+                f"horizon / dt = {self.horizon / self.dt:.3g} check periods per episode; at most {MAX_STEPS:.0e} are "
+                "allowed (choose a longer dt or a shorter horizon)"
+            )
 
     def resolved(self, plant: Plant) -> EnvConfig:
         """This configuration with the plant's task defaults filled in (the one place they are read)."""

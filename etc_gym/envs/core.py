@@ -7,13 +7,14 @@ episodes) by one check period in place and returns a :class:`StepOutput`.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.integrator import integrate_held_unchecked
+from etc_gym.envs.integrator import IntegratorAccuracyWarning, integrate_held_unchecked, suggested_substeps
 from etc_gym.envs.observation import ObservationCodec
 from etc_gym.plants.numeric import Plant
 
@@ -117,6 +118,15 @@ class EventTriggeredCore:
         self.dt: float = float(self.config.dt)  # type: ignore[arg-type]
         self.horizon: float = float(self.config.horizon)  # type: ignore[arg-type]
         self.max_steps = self.config.max_steps
+        needed = suggested_substeps(plant, self.dt)
+        if self.config.substeps < needed:
+            warnings.warn(
+                f"plant {plant.name!r}: the RK4 step dt / substeps = {self.dt / self.config.substeps:.3g} s is long "
+                f"against the plant's fastest linear mode (the integrated states may be far off: more than "
+                f"2e-5 relative per check period); use substeps={needed} or more for dt = {self.dt:g} s",
+                IntegratorAccuracyWarning,
+                stacklevel=3,
+            )
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
 
@@ -169,7 +179,11 @@ class EventTriggeredCore:
             index = options.get("index")
             if index is None:
                 index = int(rng.integers(len(rows)))
-            if not isinstance(index, (int, np.integer)) or not 0 <= index < len(rows):
+            if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
+                raise ValueError(
+                    f"index must be an integer row number of set {name!r} (0 to {len(rows) - 1}), got {index!r}"
+                )
+            if not 0 <= index < len(rows):
                 raise ValueError(f"index must be an integer in [0, {len(rows) - 1}] for set {name!r}, got {index!r}")
             return self.check_initial_state(rows[index])
         if "index" in options:
@@ -271,6 +285,11 @@ class EventTriggeredCore:
                 yw_norm,
             )
         terminated = result.failed
+        if terminated.any():
+            # A diverging step may leave the observation box (or overflow float32): the failed
+            # rows' observations are kept finite and in the space; info["failed"] says why.
+            space = self.codec.space
+            np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high, out=observation)
         truncated = ~terminated & (batch.steps >= self.max_steps)
         terms = {
             "update": -cfg.update_cost * update,

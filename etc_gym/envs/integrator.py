@@ -12,7 +12,41 @@ import numpy as np
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["HeldStepResult", "integrate_held", "integrate_held_unchecked", "rk4_substep", "solve_ivp_held"]
+__all__ = [
+    "HeldStepResult",
+    "IntegratorAccuracyWarning",
+    "ACCURATE_STEP",
+    "integrate_held",
+    "integrate_held_unchecked",
+    "rk4_substep",
+    "solve_ivp_held",
+    "fastest_rate",
+    "suggested_substeps",
+]
+
+ACCURATE_STEP = 0.15
+"""Largest ``h * lambda`` the guard accepts for the fastest linear mode of rate ``lambda``: RK4's
+local relative error ``(h lambda)^5 / 120`` is then below 1e-6, and over one check period the
+state stays within about 2e-5 of ``solve_ivp`` on the paper's plants (tests/test_numerical_honesty.py).
+The plants' default and training check periods are well inside it (the MIP's 20 ms training
+period: ``h lambda = 0.11``, 2e-8 off over one period)."""
+
+
+class IntegratorAccuracyWarning(UserWarning):
+    """The RK4 step ``dt / substeps`` is long against the plant's fastest linear mode."""
+
+
+def fastest_rate(plant: Plant) -> float:
+    """The largest ``|lambda|`` of the linearization held (``A``) or updated every step (``A + B K``), 1/s."""
+    a = plant.analysis
+    held = np.abs(np.linalg.eigvals(a.A)).max()
+    closed = np.abs(np.linalg.eigvals(a.A + a.B @ a.K)).max()
+    return float(max(held, closed))
+
+
+def suggested_substeps(plant: Plant, dt: float) -> int:
+    """The fewest RK4 steps per check period with ``h * fastest_rate <= ACCURATE_STEP``."""
+    return max(1, int(np.ceil(dt * fastest_rate(plant) / ACCURATE_STEP - 1e-12)))
 
 
 @dataclass

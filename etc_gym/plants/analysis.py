@@ -46,7 +46,11 @@ from etc_gym.theory.center_manifold import (
     to_coefficient,
 )
 
-__all__ = ["analyze", "clear_memory_cache"]
+__all__ = ["analyze", "clear_memory_cache", "verify_analysis", "MAX_MANIFOLD_ORDER"]
+
+MAX_MANIFOLD_ORDER = 30
+"""Highest order of the center-manifold series (the work grows fast with the order: order 8 of the
+MIP takes a fraction of a second, order 30 minutes)."""
 
 _CENTER_TOL = 1e-6  # |Re lambda| below this (times max|A_cl|, at least 1) is on the imaginary axis
 
@@ -469,6 +473,48 @@ def _analysis_from_data(spec: PlantSpec, order: int, data: dict[str, Any]) -> Pl
     return _build_analysis(spec, order, data, series, exact)
 
 
+def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-3) -> None:
+    """Check an analysis against the plant's equations; raise ``ValueError`` naming what fails.
+
+    ``E`` solves eq. ``finde`` and ``P`` the Lyapunov equation (symmetric positive definite);
+    at ``|y| = scale`` the manifold satisfies the invariance equation (eq. ``partial``) and the
+    reduced dynamics match ``y'`` on the manifold, to within 10 % of ``|A_K h|`` and ``|y'|``
+    respectively (their truncation errors are of higher order).  Used on every analysis read from the disk cache.
+    """
+    a = analysis
+    size = max(1.0, float(np.abs(a.A_K).max()), float(np.abs(a.A1).max()))
+    e_res = a.A_K @ a.E - a.E @ a.A1 + a.A21 + a.B2 @ a.K12
+    if np.abs(e_res).max() > 1e-8 * size * max(1.0, float(np.abs(a.E).max())):
+        raise ValueError("E does not solve eq. finde (A_K E - E A1 + A21 + B2 K12 = 0)")
+    p_res = a.A_K.T @ a.P + a.P @ a.A_K + a.Q
+    if np.abs(p_res).max() > 1e-8 * size * max(1.0, float(np.abs(a.P).max())):
+        raise ValueError("P does not solve the Lyapunov equation A_K' P + P A_K = -Q")
+    if not np.allclose(a.P, a.P.T) or np.linalg.eigvalsh(0.5 * (a.P + a.P.T)).min() <= 0:
+        raise ValueError("P is not symmetric positive definite")
+    k, n = a.k, len(spec.states)
+    y_sym = a.y_symbols
+    h_expr = a.manifold(None if a.exact_manifold is not None else a.series.order)
+    f = sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math")
+    control = sp.lambdify(list(spec.states), list(spec.controller), modules="math")
+    h = sp.lambdify(y_sym, list(h_expr), modules="math")
+    dh = sp.lambdify(y_sym, h_expr.jacobian(sp.Matrix(y_sym)).tolist(), modules="math")
+    reduced = sp.lambdify(y_sym, list(a.series.reduced(a.series.order + 1)), modules="math")
+    directions = np.random.default_rng(0).normal(size=(4, k))
+    for direction in directions / np.linalg.norm(directions, axis=1, keepdims=True):
+        y = scale * direction
+        v = np.array(h(*y), dtype=float).reshape(n - k)
+        x = a.M @ np.concatenate([y, v])
+        rates = a.M_inv @ np.array(f(*x, *control(*x)), dtype=float)
+        y_dot, v_dot = rates[:k], rates[k:]
+        invariance = v_dot - np.array(dh(*y), dtype=float).reshape(n - k, k) @ y_dot
+        # Each term of the invariance equation is O(|y|^2) (A_K h); its residual is O(|y|^(order+1)).
+        if np.linalg.norm(invariance) > 0.1 * np.linalg.norm(a.A_K @ v) + 1e-14:
+            raise ValueError(f"the manifold does not satisfy the invariance equation (eq. partial) at |y| = {scale:g}")
+        mismatch = y_dot - np.array(reduced(*y), dtype=float).reshape(k)
+        if np.linalg.norm(mismatch) > 0.1 * np.linalg.norm(y_dot) + 1e-14:
+            raise ValueError(f"the reduced dynamics do not match y' on the manifold at |y| = {scale:g}")
+
+
 def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True) -> PlantAnalysis:
     """The paper's theory for ``spec`` with a center-manifold series of degree ``order``.
 
@@ -492,8 +538,10 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
     if not isinstance(spec, PlantSpec):
         raise TypeError(f"analyze needs a PlantSpec, got {type(spec).__name__}")
     order = spec.manifold_order if order is None else order
-    if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 2:
-        raise PlantError(f"manifold order must be an integer of at least 2, got {order!r}")
+    if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or not 2 <= order <= MAX_MANIFOLD_ORDER:
+        raise PlantError(
+            f"manifold order must be an integer of at least 2 (at most {MAX_MANIFOLD_ORDER}), got {order!r}"
+        )
     order = int(order)
     key = (spec.fingerprint(), order)
     if use_cache and key in _MEMORY:
@@ -502,7 +550,16 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
     if use_cache:
         data = cache.read_data(spec, order)
         if data is not None:
-            analysis = _analysis_from_data(spec, order, data)
+            try:
+                analysis = _analysis_from_data(spec, order, data)
+                verify_analysis(spec, analysis)
+            except Exception as exc:  # noqa: BLE001 - a consistent-looking file that is wrong: recompute
+                warnings.warn(
+                    f"analysis cache {cache.cache_path(spec, order)} not used: {exc}; recomputing",
+                    cache.CacheWarning,
+                    stacklevel=2,
+                )
+                analysis = None
     if analysis is None:
         analysis, data = _analyze_uncached(spec, order)
         if use_cache:

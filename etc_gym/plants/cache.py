@@ -3,13 +3,19 @@
 A cache hit does no symbolic work at all (no linearization, no series, no sympy parsing).  Files
 live in ``$ETC_GYM_CACHE`` (default ``~/.cache/etc_gym``), one per spec fingerprint and order;
 they hold plain data only (numbers, exact fractions as ``"p/q"`` strings) and are written
-atomically.  An unreadable or stale file is ignored (the analysis is recomputed and rewritten).
+atomically.  Every file carries the fingerprint of the spec it was computed for and a SHA-256
+checksum of its own content; a file that is unreadable, stale, for another spec or altered is
+ignored with a :class:`CacheWarning` (the analysis is recomputed and rewritten).
+:func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations
+(``E`` and ``P`` solve their equations, the manifold and the reduced dynamics fit the vector field).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import warnings
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -20,7 +26,12 @@ from etc_gym.atomic import atomic_write_text
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 from etc_gym.theory.center_manifold import Coefficient
 
-__all__ = ["ARRAY_KEYS", "cache_dir", "cache_path", "read_data", "write_data"]
+__all__ = ["ARRAY_KEYS", "CacheWarning", "cache_dir", "cache_path", "read_data", "write_data"]
+
+
+class CacheWarning(UserWarning):
+    """A cached analysis was not used (unreadable, stale, for another spec, altered or inconsistent)."""
+
 
 ARRAY_KEYS = ("A", "B", "K", "T", "A1", "A2", "B2", "K11", "K12", "A21", "A_K", "E", "M", "M_inv", "K1", "Q", "P")
 """The matrices of an analysis, stored as nested lists."""
@@ -55,7 +66,11 @@ def _decode_parts(data: dict[str, list[list]]) -> dict[int, list[dict]]:
     return {int(d): [{tuple(mono): _decode_coefficient(c) for mono, c in p} for p in ps] for d, ps in data.items()}
 
 
-def _to_json(data: dict[str, Any]) -> str:
+def _checksum(content: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def _to_json(spec: PlantSpec, order: int, data: dict[str, Any]) -> str:
     out: dict[str, Any] = {key: np.asarray(data[key], dtype=float).tolist() for key in ARRAY_KEYS}
     eig = np.asarray(data["eigenvalues"], dtype=complex)
     out.update(
@@ -70,14 +85,24 @@ def _to_json(data: dict[str, Any]) -> str:
         zero_tolerance=float(data["zero_tolerance"]),
         series_parts=_encode_parts(data["series_parts"]),
         series_reduced=_encode_parts(data["series_reduced"]),
+        spec_fingerprint=spec.fingerprint(),
+        order=int(order),
     )
+    out["checksum"] = _checksum(out)
     return json.dumps(out)
 
 
-def _from_json(spec: PlantSpec, text: str) -> dict[str, Any]:
+def _from_json(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
     raw = json.loads(text)
+    if not isinstance(raw, dict):
+        raise ValueError("not a JSON object")
     if raw.get("version") != SPEC_VERSION:
-        raise ValueError("stale cache format")
+        raise ValueError(f"stale cache format (version {raw.get('version')!r}, expected {SPEC_VERSION})")
+    checksum = raw.pop("checksum", None)
+    if checksum != _checksum(raw):
+        raise ValueError("its checksum does not match its content (the file was altered or damaged)")
+    if raw.get("spec_fingerprint") != spec.fingerprint() or raw.get("order") != order:
+        raise ValueError("it was written for another spec or order")
     n, m = len(spec.states), len(spec.inputs)
     data: dict[str, Any] = {key: np.array(raw[key], dtype=float) for key in ARRAY_KEYS}
     data["A"] = data["A"].reshape(n, n)
@@ -98,19 +123,20 @@ def _from_json(spec: PlantSpec, text: str) -> dict[str, Any]:
 
 
 def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
-    """The cached analysis data of ``spec`` at ``order``, or None (no file, unreadable or stale)."""
+    """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning)."""
     path = cache_path(spec, order)
     if not path.exists():
         return None
     try:
-        return _from_json(spec, path.read_text())
-    except Exception:  # corrupt or stale cache file: the caller recomputes and overwrites it
+        return _from_json(spec, order, path.read_text())
+    except Exception as exc:  # noqa: BLE001 - any bad file: the caller recomputes and overwrites it
+        warnings.warn(f"analysis cache {path} not used: {exc}; recomputing", CacheWarning, stacklevel=3)
         return None
 
 
 def write_data(spec: PlantSpec, order: int, data: dict[str, Any]) -> None:
     """Store the analysis data atomically (silently skipped on a read-only file system)."""
     try:
-        atomic_write_text(cache_path(spec, order), _to_json(data))
+        atomic_write_text(cache_path(spec, order), _to_json(spec, order, data))
     except OSError:  # read-only home: the in-memory cache still works
         pass

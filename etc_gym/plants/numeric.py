@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
-from etc_gym.plants.analysis import analyze
+from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
 
-__all__ = ["Plant"]
+__all__ = ["Plant", "MAX_MANIFOLD_ORDER"]
 
 
 def _columns(x: np.ndarray) -> list[np.ndarray]:
@@ -82,8 +82,14 @@ class Plant:
         """
         if manifold_order is None:
             return self
-        if isinstance(manifold_order, bool) or not isinstance(manifold_order, (int, np.integer)) or manifold_order < 2:
-            raise ValueError(f"manifold_order must be an integer >= 2 or None, got {manifold_order!r}")
+        if (
+            isinstance(manifold_order, bool)
+            or not isinstance(manifold_order, (int, np.integer))
+            or not 2 <= manifold_order <= MAX_MANIFOLD_ORDER
+        ):
+            raise ValueError(
+                f"manifold_order must be an integer from 2 to {MAX_MANIFOLD_ORDER} or None, got {manifold_order!r}"
+            )
         if int(manifold_order) == self.manifold_order:
             return self
         return Plant(self.spec, self.task, manifold_order)
