@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from etc_gym.envs.scenario import SCENARIO_FIELDS, Scenario, as_scenario
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EnvConfig", "MAX_SUBSTEPS", "MAX_STEPS"]
@@ -37,6 +38,9 @@ class EnvConfig:
         reference sigma, the paper's value for its plants, if None).
     :param violation_tolerance: relative tolerance: a step violates stability when
         ``V_after > V_before (1 + tol) + 1e-12``.
+    :param scenario: a :class:`~etc_gym.envs.scenario.Scenario`, a dict of its fields, a name of
+        :data:`~etc_gym.envs.scenario.NAMED_SCENARIOS`, or None (nominal); resolved to a Scenario
+        for the plant by :meth:`resolved`.
     """
 
     dt: float | None = None
@@ -47,6 +51,7 @@ class EnvConfig:
     failure_penalty: float = 10.0
     sigma: float | None = None
     violation_tolerance: float = 1e-6
+    scenario: Any = None
 
     def __post_init__(self) -> None:
         for name in ("dt", "horizon", "sigma"):
@@ -77,11 +82,13 @@ class EnvConfig:
     def resolved(self, plant: Plant) -> EnvConfig:
         """This configuration with the plant's task defaults filled in (the one place they are read)."""
         task = plant.task
+        base, overrides = self.scenario if isinstance(self.scenario, tuple) else (self.scenario, None)
         return replace(
             self,
             dt=float(task.dt if self.dt is None else self.dt),
             horizon=float(task.horizon if self.horizon is None else self.horizon),
             sigma=float(plant.reference_sigma if self.sigma is None else self.sigma),
+            scenario=as_scenario(base, plant, overrides),
         )
 
     @property
@@ -102,7 +109,14 @@ class EnvConfig:
 
         :raises ValueError: for an unknown keyword or a bad value.
         """
-        unknown = sorted(set(kwargs) - set(cls.field_names()))
+        names = cls.field_names()
+        unknown = sorted(set(kwargs) - set(names) - set(SCENARIO_FIELDS))
         if unknown:
-            raise ValueError(f"unknown environment setting(s) {unknown}; allowed: {list(cls.field_names())}")
-        return cls(**kwargs)
+            allowed = [*names, *SCENARIO_FIELDS]
+            raise ValueError(f"unknown environment setting(s) {unknown}; allowed: {allowed}")
+        settings = {k: v for k, v in kwargs.items() if k in names}
+        overrides = {k: v for k, v in kwargs.items() if k in SCENARIO_FIELDS}
+        if overrides:
+            Scenario(**overrides)  # validate the values now, with the scenario's messages
+            settings["scenario"] = (settings.get("scenario"), overrides)
+        return cls(**settings)

@@ -14,8 +14,14 @@ from typing import Any
 import numpy as np
 
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.integrator import IntegratorAccuracyWarning, integrate_held_unchecked, suggested_substeps
+from etc_gym.envs.integrator import (
+    HeldStepResult,
+    IntegratorAccuracyWarning,
+    integrate_held_unchecked,
+    suggested_substeps,
+)
 from etc_gym.envs.observation import ObservationCodec
+from etc_gym.envs.scenario import Scenario
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -57,6 +63,38 @@ class BatchState:
     last_event_time: np.ndarray
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    measured: np.ndarray | None = None
+    disturbance: np.ndarray | None = None
+    streams: list[ScenarioStreams] | None = field(default=None, repr=False, compare=False)
+
+    def row_fields(self) -> tuple[str, ...]:
+        """The per-episode array fields that are set (the scenario's only under a scenario)."""
+        names = ("state", "held_state", "held_input", "time", "last_event_time", "steps", "measured", "disturbance")
+        return tuple(name for name in names if getattr(self, name) is not None)
+
+    def select(self, keep: np.ndarray) -> None:
+        """Keep only the rows where ``keep`` is True (in place; the evaluator drops ended episodes)."""
+        for name in self.row_fields():
+            setattr(self, name, getattr(self, name)[keep])
+        if self.streams is not None:
+            self.streams = [s for s, k in zip(self.streams, keep) if k]
+        self.cache.clear()
+
+
+@dataclass
+class ScenarioStreams:
+    """The random streams of one episode under a scenario, split so that the disturbance
+    realisation does not depend on the actions (the same for every policy from the same seed)."""
+
+    disturbance: np.random.Generator
+    noise: np.random.Generator
+    loss: np.random.Generator
+
+    @classmethod
+    def from_generator(cls, rng: np.random.Generator) -> ScenarioStreams:
+        """Three independent streams seeded from one draw of the episode's generator."""
+        seeds = np.random.SeedSequence(int(rng.integers(2**63))).spawn(3)
+        return cls(*(np.random.default_rng(s) for s in seeds))
 
 
 @dataclass
@@ -127,6 +165,16 @@ class EventTriggeredCore:
                 IntegratorAccuracyWarning,
                 stacklevel=3,
             )
+        self.scenario: Scenario = self.config.scenario
+        self.nominal = self.scenario.is_nominal
+        self._noise = self.scenario.noise_vector(plant.n)
+        self._delay_substeps = self.scenario.delay_substeps(self.dt, self.config.substeps)
+        # Model mismatch: the integrated plant; the controller, rules and theory keep ``plant``.
+        self.true_plant = plant
+        if self.scenario.mismatched:
+            self.true_plant = Plant(
+                plant.spec.with_parameters(self.scenario.mismatch), plant.task, plant.manifold_order
+            )
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
 
@@ -190,37 +238,92 @@ class EventTriggeredCore:
             raise ValueError("'index' needs 'initial_set'")
         return self.check_initial_state(self.plant.initial_state(rng))
 
-    def initial_batch(self, x0: np.ndarray) -> BatchState:
-        """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``."""
+    def initial_batch(self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None) -> BatchState:
+        """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``.
+
+        :param rngs: one generator per episode (needed under a random scenario: the episode's
+            streams are seeded from it; with measurement noise ``u = K(x0 + noise)``).
+        """
         x0 = np.array(x0, dtype=float)
         batch = x0.shape[0]
+        if self.nominal:
+            return BatchState(
+                state=x0,
+                held_state=x0.copy(),
+                held_input=self.plant.control(x0),
+                time=np.zeros(batch),
+                last_event_time=np.zeros(batch),
+                steps=np.zeros(batch, dtype=np.int64),
+            )
+        if self.scenario.stochastic and (rngs is None or len(rngs) != batch):
+            raise ValueError(f"scenario {self.scenario.name!r} is random: give one generator per episode ({batch})")
+        streams = [ScenarioStreams.from_generator(rng) for rng in rngs] if rngs is not None else None
+        measured = self._measure(x0, streams)
         return BatchState(
             state=x0,
-            held_state=x0.copy(),
-            held_input=self.plant.control(x0),
+            held_state=measured.copy(),
+            held_input=self.plant.control(measured),
             time=np.zeros(batch),
             last_event_time=np.zeros(batch),
             steps=np.zeros(batch, dtype=np.int64),
+            measured=measured,
+            disturbance=np.zeros((batch, self.plant.m)),
+            streams=streams,
         )
 
-    def reset_episodes(self, batch: BatchState, index: np.ndarray, x0: np.ndarray) -> None:
+    def reset_episodes(
+        self, batch: BatchState, index: np.ndarray, x0: np.ndarray, rngs: list[np.random.Generator] | None = None
+    ) -> None:
         """Start fresh episodes at ``x0`` (``(len(index), n)``) in rows ``index`` of ``batch``, in place.
 
         Each restarted row is exactly what :meth:`initial_batch` would give for its ``x0``.
         """
         x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
         cached = self._cached_lyapunov(batch)
-        fresh = self.initial_batch(x0)
-        for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+        fresh = self.initial_batch(x0, rngs)
+        for name in fresh.row_fields():
             getattr(batch, name)[index] = getattr(fresh, name)
+        if fresh.streams is not None and batch.streams is not None:
+            for i, stream in zip(index.tolist(), fresh.streams):
+                batch.streams[i] = stream
         if cached is not None:
             lyapunov = cached.copy()
             lyapunov[index] = self.plant.lyapunov(x0)
             batch.cache["lyapunov"] = (batch.state, lyapunov)
 
     def observe(self, batch: BatchState) -> np.ndarray:
-        """Observations of the batch, ``(B, 2 n + 4)`` float32."""
-        return self.codec.encode(batch.state, batch.held_state, batch.time - batch.last_event_time)
+        """Observations of the batch, ``(B, 2 n + 4)`` float32 (of the measured state under noise)."""
+        seen = batch.state if batch.measured is None else batch.measured
+        return self.codec.encode(seen, batch.held_state, batch.time - batch.last_event_time)
+
+    # -- the scenario's random parts ----------------------------------------------------------------
+    def _measure(self, x: np.ndarray, streams: list[ScenarioStreams] | None) -> np.ndarray:
+        """``x`` as the sensor sees it: plus Gaussian noise drawn from each episode's noise stream."""
+        if not self.scenario.noisy or streams is None:
+            return x.copy()
+        noise = np.stack([s.noise.standard_normal(self.plant.n) for s in streams])
+        return x + noise * self._noise
+
+    def _next_disturbance(self, batch: BatchState) -> np.ndarray:
+        """The input disturbance over the coming check period, ``(B, m)`` (drawn per episode)."""
+        sc = self.scenario
+        assert batch.disturbance is not None
+        if not sc.disturbed or batch.streams is None:
+            return batch.disturbance
+        m, amplitude = self.plant.m, sc.disturbance_amplitude
+        out = batch.disturbance.copy()
+        first = batch.steps == 0
+        if sc.disturbance == "piecewise_constant":
+            switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)
+            for i, stream in enumerate(batch.streams):
+                if first[i] or stream.disturbance.random() < switch:
+                    out[i] = stream.disturbance.uniform(-amplitude, amplitude, size=m)
+        else:  # band_limited: first-order low-pass filtered white noise, stationary std = amplitude
+            a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
+            for i, stream in enumerate(batch.streams):
+                xi = stream.disturbance.standard_normal(m)
+                out[i] = amplitude * xi if first[i] else a * out[i] + np.sqrt(1.0 - a * a) * amplitude * xi
+        return out
 
     def threshold(self, state: np.ndarray) -> np.ndarray:
         """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
@@ -239,11 +342,14 @@ class EventTriggeredCore:
         """Advance every episode by one check period; mutates ``batch`` in place.
 
         Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value.
+        Under a scenario (:mod:`etc_gym.envs.scenario`) the step is :meth:`_step_scenario`.
         """
         plant = self.plant
         cfg = self.config
         n_batch = batch.state.shape[0]
         update = _update_mask(actions, n_batch)
+        if not self.nominal:
+            return self._step_scenario(batch, update)
         kernels = plant.kernels
         with np.errstate(all="ignore"):
             v_before = self._cached_lyapunov(batch)
@@ -284,6 +390,37 @@ class EventTriggeredCore:
                 threshold_scale,
                 yw_norm,
             )
+        return self._outputs(
+            batch,
+            update,
+            inter_event,
+            result,
+            observation,
+            v_before,
+            v_after,
+            error_norm,
+            error_v_norm,
+            threshold_scale,
+            violation,
+        )
+
+    def _outputs(
+        self,
+        batch: BatchState,
+        update: np.ndarray,
+        inter_event: np.ndarray,
+        result: HeldStepResult,
+        observation: np.ndarray,
+        v_before: np.ndarray,
+        v_after: np.ndarray,
+        error_norm: np.ndarray,
+        error_v_norm: np.ndarray,
+        threshold_scale: np.ndarray,
+        violation: np.ndarray,
+        extra: dict[str, np.ndarray] | None = None,
+    ) -> StepOutput:
+        """Rewards, episode ends and the info arrays of one step (shared by both step paths)."""
+        cfg = self.config
         terminated = result.failed
         if terminated.any():
             # A diverging step may leave the observation box (or overflow float32): the failed
@@ -312,4 +449,83 @@ class EventTriggeredCore:
             "state_cost": result.state_cost,
             "reward_terms": terms,
         }
+        if extra:
+            info.update(extra)
         return StepOutput(observation=observation, reward=reward, terminated=terminated, truncated=truncated, info=info)
+
+    def _step_scenario(self, batch: BatchState, update: np.ndarray) -> StepOutput:
+        """:meth:`step` under a scenario: noise, disturbance, mismatch, delay and lost updates."""
+        cfg, kernels = self.config, self.plant.kernels
+        n_batch = batch.state.shape[0]
+        assert batch.measured is not None
+        with np.errstate(all="ignore"):
+            v_before = self._cached_lyapunov(batch)
+            if v_before is None:
+                v_before = kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
+            disturbance = self._next_disturbance(batch)
+            batch.disturbance = disturbance
+            lost = np.zeros(n_batch, dtype=bool)
+            if self.scenario.loss_probability > 0 and batch.streams is not None:
+                for i in np.flatnonzero(update).tolist():
+                    lost[i] = batch.streams[i].loss.random() < self.scenario.loss_probability
+            effective = update & ~lost
+            column = effective[:, None]
+            control = np.asarray(kernels.control.rows((batch.measured,))).T  # on the measured state
+            old_input = batch.held_input
+            new_input = np.where(column, control, old_input)
+            inter_event = np.where(effective, batch.time - batch.last_event_time, np.nan)
+            batch.held_state = np.where(column, batch.measured, batch.held_state)
+            batch.last_event_time = np.where(effective, batch.time, batch.last_event_time)
+            batch.held_input = new_input
+            result = self._integrate_delayed(batch.state, old_input + disturbance, new_input + disturbance)
+            batch.state = result.state
+            batch.time = batch.time + self.dt
+            batch.steps = batch.steps + 1
+            batch.measured = self._measure(batch.state, batch.streams)
+            v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.rows(
+                (batch.state, batch.held_state)
+            )
+            if self.scenario.noisy:  # the observation is of what the sensor sees
+                _, _, obs_error_v, obs_scale, obs_yw = kernels.diagnostics.rows((batch.measured, batch.held_state))
+            else:
+                obs_error_v, obs_scale, obs_yw = error_v_norm, threshold_scale, yw_norm
+            batch.cache["lyapunov"] = (batch.state, np.array(v_after, dtype=float))
+            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+            observation = self.codec.assemble(
+                batch.measured, batch.held_state, batch.time - batch.last_event_time, obs_error_v, obs_scale, obs_yw
+            )
+        extra = {"lost": lost, "state": batch.state.copy(), "disturbance": disturbance.copy()}
+        return self._outputs(
+            batch,
+            update,
+            inter_event,
+            result,
+            observation,
+            np.asarray(v_before),
+            np.asarray(v_after),
+            np.asarray(error_norm),
+            np.asarray(error_v_norm),
+            np.asarray(threshold_scale),
+            violation,
+            extra,
+        )
+
+    def _integrate_delayed(self, x: np.ndarray, u_before: np.ndarray, u_after: np.ndarray) -> HeldStepResult:
+        """One check period on the integrated (possibly mismatched) plant; the input switches from
+        ``u_before`` to ``u_after`` after the scenario's delay (rows that did not update have both equal)."""
+        plant, substeps = self.true_plant, self.config.substeps
+        j = self._delay_substeps
+        if j == 0:
+            return integrate_held_unchecked(plant, x, u_after, self.dt, substeps)
+        h = self.dt / substeps
+        first = integrate_held_unchecked(plant, x, u_before, h * j, j)
+        if j == substeps:
+            return first
+        second = integrate_held_unchecked(plant, first.state, u_after, h * (substeps - j), substeps - j)
+        stopped = first.failed
+        return HeldStepResult(
+            state=np.where(stopped[:, None], first.state, second.state),
+            state_cost=first.state_cost + np.where(stopped, 0.0, second.state_cost),
+            failed=stopped | second.failed,
+            non_finite=first.non_finite | (~stopped & second.non_finite),
+        )

@@ -21,8 +21,10 @@ def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in info.items():
         if key == "inter_event_time":
-            if info["updated"].item(index):
+            if info["updated"].item(index) and np.isfinite(value.item(index)):  # not for a lost update
                 out[key] = float(value.item(index))
+        elif isinstance(value, np.ndarray) and value.ndim > 1:  # e.g. the true state under a scenario
+            out[key] = value[index].copy()
         elif isinstance(value, dict):
             out[key] = {k: float(v.item(index)) for k, v in value.items()}
         else:
@@ -149,7 +151,7 @@ class EventTriggeredEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         x0 = self._initial_state(options or {})
-        self._batch = self.core.initial_batch(x0[None, :])
+        self._batch = self.core.initial_batch(x0[None, :], [self.np_random])
         info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
         return self.core.observe(self._batch)[0], info
 

@@ -201,10 +201,11 @@ class EventTriggeredVectorEnv(VectorEnv):
             if seed_i is not None:
                 self._rngs[i], self._rng_seeds[i] = seeding.np_random(int(seed_i))
         x0 = self._draw_initial_states(index, options)
+        rngs = [self._rng(int(i)) for i in index]
         if self._batch is None or index.size == n_envs:
-            self._batch = self.core.initial_batch(x0)
+            self._batch = self.core.initial_batch(x0, rngs)
         else:
-            self.core.reset_episodes(self._batch, index, x0)
+            self.core.reset_episodes(self._batch, index, x0, rngs)
         self._needs_reset = self._needs_reset & ~mask
         obs = self.core.observe(self._batch)
         info = self._reset_info(index, x0)
@@ -293,7 +294,7 @@ class EventTriggeredVectorEnv(VectorEnv):
 
         index = np.flatnonzero(reset_rows)
         x0 = self._draw_initial_states(index)
-        self.core.reset_episodes(batch, index, x0)
+        self.core.reset_episodes(batch, index, x0, [self._rng(int(i)) for i in index])
         obs = obs.copy()
         obs[index] = self.core.observe(_rows(batch, index))
         _merge(info, self._reset_info(index, x0))
@@ -304,15 +305,8 @@ class EventTriggeredVectorEnv(VectorEnv):
 
 
 def _rows(batch: BatchState, index: np.ndarray) -> BatchState:
-    """The episodes ``index`` of ``batch`` as a batch of their own (copies)."""
-    return BatchState(
-        state=batch.state[index],
-        held_state=batch.held_state[index],
-        held_input=batch.held_input[index],
-        time=batch.time[index],
-        last_event_time=batch.last_event_time[index],
-        steps=batch.steps[index],
-    )
+    """The episodes ``index`` of ``batch`` as a batch of their own (copies of its row fields)."""
+    return BatchState(**{name: getattr(batch, name)[index] for name in batch.row_fields()})
 
 
 def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict[str, Any]:
@@ -342,12 +336,13 @@ def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict
             mask = masks[row]
             row += 1
             if key == _STEP_INFO_SKIP_WHEN_ABSENT:
-                mask &= updated
+                mask &= updated & np.isfinite(value)  # an update lost under a scenario ends no interval
                 if not mask.any():
                     continue
                 value = np.where(mask, value, 0.0)
             elif present is not None:
-                value = np.where(mask, value, np.zeros((), dtype=value.dtype))
+                where = mask.reshape(mask.shape + (1,) * (np.ndim(value) - 1))
+                value = np.where(where, value, np.zeros((), dtype=value.dtype))
             dest[key] = value
             dest["_" + key] = mask
         if target is not None:

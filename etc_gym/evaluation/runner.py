@@ -159,7 +159,8 @@ def evaluate(
     :param initial_states: ``(N, n)`` array, initial-set name, or number of seeded random draws.
     :param plant: the plant (default: ``policy.plant``).
     :param config: environment settings (check period, horizon, ...; the plant's defaults where None).
-    :param seed: seed of the random initial states.
+    :param seed: seed of the random initial states and of the scenario's random draws (the same
+        seed gives every policy the same disturbance and noise realisation).
     :param progress: show a tqdm progress bar over check instants.
     :param reference: run an always-update policy too, for ``cost_ratio``.
     :param record_trajectory: keep states at check instants in ``result.records[i].trajectory``.
@@ -177,13 +178,13 @@ def evaluate(
     x0 = resolve_initial_states(plant, initial_states, seed)
     for row in x0:
         core.check_initial_state(row)
-    records = _run_lockstep(policy, core, x0, progress, record_trajectory, deterministic)
+    records = _run_lockstep(policy, core, x0, progress, record_trajectory, deterministic, seed)
     reference_costs: list[float | None] = [None] * len(records)
     if reference:
         if getattr(policy, "monitoring", None) == "continuous":  # always-update: its own reference
             reference_costs = [r.cost for r in records]
         else:
-            ref = _run_lockstep(_AlwaysUpdate(), core, x0, False, False, True)
+            ref = _run_lockstep(_AlwaysUpdate(), core, x0, False, False, True, seed)
             reference_costs = [r.cost for r in ref]
     episodes = [episode_metrics(r, i, reference_costs[i], zeno_min_run) for i, r in enumerate(records)]
     return EvaluationResult(
@@ -206,6 +207,7 @@ def _run_lockstep(
     progress: bool,
     record_trajectory: bool,
     deterministic: bool,
+    seed: int = 0,
 ) -> list[EpisodeRecord]:
     """Run every episode to its end through ``core``; episodes that end leave the batch."""
     n_episodes, n = x0.shape
@@ -220,7 +222,10 @@ def _run_lockstep(
     if record_trajectory:
         traj_state = np.full((n_episodes, max_steps + 1, n), np.nan)
         traj_held = np.full((n_episodes, max_steps + 1, n), np.nan)
-    batch = core.initial_batch(x0)
+    # Under a random scenario, episode i draws from its own generator seeded by (seed, i): every
+    # policy evaluated with the same seed meets the same disturbance realisation.
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n_episodes)]
+    batch = core.initial_batch(x0, rngs if not core.nominal else None)
     ids = np.arange(n_episodes)
     obs = core.observe(batch)
     episode_start = np.ones(n_episodes, dtype=bool)
@@ -246,8 +251,7 @@ def _run_lockstep(
                 keep = ~done
                 batch_size = ids.size
                 ids = ids[keep]
-                for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
-                    setattr(batch, name, getattr(batch, name)[keep])
+                batch.select(keep)
                 obs = out.observation[keep]
                 state = _subset_state(state, keep, batch_size)
             else:

@@ -101,6 +101,7 @@ def define_plant(
     yw_domain: tuple[float, float] | None = None,
     state_labels: Sequence[str] | None = None,
     description: str = "",
+    parameters: Mapping[str, float] | None = None,
 ) -> Plant:
     """A validated and analysed plant from sympy expressions.
 
@@ -139,6 +140,9 @@ def define_plant(
     :param yw_domain: optional ``(|y| max, |w| max)`` validity region in ``(y; w)`` coordinates.
     :param state_labels: names of the states for plots and tables.
     :param description: free text.
+    :param parameters: physical parameters by name and their nominal values; the symbols of these
+        names in ``vector_field`` are replaced by the values, and a model-mismatch scenario
+        (:class:`etc_gym.envs.scenario.Scenario`) can perturb them in the integrated plant.
     :returns: the :class:`~etc_gym.plants.numeric.Plant`.
     :raises PlantError: malformed input (shapes, unknown symbols, a domain without the origin, ...)
         or a plant outside the paper's class: see :func:`etc_gym.plants.analysis.analyze` for each
@@ -183,6 +187,7 @@ def define_plant(
         manifold_order=manifold_order,
         state_labels=None if state_labels is None else tuple(state_labels),
         description=description,
+        parameters=dict(parameters or {}),
     )
     if initial_states is None:
         rng = np.random.default_rng(0)

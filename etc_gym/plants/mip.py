@@ -133,6 +133,8 @@ def mip_spec(**constants: float) -> PlantSpec:
         domain_high=(1.0, 1.0, math.pi / 2, 20.0, 10.0, 20.0),
         observation_bound=(1.5, 1.5, 2.0, 40.0, 20.0, 40.0),
         manifold_order=3,
+        parameters=c,
+        rebuild=mip_spec,
         state_labels=("x1=tanh(lateral)", "x2=tanh(longitudinal)", "pitch", "pitch rate", "velocity", "yaw rate"),
         description="Mobile Inverted Pendulum robot (lin_model1) under the paper's controller part_control.",
     )

@@ -13,8 +13,8 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -104,6 +104,12 @@ class PlantSpec:
         ``y`` returning ``h(y)`` in the ``(y; v)`` coordinates :func:`analyze` reports.
     :param lyapunov_q: ``Q`` of the Lyapunov equation (default identity).
     :param manifold_order: default order of the center-manifold approximation ``h^a``.
+    :param parameters: named physical parameters and their nominal values.  Symbols of these
+        names in ``vector_field`` are replaced by the values (the analysis, the controller and the
+        environments use the nominal model); :meth:`with_parameters` makes the perturbed model a
+        mismatch scenario integrates.
+    :param rebuild: for a spec built from its parameters by a function (the MIP's
+        ``mip_spec(**constants)``), that function: :meth:`with_parameters` calls it.
     :param state_labels: human-readable names of the states.
     :param description: one-paragraph description for docs and messages.
     """
@@ -120,6 +126,8 @@ class PlantSpec:
     exact_manifold: Callable[[tuple[sp.Symbol, ...]], sp.Matrix] | None = None
     lyapunov_q: tuple[tuple[float, ...], ...] | None = None
     manifold_order: int = 4
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    rebuild: Callable[..., PlantSpec] | None = None
     state_labels: tuple[str, ...] | None = None
     description: str = ""
 
@@ -140,6 +148,16 @@ class PlantSpec:
         k = _as_column(self.controller, m, "controller", "input")
         object.__setattr__(self, "vector_field", f)
         object.__setattr__(self, "controller", k)
+        params = dict(self.parameters)
+        bad = [k for k, v in params.items() if not isinstance(k, str) or not isinstance(v, (int, float))]
+        if bad or not all(math.isfinite(float(v)) for v in params.values()):
+            raise PlantError(f"parameters must map names to finite numbers, got {self.parameters!r}")
+        object.__setattr__(self, "parameters", {k: float(v) for k, v in params.items()})
+        by_symbol = {sp.Symbol(k): sp.Float(v, 17) for k, v in params.items()}
+        if f.free_symbols & set(by_symbol):
+            object.__setattr__(self, "_parametric_field", f)
+            f = f.xreplace(by_symbol)
+            object.__setattr__(self, "vector_field", f)
         allowed = set(states) | set(inputs)
         extra = f.free_symbols - allowed
         if extra:
@@ -226,6 +244,23 @@ class PlantSpec:
             raise PlantError(f"gains must have one column per state ({len(states)}), got shape {matrix.shape}")
         return matrix * sp.Matrix(list(states))
 
+    def with_parameters(self, factors: Mapping[str, float]) -> PlantSpec:
+        """The same plant with its parameters multiplied by ``factors`` (a model-mismatch scenario).
+
+        :raises ValueError: for a name that is not one of :attr:`parameters`.
+        """
+        unknown = sorted(set(factors) - set(self.parameters))
+        if unknown:
+            raise ValueError(
+                f"plant {self.name!r} has no parameter(s) {unknown}; its parameters: {sorted(self.parameters)}"
+            )
+        values = {k: v * float(factors.get(k, 1.0)) for k, v in self.parameters.items()}
+        if self.rebuild is not None:
+            return self.rebuild(**values)
+        parametric = self.__dict__.get("_parametric_field", self.vector_field)
+        fields = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+        return PlantSpec(**{**fields, "vector_field": parametric, "parameters": values})
+
     def __reduce__(self) -> tuple[Callable[..., Any], tuple[Any, ...]]:
         return reduce_by_value(self)
 
@@ -294,7 +329,7 @@ def reduce_by_value(obj: Any) -> tuple[Callable[..., Any], tuple[Any, ...]]:
     """
     import cloudpickle
 
-    fields = {k: v for k, v in obj.__dict__.items() if not k.startswith("_")}
+    fields = {k: v for k, v in obj.__dict__.items() if k != "_fingerprint"}  # a cache, recomputed
     return _from_blob, (cloudpickle.dumps((type(obj), fields)),)
 
 
