@@ -1,12 +1,19 @@
-"""Continuous monitoring: event times found exactly with ``solve_ivp`` event functions.
+"""Continuous monitoring: exact event times (zero crossings of the triggering function).
 
 The paper simulates its triggering rules by integrating the held-input ODE and stopping when
 the rule's condition becomes true.  :func:`simulate_exact` does the same: between events it
-integrates ``x' = f(x, K(x(t_i)))`` with :func:`scipy.integrate.solve_ivp` (DOP853, tight
-tolerances) and a terminal event on the rule's triggering function
-``rule.trigger_function(x, x(t_i), t - t_i)`` crossing zero upwards; at the event the control is
-updated and a new segment starts.  Inter-event statistics therefore do not depend on any check
-period.  A second terminal event stops the episode when the state leaves the plant's domain.
+integrates ``x' = f(x, K(x(t_i)))`` with DOP853 at tight tolerances and a terminal event on the
+rule's triggering function ``rule.trigger_function(x, x(t_i), t - t_i)`` crossing zero upwards;
+at the event the control is updated and a new segment starts.  Inter-event statistics therefore
+do not depend on any check period.  A second terminal event stops the episode when the state
+leaves the plant's domain.
+
+Two solvers with the same semantics (``solver=``): ``"fast"`` (default,
+:mod:`etc_gym.evaluation.fast_events`: scipy's DOP853 step sequence, dense output and ``brentq``
+event location replayed in code generated for the plant, on Python floats; about 0.07 ms of CPU
+per event on the MIP) and ``"solve_ivp"`` (the reference: :func:`scipy.integrate.solve_ivp`
+with event functions, restarted at every event; about 1 ms per event).  Both take the same
+steps, so their event times agree to about 1e-11 s (tested to 1e-9 s).
 
 How a rule is monitored is its own declaration, ``rule.monitoring``: ``"event"`` (the triggering
 function's zero crossings), ``"periodic"`` (segments of exactly ``rule.period``), ``"continuous"``
@@ -34,15 +41,22 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from tqdm.auto import tqdm
 
+from etc_gym.evaluation.fast_events import simulate_fast
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import policy_description, policy_plant, resolve_initial_states
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["simulate_exact", "evaluate_exact", "domain_margin", "monitoring_kind", "MONITORING_KINDS"]
+__all__ = ["simulate_exact", "evaluate_exact", "domain_margin", "monitoring_kind", "MONITORING_KINDS", "SOLVERS"]
 
 MONITORING_KINDS = ("event", "periodic", "continuous", "never")
 """The ways a rule can be monitored continuously (its ``monitoring`` attribute)."""
+
+SOLVERS = ("fast", "solve_ivp")
+"""The solvers of :func:`simulate_exact` (same semantics; ``"solve_ivp"`` is the reference)."""
+
+DEFAULT_MAX_EVENTS = 1_000_000
+"""Default bound on the events of one episode (a 50 s MIP run at the paper's sigma has about 190k)."""
 
 
 class _ContinuousController:
@@ -96,9 +110,10 @@ def simulate_exact(
     rtol: float = 1e-10,
     atol: float = 1e-12,
     zeno_floor: float = 1e-6,
-    max_events: int = 100_000,
+    max_events: int = DEFAULT_MAX_EVENTS,
     violation_tolerance: float = 1e-6,
     record_trajectory: bool = False,
+    solver: str = "fast",
 ) -> EpisodeRecord:
     """One episode of ``rule`` with exact event detection.
 
@@ -113,7 +128,11 @@ def simulate_exact(
     :param max_events: stop the episode after this many events.
     :param violation_tolerance: relative tolerance of the ``V``-growth test (as the environment's).
     :param record_trajectory: keep the grid samples (``time``, ``state``, ``held_state``).
+    :param solver: ``"fast"`` (generated DOP853 on floats) or ``"solve_ivp"`` (the reference);
+        see the module docstring.
     """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     kind = monitoring_kind(rule)
     x0 = np.asarray(x0, dtype=float)
     n = plant.n
@@ -124,6 +143,29 @@ def simulate_exact(
     sample_period = float(plant.task.dt if sample_period is None else sample_period)
     if not sample_period > 0:
         raise ValueError(f"sample_period must be positive, got {sample_period!r}")
+    horizon = float(horizon)
+    args = (rule, kind, plant, x0, horizon, sample_period, rtol, atol, zeno_floor, max_events)
+    if solver == "fast":
+        return simulate_fast(*args, violation_tolerance, record_trajectory)
+    return _simulate_solve_ivp(*args, violation_tolerance, record_trajectory)
+
+
+def _simulate_solve_ivp(
+    rule: Any,
+    kind: str,
+    plant: Plant,
+    x0: np.ndarray,
+    horizon: float,
+    sample_period: float,
+    rtol: float,
+    atol: float,
+    zeno_floor: float,
+    max_events: int,
+    violation_tolerance: float,
+    record_trajectory: bool,
+) -> EpisodeRecord:
+    """:func:`simulate_exact` with :func:`scipy.integrate.solve_ivp` (the reference solver)."""
+    n = plant.n
     grid = np.arange(0.0, horizon + 0.5 * sample_period, sample_period)
     grid = grid[grid <= horizon + 1e-12]
     grid_states = np.full((grid.size, n), np.nan)
@@ -241,8 +283,9 @@ def evaluate_exact(
     rtol: float = 1e-10,
     atol: float = 1e-12,
     zeno_floor: float = 1e-6,
-    max_events: int = 100_000,
+    max_events: int = DEFAULT_MAX_EVENTS,
     zeno_min_run: int = ZENO_MIN_RUN,
+    solver: str = "fast",
 ) -> EvaluationResult:
     """:func:`etc_gym.evaluation.evaluate` with continuous monitoring (exact event times).
 
@@ -255,7 +298,7 @@ def evaluate_exact(
     sample_period = float(plant.task.dt if sample_period is None else sample_period)
     x0 = resolve_initial_states(plant, initial_states, seed)
     opts: dict[str, Any] = dict(
-        sample_period=sample_period, rtol=rtol, atol=atol, zeno_floor=zeno_floor, max_events=max_events
+        sample_period=sample_period, rtol=rtol, atol=atol, zeno_floor=zeno_floor, max_events=max_events, solver=solver
     )
     records = []
     for row in tqdm(x0, disable=not progress, desc=f"{plant.name} exact", leave=False):
@@ -290,5 +333,6 @@ def evaluate_exact(
             "seed": seed,
             "reference": reference,
             "zeno_min_run": zeno_min_run,
+            "solver": solver,
         },
     )

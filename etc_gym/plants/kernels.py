@@ -153,6 +153,23 @@ class PlantKernels:
         self._src.expression_function(name, self._y, list(expr), list(plant.analysis.y_symbols))
         self._manifold_names[order] = name
 
+    def scalar_source(self) -> Source:
+        """The generated source of every kernel so far (straight-line functions of component values).
+
+        For code generators that build on the plant's functions (e.g. the continuous-monitoring
+        solver of :mod:`etc_gym.evaluation.fast_events`): ``_f(x.., u..)`` is the vector field,
+        ``_control(x..)`` the controller, ``_to_yv`` / ``_to_yw`` the coordinates and
+        :meth:`manifold_function_name` names the manifold functions.  The source grows when
+        :meth:`for_order` generates a new order; treat it as read-only.
+        """
+        return self._src
+
+    def manifold_function_name(self, order: int | None) -> str:
+        """Name in :meth:`scalar_source` of the manifold function ``h(y..)`` of ``order`` (``None``: exact),
+        generated on demand (as :meth:`for_order`)."""
+        self.for_order(order)
+        return self._manifold_names[order]
+
     def for_order(self, order: int | None) -> tuple[Kernel, Kernel, Kernel]:
         """``(manifold(y), to_yw(x), lyapunov(x))`` for manifold ``order`` (``None``: exact), generated on demand."""
         if order not in self._order_kernels:

@@ -199,4 +199,21 @@ def plot_all(out: Path, r: dict[str, EvaluationResult]) -> list[Path]:
     axes[0].legend()
     fig.suptitle("MIP: trajectories and the manifold approximation")
     save(fig, "mip_center_manifold_planes.png")
+
+    # MIP from the paper's start and the starts in the 3 m circle: reaching the manifold ------
+    fig, axes = _subplots(1, 3, figsize=(14, 4))
+    starts = [mp.records[0], *r["mip_event_circle"].records]  # the paper's start first
+    for i, rec in enumerate(starts):
+        tr_i = _trajectory(rec)
+        _, w = pm.to_yw(tr_i["state"], rulem.order)
+        style: dict[str, Any] = {"lw": 1.6, "color": "k", "label": "paper start"} if i == 0 else {"lw": 0.7}
+        axes[0].plot(tr_i["state"][:, 0], tr_i["state"][:, 1], **style)
+        axes[1].plot(tr_i["time"], tr_i["state"][:, 0], **style)
+        axes[2].semilogy(tr_i["time"], np.maximum(np.linalg.norm(w, axis=-1), 1e-16), **style)
+    axes[0].set(xlabel="x1 = tanh(lateral)", ylabel="x2 = tanh(longitudinal)", title="position (robot frame)")
+    axes[1].set(xlabel="t [s]", ylabel="x1", title="x1")
+    axes[2].set(xlabel="t [s]", ylabel="|w^a| = |p2 - h^a(p1)|", title="distance to the manifold")
+    axes[0].legend()
+    fig.suptitle(f"MIP, sigma = 1e-4: the paper's start and {len(starts) - 1} starts in the 3 m circle")
+    save(fig, "mip_circle_manifold.png")
     return paths

@@ -2,6 +2,14 @@
 
 Example 1 (figure ``Cumulative_Example1``), Example 2 (``Example_2_sim``) and the MIP
 (``Chap5_sim4``, ``Chap5_sim6``); ``docs/paper_notes.md`` explains each difference.
+
+The MIP runs span :data:`MIP_HORIZON` = 50 s, from the paper's start (2, 2, pi/2) and from the
+ten starts inside the 3 m circle (``initial_set("paper_circle")``).  The paper's LaTeX source
+gives no time axis for ``Chap5_sim4`` / ``Chap5_sim6`` (the figure files are not in it); 50 s is
+the span of its MIP figures as the reference reading of the paper states (about 50 s) and the
+MIP's task horizon (``get_plant("mip").task.horizon``, 25 000 check periods of 2 ms).  A 50 s run
+at sigma = 1e-4 has about 190 000 events; the fast continuous-monitoring solver
+(:mod:`etc_gym.evaluation.fast_events`) makes that about 15 s of CPU per start.
 """
 
 from __future__ import annotations
@@ -30,8 +38,8 @@ __all__ = [
     "format_table",
 ]
 
-MIP_HORIZON = 10.0
-"""Horizon of the MIP runs in the full reproduction (the paper's figures span about 50 s)."""
+MIP_HORIZON = 50.0
+"""Horizon of the MIP runs in the full reproduction: the span of the paper's MIP figures (about 50 s)."""
 
 EX2_ORDERS = {"h^a_1": 2, "h^a_2": 4, "h^a_3": 6}
 """The paper's approximations and the series order that gives each (docs/paper_notes.md)."""
@@ -96,6 +104,7 @@ class Settings:
     ex2_p1: Any
     ex2_p2: Any
     quick: bool
+    mip_circle: Any = "paper_circle"
 
 
 def _job(key: str, plant: str, rule: str, params: dict[str, Any], initial: Any, horizon: float, **kw: Any) -> Job:
@@ -109,7 +118,8 @@ def settings(quick: bool) -> Settings:
     e1 = get_plant("example1").initial_set("paper")[:4].tolist()
     e2 = get_plant("example2")
     p1, p2 = e2.initial_set("paper_p1")[:2].tolist(), e2.initial_set("paper_p2")[:2].tolist()
-    return Settings(1.5, 1.0, 1.0, 0.1, e1, p1, p2, True)
+    circle = get_plant("mip").initial_set("paper_circle")[:2].tolist()
+    return Settings(1.5, 1.0, 1.0, 0.1, e1, p1, p2, True, circle)
 
 
 def stage1_jobs(s: Settings) -> list[Job]:
@@ -159,6 +169,19 @@ def stage1_jobs(s: Settings) -> list[Job]:
     jobs.append(
         _job(
             "mip_event_paper", "mip", "sigma_sf", {}, "paper", s.mip_horizon, record_trajectory=True, weight=mip_weight
+        )
+    )
+    jobs.append(
+        _job(
+            "mip_event_circle",
+            "mip",
+            "sigma_sf",
+            {},
+            s.mip_circle,
+            s.mip_horizon,
+            record_trajectory=True,
+            reference=False,
+            weight=10 * mip_weight,
         )
     )
     jobs.append(
@@ -366,6 +389,43 @@ def rows(s: Settings, r: dict[str, EvaluationResult]) -> list[Row]:
             f"|x(T)| at T = {s.mip_horizon:g} s / failures",
             "robot reaches origin",
             f"{mp.aggregate['final_norm_max']:.3g} / {mp.aggregate['failures']}",
+        ),
+        Row(
+            f3,
+            "V-growth samples / events cut by max_events, sigma = 1e-4",
+            "-",
+            f"{mp.aggregate['violations']} / {mp.aggregate.get('truncated_by_max_events', 0)}",
+        ),
+    ]
+    mc = r["mip_event_circle"]
+    ac = mc.aggregate
+    n_circle = len(mc.records)
+    updates = [len(rec.event_times) for rec in mc.records]
+    both_miet = min(ac["inter_event_min"], mp.aggregate["inter_event_min"])
+    rows += [
+        Row(
+            f3,
+            f"updates, {n_circle} starts in the 3 m circle ({s.mip_horizon:g} s): total / per start",
+            "-",
+            f"{ac['updates']} / {min(updates)}-{max(updates)}",
+        ),
+        Row(
+            f3,
+            f"MIETs, {n_circle} circle starts / with the paper's start",
+            "2.4 ms (ten starts)",
+            f"{_ms(ac['inter_event_min'])} / {_ms(both_miet)}",
+        ),
+        Row(
+            f3,
+            f"|x(T)| max over the circle starts at T = {s.mip_horizon:g} s / failures",
+            "robot reaches origin",
+            f"{ac['final_norm_max']:.3g} / {ac['failures']}",
+        ),
+        Row(
+            f3,
+            "V-growth samples / events cut by max_events, circle starts",
+            "-",
+            f"{ac['violations']} / {ac.get('truncated_by_max_events', 0)}",
         ),
     ]
     return rows
