@@ -14,6 +14,7 @@ at sigma = 1e-4 has about 190 000 events; the fast continuous-monitoring solver
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines import make_rule
-from etc_gym.evaluation.metrics import EpisodeRecord, inter_event_stats
+from etc_gym.evaluation.metrics import EpisodeRecord, aggregate_metrics, inter_event_stats
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.experiments.reproduce.jobs import Job
 from etc_gym.plants.registry import get_plant
@@ -34,12 +35,16 @@ __all__ = [
     "settings",
     "stage1_jobs",
     "stage2_jobs",
+    "merge_parts",
     "rows",
     "format_table",
 ]
 
 MIP_HORIZON = 50.0
 """Horizon of the MIP runs in the full reproduction: the span of the paper's MIP figures (about 50 s)."""
+
+CIRCLE_PARTS = 2
+"""The circle starts run as this many jobs (one per worker), merged by :func:`merge_parts`."""
 
 EX2_ORDERS = {"h^a_1": 2, "h^a_2": 4, "h^a_3": 6}
 """The paper's approximations and the series order that gives each (docs/paper_notes.md)."""
@@ -85,7 +90,9 @@ class Row:
 
 
 def _ms(x: float) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{1e3 * x:.1f} ms"
+    if x is None or not math.isfinite(x):
+        return "-"
+    return f"{1e3 * x:.1f} ms" if x >= 1e-3 else f"{1e3 * x:.3f} ms"  # the MIP's sub-ms intervals
 
 
 def _s(x: float) -> str:
@@ -171,19 +178,21 @@ def stage1_jobs(s: Settings) -> list[Job]:
             "mip_event_paper", "mip", "sigma_sf", {}, "paper", s.mip_horizon, record_trajectory=True, weight=mip_weight
         )
     )
-    jobs.append(
-        _job(
-            "mip_event_circle",
-            "mip",
-            "sigma_sf",
-            {},
-            s.mip_circle,
-            s.mip_horizon,
-            record_trajectory=True,
-            reference=False,
-            weight=10 * mip_weight,
+    circle = get_plant("mip").initial_set(s.mip_circle) if isinstance(s.mip_circle, str) else np.array(s.mip_circle)
+    for i, part in enumerate(np.array_split(circle, CIRCLE_PARTS)):
+        jobs.append(
+            _job(
+                f"mip_event_circle_part{i}",
+                "mip",
+                "sigma_sf",
+                {},
+                part.tolist(),
+                s.mip_horizon,
+                record_trajectory=True,
+                reference=False,
+                weight=len(part) * mip_weight,
+            )
         )
-    )
     jobs.append(
         _job(
             "mip_event_bound",
@@ -202,6 +211,26 @@ def stage1_jobs(s: Settings) -> list[Job]:
         )
     )
     return jobs
+
+
+def merge_parts(r: dict[str, EvaluationResult]) -> None:
+    """Replace the runs ``<key>_part<i>`` of ``r`` by one run ``<key>`` (episodes in part order)."""
+    groups: dict[str, list[str]] = {}
+    for key in r:
+        base, sep, index = key.rpartition("_part")
+        if sep and index.isdigit():
+            groups.setdefault(base, []).append(key)
+    for base, keys in groups.items():
+        parts = [r.pop(k) for k in sorted(keys, key=lambda k: int(k.rpartition("_part")[2]))]
+        records = [rec for p in parts for rec in p.records]
+        episodes = [dataclasses.replace(e, index=i) for i, e in enumerate(e for p in parts for e in p.episodes)]
+        aggregate = aggregate_metrics(records, episodes)
+        aggregate["truncated_by_max_events"] = int(sum(rec.truncated_by_max_events for rec in records))
+        settings = dict(parts[0].settings)
+        settings["wall_time_s"] = float(sum(p.settings.get("wall_time_s", 0.0) for p in parts))
+        r[base] = dataclasses.replace(
+            parts[0], episodes=episodes, aggregate=aggregate, records=records, settings=settings
+        )
 
 
 def stage2_jobs(s: Settings, r: dict[str, EvaluationResult]) -> list[Job]:

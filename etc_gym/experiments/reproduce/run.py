@@ -14,7 +14,7 @@ from typing import Any
 from etc_gym.atomic import atomic_write_text
 from etc_gym.experiments.reproduce.figures import plot_all
 from etc_gym.experiments.reproduce.jobs import run_all
-from etc_gym.experiments.reproduce.paper import format_table, rows, settings, stage1_jobs, stage2_jobs
+from etc_gym.experiments.reproduce.paper import format_table, merge_parts, rows, settings, stage1_jobs, stage2_jobs
 
 __all__ = ["reproduce", "main", "add_arguments"]
 
@@ -34,6 +34,7 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     s = settings(quick)
     results = run_all(stage1_jobs(s), workers, "event-triggered runs")
+    merge_parts(results)
     results.update(run_all(stage2_jobs(s, results), workers, "time-triggered runs"))
     table_rows = rows(s, results)
     figures = [str(p.name) for p in plot_all(out, results)] if plots else []
