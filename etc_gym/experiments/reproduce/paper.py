@@ -2,10 +2,19 @@
 
 Example 1 (figure ``Cumulative_Example1``), Example 2 (``Example_2_sim``) and the MIP
 (``Chap5_sim4``, ``Chap5_sim6``); ``docs/paper_notes.md`` explains each difference.
+
+The MIP runs span :data:`MIP_HORIZON` = 50 s, from the paper's start (2, 2, pi/2) and from the
+ten starts inside the 3 m circle (``initial_set("paper_circle")``).  The paper's LaTeX source
+gives no time axis for ``Chap5_sim4`` / ``Chap5_sim6`` (the figure files are not in it); 50 s is
+the span of its MIP figures as the reference reading of the paper states (about 50 s) and the
+MIP's task horizon (``get_plant("mip").task.horizon``, 25 000 check periods of 2 ms).  A 50 s run
+at sigma = 1e-4 has about 190 000 events; the fast continuous-monitoring solver
+(:mod:`etc_gym.evaluation.fast_events`) makes that about 15 s of CPU per start.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -13,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines import make_rule
-from etc_gym.evaluation.metrics import EpisodeRecord, inter_event_stats
+from etc_gym.evaluation.metrics import EpisodeRecord, aggregate_metrics, inter_event_stats
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.experiments.reproduce.jobs import Job
 from etc_gym.plants.registry import get_plant
@@ -26,12 +35,16 @@ __all__ = [
     "settings",
     "stage1_jobs",
     "stage2_jobs",
+    "merge_parts",
     "rows",
     "format_table",
 ]
 
-MIP_HORIZON = 10.0
-"""Horizon of the MIP runs in the full reproduction (the paper's figures span about 50 s)."""
+MIP_HORIZON = 50.0
+"""Horizon of the MIP runs in the full reproduction: the span of the paper's MIP figures (about 50 s)."""
+
+CIRCLE_PARTS = 2
+"""The circle starts run as this many jobs (one per worker), merged by :func:`merge_parts`."""
 
 EX2_ORDERS = {"h^a_1": 2, "h^a_2": 4, "h^a_3": 6}
 """The paper's approximations and the series order that gives each (docs/paper_notes.md)."""
@@ -77,7 +90,9 @@ class Row:
 
 
 def _ms(x: float) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{1e3 * x:.1f} ms"
+    if x is None or not math.isfinite(x):
+        return "-"
+    return f"{1e3 * x:.1f} ms" if x >= 1e-3 else f"{1e3 * x:.3f} ms"  # the MIP's sub-ms intervals
 
 
 def _s(x: float) -> str:
@@ -96,6 +111,7 @@ class Settings:
     ex2_p1: Any
     ex2_p2: Any
     quick: bool
+    mip_circle: Any = "paper_circle"
 
 
 def _job(key: str, plant: str, rule: str, params: dict[str, Any], initial: Any, horizon: float, **kw: Any) -> Job:
@@ -109,7 +125,8 @@ def settings(quick: bool) -> Settings:
     e1 = get_plant("example1").initial_set("paper")[:4].tolist()
     e2 = get_plant("example2")
     p1, p2 = e2.initial_set("paper_p1")[:2].tolist(), e2.initial_set("paper_p2")[:2].tolist()
-    return Settings(1.5, 1.0, 1.0, 0.1, e1, p1, p2, True)
+    circle = get_plant("mip").initial_set("paper_circle")[:2].tolist()
+    return Settings(1.5, 1.0, 1.0, 0.1, e1, p1, p2, True, circle)
 
 
 def stage1_jobs(s: Settings) -> list[Job]:
@@ -161,6 +178,21 @@ def stage1_jobs(s: Settings) -> list[Job]:
             "mip_event_paper", "mip", "sigma_sf", {}, "paper", s.mip_horizon, record_trajectory=True, weight=mip_weight
         )
     )
+    circle = get_plant("mip").initial_set(s.mip_circle) if isinstance(s.mip_circle, str) else np.array(s.mip_circle)
+    for i, part in enumerate(np.array_split(circle, CIRCLE_PARTS)):
+        jobs.append(
+            _job(
+                f"mip_event_circle_part{i}",
+                "mip",
+                "sigma_sf",
+                {},
+                part.tolist(),
+                s.mip_horizon,
+                record_trajectory=True,
+                reference=False,
+                weight=len(part) * mip_weight,
+            )
+        )
     jobs.append(
         _job(
             "mip_event_bound",
@@ -179,6 +211,26 @@ def stage1_jobs(s: Settings) -> list[Job]:
         )
     )
     return jobs
+
+
+def merge_parts(r: dict[str, EvaluationResult]) -> None:
+    """Replace the runs ``<key>_part<i>`` of ``r`` by one run ``<key>`` (episodes in part order)."""
+    groups: dict[str, list[str]] = {}
+    for key in r:
+        base, sep, index = key.rpartition("_part")
+        if sep and index.isdigit():
+            groups.setdefault(base, []).append(key)
+    for base, keys in groups.items():
+        parts = [r.pop(k) for k in sorted(keys, key=lambda k: int(k.rpartition("_part")[2]))]
+        records = [rec for p in parts for rec in p.records]
+        episodes = [dataclasses.replace(e, index=i) for i, e in enumerate(e for p in parts for e in p.episodes)]
+        aggregate = aggregate_metrics(records, episodes)
+        aggregate["truncated_by_max_events"] = int(sum(rec.truncated_by_max_events for rec in records))
+        settings = dict(parts[0].settings)
+        settings["wall_time_s"] = float(sum(p.settings.get("wall_time_s", 0.0) for p in parts))
+        r[base] = dataclasses.replace(
+            parts[0], episodes=episodes, aggregate=aggregate, records=records, settings=settings
+        )
 
 
 def stage2_jobs(s: Settings, r: dict[str, EvaluationResult]) -> list[Job]:
@@ -366,6 +418,43 @@ def rows(s: Settings, r: dict[str, EvaluationResult]) -> list[Row]:
             f"|x(T)| at T = {s.mip_horizon:g} s / failures",
             "robot reaches origin",
             f"{mp.aggregate['final_norm_max']:.3g} / {mp.aggregate['failures']}",
+        ),
+        Row(
+            f3,
+            "V-growth samples / events cut by max_events, sigma = 1e-4",
+            "-",
+            f"{mp.aggregate['violations']} / {mp.aggregate.get('truncated_by_max_events', 0)}",
+        ),
+    ]
+    mc = r["mip_event_circle"]
+    ac = mc.aggregate
+    n_circle = len(mc.records)
+    updates = [len(rec.event_times) for rec in mc.records]
+    both_miet = min(ac["inter_event_min"], mp.aggregate["inter_event_min"])
+    rows += [
+        Row(
+            f3,
+            f"updates, {n_circle} starts in the 3 m circle ({s.mip_horizon:g} s): total / per start",
+            "-",
+            f"{ac['updates']} / {min(updates)}-{max(updates)}",
+        ),
+        Row(
+            f3,
+            f"MIETs, {n_circle} circle starts / with the paper's start",
+            "2.4 ms (ten starts)",
+            f"{_ms(ac['inter_event_min'])} / {_ms(both_miet)}",
+        ),
+        Row(
+            f3,
+            f"|x(T)| max over the circle starts at T = {s.mip_horizon:g} s / failures",
+            "robot reaches origin",
+            f"{ac['final_norm_max']:.3g} / {ac['failures']}",
+        ),
+        Row(
+            f3,
+            "V-growth samples / events cut by max_events, circle starts",
+            "-",
+            f"{ac['violations']} / {ac.get('truncated_by_max_events', 0)}",
         ),
     ]
     return rows
