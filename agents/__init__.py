@@ -12,12 +12,15 @@ repository's ``agents/`` folder::
 
 Modules: :mod:`~etc_gym.agents.hyperparams` (one file per plant), :mod:`~etc_gym.agents.training`
 (:func:`train_trigger`, held-out initial states), :mod:`~etc_gym.agents.trigger`
-(:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`),
+(:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`, :func:`convert_trigger`),
+:mod:`~etc_gym.agents.serialization` (the pickle-free trigger and checkpoint archives: loading a
+file executes nothing from it; pickled files only with ``allow_pickle=True``),
 :mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with best-model saving, atomic
 checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments).
 """
 
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
+from etc_gym.agents.serialization import PickleRefusedError
 from etc_gym.agents.training import (
     ResumeError,
     TrainResult,
@@ -25,7 +28,7 @@ from etc_gym.agents.training import (
     train_trigger,
     validation_initial_states,
 )
-from etc_gym.agents.trigger import LearnedTrigger, TriggerFileError, load_trigger
+from etc_gym.agents.trigger import LearnedTrigger, TriggerFileError, convert_trigger, load_trigger
 
 __all__ = [
     "HYPERPARAMS",
@@ -34,7 +37,9 @@ __all__ = [
     "hyperparams_for",
     "LearnedTrigger",
     "TriggerFileError",
+    "PickleRefusedError",
     "load_trigger",
+    "convert_trigger",
     "ResumeError",
     "TrainResult",
     "train_trigger",

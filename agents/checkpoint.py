@@ -1,30 +1,31 @@
-"""Atomic training checkpoints: the model (with its optimizer), the normalization statistics and the run state.
+"""Atomic, pickle-free training checkpoints: the model (with its optimizer), the normalization statistics and the run state.
 
-A checkpoint is one zip archive written through a temporary file and ``os.replace``
-(:func:`etc_gym.agents.trigger.write_archive`), so an interrupted write never leaves a broken file:
-
-* ``model.zip``: ``PPO.save`` output (policy, value function, Adam state, ``num_timesteps``);
-* ``normalization.npz``: ``VecNormalize`` observation and return statistics;
-* ``state.json``: the :class:`RunState` (learning curve, best score, next evaluation step,
-  training seconds so far) and the hyperparameters.
+A checkpoint is one zip archive written through a temporary file and ``os.replace``, so an
+interrupted write never leaves a broken file, and read without unpickling anything
+(:mod:`etc_gym.agents.serialization`: ``checkpoint.json`` with the PPO settings, counters and
+the :class:`RunState`; ``policy.npz``, ``optimizer.npz``, ``normalization.npz``,
+``resume.npz``).  A checkpoint of the old format (``state.json`` + SB3 ``model.zip``) holds
+pickled data and is refused unless ``allow_pickle=True`` (only for files you trust).
 """
 
 from __future__ import annotations
 
-import io
-import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from etc_gym.agents.trigger import TriggerFileError, read_archive, write_archive
+from etc_gym.agents.serialization import (
+    CHECKPOINT_FORMAT,
+    TriggerFileError,
+    load_checkpoint_archive,
+    read_checkpoint_run_state,
+    save_checkpoint_archive,
+)
 
-__all__ = ["RunState", "Checkpoint", "save_checkpoint", "load_checkpoint", "restore_normalization", "CHECKPOINT_FORMAT"]
-
-CHECKPOINT_FORMAT = "etc-gym-ppo-checkpoint"
+__all__ = ["RunState", "Checkpoint", "save_checkpoint", "load_checkpoint", "read_run_state", "CHECKPOINT_FORMAT"]
 
 
 @dataclass
@@ -71,11 +72,11 @@ class RunState:
 
 @dataclass
 class Checkpoint:
-    """A checkpoint read back: the model bytes (for ``PPO.load``), statistics and run state."""
+    """A checkpoint read back: the PPO model bound to the training env, the run state and the statistics."""
 
-    model_bytes: bytes
-    normalization: dict[str, np.ndarray]
+    model: Any
     state: RunState
+    normalization: dict[str, np.ndarray]
 
 
 def save_checkpoint(path: Path | str, model: Any, vec_normalize: Any, state: RunState) -> Path:
@@ -86,54 +87,66 @@ def save_checkpoint(path: Path | str, model: Any, vec_normalize: Any, state: Run
     :param vec_normalize: the ``VecNormalize`` wrapper of the training env (or None).
     :param state: the run state.
     """
-    model_bytes = io.BytesIO()
-    model.save(model_bytes)
-    members = {
-        "state.json": json.dumps({"format": CHECKPOINT_FORMAT, **state.to_dict()}, indent=1).encode(),
-        "model.zip": model_bytes.getvalue(),
-    }
-    if vec_normalize is not None:
-        buffer = io.BytesIO()
-        np.savez(
-            buffer,
-            obs_mean=vec_normalize.obs_rms.mean,
-            obs_var=vec_normalize.obs_rms.var,
-            obs_count=np.array(vec_normalize.obs_rms.count),
-            ret_mean=vec_normalize.ret_rms.mean,
-            ret_var=vec_normalize.ret_rms.var,
-            ret_count=np.array(vec_normalize.ret_rms.count),
-        )
-        members["normalization.npz"] = buffer.getvalue()
-    return write_archive(path, members)
+    return save_checkpoint_archive(path, model, vec_normalize, state.to_dict())
 
 
-def load_checkpoint(path: Path | str) -> Checkpoint:
-    """Read a checkpoint written by :func:`save_checkpoint`.
+_RUN_STATE_TYPES: dict[str, tuple[type, ...]] = {
+    "plant": (str,),
+    "seed": (int,),
+    "hyperparams": (dict,),
+    "curve": (list,),
+    "best_key": (list, type(None)),
+    "best_timesteps": (int, type(None)),
+    "next_eval": (int,),
+    "next_checkpoint": (int,),
+    "train_seconds": (int, float),
+    "sessions": (int,),
+}
 
-    :raises TriggerFileError: if the file is missing or corrupt.
+
+def _run_state(data: dict[str, Any], path: Path | str) -> RunState:
+    where = f"{path}: the run state"
+    names = {f.name for f in fields(RunState)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise TriggerFileError(f"{where} has unknown keys {unknown}; allowed: {sorted(names)}")
+    for key in ("plant", "seed", "hyperparams"):
+        if key not in data:
+            raise TriggerFileError(f"{where} lacks {key!r}")
+    for key, value in data.items():
+        allowed = _RUN_STATE_TYPES[key]
+        if isinstance(value, bool) or not isinstance(value, allowed):
+            raise TriggerFileError(
+                f"{where}: {key!r} has type {type(value).__name__}; expected {' or '.join(t.__name__ for t in allowed)}"
+            )
+    if not all(isinstance(point, dict) for point in data.get("curve", [])):
+        raise TriggerFileError(f"{where}: 'curve' must be a list of objects")
+    return RunState(**data)
+
+
+def read_run_state(path: Path | str, *, allow_pickle: bool = False) -> RunState:
+    """The run state of a checkpoint, without building the model (checks the file before any work).
+
+    :raises TriggerFileError: missing, corrupt, malformed, or holding pickled data (without ``allow_pickle``).
     """
-    members = read_archive(path, required=("state.json", "model.zip"))
-    try:
-        data = json.loads(members["state.json"])
-        if data.pop("format", None) != CHECKPOINT_FORMAT:
-            raise ValueError("not a training checkpoint")
-        state = RunState(**data)
-        normalization: dict[str, np.ndarray] = {}
-        if "normalization.npz" in members:
-            with np.load(io.BytesIO(members["normalization.npz"])) as stats:
-                normalization = {k: stats[k] for k in stats.files}
-    except (ValueError, TypeError, KeyError, OSError) as exc:
-        raise TriggerFileError(f"{path} is not a readable training checkpoint ({exc})") from exc
-    return Checkpoint(model_bytes=members["model.zip"], normalization=normalization, state=state)
+    return _run_state(read_checkpoint_run_state(path, allow_pickle=allow_pickle), path)
 
 
-def restore_normalization(vec_normalize: Any, stats: dict[str, np.ndarray]) -> None:
-    """Put checkpointed statistics back into a ``VecNormalize`` wrapper."""
-    if not stats:
-        return
-    vec_normalize.obs_rms.mean = stats["obs_mean"].copy()
-    vec_normalize.obs_rms.var = stats["obs_var"].copy()
-    vec_normalize.obs_rms.count = float(stats["obs_count"])
-    vec_normalize.ret_rms.mean = stats["ret_mean"].copy()
-    vec_normalize.ret_rms.var = stats["ret_var"].copy()
-    vec_normalize.ret_rms.count = float(stats["ret_count"])
+def load_checkpoint(
+    path: Path | str, env: Any, *, allow_pickle: bool = False, tensorboard_log: str | None = None, verbose: int = 0
+) -> Checkpoint:
+    """Rebuild the PPO model of a checkpoint on the training env ``env`` (its ``VecNormalize`` gets the statistics).
+
+    Equivalent to SB3's ``PPO.load(path, env)`` resume (weights, Adam state, counters, schedules,
+    re-seeded with the run's seed, env reset at the next ``learn``), without unpickling.
+
+    :param allow_pickle: also accept an old-format checkpoint (SB3 ``model.zip`` inside).  **Only for
+        files you trust**: it unpickles.
+    :raises TriggerFileError: missing, corrupt, malformed, pickled (without the opt-in), or made for another env.
+    """
+    archive = load_checkpoint_archive(
+        path, env, allow_pickle=allow_pickle, tensorboard_log=tensorboard_log, verbose=verbose
+    )
+    return Checkpoint(
+        model=archive.model, state=_run_state(archive.run_state, path), normalization=archive.normalization
+    )

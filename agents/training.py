@@ -22,7 +22,6 @@ disjoint, so the reported comparison is not the one the best model was selected 
 
 from __future__ import annotations
 
-import io
 import json
 import platform
 import time
@@ -39,12 +38,13 @@ from stable_baselines3.common.logger import configure as configure_logger
 from stable_baselines3.common.vec_env import VecNormalize
 
 from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
-from etc_gym.agents.checkpoint import RunState, load_checkpoint, restore_normalization
+from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
+from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -207,8 +207,12 @@ def train_trigger(
     hyperparams: PPOHyperparams | None = None,
     verbose: int = 0,
     callback: Any = None,
+    allow_pickle: bool = False,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
+
+    The run folder is locked while the run writes to it (:class:`etc_gym.locks.FolderLock`): a
+    second run on the same folder refuses at once instead of mixing its files with this one's.
 
     :param plant: the plant (its hyperparameters come from :func:`etc_gym.agents.hyperparams.hyperparams_for`
         unless ``hyperparams`` is given).
@@ -227,9 +231,54 @@ def train_trigger(
     :param hyperparams: use these instead of the plant's file (overrides above still apply).
     :param verbose: SB3 verbosity.
     :param callback: an extra SB3 callback.
+    :param allow_pickle: with ``resume``, also accept a checkpoint of the old format (SB3
+        ``model.zip`` inside, which is unpickled): **only for run folders you trust**.
     :raises ValueError: unknown plant or bad settings.
     :raises ResumeError: ``resume`` without a usable checkpoint.
+    :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
+
     """
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
+    run_dir = Path(out_dir)
+    if resume and not (run_dir / CHECKPOINT_FILE).exists():  # before the lock creates the folder
+        raise ResumeError(f"cannot resume: no checkpoint at {run_dir / CHECKPOINT_FILE} (train without --resume first)")
+    if resume:  # a checkpoint that is refused (pickled, too large, malformed) leaves the folder untouched
+        read_run_state(run_dir / CHECKPOINT_FILE, allow_pickle=allow_pickle)
+    with FolderLock(run_dir, "training run"):
+        return _train_locked(
+            plant,
+            out_dir=out_dir,
+            total_timesteps=total_timesteps,
+            seed=seed,
+            update_cost=update_cost,
+            n_envs=n_envs,
+            resume=resume,
+            progress_bar=progress_bar,
+            tensorboard=tensorboard,
+            hyperparams=hyperparams,
+            verbose=verbose,
+            callback=callback,
+            allow_pickle=allow_pickle,
+        )
+
+
+def _train_locked(
+    plant: Plant,
+    out_dir: Path | str = "runs/example1",
+    total_timesteps: int | None = None,
+    seed: int = 0,
+    update_cost: float | None = None,
+    n_envs: int | None = None,
+    resume: bool = False,
+    progress_bar: bool = True,
+    tensorboard: bool = False,
+    hyperparams: PPOHyperparams | None = None,
+    verbose: int = 0,
+    callback: Any = None,
+    allow_pickle: bool = False,
+) -> TrainResult:
+    """:func:`train_trigger` once the run folder is locked."""
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
     torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
@@ -239,8 +288,8 @@ def train_trigger(
     if resume:
         if not checkpoint_path.exists():
             raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
-        checkpoint = load_checkpoint(checkpoint_path)
-        state = checkpoint.state
+        # The whole file is vetted (no pickled member, sizes, schema) before any work starts.
+        state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
         if state.plant != plant.name:
             raise ResumeError(
                 f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
@@ -283,9 +332,9 @@ def train_trigger(
 
     venv = _build_env(hp, plant, seed)
     if resume:
-        model = PPO.load(io.BytesIO(checkpoint.model_bytes), env=venv, device="cpu", tensorboard_log=tensorboard_dir)
-        if hasattr(venv, "obs_rms"):
-            restore_normalization(venv, checkpoint.normalization)
+        model = load_checkpoint(
+            checkpoint_path, venv, allow_pickle=allow_pickle, tensorboard_log=tensorboard_dir, verbose=verbose
+        ).model
     else:
         model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
 

@@ -1,33 +1,37 @@
 """A trained PPO trigger as a policy like any analytic rule, and its one-file save format.
 
-A trigger file is a zip archive written atomically (temporary file in the same folder, then
-``os.replace``) holding:
-
-* ``trigger.json``: format name and version, plant, observation size, training settings;
-* ``model.zip``: the Stable-Baselines3 PPO model (``PPO.save``);
-* ``normalization.npz``: the observation statistics of ``VecNormalize`` (mean, variance,
-  epsilon, clip), absent when the model was trained without observation normalization.
+A trigger file is a zip archive written atomically that loading cannot turn into code
+(:mod:`etc_gym.agents.serialization`): ``trigger.json`` (format, version, plant, observation
+space, network settings, training metadata), ``policy.npz`` (the network weights) and
+``normalization.npz`` (the observation statistics of ``VecNormalize``, absent when the model
+was trained without observation normalization).  No member is pickled; PPO is rebuilt from
+the settings.
 
 :func:`load_trigger` reads it back into a :class:`LearnedTrigger`, whose ``predict`` takes raw
 observations (as the env and the analytic rules of :mod:`etc_gym.baselines` see them) and applies the
-normalization inside.
+normalization inside.  Files holding pickled data (a plain SB3 ``.zip``, a trigger file of
+etc-gym 0.1 with its ``model.zip``) are refused unless ``allow_pickle=True``, which is only for
+files you trust; :func:`convert_trigger` turns an old trigger file into the new format once.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import math
-import zipfile
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3 import PPO
 
-from etc_gym.atomic import atomic_write_bytes
+from etc_gym.agents.serialization import (
+    DEFAULT_MAX_MEMBER_BYTES,
+    DEFAULT_MAX_TOTAL_BYTES,
+    FORMAT_VERSION,
+    TRIGGER_FORMAT,
+    TriggerFileError,
+    load_trigger_archive,
+    save_trigger_archive,
+)
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
@@ -39,50 +43,15 @@ __all__ = [
     "TriggerFileError",
     "LearnedTrigger",
     "load_trigger",
-    "write_archive",
-    "read_archive",
+    "convert_trigger",
+    "check_compatible",
 ]
 
-TRIGGER_FORMAT = "etc-gym-ppo-trigger"
-TRIGGER_FORMAT_VERSION = 1
+TRIGGER_FORMAT_VERSION = FORMAT_VERSION
 DECISIONS = ("hazard", "argmax", "sample")
 """How the stochastic policy is turned into a trigger (see :class:`LearnedTrigger`)."""
 HAZARD_THRESHOLD = math.log(2.0)
 """Integrated hazard at which the ``"hazard"`` trigger fires: the median hold time."""
-
-
-class TriggerFileError(ValueError):
-    """A trigger or checkpoint file is missing, corrupt, or made for another plant."""
-
-
-def write_archive(path: Path | str, members: Mapping[str, bytes]) -> Path:
-    """Atomically write a zip archive of named byte strings."""
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name, data in members.items():
-            archive.writestr(name, data)
-    return atomic_write_bytes(path, buffer.getvalue())
-
-
-def read_archive(path: Path | str, required: tuple[str, ...]) -> dict[str, bytes]:
-    """Every member of the zip archive at ``path``.
-
-    :raises TriggerFileError: if the file is missing, not a zip archive, or lacks a required member.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise TriggerFileError(f"no such file: {path}")
-    if not path.is_file():
-        raise TriggerFileError(f"{path} is not a file")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            members = {name: archive.read(name) for name in archive.namelist()}
-    except (zipfile.BadZipFile, OSError, EOFError, zipfile.LargeZipFile) as exc:
-        raise TriggerFileError(f"{path} is not a readable trigger file (corrupt or not a zip archive): {exc}") from exc
-    missing = [name for name in required if name not in members]
-    if missing:
-        raise TriggerFileError(f"{path} is not an etc-gym trigger file: it lacks {missing}")
-    return members
 
 
 class LearnedTrigger:
@@ -248,38 +217,26 @@ class LearnedTrigger:
         }
 
     def save(self, path: Path | str) -> Path:
-        """Write the trigger to one file, atomically; returns the path."""
-        model_bytes = io.BytesIO()
-        self.model.save(model_bytes)
-        meta = {
-            "format": TRIGGER_FORMAT,
-            "version": TRIGGER_FORMAT_VERSION,
-            "plant": self.plant_name,
-            "observation_dim": self.observation_dim,
-            **{k: v for k, v in self.metadata.items() if k not in ("format", "version", "plant", "observation_dim")},
-        }
-        members = {"trigger.json": json.dumps(meta, indent=2).encode(), "model.zip": model_bytes.getvalue()}
+        """Write the trigger to one pickle-free file, atomically; returns the path.
+
+        :raises TriggerFileError: if the network or the metadata cannot be stored without pickle
+            (only SB3's ``MlpPolicy`` with a standard activation, and JSON metadata, can).
+        """
+        reserved = ("format", "version", "plant", "observation_dim", "metadata")
+        settings = {"plant": self.plant_name, **{k: v for k, v in self.metadata.items() if k not in reserved}}
+        normalization = None
         if self.obs_mean is not None and self.obs_var is not None:
-            buffer = io.BytesIO()
-            np.savez(buffer, mean=self.obs_mean, var=self.obs_var, epsilon=self.epsilon, clip=self.clip)
-            members["normalization.npz"] = buffer.getvalue()
-        return write_archive(path, members)
+            normalization = {"mean": self.obs_mean, "var": self.obs_var, "epsilon": self.epsilon, "clip": self.clip}
+        return save_trigger_archive(path, self.model, settings, normalization)
 
     def __repr__(self) -> str:
         return f"LearnedTrigger({self.plant_name!r}, {self.describe()})"
 
 
-def _load_ppo(data: bytes, source: Path) -> Any:
-    try:
-        return PPO.load(io.BytesIO(data), device="cpu")
-    except Exception as exc:  # SB3 raises many kinds of errors for a damaged archive
-        raise TriggerFileError(
-            f"{source}: the PPO model inside cannot be loaded ({type(exc).__name__}: {exc})"
-        ) from exc
-
-
-def check_compatible(observation_dim: int, trained_for: str, plant: Plant, source: Path) -> None:
+def check_compatible(observation_dim: int, trained_for: str, plant: Plant, source: Path, actions: int = 2) -> None:
     """Raise :class:`TriggerFileError` if a model made for ``trained_for`` cannot act on ``plant``."""
+    if actions != 2:
+        raise TriggerFileError(f"{source}: the model has {actions} actions; a trigger has 2 (hold, update)")
     expected = 2 * plant.n + 4
     if observation_dim != expected or (trained_for and trained_for != plant.name):
         raise TriggerFileError(
@@ -289,61 +246,78 @@ def check_compatible(observation_dim: int, trained_for: str, plant: Plant, sourc
 
 
 def load_trigger(
-    path: Path | str, plant: Plant | None = None, decision: str = "hazard", seed: int = 0
+    path: Path | str,
+    plant: Plant | None = None,
+    *,
+    allow_pickle: bool = False,
+    decision: str = "hazard",
+    seed: int = 0,
+    max_member_bytes: int = DEFAULT_MAX_MEMBER_BYTES,
+    max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES,
 ) -> LearnedTrigger:
-    """Load a trigger saved by :meth:`LearnedTrigger.save` (or a plain SB3 PPO ``.zip``, without normalization).
+    """Load a trigger saved by :meth:`LearnedTrigger.save`; loading executes no code from the file.
 
     :param path: the trigger file.
     :param plant: the plant the trigger must act on: a trigger trained for another plant (or
         another observation size) is refused.  None: the plant named in the file, looked up in
-        :data:`etc_gym.plants.REGISTRY`.
+        :data:`etc_gym.plants.REGISTRY` (a plain SB3 model names none: then ``plant`` is required).
+    :param allow_pickle: also open files holding pickled data: a plain SB3 PPO ``.zip`` or a
+        trigger file of the old format (``model.zip`` inside).  **Only for files you trust**:
+        unpickling runs whatever code the file contains.
     :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see :class:`LearnedTrigger`).
     :param seed: seed of the ``"sample"`` draws.
-    :raises TriggerFileError: if the file is missing, corrupt, or incompatible with ``plant``.
+    :param max_member_bytes: largest uncompressed member accepted (checked before decompression).
+    :param max_total_bytes: largest uncompressed total accepted.
+    :raises TriggerFileError: if the file is missing, corrupt, malformed, holds pickled data
+        (:class:`~etc_gym.agents.serialization.PickleRefusedError`, without ``allow_pickle``),
+        is too large, or is incompatible with ``plant``.
     """
     path = Path(path)
-    members = read_archive(path, required=())
-    if "trigger.json" not in members:
-        if "data" in members and "policy.pth" in members:  # a plain SB3 model archive
-            if plant is None:
-                raise TriggerFileError(f"{path} is a plain SB3 model: say which plant it acts on")
-            model = _load_ppo(path.read_bytes(), path)
-            check_compatible(int(model.observation_space.shape[0]), "", plant, path)
-            return LearnedTrigger(model, plant, metadata={"source": "sb3"}, decision=decision, seed=seed)
-        raise TriggerFileError(f"{path} is not an etc-gym trigger file (no trigger.json inside)")
-    try:
-        meta = json.loads(members["trigger.json"])
-        if meta.get("format") != TRIGGER_FORMAT:
-            raise ValueError(f"format is {meta.get('format')!r}, expected {TRIGGER_FORMAT!r}")
-        trained_for = str(meta["plant"])
-        observation_dim = int(meta["observation_dim"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise TriggerFileError(f"{path}: trigger.json is corrupt ({exc})") from exc
-    if meta.get("version", 0) > TRIGGER_FORMAT_VERSION:
-        raise TriggerFileError(f"{path} was written by a newer etc-gym (format version {meta['version']})")
+    archive = load_trigger_archive(
+        path, allow_pickle=allow_pickle, max_member_bytes=max_member_bytes, max_total_bytes=max_total_bytes
+    )
     if plant is None:
+        if archive.plant is None:
+            raise TriggerFileError(f"{path} is a plain SB3 model: say which plant it acts on")
         try:
-            plant = get_plant(trained_for)
+            plant = get_plant(archive.plant)
         except ValueError as exc:
-            raise TriggerFileError(f"{path} acts on plant {trained_for!r}, which is not known here: {exc}") from exc
-    check_compatible(observation_dim, trained_for, plant, path)
-    if "model.zip" not in members:
-        raise TriggerFileError(f"{path} is corrupt: it lacks model.zip")
-    model = _load_ppo(members["model.zip"], path)
-    if int(model.observation_space.shape[0]) != observation_dim:
-        raise TriggerFileError(f"{path} is corrupt: the model's observation size disagrees with trigger.json")
+            raise TriggerFileError(f"{path} acts on plant {archive.plant!r}, which is not known here: {exc}") from exc
+    check_compatible(archive.observation_dim, archive.plant or "", plant, path, int(archive.model.action_space.n))
     norm: dict[str, Any] = {}
-    if "normalization.npz" in members:
-        try:
-            with np.load(io.BytesIO(members["normalization.npz"])) as stats:
-                norm = {
-                    "obs_mean": stats["mean"],
-                    "obs_var": stats["var"],
-                    "epsilon": float(stats["epsilon"]),
-                    "clip": float(stats["clip"]),
-                }
-        except Exception as exc:
-            raise TriggerFileError(f"{path}: normalization.npz is corrupt ({exc})") from exc
-        if norm["obs_mean"].shape != (observation_dim,):
-            raise TriggerFileError(f"{path} is corrupt: normalization statistics have the wrong size")
-    return LearnedTrigger(model, plant, metadata=meta, decision=decision, seed=seed, **norm)
+    if archive.normalization is not None:
+        stats = archive.normalization
+        norm = {"obs_mean": stats["mean"], "obs_var": stats["var"], "epsilon": stats["epsilon"], "clip": stats["clip"]}
+    metadata = {"source": "sb3", **archive.metadata} if archive.source == "sb3-pickle" else archive.metadata
+    return LearnedTrigger(archive.model, plant, metadata=metadata, decision=decision, seed=seed, **norm)
+
+
+def convert_trigger(old_path: Path | str, new_path: Path | str) -> Path:
+    """Convert once a trigger file of the old format (``model.zip`` inside) to the pickle-free one.
+
+    **This unpickles the old file** (it is SB3's ``PPO.load`` inside): run it only on files you
+    trust, e.g. ones you trained yourself.  The new file is checked by loading it back (without
+    pickle) and comparing the network's outputs on a batch of observations; returns its path.
+
+    :raises TriggerFileError: the old file is not an old-format trigger, or is unreadable.
+    """
+    old_path, new_path = Path(old_path), Path(new_path)
+    if new_path.resolve() == old_path.resolve():
+        raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
+    old = load_trigger_archive(old_path, allow_pickle=True)
+    if old.source != "legacy-pickle":
+        raise TriggerFileError(
+            f"{old_path} is not an old-format etc-gym trigger file (it is {old.source!r}); nothing to convert"
+        )
+    settings = {"plant": old.plant, **old.metadata, "converted_from": "etc-gym trigger file with model.zip"}
+    save_trigger_archive(new_path, old.model, settings, old.normalization)
+    new = load_trigger_archive(new_path)
+    obs = torch.as_tensor(np.random.default_rng(0).normal(size=(64, old.observation_dim)).astype(np.float32))
+    with torch.no_grad():
+        same = torch.equal(
+            old.policy.get_distribution(obs).distribution.logits, new.policy.get_distribution(obs).distribution.logits
+        )
+    if not same:
+        new_path.unlink(missing_ok=True)
+        raise TriggerFileError(f"converting {old_path} changed the network's outputs; no file written")
+    return new_path

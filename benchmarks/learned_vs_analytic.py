@@ -60,13 +60,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def train_or_reuse(plant: Any, cost: float, seed: int, timesteps: int | None, out: Path, progress: bool) -> Any:
     """A trained trigger for (plant, cost, seed) and its training seconds; an existing finished run is reused."""
     from etc_gym.agents import get_hyperparams, load_trigger, train_trigger
-    from etc_gym.agents.checkpoint import load_checkpoint
+    from etc_gym.agents.checkpoint import read_run_state
 
     run_dir = out / "runs" / f"{plant.name}_cost{cost:g}_seed{seed}"
     target = timesteps or get_hyperparams(plant.name).total_timesteps
     checkpoint = run_dir / "checkpoint.zip"
     if (run_dir / "best_trigger.zip").exists() and checkpoint.exists():
-        state = load_checkpoint(checkpoint).state
+        state = read_run_state(checkpoint)
         steps = state.curve[-1]["timesteps"] if state.curve else 0
         if steps >= target:
             return load_trigger(run_dir / "best_trigger.zip", plant=plant), state.train_seconds, steps

@@ -1,9 +1,11 @@
-"""The command line of etc-gym: ``etc-gym train | evaluate | reproduce | sweep`` (also ``python train.py``).
+"""The command line of etc-gym: ``etc-gym train | evaluate | convert-trigger | reproduce | sweep`` (also ``python train.py``).
 
     etc-gym                                           # = etc-gym train: Example 1, a few minutes
     etc-gym train --plant example2 --timesteps 500000 --seed 1 --update-cost 0.005
     etc-gym train --resume                            # continue runs/example1_seed0 from its checkpoint
     etc-gym evaluate --model runs/example1_seed0/best_trigger.zip
+    etc-gym evaluate --model sb3_model.zip --plant example1 --allow-pickle   # a plain SB3 file you trust
+    etc-gym convert-trigger old_trigger.zip new_trigger.zip   # once, for trigger files of etc-gym 0.x
     etc-gym reproduce                                 # the paper's experiments
     etc-gym sweep --help                              # grids over plants, seeds, costs
 
@@ -12,29 +14,80 @@ checkpoint, the best and last triggers, the learning curve, ``comparison.{json,c
 plots ``pareto.png``, ``trajectories.png``, ``learning_curve.png``.  The work is done by
 library functions (:mod:`etc_gym.agents`, :mod:`etc_gym.experiments`); this module reads the
 command line, resolves names (plants, rules) and calls them in order.  Layer 8, the top.
+
+Opening a file runs nothing from it: trigger files and checkpoints are pickle-free
+(:mod:`etc_gym.agents.serialization`).  Files holding pickled data (a plain SB3 ``.zip``, a
+trigger or checkpoint of the old format) are refused unless ``--allow-pickle`` is given, which
+is only for files you trust: unpickling runs whatever code the file carries.  Every user error
+(bad option, plant, file, output folder) prints ``error: ...`` and exits 2, before any work starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from etc_gym import baselines
-from etc_gym.agents import ResumeError, TriggerFileError, hyperparams_for, load_trigger, train_trigger
+from etc_gym.agents import (
+    ResumeError,
+    TriggerFileError,
+    convert_trigger,
+    hyperparams_for,
+    load_trigger,
+    train_trigger,
+)
 from etc_gym.agents.training import comparison_initial_states
 from etc_gym.evaluation import evaluate
 from etc_gym.experiments import reproduce, sweep
 from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
 from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
+from etc_gym.locks import FolderLockedError
 from etc_gym.plants import Plant, get_plant
 from etc_gym.protocols import Trigger
 
-__all__ = ["main", "SUBCOMMANDS", "Args", "parse_train_args", "compare_and_report"]
+__all__ = ["main", "SUBCOMMANDS", "Args", "UsageError", "parse_train_args", "compare_and_report", "check_output_folder"]
 
-SUBCOMMANDS = ("train", "evaluate", "reproduce", "sweep")
+SUBCOMMANDS = ("train", "evaluate", "convert-trigger", "reproduce", "sweep")
+
+ALLOW_PICKLE_HELP = (
+    "also open files that hold pickled data (a plain SB3 .zip, an old-format trigger or checkpoint); "
+    "ONLY for files you trust: unpickling runs any code the file carries"
+)
+
+
+class UsageError(ValueError):
+    """A bad command line (an output folder that is a file or not writable, ...): ``error: ...``, exit 2."""
+
+
+def check_output_folder(path: Path, option: str = "--out") -> None:
+    """Refuse, before any work, an output folder that is a file or cannot be created or written.
+
+    Creates nothing: a folder that does not exist yet is probed by a temporary folder in its
+    nearest existing parent, removed at once.
+
+    :raises UsageError: with the reason.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path} is an existing file, not a folder")
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{option} {path} cannot be a folder: {existing} is a file")
+    try:
+        if existing == path:
+            with tempfile.TemporaryFile(dir=path):
+                pass
+        else:
+            shutil.rmtree(tempfile.mkdtemp(prefix=".etc-gym-probe-", dir=existing))
+    except OSError as exc:
+        raise UsageError(f"{option} {path} is not writable ({exc.strerror or exc})") from exc
 
 
 @dataclass
@@ -61,6 +114,8 @@ class Args:
     """add the paper's rule over sigma and time-triggered control over periods to the Pareto plot"""
     progress: bool = True
     """show progress bars"""
+    allow_pickle: bool = False
+    """with resume: accept an old-format checkpoint (unpickles it; only for run folders you trust)"""
 
 
 def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
@@ -81,6 +136,12 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser.add_argument("--tensorboard", action="store_true", help="TensorBoard logs (needs tensorboard)")
     parser.add_argument("--no-sweep", dest="sweep_baselines", action="store_false", help="no sigma/period sweep")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    parser.add_argument(
+        "--allow-pickle",
+        action="store_true",
+        help="with --resume: accept a checkpoint of the old format, which holds pickled data; "
+        "ONLY for run folders you trust (unpickling runs any code the file carries)",
+    )
     return Args(**vars(parser.parse_args(argv)))
 
 
@@ -131,6 +192,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     args = parse_train_args(argv, prog)
     plant = get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
     out_dir = run_folder(args)
+    check_output_folder(out_dir)
     hp = hyperparams_for(plant)
     start = time.perf_counter()
     result = train_trigger(
@@ -143,6 +205,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         resume=args.resume,
         progress_bar=args.progress,
         tensorboard=args.tensorboard,
+        allow_pickle=args.allow_pickle,
     )
     if result.interrupted:
         print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")
@@ -161,19 +224,54 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
 
 def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     """``etc-gym evaluate --model FILE``: compare a saved trigger with the rules."""
-    parser = argparse.ArgumentParser(prog=prog, description="Compare a saved trigger with the rules.")
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Compare a saved trigger with the rules.  Trigger files of etc-gym open without "
+        "running anything from them; a plain SB3 .zip (or an old-format trigger) holds pickled data "
+        "and needs --allow-pickle, only for files you trust.",
+    )
     parser.add_argument("--model", required=True, help="trigger file (best_trigger.zip or trigger.zip of a run)")
     parser.add_argument("--plant", default=None, help="plant to evaluate on (default: the one it was trained for)")
     parser.add_argument("--out", default=None, help="output folder (default: <model folder>/evaluation)")
     parser.add_argument("--no-sweep", dest="sweep", action="store_false", help="no sigma/period sweep")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    parser.add_argument("--allow-pickle", action="store_true", help=ALLOW_PICKLE_HELP)
     args = parser.parse_args(argv)
     plant = None if args.plant is None else get_plant(args.plant)
-    trigger = load_trigger(args.model, plant=plant)
+    model = Path(args.model)
+    if model.is_dir():
+        raise UsageError(f"--model {model} is a folder; give a trigger file (e.g. {model / 'best_trigger.zip'})")
+    out_dir = Path(args.out) if args.out else model.parent / "evaluation"
+    check_output_folder(out_dir)
+    trigger = load_trigger(model, plant=plant, allow_pickle=args.allow_pickle)
     plant = trigger.plant
-    out_dir = Path(args.out) if args.out else Path(args.model).parent / "evaluation"
     n_test = hyperparams_for(plant).n_test_states
     compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress)
+    return 0
+
+
+def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
+    """``etc-gym convert-trigger OLD NEW``: rewrite an old-format trigger file in the pickle-free format, once."""
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Convert a trigger file of the old format (a model.zip inside, pickled) to the "
+        "pickle-free format.  This opens OLD with the pickle opt-in, i.e. it unpickles it: run it "
+        "only on files you trust (ones you trained yourself).  NEW then opens safely anywhere.",
+    )
+    parser.add_argument("old", help="the old trigger file (trusted)")
+    parser.add_argument("new", help="the new file to write")
+    parser.add_argument("--force", action="store_true", help="replace NEW if it exists")
+    args = parser.parse_args(argv)
+    old, new = Path(args.old), Path(args.new)
+    if not old.is_file():
+        raise UsageError(f"no such file: {old}" if not old.exists() else f"{old} is not a file")
+    if new.is_dir():
+        raise UsageError(f"{new} is a folder; give the new file's name")
+    if new.exists() and not args.force:
+        raise UsageError(f"{new} exists; choose another name or pass --force")
+    check_output_folder(new.parent, option="the folder of")
+    convert_trigger(old, new)
+    print(f"converted {old} -> {new} (pickle-free: it opens without --allow-pickle)")
     return 0
 
 
@@ -188,12 +286,22 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
     commands = {
         "train": train_main,
         "evaluate": evaluate_main,
+        "convert-trigger": convert_main,
         "reproduce": reproduce.main,
         "sweep": sweep.main,
     }
     try:
         return int(commands[command](argv, prog=f"{prog} {command}") or 0)
-    except (TriggerFileError, ResumeError, ValueError, FileNotFoundError, PermissionError) as exc:
+    except (
+        TriggerFileError,
+        ResumeError,
+        FolderLockedError,
+        ValueError,
+        FileNotFoundError,
+        PermissionError,
+        IsADirectoryError,
+        NotADirectoryError,
+    ) as exc:
         # A user error (bad plant, missing or incompatible model, ...): a message, not a traceback.
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -23,6 +23,7 @@ from etc_gym.experiments.sweep.trials import (
     run_trial,
     write_record,
 )
+from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["SweepResult", "run_trials"]
@@ -218,6 +219,7 @@ def run_trials(
     :param cpus_per_trial: CPUs Ray reserves for each trial.
     :param progress: show a progress bar.
     :raises ValueError: on an unknown backend or a bad number of workers.
+    :raises etc_gym.locks.FolderLockedError: another sweep (or run) is writing to ``out_dir``.
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
@@ -234,39 +236,40 @@ def run_trials(
         raise ValueError(f"no plant object given for the trials of {missing}; pass them in plants=")
     start = time.perf_counter()
     out_dir = Path(out_dir).resolve()
-    (out_dir / "trials").mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir, "sweep"):  # one sweep per folder: a second one refuses at once
+        (out_dir / "trials").mkdir(parents=True, exist_ok=True)
 
-    records: dict[str, dict[str, Any]] = {}
-    todo: list[Trial] = []
-    for trial in trials:
-        previous = read_record(record_path(out_dir, trial))
-        if previous is not None and previous.get("status") == "ok":
-            records[trial.trial_id] = previous
-        else:
-            todo.append(trial)
-    skipped = [t for t in ids if t in records]
-
-    if todo:
-        bar = _progress(len(todo), f"sweep ({backend})") if progress else None
-
-        def handle(record: dict[str, Any]) -> None:
-            records[record["trial_id"]] = record
-            if bar is not None:
-                bar.update(1)
-                if record["status"] != "ok":
-                    bar.write(f"trial {record['trial_id']} failed: {record['error']}")
-
-        try:
-            if backend == "local":
-                _run_local(todo, by_name, out_dir, handle, workers or min(_usable_cores(), len(todo)))
+        records: dict[str, dict[str, Any]] = {}
+        todo: list[Trial] = []
+        for trial in trials:
+            previous = read_record(record_path(out_dir, trial))
+            if previous is not None and previous.get("status") == "ok":
+                records[trial.trial_id] = previous
             else:
-                _run_ray(todo, by_name, out_dir, handle, address, cpus_per_trial)
-        finally:
-            if bar is not None:
-                bar.close()
-    return SweepResult(
-        records=[records[i] for i in ids if i in records],  # a trial stopped by Ctrl-C under Ray has none
-        ran=[t.trial_id for t in todo],
-        skipped=skipped,
-        wall_time_s=time.perf_counter() - start,
-    )
+                todo.append(trial)
+        skipped = [t for t in ids if t in records]
+
+        if todo:
+            bar = _progress(len(todo), f"sweep ({backend})") if progress else None
+
+            def handle(record: dict[str, Any]) -> None:
+                records[record["trial_id"]] = record
+                if bar is not None:
+                    bar.update(1)
+                    if record["status"] != "ok":
+                        bar.write(f"trial {record['trial_id']} failed: {record['error']}")
+
+            try:
+                if backend == "local":
+                    _run_local(todo, by_name, out_dir, handle, workers or min(_usable_cores(), len(todo)))
+                else:
+                    _run_ray(todo, by_name, out_dir, handle, address, cpus_per_trial)
+            finally:
+                if bar is not None:
+                    bar.close()
+        return SweepResult(
+            records=[records[i] for i in ids if i in records],  # a trial stopped by Ctrl-C under Ray has none
+            ran=[t.trial_id for t in todo],
+            skipped=skipped,
+            wall_time_s=time.perf_counter() - start,
+        )
