@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+if TYPE_CHECKING:
+    from etc_gym.envs.rendering import EpisodeHistory, Renderer
 
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import RESET_OPTIONS, BatchState, EventTriggeredCore
@@ -111,30 +114,65 @@ class EventTriggeredEnv(gym.Env):
     check periods (the plant's task defaults): Example 1, 3 ms (the paper's rule has inter-event
     times of 30 ms and more); Example 2, 2 ms; MIP, 2 ms.
 
+    ## Training ids
+
+    Each plant also has a ``-Train-v0`` id (``etc_gym/CenterManifoldExample1-Train-v0``,
+    ``etc_gym/CenterManifoldExample2-Train-v0``, ``etc_gym/MobileInvertedPendulum-Train-v0``)
+    with the settings etc-gym's PPO trains on (``etc_gym.agents.hyperparams``: ``update_cost``
+    and ``train_env``; Example 1: 15 ms / 10 s, Example 2: 20 ms / 10 s, MIP: 20 ms / 20 s,
+    with their ``state_cost`` and ``failure_penalty``) and ``max_episode_steps`` set to the
+    horizon's 667, 500 and 1000 check periods, so episodes end under default RL tooling.  Train
+    on them; evaluate on the paper-horizon ids above, which are unchanged (no
+    ``max_episode_steps``; 8334, 10000 and 25000 steps).  Use the ``"etc_gym:"`` form of an id
+    (``gymnasium.make("etc_gym:etc_gym/CenterManifoldExample1-Train-v0")``) in worker processes:
+    it imports etc-gym, the plain id needs ``import etc_gym`` in that process.
+
+    ## Rendering
+
+    ``render_mode="rgb_array"`` (``render()`` returns a ``(H, W, 3)`` uint8 frame of a fixed shape
+    per plant: 500 x 800 for Example 1, Example 2 and user plants, 620 x 1000 for the MIP) or
+    ``"human"`` (the same frame in a matplotlib window, drawn at every ``reset`` and ``step``;
+    without a display it warns once and shows nothing).  A frame shows the last ``render_window``
+    seconds (default 2 s): the state trajectories, ``|e_v|`` against the paper's threshold
+    ``sigma (|w| + |y|^(p+1))`` on a log scale, the update instants as ticks and, for the MIP, a
+    side view of the robot (wheel and pendulum at the current position and pitch) and a top view
+    of its position trail.  The history is recorded only when a render mode is set, so unrendered
+    stepping costs nothing extra.  An unknown mode raises the ``AssertionError`` of Gymnasium's
+    environment checker (``"... unsupported render mode. Render mode: ..., modes: [...]"``).
+    ``gymnasium.wrappers.RecordVideo`` works with ``rgb_array`` (video encoding needs moviepy:
+    ``pip install "etc-gym[render]"``).
+
     ## Version History
 
     * v0: initial release.
     """
 
-    metadata = {"render_modes": [], "render_fps": 30}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 30}
 
     def __init__(
         self,
         plant: str | Plant = "example1",
         render_mode: str | None = None,
         manifold_order: int | None = None,
+        render_window: float = 2.0,
         **kwargs: Any,
     ) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering is provided), got {render_mode!r}")
+        self._history: EpisodeHistory | None = None
+        self._renderer: Renderer | None = None
+        if render_mode is not None:  # matplotlib is imported only by a rendering env
+            from etc_gym.envs.rendering import EpisodeHistory, check_render_mode
+
+            check_render_mode(render_mode, self.metadata["render_modes"])
         self.plant = resolve_plant(plant, manifold_order)
         self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(kwargs))
         self.config = self.core.config
         self.codec = self.core.codec
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space
-        self.render_mode = None
+        self.render_mode = render_mode
         self._batch: BatchState | None = None
+        if render_mode is not None:  # only a rendering env records its history
+            self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
 
     @property
     def dt(self) -> float:
@@ -151,6 +189,11 @@ class EventTriggeredEnv(gym.Env):
         x0 = self._initial_state(options or {})
         self._batch = self.core.initial_batch(x0[None, :])
         info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
+        if self._history is not None:
+            self._history.clear()  # t_0 is an event
+            self._history.append(0.0, x0, 0.0, float(self.core.threshold(x0[None, :])[0]), True)
+            if self.render_mode == "human":
+                self.render()
         return self.core.observe(self._batch)[0], info
 
     def _initial_state(self, options: dict[str, Any]) -> np.ndarray:
@@ -165,6 +208,12 @@ class EventTriggeredEnv(gym.Env):
             raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
         out = self.core.step(self._batch, np.asarray([action]).reshape(1))
         info = scalar_info(out.info)
+        if self._history is not None:
+            self._history.append(
+                info["time"], self._batch.state[0], info["error_v_norm"], info["threshold"], info["updated"]
+            )
+            if self.render_mode == "human":
+                self.render()
         return (
             out.observation[0],
             float(out.reward[0]),
@@ -180,5 +229,32 @@ class EventTriggeredEnv(gym.Env):
             raise RuntimeError("call reset() first")
         return self._batch.state[0].copy()
 
-    def render(self) -> None:
+    def render(self) -> np.ndarray | None:
+        """The current frame (``rgb_array``), or draw it in a window (``human``); see ## Rendering."""
+        from etc_gym.envs.rendering import Renderer, warn_no_render_mode
+
+        if self.render_mode is None or self._history is None:
+            warn_no_render_mode(self.spec.id if self.spec is not None else None, "make")
+            return None
+        if len(self._history) == 0:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            self._renderer = Renderer.for_plant(
+                self.plant, self.dt, self.spec.id if self.spec is not None else None, self.metadata["render_fps"]
+            )
+        if self.render_mode == "rgb_array":
+            return self._renderer.render_rgb(self._history)
+        self._renderer.render_human(self._history)
         return None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a matplotlib figure: made again on the next render()
+        return state
+
+    def close(self) -> None:
+        """Close the render window, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close()

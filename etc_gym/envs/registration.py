@@ -11,6 +11,7 @@ from it work in spawned workers (``gymnasium.make_vec(..., vectorization_mode="a
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Any
 
@@ -25,6 +26,9 @@ from etc_gym.plants.spec import PlantError
 __all__ = [
     "ENV_IDS",
     "PLANT_OF_ID",
+    "TRAIN_ENV_IDS",
+    "TRAIN_PLANT_OF_ID",
+    "TRAIN_SETTINGS",
     "ENTRY_POINT",
     "VECTOR_ENTRY_POINT",
     "DEFAULT_ID_PREFIX",
@@ -51,12 +55,36 @@ PLANT_OF_ID: dict[str, str] = {
 
 ENV_IDS: tuple[str, ...] = tuple(PLANT_OF_ID)
 
+TRAIN_SETTINGS: dict[str, dict[str, float]] = {
+    "example1": {"dt": 0.015, "horizon": 10.0, "state_cost": 100.0, "failure_penalty": 10.0, "update_cost": 0.01},
+    "example2": {"dt": 0.02, "horizon": 10.0, "state_cost": 20.0, "failure_penalty": 10.0, "update_cost": 0.01},
+    "mip": {"dt": 0.02, "horizon": 20.0, "state_cost": 3.0, "failure_penalty": 10.0, "update_cost": 0.01},
+}
+"""Environment settings of the ``-Train-v0`` ids: the settings etc-gym's PPO trains on
+(``update_cost`` and ``train_env`` of :mod:`etc_gym.agents.hyperparams`, equal by a test)."""
+
+TRAIN_PLANT_OF_ID: dict[str, str] = {
+    "etc_gym/CenterManifoldExample1-Train-v0": "example1",
+    "etc_gym/CenterManifoldExample2-Train-v0": "example2",
+    "etc_gym/MobileInvertedPendulum-Train-v0": "mip",
+}
+"""Training-friendly ids: short episodes at a coarse check period, with ``max_episode_steps`` set.
+
+Train on these with default RL tooling (episodes of 667, 500 and 1000 steps instead of 8334,
+10000 and 25000), evaluate on the paper-horizon ids of :data:`PLANT_OF_ID` (unchanged, no
+``max_episode_steps``).  ``max_episode_steps`` equals the horizon's ``ceil(horizon / dt)``
+check periods, so the step limit and the horizon truncate at the same step; passing another
+``dt`` or ``horizon`` to ``gymnasium.make`` keeps the registered step limit (pass
+``max_episode_steps`` too, or use a paper id)."""
+
+TRAIN_ENV_IDS: tuple[str, ...] = tuple(TRAIN_PLANT_OF_ID)
+
 _USER_IDS: dict[str, str] = {}
 """Ids registered by :func:`register_plant` in this process -> plant name."""
 
 
 def register_envs() -> None:
-    """Register every built-in id (idempotent)."""
+    """Register every built-in id, paper-horizon and training (idempotent)."""
     for env_id, plant in PLANT_OF_ID.items():
         if env_id in gym.registry:
             continue
@@ -65,6 +93,18 @@ def register_envs() -> None:
             entry_point=ENTRY_POINT,
             vector_entry_point=VECTOR_ENTRY_POINT,
             kwargs={"plant": plant},
+            disable_env_checker=False,
+        )
+    for env_id, plant in TRAIN_PLANT_OF_ID.items():
+        if env_id in gym.registry:
+            continue
+        settings = TRAIN_SETTINGS[plant]
+        gym.register(
+            id=env_id,
+            entry_point=ENTRY_POINT,
+            vector_entry_point=VECTOR_ENTRY_POINT,
+            kwargs={"plant": plant, **settings},
+            max_episode_steps=int(math.ceil(settings["horizon"] / settings["dt"] - 1e-9)),
             disable_env_checker=False,
         )
 

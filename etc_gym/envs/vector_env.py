@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -14,6 +14,9 @@ from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import BatchState, EventTriggeredCore, validate_actions
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
+
+if TYPE_CHECKING:
+    from etc_gym.envs.rendering import EpisodeHistory, Renderer
 
 __all__ = ["EventTriggeredVectorEnv"]
 
@@ -61,9 +64,18 @@ class EventTriggeredVectorEnv(VectorEnv):
     the sub-envs that were just reset, the reset keys ``time``, ``lyapunov``, ``initial_state``.
     Entries whose mask is False are 0; a key no sub-env has is left out.
 
+    ## Rendering
+
+    Sub-env 0 only: with ``render_mode="rgb_array"``, ``render()`` returns a list holding one
+    frame, that of sub-env 0 (the single env's frame, see
+    :class:`~etc_gym.envs.etc_env.EventTriggeredEnv`); ``"human"`` shows it in a window at every
+    step.  Gymnasium's vector ``RecordVideo`` expects one frame per sub-env, so it works here with
+    ``num_envs=1``; to record a video use a single env with ``gymnasium.wrappers.RecordVideo``.
+    Only sub-env 0's history is recorded, and only when a render mode is set.
+
     ## Arguments
 
-    ``gymnasium.make_vec("etc_gym/CenterManifoldExample1-v0", num_envs=1024)`` returns this env
+    ``gymnasium.make_vec("etc_gym:etc_gym/CenterManifoldExample1-v0", num_envs=1024)`` returns this env
     (the ids' ``vector_entry_point``); so does ``EventTriggeredVectorEnv(plant, num_envs=1024,
     max_episode_steps=None, autoreset_mode=AutoresetMode.NEXT_STEP, **env_config)`` with a plant
     name or :class:`~etc_gym.plants.numeric.Plant` and every setting of
@@ -74,12 +86,13 @@ class EventTriggeredVectorEnv(VectorEnv):
     :param num_envs: number of sub-environments.
     :param max_episode_steps: optional limit on the steps of an episode (``None``: the horizon only).
     :param autoreset_mode: an :class:`gymnasium.vector.AutoresetMode` or its value.
-    :param render_mode: must be None (no rendering).
+    :param render_mode: None, ``"rgb_array"`` or ``"human"`` (sub-env 0, see ## Rendering).
     :param manifold_order: the plant's default order of ``h^a`` (the spec's if None).
+    :param render_window: seconds of history in a frame.
     :param kwargs: further :class:`~etc_gym.envs.config.EnvConfig` settings.
     """
 
-    metadata = {"render_modes": [], "render_fps": 30, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 30, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(
         self,
@@ -89,10 +102,15 @@ class EventTriggeredVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         manifold_order: int | None = None,
+        render_window: float = 2.0,
         **kwargs: Any,
     ) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering is provided), got {render_mode!r}")
+        self._history: EpisodeHistory | None = None
+        self._renderer: Renderer | None = None
+        if render_mode is not None:  # matplotlib is imported only by a rendering env
+            from etc_gym.envs.rendering import EpisodeHistory, check_render_mode
+
+            check_render_mode(render_mode, self.metadata["render_modes"])
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if max_episode_steps is not None and (
@@ -114,7 +132,9 @@ class EventTriggeredVectorEnv(VectorEnv):
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.autoreset_mode = mode
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
-        self.render_mode = None
+        self.render_mode = render_mode
+        if render_mode is not None:  # sub-env 0's history
+            self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
         self.single_action_space = spaces.Discrete(2)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.single_observation_space = self.core.observation_space
@@ -208,6 +228,8 @@ class EventTriggeredVectorEnv(VectorEnv):
         self._needs_reset = self._needs_reset & ~mask
         obs = self.core.observe(self._batch)
         info = self._reset_info(index, x0)
+        if self._history is not None and mask[0]:
+            self._record_reset()
         return obs, info
 
     def _draw_initial_states(self, index: np.ndarray, options: dict[str, Any] | None = None) -> np.ndarray:
@@ -243,6 +265,12 @@ class EventTriggeredVectorEnv(VectorEnv):
         :raises ValueError: for actions of the wrong shape or values other than 0 and 1.
         :raises RuntimeError: before ``reset``, or (``DISABLED`` mode) when stepping an ended episode.
         """
+        result = self._step(actions)
+        if self._history is not None:
+            self._record_step(result[4])
+        return result
+
+    def _step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         batch = self._batch
         if batch is None:
             raise RuntimeError("call reset() before step()")
@@ -299,8 +327,58 @@ class EventTriggeredVectorEnv(VectorEnv):
         _merge(info, self._reset_info(index, x0))
         return obs, reward, terminated, truncated, info
 
-    def render(self) -> None:
+    # -- rendering (sub-env 0) ---------------------------------------------------------------------
+    def _record_reset(self) -> None:
+        assert self._history is not None and self._batch is not None
+        x0 = self._batch.state[0]
+        self._history.clear()  # t_0 is an event
+        self._history.append(0.0, x0, 0.0, float(self.core.threshold(x0[None, :])[0]), True)
+        if self.render_mode == "human":
+            self.render()
+
+    def _record_step(self, info: dict[str, Any]) -> None:
+        assert self._history is not None and self._batch is not None
+        if self._batch.steps[0] == 0:  # sub-env 0 was just reset (autoreset)
+            self._record_reset()
+            return
+        self._history.append(
+            float(info["time"][0]),
+            self._batch.state[0],
+            float(info["error_v_norm"][0]),
+            float(info["threshold"][0]),
+            bool(info["updated"][0]),
+        )
+        if self.render_mode == "human":
+            self.render()
+
+    def render(self) -> list[np.ndarray] | None:  # type: ignore[override]
+        """``[frame of sub-env 0]`` (``rgb_array``), or draw it in a window (``human``); see ## Rendering."""
+        from etc_gym.envs.rendering import Renderer, warn_no_render_mode
+
+        if self.render_mode is None or self._history is None:
+            warn_no_render_mode(self.spec.id if self.spec is not None else None, "make_vec")
+            return None
+        if len(self._history) == 0:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            self._renderer = Renderer.for_plant(
+                self.plant, self.dt, self.spec.id if self.spec is not None else None, self.metadata["render_fps"]
+            )
+        if self.render_mode == "rgb_array":
+            return [self._renderer.render_rgb(self._history)]
+        self._renderer.render_human(self._history)
         return None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a matplotlib figure: made again on the next render()
+        return state
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close the render window, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 def _rows(batch: BatchState, index: np.ndarray) -> BatchState:
