@@ -13,11 +13,13 @@ repository's ``agents/`` folder::
 Modules: :mod:`~etc_gym.agents.hyperparams` (one file per plant), :mod:`~etc_gym.agents.training`
 (:func:`train_trigger`, held-out initial states), :mod:`~etc_gym.agents.trigger`
 (:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`),
-:mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with best-model saving, atomic
+:mod:`~etc_gym.agents.shielded` (shielded training: :class:`ShieldedVecEnv`, ``shield_rho``;
+:class:`ShieldedTrigger`), :mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with best-model saving, atomic
 checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments).
 """
 
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
+from etc_gym.agents.shielded import ShieldedTrigger, ShieldedVecEnv, shielded
 from etc_gym.agents.training import (
     ResumeError,
     TrainResult,
@@ -35,6 +37,9 @@ __all__ = [
     "LearnedTrigger",
     "TriggerFileError",
     "load_trigger",
+    "ShieldedTrigger",
+    "ShieldedVecEnv",
+    "shielded",
     "ResumeError",
     "TrainResult",
     "train_trigger",

@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from etc_gym.agents.checkpoint import RunState, save_checkpoint
+from etc_gym.agents.shielded import shielded
 from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
@@ -140,7 +141,8 @@ class EvaluationCallback(BaseCallback):
         """Evaluate, append a curve point, save the trigger if it is the best; returns the point."""
         eval_start = time.perf_counter()
         trigger = self.current_trigger()
-        result = evaluate(trigger, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True)
+        policy = shielded(trigger)  # a trigger trained shielded is validated behind its shield
+        result = evaluate(policy, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True)
         agg = result.aggregate
         w = self.weights
         score = -(

@@ -1,8 +1,9 @@
 """The one factory of vectorized training environments.
 
 :func:`make_training_env` batches the training episodes with the natively batched SB3 adapter
-(:mod:`etc_gym.envs.sb3_adapter`) and wraps the result in ``VecMonitor`` (episode returns for
-the logs).
+(:mod:`etc_gym.envs.sb3_adapter`), optionally behind the shield
+(:class:`~etc_gym.agents.shielded.ShieldedVecEnv`), and wraps the result in ``VecMonitor``
+(episode returns for the logs).
 """
 
 from __future__ import annotations
@@ -11,18 +12,26 @@ from typing import Any
 
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
+from etc_gym.agents.shielded import ShieldedVecEnv
 from etc_gym.envs.sb3_adapter import make_sb3_vec_env
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["make_training_env"]
 
 
-def make_training_env(plant: Plant, n_envs: int, seed: int, **env_kwargs: Any) -> VecEnv:
+def make_training_env(
+    plant: Plant, n_envs: int, seed: int, shield_rho: float | None = None, **env_kwargs: Any
+) -> VecEnv:
     """``n_envs`` training environments of ``plant`` as one SB3 ``VecEnv``, seeded.
 
     :param plant: the plant.
     :param n_envs: number of parallel environments.
     :param seed: seed of the initial-state draws (environment ``i`` uses ``seed + i``).
+    :param shield_rho: apply the shield with this ``rho`` to the agent's actions
+        (:class:`~etc_gym.agents.shielded.ShieldedVecEnv`); None: unshielded.
     :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings (``update_cost``, ``horizon``, ...).
     """
-    return VecMonitor(make_sb3_vec_env(plant, n_envs, seed=seed, **env_kwargs))
+    venv: VecEnv = make_sb3_vec_env(plant, n_envs, seed=seed, **env_kwargs)
+    if shield_rho is not None:
+        venv = ShieldedVecEnv(venv, rho=shield_rho)
+    return VecMonitor(venv)

@@ -42,6 +42,7 @@ from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, Pro
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, restore_normalization
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
+from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
@@ -125,8 +126,9 @@ class TrainResult:
     hyperparams: PPOHyperparams | None = None
     interrupted: bool = False
 
-    def trigger(self, best: bool = True, plant: Plant | None = None) -> LearnedTrigger:
-        """Load the best (or last) trigger (for ``plant``; the trained plant's name if None)."""
+    def trigger(self, best: bool = True, plant: Plant | None = None) -> LearnedTrigger | ShieldedTrigger:
+        """Load the best (or last) trigger (for ``plant``; the trained plant's name if None);
+        behind its shield when trained shielded."""
         return load_trigger(self.best_path if best else self.trigger_path, plant=plant)
 
 
@@ -144,7 +146,7 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
 
 
 def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
-    venv = make_training_env(plant, hp.n_envs, seed, **_env_settings(hp))
+    venv = make_training_env(plant, hp.n_envs, seed, shield_rho=hp.shield_rho, **_env_settings(hp))
     if hp.normalize_observation or hp.normalize_reward:
         venv = VecNormalize(
             venv,
@@ -297,6 +299,7 @@ def train_trigger(
         "update_cost": hp.update_cost,
         "train_env": hp.train_env,
         "train_dt": train_dt,
+        "shield_rho": hp.shield_rho,
     }
     checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
     evaluator = EvaluationCallback(

@@ -21,7 +21,7 @@ import math
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -30,6 +30,9 @@ from stable_baselines3 import PPO
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
+
+if TYPE_CHECKING:
+    from etc_gym.agents.shielded import ShieldedTrigger
 
 __all__ = [
     "TRIGGER_FORMAT",
@@ -289,8 +292,8 @@ def check_compatible(observation_dim: int, trained_for: str, plant: Plant, sourc
 
 
 def load_trigger(
-    path: Path | str, plant: Plant | None = None, decision: str = "hazard", seed: int = 0
-) -> LearnedTrigger:
+    path: Path | str, plant: Plant | None = None, decision: str = "hazard", seed: int = 0, shield: bool = True
+) -> LearnedTrigger | ShieldedTrigger:
     """Load a trigger saved by :meth:`LearnedTrigger.save` (or a plain SB3 PPO ``.zip``, without normalization).
 
     :param path: the trigger file.
@@ -299,6 +302,9 @@ def load_trigger(
         :data:`etc_gym.plants.REGISTRY`.
     :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see :class:`LearnedTrigger`).
     :param seed: seed of the ``"sample"`` draws.
+    :param shield: a trigger trained behind the shield (``shield_rho`` in its file) comes back
+        behind the same shield (:class:`~etc_gym.agents.shielded.ShieldedTrigger`); False gives
+        the bare learned trigger.
     :raises TriggerFileError: if the file is missing, corrupt, or incompatible with ``plant``.
     """
     path = Path(path)
@@ -346,4 +352,9 @@ def load_trigger(
             raise TriggerFileError(f"{path}: normalization.npz is corrupt ({exc})") from exc
         if norm["obs_mean"].shape != (observation_dim,):
             raise TriggerFileError(f"{path} is corrupt: normalization statistics have the wrong size")
-    return LearnedTrigger(model, plant, metadata=meta, decision=decision, seed=seed, **norm)
+    trigger = LearnedTrigger(model, plant, metadata=meta, decision=decision, seed=seed, **norm)
+    if shield and meta.get("shield_rho") is not None:
+        from etc_gym.agents.shielded import ShieldedTrigger  # the shield module imports this one
+
+        return ShieldedTrigger(trigger, rho=float(meta["shield_rho"]))
+    return trigger

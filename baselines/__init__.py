@@ -18,7 +18,12 @@ Names (:data:`RULES`) and their parameters:
 ``time_triggered`` ``period``
 ``always``         (none)
 ``never``          (none)
+``greedy_certified`` ``rho`` in [0, 1), ``dt``, ``substeps``, ``on_unavoidable`` (check instants only)
+``dynamic_sigma_sf`` ``lam``, ``theta``, ``eta0``, ``sigma``, ``manifold``, ``order`` (check instants only)
 ================  =====================================================================
+
+:class:`Shield` (:mod:`etc_gym.baselines.certified`) wraps any policy with the certificate
+``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``: ``Shield(policy, plant, rho=0.0)``.
 
 ``sigma=None`` is the plant's reference value (``plant.reference_sigma``: the paper's for its
 plants), ``sigma="bound"``
@@ -29,6 +34,16 @@ from __future__ import annotations
 
 from typing import Any
 
+from etc_gym.baselines.certified import (
+    CHECK_INSTANTS,
+    DynamicSigmaSF,
+    GreedyCertified,
+    Shield,
+    ShieldError,
+    certificate,
+    check_rho,
+    dynamic_gain,
+)
 from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
 from etc_gym.baselines.rules import (
     MANIFOLD_CHOICES,
@@ -60,12 +75,32 @@ __all__ = [
     "AlwaysUpdate",
     "NeverUpdate",
     "MANIFOLD_CHOICES",
+    "CHECK_INSTANTS",
+    "Shield",
+    "ShieldError",
+    "GreedyCertified",
+    "DynamicSigmaSF",
+    "certificate",
+    "check_rho",
+    "dynamic_gain",
     "LissConstants",
     "estimate_liss_constants",
 ]
 
 RULE_CLASSES: dict[str, type[TriggeringRule]] = {
-    cls.name: cls for cls in (Trig4Simple, SigmaSF, RemarkProp3, Imp2, Trig4, TimeTriggered, AlwaysUpdate, NeverUpdate)
+    cls.name: cls
+    for cls in (
+        Trig4Simple,
+        SigmaSF,
+        RemarkProp3,
+        Imp2,
+        Trig4,
+        TimeTriggered,
+        AlwaysUpdate,
+        NeverUpdate,
+        GreedyCertified,
+        DynamicSigmaSF,
+    )
 }
 RULES: tuple[str, ...] = tuple(RULE_CLASSES)
 """Names accepted by :func:`make_rule`."""

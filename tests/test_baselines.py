@@ -46,6 +46,8 @@ def test_registry_lists_every_rule_of_the_issue():
         "time_triggered",
         "always",
         "never",
+        "greedy_certified",  # issue 11: the certified frontier (tests/test_certified.py)
+        "dynamic_sigma_sf",
     }
 
 
@@ -146,7 +148,7 @@ def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
     for name in RULES:
         rule = make_rule(name, ex1, **({"period": 0.05} if name == "time_triggered" else {}))
         batch, state = rule.predict(obs)
-        assert batch.shape == (64,) and state is None
+        assert batch.shape == (64,) and (state is None) == (name != "dynamic_sigma_sf")  # its eta is a state
         assert set(np.unique(batch)) <= {0, 1}
         singles = [rule.predict(o)[0] for o in obs]
         assert all(np.shape(a) == () for a in singles)

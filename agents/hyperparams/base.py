@@ -10,6 +10,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from etc_gym.baselines.certified import check_rho
+
 __all__ = ["PPOHyperparams"]
 
 
@@ -46,6 +48,9 @@ class PPOHyperparams:
     :param n_validation_states: validation initial states (best-model selection).
     :param n_test_states: random test initial states added to the plant's paper set for the
         final comparison.
+    :param shield_rho: train behind the shield (:class:`~etc_gym.agents.shielded.ShieldedVecEnv`)
+        with this ``rho`` in ``[0, 1)``; None trains unshielded.  Saved with the trigger, so
+        :func:`~etc_gym.agents.load_trigger` returns it shielded; validation runs shielded too.
     :param notes: free text shown in ``config.json``.
     """
 
@@ -73,6 +78,7 @@ class PPOHyperparams:
     eval_horizon: float | None = None
     n_validation_states: int = 8
     n_test_states: int = 10
+    shield_rho: float | None = None
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -92,6 +98,8 @@ class PPOHyperparams:
         for name in ("learning_rate", "clip_range", "max_grad_norm", "clip_observation"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.shield_rho is not None:
+            check_rho(self.shield_rho)
         forbidden = {"plant", "update_cost"} & set(self.train_env)
         if forbidden:
             raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")

@@ -5,9 +5,14 @@
 * :mod:`~etc_gym.evaluation.continuous`: :func:`evaluate_exact`, analytic rules with continuous
   monitoring (exact event times);
 * :mod:`~etc_gym.evaluation.metrics`: episode records and the metrics computed from them;
-* :mod:`~etc_gym.evaluation.results`: :class:`EvaluationResult` (table, JSON, CSV).
+* :mod:`~etc_gym.evaluation.results`: :class:`EvaluationResult` (table, JSON, CSV);
+* :mod:`~etc_gym.evaluation.certificate`: :func:`evaluate_certified` (avoidable / unavoidable
+  breaches of the certificate on exact states), :func:`longest_certified_period`;
+* :mod:`~etc_gym.evaluation.statistics`: :func:`mean_ci` (seeded bootstrap), :func:`separated`,
+  :func:`beats`.
 """
 
+from etc_gym.evaluation.certificate import CertifiedPeriod, evaluate_certified, longest_certified_period
 from etc_gym.evaluation.continuous import evaluate_exact, monitoring_kind, simulate_exact
 from etc_gym.evaluation.metrics import (
     ZENO_MIN_RUN,
@@ -19,9 +24,17 @@ from etc_gym.evaluation.metrics import (
 )
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate, policy_description, policy_plant, resolve_initial_states
+from etc_gym.evaluation.statistics import Interval, beats, mean_ci, separated
 
 __all__ = [
     "ZENO_MIN_RUN",
+    "CertifiedPeriod",
+    "Interval",
+    "beats",
+    "evaluate_certified",
+    "longest_certified_period",
+    "mean_ci",
+    "separated",
     "EpisodeMetrics",
     "EpisodeRecord",
     "EvaluationResult",

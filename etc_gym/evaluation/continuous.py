@@ -65,9 +65,17 @@ def domain_margin(plant: Plant, x: np.ndarray) -> np.ndarray:
 def monitoring_kind(rule: Any) -> str:
     """How ``rule`` is monitored: its ``monitoring`` attribute, checked.
 
-    :raises TypeError: a policy that declares no (known) monitoring, e.g. a learned trigger.
+    :raises TypeError: a policy that declares no (known) monitoring, e.g. a learned trigger, or one
+        that decides only at check instants (``monitoring = "check_instants"``: the shield and the
+        certified rules of :mod:`etc_gym.baselines.certified`).
     """
     kind = getattr(rule, "monitoring", None)
+    if kind == "check_instants":
+        raise TypeError(
+            f"{type(rule).__name__} decides only at check instants (monitoring = 'check_instants': a shield, the "
+            "greedy certified rule or the dynamic rule predict or integrate over one check period), so it has no "
+            "continuous monitoring; evaluate it with etc_gym.evaluation.evaluate"
+        )
     if kind not in MONITORING_KINDS:
         raise TypeError(
             f"continuous monitoring needs a rule that declares monitoring in {MONITORING_KINDS} (the analytic "

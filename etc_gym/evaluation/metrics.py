@@ -19,6 +19,17 @@ Definitions (per episode in :class:`EpisodeMetrics`; pooled by :func:`aggregate_
   always-update run from the same initial state (NaN without a reference; a failed episode's
   ``J`` covers only its shorter duration).
 * ``final_norm`` = ``|x(T)|`` (at the failure instant for a failed episode).
+* ``deviation`` ``D = int |x - x_cont|^2 dt / int |x_cont|^2 dt``: the distance from the
+  continuous-control trajectory ``x_cont`` from the same start (``x' = f(x, K(x))``, integrated
+  on the same check grid with the same RK4 substeps, :attr:`PlantKernels.closed_loop_substep`;
+  both integrals by the trapezoidal rule on the check instants, over the episode's duration).
+  Holding prices here, where ``J`` can fall when the control is updated less.  NaN where not
+  measured (continuous monitoring).
+* ``breaches_avoidable`` / ``breaches_unavoidable`` (only where a certificate with ``rho`` is
+  evaluated, :mod:`etc_gym.evaluation.certificate`; else None): check periods where the action
+  taken broke ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` on the exact states while
+  holding and updating would have kept it, and check instants where holding and updating both
+  break it.  Aggregates: totals, and ``deviation_mean`` over episodes.
 """
 
 from __future__ import annotations
@@ -73,6 +84,9 @@ class EpisodeRecord:
     final_state: np.ndarray
     trajectory: dict[str, np.ndarray] | None = None
     truncated_by_max_events: bool = False
+    deviation: float = math.nan
+    breaches_avoidable: int | None = None
+    breaches_unavoidable: int | None = None
 
     @property
     def inter_event_times(self) -> np.ndarray:
@@ -103,6 +117,9 @@ class EpisodeMetrics:
     cost: float
     cost_ratio: float
     final_norm: float
+    deviation: float = math.nan
+    breaches_avoidable: int | None = None
+    breaches_unavoidable: int | None = None
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -166,6 +183,9 @@ def episode_metrics(
         cost=float(record.cost),
         cost_ratio=ratio,
         final_norm=float(np.linalg.norm(record.final_state)),
+        deviation=float(record.deviation),
+        breaches_avoidable=None if record.breaches_avoidable is None else int(record.breaches_avoidable),
+        breaches_unavoidable=None if record.breaches_unavoidable is None else int(record.breaches_unavoidable),
     )
 
 
@@ -187,6 +207,8 @@ def aggregate_metrics(
     else:
         edges = np.array([0.0, 1.0])
     ratios = np.array([e.cost_ratio for e in episodes], dtype=float)
+    deviations = np.array([e.deviation for e in episodes], dtype=float)
+    measured = [e for e in episodes if e.breaches_avoidable is not None]
     return {
         "episodes": len(episodes),
         "failures": int(sum(e.failed for e in episodes)),
@@ -208,6 +230,9 @@ def aggregate_metrics(
         "cost_mean": float(np.mean([e.cost for e in episodes])) if episodes else math.nan,
         "cost_ratio_mean": float(np.nanmean(ratios)) if np.isfinite(ratios).any() else math.nan,
         "final_norm_max": float(max((e.final_norm for e in episodes), default=math.nan)),
+        "deviation_mean": float(np.nanmean(deviations)) if np.isfinite(deviations).any() else math.nan,
+        "breaches_avoidable": int(sum(e.breaches_avoidable or 0 for e in measured)) if measured else None,
+        "breaches_unavoidable": int(sum(e.breaches_unavoidable or 0 for e in measured)) if measured else None,
         "histogram": {
             "edges": edges.tolist(),
             "counts": np.histogram(pooled, bins=edges)[0].tolist(),

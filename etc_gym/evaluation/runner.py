@@ -31,6 +31,11 @@ reference=True, record_trajectory=False, deterministic=True, zeno_min_run=10) <e
   the plant's task defaults where None).
 * ``reference``: also run an always-update policy from the same states to report the cost ratio.
 * ``record_trajectory``: keep the states at check instants (for plots) in ``result.records``.
+* ``deviation``: measure ``D`` against the continuous-control trajectory from the same start
+  (:mod:`etc_gym.evaluation.metrics`; one closed-loop RK4 step per check period and episode).
+* ``certificate_rho``: also count avoidable and unavoidable breaches of the certificate
+  ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` on the exact states
+  (:func:`etc_gym.evaluation.certificate.evaluate_certified` is the named entry point).
 
 All ``N`` episodes run in lockstep through one :class:`~etc_gym.envs.core.EventTriggeredCore`
 (one ``(B, d)`` observation array per check instant); an episode that fails leaves the batch.
@@ -45,6 +50,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from etc_gym.baselines.certified import certificate, check_rho, predict_closed_loop
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
@@ -152,6 +158,9 @@ def evaluate(
     record_trajectory: bool = False,
     deterministic: bool = True,
     zeno_min_run: int = ZENO_MIN_RUN,
+    deviation: bool = True,
+    certificate_rho: float | None = None,
+    certificate_rtol: float = 1e-9,
 ) -> EvaluationResult:
     """Run ``policy`` from every initial state in lockstep and measure it (see the module docstring).
 
@@ -165,8 +174,11 @@ def evaluate(
     :param record_trajectory: keep states at check instants in ``result.records[i].trajectory``.
     :param deterministic: passed to ``policy.predict``.
     :param zeno_min_run: run length of check-period inter-event times that makes an episode Zeno-like.
-    :raises ValueError: bad initial states, settings, a plant other than the policy's, or actions
-        that are not 0/1.
+    :param deviation: measure ``D`` against the continuous-control trajectory from the same start.
+    :param certificate_rho: count breaches of the certificate with this ``rho`` (None: not measured).
+    :param certificate_rtol: relative tolerance of a breach (``V_next > target + rtol |V|``).
+    :raises ValueError: bad initial states, settings, a plant other than the policy's, actions
+        that are not 0/1, or ``certificate_rho`` outside ``[0, 1)``.
     :raises TypeError: a policy without ``predict``.
     """
     if not callable(getattr(policy, "predict", None)):
@@ -177,7 +189,9 @@ def evaluate(
     x0 = resolve_initial_states(plant, initial_states, seed)
     for row in x0:
         core.check_initial_state(row)
-    records = _run_lockstep(policy, core, x0, progress, record_trajectory, deterministic)
+    rho = None if certificate_rho is None else check_rho(certificate_rho)
+    measure = _Measure(deviation, rho, float(certificate_rtol))
+    records = _run_lockstep(policy, core, x0, progress, record_trajectory, deterministic, measure)
     reference_costs: list[float | None] = [None] * len(records)
     if reference:
         if getattr(policy, "monitoring", None) == "continuous":  # always-update: its own reference
@@ -195,8 +209,23 @@ def evaluate(
         episodes=episodes,
         aggregate=aggregate_metrics(records, episodes),
         records=records,
-        settings={"config": asdict(config), "seed": seed, "reference": reference, "zeno_min_run": zeno_min_run},
+        settings={
+            "config": asdict(config),
+            "seed": seed,
+            "reference": reference,
+            "zeno_min_run": zeno_min_run,
+            "certificate_rho": rho,
+        },
     )
+
+
+class _Measure:
+    """What the lockstep run measures besides the environment's own info: ``D`` and breaches."""
+
+    def __init__(self, deviation: bool = False, rho: float | None = None, rtol: float = 1e-9) -> None:
+        self.deviation = deviation
+        self.rho = rho
+        self.rtol = rtol
 
 
 def _run_lockstep(
@@ -206,9 +235,20 @@ def _run_lockstep(
     progress: bool,
     record_trajectory: bool,
     deterministic: bool,
+    measure: _Measure | None = None,
 ) -> list[EpisodeRecord]:
     """Run every episode to its end through ``core``; episodes that end leave the batch."""
+    measure = _Measure() if measure is None else measure
     n_episodes, n = x0.shape
+    plant = core.plant
+    substeps = core.config.substeps
+    if measure.deviation:
+        x_cont = np.array(x0, dtype=float)
+        dev_num = np.zeros(n_episodes)
+        dev_den = np.zeros(n_episodes)
+    if measure.rho is not None:
+        avoidable = np.zeros(n_episodes, dtype=np.int64)
+        unavoidable = np.zeros(n_episodes, dtype=np.int64)
     max_steps = core.max_steps
     dt = core.dt
     updated = np.zeros((n_episodes, max_steps), dtype=bool)
@@ -233,8 +273,30 @@ def _run_lockstep(
                 traj_state[ids, k] = batch.state
                 traj_held[ids, k] = batch.held_state
             actions, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+            if measure.rho is not None:
+                cert = certificate(plant, batch.state, batch.held_state, dt, substeps, measure.rho, measure.rtol)
+            if measure.deviation:
+                x_before = batch.state
+                cont_before = x_cont[ids]
             out = core.step(batch, _as_actions(actions, ids.size))
             info = out.info
+            if measure.rho is not None:
+                with np.errstate(invalid="ignore"):
+                    kept = np.asarray(info["lyapunov_after"]) <= cert["target"] + measure.rtol * np.abs(cert["V"])
+                held = ~np.asarray(info["updated"], dtype=bool)
+                avoidable[ids] += ~kept & held & cert["update_ok"]
+                unavoidable[ids] += ~cert["update_ok"] & ~cert["hold_ok"]
+            if measure.deviation:
+                cont_after = predict_closed_loop(plant, cont_before, dt, substeps)
+                x_cont[ids] = cont_after
+                e0 = np.einsum("bi,bi->b", x_before - cont_before, x_before - cont_before)
+                e1 = np.einsum("bi,bi->b", batch.state - cont_after, batch.state - cont_after)
+                dev_num[ids] += 0.5 * dt * (e0 + e1)
+                dev_den[ids] += (
+                    0.5
+                    * dt
+                    * (np.einsum("bi,bi->b", cont_before, cont_before) + np.einsum("bi,bi->b", cont_after, cont_after))
+                )
             updated[ids, k] = info["updated"]
             violations[ids] += np.asarray(info["stability_violation"])
             cost[ids] += np.asarray(info["state_cost"])
@@ -283,6 +345,9 @@ def _run_lockstep(
                 cost=float(cost[i]),
                 final_state=final_state[i].copy(),
                 trajectory=trajectory,
+                deviation=float(dev_num[i] / dev_den[i]) if measure.deviation and dev_den[i] > 0 else float("nan"),
+                breaches_avoidable=int(avoidable[i]) if measure.rho is not None else None,
+                breaches_unavoidable=int(unavoidable[i]) if measure.rho is not None else None,
             )
         )
     return records

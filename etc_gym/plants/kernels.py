@@ -24,6 +24,9 @@ class PlantKernels:
     * ``to_yw(x) -> (y, w)`` (default manifold); ``lyapunov(x) -> (V,)``; ``inside(x) -> (ok,)``;
     * ``substep(x, u, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4 step with
       ``u`` held, its domain check and the trapezoidal state-cost increment;
+    * ``closed_loop_substep(x, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4
+      step of the continuous controller's closed loop ``x' = f(x, K(x))`` (``K`` recomputed at
+      every stage), generated from the same expressions as ``_substep``;
     * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
     """
 
@@ -111,6 +114,38 @@ class PlantKernels:
             + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
             + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
         )
+
+        def closed_loop_stage(j: int, base: list[str]) -> str:
+            return (
+                f"    {', '.join(f'c{j}_{i}' for i in range(m))}, = _control({', '.join(base)})\n"
+                f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({', '.join(base)}, "
+                f"{', '.join(f'c{j}_{i}' for i in range(m))})\n"
+            )
+
+        def shifted(scale: str, prev: int) -> tuple[list[str], str]:
+            return [f"a{prev}_{i}" for i in range(n)], "".join(
+                f"    a{prev}_{i} = {x} + {scale}*k{prev}_{i}\n" for i, x in enumerate(xs)
+            )
+
+        a1, s1 = shifted("hh", 1)
+        a2, s2 = shifted("hh", 2)
+        a3, s3 = shifted("h", 3)
+        src.raw(
+            f"def _closed_loop_substep({', '.join(xs)}, h):\n"
+            "    hh = 0.5*h\n"
+            + closed_loop_stage(1, xs)
+            + s1
+            + closed_loop_stage(2, a1)
+            + s2
+            + closed_loop_stage(3, a2)
+            + s3
+            + closed_loop_stage(4, a3)
+            + "    h6 = h/6.0\n"
+            + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
+            + f"    ok, = _inside({', '.join(f'n{i}' for i in range(n))})\n"
+            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
+            + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
+        )
         es = [f"e{i}" for i in range(n)]
         src.raw(
             f"def _diagnostics({', '.join(xs + zs)}):\n"
@@ -131,6 +166,7 @@ class PlantKernels:
         self.lyapunov = self._kernel("_lyapunov", 1)
         self.inside = self._kernel("_inside", 1)
         self.substep = self._kernel("_substep", n + 2)
+        self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
         self.diagnostics = self._kernel("_diagnostics", 5)
         self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
 

@@ -1,0 +1,505 @@
+"""Certified triggers: a shield for any trigger, the greedy certified rule, dynamic triggering.
+
+* :class:`Shield` wraps any trigger policy (the batched SB3 ``predict``) and forces an update at
+  a check instant where holding the control would break the certificate
+
+      ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``,   ``rho`` in ``[0, 1)``,
+
+  predicted with the nominal model over one check period: ``V`` held / updated with the plant's
+  generated RK4 step (:attr:`PlantKernels.substep`, the function the environment integrates
+  with, the same ``substeps``), ``V_cont`` with the closed-loop step
+  (:attr:`PlantKernels.closed_loop_substep`: ``x' = f(x, K(x))``, ``K`` recomputed at every RK4
+  stage) from the *current* state.  ``rho = 0`` asks only that ``V`` not grow.
+* :class:`GreedyCertified` (rule ``"greedy_certified"``) is the shield around "never update":
+  update only where holding would break the certificate.
+* :class:`DynamicSigmaSF` (rule ``"dynamic_sigma_sf"``) is Girard's dynamic event triggering
+  (IEEE TAC 2015) on the paper's threshold of eq. ``sigma_sf``.
+
+``V = |y| + sqrt(w' P w)`` is the Lyapunov function of eq. ``lyap_prop2``.
+
+**What the certificate guarantees, and what it does not.**
+
+* Only at check instants: at every check instant where *some* action keeps the certificate for
+  the nominal model, the shield's action keeps it.  Nothing is said about ``V`` between check
+  instants.
+* Only with the nominal model: the prediction integrates the plant's own equations with the
+  environment's RK4 kernel; a plant that differs from its model (disturbances, parameter error,
+  another integrator) is not covered.
+* ``V`` is only a *local* Lyapunov function: far from the origin (the MIP's start, Example 2's
+  ``P2`` set) ``V`` can grow under every action, even under continuous control.  There the
+  breach is *unavoidable*; the shield counts such instants (``unavoidable``) and, by default,
+  updates (the continuous controller's choice, ``on_unavoidable="update"``).
+* The decisions are made on the observation (float32): the certificate is evaluated at the
+  float32-rounded state.  :mod:`etc_gym.evaluation.certificate` measures it on the exact states.
+
+These rules act at check instants only: they declare ``monitoring = "check_instants"``, which
+continuous monitoring (:mod:`etc_gym.evaluation.continuous`) refuses.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from etc_gym.baselines.rules import NeverUpdate, SigmaSF, TriggeringRule
+from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.plants.numeric import Plant
+
+__all__ = [
+    "CHECK_INSTANTS",
+    "DynamicSigmaSF",
+    "GreedyCertified",
+    "Shield",
+    "ShieldError",
+    "certificate",
+    "check_rho",
+    "dynamic_gain",
+    "predict_closed_loop",
+    "predict_held",
+]
+
+CHECK_INSTANTS = "check_instants"
+"""The ``monitoring`` of rules that decide only at check instants (refused by continuous monitoring)."""
+
+
+class ShieldError(ValueError):
+    """Bad shield input: rho, a policy without ``predict``, or a plant / environment mismatch."""
+
+
+# -- nominal-model predictions, batched over (B, n) ------------------------------------------------
+def predict_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int = 1) -> np.ndarray:
+    """``x(t + dt)`` with ``u`` held: ``substeps`` steps of :attr:`PlantKernels.substep` (the
+    environment's own step), ``(B, n)``; no domain check."""
+    kernel, n = plant.kernels.substep, plant.n
+    h = dt / substeps
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    with np.errstate(all="ignore"):
+        for _ in range(substeps):
+            x = np.asarray(kernel.rows((x, u), (h,))[:n], dtype=float).T.reshape(x.shape)
+    return x
+
+
+def predict_closed_loop(plant: Plant, x: np.ndarray, dt: float, substeps: int = 1) -> np.ndarray:
+    """``x_cont(t + dt)`` of the continuous controller: ``substeps`` steps of
+    :attr:`PlantKernels.closed_loop_substep` (RK4 on ``f(x, K(x))``), ``(B, n)``; no domain check."""
+    kernel, n = plant.kernels.closed_loop_substep, plant.n
+    h = dt / substeps
+    x = np.asarray(x, dtype=float)
+    with np.errstate(all="ignore"):
+        for _ in range(substeps):
+            x = np.asarray(kernel.rows((x,), (h,))[:n], dtype=float).T.reshape(x.shape)
+    return x
+
+
+def _lyapunov(plant: Plant, x: np.ndarray) -> np.ndarray:
+    with np.errstate(all="ignore"):
+        return np.asarray(plant.kernels.lyapunov.rows((np.asarray(x, dtype=float),))[0], dtype=float).reshape(-1)
+
+
+def certificate(
+    plant: Plant,
+    x: np.ndarray,
+    x_held: np.ndarray,
+    dt: float,
+    substeps: int = 1,
+    rho: float = 0.0,
+    rtol: float = 0.0,
+) -> dict[str, np.ndarray]:
+    """The certificate at a check instant for states ``x`` and held states ``x_held`` (``(B, n)``).
+
+    :returns: ``V`` now, the predicted ``V_hold`` / ``V_update`` after one check period,
+        ``V_cont`` of the continuous controller, ``target = V - rho (V - V_cont)``, and
+        ``hold_ok`` / ``update_ok`` (``V_next <= target + rtol |V|``; False where not finite).
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
+    v_now = _lyapunov(plant, x)
+    v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
+    v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), dt, substeps))
+    v_cont = _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps))
+    target = v_now - rho * (v_now - v_cont)
+    slack = rtol * np.abs(v_now)
+    with np.errstate(invalid="ignore"):
+        hold_ok = np.isfinite(v_hold) & (v_hold <= target + slack)
+        update_ok = np.isfinite(v_update) & (v_update <= target + slack)
+    return {
+        "V": v_now,
+        "V_hold": v_hold,
+        "V_update": v_update,
+        "V_cont": v_cont,
+        "target": target,
+        "hold_ok": hold_ok,
+        "update_ok": update_ok,
+    }
+
+
+def check_rho(rho: Any) -> float:
+    """``rho`` as a float in ``[0, 1)``.
+
+    :raises ShieldError: for anything else (also NaN, booleans and strings).
+    """
+    if isinstance(rho, bool) or not isinstance(rho, (int, float, np.integer, np.floating)):
+        raise ShieldError(f"rho must be a number in [0, 1), got {rho!r}")
+    value = float(rho)
+    if not 0.0 <= value < 1.0:
+        raise ShieldError(f"rho must lie in [0, 1) (0: V non-increasing at check instants), got {rho!r}")
+    return value
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ShieldError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def find_core(env: Any) -> EventTriggeredCore | None:
+    """The :class:`EventTriggeredCore` behind a single, vector, SB3-adapted or wrapped etc-gym env."""
+    seen = 0
+    while env is not None and seen < 32:
+        seen += 1
+        core = getattr(env, "core", None)
+        if isinstance(core, EventTriggeredCore):
+            return core
+        unwrapped = getattr(env, "unwrapped", None)
+        if unwrapped is not None and unwrapped is not env:
+            core = getattr(unwrapped, "core", None)
+            if isinstance(core, EventTriggeredCore):
+                return core
+        env = getattr(env, "venv", None) or getattr(env, "env", None)
+    return None
+
+
+class Shield(TriggeringRule):
+    """Wrap a trigger ``policy`` so that ``V`` never breaks the certificate at a check instant where
+    updating would keep it (see the module docstring for what that does and does not guarantee).
+
+    At each check instant the observation is decoded (state ``x``, held state ``x_held``) and the
+    certificate predicted (:func:`certificate`).  Where the policy holds and holding breaks the
+    certificate, the shield forces an update (counted in ``forced``).  Where updating breaks it
+    too the breach is *unavoidable* (counted in ``unavoidable`` whatever the policy chose);
+    ``on_unavoidable`` says what to do then: ``"update"`` (default) or ``"policy"`` (keep the
+    policy's choice).
+
+    :param policy: object with ``predict(obs, state=None, episode_start=None, deterministic=True)``.
+    :param plant: the plant of the environment.
+    :param rho: in ``[0, 1)``.
+    :param dt: check period (the plant's task default if None): must be the environment's.
+    :param substeps: RK4 steps per check period: must be the environment's.
+    :param on_unavoidable: ``"update"`` or ``"policy"``.
+    :param margin: relative safety margin of the hold test (``V_hold <= target - margin |V|``).
+    :raises ShieldError: ``rho`` outside ``[0, 1)``, a policy without ``predict``, a policy made
+        for another plant, bad ``dt`` / ``substeps`` / ``on_unavoidable`` / ``margin``.
+    """
+
+    name = "shield"
+    monitoring = CHECK_INSTANTS
+
+    def __init__(
+        self,
+        policy: Any,
+        plant: Plant,
+        rho: float = 0.0,
+        dt: float | None = None,
+        substeps: int = 1,
+        on_unavoidable: str = "update",
+        margin: float = 0.0,
+    ) -> None:
+        if not callable(getattr(policy, "predict", None)):
+            raise ShieldError(
+                "policy must have a predict(observation, state=None, episode_start=None, deterministic=True) "
+                f"method (the SB3 signature), got {type(policy)!r}"
+            )
+        if not isinstance(plant, Plant):
+            raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
+        super().__init__(plant)
+        own = getattr(policy, "plant", None)
+        if isinstance(own, Plant) and not own.same_model(plant):
+            raise ShieldError(f"the policy was made for plant {own!r}, the shield for {plant!r}")
+        self.policy = policy
+        self.rho = check_rho(rho)
+        dt = plant.task.dt if dt is None else dt
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+            raise ShieldError(f"dt must be a positive number of seconds, got {dt!r}")
+        self.dt = float(dt)
+        self.substeps = _check_positive_int("substeps", substeps)
+        if on_unavoidable not in ("update", "policy"):
+            raise ShieldError(f"on_unavoidable must be 'update' or 'policy', got {on_unavoidable!r}")
+        self.on_unavoidable = on_unavoidable
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) or margin < 0:
+            raise ShieldError(f"margin must be a non-negative number, got {margin!r}")
+        self.margin = float(margin)
+        self.reset_counters()
+
+    # -- counters ------------------------------------------------------------------------------
+    def reset_counters(self) -> None:
+        """Zero ``checks``, ``policy_updates``, ``forced`` and ``unavoidable``."""
+        self.checks = 0
+        self.policy_updates = 0
+        self.forced = 0
+        self.unavoidable = 0
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """``checks``, ``policy_updates`` (the wrapped policy's own), ``forced``, ``unavoidable``."""
+        return {
+            "checks": self.checks,
+            "policy_updates": self.policy_updates,
+            "forced": self.forced,
+            "unavoidable": self.unavoidable,
+        }
+
+    # -- environment compatibility -----------------------------------------------------------
+    def check_env(self, env: Any) -> Shield:
+        """``self`` if ``env`` (single, vector, SB3-adapted or wrapped) simulates this shield's plant
+        with the same check period and substeps.
+
+        :raises ShieldError: otherwise, saying what differs.
+        """
+        core = find_core(env)
+        if core is None:
+            raise ShieldError(f"cannot find the EventTriggeredCore of {type(env)!r} (expected an etc-gym env)")
+        self.check_core(core)
+        return self
+
+    def check_core(self, core: EventTriggeredCore) -> None:
+        """:meth:`check_env` on a core."""
+        if not core.plant.same_model(self.plant):
+            raise ShieldError(f"the shield was made for plant {self.plant!r}, the env simulates {core.plant!r}")
+        if not math.isclose(core.dt, self.dt, rel_tol=1e-12):
+            raise ShieldError(f"the shield predicts over dt={self.dt:g} s, the env's check period is {core.dt:g} s")
+        if core.config.substeps != self.substeps:
+            raise ShieldError(f"the shield integrates {self.substeps} substep(s), the env {core.config.substeps}")
+
+    # -- decisions -------------------------------------------------------------------------------
+    def decide(
+        self, x: np.ndarray, x_held: np.ndarray, proposed: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Shielded actions for states ``x``, held states ``x_held`` and the policy's ``proposed``
+        actions (batched); updates the counters.
+
+        :returns: ``(actions, certificate)``: the :func:`certificate` dict plus ``forced`` and
+            ``unavoidable`` masks.
+        """
+        cert = certificate(self.plant, x, x_held, self.dt, self.substeps, self.rho)
+        proposed = np.asarray(proposed).reshape(-1).astype(np.int64)
+        hold_ok = cert["hold_ok"]
+        if self.margin:
+            with np.errstate(invalid="ignore"):
+                hold_ok = hold_ok & (cert["V_hold"] <= cert["target"] - self.margin * np.abs(cert["V"]))
+        unavoidable = ~hold_ok & ~cert["update_ok"]
+        need = ~hold_ok if self.on_unavoidable == "update" else (~hold_ok & cert["update_ok"])
+        forced = (proposed == 0) & need
+        actions = np.where(forced, 1, proposed).astype(np.int64)
+        self.checks += int(proposed.size)
+        self.policy_updates += int(np.count_nonzero(proposed))
+        self.forced += int(np.count_nonzero(forced))
+        self.unavoidable += int(np.count_nonzero(unavoidable))
+        return actions, {**cert, "forced": forced, "unavoidable": unavoidable}
+
+    def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
+        raise TypeError("a shield decides from the wrapped policy's actions; call predict()")
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3 signature: ``(d,)`` -> an action of shape ``()``, ``(B, d)`` -> ``(B,)``; the wrapped
+        policy's recurrent state is passed through.
+
+        :raises ShieldError: an observation of another length (another plant's env), or a policy
+            that returns the wrong number of actions.
+        """
+        obs = np.asarray(observation)
+        d = self.codec.dim
+        if obs.ndim not in (1, 2) or obs.shape[-1] != d:
+            raise ShieldError(
+                f"the shield for plant {self.plant.name!r} expects observations of shape ({d},) or (B, {d}), "
+                f"got {obs.shape}: is the env simulating another plant?"
+            )
+        single = obs.ndim == 1
+        batch = obs.reshape(-1, d)
+        proposed, state = self.policy.predict(
+            batch, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        proposed = np.asarray(proposed).reshape(-1)
+        if proposed.shape != (batch.shape[0],):
+            raise ShieldError(f"the wrapped policy returned {proposed.shape} actions for {batch.shape[0]} observations")
+        decoded = self.codec.decode(batch)
+        actions, _ = self.decide(decoded.state, decoded.held_state, proposed)
+        return (actions[0] if single else actions), state
+
+    def describe(self) -> dict[str, Any]:
+        inner = getattr(self.policy, "describe", None)
+        try:
+            inner_d = dict(inner()) if callable(inner) else {"policy": type(self.policy).__name__}
+        except Exception:
+            inner_d = {"policy": type(self.policy).__name__}
+        out: dict[str, Any] = {"rule": self.name, "rho": self.rho, "inner": inner_d}
+        if self.on_unavoidable != "update":
+            out["on_unavoidable"] = self.on_unavoidable
+        return out
+
+
+class GreedyCertified(Shield):
+    """The greedy certified rule: the shield around "never update" (update only where holding
+    would break ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``); myopic, one check period ahead.
+
+    :param plant: the plant; :param rho: in ``[0, 1)``; other parameters as :class:`Shield`.
+    """
+
+    name = "greedy_certified"
+
+    def __init__(
+        self,
+        plant: Plant,
+        rho: float = 0.0,
+        dt: float | None = None,
+        substeps: int = 1,
+        on_unavoidable: str = "update",
+    ) -> None:
+        if not isinstance(plant, Plant):
+            raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
+        super().__init__(NeverUpdate(plant), plant, rho=rho, dt=dt, substeps=substeps, on_unavoidable=on_unavoidable)
+
+    def describe(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"rule": self.name, "rho": self.rho}
+        if self.on_unavoidable != "update":
+            out["on_unavoidable"] = self.on_unavoidable
+        return out
+
+
+# -- dynamic event triggering (Girard 2015) on the threshold of eq. sigma_sf -----------------------
+def dynamic_gain(plant: Plant) -> float:
+    """``m_p2 = ||P B_2 K_11|| / sqrt(lmin(P))``, the gain of ``|e_v|`` in ``V'`` (proof of Proposition
+    ``second_new_proposition``); exact where ``N_1, N_2`` do not depend on ``e_v`` (Examples 1, 2)."""
+    a = plant.analysis
+    b2k11 = np.asarray(a.B2K1, dtype=float)[:, plant.k :]
+    p = np.asarray(a.P, dtype=float)
+    return float(np.linalg.norm(p @ b2k11, 2) / math.sqrt(np.linalg.eigvalsh(p).min()))
+
+
+class DynamicSigmaSF(TriggeringRule):
+    """Dynamic triggering on eq. ``sigma_sf`` (Girard, IEEE TAC 2015).
+
+    ``r = sigma S(x) - |e_v|`` with ``S = |w| + |y|^(p+1)``; an internal variable
+    ``eta' = -lam eta + r``, ``eta(0) = eta0 >= 0``; hold while ``eta + theta r >= 0``, update when
+    ``eta + theta r < 0``.  ``theta -> inf`` is the static rule ``sigma_sf``.
+
+    **Certificate.**  From eq. ``comp_3``, for any error, ``V' <= -w_s - g r`` with
+    ``g = m_p2 + kappa_e`` (``kappa_e``: the part of ``kappa`` from the ``e_v``-dependence of
+    ``N_1, N_2``) and ``w_s >= 0`` under the paper's conditions on ``sigma`` (eqs. ``sigma_sf``,
+    ``ensure``, ``ensure_2``).  Girard's lemma gives ``eta >= 0``, and for ``W = V + c eta``:
+    ``W' <= -w_s - c lam eta + (c - g) r``.  With ``c = g`` this decreases for **every**
+    ``lam > 0, theta > 0``; with ``c < g`` it needs ``c >= g / (1 + lam theta)``.  For Examples 1
+    and 2 (input linear, ``K`` linear) ``kappa_e = 0``, so ``c = m_p2`` (:attr:`gain`:
+    2 for Example 1, 5.546 for Example 2) and any ``lam, theta > 0`` work; with ``eta0 = 0``,
+    ``V(t) <= W(t) <= V(0)`` keeps the paper's sub-level set.  For a plant with ``kappa_e > 0``
+    (the MIP) the guarantee needs ``lam theta >= kappa_e / m_p2``, not checked here.  The static
+    rule's ``tau_1`` remains a lower bound on inter-event times (``eta >= 0``).
+
+    **At check instants** (what is implemented): ``eta_{k+1} = a eta_k + b r_k^+``,
+    ``a = exp(-lam dt)``, ``b = (1 - a) / lam``, ``r_k^+`` after the decision at ``t_k``
+    (``sigma S(x_k)`` after an update); update at ``t_k`` iff ``eta_k + theta r_k^- < 0``.  With
+    ``theta >= theta_min = (exp(lam dt) - 1) / lam`` (about ``dt``) ``eta_k >= 0`` exactly; the
+    decrease of ``W`` between check instants is the continuous one up to the ``O(dt^2)`` error of
+    the left-point quadrature, checked numerically (tests).  As for the static rule, nothing is
+    claimed outside the region where ``V`` is a Lyapunov function (Example 2's ``P2`` start).
+
+    SB3 ``predict``; the recurrent ``state`` is a ``(B, 2)`` array ``(eta_k, r_k^+)``: pass it back
+    (:func:`etc_gym.evaluation.evaluate` does).  ``state=None`` or ``episode_start`` True starts an
+    episode (``eta = eta0``).
+
+    :param plant: the plant; ``sigma``, ``manifold``, ``order``: as for ``sigma_sf``.
+    :param lam: decay rate ``lambda > 0`` [1/s]; :param theta: ``theta > 0`` [s];
+    :param eta0: ``eta(0) >= 0``; :param dt: check period (the plant's task default if None).
+    :raises ValueError: for non-positive ``lam`` / ``theta`` or negative ``eta0``.
+    """
+
+    name = "dynamic_sigma_sf"
+    monitoring = CHECK_INSTANTS
+
+    def __init__(
+        self,
+        plant: Plant,
+        lam: float = 1.0,
+        theta: float = 1.0,
+        eta0: float = 0.0,
+        sigma: float | str | None = None,
+        manifold: str | None = None,
+        order: int | None = None,
+        dt: float | None = None,
+    ) -> None:
+        super().__init__(plant)
+        for label, val in (("lam", lam), ("theta", theta)):
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+                raise ValueError(f"{label} must be a positive finite number, got {val!r}")
+        if isinstance(eta0, bool) or not isinstance(eta0, (int, float)) or not math.isfinite(eta0) or eta0 < 0:
+            raise ValueError(f"eta0 must be a non-negative number, got {eta0!r}")
+        self.lam, self.theta, self.eta0 = float(lam), float(theta), float(eta0)
+        self.static = SigmaSF(plant, sigma=sigma, manifold=manifold, order=order)
+        self.sigma = self.static.sigma
+        dt = plant.task.dt if dt is None else dt
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        self.dt = float(dt)
+        self.a = math.exp(-self.lam * self.dt)
+        self.b = -math.expm1(-self.lam * self.dt) / self.lam
+        self.gain = dynamic_gain(plant)
+
+    @property
+    def theta_min(self) -> float:
+        """``(exp(lam dt) - 1) / lam``: for ``theta >= theta_min``, ``eta_k >= 0`` at every check instant."""
+        return self.b / self.a
+
+    def margin(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
+        """``r = sigma S(x) - |e_v|``, ``(B,)``."""
+        x = np.atleast_2d(x)
+        return -self.static.trigger_function(x, x_held, np.zeros(x.shape[0]))
+
+    def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
+        raise TypeError("the dynamic rule has an internal variable; call predict() with its state")
+
+    def step(
+        self, x: np.ndarray, x_held: np.ndarray, state: np.ndarray | None, episode_start: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and the new ``(B, 2)`` state ``(eta_k, r_k^+)`` for states / held states ``(B, n)``."""
+        x = np.atleast_2d(x)
+        batch = x.shape[0]
+        r_minus = self.margin(x, x_held)
+        eta = np.full(batch, self.eta0)
+        if state is not None:
+            prev = np.asarray(state, dtype=float).reshape(batch, 2)
+            integrated = self.a * prev[:, 0] + self.b * prev[:, 1]
+            start = np.zeros(batch, bool) if episode_start is None else np.asarray(episode_start, bool).reshape(batch)
+            eta = np.where(start, self.eta0, integrated)
+        update = eta + self.theta * r_minus < 0
+        r_plus = np.where(update, self.margin(x, x), r_minus)
+        return update.astype(np.int64), np.stack([eta, r_plus], axis=1)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(observation)
+        d = self.codec.dim
+        if obs.ndim not in (1, 2) or obs.shape[-1] != d:
+            raise ValueError(
+                f"{self.name}: observation for plant {self.plant.name!r} must have shape ({d},) or (B, {d}), "
+                f"got {obs.shape}"
+            )
+        single = obs.ndim == 1
+        decoded = self.codec.decode(obs.reshape(-1, d))
+        actions, new_state = self.step(decoded.state, decoded.held_state, state, episode_start)
+        return (actions[0] if single else actions), new_state
+
+    def describe(self) -> dict[str, Any]:
+        return {"rule": self.name, "sigma": self.sigma, "lam": self.lam, "theta": self.theta, "eta0": self.eta0}

@@ -1,0 +1,165 @@
+"""The certificate measured on the exact states, and the longest certified time-triggered period.
+
+The certificate of :mod:`etc_gym.baselines.certified` is
+``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` at check instants.  Here it is measured on
+the environment's float64 states (the shield itself decides on float32 observations):
+
+* a check period is an **avoidable breach** when the control was held, ``V`` after the period
+  broke the certificate, and updating at that check instant would have kept it;
+* a check instant is an **unavoidable breach** when holding and updating both break it (``V``
+  is only a local Lyapunov function), whatever the policy did.
+
+:func:`evaluate_certified` is :func:`etc_gym.evaluation.evaluate` with these counts (per episode
+``breaches_avoidable`` / ``breaches_unavoidable``; pooled in ``aggregate``) and, for a shield, its
+counters (``settings["shield"]``: checks, the wrapped policy's own updates, forced updates,
+unavoidable instants).  :func:`longest_certified_period` searches the longest time-triggered
+period ``k dt`` with no avoidable breach from given starts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from etc_gym.baselines.certified import check_rho
+from etc_gym.baselines.rules import TimeTriggered
+from etc_gym.envs.config import EnvConfig
+from etc_gym.evaluation.results import EvaluationResult
+from etc_gym.evaluation.runner import evaluate
+from etc_gym.plants.numeric import Plant
+from etc_gym.protocols import Trigger
+
+__all__ = ["CertifiedPeriod", "evaluate_certified", "longest_certified_period"]
+
+
+def evaluate_certified(
+    policy: Trigger,
+    initial_states: np.ndarray | str | int = "reference",
+    *,
+    rho: float = 0.0,
+    plant: Plant | None = None,
+    config: EnvConfig | None = None,
+    seed: int = 0,
+    reference: bool = True,
+    deviation: bool = True,
+    rtol: float = 1e-9,
+    record_trajectory: bool = False,
+) -> EvaluationResult:
+    """:func:`etc_gym.evaluation.evaluate` counting avoidable and unavoidable breaches of the
+    certificate with ``rho`` (see the module docstring).
+
+    :raises ShieldError: ``rho`` outside ``[0, 1)`` (a ``ValueError``).
+    """
+    rho = check_rho(rho)
+    if callable(getattr(policy, "reset_counters", None)):
+        policy.reset_counters()  # type: ignore[attr-defined]
+    result = evaluate(
+        policy,
+        initial_states,
+        plant=plant,
+        config=config,
+        seed=seed,
+        reference=reference,
+        deviation=deviation,
+        certificate_rho=rho,
+        certificate_rtol=rtol,
+        record_trajectory=record_trajectory,
+    )
+    counters = getattr(policy, "counters", None)
+    if isinstance(counters, dict):
+        result.settings["shield"] = dict(counters)
+    return result
+
+
+@dataclass
+class CertifiedPeriod:
+    """Outcome of :func:`longest_certified_period`.
+
+    :param k: the longest period in check periods (0: even ``dt`` breaks it avoidably).
+    :param period: ``k dt`` in seconds.
+    :param result: the evaluation at ``k`` (None for ``k = 0``).
+    :param next_fails: ``k + 1`` has an avoidable breach (False when ``k`` hit ``k_max``).
+    :param probes: avoidable breaches per probed ``k``.
+    """
+
+    k: int
+    period: float
+    result: EvaluationResult | None
+    next_fails: bool
+    probes: dict[int, int] = field(default_factory=dict)
+
+
+def longest_certified_period(
+    plant: Plant,
+    initial_states: np.ndarray | str | int = "reference",
+    *,
+    rho: float = 0.0,
+    config: EnvConfig | None = None,
+    seed: int = 0,
+    k_max: int | None = None,
+    verbose: bool = False,
+) -> CertifiedPeriod:
+    """Longest time-triggered period ``k dt`` with no avoidable breach from ``initial_states``.
+
+    Grows ``k`` geometrically to the first failing value, then bisects: this assumes that "no
+    avoidable breach" is monotone in ``k`` (checked: ``k + 1`` is probed and reported in
+    ``next_fails``).  ``k_max`` defaults to the number of check periods of the horizon.
+    """
+    rho = check_rho(rho)
+    config = EnvConfig() if config is None else config
+    resolved = config.resolved(plant)
+    dt = float(resolved.dt)  # type: ignore[arg-type]
+    k_max = resolved.max_steps if k_max is None else int(k_max)
+    if k_max < 1:
+        raise ValueError(f"k_max must be a positive integer, got {k_max!r}")
+    results: dict[int, EvaluationResult] = {}
+
+    def avoidable(k: int) -> int:
+        if k not in results:
+            rule = TimeTriggered(plant, period=k * dt)
+            results[k] = evaluate_certified(
+                rule, initial_states, rho=rho, config=config, seed=seed, reference=False, deviation=False
+            )
+            if verbose:
+                agg = results[k].aggregate
+                print(
+                    f"  k={k} period={k * dt * 1e3:.1f} ms avoidable={agg['breaches_avoidable']} "
+                    f"updates={agg['updates_mean']:.1f}",
+                    flush=True,
+                )
+        return int(results[k].aggregate["breaches_avoidable"])
+
+    def probes() -> dict[int, int]:
+        return {k: int(r.aggregate["breaches_avoidable"]) for k, r in sorted(results.items())}
+
+    if avoidable(1):
+        return CertifiedPeriod(0, 0.0, None, True, probes())
+    lo, k = 1, 2
+    while k < k_max and not avoidable(k):
+        lo, k = k, 2 * k
+    hi = min(k, k_max)
+    if not avoidable(hi):
+        lo = hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if avoidable(mid):
+            hi = mid
+        else:
+            lo = mid
+    next_fails = bool(avoidable(lo + 1)) if lo < k_max else False
+    return CertifiedPeriod(lo, lo * dt, results[lo], next_fails, probes())
+
+
+def breach_summary(result: EvaluationResult) -> dict[str, Any]:
+    """Updates, ``D``, avoidable / unavoidable breaches and failures of one certified evaluation."""
+    agg = result.aggregate
+    return {
+        "updates_mean": agg["updates_mean"],
+        "deviation_mean": agg.get("deviation_mean", math.nan),
+        "breaches_avoidable": agg.get("breaches_avoidable"),
+        "breaches_unavoidable": agg.get("breaches_unavoidable"),
+        "failures": agg["failures"],
+    }

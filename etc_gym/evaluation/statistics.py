@@ -1,0 +1,95 @@
+"""Means with 95 % bootstrap confidence intervals, and when one trigger "beats" another.
+
+:func:`mean_ci` is the mean of a sample with a percentile-BCa bootstrap interval
+(:func:`scipy.stats.bootstrap`, seeded, so every table is reproducible); :func:`separated` says
+whether two intervals do not overlap.  A trigger *beats* another on a measure only where the
+intervals separate (:func:`beats`); overlapping intervals are a tie, whatever the means say.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Interval", "beats", "mean_ci", "separated"]
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A mean and its confidence interval ``[low, high]`` over ``n`` samples."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+    confidence: float = 0.95
+
+    def __str__(self) -> str:
+        if not math.isfinite(self.mean):
+            return "-"
+        return f"{self.mean:.4g} [{self.low:.4g}, {self.high:.4g}]"
+
+    def to_dict(self) -> dict[str, float]:
+        return {"mean": self.mean, "low": self.low, "high": self.high, "n": self.n}
+
+
+def mean_ci(
+    samples: Sequence[float] | np.ndarray,
+    confidence: float = 0.95,
+    n_resamples: int = 9999,
+    seed: int = 0,
+    method: str = "BCa",
+) -> Interval:
+    """Mean of ``samples`` and its bootstrap confidence interval (:func:`scipy.stats.bootstrap`).
+
+    Non-finite samples are dropped.  A constant sample (or a single one) gives the degenerate
+    interval ``[mean, mean]``; an empty one NaN.
+
+    :raises ValueError: ``confidence`` outside ``(0, 1)``.
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    data = np.asarray(samples, dtype=float).ravel()
+    data = data[np.isfinite(data)]
+    if data.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, confidence)
+    mean = float(data.mean())
+    if data.size == 1 or np.all(data == data[0]):
+        return Interval(mean, mean, mean, int(data.size), confidence)
+    from scipy.stats import bootstrap  # lazy: scipy.stats costs ~0.5 s at import
+
+    res = bootstrap(
+        (data,),
+        np.mean,
+        confidence_level=confidence,
+        n_resamples=n_resamples,
+        method=method,
+        rng=np.random.default_rng(seed),
+    )
+    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if not (math.isfinite(low) and math.isfinite(high)):  # BCa can degenerate on tiny samples
+        res = bootstrap(
+            (data,),
+            np.mean,
+            confidence_level=confidence,
+            n_resamples=n_resamples,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+        low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return Interval(mean, min(low, mean), max(high, mean), int(data.size), confidence)
+
+
+def separated(a: Interval, b: Interval) -> bool:
+    """True when the intervals do not overlap (either lies strictly above the other)."""
+    return a.high < b.low or b.high < a.low
+
+
+def beats(a: Interval, b: Interval, lower_is_better: bool = True) -> bool:
+    """``a`` beats ``b``: the intervals separate and ``a`` lies on the better side."""
+    if not separated(a, b):
+        return False
+    return a.high < b.low if lower_is_better else a.low > b.high
