@@ -15,12 +15,15 @@ Modules: :mod:`~etc_gym.agents.hyperparams` (one file per plant), :mod:`~etc_gym
 (:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`, :func:`convert_trigger`),
 :mod:`~etc_gym.agents.serialization` (the pickle-free trigger and checkpoint archives: loading a
 file executes nothing from it; pickled files only with ``allow_pickle=True``),
-:mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with best-model saving, atomic
+:mod:`~etc_gym.agents.shielded` (shielded training: :class:`ShieldedVecEnv`, ``shield_rho``;
+:class:`ShieldedTrigger`), :mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with
+best-model saving, atomic
 checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments).
 """
 
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
 from etc_gym.agents.serialization import PickleRefusedError
+from etc_gym.agents.shielded import ShieldedTrigger, ShieldedVecEnv, shielded
 from etc_gym.agents.training import (
     ResumeError,
     TrainResult,
@@ -40,6 +43,9 @@ __all__ = [
     "PickleRefusedError",
     "load_trigger",
     "convert_trigger",
+    "ShieldedTrigger",
+    "ShieldedVecEnv",
+    "shielded",
     "ResumeError",
     "TrainResult",
     "train_trigger",

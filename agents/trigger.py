@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -34,6 +34,9 @@ from etc_gym.agents.serialization import (
 )
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
+
+if TYPE_CHECKING:
+    from etc_gym.agents.shielded import ShieldedTrigger
 
 __all__ = [
     "TRIGGER_FORMAT",
@@ -252,9 +255,10 @@ def load_trigger(
     allow_pickle: bool = False,
     decision: str = "hazard",
     seed: int = 0,
+    shield: bool = True,
     max_member_bytes: int = DEFAULT_MAX_MEMBER_BYTES,
     max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES,
-) -> LearnedTrigger:
+) -> LearnedTrigger | ShieldedTrigger:
     """Load a trigger saved by :meth:`LearnedTrigger.save`; loading executes no code from the file.
 
     :param path: the trigger file.
@@ -266,6 +270,9 @@ def load_trigger(
         unpickling runs whatever code the file contains.
     :param decision: ``"hazard"``, ``"argmax"`` or ``"sample"`` (see :class:`LearnedTrigger`).
     :param seed: seed of the ``"sample"`` draws.
+    :param shield: a trigger trained behind the shield (``shield_rho`` in its file) comes back
+        behind the same shield (:class:`~etc_gym.agents.shielded.ShieldedTrigger`); False gives
+        the bare learned trigger.
     :param max_member_bytes: largest uncompressed member accepted (checked before decompression).
     :param max_total_bytes: largest uncompressed total accepted.
     :raises TriggerFileError: if the file is missing, corrupt, malformed, holds pickled data
@@ -289,7 +296,12 @@ def load_trigger(
         stats = archive.normalization
         norm = {"obs_mean": stats["mean"], "obs_var": stats["var"], "epsilon": stats["epsilon"], "clip": stats["clip"]}
     metadata = {"source": "sb3", **archive.metadata} if archive.source == "sb3-pickle" else archive.metadata
-    return LearnedTrigger(archive.model, plant, metadata=metadata, decision=decision, seed=seed, **norm)
+    trigger = LearnedTrigger(archive.model, plant, metadata=metadata, decision=decision, seed=seed, **norm)
+    if shield and metadata.get("shield_rho") is not None:
+        from etc_gym.agents.shielded import ShieldedTrigger  # the shield module imports this one
+
+        return ShieldedTrigger(trigger, rho=float(metadata["shield_rho"]))
+    return trigger
 
 
 def convert_trigger(old_path: Path | str, new_path: Path | str) -> Path:
