@@ -1,0 +1,76 @@
+"""RL Zoo hyperparameters: the shipped ppo.yml is the generated one, its keys are what rl_zoo3
+consumes or passes to PPO, its settings make valid envs; optionally a tiny rl_zoo3 train run."""
+
+from __future__ import annotations
+
+import inspect
+import shlex
+import subprocess
+import sys
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import PPO
+from torch import nn
+
+import etc_gym
+from etc_gym.agents.hyperparams import HYPERPARAMS
+from etc_gym.agents.hyperparams.zoo import YAML_PATH, eval_env_kwargs, zoo_commands, zoo_entry, zoo_yaml
+
+ZOO_KEYS = {"n_envs", "n_timesteps", "policy", "normalize", "policy_kwargs", "env_kwargs"}
+"""Keys rl_zoo3's ExperimentManager consumes itself; every other key goes to PPO(...)."""
+
+
+def _shipped() -> dict:
+    yaml = pytest.importorskip("yaml")
+    return yaml.load(YAML_PATH.read_text(), Loader=yaml.UnsafeLoader)  # the zoo's loader
+
+
+def test_shipped_yaml_is_the_generated_one():
+    assert YAML_PATH.read_text() == zoo_yaml(), "run: python -m etc_gym.agents.hyperparams.zoo --write"
+
+
+def test_every_plant_has_an_entry_under_its_train_id():
+    assert set(_shipped()) == set(etc_gym.TRAIN_ENV_IDS)
+    for env_id, plant in etc_gym.TRAIN_PLANT_OF_ID.items():
+        assert _shipped()[env_id] == zoo_entry(HYPERPARAMS[plant])
+
+
+@pytest.mark.parametrize("env_id", list(etc_gym.TRAIN_ENV_IDS))
+def test_entries_are_valid_zoo_and_ppo_settings(env_id):
+    entry = _shipped()[env_id]
+    hp = HYPERPARAMS[etc_gym.TRAIN_PLANT_OF_ID[env_id]]
+    ppo_args = set(inspect.signature(PPO.__init__).parameters)
+    assert set(entry) - ZOO_KEYS <= ppo_args
+    normalize = eval(entry["normalize"])  # as the zoo does
+    assert normalize == {"norm_obs": hp.normalize_observation, "norm_reward": hp.normalize_reward, "clip_obs": 10.0}
+    assert eval(entry["policy_kwargs"], {"nn": nn}) == {"net_arch": list(hp.net_arch), "activation_fn": nn.Tanh}
+    assert entry["n_envs"] == hp.n_envs and entry["n_timesteps"] == hp.total_timesteps
+    # training settings = the id's registered settings; evaluation = the paper's dt and horizon
+    assert entry["env_kwargs"] == {k: v for k, v in gym.spec(env_id).kwargs.items() if k != "plant"}
+    train = gym.make(env_id, **entry["env_kwargs"])
+    paper_id = {p: i for i, p in etc_gym.PLANT_OF_ID.items()}[hp.plant]
+    paper = gym.make(paper_id).unwrapped
+    evaluation = gym.make(env_id, **eval_env_kwargs(hp))
+    assert (evaluation.unwrapped.dt, evaluation.unwrapped.horizon) == (paper.dt, paper.horizon)
+    assert evaluation.spec.max_episode_steps == paper.core.max_steps
+    assert train.spec.max_episode_steps == train.unwrapped.core.max_steps
+
+
+def test_commands_name_the_shipped_file():
+    commands = zoo_commands("example1")
+    assert str(YAML_PATH) in commands["train"] and "--eval-env-kwargs" in commands["train"]
+    assert "--env-kwargs" in commands["enjoy"] and "runpy" in commands["record_video"]
+
+
+@pytest.mark.slow
+def test_tiny_rl_zoo_train_run(tmp_path):
+    pytest.importorskip("rl_zoo3")
+    command = shlex.split(zoo_commands("example1", timesteps=4096)["train"])
+    command[0] = sys.executable
+    command += ["--eval-freq", "4096", "--eval-episodes", "1", "--seed", "0", "--device", "cpu"]
+    command += ["--num-threads", "1", "-f", str(tmp_path / "logs")]
+    out = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Episode length: 8334.00" in out.stdout  # evaluated at the paper's 3 ms / 25 s
+    assert list((tmp_path / "logs").rglob("etc_gym-CenterManifoldExample1-Train-v0.zip"))
