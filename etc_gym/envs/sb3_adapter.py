@@ -170,8 +170,9 @@ def make_sb3_vec_env(
     """An SB3 ``VecEnv`` of ``num_envs`` batched episodes of one plant.
 
     :param plant: a :class:`~etc_gym.plants.numeric.Plant`, a plant name, or a registered
-        Gymnasium id of etc-gym (``"etc_gym/CenterManifoldExample1-v0"``, with or without the
-        ``"etc_gym:"`` prefix; the id's own kwargs apply, ``env_kwargs`` override them).
+        Gymnasium id of etc-gym (``"etc_gym:etc_gym/CenterManifoldExample1-v0"``, the form that
+        works in every process, or the plain id; the id's own kwargs apply, ``env_kwargs``
+        override them).
     :param num_envs: number of parallel episodes.
     :param seed: if given, sub-env ``i`` is seeded with ``seed + i`` at the first ``reset()``.
     :param info_keys: step-info keys copied into every sub-env's info dict (see
