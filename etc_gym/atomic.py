@@ -2,17 +2,49 @@
 
 Every result, checkpoint, trigger, cache entry and plot of etc-gym is written through these
 functions: the data goes to a temporary file in the same folder, which then replaces the target
-with :func:`os.replace` (atomic on POSIX and Windows).
+with :func:`os.replace` (atomic on POSIX and Windows).  :func:`check_output_folder` refuses, before
+any work, an output folder that could not be written.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savefig"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savefig", "check_output_folder", "OutputFolderError"]
+
+
+class OutputFolderError(ValueError):
+    """An output folder that is a file, or cannot be created or written."""
+
+
+def check_output_folder(path: Path, option: str = "--out") -> None:
+    """Refuse, before any work, an output folder that is a file or cannot be created or written.
+
+    Creates nothing: a folder that does not exist yet is probed by a temporary folder in its
+    nearest existing parent, removed at once.
+
+    :raises OutputFolderError: with the reason (a ``ValueError``: the command line's ``error: ...``, exit 2).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputFolderError(f"{option} {path} is an existing file, not a folder")
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise OutputFolderError(f"{option} {path} cannot be a folder: {existing} is a file")
+    try:
+        if existing == path:
+            with tempfile.TemporaryFile(dir=path):
+                pass
+        else:
+            shutil.rmtree(tempfile.mkdtemp(prefix=".etc-gym-probe-", dir=existing))
+    except OSError as exc:
+        raise OutputFolderError(f"{option} {path} is not writable ({exc.strerror or exc})") from exc
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

@@ -25,9 +25,7 @@ is only for files you trust: unpickling runs whatever code the file carries.  Ev
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +40,7 @@ from etc_gym.agents import (
     train_trigger,
 )
 from etc_gym.agents.training import comparison_initial_states
+from etc_gym.atomic import check_output_folder
 from etc_gym.evaluation import evaluate
 from etc_gym.experiments import reproduce, sweep
 from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
@@ -61,33 +60,7 @@ ALLOW_PICKLE_HELP = (
 
 
 class UsageError(ValueError):
-    """A bad command line (an output folder that is a file or not writable, ...): ``error: ...``, exit 2."""
-
-
-def check_output_folder(path: Path, option: str = "--out") -> None:
-    """Refuse, before any work, an output folder that is a file or cannot be created or written.
-
-    Creates nothing: a folder that does not exist yet is probed by a temporary folder in its
-    nearest existing parent, removed at once.
-
-    :raises UsageError: with the reason.
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{option} {path} is an existing file, not a folder")
-    existing = path
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UsageError(f"{option} {path} cannot be a folder: {existing} is a file")
-    try:
-        if existing == path:
-            with tempfile.TemporaryFile(dir=path):
-                pass
-        else:
-            shutil.rmtree(tempfile.mkdtemp(prefix=".etc-gym-probe-", dir=existing))
-    except OSError as exc:
-        raise UsageError(f"{option} {path} is not writable ({exc.strerror or exc})") from exc
+    """A bad command line (a model that is a folder, an existing output file, ...): ``error: ...``, exit 2."""
 
 
 @dataclass

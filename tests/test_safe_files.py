@@ -510,6 +510,8 @@ def test_output_folder_errors_before_any_work(tmp_path, safe_trigger, cli):
     assert_user_error(cli("evaluate", "--model", str(tmp_path)), "is a folder")
     assert_user_error(cli("train", "--out", str(a_file), "--timesteps", "64"), "existing file")
     assert_user_error(cli("train", "--out", str(a_file / "sub"), "--timesteps", "64"), "is a file")
+    sweep = ("sweep", "--rules", "sigma_sf", "--sigma-factors", "1", "--update-cost-factors", "--no-progress")
+    assert_user_error(cli(*sweep, "--out", str(a_file)), "existing file")
     assert a_file.read_text() == "x"
 
 

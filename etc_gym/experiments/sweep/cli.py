@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym import baselines
+from etc_gym.atomic import OutputFolderError, check_output_folder
 from etc_gym.experiments.sweep.backends import run_trials
 from etc_gym.experiments.sweep.grid import expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
@@ -116,6 +117,12 @@ def run_sweep(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out_dir = Path(args.out)
+    if not args.dry_run:
+        try:
+            check_output_folder(out_dir)
+        except OutputFolderError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     print(f"sweep: {len(trials)} trials -> {out_dir.resolve()} (backend {args.backend})")
     if args.dry_run:
         for trial in trials:
