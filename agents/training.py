@@ -209,6 +209,7 @@ def train_trigger(
     hyperparams: PPOHyperparams | None = None,
     verbose: int = 0,
     callback: Any = None,
+    shield_rho: float | None = None,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
@@ -229,7 +230,10 @@ def train_trigger(
     :param hyperparams: use these instead of the plant's file (overrides above still apply).
     :param verbose: SB3 verbosity.
     :param callback: an extra SB3 callback.
-    :raises ValueError: unknown plant or bad settings.
+    :param shield_rho: train behind the shield with this ``rho`` in ``[0, 1)`` (hyperparameters'
+        ``shield_rho`` if None; see :class:`~etc_gym.agents.shielded.ShieldedVecEnv`); the saved
+        trigger records it and loads shielded.
+    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``).
     :raises ResumeError: ``resume`` without a usable checkpoint.
     """
     if not isinstance(plant, Plant):
@@ -248,7 +252,7 @@ def train_trigger(
                 f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
             )
         hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
-        changed = {"update_cost": update_cost, "n_envs": n_envs}
+        changed = {"update_cost": update_cost, "n_envs": n_envs, "shield_rho": shield_rho}
         for name, value in changed.items():
             if value is not None and value != getattr(hp, name):
                 raise ResumeError(
@@ -261,7 +265,7 @@ def train_trigger(
         state.sessions += 1
     else:
         hp = (hyperparams or hyperparams_for(plant)).with_overrides(
-            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs
+            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs, shield_rho=shield_rho
         )
         if hp.plant != plant.name:
             raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")

@@ -379,9 +379,9 @@ def test_shield_rho_trains_shielded_and_loads_shielded(tmp_path):
         checkpoint_freq=512,
         eval_horizon=1.0,
         n_validation_states=2,
-        shield_rho=0.0,
     )
-    result = train_trigger(EX1, out_dir=tmp_path, hyperparams=hp, seed=0, progress_bar=False)
+    result = train_trigger(EX1, out_dir=tmp_path, hyperparams=hp, seed=0, progress_bar=False, shield_rho=0.0)
+    assert result.hyperparams is not None and result.hyperparams.shield_rho == 0.0
     trigger = result.trigger()
     assert isinstance(trigger, ShieldedTrigger) and trigger.rho == 0.0
     assert isinstance(load_trigger(result.best_path, shield=False), LearnedTrigger)
