@@ -210,6 +210,7 @@ def train_trigger(
     verbose: int = 0,
     callback: Any = None,
     allow_pickle: bool = False,
+    shield_rho: float | None = None,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
@@ -235,7 +236,10 @@ def train_trigger(
     :param callback: an extra SB3 callback.
     :param allow_pickle: with ``resume``, also accept a checkpoint of the old format (SB3
         ``model.zip`` inside, which is unpickled): **only for run folders you trust**.
-    :raises ValueError: unknown plant or bad settings.
+    :param shield_rho: train behind the shield with this ``rho`` in ``[0, 1)`` (hyperparameters'
+        ``shield_rho`` if None; see :class:`~etc_gym.agents.shielded.ShieldedVecEnv`); the saved
+        trigger records it and loads shielded.
+    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``).
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
 
@@ -262,6 +266,7 @@ def train_trigger(
             verbose=verbose,
             callback=callback,
             allow_pickle=allow_pickle,
+            shield_rho=shield_rho,
         )
 
 
@@ -279,6 +284,7 @@ def _train_locked(
     verbose: int = 0,
     callback: Any = None,
     allow_pickle: bool = False,
+    shield_rho: float | None = None,
 ) -> TrainResult:
     """:func:`train_trigger` once the run folder is locked."""
     if not isinstance(plant, Plant):
@@ -297,7 +303,7 @@ def _train_locked(
                 f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
             )
         hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
-        changed = {"update_cost": update_cost, "n_envs": n_envs}
+        changed = {"update_cost": update_cost, "n_envs": n_envs, "shield_rho": shield_rho}
         for name, value in changed.items():
             if value is not None and value != getattr(hp, name):
                 raise ResumeError(
@@ -310,7 +316,7 @@ def _train_locked(
         state.sessions += 1
     else:
         hp = (hyperparams or hyperparams_for(plant)).with_overrides(
-            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs
+            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs, shield_rho=shield_rho
         )
         if hp.plant != plant.name:
             raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
