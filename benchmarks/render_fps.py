@@ -5,7 +5,8 @@
 Each plant runs under the paper's rule (``sigma_sf``; MIP: an update every 10th check instant)
 through ``gymnasium.make(id, render_mode="rgb_array")``; after a 2 s warm-up a frame is drawn
 every 1/30 s of simulated time, as a video recorder at ``render_fps`` would.  Reported: frames
-per second of ``env.render()`` alone (wall clock) and the frame shapes.  With ``--png-dir`` the
+per second of ``env.render()`` alone (wall clock, and per CPU-second for a shared machine) and the
+frame shapes.  With ``--png-dir`` the
 last frame of each plant is saved as ``render_<plant>.png`` (the README's pictures).
 """
 
@@ -47,15 +48,17 @@ def main(argv: list[str] | None = None) -> None:
         advance(int(round(2.0 / u.dt)))
         env.render()  # first frame: figure, fonts, layout
         per_frame = max(1, int(round(1.0 / (env.metadata["render_fps"] * u.dt))))
-        shapes, spent = set(), 0.0
+        shapes, spent, cpu = set(), 0.0, 0.0
         for _ in range(args.frames):
             advance(per_frame)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             frame = env.render()
             spent += time.perf_counter() - t0
+            cpu += time.process_time() - c0
             shapes.add(frame.shape)
         print(
-            f"{env_id:<40} {args.frames / spent:7.1f} frames/s ({1e3 * spent / args.frames:5.1f} ms/frame), shapes {sorted(shapes)}"
+            f"{env_id:<40} {args.frames / spent:7.1f} frames/s wall ({1e3 * spent / args.frames:5.1f} ms/frame), "
+            f"{args.frames / cpu:7.1f} per CPU-second, shapes {sorted(shapes)}"
         )
         if args.png_dir:
             os.makedirs(args.png_dir, exist_ok=True)
