@@ -30,8 +30,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from etc_gym import baselines
 from etc_gym.agents import (
+    LearnedTrigger,
     ResumeError,
     TriggerFileError,
     convert_trigger,
@@ -39,10 +42,12 @@ from etc_gym.agents import (
     load_trigger,
     train_trigger,
 )
+from etc_gym.agents.shielded import ShieldedTrigger, shielded
 from etc_gym.agents.training import comparison_initial_states
 from etc_gym.atomic import check_output_folder
 from etc_gym.evaluation import evaluate
 from etc_gym.experiments import reproduce, sweep
+from etc_gym.experiments.certified import analytic_frontier, certified_comparison
 from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
 from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
 from etc_gym.locks import FolderLockedError
@@ -85,6 +90,10 @@ class Args:
     """write TensorBoard logs (if tensorboard is installed)"""
     sweep_baselines: bool = True
     """add the paper's rule over sigma and time-triggered control over periods to the Pareto plot"""
+    certified: bool = True
+    """print the certified comparison (shield, greedy and dynamic rules, certified period)"""
+    shield_rho: float | None = None
+    """train behind the shield with this rho (default: unshielded training)"""
     progress: bool = True
     """show progress bars"""
     allow_pickle: bool = False
@@ -108,6 +117,12 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     parser.add_argument("--tensorboard", action="store_true", help="TensorBoard logs (needs tensorboard)")
     parser.add_argument("--no-sweep", dest="sweep_baselines", action="store_false", help="no sigma/period sweep")
+    parser.add_argument(
+        "--no-certified", dest="certified", action="store_false", help="no certified comparison (shield, frontier)"
+    )
+    parser.add_argument(
+        "--shield-rho", type=float, default=None, help="train behind the shield with this rho in [0, 1)"
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument(
         "--allow-pickle",
@@ -124,7 +139,13 @@ def run_folder(args: Args) -> Path:
 
 
 def compare_and_report(
-    trigger: Trigger, plant: Plant, out_dir: Path, n_test_states: int, sweep: bool, progress: bool
+    trigger: Trigger,
+    plant: Plant,
+    out_dir: Path,
+    n_test_states: int,
+    sweep: bool,
+    progress: bool,
+    certified: bool = True,
 ) -> None:
     """Evaluate the trigger and every analytic rule on the test states; print and write the results."""
     states = comparison_initial_states(plant, n_test_states)
@@ -158,6 +179,24 @@ def compare_and_report(
     plot_pareto(out_dir / "pareto.png", plant.name, points, series, failed)
     plot_trajectories(out_dir / "trajectories.png", plant, comparison.results, ("ppo", PAPER_RULE))
     print(f"wrote {paths['json']}, {paths['csv']}, {out_dir / 'pareto.png'}, {out_dir / 'trajectories.png'}")
+    if certified:
+        certified_report(trigger, plant, out_dir, states, progress)
+
+
+def certified_report(trigger: Trigger, plant: Plant, out_dir: Path, states: np.ndarray, progress: bool) -> None:
+    """The certified comparison (rho = 0): the learned trigger bare and behind the shield, beside the
+    analytic certified frontier; printed, written as JSON and drawn (updates against D)."""
+    learned = trigger.trigger if isinstance(trigger, ShieldedTrigger) else trigger  # the network's own decisions
+    triggers: dict[str, Trigger] = {"ppo (no shield)": learned}
+    if isinstance(learned, LearnedTrigger):
+        triggers["ppo + shield (rho=0)"] = shielded(learned, rho=0.0)
+    triggers.update(analytic_frontier(plant, states, rho=0.0))
+    comparison = certified_comparison(triggers, plant, states, rho=0.0, progress=progress)
+    print()
+    print(comparison.table(focus="ppo + shield (rho=0)"))
+    path = comparison.write(out_dir)
+    comparison.plot(out_dir / "certified.png")
+    print(f"wrote {path}, {out_dir / 'certified.png'}")
 
 
 def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
@@ -179,6 +218,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         progress_bar=args.progress,
         tensorboard=args.tensorboard,
         allow_pickle=args.allow_pickle,
+        shield_rho=args.shield_rho,
     )
     if result.interrupted:
         print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")
@@ -189,8 +229,9 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     )
     if result.curve:
         plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
+    trigger = result.trigger(best=True, plant=plant)
     compare_and_report(
-        result.trigger(best=True, plant=plant), plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress
+        trigger, plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress, certified=args.certified
     )
     return 0
 
@@ -207,6 +248,9 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     parser.add_argument("--plant", default=None, help="plant to evaluate on (default: the one it was trained for)")
     parser.add_argument("--out", default=None, help="output folder (default: <model folder>/evaluation)")
     parser.add_argument("--no-sweep", dest="sweep", action="store_false", help="no sigma/period sweep")
+    parser.add_argument(
+        "--no-certified", dest="certified", action="store_false", help="no certified comparison (shield, frontier)"
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument("--allow-pickle", action="store_true", help=ALLOW_PICKLE_HELP)
     args = parser.parse_args(argv)
@@ -219,7 +263,7 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     trigger = load_trigger(model, plant=plant, allow_pickle=args.allow_pickle)
     plant = trigger.plant
     n_test = hyperparams_for(plant).n_test_states
-    compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress)
+    compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress, certified=args.certified)
     return 0
 
 

@@ -1,0 +1,201 @@
+"""The certified comparison: learned and analytic triggers on updates, deviation and breaches, with intervals.
+
+Every trigger runs from the same starts at the plant's check period and horizon, through
+:func:`etc_gym.evaluation.certificate.evaluate_certified` (the certificate of
+:mod:`etc_gym.baselines.certified` with ``rho``).  Per trigger: updates per episode, the
+deviation ``D = int |x - x_cont|^2 / int |x_cont|^2`` from the continuous controller's trajectory,
+``J / J_always`` (means over the starts with seeded 95 % bootstrap intervals,
+:func:`etc_gym.evaluation.statistics.mean_ci`), avoidable and unavoidable breaches (summed over
+the starts) and failures.  A trigger "beats" another only where their intervals separate
+(:func:`etc_gym.evaluation.statistics.beats`); the table marks it.
+
+The analytic frontier (:func:`analytic_frontier`): the greedy certified rule (the shield around
+"never update"), dynamic event triggering on the paper's threshold, the paper's rule at its sigma,
+and time-triggered control at the longest period with no avoidable breach from these starts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+from etc_gym.atomic import atomic_savefig, atomic_write_text
+from etc_gym.baselines import make_rule
+from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
+from etc_gym.evaluation.results import EvaluationResult, jsonable
+from etc_gym.evaluation.statistics import Interval, beats, mean_ci
+from etc_gym.plants.numeric import Plant
+from etc_gym.protocols import Trigger
+
+__all__ = ["CertifiedRow", "CertifiedComparison", "analytic_frontier", "certified_comparison"]
+
+DYNAMIC_DEFAULT = (0.01, 1.0)
+"""``(lam, theta)`` of the dynamic rule in the frontier (the sparsest of those measured on Examples 1 and 2)."""
+
+
+@dataclass
+class CertifiedRow:
+    """One trigger of a certified comparison (means and 95 % intervals over the starts)."""
+
+    name: str
+    policy: dict[str, Any]
+    updates: Interval
+    deviation: Interval
+    cost_ratio: Interval
+    breaches_avoidable: int
+    breaches_unavoidable: int
+    failures: int
+    episodes: int
+
+
+def _row(name: str, result: EvaluationResult, seed: int) -> CertifiedRow:
+    eps = result.episodes
+    agg = result.aggregate
+    return CertifiedRow(
+        name=name,
+        policy=result.policy,
+        updates=mean_ci([e.updates for e in eps], seed=seed),
+        deviation=mean_ci([e.deviation for e in eps], seed=seed),
+        cost_ratio=mean_ci([e.cost_ratio for e in eps], seed=seed),
+        breaches_avoidable=int(agg["breaches_avoidable"]),
+        breaches_unavoidable=int(agg["breaches_unavoidable"]),
+        failures=int(agg["failures"]),
+        episodes=len(eps),
+    )
+
+
+@dataclass
+class CertifiedComparison:
+    """Rows of a certified comparison and the evaluations behind them."""
+
+    plant: str
+    rho: float
+    dt: float
+    horizon: float
+    rows: list[CertifiedRow]
+    results: dict[str, EvaluationResult]
+
+    def table(self, focus: str | None = None) -> str:
+        """A printable table; with ``focus``, a column says where that trigger beats (+) or loses
+        to (-) each other trigger on updates / D (only where the 95 % intervals separate)."""
+        lines = [
+            f"{self.plant}: certified comparison, rho = {self.rho:g}, {self.rows[0].episodes} starts, "
+            f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals)",
+            f"{'trigger':<28} {'updates':>26} {'D':>30} {'J/J_always':>26} {'avoid.':>7} {'unavoid.':>8} {'fail':>5}"
+            + ("  vs " + focus + " (upd/D)" if focus else ""),
+        ]
+        base = next((r for r in self.rows if r.name == focus), None)
+        for row in self.rows:
+            mark = ""
+            if base is not None and row is not base:
+                mark = "  " + "/".join(_verdict(base, row, key) for key in ("updates", "deviation"))
+            lines.append(
+                f"{row.name:<28} {_fmt(row.updates, '.1f'):>26} {_fmt(row.deviation, '.3g'):>30} "
+                f"{_fmt(row.cost_ratio, '.4f'):>26} {row.breaches_avoidable:>7d} {row.breaches_unavoidable:>8d} "
+                f"{row.failures:>2d}/{row.episodes}{mark}"
+            )
+        if base is not None:
+            lines.append(f"(+: {focus} is lower with separated intervals; -: higher; =: the intervals overlap)")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data: settings and rows (intervals as mean, low, high)."""
+        rows = []
+        for row in self.rows:
+            data = asdict(row)
+            for key in ("updates", "deviation", "cost_ratio"):
+                data[key] = getattr(row, key).to_dict()
+            rows.append(data)
+        return jsonable({"plant": self.plant, "rho": self.rho, "dt": self.dt, "horizon": self.horizon, "rows": rows})
+
+    def write(self, out_dir: Path | str, stem: str = "certified") -> Path:
+        """Write ``<stem>.json`` atomically; returns its path."""
+        return atomic_write_text(Path(out_dir) / f"{stem}.json", json.dumps(self.to_dict(), indent=1))
+
+    def plot(self, path: Path | str) -> Path:
+        """Updates per episode against ``D`` (both log scale), with 95 % intervals; triggers with
+        avoidable breaches drawn as crosses."""
+        fig = Figure(figsize=(7, 4.8))
+        ax = fig.subplots()
+        for row in self.rows:
+            u, d = row.updates, row.deviation
+            if not (math.isfinite(u.mean) and math.isfinite(d.mean)) or d.mean <= 0:
+                continue
+            marker = "x" if row.breaches_avoidable else ("*" if row.name.startswith("ppo") else "o")
+            ax.errorbar(
+                [u.mean],
+                [d.mean],
+                xerr=[[u.mean - u.low], [u.high - u.mean]],
+                yerr=[[d.mean - d.low], [d.high - d.mean]],
+                fmt=marker,
+                ms=9 if marker == "*" else 6,
+                capsize=2,
+                label=row.name,
+            )
+        ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
+        ax.set_title(f"{self.plant}: certified comparison (x: avoidable breaches; bars: 95 % intervals)", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        return atomic_savefig(fig, path, dpi=120)
+
+
+def _fmt(interval: Interval, spec: str) -> str:
+    if not math.isfinite(interval.mean):
+        return "-"
+    return f"{interval.mean:{spec}} [{interval.low:{spec}}, {interval.high:{spec}}]"
+
+
+def _verdict(base: CertifiedRow, other: CertifiedRow, key: str) -> str:
+    a, b = getattr(base, key), getattr(other, key)
+    if beats(a, b):
+        return "+"
+    if beats(b, a):
+        return "-"
+    return "="
+
+
+def analytic_frontier(
+    plant: Plant,
+    initial_states: np.ndarray,
+    rho: float = 0.0,
+    dynamic: tuple[float, float] = DYNAMIC_DEFAULT,
+    period_search: bool = True,
+) -> dict[str, Trigger]:
+    """The certified analytic baselines for ``plant`` from ``initial_states`` (see the module docstring)."""
+    lam, theta = dynamic
+    frontier: dict[str, Trigger] = {
+        f"greedy_certified (rho={rho:g})": make_rule("greedy_certified", plant, rho=rho),
+        f"dynamic_sigma_sf ({lam:g}, {theta:g})": make_rule("dynamic_sigma_sf", plant, lam=lam, theta=theta),
+        "sigma_sf (paper's sigma)": make_rule("sigma_sf", plant),
+    }
+    if period_search:
+        found = longest_certified_period(plant, initial_states, rho=rho)
+        if found.k > 0:
+            frontier[f"time_triggered @ {found.period * 1e3:g} ms (certified)"] = make_rule(
+                "time_triggered", plant, period=found.period
+            )
+    return frontier
+
+
+def certified_comparison(
+    triggers: dict[str, Trigger],
+    plant: Plant,
+    initial_states: np.ndarray,
+    rho: float = 0.0,
+    seed: int = 0,
+    progress: bool = False,
+) -> CertifiedComparison:
+    """Evaluate every trigger from the same starts with the certificate ``rho``; one row each."""
+    results: dict[str, EvaluationResult] = {}
+    for name, trigger in tqdm(triggers.items(), desc=f"certified ({plant.name})", disable=not progress, leave=False):
+        results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
+    first = next(iter(results.values()))
+    rows = [_row(name, result, seed) for name, result in results.items()]
+    return CertifiedComparison(plant.name, float(rho), first.dt, first.horizon, rows, results)
