@@ -65,6 +65,11 @@ def _row(name: str, result: Any, rho: float, seconds: float, seed: int) -> dict[
         "breaches_unavoidable": result.aggregate["breaches_unavoidable"],
         "failures": result.aggregate["failures"],
         "episodes": len(eps),
+        "samples": {
+            "updates": [e.updates for e in eps],
+            "deviation": [e.deviation for e in eps],
+            "cost_ratio": [e.cost_ratio for e in eps],
+        },
         "seconds": round(seconds, 1),
     }
 
@@ -76,7 +81,7 @@ def _fmt(ci: dict[str, float], digits: str = ".4g") -> str:
 
 
 def table(plant: str, rows: list[dict[str, Any]], n_starts: int) -> str:
-    from etc_gym.evaluation.statistics import Interval, beats
+    from etc_gym.evaluation.statistics import Interval, beats, beats_paired
 
     lines = [
         f"{plant}: {n_starts} starts (reference set + held-out draws); means [95 % bootstrap CI over starts]",
@@ -101,6 +106,20 @@ def table(plant: str, rows: list[dict[str, Any]], n_starts: int) -> str:
             if beats(iv(a["updates"]), iv(b["updates"])) and beats(iv(a["deviation"]), iv(b["deviation"])):
                 notes.append(f"{a['trigger']} beats {b['trigger']} on updates and on D (intervals separate)")
     lines.append("dominance (both axes, separated intervals): " + ("; ".join(notes) if notes else "none"))
+    paired = []
+    for a in rows:
+        for b in rows:
+            sa, sb = a["samples"], b["samples"]
+            if (
+                a is not b
+                and beats_paired(sa["updates"], sb["updates"])
+                and beats_paired(sa["deviation"], sb["deviation"])
+            ):
+                paired.append(f"{a['trigger']} < {b['trigger']}")
+    lines.append(
+        "dominance (both axes, paired over the same starts, CI of the mean difference excludes 0): "
+        + ("; ".join(paired) if paired else "none")
+    )
     return "\n".join(lines)
 
 

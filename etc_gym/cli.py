@@ -61,6 +61,8 @@ class Args:
     """add the paper's rule over sigma and time-triggered control over periods to the Pareto plot"""
     progress: bool = True
     """show progress bars"""
+    shield_rho: float | None = None
+    """train behind the shield with this rho in [0, 1) (None: unshielded)"""
 
 
 def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
@@ -81,6 +83,12 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser.add_argument("--tensorboard", action="store_true", help="TensorBoard logs (needs tensorboard)")
     parser.add_argument("--no-sweep", dest="sweep_baselines", action="store_false", help="no sigma/period sweep")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    parser.add_argument(
+        "--shield-rho",
+        type=float,
+        default=None,
+        help="train behind the shield: V(t+dt) <= V(t) - rho (V(t) - V_cont(t+dt)), rho in [0, 1)",
+    )
     return Args(**vars(parser.parse_args(argv)))
 
 
@@ -143,6 +151,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         resume=args.resume,
         progress_bar=args.progress,
         tensorboard=args.tensorboard,
+        shield_rho=args.shield_rho,
     )
     if result.interrupted:
         print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")

@@ -15,12 +15,14 @@ from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.integrator import integrate_held
 from etc_gym.evaluation import (
     beats,
+    beats_paired,
     evaluate,
     evaluate_certified,
     evaluate_exact,
     longest_certified_period,
     mean_ci,
     monitoring_kind,
+    paired_difference_ci,
     separated,
 )
 from etc_gym.plants import get_plant
@@ -331,6 +333,14 @@ def test_bootstrap_intervals_on_known_samples():
     assert not separated(ci, c) and not beats(ci, c) and not beats(c, ci)
     with pytest.raises(ValueError, match="confidence"):
         mean_ci(a, confidence=1.0)
+    # paired: a shift of 0.05 on the same samples is invisible to separated() but not to the paired test
+    shifted = a + 0.05 + rng.normal(0, 0.01, 40)
+    assert not separated(ci, mean_ci(shifted, seed=0))
+    assert beats_paired(a, shifted) and not beats_paired(shifted, a)
+    d = paired_difference_ci(shifted, a)
+    assert d.low < 0.05 < d.high
+    with pytest.raises(ValueError, match="same length"):
+        paired_difference_ci(a, a[:3])
 
 
 # -- shielded training -----------------------------------------------------------------------------------

@@ -24,13 +24,22 @@ from etc_gym.evaluation.metrics import (
 )
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate, policy_description, policy_plant, resolve_initial_states
-from etc_gym.evaluation.statistics import Interval, beats, mean_ci, separated
+from etc_gym.evaluation.statistics import (
+    Interval,
+    beats,
+    beats_paired,
+    mean_ci,
+    paired_difference_ci,
+    separated,
+)
 
 __all__ = [
     "ZENO_MIN_RUN",
     "CertifiedPeriod",
     "Interval",
     "beats",
+    "beats_paired",
+    "paired_difference_ci",
     "evaluate_certified",
     "longest_certified_period",
     "mean_ci",

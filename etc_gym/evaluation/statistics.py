@@ -4,6 +4,8 @@
 (:func:`scipy.stats.bootstrap`, seeded, so every table is reproducible); :func:`separated` says
 whether two intervals do not overlap.  A trigger *beats* another on a measure only where the
 intervals separate (:func:`beats`); overlapping intervals are a tie, whatever the means say.
+Where both triggers ran from the same starts, :func:`paired_difference_ci` (the interval of the
+mean per-start difference) and :func:`beats_paired` are the sharper test.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Interval", "beats", "mean_ci", "separated"]
+__all__ = ["Interval", "beats", "beats_paired", "mean_ci", "paired_difference_ci", "separated"]
 
 
 @dataclass(frozen=True)
@@ -93,3 +95,31 @@ def beats(a: Interval, b: Interval, lower_is_better: bool = True) -> bool:
     if not separated(a, b):
         return False
     return a.high < b.low if lower_is_better else a.low > b.high
+
+
+def paired_difference_ci(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, confidence: float = 0.95, seed: int = 0
+) -> Interval:
+    """Mean of ``a - b`` over paired samples (the same starts) with its bootstrap interval.
+
+    :raises ValueError: samples of different lengths.
+    """
+    a_arr, b_arr = np.asarray(a, dtype=float).ravel(), np.asarray(b, dtype=float).ravel()
+    if a_arr.shape != b_arr.shape:
+        raise ValueError(f"paired samples must have the same length, got {a_arr.size} and {b_arr.size}")
+    return mean_ci(a_arr - b_arr, confidence=confidence, seed=seed)
+
+
+def beats_paired(
+    a: Sequence[float] | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    lower_is_better: bool = True,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> bool:
+    """``a`` beats ``b`` on paired samples: the interval of the mean difference excludes 0 on the
+    better side."""
+    diff = paired_difference_ci(a, b, confidence, seed)
+    if not math.isfinite(diff.mean):
+        return False
+    return diff.high < 0 if lower_is_better else diff.low > 0
