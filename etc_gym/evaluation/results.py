@@ -48,6 +48,7 @@ _TABLE_COLUMNS = (
     ("failed", "failed", "{:>6}"),
     ("cost", "J", "{:>10.4g}"),
     ("cost_ratio", "J/J_always", "{:>10.4f}"),
+    ("deviation", "D", "{:>9.3g}"),
     ("final_norm", "|x(T)|", "{:>10.3e}"),
 )
 
@@ -110,6 +111,7 @@ class EvaluationResult:
         agg["failed"] = f"{agg['failures']}/{agg['episodes']}"
         agg["cost"] = agg.get("cost_mean")
         agg["cost_ratio"] = agg.get("cost_ratio_mean")
+        agg["deviation"] = agg.get("deviation_mean")
         agg["final_norm"] = agg.get("final_norm_max")
         lines.append(row(agg))
         return "\n".join(lines)
@@ -154,6 +156,7 @@ class EvaluationResult:
             "failed": self.aggregate.get("failures"),
             "cost": self.aggregate.get("cost_mean"),
             "cost_ratio": self.aggregate.get("cost_ratio_mean"),
+            "deviation": self.aggregate.get("deviation_mean"),
             "final_norm": self.aggregate.get("final_norm_max"),
             "updates": self.aggregate.get("updates"),
         }
