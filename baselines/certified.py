@@ -489,15 +489,7 @@ class DynamicSigmaSF(TriggeringRule):
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
-        obs = np.asarray(observation)
-        d = self.codec.dim
-        if obs.ndim not in (1, 2) or obs.shape[-1] != d:
-            raise ValueError(
-                f"{self.name}: observation for plant {self.plant.name!r} must have shape ({d},) or (B, {d}), "
-                f"got {obs.shape}"
-            )
-        single = obs.ndim == 1
-        decoded = self.codec.decode(obs.reshape(-1, d))
+        decoded, single = self.decode_observation(observation)
         actions, new_state = self.step(decoded.state, decoded.held_state, state, episode_start)
         return (actions[0] if single else actions), new_state
 

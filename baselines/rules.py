@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
-from etc_gym.envs.observation import ObservationCodec
+from etc_gym.envs.observation import DecodedObservation, ObservationCodec
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -127,6 +127,17 @@ class TriggeringRule:
         :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)`` with
             the plant's ``d = 2 n + 4``.
         """
+        decoded, single = self.decode_observation(observation)
+        g = self.trigger_function(decoded.state, decoded.held_state, decoded.time_since_update)
+        actions = (g >= 0).astype(np.int64)
+        return (actions[0] if single else actions), state
+
+    def decode_observation(self, observation: np.ndarray) -> tuple[DecodedObservation, bool]:
+        """The physical content of one observation ``(d,)`` or a batch ``(B, d)`` (as a batch), and
+        whether it was a single one.
+
+        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
+        """
         obs = np.asarray(observation)
         d = self.codec.dim
         if obs.ndim not in (1, 2) or obs.shape[-1] != d:
@@ -134,11 +145,7 @@ class TriggeringRule:
                 f"{self.name}: observation for plant {self.plant.name!r} must have shape ({d},) or (B, {d}), "
                 f"got {obs.shape}"
             )
-        single = obs.ndim == 1
-        decoded = self.codec.decode(obs.reshape(-1, d))
-        g = self.trigger_function(decoded.state, decoded.held_state, decoded.time_since_update)
-        actions = (g >= 0).astype(np.int64)
-        return (actions[0] if single else actions), state
+        return self.codec.decode(obs.reshape(-1, d)), obs.ndim == 1
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self.describe().items() if k != "rule")
