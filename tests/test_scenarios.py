@@ -174,3 +174,44 @@ def test_named_scenarios_run_on_every_plant(name):
     with pytest.raises(ValueError, match="declares no parameters"):
         named_scenario("mismatched", get_plant("example1"))
     assert named_scenario("mismatched", get_plant("mip")).mismatch["b1"] == 1.1
+
+
+def test_the_ultimate_bound_is_the_largest_norm_of_the_last_quarter():
+    from etc_gym.baselines import make_rule
+    from etc_gym.evaluation import evaluate
+
+    rule = make_rule("sigma_sf", get_plant("example1"))
+    result = evaluate(rule, "paper", config=EnvConfig(horizon=2.0), record_trajectory=True, reference=False)
+    late_from = int(np.ceil(0.75 * round(2.0 / 0.003)))
+    for ep, rec in zip(result.episodes, result.records):
+        states = rec.trajectory["state"][late_from:]  # check instants k >= late_from (row k: x(t_k))
+        assert ep.ultimate_bound == pytest.approx(np.max(np.linalg.norm(states, axis=-1)), rel=1e-12)
+
+
+def test_the_deviation_under_a_disturbance_is_measured_against_the_disturbed_continuous_controller():
+    """Always-update differs from the continuous controller under the same disturbance only by the
+    zero-order hold (D tiny); never-update does not follow it at all."""
+    from etc_gym.baselines import make_rule
+    from etc_gym.evaluation.scenarios import evaluate_scenarios
+
+    plant = get_plant("example1")
+    disturbed = Scenario("disturbed", "piecewise_constant", 0.05, 2.0)
+    config = EnvConfig(horizon=2.0)
+    always = evaluate_scenarios(make_rule("always", plant), ["nominal", disturbed], "paper", config=config)
+    never = evaluate_scenarios(make_rule("never", plant), ["nominal", disturbed], "paper", config=config)
+    assert always[1].scenario == "disturbed" and always[1].deviation.mean < 1e-5
+    assert never[1].deviation.mean > 100 * always[1].deviation.mean
+
+
+def test_the_disturbance_realisation_does_not_depend_on_the_actions():
+    """Two policies from the same seed see the same disturbance sequence (separate streams)."""
+    plant = get_plant("example1")
+    core = EventTriggeredCore(
+        plant, EnvConfig(scenario=Scenario(disturbance="band_limited", disturbance_amplitude=0.1, loss_probability=0.5))
+    )
+    seqs = []
+    for pattern in (np.ones(3, dtype=np.int64), np.zeros(3, dtype=np.int64)):
+        batch = core.initial_batch(plant.initial_set("paper")[:3], [np.random.default_rng(i) for i in range(3)])
+        seqs.append(np.array([core.step(batch, pattern).info["disturbance"] for _ in range(20)]))
+    np.testing.assert_array_equal(seqs[0], seqs[1])
+    assert np.std(seqs[0]) > 0

@@ -19,6 +19,8 @@ Definitions (per episode in :class:`EpisodeMetrics`; pooled by :func:`aggregate_
   always-update run from the same initial state (NaN without a reference; a failed episode's
   ``J`` covers only its shorter duration).
 * ``final_norm`` = ``|x(T)|`` (at the failure instant for a failed episode).
+* ``ultimate_bound``: the empirical ultimate bound, the largest ``|x|`` at the check instants of
+  the last quarter of the horizon (NaN for an episode that ended before it; check instants only).
 * ``deviation`` ``D = int |x - x_cont|^2 dt / int |x_cont|^2 dt``: the distance from the
   continuous-control trajectory ``x_cont`` from the same start (``x' = f(x, K(x))``, integrated
   on the same check grid with the same RK4 substeps, :attr:`PlantKernels.closed_loop_substep`;
@@ -87,6 +89,7 @@ class EpisodeRecord:
     deviation: float = math.nan
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
+    ultimate_bound: float = math.nan
 
     @property
     def inter_event_times(self) -> np.ndarray:
@@ -120,6 +123,7 @@ class EpisodeMetrics:
     deviation: float = math.nan
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
+    ultimate_bound: float = math.nan
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -183,6 +187,7 @@ def episode_metrics(
         cost=float(record.cost),
         cost_ratio=ratio,
         final_norm=float(np.linalg.norm(record.final_state)),
+        ultimate_bound=float(record.ultimate_bound),
         deviation=float(record.deviation),
         breaches_avoidable=None if record.breaches_avoidable is None else int(record.breaches_avoidable),
         breaches_unavoidable=None if record.breaches_unavoidable is None else int(record.breaches_unavoidable),
@@ -209,6 +214,7 @@ def aggregate_metrics(
     ratios = np.array([e.cost_ratio for e in episodes], dtype=float)
     deviations = np.array([e.deviation for e in episodes], dtype=float)
     measured = [e for e in episodes if e.breaches_avoidable is not None]
+    bounds = np.array([e.ultimate_bound for e in episodes], dtype=float)
     return {
         "episodes": len(episodes),
         "failures": int(sum(e.failed for e in episodes)),
@@ -230,6 +236,7 @@ def aggregate_metrics(
         "cost_mean": float(np.mean([e.cost for e in episodes])) if episodes else math.nan,
         "cost_ratio_mean": float(np.nanmean(ratios)) if np.isfinite(ratios).any() else math.nan,
         "final_norm_max": float(max((e.final_norm for e in episodes), default=math.nan)),
+        "ultimate_bound_max": float(np.nanmax(bounds)) if np.isfinite(bounds).any() else math.nan,
         "deviation_mean": float(np.nanmean(deviations)) if np.isfinite(deviations).any() else math.nan,
         "breaches_avoidable": int(sum(e.breaches_avoidable or 0 for e in measured)) if measured else None,
         "breaches_unavoidable": int(sum(e.breaches_unavoidable or 0 for e in measured)) if measured else None,

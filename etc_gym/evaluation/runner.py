@@ -229,6 +229,25 @@ class _Measure:
         self.rtol = rtol
 
 
+def _closed_loop_under(core: EventTriggeredCore, x: np.ndarray, disturbance: np.ndarray) -> np.ndarray:
+    """One check period of the continuous controller ``u = K(x(t)) + d`` on the integrated plant
+    (RK4 with the core's substeps): the reference of ``D`` under a scenario."""
+    true, nominal = core.true_plant, core.plant
+    h = core.dt / core.config.substeps
+
+    def field(z: np.ndarray) -> np.ndarray:
+        return true.vector_field(z, nominal.control(z) + disturbance)
+
+    with np.errstate(all="ignore"):
+        for _ in range(core.config.substeps):
+            k1 = field(x)
+            k2 = field(x + 0.5 * h * k1)
+            k3 = field(x + 0.5 * h * k2)
+            k4 = field(x + h * k3)
+            x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return x
+
+
 def _run_lockstep(
     policy: Trigger,
     core: EventTriggeredCore,
@@ -253,6 +272,8 @@ def _run_lockstep(
         unavoidable = np.zeros(n_episodes, dtype=np.int64)
     max_steps = core.max_steps
     dt = core.dt
+    late_from = int(np.ceil(0.75 * max_steps))  # the last quarter of the horizon: the ultimate bound
+    late_max = np.full(n_episodes, np.nan)
     updated = np.zeros((n_episodes, max_steps), dtype=bool)
     violations = np.zeros(n_episodes, dtype=np.int64)
     cost = np.zeros(n_episodes)
@@ -291,8 +312,15 @@ def _run_lockstep(
                 held = ~np.asarray(info["updated"], dtype=bool)
                 avoidable[ids] += ~kept & held & cert["update_ok"]
                 unavoidable[ids] += ~cert["update_ok"] & ~cert["hold_ok"]
+            late = k + 1 >= late_from
+            if late:
+                norms = np.linalg.norm(batch.state, axis=-1)
+                late_max[ids] = np.fmax(late_max[ids], norms)
             if measure.deviation:
-                cont_after = predict_closed_loop(plant, cont_before, dt, substeps)
+                if core.nominal:
+                    cont_after = predict_closed_loop(plant, cont_before, dt, substeps)
+                else:  # the continuous controller under the same disturbance, on the integrated plant
+                    cont_after = _closed_loop_under(core, cont_before, np.asarray(info["disturbance"]))
                 x_cont[ids] = cont_after
                 e0 = np.einsum("bi,bi->b", x_before - cont_before, x_before - cont_before)
                 e1 = np.einsum("bi,bi->b", batch.state - cont_after, batch.state - cont_after)
@@ -352,6 +380,7 @@ def _run_lockstep(
                 deviation=float(dev_num[i] / dev_den[i]) if measure.deviation and dev_den[i] > 0 else float("nan"),
                 breaches_avoidable=int(avoidable[i]) if measure.rho is not None else None,
                 breaches_unavoidable=int(unavoidable[i]) if measure.rho is not None else None,
+                ultimate_bound=float(late_max[i]),
             )
         )
     return records
