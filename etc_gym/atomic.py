@@ -9,12 +9,47 @@ any work, an output folder that could not be written.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savefig", "check_output_folder", "OutputFolderError"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_savefig",
+    "check_output_folder",
+    "OutputFolderError",
+    "remove_stale_temp_files",
+]
+
+# ``.<name>.<8 random characters of mkstemp><suffix>``: the suffix is ".tmp" or the target's own.
+_TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]+)$")
+
+
+def remove_stale_temp_files(folder: str | os.PathLike, recursive: bool = True) -> list[Path]:
+    """Remove the temporary files that interrupted atomic writes (``kill -9``) left in ``folder``.
+
+    Only for a folder no one else is writing to (call it while holding its
+    :class:`~etc_gym.locks.FolderLock`): a temporary file of a running write is removed too.
+    Returns the removed paths.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for path in folder.rglob(".*") if recursive else folder.glob(".*"):
+        match = _TEMP_NAME.match(path.name)
+        if match is None or not path.is_file() or path.is_symlink():
+            continue
+        if match["suffix"] == ".tmp" or match["suffix"] == Path(match["name"]).suffix:
+            try:
+                path.unlink()
+            except OSError:
+                continue
+            removed.append(path)
+    return removed
 
 
 class OutputFolderError(ValueError):

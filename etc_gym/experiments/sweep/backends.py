@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import json
 import multiprocessing
 import os
+import signal
+import socket
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -13,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from etc_gym.atomic import remove_stale_temp_files
 from etc_gym.experiments.sweep.grid import Trial
 from etc_gym.experiments.sweep.trials import (
     THREAD_VARS,
@@ -26,7 +33,36 @@ from etc_gym.experiments.sweep.trials import (
 from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["SweepResult", "run_trials"]
+__all__ = ["SweepResult", "run_trials", "RAY_CONNECT_TIMEOUT_S"]
+
+RAY_CONNECT_TIMEOUT_S = 30.0
+"""How long a sweep waits for the Ray cluster at ``address`` before it fails (seconds)."""
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_WATCHDOG_PERIOD_S = 0.5
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: the worker ends when the sweep process ``parent_pid`` dies, however it dies.
+
+    On Linux the kernel sends the worker SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``),
+    ``kill -9`` of the parent included; the parent may have died before that call, so the parent pid
+    is checked after it. Elsewhere (macOS, BSD) a daemon thread polls the parent pid and ends the
+    worker when it changes (the worker was handed to another process: its parent is gone).
+    """
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+            if os.getppid() != parent_pid:  # died before prctl: the kernel will send nothing
+                os._exit(1)
+            return
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="etc-gym-parent-watchdog", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(_WATCHDOG_PERIOD_S)
+    os._exit(1)  # the parent is gone: no one will read this worker's result
 
 
 def _usable_cores() -> int:
@@ -51,7 +87,10 @@ def _run_local(
 ) -> None:
     """Run ``trials`` in ``workers`` spawned processes and ``handle`` each record as it arrives."""
     context = multiprocessing.get_context("spawn")  # no state (torch threads, plants) shared with us
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    # Workers die with this process (any signal, kill -9 included) instead of running on orphaned.
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_die_with_parent, initargs=(os.getpid(),)
+    )
     try:
         with _single_threaded_children():  # workers start on submit
             futures = {
@@ -91,6 +130,34 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[var] = value
 
 
+def _check_ray_address(address: str | None, timeout: float) -> None:
+    """Fail at once, not after Ray's own minute-long retries, when ``host:port`` takes no connection.
+
+    ``address`` forms ``host:port`` and ``ray://host:port`` are probed with a TCP connection of at
+    most ``timeout`` seconds; other forms (None, ``"auto"``, ``"local"``) are left to Ray.
+
+    :raises ConnectionError: nothing accepts connections at the address within ``timeout``.
+    """
+    if address is None:
+        return
+    target = address[len("ray://") :] if address.startswith("ray://") else address
+    if "://" in target or "/" in target:
+        return
+    host, sep, port_text = target.rpartition(":")
+    if not sep or not host or not port_text.isdigit():
+        return
+    host = host.strip("[]")  # [::1]:6379
+    try:
+        with socket.create_connection((host, int(port_text)), timeout=timeout):
+            pass
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise ConnectionError(
+            f"cannot reach the Ray cluster at {address!r} within {timeout:g} s ({reason}); "
+            "is Ray running there (ray start --head) and the port open?"
+        ) from exc
+
+
 def _tune_trainable(config: dict[str, Any], plants: dict[str, Plant]) -> None:
     """Ray Tune function trainable: :func:`run_trial` and one report of its record."""
     from ray import tune
@@ -108,6 +175,7 @@ def _run_ray(
     handle: Callable[[dict[str, Any]], None],
     address: str | None,
     cpus_per_trial: float,
+    connect_timeout: float = RAY_CONNECT_TIMEOUT_S,
 ) -> None:
     """Run ``trials`` as Ray Tune trials and ``handle`` each record as it arrives.
 
@@ -136,6 +204,7 @@ def _run_ray(
 
     started_here = not ray.is_initialized()
     if started_here:
+        _check_ray_address(address, connect_timeout)
         ray.init(address=address, include_dashboard=False)
     try:
         tuner = tune.Tuner(
@@ -205,6 +274,7 @@ def run_trials(
     address: str | None = None,
     cpus_per_trial: float = 1.0,
     progress: bool = True,
+    connect_timeout: float = RAY_CONNECT_TIMEOUT_S,
 ) -> SweepResult:
     """Run every trial that has no ``ok`` record under ``out_dir`` yet.
 
@@ -218,13 +288,17 @@ def run_trials(
         Ray on this machine unless a Ray session is already initialized.
     :param cpus_per_trial: CPUs Ray reserves for each trial.
     :param progress: show a progress bar.
+    :param connect_timeout: seconds to wait for a Ray cluster at a ``host:port`` address.
     :raises ValueError: on an unknown backend or a bad number of workers.
+    :raises ConnectionError: nothing answers at the Ray ``address`` within ``connect_timeout``.
     :raises etc_gym.locks.FolderLockedError: another sweep (or run) is writing to ``out_dir``.
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if not connect_timeout > 0:
+        raise ValueError(f"connect_timeout must be positive, got {connect_timeout!r}")
     if not cpus_per_trial > 0:
         raise ValueError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
     ids = [t.trial_id for t in trials]
@@ -238,6 +312,8 @@ def run_trials(
     out_dir = Path(out_dir).resolve()
     with FolderLock(out_dir, "sweep"):  # one sweep per folder: a second one refuses at once
         (out_dir / "trials").mkdir(parents=True, exist_ok=True)
+        remove_stale_temp_files(out_dir / "trials")  # of writes a kill -9 interrupted; we hold the lock
+        remove_stale_temp_files(out_dir, recursive=False)
 
         records: dict[str, dict[str, Any]] = {}
         todo: list[Trial] = []
@@ -263,7 +339,7 @@ def run_trials(
                 if backend == "local":
                     _run_local(todo, by_name, out_dir, handle, workers or min(_usable_cores(), len(todo)))
                 else:
-                    _run_ray(todo, by_name, out_dir, handle, address, cpus_per_trial)
+                    _run_ray(todo, by_name, out_dir, handle, address, cpus_per_trial, connect_timeout)
             finally:
                 if bar is not None:
                     bar.close()

@@ -11,7 +11,7 @@ from typing import Any
 
 from etc_gym import baselines
 from etc_gym.atomic import OutputFolderError, check_output_folder
-from etc_gym.experiments.sweep.backends import run_trials
+from etc_gym.experiments.sweep.backends import RAY_CONNECT_TIMEOUT_S, run_trials
 from etc_gym.experiments.sweep.grid import expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
 from etc_gym.experiments.sweep.trials import read_record, record_path
@@ -69,6 +69,12 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     run.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray Tune")
     run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
     run.add_argument("--address", default=None, help="Ray cluster address, e.g. auto or ray://head:10001")
+    run.add_argument(
+        "--ray-timeout",
+        type=float,
+        default=RAY_CONNECT_TIMEOUT_S,
+        help=f"seconds to wait for the Ray cluster at a host:port --address (default: {RAY_CONNECT_TIMEOUT_S:g})",
+    )
     run.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Ray reserves per trial (default: 1)")
     run.add_argument("--out", default="runs/sweep", help="sweep folder (default: runs/sweep)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -139,6 +145,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             address=args.address,
             cpus_per_trial=args.cpus_per_trial,
             progress=not args.no_progress,
+            connect_timeout=args.ray_timeout,
         )
     except (ValueError, RuntimeError, ConnectionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
