@@ -201,3 +201,31 @@ def test_env_pickles_and_continues_identically():
     for action in (1, 0, 0, 1):
         a, b = env.step(action), clone.step(action)
         assert np.array_equal(a[0], b[0]) and a[1] == b[1]
+
+
+@pytest.mark.faults
+def test_step_after_the_episode_ended_is_an_error_until_reset():
+    env = EventTriggeredEnv(plant="example1", dt=0.01, horizon=0.05)
+    env.reset(seed=0)
+    truncated = False
+    for _ in range(5):
+        _, _, terminated, truncated, _ = env.step(1)
+        assert not terminated
+    assert truncated
+    with pytest.raises(RuntimeError, match=r"episode has ended \(step returned truncated=True\).*reset\(\)"):
+        env.step(0)
+    env.reset(seed=1)
+    env.step(0)  # a new episode steps again
+
+
+@pytest.mark.faults
+def test_step_after_termination_is_an_error():
+    env = EventTriggeredEnv(plant="example1")
+    env.reset(options={"initial_state": np.array([0.4, 0.16])})  # near the edge of S_1: holding leaves it
+    for _ in range(10_000):
+        obs, _, terminated, truncated, _ = env.step(0)
+        if terminated or truncated:
+            break
+    assert terminated
+    with pytest.raises(RuntimeError, match="terminated=True"):
+        env.step(1)

@@ -95,6 +95,9 @@ class EventTriggeredEnv(gym.Env):
       ``|y| <= 1/sqrt(6)``, ``|w| <= 1/6``; Example 2: ``|x|_inf < 1``; MIP: ``x1, x2`` in
       (-1, 1), ``|pitch| < pi/2``, rates bounded) or becomes non-finite.
     * Truncation: at the horizon (in seconds; Example 1: 25 s, Example 2: 20 s, MIP: 50 s).
+    * After either, ``step`` raises ``RuntimeError`` until ``reset`` (Gymnasium's classic envs
+      warn and keep stepping; past the end the state may have left the domain, and the
+      observation its space).
 
     ## Info
 
@@ -173,6 +176,7 @@ class EventTriggeredEnv(gym.Env):
         self.observation_space = self.core.observation_space
         self.render_mode = render_mode
         self._batch: BatchState | None = None
+        self._ended: str | None = None  # how the episode ended ("terminated"/"truncated"), if it did
         if render_mode is not None:  # only a rendering env records its history
             self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
 
@@ -190,6 +194,7 @@ class EventTriggeredEnv(gym.Env):
         super().reset(seed=seed)
         x0 = self._initial_state(options or {})
         self._batch = self.core.initial_batch(x0[None, :], [self.np_random])
+        self._ended = None
         info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
         if self._history is not None:
             self._history.clear()  # t_0 is an event
@@ -204,6 +209,10 @@ class EventTriggeredEnv(gym.Env):
     def step(self, action):
         if self._batch is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended is not None:
+            # Gymnasium's classic envs warn and keep stepping; past the end the state may have
+            # diverged (observations outside the space), so this env stops instead.
+            raise RuntimeError(f"the episode has ended (step returned {self._ended}=True): call reset() before step()")
         if not (type(action) is int and 0 <= action <= 1) and not (
             self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
         ):
@@ -216,13 +225,10 @@ class EventTriggeredEnv(gym.Env):
             )
             if self.render_mode == "human":
                 self.render()
-        return (
-            out.observation[0],
-            float(out.reward[0]),
-            bool(out.terminated[0]),
-            bool(out.truncated[0]),
-            info,
-        )
+        terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+        if terminated or truncated:
+            self._ended = "terminated" if terminated else "truncated"
+        return out.observation[0], float(out.reward[0]), terminated, truncated, info
 
     @property
     def state(self) -> np.ndarray:
