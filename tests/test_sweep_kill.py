@@ -160,3 +160,22 @@ def test_ray_sweep_at_an_unreachable_address_fails_within_the_timeout(address, t
     assert err.startswith("error: ") and "cannot reach the Ray cluster" in err and address in err
     assert elapsed < 10, f"took {elapsed:.1f} s"
     print(f"{address}: error after {elapsed:.2f} s")
+
+
+def test_ray_address_probe_waits_at_most_the_timeout(monkeypatch):
+    # Here an unroutable address fails at once (no route); where packets are dropped the TCP
+    # connect is what waits, and it is given the timeout.
+    from etc_gym.experiments.sweep import backends
+
+    seen = {}
+
+    def dropped(address, timeout):
+        seen.update(address=address, timeout=timeout)
+        raise TimeoutError("timed out")
+
+    monkeypatch.setattr(backends.socket, "create_connection", dropped)
+    with pytest.raises(ConnectionError, match=r"'head:6379' within 2.5 s \(timed out\)"):
+        backends._check_ray_address("head:6379", 2.5)
+    assert seen == {"address": ("head", 6379), "timeout": 2.5}
+    backends._check_ray_address("auto", 2.5)  # left to Ray
+    assert seen["address"] == ("head", 6379)
