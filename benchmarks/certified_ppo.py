@@ -1,0 +1,361 @@
+"""Shielded and unshielded PPO over training seeds, on the same held-out starts, with intervals.
+
+For one plant, PPO is trained for each seed twice: behind the shield (``shield_rho=0``) and
+without it (``shield_rho=None``), each run in its own folder ``<out>/<plant>/{shielded,unshielded}_seed<s>``
+(a folder whose ``trigger.zip`` exists is reused, so the script is resumable).  Every best trigger
+is then evaluated by :func:`etc_gym.experiments.certified.certified_comparison` (rho = 0) on two
+sets of held-out starts, never used in training:
+
+* ``in``: ``comparison_initial_states(plant, --random-starts)`` (the reference set plus draws of
+  the training distribution);
+* ``out``: ``--ood-starts`` draws of the training distribution scaled by ``--ood-scale`` (the
+  scale shrunk toward 1 until the start lies inside the plant's domain; a draw that stays
+  outside at scale 1.2 is redrawn), i.e. outside the training distribution, inside the domain.
+
+Triggers per seed: shielded-trained PPO (loaded behind its shield), unshielded PPO bare and with
+the shield added, the greedy certified rule (rho = 0; seed-independent) and time-triggered
+control at the unshielded PPO's own rate on that set.  Per-seed rows have intervals over the
+starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
+and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
+trigger beats another only where the intervals separate.
+
+    python benchmarks/certified_ppo.py                                  # example1, seeds 0..4
+    python benchmarks/certified_ppo.py --plant example2 --timesteps 300000
+
+Writes ``<out>/<plant>/certified_ppo.json`` and ``<out>/<plant>/table.txt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+VARIANTS = {"shielded": 0.0, "unshielded": None}
+FAMILIES = (
+    "ppo (shield-trained)",
+    "ppo (no shield)",
+    "ppo + shield (rho=0)",
+    "greedy_certified (rho=0)",
+    "tt @ ppo rate",
+)
+SHIELDED, BARE, ADDED, GREEDY, TT = FAMILIES
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--plant", default="example1")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--timesteps", type=int, default=None, help="training steps (hyperparameter file if omitted)")
+    parser.add_argument("--jobs", type=int, default=2, help="trainings (and evaluations) at a time")
+    parser.add_argument("--random-starts", type=int, default=10, help="held-out draws besides the reference set")
+    parser.add_argument("--ood-starts", type=int, default=20, help="starts outside the training distribution")
+    parser.add_argument("--ood-scale", type=float, default=2.0, help="scale of the out-of-distribution draws")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap and the out-of-distribution draws")
+    parser.add_argument("--out", default="runs/benchmark_certified_ppo")
+    parser.add_argument("--sets", nargs="+", choices=["in", "out"], default=["in", "out"], help="sets of starts")
+    parser.add_argument("--train-only", action="store_true", help="train the missing runs, evaluate nothing")
+    return parser.parse_args(argv)
+
+
+def ood_initial_states(plant: Any, count: int, scale: float, seed: int) -> np.ndarray:
+    """``count`` training-distribution draws scaled up by ``scale`` (shrunk until inside the domain)."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+    states: list[np.ndarray] = []
+    for _ in range(1000 * max(count, 1)):
+        if len(states) == count:
+            break
+        x = np.asarray(plant.initial_state(rng), dtype=float)
+        s = scale
+        while s >= 1.2 and not bool(plant.in_domain(s * x)):
+            s = 1.0 + 0.8 * (s - 1.0)
+        if s >= 1.2:
+            states.append(s * x)
+    if len(states) < count:
+        raise RuntimeError(f"only {len(states)} of {count} scaled starts lie inside the domain of {plant.name}")
+    return np.array(states).reshape(count, plant.n)
+
+
+def _train_one(plant_name: str, run_dir: str, seed: int, rho: float | None, timesteps: int | None) -> dict[str, Any]:
+    import torch
+
+    from etc_gym.agents import train_trigger
+    from etc_gym.plants import get_plant
+
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    result = train_trigger(
+        get_plant(plant_name),
+        out_dir=run_dir,
+        seed=seed,
+        shield_rho=rho,
+        total_timesteps=timesteps,
+        progress_bar=False,
+    )
+    info = {
+        "seed": seed,
+        "shield_rho": rho,
+        "timesteps": result.timesteps,
+        "train_seconds": round(result.train_seconds, 1),
+        "wall_seconds": round(time.perf_counter() - start, 1),
+    }
+    (Path(run_dir) / "benchmark_training.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def train_all(args: argparse.Namespace, plant_dir: Path) -> dict[str, dict[str, Any]]:
+    """Train the missing runs (``--jobs`` at a time); wall times per run, reused runs included."""
+    from etc_gym.agents.training import FINAL_FILE
+
+    todo, infos = [], {}
+    for seed in args.seeds:
+        for variant, rho in VARIANTS.items():
+            run_dir = plant_dir / f"{variant}_seed{seed}"
+            key = f"{variant}_seed{seed}"
+            if (run_dir / FINAL_FILE).exists():
+                saved = run_dir / "benchmark_training.json"
+                infos[key] = {**(json.loads(saved.read_text()) if saved.exists() else {}), "reused": True}
+            else:
+                todo.append((key, str(run_dir), seed, rho))
+    if todo:
+        with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            futures = {
+                key: pool.submit(_train_one, args.plant, run_dir, seed, rho, args.timesteps)
+                for key, run_dir, seed, rho in todo
+            }
+            for key, future in futures.items():
+                infos[key] = future.result()
+                print(f"trained {key}: {infos[key]['wall_seconds']:.0f} s wall", flush=True)
+    return infos
+
+
+def _ci(values: list[float], seed: int) -> dict[str, float]:
+    from etc_gym.evaluation.statistics import mean_ci
+
+    return mean_ci(values, seed=seed).to_dict()
+
+
+def _fmt(ci: dict[str, float], spec: str) -> str:
+    if ci["mean"] is None or not math.isfinite(ci["mean"]):
+        return "-"
+    return f"{ci['mean']:{spec}} [{ci['low']:{spec}}, {ci['high']:{spec}}]"
+
+
+def _verdict(a: dict[str, float], b: dict[str, float]) -> str:
+    """``a`` against ``b`` (lower is better): +, - or = (intervals overlap)."""
+    if a["high"] < b["low"]:
+        return "+"
+    if b["high"] < a["low"]:
+        return "-"
+    return "="
+
+
+def _rows_to_json(rows: list[Any]) -> list[dict[str, Any]]:
+    from etc_gym.experiments.certified import CertifiedComparison
+
+    return CertifiedComparison("", 0.0, 0.0, 0.0, rows, {}).to_dict()["rows"]
+
+
+def _rows_from_json(data: list[dict[str, Any]]) -> list[Any]:
+    from etc_gym.evaluation.statistics import Interval
+    from etc_gym.experiments.certified import CertifiedRow
+
+    keys = ("updates", "deviation", "cost_ratio")
+    return [CertifiedRow(**{**row, **{k: Interval(**row[k]) for k in keys}}) for row in data]
+
+
+def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | None, states: Any, boot: int) -> Any:
+    """One seed's PPO triggers on one set of starts (``seed`` None: the greedy rule); cached as JSON."""
+    import torch
+
+    from etc_gym.agents import load_trigger
+    from etc_gym.agents.shielded import shielded
+    from etc_gym.agents.training import BEST_FILE
+    from etc_gym.baselines import make_rule
+    from etc_gym.experiments.certified import certified_comparison
+    from etc_gym.plants import get_plant
+
+    torch.set_num_threads(1)
+    cache = Path(plant_dir) / f"eval_{set_name}_{'greedy' if seed is None else f'seed{seed}'}.json"
+    states = np.asarray(states, dtype=float)
+    if cache.exists():
+        saved = json.loads(cache.read_text())
+        if np.array_equal(np.asarray(saved["starts"]), states):
+            return saved
+    plant = get_plant(plant_name)
+    start = time.perf_counter()
+    rate = None
+    if seed is None:
+        comparison = certified_comparison(
+            {GREEDY: make_rule("greedy_certified", plant, rho=0.0)}, plant, states, seed=boot
+        )
+        rows = comparison.rows
+    else:
+        directory = Path(plant_dir)
+        bare = load_trigger(directory / f"unshielded_seed{seed}" / BEST_FILE, plant, shield=False)
+        first = certified_comparison({BARE: bare}, plant, states, seed=boot)
+        rate = float(first.results[BARE].aggregate["updates_per_second"])
+        triggers = {
+            SHIELDED: load_trigger(directory / f"shielded_seed{seed}" / BEST_FILE, plant),
+            ADDED: shielded(bare, rho=0.0),
+        }
+        if rate > 0:
+            triggers[TT] = make_rule("time_triggered", plant, period=1.0 / rate)
+        comparison = certified_comparison(triggers, plant, states, seed=boot)
+        rows = [comparison.rows[0], first.rows[0], *comparison.rows[1:]]
+    out = {
+        "set": set_name,
+        "seed": seed,
+        "starts": states.tolist(),
+        "dt": comparison.dt,
+        "horizon": comparison.horizon,
+        "ppo_rate": rate,
+        "rows": _rows_to_json(rows),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    cache.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
+    """Per family: mean over seeds of the per-seed means, interval over seeds (GREEDY: over starts)."""
+    out: dict[str, Any] = {}
+    for family in FAMILIES:
+        rows = [rows[family] for rows in per_seed.values() if family in rows]
+        if not rows:
+            continue
+        if family == GREEDY:  # deterministic and seed-independent: its interval over the starts
+            out[family] = {"updates": rows[0]["updates"], "deviation": rows[0]["deviation"], "over": "starts"}
+        else:
+            out[family] = {
+                "updates": _ci([r["updates"]["mean"] for r in rows], boot),
+                "deviation": _ci([r["deviation"]["mean"] for r in rows], boot),
+                "over": "seeds",
+            }
+        out[family]["breaches_avoidable"] = [int(r["breaches_avoidable"]) for r in rows]
+        out[family]["breaches_unavoidable"] = [int(r["breaches_unavoidable"]) for r in rows]
+        out[family]["failures"] = [int(r["failures"]) for r in rows]
+    return out
+
+
+def comparisons(agg: dict[str, Any]) -> list[str]:
+    lines = []
+    for a, b in ((SHIELDED, GREEDY), (ADDED, GREEDY), (BARE, TT), (SHIELDED, TT)):
+        if a in agg and b in agg:
+            u = _verdict(agg[a]["updates"], agg[b]["updates"])
+            d = _verdict(agg[a]["deviation"], agg[b]["deviation"])
+            dominated = "-" in (u, d) and "+" not in (u, d)
+            lines.append(f"{a} vs {b}: updates {u}, D {d}" + (f"  ({a} dominated)" if dominated else ""))
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from etc_gym.agents.training import comparison_initial_states
+    from etc_gym.plants import get_plant
+
+    plant = get_plant(args.plant)
+    plant_dir = Path(args.out) / plant.name
+    plant_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    trainings = train_all(args, plant_dir)
+    train_wall = time.perf_counter() - start
+    if args.train_only:
+        print(f"training {train_wall:.0f} s wall")
+        return 0
+
+    sets = {
+        "in": comparison_initial_states(plant, args.random_starts),
+        "out": ood_initial_states(plant, args.ood_starts, args.ood_scale, args.seed),
+    }
+    report: dict[str, Any] = {
+        "plant": plant.name,
+        "seeds": args.seeds,
+        "timesteps": args.timesteps,
+        "trainings": trainings,
+        "training_wall_seconds": round(train_wall, 1),
+        "sets": {},
+    }
+    text: list[str] = []
+    eval_start = time.perf_counter()
+    jobs = [(name, None) for name in args.sets] + [(name, seed) for name in args.sets for seed in args.seeds]
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        futures = {
+            job: pool.submit(evaluate_job, plant.name, str(plant_dir), job[0], job[1], sets[job[0]].tolist(), args.seed)
+            for job in jobs
+        }
+        done = {}
+        for job, future in futures.items():
+            done[job] = future.result()
+            print(
+                f"evaluated {job[0]} starts, {'greedy' if job[1] is None else f'seed {job[1]}'}: "
+                f"{done[job]['seconds']:.0f} s",
+                flush=True,
+            )
+    from etc_gym.experiments.certified import CertifiedComparison
+
+    for set_name in args.sets:
+        states = sets[set_name]
+        greedy_rows = _rows_from_json(done[(set_name, None)]["rows"])
+        per_seed: dict[int, dict[str, Any]] = {}
+        rates: dict[int, float] = {}
+        for seed in args.seeds:
+            result = done[(set_name, seed)]
+            rows = _rows_from_json(result["rows"])
+            rows = [*rows[:3], *greedy_rows, *rows[3:]]
+            comparison = CertifiedComparison(plant.name, 0.0, result["dt"], result["horizon"], rows, {})
+            rate = result["ppo_rate"]
+            rates[seed] = rate
+            per_seed[seed] = {row["name"]: row for row in comparison.to_dict()["rows"]}
+            text.append(
+                f"[{set_name} starts, training seed {seed}; tt period {1e3 / rate if rate else math.inf:.4g} ms]"
+            )
+            text.append(comparison.table(focus=SHIELDED))
+            text.append("")
+        agg = aggregate(per_seed, args.seed)
+        verdicts = comparisons(agg)
+        text.append(
+            f"{plant.name}, {set_name} starts ({len(states)}): mean over {len(args.seeds)} training seeds, "
+            "95 % bootstrap interval over seeds (greedy: over starts)"
+        )
+        text.append(f"{'trigger':<26} {'updates':>26} {'D':>32}  avoidable breaches per seed / unavoidable / failures")
+        for family, row in agg.items():
+            text.append(
+                f"{family:<26} {_fmt(row['updates'], '.1f'):>26} {_fmt(row['deviation'], '.3g'):>32}  "
+                f"{row['breaches_avoidable']} / {row['breaches_unavoidable']} / {row['failures']}"
+            )
+        text.extend(verdicts)
+        text.append("(+: the first is lower with separated intervals; -: higher; =: the intervals overlap)")
+        text.append("")
+        report["sets"][set_name] = {
+            "starts": states.tolist(),
+            "ppo_rates": rates,
+            "per_seed": per_seed,
+            "aggregate": agg,
+            "verdicts": verdicts,
+        }
+    report["evaluation_wall_seconds"] = round(time.perf_counter() - eval_start, 1)
+    table = "\n".join(text)
+    print(table)
+    (plant_dir / "table.txt").write_text(table + "\n")
+    (plant_dir / "certified_ppo.json").write_text(json.dumps(report, indent=1, default=float))
+    print(
+        f"training {train_wall:.0f} s wall, evaluation {report['evaluation_wall_seconds']:.0f} s; "
+        f"wrote {plant_dir / 'certified_ppo.json'}, {plant_dir / 'table.txt'}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
