@@ -78,3 +78,13 @@ def test_cli_writes_the_table_without_plots(tmp_path, capsys):
     data = json.loads((out / "reproduction.json").read_text())
     assert data["quick"] is True and data["figures"] == [] and not list(out.rglob("*.png"))
     assert all(row["quantity"] in printed for row in data["rows"])
+
+
+def test_an_output_that_is_a_file_or_unwritable_is_refused_before_any_work(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for out in (a_file, a_file / "sub"):
+        assert cli_main(["reproduce", "--quick", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "error:" in err and str(a_file) in err
+    assert a_file.read_text() == "x"
