@@ -242,7 +242,6 @@ def train_trigger(
     :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``).
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
-
     """
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
@@ -252,172 +251,132 @@ def train_trigger(
     if resume:  # a checkpoint that is refused (pickled, too large, malformed) leaves the folder untouched
         read_run_state(run_dir / CHECKPOINT_FILE, allow_pickle=allow_pickle)
     with FolderLock(run_dir, "training run"):
-        return _train_locked(
-            plant,
-            out_dir=out_dir,
-            total_timesteps=total_timesteps,
-            seed=seed,
-            update_cost=update_cost,
-            n_envs=n_envs,
-            resume=resume,
-            progress_bar=progress_bar,
-            tensorboard=tensorboard,
-            hyperparams=hyperparams,
-            verbose=verbose,
-            callback=callback,
-            allow_pickle=allow_pickle,
-            shield_rho=shield_rho,
-        )
+        torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
+        checkpoint_path = run_dir / CHECKPOINT_FILE
 
-
-def _train_locked(
-    plant: Plant,
-    out_dir: Path | str = "runs/example1",
-    total_timesteps: int | None = None,
-    seed: int = 0,
-    update_cost: float | None = None,
-    n_envs: int | None = None,
-    resume: bool = False,
-    progress_bar: bool = True,
-    tensorboard: bool = False,
-    hyperparams: PPOHyperparams | None = None,
-    verbose: int = 0,
-    callback: Any = None,
-    allow_pickle: bool = False,
-    shield_rho: float | None = None,
-) -> TrainResult:
-    """:func:`train_trigger` once the run folder is locked."""
-    if not isinstance(plant, Plant):
-        raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
-    torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
-    run_dir = Path(out_dir)
-    checkpoint_path = run_dir / CHECKPOINT_FILE
-
-    if resume:
-        if not checkpoint_path.exists():
-            raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
-        # The whole file is vetted (no pickled member, sizes, schema) before any work starts.
-        state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
-        if state.plant != plant.name:
-            raise ResumeError(
-                f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
-            )
-        hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
-        changed = {"update_cost": update_cost, "n_envs": n_envs, "shield_rho": shield_rho}
-        for name, value in changed.items():
-            if value is not None and value != getattr(hp, name):
+        if resume:
+            # The whole file is vetted (no pickled member, sizes, schema) before any work starts.
+            state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
+            if state.plant != plant.name:
                 raise ResumeError(
-                    f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
-                    f"{name}={getattr(hp, name)!r} (only the number of timesteps can change)"
+                    f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
                 )
-        if seed not in (0, state.seed):  # 0 is the default: resuming keeps the run's seed
-            raise ResumeError(f"cannot resume with seed={seed}: the run in {run_dir} has seed {state.seed}")
-        seed = state.seed
-        state.sessions += 1
-    else:
-        hp = (hyperparams or hyperparams_for(plant)).with_overrides(
-            total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs, shield_rho=shield_rho
-        )
-        if hp.plant != plant.name:
-            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
-        if hp.batch_size > hp.n_steps * hp.n_envs:
-            hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
-        if checkpoint_path.exists():
-            print(
-                f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
-            )
-        state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
-        state.next_checkpoint = hp.checkpoint_freq
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _write_config(run_dir, hp, seed, {"sessions": state.sessions})
-
-    tensorboard_dir = None
-    if tensorboard:
-        if tensorboard_available():
-            tensorboard_dir = str(run_dir / "tensorboard")
+            hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
+            changed = {"update_cost": update_cost, "n_envs": n_envs, "shield_rho": shield_rho}
+            for name, value in changed.items():
+                if value is not None and value != getattr(hp, name):
+                    raise ResumeError(
+                        f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
+                        f"{name}={getattr(hp, name)!r} (only the number of timesteps can change)"
+                    )
+            if seed not in (0, state.seed):  # 0 is the default: resuming keeps the run's seed
+                raise ResumeError(f"cannot resume with seed={seed}: the run in {run_dir} has seed {state.seed}")
+            seed = state.seed
+            state.sessions += 1
         else:
-            print("tensorboard is not installed: no TensorBoard logs (pip install tensorboard)")
-
-    venv = _build_env(hp, plant, seed)
-    if resume:
-        model = load_checkpoint(
-            checkpoint_path, venv, allow_pickle=allow_pickle, tensorboard_log=tensorboard_dir, verbose=verbose
-        ).model
-    else:
-        model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
-
-    session_start = time.perf_counter()
-    train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
-    metadata = {
-        "plant": plant.name,
-        "seed": seed,
-        "update_cost": hp.update_cost,
-        "train_env": hp.train_env,
-        "train_dt": train_dt,
-        "shield_rho": hp.shield_rho,
-    }
-    checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
-    evaluator = EvaluationCallback(
-        state,
-        plant,
-        validation_initial_states(plant, hp.n_validation_states),
-        hp.eval_freq,
-        _score_weights(hp),
-        run_dir / BEST_FILE,
-        run_dir / CURVE_FILE,
-        metadata,
-        session_start=session_start,
-        horizon=hp.eval_horizon,
-    )
-    callbacks = [checkpointer, evaluator]
-    if progress_bar:
-        callbacks.append(ProgressBarCallback(hp.total_timesteps))
-    if callback is not None:
-        callbacks.append(callback)
-
-    remaining = hp.total_timesteps - model.num_timesteps
-    interrupted = False
-    if remaining > 0:
-        try:
-            model.learn(
-                total_timesteps=remaining,
-                callback=CallbackList(callbacks),
-                reset_num_timesteps=not resume,
-                tb_log_name="ppo",
-                progress_bar=False,
+            hp = (hyperparams or hyperparams_for(plant)).with_overrides(
+                total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs, shield_rho=shield_rho
             )
-        except KeyboardInterrupt:
-            # The steps of the unfinished rollout were never trained on: the run continues from
-            # the start of that rollout (network and optimizer are as they were there).
-            interrupted = True
-            steps = checkpointer.last_rollout_start
-            model.num_timesteps = steps
-            state.curve = [p for p in state.curve if p["timesteps"] <= steps]
-            state.next_eval = (steps // hp.eval_freq + 1) * hp.eval_freq
-    if remaining <= 0:  # nothing to train: callbacks still need the model and a logger
-        model.set_logger(configure_logger(None, []))
-        for cb in (checkpointer, evaluator):
-            cb.init_callback(model)
-    # A final evaluation so the last trigger is scored too (skipped if this step was just evaluated).
-    if not interrupted and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
-        evaluator.evaluate_now()
-    checkpointer.save()
-    final = LearnedTrigger.from_model(
-        model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
-    )
-    final.save(run_dir / FINAL_FILE)
-    best_path = run_dir / BEST_FILE
-    if not best_path.exists():
-        final.save(best_path)
-    write_curve_csv(run_dir / CURVE_FILE, state.curve)
-    venv.close()
-    return TrainResult(
-        run_dir=run_dir,
-        trigger_path=run_dir / FINAL_FILE,
-        best_path=best_path,
-        timesteps=int(model.num_timesteps),
-        train_seconds=float(state.train_seconds),
-        curve=list(state.curve),
-        hyperparams=hp,
-        interrupted=interrupted,
-    )
+            if hp.plant != plant.name:
+                raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
+            if hp.batch_size > hp.n_steps * hp.n_envs:
+                hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
+            if checkpoint_path.exists():
+                print(
+                    f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
+                )
+            state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
+            state.next_checkpoint = hp.checkpoint_freq
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_config(run_dir, hp, seed, {"sessions": state.sessions})
+
+        tensorboard_dir = None
+        if tensorboard:
+            if tensorboard_available():
+                tensorboard_dir = str(run_dir / "tensorboard")
+            else:
+                print("tensorboard is not installed: no TensorBoard logs (pip install tensorboard)")
+
+        venv = _build_env(hp, plant, seed)
+        if resume:
+            model = load_checkpoint(
+                checkpoint_path, venv, allow_pickle=allow_pickle, tensorboard_log=tensorboard_dir, verbose=verbose
+            ).model
+        else:
+            model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
+
+        session_start = time.perf_counter()
+        train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
+        metadata = {
+            "plant": plant.name,
+            "seed": seed,
+            "update_cost": hp.update_cost,
+            "train_env": hp.train_env,
+            "train_dt": train_dt,
+            "shield_rho": hp.shield_rho,
+        }
+        checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
+        evaluator = EvaluationCallback(
+            state,
+            plant,
+            validation_initial_states(plant, hp.n_validation_states),
+            hp.eval_freq,
+            _score_weights(hp),
+            run_dir / BEST_FILE,
+            run_dir / CURVE_FILE,
+            metadata,
+            session_start=session_start,
+            horizon=hp.eval_horizon,
+        )
+        callbacks = [checkpointer, evaluator]
+        if progress_bar:
+            callbacks.append(ProgressBarCallback(hp.total_timesteps))
+        if callback is not None:
+            callbacks.append(callback)
+
+        remaining = hp.total_timesteps - model.num_timesteps
+        interrupted = False
+        if remaining > 0:
+            try:
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=CallbackList(callbacks),
+                    reset_num_timesteps=not resume,
+                    tb_log_name="ppo",
+                    progress_bar=False,
+                )
+            except KeyboardInterrupt:
+                # The steps of the unfinished rollout were never trained on: the run continues from
+                # the start of that rollout (network and optimizer are as they were there).
+                interrupted = True
+                steps = checkpointer.last_rollout_start
+                model.num_timesteps = steps
+                state.curve = [p for p in state.curve if p["timesteps"] <= steps]
+                state.next_eval = (steps // hp.eval_freq + 1) * hp.eval_freq
+        if remaining <= 0:  # nothing to train: callbacks still need the model and a logger
+            model.set_logger(configure_logger(None, []))
+            for cb in (checkpointer, evaluator):
+                cb.init_callback(model)
+        # A final evaluation so the last trigger is scored too (skipped if this step was just evaluated).
+        if not interrupted and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
+            evaluator.evaluate_now()
+        checkpointer.save()
+        final = LearnedTrigger.from_model(
+            model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
+        )
+        final.save(run_dir / FINAL_FILE)
+        best_path = run_dir / BEST_FILE
+        if not best_path.exists():
+            final.save(best_path)
+        write_curve_csv(run_dir / CURVE_FILE, state.curve)
+        venv.close()
+        return TrainResult(
+            run_dir=run_dir,
+            trigger_path=run_dir / FINAL_FILE,
+            best_path=best_path,
+            timesteps=int(model.num_timesteps),
+            train_seconds=float(state.train_seconds),
+            curve=list(state.curve),
+            hyperparams=hp,
+            interrupted=interrupted,
+        )
