@@ -142,7 +142,10 @@ class EvaluationCallback(BaseCallback):
         eval_start = time.perf_counter()
         trigger = self.current_trigger()
         policy = shielded(trigger)  # a trigger trained shielded is validated behind its shield
-        result = evaluate(policy, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True)
+        # D is not part of the score or the curve: skip its closed-loop reference on this hot path.
+        result = evaluate(
+            policy, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True, deviation=False
+        )
         agg = result.aggregate
         w = self.weights
         score = -(

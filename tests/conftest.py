@@ -11,3 +11,20 @@ import os
 import tempfile
 
 os.environ["ETC_GYM_CACHE"] = tempfile.mkdtemp(prefix="etc_gym_test_cache_")
+
+import pytest  # noqa: E402 - after the cache folder is set
+
+from etc_gym.cli import main  # noqa: E402
+
+
+@pytest.fixture
+def cli(capsys, tmp_path, monkeypatch):
+    """Run ``main(argv)`` in-process from an empty folder; returns (exit code, stdout, stderr)."""
+    monkeypatch.chdir(tmp_path)
+
+    def run(*argv: str) -> tuple[int, str, str]:
+        code = main(list(argv), prog="etc-gym")
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_helpers import assert_user_error
 from stable_baselines3 import PPO
 
 from etc_gym.agents import LearnedTrigger, PickleRefusedError, TriggerFileError, convert_trigger, load_trigger
 from etc_gym.agents import serialization as sz
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state, save_checkpoint
 from etc_gym.agents.hyperparams import hyperparams_for
-from etc_gym.cli import main
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.plants import get_plant
 
@@ -215,28 +215,6 @@ def hostile(tmp_path, model, stats, safe_trigger):
         (run / "checkpoint.zip").write_bytes(blob)
         files[name] = run / "checkpoint.zip"
     return files, marker
-
-
-@pytest.fixture
-def cli(capsys, tmp_path, monkeypatch):
-    """Run ``main(argv)`` in-process from an empty folder; returns (exit code, stdout, stderr)."""
-    monkeypatch.chdir(tmp_path)
-
-    def run(*argv: str) -> tuple[int, str, str]:
-        code = main(list(argv), prog="etc-gym")
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
-
-
-def assert_user_error(result: tuple[int, str, str], *fragments: str) -> None:
-    code, out, err = result
-    assert code == 2, (code, err[-2000:])
-    assert err.startswith("error: "), err
-    assert "Traceback" not in err and "Traceback" not in out
-    for fragment in fragments:
-        assert fragment in err, (fragment, err)
 
 
 TRIGGER_CASES = ("sb3_serialized", "sb3_pth", "old_trigger", "safe+pth", "safe+pkl", "safe+data")

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import assert_user_error
 from stable_baselines3 import PPO
 
 from etc_gym.agents import LearnedTrigger
-from etc_gym.cli import main
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.plants import get_plant
 
@@ -27,28 +27,6 @@ def run_train_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
         timeout=300,
         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"},
     )
-
-
-@pytest.fixture
-def cli(capsys, tmp_path, monkeypatch):
-    """Run ``main(argv)`` in-process from an empty folder; returns (exit code, stdout, stderr)."""
-    monkeypatch.chdir(tmp_path)
-
-    def run(*argv: str) -> tuple[int, str, str]:
-        code = main(list(argv), prog="train.py")
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
-
-
-def assert_user_error(result: tuple[int, str, str], *fragments: str) -> None:
-    code, out, err = result
-    assert code == 2, (code, err[-2000:])
-    assert err.startswith("error: "), err
-    assert "Traceback" not in err and "Traceback" not in out
-    for fragment in fragments:
-        assert fragment in err, (fragment, err)
 
 
 @pytest.fixture(scope="module")
