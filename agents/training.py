@@ -43,7 +43,7 @@ from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
-from etc_gym.atomic import atomic_write_bytes
+from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
 from etc_gym.envs.config import EnvConfig
 from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
@@ -251,6 +251,7 @@ def train_trigger(
     if resume:  # a checkpoint that is refused (pickled, too large, malformed) leaves the folder untouched
         read_run_state(run_dir / CHECKPOINT_FILE, allow_pickle=allow_pickle)
     with FolderLock(run_dir, "training run"):
+        remove_stale_temp_files(run_dir)  # left by writes a kill -9 interrupted; we hold the lock
         torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
         checkpoint_path = run_dir / CHECKPOINT_FILE
 

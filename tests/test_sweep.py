@@ -254,6 +254,50 @@ def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, 
     assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
 
 
+def _analytic_trial() -> Trial:
+    return Trial(
+        "analytic",
+        "example1",
+        model=EXAMPLE1.fingerprint,
+        rule="sigma_sf",
+        sigma=PAPER_SIGMA_EXAMPLE1,
+        horizon=HORIZON,
+        eval_states=EVAL_STATES,
+    )
+
+
+def test_a_record_reduced_to_its_status_is_ignored_with_a_warning_and_its_trial_runs_again(tmp_path):
+    trial = _analytic_trial()
+    first = run_trials([trial], [EXAMPLE1], tmp_path, backend="local", workers=1, progress=False)
+    path = tmp_path / "trials" / f"{trial.trial_id}.json"
+    path.write_text(json.dumps({"status": "ok"}))
+    with pytest.warns(sweep.RecordWarning, match=f"ignoring trial record .*{trial.trial_id}"):
+        again = run_trials([trial], [EXAMPLE1], tmp_path, backend="local", workers=1, progress=False)
+    assert again.ran == [trial.trial_id] and again.skipped == []
+    assert again.records[0]["metrics"] == first.records[0]["metrics"]
+    assert merge_records(again.records) == merge_records(first.records)
+
+
+def test_record_problem_names_what_is_wrong_with_a_record():
+    trial = _analytic_trial()
+    good = run_trial(trial, EXAMPLE1)
+    assert sweep.record_problem(good, expected_id=trial.trial_id) is None
+    other = Trial("analytic", "example1", model=EXAMPLE1.fingerprint, rule="sigma_sf", sigma=0.5)
+    cases = {
+        "a record is a JSON object, got list": [1, 2, 3],
+        "record version": good | {"version": "1"},
+        "status must be 'ok' or 'failed'": good | {"status": "done"},
+        "no 'trial' object": {k: v for k, v in good.items() if k != "trial"},
+        "does not parse": good | {"trial": {"kind": "analytic"}},
+        "does not match its trial": good | {"trial": other.to_dict()},
+        "missing or not numbers": good | {"metrics": dict.fromkeys(good["metrics"], "12")},
+    }
+    for message, record in cases.items():
+        problem = sweep.record_problem(record, expected_id=trial.trial_id)
+        assert problem is not None and message in problem, (message, problem)
+    assert "does not match" in sweep.record_problem(good, expected_id="renamed-file")
+
+
 # -- merged table --------------------------------------------------------------------------------
 def _record(seed: int, updates: float, cost_ratio: float, status: str = "ok") -> dict:
     trial = Trial("ppo", "example1", seed=seed, update_cost=0.05, timesteps=10)

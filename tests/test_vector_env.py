@@ -142,6 +142,27 @@ def test_seeding_follows_sync_vector_env():
     assert not np.array_equal(a, b)  # unseeded resets continue each stream
 
 
+@pytest.mark.parametrize(
+    ("seed", "error", "match"),
+    [
+        (1.5, TypeError, "non-negative int"),
+        (True, TypeError, "non-negative int"),
+        ("7", TypeError, "non-negative int"),
+        (-1, ValueError, "non-negative int, got -1"),
+        ([1.5, 2, 3], TypeError, "each seed in the list.*1.5"),
+        ([0, None, -3], ValueError, "got -3"),
+        ([1, 2], ValueError, "list of 3 seeds, got 2"),
+    ],
+)
+def test_bad_seeds_are_refused_before_any_stream_changes(seed, error, match):
+    native = EventTriggeredVectorEnv("example1", num_envs=3)
+    native.reset(seed=4)
+    before = [rng.bit_generator.state for rng in native._rngs]
+    with pytest.raises(error, match=match):
+        native.reset(seed=seed)
+    assert [rng.bit_generator.state for rng in native._rngs] == before
+
+
 def test_reset_options_apply_to_every_sub_env():
     native = EventTriggeredVectorEnv("example1", num_envs=4)
     obs, info = native.reset(seed=0, options={"initial_set": "paper", "index": 3})

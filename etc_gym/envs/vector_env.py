@@ -196,14 +196,19 @@ class EventTriggeredVectorEnv(VectorEnv):
         n_envs = self.num_envs
         if seed is None:
             seeds: list[int | None] = [None] * n_envs
-        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+        elif _is_seed_int(seed):
             seeds = [int(seed) + i for i in range(n_envs)]
         elif isinstance(seed, (list, tuple)):
             seeds = list(seed)
             if len(seeds) != n_envs:
                 raise ValueError(f"seed must be None, an int or a list of {n_envs} seeds, got {len(seeds)} seeds")
+            bad = [s for s in seeds if s is not None and not _is_seed_int(s)]
+            if bad:
+                raise TypeError(f"each seed in the list must be None or a non-negative int, got {bad[0]!r}")
         else:
-            raise TypeError(f"seed must be None, an int or a list of {n_envs} ints or None, got {seed!r}")
+            raise TypeError(
+                f"seed must be None, a non-negative int or a list of {n_envs} such ints or None, got {seed!r}"
+            )
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
         if mask is None:
@@ -443,3 +448,12 @@ def _merge(info: dict[str, Any], extra: dict[str, Any]) -> None:
         else:
             info[key] = value
             info["_" + key] = mask
+
+
+def _is_seed_int(seed: object) -> bool:
+    """True for a non-negative Python or numpy integer (not a bool): what ``np_random`` accepts."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        return False
+    if seed < 0:
+        raise ValueError(f"a seed must be a non-negative int, got {seed}")
+    return True

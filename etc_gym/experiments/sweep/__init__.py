@@ -23,7 +23,15 @@ from etc_gym.experiments.sweep.backends import SweepResult, run_trials
 from etc_gym.experiments.sweep.cli import add_sweep_arguments, main, run_sweep
 from etc_gym.experiments.sweep.grid import KINDS, Trial, expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
-from etc_gym.experiments.sweep.trials import METRICS, load_records, record_path, run_trial, write_record
+from etc_gym.experiments.sweep.trials import (
+    METRICS,
+    RecordWarning,
+    load_records,
+    record_path,
+    record_problem,
+    run_trial,
+    write_record,
+)
 
 __all__ = [
     "KINDS",
@@ -36,6 +44,8 @@ __all__ = [
     "record_path",
     "write_record",
     "load_records",
+    "RecordWarning",
+    "record_problem",
     "merge_records",
     "format_table",
     "write_table",

@@ -10,6 +10,7 @@ import sys
 import tempfile
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,8 @@ __all__ = [
     "run_trial",
     "record_path",
     "read_record",
+    "record_problem",
+    "RecordWarning",
     "write_record",
     "failure_record",
     "load_records",
@@ -196,11 +199,65 @@ def _limit_threads() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
+class RecordWarning(UserWarning):
+    """A trial record on disk is not a valid record: it is ignored and its trial runs again."""
+
+
 def read_record(path: Path) -> dict[str, Any] | None:
+    """The trial record at ``path``, or None when it is missing, unreadable or not a valid record.
+
+    A record that parses but fails :func:`record_problem` (a hand-edited or truncated file, a
+    record of another trial) is ignored with a :class:`RecordWarning`, so the sweep runs the trial
+    again instead of crashing in the merge or trusting made-up metrics.
+    """
     try:
-        return json.loads(path.read_text())
+        record = json.loads(path.read_text())
     except (OSError, ValueError):
         return None  # missing or unreadable (an interrupted non-atomic copy): run it again
+    problem = record_problem(record, expected_id=path.stem)
+    if problem is not None:
+        warnings.warn(f"ignoring trial record {path}: {problem}; the trial will run again", RecordWarning, stacklevel=2)
+        return None
+    return record
+
+
+def record_problem(record: Any, expected_id: str | None = None) -> str | None:
+    """Why ``record`` is not a valid trial record (None when it is one).
+
+    Checks the schema :func:`run_trial` writes: a JSON object of this record version, whose
+    ``trial`` parses and has the record's ``trial_id`` (and the file's name), ``status`` ``"ok"`` or
+    ``"failed"``, and for ``"ok"`` a number or null for every metric of :data:`METRICS`.
+    """
+    if not isinstance(record, dict):
+        return f"a record is a JSON object, got {type(record).__name__}"
+    if record.get("version") != RECORD_VERSION:
+        return f"record version {record.get('version')!r} is not {RECORD_VERSION}"
+    if record.get("status") not in ("ok", "failed"):
+        return f"status must be 'ok' or 'failed', got {record.get('status')!r}"
+    if not isinstance(record.get("trial"), dict):
+        return "it has no 'trial' object"
+    try:
+        trial = Trial.from_dict(record["trial"])
+    except Exception as exc:  # noqa: BLE001 - any malformed trial makes the record invalid
+        return f"its 'trial' does not parse ({type(exc).__name__}: {exc})"
+    if record.get("trial_id") != trial.trial_id or (expected_id is not None and expected_id != trial.trial_id):
+        return f"trial_id {record.get('trial_id')!r} does not match its trial ({trial.trial_id})"
+    metrics = record.get("metrics")
+    if not isinstance(metrics, dict):
+        return "it has no 'metrics' object"
+    if record["status"] == "ok":
+        bad = [
+            name
+            for name in METRICS
+            if name not in metrics
+            or not (
+                metrics[name] is None
+                or (isinstance(metrics[name], (int, float)) and not isinstance(metrics[name], bool))
+            )
+        ]
+        if bad:
+            return f"metrics {bad} are missing or not numbers"
+    return None
 
 
 def load_records(out_dir: Path | str) -> list[dict[str, Any]]:
