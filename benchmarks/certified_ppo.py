@@ -2,7 +2,8 @@
 
 For one plant, PPO is trained for each seed twice: behind the shield (``shield_rho=0``) and
 without it (``shield_rho=None``), each run in its own folder ``<out>/<plant>/{shielded,unshielded}_seed<s>``
-(a folder whose ``trigger.zip`` exists is reused, so the script is resumable).  Every best trigger
+(a folder whose ``trigger.zip`` exists is reused and one with only a checkpoint is resumed, so the
+script can be interrupted and run again).  Every best trigger
 is then evaluated by :func:`etc_gym.experiments.certified.certified_comparison` (rho = 0) on two
 sets of held-out starts, never used in training:
 
@@ -91,18 +92,18 @@ def _train_one(plant_name: str, run_dir: str, seed: int, rho: float | None, time
     import torch
 
     from etc_gym.agents import train_trigger
+    from etc_gym.agents.training import CHECKPOINT_FILE
     from etc_gym.plants import get_plant
 
     torch.set_num_threads(1)
     start = time.perf_counter()
-    result = train_trigger(
-        get_plant(plant_name),
-        out_dir=run_dir,
-        seed=seed,
-        shield_rho=rho,
-        total_timesteps=timesteps,
-        progress_bar=False,
-    )
+    plant = get_plant(plant_name)
+    if (Path(run_dir) / CHECKPOINT_FILE).exists():  # an interrupted run of this script: continue it
+        result = train_trigger(plant, out_dir=run_dir, resume=True, total_timesteps=timesteps, progress_bar=False)
+    else:
+        result = train_trigger(
+            plant, out_dir=run_dir, seed=seed, shield_rho=rho, total_timesteps=timesteps, progress_bar=False
+        )
     info = {
         "seed": seed,
         "shield_rho": rho,
