@@ -30,6 +30,7 @@ from etc_gym.agents.serialization import (
     TRIGGER_FORMAT,
     TriggerFileError,
     load_trigger_archive,
+    normalization_from_vec_normalize,
     save_trigger_archive,
 )
 from etc_gym.plants.numeric import Plant
@@ -304,25 +305,49 @@ def load_trigger(
     return trigger
 
 
-def convert_trigger(old_path: Path | str, new_path: Path | str) -> Path:
-    """Convert once a trigger file of the old format (``model.zip`` inside) to the pickle-free one.
+def convert_trigger(
+    old_path: Path | str,
+    new_path: Path | str,
+    *,
+    plant: Plant | None = None,
+    vecnormalize: Path | str | None = None,
+) -> Path:
+    """Convert once a trusted pickled trigger to the pickle-free format; returns the new file's path.
 
-    **This unpickles the old file** (it is SB3's ``PPO.load`` inside): run it only on files you
-    trust, e.g. ones you trained yourself.  The new file is checked by loading it back (without
-    pickle) and comparing the network's outputs on a batch of observations; returns its path.
+    Two kinds of old file are converted: an etc-gym trigger file of the old format (``model.zip``
+    inside; it names its plant), and a plain SB3 PPO ``.zip`` such as the ``best_model.zip`` an
+    RL Zoo run writes, for which ``plant`` is required and ``vecnormalize`` gives the zoo's
+    ``vecnormalize.pkl`` (the observation statistics the policy was trained with; without it
+    the policy sees raw observations).
 
-    :raises TriggerFileError: the old file is not an old-format trigger, or is unreadable.
+    **This unpickles the old files** (SB3's ``PPO.load`` inside, ``pickle`` for the statistics):
+    run it only on files you trust, e.g. ones you trained yourself.  The new file is checked by
+    loading it back (without pickle) and comparing the network's outputs on a batch of
+    observations; it then opens anywhere without ``allow_pickle``.
+
+    :raises TriggerFileError: the old file is neither kind, is unreadable, does not fit ``plant``,
+        or ``vecnormalize`` is not a VecNormalize file of the same observation size.
     """
     old_path, new_path = Path(old_path), Path(new_path)
     if new_path.resolve() == old_path.resolve():
         raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
     old = load_trigger_archive(old_path, allow_pickle=True)
-    if old.source != "legacy-pickle":
-        raise TriggerFileError(
-            f"{old_path} is not an old-format etc-gym trigger file (it is {old.source!r}); nothing to convert"
-        )
-    settings = {"plant": old.plant, **old.metadata, "converted_from": "etc-gym trigger file with model.zip"}
-    save_trigger_archive(new_path, old.model, settings, old.normalization)
+    if old.source == "legacy-pickle":
+        if plant is not None and plant.name != old.plant:
+            raise TriggerFileError(f"{old_path} is a trigger for plant {old.plant!r}, not {plant.name!r}")
+        if vecnormalize is not None:
+            raise TriggerFileError(f"{old_path} carries its own normalization: give no vecnormalize file")
+        settings = {"plant": old.plant, **old.metadata, "converted_from": "etc-gym trigger file with model.zip"}
+        normalization = old.normalization
+    elif old.source == "sb3-pickle":
+        if plant is None:
+            raise TriggerFileError(f"{old_path} is a plain SB3 model: say which plant it acts on (plant=, --plant)")
+        check_compatible(old.observation_dim, "", plant, old_path, int(old.model.action_space.n))
+        normalization = None if vecnormalize is None else _vecnormalize_statistics(Path(vecnormalize), old)
+        settings = {"plant": plant.name, "source": "sb3", "converted_from": f"plain SB3 model {old_path.name}"}
+    else:
+        raise TriggerFileError(f"{old_path} is already a pickle-free etc-gym trigger file; nothing to convert")
+    save_trigger_archive(new_path, old.model, settings, normalization)
     new = load_trigger_archive(new_path)
     obs = torch.as_tensor(np.random.default_rng(0).normal(size=(64, old.observation_dim)).astype(np.float32))
     with torch.no_grad():
@@ -333,3 +358,26 @@ def convert_trigger(old_path: Path | str, new_path: Path | str) -> Path:
         new_path.unlink(missing_ok=True)
         raise TriggerFileError(f"converting {old_path} changed the network's outputs; no file written")
     return new_path
+
+
+def _vecnormalize_statistics(path: Path, archive: Any) -> dict | None:
+    """The observation statistics of a trusted SB3 ``VecNormalize`` pickle (None if it does not normalize observations)."""
+    import pickle
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if not path.is_file():
+        raise TriggerFileError(f"no such VecNormalize file: {path}")
+    try:
+        with path.open("rb") as f:
+            vec_normalize = pickle.load(f)  # trusted by the caller: that is what this function is for
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise TriggerFileError(f"{path} is not a readable VecNormalize file ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(vec_normalize, VecNormalize):
+        raise TriggerFileError(f"{path} holds a {type(vec_normalize).__name__}, not an SB3 VecNormalize")
+    stats = normalization_from_vec_normalize(vec_normalize)
+    if stats is not None and np.shape(stats["mean"]) != (archive.observation_dim,):
+        raise TriggerFileError(
+            f"{path} normalizes observations of shape {np.shape(stats['mean'])}, the model takes ({archive.observation_dim},)"
+        )
+    return stats

@@ -14,16 +14,20 @@ sets of held-out starts, never used in training:
   outside at scale 1.2 is redrawn), i.e. outside the training distribution, inside the domain.
 
 Triggers per seed: shielded-trained PPO (loaded behind its shield), unshielded PPO bare and with
-the shield added, the greedy certified rule (rho = 0; seed-independent) and time-triggered
+the shield added, the analytic certified frontier of
+:func:`etc_gym.experiments.certified.analytic_frontier` (seed-independent: the greedy certified
+rule at rho = 0, dynamic triggering, the paper's rule at its sigma, the longest time-triggered
+period with no avoidable breach from these starts) and time-triggered
 control at the unshielded PPO's own rate on that set.  Per-seed rows have intervals over the
 starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
 and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
 trigger beats another only where the intervals separate.
 
     python benchmarks/certified_ppo.py                                  # example1, seeds 0..4
-    python benchmarks/certified_ppo.py --plant example2 --timesteps 300000
+    python benchmarks/certified_ppo.py --plant example2
 
-Writes ``<out>/<plant>/certified_ppo.json`` and ``<out>/<plant>/table.txt``.
+Writes ``<out>/<plant>/certified_ppo.json``, ``<out>/<plant>/table.txt`` and the Pareto plots
+``<out>/<plant>/pareto_{in,out}.png`` (updates against D, breaches marked).
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from etc_gym.atomic import atomic_write_text  # noqa: E402 - after the path set-up
+
 VARIANTS = {"shielded": 0.0, "unshielded": None}
 FAMILIES = (
     "ppo (shield-trained)",
@@ -52,6 +58,9 @@ FAMILIES = (
     "tt @ ppo rate",
 )
 SHIELDED, BARE, ADDED, GREEDY, TT = FAMILIES
+LEARNED = (SHIELDED, BARE, ADDED, TT)
+"""Rows that change with the training seed (time-triggered runs at the seed's PPO rate); the
+analytic frontier's rows do not: their intervals are over the starts."""
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -111,7 +120,7 @@ def _train_one(plant_name: str, run_dir: str, seed: int, rho: float | None, time
         "train_seconds": round(result.train_seconds, 1),
         "wall_seconds": round(time.perf_counter() - start, 1),
     }
-    (Path(run_dir) / "benchmark_training.json").write_text(json.dumps(info, indent=1))
+    atomic_write_text(Path(run_dir) / "benchmark_training.json", json.dumps(info, indent=1))
     return info
 
 
@@ -177,18 +186,18 @@ def _rows_from_json(data: list[dict[str, Any]]) -> list[Any]:
 
 
 def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | None, states: Any, boot: int) -> Any:
-    """One seed's PPO triggers on one set of starts (``seed`` None: the greedy rule); cached as JSON."""
+    """One seed's PPO triggers on one set of starts (``seed`` None: the analytic frontier); cached as JSON."""
     import torch
 
     from etc_gym.agents import load_trigger
     from etc_gym.agents.shielded import shielded
     from etc_gym.agents.training import BEST_FILE
     from etc_gym.baselines import make_rule
-    from etc_gym.experiments.certified import certified_comparison
+    from etc_gym.experiments.certified import analytic_frontier, certified_comparison
     from etc_gym.plants import get_plant
 
     torch.set_num_threads(1)
-    cache = Path(plant_dir) / f"eval_{set_name}_{'greedy' if seed is None else f'seed{seed}'}.json"
+    cache = Path(plant_dir) / f"eval_{set_name}_{'analytic' if seed is None else f'seed{seed}'}.json"
     states = np.asarray(states, dtype=float)
     if cache.exists():
         saved = json.loads(cache.read_text())
@@ -197,10 +206,8 @@ def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | Non
     plant = get_plant(plant_name)
     start = time.perf_counter()
     rate = None
-    if seed is None:
-        comparison = certified_comparison(
-            {GREEDY: make_rule("greedy_certified", plant, rho=0.0)}, plant, states, seed=boot
-        )
+    if seed is None:  # the analytic certified frontier: greedy, dynamic, the paper's rule, longest certified period
+        comparison = certified_comparison(analytic_frontier(plant, states, rho=0.0), plant, states, seed=boot)
         rows = comparison.rows
     else:
         directory = Path(plant_dir)
@@ -225,18 +232,17 @@ def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | Non
         "rows": _rows_to_json(rows),
         "seconds": round(time.perf_counter() - start, 1),
     }
-    cache.write_text(json.dumps(out, indent=1))
+    atomic_write_text(cache, json.dumps(out, indent=1))
     return out
 
 
 def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
-    """Per family: mean over seeds of the per-seed means, interval over seeds (GREEDY: over starts)."""
+    """Per family: mean over seeds of the per-seed means, interval over seeds (analytic rows: over starts)."""
     out: dict[str, Any] = {}
-    for family in FAMILIES:
+    families = list(dict.fromkeys(name for rows in per_seed.values() for name in rows))
+    for family in families:
         rows = [rows[family] for rows in per_seed.values() if family in rows]
-        if not rows:
-            continue
-        if family == GREEDY:  # deterministic and seed-independent: its interval over the starts
+        if family not in LEARNED:  # deterministic and seed-independent: its interval over the starts
             out[family] = {"updates": rows[0]["updates"], "deviation": rows[0]["deviation"], "over": "starts"}
         else:
             out[family] = {
@@ -259,6 +265,54 @@ def comparisons(agg: dict[str, Any]) -> list[str]:
             dominated = "-" in (u, d) and "+" not in (u, d)
             lines.append(f"{a} vs {b}: updates {u}, D {d}" + (f"  ({a} dominated)" if dominated else ""))
     return lines
+
+
+def plot_pareto(
+    path: Path, plant: str, set_name: str, n_starts: int, per_seed: dict[int, dict[str, Any]], agg: dict[str, Any]
+) -> None:
+    """Updates against D (log-log): each family's aggregate with its 95 % interval, the learned
+    families' seeds as small dots; a family with avoidable breaches in any seed is drawn as a cross."""
+    from matplotlib.figure import Figure
+
+    from etc_gym.atomic import atomic_savefig
+
+    fig = Figure(figsize=(8, 5.2))
+    ax = fig.subplots()
+    for i, (family, row) in enumerate(agg.items()):
+        u, d = row["updates"], row["deviation"]
+        if u["mean"] is None or d["mean"] is None or not d["mean"] > 0:
+            continue
+        color = f"C{i % 10}"
+        if family in LEARNED:
+            seeds = [r[family] for r in per_seed.values() if family in r]
+            ax.plot(
+                [r["updates"]["mean"] for r in seeds],
+                [r["deviation"]["mean"] for r in seeds],
+                ".",
+                color=color,
+                alpha=0.5,
+            )
+        marker = "x" if any(row["breaches_avoidable"]) else ("*" if family.startswith("ppo") else "o")
+        ax.errorbar(
+            [u["mean"]],
+            [d["mean"]],
+            xerr=[[u["mean"] - u["low"]], [u["high"] - u["mean"]]],
+            yerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]],
+            fmt=marker,
+            color=color,
+            ms=10 if marker == "*" else 7,
+            capsize=2,
+            label=family,
+        )
+    ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
+    ax.set_title(
+        f"{plant}, {set_name} starts ({n_starts}): means, 95 % intervals (learned: over seeds, dots = seeds); "
+        "x: avoidable breaches",
+        fontsize=8,
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -300,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         for job, future in futures.items():
             done[job] = future.result()
             print(
-                f"evaluated {job[0]} starts, {'greedy' if job[1] is None else f'seed {job[1]}'}: "
+                f"evaluated {job[0]} starts, {'analytic' if job[1] is None else f'seed {job[1]}'}: "
                 f"{done[job]['seconds']:.0f} s",
                 flush=True,
             )
@@ -308,13 +362,13 @@ def main(argv: list[str] | None = None) -> int:
 
     for set_name in args.sets:
         states = sets[set_name]
-        greedy_rows = _rows_from_json(done[(set_name, None)]["rows"])
+        analytic_rows = _rows_from_json(done[(set_name, None)]["rows"])
         per_seed: dict[int, dict[str, Any]] = {}
         rates: dict[int, float] = {}
         for seed in args.seeds:
             result = done[(set_name, seed)]
             rows = _rows_from_json(result["rows"])
-            rows = [*rows[:3], *greedy_rows, *rows[3:]]
+            rows = [*rows[:3], *analytic_rows, *rows[3:]]
             comparison = CertifiedComparison(plant.name, 0.0, result["dt"], result["horizon"], rows, {})
             rate = result["ppo_rate"]
             rates[seed] = rate
@@ -328,12 +382,12 @@ def main(argv: list[str] | None = None) -> int:
         verdicts = comparisons(agg)
         text.append(
             f"{plant.name}, {set_name} starts ({len(states)}): mean over {len(args.seeds)} training seeds, "
-            "95 % bootstrap interval over seeds (greedy: over starts)"
+            "95 % bootstrap interval over seeds (analytic triggers: over starts)"
         )
-        text.append(f"{'trigger':<26} {'updates':>26} {'D':>32}  avoidable breaches per seed / unavoidable / failures")
+        text.append(f"{'trigger':<42} {'updates':>26} {'D':>32}  avoidable breaches per seed / unavoidable / failures")
         for family, row in agg.items():
             text.append(
-                f"{family:<26} {_fmt(row['updates'], '.1f'):>26} {_fmt(row['deviation'], '.3g'):>32}  "
+                f"{family:<42} {_fmt(row['updates'], '.1f'):>26} {_fmt(row['deviation'], '.3g'):>32}  "
                 f"{row['breaches_avoidable']} / {row['breaches_unavoidable']} / {row['failures']}"
             )
         text.extend(verdicts)
@@ -346,14 +400,16 @@ def main(argv: list[str] | None = None) -> int:
             "aggregate": agg,
             "verdicts": verdicts,
         }
+        plot_pareto(plant_dir / f"pareto_{set_name}.png", plant.name, set_name, len(states), per_seed, agg)
     report["evaluation_wall_seconds"] = round(time.perf_counter() - eval_start, 1)
     table = "\n".join(text)
     print(table)
-    (plant_dir / "table.txt").write_text(table + "\n")
-    (plant_dir / "certified_ppo.json").write_text(json.dumps(report, indent=1, default=float))
+    atomic_write_text(plant_dir / "table.txt", table + "\n")
+    atomic_write_text(plant_dir / "certified_ppo.json", json.dumps(report, indent=1, default=float))
     print(
         f"training {train_wall:.0f} s wall, evaluation {report['evaluation_wall_seconds']:.0f} s; "
-        f"wrote {plant_dir / 'certified_ppo.json'}, {plant_dir / 'table.txt'}"
+        f"wrote {plant_dir / 'certified_ppo.json'}, {plant_dir / 'table.txt'}, "
+        + ", ".join(str(plant_dir / f"pareto_{name}.png") for name in args.sets)
     )
     return 0
 

@@ -271,23 +271,34 @@ def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
     """``etc-gym convert-trigger OLD NEW``: rewrite an old-format trigger file in the pickle-free format, once."""
     parser = argparse.ArgumentParser(
         prog=prog,
-        description="Convert a trigger file of the old format (a model.zip inside, pickled) to the "
-        "pickle-free format.  This opens OLD with the pickle opt-in, i.e. it unpickles it: run it "
+        description="Convert a trigger file of the old format (a model.zip inside, pickled), or a plain "
+        "SB3 / RL Zoo PPO model with --plant (and --vecnormalize), to the pickle-free format.  This opens OLD with the pickle opt-in, i.e. it unpickles it: run it "
         "only on files you trust (ones you trained yourself).  NEW then opens safely anywhere.",
     )
-    parser.add_argument("old", help="the old trigger file (trusted)")
+    parser.add_argument("old", help="the old trigger file, or a plain SB3 / RL Zoo PPO .zip (trusted)")
     parser.add_argument("new", help="the new file to write")
+    parser.add_argument(
+        "--plant", help="for a plain SB3 / RL Zoo model: the plant it acts on (example1, example2, mip)"
+    )
+    parser.add_argument(
+        "--vecnormalize",
+        help="for a plain SB3 / RL Zoo model: its VecNormalize statistics (the zoo's vecnormalize.pkl, trusted)",
+    )
     parser.add_argument("--force", action="store_true", help="replace NEW if it exists")
     args = parser.parse_args(argv)
     old, new = Path(args.old), Path(args.new)
     if not old.is_file():
         raise UsageError(f"no such file: {old}" if not old.exists() else f"{old} is not a file")
+    vecnormalize = None if args.vecnormalize is None else Path(args.vecnormalize)
+    if vecnormalize is not None and not vecnormalize.is_file():
+        raise UsageError(f"no such VecNormalize file: {vecnormalize}")
+    plant = None if args.plant is None else get_plant(args.plant)
     if new.is_dir():
         raise UsageError(f"{new} is a folder; give the new file's name")
     if new.exists() and not args.force:
         raise UsageError(f"{new} exists; choose another name or pass --force")
     check_output_folder(new.parent, option="the folder of")
-    convert_trigger(old, new)
+    convert_trigger(old, new, plant=plant, vecnormalize=vecnormalize)
     print(f"converted {old} -> {new} (pickle-free: it opens without --allow-pickle)")
     return 0
 

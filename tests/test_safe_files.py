@@ -471,10 +471,43 @@ def test_convert_trigger_command(tmp_path, model, stats, cli):
     assert converted.metadata["update_cost"] == 0.01 and converted.train_dt == 0.01
     # Errors: NEW exists, OLD is not an old-format file, OLD missing.
     assert_user_error(cli("convert-trigger", str(old), str(new)), "exists", "--force")
-    assert_user_error(cli("convert-trigger", str(new), str(tmp_path / "x.zip")), "not an old-format")
+    assert_user_error(cli("convert-trigger", str(new), str(tmp_path / "x.zip")), "already a pickle-free")
     assert_user_error(cli("convert-trigger", str(tmp_path / "nowhere.zip"), str(tmp_path / "y.zip")), "no such file")
     assert not (tmp_path / "x.zip").exists() and not (tmp_path / "y.zip").exists()
     assert convert_trigger(old, tmp_path / "lib.zip").exists()
+
+
+def test_convert_a_plain_sb3_model_with_its_vecnormalize_as_an_rl_zoo_run_writes_them(tmp_path, model, cli):
+    """RL Zoo saves ``best_model.zip`` (plain SB3) and ``vecnormalize.pkl``: one conversion, then safe everywhere."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([lambda: EventTriggeredEnv(EXAMPLE1)]), norm_obs=True, clip_obs=10.0)
+    venv.seed(0)
+    venv.reset()
+    for _ in range(50):  # moves the running statistics away from (0, 1)
+        venv.step(np.array([1]))
+    zoo_zip, zoo_pkl = tmp_path / "best_model.zip", tmp_path / "vecnormalize.pkl"
+    model.save(zoo_zip)
+    venv.save(zoo_pkl)
+    new = tmp_path / "zoo_trigger.zip"
+    assert_user_error(cli("convert-trigger", str(zoo_zip), str(new)), "plain SB3 model", "--plant")
+    assert_user_error(
+        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example2"), "cannot act on plant 'example2'"
+    )
+    assert_user_error(
+        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_zip)),
+        "not a readable VecNormalize file",
+    )
+    code, out, err = cli(
+        "convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_pkl)
+    )
+    assert code == 0, err
+    converted = load_trigger(new, decision="argmax")  # no allow_pickle: the new file is safe
+    obs = np.random.default_rng(5).normal(size=(300, 8)).astype(np.float32) * 3
+    expected, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
+    np.testing.assert_array_equal(converted.predict(obs)[0], expected)
+    np.testing.assert_array_equal(converted.normalize(obs), venv.normalize_obs(obs))
+    assert converted.plant is EXAMPLE1 or converted.plant.name == "example1"
 
 
 # ----------------------------------------------------------------------------- output folders

@@ -9,13 +9,19 @@ import subprocess
 import sys
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from stable_baselines3 import PPO
 from torch import nn
 
 import etc_gym
+from etc_gym.agents import load_trigger
 from etc_gym.agents.hyperparams import HYPERPARAMS
 from etc_gym.agents.hyperparams.zoo import YAML_PATH, eval_env_kwargs, zoo_commands, zoo_entry, zoo_yaml
+from etc_gym.cli import main
+from etc_gym.envs.config import EnvConfig
+from etc_gym.evaluation import evaluate
+from etc_gym.plants import get_plant
 
 ZOO_KEYS = {"n_envs", "n_timesteps", "policy", "normalize", "policy_kwargs", "env_kwargs"}
 """Keys rl_zoo3's ExperimentManager consumes itself; every other key goes to PPO(...)."""
@@ -74,3 +80,15 @@ def test_tiny_rl_zoo_train_run(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "Episode length: 8334.00" in out.stdout  # evaluated at the paper's 3 ms / 25 s
     assert list((tmp_path / "logs").rglob("etc_gym-CenterManifoldExample1-Train-v0.zip"))
+    # The zoo's files are pickles: convert them once (trusted: we just trained them), then evaluate
+    # the policy with etc-gym at the paper's settings without any pickle opt-in.
+    (best,) = (tmp_path / "logs").rglob("best_model.zip")
+    (stats,) = (tmp_path / "logs").rglob("vecnormalize.pkl")
+    converted = tmp_path / "zoo_trigger.zip"
+    assert (
+        main(["convert-trigger", str(best), str(converted), "--plant", "example1", "--vecnormalize", str(stats)]) == 0
+    )
+    trigger = load_trigger(converted)
+    assert trigger.obs_mean is not None and not np.allclose(trigger.obs_mean, 0.0)  # the zoo's statistics came along
+    result = evaluate(trigger, "reference", config=EnvConfig(horizon=1.0))
+    assert result.aggregate["updates_mean"] >= 1 and result.dt == get_plant("example1").task.dt == 0.003
