@@ -125,14 +125,16 @@ def zoo_yaml() -> str:
 
 
 def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None = None) -> dict[str, str]:
-    """The ``rl_zoo3`` train, enjoy and record_video commands for a built-in plant.
+    """The ``rl_zoo3`` train, enjoy and record_video commands for a built-in plant, and the
+    etc-gym commands that convert the zoo's run to a trigger file and evaluate it.
 
-    ``enjoy`` and ``record_video`` run at the paper's settings (``--env-kwargs``).
+    ``enjoy``, ``record_video`` and ``evaluate`` run at the paper's settings.
     """
     hp = HYPERPARAMS[plant]
     env_id = _TRAIN_ID[plant]
     evaluation = _kwargs_arg(eval_env_kwargs(hp))
     steps = f" -n {timesteps}" if timesteps else ""
+    run = env_id.replace("/", "-")  # the zoo's folder name for the id
     common = f"--algo ppo --env {env_id} --gym-packages etc_gym"
     return {
         "train": f"python -m rl_zoo3.train {common} -conf {conf}{steps} --eval-env-kwargs {evaluation}",
@@ -143,6 +145,13 @@ def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None
             "python -c \"import runpy, etc_gym; runpy.run_module('rl_zoo3.record_video', run_name='__main__')\" "
             f"--algo ppo --env {env_id} -f logs/ -n 1000 --env-kwargs {evaluation}"
         ),
+        # The zoo's model and statistics are pickles: convert them once (you trained them), then
+        # evaluate the trigger with etc-gym at the paper's settings beside the analytic rules.
+        "convert": (
+            f"etc-gym convert-trigger logs/ppo/{run}_1/best_model.zip zoo_trigger_{plant}.zip --plant {plant} "
+            f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl"
+        ),
+        "evaluate": f"etc-gym evaluate --model zoo_trigger_{plant}.zip",
     }
 
 
