@@ -8,6 +8,7 @@ started here with two CPUs; both must give the same merged table.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -46,17 +47,21 @@ def _tiny_grid() -> list[Trial]:
     )
 
 
-def _failing_trial() -> Trial:
-    # A negative threshold passes the grid object but the rule rejects it when the trial runs.
+def _analytic_trial() -> Trial:
     return Trial(
         "analytic",
         "example1",
         model=EXAMPLE1.fingerprint,
         rule="sigma_sf",
-        sigma=-1.0,
+        sigma=PAPER_SIGMA_EXAMPLE1,
         horizon=HORIZON,
         eval_states=EVAL_STATES,
     )
+
+
+def _failing_trial() -> Trial:
+    # A negative threshold passes the grid object but the rule rejects it when the trial runs.
+    return dataclasses.replace(_analytic_trial(), sigma=-1.0)
 
 
 TRIALS = [*_tiny_grid(), _failing_trial()]
@@ -252,18 +257,6 @@ def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, 
         assert _same(a, b), (a, b)
     # the driver wrote every record where the local backend would have
     assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
-
-
-def _analytic_trial() -> Trial:
-    return Trial(
-        "analytic",
-        "example1",
-        model=EXAMPLE1.fingerprint,
-        rule="sigma_sf",
-        sigma=PAPER_SIGMA_EXAMPLE1,
-        horizon=HORIZON,
-        eval_states=EVAL_STATES,
-    )
 
 
 def test_a_record_reduced_to_its_status_is_ignored_with_a_warning_and_its_trial_runs_again(tmp_path):
