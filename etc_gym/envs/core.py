@@ -26,9 +26,11 @@ from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "BatchState",
+    "SingleEpisode",
     "StepOutput",
     "EventTriggeredCore",
     "validate_actions",
+    "scalar_info",
     "REWARD_TERMS",
     "RESET_OPTIONS",
 ]
@@ -98,6 +100,48 @@ class ScenarioStreams:
 
 
 @dataclass
+class SingleEpisode:
+    """The state of one nominal episode as Python floats (the single env's fast path).
+
+    The same content as a :class:`BatchState` of one row (:meth:`from_batch`, :meth:`to_batch`);
+    ``lyapunov`` is ``V(state)``, the next step's ``V`` before.
+    """
+
+    state: list[float]
+    held_state: list[float]
+    held_input: list[float]
+    time: float
+    last_event_time: float
+    steps: int
+    lyapunov: float
+
+    @classmethod
+    def from_batch(cls, batch: BatchState, lyapunov: float) -> SingleEpisode:
+        return cls(
+            batch.state[0].tolist(),
+            batch.held_state[0].tolist(),
+            batch.held_input[0].tolist(),
+            float(batch.time[0]),
+            float(batch.last_event_time[0]),
+            int(batch.steps[0]),
+            float(lyapunov),
+        )
+
+    def to_batch(self) -> BatchState:
+        """A :class:`BatchState` of one row with the same values (new arrays)."""
+        batch = BatchState(
+            state=np.array([self.state]),
+            held_state=np.array([self.held_state]),
+            held_input=np.array([self.held_input]),
+            time=np.array([self.time]),
+            last_event_time=np.array([self.last_event_time]),
+            steps=np.array([self.steps], dtype=np.int64),
+        )
+        batch.cache["lyapunov"] = (batch.state, np.array([self.lyapunov]))
+        return batch
+
+
+@dataclass
 class StepOutput:
     """Batched result of one check period (arrays of shape ``(B,)`` unless noted)."""
 
@@ -106,6 +150,23 @@ class StepOutput:
     terminated: np.ndarray
     truncated: np.ndarray
     info: dict[str, np.ndarray | dict[str, np.ndarray]]
+
+
+def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
+    """Element ``index`` of a batched info dict, as Python scalars (the single env's info)."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if key == "inter_event_time":
+            if info["updated"].item(index) and np.isfinite(value.item(index)):  # not for a lost update
+                out[key] = float(value.item(index))
+        elif isinstance(value, np.ndarray) and value.ndim > 1:  # e.g. the true state under a scenario
+            out[key] = value[index].copy()
+        elif isinstance(value, dict):
+            out[key] = {k: float(v.item(index)) for k, v in value.items()}
+        else:
+            item = value.item(index)  # a Python bool for bool arrays, else a number
+            out[key] = item if type(item) is bool else float(item)
+    return out
 
 
 def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
@@ -177,6 +238,8 @@ class EventTriggeredCore:
             )
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
+        self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
+        self._floats_need_errstate = plant.kernels.numpy_on_floats
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
@@ -403,6 +466,91 @@ class EventTriggeredCore:
             threshold_scale,
             violation,
         )
+
+    # -- a batch of one on Python floats (the single env) ------------------------------------------
+    def step_one(self, episode: SingleEpisode, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """:meth:`step` of one nominal episode (a batch of one) on Python floats; mutates ``episode``.
+
+        The same generated kernels on floats, in the same order of operations as :meth:`step`, so
+        every value is bit for bit the batched one (tests/test_fast_paths.py).  A step the float
+        path does not cover (the state leaves the domain or a float operation raises, e.g. a
+        division by zero) is done by :meth:`step` on a batch of one instead.
+
+        :param action: 0 (hold) or 1 (update), already validated.
+        :returns: the single env's ``(observation, reward, terminated, truncated, info)``.
+        """
+        if not self.nominal:
+            raise ValueError("step_one is the nominal step; under a scenario use step() on a batch of one")
+        try:
+            if self._floats_need_errstate:
+                with np.errstate(all="ignore"):
+                    out = self._step_floats(episode, action)
+            else:
+                out = self._step_floats(episode, action)
+        except (ArithmeticError, ValueError, TypeError):
+            out = None
+        if out is None:
+            batch = episode.to_batch()
+            result = self.step(batch, np.array([action], dtype=np.int64))
+            episode.state, episode.held_state = batch.state[0].tolist(), batch.held_state[0].tolist()
+            episode.held_input = batch.held_input[0].tolist()
+            episode.time, episode.last_event_time = float(batch.time[0]), float(batch.last_event_time[0])
+            episode.steps = int(batch.steps[0])
+            episode.lyapunov = float(result.info["lyapunov_after"][0])  # type: ignore[index]
+            return (
+                result.observation[0],
+                float(result.reward[0]),
+                bool(result.terminated[0]),
+                bool(result.truncated[0]),
+                scalar_info(result.info),
+            )
+        return out
+
+    def _step_floats(
+        self, ep: SingleEpisode, action: int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None:
+        """The body of :meth:`step_one`; None (and ``ep`` untouched) where the float path stops."""
+        cfg, kernels = self.config, self.plant.kernels
+        x, time = ep.state, ep.time
+        if action:
+            inter_event = time - ep.last_event_time
+            held_state, held_input, last_event = x, kernels.control.scalar_fn(*x), time
+        else:
+            held_state, held_input, last_event = ep.held_state, ep.held_input, ep.last_event_time
+        substep, h = kernels.substep.scalar_fn, self._substep_length
+        cost = 0.0
+        for i in range(cfg.substeps):
+            *x, inside, increment = substep(*x, *held_input, h)
+            if not inside:
+                return None  # leaving the domain (or non-finite): the batched step handles it
+            cost = increment if i == 0 else cost + increment
+        time = time + self.dt
+        steps = ep.steps + 1
+        v_before = ep.lyapunov
+        v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.scalar_fn(*x, *held_state)
+        observation = self.codec.assemble_one(x, held_state, time - last_event, error_v_norm, threshold_scale, yw_norm)
+        ep.state, ep.held_state, ep.held_input = x, held_state, held_input
+        ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
+        terms = {
+            "update": -cfg.update_cost * action,
+            "state": -cfg.state_cost * cost,
+            "failure": -cfg.failure_penalty * 0,
+        }
+        info: dict[str, Any] = {"updated": action == 1, "time": time}
+        if action:
+            info["inter_event_time"] = inter_event
+        info["error_norm"] = error_norm
+        info["error_v_norm"] = error_v_norm
+        info["threshold"] = cfg.sigma * threshold_scale
+        info["lyapunov_before"] = v_before
+        info["lyapunov_after"] = v_after
+        info["stability_violation"] = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+        info["failed"] = False
+        info["non_finite"] = False
+        info["state_cost"] = cost
+        info["reward_terms"] = terms
+        reward = terms["update"] + terms["state"] + terms["failure"]
+        return observation, reward, False, steps >= self.max_steps, info
 
     def _outputs(
         self,

@@ -12,28 +12,11 @@ if TYPE_CHECKING:
     from etc_gym.envs.rendering import EpisodeHistory, Renderer
 
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.core import RESET_OPTIONS, BatchState, EventTriggeredCore
+from etc_gym.envs.core import RESET_OPTIONS, BatchState, EventTriggeredCore, SingleEpisode, scalar_info
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
-__all__ = ["EventTriggeredEnv", "RESET_OPTIONS"]
-
-
-def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
-    """Element ``index`` of a batched info dict, as Python scalars."""
-    out: dict[str, Any] = {}
-    for key, value in info.items():
-        if key == "inter_event_time":
-            if info["updated"].item(index) and np.isfinite(value.item(index)):  # not for a lost update
-                out[key] = float(value.item(index))
-        elif isinstance(value, np.ndarray) and value.ndim > 1:  # e.g. the true state under a scenario
-            out[key] = value[index].copy()
-        elif isinstance(value, dict):
-            out[key] = {k: float(v.item(index)) for k, v in value.items()}
-        else:
-            item = value.item(index)  # a Python bool for bool arrays, else a number
-            out[key] = item if type(item) is bool else float(item)
-    return out
+__all__ = ["EventTriggeredEnv", "RESET_OPTIONS", "scalar_info"]
 
 
 class EventTriggeredEnv(gym.Env):
@@ -175,7 +158,10 @@ class EventTriggeredEnv(gym.Env):
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space
         self.render_mode = render_mode
-        self._batch: BatchState | None = None
+        # The episode: as Python floats under the nominal scenario (the fast path, core.step_one),
+        # else as a batch of one (core.step).
+        self._episode: SingleEpisode | None = None
+        self._scenario_batch: BatchState | None = None
         self._ended: str | None = None  # how the episode ended ("terminated"/"truncated"), if it did
         if render_mode is not None:  # only a rendering env records its history
             self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
@@ -193,7 +179,13 @@ class EventTriggeredEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         x0 = self._initial_state(options or {})
-        self._batch = self.core.initial_batch(x0[None, :], [self.np_random])
+        batch = self.core.initial_batch(x0[None, :], [self.np_random])
+        if self.core.nominal:
+            with np.errstate(all="ignore"):  # V before the first step, as core.step computes it
+                v0 = self.plant.kernels.lyapunov.rows((batch.state,))[0][0]
+            self._episode, self._scenario_batch = SingleEpisode.from_batch(batch, v0), None
+        else:
+            self._episode, self._scenario_batch = None, batch
         self._ended = None
         info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
         if self._history is not None:
@@ -201,41 +193,54 @@ class EventTriggeredEnv(gym.Env):
             self._history.append(0.0, x0, 0.0, float(self.core.threshold(x0[None, :])[0]), True)
             if self.render_mode == "human":
                 self.render()
-        return self.core.observe(self._batch)[0], info
+        return self.core.observe(batch)[0], info
 
     def _initial_state(self, options: dict[str, Any]) -> np.ndarray:
         return self.core.sample_initial_state(self.np_random, options)
 
+    @property
+    def _batch(self) -> BatchState | None:
+        """The episode as a batch of one (under the nominal scenario a copy: read it, do not edit it)."""
+        if self._episode is not None:
+            return self._episode.to_batch()
+        return self._scenario_batch
+
     def step(self, action):
-        if self._batch is None:
+        if self._episode is None and self._scenario_batch is None:
             raise RuntimeError("call reset() before step()")
         if self._ended is not None:
             # Gymnasium's classic envs warn and keep stepping; past the end the state may have
             # diverged (observations outside the space), so this env stops instead.
             raise RuntimeError(f"the episode has ended (step returned {self._ended}=True): call reset() before step()")
-        if not (type(action) is int and 0 <= action <= 1) and not (
-            self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
+        if not (type(action) is int and 0 <= action <= 1) and (
+            isinstance(action, (bool, np.bool_))
+            or not (self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1)))
         ):
             raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
-        out = self.core.step(self._batch, np.asarray([action]).reshape(1))
-        info = scalar_info(out.info)
+        if self._episode is not None:
+            obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
+        else:
+            assert self._scenario_batch is not None
+            out = self.core.step(self._scenario_batch, np.asarray([action]).reshape(1))
+            info = scalar_info(out.info)
+            obs, reward = out.observation[0], float(out.reward[0])
+            terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
         if self._history is not None:
-            self._history.append(
-                info["time"], self._batch.state[0], info["error_v_norm"], info["threshold"], info["updated"]
-            )
+            self._history.append(info["time"], self.state, info["error_v_norm"], info["threshold"], info["updated"])
             if self.render_mode == "human":
                 self.render()
-        terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
         if terminated or truncated:
             self._ended = "terminated" if terminated else "truncated"
-        return out.observation[0], float(out.reward[0]), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     @property
     def state(self) -> np.ndarray:
         """Current plant state ``x`` (float64 copy)."""
-        if self._batch is None:
+        if self._episode is not None:
+            return np.array(self._episode.state)
+        if self._scenario_batch is None:
             raise RuntimeError("call reset() first")
-        return self._batch.state[0].copy()
+        return self._scenario_batch.state[0].copy()
 
     def render(self) -> np.ndarray | None:
         """The current frame (``rgb_array``), or draw it in a window (``human``); see ## Rendering."""

@@ -111,6 +111,26 @@ class ObservationCodec:
         np.minimum(logs, _LOG_HIGH, out=logs)
         return np.ascontiguousarray(block.T, dtype=np.float32)
 
+    def assemble_one(
+        self,
+        state: list[float],
+        held_state: list[float],
+        time_since_update: float,
+        error_v_norm: float,
+        threshold_scale: float,
+        yw_norm: float,
+    ) -> np.ndarray:
+        """:meth:`assemble` of one row from Python floats, with the same values bit for bit.
+
+        The differences, the sum with the floor and the clipping are the same float operations on
+        Python floats; ``log10`` stays numpy's (its SIMD version may differ from ``math.log10``).
+        """
+        logs = np.log10(np.array((error_v_norm + LOG_FLOOR, threshold_scale + LOG_FLOOR, yw_norm + LOG_FLOOR)))
+        values = [*state, *[z - x for z, x in zip(held_state, state)], time_since_update]
+        for v in logs.tolist():  # np.maximum / np.minimum with the bounds (NaN stays NaN)
+            values.append(_LOG_LOW if v < _LOG_LOW else (_LOG_HIGH if v > _LOG_HIGH else v))
+        return np.array(values, dtype=np.float32)
+
     def decode(self, observation: np.ndarray) -> DecodedObservation:
         """Recover state, error and time since update from observation(s).
 

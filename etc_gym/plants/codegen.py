@@ -16,7 +16,7 @@ import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 from sympy.printing.precedence import precedence
 
-__all__ = ["Kernel", "Source", "lincomb", "norm_source", "power_source"]
+__all__ = ["Kernel", "Source", "lincomb", "norm_source", "power_source", "scalar_function"]
 
 
 class _KernelPrinter(NumPyPrinter):
@@ -25,7 +25,8 @@ class _KernelPrinter(NumPyPrinter):
     Only ``+ - * /``, ``abs`` and calls of names resolved at compile time appear: integer powers
     are written as products (``y**3`` -> ``y*y*y``), so a Python float and a float64 array element
     go through the same correctly rounded operations; every other function is a numpy ufunc in
-    both modes (``sqrt`` is ``math.sqrt`` on floats: both are correctly rounded).  Constants are
+    both modes (on floats :func:`scalar_function`: ``math.sqrt``, correctly rounded as numpy's, and
+    ``math`` counterparts only where they agree with numpy bit for bit).  Constants are
     printed as exact ``repr`` of their double.
     """
 
@@ -66,10 +67,68 @@ class _KernelPrinter(NumPyPrinter):
         return f"{self._module_format('numpy.power')}({self._print(base)}, {self._print(sp.Float(exp, 30))})"
 
 
-def _resolve(fqn: str, scalar: bool) -> Any:
-    """The object a printed name stands for (``numpy.sqrt`` is ``math.sqrt`` on floats)."""
-    if scalar and fqn == "numpy.sqrt":
+# numpy functions with a ``math`` counterpart, and where to compare them: (counterpart, low, high).
+_MATH_EQUIVALENTS: dict[str, tuple[Callable[[float], float], float, float]] = {
+    "numpy.sin": (math.sin, -8.0, 8.0),
+    "numpy.cos": (math.cos, -8.0, 8.0),
+    "numpy.tan": (math.tan, -1.5, 1.5),
+    "numpy.exp": (math.exp, -30.0, 30.0),
+    "numpy.log": (math.log, 1e-6, 1e6),
+    "numpy.tanh": (math.tanh, -5.0, 5.0),
+    "numpy.sinh": (math.sinh, -5.0, 5.0),
+    "numpy.cosh": (math.cosh, -5.0, 5.0),
+    "numpy.arctanh": (math.atanh, -0.999, 0.999),
+    "numpy.arctan": (math.atan, -50.0, 50.0),
+    "numpy.arcsin": (math.asin, -1.0, 1.0),
+    "numpy.arccos": (math.acos, -1.0, 1.0),
+}
+_SCALAR_CACHE: dict[str, Any] = {}
+
+
+def _float_of(fn: Any) -> Callable[[float], float]:
+    """``fn`` (a numpy ufunc) returning a Python float: later float arithmetic stays fast."""
+
+    def call(value: float) -> float:
+        return float(fn(value))
+
+    call.numpy = True  # type: ignore[attr-defined]
+    return call
+
+
+def scalar_function(fqn: str) -> Any:
+    """The float-mode object for the numpy function ``fqn``, giving bit for bit its values.
+
+    ``math.sqrt`` for ``numpy.sqrt`` (both correctly rounded).  For a transcendental function the
+    ``math`` counterpart is used only if it agrees with numpy bit for bit on 4096 points of its
+    domain (on glibc, numpy's float64 ``sin`` / ``cos`` call the same libm as ``math``; numpy's
+    SIMD (SVML) ``arctanh``, ``log10``, ... may differ in the last ulp, so those stay numpy, with
+    the result as a Python float).  The check runs once per function and process.
+    """
+    if fqn == "numpy.sqrt":
         return math.sqrt
+    if fqn in _SCALAR_CACHE:
+        return _SCALAR_CACHE[fqn]
+    fn = _resolve(fqn, False)
+    chosen: Any = _float_of(fn) if isinstance(fn, np.ufunc) else fn
+    if fqn in _MATH_EQUIVALENTS:
+        counterpart, low, high = _MATH_EQUIVALENTS[fqn]
+        sample = np.random.default_rng(12345).uniform(low, high, 4096)
+        with np.errstate(all="ignore"):
+            reference = fn(sample)
+        try:
+            same = np.array_equal(np.array([counterpart(v) for v in sample.tolist()]), reference)
+        except (ValueError, OverflowError):
+            same = False
+        if same:
+            chosen = counterpart
+    _SCALAR_CACHE[fqn] = chosen
+    return chosen
+
+
+def _resolve(fqn: str, scalar: bool) -> Any:
+    """The object a printed name stands for (on floats: :func:`scalar_function`)."""
+    if scalar and fqn.startswith("numpy."):
+        return scalar_function(fqn)
     obj: Any = {"numpy": np, "math": math}[fqn.split(".")[0]]
     for part in fqn.split(".")[1:]:
         obj = getattr(obj, part)
@@ -125,6 +184,10 @@ class Source:
                 outs.append(f"_const({args[0]}, {float(e)!r})")
         self.lines.append(f"    return ({', '.join(outs)},)")
         self.lines.append("")
+
+    def numpy_on_floats(self) -> bool:
+        """Whether the float form calls numpy functions (which warn, not raise, on bad values)."""
+        return any(getattr(_resolve(fqn, True), "numpy", False) for fqn in self.printer.names)
 
     def raw(self, text: str) -> None:
         self.lines.extend(text.splitlines())

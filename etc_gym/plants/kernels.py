@@ -173,6 +173,7 @@ class PlantKernels:
     def _compile(self) -> None:
         self._array_ns = self._src.compile(scalar=False)
         self._scalar_ns = self._src.compile(scalar=True)
+        self.numpy_on_floats = self._src.numpy_on_floats()
 
     def _kernel(self, name: str, n_out: int) -> Kernel:
         return Kernel(name, self._array_ns[name], self._scalar_ns[name], n_out)
