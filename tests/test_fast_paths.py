@@ -16,8 +16,9 @@ import pytest
 import sympy as sp
 
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.core import EventTriggeredCore, scalar_info
+from etc_gym.envs.core import DRAW_BLOCK_STEPS, EventTriggeredCore, ScenarioStreams, scalar_info
 from etc_gym.envs.etc_env import EventTriggeredEnv
+from etc_gym.envs.scenario import Scenario
 from etc_gym.plants import define_plant, get_plant
 from etc_gym.plants.codegen import _MATH_EQUIVALENTS, scalar_function
 
@@ -131,3 +132,137 @@ def test_float_forms_of_numpy_functions_equal_numpy_bit_for_bit(fqn):
 
 def test_sqrt_on_floats_is_math_sqrt():
     assert scalar_function("numpy.sqrt") is math.sqrt
+
+
+def _reference_scenario_run(core, seeds, x0, actions_seq):
+    """The scenario draws as each episode takes them from its own streams, one call at a time."""
+    sc, plant, dt = core.scenario, core.plant, core.dt
+    n, m, amplitude = plant.n, plant.m, sc.disturbance_amplitude
+    streams = [ScenarioStreams.from_generator(np.random.default_rng(s)) for s in seeds]
+    noise = [[s.noise.standard_normal(n) for s in streams]] if sc.noisy else []
+    disturbance = np.zeros((len(seeds), m))
+    disturbances, losses = [], []
+    for k, actions in enumerate(actions_seq):
+        out = disturbance.copy()
+        for i, stream in enumerate(streams):
+            if not sc.disturbed:
+                continue
+            if sc.disturbance == "piecewise_constant":
+                if k == 0 or stream.disturbance.random() < 1.0 - np.exp(-sc.disturbance_rate * dt):
+                    out[i] = stream.disturbance.uniform(-amplitude, amplitude, size=m)
+            else:
+                a = np.exp(-2.0 * np.pi * sc.disturbance_rate * dt)
+                xi = stream.disturbance.standard_normal(m)
+                out[i] = amplitude * xi if k == 0 else a * out[i] + np.sqrt(1.0 - a * a) * amplitude * xi
+        disturbance = out
+        disturbances.append(out)
+        lost = np.zeros(len(seeds), dtype=bool)
+        if sc.loss_probability > 0:
+            for i in np.flatnonzero(actions).tolist():
+                lost[i] = streams[i].loss.random() < sc.loss_probability
+        losses.append(lost)
+        if sc.noisy:
+            noise.append([s.noise.standard_normal(n) for s in streams])
+    return disturbances, losses, noise
+
+
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        {"disturbance": "piecewise_constant", "disturbance_amplitude": 0.05, "disturbance_rate": 60.0},
+        {"disturbance": "band_limited", "disturbance_amplitude": 0.05, "disturbance_rate": 5.0},
+        {"noise_std": [1e-3, 2e-3]},
+        {"loss_probability": 0.4, "noise_std": 1e-3, "disturbance": "band_limited", "disturbance_amplitude": 0.01},
+    ],
+)
+def test_buffered_scenario_draws_are_each_episodes_own_draws_in_order(scenario):
+    """Drawing blocks ahead per episode (vectorised steps) gives the numbers of one call at a time."""
+    plant = get_plant("example1")
+    core = EventTriggeredCore(plant, EnvConfig(scenario=Scenario(**scenario)))
+    seeds = [3, 1, 4, 1, 5]
+    x0 = np.repeat(plant.initial_set("reference")[:1], len(seeds), axis=0)
+    actions_seq = (np.random.default_rng(0).random((3 * DRAW_BLOCK_STEPS, len(seeds))) < 0.5).astype(np.int64)
+    disturbances, losses, noise = _reference_scenario_run(core, seeds, x0, actions_seq)
+    batch = core.initial_batch(x0, [np.random.default_rng(s) for s in seeds])
+    if core.scenario.noisy:
+        assert batch.measured.tobytes() == (batch.state + np.array(noise[0]) * core._noise).tobytes()
+    for k, actions in enumerate(actions_seq):
+        out = core.step(batch, actions)
+        assert out.info["disturbance"].tobytes() == disturbances[k].tobytes(), f"step {k}"
+        np.testing.assert_array_equal(out.info["lost"], losses[k])
+        if core.scenario.noisy:
+            assert batch.measured.tobytes() == (batch.state + np.array(noise[k + 1]) * core._noise).tobytes()
+
+
+# -- the optional JIT (etc_gym/envs/jit.py; skipped without numba) ---------------------------------
+BIT_EXACT_UNDER_JIT = {"example1", "example2", "user"}  # no SVML function: numba's libm gives numpy's bits
+
+
+def _batch_copy(batch):
+    from etc_gym.envs.core import BatchState
+
+    return BatchState(**{name: np.array(getattr(batch, name)) for name in batch.row_fields()})
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_jit_step_equals_the_numpy_step(name, monkeypatch):
+    pytest.importorskip("numba")
+    plant = _plant(name)
+    numpy_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    assert jit_core._jit is not None and numpy_core._jit is None
+    x0 = plant.initial_set("reference")
+    edge = np.where(np.isfinite(plant.domain_high), plant.domain_high, plant.observation_bound)
+    x0 = np.concatenate([x0, 0.98 * edge[None, :]])  # a row near the edge of the domain: it leaves it
+    x0 = np.clip(x0, plant.domain_low * 0.99, plant.domain_high * 0.99)
+    reference = numpy_core.initial_batch(x0)
+    rng = np.random.default_rng(5)
+    exact = name in BIT_EXACT_UNDER_JIT
+    failed_rows = 0
+    for k in range(200):
+        actions = (rng.random(reference.state.shape[0]) < 0.3).astype(np.int64)
+        batch = _batch_copy(reference)  # the same inputs every step: no drift between the two
+        want = numpy_core.step(reference, actions)
+        got = jit_core.step(batch, actions)
+        for field in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+            a, b = getattr(reference, field), getattr(batch, field)
+            if exact:
+                assert np.asarray(a).tobytes() == np.ascontiguousarray(b).tobytes(), (k, field)
+            else:
+                np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-300, err_msg=f"{k} {field}")
+        for key, value in want.info.items():
+            other = got.info[key]
+            if isinstance(value, dict):
+                for term in value:
+                    np.testing.assert_allclose(other[term], value[term], rtol=0 if exact else 1e-12)
+            elif exact:
+                np.testing.assert_array_equal(other, value, err_msg=f"{k} {key}")
+            else:
+                np.testing.assert_allclose(other, value, rtol=1e-12, err_msg=f"{k} {key}")
+        if exact:
+            assert want.observation.tobytes() == got.observation.tobytes()
+        else:  # float32 observations: equal up to one float32 rounding of a value 1e-12 off
+            np.testing.assert_allclose(got.observation, want.observation, rtol=2e-7, atol=1e-30)
+        np.testing.assert_array_equal(got.terminated, want.terminated)
+        np.testing.assert_array_equal(got.truncated, want.truncated)
+        failed_rows += int(want.terminated.sum())
+        if want.terminated.any():  # go on with the episodes that did not end
+            reference.select(~want.terminated)
+            if reference.state.shape[0] < 2:
+                break
+    assert failed_rows >= 1  # the failure path of the compiled loop was compared too
+
+
+def test_jit_request_without_numba_says_how_to_install(monkeypatch):
+    import etc_gym.envs.jit as jit
+
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    monkeypatch.setattr(jit, "_COMPILED", {})
+
+    def no_numba(plant):
+        raise ImportError("No module named 'numba'")
+
+    monkeypatch.setattr(jit, "_compile", no_numba)
+    with pytest.raises(ImportError, match=r"pip install \"etc-gym\[fast\]\""):
+        EventTriggeredCore(get_plant("example1"))

@@ -8,6 +8,7 @@ episodes) by one check period in place and returns a :class:`StepOutput`.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +21,9 @@ from etc_gym.envs.integrator import (
     integrate_held_unchecked,
     suggested_substeps,
 )
-from etc_gym.envs.observation import ObservationCodec
+from etc_gym.envs.jit import jit_requested
+from etc_gym.envs.jit import nominal_step as jit_nominal_step
+from etc_gym.envs.observation import LOG_BOUNDS, ObservationCodec
 from etc_gym.envs.scenario import Scenario
 from etc_gym.plants.numeric import Plant
 
@@ -67,7 +70,7 @@ class BatchState:
     cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     measured: np.ndarray | None = None
     disturbance: np.ndarray | None = None
-    streams: list[ScenarioStreams] | None = field(default=None, repr=False, compare=False)
+    streams: ScenarioDraws | None = field(default=None, repr=False, compare=False)
 
     def row_fields(self) -> tuple[str, ...]:
         """The per-episode array fields that are set (the scenario's only under a scenario)."""
@@ -79,7 +82,7 @@ class BatchState:
         for name in self.row_fields():
             setattr(self, name, getattr(self, name)[keep])
         if self.streams is not None:
-            self.streams = [s for s, k in zip(self.streams, keep) if k]
+            self.streams.select(keep)
         self.cache.clear()
 
 
@@ -99,6 +102,102 @@ class ScenarioStreams:
         return cls(*(np.random.default_rng(s) for s in seeds))
 
 
+DRAW_BLOCK_STEPS = 32
+"""Fewest check periods of random draws an episode's streams buffer at a time (:class:`BufferedDraws`)."""
+
+DRAW_BUFFER_VALUES = 1 << 18
+"""Values a batch buffers per kind of draw, beyond ``DRAW_BLOCK_STEPS`` periods' (2 MB): small
+batches buffer more periods, so that refills (one generator call per episode) are rare."""
+
+
+class BufferedDraws:
+    """The next draws of one generator per episode, buffered so that a step takes them vectorised.
+
+    Row ``i`` holds, in order, the next values generator ``i`` gives (``random()`` doubles, or
+    ``standard_normal()`` values): numpy's ``Generator`` draws element by element, so a block of
+    ``k`` values is exactly the next ``k`` single draws, and consuming the buffer in order gives
+    every episode the numbers (and the order) of drawing from its own generator one call at a
+    time.  A row is refilled (one generator call) when fewer than a step's draws are left.
+
+    :param generators: one per episode; used by this buffer only.
+    :param normal: standard normal values, else uniform doubles in ``[0, 1)``.
+    :param width: values buffered per row.
+    """
+
+    def __init__(self, generators: list[np.random.Generator], normal: bool, width: int) -> None:
+        self.generators = list(generators)
+        self.normal = normal
+        self.width = int(width)
+        self.values = np.empty((len(self.generators), self.width))
+        self.position = np.full(len(self.generators), self.width, dtype=np.int64)  # empty until used
+
+    def ensure(self, count: int) -> None:
+        """Every row holds at least ``count`` unused values (refilling the rows that do not)."""
+        values, width = self.values, self.width
+        for i in np.flatnonzero(self.position > width - count).tolist():
+            used = int(self.position[i])
+            left = width - used
+            if left:
+                values[i, :left] = values[i, used:].copy()
+            if self.normal:
+                self.generators[i].standard_normal(out=values[i, left:])
+            else:
+                self.generators[i].random(out=values[i, left:])
+            self.position[i] = 0
+
+    def peek(self, count: int, offset: np.ndarray | None = None) -> np.ndarray:
+        """The next ``count`` unused values of every row (after skipping ``offset`` of them), ``(B, count)``."""
+        start = self.position if offset is None else self.position + offset
+        return np.take_along_axis(self.values, start[:, None] + np.arange(count), axis=1)
+
+    def take(self, count: int, where: np.ndarray | None = None) -> np.ndarray:
+        """Consume the next ``count`` values of every row (of the rows ``where``; all rows are returned)."""
+        self.ensure(count)
+        out = self.peek(count)
+        self.position += count if where is None else count * where
+        return out
+
+    def select(self, keep: np.ndarray) -> None:
+        self.generators = [g for g, k in zip(self.generators, keep) if k]
+        self.values, self.position = self.values[keep], self.position[keep]
+
+    def replace(self, index: np.ndarray, fresh: BufferedDraws) -> None:
+        """Rows ``index`` become the rows of ``fresh`` (new episodes)."""
+        for i, gen in zip(index.tolist(), fresh.generators):
+            self.generators[i] = gen
+        self.values[index], self.position[index] = fresh.values, fresh.position
+
+
+class ScenarioDraws:
+    """The random streams (:class:`ScenarioStreams`) of a batch of episodes, buffered per kind."""
+
+    def __init__(
+        self, streams: list[ScenarioStreams], n: int, m: int, band_limited: bool, rows: int | None = None
+    ) -> None:
+        rows = max(1, len(streams) if rows is None else rows)  # the batch's size: it sets the widths
+
+        def width(per_step: int) -> int:  # the values per row: at least DRAW_BLOCK_STEPS periods
+            return per_step * max(DRAW_BLOCK_STEPS, min(4096, DRAW_BUFFER_VALUES // (rows * per_step)))
+
+        self.noise = BufferedDraws([s.noise for s in streams], True, width(n))
+        per_step = m if band_limited else 1 + m
+        self.disturbance = BufferedDraws([s.disturbance for s in streams], band_limited, width(per_step))
+        self.loss = BufferedDraws([s.loss for s in streams], False, width(1))
+
+    def __len__(self) -> int:
+        return len(self.loss.generators)
+
+    def select(self, keep: np.ndarray) -> None:
+        for draws in (self.noise, self.disturbance, self.loss):
+            draws.select(keep)
+
+    def replace(self, index: np.ndarray, fresh: ScenarioDraws) -> None:
+        for mine, theirs in zip(
+            (self.noise, self.disturbance, self.loss), (fresh.noise, fresh.disturbance, fresh.loss)
+        ):
+            mine.replace(index, theirs)
+
+
 @dataclass
 class SingleEpisode:
     """The state of one nominal episode as Python floats (the single env's fast path).
@@ -109,7 +208,7 @@ class SingleEpisode:
 
     state: list[float]
     held_state: list[float]
-    held_input: list[float]
+    held_input: Sequence[float]
     time: float
     last_event_time: float
     steps: int
@@ -240,6 +339,12 @@ class EventTriggeredCore:
         self.observation_space = self.codec.space
         self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
         self._floats_need_errstate = plant.kernels.numpy_on_floats
+        self._jit: Any = None
+        if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
+            try:
+                self._jit = jit_nominal_step(plant)
+            except ImportError as exc:
+                raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
@@ -301,7 +406,9 @@ class EventTriggeredCore:
             raise ValueError("'index' needs 'initial_set'")
         return self.check_initial_state(self.plant.initial_state(rng))
 
-    def initial_batch(self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None) -> BatchState:
+    def initial_batch(
+        self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None, _rows: int | None = None
+    ) -> BatchState:
         """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``.
 
         :param rngs: one generator per episode (needed under a random scenario: the episode's
@@ -320,7 +427,15 @@ class EventTriggeredCore:
             )
         if self.scenario.stochastic and (rngs is None or len(rngs) != batch):
             raise ValueError(f"scenario {self.scenario.name!r} is random: give one generator per episode ({batch})")
-        streams = [ScenarioStreams.from_generator(rng) for rng in rngs] if rngs is not None else None
+        streams = None
+        if rngs is not None:
+            streams = ScenarioDraws(
+                [ScenarioStreams.from_generator(rng) for rng in rngs],
+                self.plant.n,
+                self.plant.m,
+                self.scenario.disturbance == "band_limited",
+                _rows,
+            )
         measured = self._measure(x0, streams)
         return BatchState(
             state=x0,
@@ -343,12 +458,11 @@ class EventTriggeredCore:
         """
         x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
         cached = self._cached_lyapunov(batch)
-        fresh = self.initial_batch(x0, rngs)
+        fresh = self.initial_batch(x0, rngs, len(batch.streams) if batch.streams is not None else None)
         for name in fresh.row_fields():
             getattr(batch, name)[index] = getattr(fresh, name)
         if fresh.streams is not None and batch.streams is not None:
-            for i, stream in zip(index.tolist(), fresh.streams):
-                batch.streams[i] = stream
+            batch.streams.replace(index, fresh.streams)
         if cached is not None:
             lyapunov = cached.copy()
             lyapunov[index] = self.plant.lyapunov(x0)
@@ -360,12 +474,12 @@ class EventTriggeredCore:
         return self.codec.encode(seen, batch.held_state, batch.time - batch.last_event_time)
 
     # -- the scenario's random parts ----------------------------------------------------------------
-    def _measure(self, x: np.ndarray, streams: list[ScenarioStreams] | None) -> np.ndarray:
-        """``x`` as the sensor sees it: plus Gaussian noise drawn from each episode's noise stream."""
+    def _measure(self, x: np.ndarray, streams: ScenarioDraws | None) -> np.ndarray:
+        """``x`` as the sensor sees it: plus Gaussian noise drawn from each episode's noise stream
+        (``standard_normal(n)`` per episode and check instant)."""
         if not self.scenario.noisy or streams is None:
             return x.copy()
-        noise = np.stack([s.noise.standard_normal(self.plant.n) for s in streams])
-        return x + noise * self._noise
+        return x + streams.noise.take(self.plant.n) * self._noise
 
     def _next_disturbance(self, batch: BatchState) -> np.ndarray:
         """The input disturbance over the coming check period, ``(B, m)`` (drawn per episode)."""
@@ -374,19 +488,23 @@ class EventTriggeredCore:
         if not sc.disturbed or batch.streams is None:
             return batch.disturbance
         m, amplitude = self.plant.m, sc.disturbance_amplitude
-        out = batch.disturbance.copy()
         first = batch.steps == 0
+        draws = batch.streams.disturbance
         if sc.disturbance == "piecewise_constant":
+            # Per episode: ``random() < switch`` (not at its first step), then, at the first step
+            # or on a switch, ``uniform(-A, A, size=m)`` = ``-A + (A - -A) random()``, as numpy computes it.
             switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)
-            for i, stream in enumerate(batch.streams):
-                if first[i] or stream.disturbance.random() < switch:
-                    out[i] = stream.disturbance.uniform(-amplitude, amplitude, size=m)
-        else:  # band_limited: first-order low-pass filtered white noise, stationary std = amplitude
-            a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
-            for i, stream in enumerate(batch.streams):
-                xi = stream.disturbance.standard_normal(m)
-                out[i] = amplitude * xi if first[i] else a * out[i] + np.sqrt(1.0 - a * a) * amplitude * xi
-        return out
+            draws.ensure(1 + m)
+            tested = ~first
+            switched = first | (draws.peek(1)[:, 0] < switch)
+            fresh = draws.peek(m, tested.astype(np.int64))
+            draws.position += tested + m * switched
+            low = -amplitude
+            return np.where(switched[:, None], low + (amplitude - low) * fresh, batch.disturbance)
+        # band_limited: first-order low-pass filtered white noise, stationary std = amplitude
+        a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
+        xi = draws.take(m)
+        return np.where(first[:, None], amplitude * xi, a * batch.disturbance + np.sqrt(1.0 - a * a) * amplitude * xi)
 
     def threshold(self, state: np.ndarray) -> np.ndarray:
         """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
@@ -413,6 +531,8 @@ class EventTriggeredCore:
         update = _update_mask(actions, n_batch)
         if not self.nominal:
             return self._step_scenario(batch, update)
+        if self._jit is not None and n_batch > 1:
+            return self._step_jit(batch, update)
         kernels = plant.kernels
         with np.errstate(all="ignore"):
             v_before = self._cached_lyapunov(batch)
@@ -467,6 +587,55 @@ class EventTriggeredCore:
             violation,
         )
 
+    def _step_jit(self, batch: BatchState, update: np.ndarray) -> StepOutput:
+        """:meth:`step` (nominal) through the compiled loop of :mod:`etc_gym.envs.jit`."""
+        cfg, plant = self.config, self.plant
+        n_batch, n, m = batch.state.shape[0], plant.n, plant.m
+        with np.errstate(all="ignore"):
+            v_before = self._cached_lyapunov(batch)
+            if v_before is None:
+                v_before = plant.kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
+            state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
+            last_event, inter_event, cost = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch)
+            failed, non_finite = np.empty(n_batch, dtype=bool), np.empty(n_batch, dtype=bool)
+            diag, logs = np.empty((5, n_batch)), np.empty((3, n_batch))
+            dim = self.codec.dim
+            head = np.empty((n_batch, dim))
+            self._jit(
+                batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, update,
+                self._substep_length, cfg.substeps, self.dt, state, held_state, held_input, last_event,
+                inter_event, cost, failed, non_finite, diag, head, logs,
+            )  # fmt: skip
+            batch.state, batch.held_state, batch.held_input, batch.last_event_time = (
+                state,
+                held_state,
+                held_input,
+                last_event,
+            )
+            batch.time = batch.time + self.dt
+            batch.steps = batch.steps + 1
+            v_after, error_norm, error_v_norm, threshold_scale, _ = diag
+            batch.cache["lyapunov"] = (batch.state, v_after.copy())
+            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+            np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
+            np.maximum(logs, LOG_BOUNDS[0], out=logs)
+            np.minimum(logs, LOG_BOUNDS[1], out=logs)
+            head[:, 2 * n + 1 :] = logs.T
+            observation = head.astype(np.float32)
+        return self._outputs(
+            batch,
+            update,
+            inter_event,
+            HeldStepResult(state=state, state_cost=cost, failed=failed, non_finite=non_finite),
+            observation,
+            v_before,
+            v_after,
+            error_norm,
+            error_v_norm,
+            threshold_scale,
+            violation,
+        )
+
     # -- a batch of one on Python floats (the single env) ------------------------------------------
     def step_one(self, episode: SingleEpisode, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """:meth:`step` of one nominal episode (a batch of one) on Python floats; mutates ``episode``.
@@ -512,6 +681,7 @@ class EventTriggeredCore:
         """The body of :meth:`step_one`; None (and ``ep`` untouched) where the float path stops."""
         cfg, kernels = self.config, self.plant.kernels
         x, time = ep.state, ep.time
+        held_input: Sequence[float]
         if action:
             inter_event = time - ep.last_event_time
             held_state, held_input, last_event = x, kernels.control.scalar_fn(*x), time
@@ -614,8 +784,8 @@ class EventTriggeredCore:
             batch.disturbance = disturbance
             lost = np.zeros(n_batch, dtype=bool)
             if self.scenario.loss_probability > 0 and batch.streams is not None:
-                for i in np.flatnonzero(update).tolist():
-                    lost[i] = batch.streams[i].loss.random() < self.scenario.loss_probability
+                # ``random() < p`` per episode that asked for an update
+                lost = update & (batch.streams.loss.take(1, update)[:, 0] < self.scenario.loss_probability)
             effective = update & ~lost
             column = effective[:, None]
             control = np.asarray(kernels.control.rows((batch.measured,))).T  # on the measured state

@@ -30,10 +30,12 @@ from gymnasium import spaces
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR"]
+__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS"]
 
 LOG_FLOOR = 1e-12
 _LOG_LOW, _LOG_HIGH = -12.0, 6.0
+LOG_BOUNDS = (_LOG_LOW, _LOG_HIGH)
+"""The range the logarithmic features are clipped to."""
 
 
 @dataclass

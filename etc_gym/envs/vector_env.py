@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeGuard
 
 import numpy as np
 from gymnasium import spaces
@@ -450,7 +450,7 @@ def _merge(info: dict[str, Any], extra: dict[str, Any]) -> None:
             info["_" + key] = mask
 
 
-def _is_seed_int(seed: object) -> bool:
+def _is_seed_int(seed: object) -> TypeGuard[int]:
     """True for a non-negative Python or numpy integer (not a bool): what ``np_random`` accepts."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         return False
