@@ -3,29 +3,39 @@
 Prints, in one run on the same machine:
 
 * single-env steps per second for every plant (``gymnasium.make``, random actions) beside
-  ``gymnasium.make("CartPole-v1")``;
-* batched env-steps per second of :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv` for
-  N = 1, 64, 1024, 8192 beside Gymnasium's ``CartPoleVectorEnv`` at the same N, and the cost per
-  env-step (the curve should fall up to N = 1024 and stay flat beyond);
-* PPO training frames per second on the batched env (SB3 adapter) against ``DummyVecEnv`` of
-  single envs, with identical hyperparameters and one torch thread;
-* memory per environment.
+  ``gymnasium.make("CartPole-v1")``, with the targets of issue 14 (Example 1 >= 0.33x, MIP >= 0.25x,
+  goal 0.5x);
+* batched env-steps per second of :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv` at
+  N = 1024 and 8192 (``--sizes``) beside Gymnasium's ``CartPoleVectorEnv`` at the same N (targets:
+  Example 1 at N = 1024 >= 0.75x, goal 1x; MIP >= 0.4x), with the optional JIT
+  (``ETC_GYM_JIT=1``, numba) where it is installed;
+* the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
+  and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
+  one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x);
+* a profile (cProfile, by own time) of the single env and of N = 1024: where the time goes;
+* PPO training frames per second on the batched env against ``DummyVecEnv`` (``--ppo``) and the
+  memory per environment (``--memory``).
 
-Every figure is measured in alternating rounds (ours, the reference, ours, ...) and the median is
-reported, so that load from other processes hits both sides alike; the ratios are the figures to
-compare.  Run ``python benchmarks/throughput.py`` (about 3 minutes) or ``--quick`` (about 40 s).
+Every figure is measured in alternating rounds (ours, the reference, ours, ...) and the best round
+is reported, so that load from other processes (which only ever slows a round down) hits both
+sides alike; the ratios are the figures to compare.  ``python benchmarks/throughput.py`` (about
+4 minutes; ``--quick``: about 1 minute).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import importlib.util
+import io
 import os
 import platform
-import statistics
+import pstats
 import sys
 import time
 import tracemalloc
 from collections.abc import Callable
+from contextlib import contextmanager
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +44,7 @@ import etc_gym
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
 
 PLANT_IDS = {plant: env_id for env_id, plant in etc_gym.PLANT_OF_ID.items()}
+HAS_JIT = importlib.util.find_spec("etc_gym.envs.jit") is not None and importlib.util.find_spec("numba") is not None
 
 
 def _rate(run: Callable[[int], int], seconds: float) -> float:
@@ -50,38 +61,92 @@ def _rate(run: Callable[[int], int], seconds: float) -> float:
 
 
 def _alternate(measures: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
-    """Median of each measure over ``rounds`` alternating rounds."""
+    """Best of each measure over ``rounds`` alternating rounds."""
     samples: dict[str, list[float]] = {name: [] for name in measures}
     for _ in range(rounds):
         for name, measure in measures.items():
             samples[name].append(measure())
-    return {name: statistics.median(values) for name, values in samples.items()}
+    return {name: max(values) for name, values in samples.items()}
 
 
-def single_env_runner(env_id: str, **kwargs) -> Callable[[int], int]:
+@contextmanager
+def _jit(on: bool):
+    """``ETC_GYM_JIT`` set to 1 (or 0) while environments are built (the core reads it then)."""
+    old = os.environ.get("ETC_GYM_JIT")
+    os.environ["ETC_GYM_JIT"] = "1" if on else "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["ETC_GYM_JIT"]
+        else:
+            os.environ["ETC_GYM_JIT"] = old
+
+
+class RandomPolicy:
+    """Random actions with the SB3 ``predict`` signature (what the shield wraps here)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        actions = self.rng.integers(0, 2, size=obs.shape[0] if obs.ndim == 2 else 1)
+        return (actions if obs.ndim == 2 else actions[0]), state
+
+
+def _shield_for(env, plant_name: str):
+    from etc_gym.baselines.certified import Shield
+    from etc_gym.plants import get_plant
+
+    core = env.unwrapped.core
+    return Shield(RandomPolicy(), get_plant(plant_name), rho=0.0, dt=core.dt, substeps=core.config.substeps)
+
+
+def single_env_runner(env_id: str, shielded: str | None = None, **kwargs) -> Callable[[int], int]:
+    """Steps of ``gymnasium.make(env_id)`` with random actions (or a shield's actions around them)."""
     env = gym.make(env_id, **kwargs)
-    env.reset(seed=0)
+    obs, _ = env.reset(seed=0)
     actions = np.random.default_rng(0).integers(0, 2, size=4096).tolist()
+    shield = _shield_for(env, shielded) if shielded else None
+    current = [obs]
 
     def run(k: int) -> int:
         step, reset = env.step, env.reset
-        for i in range(k):
-            _, _, terminated, truncated, _ = step(actions[i & 4095])
+        if shield is None:
+            for i in range(k):
+                _, _, terminated, truncated, _ = step(actions[i & 4095])
+                if terminated or truncated:
+                    reset()
+            return k
+        obs = current[0]
+        for _ in range(k):
+            action, _ = shield.predict(obs)
+            obs, _, terminated, truncated, _ = step(int(action))
             if terminated or truncated:
-                reset()
+                obs, _ = reset()
+        current[0] = obs
         return k
 
     return run
 
 
-def vector_runner(env, n_envs: int) -> Callable[[int], int]:
-    env.reset(seed=0)
+def vector_runner(env, n_envs: int, shielded: str | None = None) -> Callable[[int], int]:
+    obs, _ = env.reset(seed=0)
     actions = np.random.default_rng(0).integers(0, 2, size=(64, n_envs))
+    shield = _shield_for(env, shielded) if shielded else None
+    current = [obs]
 
     def run(k: int) -> int:
         step = env.step
-        for i in range(k):
-            step(actions[i & 63])
+        if shield is None:
+            for i in range(k):
+                step(actions[i & 63])
+            return k * n_envs
+        obs = current[0]
+        for _ in range(k):
+            obs = step(shield.predict(obs)[0])[0]
+        current[0] = obs
         return k * n_envs
 
     return run
@@ -91,6 +156,11 @@ def cartpole_vector(n_envs: int):
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
     return CartPoleVectorEnv(num_envs=n_envs)
+
+
+def _verdict(ratio: float, target: float, goal: float | None = None) -> str:
+    met = "MET" if ratio >= target else "NOT MET"
+    return f"{ratio:.3f} (target {target}{f', goal {goal}' if goal else ''}) -> {met}"
 
 
 def bench_single(plants: list[str], seconds: float, rounds: int) -> None:
@@ -103,36 +173,106 @@ def bench_single(plants: list[str], seconds: float, rounds: int) -> None:
     print(f"{'env':<14}{'steps/s':>12}{'vs CartPole':>14}{'us/step':>10}")
     for name, rate in rates.items():
         print(f"{name:<14}{rate:>12,.0f}{rate / ref:>14.3f}{1e6 / rate:>10.1f}")
-    if "example1" in rates:
-        ratio = rates["example1"] / ref
-        print(f"target: Example 1 >= 1/10 of CartPole-v1: ratio {ratio:.3f} -> {'MET' if ratio >= 0.1 else 'NOT MET'}")
+    for plant, target in (("example1", 0.33), ("mip", 0.25)):
+        if plant in rates:
+            print(f"target: single env {plant} vs CartPole-v1: {_verdict(rates[plant] / ref, target, 0.5)}")
 
 
 def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: int) -> None:
     print("\n== Batched environments, env-steps/s (NEXT_STEP autoreset, random actions) ==")
+    variants = [("numpy", False)] + ([("jit", True)] if HAS_JIT else [])
+    if not HAS_JIT:
+        print("(the optional JIT is not available here: numba not installed or this version has none)")
     print(
-        f"{'plant':<10}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}{'ns/env-step':>13}{'ratio':>8}"
+        f"{'plant':<10}{'path':<7}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}"
+        f"{'ns/env-step':>13}{'ratio':>8}"
     )
-    target_ratio = None
+    verdicts = []
     for n_envs in sizes:
         measures = {"cartpole": vector_runner(cartpole_vector(n_envs), n_envs)}
         for plant in plants:
-            measures[plant] = vector_runner(EventTriggeredVectorEnv(plant, num_envs=n_envs), n_envs)
+            for path, on in variants:
+                with _jit(on):
+                    measures[f"{plant}/{path}"] = vector_runner(EventTriggeredVectorEnv(plant, num_envs=n_envs), n_envs)
         rates = _alternate({name: (lambda r=r: _rate(r, seconds)) for name, r in measures.items()}, rounds)
         ref = rates["cartpole"]
         for plant in plants:
-            rate = rates[plant]
-            print(
-                f"{plant:<10}{n_envs:>6}{rate:>14,.0f}{1e9 / rate:>13.1f}{ref:>14,.0f}{1e9 / ref:>13.1f}"
-                f"{rate / ref:>8.3f}"
-            )
-            if plant == "example1" and n_envs == 1024:
-                target_ratio = rate / ref
-    if target_ratio is not None:
+            for path, _ in variants:
+                rate = rates[f"{plant}/{path}"]
+                print(
+                    f"{plant:<10}{path:<7}{n_envs:>6}{rate:>14,.0f}{1e9 / rate:>13.1f}{ref:>14,.0f}"
+                    f"{1e9 / ref:>13.1f}{rate / ref:>8.3f}"
+                )
+                if n_envs == 1024 and plant in ("example1", "mip"):
+                    target, goal = (0.75, 1.0) if plant == "example1" else (0.4, None)
+                    verdicts.append(
+                        f"target: {plant} at N=1024 ({path}) vs CartPoleVectorEnv: {_verdict(rate / ref, target, goal)}"
+                    )
+    for line in verdicts:
+        print(line)
+
+
+def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds: int) -> None:
+    print(
+        f"\n== Shield and scenarios: cost of one step relative to the plain step (random actions; "
+        f"single env and N = {n_envs}; target <= 2x) =="
+    )
+    print(f"{'plant':<10}{'env':<10}{'configuration':<15}{'us/step':>11}{'x plain':>9}")
+    configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
+    configurations.append(("noisy", {"scenario": "noisy"}, None))
+    worst: dict[str, float] = {}
+    for plant in plants:
+        for kind in ("single", f"N={n_envs}"):
+            measures = {}
+            for name, kwargs, shield in configurations:
+                if kind == "single":
+                    run = single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
+                    scale = 1
+                else:
+                    run = vector_runner(
+                        EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs), n_envs, plant if shield else None
+                    )
+                    scale = n_envs
+                measures[name] = lambda r=run, s=scale: _rate(r, seconds) / s
+            rates = _alternate(measures, rounds)  # steps (of the whole batch) per second
+            for name, rate in rates.items():
+                cost = rates["plain"] / rate
+                print(f"{plant:<10}{kind:<10}{name:<15}{1e6 / rate:>11.1f}{cost:>9.2f}")
+                if name != "plain":
+                    key = f"{name} ({kind})"
+                    worst[key] = max(worst.get(key, 0.0), cost)
+    for key, cost in worst.items():
         print(
-            f"target: Example 1 at N=1024 >= 1/4 of CartPoleVectorEnv: ratio {target_ratio:.3f} -> "
-            f"{'MET' if target_ratio >= 0.25 else 'NOT MET'}"
+            f"target: {key} costs <= 2x the plain step: worst over plants {cost:.2f}x -> {'MET' if cost <= 2 else 'NOT MET'}"
         )
+
+
+def _profile(label: str, run: Callable[[int], int], k: int, top: int) -> None:
+    run(2)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    run(k)
+    profiler.disable()
+    stream = io.StringIO()
+    stats = pstats.Stats(profiler, stream=stream)
+    total = stats.total_tt  # type: ignore[attr-defined]
+    print(f"\n-- {label}: {k} steps, {1e6 * total / k:.1f} us/step under the profiler; own time by function --")
+    rows = sorted(stats.stats.items(), key=lambda item: item[1][2], reverse=True)  # type: ignore[attr-defined]
+    for (filename, line, func), (_, calls, tottime, _cum, _) in rows[:top]:
+        where = filename.split("site-packages/")[-1].split("etc_gym/")[-1] if "/" in filename else filename
+        print(
+            f"{100 * tottime / total:6.1f}%  {1e6 * tottime / k:8.2f} us/step  {calls / k:5.1f} calls  {func} ({where}:{line})"
+        )
+
+
+def bench_profile(seconds: float) -> None:
+    print("\n== Profile: where the time goes (cProfile; the profiler itself adds a cost per Python call) ==")
+    _profile("single env, Example 1 (gymnasium.make)", single_env_runner(PLANT_IDS["example1"]), 20000, 14)
+    _profile("single env, MIP (gymnasium.make)", single_env_runner(PLANT_IDS["mip"]), 10000, 14)
+    _profile(
+        "batched, Example 1, N = 1024", vector_runner(EventTriggeredVectorEnv("example1", num_envs=1024), 1024), 300, 14
+    )
+    _profile("batched, MIP, N = 1024", vector_runner(EventTriggeredVectorEnv("mip", num_envs=1024), 1024), 100, 14)
 
 
 def bench_ppo(total_steps: int, n_envs: int, rounds: int) -> None:
@@ -223,37 +363,55 @@ def bench_memory(n_envs: int) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="short measurements (about 40 s in all)")
-    parser.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 0.5, quick 0.2)")
-    parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per figure (default 3, quick 1)")
-    parser.add_argument("--sizes", default="1,64,1024,8192", help="batch sizes N")
+    parser.add_argument("--quick", action="store_true", help="short measurements (about 1 minute in all)")
+    parser.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 0.4, quick 0.15)")
+    parser.add_argument(
+        "--rounds", type=int, default=None, help="alternating rounds per figure, best kept (default 3, quick 2)"
+    )
+    parser.add_argument("--sizes", default="1024,8192", help="batch sizes N")
     parser.add_argument("--plants", default="example1,example2,mip", help="plants to measure")
+    parser.add_argument("--skip-profile", action="store_true", help="leave out the profile breakdown")
+    parser.add_argument("--ppo", action="store_true", help="add the PPO comparison (about 2 minutes)")
     parser.add_argument("--ppo-steps", type=int, default=None, help="PPO frames per run (default 16384, quick 8192)")
     parser.add_argument("--ppo-envs", type=int, default=64, help="parallel envs for PPO")
-    parser.add_argument("--skip-ppo", action="store_true", help="leave out the PPO comparison")
+    parser.add_argument("--memory", action="store_true", help="add the memory per environment")
     args = parser.parse_args(argv)
-    seconds = args.seconds or (0.2 if args.quick else 0.5)
-    rounds = args.rounds or (1 if args.quick else 3)
+    seconds = args.seconds or (0.15 if args.quick else 0.4)
+    rounds = args.rounds or (2 if args.quick else 3)
     ppo_steps = args.ppo_steps or (8192 if args.quick else 16384)
     plants = [p for p in args.plants.split(",") if p]
     unknown = set(plants) - set(PLANT_IDS)
     if unknown:
         parser.error(f"unknown plant(s) {sorted(unknown)}; known: {sorted(PLANT_IDS)}")
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(
-        f"etc-gym throughput; python {platform.python_version()}, numpy {np.__version__}, gymnasium "
-        f"{gym.__version__}, {os.cpu_count()} cores, load average {load:.1f} at start "
-        "(other processes share the machine: compare the ratios)"
+        f"etc-gym {etc_gym.__version__} throughput; python {platform.python_version()}, numpy {np.__version__}, "
+        f"gymnasium {gym.__version__}, {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} "
+        f"{load[2]:.2f} at start (other processes share the machine: compare the ratios); JIT "
+        f"{'available' if HAS_JIT else 'not available'}"
     )
     print("command: " + " ".join([os.path.basename(sys.executable), *sys.argv]))
     for plant in plants:  # build (and cache) every plant before timing
         EventTriggeredVectorEnv(plant, num_envs=1)
+    t0 = time.perf_counter()
     bench_single(plants, seconds, rounds)
     bench_batched(plants, sizes, seconds, rounds)
-    if not args.skip_ppo:
+    bench_configurations([p for p in ("example1", "mip") if p in plants], 1024, seconds, rounds)
+    if not args.skip_profile:
+        bench_profile(seconds)
+    if args.ppo:
         bench_ppo(ppo_steps, args.ppo_envs, 1 if args.quick else 2)
-    bench_memory(max(sizes))
+    if args.memory:
+        bench_memory(max(sizes))
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    print(f"\nload average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the end; {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

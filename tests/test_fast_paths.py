@@ -50,7 +50,8 @@ def _compare_runs(plant, kwargs, x0, actions):
     single = EventTriggeredEnv(plant, **kwargs)
     obs, _ = single.reset(seed=0, options={"initial_state": x0})
     core = EventTriggeredCore(plant, EnvConfig.from_kwargs(dict(kwargs)))
-    batch = core.initial_batch(np.repeat(np.asarray(x0, dtype=float)[None, :], 3, axis=0))
+    rngs = [np.random.default_rng(s) for s in (0, 1, 2)]  # row 0: the single env's stream (seed 0)
+    batch = core.initial_batch(np.repeat(np.asarray(x0, dtype=float)[None, :], 3, axis=0), rngs)
     assert obs.tobytes() == core.observe(batch)[0].tobytes()
     ended_at = None
     for k, action in enumerate(actions):
@@ -74,6 +75,39 @@ def test_single_env_float_step_equals_the_batched_array_step(name):
     x0 = plant.initial_set("reference")[0]
     actions = (rng.random(400) < 0.3).astype(np.int64)
     _compare_runs(plant, {"horizon": 400 * plant.task.dt}, x0, actions)  # ends truncated at the last step
+
+
+SCENARIOS = {
+    "disturbed": dict(disturbance="piecewise_constant", disturbance_amplitude=0.05, disturbance_rate=40.0),
+    "band_limited": dict(disturbance="band_limited", disturbance_amplitude=0.05, disturbance_rate=5.0),
+    "noisy": dict(noise_std=1e-3),
+    "delayed": dict(delay=0.001, substeps=3),
+    "lossy": dict(loss_probability=0.5),
+    "everything": dict(
+        disturbance="piecewise_constant",
+        disturbance_amplitude=0.02,
+        noise_std=1e-3,
+        loss_probability=0.3,
+        delay=0.001,
+        substeps=3,
+    ),
+}
+
+
+@pytest.mark.parametrize("name", ["example1", "mip"])
+@pytest.mark.parametrize("scenario", [*SCENARIOS, "named_disturbed", "named_noisy", "mismatched"])
+def test_single_env_float_step_under_scenarios_equals_the_batched_step(name, scenario):
+    plant = _plant(name)
+    if scenario == "mismatched" and name != "mip":
+        pytest.skip("Example 1 declares no parameters")
+    kwargs = SCENARIOS.get(scenario) or {"scenario": scenario.removeprefix("named_")}
+    if scenario == "mismatched":
+        kwargs = {"mismatch": {"b1": 1.3, "b5": 0.8}, "noise_std": 1e-4}
+    kwargs = {**kwargs, "horizon": 300 * plant.task.dt}
+    if "delay" in kwargs:
+        kwargs["delay"] = plant.task.dt / 3  # one of the 3 substeps
+    actions = (np.random.default_rng(3).random(300) < 0.4).astype(np.int64)
+    _compare_runs(plant, kwargs, plant.initial_set("reference")[-1], actions)
 
 
 @pytest.mark.parametrize("name", PLANTS)

@@ -202,8 +202,8 @@ class ScenarioDraws:
 class SingleEpisode:
     """The state of one nominal episode as Python floats (the single env's fast path).
 
-    The same content as a :class:`BatchState` of one row (:meth:`from_batch`, :meth:`to_batch`);
-    ``lyapunov`` is ``V(state)``, the next step's ``V`` before.
+    The same content as a :class:`BatchState` of one row (:meth:`from_batch`, :meth:`to_batch`; the
+    random streams are shared, not copied); ``lyapunov`` is ``V(state)``, the next step's ``V`` before.
     """
 
     state: list[float]
@@ -213,6 +213,9 @@ class SingleEpisode:
     last_event_time: float
     steps: int
     lyapunov: float
+    measured: list[float] | None = None
+    disturbance: list[float] | None = None
+    streams: ScenarioDraws | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_batch(cls, batch: BatchState, lyapunov: float) -> SingleEpisode:
@@ -224,6 +227,9 @@ class SingleEpisode:
             float(batch.last_event_time[0]),
             int(batch.steps[0]),
             float(lyapunov),
+            None if batch.measured is None else batch.measured[0].tolist(),
+            None if batch.disturbance is None else batch.disturbance[0].tolist(),
+            batch.streams,
         )
 
     def to_batch(self) -> BatchState:
@@ -235,6 +241,9 @@ class SingleEpisode:
             time=np.array([self.time]),
             last_event_time=np.array([self.last_event_time]),
             steps=np.array([self.steps], dtype=np.int64),
+            measured=None if self.measured is None else np.array([self.measured]),
+            disturbance=None if self.disturbance is None else np.array([self.disturbance]),
+            streams=self.streams,
         )
         batch.cache["lyapunov"] = (batch.state, np.array([self.lyapunov]))
         return batch
@@ -328,6 +337,21 @@ class EventTriggeredCore:
         self.scenario: Scenario = self.config.scenario
         self.nominal = self.scenario.is_nominal
         self._noise = self.scenario.noise_vector(plant.n)
+        self._noise_list = self._noise.tolist()
+        sc = self.scenario  # its derived constants, for the float step (step_one)
+        self._noisy, self._disturbed, self._stochastic = sc.noisy, sc.disturbed, sc.stochastic
+        self._switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)  # as _next_disturbance computes them
+        a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
+        self._band = (float(a), float(np.sqrt(1.0 - a * a) * sc.disturbance_amplitude))
+        self._draw_needs = [
+            (kind, need)
+            for kind, need, used in (
+                ("noise", plant.n, self._noisy),
+                ("disturbance", 1 + plant.m, self._disturbed),
+                ("loss", 1, sc.loss_probability > 0),
+            )
+            if used
+        ]
         self._delay_substeps = self.scenario.delay_substeps(self.dt, self.config.substeps)
         # Model mismatch: the integrated plant; the controller, rules and theory keep ``plant``.
         self.true_plant = plant
@@ -338,7 +362,7 @@ class EventTriggeredCore:
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
         self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
-        self._floats_need_errstate = plant.kernels.numpy_on_floats
+        self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
         self._jit: Any = None
         if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
             try:
@@ -645,17 +669,19 @@ class EventTriggeredCore:
         path does not cover (the state leaves the domain or a float operation raises, e.g. a
         division by zero) is done by :meth:`step` on a batch of one instead.
 
+        Under a scenario the episode's random numbers come from the same buffered streams
+        (:class:`ScenarioDraws`), in the same order, as the batched step takes them.
+
         :param action: 0 (hold) or 1 (update), already validated.
         :returns: the single env's ``(observation, reward, terminated, truncated, info)``.
         """
-        if not self.nominal:
-            raise ValueError("step_one is the nominal step; under a scenario use step() on a batch of one")
+        body = self._step_floats if self.nominal else self._step_floats_scenario
         try:
             if self._floats_need_errstate:
                 with np.errstate(all="ignore"):
-                    out = self._step_floats(episode, action)
+                    out = body(episode, action)
             else:
-                out = self._step_floats(episode, action)
+                out = body(episode, action)
         except (ArithmeticError, ValueError, TypeError):
             out = None
         if out is None:
@@ -665,6 +691,8 @@ class EventTriggeredCore:
             episode.held_input = batch.held_input[0].tolist()
             episode.time, episode.last_event_time = float(batch.time[0]), float(batch.last_event_time[0])
             episode.steps = int(batch.steps[0])
+            if batch.measured is not None and batch.disturbance is not None:
+                episode.measured, episode.disturbance = batch.measured[0].tolist(), batch.disturbance[0].tolist()
             episode.lyapunov = float(result.info["lyapunov_after"][0])  # type: ignore[index]
             return (
                 result.observation[0],
@@ -719,6 +747,132 @@ class EventTriggeredCore:
         info["non_finite"] = False
         info["state_cost"] = cost
         info["reward_terms"] = terms
+        reward = terms["update"] + terms["state"] + terms["failure"]
+        return observation, reward, False, steps >= self.max_steps, info
+
+    def _integrate_floats(
+        self, x: list[float], u: Sequence[float], dt: float, substeps: int
+    ) -> tuple[list[float], float] | None:
+        """``integrate_held_unchecked`` of the integrated plant for one episode on floats; None if it leaves the domain."""
+        substep, h = self.true_plant.kernels.substep.scalar_fn, dt / substeps
+        cost = 0.0
+        for i in range(substeps):
+            *x, inside, increment = substep(*x, *u, h)
+            if not inside:
+                return None
+            cost = increment if i == 0 else cost + increment
+        return x, cost
+
+    def _step_floats_scenario(
+        self, ep: SingleEpisode, action: int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None:
+        """:meth:`_step_scenario` for one episode on floats; None (and ``ep`` untouched) where it stops."""
+        cfg, sc, kernels = self.config, self.scenario, self.plant.kernels
+        draws, n, m = ep.streams, self.plant.n, self.plant.m
+        assert ep.measured is not None and ep.disturbance is not None
+        if self._stochastic and draws is None:
+            return None
+        # Every draw of this step is read ahead and committed only at the end (a fallback redraws).
+        if draws is not None:
+            for kind, need in self._draw_needs:
+                buffer = getattr(draws, kind)
+                if buffer.position[0] > buffer.width - need:
+                    buffer.ensure(need)
+        disturbance = ep.disturbance
+        moves: list[tuple[BufferedDraws, int]] = []
+        first = ep.steps == 0
+        if self._disturbed and draws is not None:
+            buffer = draws.disturbance
+            at = int(buffer.position[0])
+            row = buffer.values[0]
+            if sc.disturbance == "piecewise_constant":
+                skip = 0 if first else 1
+                if first or row[at] < self._switch:
+                    low = -sc.disturbance_amplitude
+                    width = sc.disturbance_amplitude - low
+                    disturbance = [low + width * v for v in row[at + skip : at + skip + m].tolist()]
+                    moves.append((buffer, skip + m))
+                else:
+                    moves.append((buffer, skip))
+            else:
+                amplitude = sc.disturbance_amplitude
+                xi = row[at : at + m].tolist()
+                if first:
+                    disturbance = [amplitude * v for v in xi]
+                else:
+                    a, gain = self._band
+                    disturbance = [a * d + gain * v for d, v in zip(disturbance, xi)]
+                moves.append((buffer, m))
+        lost = False
+        if sc.loss_probability > 0 and draws is not None and action:
+            lost = bool(draws.loss.values[0, int(draws.loss.position[0])] < sc.loss_probability)
+            moves.append((draws.loss, 1))
+        effective = action == 1 and not lost
+        old_input = ep.held_input
+        x, time = ep.state, ep.time
+        new_input: Sequence[float]
+        if effective:
+            inter_event = time - ep.last_event_time
+            held_state, new_input, last_event = ep.measured, kernels.control.scalar_fn(*ep.measured), time
+        else:
+            held_state, new_input, last_event = ep.held_state, old_input, ep.last_event_time
+        u_before = [u + d for u, d in zip(old_input, disturbance)]
+        u_after = [u + d for u, d in zip(new_input, disturbance)]
+        j, substeps = self._delay_substeps, cfg.substeps
+        if j == 0:
+            result = self._integrate_floats(x, u_after, self.dt, substeps)
+        else:
+            h = self.dt / substeps
+            result = self._integrate_floats(x, u_before, h * j, j)
+            if result is not None and j < substeps:
+                second = self._integrate_floats(result[0], u_after, h * (substeps - j), substeps - j)
+                result = None if second is None else (second[0], result[1] + second[1])
+        if result is None:
+            return None
+        x, cost = result
+        if self._noisy and draws is not None:
+            at = int(draws.noise.position[0])
+            noise = draws.noise.values[0, at : at + n].tolist()
+            measured = [v + e * s for v, e, s in zip(x, noise, self._noise_list)]
+            moves.append((draws.noise, n))
+        else:
+            measured = list(x)
+        time = time + self.dt
+        steps = ep.steps + 1
+        v_before = ep.lyapunov
+        v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.scalar_fn(*x, *held_state)
+        if self._noisy:
+            _, _, obs_error_v, obs_scale, obs_yw = kernels.diagnostics.scalar_fn(*measured, *held_state)
+        else:
+            obs_error_v, obs_scale, obs_yw = error_v_norm, threshold_scale, yw_norm
+        observation = self.codec.assemble_one(measured, held_state, time - last_event, obs_error_v, obs_scale, obs_yw)
+        for buffer, count in moves:  # commit the draws
+            buffer.position[0] += count
+        ep.state, ep.held_state, ep.held_input, ep.measured, ep.disturbance = (
+            x, held_state, new_input, measured, disturbance
+        )  # fmt: skip
+        ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
+        terms = {
+            "update": -cfg.update_cost * action,
+            "state": -cfg.state_cost * cost,
+            "failure": -cfg.failure_penalty * 0,
+        }
+        info: dict[str, Any] = {"updated": action == 1, "time": time}
+        if effective:
+            info["inter_event_time"] = inter_event
+        info["error_norm"] = error_norm
+        info["error_v_norm"] = error_v_norm
+        info["threshold"] = cfg.sigma * threshold_scale
+        info["lyapunov_before"] = v_before
+        info["lyapunov_after"] = v_after
+        info["stability_violation"] = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+        info["failed"] = False
+        info["non_finite"] = False
+        info["state_cost"] = cost
+        info["reward_terms"] = terms
+        info["lost"] = lost
+        info["state"] = np.array(x)
+        info["disturbance"] = np.array(disturbance, dtype=float)
         reward = terms["update"] + terms["state"] + terms["failure"]
         return observation, reward, False, steps >= self.max_steps, info
 

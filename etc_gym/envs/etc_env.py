@@ -158,10 +158,7 @@ class EventTriggeredEnv(gym.Env):
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space
         self.render_mode = render_mode
-        # The episode: as Python floats under the nominal scenario (the fast path, core.step_one),
-        # else as a batch of one (core.step).
-        self._episode: SingleEpisode | None = None
-        self._scenario_batch: BatchState | None = None
+        self._episode: SingleEpisode | None = None  # the episode as Python floats (core.step_one)
         self._ended: str | None = None  # how the episode ended ("terminated"/"truncated"), if it did
         if render_mode is not None:  # only a rendering env records its history
             self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
@@ -180,12 +177,9 @@ class EventTriggeredEnv(gym.Env):
         super().reset(seed=seed)
         x0 = self._initial_state(options or {})
         batch = self.core.initial_batch(x0[None, :], [self.np_random])
-        if self.core.nominal:
-            with np.errstate(all="ignore"):  # V before the first step, as core.step computes it
-                v0 = self.plant.kernels.lyapunov.rows((batch.state,))[0][0]
-            self._episode, self._scenario_batch = SingleEpisode.from_batch(batch, v0), None
-        else:
-            self._episode, self._scenario_batch = None, batch
+        with np.errstate(all="ignore"):  # V before the first step, as core.step computes it
+            v0 = self.plant.kernels.lyapunov.rows((batch.state,))[0][0]
+        self._episode = SingleEpisode.from_batch(batch, v0)
         self._ended = None
         info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
         if self._history is not None:
@@ -200,13 +194,11 @@ class EventTriggeredEnv(gym.Env):
 
     @property
     def _batch(self) -> BatchState | None:
-        """The episode as a batch of one (under the nominal scenario a copy: read it, do not edit it)."""
-        if self._episode is not None:
-            return self._episode.to_batch()
-        return self._scenario_batch
+        """The episode as a batch of one (a copy: read it, do not edit it)."""
+        return None if self._episode is None else self._episode.to_batch()
 
     def step(self, action):
-        if self._episode is None and self._scenario_batch is None:
+        if self._episode is None:
             raise RuntimeError("call reset() before step()")
         if self._ended is not None:
             # Gymnasium's classic envs warn and keep stepping; past the end the state may have
@@ -217,14 +209,7 @@ class EventTriggeredEnv(gym.Env):
             or not (self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1)))
         ):
             raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
-        if self._episode is not None:
-            obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
-        else:
-            assert self._scenario_batch is not None
-            out = self.core.step(self._scenario_batch, np.asarray([action]).reshape(1))
-            info = scalar_info(out.info)
-            obs, reward = out.observation[0], float(out.reward[0])
-            terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+        obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
         if self._history is not None:
             self._history.append(info["time"], self.state, info["error_v_norm"], info["threshold"], info["updated"])
             if self.render_mode == "human":
@@ -236,11 +221,9 @@ class EventTriggeredEnv(gym.Env):
     @property
     def state(self) -> np.ndarray:
         """Current plant state ``x`` (float64 copy)."""
-        if self._episode is not None:
-            return np.array(self._episode.state)
-        if self._scenario_batch is None:
+        if self._episode is None:
             raise RuntimeError("call reset() first")
-        return self._scenario_batch.state[0].copy()
+        return np.array(self._episode.state)
 
     def render(self) -> np.ndarray | None:
         """The current frame (``rgb_array``), or draw it in a window (``human``); see ## Rendering."""
