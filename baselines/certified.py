@@ -116,10 +116,46 @@ def certificate(
     """
     x = np.atleast_2d(np.asarray(x, dtype=float))
     x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
+    if x.shape[0] == 1 and x_held.shape[0] == 1:
+        try:
+            values = _certificate_floats(plant, x[0].tolist(), x_held[0].tolist(), dt, substeps)
+        except (ArithmeticError, ValueError, TypeError):
+            pass  # e.g. a division by zero on floats: the arrays give inf / nan, as for any batch
+        else:
+            v_now, v_hold, v_update, v_cont = (np.array([v]) for v in values)
+            return _certificate_dict(v_now, v_hold, v_update, v_cont, rho, rtol)
     v_now = _lyapunov(plant, x)
     v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
     v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), dt, substeps))
     v_cont = _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps))
+    return _certificate_dict(v_now, v_hold, v_update, v_cont, rho, rtol)
+
+
+def _certificate_floats(
+    plant: Plant, x: list[float], x_held: list[float], dt: float, substeps: int
+) -> tuple[float, float, float, float]:
+    """``V``, ``V_hold``, ``V_update``, ``V_cont`` of one state on Python floats: the generated
+    kernels' float forms, which give the array path's values bit for bit (a batch of one)."""
+    kernels, n = plant.kernels, plant.n
+    substep, closed_loop, lyapunov = (
+        kernels.substep.scalar_fn,
+        kernels.closed_loop_substep.scalar_fn,
+        kernels.lyapunov.scalar_fn,
+    )
+    h = dt / substeps
+    with np.errstate(all="ignore"):
+        held_u, update_u = kernels.control.scalar_fn(*x_held), kernels.control.scalar_fn(*x)
+        hold, update, cont = x, x, x
+        for _ in range(substeps):
+            hold = substep(*hold, *held_u, h)[:n]
+            update = substep(*update, *update_u, h)[:n]
+            cont = closed_loop(*cont, h)[:n]
+        return lyapunov(*x)[0], lyapunov(*hold)[0], lyapunov(*update)[0], lyapunov(*cont)[0]
+
+
+def _certificate_dict(
+    v_now: np.ndarray, v_hold: np.ndarray, v_update: np.ndarray, v_cont: np.ndarray, rho: float, rtol: float
+) -> dict[str, np.ndarray]:
     target = v_now - rho * (v_now - v_cont)
     slack = rtol * np.abs(v_now)
     with np.errstate(invalid="ignore"):

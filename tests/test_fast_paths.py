@@ -300,3 +300,19 @@ def test_jit_request_without_numba_says_how_to_install(monkeypatch):
     monkeypatch.setattr(jit, "_compile", no_numba)
     with pytest.raises(ImportError, match=r"pip install \"etc-gym\[fast\]\""):
         EventTriggeredCore(get_plant("example1"))
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_shield_certificate_of_one_state_on_floats_equals_the_batched_certificate(name):
+    from etc_gym.baselines.certified import certificate
+
+    plant = _plant(name)
+    rng = np.random.default_rng(8)
+    x = plant.initial_set("reference")
+    held = x * (1.0 + 0.05 * rng.standard_normal(x.shape))
+    for substeps, rho in ((1, 0.0), (3, 0.4)):
+        batched = certificate(plant, np.repeat(x, 2, axis=0), np.repeat(held, 2, axis=0), plant.task.dt, substeps, rho)
+        for i in range(len(x)):
+            one = certificate(plant, x[i], held[i], plant.task.dt, substeps, rho)
+            for key, value in one.items():
+                assert value.shape == (1,) and value.tobytes() == batched[key][2 * i : 2 * i + 1].tobytes(), key
