@@ -39,6 +39,7 @@ continuous monitoring (:mod:`etc_gym.evaluation.continuous`) refuses.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -145,7 +146,9 @@ def _certificate_floats(
     h = dt / substeps
     with np.errstate(all="ignore"):
         held_u, update_u = kernels.control.scalar_fn(*x_held), kernels.control.scalar_fn(*x)
-        hold, update, cont = x, x, x
+        hold: Sequence[float] = x
+        update: Sequence[float] = x
+        cont: Sequence[float] = x
         for _ in range(substeps):
             hold = substep(*hold, *held_u, h)[:n]
             update = substep(*update, *update_u, h)[:n]
