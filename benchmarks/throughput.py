@@ -375,6 +375,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ppo-steps", type=int, default=None, help="PPO frames per run (default 16384, quick 8192)")
     parser.add_argument("--ppo-envs", type=int, default=64, help="parallel envs for PPO")
     parser.add_argument("--memory", action="store_true", help="add the memory per environment")
+    parser.add_argument("--skip-ppo", action="store_true", help=argparse.SUPPRESS)  # the default now (older commands)
     args = parser.parse_args(argv)
     seconds = args.seconds or (0.15 if args.quick else 0.4)
     rounds = args.rounds or (2 if args.quick else 3)

@@ -94,12 +94,13 @@ SCENARIOS = {
 }
 
 
-@pytest.mark.parametrize("name", ["example1", "mip"])
-@pytest.mark.parametrize("scenario", [*SCENARIOS, "named_disturbed", "named_noisy", "mismatched"])
+@pytest.mark.parametrize(
+    "name, scenario",
+    [(name, scenario) for name in ("example1", "mip") for scenario in (*SCENARIOS, "named_disturbed", "named_noisy")]
+    + [("mip", "mismatched")],  # Example 1 declares no parameters
+)
 def test_single_env_float_step_under_scenarios_equals_the_batched_step(name, scenario):
     plant = _plant(name)
-    if scenario == "mismatched" and name != "mip":
-        pytest.skip("Example 1 declares no parameters")
     kwargs = SCENARIOS.get(scenario) or {"scenario": scenario.removeprefix("named_")}
     if scenario == "mismatched":
         kwargs = {"mismatch": {"b1": 1.3, "b5": 0.8}, "noise_std": 1e-4}
