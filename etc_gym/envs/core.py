@@ -8,6 +8,7 @@ episodes) by one check period in place and returns a :class:`StepOutput`.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,15 +21,19 @@ from etc_gym.envs.integrator import (
     integrate_held_unchecked,
     suggested_substeps,
 )
-from etc_gym.envs.observation import ObservationCodec
+from etc_gym.envs.jit import jit_requested
+from etc_gym.envs.jit import nominal_step as jit_nominal_step
+from etc_gym.envs.observation import LOG_BOUNDS, ObservationCodec
 from etc_gym.envs.scenario import Scenario
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "BatchState",
+    "SingleEpisode",
     "StepOutput",
     "EventTriggeredCore",
     "validate_actions",
+    "scalar_info",
     "REWARD_TERMS",
     "RESET_OPTIONS",
 ]
@@ -65,7 +70,7 @@ class BatchState:
     cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     measured: np.ndarray | None = None
     disturbance: np.ndarray | None = None
-    streams: list[ScenarioStreams] | None = field(default=None, repr=False, compare=False)
+    streams: ScenarioDraws | None = field(default=None, repr=False, compare=False)
 
     def row_fields(self) -> tuple[str, ...]:
         """The per-episode array fields that are set (the scenario's only under a scenario)."""
@@ -77,7 +82,7 @@ class BatchState:
         for name in self.row_fields():
             setattr(self, name, getattr(self, name)[keep])
         if self.streams is not None:
-            self.streams = [s for s, k in zip(self.streams, keep) if k]
+            self.streams.select(keep)
         self.cache.clear()
 
 
@@ -97,6 +102,153 @@ class ScenarioStreams:
         return cls(*(np.random.default_rng(s) for s in seeds))
 
 
+DRAW_BLOCK_STEPS = 32
+"""Fewest check periods of random draws an episode's streams buffer at a time (:class:`BufferedDraws`)."""
+
+DRAW_BUFFER_VALUES = 1 << 18
+"""Values a batch buffers per kind of draw, beyond ``DRAW_BLOCK_STEPS`` periods' (2 MB): small
+batches buffer more periods, so that refills (one generator call per episode) are rare."""
+
+
+class BufferedDraws:
+    """The next draws of one generator per episode, buffered so that a step takes them vectorised.
+
+    Row ``i`` holds, in order, the next values generator ``i`` gives (``random()`` doubles, or
+    ``standard_normal()`` values): numpy's ``Generator`` draws element by element, so a block of
+    ``k`` values is exactly the next ``k`` single draws, and consuming the buffer in order gives
+    every episode the numbers (and the order) of drawing from its own generator one call at a
+    time.  A row is refilled (one generator call) when fewer than a step's draws are left.
+
+    :param generators: one per episode; used by this buffer only.
+    :param normal: standard normal values, else uniform doubles in ``[0, 1)``.
+    :param width: values buffered per row.
+    """
+
+    def __init__(self, generators: list[np.random.Generator], normal: bool, width: int) -> None:
+        self.generators = list(generators)
+        self.normal = normal
+        self.width = int(width)
+        self.values = np.empty((len(self.generators), self.width))
+        self.position = np.full(len(self.generators), self.width, dtype=np.int64)  # empty until used
+
+    def ensure(self, count: int) -> None:
+        """Every row holds at least ``count`` unused values (refilling the rows that do not)."""
+        values, width = self.values, self.width
+        for i in np.flatnonzero(self.position > width - count).tolist():
+            used = int(self.position[i])
+            left = width - used
+            if left:
+                values[i, :left] = values[i, used:].copy()
+            if self.normal:
+                self.generators[i].standard_normal(out=values[i, left:])
+            else:
+                self.generators[i].random(out=values[i, left:])
+            self.position[i] = 0
+
+    def peek(self, count: int, offset: np.ndarray | None = None) -> np.ndarray:
+        """The next ``count`` unused values of every row (after skipping ``offset`` of them), ``(B, count)``."""
+        start = self.position if offset is None else self.position + offset
+        return np.take_along_axis(self.values, start[:, None] + np.arange(count), axis=1)
+
+    def take(self, count: int, where: np.ndarray | None = None) -> np.ndarray:
+        """Consume the next ``count`` values of every row (of the rows ``where``; all rows are returned)."""
+        self.ensure(count)
+        out = self.peek(count)
+        self.position += count if where is None else count * where
+        return out
+
+    def select(self, keep: np.ndarray) -> None:
+        self.generators = [g for g, k in zip(self.generators, keep) if k]
+        self.values, self.position = self.values[keep], self.position[keep]
+
+    def replace(self, index: np.ndarray, fresh: BufferedDraws) -> None:
+        """Rows ``index`` become the rows of ``fresh`` (new episodes)."""
+        for i, gen in zip(index.tolist(), fresh.generators):
+            self.generators[i] = gen
+        self.values[index], self.position[index] = fresh.values, fresh.position
+
+
+class ScenarioDraws:
+    """The random streams (:class:`ScenarioStreams`) of a batch of episodes, buffered per kind."""
+
+    def __init__(
+        self, streams: list[ScenarioStreams], n: int, m: int, band_limited: bool, rows: int | None = None
+    ) -> None:
+        rows = max(1, len(streams) if rows is None else rows)  # the batch's size: it sets the widths
+
+        def width(per_step: int) -> int:  # the values per row: at least DRAW_BLOCK_STEPS periods
+            return per_step * max(DRAW_BLOCK_STEPS, min(4096, DRAW_BUFFER_VALUES // (rows * per_step)))
+
+        self.noise = BufferedDraws([s.noise for s in streams], True, width(n))
+        per_step = m if band_limited else 1 + m
+        self.disturbance = BufferedDraws([s.disturbance for s in streams], band_limited, width(per_step))
+        self.loss = BufferedDraws([s.loss for s in streams], False, width(1))
+
+    def __len__(self) -> int:
+        return len(self.loss.generators)
+
+    def select(self, keep: np.ndarray) -> None:
+        for draws in (self.noise, self.disturbance, self.loss):
+            draws.select(keep)
+
+    def replace(self, index: np.ndarray, fresh: ScenarioDraws) -> None:
+        for mine, theirs in zip(
+            (self.noise, self.disturbance, self.loss), (fresh.noise, fresh.disturbance, fresh.loss)
+        ):
+            mine.replace(index, theirs)
+
+
+@dataclass
+class SingleEpisode:
+    """The state of one nominal episode as Python floats (the single env's fast path).
+
+    The same content as a :class:`BatchState` of one row (:meth:`from_batch`, :meth:`to_batch`; the
+    random streams are shared, not copied); ``lyapunov`` is ``V(state)``, the next step's ``V`` before.
+    """
+
+    state: list[float]
+    held_state: list[float]
+    held_input: Sequence[float]
+    time: float
+    last_event_time: float
+    steps: int
+    lyapunov: float
+    measured: list[float] | None = None
+    disturbance: list[float] | None = None
+    streams: ScenarioDraws | None = field(default=None, repr=False, compare=False)
+
+    @classmethod
+    def from_batch(cls, batch: BatchState, lyapunov: float) -> SingleEpisode:
+        return cls(
+            batch.state[0].tolist(),
+            batch.held_state[0].tolist(),
+            batch.held_input[0].tolist(),
+            float(batch.time[0]),
+            float(batch.last_event_time[0]),
+            int(batch.steps[0]),
+            float(lyapunov),
+            None if batch.measured is None else batch.measured[0].tolist(),
+            None if batch.disturbance is None else batch.disturbance[0].tolist(),
+            batch.streams,
+        )
+
+    def to_batch(self) -> BatchState:
+        """A :class:`BatchState` of one row with the same values (new arrays)."""
+        batch = BatchState(
+            state=np.array([self.state]),
+            held_state=np.array([self.held_state]),
+            held_input=np.array([self.held_input]),
+            time=np.array([self.time]),
+            last_event_time=np.array([self.last_event_time]),
+            steps=np.array([self.steps], dtype=np.int64),
+            measured=None if self.measured is None else np.array([self.measured]),
+            disturbance=None if self.disturbance is None else np.array([self.disturbance]),
+            streams=self.streams,
+        )
+        batch.cache["lyapunov"] = (batch.state, np.array([self.lyapunov]))
+        return batch
+
+
 @dataclass
 class StepOutput:
     """Batched result of one check period (arrays of shape ``(B,)`` unless noted)."""
@@ -106,6 +258,23 @@ class StepOutput:
     terminated: np.ndarray
     truncated: np.ndarray
     info: dict[str, np.ndarray | dict[str, np.ndarray]]
+
+
+def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
+    """Element ``index`` of a batched info dict, as Python scalars (the single env's info)."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if key == "inter_event_time":
+            if info["updated"].item(index) and np.isfinite(value.item(index)):  # not for a lost update
+                out[key] = float(value.item(index))
+        elif isinstance(value, np.ndarray) and value.ndim > 1:  # e.g. the true state under a scenario
+            out[key] = value[index].copy()
+        elif isinstance(value, dict):
+            out[key] = {k: float(v.item(index)) for k, v in value.items()}
+        else:
+            item = value.item(index)  # a Python bool for bool arrays, else a number
+            out[key] = item if type(item) is bool else float(item)
+    return out
 
 
 def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
@@ -168,6 +337,21 @@ class EventTriggeredCore:
         self.scenario: Scenario = self.config.scenario
         self.nominal = self.scenario.is_nominal
         self._noise = self.scenario.noise_vector(plant.n)
+        self._noise_list = self._noise.tolist()
+        sc = self.scenario  # its derived constants, for the float step (step_one)
+        self._noisy, self._disturbed, self._stochastic = sc.noisy, sc.disturbed, sc.stochastic
+        self._switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)  # as _next_disturbance computes them
+        a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
+        self._band = (float(a), float(np.sqrt(1.0 - a * a) * sc.disturbance_amplitude))
+        self._draw_needs = [
+            (kind, need)
+            for kind, need, used in (
+                ("noise", plant.n, self._noisy),
+                ("disturbance", 1 + plant.m, self._disturbed),
+                ("loss", 1, sc.loss_probability > 0),
+            )
+            if used
+        ]
         self._delay_substeps = self.scenario.delay_substeps(self.dt, self.config.substeps)
         # Model mismatch: the integrated plant; the controller, rules and theory keep ``plant``.
         self.true_plant = plant
@@ -177,6 +361,14 @@ class EventTriggeredCore:
             )
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
+        self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
+        self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
+        self._jit: Any = None
+        if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
+            try:
+                self._jit = jit_nominal_step(plant)
+            except ImportError as exc:
+                raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
@@ -238,7 +430,9 @@ class EventTriggeredCore:
             raise ValueError("'index' needs 'initial_set'")
         return self.check_initial_state(self.plant.initial_state(rng))
 
-    def initial_batch(self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None) -> BatchState:
+    def initial_batch(
+        self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None, _rows: int | None = None
+    ) -> BatchState:
         """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``.
 
         :param rngs: one generator per episode (needed under a random scenario: the episode's
@@ -257,7 +451,15 @@ class EventTriggeredCore:
             )
         if self.scenario.stochastic and (rngs is None or len(rngs) != batch):
             raise ValueError(f"scenario {self.scenario.name!r} is random: give one generator per episode ({batch})")
-        streams = [ScenarioStreams.from_generator(rng) for rng in rngs] if rngs is not None else None
+        streams = None
+        if rngs is not None:
+            streams = ScenarioDraws(
+                [ScenarioStreams.from_generator(rng) for rng in rngs],
+                self.plant.n,
+                self.plant.m,
+                self.scenario.disturbance == "band_limited",
+                _rows,
+            )
         measured = self._measure(x0, streams)
         return BatchState(
             state=x0,
@@ -280,12 +482,11 @@ class EventTriggeredCore:
         """
         x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
         cached = self._cached_lyapunov(batch)
-        fresh = self.initial_batch(x0, rngs)
+        fresh = self.initial_batch(x0, rngs, len(batch.streams) if batch.streams is not None else None)
         for name in fresh.row_fields():
             getattr(batch, name)[index] = getattr(fresh, name)
         if fresh.streams is not None and batch.streams is not None:
-            for i, stream in zip(index.tolist(), fresh.streams):
-                batch.streams[i] = stream
+            batch.streams.replace(index, fresh.streams)
         if cached is not None:
             lyapunov = cached.copy()
             lyapunov[index] = self.plant.lyapunov(x0)
@@ -297,12 +498,12 @@ class EventTriggeredCore:
         return self.codec.encode(seen, batch.held_state, batch.time - batch.last_event_time)
 
     # -- the scenario's random parts ----------------------------------------------------------------
-    def _measure(self, x: np.ndarray, streams: list[ScenarioStreams] | None) -> np.ndarray:
-        """``x`` as the sensor sees it: plus Gaussian noise drawn from each episode's noise stream."""
+    def _measure(self, x: np.ndarray, streams: ScenarioDraws | None) -> np.ndarray:
+        """``x`` as the sensor sees it: plus Gaussian noise drawn from each episode's noise stream
+        (``standard_normal(n)`` per episode and check instant)."""
         if not self.scenario.noisy or streams is None:
             return x.copy()
-        noise = np.stack([s.noise.standard_normal(self.plant.n) for s in streams])
-        return x + noise * self._noise
+        return x + streams.noise.take(self.plant.n) * self._noise
 
     def _next_disturbance(self, batch: BatchState) -> np.ndarray:
         """The input disturbance over the coming check period, ``(B, m)`` (drawn per episode)."""
@@ -311,19 +512,23 @@ class EventTriggeredCore:
         if not sc.disturbed or batch.streams is None:
             return batch.disturbance
         m, amplitude = self.plant.m, sc.disturbance_amplitude
-        out = batch.disturbance.copy()
         first = batch.steps == 0
+        draws = batch.streams.disturbance
         if sc.disturbance == "piecewise_constant":
+            # Per episode: ``random() < switch`` (not at its first step), then, at the first step
+            # or on a switch, ``uniform(-A, A, size=m)`` = ``-A + (A - -A) random()``, as numpy computes it.
             switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)
-            for i, stream in enumerate(batch.streams):
-                if first[i] or stream.disturbance.random() < switch:
-                    out[i] = stream.disturbance.uniform(-amplitude, amplitude, size=m)
-        else:  # band_limited: first-order low-pass filtered white noise, stationary std = amplitude
-            a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
-            for i, stream in enumerate(batch.streams):
-                xi = stream.disturbance.standard_normal(m)
-                out[i] = amplitude * xi if first[i] else a * out[i] + np.sqrt(1.0 - a * a) * amplitude * xi
-        return out
+            draws.ensure(1 + m)
+            tested = ~first
+            switched = first | (draws.peek(1)[:, 0] < switch)
+            fresh = draws.peek(m, tested.astype(np.int64))
+            draws.position += tested + m * switched
+            low = -amplitude
+            return np.where(switched[:, None], low + (amplitude - low) * fresh, batch.disturbance)
+        # band_limited: first-order low-pass filtered white noise, stationary std = amplitude
+        a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
+        xi = draws.take(m)
+        return np.where(first[:, None], amplitude * xi, a * batch.disturbance + np.sqrt(1.0 - a * a) * amplitude * xi)
 
     def threshold(self, state: np.ndarray) -> np.ndarray:
         """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
@@ -350,6 +555,8 @@ class EventTriggeredCore:
         update = _update_mask(actions, n_batch)
         if not self.nominal:
             return self._step_scenario(batch, update)
+        if self._jit is not None and n_batch > 1:
+            return self._step_jit(batch, update)
         kernels = plant.kernels
         with np.errstate(all="ignore"):
             v_before = self._cached_lyapunov(batch)
@@ -403,6 +610,271 @@ class EventTriggeredCore:
             threshold_scale,
             violation,
         )
+
+    def _step_jit(self, batch: BatchState, update: np.ndarray) -> StepOutput:
+        """:meth:`step` (nominal) through the compiled loop of :mod:`etc_gym.envs.jit`."""
+        cfg, plant = self.config, self.plant
+        n_batch, n, m = batch.state.shape[0], plant.n, plant.m
+        with np.errstate(all="ignore"):
+            v_before = self._cached_lyapunov(batch)
+            if v_before is None:
+                v_before = plant.kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
+            state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
+            last_event, inter_event, cost = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch)
+            failed, non_finite = np.empty(n_batch, dtype=bool), np.empty(n_batch, dtype=bool)
+            diag, logs = np.empty((5, n_batch)), np.empty((3, n_batch))
+            dim = self.codec.dim
+            head = np.empty((n_batch, dim))
+            self._jit(
+                batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, update,
+                self._substep_length, cfg.substeps, self.dt, state, held_state, held_input, last_event,
+                inter_event, cost, failed, non_finite, diag, head, logs,
+            )  # fmt: skip
+            batch.state, batch.held_state, batch.held_input, batch.last_event_time = (
+                state,
+                held_state,
+                held_input,
+                last_event,
+            )
+            batch.time = batch.time + self.dt
+            batch.steps = batch.steps + 1
+            v_after, error_norm, error_v_norm, threshold_scale, _ = diag
+            batch.cache["lyapunov"] = (batch.state, v_after.copy())
+            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+            np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
+            np.maximum(logs, LOG_BOUNDS[0], out=logs)
+            np.minimum(logs, LOG_BOUNDS[1], out=logs)
+            head[:, 2 * n + 1 :] = logs.T
+            observation = head.astype(np.float32)
+        return self._outputs(
+            batch,
+            update,
+            inter_event,
+            HeldStepResult(state=state, state_cost=cost, failed=failed, non_finite=non_finite),
+            observation,
+            v_before,
+            v_after,
+            error_norm,
+            error_v_norm,
+            threshold_scale,
+            violation,
+        )
+
+    # -- a batch of one on Python floats (the single env) ------------------------------------------
+    def step_one(self, episode: SingleEpisode, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """:meth:`step` of one nominal episode (a batch of one) on Python floats; mutates ``episode``.
+
+        The same generated kernels on floats, in the same order of operations as :meth:`step`, so
+        every value is bit for bit the batched one (tests/test_fast_paths.py).  A step the float
+        path does not cover (the state leaves the domain or a float operation raises, e.g. a
+        division by zero) is done by :meth:`step` on a batch of one instead.
+
+        Under a scenario the episode's random numbers come from the same buffered streams
+        (:class:`ScenarioDraws`), in the same order, as the batched step takes them.
+
+        :param action: 0 (hold) or 1 (update), already validated.
+        :returns: the single env's ``(observation, reward, terminated, truncated, info)``.
+        """
+        body = self._step_floats if self.nominal else self._step_floats_scenario
+        try:
+            if self._floats_need_errstate:
+                with np.errstate(all="ignore"):
+                    out = body(episode, action)
+            else:
+                out = body(episode, action)
+        except (ArithmeticError, ValueError, TypeError):
+            out = None
+        if out is None:
+            batch = episode.to_batch()
+            result = self.step(batch, np.array([action], dtype=np.int64))
+            episode.state, episode.held_state = batch.state[0].tolist(), batch.held_state[0].tolist()
+            episode.held_input = batch.held_input[0].tolist()
+            episode.time, episode.last_event_time = float(batch.time[0]), float(batch.last_event_time[0])
+            episode.steps = int(batch.steps[0])
+            if batch.measured is not None and batch.disturbance is not None:
+                episode.measured, episode.disturbance = batch.measured[0].tolist(), batch.disturbance[0].tolist()
+            episode.lyapunov = float(result.info["lyapunov_after"][0])  # type: ignore[index]
+            return (
+                result.observation[0],
+                float(result.reward[0]),
+                bool(result.terminated[0]),
+                bool(result.truncated[0]),
+                scalar_info(result.info),
+            )
+        return out
+
+    def _step_floats(
+        self, ep: SingleEpisode, action: int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None:
+        """The body of :meth:`step_one`; None (and ``ep`` untouched) where the float path stops."""
+        cfg, kernels = self.config, self.plant.kernels
+        x, time = ep.state, ep.time
+        held_input: Sequence[float]
+        if action:
+            inter_event = time - ep.last_event_time
+            held_state, held_input, last_event = x, kernels.control.scalar_fn(*x), time
+        else:
+            held_state, held_input, last_event = ep.held_state, ep.held_input, ep.last_event_time
+        substep, h = kernels.substep.scalar_fn, self._substep_length
+        cost = 0.0
+        for i in range(cfg.substeps):
+            *x, inside, increment = substep(*x, *held_input, h)
+            if not inside:
+                return None  # leaving the domain (or non-finite): the batched step handles it
+            cost = increment if i == 0 else cost + increment
+        time = time + self.dt
+        steps = ep.steps + 1
+        v_before = ep.lyapunov
+        v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.scalar_fn(*x, *held_state)
+        observation = self.codec.assemble_one(x, held_state, time - last_event, error_v_norm, threshold_scale, yw_norm)
+        ep.state, ep.held_state, ep.held_input = x, held_state, held_input
+        ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
+        terms = {
+            "update": -cfg.update_cost * action,
+            "state": -cfg.state_cost * cost,
+            "failure": -cfg.failure_penalty * 0,
+        }
+        info: dict[str, Any] = {"updated": action == 1, "time": time}
+        if action:
+            info["inter_event_time"] = inter_event
+        info["error_norm"] = error_norm
+        info["error_v_norm"] = error_v_norm
+        info["threshold"] = cfg.sigma * threshold_scale
+        info["lyapunov_before"] = v_before
+        info["lyapunov_after"] = v_after
+        info["stability_violation"] = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+        info["failed"] = False
+        info["non_finite"] = False
+        info["state_cost"] = cost
+        info["reward_terms"] = terms
+        reward = terms["update"] + terms["state"] + terms["failure"]
+        return observation, reward, False, steps >= self.max_steps, info
+
+    def _integrate_floats(
+        self, x: list[float], u: Sequence[float], dt: float, substeps: int
+    ) -> tuple[list[float], float] | None:
+        """``integrate_held_unchecked`` of the integrated plant for one episode on floats; None if it leaves the domain."""
+        substep, h = self.true_plant.kernels.substep.scalar_fn, dt / substeps
+        cost = 0.0
+        for i in range(substeps):
+            *x, inside, increment = substep(*x, *u, h)
+            if not inside:
+                return None
+            cost = increment if i == 0 else cost + increment
+        return x, cost
+
+    def _step_floats_scenario(
+        self, ep: SingleEpisode, action: int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]] | None:
+        """:meth:`_step_scenario` for one episode on floats; None (and ``ep`` untouched) where it stops."""
+        cfg, sc, kernels = self.config, self.scenario, self.plant.kernels
+        draws, n, m = ep.streams, self.plant.n, self.plant.m
+        assert ep.measured is not None and ep.disturbance is not None
+        if self._stochastic and draws is None:
+            return None
+        # Every draw of this step is read ahead and committed only at the end (a fallback redraws).
+        if draws is not None:
+            for kind, need in self._draw_needs:
+                buffer = getattr(draws, kind)
+                if buffer.position[0] > buffer.width - need:
+                    buffer.ensure(need)
+        disturbance = ep.disturbance
+        moves: list[tuple[BufferedDraws, int]] = []
+        first = ep.steps == 0
+        if self._disturbed and draws is not None:
+            buffer = draws.disturbance
+            at = int(buffer.position[0])
+            row = buffer.values[0]
+            if sc.disturbance == "piecewise_constant":
+                skip = 0 if first else 1
+                if first or row[at] < self._switch:
+                    low = -sc.disturbance_amplitude
+                    width = sc.disturbance_amplitude - low
+                    disturbance = [low + width * v for v in row[at + skip : at + skip + m].tolist()]
+                    moves.append((buffer, skip + m))
+                else:
+                    moves.append((buffer, skip))
+            else:
+                amplitude = sc.disturbance_amplitude
+                xi = row[at : at + m].tolist()
+                if first:
+                    disturbance = [amplitude * v for v in xi]
+                else:
+                    a, gain = self._band
+                    disturbance = [a * d + gain * v for d, v in zip(disturbance, xi)]
+                moves.append((buffer, m))
+        lost = False
+        if sc.loss_probability > 0 and draws is not None and action:
+            lost = bool(draws.loss.values[0, int(draws.loss.position[0])] < sc.loss_probability)
+            moves.append((draws.loss, 1))
+        effective = action == 1 and not lost
+        old_input = ep.held_input
+        x, time = ep.state, ep.time
+        new_input: Sequence[float]
+        if effective:
+            inter_event = time - ep.last_event_time
+            held_state, new_input, last_event = ep.measured, kernels.control.scalar_fn(*ep.measured), time
+        else:
+            held_state, new_input, last_event = ep.held_state, old_input, ep.last_event_time
+        u_before = [u + d for u, d in zip(old_input, disturbance)]
+        u_after = [u + d for u, d in zip(new_input, disturbance)]
+        j, substeps = self._delay_substeps, cfg.substeps
+        if j == 0:
+            result = self._integrate_floats(x, u_after, self.dt, substeps)
+        else:
+            h = self.dt / substeps
+            result = self._integrate_floats(x, u_before, h * j, j)
+            if result is not None and j < substeps:
+                second = self._integrate_floats(result[0], u_after, h * (substeps - j), substeps - j)
+                result = None if second is None else (second[0], result[1] + second[1])
+        if result is None:
+            return None
+        x, cost = result
+        if self._noisy and draws is not None:
+            at = int(draws.noise.position[0])
+            noise = draws.noise.values[0, at : at + n].tolist()
+            measured = [v + e * s for v, e, s in zip(x, noise, self._noise_list)]
+            moves.append((draws.noise, n))
+        else:
+            measured = list(x)
+        time = time + self.dt
+        steps = ep.steps + 1
+        v_before = ep.lyapunov
+        v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.scalar_fn(*x, *held_state)
+        if self._noisy:
+            _, _, obs_error_v, obs_scale, obs_yw = kernels.diagnostics.scalar_fn(*measured, *held_state)
+        else:
+            obs_error_v, obs_scale, obs_yw = error_v_norm, threshold_scale, yw_norm
+        observation = self.codec.assemble_one(measured, held_state, time - last_event, obs_error_v, obs_scale, obs_yw)
+        for buffer, count in moves:  # commit the draws
+            buffer.position[0] += count
+        ep.state, ep.held_state, ep.held_input, ep.measured, ep.disturbance = (
+            x, held_state, new_input, measured, disturbance
+        )  # fmt: skip
+        ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
+        terms = {
+            "update": -cfg.update_cost * action,
+            "state": -cfg.state_cost * cost,
+            "failure": -cfg.failure_penalty * 0,
+        }
+        info: dict[str, Any] = {"updated": action == 1, "time": time}
+        if effective:
+            info["inter_event_time"] = inter_event
+        info["error_norm"] = error_norm
+        info["error_v_norm"] = error_v_norm
+        info["threshold"] = cfg.sigma * threshold_scale
+        info["lyapunov_before"] = v_before
+        info["lyapunov_after"] = v_after
+        info["stability_violation"] = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+        info["failed"] = False
+        info["non_finite"] = False
+        info["state_cost"] = cost
+        info["reward_terms"] = terms
+        info["lost"] = lost
+        info["state"] = np.array(x)
+        info["disturbance"] = np.array(disturbance, dtype=float)
+        reward = terms["update"] + terms["state"] + terms["failure"]
+        return observation, reward, False, steps >= self.max_steps, info
 
     def _outputs(
         self,
@@ -466,8 +938,8 @@ class EventTriggeredCore:
             batch.disturbance = disturbance
             lost = np.zeros(n_batch, dtype=bool)
             if self.scenario.loss_probability > 0 and batch.streams is not None:
-                for i in np.flatnonzero(update).tolist():
-                    lost[i] = batch.streams[i].loss.random() < self.scenario.loss_probability
+                # ``random() < p`` per episode that asked for an update
+                lost = update & (batch.streams.loss.take(1, update)[:, 0] < self.scenario.loss_probability)
             effective = update & ~lost
             column = effective[:, None]
             control = np.asarray(kernels.control.rows((batch.measured,))).T  # on the measured state

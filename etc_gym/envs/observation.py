@@ -30,10 +30,12 @@ from gymnasium import spaces
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR"]
+__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS"]
 
 LOG_FLOOR = 1e-12
 _LOG_LOW, _LOG_HIGH = -12.0, 6.0
+LOG_BOUNDS = (_LOG_LOW, _LOG_HIGH)
+"""The range the logarithmic features are clipped to."""
 
 
 @dataclass
@@ -110,6 +112,26 @@ class ObservationCodec:
         np.maximum(logs, _LOG_LOW, out=logs)
         np.minimum(logs, _LOG_HIGH, out=logs)
         return np.ascontiguousarray(block.T, dtype=np.float32)
+
+    def assemble_one(
+        self,
+        state: list[float],
+        held_state: list[float],
+        time_since_update: float,
+        error_v_norm: float,
+        threshold_scale: float,
+        yw_norm: float,
+    ) -> np.ndarray:
+        """:meth:`assemble` of one row from Python floats, with the same values bit for bit.
+
+        The differences, the sum with the floor and the clipping are the same float operations on
+        Python floats; ``log10`` stays numpy's (its SIMD version may differ from ``math.log10``).
+        """
+        logs = np.log10(np.array((error_v_norm + LOG_FLOOR, threshold_scale + LOG_FLOOR, yw_norm + LOG_FLOOR)))
+        values = [*state, *[z - x for z, x in zip(held_state, state)], time_since_update]
+        for v in logs.tolist():  # np.maximum / np.minimum with the bounds (NaN stays NaN)
+            values.append(_LOG_LOW if v < _LOG_LOW else (_LOG_HIGH if v > _LOG_HIGH else v))
+        return np.array(values, dtype=np.float32)
 
     def decode(self, observation: np.ndarray) -> DecodedObservation:
         """Recover state, error and time since update from observation(s).

@@ -1,0 +1,319 @@
+"""The fast paths give the reference paths' values bit for bit, on every plant and a user plant.
+
+* The single env's float step (:meth:`EventTriggeredCore.step_one`) against the batched step on
+  arrays (``B = 3``, numpy's array loops), step for step: observation bytes, reward, episode end
+  and info (compared by ``repr``: every bit of every float, ``-0.0`` included).
+* The float forms of numpy functions (:func:`etc_gym.plants.codegen.scalar_function`) against
+  numpy, bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import DRAW_BLOCK_STEPS, EventTriggeredCore, ScenarioStreams, scalar_info
+from etc_gym.envs.etc_env import EventTriggeredEnv
+from etc_gym.envs.scenario import Scenario
+from etc_gym.plants import define_plant, get_plant
+from etc_gym.plants.codegen import _MATH_EQUIVALENTS, scalar_function
+
+
+def _user_plant():
+    y, z, u = sp.symbols("y z u")
+    return define_plant(
+        "fast_path_textbook",
+        states=[y, z],
+        inputs=[u],
+        vector_field=[y * z, z + u - y**2],
+        gains=[[0, -2]],
+        domain=0.5,
+        manifold_order=6,
+        dt=0.05,
+        horizon=5.0,
+    )
+
+
+PLANTS = ["example1", "example2", "mip", "user"]
+
+
+def _plant(name):
+    return _user_plant() if name == "user" else get_plant(name)
+
+
+def _compare_runs(plant, kwargs, x0, actions):
+    """Step the single env (float path) and row 0 of a batched core (array path) side by side."""
+    single = EventTriggeredEnv(plant, **kwargs)
+    obs, _ = single.reset(seed=0, options={"initial_state": x0})
+    core = EventTriggeredCore(plant, EnvConfig.from_kwargs(dict(kwargs)))
+    rngs = [np.random.default_rng(s) for s in (0, 1, 2)]  # row 0: the single env's stream (seed 0)
+    batch = core.initial_batch(np.repeat(np.asarray(x0, dtype=float)[None, :], 3, axis=0), rngs)
+    assert obs.tobytes() == core.observe(batch)[0].tobytes()
+    ended_at = None
+    for k, action in enumerate(actions):
+        obs, reward, terminated, truncated, info = single.step(int(action))
+        out = core.step(batch, np.full(3, action, dtype=np.int64))
+        assert obs.dtype == np.float32 and obs.tobytes() == out.observation[0].tobytes(), f"step {k}"
+        assert repr(reward) == repr(float(out.reward[0])), f"step {k}"
+        assert (terminated, truncated) == (bool(out.terminated[0]), bool(out.truncated[0]))
+        assert repr(info) == repr(scalar_info(out.info)), f"step {k}"
+        assert single.state.tobytes() == batch.state[0].tobytes()
+        if terminated or truncated:
+            ended_at = k
+            break
+    return single, ended_at
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_single_env_float_step_equals_the_batched_array_step(name):
+    plant = _plant(name)
+    rng = np.random.default_rng(1)
+    x0 = plant.initial_set("reference")[0]
+    actions = (rng.random(400) < 0.3).astype(np.int64)
+    _compare_runs(plant, {"horizon": 400 * plant.task.dt}, x0, actions)  # ends truncated at the last step
+
+
+SCENARIOS = {
+    "disturbed": dict(disturbance="piecewise_constant", disturbance_amplitude=0.05, disturbance_rate=40.0),
+    "band_limited": dict(disturbance="band_limited", disturbance_amplitude=0.05, disturbance_rate=5.0),
+    "noisy": dict(noise_std=1e-3),
+    "delayed": dict(delay=0.001, substeps=3),
+    "lossy": dict(loss_probability=0.5),
+    "everything": dict(
+        disturbance="piecewise_constant",
+        disturbance_amplitude=0.02,
+        noise_std=1e-3,
+        loss_probability=0.3,
+        delay=0.001,
+        substeps=3,
+    ),
+}
+
+
+@pytest.mark.parametrize(
+    "name, scenario",
+    [(name, scenario) for name in ("example1", "mip") for scenario in (*SCENARIOS, "named_disturbed", "named_noisy")]
+    + [("mip", "mismatched")],  # Example 1 declares no parameters
+)
+def test_single_env_float_step_under_scenarios_equals_the_batched_step(name, scenario):
+    plant = _plant(name)
+    kwargs = SCENARIOS.get(scenario) or {"scenario": scenario.removeprefix("named_")}
+    if scenario == "mismatched":
+        kwargs = {"mismatch": {"b1": 1.3, "b5": 0.8}, "noise_std": 1e-4}
+    kwargs = {**kwargs, "horizon": 300 * plant.task.dt}
+    if "delay" in kwargs:
+        kwargs["delay"] = plant.task.dt / 3  # one of the 3 substeps
+    actions = (np.random.default_rng(3).random(300) < 0.4).astype(np.int64)
+    _compare_runs(plant, kwargs, plant.initial_set("reference")[-1], actions)
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_float_step_with_substeps_and_settings_equals_the_batched_step(name):
+    plant = _plant(name)
+    kwargs = {"substeps": 3, "update_cost": 0.3, "state_cost": 2.5, "failure_penalty": 0.0, "horizon": 1.0}
+    rng = np.random.default_rng(2)
+    x0 = plant.initial_set("reference")[-1]
+    _compare_runs(plant, kwargs, x0, (rng.random(200) < 0.5).astype(np.int64))
+
+
+def test_the_float_path_runs_inside_the_domain(monkeypatch):
+    """Inside the domain the single env never falls back to the batched step."""
+    env = EventTriggeredEnv("mip")
+    env.reset(seed=3)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the single env fell back to the batched step")
+
+    monkeypatch.setattr(env.core, "step", refuse)
+    for k in range(300):
+        env.step(int(k % 4 == 0))
+
+
+def test_leaving_the_domain_falls_back_to_the_batched_step_with_the_same_values():
+    plant = get_plant("example1")
+    _, ended_at = _compare_runs(plant, {}, np.array([0.39, 0.15]), np.zeros(3000, dtype=np.int64))
+    assert ended_at is not None  # the held input let the state leave S_1: the batched step ended it
+
+
+@pytest.mark.parametrize("name", ["example2", "mip"])
+def test_batched_route_of_step_one_equals_its_float_route(name, monkeypatch):
+    """Every step through the fallback (batch of one) gives what the float route gives."""
+    plant = _plant(name)
+    fast, slow = EventTriggeredEnv(plant, horizon=0.5), EventTriggeredEnv(plant, horizon=0.5)
+    fast.reset(seed=4)
+    slow.reset(seed=4)
+    monkeypatch.setattr(slow.core, "_step_floats", lambda episode, action: None)
+    for k in range(250):
+        a, b = fast.step(int(k % 3 == 0)), slow.step(int(k % 3 == 0))
+        assert a[0].tobytes() == b[0].tobytes() and repr(a[1:]) == repr(b[1:]), f"step {k}"
+        if a[2] or a[3]:
+            break
+
+
+@pytest.mark.parametrize("fqn", sorted(_MATH_EQUIVALENTS))
+def test_float_forms_of_numpy_functions_equal_numpy_bit_for_bit(fqn):
+    fn = getattr(np, fqn.split(".")[1])
+    _, low, high = _MATH_EQUIVALENTS[fqn]
+    sample = np.random.default_rng(7).uniform(low, high, 20000)
+    scalar = scalar_function(fqn)
+    values = np.array([scalar(v) for v in sample.tolist()])
+    assert values.tobytes() == fn(sample).tobytes()
+    assert all(type(v) is float for v in map(scalar, sample[:5].tolist()))
+
+
+def test_sqrt_on_floats_is_math_sqrt():
+    assert scalar_function("numpy.sqrt") is math.sqrt
+
+
+def _reference_scenario_run(core, seeds, x0, actions_seq):
+    """The scenario draws as each episode takes them from its own streams, one call at a time."""
+    sc, plant, dt = core.scenario, core.plant, core.dt
+    n, m, amplitude = plant.n, plant.m, sc.disturbance_amplitude
+    streams = [ScenarioStreams.from_generator(np.random.default_rng(s)) for s in seeds]
+    noise = [[s.noise.standard_normal(n) for s in streams]] if sc.noisy else []
+    disturbance = np.zeros((len(seeds), m))
+    disturbances, losses = [], []
+    for k, actions in enumerate(actions_seq):
+        out = disturbance.copy()
+        for i, stream in enumerate(streams):
+            if not sc.disturbed:
+                continue
+            if sc.disturbance == "piecewise_constant":
+                if k == 0 or stream.disturbance.random() < 1.0 - np.exp(-sc.disturbance_rate * dt):
+                    out[i] = stream.disturbance.uniform(-amplitude, amplitude, size=m)
+            else:
+                a = np.exp(-2.0 * np.pi * sc.disturbance_rate * dt)
+                xi = stream.disturbance.standard_normal(m)
+                out[i] = amplitude * xi if k == 0 else a * out[i] + np.sqrt(1.0 - a * a) * amplitude * xi
+        disturbance = out
+        disturbances.append(out)
+        lost = np.zeros(len(seeds), dtype=bool)
+        if sc.loss_probability > 0:
+            for i in np.flatnonzero(actions).tolist():
+                lost[i] = streams[i].loss.random() < sc.loss_probability
+        losses.append(lost)
+        if sc.noisy:
+            noise.append([s.noise.standard_normal(n) for s in streams])
+    return disturbances, losses, noise
+
+
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        {"disturbance": "piecewise_constant", "disturbance_amplitude": 0.05, "disturbance_rate": 60.0},
+        {"disturbance": "band_limited", "disturbance_amplitude": 0.05, "disturbance_rate": 5.0},
+        {"noise_std": [1e-3, 2e-3]},
+        {"loss_probability": 0.4, "noise_std": 1e-3, "disturbance": "band_limited", "disturbance_amplitude": 0.01},
+    ],
+)
+def test_buffered_scenario_draws_are_each_episodes_own_draws_in_order(scenario):
+    """Drawing blocks ahead per episode (vectorised steps) gives the numbers of one call at a time."""
+    plant = get_plant("example1")
+    core = EventTriggeredCore(plant, EnvConfig(scenario=Scenario(**scenario)))
+    seeds = [3, 1, 4, 1, 5]
+    x0 = np.repeat(plant.initial_set("reference")[:1], len(seeds), axis=0)
+    actions_seq = (np.random.default_rng(0).random((3 * DRAW_BLOCK_STEPS, len(seeds))) < 0.5).astype(np.int64)
+    disturbances, losses, noise = _reference_scenario_run(core, seeds, x0, actions_seq)
+    batch = core.initial_batch(x0, [np.random.default_rng(s) for s in seeds])
+    if core.scenario.noisy:
+        assert batch.measured.tobytes() == (batch.state + np.array(noise[0]) * core._noise).tobytes()
+    for k, actions in enumerate(actions_seq):
+        out = core.step(batch, actions)
+        assert out.info["disturbance"].tobytes() == disturbances[k].tobytes(), f"step {k}"
+        np.testing.assert_array_equal(out.info["lost"], losses[k])
+        if core.scenario.noisy:
+            assert batch.measured.tobytes() == (batch.state + np.array(noise[k + 1]) * core._noise).tobytes()
+
+
+# -- the optional JIT (etc_gym/envs/jit.py; skipped without numba) ---------------------------------
+BIT_EXACT_UNDER_JIT = {"example1", "example2", "user"}  # no SVML function: numba's libm gives numpy's bits
+
+
+def _batch_copy(batch):
+    from etc_gym.envs.core import BatchState
+
+    return BatchState(**{name: np.array(getattr(batch, name)) for name in batch.row_fields()})
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_jit_step_equals_the_numpy_step(name, monkeypatch):
+    pytest.importorskip("numba")
+    plant = _plant(name)
+    numpy_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    assert jit_core._jit is not None and numpy_core._jit is None
+    x0 = plant.initial_set("reference")
+    edge = np.where(np.isfinite(plant.domain_high), plant.domain_high, plant.observation_bound)
+    x0 = np.concatenate([x0, 0.98 * edge[None, :]])  # a row near the edge of the domain: it leaves it
+    x0 = np.clip(x0, plant.domain_low * 0.99, plant.domain_high * 0.99)
+    reference = numpy_core.initial_batch(x0)
+    rng = np.random.default_rng(5)
+    exact = name in BIT_EXACT_UNDER_JIT
+    failed_rows = 0
+    for k in range(200):
+        actions = (rng.random(reference.state.shape[0]) < 0.3).astype(np.int64)
+        batch = _batch_copy(reference)  # the same inputs every step: no drift between the two
+        want = numpy_core.step(reference, actions)
+        got = jit_core.step(batch, actions)
+        for field in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+            a, b = getattr(reference, field), getattr(batch, field)
+            if exact:
+                assert np.asarray(a).tobytes() == np.ascontiguousarray(b).tobytes(), (k, field)
+            else:
+                np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-300, err_msg=f"{k} {field}")
+        for key, value in want.info.items():
+            other = got.info[key]
+            if isinstance(value, dict):
+                for term in value:
+                    np.testing.assert_allclose(other[term], value[term], rtol=0 if exact else 1e-12)
+            elif exact:
+                np.testing.assert_array_equal(other, value, err_msg=f"{k} {key}")
+            else:
+                np.testing.assert_allclose(other, value, rtol=1e-12, err_msg=f"{k} {key}")
+        if exact:
+            assert want.observation.tobytes() == got.observation.tobytes()
+        else:  # float32 observations: equal up to one float32 rounding of a value 1e-12 off
+            np.testing.assert_allclose(got.observation, want.observation, rtol=2e-7, atol=1e-30)
+        np.testing.assert_array_equal(got.terminated, want.terminated)
+        np.testing.assert_array_equal(got.truncated, want.truncated)
+        failed_rows += int(want.terminated.sum())
+        if want.terminated.any():  # go on with the episodes that did not end
+            reference.select(~want.terminated)
+            if reference.state.shape[0] < 2:
+                break
+    assert failed_rows >= 1  # the failure path of the compiled loop was compared too
+
+
+def test_jit_request_without_numba_says_how_to_install(monkeypatch):
+    import etc_gym.envs.jit as jit
+
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    monkeypatch.setattr(jit, "_COMPILED", {})
+
+    def no_numba(plant):
+        raise ImportError("No module named 'numba'")
+
+    monkeypatch.setattr(jit, "_compile", no_numba)
+    with pytest.raises(ImportError, match=r"pip install \"etc-gym\[fast\]\""):
+        EventTriggeredCore(get_plant("example1"))
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_shield_certificate_of_one_state_on_floats_equals_the_batched_certificate(name):
+    from etc_gym.baselines.certified import certificate
+
+    plant = _plant(name)
+    rng = np.random.default_rng(8)
+    x = plant.initial_set("reference")
+    held = x * (1.0 + 0.05 * rng.standard_normal(x.shape))
+    for substeps, rho in ((1, 0.0), (3, 0.4)):
+        batched = certificate(plant, np.repeat(x, 2, axis=0), np.repeat(held, 2, axis=0), plant.task.dt, substeps, rho)
+        for i in range(len(x)):
+            one = certificate(plant, x[i], held[i], plant.task.dt, substeps, rho)
+            for key, value in one.items():
+                assert value.shape == (1,) and value.tobytes() == batched[key][2 * i : 2 * i + 1].tobytes(), key
