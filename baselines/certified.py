@@ -319,24 +319,83 @@ class Shield(TriggeringRule):
         """Shielded actions for states ``x``, held states ``x_held`` and the policy's ``proposed``
         actions (batched); updates the counters.
 
-        :returns: ``(actions, certificate)``: the :func:`certificate` dict plus ``forced`` and
-            ``unavoidable`` masks.
+        Only what the decision needs is predicted: ``V_hold`` always, ``V_cont`` only for
+        ``rho > 0`` (with ``rho = 0`` the target is ``V`` itself), ``V_update`` only where holding
+        breaks the certificate.  The decisions and counters are those of the full
+        :func:`certificate` (tested equal).
+
+        :returns: ``(actions, masks)``: ``hold_ok``, ``update_ok`` (meaningful where ``hold_ok`` is
+            False; True elsewhere), ``forced`` and ``unavoidable``.
         """
-        cert = certificate(self.plant, x, x_held, self.dt, self.substeps, self.rho)
+        hold_ok, update_ok = self._hold_and_update_ok(x, x_held)
         proposed = np.asarray(proposed).reshape(-1).astype(np.int64)
-        hold_ok = cert["hold_ok"]
-        if self.margin:
-            with np.errstate(invalid="ignore"):
-                hold_ok = hold_ok & (cert["V_hold"] <= cert["target"] - self.margin * np.abs(cert["V"]))
-        unavoidable = ~hold_ok & ~cert["update_ok"]
-        need = ~hold_ok if self.on_unavoidable == "update" else (~hold_ok & cert["update_ok"])
+        unavoidable = ~hold_ok & ~update_ok
+        need = ~hold_ok if self.on_unavoidable == "update" else (~hold_ok & update_ok)
         forced = (proposed == 0) & need
         actions = np.where(forced, 1, proposed).astype(np.int64)
         self.checks += int(proposed.size)
         self.policy_updates += int(np.count_nonzero(proposed))
         self.forced += int(np.count_nonzero(forced))
         self.unavoidable += int(np.count_nonzero(unavoidable))
-        return actions, {**cert, "forced": forced, "unavoidable": unavoidable}
+        return actions, {"hold_ok": hold_ok, "update_ok": update_ok, "forced": forced, "unavoidable": unavoidable}
+
+    def _hold_and_update_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``hold_ok`` (with the margin) and ``update_ok`` where holding fails (True elsewhere)."""
+        plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
+        if x.shape[0] == 1 and x_held.shape[0] == 1:
+            try:
+                return self._hold_and_update_ok_floats(x[0].tolist(), x_held[0].tolist())
+            except (ArithmeticError, ValueError, TypeError):
+                pass  # e.g. a division by zero on floats: the arrays give inf / nan, as for any batch
+        with np.errstate(all="ignore"):
+            v_now = _lyapunov(plant, x)
+            v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
+            target = v_now
+            if rho != 0.0:
+                target = v_now - rho * (v_now - _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps)))
+            hold_ok = np.isfinite(v_hold) & (v_hold <= target)
+            if self.margin:
+                hold_ok &= v_hold <= target - self.margin * np.abs(v_now)
+            update_ok = np.ones_like(hold_ok)
+            rows = np.flatnonzero(~hold_ok)
+            if rows.size:
+                xs = x[rows]
+                v_update = _lyapunov(plant, predict_held(plant, xs, plant.control(xs), dt, substeps))
+                update_ok[rows] = np.isfinite(v_update) & (v_update <= target[rows])
+        return hold_ok, update_ok
+
+    def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_hold_and_update_ok` of one state on Python floats (the generated kernels' float
+        forms, bit for bit the array path)."""
+        kernels, n = self.plant.kernels, self.plant.n
+        substep, lyapunov = kernels.substep.scalar_fn, kernels.lyapunov.scalar_fn
+        h = self.dt / self.substeps
+
+        def held_for(u: Sequence[float]) -> float:
+            state: Sequence[float] = x
+            for _ in range(self.substeps):
+                state = substep(*state, *u, h)[:n]
+            return float(lyapunov(*state)[0])
+
+        with np.errstate(all="ignore"):
+            v_now = float(lyapunov(*x)[0])
+            v_hold = held_for(kernels.control.scalar_fn(*x_held))
+            target = v_now
+            if self.rho != 0.0:
+                cont: Sequence[float] = x
+                for _ in range(self.substeps):
+                    cont = kernels.closed_loop_substep.scalar_fn(*cont, h)[:n]
+                target = v_now - self.rho * (v_now - float(lyapunov(*cont)[0]))
+            hold_ok = math.isfinite(v_hold) and v_hold <= target
+            if self.margin:
+                hold_ok = hold_ok and v_hold <= target - self.margin * abs(v_now)
+            update_ok = True
+            if not hold_ok:
+                v_update = held_for(kernels.control.scalar_fn(*x))
+                update_ok = math.isfinite(v_update) and v_update <= target
+        return np.array([hold_ok]), np.array([update_ok])
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         raise TypeError("a shield decides from the wrapped policy's actions; call predict()")

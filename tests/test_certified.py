@@ -170,6 +170,38 @@ def test_shield_never_lets_v_grow_where_updating_keeps_it(plant_name, p, seed, r
     assert res.settings["shield"]["checks"] == res.aggregate["steps"]
 
 
+@pytest.mark.parametrize("plant_name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize(
+    ("rho", "margin", "on_unavoidable"), [(0.0, 0.0, "update"), (0.3, 0.0, "policy"), (0.1, 0.001, "update")]
+)
+def test_shield_decides_as_the_full_certificate_says(plant_name, rho, margin, on_unavoidable):
+    """The shield predicts only what it needs; its decisions and counters follow the full certificate."""
+    from etc_gym.baselines.certified import certificate
+
+    plant = get_plant(plant_name)
+    rng = np.random.default_rng(7)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(400, plant.n)) * scale
+    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(400, 1))
+    proposed = rng.integers(0, 2, size=400)
+    cert = certificate(plant, x, x_held, plant.task.dt, 1, rho)
+    hold_ok = cert["hold_ok"] & (cert["V_hold"] <= cert["target"] - margin * np.abs(cert["V"]))
+    unavoidable = ~hold_ok & ~cert["update_ok"]
+    need = ~hold_ok if on_unavoidable == "update" else ~hold_ok & cert["update_ok"]
+    expected = np.where((proposed == 0) & need, 1, proposed)
+    assert 0 < np.count_nonzero(~hold_ok) < 400  # both branches are exercised
+    batched = Shield(make_rule("never", plant), plant, rho=rho, margin=margin, on_unavoidable=on_unavoidable)
+    actions, masks = batched.decide(x, x_held, proposed)
+    np.testing.assert_array_equal(actions, expected)
+    np.testing.assert_array_equal(masks["unavoidable"], unavoidable)
+    assert batched.forced == np.count_nonzero((proposed == 0) & need)
+    assert batched.unavoidable == np.count_nonzero(unavoidable)
+    single = Shield(make_rule("never", plant), plant, rho=rho, margin=margin, on_unavoidable=on_unavoidable)
+    for i in range(0, 400, 7):  # a batch of one takes the float path
+        action, masks = single.decide(x[i : i + 1], x_held[i : i + 1], proposed[i : i + 1])
+        assert action[0] == expected[i] and masks["unavoidable"][0] == unavoidable[i], i
+
+
 def test_unshielded_never_breaks_the_certificate_avoidably():
     """The measurement can fail: "never update" breaks it where the greedy rule updated."""
     starts = EX1.initial_set("paper")[:3]
