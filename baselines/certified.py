@@ -327,6 +327,10 @@ class Shield(TriggeringRule):
         :returns: ``(actions, masks)``: ``hold_ok``, ``update_ok`` (meaningful where ``hold_ok`` is
             False; True elsewhere), ``forced`` and ``unavoidable``.
         """
+        if len(x) == 1 and len(x_held) == 1 and np.size(proposed) == 1:
+            decided = self._decide_one(x, x_held, proposed)
+            if decided is not None:
+                return decided
         hold_ok, update_ok = self._hold_and_update_ok(x, x_held)
         proposed = np.asarray(proposed).reshape(-1).astype(np.int64)
         unavoidable = ~hold_ok & ~update_ok
@@ -339,6 +343,32 @@ class Shield(TriggeringRule):
         self.unavoidable += int(np.count_nonzero(unavoidable))
         return actions, {"hold_ok": hold_ok, "update_ok": update_ok, "forced": forced, "unavoidable": unavoidable}
 
+    def _decide_one(
+        self, x: np.ndarray | list[float], x_held: np.ndarray | list[float], proposed: Any
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+        """:meth:`decide` for one state on Python values (None where the float path cannot run)."""
+        now = x if isinstance(x, list) else np.asarray(x, dtype=float).reshape(-1).tolist()
+        held = x_held if isinstance(x_held, list) else np.asarray(x_held, dtype=float).reshape(-1).tolist()
+        try:
+            hold_ok, update_ok = self._hold_and_update_ok_floats(now, held)
+        except (ArithmeticError, ValueError, TypeError):
+            return None
+        action = int(proposed) if isinstance(proposed, (int, np.integer)) else int(np.asarray(proposed).reshape(-1)[0])
+        unavoidable = not hold_ok and not update_ok
+        need = not hold_ok if self.on_unavoidable == "update" else (not hold_ok and update_ok)
+        forced = action == 0 and need
+        self.checks += 1
+        self.policy_updates += int(action != 0)
+        self.forced += int(forced)
+        self.unavoidable += int(unavoidable)
+        masks = {
+            "hold_ok": np.array([hold_ok]),
+            "update_ok": np.array([update_ok]),
+            "forced": np.array([forced]),
+            "unavoidable": np.array([unavoidable]),
+        }
+        return np.array([1 if forced else action], dtype=np.int64), masks
+
     def _hold_and_update_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and ``update_ok`` where holding fails (True elsewhere)."""
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
@@ -346,7 +376,8 @@ class Shield(TriggeringRule):
         x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
         if x.shape[0] == 1 and x_held.shape[0] == 1:
             try:
-                return self._hold_and_update_ok_floats(x[0].tolist(), x_held[0].tolist())
+                hold, update = self._hold_and_update_ok_floats(x[0].tolist(), x_held[0].tolist())
+                return np.array([hold]), np.array([update])
             except (ArithmeticError, ValueError, TypeError):
                 pass  # e.g. a division by zero on floats: the arrays give inf / nan, as for any batch
         with np.errstate(all="ignore"):
@@ -366,7 +397,7 @@ class Shield(TriggeringRule):
                 update_ok[rows] = np.isfinite(v_update) & (v_update <= target[rows])
         return hold_ok, update_ok
 
-    def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, bool]:
         """:meth:`_hold_and_update_ok` of one state on Python floats (the generated kernels' float
         forms, bit for bit the array path)."""
         kernels, n = self.plant.kernels, self.plant.n
@@ -395,7 +426,7 @@ class Shield(TriggeringRule):
             if not hold_ok:
                 v_update = held_for(kernels.control.scalar_fn(*x))
                 update_ok = math.isfinite(v_update) and v_update <= target
-        return np.array([hold_ok]), np.array([update_ok])
+        return bool(hold_ok), bool(update_ok)
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         raise TypeError("a shield decides from the wrapped policy's actions; call predict()")
@@ -428,6 +459,13 @@ class Shield(TriggeringRule):
         proposed = np.asarray(proposed).reshape(-1)
         if proposed.shape != (batch.shape[0],):
             raise ShieldError(f"the wrapped policy returned {proposed.shape} actions for {batch.shape[0]} observations")
+        if single:  # one observation: decoded on Python floats (the same float64 sums as decode)
+            values = batch[0].astype(np.float64).tolist()
+            n = self.plant.n
+            x = values[:n]
+            decided = self._decide_one(x, [xi + ei for xi, ei in zip(x, values[n : 2 * n])], proposed)
+            if decided is not None:
+                return decided[0][0], state
         decoded = self.codec.decode(batch)
         actions, _ = self.decide(decoded.state, decoded.held_state, proposed)
         return (actions[0] if single else actions), state

@@ -84,15 +84,20 @@ def _jit(on: bool):
 
 
 class RandomPolicy:
-    """Random actions with the SB3 ``predict`` signature (what the shield wraps here)."""
+    """Random actions with the SB3 ``predict`` signature (what the shield wraps here), drawn ahead
+    like the plain runs' actions, so the shielded figure measures the shield, not the draws."""
 
     def __init__(self, seed: int = 0) -> None:
-        self.rng = np.random.default_rng(seed)
+        self.table = np.random.default_rng(seed).integers(0, 2, size=1 << 16)
+        self.position = 0
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = np.asarray(observation)
-        actions = self.rng.integers(0, 2, size=obs.shape[0] if obs.ndim == 2 else 1)
-        return (actions if obs.ndim == 2 else actions[0]), state
+        k = obs.shape[0] if obs.ndim == 2 else 1
+        start = self.position % (self.table.size - k)
+        self.position = start + k
+        actions = self.table[start : start + k]
+        return (actions if obs.ndim == 2 else int(actions[0])), state
 
 
 def _shield_for(env, plant_name: str):

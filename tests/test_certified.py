@@ -200,6 +200,12 @@ def test_shield_decides_as_the_full_certificate_says(plant_name, rho, margin, on
     for i in range(0, 400, 7):  # a batch of one takes the float path
         action, masks = single.decide(x[i : i + 1], x_held[i : i + 1], proposed[i : i + 1])
         assert action[0] == expected[i] and masks["unavoidable"][0] == unavoidable[i], i
+    # From observations: one at a time (decoded on floats) as in a batch (decoded by the codec).
+    obs = np.concatenate([x, x_held - x, np.zeros((400, 4))], axis=1).astype(np.float32)
+    policy = make_rule("time_triggered", plant, period=3 * plant.task.dt)
+    batch_actions, _ = Shield(policy, plant, rho=rho, margin=margin).predict(obs)
+    one = Shield(policy, plant, rho=rho, margin=margin)
+    assert [int(one.predict(o)[0]) for o in obs] == batch_actions.tolist()
 
 
 def test_unshielded_never_breaks_the_certificate_avoidably():
