@@ -69,7 +69,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--timesteps", type=int, default=None, help="training steps (hyperparameter file if omitted)")
     parser.add_argument("--jobs", type=int, default=2, help="trainings (and evaluations) at a time")
-    parser.add_argument("--random-starts", type=int, default=10, help="held-out draws besides the reference set")
+    parser.add_argument(
+        "--random-starts",
+        type=int,
+        default=None,
+        help="held-out draws besides the reference set (default: as many as make 20 starts in all)",
+    )
     parser.add_argument("--ood-starts", type=int, default=20, help="starts outside the training distribution")
     parser.add_argument("--ood-scale", type=float, default=2.0, help="scale of the out-of-distribution draws")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap and the out-of-distribution draws")
@@ -330,6 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"training {train_wall:.0f} s wall")
         return 0
 
+    if args.random_starts is None:
+        args.random_starts = max(0, 20 - len(plant.initial_set("reference")))
     sets = {
         "in": comparison_initial_states(plant, args.random_starts),
         "out": ood_initial_states(plant, args.ood_starts, args.ood_scale, args.seed),
