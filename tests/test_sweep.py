@@ -146,8 +146,86 @@ def test_trial_ids_are_stable_and_cover_every_setting():
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, eval_states=3),
         Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, hyperparams={"n_envs": 2}),
         Trial("ppo", "example1", model="another model", seed=0, update_cost=0.01, timesteps=100),
+        Trial("ppo", "example1", seed=0, update_cost=0.01, timesteps=100, shield_rho=0.0),
     ]
     assert a.trial_id not in {t.trial_id for t in changed}
+    assert "rho" not in a.to_dict() and "shield_rho" not in a.to_dict()  # older sweeps keep their ids
+    shielded = changed[-1]
+    assert "-shield0-seed0-" in shielded.trial_id and shielded.policy == "ppo+shield"
+    assert Trial.from_dict(json.loads(json.dumps(shielded.to_dict()))) == shielded
+    greedy = Trial("analytic", "example1", rule="greedy_certified", rho=0.3)
+    assert "greedy_certified-rho0.3-" in greedy.trial_id and greedy.to_dict()["rho"] == 0.3
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"kind": "analytic", "rule": "greedy_certified"}, "needs a rho and no sigma"),
+        ({"kind": "analytic", "rule": "greedy_certified", "rho": 0.1, "sigma": 0.1}, "needs a rho and no sigma"),
+        ({"kind": "analytic", "rule": "sigma_sf", "sigma": 0.1, "rho": 0.1}, "only the rules"),
+        ({"kind": "analytic", "rule": "greedy_certified", "rho": 1.0}, r"rho must be a number in \[0, 1\)"),
+        ({"kind": "ppo", "seed": 0, "update_cost": 0.1, "timesteps": 5, "shield_rho": -0.1}, "shield_rho must be"),
+        ({"kind": "analytic", "rule": "sigma_sf", "sigma": 0.1, "shield_rho": 0.0}, "only PPO trials"),
+    ],
+)
+def test_certificate_fields_of_a_trial_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Trial(plant="example1", **kwargs)
+
+
+def test_grid_adds_greedy_certified_trials_and_shielded_ppo_points():
+    trials = expand_grid(
+        [EXAMPLE1], seeds=[0, 1], update_costs=[0.01], certified_rhos=[0.0, 0.5], shield_rhos=[None, 0.0], timesteps=64
+    )
+    greedy = [t for t in trials if t.kind == "analytic"]
+    assert [(t.rule, t.rho, t.sigma) for t in greedy] == [
+        ("greedy_certified", 0.0, None),
+        ("greedy_certified", 0.5, None),
+    ]
+    ppo = [(t.seed, t.shield_rho) for t in trials if t.kind == "ppo"]
+    assert sorted(ppo, key=str) == sorted([(0, None), (1, None), (0, 0.0), (1, 0.0)], key=str)
+    with pytest.raises(ValueError, match="certified_rhos"):
+        expand_grid([EXAMPLE1], certified_rhos=[1.5])
+    with pytest.raises(ValueError, match="give certified_rhos"):
+        expand_grid([EXAMPLE1], rules=["greedy_certified"], sigma_factors=[1.0])
+
+
+def test_certified_trials_report_d_and_no_avoidable_breach():
+    """The greedy certified rule and PPO trained behind the shield keep the certificate; D is measured."""
+    greedy = run_trial(
+        Trial(
+            "analytic",
+            "example1",
+            model=EXAMPLE1.fingerprint,
+            rule="greedy_certified",
+            rho=0.0,
+            horizon=HORIZON,
+            eval_states=EVAL_STATES,
+        ),
+        EXAMPLE1,
+    )
+    never_breaks = run_trial(_analytic_trial(), EXAMPLE1)  # the paper's rule: V decreases at every check too
+    shielded = run_trial(
+        Trial(
+            "ppo",
+            "example1",
+            model=EXAMPLE1.fingerprint,
+            seed=0,
+            update_cost=0.01,
+            timesteps=128,
+            hyperparams=TINY_PPO,
+            horizon=HORIZON,
+            eval_states=EVAL_STATES,
+            shield_rho=0.0,
+        ),
+        EXAMPLE1,
+    )
+    for record in (greedy, never_breaks, shielded):
+        assert record["status"] == "ok", record["error"]
+        assert record["metrics"]["breaches_avoidable"] == 0
+        assert record["metrics"]["deviation_mean"] > 0  # every one of them holds the control sometimes
+    assert greedy["metrics"]["updates_mean"] < never_breaks["metrics"]["updates_mean"]
+    assert shielded["details"]["timesteps_trained"] >= 128
 
 
 @pytest.mark.parametrize(
@@ -226,7 +304,7 @@ def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_swe
             policy = load_trigger(out / "trials" / trial.trial_id / "run" / "best_trigger.zip", plant=plant)
             assert record["details"]["timesteps_trained"] >= trial.timesteps
         kinds.add(trial.kind)
-        direct = evaluate(policy, states, config=EnvConfig(horizon=HORIZON))
+        direct = evaluate(policy, states, config=EnvConfig(horizon=HORIZON), certificate_rho=0.0)
         for name in sweep.METRICS:
             expected = direct.aggregate[name]
             got = record["metrics"][name]
@@ -362,6 +440,8 @@ def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
         (["--rules", "always", "--update-cost-factors"], "cannot be swept over sigma"),
         (["--ppo-set", "n_envs"], "NAME=VALUE"),
         (["--address", "auto"], "--backend ray"),
+        (["--rules", "greedy_certified"], "give certified_rhos"),
+        (["--certified-rhos", "1.2"], "certified_rhos must be numbers in [0, 1)"),
     ],
 )
 def test_cli_bad_input_exits_2_with_a_message(argv, message, capsys, tmp_path):

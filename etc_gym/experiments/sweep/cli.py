@@ -12,7 +12,7 @@ from typing import Any
 from etc_gym import baselines
 from etc_gym.atomic import OutputFolderError, check_output_folder
 from etc_gym.experiments.sweep.backends import RAY_CONNECT_TIMEOUT_S, run_trials
-from etc_gym.experiments.sweep.grid import expand_grid
+from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
 from etc_gym.experiments.sweep.trials import read_record, record_path
 from etc_gym.plants.registry import get_plant
@@ -59,6 +59,21 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     )
     grid.add_argument("--sigmas", nargs="*", type=float, default=[], help="absolute thresholds, for every plant")
     grid.add_argument(
+        "--certified-rhos",
+        nargs="*",
+        type=float,
+        default=[],
+        help="greedy certified rule (greedy_certified) trials at these rho in [0, 1) (default: none)",
+    )
+    grid.add_argument(
+        "--shield-rhos",
+        nargs="+",
+        type=_shield_rho,
+        default=[None],
+        help="every PPO point once per entry: 'none' unshielded, a rho in [0, 1): trained and evaluated behind the "
+        "Lyapunov shield (default: none)",
+    )
+    grid.add_argument(
         "--eval-states",
         type=int,
         default=10,
@@ -80,6 +95,16 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--dry-run", action="store_true", help="list the trials (and whether done) and exit")
     return parser
+
+
+def _shield_rho(text: str) -> float | None:
+    """``"none"`` -> None, else a float (checked by the grid)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a shield rho is 'none' or a number in [0, 1), got {text!r}") from None
 
 
 def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
@@ -117,6 +142,8 @@ def run_sweep(args: argparse.Namespace) -> int:
             timesteps=args.timesteps,
             eval_states=args.eval_states,
             horizon=args.horizon,
+            certified_rhos=args.certified_rhos,
+            shield_rhos=args.shield_rhos,
         )
         _check_rules(args.rules)
     except ValueError as exc:
@@ -156,7 +183,7 @@ def run_sweep(args: argparse.Namespace) -> int:
         return 130
     rows = merge_records(result.records)
     csv_path, json_path = write_table(rows, out_dir)
-    plots = plot_pareto(rows, out_dir)
+    plots = plot_pareto(rows, out_dir) + plot_pareto(rows, out_dir, y_metric="deviation_mean", stem="pareto_D")
     print(format_table(rows))
     print(
         f"\n{len(result.ran)} trials run, {len(result.skipped)} skipped (already done), "
@@ -174,6 +201,9 @@ def _check_rules(rules: Sequence[str]) -> None:
     if not rules:
         return
     sweepable = sorted(name for name, cls in baselines.RULE_CLASSES.items() if issubclass(cls, baselines.ThresholdRule))
+    certified = [r for r in rules if r in CERTIFIED_RULES]
+    if certified:
+        raise ValueError(f"rules {certified} take a certificate rho, not a sigma: use --certified-rhos")
     unknown = [r for r in rules if r not in sweepable]
     if unknown:
         raise ValueError(f"rules {unknown} cannot be swept over sigma; rules with a threshold sigma: {sweepable}")

@@ -12,11 +12,14 @@ from typing import Any, TypedDict
 from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["KINDS", "Trial", "expand_grid"]
+__all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
 
 
 KINDS = ("analytic", "ppo")
 """Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
+
+CERTIFIED_RULES = ("greedy_certified",)
+"""Analytic rules set by a certificate ``rho`` instead of a threshold sigma."""
 
 
 class _CommonFields(TypedDict):
@@ -48,6 +51,11 @@ class Trial:
         measured on the same episodes.
     :param horizon: evaluation episode length in seconds (plant default if None); PPO training
         episodes follow the plant's hyperparameter file.
+    :param rho: the certificate ``rho`` in ``[0, 1)`` of a rule of :data:`CERTIFIED_RULES` (which
+        takes no sigma); None for every other trial.
+    :param shield_rho: PPO only: train (and evaluate) behind the Lyapunov shield with this ``rho``
+        in ``[0, 1)``; None: unshielded.  ``rho`` and ``shield_rho`` are left out of
+        :meth:`to_dict` when None, so trials without them keep the ids they had before.
     :param hyperparams: PPO only: :class:`etc_gym.agents.PPOHyperparams` fields that replace the plant's
         hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
         are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
@@ -65,14 +73,29 @@ class Trial:
     eval_states: int = 10
     horizon: float | None = None
     hyperparams: dict[str, Any] = field(default_factory=dict)
+    rho: float | None = None
+    shield_rho: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("rho", "shield_rho"):
+            value = getattr(self, name)
+            if value is not None and not (
+                isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1.0
+            ):
+                raise ValueError(f"{name} must be a number in [0, 1) or None, got {value!r}")
+        certified = self.kind == "analytic" and self.rule in CERTIFIED_RULES
+        if certified and (self.rho is None or self.sigma is not None):
+            raise ValueError(f"a {self.rule} trial needs a rho and no sigma")
+        if self.rho is not None and not certified:
+            raise ValueError(f"only the rules {CERTIFIED_RULES} take a rho; {self.rule or 'ppo'} does not")
+        if self.shield_rho is not None and self.kind != "ppo":
+            raise ValueError("only PPO trials take a shield_rho (train behind the shield)")
         if self.kind not in KINDS:
             raise ValueError(f"trial kind must be one of {KINDS}, got {self.kind!r}")
         if not isinstance(self.plant, str) or not self.plant:
             raise ValueError(f"plant must be a plant name, got {self.plant!r}")
         if self.kind == "analytic":
-            if self.rule is None or self.sigma is None:
+            if self.rule is None or (self.sigma is None and not certified):
                 raise ValueError("an analytic trial needs a rule and a sigma")
             if self.update_cost is not None or self.timesteps is not None or self.seed is not None:
                 raise ValueError("an analytic trial takes no seed, update_cost or timesteps")
@@ -98,7 +121,11 @@ class Trial:
     # Trials go to worker processes and Ray as plain dicts.
     def to_dict(self) -> dict[str, Any]:
         """The trial as a JSON-ready dict (inverse of :meth:`from_dict`)."""
-        return asdict(self)
+        data = asdict(self)
+        for name in ("rho", "shield_rho"):
+            if data[name] is None:
+                del data[name]  # trials without them keep the ids they had before the fields existed
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Trial:
@@ -111,9 +138,9 @@ class Trial:
 
     @property
     def policy(self) -> str:
-        """Label of the trigger: the rule name or ``"ppo"``."""
+        """Label of the trigger: the rule name, ``"ppo"`` or ``"ppo+shield"``."""
         if self.kind != "analytic":
-            return "ppo"
+            return "ppo" if self.shield_rho is None else "ppo+shield"
         assert self.rule is not None  # __post_init__: an analytic trial has a rule
         return self.rule
 
@@ -123,9 +150,10 @@ class Trial:
         canonical = json.dumps(self.to_dict(), sort_keys=True)
         digest = hashlib.sha1(canonical.encode()).hexdigest()[:8]
         if self.kind == "analytic":
-            point = f"{self.rule}-sigma{self.sigma:.6g}"
+            point = f"{self.rule}-rho{self.rho:.6g}" if self.rho is not None else f"{self.rule}-sigma{self.sigma:.6g}"
         else:
-            point = f"ppo-cost{self.update_cost:.6g}-seed{self.seed}"
+            shield = "" if self.shield_rho is None else f"-shield{self.shield_rho:.6g}"
+            point = f"ppo-cost{self.update_cost:.6g}{shield}-seed{self.seed}"
         return f"{self.plant}-{point}-{digest}"
 
     @property
@@ -155,6 +183,8 @@ def expand_grid(
     eval_states: int = 10,
     horizon: float | None = None,
     hyperparams: dict[str, Any] | None = None,
+    certified_rhos: Sequence[float] = (),
+    shield_rhos: Sequence[float | None] = (None,),
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
@@ -170,6 +200,9 @@ def expand_grid(
     :param eval_states: random test states added to each plant's reference set for evaluation.
     :param horizon: evaluation episode length in seconds (plant default if None).
     :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
+    :param certified_rhos: greedy certified rule trials (``greedy_certified``) at these ``rho``.
+    :param shield_rhos: every PPO point once per entry: None unshielded, a number: trained behind
+        the shield with that ``rho``.
     :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
         non-positive number.
     """
@@ -189,8 +222,18 @@ def expand_grid(
             raise ValueError(f"{name} must be {allowed} finite numbers, got {list(values)}")
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
+    if set(rules) & set(CERTIFIED_RULES):
+        raise ValueError(f"{sorted(set(rules) & set(CERTIFIED_RULES))} take a rho, not a sigma: give certified_rhos")
     if rules and not (sigma_factors or sigmas):
         raise ValueError("analytic rules need thresholds: give sigma_factors or sigmas")
+    for name, values in (
+        ("certified_rhos", certified_rhos),
+        ("shield_rhos", [r for r in shield_rhos if r is not None]),
+    ):
+        if any(isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0 for r in values):
+            raise ValueError(f"{name} must be numbers in [0, 1), got {list(values)}")
+    if not shield_rhos:
+        raise ValueError("shield_rhos must have at least one entry (None: unshielded)")
     ppo = bool(update_costs or update_cost_factors)
     if ppo and not seeds:
         raise ValueError("PPO trials need at least one seed")
@@ -210,6 +253,8 @@ def expand_grid(
         for rule in rules:
             for sigma in plant_sigmas:
                 trials.append(Trial("analytic", plant.name, rule=rule, sigma=sigma, **common))
+        for rho in sorted({_tidy(r) for r in certified_rhos}):
+            trials.append(Trial("analytic", plant.name, rule=CERTIFIED_RULES[0], rho=rho, **common))
         if not ppo:
             continue
         # the plant's own file: the default budget, the scale of its update cost, every setting
@@ -218,20 +263,22 @@ def expand_grid(
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
         costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
         for cost in costs:
-            for seed in seeds:
-                trials.append(
-                    Trial(
-                        "ppo",
-                        plant.name,
-                        seed=int(seed),
-                        update_cost=cost,
-                        timesteps=budget,
-                        hyperparams=resolved,
-                        **common,
+            for shield_rho in shield_rhos:
+                for seed in seeds:
+                    trials.append(
+                        Trial(
+                            "ppo",
+                            plant.name,
+                            seed=int(seed),
+                            update_cost=cost,
+                            timesteps=budget,
+                            hyperparams=resolved,
+                            shield_rho=None if shield_rho is None else _tidy(shield_rho),
+                            **common,
+                        )
                     )
-                )
     if not trials:
-        raise ValueError("the grid is empty: give update costs (PPO) and/or rules with sigmas (analytic)")
+        raise ValueError("the grid is empty: give update costs (PPO), rules with sigmas or certified rhos (analytic)")
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
         raise ValueError("the grid has duplicate trials (repeated rules, costs or sigmas)")

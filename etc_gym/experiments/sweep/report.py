@@ -17,7 +17,18 @@ from etc_gym.experiments.sweep.trials import METRICS, json_safe
 __all__ = ["KEY_COLUMNS", "TABLE_METRICS", "merge_records", "format_table", "write_table", "plot_pareto"]
 
 
-KEY_COLUMNS = ("kind", "plant", "policy", "sigma", "update_cost", "timesteps", "eval_states", "horizon")
+KEY_COLUMNS = (
+    "kind",
+    "plant",
+    "policy",
+    "sigma",
+    "rho",
+    "update_cost",
+    "shield_rho",
+    "timesteps",
+    "eval_states",
+    "horizon",
+)
 
 
 def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -58,7 +69,9 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             KINDS.index(row["kind"]),
             row["policy"],
             row["sigma"] if row["sigma"] is not None else -1.0,
+            row["rho"] if row["rho"] is not None else -1.0,
             row["update_cost"] if row["update_cost"] is not None else -1.0,
+            row["shield_rho"] if row["shield_rho"] is not None else -1.0,
         )
 
     return sorted(rows, key=order)
@@ -79,18 +92,21 @@ TABLE_METRICS = (
     "violation_rate",
     "failures",
     "cost_ratio_mean",
+    "deviation_mean",
+    "breaches_avoidable",
 )
 
 
 def format_table(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = TABLE_METRICS) -> str:
     """The merged table as aligned text; each metric as ``mean ± std`` (std over seeds)."""
-    header = ["plant", "policy", "sigma", "cost/update", "seeds ok", "failed", *metrics]
+    header = ["plant", "policy", "sigma", "rho", "cost/update", "seeds ok", "failed", *metrics]
     lines = []
     for row in rows:
         cells = [
             row["plant"],
             row["policy"],
             _cell(row["sigma"]),
+            _cell(row["rho"] if row["rho"] is not None else row["shield_rho"]),
             _cell(row["update_cost"]),
             f"{row['ok']}/{row['trials']}",
             str(row["failed"]),
@@ -130,7 +146,17 @@ _AXIS_LABELS = {
     "updates_per_second": "control updates per second",
     "cost_ratio_mean": "cost ratio J / J(always update)",
     "cost_mean": "cost J = integral of |x|^2 dt",
+    "deviation_mean": "D = int |x - x_cont|^2 / int |x_cont|^2",
 }
+
+
+def _parameter(row: dict[str, Any]) -> tuple[str, float]:
+    """What a series runs over and the row's value of it: update cost, sigma or rho."""
+    if row["kind"] == "ppo":
+        return "update cost", row["update_cost"]
+    if row["rho"] is not None:
+        return "rho", row["rho"]
+    return "sigma", row["sigma"]
 
 
 def plot_pareto(
@@ -138,9 +164,12 @@ def plot_pareto(
     out_dir: Path | str,
     x_metric: str = "updates_mean",
     y_metric: str = "cost_ratio_mean",
+    stem: str = "pareto",
 ) -> list[Path]:
-    """One plot per plant of ``x_metric`` against ``y_metric``: analytic rules over sigma and
-    PPO over update costs, with error bars of one std over seeds. Returns the PNG paths."""
+    """One plot per plant of ``x_metric`` against ``y_metric``: analytic rules over sigma (certified
+    rules over rho) and PPO (bare and shielded) over update costs, with error bars of one std over
+    seeds; points with avoidable breaches of the certificate are drawn as crosses.  Writes
+    ``<stem>_<plant>.png``; returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,35 +179,42 @@ def plot_pareto(
     for plant in sorted({r["plant"] for r in rows}):
         fig, ax = plt.subplots(figsize=(6, 4.5))
         plant_rows = [r for r in rows if r["plant"] == plant and r["ok"] > 0]
-        for policy in sorted({r["policy"] for r in plant_rows}):
-            series = [r for r in plant_rows if r["policy"] == policy]
+        for i, policy in enumerate(sorted({r["policy"] for r in plant_rows})):
+            series = sorted((r for r in plant_rows if r["policy"] == policy), key=lambda r: _parameter(r)[1])
+            what = _parameter(series[0])[0]
             learned = series[0]["kind"] == "ppo"
-            series.sort(key=lambda r: r["update_cost"] if learned else r["sigma"])
             xs = [r[f"{x_metric}_mean"] for r in series]
             ys = [r[f"{y_metric}_mean"] for r in series]
+            color = f"C{i % 10}"
             ax.errorbar(
                 xs,
                 ys,
                 xerr=[_zero_if_nan(r[f"{x_metric}_std"]) for r in series],
                 yerr=[_zero_if_nan(r[f"{y_metric}_std"]) for r in series],
-                marker="o" if learned else "s",
+                marker="none",
                 linestyle="-" if learned else "--",
+                color=color,
                 capsize=3,
-                label="PPO (over update cost)" if learned else f"{policy} (over sigma)",
+                label=f"{'PPO' if policy == 'ppo' else policy} (over {what})",
             )
             for r, x, y in zip(series, xs, ys):
-                note = f"c={r['update_cost']:.3g}" if learned else f"σ={r['sigma']:.3g}"
+                breached = bool(_zero_if_nan(r.get("breaches_avoidable_mean", math.nan)))
+                ax.plot([x], [y], marker="x" if breached else ("o" if learned else "s"), color=color, ms=6)
+                value = _parameter(r)[1]
+                note = {"update cost": "c", "sigma": "σ", "rho": "ρ"}[_parameter(r)[0]] + f"={value:.3g}"
                 if r["failures_mean"]:  # a low cost can come from episodes cut short by failure
                     note += f", {r['failures_mean']:.3g} failed"
                 ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.set_xlabel(_AXIS_LABELS.get(x_metric, x_metric))
         ax.set_ylabel(_AXIS_LABELS.get(y_metric, y_metric))
-        ax.set_title(f"{plant}: updates against cost (error bars: std over seeds)")
+        if y_metric == "deviation_mean":
+            ax.set_yscale("log")
+        ax.set_title(f"{plant}: updates against {y_metric.removesuffix('_mean')} (bars: std over seeds; x: breaches)")
         ax.grid(True, alpha=0.3)
         if plant_rows:
             ax.legend(fontsize=8)
         fig.tight_layout()
-        path = Path(out_dir) / f"pareto_{plant}.png"
+        path = Path(out_dir) / f"{stem}_{plant}.png"
         atomic_savefig(fig, path, dpi=120)
         plt.close(fig)
         paths.append(path)

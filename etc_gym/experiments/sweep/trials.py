@@ -31,6 +31,7 @@ __all__ = [
     "read_record",
     "record_problem",
     "RecordWarning",
+    "SWEEP_CERTIFICATE_RHO",
     "write_record",
     "failure_record",
     "load_records",
@@ -38,7 +39,8 @@ __all__ = [
 ]
 
 
-RECORD_VERSION = 1
+RECORD_VERSION = 2
+"""2: the certificate metrics (``deviation_mean``, breaches) joined :data:`METRICS`."""
 
 
 METRICS: tuple[str, ...] = (
@@ -52,15 +54,25 @@ METRICS: tuple[str, ...] = (
     "cost_mean",
     "cost_ratio_mean",
     "final_norm_max",
+    "deviation_mean",
+    "breaches_avoidable",
+    "breaches_unavoidable",
 )
 """Metrics a trial reports: keys of ``etc_gym.evaluation.EvaluationResult.aggregate`` (pooled over
-the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions)."""
+the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions).  ``D``
+(``deviation_mean``) is measured against the continuous controller from the same start, the
+breaches against the certificate with :data:`SWEEP_CERTIFICATE_RHO`."""
+
+SWEEP_CERTIFICATE_RHO = 0.0
+"""The certificate every trial's breaches are counted against (``V`` non-increasing at checks)."""
 
 
 def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
     """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
     states = comparison_initial_states(plant, trial.eval_states)
-    result = evaluate(policy, states, plant=plant, config=EnvConfig(horizon=trial.horizon))
+    result = evaluate(
+        policy, states, plant=plant, config=EnvConfig(horizon=trial.horizon), certificate_rho=SWEEP_CERTIFICATE_RHO
+    )
     if trial_dir is not None:
         trial_dir.mkdir(parents=True, exist_ok=True)
         result.to_json(trial_dir / "evaluation.json", include_events=False)
@@ -68,14 +80,17 @@ def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -
 
 
 def _run_analytic(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
-    """The paper's rule ``trial.rule`` at threshold ``trial.sigma``, evaluated."""
+    """The rule ``trial.rule`` at threshold ``trial.sigma`` (a certified rule: at ``trial.rho``), evaluated."""
     if trial.rule is None:
         raise ValueError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
+    if trial.rho is not None:
+        return _evaluate(make_rule(trial.rule, plant, rho=trial.rho), plant, trial, trial_dir)
     return _evaluate(make_rule(trial.rule, plant, sigma=trial.sigma), plant, trial, trial_dir)
 
 
 def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
-    """Train a PPO trigger with the trial's seed and update cost, then evaluate its best model."""
+    """Train a PPO trigger with the trial's seed and update cost (behind the shield with
+    ``trial.shield_rho``), then evaluate its best model (behind the same shield)."""
     if trial.seed is None:
         raise ValueError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
     settings = {**hyperparams_for(plant).to_dict(), **trial.hyperparams}
@@ -93,6 +108,7 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
             update_cost=trial.update_cost,
             hyperparams=PPOHyperparams.from_dict(settings),
             progress_bar=False,
+            shield_rho=trial.shield_rho,
         )
         trigger = trained.trigger(best=True, plant=plant)
     metrics = _evaluate(trigger, plant, trial, trial_dir)
