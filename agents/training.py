@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import platform
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, Pro
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
+from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
@@ -146,7 +148,15 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
 
 
 def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
-    venv = make_training_env(plant, hp.n_envs, seed, shield_rho=hp.shield_rho, **_env_settings(hp))
+    venv = make_training_env(
+        plant,
+        hp.n_envs,
+        seed,
+        shield_rho=hp.shield_rho,
+        scenarios=hp.train_scenarios,
+        scenario_scale=hp.train_scenario_scale,
+        **_env_settings(hp),
+    )
     if hp.normalize_observation or hp.normalize_reward:
         venv = VecNormalize(
             venv,
@@ -211,6 +221,8 @@ def train_trigger(
     callback: Any = None,
     allow_pickle: bool = False,
     shield_rho: float | None = None,
+    train_scenarios: Sequence[str] | str | None = None,
+    train_scenario_scale: float | None = None,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
@@ -239,13 +251,24 @@ def train_trigger(
     :param shield_rho: train behind the shield with this ``rho`` in ``[0, 1)`` (hyperparameters'
         ``shield_rho`` if None; see :class:`~etc_gym.agents.shielded.ShieldedVecEnv`); the saved
         trigger records it and loads shielded.
-    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``).
+    :param train_scenarios: robust training: each training episode runs under a scenario drawn
+        from these named ones, with a random magnitude (``"robust"``: every named scenario of the
+        plant; see :mod:`etc_gym.agents.scenario_mixture`); hyperparameters' ``train_scenarios`` if
+        None (nominal training in the plants' files).  Stored, expanded, in ``config.json`` and the
+        checkpoint; ``resume`` refuses another set.
+    :param train_scenario_scale: the largest training magnitude as a multiple of the named one
+        (hyperparameters' ``train_scenario_scale``, 1, if None).
+    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``, an
+        unknown training scenario, a non-positive scenario scale).
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
     """
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
     run_dir = Path(out_dir)
+    train_scenarios = check_training_scenarios(train_scenarios, plant)
+    if train_scenario_scale is not None:
+        check_scenario_scale(train_scenario_scale)
     if resume and not (run_dir / CHECKPOINT_FILE).exists():  # before the lock creates the folder
         raise ResumeError(f"cannot resume: no checkpoint at {run_dir / CHECKPOINT_FILE} (train without --resume first)")
     if resume:  # a checkpoint that is refused (pickled, too large, malformed) leaves the folder untouched
@@ -263,7 +286,13 @@ def train_trigger(
                     f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
                 )
             hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
-            changed = {"update_cost": update_cost, "n_envs": n_envs, "shield_rho": shield_rho}
+            changed = {
+                "update_cost": update_cost,
+                "n_envs": n_envs,
+                "shield_rho": shield_rho,
+                "train_scenarios": train_scenarios,
+                "train_scenario_scale": train_scenario_scale,
+            }
             for name, value in changed.items():
                 if value is not None and value != getattr(hp, name):
                     raise ResumeError(
@@ -276,8 +305,15 @@ def train_trigger(
             state.sessions += 1
         else:
             hp = (hyperparams or hyperparams_for(plant)).with_overrides(
-                total_timesteps=total_timesteps, update_cost=update_cost, n_envs=n_envs, shield_rho=shield_rho
+                total_timesteps=total_timesteps,
+                update_cost=update_cost,
+                n_envs=n_envs,
+                shield_rho=shield_rho,
+                train_scenarios=train_scenarios,
+                train_scenario_scale=train_scenario_scale,
             )
+            # "robust" in a hyperparameter file: the plant's own scenarios, stored expanded
+            hp = hp.with_overrides(train_scenarios=check_training_scenarios(hp.train_scenarios, plant))
             if hp.plant != plant.name:
                 raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
             if hp.batch_size > hp.n_steps * hp.n_envs:
@@ -316,6 +352,9 @@ def train_trigger(
             "train_dt": train_dt,
             "shield_rho": hp.shield_rho,
         }
+        if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)
+            metadata["train_scenarios"] = list(hp.train_scenarios)
+            metadata["train_scenario_scale"] = hp.train_scenario_scale
         checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
         evaluator = EvaluationCallback(
             state,

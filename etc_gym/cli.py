@@ -3,6 +3,8 @@
     etc-gym                                           # = etc-gym train: Example 1, a few minutes
     etc-gym train --plant example2 --timesteps 500000 --seed 1 --update-cost 0.005
     etc-gym train --resume                            # continue runs/example1_seed0 from its checkpoint
+    etc-gym train --plant example2 --robust           # robust: every episode under a random scenario
+    etc-gym train --scenarios disturbed lossy --scenario-scale 1.5
     etc-gym evaluate --model runs/example1_seed0/best_trigger.zip
     etc-gym evaluate --model sb3_model.zip --plant example1 --allow-pickle   # a plain SB3 file you trust
     etc-gym convert-trigger old_trigger.zip new_trigger.zip   # once, for trigger files of etc-gym 0.x
@@ -94,6 +96,11 @@ class Args:
     """print the certified comparison (shield, greedy and dynamic rules, certified period)"""
     shield_rho: float | None = None
     """train behind the shield with this rho (default: unshielded training)"""
+    scenarios: tuple[str, ...] | None = None
+    """robust training: each episode under one of these named scenarios, drawn at random with a random
+    magnitude (("robust",): every named scenario of the plant); None: nominal training"""
+    scenario_scale: float | None = None
+    """with scenarios: the largest training magnitude as a multiple of the named one (default 1)"""
     progress: bool = True
     """show progress bars"""
     allow_pickle: bool = False
@@ -123,6 +130,28 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser.add_argument(
         "--shield-rho", type=float, default=None, help="train behind the shield with this rho in [0, 1)"
     )
+    robust = parser.add_mutually_exclusive_group()
+    robust.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="robust training: every training episode draws one of these named scenarios (nominal, disturbed, "
+        "noisy, mismatched, delayed, lossy) and a magnitude uniform in [0, the named one]",
+    )
+    robust.add_argument(
+        "--robust",
+        dest="scenarios",
+        action="store_const",
+        const=["robust"],
+        help="robust training over every named scenario of the plant (= --scenarios robust)",
+    )
+    parser.add_argument(
+        "--scenario-scale",
+        type=float,
+        default=None,
+        help="with --scenarios/--robust: the largest training magnitude as a multiple of the named one (default 1)",
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument(
         "--allow-pickle",
@@ -130,7 +159,12 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
         help="with --resume: accept a checkpoint of the old format, which holds pickled data; "
         "ONLY for run folders you trust (unpickling runs any code the file carries)",
     )
-    return Args(**vars(parser.parse_args(argv)))
+    values = vars(parser.parse_args(argv))
+    if values["scenarios"] is not None:
+        values["scenarios"] = tuple(values["scenarios"])
+    if values["scenario_scale"] is not None and values["scenarios"] is None and not values["resume"]:
+        parser.error("--scenario-scale needs --scenarios or --robust")
+    return Args(**values)
 
 
 def run_folder(args: Args) -> Path:
@@ -219,6 +253,8 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         tensorboard=args.tensorboard,
         allow_pickle=args.allow_pickle,
         shield_rho=args.shield_rho,
+        train_scenarios=args.scenarios,
+        train_scenario_scale=args.scenario_scale,
     )
     if result.interrupted:
         print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")

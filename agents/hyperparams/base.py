@@ -10,6 +10,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.baselines.certified import check_rho
 
 __all__ = ["PPOHyperparams"]
@@ -51,6 +52,11 @@ class PPOHyperparams:
     :param shield_rho: train behind the shield (:class:`~etc_gym.agents.shielded.ShieldedVecEnv`)
         with this ``rho`` in ``[0, 1)``; None trains unshielded.  Saved with the trigger, so
         :func:`~etc_gym.agents.load_trigger` returns it shielded; validation runs shielded too.
+    :param train_scenarios: robust training: the named scenarios each training episode draws its
+        own from, with a random magnitude (:mod:`etc_gym.agents.scenario_mixture`; ``("robust",)``:
+        every named scenario of the plant, expanded when training starts); None: nominal training.
+    :param train_scenario_scale: with ``train_scenarios``: the largest training magnitude as a
+        multiple of the named scenario's (magnitudes are uniform in ``[0, scale x named]``).
     :param notes: free text shown in ``config.json``.
     """
 
@@ -79,6 +85,8 @@ class PPOHyperparams:
     n_validation_states: int = 8
     n_test_states: int = 10
     shield_rho: float | None = None
+    train_scenarios: tuple[str, ...] | None = None
+    train_scenario_scale: float = 1.0
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -100,6 +108,10 @@ class PPOHyperparams:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if self.shield_rho is not None:
             check_rho(self.shield_rho)
+        object.__setattr__(self, "train_scenarios", check_training_scenarios(self.train_scenarios))
+        object.__setattr__(self, "train_scenario_scale", check_scenario_scale(self.train_scenario_scale))
+        if self.train_scenarios is not None and self.shield_rho is not None:
+            raise ValueError("train_scenarios (robust training) cannot be combined with shield_rho (shielded training)")
         forbidden = {"plant", "update_cost"} & set(self.train_env)
         if forbidden:
             raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
@@ -119,6 +131,7 @@ class PPOHyperparams:
         """JSON-ready dict of every field."""
         data = asdict(self)
         data["net_arch"] = list(self.net_arch)
+        data["train_scenarios"] = None if self.train_scenarios is None else list(self.train_scenarios)
         return data
 
     @classmethod
@@ -126,4 +139,6 @@ class PPOHyperparams:
         """Inverse of :meth:`to_dict`."""
         data = dict(data)
         data["net_arch"] = tuple(data.get("net_arch", (64, 64)))
+        if data.get("train_scenarios") is not None:
+            data["train_scenarios"] = tuple(data["train_scenarios"])
         return cls(**data)

@@ -44,6 +44,22 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         metavar="NAME=VALUE",
         help="override a PPO hyperparameter for every PPO trial, e.g. --ppo-set n_envs=4 (repeatable)",
     )
+    robust = grid.add_mutually_exclusive_group()
+    robust.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="robust PPO training: every training episode under one of these named scenarios (nominal, disturbed, "
+        "noisy, mismatched, delayed, lossy), with a random magnitude; part of the trial id",
+    )
+    robust.add_argument(
+        "--robust",
+        dest="scenarios",
+        action="store_const",
+        const=["robust"],
+        help="robust PPO training over every named scenario of each plant (= --scenarios robust)",
+    )
     grid.add_argument(
         "--rules",
         nargs="*",
@@ -117,6 +133,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             timesteps=args.timesteps,
             eval_states=args.eval_states,
             horizon=args.horizon,
+            scenarios=getattr(args, "scenarios", None),
         )
         _check_rules(args.rules)
     except ValueError as exc:

@@ -10,6 +10,8 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, TypedDict
 
 from etc_gym.agents.hyperparams import hyperparams_for
+from etc_gym.agents.scenario_mixture import check_training_scenarios
+from etc_gym.envs.scenario import NAMED_SCENARIOS
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["KINDS", "Trial", "expand_grid"]
@@ -48,6 +50,11 @@ class Trial:
         measured on the same episodes.
     :param horizon: evaluation episode length in seconds (plant default if None); PPO training
         episodes follow the plant's hyperparameter file.
+    :param scenarios: PPO only: robust training over these named scenarios (the
+        ``train_scenarios`` of :class:`etc_gym.agents.PPOHyperparams`, expanded for the plant);
+        None: nominal training.  Part of the id (``...-seed0-robust`` for every named scenario,
+        else the names joined by ``+``); left out of :meth:`to_dict` when None, so the ids of
+        nominal trials are those of sweeps made before the field existed.
     :param hyperparams: PPO only: :class:`etc_gym.agents.PPOHyperparams` fields that replace the plant's
         hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
         are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
@@ -65,8 +72,13 @@ class Trial:
     eval_states: int = 10
     horizon: float | None = None
     hyperparams: dict[str, Any] = field(default_factory=dict)
+    scenarios: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.scenarios is not None:
+            object.__setattr__(self, "scenarios", check_training_scenarios(self.scenarios))
+            if self.kind != "ppo":
+                raise ValueError("an analytic trial takes no training scenarios")
         if self.kind not in KINDS:
             raise ValueError(f"trial kind must be one of {KINDS}, got {self.kind!r}")
         if not isinstance(self.plant, str) or not self.plant:
@@ -81,7 +93,7 @@ class Trial:
                 raise ValueError("a PPO trial needs a seed, an update_cost and timesteps")
             if self.rule is not None or self.sigma is not None:
                 raise ValueError("a PPO trial takes no rule or sigma")
-            forbidden = {"plant", "update_cost", "total_timesteps"} & set(self.hyperparams)
+            forbidden = {"plant", "update_cost", "total_timesteps", "train_scenarios"} & set(self.hyperparams)
             if forbidden:
                 raise ValueError(f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own")
         if self.kind == "analytic" and self.hyperparams:
@@ -98,7 +110,12 @@ class Trial:
     # Trials go to worker processes and Ray as plain dicts.
     def to_dict(self) -> dict[str, Any]:
         """The trial as a JSON-ready dict (inverse of :meth:`from_dict`)."""
-        return asdict(self)
+        data = asdict(self)
+        if self.scenarios is None:
+            del data["scenarios"]  # nominal trials keep the ids they had before the field existed
+        else:
+            data["scenarios"] = list(self.scenarios)
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Trial:
@@ -126,6 +143,12 @@ class Trial:
             point = f"{self.rule}-sigma{self.sigma:.6g}"
         else:
             point = f"ppo-cost{self.update_cost:.6g}-seed{self.seed}"
+            if self.scenarios is not None:
+                point += (
+                    "-robust"
+                    if set(self.scenarios) >= set(NAMED_SCENARIOS) - {"mismatched"}
+                    else ("-" + "+".join(self.scenarios))
+                )
         return f"{self.plant}-{point}-{digest}"
 
     @property
@@ -134,7 +157,7 @@ class Trial:
         return json.dumps({k: v for k, v in self.to_dict().items() if k != "seed"}, sort_keys=True)
 
 
-_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes")
+_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes", "train_scenarios")
 """PPO hyperparameters a trial does not carry: its own fields, and free text."""
 
 
@@ -155,6 +178,7 @@ def expand_grid(
     eval_states: int = 10,
     horizon: float | None = None,
     hyperparams: dict[str, Any] | None = None,
+    scenarios: Sequence[str] | None = None,
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
@@ -170,6 +194,8 @@ def expand_grid(
     :param eval_states: random test states added to each plant's reference set for evaluation.
     :param horizon: evaluation episode length in seconds (plant default if None).
     :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
+    :param scenarios: robust training over these named scenarios for every PPO trial (``["robust"]``:
+        every named scenario of each plant); None: nominal training.
     :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
         non-positive number.
     """
@@ -216,6 +242,9 @@ def expand_grid(
         file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
+        if resolved.get("train_scenario_scale") == 1.0:
+            del resolved["train_scenario_scale"]  # the default: the ids of nominal trials stay as they were
+        plant_scenarios = check_training_scenarios(scenarios, plant)  # unknown names -> ValueError
         costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
         for cost in costs:
             for seed in seeds:
@@ -227,6 +256,7 @@ def expand_grid(
                         update_cost=cost,
                         timesteps=budget,
                         hyperparams=resolved,
+                        scenarios=plant_scenarios,
                         **common,
                     )
                 )

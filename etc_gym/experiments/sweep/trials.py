@@ -80,6 +80,7 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
         raise ValueError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
     settings = {**hyperparams_for(plant).to_dict(), **trial.hyperparams}
     settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
+    settings["train_scenarios"] = None if trial.scenarios is None else list(trial.scenarios)
 
     with tempfile.TemporaryDirectory() as scratch:  # no out_dir: keep nothing
         run_dir = trial_dir / "run" if trial_dir is not None else Path(scratch)
