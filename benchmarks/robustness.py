@@ -304,28 +304,34 @@ def _fmt(value: float, spec: str) -> str:
     return "-" if not math.isfinite(value) else f"{value:{spec}}"
 
 
-def _cell(stat: dict[str, Any] | None, spec: str) -> str:
-    if not stat or not math.isfinite(stat["mean"]):
+def _cell(stat: dict[str, Any] | None, spec: str, ratio: bool = False) -> str:
+    keys = ("ratio", "ratio_low", "ratio_high") if ratio else ("mean", "low", "high")
+    if not stat or not math.isfinite(stat.get(keys[0], math.nan)):
         return "-"
-    text = f"{_fmt(stat['mean'], spec)} [{_fmt(stat['low'], spec)}, {_fmt(stat['high'], spec)}]"
-    if "ratio" in stat and math.isfinite(stat["ratio"]):
-        text += f" x{stat['ratio']:.2g} [{stat['ratio_low']:.2g}, {stat['ratio_high']:.2g}]"
-    return text
+    mean, low, high = (stat[k] for k in keys)
+    return f"{_fmt(mean, spec)} [{_fmt(low, spec)}, {_fmt(high, spec)}]"
 
 
 def table_lines(name: str, summary: dict[str, Any]) -> list[str]:
-    lines = [
-        f"**{name}** (means [95 % interval]; xR [interval]: ratio to the same trigger's nominal mean)",
+    """Two Markdown tables: the values, and the degradation (ratios to the same trigger's nominal)."""
+    values = [
+        f"**{name}**: means [95 % bootstrap interval] over the starts (PPO: the starts of every seed, pooled)",
         "",
-        "| trigger | scenario | seeds | updates | D | J | ultimate bound | avoidable / unavoidable breaches | failures |",
+        "| trigger | scenario | seeds | updates | D | J | ultimate bound | breaches avoidable / unavoidable | failures |",
         "|---|---|---|---|---|---|---|---|---|",
+    ]
+    ratios = [
+        f"**{name}**: degradation, mean(scenario) / mean(nominal) of the same trigger [paired bootstrap 95 %]",
+        "",
+        "| trigger | scenario | updates | D | J | ultimate bound |",
+        "|---|---|---|---|---|---|",
     ]
     for family in FAMILIES:
         for scenario, cell in summary.get(family, {}).items():
             if "episodes" not in cell:
-                lines.append(f"| {family} | {scenario} | {cell['seeds']} | {cell.get('error', '-')} | | | | | |")
+                values.append(f"| {family} | {scenario} | {cell['seeds']} | {cell.get('error', '-')} | | | | | |")
                 continue
-            lines.append(
+            values.append(
                 "| "
                 + " | ".join(
                     [
@@ -342,7 +348,13 @@ def table_lines(name: str, summary: dict[str, Any]) -> list[str]:
                 )
                 + " |"
             )
-    return lines
+            if scenario != "nominal":
+                ratios.append(
+                    f"| {family} | {scenario} | "
+                    + " | ".join(_cell(cell[m], ".3g", ratio=True) for m in METRICS)
+                    + " |"
+                )
+    return [*values, "", *ratios]
 
 
 def worst_scenarios(summaries: dict[str, dict[str, Any]]) -> list[str]:
