@@ -308,7 +308,7 @@ class ScenarioMixtureVecEnv(VecEnv):
         self._envs[i] = env
         self._current[i] = draw
         self.draws.append(draw)
-        return obs[0]
+        return np.asarray(obs)[0]
 
     def _build(self, scenario: Scenario, substeps: int) -> EventTriggeredSB3VecEnv:
         settings = dict(self.env_settings)
@@ -347,7 +347,7 @@ class ScenarioMixtureVecEnv(VecEnv):
                 item["scenario"], item["scenario_fraction"] = current.name, current.fraction
                 observations.append(self._start_episode(i))
             else:
-                observations.append(obs[0])
+                observations.append(np.asarray(obs)[0])
             infos.append(item)
         return np.stack(observations), rewards, dones, infos
 
