@@ -385,12 +385,13 @@ def plot(path: Path, summaries: dict[str, dict[str, Any]]) -> None:
 
     from etc_gym.atomic import atomic_savefig
 
-    fig, axes = plt.subplots(2, len(summaries), figsize=(5.5 * len(summaries), 7.5), squeeze=False)
+    fig, axes = plt.subplots(3, len(summaries), figsize=(5.5 * len(summaries), 11), squeeze=False)
     for col, (name, summary) in enumerate(summaries.items()):
         scenarios = [s for s in next(iter(summary.values())) if s != "nominal"]
         families = [f for f in FAMILIES if f in summary]
         width = 0.8 / max(len(families), 1)
-        for row, (metric, label) in enumerate((("cost", "J / J nominal"), ("deviation", "D / D nominal"))):
+        panels = (("updates", "updates / nominal"), ("cost", "J / J nominal"), ("deviation", "D / D nominal"))
+        for row, (metric, label) in enumerate(panels):
             ax = axes[row][col]
             for k, family in enumerate(families):
                 xs, ys, err = [], [], [[], []]
