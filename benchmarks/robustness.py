@@ -329,7 +329,8 @@ def table_lines(name: str, summary: dict[str, Any]) -> list[str]:
     for family in FAMILIES:
         for scenario, cell in summary.get(family, {}).items():
             if "episodes" not in cell:
-                values.append(f"| {family} | {scenario} | {cell['seeds']} | {cell.get('error', '-')} | | | | | |")
+                error = cell.get("error", "-").split(": the ")[0]  # the exception and its first clause
+                values.append(f"| {family} | {scenario} | {cell['seeds']} | refused by the env: {error} | | | | | |")
                 continue
             values.append(
                 "| "
