@@ -75,12 +75,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 # -- training -----------------------------------------------------------------------------------
 def run_folder(args: argparse.Namespace, plant: str, variant: str, seed: int) -> Path:
-    """The training folder of a run: a finished nominal run of ``--nominal-from``, else our own."""
-    if variant == "nominal" and args.nominal_from:
+    """The training folder of a run: our own once it exists, else a finished nominal run of
+    ``--nominal-from``, else our own (to be trained).  Own first, so the folder of a run never
+    changes when the other folder gets a run later."""
+    ours = Path(args.out) / plant / f"{variant}_seed{seed}"
+    if variant == "nominal" and args.nominal_from and not ours.exists():
         theirs = Path(args.nominal_from) / plant / f"unshielded_seed{seed}"
         if (theirs / "trigger.zip").exists():
             return theirs
-    return Path(args.out) / plant / f"{variant}_seed{seed}"
+    return ours
 
 
 def train_missing(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
@@ -208,15 +211,17 @@ def evaluate_plant(args: argparse.Namespace, name: str) -> dict[str, dict[str, l
     results: dict[str, dict[str, list[dict[str, Any]]]] = {}
     start = time.perf_counter()
 
-    def run(family: str, seed: int | None, make: Any) -> None:
+    def run(family: str, seed: int | None, make: Any, source: str | None = None) -> None:
         trigger = None
         for scenario in scenarios:
             path = result_path(args, name, family, seed, scenario.name)
+            if path.exists() and json.loads(path.read_text()).get("trigger_file", source) != source:
+                path.unlink()  # a result of another trigger file (the run folder changed): evaluate again
             if not path.exists() and trigger is None:
                 trigger = make()
 
             def compute(scenario: Any = scenario, trigger: Any = trigger) -> dict[str, Any]:
-                return evaluate_one(trigger, scenario, plant, args.seed)
+                return {**evaluate_one(trigger, scenario, plant, args.seed), "trigger_file": source}
 
             value = cached(path, compute)
             results.setdefault(family, {}).setdefault(scenario.name, []).append(value)
@@ -247,7 +252,7 @@ def evaluate_plant(args: argparse.Namespace, name: str) -> dict[str, dict[str, l
                 if not (folder / "trigger.zip").exists():
                     print(f"  {name}: {family} seed {seed}: not trained yet ({folder})", flush=True)
                     continue
-                run(family, seed, lambda best=best: load_trigger(best, plant=plant))
+                run(family, seed, lambda best=best: load_trigger(best, plant=plant), source=str(best))
     print(f"<!-- {name}: evaluation {time.perf_counter() - start:.0f} s -->", flush=True)
     return results
 
