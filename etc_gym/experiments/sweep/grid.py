@@ -10,6 +10,8 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, TypedDict
 
 from etc_gym.agents.hyperparams import hyperparams_for
+from etc_gym.agents.scenario_mixture import check_training_scenarios
+from etc_gym.envs.scenario import NAMED_SCENARIOS
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
@@ -56,6 +58,11 @@ class Trial:
     :param shield_rho: PPO only: train (and evaluate) behind the Lyapunov shield with this ``rho``
         in ``[0, 1)``; None: unshielded.  ``rho`` and ``shield_rho`` are left out of
         :meth:`to_dict` when None, so trials without them keep the ids they had before.
+    :param scenarios: PPO only: robust training over these named scenarios (the
+        ``train_scenarios`` of :class:`etc_gym.agents.PPOHyperparams`, expanded for the plant);
+        None: nominal training.  Part of the id (``...-seed0-robust`` for every named scenario,
+        else the names joined by ``+``); left out of :meth:`to_dict` when None, so the ids of
+        nominal trials are those of sweeps made before the field existed.
     :param hyperparams: PPO only: :class:`etc_gym.agents.PPOHyperparams` fields that replace the plant's
         hyperparameter file (``{"n_envs": 4}``; ``plant``, ``update_cost`` and ``total_timesteps``
         are trial fields of their own). :func:`expand_grid` stores every field, resolved, so the
@@ -75,8 +82,15 @@ class Trial:
     hyperparams: dict[str, Any] = field(default_factory=dict)
     rho: float | None = None
     shield_rho: float | None = None
+    scenarios: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.scenarios is not None:
+            object.__setattr__(self, "scenarios", check_training_scenarios(self.scenarios))
+            if self.kind != "ppo":
+                raise ValueError("an analytic trial takes no training scenarios")
+            if self.shield_rho is not None:
+                raise ValueError("robust training (scenarios) cannot be combined with the shield (shield_rho)")
         for name in ("rho", "shield_rho"):
             value = getattr(self, name)
             if value is not None and not (
@@ -104,7 +118,7 @@ class Trial:
                 raise ValueError("a PPO trial needs a seed, an update_cost and timesteps")
             if self.rule is not None or self.sigma is not None:
                 raise ValueError("a PPO trial takes no rule or sigma")
-            forbidden = {"plant", "update_cost", "total_timesteps"} & set(self.hyperparams)
+            forbidden = {"plant", "update_cost", "total_timesteps", "train_scenarios"} & set(self.hyperparams)
             if forbidden:
                 raise ValueError(f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own")
         if self.kind == "analytic" and self.hyperparams:
@@ -125,6 +139,10 @@ class Trial:
         for name in ("rho", "shield_rho"):
             if data[name] is None:
                 del data[name]  # trials without them keep the ids they had before the fields existed
+        if self.scenarios is None:
+            del data["scenarios"]  # nominal trials keep the ids they had before the field existed
+        else:
+            data["scenarios"] = list(self.scenarios)
         return data
 
     @classmethod
@@ -154,6 +172,12 @@ class Trial:
         else:
             shield = "" if self.shield_rho is None else f"-shield{self.shield_rho:.6g}"
             point = f"ppo-cost{self.update_cost:.6g}{shield}-seed{self.seed}"
+            if self.scenarios is not None:
+                point += (
+                    "-robust"
+                    if set(self.scenarios) >= set(NAMED_SCENARIOS) - {"mismatched"}
+                    else ("-" + "+".join(self.scenarios))
+                )
         return f"{self.plant}-{point}-{digest}"
 
     @property
@@ -162,7 +186,7 @@ class Trial:
         return json.dumps({k: v for k, v in self.to_dict().items() if k != "seed"}, sort_keys=True)
 
 
-_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes")
+_TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes", "train_scenarios")
 """PPO hyperparameters a trial does not carry: its own fields, and free text."""
 
 
@@ -185,6 +209,7 @@ def expand_grid(
     hyperparams: dict[str, Any] | None = None,
     certified_rhos: Sequence[float] = (),
     shield_rhos: Sequence[float | None] = (None,),
+    scenarios: Sequence[str] | None = None,
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
@@ -203,6 +228,8 @@ def expand_grid(
     :param certified_rhos: greedy certified rule trials (``greedy_certified``) at these ``rho``.
     :param shield_rhos: every PPO point once per entry: None unshielded, a number: trained behind
         the shield with that ``rho``.
+    :param scenarios: robust training over these named scenarios for every PPO trial (``["robust"]``:
+        every named scenario of each plant); None: nominal training.
     :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
         non-positive number.
     """
@@ -261,6 +288,9 @@ def expand_grid(
         file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
+        if resolved.get("train_scenario_scale") == 1.0:
+            del resolved["train_scenario_scale"]  # the default: the ids of nominal trials stay as they were
+        plant_scenarios = check_training_scenarios(scenarios, plant)  # unknown names -> ValueError
         costs = sorted({_tidy(f * file.update_cost) for f in update_cost_factors} | {_tidy(c) for c in update_costs})
         for cost in costs:
             for shield_rho in shield_rhos:
@@ -274,6 +304,7 @@ def expand_grid(
                             timesteps=budget,
                             hyperparams=resolved,
                             shield_rho=None if shield_rho is None else _tidy(shield_rho),
+                            scenarios=plant_scenarios,
                             **common,
                         )
                     )
