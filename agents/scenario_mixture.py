@@ -9,9 +9,9 @@ uniformly, and then its magnitude uniformly in ``[0, scale x the named magnitude
 * ``noisy``: one factor on the noise standard deviation of every state;
 * ``mismatched``: every parameter factor ``1 + u (f - 1)`` for the named factor ``f``, with ``u``
   on a grid of :data:`MISMATCH_LEVELS` steps (each level is a model of its own, built once per
-  sub-env and reused).  A level whose model the environment refuses (the env builds the
-  integrated model as a full plant, whose analysis fails when the nominal controller does not
-  stabilise its linearisation: the MIP at +10 %) is left out of the draws, with a warning;
+  sub-env and reused).  A level whose model the environment refuses is left out of the draws,
+  with a warning (none of the built-in plants' levels is: the integrated model of a mismatch
+  keeps the nominal analysis, see :meth:`etc_gym.plants.numeric.Plant.integrating`);
 * ``delayed``: a delay on the grid of the training integration step (the delayed episodes
   integrate with :func:`delay_substeps` RK4 steps per training check period, so the named delay,
   one check period of the *evaluation*, is representable at the coarser training check period);
@@ -186,7 +186,7 @@ class ScenarioSampler:
         for level in range(1, MISMATCH_LEVELS + 1):
             try:
                 EnvConfig(**settings, scenario=Scenario(mismatch=self._mismatch(level))).resolved(plant)
-                Plant(plant.spec.with_parameters(self._mismatch(level)), plant.task, plant.manifold_order)
+                plant.integrating(plant.spec.with_parameters(self._mismatch(level)))  # the env's true plant
             except Exception as exc:  # noqa: BLE001 - any refusal of the model: leave the level out
                 refused.append(f"{self.scale * level / MISMATCH_LEVELS:g} ({type(exc).__name__})")
             else:

@@ -8,6 +8,7 @@ with it (and nominal ids do not change); bad input names what is allowed.
 from __future__ import annotations
 
 import json
+import warnings
 from collections import Counter
 
 import numpy as np
@@ -90,13 +91,16 @@ def test_mixture_episodes_are_the_drawn_scenarios_not_the_nominal_model():
     assert not np.allclose(mixed, theirs)  # the disturbance moved the state
 
 
-def test_mismatched_draws_use_the_grid_and_skip_models_the_env_refuses():
-    with pytest.warns(RuntimeWarning, match="leave out"):  # the MIP at +10 %: A_K not Hurwitz
+def test_mismatched_draws_use_the_grid_of_levels_up_to_the_named_factor():
+    # The MIP at +10 %: A_K of the true plant is not Hurwitz, but the env integrates it anyway
+    # (Plant.integrating: the theory keeps the nominal model), so no level is left out.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
         mix = ScenarioMixtureVecEnv(MIP, 2, ("mismatched",), seed=0, dt=0.02, horizon=0.2, update_cost=0.01)
-    assert mix.sampler.mismatch_levels == tuple(range(1, MISMATCH_LEVELS))
+    assert mix.sampler.mismatch_levels == tuple(range(1, MISMATCH_LEVELS + 1))
     _, draws = roll(mix, 40)
     factors = {round(d.scenario.mismatch["b1"], 6) for d in draws}
-    assert factors <= {1.025, 1.05, 1.075} and len(factors) >= 2
+    assert factors <= {1.025, 1.05, 1.075, 1.1} and len(factors) >= 3
 
 
 def test_bad_training_scenarios_name_what_is_allowed():

@@ -97,6 +97,38 @@ def test_mismatch_changes_the_plant_and_not_the_controller():
     assert np.max(np.abs(a.state - b.state)) > 1e-6
 
 
+def test_a_mismatch_the_nominal_controller_cannot_stabilise_is_still_simulated():
+    """The MIP's named mismatch (+10 %): A_K of the true plant is not Hurwitz (its own analysis
+    would refuse it), yet the env integrates it; the theory stays the nominal model's."""
+    import pickle
+
+    import sympy as sp
+
+    from etc_gym.plants.spec import NotHurwitzError
+
+    mip = get_plant("mip")
+    scenario = named_scenario("mismatched", mip)
+    perturbed = mip.spec.with_parameters(scenario.mismatch)
+    with pytest.raises(NotHurwitzError):
+        type(mip)(perturbed, mip.task, mip.manifold_order)
+    core = EventTriggeredCore(mip, EnvConfig(scenario=scenario))
+    true = core.true_plant
+    x = mip.initial_set("paper")[:1]
+    u = mip.control(x)
+    f = sp.lambdify([*perturbed.states, *perturbed.inputs], list(perturbed.vector_field), "math")
+    np.testing.assert_allclose(true.vector_field(x, u)[0], f(*x[0], *u[0]), rtol=1e-12, atol=1e-15)
+    assert not np.allclose(true.vector_field(x, u), mip.vector_field(x, u))
+    np.testing.assert_array_equal(true.analysis.P, mip.analysis.P)  # the nominal theory
+    np.testing.assert_array_equal(true.lyapunov(x), mip.lyapunov(x))
+    again = pickle.loads(pickle.dumps(true))
+    np.testing.assert_array_equal(again.vector_field(x, u), true.vector_field(x, u))
+    env = gym.make(MIP, scenario="mismatched")
+    env.reset(seed=0)
+    for _ in range(20):
+        obs, *_ = env.step(1)
+    assert np.all(np.isfinite(obs))
+
+
 def test_a_delayed_update_applies_the_old_states_control():
     """delay = dt: the update requested at t_1 acts over [t_2, t_3] with K(x(t_1))."""
     plant = get_plant("example1")

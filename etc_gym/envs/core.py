@@ -356,9 +356,7 @@ class EventTriggeredCore:
         # Model mismatch: the integrated plant; the controller, rules and theory keep ``plant``.
         self.true_plant = plant
         if self.scenario.mismatched:
-            self.true_plant = Plant(
-                plant.spec.with_parameters(self.scenario.mismatch), plant.task, plant.manifold_order
-            )
+            self.true_plant = plant.integrating(plant.spec.with_parameters(self.scenario.mismatch))
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
         self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it

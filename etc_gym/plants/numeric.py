@@ -228,9 +228,37 @@ class Plant:
         spec = self.spec
         return sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math", cse=True)
 
+    def integrating(self, spec: PlantSpec) -> Plant:
+        """A plant that integrates ``spec``'s equations with this plant's analysis: the *true*
+        plant of a model mismatch (``spec`` from :meth:`PlantSpec.with_parameters`).
+
+        Only its integration kernels (``vector_field``, ``substep``) are ``spec``'s; its
+        coordinates, manifold and ``P`` are this plant's, since the controller, the rules and the
+        theory keep the nominal model.  ``spec``'s own analysis is never run, so a mismatch under
+        which the nominal controller no longer stabilises the linearisation (the MIP at +10 %)
+        can still be simulated.
+
+        :raises ValueError: if ``spec`` has other states or inputs than this plant.
+        """
+        if not isinstance(spec, PlantSpec):
+            raise TypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
+        if tuple(spec.states) != tuple(self.spec.states) or tuple(spec.inputs) != tuple(self.spec.inputs):
+            raise ValueError("the integrated model must have the plant's states and inputs")
+        if spec == self.spec:
+            return self
+        twin = object.__new__(Plant)
+        twin.__dict__.update(self.__dict__)
+        twin.spec = spec
+        twin._nominal = self
+        twin.kernels = PlantKernels(twin)
+        return twin
+
     # -- value semantics -------------------------------------------------------------------------
     def __reduce__(self) -> tuple[Callable[..., Plant], tuple[Any, ...]]:
         # The generated functions do not pickle: a plant travels as its spec and task.
+        nominal = self.__dict__.get("_nominal")
+        if nominal is not None:  # the true plant of a mismatch: its nominal plant and equations
+            return (_integrating, (nominal, self.spec))
         return (Plant, (self.spec, self.task, self._manifold_order_arg))
 
     def __copy__(self) -> Plant:
@@ -241,3 +269,8 @@ class Plant:
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
+
+
+def _integrating(nominal: Plant, spec: PlantSpec) -> Plant:
+    """Unpickle :meth:`Plant.integrating`."""
+    return nominal.integrating(spec)
