@@ -249,7 +249,7 @@ class Plant:
         twin = object.__new__(Plant)
         twin.__dict__.update(self.__dict__)
         twin.spec = spec
-        twin._nominal = self
+        twin.__dict__["_nominal"] = self  # read by __reduce__
         twin.kernels = PlantKernels(twin)
         return twin
 
