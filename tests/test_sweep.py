@@ -190,6 +190,37 @@ def test_grid_adds_greedy_certified_trials_and_shielded_ppo_points():
         expand_grid([EXAMPLE1], rules=["greedy_certified"], sigma_factors=[1.0])
 
 
+def test_a_trial_under_a_named_scenario_is_evaluated_under_it(tmp_path):
+    """The sweep takes the same scenario object as the evaluator: the metrics are the evaluator's
+    under the plant's named scenario, a new id, and an unknown or impossible name is refused."""
+    from etc_gym.agents import comparison_initial_states
+    from etc_gym.baselines import make_rule
+    from etc_gym.envs.config import EnvConfig
+    from etc_gym.evaluation import evaluate
+
+    nominal = _analytic_trial()
+    lossy = dataclasses.replace(nominal, eval_scenario="lossy")
+    assert (
+        lossy.trial_id.startswith("example1-sigma_sf-sigma0.0625-under-lossy-")
+        and "eval_scenario" not in nominal.to_dict()
+    )
+    record = run_trial(lossy, EXAMPLE1)
+    direct = evaluate(
+        make_rule("sigma_sf", EXAMPLE1, sigma=nominal.sigma),
+        comparison_initial_states(EXAMPLE1, EVAL_STATES),
+        config=EnvConfig(horizon=HORIZON, scenario="lossy"),
+        certificate_rho=0.0,
+    )
+    assert record["metrics"]["updates_mean"] == direct.aggregate["updates_mean"]
+    assert (
+        record["metrics"]["updates_mean"] > run_trial(nominal, EXAMPLE1)["metrics"]["updates_mean"]
+    )  # lost updates are repeated
+    with pytest.raises(ValueError, match="unknown eval_scenario"):
+        dataclasses.replace(nominal, eval_scenario="windy")
+    with pytest.raises(ValueError, match="no mismatched scenario"):
+        expand_grid([EXAMPLE1], rules=["sigma_sf"], sigma_factors=[1.0], eval_scenario="mismatched")
+
+
 def test_certified_trials_report_d_and_no_avoidable_breach():
     """The greedy certified rule and PPO trained behind the shield keep the certificate; D is measured."""
     greedy = run_trial(

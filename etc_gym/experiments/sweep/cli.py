@@ -96,6 +96,13 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         help="random test states added to each plant's reference set for every evaluation (default: 10)",
     )
     grid.add_argument("--horizon", type=float, default=None, help="evaluation episode length in s (plant default)")
+    grid.add_argument(
+        "--eval-scenario",
+        default=None,
+        metavar="NAME",
+        help="evaluate every trial under this named scenario (disturbed, noisy, mismatched, delayed, lossy; "
+        "the plant's magnitudes, see etc_gym.envs.scenario.named_scenario); default: nominal",
+    )
     run = parser.add_argument_group("execution")
     run.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray Tune")
     run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
@@ -161,6 +168,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             certified_rhos=args.certified_rhos,
             shield_rhos=args.shield_rhos,
             scenarios=getattr(args, "scenarios", None),
+            eval_scenario=args.eval_scenario,
         )
         _check_rules(args.rules)
     except ValueError as exc:

@@ -11,7 +11,7 @@ from typing import Any, TypedDict
 
 from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
-from etc_gym.envs.scenario import NAMED_SCENARIOS
+from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
@@ -30,6 +30,7 @@ class _CommonFields(TypedDict):
     model: str
     eval_states: int
     horizon: float | None
+    eval_scenario: str | None
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,9 @@ class Trial:
     :param shield_rho: PPO only: train (and evaluate) behind the Lyapunov shield with this ``rho``
         in ``[0, 1)``; None: unshielded.  ``rho`` and ``shield_rho`` are left out of
         :meth:`to_dict` when None, so trials without them keep the ids they had before.
+    :param eval_scenario: the named scenario (:func:`etc_gym.envs.scenario.named_scenario`, the
+        plant's magnitudes) the trial is evaluated under; None: nominal.  Part of the id
+        (``...-under-<name>``), left out of :meth:`to_dict` when None.
     :param scenarios: PPO only: robust training over these named scenarios (the
         ``train_scenarios`` of :class:`etc_gym.agents.PPOHyperparams`, expanded for the plant);
         None: nominal training.  Part of the id (``...-seed0-robust`` for every named scenario,
@@ -83,8 +87,11 @@ class Trial:
     rho: float | None = None
     shield_rho: float | None = None
     scenarios: tuple[str, ...] | None = None
+    eval_scenario: str | None = None
 
     def __post_init__(self) -> None:
+        if self.eval_scenario is not None and self.eval_scenario not in NAMED_SCENARIOS:
+            raise ValueError(f"unknown eval_scenario {self.eval_scenario!r}; named scenarios: {list(NAMED_SCENARIOS)}")
         if self.scenarios is not None:
             object.__setattr__(self, "scenarios", check_training_scenarios(self.scenarios))
             if self.kind != "ppo":
@@ -136,7 +143,7 @@ class Trial:
     def to_dict(self) -> dict[str, Any]:
         """The trial as a JSON-ready dict (inverse of :meth:`from_dict`)."""
         data = asdict(self)
-        for name in ("rho", "shield_rho"):
+        for name in ("rho", "shield_rho", "eval_scenario"):
             if data[name] is None:
                 del data[name]  # trials without them keep the ids they had before the fields existed
         if self.scenarios is None:
@@ -178,6 +185,8 @@ class Trial:
                     if set(self.scenarios) >= set(NAMED_SCENARIOS) - {"mismatched"}
                     else ("-" + "+".join(self.scenarios))
                 )
+        if self.eval_scenario is not None:
+            point += f"-under-{self.eval_scenario}"
         return f"{self.plant}-{point}-{digest}"
 
     @property
@@ -209,6 +218,7 @@ def expand_grid(
     hyperparams: dict[str, Any] | None = None,
     certified_rhos: Sequence[float] = (),
     shield_rhos: Sequence[float | None] = (None,),
+    eval_scenario: str | None = None,
     scenarios: Sequence[str] | None = None,
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
@@ -228,6 +238,7 @@ def expand_grid(
     :param certified_rhos: greedy certified rule trials (``greedy_certified``) at these ``rho``.
     :param shield_rhos: every PPO point once per entry: None unshielded, a number: trained behind
         the shield with that ``rho``.
+    :param eval_scenario: evaluate every trial under this named scenario (None: nominal).
     :param scenarios: robust training over these named scenarios for every PPO trial (``["robust"]``:
         every named scenario of each plant); None: nominal training.
     :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
@@ -276,7 +287,14 @@ def expand_grid(
             raise TypeError(f"plants must be etc_gym Plant objects, got {type(plant).__name__}")
         reference_sigma = plant.reference_sigma
         plant_sigmas = sorted({_tidy(f * reference_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
-        common: _CommonFields = {"model": plant.fingerprint, "eval_states": eval_states, "horizon": horizon}
+        if eval_scenario is not None:
+            named_scenario(eval_scenario, plant)  # unknown, or mismatched without parameters -> ValueError
+        common: _CommonFields = {
+            "model": plant.fingerprint,
+            "eval_states": eval_states,
+            "horizon": horizon,
+            "eval_scenario": eval_scenario,
+        }
         for rule in rules:
             for sigma in plant_sigmas:
                 trials.append(Trial("analytic", plant.name, rule=rule, sigma=sigma, **common))

@@ -71,7 +71,11 @@ def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -
     """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
     states = comparison_initial_states(plant, trial.eval_states)
     result = evaluate(
-        policy, states, plant=plant, config=EnvConfig(horizon=trial.horizon), certificate_rho=SWEEP_CERTIFICATE_RHO
+        policy,
+        states,
+        plant=plant,
+        config=EnvConfig(horizon=trial.horizon, **({"scenario": trial.eval_scenario} if trial.eval_scenario else {})),
+        certificate_rho=SWEEP_CERTIFICATE_RHO,
     )
     if trial_dir is not None:
         trial_dir.mkdir(parents=True, exist_ok=True)
