@@ -74,7 +74,9 @@ def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -
         policy,
         states,
         plant=plant,
-        config=EnvConfig(horizon=trial.horizon, **({"scenario": trial.eval_scenario} if trial.eval_scenario else {})),
+        config=EnvConfig(horizon=trial.horizon)
+        if trial.eval_scenario is None
+        else EnvConfig(horizon=trial.horizon, scenario=trial.eval_scenario),
         certificate_rho=SWEEP_CERTIFICATE_RHO,
     )
     if trial_dir is not None:
