@@ -727,16 +727,45 @@ class EventTriggeredCore:
         observation = self.codec.assemble_one(x, held_state, time - last_event, error_v_norm, threshold_scale, yw_norm)
         ep.state, ep.held_state, ep.held_input = x, held_state, held_input
         ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
+        info, reward = self._float_info(
+            action,
+            time,
+            inter_event if action else None,
+            error_norm,
+            error_v_norm,
+            threshold_scale,
+            v_before,
+            v_after,
+            cost,
+        )
+        return observation, reward, False, steps >= self.max_steps, info
+
+    def _float_info(
+        self,
+        action: int,
+        time: float,
+        inter_event: float | None,
+        error_norm: float,
+        error_v_norm: float,
+        threshold_scale: float,
+        v_before: float,
+        v_after: float,
+        cost: float,
+    ) -> tuple[dict[str, Any], float]:
+        """The info dict and reward of a float step that did not fail (the batched step's keys, in
+        its order); ``inter_event`` None where no update took effect."""
+        cfg = self.config
         terms = {
             "update": -cfg.update_cost * action,
             "state": -cfg.state_cost * cost,
             "failure": -cfg.failure_penalty * 0,
         }
         info: dict[str, Any] = {"updated": action == 1, "time": time}
-        if action:
+        if inter_event is not None:
             info["inter_event_time"] = inter_event
         info["error_norm"] = error_norm
         info["error_v_norm"] = error_v_norm
+        assert cfg.sigma is not None  # EnvConfig.resolved sets it
         info["threshold"] = cfg.sigma * threshold_scale
         info["lyapunov_before"] = v_before
         info["lyapunov_after"] = v_after
@@ -745,8 +774,7 @@ class EventTriggeredCore:
         info["non_finite"] = False
         info["state_cost"] = cost
         info["reward_terms"] = terms
-        reward = terms["update"] + terms["state"] + terms["failure"]
-        return observation, reward, False, steps >= self.max_steps, info
+        return info, terms["update"] + terms["state"] + terms["failure"]
 
     def _integrate_floats(
         self, x: list[float], u: Sequence[float], dt: float, substeps: int
@@ -850,28 +878,20 @@ class EventTriggeredCore:
             x, held_state, new_input, measured, disturbance
         )  # fmt: skip
         ep.time, ep.last_event_time, ep.steps, ep.lyapunov = time, last_event, steps, v_after
-        terms = {
-            "update": -cfg.update_cost * action,
-            "state": -cfg.state_cost * cost,
-            "failure": -cfg.failure_penalty * 0,
-        }
-        info: dict[str, Any] = {"updated": action == 1, "time": time}
-        if effective:
-            info["inter_event_time"] = inter_event
-        info["error_norm"] = error_norm
-        info["error_v_norm"] = error_v_norm
-        info["threshold"] = cfg.sigma * threshold_scale
-        info["lyapunov_before"] = v_before
-        info["lyapunov_after"] = v_after
-        info["stability_violation"] = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-        info["failed"] = False
-        info["non_finite"] = False
-        info["state_cost"] = cost
-        info["reward_terms"] = terms
+        info, reward = self._float_info(
+            action,
+            time,
+            inter_event if effective else None,
+            error_norm,
+            error_v_norm,
+            threshold_scale,
+            v_before,
+            v_after,
+            cost,
+        )
         info["lost"] = lost
         info["state"] = np.array(x)
         info["disturbance"] = np.array(disturbance, dtype=float)
-        reward = terms["update"] + terms["state"] + terms["failure"]
         return observation, reward, False, steps >= self.max_steps, info
 
     def _outputs(
