@@ -137,23 +137,30 @@ def _certificate_floats(
 ) -> tuple[float, float, float, float]:
     """``V``, ``V_hold``, ``V_update``, ``V_cont`` of one state on Python floats: the generated
     kernels' float forms, which give the array path's values bit for bit (a batch of one)."""
-    kernels, n = plant.kernels, plant.n
-    substep, closed_loop, lyapunov = (
-        kernels.substep.scalar_fn,
-        kernels.closed_loop_substep.scalar_fn,
-        kernels.lyapunov.scalar_fn,
-    )
-    h = dt / substeps
+    control, lyapunov = plant.kernels.control.scalar_fn, plant.kernels.lyapunov.scalar_fn
     with np.errstate(all="ignore"):
-        held_u, update_u = kernels.control.scalar_fn(*x_held), kernels.control.scalar_fn(*x)
-        hold: Sequence[float] = x
-        update: Sequence[float] = x
-        cont: Sequence[float] = x
-        for _ in range(substeps):
-            hold = substep(*hold, *held_u, h)[:n]
-            update = substep(*update, *update_u, h)[:n]
-            cont = closed_loop(*cont, h)[:n]
-        return lyapunov(*x)[0], lyapunov(*hold)[0], lyapunov(*update)[0], lyapunov(*cont)[0]
+        return (
+            float(lyapunov(*x)[0]),
+            _v_held_floats(plant, x, control(*x_held), dt, substeps),
+            _v_held_floats(plant, x, control(*x), dt, substeps),
+            _v_closed_loop_floats(plant, x, dt, substeps),
+        )
+
+
+def _v_held_floats(plant: Plant, x: Sequence[float], u: Sequence[float], dt: float, substeps: int) -> float:
+    """``V`` after one check period of ``substeps`` RK4 steps with ``u`` held, on Python floats."""
+    substep, n, h = plant.kernels.substep.scalar_fn, plant.n, dt / substeps
+    for _ in range(substeps):
+        x = substep(*x, *u, h)[:n]
+    return float(plant.kernels.lyapunov.scalar_fn(*x)[0])
+
+
+def _v_closed_loop_floats(plant: Plant, x: Sequence[float], dt: float, substeps: int) -> float:
+    """``V`` after one check period of the continuous controller's closed loop, on Python floats."""
+    step, n, h = plant.kernels.closed_loop_substep.scalar_fn, plant.n, dt / substeps
+    for _ in range(substeps):
+        x = step(*x, h)[:n]
+    return float(plant.kernels.lyapunov.scalar_fn(*x)[0])
 
 
 def _certificate_dict(
@@ -370,16 +377,11 @@ class Shield(TriggeringRule):
         return np.array([1 if forced else action], dtype=np.int64), masks
 
     def _hold_and_update_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``hold_ok`` (with the margin) and ``update_ok`` where holding fails (True elsewhere)."""
+        """``hold_ok`` (with the margin) and ``update_ok`` where holding fails (True elsewhere), on
+        arrays (one state goes through :meth:`_decide_one` first, on floats)."""
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
         x = np.atleast_2d(np.asarray(x, dtype=float))
         x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
-        if x.shape[0] == 1 and x_held.shape[0] == 1:
-            try:
-                hold, update = self._hold_and_update_ok_floats(x[0].tolist(), x_held[0].tolist())
-                return np.array([hold]), np.array([update])
-            except (ArithmeticError, ValueError, TypeError):
-                pass  # e.g. a division by zero on floats: the arrays give inf / nan, as for any batch
         with np.errstate(all="ignore"):
             v_now = _lyapunov(plant, x)
             v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
@@ -400,31 +402,20 @@ class Shield(TriggeringRule):
     def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, bool]:
         """:meth:`_hold_and_update_ok` of one state on Python floats (the generated kernels' float
         forms, bit for bit the array path)."""
-        kernels, n = self.plant.kernels, self.plant.n
-        substep, lyapunov = kernels.substep.scalar_fn, kernels.lyapunov.scalar_fn
-        h = self.dt / self.substeps
-
-        def held_for(u: Sequence[float]) -> float:
-            state: Sequence[float] = x
-            for _ in range(self.substeps):
-                state = substep(*state, *u, h)[:n]
-            return float(lyapunov(*state)[0])
-
+        plant, dt, substeps = self.plant, self.dt, self.substeps
+        control = plant.kernels.control.scalar_fn
         with np.errstate(all="ignore"):
-            v_now = float(lyapunov(*x)[0])
-            v_hold = held_for(kernels.control.scalar_fn(*x_held))
+            v_now = float(plant.kernels.lyapunov.scalar_fn(*x)[0])
+            v_hold = _v_held_floats(plant, x, control(*x_held), dt, substeps)
             target = v_now
             if self.rho != 0.0:
-                cont: Sequence[float] = x
-                for _ in range(self.substeps):
-                    cont = kernels.closed_loop_substep.scalar_fn(*cont, h)[:n]
-                target = v_now - self.rho * (v_now - float(lyapunov(*cont)[0]))
+                target = v_now - self.rho * (v_now - _v_closed_loop_floats(plant, x, dt, substeps))
             hold_ok = math.isfinite(v_hold) and v_hold <= target
             if self.margin:
                 hold_ok = hold_ok and v_hold <= target - self.margin * abs(v_now)
             update_ok = True
             if not hold_ok:
-                v_update = held_for(kernels.control.scalar_fn(*x))
+                v_update = _v_held_floats(plant, x, control(*x), dt, substeps)
                 update_ok = math.isfinite(v_update) and v_update <= target
         return bool(hold_ok), bool(update_ok)
 
