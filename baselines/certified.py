@@ -62,7 +62,34 @@ __all__ = [
 ]
 
 CHECK_INSTANTS = "check_instants"
+PENDING_ROWS = 8192
+"""States a :class:`Shield` keeps before counting their unavoidable breaches (see :attr:`Shield.unavoidable`)."""
 """The ``monitoring`` of rules that decide only at check instants (refused by continuous monitoring)."""
+
+
+class _Pending:
+    """Rows of floats kept for later, one at a time (lists) or in batches (arrays)."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+        self.arrays: list[np.ndarray] = []
+        self.count = 0
+
+    def add(self, rows: np.ndarray | list[float]) -> None:
+        if isinstance(rows, list):
+            self.rows.append(rows)
+            self.count += 1
+        else:
+            self.arrays.append(rows)
+            self.count += rows.shape[0]
+
+    def take(self) -> np.ndarray | None:
+        """Every row kept, ``(count, k)``, or None; empties the store."""
+        parts = list(self.arrays)
+        if self.rows:
+            parts.append(np.array(self.rows, dtype=float))
+        self.rows, self.arrays, self.count = [], [], 0
+        return np.concatenate(parts) if parts else None
 
 
 class ShieldError(ValueError):
@@ -277,6 +304,7 @@ class Shield(TriggeringRule):
         if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) or margin < 0:
             raise ShieldError(f"margin must be a non-negative number, got {margin!r}")
         self.margin = float(margin)
+        self._floats_use_numpy = plant.kernels.numpy_on_floats  # numpy's errors are then to be ignored
         self.reset_counters()
 
     # -- counters ------------------------------------------------------------------------------
@@ -285,7 +313,47 @@ class Shield(TriggeringRule):
         self.checks = 0
         self.policy_updates = 0
         self.forced = 0
-        self.unavoidable = 0
+        self._unavoidable = 0
+        self._pending_full = _Pending()  # states whose hold_ok and update_ok are both still to be predicted
+        self._pending_update = _Pending()  # states whose holding breaks the certificate, with their targets
+
+    @property
+    def unavoidable(self) -> int:
+        """Check instants where holding and updating both break the certificate (whatever the policy chose).
+
+        :meth:`predict` decides without knowing ``update_ok`` where the decision does not need it (the
+        policy updates, or holding breaks the certificate with ``on_unavoidable="update"``): those
+        states are kept and their certificate evaluated here, batched, when the count is read (or
+        when :data:`PENDING_ROWS` of them are waiting): the same count as deciding eagerly."""
+        if self._pending_count:
+            self._flush_pending()
+        return self._unavoidable
+
+    @unavoidable.setter
+    def unavoidable(self, value: int) -> None:
+        self._pending_full, self._pending_update = _Pending(), _Pending()
+        self._unavoidable = int(value)
+
+    @property
+    def _pending_count(self) -> int:
+        return self._pending_full.count + self._pending_update.count
+
+    def _defer(self, pending: _Pending, rows: np.ndarray | list[float]) -> None:
+        """Keep ``rows`` (``[x, x_held]`` or ``[x, target]``: one state as floats or a ``(B, k)`` array)
+        to count their unavoidable breaches later (:attr:`unavoidable`)."""
+        pending.add(rows)
+        if self._pending_count >= PENDING_ROWS:
+            self._flush_pending()
+
+    def _flush_pending(self) -> None:
+        n, full, update = self.plant.n, self._pending_full.take(), self._pending_update.take()
+        if full is not None:
+            hold_ok, update_ok = self._hold_and_update_ok(full[:, :n], full[:, n:])
+            self._unavoidable += int(np.count_nonzero(~hold_ok & ~update_ok))
+        if update is not None:
+            with np.errstate(all="ignore"):
+                update_ok = self._update_ok(np.ascontiguousarray(update[:, :n]), update[:, n])
+            self._unavoidable += int(np.count_nonzero(~update_ok))
 
     @property
     def counters(self) -> dict[str, int]:
@@ -376,48 +444,139 @@ class Shield(TriggeringRule):
         }
         return np.array([1 if forced else action], dtype=np.int64), masks
 
+    def _hold_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``hold_ok`` (with the margin) and the target, on arrays ``(B, n)``; call with errors ignored."""
+        plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
+        v_now = _lyapunov(plant, x)
+        v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
+        target = v_now
+        if rho != 0.0:
+            target = v_now - rho * (v_now - _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps)))
+        hold_ok = np.isfinite(v_hold) & (v_hold <= target)
+        if self.margin:
+            hold_ok &= v_hold <= target - self.margin * np.abs(v_now)
+        return hold_ok, target
+
+    def _update_ok(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """``update_ok`` of states ``x`` against their targets, on arrays; call with errors ignored."""
+        plant = self.plant
+        v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), self.dt, self.substeps))
+        return np.isfinite(v_update) & (v_update <= target)
+
     def _hold_and_update_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and ``update_ok`` where holding fails (True elsewhere), on
         arrays (one state goes through :meth:`_decide_one` first, on floats)."""
-        plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
         x = np.atleast_2d(np.asarray(x, dtype=float))
         x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
         with np.errstate(all="ignore"):
-            v_now = _lyapunov(plant, x)
-            v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
-            target = v_now
-            if rho != 0.0:
-                target = v_now - rho * (v_now - _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps)))
-            hold_ok = np.isfinite(v_hold) & (v_hold <= target)
-            if self.margin:
-                hold_ok &= v_hold <= target - self.margin * np.abs(v_now)
+            hold_ok, target = self._hold_ok(x, x_held)
             update_ok = np.ones_like(hold_ok)
             rows = np.flatnonzero(~hold_ok)
             if rows.size:
-                xs = x[rows]
-                v_update = _lyapunov(plant, predict_held(plant, xs, plant.control(xs), dt, substeps))
-                update_ok[rows] = np.isfinite(v_update) & (v_update <= target[rows])
+                update_ok[rows] = self._update_ok(x[rows], target[rows])
         return hold_ok, update_ok
 
-    def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, bool]:
-        """:meth:`_hold_and_update_ok` of one state on Python floats (the generated kernels' float
-        forms, bit for bit the array path)."""
+    def _hold_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, float]:
+        """:meth:`_hold_ok` of one state on Python floats (the generated kernels' float forms, bit
+        for bit the array path); call with numpy's errors ignored where the kernels use numpy."""
         plant, dt, substeps = self.plant, self.dt, self.substeps
-        control = plant.kernels.control.scalar_fn
+        v_now = float(plant.kernels.lyapunov.scalar_fn(*x)[0])
+        v_hold = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x_held), dt, substeps)
+        target = v_now
+        if self.rho != 0.0:
+            target = v_now - self.rho * (v_now - _v_closed_loop_floats(plant, x, dt, substeps))
+        hold_ok = math.isfinite(v_hold) and v_hold <= target
+        if self.margin:
+            hold_ok = hold_ok and v_hold <= target - self.margin * abs(v_now)
+        return bool(hold_ok), target
+
+    def _update_ok_floats(self, x: list[float], target: float) -> bool:
+        plant = self.plant
+        v_update = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x), self.dt, self.substeps)
+        return math.isfinite(v_update) and v_update <= target
+
+    def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, bool]:
+        """:meth:`_hold_and_update_ok` of one state on Python floats."""
         with np.errstate(all="ignore"):
-            v_now = float(plant.kernels.lyapunov.scalar_fn(*x)[0])
-            v_hold = _v_held_floats(plant, x, control(*x_held), dt, substeps)
-            target = v_now
-            if self.rho != 0.0:
-                target = v_now - self.rho * (v_now - _v_closed_loop_floats(plant, x, dt, substeps))
-            hold_ok = math.isfinite(v_hold) and v_hold <= target
-            if self.margin:
-                hold_ok = hold_ok and v_hold <= target - self.margin * abs(v_now)
-            update_ok = True
-            if not hold_ok:
-                v_update = _v_held_floats(plant, x, control(*x), dt, substeps)
-                update_ok = math.isfinite(v_update) and v_update <= target
-        return bool(hold_ok), bool(update_ok)
+            hold_ok, target = self._hold_ok_floats(x, x_held)
+            return hold_ok, True if hold_ok else self._update_ok_floats(x, target)
+
+    # -- the lazy decision of predict (unavoidable breaches counted later, see `unavoidable`) ------
+    def _act_one(self, x: list[float], x_held: list[float], action: int) -> int:
+        """The shielded action of one state on floats; only what the action needs is predicted now.
+
+        :raises ArithmeticError, ValueError, TypeError: where a float operation raises (the caller
+            decides on arrays instead; the counters are then untouched)."""
+        if action:  # the policy updates: the certificate matters only for the count of unavoidable breaches
+            self.checks += 1
+            self.policy_updates += 1
+            self._defer(self._pending_full, x + x_held)
+            return 1
+        if self._floats_use_numpy:
+            with np.errstate(all="ignore"):
+                hold_ok, target = self._hold_ok_floats(x, x_held)
+                update_ok = None if hold_ok or self.on_unavoidable == "update" else self._update_ok_floats(x, target)
+        else:
+            hold_ok, target = self._hold_ok_floats(x, x_held)
+            update_ok = None if hold_ok or self.on_unavoidable == "update" else self._update_ok_floats(x, target)
+        self.checks += 1
+        if hold_ok:
+            return 0
+        if update_ok is None:  # on_unavoidable == "update": update; whether it keeps the certificate is counted later
+            self.forced += 1
+            self._defer(self._pending_update, [*x, target])
+            return 1
+        if update_ok:
+            self.forced += 1
+            return 1
+        self._unavoidable += 1
+        return 0
+
+    def _act(self, x: np.ndarray, x_held: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        """:meth:`decide`'s actions (and counters) for arrays, predicting only what the actions need.
+
+        ``hold_ok`` of every state (cheaper than selecting the held ones, unless few hold; then the
+        others' certificate is counted later), ``update_ok`` now only where the action needs it
+        (``on_unavoidable="policy"``), else later (:attr:`unavoidable`)."""
+        proposed = proposed.astype(np.int64)
+        holding = proposed == 0
+        n_rows = proposed.size
+        n_holding = int(np.count_nonzero(holding))
+        actions = proposed.copy()
+        n_forced = n_unavoidable = 0
+        if n_holding:
+            with np.errstate(all="ignore"):
+                if 4 * n_holding >= n_rows:
+                    rows = None
+                    hold_ok, target = self._hold_ok(x, x_held)
+                    failing = np.flatnonzero(~hold_ok)
+                else:  # few hold: predict theirs now, count the others' later
+                    rows = np.flatnonzero(holding)
+                    xs = x[rows]
+                    hold_ok, target = self._hold_ok(xs, x_held[rows])
+                    failing = np.flatnonzero(~hold_ok)
+                    self._defer(self._pending_full, np.concatenate([x[~holding], x_held[~holding]], axis=1))
+                if failing.size:
+                    where = failing if rows is None else rows[failing]  # the rows of x
+                    if self.on_unavoidable == "update":
+                        n_forced = int(np.count_nonzero(holding[where]))
+                        actions[where] = np.where(holding[where], 1, actions[where])
+                        later = np.empty((where.size, x.shape[1] + 1))
+                        later[:, :-1], later[:, -1] = x[where], target[failing]
+                        self._defer(self._pending_update, later)
+                    else:
+                        update_ok = self._update_ok(x[where], target[failing])
+                        forced = holding[where] & update_ok
+                        actions[where[forced]] = 1
+                        n_forced = int(np.count_nonzero(forced))
+                        n_unavoidable = int(np.count_nonzero(~update_ok))
+        else:
+            self._defer(self._pending_full, np.concatenate([x, x_held], axis=1))
+        self.checks += int(n_rows)
+        self.policy_updates += int(n_rows - n_holding)
+        self.forced += n_forced
+        self._unavoidable += n_unavoidable
+        return actions
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         raise TypeError("a shield decides from the wrapped policy's actions; call predict()")
@@ -454,11 +613,15 @@ class Shield(TriggeringRule):
             values = batch[0].astype(np.float64).tolist()
             n = self.plant.n
             x = values[:n]
-            decided = self._decide_one(x, [xi + ei for xi, ei in zip(x, values[n : 2 * n])], proposed)
-            if decided is not None:
-                return decided[0][0], state
+            proposal = proposed[0]
+            action = int(proposal) if proposal == 0 or proposal == 1 else None
+            if action is not None:
+                try:
+                    return np.int64(self._act_one(x, [xi + ei for xi, ei in zip(x, values[n : 2 * n])], action)), state
+                except (ArithmeticError, ValueError, TypeError):
+                    pass  # decided on arrays below
         decoded = self.codec.decode(batch)
-        actions, _ = self.decide(decoded.state, decoded.held_state, proposed)
+        actions = self._act(decoded.state, decoded.held_state, proposed)
         return (actions[0] if single else actions), state
 
     def describe(self) -> dict[str, Any]:

@@ -317,3 +317,50 @@ def test_shield_certificate_of_one_state_on_floats_equals_the_batched_certificat
             one = certificate(plant, x[i], held[i], plant.task.dt, substeps, rho)
             for key, value in one.items():
                 assert value.shape == (1,) and value.tobytes() == batched[key][2 * i : 2 * i + 1].tobytes(), key
+
+
+# -- the shield's lazy decision (predict counts unavoidable breaches later, batched) ---------------
+@pytest.mark.parametrize("name", PLANTS)
+@pytest.mark.parametrize(("rho", "margin", "on_unavoidable"), [(0.0, 0.0, "update"), (0.3, 0.001, "policy")])
+@pytest.mark.parametrize("holding", [0.5, 0.1])  # the share of held proposals (few: only theirs predicted now)
+def test_shield_predict_acts_and_counts_as_the_eager_decision(name, rho, margin, on_unavoidable, holding, monkeypatch):
+    """``predict`` predicts only what its actions need and counts the unavoidable breaches later:
+    the same actions and, once read, the same counters as ``decide`` (which predicts eagerly), one
+    observation at a time (floats) and in batches, also across the pending store's flushes."""
+    import etc_gym.baselines.certified as certified
+    from etc_gym.baselines.certified import Shield
+
+    monkeypatch.setattr(certified, "PENDING_ROWS", 37)  # flush often
+    plant = _plant(name)
+    rng = np.random.default_rng(11)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(300, plant.n)) * scale * rng.choice([1.0, 4.0], size=(300, 1))  # far: unavoidable
+    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(300, 1))
+    obs = np.concatenate([x, x_held - x, np.zeros((300, 4))], axis=1).astype(np.float32)
+    decoded = EventTriggeredCore(plant).codec.decode(obs)
+    proposed = (rng.random(300) >= holding).astype(np.int64)
+
+    class Replay:
+        def __init__(self):
+            self.at = 0
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            k = np.asarray(observation).reshape(-1, obs.shape[1]).shape[0]
+            out = proposed[self.at : self.at + k]
+            self.at += k
+            return (out if np.ndim(observation) == 2 else int(out[0])), state
+
+    settings = dict(rho=rho, margin=margin, on_unavoidable=on_unavoidable)
+    eager = Shield(Replay(), plant, **settings)
+    expected, masks = eager.decide(decoded.state, decoded.held_state, proposed)
+    assert np.count_nonzero(~masks["hold_ok"]) > 0
+    assert name == "example1" or np.count_nonzero(masks["unavoidable"]) > 0  # (Example 1: updating always helps)
+    single = Shield(Replay(), plant, **settings)
+    assert [int(single.predict(o)[0]) for o in obs] == expected.tolist()
+    batched = Shield(Replay(), plant, **settings)
+    actions = np.concatenate([batched.predict(obs[i : i + 50])[0] for i in range(0, 300, 50)])
+    assert actions.tolist() == expected.tolist()
+    for shield in (single, batched):
+        assert shield.counters == eager.counters
+    single.reset_counters()
+    assert single.counters == {"checks": 0, "policy_updates": 0, "forced": 0, "unavoidable": 0}
