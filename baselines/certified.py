@@ -610,18 +610,20 @@ class Shield(TriggeringRule):
         if proposed.shape != (batch.shape[0],):
             raise ShieldError(f"the wrapped policy returned {proposed.shape} actions for {batch.shape[0]} observations")
         if single:  # one observation: decoded on Python floats (the same float64 sums as decode)
-            values = batch[0].astype(np.float64).tolist()
+            values = (obs if obs.dtype.kind == "f" else obs.astype(np.float64)).tolist()  # exact either way
             n = self.plant.n
             x = values[:n]
-            proposal = proposed[0]
+            proposal = proposed.item()
             action = int(proposal) if proposal == 0 or proposal == 1 else None
             if action is not None:
                 try:
                     return np.int64(self._act_one(x, [xi + ei for xi, ei in zip(x, values[n : 2 * n])], action)), state
                 except (ArithmeticError, ValueError, TypeError):
                     pass  # decided on arrays below
-        decoded = self.codec.decode(batch)
-        actions = self._act(decoded.state, decoded.held_state, proposed)
+        # The codec's decode (x, x + e in float64), as rows (n, B): the kernels read the columns of x.
+        rows = np.ascontiguousarray(batch.T, dtype=np.float64)
+        n = self.plant.n
+        actions = self._act(rows[:n].T, (rows[:n] + rows[n : 2 * n]).T, proposed)
         return (actions[0] if single else actions), state
 
     def describe(self) -> dict[str, Any]:

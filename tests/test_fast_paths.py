@@ -364,3 +364,4 @@ def test_shield_predict_acts_and_counts_as_the_eager_decision(name, rho, margin,
         assert shield.counters == eager.counters
     single.reset_counters()
     assert single.counters == {"checks": 0, "policy_updates": 0, "forced": 0, "unavoidable": 0}
+
