@@ -99,8 +99,8 @@ class ShieldError(ValueError):
 # -- nominal-model predictions, batched over (B, n) ------------------------------------------------
 def predict_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int = 1) -> np.ndarray:
     """``x(t + dt)`` with ``u`` held: ``substeps`` steps of :attr:`PlantKernels.substep` (the
-    environment's own step), ``(B, n)``; no domain check."""
-    kernel, n = plant.kernels.substep, plant.n
+    environment's own step; its new state alone, :attr:`PlantKernels.rk4`), ``(B, n)``; no domain check."""
+    kernel, n = plant.kernels.rk4, plant.n  # substep's new state alone (no domain check, no cost)
     h = dt / substeps
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -112,8 +112,9 @@ def predict_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps
 
 def predict_closed_loop(plant: Plant, x: np.ndarray, dt: float, substeps: int = 1) -> np.ndarray:
     """``x_cont(t + dt)`` of the continuous controller: ``substeps`` steps of
-    :attr:`PlantKernels.closed_loop_substep` (RK4 on ``f(x, K(x))``), ``(B, n)``; no domain check."""
-    kernel, n = plant.kernels.closed_loop_substep, plant.n
+    :attr:`PlantKernels.closed_loop_substep` (RK4 on ``f(x, K(x))``; its new state alone,
+    :attr:`PlantKernels.closed_loop_rk4`), ``(B, n)``; no domain check."""
+    kernel, n = plant.kernels.closed_loop_rk4, plant.n
     h = dt / substeps
     x = np.asarray(x, dtype=float)
     with np.errstate(all="ignore"):
@@ -176,17 +177,17 @@ def _certificate_floats(
 
 def _v_held_floats(plant: Plant, x: Sequence[float], u: Sequence[float], dt: float, substeps: int) -> float:
     """``V`` after one check period of ``substeps`` RK4 steps with ``u`` held, on Python floats."""
-    substep, n, h = plant.kernels.substep.scalar_fn, plant.n, dt / substeps
+    rk4, h = plant.kernels.rk4.scalar_fn, dt / substeps
     for _ in range(substeps):
-        x = substep(*x, *u, h)[:n]
+        x = rk4(*x, *u, h)
     return float(plant.kernels.lyapunov.scalar_fn(*x)[0])
 
 
 def _v_closed_loop_floats(plant: Plant, x: Sequence[float], dt: float, substeps: int) -> float:
     """``V`` after one check period of the continuous controller's closed loop, on Python floats."""
-    step, n, h = plant.kernels.closed_loop_substep.scalar_fn, plant.n, dt / substeps
+    step, h = plant.kernels.closed_loop_rk4.scalar_fn, dt / substeps
     for _ in range(substeps):
-        x = step(*x, h)[:n]
+        x = step(*x, h)
     return float(plant.kernels.lyapunov.scalar_fn(*x)[0])
 
 

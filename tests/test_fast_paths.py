@@ -365,3 +365,34 @@ def test_shield_predict_acts_and_counts_as_the_eager_decision(name, rho, margin,
     single.reset_counters()
     assert single.counters == {"checks": 0, "policy_updates": 0, "forced": 0, "unavoidable": 0}
 
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_rk4_kernels_give_the_substeps_new_states(name):
+    """The shield's prediction kernels (no domain check, no cost) give the env's RK4 states bit for
+    bit, on arrays and on floats, also outside the domain and for non-finite states."""
+    plant = _plant(name)
+    kernels = plant.kernels
+    rng = np.random.default_rng(12)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(64, plant.n)) * scale * rng.choice([0.5, 1.0, 30.0], size=(64, 1))
+    x[0] = np.nan
+    u = np.asarray(kernels.control.rows((x,))).T * rng.choice([1.0, 3.0], size=(64, 1))
+    n = plant.n
+    with np.errstate(all="ignore"):
+        for h in (plant.task.dt, plant.task.dt / 3, 0.1):
+            pairs = [
+                (kernels.rk4.rows((x, u), (h,)), kernels.substep.rows((x, u), (h,))[:n]),
+                (kernels.closed_loop_rk4.rows((x,), (h,)), kernels.closed_loop_substep.rows((x,), (h,))[:n]),
+            ]
+            for got, want in pairs:
+                assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
+            for i in range(1, 64, 9):
+                row, inputs = x[i].tolist(), u[i].tolist()
+                try:
+                    want = kernels.substep.scalar_fn(*row, *inputs, h)[:n]
+                except ArithmeticError:
+                    continue
+                assert repr(kernels.rk4.scalar_fn(*row, *inputs, h)) == repr(tuple(want))
+                assert repr(kernels.closed_loop_rk4.scalar_fn(*row, h)) == repr(
+                    tuple(kernels.closed_loop_substep.scalar_fn(*row, h)[:n])
+                )

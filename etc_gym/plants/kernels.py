@@ -27,6 +27,9 @@ class PlantKernels:
     * ``closed_loop_substep(x, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4
       step of the continuous controller's closed loop ``x' = f(x, K(x))`` (``K`` recomputed at
       every stage), generated from the same expressions as ``_substep``;
+    * ``rk4(x, u, h) -> x_new`` and ``closed_loop_rk4(x, h) -> x_new``: the new states of ``substep``
+      and ``closed_loop_substep`` alone (the same generated lines, without the domain check and the
+      cost), for predictions (the shield);
     * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
     """
 
@@ -101,8 +104,7 @@ class PlantKernels:
             shifted = ", ".join(f"{x} + {scale}*k{prev}_{i}" for i, x in enumerate(xs))
             return f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({shifted}, {', '.join(us)})\n"
 
-        src.raw(
-            f"def _substep({args}, h):\n"
+        held_stages = (
             "    hh = 0.5*h\n"
             f"    {', '.join(f'k1_{i}' for i in range(n))}, = _f({args})\n"
             + stage(2, "hh", 1)
@@ -110,10 +112,15 @@ class PlantKernels:
             + stage(4, "h", 3)
             + "    h6 = h/6.0\n"
             + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
-            + f"    ok, = _inside({', '.join(f'n{i}' for i in range(n))})\n"
-            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
-            + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
         )
+        new_states = ", ".join(f"n{i}" for i in range(n))
+        check_and_cost = (
+            f"    ok, = _inside({new_states})\n"
+            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
+            + f"    return ({new_states}, ok, inc)"
+        )
+        src.raw(f"def _substep({args}, h):\n" + held_stages + check_and_cost)
+        src.raw(f"def _rk4({args}, h):\n" + held_stages + f"    return ({new_states},)")
 
         def closed_loop_stage(j: int, base: list[str]) -> str:
             return (
@@ -130,8 +137,7 @@ class PlantKernels:
         a1, s1 = shifted("hh", 1)
         a2, s2 = shifted("hh", 2)
         a3, s3 = shifted("h", 3)
-        src.raw(
-            f"def _closed_loop_substep({', '.join(xs)}, h):\n"
+        closed_loop_stages = (
             "    hh = 0.5*h\n"
             + closed_loop_stage(1, xs)
             + s1
@@ -142,10 +148,9 @@ class PlantKernels:
             + closed_loop_stage(4, a3)
             + "    h6 = h/6.0\n"
             + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
-            + f"    ok, = _inside({', '.join(f'n{i}' for i in range(n))})\n"
-            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
-            + f"    return ({', '.join(f'n{i}' for i in range(n))}, ok, inc)"
         )
+        src.raw(f"def _closed_loop_substep({', '.join(xs)}, h):\n" + closed_loop_stages + check_and_cost)
+        src.raw(f"def _closed_loop_rk4({', '.join(xs)}, h):\n" + closed_loop_stages + f"    return ({new_states},)")
         es = [f"e{i}" for i in range(n)]
         src.raw(
             f"def _diagnostics({', '.join(xs + zs)}):\n"
@@ -167,6 +172,8 @@ class PlantKernels:
         self.inside = self._kernel("_inside", 1)
         self.substep = self._kernel("_substep", n + 2)
         self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
+        self.rk4 = self._kernel("_rk4", n)
+        self.closed_loop_rk4 = self._kernel("_closed_loop_rk4", n)
         self.diagnostics = self._kernel("_diagnostics", 5)
         self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
 
