@@ -448,8 +448,11 @@ class Shield(TriggeringRule):
     def _hold_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and the target, on arrays ``(B, n)``; call with errors ignored."""
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
-        v_now = _lyapunov(plant, x)
-        v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
+        if substeps == 1:  # V now and after holding, in one generated function (the same values)
+            v_now, v_hold = plant.kernels.lyapunov_now_and_held.rows((x, x_held), (dt,))
+        else:
+            v_now = _lyapunov(plant, x)
+            v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
         target = v_now
         if rho != 0.0:
             target = v_now - rho * (v_now - _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps)))
@@ -461,7 +464,10 @@ class Shield(TriggeringRule):
     def _update_ok(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """``update_ok`` of states ``x`` against their targets, on arrays; call with errors ignored."""
         plant = self.plant
-        v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), self.dt, self.substeps))
+        if self.substeps == 1:
+            v_update = plant.kernels.lyapunov_updated.rows((x,), (self.dt,))[0]
+        else:
+            v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), self.dt, self.substeps))
         return np.isfinite(v_update) & (v_update <= target)
 
     def _hold_and_update_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -481,8 +487,12 @@ class Shield(TriggeringRule):
         """:meth:`_hold_ok` of one state on Python floats (the generated kernels' float forms, bit
         for bit the array path); call with numpy's errors ignored where the kernels use numpy."""
         plant, dt, substeps = self.plant, self.dt, self.substeps
-        v_now = float(plant.kernels.lyapunov.scalar_fn(*x)[0])
-        v_hold = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x_held), dt, substeps)
+        if substeps == 1:
+            v_now, v_hold = plant.kernels.lyapunov_now_and_held.scalar_fn(*x, *x_held, dt)
+        else:
+            v_now = plant.kernels.lyapunov.scalar_fn(*x)[0]
+            v_hold = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x_held), dt, substeps)
+        v_now, v_hold = float(v_now), float(v_hold)
         target = v_now
         if self.rho != 0.0:
             target = v_now - self.rho * (v_now - _v_closed_loop_floats(plant, x, dt, substeps))
@@ -493,7 +503,10 @@ class Shield(TriggeringRule):
 
     def _update_ok_floats(self, x: list[float], target: float) -> bool:
         plant = self.plant
-        v_update = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x), self.dt, self.substeps)
+        if self.substeps == 1:
+            v_update = float(plant.kernels.lyapunov_updated.scalar_fn(*x, self.dt)[0])
+        else:
+            v_update = _v_held_floats(plant, x, plant.kernels.control.scalar_fn(*x), self.dt, self.substeps)
         return math.isfinite(v_update) and v_update <= target
 
     def _hold_and_update_ok_floats(self, x: list[float], x_held: list[float]) -> tuple[bool, bool]:

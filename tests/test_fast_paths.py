@@ -396,3 +396,28 @@ def test_rk4_kernels_give_the_substeps_new_states(name):
                 assert repr(kernels.closed_loop_rk4.scalar_fn(*row, h)) == repr(
                     tuple(kernels.closed_loop_substep.scalar_fn(*row, h)[:n])
                 )
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_fused_lyapunov_predictions_equal_their_composition(name):
+    """``lyapunov_now_and_held`` / ``lyapunov_updated`` (the shield's one-step predictions in one
+    generated function) give V of the composed kernels bit for bit, on arrays and on floats."""
+    from etc_gym.baselines.certified import _lyapunov, predict_held
+
+    plant = _plant(name)
+    kernels = plant.kernels
+    rng = np.random.default_rng(13)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(64, plant.n)) * scale * rng.choice([0.5, 1.0, 30.0], size=(64, 1))
+    held = x * (1.0 + 0.3 * rng.standard_normal(x.shape))
+    h = plant.task.dt
+    with np.errstate(all="ignore"):
+        now, after = kernels.lyapunov_now_and_held.rows((x, held), (h,))
+        (updated,) = kernels.lyapunov_updated.rows((x,), (h,))
+        assert now.tobytes() == _lyapunov(plant, x).tobytes()
+        assert after.tobytes() == _lyapunov(plant, predict_held(plant, x, plant.control(held), h)).tobytes()
+        assert updated.tobytes() == _lyapunov(plant, predict_held(plant, x, plant.control(x), h)).tobytes()
+        for i in range(0, 64, 7):
+            one = kernels.lyapunov_now_and_held.scalar_fn(*x[i].tolist(), *held[i].tolist(), h)
+            assert repr(tuple(map(float, one))) == repr((float(now[i]), float(after[i])))
+            assert repr(float(kernels.lyapunov_updated.scalar_fn(*x[i].tolist(), h)[0])) == repr(float(updated[i]))

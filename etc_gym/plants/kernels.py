@@ -30,6 +30,8 @@ class PlantKernels:
     * ``rk4(x, u, h) -> x_new`` and ``closed_loop_rk4(x, h) -> x_new``: the new states of ``substep``
       and ``closed_loop_substep`` alone (the same generated lines, without the domain check and the
       cost), for predictions (the shield);
+    * ``lyapunov_now_and_held(x, z, h) -> (V(x), V(rk4(x, K(z), h)))`` and ``lyapunov_updated(x, h) ->
+      (V(rk4(x, K(x), h)),)``: the shield's one-step predictions, composed of the functions above;
     * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
     """
 
@@ -151,6 +153,19 @@ class PlantKernels:
         )
         src.raw(f"def _closed_loop_substep({', '.join(xs)}, h):\n" + closed_loop_stages + check_and_cost)
         src.raw(f"def _closed_loop_rk4({', '.join(xs)}, h):\n" + closed_loop_stages + f"    return ({new_states},)")
+        new_states_list = [f"n{i}" for i in range(n)]
+        src.raw(
+            f"def _lyapunov_now_and_held({', '.join(xs + zs)}, h):\n"
+            f"    {', '.join(us)}, = _control({', '.join(zs)})\n"
+            f"    {', '.join(new_states_list)}, = _rk4({args}, h)\n"
+            f"    return (_lyapunov({', '.join(xs)})[0], _lyapunov({new_states})[0])"
+        )
+        src.raw(
+            f"def _lyapunov_updated({', '.join(xs)}, h):\n"
+            f"    {', '.join(us)}, = _control({', '.join(xs)})\n"
+            f"    {', '.join(new_states_list)}, = _rk4({args}, h)\n"
+            f"    return (_lyapunov({new_states})[0],)"
+        )
         es = [f"e{i}" for i in range(n)]
         src.raw(
             f"def _diagnostics({', '.join(xs + zs)}):\n"
@@ -174,6 +189,8 @@ class PlantKernels:
         self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
         self.rk4 = self._kernel("_rk4", n)
         self.closed_loop_rk4 = self._kernel("_closed_loop_rk4", n)
+        self.lyapunov_now_and_held = self._kernel("_lyapunov_now_and_held", 2)
+        self.lyapunov_updated = self._kernel("_lyapunov_updated", 1)
         self.diagnostics = self._kernel("_diagnostics", 5)
         self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
 
