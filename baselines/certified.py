@@ -62,7 +62,7 @@ __all__ = [
 ]
 
 CHECK_INSTANTS = "check_instants"
-PENDING_ROWS = 8192
+PENDING_ROWS = 4096
 """States a :class:`Shield` keeps before counting their unavoidable breaches (see :attr:`Shield.unavoidable`)."""
 """The ``monitoring`` of rules that decide only at check instants (refused by continuous monitoring)."""
 
@@ -121,6 +121,20 @@ def predict_closed_loop(plant: Plant, x: np.ndarray, dt: float, substeps: int = 
         for _ in range(substeps):
             x = np.asarray(kernel.rows((x,), (h,))[:n], dtype=float).T.reshape(x.shape)
     return x
+
+
+def _lyapunov_now_and_held(plant: Plant, x: np.ndarray, x_held: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``V(x)`` and ``V`` after one RK4 step of ``dt`` with ``K(x_held)`` held, ``(B,)`` each: the
+    values of :attr:`PlantKernels.lyapunov_now_and_held`; a batch evaluates ``V`` once, on both
+    states side by side (fewer array operations; elementwise, so the same values)."""
+    kernels = plant.kernels
+    if x.shape[0] == 1:
+        return kernels.lyapunov_now_and_held.rows((x, x_held), (dt,))  # type: ignore[return-value]
+    columns = list(x.T)
+    new = kernels.rk4.array_fn(*columns, *kernels.control.array_fn(*x_held.T), dt)
+    (both,) = kernels.lyapunov.array_fn(*[np.concatenate((a, b)) for a, b in zip(columns, new)])
+    b = x.shape[0]
+    return both[:b], both[b:]
 
 
 def _lyapunov(plant: Plant, x: np.ndarray) -> np.ndarray:
@@ -349,11 +363,13 @@ class Shield(TriggeringRule):
     def _flush_pending(self) -> None:
         n, full, update = self.plant.n, self._pending_full.take(), self._pending_update.take()
         if full is not None:
-            hold_ok, update_ok = self._hold_and_update_ok(full[:, :n], full[:, n:])
+            rows = np.ascontiguousarray(full.T)  # the kernels read the columns of x: rows (k, B)
+            hold_ok, update_ok = self._hold_and_update_ok(rows[:n].T, rows[n:].T)
             self._unavoidable += int(np.count_nonzero(~hold_ok & ~update_ok))
         if update is not None:
+            rows = np.ascontiguousarray(update.T)
             with np.errstate(all="ignore"):
-                update_ok = self._update_ok(np.ascontiguousarray(update[:, :n]), update[:, n])
+                update_ok = self._update_ok(rows[:n].T, rows[n])
             self._unavoidable += int(np.count_nonzero(~update_ok))
 
     @property
@@ -448,8 +464,8 @@ class Shield(TriggeringRule):
     def _hold_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and the target, on arrays ``(B, n)``; call with errors ignored."""
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
-        if substeps == 1:  # V now and after holding, in one generated function (the same values)
-            v_now, v_hold = plant.kernels.lyapunov_now_and_held.rows((x, x_held), (dt,))
+        if substeps == 1:  # V now and after holding from the generated kernels (the same values)
+            v_now, v_hold = _lyapunov_now_and_held(plant, x, x_held, dt)
         else:
             v_now = _lyapunov(plant, x)
             v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
@@ -635,8 +651,8 @@ class Shield(TriggeringRule):
                 except (ArithmeticError, ValueError, TypeError):
                     pass  # decided on arrays below
         # The codec's decode (x, x + e in float64), as rows (n, B): the kernels read the columns of x.
-        rows = np.ascontiguousarray(batch.T, dtype=np.float64)
         n = self.plant.n
+        rows = np.ascontiguousarray(batch[:, : 2 * n].T, dtype=np.float64)
         actions = self._act(rows[:n].T, (rows[:n] + rows[n : 2 * n]).T, proposed)
         return (actions[0] if single else actions), state
 

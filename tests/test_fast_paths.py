@@ -402,7 +402,7 @@ def test_rk4_kernels_give_the_substeps_new_states(name):
 def test_fused_lyapunov_predictions_equal_their_composition(name):
     """``lyapunov_now_and_held`` / ``lyapunov_updated`` (the shield's one-step predictions in one
     generated function) give V of the composed kernels bit for bit, on arrays and on floats."""
-    from etc_gym.baselines.certified import _lyapunov, predict_held
+    from etc_gym.baselines.certified import _lyapunov, _lyapunov_now_and_held, predict_held
 
     plant = _plant(name)
     kernels = plant.kernels
@@ -415,6 +415,8 @@ def test_fused_lyapunov_predictions_equal_their_composition(name):
         now, after = kernels.lyapunov_now_and_held.rows((x, held), (h,))
         (updated,) = kernels.lyapunov_updated.rows((x,), (h,))
         assert now.tobytes() == _lyapunov(plant, x).tobytes()
+        side_by_side = _lyapunov_now_and_held(plant, x, held, h)  # the shield's batched form
+        assert side_by_side[0].tobytes() == now.tobytes() and side_by_side[1].tobytes() == after.tobytes()
         assert after.tobytes() == _lyapunov(plant, predict_held(plant, x, plant.control(held), h)).tobytes()
         assert updated.tobytes() == _lyapunov(plant, predict_held(plant, x, plant.control(x), h)).tobytes()
         for i in range(0, 64, 7):
