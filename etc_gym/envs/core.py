@@ -148,7 +148,15 @@ class BufferedDraws:
     def peek(self, count: int, offset: np.ndarray | None = None) -> np.ndarray:
         """The next ``count`` unused values of every row (after skipping ``offset`` of them), ``(B, count)``."""
         start = self.position if offset is None else self.position + offset
-        return np.take_along_axis(self.values, start[:, None] + np.arange(count), axis=1)
+        rows = start.shape[0]
+        first = int(start[0]) if rows else 0
+        if not np.count_nonzero(start != first):  # every row at the same place (the common case): a slice
+            return self.values[:, first : first + count].copy()
+        # values[i, start[i] + j], taken from the flat buffer (cheaper than take_along_axis)
+        index = start + np.arange(0, rows * self.width, self.width)
+        if count == 1:
+            return self.values.reshape(-1).take(index)[:, None]
+        return self.values.reshape(-1).take(index[:, None] + np.arange(count))
 
     def take(self, count: int, where: np.ndarray | None = None) -> np.ndarray:
         """Consume the next ``count`` values of every row (of the rows ``where``; all rows are returned)."""
@@ -301,7 +309,9 @@ def _update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
         if batch <= 8:  # a few values: checking them in Python is cheaper than array operations
             if all(a == 0 or a == 1 for a in actions.tolist()):
                 return actions != 0
-        elif not np.count_nonzero(actions.astype(np.uint64, copy=False) > 1):
+        elif not np.count_nonzero(
+            actions.view(np.uint64) > 1 if actions.dtype == np.int64 else actions.astype(np.uint64) > 1
+        ):
             return actions != 0
     return validate_actions(actions, batch).astype(bool)
 
@@ -515,7 +525,7 @@ class EventTriggeredCore:
         if sc.disturbance == "piecewise_constant":
             # Per episode: ``random() < switch`` (not at its first step), then, at the first step
             # or on a switch, ``uniform(-A, A, size=m)`` = ``-A + (A - -A) random()``, as numpy computes it.
-            switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)
+            switch = self._switch  # 1.0 - np.exp(-sc.disturbance_rate * self.dt)
             draws.ensure(1 + m)
             tested = ~first
             switched = first | (draws.peek(1)[:, 0] < switch)
@@ -567,14 +577,15 @@ class EventTriggeredCore:
                 control = np.asarray(kernels.control.rows((batch.state,))).T
             if n_update == n_batch:
                 inter_event = batch.time - batch.last_event_time
-                batch.held_state = batch.state.copy()
+                batch.held_state = batch.state.copy(order="K")
                 batch.held_input = control
                 batch.last_event_time = batch.time.copy()
             elif n_update:
-                column = update[:, None]
+                # Selected on the rows (n, B): the new arrays are transposes of rows, as the state
+                # is, so that the kernels read contiguous columns.
                 inter_event = np.where(update, batch.time - batch.last_event_time, np.nan)
-                batch.held_input = np.where(column, control, batch.held_input)
-                batch.held_state = np.where(column, batch.state, batch.held_state)
+                batch.held_input = np.where(update, control.T, batch.held_input.T).T
+                batch.held_state = np.where(update, batch.state.T, batch.held_state.T).T
                 batch.last_event_time = np.where(update, batch.time, batch.last_event_time)
             else:
                 inter_event = np.full(n_batch, np.nan)
@@ -587,7 +598,7 @@ class EventTriggeredCore:
             )
             batch.cache["lyapunov"] = (batch.state, v_after.copy())
             violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-            observation = self.codec.assemble(
+            observation = self.codec.assemble_unchecked(
                 batch.state,
                 batch.held_state,
                 batch.time - batch.last_event_time,
@@ -912,7 +923,7 @@ class EventTriggeredCore:
         """Rewards, episode ends and the info arrays of one step (shared by both step paths)."""
         cfg = self.config
         terminated = result.failed
-        if terminated.any():
+        if np.count_nonzero(terminated):
             # A diverging step may leave the observation box (or overflow float32): the failed
             # rows' observations are kept finite and in the space; info["failed"] says why.
             space = self.codec.space
@@ -959,12 +970,11 @@ class EventTriggeredCore:
                 # ``random() < p`` per episode that asked for an update
                 lost = update & (batch.streams.loss.take(1, update)[:, 0] < self.scenario.loss_probability)
             effective = update & ~lost
-            column = effective[:, None]
-            control = np.asarray(kernels.control.rows((batch.measured,))).T  # on the measured state
+            control = np.asarray(kernels.control.rows((batch.measured,)))  # on the measured state, (m, B)
             old_input = batch.held_input
-            new_input = np.where(column, control, old_input)
+            new_input = np.where(effective, control, old_input.T).T  # selected on rows, as in step
             inter_event = np.where(effective, batch.time - batch.last_event_time, np.nan)
-            batch.held_state = np.where(column, batch.measured, batch.held_state)
+            batch.held_state = np.where(effective, batch.measured.T, batch.held_state.T).T
             batch.last_event_time = np.where(effective, batch.time, batch.last_event_time)
             batch.held_input = new_input
             result = self._integrate_delayed(batch.state, old_input + disturbance, new_input + disturbance)
@@ -981,7 +991,7 @@ class EventTriggeredCore:
                 obs_error_v, obs_scale, obs_yw = error_v_norm, threshold_scale, yw_norm
             batch.cache["lyapunov"] = (batch.state, np.array(v_after, dtype=float))
             violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-            observation = self.codec.assemble(
+            observation = self.codec.assemble_unchecked(
                 batch.measured, batch.held_state, batch.time - batch.last_event_time, obs_error_v, obs_scale, obs_yw
             )
         extra = {"lost": lost, "state": batch.state.copy(), "disturbance": disturbance.copy()}

@@ -101,7 +101,7 @@ def integrate_held_unchecked(plant: Plant, x: np.ndarray, u: np.ndarray, dt: flo
         x_new = np.asarray(out[:n]).T
         inside = np.asarray(out[n], dtype=bool)
         increment = out[n + 1]  # h/2 (|x|^2 + |x_new|^2): the trapezoidal rule on this substep
-        if alive is None and inside.all():
+        if alive is None and np.count_nonzero(inside) == inside.shape[0]:
             x = x_new
             cost = increment if cost is None else cost + increment
             continue

@@ -96,6 +96,19 @@ class ObservationCodec:
         The step of :class:`~etc_gym.envs.core.EventTriggeredCore` computes the norms once (for the
         info too) and builds the observation here; :meth:`encode` does both.
         """
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.assemble_unchecked(state, held_state, time_since_update, error_v_norm, threshold_scale, yw_norm)
+
+    def assemble_unchecked(
+        self,
+        state: np.ndarray,
+        held_state: np.ndarray,
+        time_since_update: np.ndarray,
+        error_v_norm: np.ndarray,
+        threshold_scale: np.ndarray,
+        yw_norm: np.ndarray,
+    ) -> np.ndarray:
+        """:meth:`assemble`, to be called with numpy's floating-point errors ignored (the step's hot path)."""
         n = self.n
         # Rows of one float64 block, written contiguously, then one transposing cast to float32.
         block = np.empty((self.dim, state.shape[0]))
@@ -107,8 +120,7 @@ class ObservationCodec:
         block[2 * n + 3] = yw_norm
         logs = block[2 * n + 1 :]
         logs += LOG_FLOOR
-        with np.errstate(divide="ignore", invalid="ignore"):
-            np.log10(logs, out=logs)
+        np.log10(logs, out=logs)
         np.maximum(logs, _LOG_LOW, out=logs)
         np.minimum(logs, _LOG_HIGH, out=logs)
         return np.ascontiguousarray(block.T, dtype=np.float32)
