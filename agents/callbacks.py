@@ -83,14 +83,15 @@ class EvaluationCallback(BaseCallback):
     The trigger is the deterministic policy behind the current observation statistics, run by
     :func:`etc_gym.evaluation.evaluate` at the plant's default check period and horizon (the
     same metrics as the analytic baselines).  The best trigger has the fewest failures, then the
-    highest score ``-(update_cost * updates + state_cost * J + failure_penalty * failure rate)``
-    per episode; it is saved atomically to ``best_path``.
+    highest score ``-(update_cost * updates + state_cost * J + failure_penalty * failure rate +
+    error_cost * hold error)`` per episode (the reward's weights; the last term only where the
+    training reward prices the holding error); it is saved atomically to ``best_path``.
 
     :param state: the shared run state (the curve is appended to it).
     :param plant: the plant.
     :param initial_states: validation initial states ``(N, n)``.
     :param eval_freq: environment steps between evaluations.
-    :param weights: ``update_cost``, ``state_cost``, ``failure_penalty`` of the score.
+    :param weights: ``update_cost``, ``state_cost``, ``failure_penalty`` (and optionally ``error_cost``) of the score.
     :param best_path: file of the best trigger.
     :param curve_path: CSV of the learning curve (rewritten after every evaluation).
     :param metadata: stored in the saved trigger's ``trigger.json``.
@@ -152,6 +153,7 @@ class EvaluationCallback(BaseCallback):
             w["update_cost"] * agg["updates_mean"]
             + w["state_cost"] * agg["cost_mean"]
             + w["failure_penalty"] * agg["failure_rate"]
+            + (w["error_cost"] * agg["hold_error_mean"] if w.get("error_cost") else 0.0)
         )
         returns = [info["r"] for info in self.model.ep_info_buffer] if self.model.ep_info_buffer else []
         elapsed = self.seconds_before + (time.perf_counter() - self.session_start)

@@ -144,6 +144,7 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
         "update_cost": hp.update_cost,
         "state_cost": defaults.state_cost,
         "failure_penalty": defaults.failure_penalty,
+        "error_cost": defaults.error_cost,
     }
 
 

@@ -8,9 +8,10 @@ a random magnitude, :mod:`etc_gym.agents.scenario_mixture`), for each ``--seeds`
 the nominal validation states, the same selection for both).  Scenarios: the named scenarios of
 :mod:`etc_gym.envs.scenario` (nominal, disturbed, noisy, mismatched where the plant has parameters,
 delayed, lossy), plus ``mismatched_half`` (every parameter +5 %) for a plant whose named mismatched
-model the environment refuses (the MIP at +10 %: its row says so).  Starts: the plant's reference
-set (the paper's starts) at its check period and horizon; one scenario seed for every trigger (the
-same disturbance realisation).
+model the environment refuses (the MIP at +10 %: its row says so).  Starts (``--starts``, default
+10): the plant's reference set (the paper's starts), then held-out draws from the training
+distribution (the test stream, never used in training or model selection), at the plant's check
+period and horizon; one scenario seed for every trigger (the same disturbance realisations).
 
 Statistics: per family and scenario, means with 95 % bootstrap intervals over the episodes (the
 starts; for PPO the starts of every seed, pooled), and the degradation, ``mean(scenario) /
@@ -22,8 +23,8 @@ nominal runs from ``DIR/<plant>/unshielded_seed<s>``, read only), one with only 
 resumed; each (plant, trigger, seed, scenario) result is a JSON file written atomically, reused
 when present.  One training at a time (``--train-only`` trains the missing runs, nothing else).
 
-    python benchmarks/robustness.py --plants example1 example2 mip --seeds 0 1 \\
-        --nominal-from /work/main/runs/benchmark_certified_ppo
+    python benchmarks/robustness.py --plants example1 example2 mip --seeds 0 1 2 3 4 \\
+        --nominal-from runs/benchmark_certified_ppo
 
 Writes ``<out>/<plant>/results/*.json``, ``<out>/<plant>/table.md``, ``<out>/robustness.md``,
 ``<out>/robustness.json`` and ``<out>/robustness.png``.
@@ -58,7 +59,7 @@ HALF_MISMATCH = "mismatched_half"
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--plants", nargs="+", default=["example1", "example2", "mip"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="PPO training seeds")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="PPO training seeds")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenarios' draws and the bootstrap")
     parser.add_argument("--timesteps", type=int, default=None, help="training steps (hyperparameter files if omitted)")
     parser.add_argument("--out", default="runs/robustness")
@@ -70,6 +71,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--train-only", action="store_true", help="train the missing runs, evaluate nothing")
     parser.add_argument("--eval-only", action="store_true", help="evaluate what is trained, train nothing")
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), help="trigger families to evaluate")
+    parser.add_argument(
+        "--variants", nargs="+", choices=["nominal", "robust"], default=["nominal", "robust"], help="PPO runs to train"
+    )
+    parser.add_argument(
+        "--starts",
+        type=int,
+        default=10,
+        help="starts per plant: the reference set, then held-out draws from the training distribution up to this many",
+    )
     return parser.parse_args(argv)
 
 
@@ -98,7 +108,7 @@ def train_missing(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     infos: dict[str, dict[str, Any]] = {}
     for seed in args.seeds:  # every plant's seed 0 first: two seeds of everything sooner than all of one
         for name in args.plants:
-            for variant in ("nominal", "robust"):
+            for variant in args.variants:
                 key = f"{name}/{variant}_seed{seed}"
                 run_dir = run_folder(args, name, variant, seed)
                 record = run_dir / "benchmark_training.json"
@@ -170,13 +180,23 @@ def result_path(args: argparse.Namespace, plant: str, family: str, seed: int | N
     return Path(args.out) / plant / "results" / f"{tag}__{scenario}.json"
 
 
-def evaluate_one(trigger: Any, scenario: Any, plant: Any, seed: int) -> dict[str, Any]:
-    """Per-episode numbers of ``trigger`` under ``scenario`` from the reference starts (or the error)."""
+def evaluation_starts(plant: Any, count: int) -> np.ndarray:
+    """The reference starts, then held-out draws of the training distribution (the test stream of
+    :func:`etc_gym.agents.training.comparison_initial_states`, never seen in training or model
+    selection) up to ``count`` starts (at least the reference set)."""
+    from etc_gym.agents.training import comparison_initial_states
+
+    reference = plant.initial_set("reference").reshape(-1, plant.n)
+    return comparison_initial_states(plant, max(0, count - reference.shape[0]))
+
+
+def evaluate_one(trigger: Any, scenario: Any, plant: Any, seed: int, starts: np.ndarray) -> dict[str, Any]:
+    """Per-episode numbers of ``trigger`` under ``scenario`` from ``starts`` (or the error)."""
     from etc_gym.evaluation.scenarios import evaluate_scenarios
 
     start = time.perf_counter()
     try:
-        (row,) = evaluate_scenarios(trigger, [scenario], "reference", plant=plant, seed=seed)
+        (row,) = evaluate_scenarios(trigger, [scenario], starts, plant=plant, seed=seed)
     except Exception as exc:  # noqa: BLE001 - a scenario the env refuses is a row of its own
         return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", "wall_seconds": 0.0}
     eps = row.result.episodes
@@ -187,6 +207,7 @@ def evaluate_one(trigger: Any, scenario: Any, plant: Any, seed: int) -> dict[str
         "failures": row.failures,
         "inter_event_mean": float(row.result.aggregate["inter_event_mean"]),
         "wall_seconds": round(time.perf_counter() - start, 1),
+        "starts": np.asarray(starts).tolist(),
     }
 
 
@@ -208,6 +229,13 @@ def evaluate_plant(args: argparse.Namespace, name: str) -> dict[str, dict[str, l
 
     plant = get_plant(name)
     scenarios = plant_scenarios(plant)
+    starts = evaluation_starts(plant, args.starts)
+
+    def stale(path: Path, source: str | None) -> bool:
+        """A result of another trigger file (the run folder changed) or of other starts."""
+        saved = json.loads(path.read_text())
+        return saved.get("trigger_file", source) != source or saved.get("starts") != starts.tolist()
+
     results: dict[str, dict[str, list[dict[str, Any]]]] = {}
     start = time.perf_counter()
 
@@ -215,13 +243,13 @@ def evaluate_plant(args: argparse.Namespace, name: str) -> dict[str, dict[str, l
         trigger = None
         for scenario in scenarios:
             path = result_path(args, name, family, seed, scenario.name)
-            if path.exists() and json.loads(path.read_text()).get("trigger_file", source) != source:
-                path.unlink()  # a result of another trigger file (the run folder changed): evaluate again
+            if path.exists() and stale(path, source):
+                path.unlink()  # evaluate again
             if not path.exists() and trigger is None:
                 trigger = make()
 
             def compute(scenario: Any = scenario, trigger: Any = trigger) -> dict[str, Any]:
-                return {**evaluate_one(trigger, scenario, plant, args.seed), "trigger_file": source}
+                return {**evaluate_one(trigger, scenario, plant, args.seed, starts), "trigger_file": source}
 
             value = cached(path, compute)
             results.setdefault(family, {}).setdefault(scenario.name, []).append(value)
@@ -239,10 +267,10 @@ def evaluate_plant(args: argparse.Namespace, name: str) -> dict[str, dict[str, l
         elif family == ANALYTIC[2]:
             run(family, None, lambda: make_rule("dynamic_sigma_sf", plant, lam=0.01, theta=1.0))
         elif family == ANALYTIC[3]:
-            nominal = cached(
-                result_path(args, name, ANALYTIC[0], None, "nominal"),
-                lambda: evaluate_one(paper, scenarios[0], plant, args.seed),
-            )
+            paper_nominal = result_path(args, name, ANALYTIC[0], None, "nominal")
+            if paper_nominal.exists() and stale(paper_nominal, None):
+                paper_nominal.unlink()
+            nominal = cached(paper_nominal, lambda: evaluate_one(paper, scenarios[0], plant, args.seed, starts))
             period = nominal["inter_event_mean"]
             run(family, None, lambda period=period: make_rule("time_triggered", plant, period=period))
         else:

@@ -104,6 +104,36 @@ def test_always_hold_on_example1_ends_in_failure():
     assert steps * env.dt < env.horizon
 
 
+@pytest.mark.parametrize("plant", ["example1", "mip"])
+def test_error_cost_prices_the_distance_moved_since_the_last_update(plant):
+    """The error term is -error_cost |x(t_i) - x(t_k + dt)|^2 dt, computed here from the true
+    states: x(t_i) is the state of the last update; the single and batched envs agree."""
+    cost = 7.0
+    env = EventTriggeredEnv(plant=plant, error_cost=cost)
+    plain = EventTriggeredEnv(plant=plant)
+    x0 = np.asarray(env.plant.initial_set("reference")[0], dtype=float)
+    env.reset(seed=0, options={"initial_state": x0})
+    plain.reset(seed=0, options={"initial_state": x0})
+    vec = gym.make_vec(IDS[["example1", "example2", "mip"].index(plant)], num_envs=2, error_cost=cost)
+    vec.reset(seed=0, options={"initial_state": x0})
+    held = previous = x0
+    for action in [1, 0, 0, 0, 1, 0, 0]:
+        _, reward, _, _, info = env.step(action)
+        _, reward_plain, _, _, _ = plain.step(action)
+        _, vreward, _, _, vinfo = vec.step(np.array([action, action]))
+        if action:
+            held = previous
+        x = env.state
+        expected = -cost * float(np.sum((held - x) ** 2)) * env.dt
+        assert info["reward_terms"]["error"] == pytest.approx(expected, rel=1e-9, abs=1e-300)
+        assert expected < 0.0  # the state moves within every period: the held input's error is priced
+        assert reward == pytest.approx(reward_plain + expected, rel=1e-12, abs=1e-15)
+        assert vreward[0] == reward and vinfo["reward_terms"]["error"][0] == info["reward_terms"]["error"]
+        previous = x
+    with pytest.raises(ValueError, match="error_cost must be a non-negative"):
+        EventTriggeredEnv(plant=plant, error_cost=-1.0)
+
+
 def test_info_reports_every_term_and_the_reward_is_their_sum():
     env = EventTriggeredEnv(plant="example1", update_cost=0.5, state_cost=2.0)
     env.reset(seed=1)
@@ -111,7 +141,8 @@ def test_info_reports_every_term_and_the_reward_is_their_sum():
     assert info["updated"] and "inter_event_time" in info
     assert info["inter_event_time"] == 0.0  # reset at t0 is an event; update again at t0
     terms = info["reward_terms"]
-    assert set(terms) == {"update", "state", "failure"}
+    assert set(terms) == {"update", "state", "failure", "error"}
+    assert terms["error"] == 0.0  # error_cost defaults to 0: the holding error is not priced
     assert reward == pytest.approx(sum(terms.values()))
     assert terms["update"] == -0.5
     assert terms["state"] == pytest.approx(-2.0 * info["state_cost"])

@@ -190,3 +190,27 @@ def test_table_json_csv(ex1, tmp_path):
     rows = list(csv.reader((tmp_path / "r.csv").open() if False else result.to_csv(tmp_path / "r.csv").open()))
     assert len(rows) == 12 and rows[-1][4] == "all"
     assert not [p for p in tmp_path.rglob("*.tmp")]
+
+
+@pytest.mark.parametrize("rule", ["time_triggered", "sigma_sf", "never"])
+def test_hold_error_is_the_sum_of_squared_held_errors_at_check_instants(ex1, rule):
+    """``hold_error`` = sum_k |x(t_i) - x(t_k)|^2 dt over the check instants after the first,
+    recomputed here from the recorded trajectory (the held state before each decision is the
+    state of the last update); it is the quantity the env's ``error_cost`` prices."""
+    params = {"period": 0.03} if rule == "time_triggered" else {}
+    starts = ex1.initial_set("paper")[:3]
+    config = EnvConfig(horizon=1.0)
+    result = evaluate(make_rule(rule, ex1, **params), starts, config=config, reference=False, record_trajectory=True)
+    dt = config.resolved(ex1).dt
+    for record, episode in zip(result.records, result.episodes):
+        tr = record.trajectory
+        state, held = tr["state"], tr["held_state"].copy()
+        # the recorded held state is the one before each decision; after the last decision it is
+        # x(t_last) if that decision updated, else the one before it
+        last = state.shape[0] - 2
+        updated_last = np.any(np.isclose(record.event_times, last * dt, rtol=0, atol=dt / 2))
+        held[-1] = state[last] if updated_last else held[last]
+        expected = float(np.sum((held[1:] - state[1:]) ** 2)) * dt
+        assert episode.hold_error == pytest.approx(expected, rel=1e-9)
+        assert expected > 0.0
+    assert result.aggregate["hold_error_mean"] == pytest.approx(np.mean([e.hold_error for e in result.episodes]))

@@ -3,6 +3,7 @@ consumes or passes to PPO, its settings make valid envs; optionally a tiny rl_zo
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import shlex
 import subprocess
@@ -71,7 +72,10 @@ def test_commands_name_the_shipped_file():
 
 @pytest.mark.slow
 def test_tiny_rl_zoo_train_run(tmp_path):
-    pytest.importorskip("rl_zoo3")
+    # find_spec, not importorskip: importing rl_zoo3 patches gymnasium's TimeLimit in this
+    # process (its gym_patches add "TimeLimit.truncated" to infos), which changes other tests
+    if importlib.util.find_spec("rl_zoo3") is None:
+        pytest.skip("rl_zoo3 is not installed (the zoo extra)")
     command = shlex.split(zoo_commands("example1", timesteps=4096)["train"])
     command[0] = sys.executable
     command += ["--eval-freq", "4096", "--eval-episodes", "1", "--seed", "0", "--device", "cpu"]

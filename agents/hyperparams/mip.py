@@ -22,6 +22,15 @@ HYPERPARAMS = PPOHyperparams(
         # training period of state cost.
         "state_cost": 3.0,
         "failure_penalty": 10.0,
+        # The holding error |x(t_i) - x|^2 dt priced: without it PPO held the input through the
+        # approach (the state cost barely notices) and was dominated by time-triggered control
+        # at its own rate on D (0.012 against 2.9e-4 over 5 seeds).  Scale, measured over 20 s
+        # from 64 starts: periodic updates every 4 / 8 training periods accumulate 0.004 / 0.014
+        # of |e|^2 dt per episode for 2.5 / 1.25 of update cost, so 300 makes a period near 4-8
+        # (80-160 ms) the break-even and lets events come where the state moves fastest.
+        # Seed 0: 790 updates, D 6.3e-5 against 1.6e-4 for time-triggered at its rate (1000: 973
+        # updates, D 5.5e-5 against 1.1e-4).
+        "error_cost": 300.0,
     },
     n_envs=16,
     n_steps=256,

@@ -55,7 +55,7 @@
     failure_penalty: 10.0
 
 # mip: train at the -Train-v0 settings, evaluate on etc_gym/MobileInvertedPendulum-v0's check period and horizon
-# eval: --eval-env-kwargs update_cost:0.01 dt:0.002 horizon:50.0 state_cost:3.0 failure_penalty:10.0 max_episode_steps:25000
+# eval: --eval-env-kwargs update_cost:0.01 dt:0.002 horizon:50.0 state_cost:3.0 failure_penalty:10.0 error_cost:300.0 max_episode_steps:25000
 "etc_gym/MobileInvertedPendulum-Train-v0":
   n_envs: 16
   n_timesteps: 600000
@@ -78,3 +78,4 @@
     horizon: 20.0
     state_cost: 3.0
     failure_penalty: 10.0
+    error_cost: 300.0

@@ -34,6 +34,10 @@ class EnvConfig:
     :param update_cost: reward cost of one control update.
     :param state_cost: weight of ``int |x|^2 dt`` in the reward.
     :param failure_penalty: reward cost of leaving the domain.
+    :param error_cost: weight of the holding error ``|x(t_i) - x(t_k+dt)|^2 dt`` at the end of each
+        check period (``t_i`` the last update; the error the held input carries into the next
+        period), which prices holding by how far the state has moved since the last update
+        (0: not priced; the default, which leaves every reward unchanged).
     :param sigma: threshold parameter of the paper's rule reported in ``info`` (the plant's
         reference sigma, the paper's value for its plants, if None).
     :param violation_tolerance: relative tolerance: a step violates stability when
@@ -49,6 +53,7 @@ class EnvConfig:
     update_cost: float = 0.01
     state_cost: float = 1.0
     failure_penalty: float = 10.0
+    error_cost: float = 0.0
     sigma: float | None = None
     violation_tolerance: float = 1e-6
     scenario: Any = None
@@ -68,7 +73,7 @@ class EnvConfig:
         ):
             raise ValueError(f"substeps must be an integer from 1 to {MAX_SUBSTEPS}, got {substeps!r}")
         object.__setattr__(self, "substeps", int(substeps))
-        for name in ("update_cost", "state_cost", "failure_penalty", "violation_tolerance"):
+        for name in ("update_cost", "state_cost", "failure_penalty", "error_cost", "violation_tolerance"):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")

@@ -38,7 +38,7 @@ __all__ = [
     "RESET_OPTIONS",
 ]
 
-REWARD_TERMS = ("update", "state", "failure")
+REWARD_TERMS = ("update", "state", "failure", "error")
 """Names of the reward terms reported in ``info["reward_terms"]``."""
 
 RESET_OPTIONS = ("initial_state", "initial_set", "index")
@@ -759,6 +759,7 @@ class EventTriggeredCore:
             "update": -cfg.update_cost * action,
             "state": -cfg.state_cost * cost,
             "failure": -cfg.failure_penalty * 0,
+            "error": -cfg.error_cost * (error_norm * error_norm) * self.dt if cfg.error_cost else 0.0,
         }
         info: dict[str, Any] = {"updated": action == 1, "time": time}
         if inter_event is not None:
@@ -774,7 +775,15 @@ class EventTriggeredCore:
         info["non_finite"] = False
         info["state_cost"] = cost
         info["reward_terms"] = terms
-        return info, terms["update"] + terms["state"] + terms["failure"]
+        return info, terms["update"] + terms["state"] + terms["failure"] + terms["error"]
+
+    def _error_term(self, error_norm: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+        """``-error_cost |e|^2 dt`` per row (0 where the step failed: its error may be non-finite)."""
+        if not self.config.error_cost:
+            return np.zeros(np.shape(error_norm))
+        with np.errstate(invalid="ignore", over="ignore"):
+            term = -self.config.error_cost * np.square(error_norm) * self.dt
+        return np.where(terminated, 0.0, term)
 
     def _integrate_floats(
         self, x: list[float], u: Sequence[float], dt: float, substeps: int
@@ -922,8 +931,9 @@ class EventTriggeredCore:
             "update": -cfg.update_cost * update,
             "state": -cfg.state_cost * result.state_cost,
             "failure": -cfg.failure_penalty * terminated,
+            "error": self._error_term(error_norm, terminated),
         }
-        reward = terms["update"] + terms["state"] + terms["failure"]
+        reward = terms["update"] + terms["state"] + terms["failure"] + terms["error"]
         info = {
             "updated": update,
             "time": batch.time.copy(),

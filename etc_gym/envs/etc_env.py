@@ -59,8 +59,11 @@ class EventTriggeredEnv(gym.Env):
 
     ## Rewards
 
-    ``r = -update_cost * [update] - state_cost * int_{t_k}^{t_k+dt} |x|^2 dt - failure_penalty * [failure]``.
-    Each term is reported in ``info["reward_terms"]`` under ``"update"``, ``"state"``, ``"failure"``.
+    ``r = -update_cost * [update] - state_cost * int_{t_k}^{t_k+dt} |x|^2 dt - failure_penalty * [failure]
+    - error_cost * |x(t_i) - x(t_k+dt)|^2 dt`` (``t_i`` the last update: the holding error the
+    held input carries into the next period; ``error_cost`` is 0 by default).
+    Each term is reported in ``info["reward_terms"]`` under ``"update"``, ``"state"``, ``"failure"``,
+    ``"error"``.
 
     ## Starting State
 
@@ -94,7 +97,7 @@ class EventTriggeredEnv(gym.Env):
     ## Arguments
 
     ``gymnasium.make("etc_gym:etc_gym/CenterManifoldExample1-v0", dt=0.003, horizon=25.0,
-    substeps=1, update_cost=0.01, state_cost=1.0, failure_penalty=10.0, manifold_order=None,
+    substeps=1, update_cost=0.01, state_cost=1.0, failure_penalty=10.0, error_cost=0.0, manifold_order=None,
     sigma=None, violation_tolerance=1e-6)``; every setting of
     :class:`~etc_gym.envs.config.EnvConfig` is accepted, and ``manifold_order`` chooses the
     plant's default order of ``h^a``.  ``plant`` is a plant name or a

@@ -58,7 +58,14 @@ ENV_IDS: tuple[str, ...] = tuple(PLANT_OF_ID)
 TRAIN_SETTINGS: dict[str, dict[str, float]] = {
     "example1": {"dt": 0.015, "horizon": 10.0, "state_cost": 100.0, "failure_penalty": 10.0, "update_cost": 0.01},
     "example2": {"dt": 0.02, "horizon": 10.0, "state_cost": 20.0, "failure_penalty": 10.0, "update_cost": 0.01},
-    "mip": {"dt": 0.02, "horizon": 20.0, "state_cost": 3.0, "failure_penalty": 10.0, "update_cost": 0.01},
+    "mip": {
+        "dt": 0.02,
+        "horizon": 20.0,
+        "state_cost": 3.0,
+        "failure_penalty": 10.0,
+        "error_cost": 300.0,
+        "update_cost": 0.01,
+    },
 }
 """Environment settings of the ``-Train-v0`` ids: the settings etc-gym's PPO trains on
 (``update_cost`` and ``train_env`` of :mod:`etc_gym.agents.hyperparams`, equal by a test)."""

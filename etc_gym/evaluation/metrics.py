@@ -71,6 +71,8 @@ class EpisodeRecord:
     :param failed: the state left the domain.
     :param cost: ``int |x|^2 dt``.
     :param final_state: ``x`` at the end.
+    :param hold_error: ``sum_k |x(t_i) - x(t_k+dt)|^2 dt`` over the check periods (``t_i`` the last
+        update): the holding error the env's ``error_cost`` prices (NaN where not measured).
     :param trajectory: optional arrays for plots: ``time`` ``(K,)``, ``state`` ``(K, n)``,
         ``held_state`` ``(K, n)`` (before the decision at that instant).
     """
@@ -90,6 +92,7 @@ class EpisodeRecord:
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
     ultimate_bound: float = math.nan
+    hold_error: float = math.nan
 
     @property
     def inter_event_times(self) -> np.ndarray:
@@ -124,6 +127,7 @@ class EpisodeMetrics:
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
     ultimate_bound: float = math.nan
+    hold_error: float = math.nan
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -189,6 +193,7 @@ def episode_metrics(
         final_norm=float(np.linalg.norm(record.final_state)),
         ultimate_bound=float(record.ultimate_bound),
         deviation=float(record.deviation),
+        hold_error=float(record.hold_error),
         breaches_avoidable=None if record.breaches_avoidable is None else int(record.breaches_avoidable),
         breaches_unavoidable=None if record.breaches_unavoidable is None else int(record.breaches_unavoidable),
     )
@@ -215,6 +220,7 @@ def aggregate_metrics(
     deviations = np.array([e.deviation for e in episodes], dtype=float)
     measured = [e for e in episodes if e.breaches_avoidable is not None]
     bounds = np.array([e.ultimate_bound for e in episodes], dtype=float)
+    hold_errors = np.array([e.hold_error for e in episodes], dtype=float)
     return {
         "episodes": len(episodes),
         "failures": int(sum(e.failed for e in episodes)),
@@ -238,6 +244,7 @@ def aggregate_metrics(
         "final_norm_max": float(max((e.final_norm for e in episodes), default=math.nan)),
         "ultimate_bound_max": float(np.nanmax(bounds)) if np.isfinite(bounds).any() else math.nan,
         "deviation_mean": float(np.nanmean(deviations)) if np.isfinite(deviations).any() else math.nan,
+        "hold_error_mean": float(np.nanmean(hold_errors)) if np.isfinite(hold_errors).any() else math.nan,
         "breaches_avoidable": int(sum(e.breaches_avoidable or 0 for e in measured)) if measured else None,
         "breaches_unavoidable": int(sum(e.breaches_unavoidable or 0 for e in measured)) if measured else None,
         "histogram": {

@@ -277,6 +277,7 @@ def _run_lockstep(
     updated = np.zeros((n_episodes, max_steps), dtype=bool)
     violations = np.zeros(n_episodes, dtype=np.int64)
     cost = np.zeros(n_episodes)
+    hold_error = np.zeros(n_episodes)
     steps = np.zeros(n_episodes, dtype=np.int64)
     failed = np.zeros(n_episodes, dtype=bool)
     final_state = np.array(x0, dtype=float)
@@ -333,6 +334,9 @@ def _run_lockstep(
             updated[ids, k] = info["updated"]
             violations[ids] += np.asarray(info["stability_violation"])
             cost[ids] += np.asarray(info["state_cost"])
+            hold_error[ids] += (
+                np.where(out.terminated, 0.0, np.square(np.nan_to_num(np.asarray(info["error_norm"])))) * dt
+            )
             steps[ids] += 1
             failed[ids] |= out.terminated
             done = out.terminated | out.truncated
@@ -375,6 +379,7 @@ def _run_lockstep(
                 violations=int(violations[i]),
                 failed=bool(failed[i]),
                 cost=float(cost[i]),
+                hold_error=float(hold_error[i]),
                 final_state=final_state[i].copy(),
                 trajectory=trajectory,
                 deviation=float(dev_num[i] / dev_den[i]) if measure.deviation and dev_den[i] > 0 else float("nan"),
