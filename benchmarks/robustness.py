@@ -7,11 +7,11 @@ time (nominal), and PPO trained on the nominal plant and PPO trained robustly
 a random magnitude, :mod:`etc_gym.agents.scenario_mixture`), for each ``--seeds`` (best trigger on
 the nominal validation states, the same selection for both).  Scenarios: the named scenarios of
 :mod:`etc_gym.envs.scenario` (nominal, disturbed, noisy, mismatched where the plant has parameters,
-delayed, lossy), plus ``mismatched_half`` (every parameter +5 %) for a plant whose named mismatched
-model the environment refuses (the MIP at +10 %: its row says so).  Starts (``--starts``, default
-10): the plant's reference set (the paper's starts), then held-out draws from the training
-distribution (the test stream, never used in training or model selection), at the plant's check
-period and horizon; one scenario seed for every trigger (the same disturbance realisations).
+delayed, lossy; a mismatched model is integrated with the nominal analysis, ``Plant.integrating``).
+Starts (``--starts``, default 10): the plant's reference set (the paper's starts), then held-out
+draws from the training distribution (the test stream, never used in training or model
+selection), at the plant's check period and horizon; one scenario seed for every trigger (the
+same disturbance realisations).
 
 Statistics: per family and scenario, means with 95 % bootstrap intervals over the episodes (the
 starts; for PPO the starts of every seed, pooled), and the degradation, ``mean(scenario) /
@@ -53,7 +53,6 @@ PPO_NOMINAL, PPO_ROBUST = "ppo (nominal-trained)", "ppo (robust-trained)"
 FAMILIES = (*ANALYTIC, PPO_NOMINAL, PPO_ROBUST)
 VARIANTS = {PPO_NOMINAL: "nominal", PPO_ROBUST: "robust"}
 METRICS = ("updates", "deviation", "cost", "ultimate_bound")
-HALF_MISMATCH = "mismatched_half"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -148,27 +147,10 @@ def train_missing(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
 # -- evaluation ---------------------------------------------------------------------------------
 def plant_scenarios(plant: Any) -> list[Any]:
-    """The named scenarios of ``plant``, plus ``mismatched_half`` where the named mismatched model is refused."""
-    from dataclasses import replace
-
-    from etc_gym.envs.config import EnvConfig
+    """The named scenarios of ``plant`` (``mismatched`` only where the plant has parameters)."""
     from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
-    from etc_gym.plants import Plant
 
-    out: list[Any] = []
-    for name in NAMED_SCENARIOS:
-        if name == "mismatched" and not plant.spec.parameters:
-            continue
-        scenario = named_scenario(name, plant)
-        out.append(scenario)
-        if name == "mismatched":
-            EnvConfig(scenario=scenario).resolved(plant)
-            try:
-                Plant(plant.spec.with_parameters(scenario.mismatch), plant.task, plant.manifold_order)
-            except Exception:  # noqa: BLE001 - the env refuses it: evaluate half the mismatch too
-                half = {k: 1.0 + 0.5 * (f - 1.0) for k, f in scenario.mismatch.items()}
-                out.append(replace(scenario, name=HALF_MISMATCH, mismatch=half))
-    return out
+    return [named_scenario(name, plant) for name in NAMED_SCENARIOS if name != "mismatched" or plant.spec.parameters]
 
 
 def slug(text: str) -> str:
