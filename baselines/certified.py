@@ -62,9 +62,9 @@ __all__ = [
 ]
 
 CHECK_INSTANTS = "check_instants"
+"""The ``monitoring`` of rules that decide only at check instants (refused by continuous monitoring)."""
 PENDING_ROWS = 4096
 """States a :class:`Shield` keeps before counting their unavoidable breaches (see :attr:`Shield.unavoidable`)."""
-"""The ``monitoring`` of rules that decide only at check instants (refused by continuous monitoring)."""
 
 
 class _Pending:

@@ -131,6 +131,7 @@ def single_env_runner(env_id: str, shielded: str | None = None, **kwargs) -> Cal
             if terminated or truncated:
                 obs, _ = reset()
         current[0] = obs
+        shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k
 
     return run
@@ -152,6 +153,7 @@ def vector_runner(env, n_envs: int, shielded: str | None = None) -> Callable[[in
         for _ in range(k):
             obs = step(shield.predict(obs)[0])[0]
         current[0] = obs
+        shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k * n_envs
 
     return run
