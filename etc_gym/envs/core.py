@@ -598,13 +598,14 @@ class EventTriggeredCore:
             )
             batch.cache["lyapunov"] = (batch.state, v_after.copy())
             violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-            observation = self.codec.assemble_unchecked(
+            observation = self.codec.assemble(
                 batch.state,
                 batch.held_state,
                 batch.time - batch.last_event_time,
                 error_v_norm,
                 threshold_scale,
                 yw_norm,
+                errors_ignored=True,
             )
         return self._outputs(
             batch,
@@ -1001,8 +1002,14 @@ class EventTriggeredCore:
                 obs_error_v, obs_scale, obs_yw = error_v_norm, threshold_scale, yw_norm
             batch.cache["lyapunov"] = (batch.state, np.array(v_after, dtype=float))
             violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-            observation = self.codec.assemble_unchecked(
-                batch.measured, batch.held_state, batch.time - batch.last_event_time, obs_error_v, obs_scale, obs_yw
+            observation = self.codec.assemble(
+                batch.measured,
+                batch.held_state,
+                batch.time - batch.last_event_time,
+                obs_error_v,
+                obs_scale,
+                obs_yw,
+                errors_ignored=True,
             )
         extra = {"lost": lost, "state": batch.state.copy(), "disturbance": disturbance.copy()}
         return self._outputs(

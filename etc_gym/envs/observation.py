@@ -90,25 +90,21 @@ class ObservationCodec:
         error_v_norm: np.ndarray,
         threshold_scale: np.ndarray,
         yw_norm: np.ndarray,
+        *,
+        errors_ignored: bool = False,
     ) -> np.ndarray:
         """Observations ``(B, 2 n + 4)`` float32 from states ``(B, n)`` and precomputed norms ``(B,)``.
 
         The step of :class:`~etc_gym.envs.core.EventTriggeredCore` computes the norms once (for the
-        info too) and builds the observation here; :meth:`encode` does both.
+        info too) and builds the observation here; :meth:`encode` does both.  ``errors_ignored``:
+        the caller has numpy's floating-point errors ignored already (the step's hot path), so the
+        logarithm of a zero norm needs no ``errstate`` of its own.
         """
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return self.assemble_unchecked(state, held_state, time_since_update, error_v_norm, threshold_scale, yw_norm)
-
-    def assemble_unchecked(
-        self,
-        state: np.ndarray,
-        held_state: np.ndarray,
-        time_since_update: np.ndarray,
-        error_v_norm: np.ndarray,
-        threshold_scale: np.ndarray,
-        yw_norm: np.ndarray,
-    ) -> np.ndarray:
-        """:meth:`assemble`, to be called with numpy's floating-point errors ignored (the step's hot path)."""
+        if not errors_ignored:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return self.assemble(
+                    state, held_state, time_since_update, error_v_norm, threshold_scale, yw_norm, errors_ignored=True
+                )
         n = self.n
         # Rows of one float64 block, written contiguously, then one transposing cast to float32.
         block = np.empty((self.dim, state.shape[0]))
