@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -542,11 +543,7 @@ class Shield(TriggeringRule):
             self.policy_updates += 1
             self._defer(self._pending_full, x + x_held)
             return 1
-        if self._floats_use_numpy:
-            with np.errstate(all="ignore"):
-                hold_ok, target = self._hold_ok_floats(x, x_held)
-                update_ok = None if hold_ok or self.on_unavoidable == "update" else self._update_ok_floats(x, target)
-        else:
+        with np.errstate(all="ignore") if self._floats_use_numpy else nullcontext():
             hold_ok, target = self._hold_ok_floats(x, x_held)
             update_ok = None if hold_ok or self.on_unavoidable == "update" else self._update_ok_floats(x, target)
         self.checks += 1
