@@ -8,7 +8,8 @@ Prints, in one run on the same machine:
 * batched env-steps per second of :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv` at
   N = 1024 and 8192 (``--sizes``) beside Gymnasium's ``CartPoleVectorEnv`` at the same N (targets:
   Example 1 at N = 1024 >= 0.75x, goal 1x; MIP >= 0.4x), with the optional JIT
-  (``ETC_GYM_JIT=1``, numba) where it is installed;
+  (``ETC_GYM_JIT=1``, numba) where it is installed, on one thread and (``jit x2``,
+  ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one thread, as CartPole runs;
 * the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
   and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
   one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x);
@@ -70,17 +71,31 @@ def _alternate(measures: dict[str, Callable[[], float]], rounds: int) -> dict[st
 
 
 @contextmanager
-def _jit(on: bool):
-    """``ETC_GYM_JIT`` set to 1 (or 0) while environments are built (the core reads it then)."""
-    old = os.environ.get("ETC_GYM_JIT")
+def _jit(on: bool, threads: int = 1):
+    """``ETC_GYM_JIT`` set to 1 (or 0), and ``ETC_GYM_JIT_THREADS``, while environments are built
+    (the core reads them then)."""
+    names = ("ETC_GYM_JIT", "ETC_GYM_JIT_THREADS")
+    old = {name: os.environ.get(name) for name in names}
     os.environ["ETC_GYM_JIT"] = "1" if on else "0"
+    os.environ["ETC_GYM_JIT_THREADS"] = str(threads)
     try:
         yield
     finally:
-        if old is None:
-            del os.environ["ETC_GYM_JIT"]
-        else:
-            os.environ["ETC_GYM_JIT"] = old
+        for name, value in old.items():
+            if value is None:
+                del os.environ[name]
+            else:
+                os.environ[name] = value
+
+
+def _jit_variants() -> list[tuple[str, bool, int]]:
+    """The batched step's paths measured here: numpy, and the JIT on one thread and on two."""
+    if not HAS_JIT:
+        return [("numpy", False, 1)]
+    import numba
+
+    two = [("jit x2", True, 2)] if numba.config.NUMBA_NUM_THREADS >= 2 else []
+    return [("numpy", False, 1), ("jit", True, 1), *two]
 
 
 class RandomPolicy:
@@ -187,36 +202,38 @@ def bench_single(plants: list[str], seconds: float, rounds: int) -> None:
 
 def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: int) -> None:
     print("\n== Batched environments, env-steps/s (NEXT_STEP autoreset, random actions) ==")
-    variants = [("numpy", False)] + ([("jit", True)] if HAS_JIT else [])
+    variants = _jit_variants()
     if not HAS_JIT:
         print("(the optional JIT is not available here: numba not installed or this version has none)")
     print(
-        f"{'plant':<10}{'path':<7}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}"
+        f"{'plant':<10}{'path':<8}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}"
         f"{'ns/env-step':>13}{'ratio':>8}"
     )
     verdicts = []
     for n_envs in sizes:
         measures = {"cartpole": vector_runner(cartpole_vector(n_envs), n_envs)}
         for plant in plants:
-            for path, on in variants:
-                with _jit(on):
+            for path, on, threads in variants:
+                with _jit(on, threads):
                     measures[f"{plant}/{path}"] = vector_runner(EventTriggeredVectorEnv(plant, num_envs=n_envs), n_envs)
         rates = _alternate({name: (lambda r=r: _rate(r, seconds)) for name, r in measures.items()}, rounds)
         ref = rates["cartpole"]
         for plant in plants:
-            for path, _ in variants:
+            for path, _, threads in variants:
                 rate = rates[f"{plant}/{path}"]
                 print(
-                    f"{plant:<10}{path:<7}{n_envs:>6}{rate:>14,.0f}{1e9 / rate:>13.1f}{ref:>14,.0f}"
+                    f"{plant:<10}{path:<8}{n_envs:>6}{rate:>14,.0f}{1e9 / rate:>13.1f}{ref:>14,.0f}"
                     f"{1e9 / ref:>13.1f}{rate / ref:>8.3f}"
                 )
-                if n_envs == 1024 and plant in ("example1", "mip"):
+                if n_envs == 1024 and plant in ("example1", "mip") and threads == 1:
                     target, goal = (0.75, 1.0) if plant == "example1" else (0.4, None)
                     verdicts.append(
                         f"target: {plant} at N=1024 ({path}) vs CartPoleVectorEnv: {_verdict(rate / ref, target, goal)}"
                     )
     for line in verdicts:
         print(line)
+    if any(threads > 1 for *_, threads in variants):
+        print("(jit x2 runs on two threads against CartPoleVectorEnv's one: shown, not judged against the targets)")
 
 
 def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds: int) -> None:

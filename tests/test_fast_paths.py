@@ -289,13 +289,46 @@ def test_jit_step_equals_the_numpy_step(name, monkeypatch):
     assert failed_rows >= 1  # the failure path of the compiled loop was compared too
 
 
+@pytest.mark.parametrize("name", PLANTS)
+def test_threaded_jit_step_gives_the_serial_jit_bits(name, monkeypatch):
+    """ETC_GYM_JIT_THREADS=2 splits the episodes over threads; each episode's arithmetic is the same."""
+    numba = pytest.importorskip("numba")
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    plant = _plant(name)
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    serial = EventTriggeredCore(plant, EnvConfig(horizon=100.0))
+    monkeypatch.setenv("ETC_GYM_JIT_THREADS", "2")
+    threaded = EventTriggeredCore(plant, EnvConfig(horizon=100.0))
+    assert serial._jit is not threaded._jit
+    rng = np.random.default_rng(3)
+    x0 = plant.initial_set("reference")[rng.integers(0, len(plant.initial_set("reference")), 300)]
+    a, b = serial.initial_batch(x0), threaded.initial_batch(x0)
+    for k in range(50):
+        actions = (rng.random(x0.shape[0]) < 0.4).astype(np.int64)
+        want, got = serial.step(a, actions), threaded.step(b, actions)
+        assert want.observation.tobytes() == got.observation.tobytes(), k
+        assert want.reward.tobytes() == got.reward.tobytes(), k
+        for field in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+            assert getattr(a, field).tobytes() == getattr(b, field).tobytes(), (k, field)
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
+def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
+    from etc_gym.envs.jit import jit_threads
+
+    monkeypatch.setenv("ETC_GYM_JIT_THREADS", value)
+    with pytest.raises(ValueError, match="ETC_GYM_JIT_THREADS must be a positive integer"):
+        jit_threads()
+
+
 def test_jit_request_without_numba_says_how_to_install(monkeypatch):
     import etc_gym.envs.jit as jit
 
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     monkeypatch.setattr(jit, "_COMPILED", {})
 
-    def no_numba(plant):
+    def no_numba(plant, parallel=False):
         raise ImportError("No module named 'numba'")
 
     monkeypatch.setattr(jit, "_compile", no_numba)

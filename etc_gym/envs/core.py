@@ -21,8 +21,9 @@ from etc_gym.envs.integrator import (
     integrate_held_unchecked,
     suggested_substeps,
 )
-from etc_gym.envs.jit import jit_requested
+from etc_gym.envs.jit import jit_requested, jit_threads
 from etc_gym.envs.jit import nominal_step as jit_nominal_step
+from etc_gym.envs.jit import store_log_features as jit_store_log_features
 from etc_gym.envs.observation import LOG_BOUNDS, ObservationCodec
 from etc_gym.envs.scenario import Scenario
 from etc_gym.plants.numeric import Plant
@@ -372,9 +373,15 @@ class EventTriggeredCore:
         self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
         self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
         self._jit: Any = None
+        cfg = self.config
+        self._jit_weights = np.array(
+            [cfg.update_cost, cfg.state_cost, cfg.failure_penalty, cfg.error_cost, cfg.sigma, cfg.violation_tolerance],
+            dtype=float,
+        )
         if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
             try:
-                self._jit = jit_nominal_step(plant)
+                self._jit = jit_nominal_step(plant, jit_threads())
+                self._jit_logs = jit_store_log_features()
             except ImportError as exc:
                 raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
 
@@ -622,7 +629,12 @@ class EventTriggeredCore:
         )
 
     def _step_jit(self, batch: BatchState, update: np.ndarray) -> StepOutput:
-        """:meth:`step` (nominal) through the compiled loop of :mod:`etc_gym.envs.jit`."""
+        """:meth:`step` (nominal) through the compiled loop of :mod:`etc_gym.envs.jit`.
+
+        The loop also computes the reward terms, the threshold and the violation flags (the float
+        operations of :meth:`_outputs`, in their order); the observation's log features stay
+        numpy's ``log10``.
+        """
         cfg, plant = self.config, self.plant
         n_batch, n, m = batch.state.shape[0], plant.n, plant.m
         with np.errstate(all="ignore"):
@@ -630,33 +642,25 @@ class EventTriggeredCore:
             if v_before is None:
                 v_before = plant.kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
             state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
-            last_event, inter_event, cost = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch)
+            time, last_event, steps = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=np.int64)
+            inter_event, cost = np.empty(n_batch), np.empty(n_batch)
             failed, non_finite = np.empty(n_batch, dtype=bool), np.empty(n_batch, dtype=bool)
-            diag, logs = np.empty((5, n_batch)), np.empty((3, n_batch))
-            dim = self.codec.dim
-            head = np.empty((n_batch, dim))
+            diag, logs, terms = np.empty((5, n_batch)), np.empty((3, n_batch)), np.empty((4, n_batch))
+            reward, threshold, violation = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=bool)
+            observation = np.empty((n_batch, self.codec.dim), dtype=np.float32)
             self._jit(
-                batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, update,
-                self._substep_length, cfg.substeps, self.dt, state, held_state, held_input, last_event,
-                inter_event, cost, failed, non_finite, diag, head, logs,
+                batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, batch.steps,
+                v_before, update, self._substep_length, cfg.substeps, self.dt, self._jit_weights, state, held_state,
+                held_input, time, last_event, steps, inter_event, cost, failed, non_finite, diag, observation, logs,
+                terms, reward, threshold, violation,
             )  # fmt: skip
-            batch.state, batch.held_state, batch.held_input, batch.last_event_time = (
-                state,
-                held_state,
-                held_input,
-                last_event,
-            )
-            batch.time = batch.time + self.dt
-            batch.steps = batch.steps + 1
-            v_after, error_norm, error_v_norm, threshold_scale, _ = diag
-            batch.cache["lyapunov"] = (batch.state, v_after.copy())
-            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
+            batch.state, batch.held_state, batch.held_input = state, held_state, held_input
+            batch.time, batch.last_event_time, batch.steps = time, last_event, steps
+            v_after, error_norm, error_v_norm = diag[0], diag[1], diag[2]
+            batch.cache["lyapunov"] = (state, v_after.copy())
             np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
-            np.maximum(logs, LOG_BOUNDS[0], out=logs)
-            np.minimum(logs, LOG_BOUNDS[1], out=logs)
-            head[:, 2 * n + 1 :] = logs.T
-            observation = head.astype(np.float32)
-        return self._outputs(
+            self._jit_logs(logs, LOG_BOUNDS[0], LOG_BOUNDS[1], observation, 2 * n + 1)
+        return self._finish(
             batch,
             update,
             inter_event,
@@ -666,8 +670,10 @@ class EventTriggeredCore:
             v_after,
             error_norm,
             error_v_norm,
-            threshold_scale,
+            threshold,
             violation,
+            dict(zip(REWARD_TERMS, terms)),
+            reward,
         )
 
     # -- a batch of one on Python floats (the single env) ------------------------------------------
@@ -932,6 +938,48 @@ class EventTriggeredCore:
     ) -> StepOutput:
         """Rewards, episode ends and the info arrays of one step (shared by both step paths)."""
         cfg = self.config
+        terms = {
+            "update": -cfg.update_cost * update,
+            "state": -cfg.state_cost * result.state_cost,
+            "failure": -cfg.failure_penalty * result.failed,
+            "error": self._error_term(error_norm, result.failed),
+        }
+        reward = terms["update"] + terms["state"] + terms["failure"] + terms["error"]
+        return self._finish(
+            batch,
+            update,
+            inter_event,
+            result,
+            observation,
+            v_before,
+            v_after,
+            error_norm,
+            error_v_norm,
+            cfg.sigma * threshold_scale,
+            violation,
+            terms,
+            reward,
+            extra,
+        )
+
+    def _finish(
+        self,
+        batch: BatchState,
+        update: np.ndarray,
+        inter_event: np.ndarray,
+        result: HeldStepResult,
+        observation: np.ndarray,
+        v_before: np.ndarray,
+        v_after: np.ndarray,
+        error_norm: np.ndarray,
+        error_v_norm: np.ndarray,
+        threshold: np.ndarray,
+        violation: np.ndarray,
+        terms: dict[str, np.ndarray],
+        reward: np.ndarray,
+        extra: dict[str, np.ndarray] | None = None,
+    ) -> StepOutput:
+        """Episode ends and the info arrays of one step, from its rewards (every step path)."""
         terminated = result.failed
         if np.count_nonzero(terminated):
             # A diverging step may leave the observation box (or overflow float32): the failed
@@ -939,20 +987,13 @@ class EventTriggeredCore:
             space = self.codec.space
             np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high, out=observation)
         truncated = ~terminated & (batch.steps >= self.max_steps)
-        terms = {
-            "update": -cfg.update_cost * update,
-            "state": -cfg.state_cost * result.state_cost,
-            "failure": -cfg.failure_penalty * terminated,
-            "error": self._error_term(error_norm, terminated),
-        }
-        reward = terms["update"] + terms["state"] + terms["failure"] + terms["error"]
         info = {
             "updated": update,
             "time": batch.time.copy(),
             "inter_event_time": inter_event,
             "error_norm": error_norm,
             "error_v_norm": error_v_norm,
-            "threshold": cfg.sigma * threshold_scale,
+            "threshold": threshold,
             "lyapunov_before": v_before,
             "lyapunov_after": v_after,
             "stability_violation": violation,

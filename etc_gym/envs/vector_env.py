@@ -403,6 +403,8 @@ def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict
     n_envs = updated.shape[0]
     if present is not None and not present.any():
         return {}
+    if present is None:
+        return _every_step_info(info, updated)
     keys = [key for key in info if key != "reward_terms"]
     terms = info["reward_terms"]
     # One block for every mask (rows are independent arrays to the user).
@@ -431,6 +433,29 @@ def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict
         if target is not None:
             out[target] = dest
             out["_" + target] = masks[row]
+    return out
+
+
+def _every_step_info(info: dict[str, Any], updated: np.ndarray) -> dict[str, Any]:
+    """:func:`_batched_step_info` for every sub-env (the common step): the masks are all True."""
+    terms = info["reward_terms"]
+    masks = iter(np.ones((len(info) + len(terms), updated.shape[0]), dtype=bool))
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if key == "reward_terms":
+            out[key] = dict(zip(terms, terms.values()))
+            for term in terms:
+                out[key]["_" + term] = next(masks)
+            out["_" + key] = next(masks)
+            continue
+        mask = next(masks)
+        if key == _STEP_INFO_SKIP_WHEN_ABSENT:
+            np.logical_and(updated, np.isfinite(value), out=mask)  # an update lost under a scenario ends no interval
+            if not mask.any():
+                continue
+            value = np.where(mask, value, 0.0)
+        out[key] = value
+        out["_" + key] = mask
     return out
 
 
