@@ -614,6 +614,7 @@ class EventTriggeredCore:
                 yw_norm,
                 errors_ignored=True,
             )
+        terms, reward = self._rewards(update, result, error_norm)
         return self._outputs(
             batch,
             update,
@@ -624,8 +625,10 @@ class EventTriggeredCore:
             v_after,
             error_norm,
             error_v_norm,
-            threshold_scale,
+            cfg.sigma * threshold_scale,
             violation,
+            terms,
+            reward,
         )
 
     def _step_jit(self, batch: BatchState, update: np.ndarray) -> StepOutput:
@@ -660,7 +663,7 @@ class EventTriggeredCore:
             batch.cache["lyapunov"] = (state, v_after.copy())
             np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
             self._jit_logs(logs, LOG_BOUNDS[0], LOG_BOUNDS[1], observation, 2 * n + 1)
-        return self._finish(
+        return self._outputs(
             batch,
             update,
             inter_event,
@@ -921,22 +924,10 @@ class EventTriggeredCore:
         info["disturbance"] = np.array(disturbance, dtype=float)
         return observation, reward, False, steps >= self.max_steps, info
 
-    def _outputs(
-        self,
-        batch: BatchState,
-        update: np.ndarray,
-        inter_event: np.ndarray,
-        result: HeldStepResult,
-        observation: np.ndarray,
-        v_before: np.ndarray,
-        v_after: np.ndarray,
-        error_norm: np.ndarray,
-        error_v_norm: np.ndarray,
-        threshold_scale: np.ndarray,
-        violation: np.ndarray,
-        extra: dict[str, np.ndarray] | None = None,
-    ) -> StepOutput:
-        """Rewards, episode ends and the info arrays of one step (shared by both step paths)."""
+    def _rewards(
+        self, update: np.ndarray, result: HeldStepResult, error_norm: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The reward terms (:data:`REWARD_TERMS`) and their sum, per row (the numpy step paths)."""
         cfg = self.config
         terms = {
             "update": -cfg.update_cost * update,
@@ -944,25 +935,9 @@ class EventTriggeredCore:
             "failure": -cfg.failure_penalty * result.failed,
             "error": self._error_term(error_norm, result.failed),
         }
-        reward = terms["update"] + terms["state"] + terms["failure"] + terms["error"]
-        return self._finish(
-            batch,
-            update,
-            inter_event,
-            result,
-            observation,
-            v_before,
-            v_after,
-            error_norm,
-            error_v_norm,
-            cfg.sigma * threshold_scale,
-            violation,
-            terms,
-            reward,
-            extra,
-        )
+        return terms, terms["update"] + terms["state"] + terms["failure"] + terms["error"]
 
-    def _finish(
+    def _outputs(
         self,
         batch: BatchState,
         update: np.ndarray,
@@ -979,7 +954,7 @@ class EventTriggeredCore:
         reward: np.ndarray,
         extra: dict[str, np.ndarray] | None = None,
     ) -> StepOutput:
-        """Episode ends and the info arrays of one step, from its rewards (every step path)."""
+        """Episode ends and the info arrays of one step, from its rewards (shared by every step path)."""
         terminated = result.failed
         if np.count_nonzero(terminated):
             # A diverging step may leave the observation box (or overflow float32): the failed
@@ -1053,6 +1028,8 @@ class EventTriggeredCore:
                 errors_ignored=True,
             )
         extra = {"lost": lost, "state": batch.state.copy(), "disturbance": disturbance.copy()}
+        error_norm = np.asarray(error_norm)
+        terms, reward = self._rewards(update, result, error_norm)
         return self._outputs(
             batch,
             update,
@@ -1061,10 +1038,12 @@ class EventTriggeredCore:
             observation,
             np.asarray(v_before),
             np.asarray(v_after),
-            np.asarray(error_norm),
+            error_norm,
             np.asarray(error_v_norm),
-            np.asarray(threshold_scale),
+            cfg.sigma * np.asarray(threshold_scale),
             violation,
+            terms,
+            reward,
             extra,
         )
 
