@@ -47,6 +47,8 @@ import numpy as np
 
 from etc_gym.baselines.rules import NeverUpdate, SigmaSF, TriggeringRule
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.jit import jit_requested
+from etc_gym.envs.jit import shield_predictions as jit_shield_predictions
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -321,6 +323,14 @@ class Shield(TriggeringRule):
             raise ShieldError(f"margin must be a non-negative number, got {margin!r}")
         self.margin = float(margin)
         self._floats_use_numpy = plant.kernels.numpy_on_floats  # numpy's errors are then to be ignored
+        # ETC_GYM_JIT=1: batches predict V through the compiled loops of etc_gym/envs/jit.py (one RK4
+        # step; more substeps stay numpy's).  Looked up per call, so a pickled shield needs no numba.
+        self._jit = jit_requested() and self.substeps == 1
+        if self._jit:
+            try:
+                jit_shield_predictions(plant)
+            except ImportError as exc:
+                raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
         self.reset_counters()
 
     # -- counters ------------------------------------------------------------------------------
@@ -465,7 +475,10 @@ class Shield(TriggeringRule):
     def _hold_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and the target, on arrays ``(B, n)``; call with errors ignored."""
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
-        if substeps == 1:  # V now and after holding from the generated kernels (the same values)
+        if self._jit and x.shape[0] > 1:
+            v_now, v_hold = np.empty(x.shape[0]), np.empty(x.shape[0])
+            jit_shield_predictions(plant)[0](x, x_held, dt, v_now, v_hold)
+        elif substeps == 1:  # V now and after holding from the generated kernels (the same values)
             v_now, v_hold = _lyapunov_now_and_held(plant, x, x_held, dt)
         else:
             v_now = _lyapunov(plant, x)
@@ -481,7 +494,10 @@ class Shield(TriggeringRule):
     def _update_ok(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """``update_ok`` of states ``x`` against their targets, on arrays; call with errors ignored."""
         plant = self.plant
-        if self.substeps == 1:
+        if self._jit and x.shape[0] > 1:
+            v_update = np.empty(x.shape[0])
+            jit_shield_predictions(plant)[1](x, self.dt, v_update)
+        elif self.substeps == 1:
             v_update = plant.kernels.lyapunov_updated.rows((x,), (self.dt,))[0]
         else:
             v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), self.dt, self.substeps))

@@ -12,7 +12,8 @@ Prints, in one run on the same machine:
   ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one thread, as CartPole runs;
 * the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
   and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
-  one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x);
+  one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x),
+  and the shielded one against the plain one under the JIT (both compiled);
 * a profile (cProfile, by own time) of the single env and of N = 1024: where the time goes;
 * PPO training frames per second on the batched env against ``DummyVecEnv`` (``--ppo``) and the
   memory per environment (``--memory``).
@@ -241,27 +242,30 @@ def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds:
         f"\n== Shield and scenarios: cost of one step relative to the plain step (random actions; "
         f"single env and N = {n_envs}; target <= 2x) =="
     )
-    print(f"{'plant':<10}{'env':<10}{'configuration':<15}{'us/step':>11}{'x plain':>9}")
+    print(f"{'plant':<10}{'env':<14}{'configuration':<15}{'us/step':>11}{'x plain':>9}")
     configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
     configurations.append(("noisy", {"scenario": "noisy"}, None))
+    kinds = ["single", f"N={n_envs}"] + ([f"N={n_envs} jit"] if HAS_JIT else [])
     worst: dict[str, float] = {}
     for plant in plants:
-        for kind in ("single", f"N={n_envs}"):
+        for kind in kinds:
             measures = {}
             for name, kwargs, shield in configurations:
                 if kind == "single":
                     run = single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
                     scale = 1
                 else:
-                    run = vector_runner(
-                        EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs), n_envs, plant if shield else None
-                    )
+                    if kind.endswith("jit") and name not in ("plain", "shielded"):
+                        continue  # the JIT runs nominal batches only (a scenario steps on numpy)
+                    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built
+                        env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
+                        run = vector_runner(env, n_envs, plant if shield else None)
                     scale = n_envs
                 measures[name] = lambda r=run, s=scale: _rate(r, seconds) / s
             rates = _alternate(measures, rounds)  # steps (of the whole batch) per second
             for name, rate in rates.items():
                 cost = rates["plain"] / rate
-                print(f"{plant:<10}{kind:<10}{name:<15}{1e6 / rate:>11.1f}{cost:>9.2f}")
+                print(f"{plant:<10}{kind:<14}{name:<15}{1e6 / rate:>11.1f}{cost:>9.2f}")
                 if name != "plain":
                     key = f"{name} ({kind})"
                     worst[key] = max(worst.get(key, 0.0), cost)

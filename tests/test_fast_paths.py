@@ -313,6 +313,48 @@ def test_threaded_jit_step_gives_the_serial_jit_bits(name, monkeypatch):
             assert getattr(a, field).tobytes() == getattr(b, field).tobytes(), (k, field)
 
 
+@pytest.mark.parametrize("name", PLANTS)
+def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
+    """Under ETC_GYM_JIT=1 the shield's batched V predictions come from the compiled loops: numpy's
+    values (bit for bit where the plant has no SVML function), and the same actions and counters."""
+    pytest.importorskip("numba")
+    from etc_gym.baselines.certified import Shield, _lyapunov_now_and_held
+    from etc_gym.envs.jit import shield_predictions
+
+    plant = _plant(name)
+    dt = plant.task.dt
+    rng = np.random.default_rng(12)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(400, plant.n)) * scale * rng.choice([1.0, 4.0], size=(400, 1))
+    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(400, 1))
+    now_and_held, updated = shield_predictions(plant)
+    got = np.empty(400), np.empty(400), np.empty(400)
+    with np.errstate(all="ignore"):
+        now_and_held(x, x_held, dt, got[0], got[1])
+        updated(x, dt, got[2])
+        want = (*_lyapunov_now_and_held(plant, x, x_held, dt), plant.kernels.lyapunov_updated.rows((x,), (dt,))[0])
+    exact = name in BIT_EXACT_UNDER_JIT
+    for a, b in zip(got, want):
+        if exact:
+            assert a.tobytes() == np.asarray(b, dtype=float).tobytes()
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+
+    class Holds:
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            return np.zeros(np.shape(observation)[0], dtype=np.int64), state
+
+    obs = np.concatenate([x, x_held - x, np.zeros((400, 4))], axis=1).astype(np.float32)
+    numpy_shield = Shield(Holds(), plant)
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_shield = Shield(Holds(), plant)
+    assert jit_shield._jit and not numpy_shield._jit
+    want_actions, got_actions = numpy_shield.predict(obs)[0], jit_shield.predict(obs)[0]
+    assert 0 < np.count_nonzero(want_actions) < 400  # some holds pass, some are forced
+    np.testing.assert_array_equal(got_actions, want_actions)
+    assert jit_shield.counters == numpy_shield.counters
+
+
 @pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
 def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
     from etc_gym.envs.jit import jit_threads

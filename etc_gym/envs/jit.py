@@ -8,7 +8,8 @@ the numpy path runs) compiled by numba, fused with the update-or-hold logic, the
 loop with its domain checks, the diagnostics, the observation, the reward terms and the
 violation flags, one pass per episode.  The logarithmic observation features stay numpy's (its
 SIMD ``log10``).  ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
-(:func:`jit_threads`): the same bits, on more cores.
+(:func:`jit_threads`): the same bits, on more cores.  The shield's batched predictions of ``V``
+(:func:`shield_predictions`) are compiled from the same source too.
 
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
@@ -30,9 +31,9 @@ from etc_gym.plants.codegen import _resolve
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
-__all__ = ["jit_requested", "jit_available", "jit_threads", "nominal_step", "store_log_features"]
+__all__ = ["jit_requested", "jit_available", "jit_threads", "nominal_step", "shield_predictions", "store_log_features"]
 
-_COMPILED: dict[tuple[str, bool] | str, Any] = {}
+_COMPILED: dict[Any, Any] = {}
 
 
 def jit_available() -> bool:
@@ -98,9 +99,25 @@ def nominal_step(plant: Plant, threads: int = 1) -> Any:
                 "(this machine's cores, or NUMBA_NUM_THREADS)"
             )
         numba.set_num_threads(threads)
-    key = (plant.fingerprint, threads > 1)
+    return _compiled(plant, parallel=threads > 1)["_nominal_step"]
+
+
+def shield_predictions(plant: Plant) -> tuple[Any, Any]:
+    """The compiled batched predictions of the shield (:class:`etc_gym.baselines.certified.Shield`)
+    for one RK4 step: ``now_and_held(X, Z, h, v_now, v_held)`` writes ``V(x)`` and ``V`` after
+    holding ``K(z)`` (:attr:`PlantKernels.lyapunov_now_and_held` per row), and
+    ``updated(X, h, v_updated)`` ``V`` after updating (:attr:`PlantKernels.lyapunov_updated`).
+
+    :raises ImportError: without numba.
+    """
+    compiled = _compiled(plant, parallel=False)
+    return compiled["_shield_now_and_held"], compiled["_shield_updated"]
+
+
+def _compiled(plant: Plant, parallel: bool) -> dict[str, Any]:
+    key = (plant.fingerprint, parallel)
     if key not in _COMPILED:
-        _COMPILED[key] = _compile(plant, parallel=threads > 1)
+        _COMPILED[key] = _compile(plant, parallel=parallel)
     return _COMPILED[key]
 
 
@@ -183,6 +200,15 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
         "        reward[b] = ((t_update + t_state) + t_failure) + t_error",
         "        threshold[b] = sigma * ts",
         "        violation[b] = v > VB[b] * tolerance + 1e-12",
+        "",
+        "def _shield_now_and_held(X, Z, h, v_now, v_held):",
+        "    for b in range(X.shape[0]):",
+        f"        v_now[b], v_held[b] = _lyapunov_now_and_held({', '.join(f'X[b, {i}]' for i in range(n))}, "
+        f"{', '.join(f'Z[b, {i}]' for i in range(n))}, h)",
+        "",
+        "def _shield_updated(X, h, v_updated):",
+        "    for b in range(X.shape[0]):",
+        f"        v_updated[b] = _lyapunov_updated({', '.join(f'X[b, {i}]' for i in range(n))}, h)[0]",
     ]
     src = kernels.scalar_source()
     namespace: dict[str, Any] = {"np": np, "numba": numba}
@@ -199,7 +225,7 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
             namespace[name]
         )
     namespace["_const"] = jit(_const)
-    return namespace["_nominal_step"]
+    return {name: namespace[name] for name in names}
 
 
 def store_log_features() -> Any:
