@@ -38,10 +38,29 @@ def _user_plant():
     )
 
 
+def _user_plant_with_arctanh():
+    """A user plant whose vector field calls arctanh on a state (taken out of the JIT's loop) and
+    on an expression with another call (left in it, as a libm call)."""
+    y, z, u = sp.symbols("y z u")
+    return define_plant(
+        "fast_path_arctanh",
+        states=[y, z],
+        inputs=[u],
+        vector_field=[y * z, z + u - y**2 + sp.Rational(1, 100) * sp.atanh(z) + sp.atanh(sp.sin(y * z) / 2) / 1000],
+        gains=[[0, -2]],
+        domain=0.5,
+        manifold_order=4,
+        dt=0.05,
+        horizon=5.0,
+    )
+
+
 PLANTS = ["example1", "example2", "mip", "user"]
 
 
 def _plant(name):
+    if name == "user_arctanh":
+        return _user_plant_with_arctanh()
     return _user_plant() if name == "user" else get_plant(name)
 
 
@@ -231,6 +250,7 @@ def test_buffered_scenario_draws_are_each_episodes_own_draws_in_order(scenario):
 
 # -- the optional JIT (etc_gym/envs/jit.py; skipped without numba) ---------------------------------
 BIT_EXACT_UNDER_JIT = {"example1", "example2", "user"}  # no SVML function: numba's libm gives numpy's bits
+# (the MIP's arctanh is numpy's under the staged step of one substep: bit for bit there too)
 
 
 def _batch_copy(batch):
@@ -239,13 +259,14 @@ def _batch_copy(batch):
     return BatchState(**{name: np.array(getattr(batch, name)) for name in batch.row_fields()})
 
 
-@pytest.mark.parametrize("name", PLANTS)
-def test_jit_step_equals_the_numpy_step(name, monkeypatch):
+@pytest.mark.parametrize("name", [*PLANTS, "user_arctanh"])
+@pytest.mark.parametrize("substeps", [1, 2])  # 1: the MIP's arctanh from numpy between passes (_staged_step)
+def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
     pytest.importorskip("numba")
     plant = _plant(name)
-    numpy_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    numpy_core = EventTriggeredCore(plant, EnvConfig(substeps=substeps, horizon=100.0))
     monkeypatch.setenv("ETC_GYM_JIT", "1")
-    jit_core = EventTriggeredCore(plant, EnvConfig(substeps=2, horizon=100.0))
+    jit_core = EventTriggeredCore(plant, EnvConfig(substeps=substeps, horizon=100.0))
     assert jit_core._jit is not None and numpy_core._jit is None
     x0 = plant.initial_set("reference")
     edge = np.where(np.isfinite(plant.domain_high), plant.domain_high, plant.observation_bound)
@@ -253,7 +274,7 @@ def test_jit_step_equals_the_numpy_step(name, monkeypatch):
     x0 = np.clip(x0, plant.domain_low * 0.99, plant.domain_high * 0.99)
     reference = numpy_core.initial_batch(x0)
     rng = np.random.default_rng(5)
-    exact = name in BIT_EXACT_UNDER_JIT
+    exact = name in BIT_EXACT_UNDER_JIT or (name == "mip" and substeps == 1)
     failed_rows = 0
     for k in range(200):
         actions = (rng.random(reference.state.shape[0]) < 0.3).astype(np.int64)
@@ -362,6 +383,25 @@ def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
     monkeypatch.setenv("ETC_GYM_JIT_THREADS", value)
     with pytest.raises(ValueError, match="ETC_GYM_JIT_THREADS must be a positive integer"):
         jit_threads()
+
+
+def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm():
+    """The staged step evaluates with numpy the vector field's calls of numpy-only functions whose
+    argument is arithmetic of the parameters; a call on another call's result stays in the loop."""
+    pytest.importorskip("numba")
+    from etc_gym.envs.jit import _hoist_vector_field
+
+    mip = _hoist_vector_field(get_plant("mip").kernels.scalar_source())
+    assert mip is not None
+    text, groups = mip
+    assert [(fn, first, stop) for fn, first, stop in groups] == [(np.arctanh, 0, 2)]  # atanh(x1), atanh(x0): one call
+    assert "def _f_args(x0, x1, x2, x3, x4, x5, u0, u1):\n    return (x1, x0,)" in text
+    assert "arctanh" not in text.split("def _f_args")[0]
+    user = _hoist_vector_field(_user_plant_with_arctanh().kernels.scalar_source())
+    assert user is not None and [g[1:] for g in user[1]] == [(0, 1)]  # atanh of a state taken out ...
+    assert user[0].split("def _f_args")[0].count("_numpy_arctanh(") == 1  # ... the one of sin(y z) / 2 left in
+    for name in ("example1", "example2"):
+        assert _hoist_vector_field(get_plant(name).kernels.scalar_source()) is None  # nothing to take out
 
 
 def test_jit_request_without_numba_says_how_to_install(monkeypatch):

@@ -640,29 +640,31 @@ class EventTriggeredCore:
         """
         cfg, plant = self.config, self.plant
         n_batch, n, m = batch.state.shape[0], plant.n, plant.m
-        with np.errstate(all="ignore"):
-            v_before = self._cached_lyapunov(batch)
-            if v_before is None:
+        v_before = self._cached_lyapunov(batch)
+        if v_before is None:
+            with np.errstate(all="ignore"):
                 v_before = plant.kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
-            state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
-            time, last_event, steps = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=np.int64)
-            inter_event, cost = np.empty(n_batch), np.empty(n_batch)
-            failed, non_finite = np.empty(n_batch, dtype=bool), np.empty(n_batch, dtype=bool)
-            diag, logs, terms = np.empty((5, n_batch)), np.empty((3, n_batch)), np.empty((4, n_batch))
-            reward, threshold, violation = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=bool)
-            observation = np.empty((n_batch, self.codec.dim), dtype=np.float32)
-            self._jit(
-                batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, batch.steps,
-                v_before, update, self._substep_length, cfg.substeps, self.dt, self._jit_weights, state, held_state,
-                held_input, time, last_event, steps, inter_event, cost, failed, non_finite, diag, observation, logs,
-                terms, reward, threshold, violation,
-            )  # fmt: skip
-            batch.state, batch.held_state, batch.held_input = state, held_state, held_input
-            batch.time, batch.last_event_time, batch.steps = time, last_event, steps
-            v_after, error_norm, error_v_norm = diag[0], diag[1], diag[2]
-            batch.cache["lyapunov"] = (state, v_after.copy())
-            np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
-            self._jit_logs(logs, LOG_BOUNDS[0], LOG_BOUNDS[1], observation, 2 * n + 1)
+        # The compiled loop raises no floating-point warnings, and the log features' arguments are at
+        # least LOG_FLOOR (or NaN): no errstate needed for the rest.
+        state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
+        time, last_event, steps = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=np.int64)
+        inter_event, cost = np.empty(n_batch), np.empty(n_batch)
+        failed, non_finite = np.empty(n_batch, dtype=bool), np.empty(n_batch, dtype=bool)
+        diag, logs, terms = np.empty((5, n_batch)), np.empty((3, n_batch)), np.empty((4, n_batch))
+        reward, threshold, violation = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=bool)
+        observation = np.empty((n_batch, self.codec.dim), dtype=np.float32)
+        self._jit(
+            batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, batch.steps,
+            v_before, update, self._substep_length, cfg.substeps, self.dt, self._jit_weights, state, held_state,
+            held_input, time, last_event, steps, inter_event, cost, failed, non_finite, diag, observation, logs,
+            terms, reward, threshold, violation,
+        )  # fmt: skip
+        batch.state, batch.held_state, batch.held_input = state, held_state, held_input
+        batch.time, batch.last_event_time, batch.steps = time, last_event, steps
+        v_after, error_norm, error_v_norm = diag[0], diag[1], diag[2]
+        batch.cache["lyapunov"] = (state, v_after.copy())
+        np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
+        self._jit_logs(logs, LOG_BOUNDS[0], LOG_BOUNDS[1], observation, 2 * n + 1)
         return self._outputs(
             batch,
             update,

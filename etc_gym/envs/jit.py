@@ -14,9 +14,13 @@ SIMD ``log10``).  ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
 built from ``+ - * /``, ``sqrt`` and functions whose numpy and libm results agree (Examples 1
-and 2, polynomial user plants) give the same bits; numpy's SIMD ``arctanh`` (the MIP) and other
-SVML functions may differ from libm in the last ulp, so there the trajectories agree to a
-relative 1e-12 per step, not bit for bit.
+and 2, polynomial user plants; ``sin`` and ``cos``) give the same bits.  A vector field that calls
+a function numpy computes otherwise than libm (numpy's SIMD ``arctanh`` in the MIP, other SVML
+functions) runs staged with one RK4 step per check period (:func:`_staged_step`): the loop stops
+at each RK4 stage, numpy evaluates those calls on the stage's arguments for the whole batch, and
+the next pass goes on; that gives numpy's bits too, and is faster (numpy's SIMD ``arctanh`` costs
+a quarter of libm's).  With more substeps such a plant runs the single loop with libm's values,
+which agree with numpy's to a relative 1e-12 per step, not bit for bit.
 """
 
 from __future__ import annotations
@@ -121,7 +125,7 @@ def _compiled(plant: Plant, parallel: bool) -> dict[str, Any]:
     return _COMPILED[key]
 
 
-def _compile(plant: Plant, parallel: bool = False) -> Any:
+def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
     import numba
 
     from etc_gym.envs.observation import LOG_FLOOR
@@ -132,13 +136,13 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
     zs = [f"z{i}" for i in range(n)]
     us = [f"u{i}" for i in range(m)]
     ns_ = [f"n{i}" for i in range(n)]
-    body = [
-        "def _nominal_step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter,"
-        " cost, failed, non_finite, diag, obs, logs, terms, reward, threshold, violation):",
+    loop = f"    for b in {'numba.prange' if parallel else 'range'}(X.shape[0]):"
+    load_x = [f"        x{i} = X[b, {i}]" for i in range(n)]
+    weights = [
         "    update_cost, state_cost, failure_cost, error_cost, sigma, tolerance = (",
         "        -weights[0], -weights[1], -weights[2], -weights[3], weights[4], 1.0 + weights[5])",
-        f"    for b in {'numba.prange' if parallel else 'range'}(X.shape[0]):",
-        *[f"        x{i} = X[b, {i}]" for i in range(n)],
+    ]
+    select = [  # update (u = K(x), t_i = t) or hold, per episode
         "        upd = update[b]",
         "        if upd:",
         *[f"            z{i} = x{i}" for i in range(n)],
@@ -150,22 +154,33 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
         *[f"            u{j} = U[b, {j}]" for j in range(m)],
         "            inter[b] = np.nan",
         "            tl = TL[b]",
+    ]
+
+    def substep_outcome(indent: str) -> list[str]:
+        """After an RK4 step to ``n..`` with ``ok`` and ``inc``: as integrate_held_unchecked."""
+        return [
+            f"{indent}if not ok:",
+            f"{indent}    fail = True",
+            f"{indent}    if not ({' and '.join(f'np.isfinite({v})' for v in ns_)}):",
+            f"{indent}        nonfin = True",
+            *[f"{indent}        n{i} = x{i}" for i in range(n)],
+            f"{indent}        sq = {' + '.join(f'{x}*{x}' for x in xs)}",
+            f"{indent}        inc = (0.5 * h) * (sq + sq)",
+        ]
+
+    integrate = [
         "        c = 0.0",
         "        fail = False",
         "        nonfin = False",
         "        for s in range(substeps):",
         f"            {', '.join(ns_)}, ok, inc = _substep({', '.join(xs + us)}, h)",
-        "            if not ok:",
-        "                fail = True",
-        f"                if not ({' and '.join(f'np.isfinite({v})' for v in ns_)}):",
-        "                    nonfin = True",
-        *[f"                    n{i} = x{i}" for i in range(n)],
-        f"                    sq = {' + '.join(f'{x}*{x}' for x in xs)}",
-        "                    inc = (0.5 * h) * (sq + sq)",
+        *substep_outcome("            "),
         "            c = inc if s == 0 else c + inc",
         *[f"            x{i} = n{i}" for i in range(n)],
         "            if fail:",
         "                break",
+    ]
+    outputs = [
         f"        v, en, ev, ts, yw = _diagnostics({', '.join(xs + zs)})",
         *[f"        Xo[b, {i}] = x{i}" for i in range(n)],
         *[f"        Zo[b, {i}] = z{i}" for i in range(n)],
@@ -200,6 +215,19 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
         "        reward[b] = ((t_update + t_state) + t_failure) + t_error",
         "        threshold[b] = sigma * ts",
         "        violation[b] = v > VB[b] * tolerance + 1e-12",
+    ]
+    outputs_args = (
+        "dt, weights, Xo, Zo, Uo, To, TLo, So, inter, cost, failed, non_finite, diag, obs, logs, terms, reward, "
+        "threshold, violation"
+    )
+    body = [
+        f"def _nominal_step(X, Z, U, T, TL, S, VB, update, h, substeps, {outputs_args}):",
+        *weights,
+        loop,
+        *load_x,
+        *select,
+        *integrate,
+        *outputs,
         "",
         "def _shield_now_and_held(X, Z, h, v_now, v_held):",
         "    for b in range(X.shape[0]):",
@@ -211,6 +239,74 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
         f"        v_updated[b] = _lyapunov_updated({', '.join(f'X[b, {i}]' for i in range(n))}, h)[0]",
     ]
     src = kernels.scalar_source()
+    hoisted = _hoist_vector_field(src)
+    if hoisted is not None:
+        # The RK4 stages in passes over the batch, numpy's ufuncs between them (see _staged_step).
+        f_text, groups = hoisted
+        k = groups[-1][2]
+        hs = ", ".join(f"H[{i}, b]" for i in range(k))
+        ps = [f"p{i}" for i in range(n)]
+        ks = [f"k{i}" for i in range(n)]
+        store_args = [f"        A[{i}, b] = _a[{i}]" for i in range(k)]
+        body += [
+            "",
+            f_text,
+            "",
+            "def _staged_begin(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, A):",
+            loop,
+            *load_x,
+            *select,
+            *[f"        Zo[b, {i}] = z{i}" for i in range(n)],
+            *[f"        Uo[b, {j}] = u{j}" for j in range(m)],
+            "        TLo[b] = tl",
+            f"        _a = _f_args({', '.join(xs + us)})",
+            *store_args,
+            "",
+            "def _staged_stage(j, X, Uo, H, P, K1, S2, A, h):",
+            "    hh = 0.5*h",
+            "    scale = h if j == 3 else hh",
+            loop,
+            *load_x,
+            *[f"        u{j} = Uo[b, {j}]" for j in range(m)],
+            "        if j == 1:",
+            *[f"            p{i} = x{i}" for i in range(n)],
+            "        else:",
+            *[f"            p{i} = P[b, {i}]" for i in range(n)],
+            f"        {', '.join(ks)}, = _f_h({', '.join(ps + us)}, {hs})",
+            "        if j == 1:",
+            *[f"            K1[b, {i}] = k{i}" for i in range(n)],
+            "        elif j == 2:",
+            *[f"            S2[b, {i}] = k{i}" for i in range(n)],
+            "        else:",
+            *[f"            S2[b, {i}] = S2[b, {i}] + k{i}" for i in range(n)],
+            *[f"        q{i} = x{i} + scale*k{i}" for i in range(n)],  # as _substep's stage points
+            *[f"        P[b, {i}] = q{i}" for i in range(n)],
+            f"        _a = _f_args({', '.join([f'q{i}' for i in range(n)] + us)})",
+            *store_args,
+            "",
+            f"def _staged_final(X, T, S, VB, update, H, P, K1, S2, h, {outputs_args}):",
+            *weights,
+            "    hh = 0.5*h",
+            "    h6 = h/6.0",
+            loop,
+            *load_x,
+            *[f"        z{i} = Zo[b, {i}]" for i in range(n)],
+            *[f"        u{j} = Uo[b, {j}]" for j in range(m)],
+            "        tl = TLo[b]",
+            "        upd = update[b]",
+            f"        {', '.join(ks)}, = _f_h({', '.join(f'P[b, {i}]' for i in range(n))}, {', '.join(us)}, {hs})",
+            *[f"        n{i} = x{i} + h6*(K1[b, {i}] + 2.0*S2[b, {i}] + k{i})" for i in range(n)],
+            f"        ok, = _inside({', '.join(ns_)})",
+            f"        inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))",
+            "        fail = False",
+            "        nonfin = False",
+            *substep_outcome("        "),
+            "        c = inc",
+            *[f"        x{i} = n{i}" for i in range(n)],
+            *[
+                line for line in outputs if not line.startswith(("        Zo[", "        Uo[", "        TLo["))
+            ],  # begin's
+        ]
     namespace: dict[str, Any] = {"np": np, "numba": numba}
     for fqn in src.printer.names | {"numpy.sqrt"}:
         namespace["_" + fqn.replace(".", "_")] = _resolve(fqn, False)  # numba compiles numpy's scalar functions
@@ -219,13 +315,108 @@ def _compile(plant: Plant, parallel: bool = False) -> Any:
     exec(compile(text, f"<etc_gym jit {plant.name}>", "exec"), namespace)
     options: dict[str, Any] = {"cache": False, "nogil": True, "error_model": "numpy"}  # x / 0 is inf, as numpy
     jit = numba.njit(**options)
+    loops = ("_nominal_step", "_staged_begin", "_staged_stage", "_staged_final")
     names = [line[4 : line.index("(")] for line in text.splitlines() if line.startswith("def ")]
     for name in names:  # compile every generated function; calls between them resolve to the compiled ones
-        namespace[name] = (numba.njit(parallel=True, **options) if parallel and name == "_nominal_step" else jit)(
-            namespace[name]
-        )
+        namespace[name] = (numba.njit(parallel=True, **options) if parallel and name in loops else jit)(namespace[name])
     namespace["_const"] = jit(_const)
-    return {name: namespace[name] for name in names}
+    compiled = {name: namespace[name] for name in names}
+    if hoisted is not None:
+        compiled["_nominal_step"] = _staged_step(compiled, hoisted[1], n)
+    return compiled
+
+
+def _hoist_vector_field(src: Any) -> tuple[str, list[tuple[np.ufunc, int, int]]] | None:
+    """``_f`` with its calls of numpy functions that libm does not reproduce (numpy's SIMD
+    ``arctanh``, ...) taken out: the text of ``_f_h(x.., u.., h0, ..)`` (the calls replaced by the
+    values ``h0, ..``, in the order of their rows) and ``_f_args(x.., u..)`` (their arguments, in
+    that order), and the ufuncs with their rows ``(fn, first, stop)``; None if ``_f`` has none.  Only calls whose arguments are arithmetic of the parameters are taken out (the
+    others stay in the loop, as libm calls)."""
+    import ast
+
+    from etc_gym.plants.codegen import scalar_function
+
+    numpy_only = {
+        "_" + fqn.replace(".", "_"): fqn
+        for fqn in src.printer.names
+        if getattr(scalar_function(fqn), "numpy", False) and isinstance(_resolve(fqn, False), np.ufunc)
+    }
+    if not numpy_only:
+        return None
+    module = ast.parse("\n".join(src.lines))
+    f_def = next((node for node in module.body if isinstance(node, ast.FunctionDef) and node.name == "_f"), None)
+    if f_def is None:
+        return None
+    param_names = [arg.arg for arg in f_def.args.args]
+    params = set(param_names)
+    taken: list[tuple[str, ast.expr]] = []
+
+    class TakeOut(ast.NodeTransformer):
+        def visit_Call(self, node: ast.Call) -> ast.AST:
+            if (
+                isinstance(node.func, ast.Name)
+                and node.func.id in numpy_only
+                and len(node.args) == 1
+                and not node.keywords
+                and all(
+                    isinstance(
+                        sub, (ast.Name, ast.Constant, ast.BinOp, ast.UnaryOp, ast.operator, ast.unaryop, ast.Load)
+                    )
+                    and (not isinstance(sub, ast.Name) or sub.id in params)
+                    for sub in ast.walk(node.args[0])
+                )
+            ):
+                taken.append((node.func.id, node.args[0]))
+                return ast.Name(id=f"_h{len(taken) - 1}", ctx=ast.Load())
+            return self.generic_visit(node)
+
+    f_h = TakeOut().visit(f_def)
+    if not taken:
+        return None
+    # The values' rows grouped by function (one ufunc call per function and stage): ``_h{i}`` is
+    # row ``rows[i]`` of the argument and value blocks.
+    order = sorted(range(len(taken)), key=lambda i: taken[i][0])
+    f_h.name = "_f_h"
+    f_h.args.args += [ast.arg(arg=f"_h{i}") for i in order]
+    args_text = ", ".join(ast.unparse(taken[i][1]) for i in order)
+    f_args = f"def _f_args({', '.join(param_names)}):\n    return ({args_text},)"
+    groups: list[tuple[np.ufunc, int, int]] = []
+    for row, i in enumerate(order):
+        fn = _resolve(numpy_only[taken[i][0]], False)
+        if groups and groups[-1][0] is fn:
+            groups[-1] = (fn, groups[-1][1], row + 1)
+        else:
+            groups.append((fn, row, row + 1))
+    return ast.unparse(ast.fix_missing_locations(f_h)) + "\n\n" + f_args, groups
+
+
+def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int]], n: int) -> Any:
+    """The nominal step with the vector field's numpy-only functions evaluated by numpy between
+    passes over the batch: ``_staged_begin`` (update or hold, the first stage's arguments), three
+    ``_staged_stage`` passes (the RK4 stages, each writing the next stage point and its
+    arguments), ``_staged_final`` (the fourth stage, the new state and every output); numpy's
+    SIMD ufunc on the contiguous arguments gives the numpy step's own values.  One RK4 step per
+    check period (more substeps run the single loop, with libm's values)."""
+    single, begin = compiled["_nominal_step"], compiled["_staged_begin"]
+    stage, final = compiled["_staged_stage"], compiled["_staged_final"]
+    k = groups[-1][2]
+
+    def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out):  # type: ignore[no-untyped-def]
+        if substeps != 1:
+            return single(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out)
+        b = X.shape[0]
+        A, H = np.empty((k, b)), np.empty((k, b))
+        P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
+        begin(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, A)
+        for j in (1, 2, 3, 4):
+            for fn, first, stop in groups:
+                fn(A[first:stop], out=H[first:stop])
+            if j < 4:
+                stage(j, X, Uo, H, P, K1, S2, A, h)
+        final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out)
+        return None
+
+    return step
 
 
 def store_log_features() -> Any:
