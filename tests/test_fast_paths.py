@@ -354,7 +354,7 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
         now_and_held(x, x_held, dt, got[0], got[1])
         updated(x, dt, got[2])
         want = (*_lyapunov_now_and_held(plant, x, x_held, dt), plant.kernels.lyapunov_updated.rows((x,), (dt,))[0])
-    exact = name in BIT_EXACT_UNDER_JIT
+    exact = name in BIT_EXACT_UNDER_JIT or name == "mip"  # the MIP's predictions are staged: numpy's arctanh
     for a, b in zip(got, want):
         if exact:
             assert a.tobytes() == np.asarray(b, dtype=float).tobytes()
@@ -385,23 +385,53 @@ def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
         jit_threads()
 
 
+def test_staged_jit_steps_on_with_the_numpy_bits_across_resets(monkeypatch):
+    """The MIP's staged step carries the next step's first arguments in the batch's cache: stepping
+    one batch on (no copies), with episodes restarted in place, stays bit for bit numpy's."""
+    pytest.importorskip("numba")
+    plant = get_plant("mip")
+    numpy_core = EventTriggeredCore(plant)
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_core = EventTriggeredCore(plant)
+    assert jit_core._jit_staged
+    rng = np.random.default_rng(21)
+    x0 = plant.initial_set("reference")[np.zeros(64, dtype=int)] * rng.uniform(0.3, 1.0, (64, 1))
+    a, b = numpy_core.initial_batch(x0), jit_core.initial_batch(x0)
+    hits = 0
+    for k in range(300):
+        actions = (rng.random(64) < 0.3).astype(np.int64)
+        hits += "jit_arguments" in b.cache and b.cache["jit_arguments"][0] is b.state
+        want, got = numpy_core.step(a, actions), jit_core.step(b, actions)
+        assert want.observation.tobytes() == got.observation.tobytes(), k
+        assert want.reward.tobytes() == got.reward.tobytes(), k
+        assert a.state.tobytes() == np.ascontiguousarray(b.state).tobytes(), k
+        if k % 50 == 25:  # restart a few episodes in place, elsewhere in the domain
+            index = rng.choice(64, 5, replace=False)
+            fresh = x0[index] * 0.5
+            numpy_core.reset_episodes(a, index, fresh)
+            jit_core.reset_episodes(b, index, fresh)
+            assert "jit_arguments" not in b.cache
+    assert hits >= 290  # the carried arguments were used
+
+
 def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm():
     """The staged step evaluates with numpy the vector field's calls of numpy-only functions whose
     argument is arithmetic of the parameters; a call on another call's result stays in the loop."""
     pytest.importorskip("numba")
     from etc_gym.envs.jit import _hoist_vector_field
 
-    mip = _hoist_vector_field(get_plant("mip").kernels.scalar_source())
+    mip = _hoist_vector_field(get_plant("mip").kernels.scalar_source(), 6)
     assert mip is not None
     text, groups = mip
     assert [(fn, first, stop) for fn, first, stop in groups] == [(np.arctanh, 0, 2)]  # atanh(x1), atanh(x0): one call
-    assert "def _f_args(x0, x1, x2, x3, x4, x5, u0, u1):\n    return (x1, x0,)" in text
+    assert "def _f_args(x0, x1, x2, x3, x4, x5):\n    return (x1, x0,)" in text
     assert "arctanh" not in text.split("def _f_args")[0]
-    user = _hoist_vector_field(_user_plant_with_arctanh().kernels.scalar_source())
+    user = _hoist_vector_field(_user_plant_with_arctanh().kernels.scalar_source(), 2)
     assert user is not None and [g[1:] for g in user[1]] == [(0, 1)]  # atanh of a state taken out ...
     assert user[0].split("def _f_args")[0].count("_numpy_arctanh(") == 1  # ... the one of sin(y z) / 2 left in
     for name in ("example1", "example2"):
-        assert _hoist_vector_field(get_plant(name).kernels.scalar_source()) is None  # nothing to take out
+        plant = get_plant(name)
+        assert _hoist_vector_field(plant.kernels.scalar_source(), plant.n) is None  # nothing to take out
 
 
 def test_jit_request_without_numba_says_how_to_install(monkeypatch):

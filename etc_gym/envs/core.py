@@ -373,6 +373,7 @@ class EventTriggeredCore:
         self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
         self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
         self._jit: Any = None
+        self._jit_staged = False
         cfg = self.config
         self._jit_weights = np.array(
             [cfg.update_cost, cfg.state_cost, cfg.failure_penalty, cfg.error_cost, cfg.sigma, cfg.violation_tolerance],
@@ -381,6 +382,7 @@ class EventTriggeredCore:
         if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
             try:
                 self._jit = jit_nominal_step(plant, jit_threads())
+                self._jit_staged = bool(getattr(self._jit, "staged", False))
                 self._jit_logs = jit_store_log_features()
             except ImportError as exc:
                 raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
@@ -502,6 +504,7 @@ class EventTriggeredCore:
             getattr(batch, name)[index] = getattr(fresh, name)
         if fresh.streams is not None and batch.streams is not None:
             batch.streams.replace(index, fresh.streams)
+        batch.cache.pop("jit_arguments", None)  # derived from the rows just replaced
         if cached is not None:
             lyapunov = cached.copy()
             lyapunov[index] = self.plant.lyapunov(x0)
@@ -653,16 +656,23 @@ class EventTriggeredCore:
         diag, logs, terms = np.empty((5, n_batch)), np.empty((3, n_batch)), np.empty((4, n_batch))
         reward, threshold, violation = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=bool)
         observation = np.empty((n_batch, self.codec.dim), dtype=np.float32)
-        self._jit(
+        outputs = (
             batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, batch.steps,
             v_before, update, self._substep_length, cfg.substeps, self.dt, self._jit_weights, state, held_state,
             held_input, time, last_event, steps, inter_event, cost, failed, non_finite, diag, observation, logs,
             terms, reward, threshold, violation,
         )  # fmt: skip
+        if self._jit_staged:  # the staged step: the next step's first arguments, computed at its end
+            entry = batch.cache.get("jit_arguments")
+            arguments = self._jit(*outputs, args=entry[1] if entry is not None and entry[0] is batch.state else None)
+        else:
+            self._jit(*outputs)
         batch.state, batch.held_state, batch.held_input = state, held_state, held_input
         batch.time, batch.last_event_time, batch.steps = time, last_event, steps
         v_after, error_norm, error_v_norm = diag[0], diag[1], diag[2]
         batch.cache["lyapunov"] = (state, v_after.copy())
+        if self._jit_staged and arguments is not None:
+            batch.cache["jit_arguments"] = (state, arguments)
         np.log10(logs, out=logs)  # as ObservationCodec.assemble: numpy's log10, then the bounds
         self._jit_logs(logs, LOG_BOUNDS[0], LOG_BOUNDS[1], observation, 2 * n + 1)
         return self._outputs(

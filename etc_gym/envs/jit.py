@@ -239,52 +239,72 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
         f"        v_updated[b] = _lyapunov_updated({', '.join(f'X[b, {i}]' for i in range(n))}, h)[0]",
     ]
     src = kernels.scalar_source()
-    hoisted = _hoist_vector_field(src)
+    hoisted = _hoist_vector_field(src, n)
     if hoisted is not None:
         # The RK4 stages in passes over the batch, numpy's ufuncs between them (see _staged_step).
         f_text, groups = hoisted
         k = groups[-1][2]
         hs = ", ".join(f"H[{i}, b]" for i in range(k))
-        ps = [f"p{i}" for i in range(n)]
         ks = [f"k{i}" for i in range(n)]
-        store_args = [f"        A[{i}, b] = _a[{i}]" for i in range(k)]
+        qs = [f"q{i}" for i in range(n)]
+
+        def next_point(scale: str) -> list[str]:
+            """The next stage point ``x + scale k`` (as _substep's), into P, and its arguments into A."""
+            return [
+                *[f"        q{i} = x{i} + {scale}*k{i}" for i in range(n)],
+                *[f"        P[b, {i}] = q{i}" for i in range(n)],
+                f"        _a = _f_args({', '.join(qs)})",
+                *[f"        A[{i}, b] = _a[{i}]" for i in range(k)],
+            ]
+
+        def stage_one() -> list[str]:
+            """Stage 1 at x (its arguments' values in H), once u is known."""
+            return [
+                f"        {', '.join(ks)}, = _f_h({', '.join(xs + us)}, {hs})",
+                *[f"        K1[b, {i}] = k{i}" for i in range(n)],
+                *next_point("hh"),
+            ]
+
+        def stage_four(points: str) -> list[str]:
+            return [
+                f"        {', '.join(ks)}, = _f_h({points}, {', '.join(us)}, {hs})",
+                *[f"        n{i} = x{i} + h6*(K1[b, {i}] + 2.0*S2[b, {i}] + k{i})" for i in range(n)],
+            ]
+
+        p_row = ", ".join(f"P[b, {i}]" for i in range(n))
         body += [
             "",
             f_text,
             "",
-            "def _staged_begin(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, A):",
+            "def _staged_args(X, A):",
+            "    for b in range(X.shape[0]):",
+            f"        _a = _f_args({', '.join(f'X[b, {i}]' for i in range(n))})",
+            *[f"        A[{i}, b] = _a[{i}]" for i in range(k)],
+            "",
+            "def _staged_first(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, H, P, K1, A, h):",
+            "    hh = 0.5*h",
             loop,
             *load_x,
             *select,
             *[f"        Zo[b, {i}] = z{i}" for i in range(n)],
             *[f"        Uo[b, {j}] = u{j}" for j in range(m)],
             "        TLo[b] = tl",
-            f"        _a = _f_args({', '.join(xs + us)})",
-            *store_args,
+            *stage_one(),
             "",
-            "def _staged_stage(j, X, Uo, H, P, K1, S2, A, h):",
+            "def _staged_stage(j, X, Uo, H, P, K1, S2, A, h):  # stages 2 and 3",
             "    hh = 0.5*h",
-            "    scale = h if j == 3 else hh",
+            "    scale = hh if j == 2 else h",
             loop,
             *load_x,
             *[f"        u{j} = Uo[b, {j}]" for j in range(m)],
-            "        if j == 1:",
-            *[f"            p{i} = x{i}" for i in range(n)],
-            "        else:",
-            *[f"            p{i} = P[b, {i}]" for i in range(n)],
-            f"        {', '.join(ks)}, = _f_h({', '.join(ps + us)}, {hs})",
-            "        if j == 1:",
-            *[f"            K1[b, {i}] = k{i}" for i in range(n)],
-            "        elif j == 2:",
+            f"        {', '.join(ks)}, = _f_h({p_row}, {', '.join(us)}, {hs})",
+            "        if j == 2:",
             *[f"            S2[b, {i}] = k{i}" for i in range(n)],
             "        else:",
             *[f"            S2[b, {i}] = S2[b, {i}] + k{i}" for i in range(n)],
-            *[f"        q{i} = x{i} + scale*k{i}" for i in range(n)],  # as _substep's stage points
-            *[f"        P[b, {i}] = q{i}" for i in range(n)],
-            f"        _a = _f_args({', '.join([f'q{i}' for i in range(n)] + us)})",
-            *store_args,
+            *next_point("scale"),
             "",
-            f"def _staged_final(X, T, S, VB, update, H, P, K1, S2, h, {outputs_args}):",
+            f"def _staged_final(X, T, S, VB, update, H, P, K1, S2, h, {outputs_args}, A):",
             *weights,
             "    hh = 0.5*h",
             "    h6 = h/6.0",
@@ -294,8 +314,7 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
             *[f"        u{j} = Uo[b, {j}]" for j in range(m)],
             "        tl = TLo[b]",
             "        upd = update[b]",
-            f"        {', '.join(ks)}, = _f_h({', '.join(f'P[b, {i}]' for i in range(n))}, {', '.join(us)}, {hs})",
-            *[f"        n{i} = x{i} + h6*(K1[b, {i}] + 2.0*S2[b, {i}] + k{i})" for i in range(n)],
+            *stage_four(p_row),
             f"        ok, = _inside({', '.join(ns_)})",
             f"        inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))",
             "        fail = False",
@@ -305,7 +324,27 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
             *[f"        x{i} = n{i}" for i in range(n)],
             *[
                 line for line in outputs if not line.startswith(("        Zo[", "        Uo[", "        TLo["))
-            ],  # begin's
+            ],  # first's
+            f"        _a = _f_args({', '.join(xs)})  # the next step's first arguments",
+            *[f"        A[{i}, b] = _a[{i}]" for i in range(k)],
+            "",
+            # the shield's predictions V(x) and V(x + one RK4 step with K(z) held), staged alike
+            "def _shield_first(X, Z, Uo, H, P, K1, A, h):",
+            "    hh = 0.5*h",
+            "    for b in range(X.shape[0]):",
+            *load_x,
+            f"        {', '.join(us)}, = _control({', '.join(f'Z[b, {i}]' for i in range(n))})",
+            *[f"        Uo[b, {j}] = u{j}" for j in range(m)],
+            *stage_one(),
+            "",
+            "def _shield_final(X, Uo, H, P, K1, S2, h, v_now, v_held):",
+            "    h6 = h/6.0",
+            "    for b in range(X.shape[0]):",
+            *load_x,
+            *[f"        u{j} = Uo[b, {j}]" for j in range(m)],
+            *stage_four(p_row),
+            f"        v_now[b] = _lyapunov({', '.join(xs)})[0]",
+            f"        v_held[b] = _lyapunov({', '.join(ns_)})[0]",
         ]
     namespace: dict[str, Any] = {"np": np, "numba": numba}
     for fqn in src.printer.names | {"numpy.sqrt"}:
@@ -315,7 +354,7 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
     exec(compile(text, f"<etc_gym jit {plant.name}>", "exec"), namespace)
     options: dict[str, Any] = {"cache": False, "nogil": True, "error_model": "numpy"}  # x / 0 is inf, as numpy
     jit = numba.njit(**options)
-    loops = ("_nominal_step", "_staged_begin", "_staged_stage", "_staged_final")
+    loops = ("_nominal_step", "_staged_first", "_staged_stage", "_staged_final")
     names = [line[4 : line.index("(")] for line in text.splitlines() if line.startswith("def ")]
     for name in names:  # compile every generated function; calls between them resolve to the compiled ones
         namespace[name] = (numba.njit(parallel=True, **options) if parallel and name in loops else jit)(namespace[name])
@@ -323,15 +362,17 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
     compiled = {name: namespace[name] for name in names}
     if hoisted is not None:
         compiled["_nominal_step"] = _staged_step(compiled, hoisted[1], n)
+        compiled["_shield_now_and_held"], compiled["_shield_updated"] = _staged_shield(compiled, hoisted[1], n, m)
     return compiled
 
 
-def _hoist_vector_field(src: Any) -> tuple[str, list[tuple[np.ufunc, int, int]]] | None:
+def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int, int]]] | None:
     """``_f`` with its calls of numpy functions that libm does not reproduce (numpy's SIMD
     ``arctanh``, ...) taken out: the text of ``_f_h(x.., u.., h0, ..)`` (the calls replaced by the
-    values ``h0, ..``, in the order of their rows) and ``_f_args(x.., u..)`` (their arguments, in
-    that order), and the ufuncs with their rows ``(fn, first, stop)``; None if ``_f`` has none.  Only calls whose arguments are arithmetic of the parameters are taken out (the
-    others stay in the loop, as libm calls)."""
+    values ``h0, ..``, in the order of their rows) and ``_f_args(x..)`` (their arguments, in
+    that order), and the ufuncs with their rows ``(fn, first, stop)``; None if ``_f`` has none.
+    Only calls whose arguments are arithmetic of the state are taken out (the others stay in the
+    loop, as libm calls)."""
     import ast
 
     from etc_gym.plants.codegen import scalar_function
@@ -348,7 +389,9 @@ def _hoist_vector_field(src: Any) -> tuple[str, list[tuple[np.ufunc, int, int]]]
     if f_def is None:
         return None
     param_names = [arg.arg for arg in f_def.args.args]
-    params = set(param_names)
+    params = set(
+        param_names[:n]
+    )  # the state's: the arguments of the next step's first stage are known at the end of a step
     taken: list[tuple[str, ast.expr]] = []
 
     class TakeOut(ast.NodeTransformer):
@@ -379,7 +422,7 @@ def _hoist_vector_field(src: Any) -> tuple[str, list[tuple[np.ufunc, int, int]]]
     f_h.name = "_f_h"
     f_h.args.args += [ast.arg(arg=f"_h{i}") for i in order]
     args_text = ", ".join(ast.unparse(taken[i][1]) for i in order)
-    f_args = f"def _f_args({', '.join(param_names)}):\n    return ({args_text},)"
+    f_args = f"def _f_args({', '.join(param_names[:n])}):\n    return ({args_text},)"
     groups: list[tuple[np.ufunc, int, int]] = []
     for row, i in enumerate(order):
         fn = _resolve(numpy_only[taken[i][0]], False)
@@ -392,37 +435,79 @@ def _hoist_vector_field(src: Any) -> tuple[str, list[tuple[np.ufunc, int, int]]]
 
 def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int]], n: int) -> Any:
     """The nominal step with the vector field's numpy-only functions evaluated by numpy between
-    passes over the batch: ``_staged_begin`` (update or hold, the first stage's arguments), three
-    ``_staged_stage`` passes (the RK4 stages, each writing the next stage point and its
-    arguments), ``_staged_final`` (the fourth stage, the new state and every output); numpy's
-    SIMD ufunc on the contiguous arguments gives the numpy step's own values.  One RK4 step per
-    check period (more substeps run the single loop, with libm's values)."""
-    single, begin = compiled["_nominal_step"], compiled["_staged_begin"]
-    stage, final = compiled["_staged_stage"], compiled["_staged_final"]
+    passes over the batch: ``_staged_first`` (update or hold, the first RK4 stage), two
+    ``_staged_stage`` passes (stages 2 and 3), ``_staged_final`` (the fourth stage, the new state
+    and every output); each pass writes the next stage point and its functions' arguments, and
+    numpy's SIMD ufunc on those contiguous arguments gives the numpy step's own values.  The final
+    pass also writes the arguments at the new state, which the next step's first stage needs:
+    ``step(..., violation, args=None)`` takes them back (None: computed here) and returns them.
+    One RK4 step per check period (more substeps run the single loop, with libm's values)."""
+    single, arguments = compiled["_nominal_step"], compiled["_staged_args"]
+    first, stage, final = compiled["_staged_first"], compiled["_staged_stage"], compiled["_staged_final"]
     k = groups[-1][2]
 
-    def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out):  # type: ignore[no-untyped-def]
+    def values(A: np.ndarray, H: np.ndarray) -> None:
+        for fn, start, stop in groups:
+            fn(A[start:stop], out=H[start:stop])
+
+    def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, args=None):  # type: ignore[no-untyped-def]
         if substeps != 1:
-            return single(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out)
+            single(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out)
+            return None
         b = X.shape[0]
         A, H = np.empty((k, b)), np.empty((k, b))
         P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
-        begin(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, A)
-        for j in (1, 2, 3, 4):
-            for fn, first, stop in groups:
-                fn(A[first:stop], out=H[first:stop])
-            if j < 4:
-                stage(j, X, Uo, H, P, K1, S2, A, h)
-        final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out)
-        return None
+        if args is None:
+            arguments(X, A)
+            values(A, H)
+        else:
+            values(args, H)
+        first(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, H, P, K1, A, h)
+        for j in (2, 3):
+            values(A, H)
+            stage(j, X, Uo, H, P, K1, S2, A, h)
+        values(A, H)
+        final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, A)
+        return A
 
+    step.staged = True  # type: ignore[attr-defined]
     return step
+
+
+def _staged_shield(
+    compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int]], n: int, m: int
+) -> tuple[Any, Any]:
+    """The shield's predictions staged as :func:`_staged_step` (numpy's values of the vector
+    field's numpy-only functions): ``now_and_held(X, Z, h, v_now, v_held)`` and
+    ``updated(X, h, v_updated)`` (updating is holding ``K(x)``)."""
+    arguments, first = compiled["_staged_args"], compiled["_shield_first"]
+    stage, final = compiled["_staged_stage"], compiled["_shield_final"]
+    k = groups[-1][2]
+
+    def now_and_held(X, Z, h, v_now, v_held):  # type: ignore[no-untyped-def]
+        b = X.shape[0]
+        A, H, U = np.empty((k, b)), np.empty((k, b)), np.empty((b, m))
+        P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
+        arguments(X, A)
+        for j in (1, 2, 3, 4):
+            for fn, start, stop in groups:
+                fn(A[start:stop], out=H[start:stop])
+            if j == 1:
+                first(X, Z, U, H, P, K1, A, h)
+            elif j < 4:
+                stage(j, X, U, H, P, K1, S2, A, h)
+        final(X, U, H, P, K1, S2, h, v_now, v_held)
+
+    def updated(X, h, v_updated):  # type: ignore[no-untyped-def]
+        now_and_held(X, X, h, np.empty(X.shape[0]), v_updated)
+
+    return now_and_held, updated
 
 
 def store_log_features() -> Any:
     """The compiled ``store(logs, low, high, obs, first)``: ``obs[:, first + j] = clip(logs[j])``.
 
-    ``logs`` ``(3, B)`` holds numpy's ``log10`` of the log features; each is clipped to
+    ``logs`` ``(3, B)`` (the three log features) holds numpy's ``log10`` of the log features; each is clipped to
     ``[low, high]`` as ``np.maximum`` then ``np.minimum`` do it (NaN stays NaN) and stored as
     float32 (the rounding of ``astype``).
     """
@@ -434,10 +519,11 @@ def store_log_features() -> Any:
 
 
 def _store_log_features(logs: Any, low: float, high: float, obs: Any, first: int) -> None:
-    for b in range(logs.shape[1]):
-        for j in range(logs.shape[0]):
-            v = logs[j, b]
-            obs[b, first + j] = low if v < low else (high if v > high else v)
+    for b in range(logs.shape[1]):  # the three features unrolled (twice as fast as a loop over them)
+        v0, v1, v2 = logs[0, b], logs[1, b], logs[2, b]
+        obs[b, first] = low if v0 < low else (high if v0 > high else v0)
+        obs[b, first + 1] = low if v1 < low else (high if v1 > high else v1)
+        obs[b, first + 2] = low if v2 < low else (high if v2 > high else v2)
 
 
 def _const(_ref: float, value: float) -> float:
