@@ -414,6 +414,26 @@ def test_staged_jit_steps_on_with_the_numpy_bits_across_resets(monkeypatch):
     assert hits >= 290  # the carried arguments were used
 
 
+@pytest.mark.parametrize("name", ["example1", "mip"])
+def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
+    """Compiled code does not pickle: the core drops it and builds it again when unpickled."""
+    import pickle
+
+    from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+
+    pytest.importorskip("numba")
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    env = EventTriggeredVectorEnv(name, num_envs=4)
+    env.reset(seed=3)
+    env.step(np.array([1, 0, 1, 1]))
+    monkeypatch.setenv("ETC_GYM_JIT", "0")  # what the unpickled core uses is what it was built with
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.core._jit is not None and copy.core._jit_staged == env.core._jit_staged
+    for k in range(20):
+        actions = np.array([k % 2, 1, 0, (k // 3) % 2])
+        assert env.step(actions)[0].tobytes() == copy.step(actions)[0].tobytes()
+
+
 def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm():
     """The staged step evaluates with numpy the vector field's calls of numpy-only functions whose
     argument is arithmetic of the parameters; a call on another call's result stays in the loop."""

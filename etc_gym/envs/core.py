@@ -374,18 +374,34 @@ class EventTriggeredCore:
         self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
         self._jit: Any = None
         self._jit_staged = False
+        self._jit_logs: Any = None
+        self._jit_threads = 0  # 0: no JIT; else the threads it was built for
         cfg = self.config
         self._jit_weights = np.array(
             [cfg.update_cost, cfg.state_cost, cfg.failure_penalty, cfg.error_cost, cfg.sigma, cfg.violation_tolerance],
             dtype=float,
         )
         if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
-            try:
-                self._jit = jit_nominal_step(plant, jit_threads())
-                self._jit_staged = bool(getattr(self._jit, "staged", False))
-                self._jit_logs = jit_store_log_features()
-            except ImportError as exc:
-                raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
+            self._build_jit(jit_threads())
+
+    def _build_jit(self, threads: int) -> None:
+        try:
+            self._jit = jit_nominal_step(self.plant, threads)
+            self._jit_logs = jit_store_log_features()
+        except ImportError as exc:
+            raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
+        self._jit_staged = bool(getattr(self._jit, "staged", False))
+        self._jit_threads = threads
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_jit"] = state["_jit_logs"] = None  # compiled code: built again when unpickled
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self._jit_threads:
+            self._build_jit(self._jit_threads)
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
