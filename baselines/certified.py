@@ -477,7 +477,8 @@ class Shield(TriggeringRule):
         plant, dt, substeps, rho = self.plant, self.dt, self.substeps, self.rho
         if self._jit and x.shape[0] > 1:
             v_now, v_hold = np.empty(x.shape[0]), np.empty(x.shape[0])
-            jit_shield_predictions(plant)[0](x, x_held, dt, v_now, v_hold)
+            # The loops read row b of both (numpy broadcasts a single held state; so does this).
+            jit_shield_predictions(plant)[0](x, np.broadcast_to(x_held, x.shape), dt, v_now, v_hold)
         elif substeps == 1:  # V now and after holding from the generated kernels (the same values)
             v_now, v_hold = _lyapunov_now_and_held(plant, x, x_held, dt)
         else:

@@ -374,6 +374,13 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
     assert 0 < np.count_nonzero(want_actions) < 400  # some holds pass, some are forced
     np.testing.assert_array_equal(got_actions, want_actions)
     assert jit_shield.counters == numpy_shield.counters
+    # one held state for every state: broadcast as numpy broadcasts it
+    proposed = np.zeros(400, dtype=np.int64)
+    want_decided = numpy_shield.decide(x, x_held[:1], proposed)
+    got_decided = jit_shield.decide(x, x_held[:1], proposed)
+    np.testing.assert_array_equal(got_decided[0], want_decided[0])
+    for key, mask in want_decided[1].items():
+        np.testing.assert_array_equal(got_decided[1][key], mask, err_msg=key)
 
 
 @pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
@@ -432,6 +439,42 @@ def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
     for k in range(20):
         actions = np.array([k % 2, 1, 0, (k // 3) % 2])
         assert env.step(actions)[0].tobytes() == copy.step(actions)[0].tobytes()
+
+
+def test_jit_steps_that_leave_the_domain_or_overflow_are_numpy_s_without_warnings(monkeypatch):
+    """At the edge of the MIP's domain (arctanh near 1, large rates) a step leaves the domain or
+    turns non-finite: the staged JIT gives the numpy step's values (the non-finite row's state cost
+    summed in the same order) and, as numpy's step, no floating-point warning."""
+    import warnings
+
+    pytest.importorskip("numba")
+    plant = get_plant("mip")
+    numpy_core = EventTriggeredCore(plant)
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_core = EventTriggeredCore(plant)
+    rng = np.random.default_rng(4)
+    edge = np.column_stack(
+        [
+            rng.choice([-1.0, 1.0], 400) * np.nextafter(1.0, 0.0),  # arctanh(x1) about 18.7
+            rng.choice([-1.0, 1.0], 400) * rng.uniform(0.99, 0.9999, 400),
+            rng.uniform(-1.5, 1.5, 400),
+            rng.uniform(-19.9, 19.9, 400),
+            rng.uniform(-9.9, 9.9, 400),
+            rng.uniform(-19.9, 19.9, 400),
+        ]
+    )
+    x0 = np.concatenate([plant.initial_set("reference")[:1], edge])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a, b = numpy_core.initial_batch(x0), jit_core.initial_batch(x0)
+        actions = rng.integers(0, 2, 401)
+        want, got = numpy_core.step(a, actions), jit_core.step(b, actions)
+    assert want.terminated[1:].any() and not want.terminated[0]
+    assert np.count_nonzero(want.info["non_finite"]) >= 10
+    for key in ("state_cost", "failed", "non_finite", "lyapunov_after", "error_norm"):
+        assert np.asarray(want.info[key]).tobytes() == np.asarray(got.info[key]).tobytes(), key
+    assert want.observation.tobytes() == got.observation.tobytes()
+    assert a.state.tobytes() == np.ascontiguousarray(b.state).tobytes()
 
 
 def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm():

@@ -21,7 +21,7 @@ from etc_gym.envs.integrator import (
     integrate_held_unchecked,
     suggested_substeps,
 )
-from etc_gym.envs.jit import jit_requested, jit_threads
+from etc_gym.envs.jit import jit_requested, jit_threads, use_threads
 from etc_gym.envs.jit import nominal_step as jit_nominal_step
 from etc_gym.envs.jit import store_log_features as jit_store_log_features
 from etc_gym.envs.observation import LOG_BOUNDS, ObservationCodec
@@ -400,6 +400,7 @@ class EventTriggeredCore:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+        self._jit_threads = state.get("_jit_threads", 0)  # (a core pickled before the JIT had the field)
         if self._jit_threads:
             self._build_jit(self._jit_threads)
 
@@ -663,8 +664,10 @@ class EventTriggeredCore:
         if v_before is None:
             with np.errstate(all="ignore"):
                 v_before = plant.kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
-        # The compiled loop raises no floating-point warnings, and the log features' arguments are at
-        # least LOG_FLOOR (or NaN): no errstate needed for the rest.
+        # The compiled loops raise no floating-point warnings (the staged step's numpy ufuncs run under
+        # errstate), and the log features' arguments are at least LOG_FLOOR (or NaN).
+        if self._jit_threads > 1:
+            use_threads(self._jit_threads)  # numba's count is per calling thread
         state, held_state, held_input = np.empty((n_batch, n)), np.empty((n_batch, n)), np.empty((n_batch, m))
         time, last_event, steps = np.empty(n_batch), np.empty(n_batch), np.empty(n_batch, dtype=np.int64)
         inter_event, cost = np.empty(n_batch), np.empty(n_batch)

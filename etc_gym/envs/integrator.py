@@ -115,7 +115,9 @@ def integrate_held_unchecked(plant: Plant, x: np.ndarray, u: np.ndarray, dt: flo
         if not finite.all():
             non_finite |= alive & ~finite
             x_new = np.where(finite[:, None], x_new, x)
-            sq = np.einsum("bi,bi->b", x, x)
+            sq = x[:, 0] * x[:, 0]  # |x|^2 summed left to right, as the compiled step (etc_gym/envs/jit.py) sums it
+            for i in range(1, x.shape[1]):
+                sq = sq + x[:, i] * x[:, i]
             increment = np.where(finite, increment, (0.5 * h) * (sq + sq))
         x_new = np.where(alive[:, None], x_new, x)
         cost = cost + np.where(alive, increment, 0.0)

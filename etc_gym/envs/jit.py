@@ -18,9 +18,11 @@ and 2, polynomial user plants; ``sin`` and ``cos``) give the same bits.  A vecto
 a function numpy computes otherwise than libm (numpy's SIMD ``arctanh`` in the MIP, other SVML
 functions) runs staged with one RK4 step per check period (:func:`_staged_step`): the loop stops
 at each RK4 stage, numpy evaluates those calls on the stage's arguments for the whole batch, and
-the next pass goes on; that gives numpy's bits too, and is faster (numpy's SIMD ``arctanh`` costs
-a quarter of libm's).  With more substeps such a plant runs the single loop with libm's values,
-which agree with numpy's to a relative 1e-12 per step, not bit for bit.
+the next pass goes on; that gives numpy's bits too (when every such call in the vector field has
+an argument computed from the state alone and the other kernels call none, as in the MIP), and
+is faster (numpy's SIMD ``arctanh`` costs a quarter of libm's).  Calls on other arguments stay in
+the loop as libm calls, and so do all of them with more than one substep per check period:
+there the values agree with numpy's to a relative 1e-12 per step, not bit for bit.
 """
 
 from __future__ import annotations
@@ -35,7 +37,15 @@ from etc_gym.plants.codegen import _resolve
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
-__all__ = ["jit_requested", "jit_available", "jit_threads", "nominal_step", "shield_predictions", "store_log_features"]
+__all__ = [
+    "jit_requested",
+    "jit_available",
+    "jit_threads",
+    "use_threads",
+    "nominal_step",
+    "shield_predictions",
+    "store_log_features",
+]
 
 _COMPILED: dict[Any, Any] = {}
 
@@ -72,6 +82,14 @@ def jit_threads() -> int:
     return threads
 
 
+def use_threads(threads: int) -> None:
+    """Run the next ``prange`` loops of the calling thread on ``threads`` threads (numba keeps the
+    count per calling thread)."""
+    import numba
+
+    numba.set_num_threads(threads)
+
+
 def nominal_step(plant: Plant, threads: int = 1) -> Any:
     """The compiled batched nominal step of ``plant`` (compiled once per plant, thread mode and process).
 
@@ -88,8 +106,8 @@ def nominal_step(plant: Plant, threads: int = 1) -> Any:
     and ``reward``, ``threshold`` (``sigma`` times the threshold scale) and ``violation``, each with
     the float operations of the numpy step in its order.
 
-    :param threads: 1 for the serial loop, more for the ``prange`` loop on that many threads
-        (numba's thread count is per process: the last core built sets it).
+    :param threads: 1 for the serial loop, more for the ``prange`` loop (numba's thread count is
+        per calling thread: call :func:`use_threads` before each step).
     :raises ImportError: without numba.
     :raises ValueError: for more threads than numba has.
     """
@@ -102,7 +120,6 @@ def nominal_step(plant: Plant, threads: int = 1) -> Any:
                 f"ETC_GYM_JIT_THREADS={threads} is more than numba's {available} threads "
                 "(this machine's cores, or NUMBA_NUM_THREADS)"
             )
-        numba.set_num_threads(threads)
     return _compiled(plant, parallel=threads > 1)["_nominal_step"]
 
 
@@ -447,8 +464,9 @@ def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int
     k = groups[-1][2]
 
     def values(A: np.ndarray, H: np.ndarray) -> None:
-        for fn, start, stop in groups:
-            fn(A[start:stop], out=H[start:stop])
+        with np.errstate(all="ignore"):  # as the numpy step, which runs under errstate(all="ignore")
+            for fn, start, stop in groups:
+                fn(A[start:stop], out=H[start:stop])
 
     def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, args=None):  # type: ignore[no-untyped-def]
         if substeps != 1:
@@ -490,8 +508,9 @@ def _staged_shield(
         P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
         arguments(X, A)
         for j in (1, 2, 3, 4):
-            for fn, start, stop in groups:
-                fn(A[start:stop], out=H[start:stop])
+            with np.errstate(all="ignore"):  # as the numpy shield's predictions
+                for fn, start, stop in groups:
+                    fn(A[start:stop], out=H[start:stop])
             if j == 1:
                 first(X, Z, U, H, P, K1, A, h)
             elif j < 4:
