@@ -450,6 +450,24 @@ def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int
     return ast.unparse(ast.fix_missing_locations(f_h)) + "\n\n" + f_args, groups
 
 
+def _ufunc_values(groups: list[tuple[np.ufunc, int, int]]) -> Any:
+    """``values(A, H)``: ``H = fn(A)`` row group by row group (one call on the whole block where a
+    single function covers every row); the caller sets numpy's errstate."""
+    if len(groups) == 1:
+        fn = groups[0][0]
+
+        def whole(A: np.ndarray, H: np.ndarray) -> None:
+            fn(A, out=H)
+
+        return whole
+
+    def by_group(A: np.ndarray, H: np.ndarray) -> None:
+        for fn, start, stop in groups:
+            fn(A[start:stop], out=H[start:stop])
+
+    return by_group
+
+
 def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int]], n: int) -> Any:
     """The nominal step with the vector field's numpy-only functions evaluated by numpy between
     passes over the batch: ``_staged_first`` (update or hold, the first RK4 stage), two
@@ -463,10 +481,7 @@ def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int
     first, stage, final = compiled["_staged_first"], compiled["_staged_stage"], compiled["_staged_final"]
     k = groups[-1][2]
 
-    def values(A: np.ndarray, H: np.ndarray) -> None:
-        with np.errstate(all="ignore"):  # as the numpy step, which runs under errstate(all="ignore")
-            for fn, start, stop in groups:
-                fn(A[start:stop], out=H[start:stop])
+    values = _ufunc_values(groups)
 
     def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, args=None):  # type: ignore[no-untyped-def]
         if substeps != 1:
@@ -475,17 +490,18 @@ def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int
         b = X.shape[0]
         A, H = np.empty((k, b)), np.empty((k, b))
         P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
-        if args is None:
-            arguments(X, A)
+        with np.errstate(all="ignore"):  # numpy's ufuncs, as the numpy step (under errstate(all="ignore")) runs them
+            if args is None:
+                arguments(X, A)
+                values(A, H)
+            else:
+                values(args, H)
+            first(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, H, P, K1, A, h)
+            for j in (2, 3):
+                values(A, H)
+                stage(j, X, Uo, H, P, K1, S2, A, h)
             values(A, H)
-        else:
-            values(args, H)
-        first(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, H, P, K1, A, h)
-        for j in (2, 3):
-            values(A, H)
-            stage(j, X, Uo, H, P, K1, S2, A, h)
-        values(A, H)
-        final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, A)
+            final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, A)
         return A
 
     step.staged = True  # type: ignore[attr-defined]
@@ -501,21 +517,21 @@ def _staged_shield(
     arguments, first = compiled["_staged_args"], compiled["_shield_first"]
     stage, final = compiled["_staged_stage"], compiled["_shield_final"]
     k = groups[-1][2]
+    values = _ufunc_values(groups)
 
     def now_and_held(X, Z, h, v_now, v_held):  # type: ignore[no-untyped-def]
         b = X.shape[0]
         A, H, U = np.empty((k, b)), np.empty((k, b)), np.empty((b, m))
         P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
-        arguments(X, A)
-        for j in (1, 2, 3, 4):
-            with np.errstate(all="ignore"):  # as the numpy shield's predictions
-                for fn, start, stop in groups:
-                    fn(A[start:stop], out=H[start:stop])
-            if j == 1:
-                first(X, Z, U, H, P, K1, A, h)
-            elif j < 4:
-                stage(j, X, U, H, P, K1, S2, A, h)
-        final(X, U, H, P, K1, S2, h, v_now, v_held)
+        with np.errstate(all="ignore"):  # as the numpy shield's predictions
+            arguments(X, A)
+            for j in (1, 2, 3, 4):
+                values(A, H)
+                if j == 1:
+                    first(X, Z, U, H, P, K1, A, h)
+                elif j < 4:
+                    stage(j, X, U, H, P, K1, S2, A, h)
+            final(X, U, H, P, K1, S2, h, v_now, v_held)
 
     def updated(X, h, v_updated):  # type: ignore[no-untyped-def]
         now_and_held(X, X, h, np.empty(X.shape[0]), v_updated)
