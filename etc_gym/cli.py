@@ -51,6 +51,7 @@ from etc_gym.evaluation import evaluate
 from etc_gym.experiments import reproduce, sweep
 from etc_gym.experiments.certified import analytic_frontier, certified_comparison
 from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
+from etc_gym.experiments.options import add_scenario_options
 from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
 from etc_gym.locks import FolderLockedError
 from etc_gym.plants import Plant, get_plant
@@ -130,22 +131,7 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser.add_argument(
         "--shield-rho", type=float, default=None, help="train behind the shield with this rho in [0, 1)"
     )
-    robust = parser.add_mutually_exclusive_group()
-    robust.add_argument(
-        "--scenarios",
-        nargs="+",
-        default=None,
-        metavar="NAME",
-        help="robust training: every training episode draws one of these named scenarios (nominal, disturbed, "
-        "noisy, mismatched, delayed, lossy) and a magnitude uniform in [0, the named one]",
-    )
-    robust.add_argument(
-        "--robust",
-        dest="scenarios",
-        action="store_const",
-        const=["robust"],
-        help="robust training over every named scenario of the plant (= --scenarios robust)",
-    )
+    add_scenario_options(parser, what="robust training", of="the plant")
     parser.add_argument(
         "--scenario-scale",
         type=float,

@@ -11,6 +11,7 @@ from typing import Any
 
 from etc_gym import baselines
 from etc_gym.atomic import OutputFolderError, check_output_folder
+from etc_gym.experiments.options import add_scenario_options
 from etc_gym.experiments.sweep.backends import RAY_CONNECT_TIMEOUT_S, run_trials
 from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
@@ -44,22 +45,7 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         metavar="NAME=VALUE",
         help="override a PPO hyperparameter for every PPO trial, e.g. --ppo-set n_envs=4 (repeatable)",
     )
-    robust = grid.add_mutually_exclusive_group()
-    robust.add_argument(
-        "--scenarios",
-        nargs="+",
-        default=None,
-        metavar="NAME",
-        help="robust PPO training: every training episode under one of these named scenarios (nominal, disturbed, "
-        "noisy, mismatched, delayed, lossy), with a random magnitude; part of the trial id",
-    )
-    robust.add_argument(
-        "--robust",
-        dest="scenarios",
-        action="store_const",
-        const=["robust"],
-        help="robust PPO training over every named scenario of each plant (= --scenarios robust)",
-    )
+    add_scenario_options(grid, what="robust PPO training (part of the trial id)", of="each plant")
     grid.add_argument(
         "--rules",
         nargs="*",
