@@ -104,7 +104,9 @@ def nominal_step(plant: Plant, threads: int = 1) -> Any:
     caller, which takes numpy's ``log10`` of ``logs``, their ``(3, B)`` arguments with the floor
     added); ``terms`` ``(4, B)``: the reward terms in :data:`~etc_gym.envs.core.REWARD_TERMS` order,
     and ``reward``, ``threshold`` (``sigma`` times the threshold scale) and ``violation``, each with
-    the float operations of the numpy step in its order.
+    the float operations of the numpy step in its order.  For a staged plant (:func:`_staged_step`,
+    attribute ``staged``) it also takes ``args=`` (the arguments its last call returned for this
+    state, or None) and returns the next step's.
 
     :param threads: 1 for the serial loop, more for the ``prange`` loop (numba's thread count is
         per calling thread: call :func:`use_threads` before each step).
@@ -406,9 +408,8 @@ def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int
     if f_def is None:
         return None
     param_names = [arg.arg for arg in f_def.args.args]
-    params = set(
-        param_names[:n]
-    )  # the state's: the arguments of the next step's first stage are known at the end of a step
+    # The state's parameters only: then the next step's first arguments are known at the end of a step.
+    params = set(param_names[:n])
     taken: list[tuple[str, ast.expr]] = []
 
     class TakeOut(ast.NodeTransformer):
@@ -468,6 +469,19 @@ def _ufunc_values(groups: list[tuple[np.ufunc, int, int]]) -> Any:
     return by_group
 
 
+def _middle_stages(stage: Any, values: Any) -> Any:
+    """``middle(X, U, H, P, K1, S2, A, h)``: RK4 stages 2 and 3, each after numpy's values at its
+    point, then the fourth stage's values (what the final pass of the step and the shield reads)."""
+
+    def middle(X, U, H, P, K1, S2, A, h):  # type: ignore[no-untyped-def]
+        for j in (2, 3):
+            values(A, H)
+            stage(j, X, U, H, P, K1, S2, A, h)
+        values(A, H)
+
+    return middle
+
+
 def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int]], n: int) -> Any:
     """The nominal step with the vector field's numpy-only functions evaluated by numpy between
     passes over the batch: ``_staged_first`` (update or hold, the first RK4 stage), two
@@ -482,6 +496,7 @@ def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int
     k = groups[-1][2]
 
     values = _ufunc_values(groups)
+    middle = _middle_stages(stage, values)
 
     def step(X, Z, U, T, TL, S, VB, update, h, substeps, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, args=None):  # type: ignore[no-untyped-def]
         if substeps != 1:
@@ -497,10 +512,7 @@ def _staged_step(compiled: dict[str, Any], groups: list[tuple[np.ufunc, int, int
             else:
                 values(args, H)
             first(X, Z, U, T, TL, update, Zo, Uo, TLo, inter, H, P, K1, A, h)
-            for j in (2, 3):
-                values(A, H)
-                stage(j, X, Uo, H, P, K1, S2, A, h)
-            values(A, H)
+            middle(X, Uo, H, P, K1, S2, A, h)
             final(X, T, S, VB, update, H, P, K1, S2, h, dt, weights, Xo, Zo, Uo, To, TLo, So, inter, *out, A)
         return A
 
@@ -518,6 +530,7 @@ def _staged_shield(
     stage, final = compiled["_staged_stage"], compiled["_shield_final"]
     k = groups[-1][2]
     values = _ufunc_values(groups)
+    middle = _middle_stages(stage, values)
 
     def now_and_held(X, Z, h, v_now, v_held):  # type: ignore[no-untyped-def]
         b = X.shape[0]
@@ -525,12 +538,9 @@ def _staged_shield(
         P, K1, S2 = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
         with np.errstate(all="ignore"):  # as the numpy shield's predictions
             arguments(X, A)
-            for j in (1, 2, 3, 4):
-                values(A, H)
-                if j == 1:
-                    first(X, Z, U, H, P, K1, A, h)
-                elif j < 4:
-                    stage(j, X, U, H, P, K1, S2, A, h)
+            values(A, H)
+            first(X, Z, U, H, P, K1, A, h)
+            middle(X, U, H, P, K1, S2, A, h)
             final(X, U, H, P, K1, S2, h, v_now, v_held)
 
     def updated(X, h, v_updated):  # type: ignore[no-untyped-def]
@@ -542,7 +552,7 @@ def _staged_shield(
 def store_log_features() -> Any:
     """The compiled ``store(logs, low, high, obs, first)``: ``obs[:, first + j] = clip(logs[j])``.
 
-    ``logs`` ``(3, B)`` (the three log features) holds numpy's ``log10`` of the log features; each is clipped to
+    ``logs`` ``(3, B)`` holds numpy's ``log10`` of the three log features; each is clipped to
     ``[low, high]`` as ``np.maximum`` then ``np.minimum`` do it (NaN stays NaN) and stored as
     float32 (the rounding of ``astype``).
     """

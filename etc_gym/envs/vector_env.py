@@ -400,62 +400,41 @@ def _batched_step_info(info: dict[str, Any], present: np.ndarray | None) -> dict
     interval; masked-out entries are 0; a key no sub-env has is left out.
     """
     updated = info["updated"]
-    n_envs = updated.shape[0]
     if present is not None and not present.any():
         return {}
-    if present is None:
-        return _every_step_info(info, updated)
-    keys = [key for key in info if key != "reward_terms"]
     terms = info["reward_terms"]
     # One block for every mask (rows are independent arrays to the user).
-    masks = np.ones((len(keys) + len(terms) + 1, n_envs), dtype=bool)
+    masks = np.ones((len(info) + len(terms), updated.shape[0]), dtype=bool)
     if present is not None:
         masks &= present
-    out: dict[str, Any] = {}
-    row = 0
-    for group, target in ((keys, None), (list(terms), "reward_terms")):
-        source = info if target is None else terms
-        dest = out if target is None else {}
-        for key in group:
-            value = source[key]
-            mask = masks[row]
-            row += 1
-            if key == _STEP_INFO_SKIP_WHEN_ABSENT:
-                mask &= updated & np.isfinite(value)  # an update lost under a scenario ends no interval
-                if not mask.any():
-                    continue
-                value = np.where(mask, value, 0.0)
-            elif present is not None:
-                where = mask.reshape(mask.shape + (1,) * (np.ndim(value) - 1))
-                value = np.where(where, value, np.zeros((), dtype=value.dtype))
-            dest[key] = value
-            dest["_" + key] = mask
-        if target is not None:
-            out[target] = dest
-            out["_" + target] = masks[row]
-    return out
+    rows = iter(masks)
 
+    def masked(value: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        where = mask.reshape(mask.shape + (1,) * (np.ndim(value) - 1))
+        return np.where(where, value, np.zeros((), dtype=value.dtype))
 
-def _every_step_info(info: dict[str, Any], updated: np.ndarray) -> dict[str, Any]:
-    """:func:`_batched_step_info` for every sub-env (the common step): the masks are all True."""
-    terms = info["reward_terms"]
-    masks = iter(np.ones((len(info) + len(terms), updated.shape[0]), dtype=bool))
     out: dict[str, Any] = {}
     for key, value in info.items():
         if key == "reward_terms":
-            out[key] = dict(zip(terms, terms.values()))
-            for term in terms:
-                out[key]["_" + term] = next(masks)
-            out["_" + key] = next(masks)
+            out[key] = {}
+            for term, term_value in terms.items():
+                mask = next(rows)
+                out[key][term] = term_value if present is None else masked(term_value, mask)
+                out[key]["_" + term] = mask
+            out["_" + key] = next(rows)
             continue
-        mask = next(masks)
-        if key == _STEP_INFO_SKIP_WHEN_ABSENT:
-            np.logical_and(updated, np.isfinite(value), out=mask)  # an update lost under a scenario ends no interval
+        mask = next(rows)
+        if key == _STEP_INFO_SKIP_WHEN_ABSENT:  # an update lost under a scenario ends no interval
+            if present is None:  # (the mask is all True)
+                np.logical_and(updated, np.isfinite(value), out=mask)
+            else:
+                mask &= updated & np.isfinite(value)
             if not mask.any():
                 continue
             value = np.where(mask, value, 0.0)
-        out[key] = value
-        out["_" + key] = mask
+        elif present is not None:
+            value = masked(value, mask)
+        out[key], out["_" + key] = value, mask
     return out
 
 
