@@ -71,28 +71,30 @@ PENDING_ROWS = 4096
 
 
 class _Pending:
-    """Rows of floats kept for later, one at a time (lists) or in batches (arrays)."""
+    """Rows of floats kept for later, one at a time (lists) or in batches (column blocks)."""
 
     def __init__(self) -> None:
         self.rows: list[list[float]] = []
-        self.arrays: list[np.ndarray] = []
+        self.blocks: list[np.ndarray] = []
         self.count = 0
 
     def add(self, rows: np.ndarray | list[float]) -> None:
+        """Keep one row (a list of floats) or a column block ``(k, B)`` of ``B`` rows."""
         if isinstance(rows, list):
             self.rows.append(rows)
             self.count += 1
         else:
-            self.arrays.append(rows)
-            self.count += rows.shape[0]
+            self.blocks.append(rows)
+            self.count += rows.shape[1]
 
     def take(self) -> np.ndarray | None:
-        """Every row kept, ``(count, k)``, or None; empties the store."""
-        parts = list(self.arrays)
+        """Every row kept, as columns ``(k, count)`` (C order: each column of the rows contiguous,
+        as the kernels read them), or None; empties the store."""
+        parts = list(self.blocks)
         if self.rows:
-            parts.append(np.array(self.rows, dtype=float))
-        self.rows, self.arrays, self.count = [], [], 0
-        return np.concatenate(parts) if parts else None
+            parts.append(np.array(self.rows, dtype=float).T)
+        self.rows, self.blocks, self.count = [], [], 0
+        return np.ascontiguousarray(np.concatenate(parts, axis=1)) if parts else None
 
 
 class ShieldError(ValueError):
@@ -365,22 +367,20 @@ class Shield(TriggeringRule):
         return self._pending_full.count + self._pending_update.count
 
     def _defer(self, pending: _Pending, rows: np.ndarray | list[float]) -> None:
-        """Keep ``rows`` (``[x, x_held]`` or ``[x, target]``: one state as floats or a ``(B, k)`` array)
-        to count their unavoidable breaches later (:attr:`unavoidable`)."""
+        """Keep ``rows`` (``[x, x_held]`` or ``[x, target]``: one state as floats, or ``B`` states as
+        the columns of a ``(k, B)`` block) to count their unavoidable breaches later (:attr:`unavoidable`)."""
         pending.add(rows)
         if self._pending_count >= PENDING_ROWS:
             self._flush_pending()
 
     def _flush_pending(self) -> None:
         n, full, update = self.plant.n, self._pending_full.take(), self._pending_update.take()
-        if full is not None:
-            rows = np.ascontiguousarray(full.T)  # the kernels read the columns of x: rows (k, B)
-            hold_ok, update_ok = self._hold_and_update_ok(rows[:n].T, rows[n:].T)
+        if full is not None:  # columns [x; x_held]
+            hold_ok, update_ok = self._hold_and_update_ok(full[:n].T, full[n:].T)
             self._unavoidable += int(np.count_nonzero(~hold_ok & ~update_ok))
-        if update is not None:
-            rows = np.ascontiguousarray(update.T)
+        if update is not None:  # columns [x; target]
             with np.errstate(all="ignore"):
-                update_ok = self._update_ok(rows[:n].T, rows[n])
+                update_ok = self._update_ok(update[:n].T, update[n])
             self._unavoidable += int(np.count_nonzero(~update_ok))
 
     @property
@@ -581,12 +581,12 @@ class Shield(TriggeringRule):
 
         ``hold_ok`` of every state (cheaper than selecting the held ones, unless few hold; then the
         others' certificate is counted later), ``update_ok`` now only where the action needs it
-        (``on_unavoidable="policy"``), else later (:attr:`unavoidable`)."""
-        proposed = proposed.astype(np.int64)
-        holding = proposed == 0
-        n_rows = proposed.size
+        (``on_unavoidable="policy"``), else later (:attr:`unavoidable`).  ``x`` and ``x_held`` are
+        ``(B, n)``; the transposed views of ``(n, B)`` columns are read without copies."""
+        actions = proposed.astype(np.int64)  # a copy: the shielded actions
+        holding = actions == 0
+        n_rows = actions.size
         n_holding = int(np.count_nonzero(holding))
-        actions = proposed.copy()
         n_forced = n_unavoidable = 0
         if n_holding:
             with np.errstate(all="ignore"):
@@ -596,17 +596,18 @@ class Shield(TriggeringRule):
                     failing = np.flatnonzero(~hold_ok)
                 else:  # few hold: predict theirs now, count the others' later
                     rows = np.flatnonzero(holding)
-                    xs = x[rows]
-                    hold_ok, target = self._hold_ok(xs, x_held[rows])
+                    hold_ok, target = self._hold_ok(x[rows], x_held[rows])
                     failing = np.flatnonzero(~hold_ok)
-                    self._defer(self._pending_full, np.concatenate([x[~holding], x_held[~holding]], axis=1))
+                    others = np.flatnonzero(~holding)
+                    self._defer(self._pending_full, np.concatenate((x.T[:, others], x_held.T[:, others])))
                 if failing.size:
                     where = failing if rows is None else rows[failing]  # the rows of x
                     if self.on_unavoidable == "update":
-                        n_forced = int(np.count_nonzero(holding[where]))
-                        actions[where] = np.where(holding[where], 1, actions[where])
-                        later = np.empty((where.size, x.shape[1] + 1))
-                        later[:, :-1], later[:, -1] = x[where], target[failing]
+                        forced = where[holding[where]]
+                        actions[forced] = 1
+                        n_forced = forced.size
+                        later = np.empty((x.shape[1] + 1, where.size))  # columns [x; target]
+                        later[:-1], later[-1] = x.T[:, where], target[failing]
                         self._defer(self._pending_update, later)
                     else:
                         update_ok = self._update_ok(x[where], target[failing])
@@ -615,7 +616,7 @@ class Shield(TriggeringRule):
                         n_forced = int(np.count_nonzero(forced))
                         n_unavoidable = int(np.count_nonzero(~update_ok))
         else:
-            self._defer(self._pending_full, np.concatenate([x, x_held], axis=1))
+            self._defer(self._pending_full, np.concatenate((x.T, x_held.T)))
         self.checks += int(n_rows)
         self.policy_updates += int(n_rows - n_holding)
         self.forced += n_forced

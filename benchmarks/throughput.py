@@ -13,7 +13,9 @@ Prints, in one run on the same machine:
 * the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
   and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
   one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x),
-  and the shielded one against the plain one under the JIT (both compiled);
+  and the shielded one against the plain one under the JIT (both compiled); settled (after
+  :data:`SETTLED_AFTER` steps) and, shielded, in the episodes' approach to the origin as well
+  (:data:`APPROACH_WINDOW`), where the shield's cost is highest;
 * a profile (cProfile, by own time) of the single env and of N = 1024: where the time goes;
 * PPO training frames per second on the batched env against ``DummyVecEnv`` (``--ppo``) and the
   memory per environment (``--memory``).
@@ -150,6 +152,7 @@ def single_env_runner(env_id: str, shielded: str | None = None, **kwargs) -> Cal
         shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k
 
+    run.shield = shield  # type: ignore[attr-defined]
     return run
 
 
@@ -172,6 +175,7 @@ def vector_runner(env, n_envs: int, shielded: str | None = None) -> Callable[[in
         shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k * n_envs
 
+    run.shield = shield  # type: ignore[attr-defined]
     return run
 
 
@@ -237,42 +241,94 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
         print("(jit x2 runs on two threads against CartPoleVectorEnv's one: shown, not judged against the targets)")
 
 
+SETTLED_AFTER = {"single": 8000, "batched": 6000}
+"""Steps each configuration runs before its settled figure is measured.  Every episode starts far
+from the origin (the MIP: the first ~8 s, about 4000 check periods, approach the manifold); there a
+quarter of the checks can hold no certificate, and the shield then predicts the update as well
+(for its count of unavoidable breaches), so its cost depends on the phase of the episodes.  A batch
+stays in phase (shielded episodes rarely fail, and all start together), so the figures are taken
+in two windows: settled (after these steps) and the approach (:data:`APPROACH_WINDOW`)."""
+APPROACH_WINDOW = {"single": (500, 3500), "batched": (200, 600)}
+"""``(untimed, timed)`` steps after ``reset(seed=0)`` of the approach-phase figures (a fresh
+environment per round, so every round and configuration times the same steps)."""
+
+
+def _configuration_runner(plant: str, kind: str, kwargs: dict, shield: str | None, n_envs: int):
+    """A fresh runner of one configuration, and its batch size (1 for the single env)."""
+    if kind == "single":
+        return single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs), 1
+    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built
+        env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
+        return vector_runner(env, n_envs, plant if shield else None), n_envs
+
+
+def _held_checks_breaking(run) -> str:
+    """The share of the shield's held checks where holding breaks the certificate (each costs one
+    more one-step prediction: the update, for the count of unavoidable breaches)."""
+    c = run.shield.counters
+    return f"  {c['forced'] / max(1, c['checks'] - c['policy_updates']):.0%} of held checks"
+
+
 def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds: int) -> None:
+    single, batched = SETTLED_AFTER["single"], SETTLED_AFTER["batched"]
     print(
-        f"\n== Shield and scenarios: cost of one step relative to the plain step (random actions; "
-        f"single env and N = {n_envs}; target <= 2x) =="
+        f"\n== Shield and scenarios: cost of one step relative to the plain step (random actions; single env "
+        f"and N = {n_envs}; settled: after {single} / {batched} steps; approach: steps "
+        f"{'-'.join(map(str, _window('single')))} / {'-'.join(map(str, _window('batched')))} after the reset; "
+        "target <= 2x) =="
     )
-    print(f"{'plant':<10}{'env':<14}{'configuration':<15}{'us/step':>11}{'x plain':>9}")
+    print(f"{'plant':<10}{'env':<14}{'configuration':<20}{'us/step':>11}{'x plain':>9}  shield: holding breaks V at")
     configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
     configurations.append(("noisy", {"scenario": "noisy"}, None))
     kinds = ["single", f"N={n_envs}"] + ([f"N={n_envs} jit"] if HAS_JIT else [])
     worst: dict[str, float] = {}
     for plant in plants:
         for kind in kinds:
-            measures = {}
+            group = "single" if kind == "single" else "batched"
+            measures, runs = {}, {}
             for name, kwargs, shield in configurations:
-                if kind == "single":
-                    run = single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
-                    scale = 1
-                else:
-                    if kind.endswith("jit") and name not in ("plain", "shielded"):
-                        continue  # the JIT runs nominal batches only (a scenario steps on numpy)
-                    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built
-                        env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
-                        run = vector_runner(env, n_envs, plant if shield else None)
-                    scale = n_envs
+                if kind.endswith("jit") and name not in ("plain", "shielded"):
+                    continue  # the JIT runs nominal batches only (a scenario steps on numpy)
+                run, scale = _configuration_runner(plant, kind, kwargs, shield, n_envs)
+                run(SETTLED_AFTER[group])
+                if run.shield is not None:
+                    run.shield.reset_counters()
+                runs[name] = run
                 measures[name] = lambda r=run, s=scale: _rate(r, seconds) / s
             rates = _alternate(measures, rounds)  # steps (of the whole batch) per second
-            for name, rate in rates.items():
-                cost = rates["plain"] / rate
-                print(f"{plant:<10}{kind:<14}{name:<15}{1e6 / rate:>11.1f}{cost:>9.2f}")
-                if name != "plain":
+            untimed, timed = APPROACH_WINDOW[group]
+            approach: dict[str, list[float]] = {"plain": [], "shielded": []}
+            shielded_runs = []
+            for _ in range(rounds):
+                for name, kwargs, shield in configurations[:2]:
+                    run, _ = _configuration_runner(plant, kind, kwargs, shield, n_envs)
+                    run(untimed)
+                    if run.shield is not None:
+                        run.shield.reset_counters()
+                        shielded_runs.append(run)
+                    t0 = time.perf_counter()
+                    run(timed)
+                    approach[name].append(timed / (time.perf_counter() - t0))
+            rows = [(name, rate, rates["plain"], runs[name]) for name, rate in rates.items()]
+            rows += [
+                (f"{name}, approach", max(v), max(approach["plain"]), shielded_runs[-1]) for name, v in approach.items()
+            ]
+            for name, rate, plain, run in rows:
+                cost = plain / rate
+                share = _held_checks_breaking(run) if name.startswith("shielded") else ""
+                print(f"{plant:<10}{kind:<14}{name:<20}{1e6 / rate:>11.1f}{cost:>9.2f}{share}")
+                if not name.startswith("plain"):
                     key = f"{name} ({kind})"
                     worst[key] = max(worst.get(key, 0.0), cost)
     for key, cost in worst.items():
         print(
             f"target: {key} costs <= 2x the plain step: worst over plants {cost:.2f}x -> {'MET' if cost <= 2 else 'NOT MET'}"
         )
+
+
+def _window(group: str) -> tuple[int, int]:
+    untimed, timed = APPROACH_WINDOW[group]
+    return untimed, untimed + timed
 
 
 def _profile(label: str, run: Callable[[int], int], k: int, top: int) -> None:
