@@ -23,7 +23,7 @@ Prints, in one run on the same machine:
 Every figure is measured in alternating rounds (ours, the reference, ours, ...) and the best round
 is reported, so that load from other processes (which only ever slows a round down) hits both
 sides alike; the ratios are the figures to compare.  ``python benchmarks/throughput.py`` (about
-3 minutes on an idle 2-core machine; ``--quick``: about 1 minute).
+3.5 minutes on an idle 2-core machine; ``--quick``: about 1.5 minutes).
 """
 
 from __future__ import annotations
@@ -447,7 +447,7 @@ def bench_memory(n_envs: int) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="short measurements (about 1 minute in all)")
+    parser.add_argument("--quick", action="store_true", help="short measurements (about 1.5 minutes in all)")
     parser.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 0.4, quick 0.15)")
     parser.add_argument(
         "--rounds", type=int, default=None, help="alternating rounds per figure, best kept (default 3, quick 2)"
