@@ -48,6 +48,7 @@ import numpy as np
 from etc_gym.baselines.rules import NeverUpdate, SigmaSF, TriggeringRule
 from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.envs.jit import jit_requested
+from etc_gym.envs.jit import shield_decisions as jit_shield_decisions
 from etc_gym.envs.jit import shield_predictions as jit_shield_predictions
 from etc_gym.plants.numeric import Plant
 
@@ -95,6 +96,23 @@ class _Pending:
             parts.append(np.array(self.rows, dtype=float).T)
         self.rows, self.blocks, self.count = [], [], 0
         return np.ascontiguousarray(np.concatenate(parts, axis=1)) if parts else None
+
+
+class _Kept:
+    """States (rows of ``x``, C order) and their targets kept by the compiled decisions, in
+    buffers that grow to the largest batch seen (:func:`etc_gym.envs.jit.shield_decisions`)."""
+
+    def __init__(self) -> None:
+        self.x = np.empty((0, 0))
+        self.target = np.empty(0)
+        self.count = 0
+
+    def room(self, n: int, batch: int) -> None:
+        """Buffers with room for ``batch`` more rows of ``n`` values (new, empty ones if too small:
+        call with :attr:`count` 0 then)."""
+        if self.x.shape[0] < self.count + batch or self.x.shape[1] != n:
+            size = PENDING_ROWS + batch
+            self.x, self.target = np.empty((size, n)), np.empty(size)
 
 
 class ShieldError(ValueError):
@@ -331,6 +349,7 @@ class Shield(TriggeringRule):
         if self._jit:
             try:
                 jit_shield_predictions(plant)
+                jit_shield_decisions()
             except ImportError as exc:
                 raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
         self.reset_counters()
@@ -344,6 +363,7 @@ class Shield(TriggeringRule):
         self._unavoidable = 0
         self._pending_full = _Pending()  # states whose hold_ok and update_ok are both still to be predicted
         self._pending_update = _Pending()  # states whose holding breaks the certificate, with their targets
+        self._kept = _Kept()  # the same, kept by the compiled decisions (ETC_GYM_JIT=1)
 
     @property
     def unavoidable(self) -> int:
@@ -359,12 +379,12 @@ class Shield(TriggeringRule):
 
     @unavoidable.setter
     def unavoidable(self, value: int) -> None:
-        self._pending_full, self._pending_update = _Pending(), _Pending()
+        self._pending_full, self._pending_update, self._kept = _Pending(), _Pending(), _Kept()
         self._unavoidable = int(value)
 
     @property
     def _pending_count(self) -> int:
-        return self._pending_full.count + self._pending_update.count
+        return self._pending_full.count + self._pending_update.count + self._kept.count
 
     def _defer(self, pending: _Pending, rows: np.ndarray | list[float]) -> None:
         """Keep ``rows`` (``[x, x_held]`` or ``[x, target]``: one state as floats, or ``B`` states as
@@ -381,6 +401,11 @@ class Shield(TriggeringRule):
         if update is not None:  # columns [x; target]
             with np.errstate(all="ignore"):
                 update_ok = self._update_ok(update[:n].T, update[n])
+            self._unavoidable += int(np.count_nonzero(~update_ok))
+        if self._kept.count:
+            count, self._kept.count = self._kept.count, 0
+            with np.errstate(all="ignore"):
+                update_ok = self._update_ok(self._kept.x[:count], self._kept.target[:count])
             self._unavoidable += int(np.count_nonzero(~update_ok))
 
     @property
@@ -665,11 +690,39 @@ class Shield(TriggeringRule):
                     return np.int64(self._act_one(x, [xi + ei for xi, ei in zip(x, values[n : 2 * n])], action)), state
                 except (ArithmeticError, ValueError, TypeError):
                     pass  # decided on arrays below
-        # The codec's decode (x, x + e in float64), as rows (n, B): the kernels read the columns of x.
-        n = self.plant.n
-        rows = np.ascontiguousarray(batch[:, : 2 * n].T, dtype=np.float64)
-        actions = self._act(rows[:n].T, (rows[:n] + rows[n : 2 * n]).T, proposed)
+        if self._jit and batch.shape[0] > 1 and self.rho == 0.0 and self.on_unavoidable == "update":
+            actions = self._act_compiled(batch, proposed)
+        else:  # the codec's decode (x, x + e in float64), as rows (n, B): the kernels read the columns of x
+            n = self.plant.n
+            rows = np.ascontiguousarray(batch[:, : 2 * n].T, dtype=np.float64)
+            actions = self._act(rows[:n].T, (rows[:n] + rows[n : 2 * n]).T, proposed)
         return (actions[0] if single else actions), state
+
+    def _act_compiled(self, batch: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        """:meth:`_act` under ``ETC_GYM_JIT=1`` for ``rho = 0`` and ``on_unavoidable="update"``: the
+        observations decoded, ``V`` predicted and the actions decided in compiled loops
+        (:func:`etc_gym.envs.jit.shield_decisions`); the states whose hold breaks the certificate
+        are kept for the count of unavoidable breaches.  The same actions and counters."""
+        decode, decide = jit_shield_decisions()
+        b, n = batch.shape[0], self.plant.n
+        x, z = np.empty((b, n)), np.empty((b, n))  # C order: the compiled loops read row b's values together
+        decode(batch, x, z)
+        v_now, v_held = np.empty(b), np.empty(b)
+        jit_shield_predictions(self.plant)[0](x, z, self.dt, v_now, v_held)
+        actions = proposed.astype(np.int64)
+        n_updates = int(np.count_nonzero(actions))
+        kept = self._kept
+        if kept.x.shape[0] < kept.count + b or kept.x.shape[1] != n:
+            if kept.count:
+                self._flush_pending()
+            kept.room(n, b)
+        kept.count, n_forced = decide(v_now, v_held, self.margin, actions, x, kept.x, kept.target, kept.count)
+        self.checks += b
+        self.policy_updates += n_updates
+        self.forced += n_forced
+        if self._pending_count >= PENDING_ROWS:
+            self._flush_pending()
+        return actions
 
     def describe(self) -> dict[str, Any]:
         inner = getattr(self.policy, "describe", None)

@@ -383,6 +383,63 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
         np.testing.assert_array_equal(got_decided[1][key], mask, err_msg=key)
 
 
+@pytest.mark.parametrize("name", PLANTS)
+@pytest.mark.parametrize("margin", [0.0, 1e-3])
+def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, monkeypatch):
+    """Under ETC_GYM_JIT=1 (rho = 0, on_unavoidable="update") predict decodes, predicts and decides
+    in compiled loops and keeps the failing states in its own buffer: the numpy shield's actions
+    batch by batch and its counters, across flushes, batch sizes that grow and shrink, and
+    observations that are not float32 or not contiguous."""
+    pytest.importorskip("numba")
+    import etc_gym.baselines.certified as certified
+    from etc_gym.baselines.certified import Shield
+
+    monkeypatch.setattr(certified, "PENDING_ROWS", 53)  # flush often
+    plant = _plant(name)
+    rng = np.random.default_rng(21)
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(600, plant.n)) * scale * rng.choice([1.0, 4.0], size=(600, 1))  # far: unavoidable
+    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(600, 1))
+    obs = np.concatenate([x, x_held - x, np.zeros((600, 4))], axis=1).astype(np.float32)
+    proposed = (rng.random(600) < 0.4).astype(np.int64)
+
+    class Replay:
+        def __init__(self):
+            self.at = 0
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            k = np.asarray(observation).reshape(-1, obs.shape[1]).shape[0]
+            out = proposed[self.at : self.at + k]
+            self.at += k
+            return out, state
+
+    monkeypatch.delenv("ETC_GYM_JIT", raising=False)
+    calls = []
+    real = Shield._act_compiled
+    monkeypatch.setattr(Shield, "_act_compiled", lambda self, *a: calls.append(1) or real(self, *a))
+    numpy_shield = Shield(Replay(), plant, margin=margin)
+    monkeypatch.setenv("ETC_GYM_JIT", "1")
+    jit_shield = Shield(Replay(), plant, margin=margin)
+    edges = [0, 40, 240, 250, 600]  # 40, 200 (the buffers grow), 10, 350 rows
+    for i, (lo, hi) in enumerate(zip(edges, edges[1:])):
+        batch = obs[lo:hi]
+        if i == 2:
+            batch = batch.astype(np.float64)  # the same values in float64
+        if i == 3:
+            batch = np.asfortranarray(batch)  # not C-contiguous
+        want, got = numpy_shield.predict(obs[lo:hi])[0], jit_shield.predict(batch)[0]
+        np.testing.assert_array_equal(got, want, err_msg=f"batch {i}")
+    assert len(calls) == 4  # every batch took the compiled decisions
+    assert numpy_shield.forced > 0 and jit_shield.counters == numpy_shield.counters
+    assert name == "example1" or numpy_shield.unavoidable > 0
+    # Settings the compiled decisions do not cover take the other path (also under the JIT).
+    for settings in ({"rho": 0.2}, {"on_unavoidable": "policy"}):
+        shield = Shield(Replay(), plant, **settings)
+        assert shield._jit
+        shield.predict(obs[:50])
+        assert len(calls) == 4
+
+
 @pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
 def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
     from etc_gym.envs.jit import jit_threads

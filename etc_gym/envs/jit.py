@@ -43,6 +43,7 @@ __all__ = [
     "jit_threads",
     "use_threads",
     "nominal_step",
+    "shield_decisions",
     "shield_predictions",
     "store_log_features",
 ]
@@ -547,6 +548,55 @@ def _staged_shield(
         now_and_held(X, X, h, np.empty(X.shape[0]), v_updated)
 
     return now_and_held, updated
+
+
+def shield_decisions() -> tuple[Any, Any]:
+    """The compiled ``(decode, decide)`` of the shield's batched decisions (``rho = 0``,
+    ``on_unavoidable="update"``; :meth:`etc_gym.baselines.certified.Shield.predict`):
+
+    * ``decode(obs, x, z)``: the states ``x = obs[:, :n]`` and the held states
+      ``z = x + obs[:, n:2n]`` in float64 (the codec's decode), into ``(B, n)`` arrays;
+    * ``decide(v_now, v_held, margin, actions, x, kept_x, kept_target, count) -> (count, forced)``:
+      where holding breaks the certificate (``V_held`` not finite or above ``V``, or above
+      ``V - margin |V|``) a proposed hold (``actions[b] == 0``) becomes an update, and the state
+      and its target are kept at ``kept_x[count]``, ``kept_target[count]`` for the count of
+      unavoidable breaches; returns the new ``count`` and the number of forced updates.
+    """
+    if "shield_decisions" not in _COMPILED:
+        import numba
+
+        jit = numba.njit(cache=False, nogil=True)
+        _COMPILED["shield_decisions"] = (jit(_shield_decode), jit(_shield_decide))
+    return _COMPILED["shield_decisions"]
+
+
+def _shield_decode(obs: Any, x: Any, z: Any) -> None:
+    n = x.shape[1]
+    for b in range(obs.shape[0]):
+        for i in range(n):
+            xi = np.float64(obs[b, i])
+            x[b, i] = xi
+            z[b, i] = xi + np.float64(obs[b, n + i])
+
+
+def _shield_decide(
+    v_now: Any, v_held: Any, margin: float, actions: Any, x: Any, kept_x: Any, kept_target: Any, count: int
+) -> tuple[int, int]:
+    forced = 0
+    for b in range(v_now.shape[0]):
+        v, target = v_held[b], v_now[b]  # rho = 0: the target is V itself
+        ok = np.isfinite(v) and v <= target
+        if margin != 0.0:
+            ok = ok and v <= target - margin * abs(target)
+        if not ok:
+            for i in range(x.shape[1]):
+                kept_x[count, i] = x[b, i]
+            kept_target[count] = target
+            count += 1
+            if actions[b] == 0:
+                actions[b] = 1
+                forced += 1
+    return count, forced
 
 
 def store_log_features() -> Any:
