@@ -9,7 +9,8 @@ loop with its domain checks, the diagnostics, the observation, the reward terms 
 violation flags, one pass per episode.  The logarithmic observation features stay numpy's (its
 SIMD ``log10``).  ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
 (:func:`jit_threads`): the same bits, on more cores.  The shield's batched predictions of ``V``
-(:func:`shield_predictions`) are compiled from the same source too.
+(:func:`shield_predictions`) are compiled from the same source too, and its decisions
+(:func:`shield_decisions`).
 
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
