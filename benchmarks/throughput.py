@@ -244,7 +244,7 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
 SETTLED_AFTER = {"single": 8000, "batched": 6000}
 """Steps each configuration runs before its settled figure is measured.  Every episode starts far
 from the origin (the MIP: the first ~8 s, about 4000 check periods, approach the manifold); there a
-quarter of the checks can hold no certificate, and the shield then predicts the update as well
+fifth of the held checks can keep no certificate, and the shield then predicts the update as well
 (for its count of unavoidable breaches), so its cost depends on the phase of the episodes.  A batch
 stays in phase (shielded episodes rarely fail, and all start together), so the figures are taken
 in two windows: settled (after these steps) and the approach (:data:`APPROACH_WINDOW`)."""

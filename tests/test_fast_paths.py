@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -383,6 +384,29 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
         np.testing.assert_array_equal(got_decided[1][key], mask, err_msg=key)
 
 
+def _shield_states(plant, rng, count):
+    """``count`` states (half of them far out, where no action keeps the certificate), held states
+    near them or not, and their observations."""
+    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
+    x = rng.uniform(-1, 1, size=(count, plant.n)) * scale * rng.choice([1.0, 4.0], size=(count, 1))
+    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(count, 1))
+    obs = np.concatenate([x, x_held - x, np.zeros((count, 4))], axis=1).astype(np.float32)
+    return x, x_held, obs
+
+
+class _Replay:
+    """A policy that proposes the actions ``proposed`` in turn (one per observation)."""
+
+    def __init__(self, proposed, dim):
+        self.proposed, self.dim, self.at = proposed, dim, 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        k = np.asarray(observation).reshape(-1, self.dim).shape[0]
+        out = self.proposed[self.at : self.at + k]
+        self.at += k
+        return (out if np.ndim(observation) == 2 else int(out[0])), state
+
+
 @pytest.mark.parametrize("name", PLANTS)
 @pytest.mark.parametrize("margin", [0.0, 1e-3])
 def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, monkeypatch):
@@ -397,21 +421,9 @@ def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, 
     monkeypatch.setattr(certified, "PENDING_ROWS", 53)  # flush often
     plant = _plant(name)
     rng = np.random.default_rng(21)
-    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
-    x = rng.uniform(-1, 1, size=(600, plant.n)) * scale * rng.choice([1.0, 4.0], size=(600, 1))  # far: unavoidable
-    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(600, 1))
-    obs = np.concatenate([x, x_held - x, np.zeros((600, 4))], axis=1).astype(np.float32)
+    _, _, obs = _shield_states(plant, rng, 600)
     proposed = (rng.random(600) < 0.4).astype(np.int64)
-
-    class Replay:
-        def __init__(self):
-            self.at = 0
-
-        def predict(self, observation, state=None, episode_start=None, deterministic=True):
-            k = np.asarray(observation).reshape(-1, obs.shape[1]).shape[0]
-            out = proposed[self.at : self.at + k]
-            self.at += k
-            return out, state
+    Replay = functools.partial(_Replay, proposed, obs.shape[1])
 
     monkeypatch.delenv("ETC_GYM_JIT", raising=False)
     calls = []
@@ -598,22 +610,10 @@ def test_shield_predict_acts_and_counts_as_the_eager_decision(name, rho, margin,
     monkeypatch.setattr(certified, "PENDING_ROWS", 37)  # flush often
     plant = _plant(name)
     rng = np.random.default_rng(11)
-    scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
-    x = rng.uniform(-1, 1, size=(300, plant.n)) * scale * rng.choice([1.0, 4.0], size=(300, 1))  # far: unavoidable
-    x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(300, 1))
-    obs = np.concatenate([x, x_held - x, np.zeros((300, 4))], axis=1).astype(np.float32)
+    _, _, obs = _shield_states(plant, rng, 300)
     decoded = EventTriggeredCore(plant).codec.decode(obs)
     proposed = (rng.random(300) >= holding).astype(np.int64)
-
-    class Replay:
-        def __init__(self):
-            self.at = 0
-
-        def predict(self, observation, state=None, episode_start=None, deterministic=True):
-            k = np.asarray(observation).reshape(-1, obs.shape[1]).shape[0]
-            out = proposed[self.at : self.at + k]
-            self.at += k
-            return (out if np.ndim(observation) == 2 else int(out[0])), state
+    Replay = functools.partial(_Replay, proposed, obs.shape[1])
 
     settings = dict(rho=rho, margin=margin, on_unavoidable=on_unavoidable)
     eager = Shield(Replay(), plant, **settings)
