@@ -107,6 +107,10 @@ class _Kept:
         self.target = np.empty(0)
         self.count = 0
 
+    def __getstate__(self) -> dict[str, Any]:
+        """The kept rows only (not the buffers' free room)."""
+        return {"x": self.x[: self.count].copy(), "target": self.target[: self.count].copy(), "count": self.count}
+
     def room(self, n: int, batch: int) -> None:
         """Buffers with room for ``batch`` more rows of ``n`` values (new, empty ones if too small:
         call with :attr:`count` 0 then)."""
@@ -372,7 +376,9 @@ class Shield(TriggeringRule):
         :meth:`predict` decides without knowing ``update_ok`` where the decision does not need it (the
         policy updates, or holding breaks the certificate with ``on_unavoidable="update"``): those
         states are kept and their certificate evaluated here, batched, when the count is read (or
-        when :data:`PENDING_ROWS` of them are waiting): the same count as deciding eagerly."""
+        when :data:`PENDING_ROWS` of them are waiting, or, under ``ETC_GYM_JIT=1``, when the
+        compiled decisions' buffer has no room for the next batch): the same count as deciding
+        eagerly."""
         if self._pending_count:
             self._flush_pending()
         return self._unavoidable
@@ -691,6 +697,8 @@ class Shield(TriggeringRule):
                 except (ArithmeticError, ValueError, TypeError):
                     pass  # decided on arrays below
         if self._jit and batch.shape[0] > 1 and self.rho == 0.0 and self.on_unavoidable == "update":
+            if batch.dtype != np.float32 and batch.dtype != np.float64:  # e.g. float16, big-endian, int, object
+                batch = np.asarray(batch, dtype=np.float64)  # exact, as the decode below
             actions = self._act_compiled(batch, proposed)
         else:  # the codec's decode (x, x + e in float64), as rows (n, B): the kernels read the columns of x
             n = self.plant.n
@@ -699,7 +707,8 @@ class Shield(TriggeringRule):
         return (actions[0] if single else actions), state
 
     def _act_compiled(self, batch: np.ndarray, proposed: np.ndarray) -> np.ndarray:
-        """:meth:`_act` under ``ETC_GYM_JIT=1`` for ``rho = 0`` and ``on_unavoidable="update"``: the
+        """:meth:`_act` under ``ETC_GYM_JIT=1`` (one RK4 step per check period) for batches of two or
+        more observations (float32 or float64), ``rho = 0`` and ``on_unavoidable="update"``: the
         observations decoded, ``V`` predicted and the actions decided in compiled loops
         (:func:`etc_gym.envs.jit.shield_decisions`); the states whose hold breaks the certificate
         are kept for the count of unavoidable breaches.  The same actions and counters."""

@@ -242,15 +242,37 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
 
 
 SETTLED_AFTER = {"single": 8000, "batched": 6000}
-"""Steps each configuration runs before its settled figure is measured.  Every episode starts far
-from the origin (the MIP: the first ~8 s, about 4000 check periods, approach the manifold); there a
-fifth of the held checks can keep no certificate, and the shield then predicts the update as well
-(for its count of unavoidable breaches), so its cost depends on the phase of the episodes.  A batch
-stays in phase (shielded episodes rarely fail, and all start together), so the figures are taken
-in two windows: settled (after these steps) and the approach (:data:`APPROACH_WINDOW`)."""
+"""Steps each configuration runs before its settled figures are timed (at most a third of the
+plant's episode).  Every episode starts far from the origin (the MIP: the first ~8 s, about 4000
+check periods, approach the manifold); there a fifth of the held checks can keep no certificate,
+and the shield then predicts the update as well (for its count of unavoidable breaches), so its
+cost depends on the phase of the episodes.  A batch stays in phase (shielded episodes rarely fail,
+and all start together), so the figures are taken in two windows of the first episode: settled
+(after these steps, :data:`SETTLED_STEPS` per round, the rounds one after another) and the
+approach (:data:`APPROACH_WINDOW`)."""
+SETTLED_STEPS = {"single": 3000, "batched": 800}
+"""Timed steps per round of the settled figures (fewer where the rounds would leave the episode)."""
 APPROACH_WINDOW = {"single": (500, 3500), "batched": (200, 600)}
 """``(untimed, timed)`` steps after ``reset(seed=0)`` of the approach-phase figures (a fresh
 environment per round, so every round and configuration times the same steps)."""
+
+
+def _settled_window(plant: str, group: str, rounds: int) -> tuple[int, int]:
+    """``(start, steps)``: the settled figures time ``rounds`` windows of ``steps`` steps from ``start``,
+    all inside the first episode."""
+    from etc_gym.plants import get_plant
+
+    task = get_plant(plant).task
+    horizon = int(round(task.horizon / task.dt))
+    start = min(SETTLED_AFTER[group], horizon // 3)
+    return start, min(SETTLED_STEPS[group], (horizon - start) // (rounds + 1))
+
+
+def _timed(run, steps: int) -> float:
+    """Steps per second of the batch over ``run(steps)``."""
+    t0 = time.perf_counter()
+    run(steps)
+    return steps / (time.perf_counter() - t0)
 
 
 def _configuration_runner(plant: str, kind: str, kwargs: dict, shield: str | None, n_envs: int):
@@ -269,13 +291,13 @@ def _held_checks_breaking(run) -> str:
     return f"  {c['forced'] / max(1, c['checks'] - c['policy_updates']):.0%} of held checks"
 
 
-def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds: int) -> None:
-    single, batched = SETTLED_AFTER["single"], SETTLED_AFTER["batched"]
+def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
     print(
         f"\n== Shield and scenarios: cost of one step relative to the plain step (random actions; single env "
-        f"and N = {n_envs}; settled: after {single} / {batched} steps; approach: steps "
-        f"{'-'.join(map(str, _window('single')))} / {'-'.join(map(str, _window('batched')))} after the reset; "
-        "target <= 2x) =="
+        f"and N = {n_envs}; settled: {rounds} rounds of up to {SETTLED_STEPS['single']} / {SETTLED_STEPS['batched']} "
+        f"steps after up to {SETTLED_AFTER['single']} / {SETTLED_AFTER['batched']} (inside the first episode); "
+        f"approach: steps {'-'.join(map(str, _window('single')))} / {'-'.join(map(str, _window('batched')))} "
+        "after the reset; target <= 2x) =="
     )
     print(f"{'plant':<10}{'env':<14}{'configuration':<20}{'us/step':>11}{'x plain':>9}  shield: holding breaks V at")
     configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
@@ -285,17 +307,20 @@ def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds:
     for plant in plants:
         for kind in kinds:
             group = "single" if kind == "single" else "batched"
-            measures, runs = {}, {}
+            start, steps = _settled_window(plant, group, rounds)
+            runs = {}
             for name, kwargs, shield in configurations:
                 if kind.endswith("jit") and name not in ("plain", "shielded"):
                     continue  # the JIT runs nominal batches only (a scenario steps on numpy)
-                run, scale = _configuration_runner(plant, kind, kwargs, shield, n_envs)
-                run(SETTLED_AFTER[group])
+                run, _ = _configuration_runner(plant, kind, kwargs, shield, n_envs)
+                run(start)
                 if run.shield is not None:
                     run.shield.reset_counters()
                 runs[name] = run
-                measures[name] = lambda r=run, s=scale: _rate(r, seconds) / s
-            rates = _alternate(measures, rounds)  # steps (of the whole batch) per second
+            settled: dict[str, list[float]] = {name: [] for name in runs}
+            for _ in range(rounds):  # alternating, each configuration's windows one after another
+                for name, run in runs.items():
+                    settled[name].append(_timed(run, steps))
             untimed, timed = APPROACH_WINDOW[group]
             approach: dict[str, list[float]] = {"plain": [], "shielded": []}
             shielded_runs = []
@@ -306,10 +331,8 @@ def bench_configurations(plants: list[str], n_envs: int, seconds: float, rounds:
                     if run.shield is not None:
                         run.shield.reset_counters()
                         shielded_runs.append(run)
-                    t0 = time.perf_counter()
-                    run(timed)
-                    approach[name].append(timed / (time.perf_counter() - t0))
-            rows = [(name, rate, rates["plain"], runs[name]) for name, rate in rates.items()]
+                    approach[name].append(_timed(run, timed))
+            rows = [(name, max(v), max(settled["plain"]), runs[name]) for name, v in settled.items()]
             rows += [
                 (f"{name}, approach", max(v), max(approach["plain"]), shielded_runs[-1]) for name, v in approach.items()
             ]
@@ -488,7 +511,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     bench_single(plants, seconds, rounds)
     bench_batched(plants, sizes, seconds, rounds)
-    bench_configurations([p for p in ("example1", "mip") if p in plants], 1024, seconds, rounds)
+    bench_configurations([p for p in ("example1", "mip") if p in plants], 1024, rounds)
     if not args.skip_profile:
         bench_profile(seconds)
     if args.ppo:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -367,6 +368,7 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
             return np.zeros(np.shape(observation)[0], dtype=np.int64), state
 
     obs = np.concatenate([x, x_held - x, np.zeros((400, 4))], axis=1).astype(np.float32)
+    monkeypatch.delenv("ETC_GYM_JIT", raising=False)
     numpy_shield = Shield(Holds(), plant)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_shield = Shield(Holds(), plant)
@@ -438,9 +440,13 @@ def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, 
         if i == 2:
             batch = batch.astype(np.float64)  # the same values in float64
         if i == 3:
-            batch = np.asfortranarray(batch)  # not C-contiguous
+            batch = np.asfortranarray(batch).astype(">f4")  # not C-contiguous, big-endian
         want, got = numpy_shield.predict(obs[lo:hi])[0], jit_shield.predict(batch)[0]
         np.testing.assert_array_equal(got, want, err_msg=f"batch {i}")
+        if i == 2:  # pickled mid-run (with kept rows, without the buffers' free room), it goes on alike
+            assert name == "example1" or jit_shield._kept.count > 0
+            jit_shield = pickle.loads(pickle.dumps(jit_shield))
+            assert jit_shield._kept.x.shape[0] == jit_shield._kept.count
     assert len(calls) == 4  # every batch took the compiled decisions
     assert numpy_shield.forced > 0 and jit_shield.counters == numpy_shield.counters
     assert name == "example1" or numpy_shield.unavoidable > 0
