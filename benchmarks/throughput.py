@@ -23,7 +23,7 @@ Prints, in one run on the same machine:
 Every figure is measured in alternating rounds (ours, the reference, ours, ...) and the best round
 is reported, so that load from other processes (which only ever slows a round down) hits both
 sides alike; the ratios are the figures to compare.  ``python benchmarks/throughput.py`` (about
-3.5 minutes on an idle 2-core machine; ``--quick``: about 1.5 minutes).
+2.5 minutes on an idle 2-core machine; ``--quick``: about 1.5 minutes).
 """
 
 from __future__ import annotations
