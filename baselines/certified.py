@@ -111,12 +111,15 @@ class _Kept:
         """The kept rows only (not the buffers' free room)."""
         return {"x": self.x[: self.count].copy(), "target": self.target[: self.count].copy(), "count": self.count}
 
-    def room(self, n: int, batch: int) -> None:
-        """Buffers with room for ``batch`` more rows of ``n`` values (new, empty ones if too small:
-        call with :attr:`count` 0 then)."""
-        if self.x.shape[0] < self.count + batch or self.x.shape[1] != n:
-            size = PENDING_ROWS + batch
-            self.x, self.target = np.empty((size, n)), np.empty(size)
+    def has_room(self, n: int, batch: int) -> bool:
+        """Whether the buffers hold ``batch`` more rows of ``n`` values."""
+        return self.x.shape[0] >= self.count + batch and self.x.shape[1] == n
+
+    def make_room(self, n: int, batch: int) -> None:
+        """New, empty buffers for ``PENDING_ROWS + batch`` rows of ``n`` values (call once the kept
+        rows are counted)."""
+        size = PENDING_ROWS + batch
+        self.x, self.target, self.count = np.empty((size, n)), np.empty(size), 0
 
 
 class ShieldError(ValueError):
@@ -721,10 +724,10 @@ class Shield(TriggeringRule):
         actions = proposed.astype(np.int64)
         n_updates = int(np.count_nonzero(actions))
         kept = self._kept
-        if kept.x.shape[0] < kept.count + b or kept.x.shape[1] != n:
+        if not kept.has_room(n, b):
             if kept.count:
                 self._flush_pending()
-            kept.room(n, b)
+            kept.make_room(n, b)
         kept.count, n_forced = decide(v_now, v_held, self.margin, actions, x, kept.x, kept.target, kept.count)
         self.checks += b
         self.policy_updates += n_updates

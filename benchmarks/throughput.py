@@ -276,12 +276,12 @@ def _timed(run, steps: int) -> float:
 
 
 def _configuration_runner(plant: str, kind: str, kwargs: dict, shield: str | None, n_envs: int):
-    """A fresh runner of one configuration, and its batch size (1 for the single env)."""
+    """A fresh runner of one configuration (it counts env-steps; the figures count batch steps)."""
     if kind == "single":
-        return single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs), 1
+        return single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
     with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built
         env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
-        return vector_runner(env, n_envs, plant if shield else None), n_envs
+        return vector_runner(env, n_envs, plant if shield else None)
 
 
 def _held_checks_breaking(run) -> str:
@@ -312,7 +312,7 @@ def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
             for name, kwargs, shield in configurations:
                 if kind.endswith("jit") and name not in ("plain", "shielded"):
                     continue  # the JIT runs nominal batches only (a scenario steps on numpy)
-                run, _ = _configuration_runner(plant, kind, kwargs, shield, n_envs)
+                run = _configuration_runner(plant, kind, kwargs, shield, n_envs)
                 run(start)
                 if run.shield is not None:
                     run.shield.reset_counters()
@@ -326,7 +326,7 @@ def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
             shielded_runs = []
             for _ in range(rounds):
                 for name, kwargs, shield in configurations[:2]:
-                    run, _ = _configuration_runner(plant, kind, kwargs, shield, n_envs)
+                    run = _configuration_runner(plant, kind, kwargs, shield, n_envs)
                     run(untimed)
                     if run.shield is not None:
                         run.shield.reset_counters()

@@ -387,13 +387,12 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
 
 
 def _shield_states(plant, rng, count):
-    """``count`` states (half of them far out, where no action keeps the certificate), held states
-    near them or not, and their observations."""
+    """Observations of ``count`` states (half of them far out, where no action keeps the
+    certificate) and held states near them or not."""
     scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
     x = rng.uniform(-1, 1, size=(count, plant.n)) * scale * rng.choice([1.0, 4.0], size=(count, 1))
     x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(count, 1))
-    obs = np.concatenate([x, x_held - x, np.zeros((count, 4))], axis=1).astype(np.float32)
-    return x, x_held, obs
+    return np.concatenate([x, x_held - x, np.zeros((count, 4))], axis=1).astype(np.float32)
 
 
 class _Replay:
@@ -423,7 +422,7 @@ def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, 
     monkeypatch.setattr(certified, "PENDING_ROWS", 53)  # flush often
     plant = _plant(name)
     rng = np.random.default_rng(21)
-    _, _, obs = _shield_states(plant, rng, 600)
+    obs = _shield_states(plant, rng, 600)
     proposed = (rng.random(600) < 0.4).astype(np.int64)
     Replay = functools.partial(_Replay, proposed, obs.shape[1])
 
@@ -616,7 +615,7 @@ def test_shield_predict_acts_and_counts_as_the_eager_decision(name, rho, margin,
     monkeypatch.setattr(certified, "PENDING_ROWS", 37)  # flush often
     plant = _plant(name)
     rng = np.random.default_rng(11)
-    _, _, obs = _shield_states(plant, rng, 300)
+    obs = _shield_states(plant, rng, 300)
     decoded = EventTriggeredCore(plant).codec.decode(obs)
     proposed = (rng.random(300) >= holding).astype(np.int64)
     Replay = functools.partial(_Replay, proposed, obs.shape[1])

@@ -563,12 +563,7 @@ def shield_decisions() -> tuple[Any, Any]:
       and its target are kept at ``kept_x[count]``, ``kept_target[count]`` for the count of
       unavoidable breaches; returns the new ``count`` and the number of forced updates.
     """
-    if "shield_decisions" not in _COMPILED:
-        import numba
-
-        jit = numba.njit(cache=False, nogil=True)
-        _COMPILED["shield_decisions"] = (jit(_shield_decode), jit(_shield_decide))
-    return _COMPILED["shield_decisions"]
+    return _compiled_once("shield_decisions", _shield_decode, _shield_decide)
 
 
 def _shield_decode(obs: Any, x: Any, z: Any) -> None:
@@ -607,11 +602,17 @@ def store_log_features() -> Any:
     ``[low, high]`` as ``np.maximum`` then ``np.minimum`` do it (NaN stays NaN) and stored as
     float32 (the rounding of ``astype``).
     """
-    if "store_log_features" not in _COMPILED:
+    return _compiled_once("store_log_features", _store_log_features)[0]
+
+
+def _compiled_once(key: str, *functions: Any) -> tuple[Any, ...]:
+    """``functions`` compiled by numba once per process (kept under ``key``)."""
+    if key not in _COMPILED:
         import numba
 
-        _COMPILED["store_log_features"] = numba.njit(cache=False, nogil=True)(_store_log_features)
-    return _COMPILED["store_log_features"]
+        jit = numba.njit(cache=False, nogil=True)
+        _COMPILED[key] = tuple(jit(fn) for fn in functions)
+    return _COMPILED[key]
 
 
 def _store_log_features(logs: Any, low: float, high: float, obs: Any, first: int) -> None:
