@@ -5,6 +5,12 @@
   and info (compared by ``repr``: every bit of every float, ``-0.0`` included).
 * The float forms of numpy functions (:func:`etc_gym.plants.codegen.scalar_function`) against
   numpy, bit for bit.
+
+Which code evaluates a transcendental function depends on the machine (numpy's SIMD loops or
+libm, :data:`etc_gym.plants.codegen.FUNCTION_CHOICES`).  The MIP and the user plant that call
+``arctanh`` run every test under each outcome, forced: ``@libm`` (every function libm's),
+``@numpy`` (every function numpy's) and ``@svml`` (numpy's ``arctanh``, libm's ``sin`` and ``cos``:
+a CPU with AVX-512), whichever the probe chooses on this machine.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ from etc_gym.envs.core import DRAW_BLOCK_STEPS, EventTriggeredCore, ScenarioStre
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.scenario import Scenario
 from etc_gym.plants import define_plant, get_plant
-from etc_gym.plants.codegen import _MATH_EQUIVALENTS, scalar_function
+from etc_gym.plants.codegen import _MATH_EQUIVALENTS, forced_function_choice, scalar_function
+from etc_gym.plants.numeric import Plant
 
 
 def _user_plant():
@@ -57,13 +64,35 @@ def _user_plant_with_arctanh():
     )
 
 
-PLANTS = ["example1", "example2", "mip", "user"]
+CHOICES = {"libm": "libm", "numpy": "numpy", "svml": {"numpy.arctanh": "numpy"}}
+MIP = [f"mip@{choice}" for choice in CHOICES]
+USER_ARCTANH = [f"user_arctanh@{choice}" for choice in CHOICES]
+PLANTS = ["example1", "example2", *MIP, "user"]
+
+
+def _split(name):
+    """``("mip", "numpy")`` for ``"mip@numpy"``; ``(name, None)`` for a plant without a forced choice."""
+    base, _, choice = name.partition("@")
+    return base, (choice or None)
 
 
 def _plant(name):
-    if name == "user_arctanh":
-        return _user_plant_with_arctanh()
-    return _user_plant() if name == "user" else get_plant(name)
+    """The plant of a test id, built under its forced function choice (``mip@numpy``)."""
+    base, choice = _split(name)
+    with forced_function_choice(CHOICES[choice] if choice else "probe"):
+        if base == "user_arctanh":
+            return _user_plant_with_arctanh()
+        if base == "user":
+            return _user_plant()
+        plant = get_plant(base)
+        return Plant(plant.spec, plant.task) if choice else plant
+
+
+def _staged(name):
+    """Whether the JIT builds the plant's staged step (numpy's ufuncs between the compiled passes;
+    it runs with one substep per check period, more run the single loop with libm's values)."""
+    base, choice = _split(name)
+    return choice in ("numpy", "svml") and base in ("mip", "user_arctanh")
 
 
 def _compare_runs(plant, kwargs, x0, actions):
@@ -117,8 +146,8 @@ SCENARIOS = {
 
 @pytest.mark.parametrize(
     "name, scenario",
-    [(name, scenario) for name in ("example1", "mip") for scenario in (*SCENARIOS, "named_disturbed", "named_noisy")]
-    + [("mip", "mismatched")],  # Example 1 declares no parameters
+    [(name, scenario) for name in ("example1", *MIP) for scenario in (*SCENARIOS, "named_disturbed", "named_noisy")]
+    + [(name, "mismatched") for name in MIP],  # Example 1 declares no parameters
 )
 def test_single_env_float_step_under_scenarios_equals_the_batched_step(name, scenario):
     plant = _plant(name)
@@ -160,7 +189,7 @@ def test_leaving_the_domain_falls_back_to_the_batched_step_with_the_same_values(
     assert ended_at is not None  # the held input let the state leave S_1: the batched step ended it
 
 
-@pytest.mark.parametrize("name", ["example2", "mip"])
+@pytest.mark.parametrize("name", ["example2", *MIP])
 def test_batched_route_of_step_one_equals_its_float_route(name, monkeypatch):
     """Every step through the fallback (batch of one) gives what the float route gives."""
     plant = _plant(name)
@@ -188,6 +217,51 @@ def test_float_forms_of_numpy_functions_equal_numpy_bit_for_bit(fqn):
 
 def test_sqrt_on_floats_is_math_sqrt():
     assert scalar_function("numpy.sqrt") is math.sqrt
+
+
+@pytest.mark.parametrize("name", [*MIP, *USER_ARCTANH])
+def test_float_kernels_give_numpy_s_nan_and_inf_where_libm_raises(name):
+    """Outside arctanh's domain (|x| >= 1), at inf and where a division by zero raises on floats,
+    every float kernel returns what the array path returns (NaN, inf), bit for bit, and raises
+    nothing; the forced choice is the plant's."""
+    plant = _plant(name)
+    base, choice = _split(name)
+    forced = CHOICES[choice]
+    want = {
+        fqn: (forced if isinstance(forced, str) else forced.get(fqn, "libm")) for fqn in plant.kernels.function_choice
+    }
+    assert plant.kernels.function_choice == want and "numpy.arctanh" in want
+    kernels, n = plant.kernels, plant.n
+    rows = []
+    for edge in (1.0, -1.0, 1.5, math.inf, math.nan):
+        for i in range(min(n, 2)):
+            row = [0.1] * n
+            row[i] = edge
+            rows.append(row)
+    x = np.array(rows)
+    u = np.zeros((len(rows), plant.m))
+    h = plant.task.dt
+    cases = [
+        (kernels.vector_field, (x, u), ()),
+        (kernels.rk4, (x, u), (h,)),
+        (kernels.substep, (x, u), (h,)),
+        (kernels.closed_loop_rk4, (x,), (h,)),
+        (kernels.lyapunov_now_and_held, (x, x), (h,)),
+        (kernels.lyapunov_updated, (x,), (h,)),
+    ]
+    raised = 0
+    with np.errstate(all="ignore"):
+        for kernel, arrays, scalars in cases:
+            batched = np.asarray(kernel.rows(arrays, scalars), dtype=float)
+            for r in range(len(rows)):
+                args = [v for a in arrays for v in a[r].tolist()]
+                try:
+                    kernel.raw_scalar_fn(*args, *scalars)
+                except (ArithmeticError, ValueError):
+                    raised += 1
+                one, want_row = np.array(kernel.scalar_fn(*args, *scalars), dtype=float), batched[:, r]
+                assert repr(one.tolist()) == repr(want_row.tolist()), (kernel.name, rows[r])  # NaN's sign aside
+    assert raised > 0 if choice != "numpy" else True  # libm's arctanh raises there: the guard was needed
 
 
 def _reference_scenario_run(core, seeds, x0, actions_seq):
@@ -251,8 +325,8 @@ def test_buffered_scenario_draws_are_each_episodes_own_draws_in_order(scenario):
 
 
 # -- the optional JIT (etc_gym/envs/jit.py; skipped without numba) ---------------------------------
-BIT_EXACT_UNDER_JIT = {"example1", "example2", "user"}  # no SVML function: numba's libm gives numpy's bits
-# (the MIP's arctanh is numpy's under the staged step of one substep: bit for bit there too)
+BIT_EXACT_UNDER_JIT = {"example1", "example2", "user", "mip@libm", "user_arctanh@libm"}  # numba's libm is the kernels'
+# (with a numpy function, the MIP's step is staged with one substep: numpy's values, bit for bit there too)
 
 
 def _batch_copy(batch):
@@ -261,8 +335,8 @@ def _batch_copy(batch):
     return BatchState(**{name: np.array(getattr(batch, name)) for name in batch.row_fields()})
 
 
-@pytest.mark.parametrize("name", [*PLANTS, "user_arctanh"])
-@pytest.mark.parametrize("substeps", [1, 2])  # 1: the MIP's arctanh from numpy between passes (_staged_step)
+@pytest.mark.parametrize("name", [*PLANTS, *USER_ARCTANH])
+@pytest.mark.parametrize("substeps", [1, 2])  # 1: the MIP's numpy functions from numpy between passes (_staged_step)
 def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
     pytest.importorskip("numba")
     plant = _plant(name)
@@ -270,13 +344,14 @@ def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_core = EventTriggeredCore(plant, EnvConfig(substeps=substeps, horizon=100.0))
     assert jit_core._jit is not None and numpy_core._jit is None
+    assert jit_core._jit_staged == _staged(name)
     x0 = plant.initial_set("reference")
     edge = np.where(np.isfinite(plant.domain_high), plant.domain_high, plant.observation_bound)
     x0 = np.concatenate([x0, 0.98 * edge[None, :]])  # a row near the edge of the domain: it leaves it
     x0 = np.clip(x0, plant.domain_low * 0.99, plant.domain_high * 0.99)
     reference = numpy_core.initial_batch(x0)
     rng = np.random.default_rng(5)
-    exact = name in BIT_EXACT_UNDER_JIT or (name == "mip" and substeps == 1)
+    exact = name in BIT_EXACT_UNDER_JIT or (_split(name)[0] == "mip" and substeps == 1)
     failed_rows = 0
     for k in range(200):
         actions = (rng.random(reference.state.shape[0]) < 0.3).astype(np.int64)
@@ -356,7 +431,7 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
         now_and_held(x, x_held, dt, got[0], got[1])
         updated(x, dt, got[2])
         want = (*_lyapunov_now_and_held(plant, x, x_held, dt), plant.kernels.lyapunov_updated.rows((x,), (dt,))[0])
-    exact = name in BIT_EXACT_UNDER_JIT or name == "mip"  # the MIP's predictions are staged: numpy's arctanh
+    exact = name in BIT_EXACT_UNDER_JIT or _split(name)[0] == "mip"  # staged where numpy's functions are used
     for a, b in zip(got, want):
         if exact:
             assert a.tobytes() == np.asarray(b, dtype=float).tobytes()
@@ -466,15 +541,17 @@ def test_jit_threads_must_be_a_positive_integer(value, monkeypatch):
         jit_threads()
 
 
-def test_staged_jit_steps_on_with_the_numpy_bits_across_resets(monkeypatch):
-    """The MIP's staged step carries the next step's first arguments in the batch's cache: stepping
-    one batch on (no copies), with episodes restarted in place, stays bit for bit numpy's."""
+@pytest.mark.parametrize("name", MIP)
+def test_jit_steps_on_with_the_numpy_bits_across_resets(name, monkeypatch):
+    """Under each function choice, one batch stepped on (no copies), with episodes restarted in
+    place, stays bit for bit numpy's; the staged step (numpy's functions) carries the next step's
+    first arguments in the batch's cache."""
     pytest.importorskip("numba")
-    plant = get_plant("mip")
+    plant = _plant(name)
     numpy_core = EventTriggeredCore(plant)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_core = EventTriggeredCore(plant)
-    assert jit_core._jit_staged
+    assert jit_core._jit_staged == _staged(name)
     rng = np.random.default_rng(21)
     x0 = plant.initial_set("reference")[np.zeros(64, dtype=int)] * rng.uniform(0.3, 1.0, (64, 1))
     a, b = numpy_core.initial_batch(x0), jit_core.initial_batch(x0)
@@ -492,10 +569,10 @@ def test_staged_jit_steps_on_with_the_numpy_bits_across_resets(monkeypatch):
             numpy_core.reset_episodes(a, index, fresh)
             jit_core.reset_episodes(b, index, fresh)
             assert "jit_arguments" not in b.cache
-    assert hits >= 290  # the carried arguments were used
+    assert hits >= 290 if _staged(name) else hits == 0  # the carried arguments were used where staged
 
 
-@pytest.mark.parametrize("name", ["example1", "mip"])
+@pytest.mark.parametrize("name", ["example1", *MIP])
 def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
     """Compiled code does not pickle: the core drops it and builds it again when unpickled."""
     import pickle
@@ -504,25 +581,27 @@ def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
 
     pytest.importorskip("numba")
     monkeypatch.setenv("ETC_GYM_JIT", "1")
-    env = EventTriggeredVectorEnv(name, num_envs=4)
+    env = EventTriggeredVectorEnv(_plant(name), num_envs=4)
     env.reset(seed=3)
     env.step(np.array([1, 0, 1, 1]))
     monkeypatch.setenv("ETC_GYM_JIT", "0")  # what the unpickled core uses is what it was built with
     copy = pickle.loads(pickle.dumps(env))
-    assert copy.core._jit is not None and copy.core._jit_staged == env.core._jit_staged
+    assert copy.core._jit is not None and copy.core._jit_staged == env.core._jit_staged == _staged(name)
+    assert copy.core.plant.kernels.function_choice == env.core.plant.kernels.function_choice
     for k in range(20):
         actions = np.array([k % 2, 1, 0, (k // 3) % 2])
         assert env.step(actions)[0].tobytes() == copy.step(actions)[0].tobytes()
 
 
-def test_jit_steps_that_leave_the_domain_or_overflow_are_numpy_s_without_warnings(monkeypatch):
+@pytest.mark.parametrize("name", MIP)
+def test_jit_steps_that_leave_the_domain_or_overflow_are_numpy_s_without_warnings(name, monkeypatch):
     """At the edge of the MIP's domain (arctanh near 1, large rates) a step leaves the domain or
     turns non-finite: the staged JIT gives the numpy step's values (the non-finite row's state cost
     summed in the same order) and, as numpy's step, no floating-point warning."""
     import warnings
 
     pytest.importorskip("numba")
-    plant = get_plant("mip")
+    plant = _plant(name)
     numpy_core = EventTriggeredCore(plant)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_core = EventTriggeredCore(plant)
@@ -552,18 +631,24 @@ def test_jit_steps_that_leave_the_domain_or_overflow_are_numpy_s_without_warning
 
 
 def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm():
-    """The staged step evaluates with numpy the vector field's calls of numpy-only functions whose
-    argument is arithmetic of the parameters; a call on another call's result stays in the loop."""
+    """The staged step evaluates with numpy the vector field's calls of functions the kernels take
+    from numpy whose argument is arithmetic of the parameters; a call on another call's result
+    stays in the loop; with every function libm's nothing is taken out."""
     pytest.importorskip("numba")
     from etc_gym.envs.jit import _hoist_vector_field
 
-    mip = _hoist_vector_field(get_plant("mip").kernels.scalar_source(), 6)
-    assert mip is not None
-    text, groups = mip
+    svml = _hoist_vector_field(_plant("mip@svml").kernels.scalar_source(), 6)
+    assert svml is not None
+    text, groups = svml
     assert [(fn, first, stop) for fn, first, stop in groups] == [(np.arctanh, 0, 2)]  # atanh(x1), atanh(x0): one call
     assert "def _f_args(x0, x1, x2, x3, x4, x5):\n    return (x1, x0,)" in text
     assert "arctanh" not in text.split("def _f_args")[0]
-    user = _hoist_vector_field(_user_plant_with_arctanh().kernels.scalar_source(), 2)
+    assert "_numpy_sin(" in text and "_numpy_cos(" in text  # libm's: left in the loop
+    every = _hoist_vector_field(_plant("mip@numpy").kernels.scalar_source(), 6)
+    assert every is not None and {fn for fn, _, _ in every[1]} == {np.arctanh, np.sin, np.cos}
+    assert "_numpy_sin(" not in every[0].split("def _f_args")[0]
+    assert _hoist_vector_field(_plant("mip@libm").kernels.scalar_source(), 6) is None
+    user = _hoist_vector_field(_plant("user_arctanh@svml").kernels.scalar_source(), 2)
     assert user is not None and [g[1:] for g in user[1]] == [(0, 1)]  # atanh of a state taken out ...
     assert user[0].split("def _f_args")[0].count("_numpy_arctanh(") == 1  # ... the one of sin(y z) / 2 left in
     for name in ("example1", "example2"):

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from etc_gym.plants.codegen import _resolve
+from etc_gym.plants.codegen import numpy_function
 
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
@@ -140,7 +140,7 @@ def shield_predictions(plant: Plant) -> tuple[Any, Any]:
 
 
 def _compiled(plant: Plant, parallel: bool) -> dict[str, Any]:
-    key = (plant.fingerprint, parallel)
+    key = (plant.fingerprint, parallel, tuple(plant.kernels.function_choice.items()))
     if key not in _COMPILED:
         _COMPILED[key] = _compile(plant, parallel=parallel)
     return _COMPILED[key]
@@ -369,7 +369,7 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
         ]
     namespace: dict[str, Any] = {"np": np, "numba": numba}
     for fqn in src.printer.names | {"numpy.sqrt"}:
-        namespace["_" + fqn.replace(".", "_")] = _resolve(fqn, False)  # numba compiles numpy's scalar functions
+        namespace["_" + fqn.replace(".", "_")] = numpy_function(fqn)  # numba compiles numpy's functions as libm calls
     namespace["_const"] = _const
     text = "\n".join(src.lines) + "\n\n" + "\n".join(body) + "\n"
     exec(compile(text, f"<etc_gym jit {plant.name}>", "exec"), namespace)
@@ -396,12 +396,11 @@ def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int
     loop, as libm calls)."""
     import ast
 
-    from etc_gym.plants.codegen import scalar_function
-
+    choice = src.function_choice
     numpy_only = {
         "_" + fqn.replace(".", "_"): fqn
         for fqn in src.printer.names
-        if getattr(scalar_function(fqn), "numpy", False) and isinstance(_resolve(fqn, False), np.ufunc)
+        if choice.get(fqn) == "numpy" and isinstance(numpy_function(fqn), np.ufunc)
     }
     if not numpy_only:
         return None
@@ -445,7 +444,7 @@ def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int
     f_args = f"def _f_args({', '.join(param_names[:n])}):\n    return ({args_text},)"
     groups: list[tuple[np.ufunc, int, int]] = []
     for row, i in enumerate(order):
-        fn = _resolve(numpy_only[taken[i][0]], False)
+        fn = numpy_function(numpy_only[taken[i][0]])
         if groups and groups[-1][0] is fn:
             groups[-1] = (fn, groups[-1][1], row + 1)
         else:

@@ -7,8 +7,9 @@ can be evaluated on floats (fast) with bit-for-bit the same values as the array 
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,18 @@ import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 from sympy.printing.precedence import precedence
 
-__all__ = ["Kernel", "Source", "lincomb", "norm_source", "power_source", "scalar_function"]
+__all__ = [
+    "FUNCTION_CHOICES",
+    "Kernel",
+    "Source",
+    "forced_function_choice",
+    "lincomb",
+    "norm_source",
+    "numpy_function",
+    "power_source",
+    "probed_choice",
+    "scalar_function",
+]
 
 
 class _KernelPrinter(NumPyPrinter):
@@ -82,7 +94,78 @@ _MATH_EQUIVALENTS: dict[str, tuple[Callable[[float], float], float, float]] = {
     "numpy.arcsin": (math.asin, -1.0, 1.0),
     "numpy.arccos": (math.acos, -1.0, 1.0),
 }
-_SCALAR_CACHE: dict[str, Any] = {}
+
+FUNCTION_CHOICES = ("probe", "libm", "numpy")
+"""How the generated kernels evaluate a transcendental function (``numpy.sin``, ``numpy.arctanh``, ...).
+
+* ``"libm"``: the C library's function everywhere: ``math`` on floats, numpy's ufunc on arrays
+  (the same values where numpy's loop calls libm), numba's libm call under the JIT;
+* ``"numpy"``: numpy's ufunc everywhere (on floats called on the Python float, under the JIT
+  evaluated by numpy between the compiled passes, :mod:`etc_gym.envs.jit`);
+* ``"probe"`` (the default): ``"libm"`` where numpy's ufunc gives libm's values bit for bit on
+  4096 points of the function's domain, ``"numpy"`` elsewhere.  Which one that is depends on the
+  machine: numpy's SIMD loops (SVML on CPUs with AVX-512: ``arctanh``, ``log10``, ...) may differ
+  from libm in the last ulp, while on other CPUs the same loops call libm.
+
+Both outcomes give the same step on floats, on arrays and under the JIT up to the last bit of
+those functions; the tests force each (:func:`forced_function_choice`) on every machine.
+"""
+Forced = str | tuple[tuple[str, str], ...] | None  # None: the probe
+_forced_choice: Forced = None
+_PROBED: dict[str, str] = {}
+
+
+@contextlib.contextmanager
+def forced_function_choice(choice: str | Mapping[str, str]) -> Iterator[None]:
+    """Generate the kernels of plants built inside the block with ``choice`` for every function.
+
+    For tests and for comparing the outcomes of the probe on one machine: ``"libm"`` makes the
+    array path evaluate the C library's function too (element by element: slow, but the values a
+    machine whose numpy calls libm computes), ``"numpy"`` makes floats and the JIT use numpy's
+    ufunc (the values a machine with numpy's SIMD loops computes).  A mapping forces some
+    functions (``{"numpy.arctanh": "numpy"}``: a machine whose numpy has a SIMD ``arctanh`` and
+    calls libm for the others); the functions it leaves out are ``"libm"``.  Plants built before
+    or after the block keep the probe's choice; a plant keeps its choice for its lifetime, and
+    so do its copies (:attr:`Source.forced_choice`).
+
+    :raises ValueError: for a choice not in :data:`FUNCTION_CHOICES` (or, in a mapping, not
+        ``"libm"`` or ``"numpy"``).
+    """
+    global _forced_choice
+    forced: Forced
+    if isinstance(choice, str):
+        if choice not in FUNCTION_CHOICES:
+            raise ValueError(f"function choice must be one of {FUNCTION_CHOICES}, got {choice!r}")
+        forced = None if choice == "probe" else choice
+    else:
+        bad = {k: v for k, v in dict(choice).items() if v not in ("libm", "numpy")}
+        if bad:
+            raise ValueError(f"a forced function choice must be 'libm' or 'numpy', got {bad}")
+        forced = tuple(sorted(dict(choice).items()))
+    previous, _forced_choice = _forced_choice, forced
+    try:
+        yield
+    finally:
+        _forced_choice = previous
+
+
+def probed_choice(fqn: str) -> str:
+    """``"libm"`` if numpy's ``fqn`` equals its ``math`` counterpart bit for bit on 4096 points of
+    its domain on this machine, else ``"numpy"`` (also for functions without a counterpart).  The
+    check runs once per function and process."""
+    if fqn not in _MATH_EQUIVALENTS:
+        return "numpy"
+    if fqn not in _PROBED:
+        counterpart, low, high = _MATH_EQUIVALENTS[fqn]
+        sample = np.random.default_rng(12345).uniform(low, high, 4096)
+        with np.errstate(all="ignore"):
+            reference = numpy_function(fqn)(sample)
+        try:
+            same = np.array_equal(np.array([counterpart(v) for v in sample.tolist()]), reference)
+        except (ValueError, OverflowError):
+            same = False
+        _PROBED[fqn] = "libm" if same else "numpy"
+    return _PROBED[fqn]
 
 
 def _float_of(fn: Any) -> Callable[[float], float]:
@@ -95,44 +178,71 @@ def _float_of(fn: Any) -> Callable[[float], float]:
     return call
 
 
-def scalar_function(fqn: str) -> Any:
-    """The float-mode object for the numpy function ``fqn``, giving bit for bit its values.
+def _libm_on_arrays(counterpart: Callable[[float], float], ufunc: Any) -> Callable[[Any], Any]:
+    """``counterpart`` element by element on arrays (numpy's value where it raises: NaN or inf)."""
 
-    ``math.sqrt`` for ``numpy.sqrt`` (both correctly rounded).  For a transcendental function the
-    ``math`` counterpart is used only if it agrees with numpy bit for bit on 4096 points of its
-    domain (on glibc, numpy's float64 ``sin`` / ``cos`` call the same libm as ``math``; numpy's
-    SIMD (SVML) ``arctanh``, ``log10``, ... may differ in the last ulp, so those stay numpy, with
-    the result as a Python float).  The check runs once per function and process.
-    """
-    if fqn == "numpy.sqrt":
-        return math.sqrt
-    if fqn in _SCALAR_CACHE:
-        return _SCALAR_CACHE[fqn]
-    fn = _resolve(fqn, False)
-    chosen: Any = _float_of(fn) if isinstance(fn, np.ufunc) else fn
-    if fqn in _MATH_EQUIVALENTS:
-        counterpart, low, high = _MATH_EQUIVALENTS[fqn]
-        sample = np.random.default_rng(12345).uniform(low, high, 4096)
-        with np.errstate(all="ignore"):
-            reference = fn(sample)
+    def one(value: float) -> float:
         try:
-            same = np.array_equal(np.array([counterpart(v) for v in sample.tolist()]), reference)
+            return counterpart(value)
         except (ValueError, OverflowError):
-            same = False
-        if same:
-            chosen = counterpart
-    _SCALAR_CACHE[fqn] = chosen
-    return chosen
+            with np.errstate(all="ignore"):
+                return float(ufunc(value))
+
+    vectorized = np.frompyfunc(one, 1, 1)
+
+    def call(values: Any) -> Any:
+        out = vectorized(np.asarray(values, dtype=float))
+        return np.asarray(out, dtype=float) if isinstance(out, np.ndarray) else float(out)
+
+    return call
 
 
-def _resolve(fqn: str, scalar: bool) -> Any:
-    """The object a printed name stands for (on floats: :func:`scalar_function`)."""
-    if scalar and fqn.startswith("numpy."):
-        return scalar_function(fqn)
+def numpy_function(fqn: str) -> Any:
+    """The numpy (or ``math``) object of a printed name, e.g. ``np.arctanh`` for ``"numpy.arctanh"``
+    (what numba compiles: a libm call for a transcendental ufunc)."""
     obj: Any = {"numpy": np, "math": math}[fqn.split(".")[0]]
     for part in fqn.split(".")[1:]:
         obj = getattr(obj, part)
     return obj
+
+
+def _choice_for(fqn: str, forced: Forced) -> str:
+    if fqn not in _MATH_EQUIVALENTS:
+        return "numpy"
+    if forced is None:
+        return probed_choice(fqn)
+    return forced if isinstance(forced, str) else dict(forced).get(fqn, "libm")
+
+
+def _function_object(fqn: str, scalar: bool, choice: str, forced: bool) -> Any:
+    """What a printed name stands for, on floats or on arrays, under ``choice``."""
+    fn = numpy_function(fqn)
+    if fqn == "numpy.sqrt":  # correctly rounded in both libraries
+        return math.sqrt if scalar else fn
+    if not fqn.startswith("numpy.") or not isinstance(fn, np.ufunc):
+        return fn
+    if choice == "libm" and fqn in _MATH_EQUIVALENTS:
+        counterpart = _MATH_EQUIVALENTS[fqn][0]
+        if scalar:
+            return counterpart
+        return _libm_on_arrays(counterpart, fn) if forced else fn  # probed: numpy's loop is libm's
+    return _float_of(fn) if scalar else fn
+
+
+def scalar_function(fqn: str) -> Any:
+    """The float-mode object for the numpy function ``fqn`` under the probe (:data:`FUNCTION_CHOICES`).
+
+    ``math.sqrt`` for ``numpy.sqrt`` (both correctly rounded); the ``math`` counterpart of a
+    transcendental function where :func:`probed_choice` says ``"libm"``; otherwise numpy's
+    function returning a Python float.  It may raise where numpy returns NaN or inf
+    (``math.atanh(1.0)``): the kernels built from it do not (:class:`Kernel`).
+    """
+    return _function_object(fqn, True, _choice_for(fqn, None), False)
+
+
+def _resolve(fqn: str, scalar: bool) -> Any:
+    """The object a printed name stands for under the probe (on floats: :func:`scalar_function`)."""
+    return _function_object(fqn, scalar, _choice_for(fqn, None), False)
 
 
 def lincomb(row: np.ndarray, names: list[str]) -> str:
@@ -162,11 +272,31 @@ def power_source(name: str, k: int) -> str:
 
 
 class Source:
-    """Accumulates generated functions; compiled for arrays and for floats from the same text."""
+    """Accumulates generated functions; compiled for arrays and for floats from the same text.
+
+    The choice of each transcendental function (:data:`FUNCTION_CHOICES`) is made when the source
+    is created (the probe's, or the one forced by :func:`forced_function_choice`) and kept.
+    """
 
     def __init__(self) -> None:
         self.printer = _KernelPrinter()
         self.lines: list[str] = []
+        self._forced = _forced_choice
+
+    @property
+    def forced_choice(self) -> str | dict[str, str] | None:
+        """The choice forced when the source was created (as given to :func:`forced_function_choice`),
+        None under the probe."""
+        return self._forced if self._forced is None or isinstance(self._forced, str) else dict(self._forced)
+
+    @property
+    def function_choice(self) -> dict[str, str]:
+        """``"libm"`` or ``"numpy"`` for every numpy function the source calls (``sqrt`` aside)."""
+        return {fqn: _choice_for(fqn, self._forced) for fqn in sorted(self.printer.names - {"numpy.sqrt"})}
+
+    def function_object(self, fqn: str, scalar: bool) -> Any:
+        """What the printed name of ``fqn`` stands for in this source's float or array form."""
+        return _function_object(fqn, scalar, _choice_for(fqn, self._forced), self._forced is not None)
 
     def expression_function(self, name: str, args: list[str], exprs: list[sp.Expr], symbols: list[sp.Symbol]) -> None:
         """``def name(*args)`` returning ``exprs`` (in ``symbols`` = ``args``), with common subexpressions."""
@@ -187,7 +317,7 @@ class Source:
 
     def numpy_on_floats(self) -> bool:
         """Whether the float form calls numpy functions (which warn, not raise, on bad values)."""
-        return any(getattr(_resolve(fqn, True), "numpy", False) for fqn in self.printer.names)
+        return any(getattr(self.function_object(fqn, True), "numpy", False) for fqn in self.printer.names)
 
     def raw(self, text: str) -> None:
         self.lines.extend(text.splitlines())
@@ -197,7 +327,7 @@ class Source:
         """Execute the source with array (``scalar=False``) or float semantics; the function table."""
         ns: dict[str, Any] = dict(namespace or {})
         for fqn in self.printer.names | {"numpy.sqrt"}:
-            ns["_" + fqn.replace(".", "_")] = _resolve(fqn, scalar)
+            ns["_" + fqn.replace(".", "_")] = self.function_object(fqn, scalar)
         ns["_const"] = _const_scalar if scalar else _const_array
         exec(compile("\n".join(self.lines), f"<etc_gym kernels {'float' if scalar else 'array'}>", "exec"), ns)
         return ns
@@ -215,17 +345,30 @@ class Kernel:
     """One generated function of component values, callable on arrays or (fast) on floats.
 
     ``kernel(*columns)`` evaluates it on arrays of any common shape and returns a tuple of
-    outputs.  :meth:`rows` is the hot path of the environments: inputs ``(B, k)`` arrays and
-    scalars, outputs ``(B,)`` arrays; for ``B == 1`` it evaluates on Python floats (the same
-    source text, so bit-for-bit the same values as the array path), falling back to arrays when
-    floats raise (division by zero).
+    outputs.  :attr:`scalar_fn` evaluates it on Python floats (the same source text, so bit for
+    bit the values of the array path) and never raises where the array path gives NaN or inf: a
+    float operation that raises (a division by zero, ``math.atanh(1.0)``, ``math.exp(1000.0)``)
+    makes it evaluate that call on one-element arrays instead.  :meth:`rows` is the hot path of
+    the environments: inputs ``(B, k)`` arrays and scalars, outputs ``(B,)`` arrays; for
+    ``B == 1`` it evaluates on floats.
     """
 
     def __init__(self, name: str, array_fn: Callable[..., tuple], scalar_fn: Callable[..., tuple], n_out: int) -> None:
         self.name = name
         self.array_fn = array_fn
-        self.scalar_fn = scalar_fn
         self.n_out = n_out
+        self.raw_scalar_fn = scalar_fn
+        """The float form as generated (it raises where Python's float operations raise)."""
+
+        def on_floats(*args: float) -> tuple:
+            try:
+                return scalar_fn(*args)
+            except (ArithmeticError, ValueError):
+                with np.errstate(all="ignore"):
+                    out = array_fn(*(np.array([a], dtype=float) for a in args))
+                return tuple(np.asarray(o).reshape(-1)[0].item() for o in out)
+
+        self.scalar_fn: Callable[..., tuple] = on_floats
 
     def __call__(self, *columns: Any) -> tuple:
         return self.array_fn(*columns)
@@ -240,12 +383,7 @@ class Kernel:
             args: list[Any] = []
             for a in arrays:
                 args += a.ravel().tolist()
-            try:
-                out = self.scalar_fn(*args, *scalars)
-            except (ArithmeticError, ValueError, TypeError):
-                pass  # e.g. a division by zero: numpy gives inf/nan, as for any other batch size
-            else:
-                return np.array(out, dtype=float).reshape(self.n_out, 1)
+            return np.array(self.scalar_fn(*args, *scalars), dtype=float).reshape(self.n_out, 1)
         columns: list[np.ndarray] = []
         for a in arrays:
             columns += list(a.T)

@@ -199,6 +199,18 @@ class PlantKernels:
         self._scalar_ns = self._src.compile(scalar=True)
         self.numpy_on_floats = self._src.numpy_on_floats()
 
+    @property
+    def function_choice(self) -> dict[str, str]:
+        """How each transcendental function of the kernels is evaluated, ``"libm"`` or ``"numpy"``
+        (:data:`etc_gym.plants.codegen.FUNCTION_CHOICES`), fixed when the plant was built."""
+        return self._src.function_choice
+
+    @property
+    def forced_choice(self) -> str | dict[str, str] | None:
+        """The choice forced by :func:`~etc_gym.plants.codegen.forced_function_choice` when the
+        plant was built, None under the probe; copies keep it."""
+        return self._src.forced_choice
+
     def _kernel(self, name: str, n_out: int) -> Kernel:
         return Kernel(name, self._array_ns[name], self._scalar_ns[name], n_out)
 

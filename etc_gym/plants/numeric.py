@@ -17,6 +17,7 @@ import numpy as np
 import sympy as sp
 
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
+from etc_gym.plants.codegen import forced_function_choice
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import PlantError, PlantSpec
@@ -92,7 +93,7 @@ class Plant:
             )
         if int(manifold_order) == self.manifold_order:
             return self
-        return Plant(self.spec, self.task, manifold_order)
+        return _built_under(self.kernels.forced_choice or "probe", self.spec, self.task, int(manifold_order))
 
     @property
     def fingerprint(self) -> str:
@@ -250,7 +251,8 @@ class Plant:
         twin.__dict__.update(self.__dict__)
         twin.spec = spec
         twin.__dict__["_nominal"] = self  # read by __reduce__
-        twin.kernels = PlantKernels(twin)
+        with forced_function_choice(self.kernels.forced_choice or "probe"):
+            twin.kernels = PlantKernels(twin)
         return twin
 
     # -- value semantics -------------------------------------------------------------------------
@@ -259,6 +261,9 @@ class Plant:
         nominal = self.__dict__.get("_nominal")
         if nominal is not None:  # the true plant of a mismatch: its nominal plant and equations
             return (_integrating, (nominal, self.spec))
+        forced = self.kernels.forced_choice
+        if forced is not None:  # built under a forced function choice: the copy is too
+            return (_built_under, (forced, self.spec, self.task, self._manifold_order_arg))
         return (Plant, (self.spec, self.task, self._manifold_order_arg))
 
     def __copy__(self) -> Plant:
@@ -269,6 +274,14 @@ class Plant:
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
+
+
+def _built_under(
+    choice: str | dict[str, str], spec: PlantSpec, task: TaskDefaults, manifold_order: int | None
+) -> Plant:
+    """Unpickle a plant built under :func:`~etc_gym.plants.codegen.forced_function_choice`."""
+    with forced_function_choice(choice):
+        return Plant(spec, task, manifold_order)
 
 
 def _integrating(nominal: Plant, spec: PlantSpec) -> Plant:
