@@ -114,9 +114,14 @@ class ShieldedTrigger(Shield):
         return {"rule": self.name, "rho": self.rho, "inner": self.trigger.describe()}
 
 
-def shielded(trigger: LearnedTrigger, rho: float | None = None) -> LearnedTrigger | ShieldedTrigger:
+def shielded(trigger: LearnedTrigger, rho: float | None = None) -> Any:
     """``trigger`` behind its training shield: ``rho`` if given, else ``metadata["shield_rho"]``;
-    the bare trigger when neither is set."""
+    the bare trigger when neither is set.  An event-level network (``decisions="event"`` in its
+    metadata) becomes the per-check :class:`~etc_gym.agents.events.EventLevelTrigger` behind its shield."""
+    if trigger.metadata.get("decisions") == "event":
+        from etc_gym.agents.events import event_trigger_from_metadata  # that module imports this one's
+
+        return event_trigger_from_metadata(trigger)
     if rho is None:
         rho = trigger.metadata.get("shield_rho")
     if rho is None:

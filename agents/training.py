@@ -36,11 +36,12 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import configure as configure_logger
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
+from etc_gym.agents.events import EventLevelTrigger, make_event_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.agents.shielded import ShieldedTrigger
@@ -128,7 +129,9 @@ class TrainResult:
     hyperparams: PPOHyperparams | None = None
     interrupted: bool = False
 
-    def trigger(self, best: bool = True, plant: Plant | None = None) -> LearnedTrigger | ShieldedTrigger:
+    def trigger(
+        self, best: bool = True, plant: Plant | None = None
+    ) -> LearnedTrigger | ShieldedTrigger | EventLevelTrigger:
         """Load the best (or last) trigger (for ``plant``; the trained plant's name if None);
         behind its shield when trained shielded."""
         return load_trigger(self.best_path if best else self.trigger_path, plant=plant)
@@ -149,15 +152,30 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
 
 
 def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
-    venv = make_training_env(
-        plant,
-        hp.n_envs,
-        seed,
-        shield_rho=hp.shield_rho,
-        scenarios=hp.train_scenarios,
-        scenario_scale=hp.train_scenario_scale,
-        **_env_settings(hp),
-    )
+    if hp.decisions == "event":
+        venv: Any = VecMonitor(
+            make_event_training_env(
+                plant,
+                hp.n_envs,
+                seed,
+                shield_rho=hp.shield_rho,
+                hold_count=hp.hold_count,
+                max_hold=hp.max_hold,
+                hold_mode=hp.hold_mode,
+                lookahead=hp.lookahead,
+                **_env_settings(hp),
+            )
+        )
+    else:
+        venv = make_training_env(
+            plant,
+            hp.n_envs,
+            seed,
+            shield_rho=hp.shield_rho,
+            scenarios=hp.train_scenarios,
+            scenario_scale=hp.train_scenario_scale,
+            **_env_settings(hp),
+        )
     if hp.normalize_observation or hp.normalize_reward:
         venv = VecNormalize(
             venv,
@@ -353,6 +371,15 @@ def train_trigger(
             "train_dt": train_dt,
             "shield_rho": hp.shield_rho,
         }
+        if hp.decisions == "event":  # one decision per update: the holds the actions stand for
+            metadata["decisions"] = "event"
+            metadata["hold_mode"] = hp.hold_mode
+            metadata["longest_hold_steps"] = int(venv.get_attr("longest_hold")[0])
+            metadata["lookahead"] = hp.lookahead
+            if hp.hold_mode == "fraction":
+                metadata["fractions"] = [float(f) for f in venv.get_attr("fractions")[0]]
+            else:
+                metadata["hold_steps"] = [int(h) for h in venv.get_attr("holds")[0]]
         if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)
             metadata["train_scenarios"] = list(hp.train_scenarios)
             metadata["train_scenario_scale"] = hp.train_scenario_scale

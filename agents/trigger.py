@@ -37,6 +37,7 @@ from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
 if TYPE_CHECKING:
+    from etc_gym.agents.events import EventLevelTrigger
     from etc_gym.agents.shielded import ShieldedTrigger
 
 __all__ = [
@@ -148,11 +149,20 @@ class LearnedTrigger:
             obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
         return obs.astype(np.float32)
 
-    def update_probability(self, observation: np.ndarray) -> np.ndarray:
-        """The policy's probability of updating at each raw observation of a batch ``(B, d)``, ``(B,)``."""
+    @property
+    def action_count(self) -> int:
+        """The network's number of actions (2 for a per-check trigger: hold, update)."""
+        return int(self.model.action_space.n)
+
+    def action_probabilities(self, observation: np.ndarray) -> np.ndarray:
+        """The policy's action probabilities at each raw observation of a batch ``(B, d)``, ``(B, K)``."""
         with torch.no_grad():
             dist = self.model.policy.get_distribution(torch.as_tensor(self.normalize(observation)))
-            return dist.distribution.probs[:, 1].numpy().astype(np.float64)
+            return dist.distribution.probs.numpy().astype(np.float64)
+
+    def update_probability(self, observation: np.ndarray) -> np.ndarray:
+        """The policy's probability of updating at each raw observation of a batch ``(B, d)``, ``(B,)``."""
+        return self.action_probabilities(observation)[:, 1]
 
     def predict(
         self,
@@ -237,11 +247,23 @@ class LearnedTrigger:
         return f"LearnedTrigger({self.plant_name!r}, {self.describe()})"
 
 
-def check_compatible(observation_dim: int, trained_for: str, plant: Plant, source: Path, actions: int = 2) -> None:
-    """Raise :class:`TriggerFileError` if a model made for ``trained_for`` cannot act on ``plant``."""
-    if actions != 2:
-        raise TriggerFileError(f"{source}: the model has {actions} actions; a trigger has 2 (hold, update)")
-    expected = 2 * plant.n + 4
+def check_compatible(
+    observation_dim: int,
+    trained_for: str,
+    plant: Plant,
+    source: Path,
+    actions: int = 2,
+    expected_actions: int = 2,
+    extra_inputs: int = 0,
+) -> None:
+    """Raise :class:`TriggerFileError` if a model made for ``trained_for`` cannot act on ``plant``
+    (or has another number of actions than ``expected_actions``: 2 for a per-check trigger, the
+    number of holds for an event-level one; ``extra_inputs`` entries after the plant's observation:
+    an event-level trigger's lookahead features)."""
+    if actions != expected_actions:
+        what = "2 (hold, update)" if expected_actions == 2 else f"{expected_actions} (one per hold of its metadata)"
+        raise TriggerFileError(f"{source}: the model has {actions} actions; this trigger has {what}")
+    expected = 2 * plant.n + 4 + extra_inputs
     if observation_dim != expected or (trained_for and trained_for != plant.name):
         raise TriggerFileError(
             f"{source} was trained for plant {trained_for or '?'!r} (observations of {observation_dim} entries); "
@@ -259,7 +281,7 @@ def load_trigger(
     shield: bool = True,
     max_member_bytes: int = DEFAULT_MAX_MEMBER_BYTES,
     max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES,
-) -> LearnedTrigger | ShieldedTrigger:
+) -> LearnedTrigger | ShieldedTrigger | EventLevelTrigger:
     """Load a trigger saved by :meth:`LearnedTrigger.save`; loading executes no code from the file.
 
     :param path: the trigger file.
@@ -273,7 +295,9 @@ def load_trigger(
     :param seed: seed of the ``"sample"`` draws.
     :param shield: a trigger trained behind the shield (``shield_rho`` in its file) comes back
         behind the same shield (:class:`~etc_gym.agents.shielded.ShieldedTrigger`); False gives
-        the bare learned trigger.
+        the bare learned trigger.  An event-level trigger (``decisions="event"`` in its file)
+        always comes back as the per-check :class:`~etc_gym.agents.events.EventLevelTrigger`
+        behind its shield.
     :param max_member_bytes: largest uncompressed member accepted (checked before decompression).
     :param max_total_bytes: largest uncompressed total accepted.
     :raises TriggerFileError: if the file is missing, corrupt, malformed, holds pickled data
@@ -291,13 +315,31 @@ def load_trigger(
             plant = get_plant(archive.plant)
         except ValueError as exc:
             raise TriggerFileError(f"{path} acts on plant {archive.plant!r}, which is not known here: {exc}") from exc
-    check_compatible(archive.observation_dim, archive.plant or "", plant, path, int(archive.model.action_space.n))
+    event_level = archive.metadata.get("decisions") == "event"
+    holds = None
+    if event_level:
+        holds = archive.metadata.get("fractions" if archive.metadata.get("hold_mode") == "fraction" else "hold_steps")
+        if not isinstance(holds, list) or not holds:
+            raise TriggerFileError(f"{path}: an event-level trigger must list its holds (hold_steps or fractions)")
+    check_compatible(
+        archive.observation_dim,
+        archive.plant or "",
+        plant,
+        path,
+        int(archive.model.action_space.n),
+        expected_actions=len(holds) if holds else 2,
+        extra_inputs=len(holds) if holds and archive.metadata.get("lookahead") else 0,
+    )
     norm: dict[str, Any] = {}
     if archive.normalization is not None:
         stats = archive.normalization
         norm = {"obs_mean": stats["mean"], "obs_var": stats["var"], "epsilon": stats["epsilon"], "clip": stats["clip"]}
     metadata = {"source": "sb3", **archive.metadata} if archive.source == "sb3-pickle" else archive.metadata
     trigger = LearnedTrigger(archive.model, plant, metadata=metadata, decision=decision, seed=seed, **norm)
+    if event_level:  # one decision per update: a per-check trigger behind its shield
+        from etc_gym.agents.events import event_trigger_from_metadata  # that module imports this one
+
+        return event_trigger_from_metadata(trigger)
     if shield and metadata.get("shield_rho") is not None:
         from etc_gym.agents.shielded import ShieldedTrigger  # the shield module imports this one
 

@@ -20,6 +20,8 @@ Names (:data:`RULES`) and their parameters:
 ``never``          (none)
 ``greedy_certified`` ``rho`` in [0, 1), ``dt``, ``substeps``, ``on_unavoidable`` (check instants only)
 ``dynamic_sigma_sf`` ``lam``, ``theta``, ``eta0``, ``sigma``, ``manifold``, ``order`` (check instants only)
+``certified_planner`` ``lookahead`` [s], ``width``, ``candidates``, ``rho``, ``dt``, ``substeps`` (check instants only)
+``scheduled``      ``schedules`` (one list of update steps per episode), ``config`` (check instants only)
 ================  =====================================================================
 
 :class:`Shield` (:mod:`etc_gym.baselines.certified`) wraps any policy with the certificate
@@ -45,6 +47,7 @@ from etc_gym.baselines.certified import (
     dynamic_gain,
 )
 from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
+from etc_gym.baselines.planner import CertifiedPlanner, HoldTrigger
 from etc_gym.baselines.rules import (
     MANIFOLD_CHOICES,
     AlwaysUpdate,
@@ -58,6 +61,7 @@ from etc_gym.baselines.rules import (
     Trig4Simple,
     TriggeringRule,
 )
+from etc_gym.baselines.schedules import CertifiedModel, ScheduledTrigger, search_schedules
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -80,6 +84,11 @@ __all__ = [
     "ShieldError",
     "GreedyCertified",
     "DynamicSigmaSF",
+    "CertifiedPlanner",
+    "HoldTrigger",
+    "CertifiedModel",
+    "ScheduledTrigger",
+    "search_schedules",
     "certificate",
     "check_rho",
     "dynamic_gain",
@@ -100,6 +109,8 @@ RULE_CLASSES: dict[str, type[TriggeringRule]] = {
         NeverUpdate,
         GreedyCertified,
         DynamicSigmaSF,
+        CertifiedPlanner,
+        ScheduledTrigger,
     )
 }
 RULES: tuple[str, ...] = tuple(RULE_CLASSES)

@@ -180,9 +180,13 @@ def certificate(
     substeps: int = 1,
     rho: float = 0.0,
     rtol: float = 0.0,
+    lazy: bool = False,
 ) -> dict[str, np.ndarray]:
     """The certificate at a check instant for states ``x`` and held states ``x_held`` (``(B, n)``).
 
+    :param lazy: with ``rho = 0``, predict ``V_update`` only where holding breaks the
+        certificate (``update_ok`` True and ``V_update``, ``V_cont`` not computed elsewhere:
+        ``V_update`` NaN, ``V_cont`` set to ``V``): what counting breaches needs, at a third of the cost.
     :returns: ``V`` now, the predicted ``V_hold`` / ``V_update`` after one check period,
         ``V_cont`` of the continuous controller, ``target = V - rho (V - V_cont)``, and
         ``hold_ok`` / ``update_ok`` (``V_next <= target + rtol |V|``; False where not finite).
@@ -199,6 +203,16 @@ def certificate(
             return _certificate_dict(v_now, v_hold, v_update, v_cont, rho, rtol)
     v_now = _lyapunov(plant, x)
     v_hold = _lyapunov(plant, predict_held(plant, x, plant.control(x_held), dt, substeps))
+    if rho == 0.0 and lazy:  # the target is V itself; V_update only where holding breaks it
+        slack = rtol * np.abs(v_now)
+        with np.errstate(invalid="ignore"):
+            rows = np.flatnonzero(~(np.isfinite(v_hold) & (v_hold <= v_now + slack)))
+        v_update = np.full_like(v_now, np.nan)
+        if rows.size:
+            v_update[rows] = _lyapunov(plant, predict_held(plant, x[rows], plant.control(x[rows]), dt, substeps))
+        out = _certificate_dict(v_now, v_hold, v_update, v_now, 0.0, rtol)
+        out["update_ok"][out["hold_ok"]] = True
+        return out
     v_update = _lyapunov(plant, predict_held(plant, x, plant.control(x), dt, substeps))
     v_cont = _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps))
     return _certificate_dict(v_now, v_hold, v_update, v_cont, rho, rtol)

@@ -1,7 +1,9 @@
 """Shielded and unshielded PPO over training seeds, on the same held-out starts, with intervals.
 
-For one plant, PPO is trained for each seed twice: behind the shield (``shield_rho=0``) and
-without it (``shield_rho=None``), each run in its own folder ``<out>/<plant>/{shielded,unshielded}_seed<s>``
+For one plant, PPO is trained for each seed three times: deciding at every check instant behind
+the shield (``shield_rho=0``) and without it (``shield_rho=None``), and deciding once per update
+(the event-level trigger, ``decisions="event"``, behind the shield; its hyperparameters from
+``EVENT_HYPERPARAMS``), each run in its own folder ``<out>/<plant>/{shielded,unshielded,events}_seed<s>``
 (a folder whose ``trigger.zip`` exists is reused and one with only a checkpoint is resumed, so the
 script can be interrupted and run again).  Every best trigger
 is then evaluated by :func:`etc_gym.experiments.certified.certified_comparison` (rho = 0) on two
@@ -14,11 +16,15 @@ sets of held-out starts, never used in training:
   outside at scale 1.2 is redrawn), i.e. outside the training distribution, inside the domain.
 
 Triggers per seed: shielded-trained PPO (loaded behind its shield), unshielded PPO bare and with
-the shield added, the analytic certified frontier of
-:func:`etc_gym.experiments.certified.analytic_frontier` (seed-independent: the greedy certified
+the shield added, the event-level PPO behind its shield, the analytic certified frontier of
+:func:`etc_gym.experiments.certified.analytic_frontier` (seed-independent: the best-known
+certified schedule from each start (the limit; ``--schedule-width`` / ``--schedule-candidates`` /
+``--schedule-lookahead`` set the search's budget), the certified planner, the greedy certified
 rule at rho = 0, dynamic triggering, the paper's rule at its sigma, the longest time-triggered
 period with no avoidable breach from these starts) and time-triggered
-control at the unshielded PPO's own rate on that set.  Per-seed rows have intervals over the
+control at the unshielded PPO's own rate on that set.  ``updates / best known`` is a family's mean
+updates over the best-known schedule's mean on the same starts (learned rows: per seed, interval
+over seeds).  Per-seed rows have intervals over the
 starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
 and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
 trigger beats another only where the intervals separate.
@@ -49,16 +55,18 @@ if str(ROOT) not in sys.path:
 
 from etc_gym.atomic import atomic_write_text  # noqa: E402 - after the path set-up
 
-VARIANTS = {"shielded": 0.0, "unshielded": None}
+VARIANTS = {"shielded": 0.0, "unshielded": None, "events": 0.0}
 FAMILIES = (
     "ppo (shield-trained)",
     "ppo (no shield)",
     "ppo + shield (rho=0)",
+    "event-level ppo + shield",
     "greedy_certified (rho=0)",
     "tt @ ppo rate",
+    "certified_planner",
 )
-SHIELDED, BARE, ADDED, GREEDY, TT = FAMILIES
-LEARNED = (SHIELDED, BARE, ADDED, TT)
+SHIELDED, BARE, ADDED, EVENTS, GREEDY, TT, PLANNER = FAMILIES
+LEARNED = (SHIELDED, BARE, ADDED, EVENTS, TT)
 """Rows that change with the training seed (time-triggered runs at the seed's PPO rate); the
 analytic frontier's rows do not: their intervals are over the starts."""
 
@@ -81,6 +89,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", default="runs/benchmark_certified_ppo")
     parser.add_argument("--sets", nargs="+", choices=["in", "out"], default=["in", "out"], help="sets of starts")
     parser.add_argument("--train-only", action="store_true", help="train the missing runs, evaluate nothing")
+    parser.add_argument(
+        "--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), help="learned triggers to train"
+    )
+    parser.add_argument("--event-timesteps", type=int, default=None, help="event-level decisions (file if omitted)")
+    parser.add_argument("--schedule-width", type=int, default=None, help="schedule search: width (default 16)")
+    parser.add_argument("--schedule-candidates", type=int, default=None, help="schedule search: candidates (128)")
+    parser.add_argument(
+        "--schedule-lookahead", type=float, default=None, help="schedule search: completion window [s] (the horizon)"
+    )
     return parser.parse_args(argv)
 
 
@@ -102,10 +119,12 @@ def ood_initial_states(plant: Any, count: int, scale: float, seed: int) -> np.nd
     return np.array(states).reshape(count, plant.n)
 
 
-def _train_one(plant_name: str, run_dir: str, seed: int, rho: float | None, timesteps: int | None) -> dict[str, Any]:
+def _train_one(
+    plant_name: str, run_dir: str, seed: int, rho: float | None, timesteps: int | None, decisions: str = "check"
+) -> dict[str, Any]:
     import torch
 
-    from etc_gym.agents import train_trigger
+    from etc_gym.agents import hyperparams_for, train_trigger
     from etc_gym.agents.training import CHECKPOINT_FILE
     from etc_gym.plants import get_plant
 
@@ -116,7 +135,13 @@ def _train_one(plant_name: str, run_dir: str, seed: int, rho: float | None, time
         result = train_trigger(plant, out_dir=run_dir, resume=True, total_timesteps=timesteps, progress_bar=False)
     else:
         result = train_trigger(
-            plant, out_dir=run_dir, seed=seed, shield_rho=rho, total_timesteps=timesteps, progress_bar=False
+            plant,
+            out_dir=run_dir,
+            seed=seed,
+            shield_rho=rho,
+            total_timesteps=timesteps,
+            progress_bar=False,
+            hyperparams=hyperparams_for(plant, decisions),
         )
     info = {
         "seed": seed,
@@ -135,19 +160,28 @@ def train_all(args: argparse.Namespace, plant_dir: Path) -> dict[str, dict[str, 
 
     todo, infos = [], {}
     for seed in args.seeds:
-        for variant, rho in VARIANTS.items():
+        for variant in args.variants:
+            rho = VARIANTS[variant]
             run_dir = plant_dir / f"{variant}_seed{seed}"
             key = f"{variant}_seed{seed}"
             if (run_dir / FINAL_FILE).exists():
                 saved = run_dir / "benchmark_training.json"
                 infos[key] = {**(json.loads(saved.read_text()) if saved.exists() else {}), "reused": True}
             else:
-                todo.append((key, str(run_dir), seed, rho))
+                todo.append((key, str(run_dir), seed, rho, variant))
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             futures = {
-                key: pool.submit(_train_one, args.plant, run_dir, seed, rho, args.timesteps)
-                for key, run_dir, seed, rho in todo
+                key: pool.submit(
+                    _train_one,
+                    args.plant,
+                    run_dir,
+                    seed,
+                    rho,
+                    args.event_timesteps if variant == "events" else args.timesteps,
+                    "event" if variant == "events" else "check",
+                )
+                for key, run_dir, seed, rho, variant in todo
             }
             for key, future in futures.items():
                 infos[key] = future.result()
@@ -186,11 +220,26 @@ def _rows_from_json(data: list[dict[str, Any]]) -> list[Any]:
     from etc_gym.evaluation.statistics import Interval
     from etc_gym.experiments.certified import CertifiedRow
 
-    keys = ("updates", "deviation", "cost_ratio")
-    return [CertifiedRow(**{**row, **{k: Interval(**row[k]) for k in keys}}) for row in data]
+    rows = []
+    for row in data:
+        fields = dict(row)
+        for key in ("updates", "deviation", "cost_ratio", "vs_best"):
+            if fields.get(key) is not None:
+                fields[key] = Interval(**fields[key])
+        rows.append(CertifiedRow(**fields))
+    return rows
 
 
-def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | None, states: Any, boot: int) -> Any:
+def evaluate_job(
+    plant_name: str,
+    plant_dir: str,
+    set_name: str,
+    seed: int | None,
+    states: Any,
+    boot: int,
+    budget: dict[str, Any] | None = None,
+    variants: tuple[str, ...] = tuple(VARIANTS),
+) -> Any:
     """One seed's PPO triggers on one set of starts (``seed`` None: the analytic frontier); cached as JSON."""
     import torch
 
@@ -211,22 +260,37 @@ def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | Non
     plant = get_plant(plant_name)
     start = time.perf_counter()
     rate = None
-    if seed is None:  # the analytic certified frontier: greedy, dynamic, the paper's rule, longest certified period
-        comparison = certified_comparison(analytic_frontier(plant, states, rho=0.0), plant, states, seed=boot)
+    planning: dict[str, Any] | None = None
+    if seed is None:  # the analytic certified frontier: best known, planner, greedy, dynamic, paper's, certified period
+        frontier = analytic_frontier(plant, states, rho=0.0, schedule_budget=budget)
+        comparison = certified_comparison(frontier, plant, states, seed=boot)
         rows = comparison.rows
+        planner = frontier.get(PLANNER)
+        if planner is not None:
+            planning = {**planner.planning_cost, "episodes": len(states)}  # type: ignore[attr-defined]
     else:
         directory = Path(plant_dir)
-        bare = load_trigger(directory / f"unshielded_seed{seed}" / BEST_FILE, plant, shield=False)
-        first = certified_comparison({BARE: bare}, plant, states, seed=boot)
-        rate = float(first.results[BARE].aggregate["updates_per_second"])
-        triggers = {
-            SHIELDED: load_trigger(directory / f"shielded_seed{seed}" / BEST_FILE, plant),
-            ADDED: shielded(bare, rho=0.0),
-        }
-        if rate > 0:
+        triggers: dict[str, Any] = {}
+        first_rows = []
+        if "unshielded" in variants:
+            bare = load_trigger(directory / f"unshielded_seed{seed}" / BEST_FILE, plant, shield=False)
+            first = certified_comparison({BARE: bare}, plant, states, seed=boot)
+            first_rows = first.rows
+            rate = float(first.results[BARE].aggregate["updates_per_second"])
+        if "shielded" in variants:
+            triggers[SHIELDED] = load_trigger(directory / f"shielded_seed{seed}" / BEST_FILE, plant)
+        if "unshielded" in variants:
+            triggers[ADDED] = shielded(bare, rho=0.0)
+        if "events" in variants:
+            triggers[EVENTS] = load_trigger(directory / f"events_seed{seed}" / BEST_FILE, plant)
+        if rate:
             triggers[TT] = make_rule("time_triggered", plant, period=1.0 / rate)
         comparison = certified_comparison(triggers, plant, states, seed=boot)
-        rows = [comparison.rows[0], first.rows[0], *comparison.rows[1:]]
+        rows = (
+            [*comparison.rows[:1], *first_rows, *comparison.rows[1:]]
+            if SHIELDED in triggers
+            else [*first_rows, *comparison.rows]
+        )
     out = {
         "set": set_name,
         "seed": seed,
@@ -236,25 +300,39 @@ def evaluate_job(plant_name: str, plant_dir: str, set_name: str, seed: int | Non
         "ppo_rate": rate,
         "rows": _rows_to_json(rows),
         "seconds": round(time.perf_counter() - start, 1),
+        "planning": planning,
     }
     atomic_write_text(cache, json.dumps(out, indent=1))
     return out
 
 
+def _best_known(rows: dict[str, Any]) -> dict[str, Any] | None:
+    from etc_gym.experiments.certified import BEST_KNOWN
+
+    return next((row for name, row in rows.items() if name.startswith(BEST_KNOWN)), None)
+
+
 def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
-    """Per family: mean over seeds of the per-seed means, interval over seeds (analytic rows: over starts)."""
+    """Per family: mean over seeds of the per-seed means, interval over seeds (analytic rows: over
+    starts); ``vs_best``: the family's mean updates over the best-known schedule's (learned: per
+    seed, interval over seeds; analytic: the per-start ratio's interval over the starts)."""
     out: dict[str, Any] = {}
     families = list(dict.fromkeys(name for rows in per_seed.values() for name in rows))
+    best = _best_known(next(iter(per_seed.values())))
+    best_mean = None if best is None else best["updates"]["mean"]
     for family in families:
         rows = [rows[family] for rows in per_seed.values() if family in rows]
         if family not in LEARNED:  # deterministic and seed-independent: its interval over the starts
             out[family] = {"updates": rows[0]["updates"], "deviation": rows[0]["deviation"], "over": "starts"}
+            out[family]["vs_best"] = rows[0].get("vs_best")
         else:
             out[family] = {
                 "updates": _ci([r["updates"]["mean"] for r in rows], boot),
                 "deviation": _ci([r["deviation"]["mean"] for r in rows], boot),
                 "over": "seeds",
             }
+            if best_mean:
+                out[family]["vs_best"] = _ci([r["updates"]["mean"] / best_mean for r in rows], boot)
         out[family]["breaches_avoidable"] = [int(r["breaches_avoidable"]) for r in rows]
         out[family]["breaches_unavoidable"] = [int(r["breaches_unavoidable"]) for r in rows]
         out[family]["failures"] = [int(r["failures"]) for r in rows]
@@ -263,7 +341,16 @@ def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
 
 def comparisons(agg: dict[str, Any]) -> list[str]:
     lines = []
-    for a, b in ((SHIELDED, GREEDY), (ADDED, GREEDY), (BARE, TT), (SHIELDED, TT)):
+    pairs = (
+        (EVENTS, GREEDY),
+        (PLANNER, GREEDY),
+        (EVENTS, PLANNER),
+        (SHIELDED, GREEDY),
+        (ADDED, GREEDY),
+        (BARE, TT),
+        (SHIELDED, TT),
+    )
+    for a, b in pairs:
         if a in agg and b in agg:
             u = _verdict(agg[a]["updates"], agg[b]["updates"])
             d = _verdict(agg[a]["deviation"], agg[b]["deviation"])
@@ -352,9 +439,29 @@ def main(argv: list[str] | None = None) -> int:
     text: list[str] = []
     eval_start = time.perf_counter()
     jobs = [(name, None) for name in args.sets] + [(name, seed) for name in args.sets for seed in args.seeds]
+    budget = {
+        key: value
+        for key, value in (
+            ("width", args.schedule_width),
+            ("candidates", args.schedule_candidates),
+            ("lookahead", args.schedule_lookahead),
+        )
+        if value is not None
+    }
+    report["schedule_budget"] = budget
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futures = {
-            job: pool.submit(evaluate_job, plant.name, str(plant_dir), job[0], job[1], sets[job[0]].tolist(), args.seed)
+            job: pool.submit(
+                evaluate_job,
+                plant.name,
+                str(plant_dir),
+                job[0],
+                job[1],
+                sets[job[0]].tolist(),
+                args.seed,
+                budget,
+                tuple(args.variants),
+            )
             for job in jobs
         }
         done = {}
@@ -375,7 +482,8 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             result = done[(set_name, seed)]
             rows = _rows_from_json(result["rows"])
-            rows = [*rows[:3], *analytic_rows, *rows[3:]]
+            learned = [r for r in rows if r.name != TT]
+            rows = [*learned, *analytic_rows, *[r for r in rows if r.name == TT]]
             comparison = CertifiedComparison(plant.name, 0.0, result["dt"], result["horizon"], rows, {})
             rate = result["ppo_rate"]
             rates[seed] = rate
@@ -383,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
             text.append(
                 f"[{set_name} starts, training seed {seed}; tt period {1e3 / rate if rate else math.inf:.4g} ms]"
             )
-            text.append(comparison.table(focus=SHIELDED))
+            text.append(comparison.table(focus=EVENTS if EVENTS in per_seed[seed] else SHIELDED))
             text.append("")
         agg = aggregate(per_seed, args.seed)
         verdicts = comparisons(agg)
@@ -391,16 +499,28 @@ def main(argv: list[str] | None = None) -> int:
             f"{plant.name}, {set_name} starts ({len(states)}): mean over {len(args.seeds)} training seeds, "
             "95 % bootstrap interval over seeds (analytic triggers: over starts)"
         )
-        text.append(f"{'trigger':<42} {'updates':>26} {'D':>32}  avoidable breaches per seed / unavoidable / failures")
+        text.append(
+            f"{'trigger':<42} {'updates':>26} {'upd / best known':>22} {'D':>32}  "
+            "avoidable breaches per seed / unavoidable / failures"
+        )
         for family, row in agg.items():
+            ratio = "-" if not row.get("vs_best") else _fmt(row["vs_best"], ".2f")
             text.append(
-                f"{family:<42} {_fmt(row['updates'], '.1f'):>26} {_fmt(row['deviation'], '.3g'):>32}  "
+                f"{family:<42} {_fmt(row['updates'], '.1f'):>26} {ratio:>22} {_fmt(row['deviation'], '.3g'):>32}  "
                 f"{row['breaches_avoidable']} / {row['breaches_unavoidable']} / {row['failures']}"
             )
         text.extend(verdicts)
         text.append("(+: the first is lower with separated intervals; -: higher; =: the intervals overlap)")
         text.append("")
+        planning = done[(set_name, None)].get("planning")
+        if planning:
+            text.append(
+                f"certified planner: {planning['decisions']} planned holds in {planning['planning_seconds']:.1f} s of planning "
+                f"({1e3 * planning['seconds_per_decision']:.1f} ms per decision, "
+                f"{planning['planning_seconds'] / planning['episodes']:.2f} s per episode)"
+            )
         report["sets"][set_name] = {
+            "planning": planning,
             "starts": states.tolist(),
             "ppo_rates": rates,
             "per_seed": per_seed,

@@ -44,12 +44,14 @@ from etc_gym.agents import (
     load_trigger,
     train_trigger,
 )
+from etc_gym.agents.events import EventLevelTrigger
+from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS
 from etc_gym.agents.shielded import ShieldedTrigger, shielded
 from etc_gym.agents.training import comparison_initial_states
 from etc_gym.atomic import check_output_folder
 from etc_gym.evaluation import evaluate
 from etc_gym.experiments import reproduce, sweep
-from etc_gym.experiments.certified import analytic_frontier, certified_comparison
+from etc_gym.experiments.certified import MAIN_JOB_BUDGET, analytic_frontier, certified_comparison
 from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
 from etc_gym.experiments.options import add_scenario_options
 from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
@@ -106,6 +108,9 @@ class Args:
     """show progress bars"""
     allow_pickle: bool = False
     """with resume: accept an old-format checkpoint (unpickles it; only for run folders you trust)"""
+    event_timesteps: int | None = None
+    """decisions of the event-level trigger trained beside (in <run folder>/events; default: the
+    plant's event-level hyperparameters; 0: none)"""
 
 
 def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
@@ -138,6 +143,13 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
         default=None,
         help="with --scenarios/--robust: the largest training magnitude as a multiple of the named one (default 1)",
     )
+    parser.add_argument(
+        "--event-timesteps",
+        type=int,
+        default=None,
+        help="decisions of the event-level trigger (one decision per update, behind the shield) trained "
+        "beside the per-check one in <run folder>/events (default: the plant's file; 0: none)",
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument(
         "--allow-pickle",
@@ -166,8 +178,10 @@ def compare_and_report(
     sweep: bool,
     progress: bool,
     certified: bool = True,
+    event_trigger: Trigger | None = None,
 ) -> None:
-    """Evaluate the trigger and every analytic rule on the test states; print and write the results."""
+    """Evaluate the trigger and every analytic rule on the test states; print and write the results
+    (with ``event_trigger``, an event-level trigger, in the certified comparison too)."""
     states = comparison_initial_states(plant, n_test_states)
     # Time-triggered control at the learned trigger's average rate needs that rate first.
     learned = evaluate(trigger, states, plant=plant, reference=False, record_trajectory=True)
@@ -200,20 +214,38 @@ def compare_and_report(
     plot_trajectories(out_dir / "trajectories.png", plant, comparison.results, ("ppo", PAPER_RULE))
     print(f"wrote {paths['json']}, {paths['csv']}, {out_dir / 'pareto.png'}, {out_dir / 'trajectories.png'}")
     if certified:
-        certified_report(trigger, plant, out_dir, states, progress)
+        certified_report(trigger, plant, out_dir, states, progress, event_trigger=event_trigger)
 
 
-def certified_report(trigger: Trigger, plant: Plant, out_dir: Path, states: np.ndarray, progress: bool) -> None:
-    """The certified comparison (rho = 0): the learned trigger bare and behind the shield, beside the
-    analytic certified frontier; printed, written as JSON and drawn (updates against D)."""
-    learned = trigger.trigger if isinstance(trigger, ShieldedTrigger) else trigger  # the network's own decisions
-    triggers: dict[str, Trigger] = {"ppo (no shield)": learned}
-    if isinstance(learned, LearnedTrigger):
-        triggers["ppo + shield (rho=0)"] = shielded(learned, rho=0.0)
-    triggers.update(analytic_frontier(plant, states, rho=0.0))
+def certified_report(
+    trigger: Trigger,
+    plant: Plant,
+    out_dir: Path,
+    states: np.ndarray,
+    progress: bool,
+    event_trigger: Trigger | None = None,
+) -> None:
+    """The certified comparison (rho = 0): the learned trigger bare and behind the shield (an
+    event-level one behind its shield), beside the analytic certified frontier and the
+    best-known schedule (:data:`~etc_gym.experiments.certified.MAIN_JOB_BUDGET`); printed,
+    written as JSON and drawn (updates against D)."""
+    triggers: dict[str, Trigger] = {}
+    focus = None
+    if isinstance(trigger, EventLevelTrigger):
+        event_trigger, trigger = trigger, None  # type: ignore[assignment]
+    if trigger is not None:
+        learned = trigger.trigger if isinstance(trigger, ShieldedTrigger) else trigger  # the network's own decisions
+        triggers["ppo (no shield)"] = learned
+        if isinstance(learned, LearnedTrigger):
+            triggers["ppo + shield (rho=0)"] = shielded(learned, rho=0.0)
+            focus = "ppo + shield (rho=0)"
+    if event_trigger is not None:
+        triggers["event-level ppo + shield"] = event_trigger
+        focus = "event-level ppo + shield"
+    triggers.update(analytic_frontier(plant, states, rho=0.0, schedule_budget=MAIN_JOB_BUDGET, progress=progress))
     comparison = certified_comparison(triggers, plant, states, rho=0.0, progress=progress)
     print()
-    print(comparison.table(focus="ppo + shield (rho=0)"))
+    print(comparison.table(focus=focus))
     path = comparison.write(out_dir)
     comparison.plot(out_dir / "certified.png")
     print(f"wrote {path}, {out_dir / 'certified.png'}")
@@ -252,8 +284,36 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     if result.curve:
         plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
     trigger = result.trigger(best=True, plant=plant)
+    event_trigger = None
+    if args.event_timesteps != 0 and (args.event_timesteps or plant.name in EVENT_HYPERPARAMS):
+        event_dir = out_dir / "events"
+        start = time.perf_counter()
+        events = train_trigger(
+            plant,
+            out_dir=event_dir,
+            total_timesteps=args.event_timesteps,
+            seed=args.seed,
+            resume=args.resume and (event_dir / "checkpoint.zip").exists(),
+            progress_bar=args.progress,
+            hyperparams=hyperparams_for(plant, "event"),
+        )
+        if events.interrupted:
+            print(f"interrupted at decision {events.timesteps}; continue with: etc-gym train --resume --out {out_dir}")
+            return 130
+        print(
+            f"trained the event-level trigger: {events.timesteps} decisions in {events.train_seconds:.0f} s "
+            f"(this session {time.perf_counter() - start:.0f} s); best: {events.best_path}"
+        )
+        event_trigger = events.trigger(best=True, plant=plant)
     compare_and_report(
-        trigger, plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress, certified=args.certified
+        trigger,
+        plant,
+        out_dir,
+        hp.n_test_states,
+        args.sweep_baselines,
+        args.progress,
+        certified=args.certified,
+        event_trigger=event_trigger,
     )
     return 0
 

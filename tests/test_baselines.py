@@ -46,8 +46,10 @@ def test_registry_lists_every_rule_of_the_issue():
         "time_triggered",
         "always",
         "never",
-        "greedy_certified",  # issue 11: the certified frontier (tests/test_certified.py)
+        "greedy_certified",  # the certified frontier (tests/test_certified.py)
         "dynamic_sigma_sf",
+        "certified_planner",  # schedules and the planner (tests/test_schedules.py)
+        "scheduled",
     }
 
 
@@ -145,10 +147,12 @@ def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
     rng = np.random.default_rng(1)
     x, xh = _random_pairs(rng, 64, 0.1)
     obs = core.codec.encode(x, xh, rng.uniform(0, 0.1, 64))
+    params = {"time_triggered": {"period": 0.05}, "scheduled": {"schedules": [[0, 3]] * 64}}
     for name in RULES:
-        rule = make_rule(name, ex1, **({"period": 0.05} if name == "time_triggered" else {}))
+        rule = make_rule(name, ex1, **params.get(name, {}))
         batch, state = rule.predict(obs)
-        assert batch.shape == (64,) and (state is None) == (name != "dynamic_sigma_sf")  # its eta is a state
+        stateful = name in ("dynamic_sigma_sf", "certified_planner", "scheduled")  # eta, holds, steps
+        assert batch.shape == (64,) and (state is None) == (not stateful)
         assert set(np.unique(batch)) <= {0, 1}
         singles = [rule.predict(o)[0] for o in obs]
         assert all(np.shape(a) == () for a in singles)

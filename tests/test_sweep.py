@@ -259,6 +259,31 @@ def test_certified_trials_report_d_and_no_avoidable_breach():
     assert shielded["details"]["timesteps_trained"] >= 128
 
 
+def test_the_best_known_schedule_and_the_planner_are_sweep_trials_below_the_greedy_rule():
+    """Every certified trial kind from the same held-out starts: no avoidable breach, and the
+    best-known schedule needs no more updates than the planner, which needs fewer than greedy."""
+    trials = expand_grid(
+        [EXAMPLE1],
+        certified_rhos=[0.0],
+        certified_rules=["greedy_certified", "certified_planner", "best_known_schedule"],
+        horizon=6.0,
+        eval_states=2,
+    )
+    assert [t.policy for t in trials] == ["greedy_certified", "certified_planner", "best_known_schedule"]
+    records = {t.policy: run_trial(t, EXAMPLE1) for t in trials}
+    for name, record in records.items():
+        assert record["status"] == "ok", (name, record["error"])
+        assert record["metrics"]["breaches_avoidable"] == 0
+    updates = {name: r["metrics"]["updates_mean"] for name, r in records.items()}
+    assert updates["best_known_schedule"] <= updates["certified_planner"] < updates["greedy_certified"]
+    assert records["best_known_schedule"]["details"]["verified"] == 1.0
+    event = expand_grid([EXAMPLE1], update_costs=[1.0], shield_rhos=[0.0], decisions="event", timesteps=64)
+    assert event[0].policy == "event_ppo+shield" and event[0].hyperparams["decisions"] == "event"
+    assert "-event-ppo-cost1-shield0-seed0-" in event[0].trial_id
+    with pytest.raises(ValueError, match="behind the shield"):
+        expand_grid([EXAMPLE1], update_costs=[1.0], decisions="event")
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

@@ -7,38 +7,76 @@ built-in or user-defined, :func:`hyperparams_for` (the plant's file, else generi
 from __future__ import annotations
 
 from etc_gym.agents.hyperparams import example1, example2, mip
-from etc_gym.agents.hyperparams.base import PPOHyperparams
+from etc_gym.agents.hyperparams.base import DECISION_LEVELS, PPOHyperparams
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["HYPERPARAMS", "PPOHyperparams", "get_hyperparams", "hyperparams_for", "generic_hyperparams"]
+__all__ = [
+    "DECISION_LEVELS",
+    "EVENT_HYPERPARAMS",
+    "HYPERPARAMS",
+    "PPOHyperparams",
+    "get_hyperparams",
+    "hyperparams_for",
+    "generic_hyperparams",
+]
 
 HYPERPARAMS: dict[str, PPOHyperparams] = {
     "example1": example1.HYPERPARAMS,
     "example2": example2.HYPERPARAMS,
     "mip": mip.HYPERPARAMS,
 }
-"""Hyperparameters by plant name."""
+"""Hyperparameters by plant name (triggers that decide at every check instant)."""
+
+EVENT_HYPERPARAMS: dict[str, PPOHyperparams] = {
+    "example1": example1.EVENT_HYPERPARAMS,
+}
+"""Hyperparameters by plant name of event-level triggers (one decision per update, ``decisions="event"``)."""
 
 
-def get_hyperparams(plant: str) -> PPOHyperparams:
-    """The hyperparameters for ``plant``.
+def get_hyperparams(plant: str, decisions: str = "check") -> PPOHyperparams:
+    """The hyperparameters for ``plant`` (``decisions="event"``: of its event-level trigger).
 
-    :raises ValueError: if no file exists for that plant (lists the known ones).
+    :raises ValueError: if no file exists for that plant (lists the known ones) or an unknown ``decisions``.
     """
-    if plant not in HYPERPARAMS:
+    table = _table(decisions)
+    if plant not in table:
         raise ValueError(
-            f"no PPO hyperparameters for plant {plant!r}; known plants: {sorted(HYPERPARAMS)} "
+            f"no PPO hyperparameters ({decisions} level) for plant {plant!r}; known plants: {sorted(table)} "
             "(for another plant, pass a PPOHyperparams of your own)"
         )
-    return HYPERPARAMS[plant]
+    return table[plant]
 
 
-def generic_hyperparams(plant_name: str) -> PPOHyperparams:
+def _table(decisions: str) -> dict[str, PPOHyperparams]:
+    if decisions not in DECISION_LEVELS:
+        raise ValueError(f"decisions must be one of {DECISION_LEVELS}, got {decisions!r}")
+    return HYPERPARAMS if decisions == "check" else EVENT_HYPERPARAMS
+
+
+def generic_hyperparams(plant_name: str, decisions: str = "check") -> PPOHyperparams:
     """Starting settings for a plant without a file of its own (a user plant).
 
     SB3's PPO defaults on 16 batched envs, observation and reward normalization, at the plant's
-    own check period and horizon: a place to start tuning, not tuned values.
+    own check period and horizon: a place to start tuning, not tuned values.  Event level: 50k
+    decisions behind the shield (``rho = 0``), an update costing 1.
     """
+    if decisions == "event":
+        return PPOHyperparams(
+            plant=plant_name,
+            decisions="event",
+            total_timesteps=50_000,
+            update_cost=1.0,
+            shield_rho=0.0,
+            n_steps=64,
+            batch_size=256,
+            n_epochs=10,
+            gamma=0.95,
+            ent_coef=0.01,
+            eval_freq=10_000,
+            checkpoint_freq=10_000,
+            notes="generic event-level defaults (no hyperparameter file for this plant): tune them for your plant",
+        )
+    _table(decisions)
     return PPOHyperparams(
         plant=plant_name,
         total_timesteps=200_000,
@@ -47,6 +85,6 @@ def generic_hyperparams(plant_name: str) -> PPOHyperparams:
     )
 
 
-def hyperparams_for(plant: Plant) -> PPOHyperparams:
+def hyperparams_for(plant: Plant, decisions: str = "check") -> PPOHyperparams:
     """The plant's hyperparameter file if it has one, else :func:`generic_hyperparams`."""
-    return HYPERPARAMS.get(plant.name) or generic_hyperparams(plant.name)
+    return _table(decisions).get(plant.name) or generic_hyperparams(plant.name, decisions)

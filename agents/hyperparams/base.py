@@ -13,7 +13,10 @@ from typing import Any
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.baselines.certified import check_rho
 
-__all__ = ["PPOHyperparams"]
+__all__ = ["DECISION_LEVELS", "PPOHyperparams"]
+
+DECISION_LEVELS = ("check", "event")
+"""When a learned trigger decides: at every check instant, or once per update (how long to hold)."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,16 @@ class PPOHyperparams:
         every named scenario of the plant, expanded when training starts); None: nominal training.
     :param train_scenario_scale: with ``train_scenarios``: the largest training magnitude as a
         multiple of the named scenario's (magnitudes are uniform in ``[0, scale x named]``).
+    :param decisions: ``"check"``: the agent decides at every check instant (update or hold);
+        ``"event"``: once per update, choosing how long to hold, on the event-level environment
+        (:mod:`etc_gym.baselines.events`; behind the shield, ``shield_rho`` required).
+    :param hold_mode: with ``decisions="event"``: ``"steps"`` (an action is a hold in check
+        periods) or ``"fraction"`` (a fraction of the certified hold from the update's state).
+    :param hold_count: with ``decisions="event"``: holds to choose from (log-spaced; None: 24
+        check-period holds or 16 fractions).
+    :param max_hold: with ``decisions="event"``: the longest hold [s] (None: half the training horizon).
+    :param lookahead: with ``hold_mode="fraction"``: the agent also sees, per action, the certified
+        hold after the next update (:func:`etc_gym.baselines.events.decision_inputs`).
     :param notes: free text shown in ``config.json``.
     """
 
@@ -87,6 +100,11 @@ class PPOHyperparams:
     shield_rho: float | None = None
     train_scenarios: tuple[str, ...] | None = None
     train_scenario_scale: float = 1.0
+    decisions: str = "check"
+    hold_mode: str = "steps"
+    hold_count: int | None = None
+    max_hold: float | None = None
+    lookahead: bool = False
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -112,6 +130,21 @@ class PPOHyperparams:
         object.__setattr__(self, "train_scenario_scale", check_scenario_scale(self.train_scenario_scale))
         if self.train_scenarios is not None and self.shield_rho is not None:
             raise ValueError("train_scenarios (robust training) cannot be combined with shield_rho (shielded training)")
+        if self.decisions not in DECISION_LEVELS:
+            raise ValueError(f"decisions must be one of {DECISION_LEVELS}, got {self.decisions!r}")
+        if self.decisions == "event":
+            if self.shield_rho is None:
+                raise ValueError("event-level training runs behind the shield: set shield_rho (0.0: V non-increasing)")
+            if self.train_scenarios is not None:
+                raise ValueError("event-level training simulates the nominal model: no train_scenarios")
+        if self.hold_count is not None and (
+            isinstance(self.hold_count, bool) or not isinstance(self.hold_count, int) or self.hold_count < 1
+        ):
+            raise ValueError(f"hold_count must be a positive integer or None, got {self.hold_count!r}")
+        if self.hold_mode not in ("steps", "fraction"):
+            raise ValueError(f"hold_mode must be 'steps' or 'fraction', got {self.hold_mode!r}")
+        if self.max_hold is not None and not (math.isfinite(self.max_hold) and self.max_hold > 0):
+            raise ValueError(f"max_hold must be a positive number of seconds or None, got {self.max_hold!r}")
         forbidden = {"plant", "update_cost"} & set(self.train_env)
         if forbidden:
             raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")

@@ -60,3 +60,51 @@ HYPERPARAMS = PPOHyperparams(
     n_test_states=10,
     notes="dt 15 ms / 10 s episodes for training; evaluation at the plant's 3 ms / 25 s.",
 )
+
+EVENT_HYPERPARAMS = PPOHyperparams(
+    plant="example1",
+    decisions="event",
+    # One decision per update: an episode of 25 s is 7-25 decisions (the best-known certified
+    # schedules need about 7, the greedy certified rule about 20), so 100k decisions are some
+    # 5000 episodes.
+    total_timesteps=100_000,
+    # Updates are what is counted: one costs 1, in the reward's own unit.
+    update_cost=1.0,
+    shield_rho=0.0,
+    # An action is a fraction of the certified hold (the greedy rule's hold from the update's
+    # state, at most half the horizon): 1 is greedy, less updates earlier; 16 fractions from 0.02.
+    hold_mode="fraction",
+    # The agent also sees what each fraction leads to: the certified hold after the next update
+    # (log10, one per action).  Without it PPO learned the greedy rule (19.9 updates against the
+    # best-known schedule's 7): the gain lies in a precise update instant shortly before the
+    # certified hold ends (the next hold from there ranging from 0.7 s to 11 s), which the state
+    # at the update does not show.
+    lookahead=True,
+    train_env={
+        # The plant's own check period and the paper's horizon: the trigger is used as trained.
+        "dt": 0.003,
+        "horizon": 25.0,
+        # J = int |x|^2 dt is about 0.1 per episode: with state_cost 10 it weighs about one
+        # update, enough to keep the state from lingering.
+        "state_cost": 10.0,
+        "failure_penalty": 100.0,
+    },
+    n_envs=16,
+    n_steps=64,
+    batch_size=256,
+    n_epochs=10,
+    learning_rate=3e-4,
+    # The discount is per decision: close to 1, so that a policy of many short holds does not
+    # look as cheap as one of few long ones (with 0.95 PPO learned holds of one check period).
+    gamma=0.999,
+    gae_lambda=0.95,
+    ent_coef=0.01,
+    net_arch=(64, 64),
+    normalize_observation=True,
+    normalize_reward=True,
+    eval_freq=20_000,
+    checkpoint_freq=10_000,
+    n_validation_states=8,
+    n_test_states=10,
+    notes="event level: one decision per update (how long to hold), behind the shield, at 3 ms / 25 s.",
+)

@@ -8,6 +8,8 @@
 * :mod:`~etc_gym.evaluation.results`: :class:`EvaluationResult` (table, JSON, CSV);
 * :mod:`~etc_gym.evaluation.certificate`: :func:`evaluate_certified` (avoidable / unavoidable
   breaches of the certificate on exact states), :func:`longest_certified_period`;
+* :mod:`~etc_gym.evaluation.schedule`: :func:`search_certified_schedules`, the best-known
+  certified schedule from each start (a beam search, replayed and verified in the environment);
 * :mod:`~etc_gym.evaluation.statistics`: :func:`mean_ci` (seeded bootstrap), :func:`separated`,
   :func:`beats`.
 """
@@ -24,6 +26,13 @@ from etc_gym.evaluation.metrics import (
 )
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate, policy_description, policy_plant, resolve_initial_states
+from etc_gym.evaluation.schedule import (
+    CertifiedSchedule,
+    CertifiedSchedules,
+    ScheduleWarning,
+    search_certified_schedule,
+    search_certified_schedules,
+)
 from etc_gym.evaluation.statistics import (
     Interval,
     beats,
@@ -34,6 +43,11 @@ from etc_gym.evaluation.statistics import (
 )
 
 __all__ = [
+    "CertifiedSchedule",
+    "CertifiedSchedules",
+    "ScheduleWarning",
+    "search_certified_schedule",
+    "search_certified_schedules",
     "ZENO_MIN_RUN",
     "CertifiedPeriod",
     "Interval",

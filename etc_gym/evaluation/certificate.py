@@ -26,13 +26,14 @@ import numpy as np
 
 from etc_gym.baselines.certified import check_rho
 from etc_gym.baselines.rules import TimeTriggered
+from etc_gym.baselines.schedules import CertifiedModel
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.results import EvaluationResult
-from etc_gym.evaluation.runner import evaluate
+from etc_gym.evaluation.runner import evaluate, resolve_initial_states
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
-__all__ = ["CertifiedPeriod", "evaluate_certified", "longest_certified_period"]
+__all__ = ["CertifiedPeriod", "evaluate_certified", "longest_certified_period", "periodic_avoidable_breaches"]
 
 
 def evaluate_certified(
@@ -106,7 +107,10 @@ def longest_certified_period(
 
     Grows ``k`` geometrically to the first failing value, then bisects: this assumes that "no
     avoidable breach" is monotone in ``k`` (checked: ``k + 1`` is probed and reported in
-    ``next_fails``).  ``k_max`` defaults to the number of check periods of the horizon.
+    ``next_fails``).  ``k_max`` defaults to the number of check periods of the horizon.  Each
+    probe simulates the starts side by side with the environment's step on the nominal model
+    (:func:`periodic_avoidable_breaches`, no evaluator); the period found is then evaluated with
+    :func:`evaluate_certified`, whose count must be the probe's (else ``RuntimeError``).
     """
     rho = check_rho(rho)
     config = EnvConfig() if config is None else config
@@ -115,28 +119,20 @@ def longest_certified_period(
     k_max = resolved.max_steps if k_max is None else int(k_max)
     if k_max < 1:
         raise ValueError(f"k_max must be a positive integer, got {k_max!r}")
-    results: dict[int, EvaluationResult] = {}
+    x0 = resolve_initial_states(plant, initial_states, seed)
+    model = CertifiedModel.for_config(plant, config, rho=rho)
+    probed: dict[int, int] = {}
 
     def avoidable(k: int) -> int:
-        if k not in results:
-            rule = TimeTriggered(plant, period=k * dt)
-            results[k] = evaluate_certified(
-                rule, initial_states, rho=rho, config=config, seed=seed, reference=False, deviation=False
-            )
+        if k not in probed:
+            probed[k] = periodic_avoidable_breaches(model, x0, k, k_max_steps)
             if verbose:
-                agg = results[k].aggregate
-                print(
-                    f"  k={k} period={k * dt * 1e3:.1f} ms avoidable={agg['breaches_avoidable']} "
-                    f"updates={agg['updates_mean']:.1f}",
-                    flush=True,
-                )
-        return int(results[k].aggregate["breaches_avoidable"])
+                print(f"  k={k} period={k * dt * 1e3:.1f} ms avoidable={probed[k]}", flush=True)
+        return probed[k]
 
-    def probes() -> dict[int, int]:
-        return {k: int(r.aggregate["breaches_avoidable"]) for k, r in sorted(results.items())}
-
+    k_max_steps = int(resolved.max_steps)
     if avoidable(1):
-        return CertifiedPeriod(0, 0.0, None, True, probes())
+        return CertifiedPeriod(0, 0.0, None, True, dict(sorted(probed.items())))
     lo, k = 1, 2
     while k < k_max and not avoidable(k):
         lo, k = k, 2 * k
@@ -150,7 +146,55 @@ def longest_certified_period(
         else:
             lo = mid
     next_fails = bool(avoidable(lo + 1)) if lo < k_max else False
-    return CertifiedPeriod(lo, lo * dt, results[lo], next_fails, probes())
+    result = evaluate_certified(
+        TimeTriggered(plant, period=lo * dt), x0, rho=rho, config=config, seed=seed, reference=False, deviation=False
+    )
+    if int(result.aggregate["breaches_avoidable"]) != probed[lo]:
+        raise RuntimeError(
+            f"the probe of period {lo} counted {probed[lo]} avoidable breaches, the evaluation "
+            f"{result.aggregate['breaches_avoidable']}: the probe's simulation is not the environment's"
+        )
+    return CertifiedPeriod(lo, lo * dt, result, next_fails, dict(sorted(probed.items())))
+
+
+def periodic_avoidable_breaches(
+    model: CertifiedModel, x0: np.ndarray, k: int, max_steps: int, rtol: float = 1e-9
+) -> int:
+    """Avoidable breaches of time-triggered control every ``k`` check periods from the starts
+    ``x0``, counted as :func:`evaluate_certified` counts them (a held check period where ``V`` broke
+    the certificate and updating would have kept it, on the exact states, tolerance ``rtol``),
+    with the environment's step on the nominal model (:class:`~etc_gym.baselines.schedules.CertifiedModel`),
+    all starts side by side; episodes that leave the domain stop there."""
+    x = np.array(x0, dtype=float)
+    u = model.control(x)
+    alive = np.ones(x.shape[0], dtype=bool)
+    count = 0
+    v = model.lyapunov(x)
+    for step in range(max_steps):
+        rows = np.flatnonzero(alive)
+        if not rows.size:
+            break
+        xs, vs = x[rows], v[rows]
+        target = model.target(xs, vs)
+        slack = rtol * np.abs(vs)
+        if step % k == 0:
+            u[rows] = model.control(xs)
+            nxt, failed = model.step(xs, u[rows])
+            v_next = model.lyapunov(nxt)
+        else:
+            nxt, failed = model.step(xs, u[rows])
+            v_next = model.lyapunov(nxt)
+            with np.errstate(invalid="ignore"):
+                kept = v_next <= target + slack
+            broken = np.flatnonzero(~kept)
+            if broken.size:
+                updated, _ = model.step(xs[broken], model.control(xs[broken]))
+                v_u = model.lyapunov(updated)
+                with np.errstate(invalid="ignore"):
+                    count += int(np.count_nonzero(np.isfinite(v_u) & (v_u <= target[broken] + slack[broken])))
+        x[rows], v[rows] = nxt, v_next
+        alive[rows[failed]] = False
+    return count
 
 
 def breach_summary(result: EvaluationResult) -> dict[str, Any]:

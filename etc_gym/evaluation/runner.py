@@ -301,7 +301,9 @@ def _run_lockstep(
                 traj_held[ids, k] = batch.held_state
             actions, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
             if measure.rho is not None:
-                cert = certificate(plant, batch.state, batch.held_state, dt, substeps, measure.rho, measure.rtol)
+                cert = certificate(
+                    plant, batch.state, batch.held_state, dt, substeps, measure.rho, measure.rtol, lazy=True
+                )
             if measure.deviation:
                 x_before = batch.state
                 cont_before = x_cont[ids]

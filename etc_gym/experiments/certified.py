@@ -9,9 +9,14 @@ deviation ``D = int |x - x_cont|^2 / int |x_cont|^2`` from the continuous contro
 the starts) and failures.  A trigger "beats" another only where their intervals separate
 (:func:`etc_gym.evaluation.statistics.beats`); the table marks it.
 
-The analytic frontier (:func:`analytic_frontier`): the greedy certified rule (the shield around
-"never update"), dynamic event triggering on the paper's threshold, the paper's rule at its sigma,
-and time-triggered control at the longest period with no avoidable breach from these starts.
+The analytic frontier (:func:`analytic_frontier`): the best-known certified schedule from each
+start (:func:`etc_gym.evaluation.search_certified_schedules`: the limit row, a schedule found by
+search on the nominal model and replayed), the certified planner (receding horizon), the greedy
+certified rule (the shield around "never update": the sparsest choice at each check instant, not
+over an episode), dynamic event triggering on the paper's threshold, the paper's rule at its
+sigma, and time-triggered control at the longest period with no avoidable breach from these
+starts.  Every row also gives its updates per start over the best-known schedule's (``updates /
+best known``, mean and interval over the starts).
 """
 
 from __future__ import annotations
@@ -30,11 +35,25 @@ from etc_gym.atomic import atomic_savefig, atomic_write_text
 from etc_gym.baselines import make_rule
 from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
 from etc_gym.evaluation.results import EvaluationResult, jsonable
+from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
 from etc_gym.evaluation.statistics import Interval, beats, mean_ci
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
-__all__ = ["CertifiedRow", "CertifiedComparison", "analytic_frontier", "certified_comparison"]
+__all__ = [
+    "BEST_KNOWN",
+    "MAIN_JOB_BUDGET",
+    "CertifiedRow",
+    "CertifiedComparison",
+    "analytic_frontier",
+    "certified_comparison",
+]
+
+BEST_KNOWN = "best-known schedule"
+"""Name prefix of the limit row (the best-known certified schedule from each start)."""
+MAIN_JOB_BUDGET = {"width": 8, "candidates": 64}
+"""The schedule search's budget in the main job and ``etc-gym evaluate`` (the benchmarks run
+:data:`~etc_gym.evaluation.schedule.DEFAULT_WIDTH` / ``DEFAULT_CANDIDATES``)."""
 
 DYNAMIC_DEFAULT = (0.01, 1.0)
 """``(lam, theta)`` of the dynamic rule in the frontier (the sparsest of those measured on Examples 1 and 2)."""
@@ -53,11 +72,16 @@ class CertifiedRow:
     breaches_unavoidable: int
     failures: int
     episodes: int
+    vs_best: Interval | None = None
+    """Updates per start over the best-known schedule's from that start (None without that row)."""
 
 
-def _row(name: str, result: EvaluationResult, seed: int) -> CertifiedRow:
+def _row(name: str, result: EvaluationResult, seed: int, best: list[int] | None = None) -> CertifiedRow:
     eps = result.episodes
     agg = result.aggregate
+    vs_best = None
+    if best is not None and len(best) == len(eps):
+        vs_best = mean_ci([e.updates / b for e, b in zip(eps, best)], seed=seed)
     return CertifiedRow(
         name=name,
         policy=result.policy,
@@ -68,6 +92,7 @@ def _row(name: str, result: EvaluationResult, seed: int) -> CertifiedRow:
         breaches_unavoidable=int(agg["breaches_unavoidable"]),
         failures=int(agg["failures"]),
         episodes=len(eps),
+        vs_best=vs_best,
     )
 
 
@@ -88,16 +113,17 @@ class CertifiedComparison:
         lines = [
             f"{self.plant}: certified comparison, rho = {self.rho:g}, {self.rows[0].episodes} starts, "
             f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals)",
-            f"{'trigger':<28} {'updates':>26} {'D':>30} {'J/J_always':>26} {'avoid.':>7} {'unavoid.':>8} {'fail':>5}"
-            + ("  vs " + focus + " (upd/D)" if focus else ""),
+            f"{'trigger':<34} {'updates':>26} {'upd/best known':>22} {'D':>30} {'J/J_always':>26} {'avoid.':>7} "
+            f"{'unavoid.':>8} {'fail':>5}" + ("  vs " + focus + " (upd/D)" if focus else ""),
         ]
         base = next((r for r in self.rows if r.name == focus), None)
         for row in self.rows:
             mark = ""
             if base is not None and row is not base:
                 mark = "  " + "/".join(_verdict(base, row, key) for key in ("updates", "deviation"))
+            ratio = "-" if row.vs_best is None else _fmt(row.vs_best, ".2f")
             lines.append(
-                f"{row.name:<28} {_fmt(row.updates, '.1f'):>26} {_fmt(row.deviation, '.3g'):>30} "
+                f"{row.name:<34} {_fmt(row.updates, '.1f'):>26} {ratio:>22} {_fmt(row.deviation, '.3g'):>30} "
                 f"{_fmt(row.cost_ratio, '.4f'):>26} {row.breaches_avoidable:>7d} {row.breaches_unavoidable:>8d} "
                 f"{row.failures:>2d}/{row.episodes}{mark}"
             )
@@ -112,6 +138,7 @@ class CertifiedComparison:
             data = asdict(row)
             for key in ("updates", "deviation", "cost_ratio"):
                 data[key] = getattr(row, key).to_dict()
+            data["vs_best"] = None if row.vs_best is None else row.vs_best.to_dict()
             rows.append(data)
         return jsonable({"plant": self.plant, "rho": self.rho, "dt": self.dt, "horizon": self.horizon, "rows": rows})
 
@@ -167,19 +194,44 @@ def analytic_frontier(
     rho: float = 0.0,
     dynamic: tuple[float, float] = DYNAMIC_DEFAULT,
     period_search: bool = True,
+    schedule: bool = True,
+    schedule_budget: dict[str, Any] | None = None,
+    planner: bool = True,
+    progress: bool = False,
 ) -> dict[str, Trigger]:
-    """The certified analytic baselines for ``plant`` from ``initial_states`` (see the module docstring)."""
+    """The certified analytic baselines for ``plant`` from ``initial_states`` (see the module docstring).
+
+    :param schedule: include the best-known schedule (a search from every start: the slowest row).
+    :param schedule_budget: ``width`` / ``candidates`` / ``lookahead`` of that search (the
+        defaults of :func:`~etc_gym.evaluation.search_certified_schedules` where missing).
+    :param planner: include the certified planner (its defaults).
+    :param progress: progress bars.
+    """
     lam, theta = dynamic
-    frontier: dict[str, Trigger] = {
-        f"greedy_certified (rho={rho:g})": make_rule("greedy_certified", plant, rho=rho),
-        f"dynamic_sigma_sf ({lam:g}, {theta:g})": make_rule("dynamic_sigma_sf", plant, lam=lam, theta=theta),
-        "sigma_sf (paper's sigma)": make_rule("sigma_sf", plant),
-    }
+    frontier: dict[str, Trigger] = {}
+    budget = dict(schedule_budget or {})
+    if schedule:
+        width = int(budget.pop("width", DEFAULT_WIDTH))
+        candidates = int(budget.pop("candidates", DEFAULT_CANDIDATES))
+        found = search_certified_schedules(
+            plant, initial_states, rho=rho, width=width, candidates=candidates, progress=progress, **budget
+        )
+        label = (
+            f"{BEST_KNOWN} (w {width}, c {candidates}"
+            + (f", {budget['lookahead']:g} s" if budget.get("lookahead") else "")
+            + ")"
+        )
+        frontier[label] = found.trigger(plant)
+    if planner:
+        frontier["certified_planner"] = make_rule("certified_planner", plant, rho=rho)
+    frontier[f"greedy_certified (rho={rho:g})"] = make_rule("greedy_certified", plant, rho=rho)
+    frontier[f"dynamic_sigma_sf ({lam:g}, {theta:g})"] = make_rule("dynamic_sigma_sf", plant, lam=lam, theta=theta)
+    frontier["sigma_sf (paper's sigma)"] = make_rule("sigma_sf", plant)
     if period_search:
-        found = longest_certified_period(plant, initial_states, rho=rho)
-        if found.k > 0:
-            frontier[f"time_triggered @ {found.period * 1e3:g} ms (certified)"] = make_rule(
-                "time_triggered", plant, period=found.period
+        found_period = longest_certified_period(plant, initial_states, rho=rho)
+        if found_period.k > 0:
+            frontier[f"time_triggered @ {found_period.period * 1e3:g} ms (certified)"] = make_rule(
+                "time_triggered", plant, period=found_period.period
             )
     return frontier
 
@@ -192,10 +244,13 @@ def certified_comparison(
     seed: int = 0,
     progress: bool = False,
 ) -> CertifiedComparison:
-    """Evaluate every trigger from the same starts with the certificate ``rho``; one row each."""
+    """Evaluate every trigger from the same starts with the certificate ``rho``; one row each (with
+    ``updates / best known`` where a row named :data:`BEST_KNOWN` is among them)."""
     results: dict[str, EvaluationResult] = {}
     for name, trigger in tqdm(triggers.items(), desc=f"certified ({plant.name})", disable=not progress, leave=False):
         results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
     first = next(iter(results.values()))
-    rows = [_row(name, result, seed) for name, result in results.items()]
+    best_name = next((name for name in results if name.startswith(BEST_KNOWN)), None)
+    best = None if best_name is None else [e.updates for e in results[best_name].episodes]
+    rows = [_row(name, result, seed, best) for name, result in results.items()]
     return CertifiedComparison(plant.name, float(rho), first.dt, first.horizon, rows, results)

@@ -181,6 +181,8 @@ def analytic_baselines(plant: Plant, ppo_updates_per_second: float | None = None
     """
     policies: dict[str, Trigger] = {}
     for name in baselines.RULES:
+        if name == "scheduled":  # replays given schedules: not a rule with defaults
+            continue
         if name == "time_triggered":
             if ppo_updates_per_second and ppo_updates_per_second > 0:
                 policies["time_triggered@ppo_rate"] = baselines.make_rule(

@@ -65,7 +65,22 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         nargs="*",
         type=float,
         default=[],
-        help="greedy certified rule (greedy_certified) trials at these rho in [0, 1) (default: none)",
+        help="certified trials (the rules of --certified-rules) at these rho in [0, 1) (default: none)",
+    )
+    grid.add_argument(
+        "--certified-rules",
+        nargs="+",
+        choices=list(CERTIFIED_RULES),
+        default=["greedy_certified"],
+        help="with --certified-rhos: greedy_certified, certified_planner, best_known_schedule (the best-known "
+        "certified schedule from each evaluation start, found by search and replayed; default: greedy_certified)",
+    )
+    grid.add_argument(
+        "--decisions",
+        choices=["check", "event"],
+        default="check",
+        help="PPO trials decide at every check instant (check) or once per update behind the shield (event: "
+        "the plant's event-level hyperparameters; give --shield-rhos 0)",
     )
     grid.add_argument(
         "--shield-rhos",
@@ -152,6 +167,8 @@ def run_sweep(args: argparse.Namespace) -> int:
             eval_states=args.eval_states,
             horizon=args.horizon,
             certified_rhos=args.certified_rhos,
+            certified_rules=args.certified_rules,
+            decisions=args.decisions,
             shield_rhos=args.shield_rhos,
             scenarios=getattr(args, "scenarios", None),
             eval_scenario=args.eval_scenario,

@@ -20,8 +20,10 @@ __all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
 KINDS = ("analytic", "ppo")
 """Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
 
-CERTIFIED_RULES = ("greedy_certified",)
-"""Analytic rules set by a certificate ``rho`` instead of a threshold sigma."""
+CERTIFIED_RULES = ("greedy_certified", "certified_planner", "best_known_schedule")
+"""Analytic triggers set by a certificate ``rho`` instead of a threshold sigma: the greedy certified
+rule, the certified planner, and the best-known certified schedule from each evaluation start
+(:func:`etc_gym.evaluation.search_certified_schedules`, at its default budget)."""
 
 
 class _CommonFields(TypedDict):
@@ -163,8 +165,10 @@ class Trial:
 
     @property
     def policy(self) -> str:
-        """Label of the trigger: the rule name, ``"ppo"`` or ``"ppo+shield"``."""
+        """Label of the trigger: the rule name, ``"ppo"``, ``"ppo+shield"`` or ``"event_ppo+shield"``."""
         if self.kind != "analytic":
+            if self.hyperparams.get("decisions") == "event":
+                return "event_ppo+shield"
             return "ppo" if self.shield_rho is None else "ppo+shield"
         assert self.rule is not None  # __post_init__: an analytic trial has a rule
         return self.rule
@@ -179,6 +183,8 @@ class Trial:
         else:
             shield = "" if self.shield_rho is None else f"-shield{self.shield_rho:.6g}"
             point = f"ppo-cost{self.update_cost:.6g}{shield}-seed{self.seed}"
+            if self.hyperparams.get("decisions") == "event":
+                point = "event-" + point
             if self.scenarios is not None:
                 point += (
                     "-robust"
@@ -220,6 +226,8 @@ def expand_grid(
     shield_rhos: Sequence[float | None] = (None,),
     eval_scenario: str | None = None,
     scenarios: Sequence[str] | None = None,
+    certified_rules: Sequence[str] = ("greedy_certified",),
+    decisions: str = "check",
 ) -> list[Trial]:
     """The trials of a grid: plants x seeds x update costs (PPO) and plants x rules x sigma.
 
@@ -235,7 +243,11 @@ def expand_grid(
     :param eval_states: random test states added to each plant's reference set for evaluation.
     :param horizon: evaluation episode length in seconds (plant default if None).
     :param hyperparams: overrides of PPO hyperparameters for every PPO trial.
-    :param certified_rhos: greedy certified rule trials (``greedy_certified``) at these ``rho``.
+    :param certified_rhos: trials of every rule of ``certified_rules`` at these ``rho``.
+    :param certified_rules: which of :data:`CERTIFIED_RULES` the ``certified_rhos`` apply to.
+    :param decisions: ``"check"`` (PPO deciding at every check instant) or ``"event"`` (the
+        event-level trigger, one decision per update, behind the shield: its hyperparameters are
+        the plant's ``EVENT_HYPERPARAMS``; ``shield_rhos`` must be numbers).
     :param shield_rhos: every PPO point once per entry: None unshielded, a number: trained behind
         the shield with that ``rho``.
     :param eval_scenario: evaluate every trial under this named scenario (None: nominal).
@@ -272,6 +284,13 @@ def expand_grid(
             raise ValueError(f"{name} must be numbers in [0, 1), got {list(values)}")
     if not shield_rhos:
         raise ValueError("shield_rhos must have at least one entry (None: unshielded)")
+    unknown = [r for r in certified_rules if r not in CERTIFIED_RULES]
+    if unknown:
+        raise ValueError(f"unknown certified rules {unknown}; allowed: {list(CERTIFIED_RULES)}")
+    if decisions not in ("check", "event"):
+        raise ValueError(f"decisions must be 'check' or 'event', got {decisions!r}")
+    if decisions == "event" and any(r is None for r in shield_rhos):
+        raise ValueError("event-level PPO trains behind the shield: give numbers in shield_rhos, not None")
     ppo = bool(update_costs or update_cost_factors)
     if ppo and not seeds:
         raise ValueError("PPO trials need at least one seed")
@@ -298,12 +317,13 @@ def expand_grid(
         for rule in rules:
             for sigma in plant_sigmas:
                 trials.append(Trial("analytic", plant.name, rule=rule, sigma=sigma, **common))
-        for rho in sorted({_tidy(r) for r in certified_rhos}):
-            trials.append(Trial("analytic", plant.name, rule=CERTIFIED_RULES[0], rho=rho, **common))
+        for rule in certified_rules:
+            for rho in sorted({_tidy(r) for r in certified_rhos}):
+                trials.append(Trial("analytic", plant.name, rule=rule, rho=rho, **common))
         if not ppo:
             continue
         # the plant's own file: the default budget, the scale of its update cost, every setting
-        file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
+        file = hyperparams_for(plant, decisions).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
         if resolved.get("train_scenario_scale") == 1.0:

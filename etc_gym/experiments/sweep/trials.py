@@ -20,6 +20,7 @@ from etc_gym.atomic import atomic_write_text
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
+from etc_gym.evaluation.schedule import search_certified_schedules
 from etc_gym.experiments.sweep.grid import Trial
 from etc_gym.plants.numeric import Plant
 
@@ -89,6 +90,15 @@ def _run_analytic(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[st
     """The rule ``trial.rule`` at threshold ``trial.sigma`` (a certified rule: at ``trial.rho``), evaluated."""
     if trial.rule is None:
         raise ValueError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
+    if trial.rule == "best_known_schedule":  # searched from the trial's own evaluation starts, then replayed
+        if trial.eval_scenario is not None:
+            raise ValueError("the best-known schedule is searched on the nominal model: no eval_scenario")
+        states = comparison_initial_states(plant, trial.eval_states)
+        found = search_certified_schedules(
+            plant, states, rho=trial.rho or 0.0, config=EnvConfig(horizon=trial.horizon), progress=False
+        )
+        metrics = _evaluate(found.trigger(plant, EnvConfig(horizon=trial.horizon)), plant, trial, trial_dir)
+        return {**metrics, "search_seconds": found.seconds, "verified": float(found.verified)}
     if trial.rho is not None:
         return _evaluate(make_rule(trial.rule, plant, rho=trial.rho), plant, trial, trial_dir)
     return _evaluate(make_rule(trial.rule, plant, sigma=trial.sigma), plant, trial, trial_dir)
@@ -99,7 +109,7 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
     ``trial.shield_rho``), then evaluate its best model (behind the same shield)."""
     if trial.seed is None:
         raise ValueError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
-    settings = {**hyperparams_for(plant).to_dict(), **trial.hyperparams}
+    settings = {**hyperparams_for(plant, trial.hyperparams.get("decisions", "check")).to_dict(), **trial.hyperparams}
     settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
     settings["train_scenarios"] = None if trial.scenarios is None else list(trial.scenarios)
 

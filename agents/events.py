@@ -1,0 +1,255 @@
+"""Learned triggers that decide once per event: PPO on the event-level environment.
+
+The event-level environment (:mod:`etc_gym.baselines.events`) asks the agent for one decision per
+update: how many check periods to hold.  This module connects it to Stable-Baselines3 and back to
+the per-check world:
+
+* :class:`EventLevelSB3VecEnv`: an SB3 ``VecEnv`` over
+  :class:`~etc_gym.baselines.events.EventLevelVectorEnv` (``SAME_STEP`` autoreset, as SB3 expects);
+* :class:`EventLevelTrigger`: a trained event-level network as a per-check trigger behind the
+  shield it was trained with (a :class:`~etc_gym.baselines.planner.HoldTrigger`): at every update
+  it picks the hold with the network's most probable action, so every evaluator, table and plot
+  takes it like any other trigger.  :func:`etc_gym.agents.load_trigger` returns one for a trigger
+  file trained with ``decisions="event"``.
+
+In training the shield judges each hold on the observation's float32 state, as the per-check
+:class:`~etc_gym.baselines.certified.Shield` does at run time, so the trained trigger meets at
+run time the holds it was trained on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from etc_gym.agents.trigger import LearnedTrigger
+from etc_gym.baselines.certified import ShieldError
+from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
+from etc_gym.baselines.planner import HoldTrigger
+from etc_gym.baselines.schedules import CertifiedModel
+from etc_gym.plants.numeric import Plant
+
+__all__ = ["EventLevelSB3VecEnv", "EventLevelTrigger", "make_event_training_env"]
+
+
+class EventLevelSB3VecEnv(VecEnv):
+    """An SB3 ``VecEnv`` of ``num_envs`` event-level episodes advanced together.
+
+    As SB3's ``DummyVecEnv`` of :class:`~etc_gym.baselines.events.EventLevelEnv`: float32
+    observations, float32 rewards, ``dones = terminated or truncated``, the last observation of an
+    ended episode in ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]``;
+    each info also has ``hold`` and ``forced``.  ``seed(s)`` seeds sub-env ``i`` with ``s + i`` at
+    the next ``reset()``.
+
+    :param venv: the event-level vector env, in ``SAME_STEP`` autoreset mode.
+    :raises ValueError: for another env or autoreset mode.
+    """
+
+    def __init__(self, venv: EventLevelVectorEnv) -> None:
+        if not isinstance(venv, EventLevelVectorEnv):
+            raise ValueError(f"venv must be an EventLevelVectorEnv, got {type(venv).__name__}")
+        if venv.autoreset_mode is not AutoresetMode.SAME_STEP:
+            raise ValueError("the SB3 adapter needs an EventLevelVectorEnv with autoreset_mode=SAME_STEP")
+        self.venv = venv
+        self.render_mode = None
+        self._actions: np.ndarray | None = None
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+    def reset(self) -> VecEnvObs:
+        seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
+        obs, _ = self.venv.reset(seed=seeds)
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.num_envs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("call step_async(actions) before step_wait()")
+        obs, reward, terminated, truncated, info = self.venv.step(self._actions)
+        self._actions = None
+        dones = terminated | truncated
+        holds, forced = info["hold"].tolist(), info["forced"].tolist()
+        infos: list[dict[str, Any]] = [
+            {"TimeLimit.truncated": bool(tr and not te), "hold": h, "forced": f}
+            for te, tr, h, f in zip(terminated.tolist(), truncated.tolist(), holds, forced)
+        ]
+        for i in np.flatnonzero(dones).tolist():
+            infos[i]["terminal_observation"] = info["final_obs"][i]
+        return obs, reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
+        method = getattr(self.venv, method_name)
+        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None for _ in range(self.num_envs)]
+
+
+def make_event_training_env(
+    plant: Plant,
+    n_envs: int,
+    seed: int,
+    *,
+    shield_rho: float | None = 0.0,
+    hold_count: int | None = None,
+    max_hold: float | None = None,
+    hold_mode: str = "steps",
+    lookahead: bool = False,
+    **env_kwargs: Any,
+) -> EventLevelSB3VecEnv:
+    """``n_envs`` event-level training episodes of ``plant`` as one SB3 ``VecEnv``, seeded (``seed + i``).
+
+    :param shield_rho: the shield's ``rho`` (None: no shield); :param hold_count: hold lengths to
+        choose from; :param max_hold: the longest hold [s] (None: half the horizon);
+    :param hold_mode: ``"steps"`` or ``"fraction"`` (of the certified hold);
+    :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings.
+    """
+    venv = EventLevelVectorEnv(
+        plant,
+        num_envs=n_envs,
+        hold_count=hold_count,
+        max_hold=max_hold,
+        hold_mode=hold_mode,
+        lookahead=lookahead,
+        shield_rho=shield_rho,
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        **env_kwargs,
+    )
+    vec = EventLevelSB3VecEnv(venv)
+    vec.seed(seed)
+    return vec
+
+
+class EventLevelTrigger(HoldTrigger):
+    """A trained event-level network as a per-check trigger behind its shield.
+
+    At each update (its own, at the end of a hold, or one the shield forced) the network's most
+    probable action picks the hold: a hold of :attr:`hold_seconds` (``hold_mode="steps"``, at the
+    evaluation's check period, rounded to whole periods, at least one), or a fraction of the
+    certified hold from the observed state (``"fraction"``, searched over at most
+    ``longest_hold_seconds``), as the event-level environment turns actions into holds
+    (:func:`etc_gym.baselines.events.holds_for_actions`).
+
+    :param trigger: the learned network (:class:`~etc_gym.agents.trigger.LearnedTrigger` with one
+        action per hold).
+    :param hold_seconds: ``"steps"``: the hold of each action [s] (``metadata["hold_steps"] * train_dt``).
+    :param fractions: ``"fraction"``: the fraction of the certified hold of each action.
+    :param longest_hold_seconds: the longest hold [s] (``"fraction"``).
+    :param rho: the shield's ``rho`` (the trained one); :param dt: the evaluation's check period
+        (the plant's task default if None); :param substeps: the environment's RK4 steps per period.
+    :raises ShieldError: a network whose action count is not the number of holds, or both or
+        neither of ``hold_seconds`` and ``fractions``.
+    """
+
+    name = "event_ppo"
+
+    def __init__(
+        self,
+        trigger: LearnedTrigger,
+        hold_seconds: Sequence[float] | np.ndarray | None = None,
+        fractions: Sequence[float] | np.ndarray | None = None,
+        longest_hold_seconds: float | None = None,
+        lookahead: bool = False,
+        rho: float = 0.0,
+        dt: float | None = None,
+        substeps: int = 1,
+    ) -> None:
+        if not isinstance(trigger, LearnedTrigger):
+            raise ShieldError(f"EventLevelTrigger wraps a LearnedTrigger, got {type(trigger)!r}")
+        if (hold_seconds is None) == (fractions is None):
+            raise ShieldError("give hold_seconds (hold_mode 'steps') or fractions (hold_mode 'fraction'), not both")
+        super().__init__(trigger.plant, rho=rho, dt=dt, substeps=substeps)
+        self.trigger = trigger
+        self.hold_mode = "steps" if fractions is None else "fraction"
+        choices = np.asarray(hold_seconds if fractions is None else fractions, dtype=float)
+        if choices.ndim != 1 or choices.size != trigger.action_count:
+            raise ShieldError(f"the network has {trigger.action_count} actions but {choices.size} holds were given")
+        self.fractions = None if fractions is None else choices
+        self.hold_seconds = None if hold_seconds is None else choices
+        self.holds = np.maximum(1, np.round(choices / self.dt)).astype(np.int64) if fractions is None else None
+        longest = longest_hold_seconds if longest_hold_seconds is not None else 0.5 * trigger.plant.task.horizon
+        self.longest_hold = max(1, int(round(float(longest) / self.dt)))
+        self.lookahead = bool(lookahead)
+        self.model = CertifiedModel(trigger.plant, self.dt, self.substeps)
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return self.trigger.metadata
+
+    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        seen, holds = decision_inputs(self, np.asarray(observation))
+        probs = self.trigger.action_probabilities(seen)
+        if deterministic:
+            picks = np.argmax(probs, axis=1)
+        else:
+            cumulative = np.cumsum(probs, axis=1)
+            picks = np.minimum(
+                (self.trigger.rng.random((probs.shape[0], 1)) > cumulative).sum(axis=1), probs.shape[1] - 1
+            )
+        return holds[np.arange(picks.size), picks], np.zeros(picks.size, dtype=bool)
+
+    def save(self, path: Path | str) -> Path:
+        """Save the network (its metadata record the holds and the shield's ``rho``)."""
+        return self.trigger.save(path)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "rule": self.name,
+            "rho": self.rho,
+            "hold_mode": self.hold_mode,
+            "choices": int(self.trigger.action_count),
+            "inner": self.trigger.describe(),
+        }
+
+
+def event_trigger_from_metadata(trigger: LearnedTrigger, dt: float | None = None) -> EventLevelTrigger:
+    """The :class:`EventLevelTrigger` a trigger file trained with ``decisions="event"`` describes.
+
+    :raises ShieldError: metadata without ``train_dt`` and the holds (``hold_steps`` or ``fractions``).
+    """
+    meta = trigger.metadata
+    train_dt = meta.get("train_dt")
+    if train_dt is None or ("hold_steps" not in meta and "fractions" not in meta):
+        raise ShieldError(
+            "an event-level trigger file must record train_dt and hold_steps or fractions in its metadata"
+        )
+    rho = meta.get("shield_rho")
+    longest = meta.get("longest_hold_steps")
+    longest_seconds = None if longest is None else float(longest) * float(train_dt)
+    if meta.get("hold_mode", "steps") == "fraction":
+        return EventLevelTrigger(
+            trigger,
+            fractions=meta["fractions"],
+            longest_hold_seconds=longest_seconds,
+            lookahead=bool(meta.get("lookahead", False)),
+            rho=0.0 if rho is None else float(rho),
+            dt=dt,
+        )
+    seconds = np.asarray(meta["hold_steps"], dtype=float) * float(train_dt)
+    return EventLevelTrigger(
+        trigger,
+        hold_seconds=seconds,
+        longest_hold_seconds=longest_seconds,
+        rho=0.0 if rho is None else float(rho),
+        dt=dt,
+    )

@@ -1,0 +1,549 @@
+"""The event-level view of a plant: one decision per update (a semi-MDP), behind the shield.
+
+In the per-check environments (:mod:`etc_gym.envs`) an agent decides at every check instant, thousands
+of times per episode, and the credit for "update now so that the next hold lasts 5 s" is spread
+over thousands of steps.  Here it acts once per update: after each update the action chooses how
+many check periods to hold (``Discrete(K)`` over :attr:`EventLevelVectorEnv.holds`, log-spaced
+multiples of the check period).  The environment then holds that long, behind the shield of
+:mod:`etc_gym.baselines.certified` (``shield_rho=0.0``; ``None``: no shield): where holding would
+let ``V`` grow over the next check period the shield updates early, which ends the hold and hands
+the next choice back.  The reward is the per-check environment's reward summed over the hold.
+
+This module lives with the certified triggers because the environment is built on the shield (the
+layers of :mod:`etc_gym` import only downward); it needs no torch.
+
+* :class:`EventLevelVectorEnv`: ``num_envs`` such episodes (a native ``gymnasium.vector.VectorEnv``);
+* :class:`EventLevelEnv`: one (a ``gymnasium.Env``); ids ``etc_gym/<Plant>-Events-v0``.
+
+Both step through compiled loops (:func:`etc_gym.envs.jit_schedule.event_loop`: the environment's
+step and the shield's test, one row after another) where numba is installed and ``ETC_GYM_JIT`` is
+not ``0``, else through the reference (the per-check core, :meth:`EventTriggeredCore.step_one`,
+and :meth:`Shield.predict` on its observations, check by check); the two give the same episodes
+bit for bit where the plant's kernels use libm's functions (every built-in plant but the MIP
+under a SIMD ``arctanh``, :data:`etc_gym.plants.codegen.FUNCTION_CHOICES`).  Rows of a vector
+env run until each reaches its next decision, so one vector step costs the longest hold of the batch.
+
+Observation: the per-check observation at the update instant (the state, the error and the time
+since the previous update, the log features; :mod:`etc_gym.envs.observation`), so a trained
+event-level trigger acts on per-check observations at run time
+(:class:`etc_gym.agents.EventLevelTrigger`, a :class:`~etc_gym.baselines.planner.HoldTrigger`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from etc_gym.baselines.certified import Shield, check_rho
+from etc_gym.baselines.schedules import CertifiedModel, certified_hold_limits, lookahead_holds
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.core import BatchState, EventTriggeredCore, SingleEpisode
+from etc_gym.plants.numeric import Plant
+from etc_gym.plants.registry import resolve_plant
+
+__all__ = [
+    "DEFAULT_FRACTION_CHOICES",
+    "DEFAULT_HOLD_CHOICES",
+    "HOLD_MODES",
+    "EventLevelEnv",
+    "EventLevelVectorEnv",
+    "fraction_choices",
+    "hold_choices",
+    "decision_inputs",
+]
+
+DEFAULT_HOLD_CHOICES = 24
+"""Hold lengths an agent chooses from by default (``hold_mode="steps"``)."""
+DEFAULT_FRACTION_CHOICES = 16
+"""Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
+HOLD_MODES = ("steps", "fraction")
+"""What an action names: a hold in check periods, or a fraction of the certified hold."""
+TERMS = ("update", "state", "failure", "error")
+
+
+def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hold_steps: int = 1) -> np.ndarray:
+    """``count`` hold lengths in check periods, log-spaced from ``min_hold_steps`` to
+    ``max_hold_steps`` (rounded; repeated values dropped, so there may be fewer).
+
+    :raises ValueError: ``count < 1`` or ``1 <= min_hold_steps <= max_hold_steps`` not holding.
+    """
+    for name, value in (("count", count), ("min_hold_steps", min_hold_steps), ("max_hold_steps", max_hold_steps)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if min_hold_steps > max_hold_steps:
+        raise ValueError(f"min_hold_steps ({min_hold_steps}) must not exceed max_hold_steps ({max_hold_steps})")
+    return np.unique(np.round(np.geomspace(min_hold_steps, max_hold_steps, count)).astype(np.int64))
+
+
+def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.02) -> np.ndarray:
+    """``count`` fractions of the certified hold, log-spaced from ``smallest`` to 1.
+
+    :raises ValueError: ``count < 1`` or ``smallest`` outside ``(0, 1]``.
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count must be a positive integer, got {count!r}")
+    if not 0.0 < smallest <= 1.0:
+        raise ValueError(f"smallest must be in (0, 1], got {smallest!r}")
+    return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
+
+
+def _check_holds(holds: Any, max_steps: int) -> np.ndarray:
+    arr = np.asarray(holds)
+    if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
+        raise ValueError(f"holds must be a non-empty 1-d sequence of integers (check periods), got {holds!r}")
+    arr = arr.astype(np.int64)
+    if np.any(arr < 1) or np.any(np.diff(arr) <= 0):
+        raise ValueError(f"holds must be increasing positive numbers of check periods, got {arr.tolist()}")
+    if arr[-1] > max_steps:
+        raise ValueError(f"holds reach {int(arr[-1])} check periods, past the episode's {max_steps}")
+    return arr
+
+
+class EventLevelVectorEnv(VectorEnv):
+    """``num_envs`` event-level episodes of one plant (see the module docstring).
+
+    ## Spaces
+
+    ``single_action_space`` ``Discrete(K)``: action ``a`` holds ``holds[a]`` check periods
+    (``hold_mode="steps"``), or the fraction ``fractions[a]`` of the *certified hold*, the longest
+    hold after this update that keeps the certificate on the nominal model (``"fraction"``:
+    the greedy certified rule's hold, computed from the observed state; ``fractions[-1] = 1``
+    is greedy, smaller fractions update earlier); ``single_observation_space``: the per-check
+    env's observation space.
+
+    ## Rewards and info
+
+    The per-check reward summed over the hold (the update at its start, the state cost, a failure,
+    the error cost); ``info["reward_terms"]`` the four terms summed, ``info["hold"]`` the check
+    periods held, ``info["forced"]`` whether the shield ended the hold early, ``info["time"]``.
+
+    ## Episode end
+
+    As the per-check env: terminated when the state leaves the domain, truncated at the horizon
+    (a hold is cut there).  Autoreset ``NEXT_STEP`` (Gymnasium's default): the step after an end
+    returns the new episode's first observation with reward 0; its action is ignored.
+    ``SAME_STEP``: an ending episode restarts in the same step, its last observation in
+    ``info["final_obs"]`` (masked by ``info["_final_obs"]``).
+
+    ## Seeding
+
+    Sub-env ``i`` draws its initial states from its own stream, seeded with ``seed + i`` (as
+    ``SyncVectorEnv`` of :class:`EventLevelEnv`).
+
+    ## Arguments
+
+    ``EventLevelVectorEnv(plant, num_envs=16, holds=None, hold_count=None, max_hold=None,
+    hold_mode="steps", fractions=None, shield_rho=0.0, compiled=None, autoreset_mode=NEXT_STEP,
+    **env_config)``: ``holds`` the hold lengths in check periods (else ``hold_count``, default 24,
+    log-spaced from one check period to ``max_hold`` seconds, default half the horizon);
+    ``fractions`` (``hold_mode="fraction"``) the fractions of the certified hold (else
+    ``hold_count``, default 16, log-spaced from 0.02 to 1), the certified hold searched over at
+    most ``max_hold`` seconds; ``compiled`` True / False forces the compiled loops or the reference (None: compiled
+    where numba is installed, ``ETC_GYM_JIT`` not ``0``, and ``shield_rho`` is 0 or None); every
+    :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
+
+    :raises ValueError: bad holds, ``shield_rho`` outside ``[0, 1)``, or a scenario.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        plant: str | Plant = "example1",
+        num_envs: int = 16,
+        *,
+        holds: Any = None,
+        hold_count: int | None = None,
+        max_hold: float | None = None,
+        hold_mode: str = "steps",
+        fractions: Any = None,
+        lookahead: bool = False,
+        shield_rho: float | None = 0.0,
+        compiled: bool | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        **kwargs: Any,
+    ) -> None:
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
+        self.autoreset_mode = mode
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.plant = resolve_plant(plant)
+        self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(dict(kwargs)))
+        if not self.core.nominal:
+            raise ValueError("the event-level environment simulates the nominal model only (no scenario)")
+        self.config = self.core.config
+        self.max_steps = self.core.max_steps
+        if hold_mode not in HOLD_MODES:
+            raise ValueError(f"hold_mode must be one of {HOLD_MODES}, got {hold_mode!r}")
+        self.hold_mode = hold_mode
+        seconds = 0.5 * self.core.horizon if max_hold is None else max_hold
+        if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not seconds > 0:
+            raise ValueError(f"max_hold must be a positive number of seconds, got {max_hold!r}")
+        self.longest_hold = min(self.max_steps, max(1, int(round(seconds / self.core.dt))))
+        """The longest hold in check periods (``max_hold``)."""
+        self.fractions: np.ndarray | None = None
+        self.lookahead = bool(lookahead)
+        if self.lookahead and hold_mode != "fraction":
+            raise ValueError("lookahead needs hold_mode='fraction'")
+        if hold_mode == "fraction":
+            if holds is not None:
+                raise ValueError("hold_mode='fraction' takes fractions=, not holds=")
+            chosen = fraction_choices(DEFAULT_FRACTION_CHOICES if hold_count is None else hold_count)
+            self.fractions = _check_fractions(chosen if fractions is None else fractions)
+            self.holds = np.arange(1, self.fractions.size + 1)  # (unused: the hold depends on the state)
+            count = self.fractions.size
+        else:
+            if fractions is not None:
+                raise ValueError("fractions= needs hold_mode='fraction'")
+            if holds is None:
+                holds = hold_choices(self.longest_hold, DEFAULT_HOLD_CHOICES if hold_count is None else hold_count)
+            self.holds = _check_holds(holds, self.max_steps)
+            count = self.holds.size
+        self.shield_rho = None if shield_rho is None else check_rho(shield_rho)
+        self.num_envs = int(num_envs)
+        self.single_action_space = spaces.Discrete(count)
+        self.single_observation_space = self.core.observation_space
+        if self.lookahead:  # the per-check observation, then log10 of the next certified hold per action
+            base = self.core.observation_space
+            self.single_observation_space = spaces.Box(
+                low=np.concatenate([base.low, np.zeros(count, dtype=np.float32)]),
+                high=np.concatenate([base.high, np.full(count, np.log10(self.longest_hold), dtype=np.float32)]),
+                dtype=np.float32,
+            )
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._shield = (
+            None
+            if self.shield_rho is None
+            else Shield(_Never(), self.plant, rho=self.shield_rho, dt=self.core.dt, substeps=self.config.substeps)
+        )
+        usable = self.shield_rho in (None, 0.0)
+        want = compiled if compiled is not None else (usable and os.environ.get("ETC_GYM_JIT", "").strip() != "0")
+        self._loop = None
+        if want:
+            if not usable:
+                raise ValueError("the compiled event loop shields with rho = 0 only; use compiled=False")
+            try:
+                from etc_gym.envs.jit_schedule import event_loop
+
+                self._loop = event_loop(self.plant)
+            except ImportError:
+                if compiled:
+                    raise
+        self.model = CertifiedModel(self.plant, self.core.dt, self.config.substeps)
+        """The nominal model the holds (``"fraction"``) are computed with."""
+        self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
+        self._batch: BatchState | None = None
+        self._obs = np.zeros((self.num_envs, self.core.codec.dim), dtype=np.float32)
+        self._seen = np.zeros((self.num_envs, self.single_observation_space.shape[0]), dtype=np.float32)
+        self._holds = np.ones((self.num_envs, count), dtype=np.int64)
+        self._ended = np.zeros(self.num_envs, dtype=bool)
+        self._weights = np.array(
+            [self.config.update_cost, self.config.state_cost, self.config.failure_penalty, self.config.error_cost]
+        )
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the holds run through the compiled loops (else the reference)."""
+        return self._loop is not None
+
+    # -- reset ------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset(seed=...) takes one seed or {self.num_envs}, got {len(seeds)}")
+            for i, s in enumerate(seeds):
+                if s is not None:
+                    self._rngs[i], _ = seeding.np_random(int(s))
+        x0 = np.array([self.core.sample_initial_state(rng, options) for rng in self._rngs])
+        self._batch = self.core.initial_batch(x0)
+        self._obs = self.core.observe(self._batch)
+        self._decide(np.arange(self.num_envs))
+        self._ended[:] = False
+        info = {"time": np.zeros(self.num_envs), "_time": np.ones(self.num_envs, dtype=bool)}
+        return self._seen.copy(), info
+
+    def _decide(self, rows: np.ndarray) -> None:
+        """The agent's observations and the holds of its actions at the update instants of ``rows``."""
+        if rows.size:
+            self._seen[rows], self._holds[rows] = decision_inputs(self, self._obs[rows])
+
+    # -- step -------------------------------------------------------------------------------------
+    def step(self, actions: Any):
+        if self._batch is None:
+            raise RuntimeError("call reset() before step()")
+        actions = self._actions(actions)
+        batch = self._batch
+        rows = np.flatnonzero(~self._ended)
+        restart = np.flatnonzero(self._ended)
+        rewards = np.zeros(self.num_envs)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        hold = np.zeros(self.num_envs, dtype=np.int64)
+        forced = np.zeros(self.num_envs, dtype=bool)
+        terms = np.zeros((self.num_envs, 4))
+        if rows.size:
+            holds = self._holds[rows, actions[rows]]
+            sums, taken, forced_rows, ended = self._hold(rows, holds)
+            rewards[rows], terms[rows] = sums[:, 0], sums[:, 1:]
+            hold[rows], forced[rows] = taken, forced_rows
+            terminated[rows], truncated[rows] = ended == 1, ended == 2
+        if restart.size:  # NEXT_STEP autoreset: the new episode's first observation
+            self._restart(restart)
+        self._obs = self.core.observe(batch)
+        done = terminated | truncated
+        if np.count_nonzero(terminated):  # as the per-check env: a failed row's observation kept in the space
+            space = self.core.observation_space
+            np.clip(np.nan_to_num(self._obs, nan=0.0), space.low, space.high, out=self._obs)
+        live = np.ones(self.num_envs, dtype=bool)
+        live[restart] = False
+        self._decide(np.arange(self.num_envs))
+        extra: dict[str, Any] = {}
+        if self.autoreset_mode is AutoresetMode.SAME_STEP:
+            ended = np.flatnonzero(done)
+            final_obs = np.empty(self.num_envs, dtype=object)
+            for i in ended.tolist():
+                final_obs[i] = self._seen[i].copy()
+            extra = {"final_obs": final_obs, "_final_obs": done.copy()}
+            if ended.size:
+                self._restart(ended)
+                self._obs = self.core.observe(batch)
+                self._decide(ended)
+            self._ended = np.zeros(self.num_envs, dtype=bool)
+        else:
+            self._ended = done
+        info = {
+            "hold": hold,
+            "_hold": live,
+            "forced": forced,
+            "_forced": live,
+            "time": batch.time.copy(),
+            "_time": np.ones(self.num_envs, dtype=bool),
+            "reward_terms": {name: terms[:, j] for j, name in enumerate(TERMS)},
+            "_reward_terms": live,
+            **extra,
+        }
+        return self._seen.copy(), rewards, terminated, truncated, info
+
+    def _restart(self, rows: np.ndarray) -> None:
+        """New episodes in ``rows`` (each from its own stream)."""
+        assert self._batch is not None
+        x0 = np.array([self.core.sample_initial_state(self._rngs[i], None) for i in rows.tolist()])
+        self.core.reset_episodes(self._batch, rows, x0)
+
+    def _actions(self, actions: Any) -> np.ndarray:
+        arr = np.asarray(actions)
+        if arr.shape == () and self.num_envs == 1:
+            arr = arr.reshape(1)
+        k = int(self.single_action_space.n)  # type: ignore[attr-defined]
+        if (
+            arr.shape != (self.num_envs,)
+            or arr.dtype.kind not in "iub"
+            or np.any(arr.astype(np.int64) < 0)
+            or np.any(arr.astype(np.int64) >= k)
+        ):
+            raise ValueError(
+                f"actions must be {self.num_envs} integers in [0, {k}) (indices of the holds), got {actions!r}"
+            )
+        return arr.astype(np.int64)
+
+    def _hold(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Update rows ``rows`` of the batch now and hold each for ``holds`` check periods (see the
+        class docstring); the batch's rows are advanced in place.  Returns the summed reward and
+        terms ``(k, 5)``, the periods taken, whether the shield ended the hold, and how the episode
+        ended (0 on, 1 terminated, 2 truncated)."""
+        if self._loop is not None:
+            return self._hold_compiled(rows, holds)
+        return self._hold_reference(rows, holds)
+
+    def _hold_compiled(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
+        batch, core = self._batch, self.core
+        assert batch is not None and self._loop is not None
+        k, n, m = rows.size, self.plant.n, self.plant.m
+        out = [
+            np.empty((k, n)),
+            np.empty((k, n)),
+            np.empty((k, m)),
+            np.empty(k),
+            np.empty(k),
+            np.empty(k, dtype=np.int64),
+        ]
+        taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
+        sums = np.empty((k, 5))
+        self._loop(
+            np.ascontiguousarray(batch.state[rows]), np.ascontiguousarray(batch.held_state[rows]),
+            np.ascontiguousarray(batch.held_input[rows]), batch.time[rows], batch.last_event_time[rows],
+            batch.steps[rows], np.ascontiguousarray(holds), self.max_steps, self._shield is not None,
+            core._substep_length, self.config.substeps, core.dt, self._weights, *out, taken, forced, ended, sums,
+        )  # fmt: skip
+        for name, value in zip(("state", "held_state", "held_input", "time", "last_event_time", "steps"), out):
+            getattr(batch, name)[rows] = value
+        batch.cache.clear()
+        return sums, taken, forced, ended
+
+    def _hold_reference(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The per-check core (:meth:`EventTriggeredCore.step_one`) and the shield's ``predict``
+        on its observations, one row and check at a time."""
+        batch, core = self._batch, self.core
+        assert batch is not None
+        k = rows.size
+        sums, taken = np.zeros((k, 5)), np.zeros(k, dtype=np.int64)
+        forced, ended = np.zeros(k, dtype=bool), np.zeros(k, dtype=np.int64)
+        for r, row in enumerate(rows.tolist()):
+            one = _row(batch, row)
+            with np.errstate(all="ignore"):
+                v0 = float(self.plant.kernels.lyapunov.rows((one.state,))[0][0])
+            episode = SingleEpisode.from_batch(one, v0)
+            action = 1
+            while True:
+                obs, reward, terminated, truncated, info = core.step_one(episode, action)
+                terms = info["reward_terms"]
+                step_sums = np.array([reward, *(terms[name] for name in TERMS)])
+                sums[r] = step_sums if taken[r] == 0 else sums[r] + step_sums
+                taken[r] += 1
+                action = 0
+                if terminated or truncated:
+                    ended[r] = 1 if terminated else 2
+                    break
+                if taken[r] >= holds[r]:
+                    break
+                if self._shield is not None and int(self._shield.predict(obs)[0]) == 1:
+                    forced[r] = True
+                    break
+            back = episode.to_batch()
+            for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+                getattr(batch, name)[row] = getattr(back, name)[0]
+        batch.cache.clear()
+        return sums, taken, forced, ended
+
+
+def _check_fractions(fractions: Any) -> np.ndarray:
+    arr = np.asarray(fractions, dtype=float)
+    if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr > 1):
+        raise ValueError(f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {fractions!r}")
+    if np.any(np.diff(arr) <= 0):
+        raise ValueError(f"fractions must be increasing, got {arr.tolist()}")
+    return arr
+
+
+def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What an agent sees at the update instants observed in ``observations`` and the hold each of
+    its actions stands for there: ``(agent observations, holds (B, K))``.
+
+    * ``hold_mode="steps"``: the observation itself; ``holds[a] = env.holds[a]``.
+    * ``"fraction"``: ``holds[a] = max(1, round(env.fractions[a] m))``, ``m`` the certified hold
+      from the observed (float32) state (:func:`~etc_gym.baselines.schedules.certified_hold_limits`,
+      over at most ``env.longest_hold`` periods); with ``env.lookahead`` the observation is
+      followed, for each action, by ``log10`` of the certified hold after the next update (made
+      at the end of this action's hold; :func:`~etc_gym.baselines.schedules.lookahead_holds`):
+      what each choice leads to, one update ahead.
+
+    ``env`` is an :class:`EventLevelVectorEnv` or anything with its ``hold_mode``, ``holds``,
+    ``fractions``, ``lookahead``, ``longest_hold``, ``plant`` and a ``CertifiedModel`` ``model``
+    (the per-check :class:`~etc_gym.agents.EventLevelTrigger`), so that training and run time
+    compute the same inputs."""
+    obs = np.asarray(observations)
+    rows = obs.shape[0]
+    if env.hold_mode == "steps":
+        return obs, np.broadcast_to(np.asarray(env.holds, dtype=np.int64), (rows, len(env.holds)))
+    states = np.asarray(obs[:, : env.plant.n], dtype=np.float64)
+    if not env.lookahead:
+        limits = certified_hold_limits(env.model, states, env.longest_hold)
+        return obs, np.maximum(1, np.round(env.fractions[None, :] * limits[:, None])).astype(np.int64)
+    holds, following = lookahead_holds(env.model, states, env.fractions, env.longest_hold)
+    features = np.log10(following.astype(np.float64)).astype(np.float32)
+    return np.concatenate([obs.astype(np.float32), features], axis=1), holds
+
+
+def _row(batch: BatchState, row: int) -> BatchState:
+    """Row ``row`` of a nominal batch as a batch of one (copies)."""
+    return BatchState(
+        state=batch.state[row : row + 1].copy(),
+        held_state=batch.held_state[row : row + 1].copy(),
+        held_input=batch.held_input[row : row + 1].copy(),
+        time=batch.time[row : row + 1].copy(),
+        last_event_time=batch.last_event_time[row : row + 1].copy(),
+        steps=batch.steps[row : row + 1].copy(),
+    )
+
+
+class _Never:
+    """The proposals inside the event env's shield: hold (the shield alone decides to update)."""
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
+        return np.zeros(np.shape(observation)[0] if np.ndim(observation) == 2 else 1, dtype=np.int64), state
+
+
+class EventLevelEnv(gym.Env):
+    """One event-level episode (a ``gymnasium.Env``): :class:`EventLevelVectorEnv` with one row.
+
+    ``gymnasium.make("etc_gym/CenterManifoldExample1-Events-v0")``; arguments, spaces, rewards and
+    episode end as :class:`EventLevelVectorEnv`.  ``step(a)`` updates now and holds ``holds[a]``
+    check periods (fewer where the shield updates early or the episode ends); the returned
+    observation is the per-check observation at the next update.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, plant: str | Plant = "example1", **kwargs: Any) -> None:
+        self.vector = EventLevelVectorEnv(plant, num_envs=1, **kwargs)
+        self.plant = self.vector.plant
+        self.holds = self.vector.holds
+        self.action_space = self.vector.single_action_space
+        self.observation_space = self.vector.single_observation_space
+        self._ended: str | None = None
+        self._started = False
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.vector._rngs[0] = self.np_random
+        obs, _ = self.vector.reset(options=options)
+        self._ended, self._started = None, True
+        batch = self.vector._batch
+        assert batch is not None
+        x0 = batch.state[0].copy()
+        return obs[0], {"time": 0.0, "initial_state": x0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0])}
+
+    def step(self, action: Any):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        if self._ended is not None:
+            raise RuntimeError(f"the episode has ended (step returned {self._ended}=True): call reset() before step()")
+        if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
+            k = len(self.holds)
+            raise ValueError(f"action must be an integer in [0, {k}) (an index into holds), got {action!r}")
+        obs, rewards, terminated, truncated, info = self.vector.step(np.array([int(action)]))
+        term, trunc = bool(terminated[0]), bool(truncated[0])
+        if term or trunc:
+            self._ended = "terminated" if term else "truncated"
+        one = {
+            "hold": int(info["hold"][0]),
+            "forced": bool(info["forced"][0]),
+            "time": float(info["time"][0]),
+            "reward_terms": {name: float(v[0]) for name, v in info["reward_terms"].items()},
+        }
+        return obs[0], float(rewards[0]), term, trunc, one
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current plant state ``x`` (float64 copy)."""
+        if self.vector._batch is None:
+            raise RuntimeError("call reset() first")
+        return self.vector._batch.state[0].copy()

@@ -1,0 +1,244 @@
+"""Triggers that decide once per event: a hold chosen at each update, behind the shield.
+
+:class:`HoldTrigger` is the per-check face of a trigger that acts once per update: at each update
+it chooses how many check periods to hold (:meth:`HoldTrigger.choose_holds`), proposes the next
+update when the hold has run out, and the :class:`~etc_gym.baselines.certified.Shield` it is
+forces an earlier update wherever holding would break the certificate (a forced update starts a
+new hold, chosen at that instant).  Its recurrent state is the countdown of each episode's hold
+(``(B, 2)``: check periods left, and whether the hold ends in a re-plan rather than an update),
+passed back in by :func:`etc_gym.evaluation.evaluate`.
+
+:class:`CertifiedPlanner` (rule ``"certified_planner"``) chooses each hold by planning: from the
+state at the update it runs the schedule search of :mod:`etc_gym.baselines.schedules` over a
+window of ``lookahead`` seconds on the nominal model and holds until the first update of the best
+schedule found (receding horizon).  Where the best schedule needs no further update inside the
+window, it holds to the window's end and plans again from there, with the control it holds.
+The learned event-level trigger of :mod:`etc_gym.agents` chooses each hold with its network.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from etc_gym.baselines.certified import Shield, ShieldError
+from etc_gym.baselines.schedules import CertifiedModel, search_schedules
+from etc_gym.plants.numeric import Plant
+
+__all__ = ["HoldTrigger", "CertifiedPlanner"]
+
+
+class _Proposals:
+    """The policy inside a :class:`HoldTrigger`'s shield: the proposals the trigger set."""
+
+    def __init__(self) -> None:
+        self.actions = np.zeros(0, dtype=np.int64)
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        return self.actions, state
+
+
+class HoldTrigger(Shield):
+    """A per-check trigger that chooses a hold at each update, behind the shield (module docstring).
+
+    Subclasses implement :meth:`choose_holds` (and, to plan again where a hold ends without an
+    update, :meth:`replan`).
+
+    :param plant: the plant; :param rho: the certificate's ``rho``; :param dt: the check period
+        (the plant's task default if None); :param substeps: the environment's RK4 steps per period.
+    """
+
+    name = "hold_trigger"
+
+    def __init__(self, plant: Plant, rho: float = 0.0, dt: float | None = None, substeps: int = 1) -> None:
+        if not isinstance(plant, Plant):
+            raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
+        super().__init__(_Proposals(), plant, rho=rho, dt=dt, substeps=substeps)
+        self.decisions = 0
+
+    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Holds for episodes that update at this check instant (raw observations ``(k, d)``):
+        check periods until the next update (``>= 1``), and where the hold ends in a re-plan
+        instead of an update (bool)."""
+        raise NotImplementedError
+
+    def replan(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For episodes whose hold ended in a re-plan: update now (bool), the next hold, re-plan flags."""
+        count = observation.shape[0]
+        return np.ones(count, dtype=bool), np.ones(count, dtype=np.int64), np.zeros(count, dtype=bool)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions for one observation ``(d,)`` (shape ``()``) or a batch ``(B, d)`` (``(B,)``) and
+        the new ``(B, 2)`` state (countdown, re-plan flag); ``state=None`` or ``episode_start``
+        starts an episode: an update at this check instant.
+
+        :raises ShieldError: an observation of another length.
+        :raises ValueError: a state of the wrong shape.
+        """
+        obs = np.asarray(observation)
+        d = self.codec.dim
+        if obs.ndim not in (1, 2) or obs.shape[-1] != d:
+            raise ShieldError(
+                f"{self.name} for plant {self.plant.name!r}: observation must have shape ({d},) or (B, {d}), got {obs.shape}"
+            )
+        single = obs.ndim == 1
+        batch = obs.reshape(-1, d)
+        rows = batch.shape[0]
+        countdown, replan = np.zeros(rows, dtype=np.int64), np.zeros(rows, dtype=bool)
+        if state is not None:
+            arr = np.asarray(state)
+            if arr.shape != (rows, 2):
+                raise ValueError(f"{self.name}: state must have shape ({rows}, 2), got {arr.shape}")
+            countdown, replan = arr[:, 0].astype(np.int64), arr[:, 1].astype(bool)
+        if episode_start is not None:
+            start = np.asarray(episode_start, dtype=bool).reshape(rows)
+            countdown, replan = np.where(start, 0, countdown), replan & ~start
+        due = countdown <= 0
+        proposed = due.astype(np.int64)
+        next_countdown = countdown - 1
+        next_replan = replan.copy()
+        again = np.flatnonzero(due & replan)
+        if again.size:  # a hold that ended in a re-plan: plan from here with the control held
+            update, hold, flag = self.replan(batch[again])
+            proposed[again] = update.astype(np.int64)
+            keep = ~update
+            next_countdown[again[keep]] = hold[keep] - 1
+            next_replan[again[keep]] = flag[keep]
+        self.policy.actions = proposed
+        actions = np.asarray(Shield.predict(self, batch)[0]).reshape(rows)
+        updated = np.flatnonzero(actions)
+        if updated.size:
+            hold, flag = self.choose_holds(batch[updated], deterministic)
+            hold = np.asarray(hold, dtype=np.int64).reshape(updated.size)
+            if np.any(hold < 1):
+                raise ValueError(f"{self.name}: holds must be at least one check period, got {hold.min()}")
+            next_countdown[updated] = hold - 1
+            next_replan[updated] = np.asarray(flag, dtype=bool).reshape(updated.size)
+            self.decisions += int(updated.size)
+        new_state = np.stack([next_countdown, next_replan.astype(np.int64)], axis=1)
+        return (actions[0] if single else actions), new_state
+
+
+class CertifiedPlanner(HoldTrigger):
+    """The certified planner: at each update, plan the next update instants with the nominal model
+    (a schedule search over ``lookahead`` seconds from the current state) and hold until the first
+    of them, behind the shield (see the module docstring).
+
+    Cost per decision: a search of ``width * candidates`` greedy completions per level over the
+    window (:mod:`etc_gym.baselines.schedules`); :attr:`planning_seconds` and :attr:`decisions`
+    add up what the planner spent.
+
+    :param plant: the plant.
+    :param lookahead: the planning window [s] (None: ``LOOKAHEAD_CHECKS`` check periods).
+    :param width: partial schedules kept per level; :param candidates: next update instants tried each.
+    :param rho: the certificate's ``rho``; :param dt: the check period (the plant's task default if
+        None); :param substeps: the environment's RK4 steps per period.
+    :raises ValueError: a non-positive lookahead, width or candidates.
+    """
+
+    name = "certified_planner"
+    LOOKAHEAD_CHECKS = 2000
+    """The default window in check periods (6 s at Example 1's 3 ms)."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        lookahead: float | None = None,
+        width: int = 4,
+        candidates: int = 16,
+        rho: float = 0.0,
+        dt: float | None = None,
+        substeps: int = 1,
+    ) -> None:
+        super().__init__(plant, rho=rho, dt=dt, substeps=substeps)
+        if lookahead is None:
+            lookahead = self.LOOKAHEAD_CHECKS * self.dt
+        if (
+            isinstance(lookahead, bool)
+            or not isinstance(lookahead, (int, float))
+            or not math.isfinite(lookahead)
+            or lookahead <= 0
+        ):
+            raise ValueError(f"lookahead must be a positive number of seconds, got {lookahead!r}")
+        for label, value, low in (("width", width, 1), ("candidates", candidates, 2)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{label} must be an integer of at least {low}, got {value!r}")
+        self.lookahead = float(lookahead)
+        self.window = max(2, int(round(self.lookahead / self.dt)))
+        self.width, self.candidates = int(width), int(candidates)
+        self.model = CertifiedModel(plant, self.dt, self.substeps, rho=self.rho)
+        self.planning_seconds = 0.0
+
+    def _plan(self, observation: np.ndarray, held: bool) -> list[np.ndarray]:
+        decoded = self.codec.decode(observation)
+        x = np.asarray(decoded.state, dtype=float)
+        inputs = self.model.control(np.asarray(decoded.held_state, dtype=float)) if held else None
+        began = time.perf_counter()
+        found = search_schedules(
+            self.model,
+            x,
+            np.full(x.shape[0], self.window),
+            held_inputs=inputs,
+            width=self.width,
+            candidates=self.candidates,
+        )
+        self.planning_seconds += time.perf_counter() - began
+        if held:
+            self.decisions += x.shape[0]
+        return [f.update_steps for f in found]
+
+    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        holds, replans = [], []
+        for steps in self._plan(observation, held=False):  # steps[0] == 0: the update now
+            holds.append(int(steps[1]) if steps.size > 1 else self.window)
+            replans.append(steps.size <= 1)
+        return np.array(holds, dtype=np.int64), np.array(replans, dtype=bool)
+
+    def replan(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        update, holds, replans = [], [], []
+        for steps in self._plan(observation, held=True):
+            now = steps.size > 0 and steps[0] == 0
+            update.append(now)
+            if now:  # the hold after it is chosen by choose_holds at this update
+                holds.append(1)
+                replans.append(False)
+            elif steps.size:
+                holds.append(int(steps[0]))
+                replans.append(False)
+            else:
+                holds.append(self.window)
+                replans.append(True)
+        return np.array(update, dtype=bool), np.array(holds, dtype=np.int64), np.array(replans, dtype=bool)
+
+    def reset_counters(self) -> None:
+        super().reset_counters()
+        self.decisions = 0
+        self.planning_seconds = 0.0
+
+    @property
+    def planning_cost(self) -> dict[str, float]:
+        """Holds planned (``decisions``, re-plans included), the seconds spent planning and their
+        ratio, since the counters were last reset (:func:`etc_gym.evaluation.evaluate_certified`
+        resets them)."""
+        per = self.planning_seconds / self.decisions if self.decisions else math.nan
+        return {"decisions": self.decisions, "planning_seconds": self.planning_seconds, "seconds_per_decision": per}
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "rule": self.name,
+            "rho": self.rho,
+            "lookahead": self.lookahead,
+            "width": self.width,
+            "candidates": self.candidates,
+        }

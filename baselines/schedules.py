@@ -1,0 +1,628 @@
+"""Certified update schedules: the nominal model at check instants, a beam search over the next
+update instant, and a trigger that replays a schedule.
+
+A *schedule* is the list of check instants (steps ``k``, time ``k dt``) at which the control is
+updated; the first is the episode's start (``t_0`` is an event).  It is *certified* when, at every
+check instant where it holds, holding keeps the certificate of :mod:`etc_gym.baselines.certified`
+
+    ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``
+
+predicted with the nominal model over one check period (the shield's test, strict), and the state
+never leaves the domain.  Where holding breaks it the schedule must update, also where updating
+breaks it too (an unavoidable breach: the shield's default ``on_unavoidable="update"``), unless the
+search is told that it may hold there (``on_unavoidable="hold"``).
+
+The greedy certified rule holds for as long as holding keeps the certificate and updates at the
+first check instant where it does not: the sparsest choice at each check instant, not over an
+episode.  Updating *earlier*, at a state whose held value then stays certified for long, can save
+updates later.  :func:`search_schedules` looks for such schedules:
+
+* a **node** is a partial schedule ending with an update at step ``k``; holding from there is
+  certified up to the first check instant ``m`` where it is not (found by simulation), so the next
+  update may be at any ``j`` in ``(k, m]`` (greedy takes ``m``);
+* each node has up to ``candidates`` children ``j`` spread evenly over ``(k, m]``, each scored by
+  its updates so far plus those of the greedy rule from ``j`` to the end (a complete certified
+  schedule, so every score is achieved by a real schedule);
+* the ``width`` best children per start are kept per level (one update per level) until every
+  node holds certified to the end; the best complete schedule seen is the result.  It is never
+  worse than greedy (greedy's own schedule is the first completion).
+
+Cost: per level and start, about ``width * candidates`` greedy completions of the remaining
+horizon, i.e. ``width * candidates * levels * steps`` simulated check periods per start (the
+levels are the updates of the schedule found); ``lookahead`` ends the completions that many
+seconds after the node's last update instead of at the horizon (cheaper; scores then compare
+the updates inside a window).  Every start of a batch is searched at once (one array step per
+check period for all rows of all starts).
+
+The simulation is the environment's own: the plant's generated RK4 step
+(:func:`~etc_gym.envs.integrator.integrate_held_unchecked`, the numpy step of
+:class:`~etc_gym.envs.core.EventTriggeredCore`) with its check period and substeps, and ``V`` from
+the same kernels; a schedule replayed in the environment (:class:`ScheduledTrigger`) meets the same
+states bit for bit, so the certificate measured there (:func:`etc_gym.evaluation.evaluate_certified`)
+agrees with the search's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from etc_gym.baselines.certified import CHECK_INSTANTS, _lyapunov, check_rho, predict_closed_loop
+from etc_gym.baselines.rules import TriggeringRule
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.integrator import integrate_held_unchecked
+from etc_gym.plants.numeric import Plant
+
+__all__ = [
+    "ON_UNAVOIDABLE",
+    "CertifiedModel",
+    "ScheduleSearchResult",
+    "ScheduledTrigger",
+    "certified_hold_limits",
+    "lookahead_holds",
+    "check_schedule",
+    "search_schedules",
+]
+
+ON_UNAVOIDABLE = ("update", "hold")
+"""What a schedule does where holding and updating both break the certificate."""
+
+
+class CertifiedModel:
+    """The environment's nominal step at check instants and the certificate, on batches ``(B, n)``.
+
+    :param plant: the plant (its nominal model is simulated).
+    :param dt: check period [s]; :param substeps: RK4 steps per check period (the environment's).
+    :param rho: the certificate's ``rho`` in ``[0, 1)``.
+    :param on_unavoidable: ``"update"`` (where holding breaks the certificate the schedule updates,
+        as the shield does) or ``"hold"`` (it may hold where updating would break it too).
+    :param rtol: relative tolerance of "updating would keep it" for ``on_unavoidable="hold"``
+        (:func:`etc_gym.evaluation.evaluate_certified`'s, so that a hold the search allows is not
+        counted as an avoidable breach there).
+    :raises ValueError: bad ``dt``, ``substeps``, ``rho`` or ``on_unavoidable``.
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        dt: float,
+        substeps: int = 1,
+        rho: float = 0.0,
+        on_unavoidable: str = "update",
+        rtol: float = 1e-9,
+    ) -> None:
+        if not isinstance(plant, Plant):
+            raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        if on_unavoidable not in ON_UNAVOIDABLE:
+            raise ValueError(f"on_unavoidable must be one of {ON_UNAVOIDABLE}, got {on_unavoidable!r}")
+        self.plant = plant
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.rho = check_rho(rho)
+        self.on_unavoidable = on_unavoidable
+        self.rtol = float(rtol)
+
+    @classmethod
+    def for_config(cls, plant: Plant, config: EnvConfig | None = None, **kwargs: Any) -> CertifiedModel:
+        """The model of an environment with ``config`` (the plant's task defaults where None)."""
+        resolved = (EnvConfig() if config is None else config).resolved(plant)
+        return cls(plant, float(resolved.dt), int(resolved.substeps), **kwargs)  # type: ignore[arg-type]
+
+    def control(self, x: np.ndarray) -> np.ndarray:
+        """``K(x)``, ``(B, m)``: the value an update computes (the environment's kernel)."""
+        return np.asarray(self.plant.kernels.control.rows((x,))).T.reshape(x.shape[0], self.plant.m)
+
+    def lyapunov(self, x: np.ndarray) -> np.ndarray:
+        """``V(x)``, ``(B,)``."""
+        return _lyapunov(self.plant, x)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One check period with ``u`` held: the new states and where the step left the domain (or
+        became non-finite), as the environment's step computes them."""
+        with np.errstate(all="ignore"):
+            out = integrate_held_unchecked(self.plant, x, u, self.dt, self.substeps)
+        return np.asarray(out.state, dtype=float).reshape(x.shape), np.asarray(out.failed, dtype=bool)
+
+    def target(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``V - rho (V - V_cont(t + dt))`` at states ``x`` with ``V(x) = v``."""
+        if self.rho == 0.0:
+            return v
+        v_cont = _lyapunov(self.plant, predict_closed_loop(self.plant, x, self.dt, self.substeps))
+        return v - self.rho * (v - v_cont)
+
+    def hold(self, x: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hold ``u`` for one check period from ``x`` (``V(x) = v``): ``(x_next, V(x_next), allowed)``,
+        ``allowed`` where the schedule may hold (see the class docstring)."""
+        nxt, failed = self.step(x, u)
+        v_next = self.lyapunov(nxt)
+        target = self.target(x, v)
+        with np.errstate(invalid="ignore"):
+            allowed = np.isfinite(v_next) & (v_next <= target) & ~failed
+        if self.on_unavoidable == "hold" and not allowed.all():
+            rows = np.flatnonzero(~allowed & ~failed)
+            if rows.size:
+                updated, failed_u = self.step(x[rows], self.control(x[rows]))
+                v_u = self.lyapunov(updated)
+                slack = self.rtol * np.abs(v[rows])
+                with np.errstate(invalid="ignore"):
+                    update_ok = np.isfinite(v_u) & (v_u <= target[rows] + slack) & ~failed_u
+                allowed[rows[~update_ok]] = True  # unavoidable: holding is no avoidable breach
+        return nxt, v_next, allowed
+
+
+class _Simulator:
+    """The search's runs over rows of (state, held input, first check to decide, end check):
+    :meth:`expand` (hold while allowed), :meth:`states_at` (the states on the way) and
+    :meth:`greedy` (the greedy rule to the end).  Compiled loops (:mod:`etc_gym.envs.jit_schedule`)
+    where numba is installed and the JIT is not switched off, for ``rho = 0`` and
+    ``on_unavoidable="update"``; numpy arrays otherwise.  ``row_steps`` counts the simulated
+    check periods."""
+
+    def __init__(self, model: CertifiedModel, compiled: bool | None = None) -> None:
+        self.model = model
+        self.row_steps = 0
+        usable = model.rho == 0.0 and model.on_unavoidable == "update"
+        self.loops = None
+        if usable and (compiled if compiled is not None else _jit_default()):
+            try:
+                from etc_gym.envs.jit_schedule import schedule_loops
+
+                self.loops = schedule_loops(model.plant)
+            except ImportError:
+                if compiled:
+                    raise
+        self.h = model.dt / model.substeps
+
+    def _compiled_run(
+        self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray, greedy: bool, cap: int = 256
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        assert self.loops is not None
+        rows = x.shape[0]
+        x, u = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float)
+        start, end = np.ascontiguousarray(start, dtype=np.int64), np.ascontiguousarray(end, dtype=np.int64)
+        stop, failed = np.empty(rows, dtype=np.int64), np.empty(rows, dtype=bool)
+        counts = np.zeros(rows, dtype=np.int64)
+        steps = np.empty((rows, cap if greedy else 1), dtype=np.int64)
+        out = np.empty_like(x)
+        v = self.model.lyapunov(x)
+        self.loops[0](
+            x, u, v, start, end, greedy, self.h, self.model.substeps, stop, failed, counts, steps, steps.shape[1], out
+        )
+        self.row_steps += int(np.sum(np.where(stop < end, stop - start + 1, end - start)))
+        if greedy and counts.max(initial=0) > cap:  # more updates than room: those rows again, with room
+            again = np.flatnonzero(counts > cap)
+            self.row_steps -= int(
+                np.sum(np.where(stop[again] < end[again], stop[again] - start[again] + 1, end[again] - start[again]))
+            )
+            redo = self._compiled_run(x[again], u[again], start[again], end[again], True, int(counts.max()))
+            stop[again], failed[again], counts[again] = redo[0], redo[1], redo[2]
+            wide = np.empty((rows, redo[3].shape[1]), dtype=np.int64)
+            wide[:, :cap] = steps
+            wide[again] = redo[3]
+            steps = wide
+        return stop, failed, counts, steps
+
+    def expand(self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per row, the first check from ``start`` where holding ``u`` is not allowed (``end`` if
+        none) and whether the state left the domain on the way."""
+        if self.loops is not None:
+            stop, failed, _, _ = self._compiled_run(x, u, start, end, greedy=False)
+            return stop, failed
+        return self._numpy_run(x, u, start, end, greedy=False)[:2]
+
+    def greedy(
+        self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray
+    ) -> tuple[list[list[int]], np.ndarray]:
+        """Per row, the greedy rule's update steps from ``start`` to ``end`` and whether it failed."""
+        if self.loops is not None:
+            _, failed, counts, steps = self._compiled_run(x, u, start, end, greedy=True)
+            return [steps[r, : counts[r]].tolist() for r in range(x.shape[0])], failed
+        _, failed, updates = self._numpy_run(x, u, start, end, greedy=True)
+        return updates, failed
+
+    def states_at(self, x: np.ndarray, u: np.ndarray, start: np.ndarray, picks: list[np.ndarray]) -> list[np.ndarray]:
+        """Per row, the states at the checks ``picks[r]`` (increasing, from ``start[r]``) holding ``u``."""
+        rows, n = x.shape
+        width = max(len(p) for p in picks)
+        grid = np.zeros((rows, width), dtype=np.int64)
+        counts = np.array([len(p) for p in picks], dtype=np.int64)
+        for r, p in enumerate(picks):
+            grid[r, : len(p)] = p
+        out = np.full((rows, width, n), np.nan)
+        if self.loops is not None:
+            self.loops[1](
+                np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float),
+                np.asarray(start, dtype=np.int64), grid, counts, self.h, self.model.substeps, out,
+            )  # fmt: skip
+        else:
+            cur, at = np.array(x, dtype=float), np.array(start, dtype=np.int64)
+            last = grid[np.arange(rows), counts - 1]
+            seen = np.zeros(rows, dtype=np.int64)
+            while True:
+                hit = np.flatnonzero((seen < counts) & (grid[np.arange(rows), np.minimum(seen, width - 1)] == at))
+                out[hit, seen[hit]] = cur[hit]
+                seen[hit] += 1
+                alive = np.flatnonzero(at < last)
+                if not alive.size:
+                    break
+                cur[alive] = self.model.step(cur[alive], u[alive])[0]
+                at[alive] += 1
+        return [out[r, : counts[r]] for r in range(rows)]
+
+    def _numpy_run(
+        self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray, greedy: bool
+    ) -> tuple[np.ndarray, np.ndarray, list[list[int]]]:
+        model = self.model
+        rows = x.shape[0]
+        x, u = np.array(x, dtype=float), np.array(u, dtype=float)
+        at = np.array(start, dtype=np.int64)
+        end = np.asarray(end, dtype=np.int64)
+        stop, failed = end.copy(), np.zeros(rows, dtype=bool)
+        updates: list[list[int]] = [[] for _ in range(rows)]
+        v = model.lyapunov(x)
+        alive = np.flatnonzero(at < end)
+        while alive.size:
+            self.row_steps += alive.size
+            nxt, v_next, allowed = model.hold(x[alive], u[alive], v[alive])
+            if not allowed.all():
+                bad = np.flatnonzero(~allowed)
+                where = alive[bad]
+                if greedy:
+                    fresh = model.control(x[where])
+                    updated, failed_u = model.step(x[where], fresh)
+                    u[where] = fresh
+                    nxt[bad], v_next[bad] = updated, model.lyapunov(updated)
+                    failed[where] |= failed_u
+                    stop[where[failed_u]] = at[where[failed_u]]
+                    for r, k in zip(where.tolist(), at[where].tolist()):
+                        updates[r].append(k)
+                else:
+                    stop[where] = at[where]
+                    keep = np.ones(alive.size, dtype=bool)
+                    keep[bad] = False
+                    alive, nxt, v_next = alive[keep], nxt[keep], v_next[keep]
+            x[alive], v[alive] = nxt, v_next
+            at[alive] += 1
+            alive = alive[(at[alive] < end[alive]) & ~failed[alive]]
+        return stop, failed, updates
+
+
+def _jit_default() -> bool:
+    """The compiled loops unless ``ETC_GYM_JIT=0``."""
+    import os
+
+    return os.environ.get("ETC_GYM_JIT", "").strip() != "0"
+
+
+@dataclass
+class ScheduleSearchResult:
+    """The best schedule :func:`search_schedules` found from one start.
+
+    :param update_steps: check instants of the updates (steps), increasing; the first is the
+        start's own when it updates there.
+    :param greedy_steps: the greedy certified schedule from the same start (the search's first completion).
+    :param failed: no schedule keeps the state in the domain (both lists then end where it left it).
+    :param levels: levels searched (one update each).
+    :param row_steps: check periods simulated (the search's cost).
+    """
+
+    update_steps: np.ndarray
+    greedy_steps: np.ndarray
+    failed: bool
+    levels: int
+    row_steps: int
+
+    @property
+    def updates(self) -> int:
+        """Updates of the schedule (the start's own included when it updates there)."""
+        return int(self.update_steps.size)
+
+    @property
+    def greedy_updates(self) -> int:
+        """Updates of the greedy certified schedule from the same start."""
+        return int(self.greedy_steps.size)
+
+
+@dataclass
+class _Node:
+    problem: int
+    schedule: tuple[int, ...]  # the update steps so far
+    check: int  # the first check instant still to decide
+    state: np.ndarray  # the state there
+    held: np.ndarray  # the held input there
+    score: float = math.inf  # updates of schedule + greedy completion
+    completion: tuple[int, ...] = ()  # the greedy completion's update steps
+
+
+def search_schedules(
+    model: CertifiedModel,
+    states: np.ndarray,
+    end_steps: Sequence[int] | np.ndarray,
+    *,
+    start_steps: Sequence[int] | np.ndarray | None = None,
+    held_inputs: np.ndarray | None = None,
+    width: int = 16,
+    candidates: int = 128,
+    lookahead_steps: int | None = None,
+    compiled: bool | None = None,
+    progress: Callable[[int, list[float]], None] | None = None,
+) -> list[ScheduleSearchResult]:
+    """The best certified schedule found by beam search from each of ``states`` (see the module docstring).
+
+    :param model: the simulation and certificate (:class:`CertifiedModel`).
+    :param states: ``(P, n)`` states at the starts.
+    :param end_steps: per start, the check instant where its episode (or window) ends.
+    :param start_steps: per start, its check instant (default 0).
+    :param held_inputs: ``(P, m)``: the input each start holds, deciding anew at its check instant
+        (it may hold or update there); None: each start updates at its check instant (an event).
+    :param width: partial schedules kept per level and start (1: greedy over the candidates).
+    :param candidates: next update instants tried per partial schedule (at least 2).
+    :param lookahead_steps: end the greedy completions of a start's candidates this many check
+        periods after the latest candidate update (None: at ``end_steps``); the scores then count
+        the updates up to that check, the same for every candidate of the start, and the result is
+        the best schedule that reached the end.
+    :param compiled: run the compiled loops (True), numpy (False), or the compiled loops where
+        numba is installed and ``ETC_GYM_JIT`` is not ``0`` (None).
+    :param progress: called after each level with the level and the best score per start.
+    :raises ValueError: bad shapes, width or candidates.
+    """
+    states = np.atleast_2d(np.asarray(states, dtype=float))
+    problems, n = states.shape
+    plant = model.plant
+    if n != plant.n:
+        raise ValueError(f"states must have shape (P, {plant.n}) for plant {plant.name!r}, got {states.shape}")
+    for name, value, low in (("width", width, 1), ("candidates", candidates, 2)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name} must be an integer of at least {low}, got {value!r}")
+    if lookahead_steps is not None and (
+        isinstance(lookahead_steps, bool) or not isinstance(lookahead_steps, (int, np.integer)) or lookahead_steps < 1
+    ):
+        raise ValueError(f"lookahead_steps must be a positive integer or None, got {lookahead_steps!r}")
+    start = np.zeros(problems, dtype=np.int64) if start_steps is None else np.asarray(start_steps, dtype=np.int64)
+    end = np.asarray(end_steps, dtype=np.int64).reshape(-1)
+    if start.shape != (problems,) or end.shape != (problems,) or np.any(end <= start):
+        raise ValueError(f"start_steps and end_steps must give each of the {problems} starts a non-empty window")
+    sim = _Simulator(model, compiled)
+
+    def stack(
+        nodes: list[_Node], ends: list[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return (
+            np.array([nd.state for nd in nodes]).reshape(len(nodes), n),
+            np.array([nd.held for nd in nodes]).reshape(len(nodes), plant.m),
+            np.array([nd.check for nd in nodes], dtype=np.int64),
+            np.array([end[nd.problem] for nd in nodes] if ends is None else ends, dtype=np.int64),
+        )
+
+    def complete(nodes: list[_Node], failed_before: np.ndarray, ends: list[int] | None = None) -> None:
+        """Score ``nodes`` by their schedules plus the greedy rule's updates to ``ends`` (the end)."""
+        updates, failed = sim.greedy(*stack(nodes, ends))
+        for r, nd in enumerate(nodes):
+            nd.completion = tuple(updates[r])
+            nd.score = math.inf if failed[r] or failed_before[r] else len(nd.schedule) + len(nd.completion)
+
+    if held_inputs is None:  # each start is an event: it updates, then decides from the next check
+        inputs = model.control(states)
+        after, failed0 = model.step(states, inputs)
+        roots = [_Node(p, (int(start[p]),), int(start[p]) + 1, after[p], inputs[p]) for p in range(problems)]
+    else:
+        inputs = np.asarray(held_inputs, dtype=float).reshape(problems, plant.m)
+        roots = [_Node(p, (), int(start[p]), states[p], inputs[p]) for p in range(problems)]
+        failed0 = np.zeros(problems, dtype=bool)
+    complete(roots, failed0)  # the greedy schedule of every start: the first complete schedule
+    greedy = [np.array(r.schedule + r.completion, dtype=np.int64) for r in roots]
+    best = [r.schedule + r.completion for r in roots]
+    best_score = np.array([r.score for r in roots], dtype=float)
+    beams = [[r] if math.isfinite(r.score) else [] for r in roots]
+    levels = 0
+    while any(beams):
+        levels += 1
+        nodes = [nd for beam in beams for nd in beam]
+        x, u, check, ends = stack(nodes)
+        stops, _ = sim.expand(x, u, check, ends)
+        for r, nd in enumerate(nodes):  # holding certified to the end: a complete schedule
+            if stops[r] >= ends[r] and len(nd.schedule) < best_score[nd.problem]:
+                best_score[nd.problem], best[nd.problem] = len(nd.schedule), nd.schedule
+        expanding = [r for r in range(len(nodes)) if stops[r] < ends[r]]
+        picks = [
+            np.unique(
+                np.round(np.linspace(check[r], stops[r], min(candidates, stops[r] - check[r] + 1))).astype(np.int64)
+            )
+            for r in expanding
+        ]
+        children: list[_Node] = []
+        if expanding:
+            on_the_way = sim.states_at(x[expanding], u[expanding], check[expanding], picks)
+            parents = [(nodes[r], int(stops[r])) for r in expanding]
+            pairs = [
+                (nd, stop, j, xj)
+                for (nd, stop), js, xs in zip(parents, picks, on_the_way)
+                for j, xj in zip(js.tolist(), xs)
+            ]
+            x_j = np.array([p[3] for p in pairs])
+            u_j = model.control(x_j)
+            after, failed_j = model.step(x_j, u_j)  # each child's update and its step
+            fresh: list[_Node] = []
+            fresh_failed: list[bool] = []
+            # With a lookahead the completions of one start's children all end at one check, so
+            # their counts compare: lookahead_steps after the latest child's update (or the end).
+            window: dict[int, int] = {}
+            if lookahead_steps is not None:
+                for nd, _, j, _ in pairs:
+                    window[nd.problem] = max(window.get(nd.problem, 0), j)
+                window = {p: int(min(end[p], j + lookahead_steps)) for p, j in window.items()}
+            for r, (nd, stop, j, _) in enumerate(pairs):
+                child = _Node(nd.problem, nd.schedule + (j,), j + 1, after[r], u_j[r])
+                # greedy's own choice: the parent's completion goes on from it (to the same end)
+                if lookahead_steps is None and j == stop and nd.completion[:1] == (stop,) and not failed_j[r]:
+                    child.completion, child.score = nd.completion[1:], nd.score
+                else:
+                    fresh.append(child)
+                    fresh_failed.append(bool(failed_j[r]))
+                children.append(child)
+            if fresh:
+                ends_fresh = None if lookahead_steps is None else [window[c.problem] for c in fresh]
+                complete(fresh, np.array(fresh_failed), ends_fresh)
+        beams = [[] for _ in range(problems)]
+        by_problem: dict[int, list[_Node]] = {}
+        for child in children:
+            by_problem.setdefault(child.problem, []).append(child)
+        for p, group in by_problem.items():
+            group.sort(key=lambda c: (c.score, -c.schedule[-1]))  # ties: the later update
+            complete_to_end = lookahead_steps is None or window.get(p) == int(end[p])
+            if complete_to_end and group[0].score < best_score[p]:
+                best_score[p] = group[0].score
+                best[p] = group[0].schedule + group[0].completion
+            beams[p] = [c for c in group[:width] if math.isfinite(c.score)]
+        if progress is not None:
+            progress(levels, best_score.tolist())
+    return [
+        ScheduleSearchResult(
+            update_steps=np.array(best[p], dtype=np.int64),
+            greedy_steps=greedy[p],
+            failed=not math.isfinite(best_score[p]),
+            levels=levels,
+            row_steps=sim.row_steps,
+        )
+        for p in range(problems)
+    ]
+
+
+def certified_hold_limits(
+    model: CertifiedModel, states: np.ndarray, window: int, compiled: bool | None = None
+) -> np.ndarray:
+    """Per state, the longest certified hold after an update there, in check periods: the update
+    (``u = K(x)``) and its step, then holding while holding is allowed, up to ``window`` periods
+    (the greedy certified rule's next hold; at least 1).
+
+    :raises ValueError: a non-positive ``window``.
+    """
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"window must be a positive number of check periods, got {window!r}")
+    x = np.atleast_2d(np.asarray(states, dtype=float))
+    u = model.control(x)
+    after, failed = model.step(x, u)
+    stops, _ = _Simulator(model, compiled).expand(
+        after, u, np.ones(x.shape[0], dtype=np.int64), np.full(x.shape[0], window, dtype=np.int64)
+    )
+    return np.where(failed, 1, np.maximum(stops, 1)).astype(np.int64)
+
+
+def lookahead_holds(
+    model: CertifiedModel, states: np.ndarray, fractions: np.ndarray, window: int, compiled: bool | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per state and fraction: the hold ``max(1, round(f m))`` (``m`` the certified hold after an
+    update at the state, :func:`certified_hold_limits`) and the certified hold after the next
+    update, made at its end, ``(B, K)`` each: what each choice of fraction leads to, one update ahead.
+    """
+    x = np.atleast_2d(np.asarray(states, dtype=float))
+    rows = x.shape[0]
+    fractions = np.asarray(fractions, dtype=float)
+    sim = _Simulator(model, compiled)
+    u = model.control(x)
+    after, failed = model.step(x, u)
+    window_end = np.full(rows, window, dtype=np.int64)
+    stops, _ = sim.expand(after, u, np.ones(rows, dtype=np.int64), window_end)
+    limits = np.where(failed, 1, np.maximum(stops, 1))
+    holds = np.maximum(1, np.round(fractions[None, :] * limits[:, None])).astype(np.int64)
+    picks = [np.unique(h) for h in holds]
+    on_the_way = sim.states_at(after, u, np.ones(rows, dtype=np.int64), picks)
+    flat = np.concatenate(on_the_way)
+    next_limits = certified_hold_limits(model, flat, window, compiled)
+    following = np.empty_like(holds)
+    at = 0
+    for r, p in enumerate(picks):
+        following[r] = next_limits[at + np.searchsorted(p, holds[r])]
+        at += p.size
+    return holds, following
+
+
+def check_schedule(steps: Any, max_steps: int | None = None, where: str = "schedule") -> np.ndarray:
+    """``steps`` as an increasing array of check instants starting at 0.
+
+    :raises ValueError: not integers, not increasing, not starting at step 0, or (with
+        ``max_steps``) an update at or past the horizon's last check instant ``max_steps - 1``.
+    """
+    arr = np.asarray(steps)
+    if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
+        raise ValueError(f"{where} must be a non-empty 1-d sequence of integer check instants, got {steps!r}")
+    arr = arr.astype(np.int64)
+    if arr[0] != 0:
+        raise ValueError(f"{where} must start with the update at step 0 (t_0 is an event), got {arr[:3].tolist()}...")
+    if np.any(np.diff(arr) <= 0):
+        raise ValueError(f"{where} must be strictly increasing")
+    if max_steps is not None and arr[-1] >= max_steps:
+        raise ValueError(
+            f"{where} updates at step {int(arr[-1])}, past the horizon: the last check instant is {max_steps - 1}"
+        )
+    return arr
+
+
+class ScheduledTrigger(TriggeringRule):
+    """Replays fixed update schedules: in a batch, episode ``i`` updates at the check instants
+    ``schedules[i]`` (steps from its start), whatever it observes.
+
+    The evaluators run the episodes of their initial states in order (episode ``i`` from
+    ``initial_states[i]``), so ``evaluate(ScheduledTrigger(plant, schedules), initial_states)``
+    replays schedule ``i`` from start ``i``.  The recurrent state (``(B, 2)``: episode, step) is
+    passed back in by :func:`etc_gym.evaluation.evaluate`; ``state=None`` starts episodes
+    ``0..B-1`` at step 0.
+
+    :param plant: the plant.
+    :param schedules: one schedule per episode (:func:`check_schedule`: increasing steps from 0).
+    :param config: the environment's settings (the plant's defaults where None): the horizon a
+        schedule must end within.
+    :raises ValueError: a schedule that is not increasing, does not start at 0 or updates past the horizon.
+    """
+
+    name = "scheduled"
+    monitoring = CHECK_INSTANTS
+
+    def __init__(self, plant: Plant, schedules: Sequence[Any], config: EnvConfig | None = None) -> None:
+        super().__init__(plant)
+        if isinstance(schedules, np.ndarray) and schedules.ndim == 1:
+            schedules = [schedules]
+        if len(schedules) == 0:
+            raise ValueError("schedules must hold at least one schedule")
+        self.max_steps = (EnvConfig() if config is None else config).resolved(plant).max_steps
+        self.schedules = [check_schedule(s, self.max_steps, where=f"schedule {i}") for i, s in enumerate(schedules)]
+        self._sets = [frozenset(s.tolist()) for s in self.schedules]
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions: 1 where the episode's schedule updates at this step; the state ``(B, 2)``.
+
+        :raises ValueError: more episodes than schedules, or a malformed state.
+        """
+        _, single = self.decode_observation(observation)
+        batch = 1 if single else int(np.shape(observation)[0])
+        if state is None:
+            episodes, steps = np.arange(batch), np.zeros(batch, dtype=np.int64)
+        else:
+            arr = np.asarray(state)
+            if arr.shape != (batch, 2):
+                raise ValueError(f"the scheduled trigger's state must have shape ({batch}, 2), got {arr.shape}")
+            episodes, steps = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
+        if episode_start is not None and state is not None:
+            steps = np.where(np.asarray(episode_start, dtype=bool).reshape(batch), 0, steps)
+        if episodes.size and episodes.max() >= len(self.schedules):
+            raise ValueError(f"{batch} episodes but {len(self.schedules)} schedules: give one schedule per episode")
+        actions = np.array([int(k in self._sets[e]) for e, k in zip(episodes.tolist(), steps.tolist())], dtype=np.int64)
+        new_state = np.stack([episodes, steps + 1], axis=1)
+        return (actions[0] if single else actions), new_state
+
+    def describe(self) -> dict[str, Any]:
+        return {"rule": self.name, "schedules": len(self.schedules)}
