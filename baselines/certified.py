@@ -350,15 +350,10 @@ class Shield(TriggeringRule):
             raise ShieldError(f"margin must be a non-negative number, got {margin!r}")
         self.margin = float(margin)
         self._floats_use_numpy = plant.kernels.numpy_on_floats  # numpy's errors are then to be ignored
-        # ETC_GYM_JIT=1: batches predict V through the compiled loops of etc_gym/envs/jit.py (one RK4
-        # step; more substeps stay numpy's).  Looked up per call, so a pickled shield needs no numba.
-        self._jit = jit_requested() and self.substeps == 1
-        if self._jit:
-            try:
-                jit_shield_predictions(plant)
-                jit_shield_decisions()
-            except ImportError as exc:
-                raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
+        # The JIT (where numba is installed, unless ETC_GYM_JIT=0): batches predict V through the compiled
+        # loops of etc_gym/envs/jit.py (one RK4 step; more substeps stay numpy's), compiled at the first
+        # batch and looked up per call, so a pickled shield needs no numba.
+        self._jit = self.substeps == 1 and jit_requested()
         self.reset_counters()
 
     # -- counters ------------------------------------------------------------------------------
@@ -370,7 +365,7 @@ class Shield(TriggeringRule):
         self._unavoidable = 0
         self._pending_full = _Pending()  # states whose hold_ok and update_ok are both still to be predicted
         self._pending_update = _Pending()  # states whose holding breaks the certificate, with their targets
-        self._kept = _Kept()  # the same, kept by the compiled decisions (ETC_GYM_JIT=1)
+        self._kept = _Kept()  # the same, kept by the compiled decisions (the JIT)
 
     @property
     def unavoidable(self) -> int:
@@ -379,7 +374,7 @@ class Shield(TriggeringRule):
         :meth:`predict` decides without knowing ``update_ok`` where the decision does not need it (the
         policy updates, or holding breaks the certificate with ``on_unavoidable="update"``): those
         states are kept and their certificate evaluated here, batched, when the count is read (or
-        when :data:`PENDING_ROWS` of them are waiting, or, under ``ETC_GYM_JIT=1``, when the
+        when :data:`PENDING_ROWS` of them are waiting, or, under the JIT, when the
         compiled decisions' buffer has no room for the next batch): the same count as deciding
         eagerly."""
         if self._pending_count:
@@ -710,7 +705,7 @@ class Shield(TriggeringRule):
         return (actions[0] if single else actions), state
 
     def _act_compiled(self, batch: np.ndarray, proposed: np.ndarray) -> np.ndarray:
-        """:meth:`_act` under ``ETC_GYM_JIT=1`` (one RK4 step per check period) for batches of two or
+        """:meth:`_act` under the JIT (one RK4 step per check period) for batches of two or
         more observations (float32 or float64), ``rho = 0`` and ``on_unavoidable="update"``: the
         observations decoded, ``V`` predicted and the actions decided in compiled loops
         (:func:`etc_gym.envs.jit.shield_decisions`); the states whose hold breaks the certificate

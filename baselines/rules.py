@@ -175,10 +175,10 @@ class ThresholdRule(TriggeringRule):
     ) -> None:
         super().__init__(plant)
         if manifold is None:
-            manifold = "exact" if plant.analysis.exact_manifold is not None else "approximate"
+            manifold = "exact" if plant.analysis.has_exact_manifold else "approximate"
         if manifold not in MANIFOLD_CHOICES:
             raise ValueError(f"manifold must be one of {MANIFOLD_CHOICES} or None, got {manifold!r}")
-        if manifold == "exact" and plant.analysis.exact_manifold is None:
+        if manifold == "exact" and not plant.analysis.has_exact_manifold:
             raise ValueError(
                 f"plant {plant.name!r} has no known exact center manifold; use manifold='approximate' "
                 f"(with order=...) or manifold='v'"

@@ -11,6 +11,9 @@ libm, :data:`etc_gym.plants.codegen.FUNCTION_CHOICES`).  The MIP and the user pl
 ``arctanh`` run every test under each outcome, forced: ``@libm`` (every function libm's),
 ``@numpy`` (every function numpy's) and ``@svml`` (numpy's ``arctanh``, libm's ``sin`` and ``cos``:
 a CPU with AVX-512), whichever the probe chooses on this machine.
+
+The batched reference is the numpy step: this file builds its cores with ``ETC_GYM_JIT=0``
+(:func:`numpy_step`) and the JIT's tests below switch it on themselves, against numpy cores.
 """
 
 from __future__ import annotations
@@ -62,6 +65,12 @@ def _user_plant_with_arctanh():
         dt=0.05,
         horizon=5.0,
     )
+
+
+@pytest.fixture(autouse=True)
+def numpy_step(monkeypatch):
+    """The batched step is numpy's, the reference (the JIT runs by default where numba is installed)."""
+    monkeypatch.setenv("ETC_GYM_JIT", "0")
 
 
 CHOICES = {"libm": "libm", "numpy": "numpy", "svml": {"numpy.arctanh": "numpy"}}
@@ -343,8 +352,7 @@ def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
     numpy_core = EventTriggeredCore(plant, EnvConfig(substeps=substeps, horizon=100.0))
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_core = EventTriggeredCore(plant, EnvConfig(substeps=substeps, horizon=100.0))
-    assert jit_core._jit is not None and numpy_core._jit is None
-    assert jit_core._jit_staged == _staged(name)
+    assert jit_core.jit_threads == 1 and numpy_core.jit_threads == 0
     x0 = plant.initial_set("reference")
     edge = np.where(np.isfinite(plant.domain_high), plant.domain_high, plant.observation_bound)
     x0 = np.concatenate([x0, 0.98 * edge[None, :]])  # a row near the edge of the domain: it leaves it
@@ -358,6 +366,7 @@ def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
         batch = _batch_copy(reference)  # the same inputs every step: no drift between the two
         want = numpy_core.step(reference, actions)
         got = jit_core.step(batch, actions)
+        assert jit_core._jit_staged == _staged(name) and numpy_core._jit is None  # compiled at the first step
         for field in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
             a, b = getattr(reference, field), getattr(batch, field)
             if exact:
@@ -398,13 +407,14 @@ def test_threaded_jit_step_gives_the_serial_jit_bits(name, monkeypatch):
     serial = EventTriggeredCore(plant, EnvConfig(horizon=100.0))
     monkeypatch.setenv("ETC_GYM_JIT_THREADS", "2")
     threaded = EventTriggeredCore(plant, EnvConfig(horizon=100.0))
-    assert serial._jit is not threaded._jit
+    assert (serial.jit_threads, threaded.jit_threads) == (1, 2)
     rng = np.random.default_rng(3)
     x0 = plant.initial_set("reference")[rng.integers(0, len(plant.initial_set("reference")), 300)]
     a, b = serial.initial_batch(x0), threaded.initial_batch(x0)
     for k in range(50):
         actions = (rng.random(x0.shape[0]) < 0.4).astype(np.int64)
         want, got = serial.step(a, actions), threaded.step(b, actions)
+        assert serial._jit is not threaded._jit  # the prange loop
         assert want.observation.tobytes() == got.observation.tobytes(), k
         assert want.reward.tobytes() == got.reward.tobytes(), k
         for field in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
@@ -443,7 +453,7 @@ def test_jit_shield_predicts_and_decides_as_the_numpy_shield(name, monkeypatch):
             return np.zeros(np.shape(observation)[0], dtype=np.int64), state
 
     obs = np.concatenate([x, x_held - x, np.zeros((400, 4))], axis=1).astype(np.float32)
-    monkeypatch.delenv("ETC_GYM_JIT", raising=False)
+    monkeypatch.setenv("ETC_GYM_JIT", "0")
     numpy_shield = Shield(Holds(), plant)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_shield = Shield(Holds(), plant)
@@ -501,7 +511,7 @@ def test_jit_shield_decides_in_compiled_loops_as_the_numpy_shield(name, margin, 
     proposed = (rng.random(600) < 0.4).astype(np.int64)
     Replay = functools.partial(_Replay, proposed, obs.shape[1])
 
-    monkeypatch.delenv("ETC_GYM_JIT", raising=False)
+    monkeypatch.setenv("ETC_GYM_JIT", "0")
     calls = []
     real = Shield._act_compiled
     monkeypatch.setattr(Shield, "_act_compiled", lambda self, *a: calls.append(1) or real(self, *a))
@@ -551,7 +561,6 @@ def test_jit_steps_on_with_the_numpy_bits_across_resets(name, monkeypatch):
     numpy_core = EventTriggeredCore(plant)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
     jit_core = EventTriggeredCore(plant)
-    assert jit_core._jit_staged == _staged(name)
     rng = np.random.default_rng(21)
     x0 = plant.initial_set("reference")[np.zeros(64, dtype=int)] * rng.uniform(0.3, 1.0, (64, 1))
     a, b = numpy_core.initial_batch(x0), jit_core.initial_batch(x0)
@@ -560,6 +569,7 @@ def test_jit_steps_on_with_the_numpy_bits_across_resets(name, monkeypatch):
         actions = (rng.random(64) < 0.3).astype(np.int64)
         hits += "jit_arguments" in b.cache and b.cache["jit_arguments"][0] is b.state
         want, got = numpy_core.step(a, actions), jit_core.step(b, actions)
+        assert jit_core._jit_staged == _staged(name)
         assert want.observation.tobytes() == got.observation.tobytes(), k
         assert want.reward.tobytes() == got.reward.tobytes(), k
         assert a.state.tobytes() == np.ascontiguousarray(b.state).tobytes(), k
@@ -574,7 +584,7 @@ def test_jit_steps_on_with_the_numpy_bits_across_resets(name, monkeypatch):
 
 @pytest.mark.parametrize("name", ["example1", *MIP])
 def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
-    """Compiled code does not pickle: the core drops it and builds it again when unpickled."""
+    """Compiled code does not pickle: the core drops it and builds it again at its next batched step."""
     import pickle
 
     from etc_gym.envs.vector_env import EventTriggeredVectorEnv
@@ -586,11 +596,12 @@ def test_a_jit_vector_env_pickles_and_steps_on_alike(name, monkeypatch):
     env.step(np.array([1, 0, 1, 1]))
     monkeypatch.setenv("ETC_GYM_JIT", "0")  # what the unpickled core uses is what it was built with
     copy = pickle.loads(pickle.dumps(env))
-    assert copy.core._jit is not None and copy.core._jit_staged == env.core._jit_staged == _staged(name)
+    assert copy.core._jit is None and copy.core.jit_threads == 1
     assert copy.core.plant.kernels.function_choice == env.core.plant.kernels.function_choice
     for k in range(20):
         actions = np.array([k % 2, 1, 0, (k // 3) % 2])
         assert env.step(actions)[0].tobytes() == copy.step(actions)[0].tobytes()
+    assert copy.core._jit is not None and copy.core._jit_staged == env.core._jit_staged == _staged(name)
 
 
 @pytest.mark.parametrize("name", MIP)
@@ -656,17 +667,40 @@ def test_jit_takes_out_of_its_loop_the_calls_numpy_computes_otherwise_than_libm(
         assert _hoist_vector_field(plant.kernels.scalar_source(), plant.n) is None  # nothing to take out
 
 
-def test_jit_request_without_numba_says_how_to_install(monkeypatch):
+def test_jit_request_without_numba_says_how_to_install_and_the_default_runs_numpy(monkeypatch):
+    """Without numba: ETC_GYM_JIT=1 is an error naming the extra; unset, the numpy step runs silently."""
+    import warnings
+
     import etc_gym.envs.jit as jit
 
+    monkeypatch.setattr(jit, "jit_available", lambda: False)
     monkeypatch.setenv("ETC_GYM_JIT", "1")
-    monkeypatch.setattr(jit, "_COMPILED", {})
-
-    def no_numba(plant, parallel=False):
-        raise ImportError("No module named 'numba'")
-
-    monkeypatch.setattr(jit, "_compile", no_numba)
     with pytest.raises(ImportError, match=r"pip install \"etc-gym\[fast\]\""):
+        EventTriggeredCore(get_plant("example1"))
+    monkeypatch.delenv("ETC_GYM_JIT")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        core = EventTriggeredCore(get_plant("example1"))
+    assert core.jit_threads == 0
+    batch = core.initial_batch(get_plant("example1").initial_set("paper")[:3])
+    core.step(batch, np.ones(3, dtype=np.int64))
+    assert core._jit is None
+
+
+def test_the_jit_is_the_default_where_numba_is_installed(monkeypatch):
+    pytest.importorskip("numba")
+    from etc_gym.envs.jit import jit_requested
+
+    monkeypatch.delenv("ETC_GYM_JIT")
+    assert jit_requested() and EventTriggeredCore(get_plant("example1")).jit_threads == 1
+    monkeypatch.setenv("ETC_GYM_JIT", "0")
+    assert not jit_requested() and EventTriggeredCore(get_plant("example1")).jit_threads == 0
+
+
+@pytest.mark.parametrize("value", ["yes", "2", "on"])
+def test_jit_setting_must_be_0_or_1(value, monkeypatch):
+    monkeypatch.setenv("ETC_GYM_JIT", value)
+    with pytest.raises(ValueError, match=r"ETC_GYM_JIT must be 0 .* 1 .* or unset"):
         EventTriggeredCore(get_plant("example1"))
 
 

@@ -375,34 +375,34 @@ class EventTriggeredCore:
         self._jit: Any = None
         self._jit_staged = False
         self._jit_logs: Any = None
-        self._jit_threads = 0  # 0: no JIT; else the threads it was built for
         cfg = self.config
         self._jit_weights = np.array(
             [cfg.update_cost, cfg.state_cost, cfg.failure_penalty, cfg.error_cost, cfg.sigma, cfg.violation_tolerance],
             dtype=float,
         )
-        if self.nominal and jit_requested():  # the optional compiled batched step (etc_gym/envs/jit.py)
-            self._build_jit(jit_threads())
+        # The compiled batched step (etc_gym/envs/jit.py), where numba is installed unless ETC_GYM_JIT=0: the
+        # threads it runs on (0: the numpy step), read now; compiled (or loaded from numba's cache) at the first
+        # step of two or more episodes, so a single env never imports numba.
+        self._jit_threads = jit_threads() if self.nominal and jit_requested() else 0
 
-    def _build_jit(self, threads: int) -> None:
-        try:
-            self._jit = jit_nominal_step(self.plant, threads)
-            self._jit_logs = jit_store_log_features()
-        except ImportError as exc:
-            raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"') from exc
+    @property
+    def jit_threads(self) -> int:
+        """The threads of the compiled step for batches of two or more episodes; 0: the numpy step."""
+        return self._jit_threads
+
+    def _build_jit(self) -> None:
+        self._jit = jit_nominal_step(self.plant, self._jit_threads)
+        self._jit_logs = jit_store_log_features()
         self._jit_staged = bool(getattr(self._jit, "staged", False))
-        self._jit_threads = threads
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_jit"] = state["_jit_logs"] = None  # compiled code: built again when unpickled
+        state["_jit"] = state["_jit_logs"] = None  # compiled code: built again at the next batched step
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._jit_threads = state.get("_jit_threads", 0)  # (a core pickled before the JIT had the field)
-        if self._jit_threads:
-            self._build_jit(self._jit_threads)
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
@@ -590,7 +590,9 @@ class EventTriggeredCore:
         update = _update_mask(actions, n_batch)
         if not self.nominal:
             return self._step_scenario(batch, update)
-        if self._jit is not None and n_batch > 1:
+        if self._jit_threads and n_batch > 1:
+            if self._jit is None:
+                self._build_jit()
             return self._step_jit(batch, update)
         kernels = plant.kernels
         with np.errstate(all="ignore"):

@@ -1,16 +1,32 @@
-"""Optional JIT for the batched nominal step: one compiled loop over the episodes (numba).
+"""The JIT of the batched nominal step: one compiled loop over the episodes (numba).
 
-Off by default: the numpy path of :class:`~etc_gym.envs.core.EventTriggeredCore` is the
-reference and runs whether or not numba is installed.  Set ``ETC_GYM_JIT=1`` (and ``pip install
-"etc-gym[fast]"``) to run batches of two or more nominal episodes through :func:`nominal_step`
-instead: the plant's generated float kernels (:meth:`PlantKernels.scalar_source`, the very text
-the numpy path runs) compiled by numba, fused with the update-or-hold logic, the held-input RK4
-loop with its domain checks, the diagnostics, the observation, the reward terms and the
-violation flags, one pass per episode.  The logarithmic observation features stay numpy's (its
-SIMD ``log10``).  ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
-(:func:`jit_threads`): the same bits, on more cores.  The shield's batched predictions of ``V``
-(:func:`shield_predictions`) are compiled from the same source too, and its decisions
-(:func:`shield_decisions`).
+On by default where numba is installed (``pip install "etc-gym[fast]"``): batches of two or more
+nominal episodes run through :func:`nominal_step`, the plant's generated float kernels
+(:meth:`PlantKernels.scalar_source`, the very text the numpy path runs) compiled by numba, fused
+with the update-or-hold logic, the held-input RK4 loop with its domain checks, the diagnostics,
+the observation, the reward terms and the violation flags, one pass per episode.  The logarithmic
+observation features stay numpy's (its SIMD ``log10``).  ``ETC_GYM_JIT=0`` runs the numpy path of
+:class:`~etc_gym.envs.core.EventTriggeredCore`, the reference, which is also what runs without
+numba; ``ETC_GYM_JIT=1`` insists on the JIT (an error without numba) (:func:`jit_requested`).
+The shield's batched predictions of ``V`` (:func:`shield_predictions`) are compiled from the same
+source too, and its decisions (:func:`shield_decisions`).
+
+Compiled once per machine, not per process: the generated module is written to
+``<cache>/jit/etc_gym_jit_<hash of its text>.py`` (:func:`etc_gym.plants.cache.trusted_folder`:
+a folder only the user can write) and compiled with numba's ``cache=True``, so numba keeps the
+machine code in ``<cache>/jit/__pycache__`` (or ``$NUMBA_CACHE_DIR``) and a second process loads
+it instead of compiling (``benchmarks/startup.py``: cold and warm first steps).  The module that
+runs is always compiled from the text generated in this process: the file is rewritten when its
+text differs and is never executed itself.  numba's own cache files (``.nbi``, ``.nbc``) hold
+pickled data and are trusted as Python trusts its ``.pyc`` files: that is why the folder must be
+the user's alone; elsewhere (a refused folder, with a warning) the JIT compiles in memory, every
+process again.
+
+Threads: ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
+(:func:`jit_threads`): the same bits, on more cores.  It stays off by default because a
+parallel step waits for its slowest thread: on a machine whose cores are busy with other
+processes a thread that loses its core stalls the whole step (measured 50x slower than one thread
+under load on 2 cores), and the gain on a free machine is small (``benchmarks/throughput.py``).
 
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
@@ -28,17 +44,25 @@ there the values agree with numpy's to a relative 1e-12 per step, not bit for bi
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import inspect
 import os
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from etc_gym.atomic import atomic_write_text
+from etc_gym.plants import cache
 from etc_gym.plants.codegen import numpy_function
 
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
 __all__ = [
+    "JIT_SETTINGS",
     "jit_requested",
     "jit_available",
     "jit_threads",
@@ -52,18 +76,34 @@ __all__ = [
 _COMPILED: dict[Any, Any] = {}
 
 
+JIT_SETTINGS = ("0", "1")
+"""The values of ``ETC_GYM_JIT``: ``"0"`` the numpy path, ``"1"`` the JIT (numba required); unset or
+empty: the JIT where numba is installed."""
+
+
 def jit_available() -> bool:
-    """numba is importable."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """numba is installed (looked up without importing it)."""
+    return importlib.util.find_spec("numba") is not None
 
 
 def jit_requested() -> bool:
-    """``ETC_GYM_JIT=1`` is set (a request without numba is an error at first use)."""
-    return os.environ.get("ETC_GYM_JIT", "0").strip() not in ("", "0")
+    """Whether the batched nominal step runs compiled: ``ETC_GYM_JIT=1``; unset (the default): where
+    numba is installed; ``ETC_GYM_JIT=0``: never (the numpy path).
+
+    :raises ValueError: for another value of ``ETC_GYM_JIT``.
+    :raises ImportError: for ``ETC_GYM_JIT=1`` without numba.
+    """
+    setting = os.environ.get("ETC_GYM_JIT", "").strip()
+    if setting == "":
+        return jit_available()
+    if setting not in JIT_SETTINGS:
+        raise ValueError(
+            f"ETC_GYM_JIT must be 0 (the numpy step), 1 (the compiled step, needs numba) or unset (compiled "
+            f"where numba is installed), got {setting!r}"
+        )
+    if setting == "1" and not jit_available():
+        raise ImportError('ETC_GYM_JIT=1 needs numba: pip install "etc-gym[fast]"')
+    return setting == "1"
 
 
 def jit_threads() -> int:
@@ -137,6 +177,29 @@ def shield_predictions(plant: Plant) -> tuple[Any, Any]:
     """
     compiled = _compiled(plant, parallel=False)
     return compiled["_shield_now_and_held"], compiled["_shield_updated"]
+
+
+def _module(text: str) -> tuple[dict[str, Any], bool]:
+    """The namespace of the generated module ``text``, and whether numba may cache it on disk.
+
+    In the trusted cache folder the text is kept as ``etc_gym_jit_<sha256>.py`` (written, or
+    rewritten if the file's text differs); the module runs the text given here, compiled with the
+    file's name, so numba's cache keys its machine code on that file.  Without the folder (refused
+    or read-only) the text runs from memory and numba does not cache.
+    """
+    name = "etc_gym_jit_" + hashlib.sha256(text.encode()).hexdigest()[:32]
+    folder = cache.code_folder("jit")
+    path = None if folder is None else folder / f"{name}.py"
+    if path is not None and cache.read_owned_text(path) != text:
+        try:
+            atomic_write_text(path, text)
+        except OSError:
+            path = None
+    module = types.ModuleType(name)
+    module.__file__ = str(path) if path is not None else f"<{name}>"
+    sys.modules[name] = module  # numba looks the module up by name when it loads from its cache
+    exec(compile(text, module.__file__, "exec"), module.__dict__)
+    return module.__dict__, path is not None
 
 
 def _compiled(plant: Plant, parallel: bool) -> dict[str, Any]:
@@ -367,19 +430,37 @@ def _compile(plant: Plant, parallel: bool = False) -> dict[str, Any]:
             f"        v_now[b] = _lyapunov({', '.join(xs)})[0]",
             f"        v_held[b] = _lyapunov({', '.join(ns_)})[0]",
         ]
-    namespace: dict[str, Any] = {"np": np, "numba": numba}
-    for fqn in src.printer.names | {"numpy.sqrt"}:
-        namespace["_" + fqn.replace(".", "_")] = numpy_function(fqn)  # numba compiles numpy's functions as libm calls
-    namespace["_const"] = _const
-    text = "\n".join(src.lines) + "\n\n" + "\n".join(body) + "\n"
-    exec(compile(text, f"<etc_gym jit {plant.name}>", "exec"), namespace)
-    options: dict[str, Any] = {"cache": False, "nogil": True, "error_model": "numpy"}  # x / 0 is inf, as numpy
+    aliases = [  # numba compiles numpy's functions as libm calls
+        f"_{fqn.replace('.', '_')} = numpy_function({fqn!r})" for fqn in sorted(src.names | {"numpy.sqrt"})
+    ]
+    text = "\n".join(
+        [
+            f'"""The compiled step of plant {plant.name!r}, generated by etc_gym.envs.jit (rewritten when it differs)."""',
+            "",
+            "import numba",
+            "import numpy as np",
+            "",
+            "from etc_gym.plants.codegen import numpy_function",
+            "",
+            *aliases,
+            "",
+            "",
+            "def _const(_ref, value):",
+            "    return value",
+            "",
+            *src.lines,
+            "",
+            *body,
+            "",
+        ]
+    )
+    namespace, on_disk = _module(text)
+    options: dict[str, Any] = {"cache": on_disk, "nogil": True, "error_model": "numpy"}  # x / 0 is inf, as numpy
     jit = numba.njit(**options)
     loops = ("_nominal_step", "_staged_first", "_staged_stage", "_staged_final")
     names = [line[4 : line.index("(")] for line in text.splitlines() if line.startswith("def ")]
     for name in names:  # compile every generated function; calls between them resolve to the compiled ones
         namespace[name] = (numba.njit(parallel=True, **options) if parallel and name in loops else jit)(namespace[name])
-    namespace["_const"] = jit(_const)
     compiled = {name: namespace[name] for name in names}
     if hoisted is not None:
         compiled["_nominal_step"] = _staged_step(compiled, hoisted[1], n)
@@ -399,7 +480,7 @@ def _hoist_vector_field(src: Any, n: int) -> tuple[str, list[tuple[np.ufunc, int
     choice = src.function_choice
     numpy_only = {
         "_" + fqn.replace(".", "_"): fqn
-        for fqn in src.printer.names
+        for fqn in src.names
         if choice.get(fqn) == "numpy" and isinstance(numpy_function(fqn), np.ufunc)
     }
     if not numpy_only:
@@ -605,12 +686,21 @@ def store_log_features() -> Any:
 
 
 def _compiled_once(key: str, *functions: Any) -> tuple[Any, ...]:
-    """``functions`` compiled by numba once per process (kept under ``key``)."""
+    """``functions`` (of this module, plant-independent) compiled by numba once per process (kept
+    under ``key``), from a generated module of their source (:func:`_module`: cached on disk)."""
     if key not in _COMPILED:
         import numba
 
-        jit = numba.njit(cache=False, nogil=True)
-        _COMPILED[key] = tuple(jit(fn) for fn in functions)
+        text = "\n\n".join(
+            [
+                f'"""etc_gym.envs.jit\'s {key}, generated (rewritten when it differs)."""',
+                "from __future__ import annotations\n\nfrom typing import Any\n\nimport numpy as np",
+                *(inspect.getsource(fn) for fn in functions),
+            ]
+        )
+        namespace, on_disk = _module(text)
+        jit = numba.njit(cache=on_disk, nogil=True)
+        _COMPILED[key] = tuple(jit(namespace[fn.__name__]) for fn in functions)
     return _COMPILED[key]
 
 
@@ -620,7 +710,3 @@ def _store_log_features(logs: Any, low: float, high: float, obs: Any, first: int
         obs[b, first] = low if v0 < low else (high if v0 > high else v0)
         obs[b, first + 1] = low if v1 < low else (high if v1 > high else v1)
         obs[b, first + 2] = low if v2 < low else (high if v2 > high else v2)
-
-
-def _const(_ref: float, value: float) -> float:
-    return value

@@ -13,15 +13,14 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
-import numpy as np
 
-from etc_gym.envs.config import EnvConfig
-from etc_gym.plants.numeric import Plant
-from etc_gym.plants.registry import REGISTRY
-from etc_gym.plants.spec import PlantError
+if TYPE_CHECKING:
+    from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "ENV_IDS",
@@ -29,6 +28,10 @@ __all__ = [
     "TRAIN_ENV_IDS",
     "TRAIN_PLANT_OF_ID",
     "TRAIN_SETTINGS",
+    "BUILTIN_ENV_NAMES",
+    "ID_FAMILIES",
+    "BUILTIN_IDS",
+    "IdFamily",
     "ENTRY_POINT",
     "VECTOR_ENTRY_POINT",
     "DEFAULT_ID_PREFIX",
@@ -46,14 +49,12 @@ VECTOR_ENTRY_POINT = "etc_gym.envs.vector_env:EventTriggeredVectorEnv"
 DEFAULT_ID_PREFIX = "etc_gym"
 """Namespace of the ids :func:`register_plant` makes unless told otherwise."""
 
-PLANT_OF_ID: dict[str, str] = {
-    "etc_gym/CenterManifoldExample1-v0": "example1",
-    "etc_gym/CenterManifoldExample2-v0": "example2",
-    "etc_gym/MobileInvertedPendulum-v0": "mip",
+BUILTIN_ENV_NAMES: dict[str, str] = {
+    "example1": "CenterManifoldExample1",
+    "example2": "CenterManifoldExample2",
+    "mip": "MobileInvertedPendulum",
 }
-"""Registered ids of the paper's plants and the plant each one runs."""
-
-ENV_IDS: tuple[str, ...] = tuple(PLANT_OF_ID)
+"""The environment name of each built-in plant in its ids (``etc_gym/<name><suffix>-v0``)."""
 
 TRAIN_SETTINGS: dict[str, dict[str, float]] = {
     "example1": {"dt": 0.015, "horizon": 10.0, "state_cost": 100.0, "failure_penalty": 10.0, "update_cost": 0.01},
@@ -70,11 +71,66 @@ TRAIN_SETTINGS: dict[str, dict[str, float]] = {
 """Environment settings of the ``-Train-v0`` ids: the settings etc-gym's PPO trains on
 (``update_cost`` and ``train_env`` of :mod:`etc_gym.agents.hyperparams`, equal by a test)."""
 
-TRAIN_PLANT_OF_ID: dict[str, str] = {
-    "etc_gym/CenterManifoldExample1-Train-v0": "example1",
-    "etc_gym/CenterManifoldExample2-Train-v0": "example2",
-    "etc_gym/MobileInvertedPendulum-Train-v0": "mip",
+
+@dataclass(frozen=True)
+class IdFamily:
+    """One Gymnasium id per built-in plant: ``etc_gym/<BUILTIN_ENV_NAMES[plant]><suffix>-v<version>``.
+
+    :param suffix: what the family's ids add to the plant's environment name (``""``, ``"-Train"``).
+    :param settings: per plant, the settings the ids register (keywords of ``gymnasium.make``,
+        i.e. of :class:`~etc_gym.envs.config.EnvConfig`); a plant left out registers none.
+    :param step_limit: register ``max_episode_steps``: the ``ceil(horizon / dt)`` check periods
+        of the settings, so the step limit and the horizon truncate at the same step.
+    :param entry_point: Gymnasium's ``entry_point`` (a ``"module:Class"`` string: nothing is
+        imported until an environment is made).
+    :param vector_entry_point: Gymnasium's ``vector_entry_point`` (None: ``gymnasium.make_vec``
+        wraps single environments).
+    :param version: the ``-vN`` of the ids.
+    """
+
+    suffix: str = ""
+    settings: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    step_limit: bool = False
+    entry_point: str = ENTRY_POINT
+    vector_entry_point: str | None = VECTOR_ENTRY_POINT
+    version: int = 0
+
+    def env_id(self, plant: str) -> str:
+        """The id of ``plant`` in this family."""
+        return f"{DEFAULT_ID_PREFIX}/{BUILTIN_ENV_NAMES[plant]}{self.suffix}-v{self.version}"
+
+    def kwargs(self, plant: str) -> dict[str, Any]:
+        """The registered keywords of ``plant``'s id."""
+        return {"plant": plant, **self.settings.get(plant, {})}
+
+    def max_episode_steps(self, plant: str) -> int | None:
+        """The registered step limit of ``plant``'s id (None without :attr:`step_limit`)."""
+        if not self.step_limit:
+            return None
+        settings = self.settings[plant]
+        return int(math.ceil(settings["horizon"] / settings["dt"] - 1e-9))
+
+
+ID_FAMILIES: dict[str, IdFamily] = {
+    "paper": IdFamily(),
+    "train": IdFamily("-Train", TRAIN_SETTINGS, step_limit=True),
 }
+"""The families of built-in ids, each one id per built-in plant, registered by :func:`register_envs`
+when ``etc_gym`` is imported: ``"paper"``, the paper's settings (the plants' task defaults, no step
+limit); ``"train"``, the PPO training settings with ``max_episode_steps``.  Another family of ids
+is one more entry."""
+
+BUILTIN_IDS: dict[str, dict[str, str]] = {
+    name: {family.env_id(plant): plant for plant in BUILTIN_ENV_NAMES} for name, family in ID_FAMILIES.items()
+}
+"""Per family of :data:`ID_FAMILIES`, its ids and the plant each one runs."""
+
+PLANT_OF_ID: dict[str, str] = BUILTIN_IDS["paper"]
+"""Registered ids of the paper's plants and the plant each one runs."""
+
+ENV_IDS: tuple[str, ...] = tuple(PLANT_OF_ID)
+
+TRAIN_PLANT_OF_ID: dict[str, str] = BUILTIN_IDS["train"]
 """Training-friendly ids: short episodes at a coarse check period, with ``max_episode_steps`` set.
 
 Train on these with default RL tooling (episodes of 667, 500 and 1000 steps instead of 8334,
@@ -91,29 +147,24 @@ _USER_IDS: dict[str, str] = {}
 
 
 def register_envs() -> None:
-    """Register every built-in id, paper-horizon and training (idempotent)."""
-    for env_id, plant in PLANT_OF_ID.items():
-        if env_id in gym.registry:
-            continue
-        gym.register(
-            id=env_id,
-            entry_point=ENTRY_POINT,
-            vector_entry_point=VECTOR_ENTRY_POINT,
-            kwargs={"plant": plant},
-            disable_env_checker=False,
-        )
-    for env_id, plant in TRAIN_PLANT_OF_ID.items():
-        if env_id in gym.registry:
-            continue
-        settings = TRAIN_SETTINGS[plant]
-        gym.register(
-            id=env_id,
-            entry_point=ENTRY_POINT,
-            vector_entry_point=VECTOR_ENTRY_POINT,
-            kwargs={"plant": plant, **settings},
-            max_episode_steps=int(math.ceil(settings["horizon"] / settings["dt"] - 1e-9)),
-            disable_env_checker=False,
-        )
+    """Register every built-in id of :data:`ID_FAMILIES` (idempotent).
+
+    By ``"module:Class"`` strings, as Gymnasium's own ids: nothing of the environments is imported
+    (no plant is built) until one is made.
+    """
+    for family in ID_FAMILIES.values():
+        for plant in BUILTIN_ENV_NAMES:
+            env_id = family.env_id(plant)
+            if env_id in gym.registry:
+                continue
+            gym.register(
+                id=env_id,
+                entry_point=family.entry_point,
+                vector_entry_point=family.vector_entry_point,
+                kwargs=family.kwargs(plant),
+                max_episode_steps=family.max_episode_steps(plant),
+                disable_env_checker=False,
+            )
 
 
 def env_name_for(plant_name: str) -> str:
@@ -152,6 +203,13 @@ def register_plant(
     :raises PlantError: the name belongs to a built-in plant, or is taken by another plant.
     :raises ValueError: a bad id part or an invalid environment setting.
     """
+    import numpy as np
+
+    from etc_gym.envs.config import EnvConfig
+    from etc_gym.plants.numeric import Plant
+    from etc_gym.plants.registry import REGISTRY
+    from etc_gym.plants.spec import PlantError
+
     if not isinstance(plant, Plant):
         raise TypeError(f"register_plant needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}")
     if REGISTRY.is_builtin(plant.name):
@@ -204,6 +262,8 @@ def unregister_plant(env_id: str) -> None:
     """
     if env_id not in _USER_IDS:
         raise KeyError(f"{env_id!r} was not registered by register_plant; registered: {sorted(_USER_IDS)}")
+    from etc_gym.plants.registry import REGISTRY
+
     plant_name = _USER_IDS.pop(env_id)
     gym.registry.pop(env_id, None)
     if plant_name not in _USER_IDS.values():

@@ -320,7 +320,7 @@ class _PlantCode:
         names = {order: kern.manifold_function_name(order) for order in self._orders}
         src = kern.scalar_source()
         ns: dict[str, Any] = {}
-        for fqn in src.printer.names | {"numpy.sqrt"}:
+        for fqn in src.names | {"numpy.sqrt"}:
             ns["_" + fqn.replace(".", "_")] = _MATH_NAMES.get(fqn) or _resolve(fqn, True)
         ns["_const"] = _const_scalar
         exec(compile("\n".join(src.lines), "<fast_events plant kernels>", "exec"), ns)

@@ -13,12 +13,11 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from fractions import Fraction
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sympy as sp
-from scipy import linalg
 
+from etc_gym._lazy import lazy_module
 from etc_gym.plants import cache
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import (
@@ -30,10 +29,8 @@ from etc_gym.plants.spec import (
     ReducedDynamicsWarning,
     UncontrollableError,
     center_symbols,
-    stable_symbols,
 )
 from etc_gym.theory.center_manifold import (
-    CenterManifoldSeries,
     Coefficient,
     NotAnalyticError,
     PolynomialSeries,
@@ -46,7 +43,21 @@ from etc_gym.theory.center_manifold import (
     to_coefficient,
 )
 
-__all__ = ["analyze", "clear_memory_cache", "verify_analysis", "MAX_MANIFOLD_ORDER"]
+if TYPE_CHECKING:
+    import sympy as sp
+    from scipy import linalg
+else:
+    sp = lazy_module("sympy")  # imported at the first symbolic operation
+    linalg = lazy_module("scipy.linalg")
+
+__all__ = [
+    "analyze",
+    "analysis_from_data",
+    "clear_memory_cache",
+    "quiet_expansion",
+    "verify_analysis",
+    "MAX_MANIFOLD_ORDER",
+]
 
 MAX_MANIFOLD_ORDER = 30
 """Highest order of the center-manifold series (the work grows fast with the order: order 8 of the
@@ -256,6 +267,16 @@ def _closed_loop_taylor(
     return closed, a1, a_k
 
 
+_QUIET_EXPANSIONS: set[str] = set()
+"""Fingerprints of the specs whose Taylor expansion is documented (the built-in plants): no warning."""
+
+
+def quiet_expansion(spec: PlantSpec) -> None:
+    """Issue no :class:`NonPolynomialWarning` for ``spec`` at any order (a built-in plant, whose
+    expansion is documented); user plants keep the warning."""
+    _QUIET_EXPANSIONS.add(spec.fingerprint())
+
+
 def _warn(message: str, category: type[Warning]) -> None:
     warnings.warn(message, category, stacklevel=4)
 
@@ -268,7 +289,7 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     y_sym = center_symbols(k)
     polynomial = spec.is_polynomial
     taylor_degree = None if polynomial else order + 1
-    if not polynomial:
+    if not polynomial and spec.fingerprint() not in _QUIET_EXPANSIONS:
         _warn(
             f"plant {spec.name!r} is not polynomial: its closed loop is expanded in a Taylor series to degree "
             f"{order + 1} (weighted: y counts 1, v counts 2) for the center manifold of order {order} and the "
@@ -284,7 +305,6 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     exact_manifold = None
     if spec.exact_manifold is not None:
         exact_manifold, reduced_raw = _check_exact_manifold(spec, closed, k, y_sym, order, tolerance)
-    analysis_series = raw.to_sympy(y_sym, tolerance)
     series_for_p = PolynomialSeries(k=k, order=order, parts=raw.parts, reduced_parts=reduced_raw).to_sympy(
         y_sym, tolerance
     )
@@ -328,7 +348,7 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
         series_parts=raw.parts,
         series_reduced=raw.reduced_parts,
     )
-    analysis = _build_analysis(spec, order, data, analysis_series, exact_manifold)
+    analysis = analysis_from_data(spec, order, data, exact_manifold is not None)
     _check_stability(analysis, order)
     return analysis, data
 
@@ -411,15 +431,15 @@ def _check_stability(analysis: PlantAnalysis, order: int) -> None:
     )
 
 
-def _build_analysis(
-    spec: PlantSpec,
-    order: int,
-    data: dict,
-    series: CenterManifoldSeries,
-    exact_manifold: sp.Matrix | None,
-) -> PlantAnalysis:
+def analysis_from_data(spec: PlantSpec, order: int, data: dict[str, Any], has_exact_manifold: bool) -> PlantAnalysis:
+    """The analysis of ``spec`` at ``order`` from its data (as :mod:`etc_gym.plants.cache` stores it),
+    with no symbolic work and no checks (the sympy forms of the series and the exact manifold are
+    made on first use); :func:`analyze` checks what it reads, and so does
+    :mod:`etc_gym.plants.snapshot`.
+
+    :param has_exact_manifold: ``spec`` gives an exact manifold (checked when the data was computed).
+    """
     k = int(data["k"])
-    n = len(spec.states)
     return PlantAnalysis(
         spec_name=spec.name,
         k=k,
@@ -441,15 +461,16 @@ def _build_analysis(
         K1=data["K1"],
         Q=data["Q"],
         P=data["P"],
-        y_symbols=center_symbols(k),
-        v_symbols=stable_symbols(n - k),
-        series=series,
-        exact_manifold=exact_manifold,
         reduced_exponent=int(data["reduced_exponent"]),
         reduced_leading=np.asarray(data["reduced_leading"], dtype=float),
         is_polynomial=bool(data["is_polynomial"]),
         taylor_degree=data["taylor_degree"],
         spec=spec,
+        series_data=PolynomialSeries(
+            k=k, order=order, parts=data["series_parts"], reduced_parts=data["series_reduced"]
+        ),
+        zero_tolerance=float(data["zero_tolerance"]),
+        has_exact_manifold=has_exact_manifold,
     )
 
 
@@ -459,18 +480,6 @@ _MEMORY: dict[tuple[str, int], PlantAnalysis] = {}
 def clear_memory_cache() -> None:
     """Forget the analyses held in memory (the disk cache is left alone)."""
     _MEMORY.clear()
-
-
-def _analysis_from_data(spec: PlantSpec, order: int, data: dict[str, Any]) -> PlantAnalysis:
-    k = int(data["k"])
-    y_sym = center_symbols(k)
-    series = PolynomialSeries(
-        k=k, order=order, parts=data["series_parts"], reduced_parts=data["series_reduced"]
-    ).to_sympy(y_sym, float(data["zero_tolerance"]))
-    exact = None
-    if spec.exact_manifold is not None:  # validated when the cache file was written
-        exact = sp.Matrix(spec.exact_manifold(y_sym)).reshape(len(spec.states) - k, 1)
-    return _build_analysis(spec, order, data, series, exact)
 
 
 def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-3) -> None:
@@ -551,7 +560,7 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
         data = cache.read_data(spec, order)
         if data is not None:
             try:
-                analysis = _analysis_from_data(spec, order, data)
+                analysis = analysis_from_data(spec, order, data, spec.exact_manifold is not None)
                 verify_analysis(spec, analysis)
             except Exception as exc:  # noqa: BLE001 - a consistent-looking file that is wrong: recompute
                 warnings.warn(

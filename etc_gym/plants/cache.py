@@ -6,6 +6,12 @@ they hold plain data only (numbers, exact fractions as ``"p/q"`` strings) and ar
 atomically.  Every file carries the fingerprint of the spec it was computed for and a SHA-256
 checksum of its own content; a file that is unreadable, stale, for another spec or altered is
 ignored with a :class:`CacheWarning` (the analysis is recomputed and rewritten).
+
+Subfolders hold generated code (:func:`trusted_folder`): ``snapshots/`` the kernel source of the
+built-in plants (:mod:`etc_gym.plants.snapshot`), ``jit/`` the compiled step's modules and numba's
+cache files (:mod:`etc_gym.envs.jit`).  Code runs from them, so they are used only when they and
+the cache folder are owned by the user and writable by no one else, as Python's own ``.pyc``
+files are trusted.
 :func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations
 (``E`` and ``P`` solve their equations, the manifold and the reduced dynamics fit the vector field).
 """
@@ -15,18 +21,34 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import warnings
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from etc_gym.atomic import atomic_write_text
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
-from etc_gym.theory.center_manifold import Coefficient
 
-__all__ = ["ARRAY_KEYS", "CacheWarning", "cache_dir", "cache_path", "read_data", "write_data"]
+if TYPE_CHECKING:
+    from etc_gym.theory.center_manifold import Coefficient
+
+__all__ = [
+    "ARRAY_KEYS",
+    "CacheWarning",
+    "UntrustedCacheError",
+    "cache_dir",
+    "cache_path",
+    "code_folder",
+    "content_checksum",
+    "data_from_text",
+    "read_data",
+    "read_owned_text",
+    "trusted_folder",
+    "write_data",
+]
 
 
 class CacheWarning(UserWarning):
@@ -45,6 +67,85 @@ def cache_dir() -> Path:
 def cache_path(spec: PlantSpec, order: int) -> Path:
     """The cache file of ``spec``'s analysis at manifold ``order``."""
     return cache_dir() / f"{spec.name}-{spec.fingerprint()}-order{order}.json"
+
+
+class UntrustedCacheError(PermissionError):
+    """A cache folder that others could write to (or that is not the user's): its code is not run."""
+
+
+def _check_owned(path: Path, follow: bool) -> None:
+    """Raise :class:`UntrustedCacheError` unless ``path`` is a folder of the user's, writable only by them."""
+    info = os.stat(path) if follow else os.lstat(path)
+    if stat.S_ISLNK(info.st_mode):
+        raise UntrustedCacheError(f"cache folder {path} is a symbolic link")
+    if not stat.S_ISDIR(info.st_mode):
+        raise UntrustedCacheError(f"cache folder {path} is not a folder")
+    if hasattr(os, "getuid") and info.st_uid != os.getuid():
+        raise UntrustedCacheError(f"cache folder {path} is owned by another user (uid {info.st_uid})")
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise UntrustedCacheError(
+            f"cache folder {path} is writable by others (mode {stat.S_IMODE(info.st_mode):o}); "
+            f"make it the user's alone (chmod go-w {path}) or set ETC_GYM_CACHE to another folder"
+        )
+
+
+def trusted_folder(name: str) -> Path:
+    """The subfolder ``name`` of :func:`cache_dir` for generated code, created (owner-only) if missing.
+
+    Both the cache folder (a symbolic link to a folder is followed) and the subfolder (not a
+    symbolic link) must be owned by the user and writable by no one else.
+
+    :raises UntrustedCacheError: if they are not; :raises OSError: if they cannot be created.
+    """
+    root = cache_dir()
+    root.mkdir(mode=0o700, parents=True, exist_ok=True)
+    _check_owned(root, follow=True)
+    folder = root / name
+    try:
+        folder.mkdir(mode=0o700)
+    except FileExistsError:
+        pass
+    _check_owned(folder, follow=False)
+    return folder
+
+
+_REFUSED: set[str] = set()
+
+
+def code_folder(name: str) -> Path | None:
+    """:func:`trusted_folder` ``name``, or None with a :class:`CacheWarning` (once per folder and
+    reason) if it is refused or cannot be made: the caller then works without it (no cached code)."""
+    try:
+        return trusted_folder(name)
+    except OSError as exc:
+        reason = str(exc)
+        if reason not in _REFUSED:
+            _REFUSED.add(reason)
+            warnings.warn(f"etc-gym's cache of generated code is not used: {reason}", CacheWarning, stacklevel=3)
+        return None
+
+
+def content_checksum(content: dict[str, Any]) -> str:
+    """The SHA-256 of a JSON object's canonical text (what every cache file carries as ``checksum``)."""
+    return _checksum(content)
+
+
+def read_owned_text(path: Path) -> str | None:
+    """The text of ``path`` if it is a regular file of the user's (opened without following a symbolic
+    link), else None (missing, a link, someone else's, unreadable or not UTF-8)."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as handle:
+        info = os.fstat(handle.fileno())
+        if not stat.S_ISREG(info.st_mode) or (hasattr(os, "getuid") and info.st_uid != os.getuid()):
+            return None
+        try:
+            return handle.read().decode("utf-8")
+        except (OSError, UnicodeDecodeError):
+            return None
 
 
 def _encode_coefficient(c: Coefficient) -> str | float:
@@ -120,6 +221,16 @@ def _from_json(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
         series_reduced=_decode_parts(raw["series_reduced"]),
     )
     return data
+
+
+def data_from_text(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
+    """The analysis data in ``text`` (a cache file's content) with :func:`read_data`'s checks.
+
+    ``spec`` needs only its ``fingerprint()`` and the lengths of ``states`` and ``inputs``.
+
+    :raises ValueError: for a text :func:`read_data` would not use.
+    """
+    return _from_json(spec, order, text)
 
 
 def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:

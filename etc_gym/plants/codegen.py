@@ -8,14 +8,19 @@ can be evaluated on floats (fast) with bit-for-bit the same values as the array 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Callable, Iterator, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sympy as sp
-from sympy.printing.numpy import NumPyPrinter
-from sympy.printing.precedence import precedence
+
+from etc_gym._lazy import lazy_module
+
+if TYPE_CHECKING:
+    import sympy as sp
+else:
+    sp = lazy_module("sympy")  # imported when an expression is printed
 
 __all__ = [
     "FUNCTION_CHOICES",
@@ -31,52 +36,60 @@ __all__ = [
 ]
 
 
-class _KernelPrinter(NumPyPrinter):
-    """Python source for one expression that evaluates identically on floats and numpy arrays.
+@functools.lru_cache(maxsize=1)
+def _printer_class() -> type:
+    """:class:`_KernelPrinter`, defined on first use (it subclasses sympy's printer)."""
+    from sympy.printing.numpy import NumPyPrinter
+    from sympy.printing.precedence import precedence
 
-    Only ``+ - * /``, ``abs`` and calls of names resolved at compile time appear: integer powers
-    are written as products (``y**3`` -> ``y*y*y``), so a Python float and a float64 array element
-    go through the same correctly rounded operations; every other function is a numpy ufunc in
-    both modes (on floats :func:`scalar_function`: ``math.sqrt``, correctly rounded as numpy's, and
-    ``math`` counterparts only where they agree with numpy bit for bit).  Constants are
-    printed as exact ``repr`` of their double.
-    """
+    class _KernelPrinter(NumPyPrinter):
+        """Python source for one expression that evaluates identically on floats and numpy arrays.
 
-    def __init__(self) -> None:
-        super().__init__({"fully_qualified_modules": True})
-        self.names: set[str] = set()
+        Only ``+ - * /``, ``abs`` and calls of names resolved at compile time appear: integer powers
+        are written as products (``y**3`` -> ``y*y*y``), so a Python float and a float64 array element
+        go through the same correctly rounded operations; every other function is a numpy ufunc in
+        both modes (on floats :func:`scalar_function`: ``math.sqrt``, correctly rounded as numpy's, and
+        ``math`` counterparts only where they agree with numpy bit for bit).  Constants are
+        printed as exact ``repr`` of their double.
+        """
 
-    def _module_format(self, fqn: str, register: bool = True) -> str:
-        name = "_" + fqn.replace(".", "_")
-        self.names.add(fqn)
-        return name
+        def __init__(self, names: set[str]) -> None:
+            super().__init__({"fully_qualified_modules": True})
+            self.names = names  # the printed functions, collected into the source's set
 
-    def _print_Float(self, expr: sp.Float) -> str:
-        value = float(expr)
-        if not math.isfinite(value):
-            return f"float('{value}')"
-        return repr(value) if value >= 0 else f"({value!r})"
+        def _module_format(self, fqn: str, register: bool = True) -> str:
+            name = "_" + fqn.replace(".", "_")
+            self.names.add(fqn)
+            return name
 
-    def _print_Rational(self, expr: sp.Rational) -> str:
-        return self._print_Float(sp.Float(expr, 30))
+        def _print_Float(self, expr: sp.Float) -> str:
+            value = float(expr)
+            if not math.isfinite(value):
+                return f"float('{value}')"
+            return repr(value) if value >= 0 else f"({value!r})"
 
-    def _print_Integer(self, expr: sp.Integer) -> str:
-        return str(int(expr)) if expr >= 0 else f"({int(expr)})"
+        def _print_Rational(self, expr: sp.Rational) -> str:
+            return self._print_Float(sp.Float(expr, 30))
 
-    def _print_Pow(self, expr: sp.Pow, rational: bool = False) -> str:
-        base, exp = expr.base, expr.exp
-        b = self.parenthesize(base, precedence(expr), strict=False)
-        if exp.is_Integer:
-            k = int(exp)
-            if k == 0:
-                return "1.0"
-            product = b if abs(k) == 1 else "(" + "*".join([b] * abs(k)) + ")"
-            return product if k > 0 else f"(1.0/{product})"
-        if exp == sp.S.Half:
-            return f"{self._module_format('numpy.sqrt')}({self._print(base)})"
-        if exp == -sp.S.Half:
-            return f"(1.0/{self._module_format('numpy.sqrt')}({self._print(base)}))"
-        return f"{self._module_format('numpy.power')}({self._print(base)}, {self._print(sp.Float(exp, 30))})"
+        def _print_Integer(self, expr: sp.Integer) -> str:
+            return str(int(expr)) if expr >= 0 else f"({int(expr)})"
+
+        def _print_Pow(self, expr: sp.Pow, rational: bool = False) -> str:
+            base, exp = expr.base, expr.exp
+            b = self.parenthesize(base, precedence(expr), strict=False)
+            if exp.is_Integer:
+                k = int(exp)
+                if k == 0:
+                    return "1.0"
+                product = b if abs(k) == 1 else "(" + "*".join([b] * abs(k)) + ")"
+                return product if k > 0 else f"(1.0/{product})"
+            if exp == sp.S.Half:
+                return f"{self._module_format('numpy.sqrt')}({self._print(base)})"
+            if exp == -sp.S.Half:
+                return f"(1.0/{self._module_format('numpy.sqrt')}({self._print(base)}))"
+            return f"{self._module_format('numpy.power')}({self._print(base)}, {self._print(sp.Float(exp, 30))})"
+
+    return _KernelPrinter
 
 
 # numpy functions with a ``math`` counterpart, and where to compare them: (counterpart, low, high).
@@ -279,9 +292,28 @@ class Source:
     """
 
     def __init__(self) -> None:
-        self.printer = _KernelPrinter()
+        self.names: set[str] = set()
+        """The numpy functions the source calls (fully qualified, ``"numpy.arctanh"``)."""
         self.lines: list[str] = []
         self._forced = _forced_choice
+        self._printer: Any = None
+
+    @classmethod
+    def from_text(cls, lines: list[str], names: set[str]) -> Source:
+        """A source of generated ``lines`` that call the numpy functions ``names`` (text generated before,
+        e.g. cached by :mod:`etc_gym.plants.snapshot`); the choice of each function is made now, as
+        for a new source."""
+        src = cls()
+        src.lines = list(lines)
+        src.names = set(names)
+        return src
+
+    @property
+    def printer(self) -> Any:
+        """The sympy printer that writes expressions as source (made on first use: it imports sympy)."""
+        if self._printer is None:
+            self._printer = _printer_class()(self.names)
+        return self._printer
 
     @property
     def forced_choice(self) -> str | dict[str, str] | None:
@@ -292,7 +324,7 @@ class Source:
     @property
     def function_choice(self) -> dict[str, str]:
         """``"libm"`` or ``"numpy"`` for every numpy function the source calls (``sqrt`` aside)."""
-        return {fqn: _choice_for(fqn, self._forced) for fqn in sorted(self.printer.names - {"numpy.sqrt"})}
+        return {fqn: _choice_for(fqn, self._forced) for fqn in sorted(self.names - {"numpy.sqrt"})}
 
     def function_object(self, fqn: str, scalar: bool) -> Any:
         """What the printed name of ``fqn`` stands for in this source's float or array form."""
@@ -317,7 +349,7 @@ class Source:
 
     def numpy_on_floats(self) -> bool:
         """Whether the float form calls numpy functions (which warn, not raise, on bad values)."""
-        return any(getattr(self.function_object(fqn, True), "numpy", False) for fqn in self.printer.names)
+        return any(getattr(self.function_object(fqn, True), "numpy", False) for fqn in self.names)
 
     def raw(self, text: str) -> None:
         self.lines.extend(text.splitlines())
@@ -326,7 +358,7 @@ class Source:
     def compile(self, scalar: bool, namespace: dict[str, Any] | None = None) -> dict[str, Any]:
         """Execute the source with array (``scalar=False``) or float semantics; the function table."""
         ns: dict[str, Any] = dict(namespace or {})
-        for fqn in self.printer.names | {"numpy.sqrt"}:
+        for fqn in self.names | {"numpy.sqrt"}:
             ns["_" + fqn.replace(".", "_")] = self.function_object(fqn, scalar)
         ns["_const"] = _const_scalar if scalar else _const_array
         exec(compile("\n".join(self.lines), f"<etc_gym kernels {'float' if scalar else 'array'}>", "exec"), ns)

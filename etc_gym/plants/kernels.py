@@ -14,6 +14,11 @@ if TYPE_CHECKING:
 __all__ = ["PlantKernels"]
 
 
+def _manifold_name(order: int | None) -> str:
+    """The generated manifold function of ``order`` (None: the exact manifold)."""
+    return "_manifold_exact" if order is None else f"_manifold_{order}"
+
+
 class PlantKernels:
     """The generated component-wise functions of one plant (used by the simulator and the core).
 
@@ -35,9 +40,8 @@ class PlantKernels:
     * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
     """
 
-    def __init__(self, plant: Plant) -> None:
+    def __init__(self, plant: Plant, source: Source | None = None) -> None:
         self.plant = plant
-        spec, analysis = plant.spec, plant.analysis
         n, m, k = plant.n, plant.m, plant.k
         self._x = [f"x{i}" for i in range(n)]
         self._z = [f"z{i}" for i in range(n)]
@@ -45,8 +49,37 @@ class PlantKernels:
         self._y = [f"y{i}" for i in range(k)]
         self._v = [f"v{i}" for i in range(n - k)]
         self._w = [f"w{i}" for i in range(n - k)]
+        self._manifold_names: dict[Any, str] = {}
+        if source is None:
+            self._src = Source()
+            self._generate()
+        else:  # generated before (a snapshot of the plant: etc_gym.plants.snapshot)
+            self._src = source
+            default = plant._resolve_order("default")
+            self._manifold_names[default] = _manifold_name(default)
+        self._compile()
+        self.vector_field = self._kernel("_f", n)
+        self.control = self._kernel("_control", m)
+        self.to_yv = self._kernel("_to_yv", n)
+        self.from_yv = self._kernel("_from_yv", n)
+        self.to_yw = self._kernel("_to_yw", n)
+        self.lyapunov = self._kernel("_lyapunov", 1)
+        self.inside = self._kernel("_inside", 1)
+        self.substep = self._kernel("_substep", n + 2)
+        self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
+        self.rk4 = self._kernel("_rk4", n)
+        self.closed_loop_rk4 = self._kernel("_closed_loop_rk4", n)
+        self.lyapunov_now_and_held = self._kernel("_lyapunov_now_and_held", 2)
+        self.lyapunov_updated = self._kernel("_lyapunov_updated", 1)
+        self.diagnostics = self._kernel("_diagnostics", 5)
+        self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
+
+    def _generate(self) -> None:
+        """The source of every kernel, from the plant's equations and analysis (sympy work)."""
+        plant, src = self.plant, self._src
+        spec, analysis = plant.spec, plant.analysis
+        n, m, k = plant.n, plant.m, plant.k
         xs, zs, us, ys, vs, ws = self._x, self._z, self._u, self._y, self._v, self._w
-        src = Source()
         src.expression_function("_f", xs + us, list(spec.vector_field), [*spec.states, *spec.inputs])
         src.expression_function("_control", xs, list(spec.controller), list(spec.states))
         m_inv, m_mat = analysis.M_inv, analysis.M
@@ -60,8 +93,6 @@ class PlantKernels:
             + ", ".join(lincomb(m_mat[i], ys + vs) for i in range(n))
             + ",)"
         )
-        self._src = src
-        self._manifold_names: dict[Any, str] = {}
         default = plant._resolve_order("default")
         self._manifold_function(default)
         h_default = self._manifold_names[default]
@@ -177,22 +208,6 @@ class PlantKernels:
             + f"    return (V, {norm_source(es)}, {norm_source([f'd{j}' for j in range(n - k)])}, nw + {power_source('ny', p1)},"
             " _numpy_sqrt(ny*ny + nw*nw))"
         )
-        self._compile()
-        self.vector_field = self._kernel("_f", n)
-        self.control = self._kernel("_control", m)
-        self.to_yv = self._kernel("_to_yv", n)
-        self.from_yv = self._kernel("_from_yv", n)
-        self.to_yw = self._kernel("_to_yw", n)
-        self.lyapunov = self._kernel("_lyapunov", 1)
-        self.inside = self._kernel("_inside", 1)
-        self.substep = self._kernel("_substep", n + 2)
-        self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
-        self.rk4 = self._kernel("_rk4", n)
-        self.closed_loop_rk4 = self._kernel("_closed_loop_rk4", n)
-        self.lyapunov_now_and_held = self._kernel("_lyapunov_now_and_held", 2)
-        self.lyapunov_updated = self._kernel("_lyapunov_updated", 1)
-        self.diagnostics = self._kernel("_diagnostics", 5)
-        self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
 
     def _compile(self) -> None:
         self._array_ns = self._src.compile(scalar=False)
@@ -217,9 +232,9 @@ class PlantKernels:
     def _manifold_function(self, order: int | None) -> None:
         if order in self._manifold_names:
             return
-        name = "_manifold_exact" if order is None else f"_manifold_{order}"
+        name = _manifold_name(order)
         plant = self.plant
-        if order is not None and order > plant.analysis.series.order:
+        if order is not None and order > plant.analysis.series_data.order:
             expr = analyze(plant.spec, int(order)).manifold(order)
         else:
             expr = plant.analysis.manifold(order)

@@ -11,17 +11,22 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sympy as sp
 
+from etc_gym._lazy import lazy_module
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
-from etc_gym.plants.codegen import forced_function_choice
+from etc_gym.plants.codegen import Source, forced_function_choice
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
+
+if TYPE_CHECKING:
+    import sympy as sp
+else:
+    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["Plant", "MAX_MANIFOLD_ORDER"]
 
@@ -53,16 +58,37 @@ class Plant:
         if not isinstance(task, TaskDefaults):
             raise TypeError(f"task must be a TaskDefaults, got {type(task).__name__}")
         task.check_against(spec)
+        order = spec.manifold_order if manifold_order is None else int(manifold_order)
+        self._assemble(spec, task, manifold_order, analyze(spec, order))
+
+    @classmethod
+    def assembled(
+        cls, spec: PlantSpec, task: TaskDefaults, analysis: PlantAnalysis, source: Source, state_labels: tuple[str, ...]
+    ) -> Plant:
+        """The plant of ``spec`` at its default manifold order from its parts, made before and checked by the
+        caller (:mod:`etc_gym.plants.snapshot`): the analysis and the kernels' generated source; no symbolic work."""
+        plant = object.__new__(cls)
+        plant._assemble(spec, task, None, analysis, source, state_labels)
+        return plant
+
+    def _assemble(
+        self,
+        spec: PlantSpec,
+        task: TaskDefaults,
+        manifold_order: int | None,
+        analysis: PlantAnalysis,
+        source: Source | None = None,
+        state_labels: tuple[str, ...] | None = None,
+    ) -> None:
         self.spec = spec
         self.task = task
         self._manifold_order_arg = manifold_order
         self.manifold_order = spec.manifold_order if manifold_order is None else int(manifold_order)
-        self.analysis: PlantAnalysis = analyze(spec, self.manifold_order)
-        self.n = len(spec.states)
-        self.m = len(spec.inputs)
+        self.analysis: PlantAnalysis = analysis
+        self.n, self.m = analysis.B.shape
         self.k = self.analysis.k
         self.name = spec.name
-        self.state_labels = spec.state_labels or tuple(str(s) for s in spec.states)
+        self.state_labels = state_labels or spec.state_labels or tuple(str(s) for s in spec.states)
         self.domain_low = np.array(spec.domain_low, dtype=float)
         self.domain_high = np.array(spec.domain_high, dtype=float)
         if spec.observation_bound is None:
@@ -73,7 +99,7 @@ class Plant:
             raise PlantError("observation_bound must be finite and contain the domain box")
         self.observation_bound = bound
         self._p_sqrt = np.linalg.cholesky(self.analysis.P).T  # P = R^T R, sqrt(w'Pw) = |R w|
-        self.kernels = PlantKernels(self)
+        self.kernels = PlantKernels(self, source)
         """Generated component-wise functions (:class:`PlantKernels`) behind every method below."""
 
     def with_manifold_order(self, manifold_order: int | None) -> Plant:
@@ -128,8 +154,8 @@ class Plant:
 
     def _resolve_order(self, order: int | None | str) -> int | None:
         if order == "default":
-            order = None if self.analysis.exact_manifold is not None else self.manifold_order
-        if order is None and self.analysis.exact_manifold is None:
+            order = None if self.analysis.has_exact_manifold else self.manifold_order
+        if order is None and not self.analysis.has_exact_manifold:
             order = self.manifold_order
         if order is not None and (isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1):
             raise ValueError(f"manifold order must be None, 'default' or a positive integer, got {order!r}")
@@ -264,6 +290,9 @@ class Plant:
         forced = self.kernels.forced_choice
         if forced is not None:  # built under a forced function choice: the copy is too
             return (_built_under, (forced, self.spec, self.task, self._manifold_order_arg))
+        builtin = self.__dict__.get("_builtin")
+        if builtin is not None:  # a built-in plant of the registry: by name (its snapshot on the other side)
+            return (_builtin_plant, (builtin,))
         return (Plant, (self.spec, self.task, self._manifold_order_arg))
 
     def __copy__(self) -> Plant:
@@ -282,6 +311,13 @@ def _built_under(
     """Unpickle a plant built under :func:`~etc_gym.plants.codegen.forced_function_choice`."""
     with forced_function_choice(choice):
         return Plant(spec, task, manifold_order)
+
+
+def _builtin_plant(name: str) -> Plant:
+    """Unpickle a built-in plant of the registry."""
+    from etc_gym.plants.registry import get_plant
+
+    return get_plant(name)
 
 
 def _integrating(nominal: Plant, spec: PlantSpec) -> Plant:

@@ -1,16 +1,32 @@
-"""The result of the paper's analysis of one plant, as plain numbers and sympy polynomials."""
+"""The result of the paper's analysis of one plant, as plain numbers and sympy polynomials.
+
+The numbers and the series' coefficients are plain data; the sympy forms (the symbols ``y``, ``v``,
+the series as sympy matrices, the exact manifold) are built from them on first use, so an analysis
+read from the cache costs no symbolic work until a symbolic attribute is read.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy as sp
 
-from etc_gym.plants.spec import PlantSpec
+from etc_gym._lazy import lazy_module
+from etc_gym.plants.spec import PlantSpec, center_symbols, stable_symbols
 from etc_gym.theory.bounds import sigma_bound_sigma_sf, sigma_bound_trig_4_simple
-from etc_gym.theory.center_manifold import CenterManifoldSeries, coefficient_to_sympy, to_coefficient
+from etc_gym.theory.center_manifold import (
+    CenterManifoldSeries,
+    PolynomialSeries,
+    coefficient_to_sympy,
+    to_coefficient,
+)
+
+if TYPE_CHECKING:
+    import sympy as sp
+else:
+    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["PlantAnalysis"]
 
@@ -34,6 +50,10 @@ class PlantAnalysis:
     :param reduced_exponent: ``p``: the lowest degree ``>= 2`` of the reduced dynamics.
     :param reduced_leading: for ``k = 1`` the ``c`` of the leading term ``c y^p``; for ``k > 1``
         the leading coefficient (lexicographic order) of each component of the degree-``p`` part.
+    :param series_data: the center-manifold series as coefficient dictionaries (what
+        :attr:`series` shows as sympy matrices).
+    :param zero_tolerance: coefficients of the reduced dynamics at most this large count as zero.
+    :param has_exact_manifold: the spec gives the exact manifold (:attr:`exact_manifold`).
     """
 
     spec_name: str
@@ -56,15 +76,37 @@ class PlantAnalysis:
     K1: np.ndarray
     Q: np.ndarray
     P: np.ndarray
-    y_symbols: tuple[sp.Symbol, ...]
-    v_symbols: tuple[sp.Symbol, ...]
-    series: CenterManifoldSeries
-    exact_manifold: sp.Matrix | None
     reduced_exponent: int
     reduced_leading: np.ndarray
     is_polynomial: bool
     taylor_degree: int | None
     spec: PlantSpec = field(repr=False)
+    series_data: PolynomialSeries = field(repr=False)
+    zero_tolerance: float = 0.0
+    has_exact_manifold: bool = False
+
+    @cached_property
+    def y_symbols(self) -> tuple[sp.Symbol, ...]:
+        """The center coordinates ``y`` as sympy symbols."""
+        return center_symbols(self.k)
+
+    @cached_property
+    def v_symbols(self) -> tuple[sp.Symbol, ...]:
+        """The stable coordinates ``v`` as sympy symbols."""
+        return stable_symbols(self.A.shape[0] - self.k)
+
+    @cached_property
+    def series(self) -> CenterManifoldSeries:
+        """The center-manifold series and the reduced dynamics as sympy matrices in :attr:`y_symbols`."""
+        return self.series_data.to_sympy(self.y_symbols, self.zero_tolerance)
+
+    @cached_property
+    def exact_manifold(self) -> sp.Matrix | None:
+        """The spec's exact manifold ``h(y)`` as an ``(n - k, 1)`` matrix (checked against eq.
+        ``partial`` when the analysis was computed), or None."""
+        if not self.has_exact_manifold:
+            return None
+        return sp.Matrix(self.spec.exact_manifold(self.y_symbols)).reshape(self.A.shape[0] - self.k, 1)
 
     @property
     def B2K1(self) -> np.ndarray:

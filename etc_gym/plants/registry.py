@@ -7,34 +7,53 @@ plant field), through :func:`get_plant` or :func:`resolve_plant`.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
+from typing import NamedTuple
 
+from etc_gym.plants.analysis import quiet_expansion
 from etc_gym.plants.example1 import example1_spec, example1_task
 from etc_gym.plants.example2 import example2_spec, example2_task
 from etc_gym.plants.mip import mip_spec, mip_task
 from etc_gym.plants.numeric import Plant
-from etc_gym.plants.spec import PlantError, PlantSpec
+from etc_gym.plants.snapshot import builtin_plant
+from etc_gym.plants.spec import NonPolynomialWarning, PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["PlantRegistry", "REGISTRY", "BUILTIN_PLANTS", "get_plant", "resolve_plant"]
+__all__ = ["PlantRegistry", "REGISTRY", "BUILTIN_PLANTS", "BuiltinPlant", "get_plant", "resolve_plant"]
 
-PlantFactory = Callable[[], tuple[PlantSpec, TaskDefaults]]
 
-BUILTIN_PLANTS: dict[str, PlantFactory] = {
-    "example1": lambda: (example1_spec(), example1_task()),
-    "example2": lambda: (example2_spec(), example2_task()),
-    "mip": lambda: (mip_spec(), mip_task()),
+class BuiltinPlant(NamedTuple):
+    """How a built-in plant is made: its model (sympy work) and its task defaults (plain numbers).
+
+    Calling it gives both, ``(spec, task)``.
+    """
+
+    spec: Callable[[], PlantSpec]
+    task: Callable[[], TaskDefaults]
+
+    def __call__(self) -> tuple[PlantSpec, TaskDefaults]:
+        return self.spec(), self.task()
+
+
+BUILTIN_PLANTS: dict[str, BuiltinPlant] = {
+    "example1": BuiltinPlant(example1_spec, example1_task),
+    "example2": BuiltinPlant(example2_spec, example2_task),
+    "mip": BuiltinPlant(mip_spec, mip_task),
 }
-"""The paper's plants by name: a factory of each one's model and task defaults."""
+"""The paper's plants by name: each one's model and task defaults (:class:`BuiltinPlant`)."""
 
 
 class PlantRegistry:
     """Plant names -> plants.  Built-in plants are built on first use (sympy work), once.
 
-    :param builtins: name -> factory of ``(spec, task)`` for the built-in plants.
+    A built-in plant comes from its snapshot where one is cached (:mod:`etc_gym.plants.snapshot`:
+    no sympy), and its documented Taylor expansion (the MIP's) does not warn.
+
+    :param builtins: name -> how to make each built-in plant.
     """
 
-    def __init__(self, builtins: dict[str, PlantFactory]) -> None:
+    def __init__(self, builtins: dict[str, BuiltinPlant]) -> None:
         self._factories = dict(builtins)
         self._user: dict[str, Plant] = {}
         self._plants: dict[tuple[str, int | None], Plant] = {}
@@ -97,8 +116,13 @@ class PlantRegistry:
         elif name in self._factories:
             built = self._plants.get((name, None))
             if built is None:
-                spec, task = self._factories[name]()
-                built = self._plants[(name, None)] = Plant(spec, task)
+                parts = self._factories[name]
+                with warnings.catch_warnings():  # the built-in plants' expansions are documented
+                    warnings.filterwarnings("ignore", category=NonPolynomialWarning)
+                    built = builtin_plant(name, parts.spec, parts.task)
+                quiet_expansion(built.spec)  # other orders of its analysis do not warn either
+                built.__dict__["_builtin"] = name  # pickled by name (Plant.__reduce__)
+                self._plants[(name, None)] = built
             base = built
         else:
             raise ValueError(f"unknown plant {name!r}; known plants: {self.names()}")

@@ -45,9 +45,16 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy as sp
+
+from etc_gym._lazy import lazy_module
+
+if TYPE_CHECKING:
+    import sympy as sp
+else:
+    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = [
     "CenterManifoldSeries",
@@ -220,21 +227,24 @@ def coefficient_to_sympy(value: Coefficient) -> sp.Expr:
     return sp.Float(float(value))
 
 
-_NOT_SMOOTH = (
-    sp.Abs,
-    sp.sign,
-    sp.Heaviside,
-    sp.Piecewise,
-    sp.Min,
-    sp.Max,
-    sp.floor,
-    sp.ceiling,
-    sp.frac,
-    sp.re,
-    sp.im,
-    sp.arg,
-    sp.DiracDelta,
-)
+@lru_cache(maxsize=1)
+def _not_smooth() -> tuple[type, ...]:
+    """The sympy functions without a Taylor series (built on first use: sympy is imported lazily)."""
+    return (
+        sp.Abs,
+        sp.sign,
+        sp.Heaviside,
+        sp.Piecewise,
+        sp.Min,
+        sp.Max,
+        sp.floor,
+        sp.ceiling,
+        sp.frac,
+        sp.re,
+        sp.im,
+        sp.arg,
+        sp.DiracDelta,
+    )
 
 
 @lru_cache(maxsize=4096)
@@ -323,7 +333,7 @@ class _TaylorEvaluator:
                 coefficients = _power_coefficients(c, exponent, count)
                 return ring.compose_series(coefficients, p)
             return self(sp.exp(exponent * sp.log(base)))
-        if isinstance(expr, _NOT_SMOOTH):
+        if isinstance(expr, _not_smooth()):
             raise NotAnalyticError(
                 f"{expr} is not smooth at the origin ({type(expr).__name__}): the center-manifold "
                 "series needs a vector field with a Taylor expansion at the origin"
