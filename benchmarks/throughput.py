@@ -3,13 +3,13 @@
 Prints, in one run on the same machine:
 
 * single-env steps per second for every plant (``gymnasium.make``, random actions) beside
-  ``gymnasium.make("CartPole-v1")``, with the targets of issue 14 (Example 1 >= 0.33x, MIP >= 0.25x,
-  goal 0.5x);
+  ``gymnasium.make("CartPole-v1")``, with the targets Example 1 >= 0.33x, MIP >= 0.25x (goal 0.5x);
 * batched env-steps per second of :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv` at
   N = 1024 and 8192 (``--sizes``) beside Gymnasium's ``CartPoleVectorEnv`` at the same N (targets:
-  Example 1 at N = 1024 >= 0.75x, goal 1x; MIP >= 0.4x), with the optional JIT
-  (``ETC_GYM_JIT=1``, numba) where it is installed, on one thread and (``jit x2``,
-  ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one thread, as CartPole runs;
+  Example 1 at N = 1024 >= 0.75x, goal 1x; MIP >= 0.4x), on the numpy step (``ETC_GYM_JIT=0``,
+  the default before the JIT was) and, where numba is installed, on the JIT (the default) on one
+  thread and (``jit x2``, ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one
+  thread, as CartPole runs;
 * the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
   and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
   one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x),
@@ -23,7 +23,8 @@ Prints, in one run on the same machine:
 Every figure is measured in alternating rounds (ours, the reference, ours, ...) and the best round
 is reported, so that load from other processes (which only ever slows a round down) hits both
 sides alike; the ratios are the figures to compare.  ``python benchmarks/throughput.py`` (about
-2.5 minutes on an idle 2-core machine; ``--quick``: about 1.5 minutes).
+2.5 minutes on an idle 2-core machine; ``--quick``: about 1.5 minutes).  Start-up costs (import,
+``--help``, the first step cold and warm): ``benchmarks/startup.py``.
 """
 
 from __future__ import annotations
@@ -92,13 +93,17 @@ def _jit(on: bool, threads: int = 1):
 
 
 def _jit_variants() -> list[tuple[str, bool, int]]:
-    """The batched step's paths measured here: numpy, and the JIT on one thread and on two."""
+    """The batched step's paths measured here: numpy, and the JIT (the default) on one thread and on two."""
     if not HAS_JIT:
         return [("numpy", False, 1)]
     import numba
 
     two = [("jit x2", True, 2)] if numba.config.NUMBA_NUM_THREADS >= 2 else []
     return [("numpy", False, 1), ("jit", True, 1), *two]
+
+
+DEFAULT_PATH = "jit" if HAS_JIT else "numpy"
+"""The path an environment runs unless ``ETC_GYM_JIT`` says otherwise."""
 
 
 class RandomPolicy:
@@ -209,7 +214,7 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
     print("\n== Batched environments, env-steps/s (NEXT_STEP autoreset, random actions) ==")
     variants = _jit_variants()
     if not HAS_JIT:
-        print("(the optional JIT is not available here: numba not installed or this version has none)")
+        print("(the JIT is not available here: numba is not installed; the numpy step is the default)")
     print(
         f"{'plant':<10}{'path':<8}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}"
         f"{'ns/env-step':>13}{'ratio':>8}"
@@ -232,8 +237,9 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
                 )
                 if n_envs == 1024 and plant in ("example1", "mip") and threads == 1:
                     target, goal = (0.75, 1.0) if plant == "example1" else (0.4, None)
+                    which = f"{path}, the default" if path == DEFAULT_PATH else path
                     verdicts.append(
-                        f"target: {plant} at N=1024 ({path}) vs CartPoleVectorEnv: {_verdict(rate / ref, target, goal)}"
+                        f"target: {plant} at N=1024 ({which}) vs CartPoleVectorEnv: {_verdict(rate / ref, target, goal)}"
                     )
     for line in verdicts:
         print(line)
@@ -279,7 +285,7 @@ def _configuration_runner(plant: str, kind: str, kwargs: dict, shield: str | Non
     """A fresh runner of one configuration (it counts env-steps; the figures count batch steps)."""
     if kind == "single":
         return single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
-    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built
+    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built (numpy otherwise)
         env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
         return vector_runner(env, n_envs, plant if shield else None)
 
@@ -302,7 +308,7 @@ def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
     print(f"{'plant':<10}{'env':<14}{'configuration':<20}{'us/step':>11}{'x plain':>9}  shield: holding breaks V at")
     configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
     configurations.append(("noisy", {"scenario": "noisy"}, None))
-    kinds = ["single", f"N={n_envs}"] + ([f"N={n_envs} jit"] if HAS_JIT else [])
+    kinds = ["single", f"N={n_envs}"] + ([f"N={n_envs} jit"] if HAS_JIT else [])  # N=...: the numpy step
     worst: dict[str, float] = {}
     for plant in plants:
         for kind in kinds:
@@ -376,10 +382,12 @@ def bench_profile(seconds: float) -> None:
     print("\n== Profile: where the time goes (cProfile; the profiler itself adds a cost per Python call) ==")
     _profile("single env, Example 1 (gymnasium.make)", single_env_runner(PLANT_IDS["example1"]), 20000, 14)
     _profile("single env, MIP (gymnasium.make)", single_env_runner(PLANT_IDS["mip"]), 10000, 14)
-    _profile(
-        "batched, Example 1, N = 1024", vector_runner(EventTriggeredVectorEnv("example1", num_envs=1024), 1024), 300, 14
-    )
-    _profile("batched, MIP, N = 1024", vector_runner(EventTriggeredVectorEnv("mip", num_envs=1024), 1024), 100, 14)
+    for path, on, _ in _jit_variants()[:2]:  # numpy, and the JIT (the default) where numba is installed
+        with _jit(on):
+            example1 = vector_runner(EventTriggeredVectorEnv("example1", num_envs=1024), 1024)
+            mip = vector_runner(EventTriggeredVectorEnv("mip", num_envs=1024), 1024)
+        _profile(f"batched, Example 1, N = 1024, {path}", example1, 300, 14)
+        _profile(f"batched, MIP, N = 1024, {path}", mip, 100, 14)
 
 
 def bench_ppo(total_steps: int, n_envs: int, rounds: int) -> None:

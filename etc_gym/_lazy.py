@@ -1,8 +1,9 @@
-"""Modules imported on first use: ``sp = lazy_module("sympy")`` costs nothing until ``sp.Symbol``.
+"""Modules imported on first use: ``from etc_gym._lazy import sympy as sp`` costs nothing until ``sp.Symbol``.
 
-etc-gym's modules that do symbolic work (sympy) or analysis (scipy) import those libraries through
-:func:`lazy_module`, so that ``import etc_gym`` and making an environment whose plant analysis is
-cached import neither (``tests/test_startup.py``).  Nothing is put in :data:`sys.modules` until
+etc-gym's modules that do symbolic work (sympy) or linear algebra (``scipy.linalg``) import those
+libraries from here (:data:`sympy`, :data:`scipy_linalg`, made by :func:`lazy_module`), so that
+``import etc_gym`` and making an environment whose plant analysis is cached import neither
+(``tests/test_startup.py``).  Nothing is put in :data:`sys.modules` until
 the first attribute is read; then the real module is imported as usual and every later read goes
 to it.  A bottom-layer utility: it imports nothing of etc-gym.
 """
@@ -12,9 +13,9 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["lazy_module", "lazy_exports"]
+__all__ = ["lazy_module", "lazy_exports", "sympy", "scipy_linalg"]
 
 
 class _LazyModule:
@@ -43,6 +44,16 @@ def lazy_module(name: str) -> Any:
     :param name: the module's absolute name (``"sympy"``, ``"scipy.linalg"``).
     """
     return _LazyModule(name)
+
+
+if TYPE_CHECKING:  # type checkers see the modules themselves
+    import sympy
+    from scipy import linalg as scipy_linalg
+else:
+    sympy = lazy_module("sympy")
+    """sympy, imported at the first symbolic operation."""
+    scipy_linalg = lazy_module("scipy.linalg")
+    """``scipy.linalg``, imported at the first solve."""
 
 
 def lazy_exports(

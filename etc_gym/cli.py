@@ -27,39 +27,35 @@ is only for files you trust: unpickling runs whatever code the file carries.  Ev
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from etc_gym import baselines
-from etc_gym.agents import (
-    LearnedTrigger,
-    ResumeError,
-    TriggerFileError,
-    convert_trigger,
-    hyperparams_for,
-    load_trigger,
-    train_trigger,
-)
-from etc_gym.agents.shielded import ShieldedTrigger, shielded
-from etc_gym.agents.training import comparison_initial_states
+from etc_gym._version import __version__
 from etc_gym.atomic import check_output_folder
-from etc_gym.evaluation import evaluate
-from etc_gym.experiments import reproduce, sweep
-from etc_gym.experiments.certified import analytic_frontier, certified_comparison
-from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
-from etc_gym.experiments.options import add_scenario_options
-from etc_gym.experiments.plots import plot_learning_curve, plot_pareto, plot_trajectories
 from etc_gym.locks import FolderLockedError
-from etc_gym.plants import Plant, get_plant
-from etc_gym.protocols import Trigger
+
+if TYPE_CHECKING:  # the commands import their libraries when they run: --help and --version answer at once
+    import numpy as np
+
+    from etc_gym.plants import Plant
+    from etc_gym.protocols import Trigger
 
 __all__ = ["main", "SUBCOMMANDS", "Args", "UsageError", "parse_train_args", "compare_and_report", "check_output_folder"]
 
 SUBCOMMANDS = ("train", "evaluate", "convert-trigger", "reproduce", "sweep")
+
+COMMAND_SUMMARIES = {
+    "train": "train a PPO trigger, then compare it with the analytic rules (the default command)",
+    "evaluate": "compare a saved trigger with the analytic rules and the certified triggers",
+    "convert-trigger": "rewrite an old-format or RL Zoo trigger (pickled, trusted) as a pickle-free file",
+    "reproduce": "the paper's experiments (its figures and numbers beside ours)",
+    "sweep": "grids of trials over plants, seeds, update costs and sigma (locally or on Ray)",
+}
+"""One line per command for ``etc-gym --help``."""
 
 ALLOW_PICKLE_HELP = (
     "also open files that hold pickled data (a plain SB3 .zip, an old-format trigger or checkpoint); "
@@ -110,6 +106,8 @@ class Args:
 
 def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     """The training options (``etc-gym train`` / ``python train.py``)."""
+    from etc_gym.experiments.options import add_scenario_options
+
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Train a PPO trigger, then compare it with the analytic rules.",
@@ -168,6 +166,12 @@ def compare_and_report(
     certified: bool = True,
 ) -> None:
     """Evaluate the trigger and every analytic rule on the test states; print and write the results."""
+    from etc_gym import baselines
+    from etc_gym.agents.training import comparison_initial_states
+    from etc_gym.evaluation import evaluate
+    from etc_gym.experiments.compare import PAPER_RULE, analytic_baselines, compare, pareto_series
+    from etc_gym.experiments.plots import plot_pareto, plot_trajectories
+
     states = comparison_initial_states(plant, n_test_states)
     # Time-triggered control at the learned trigger's average rate needs that rate first.
     learned = evaluate(trigger, states, plant=plant, reference=False, record_trajectory=True)
@@ -206,6 +210,10 @@ def compare_and_report(
 def certified_report(trigger: Trigger, plant: Plant, out_dir: Path, states: np.ndarray, progress: bool) -> None:
     """The certified comparison (rho = 0): the learned trigger bare and behind the shield, beside the
     analytic certified frontier; printed, written as JSON and drawn (updates against D)."""
+    from etc_gym.agents import LearnedTrigger
+    from etc_gym.agents.shielded import ShieldedTrigger, shielded
+    from etc_gym.experiments.certified import analytic_frontier, certified_comparison
+
     learned = trigger.trigger if isinstance(trigger, ShieldedTrigger) else trigger  # the network's own decisions
     triggers: dict[str, Trigger] = {"ppo (no shield)": learned}
     if isinstance(learned, LearnedTrigger):
@@ -222,6 +230,10 @@ def certified_report(trigger: Trigger, plant: Plant, out_dir: Path, states: np.n
 def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     """``etc-gym train``: train, then compare with the analytic rules."""
     args = parse_train_args(argv, prog)
+    from etc_gym.agents import hyperparams_for, train_trigger
+    from etc_gym.experiments.plots import plot_learning_curve
+    from etc_gym.plants import get_plant
+
     plant = get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
     out_dir = run_folder(args)
     check_output_folder(out_dir)
@@ -276,6 +288,9 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument("--allow-pickle", action="store_true", help=ALLOW_PICKLE_HELP)
     args = parser.parse_args(argv)
+    from etc_gym.agents import hyperparams_for, load_trigger
+    from etc_gym.plants import get_plant
+
     plant = None if args.plant is None else get_plant(args.plant)
     model = Path(args.model)
     if model.is_dir():
@@ -308,6 +323,9 @@ def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
     )
     parser.add_argument("--force", action="store_true", help="replace NEW if it exists")
     args = parser.parse_args(argv)
+    from etc_gym.agents import convert_trigger
+    from etc_gym.plants import get_plant
+
     old, new = Path(args.old), Path(args.new)
     if not old.is_file():
         raise UsageError(f"no such file: {old}" if not old.exists() else f"{old} is not a file")
@@ -325,26 +343,59 @@ def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
     return 0
 
 
+def _run_reproduce(argv: list[str], prog: str) -> int:
+    from etc_gym.experiments import reproduce
+
+    return reproduce.main(argv, prog=prog)
+
+
+def _run_sweep(argv: list[str], prog: str) -> int:
+    from etc_gym.experiments import sweep
+
+    return sweep.main(argv, prog=prog)
+
+
+def print_help(prog: str = "etc-gym") -> None:
+    """``etc-gym --help``: every command, one line each."""
+    width = max(map(len, SUBCOMMANDS))
+    print(
+        f"usage: {prog} [COMMAND] [options]   ({prog} [options] = {prog} train [options])\n\n"
+        f"etc-gym {__version__}: event-triggered control with learned and analytic triggers.\n\ncommands:\n"
+        + "".join(f"  {name:<{width}}  {COMMAND_SUMMARIES[name]}\n" for name in SUBCOMMANDS)
+        + f"\nEach command has --help ({prog} train --help, ...).\n\noptions:\n"
+        "  -h, --help  show this help and exit\n"
+        "  --version   show etc-gym's version and exit\n\n"
+        "PyTorch runs on one thread (OMP_NUM_THREADS=1) unless OMP_NUM_THREADS is set."
+    )
+
+
 def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
     """Run one command (``train`` when the first argument is no command); returns the exit code.
 
-    User errors (a bad plant, a missing or incompatible model file, a bad option, ...) print
-    ``error: ...`` and return 2; ``--help`` returns 0; Ctrl-C returns 130.
+    ``--help`` lists the commands, ``--version`` prints the version (neither imports PyTorch).
+    Commands run PyTorch on one thread unless ``OMP_NUM_THREADS`` is set.  User errors (a bad
+    plant, a missing or incompatible model file, a bad option, ...) print ``error: ...`` and
+    return 2; ``--help`` returns 0; Ctrl-C returns 130.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["-h"], ["--help"]):
+        print_help(prog)
+        return 0
+    if argv[:1] == ["--version"]:
+        print(f"etc-gym {__version__}")
+        return 0
+    _one_torch_thread()
     command = argv.pop(0) if argv and argv[0] in SUBCOMMANDS else "train"
     commands = {
         "train": train_main,
         "evaluate": evaluate_main,
         "convert-trigger": convert_main,
-        "reproduce": reproduce.main,
-        "sweep": sweep.main,
+        "reproduce": _run_reproduce,
+        "sweep": _run_sweep,
     }
     try:
         return int(commands[command](argv, prog=f"{prog} {command}") or 0)
-    except (
-        TriggerFileError,
-        ResumeError,
+    except (  # trigger-file and resume errors are ValueErrors too
         FolderLockedError,
         ValueError,
         FileNotFoundError,
@@ -360,3 +411,13 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _one_torch_thread() -> None:
+    """One PyTorch thread for etc-gym's commands, unless ``OMP_NUM_THREADS`` says otherwise: on a
+    small machine more threads only contend with the environments (and with other processes)."""
+    if "OMP_NUM_THREADS" in os.environ:
+        return
+    os.environ["OMP_NUM_THREADS"] = "1"  # read by torch when it is imported (and by its workers)
+    if "torch" in sys.modules:  # already imported (e.g. by the caller): set it directly
+        sys.modules["torch"].set_num_threads(1)

@@ -172,12 +172,33 @@ def test_observation_decodes_to_state_and_error():
 # bad input
 
 
-@pytest.mark.parametrize("action", [2, -1, 0.5, "1", None, np.array([0, 1]), True])
+@pytest.mark.parametrize("action", [2, -1, 0.5, "1", None, np.array([0, 1]), np.int64(3)])
 def test_bad_action_is_rejected(action):
     env = EventTriggeredEnv(plant="example1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="0 \\(hold"):
         env.step(action)
+
+
+@pytest.mark.parametrize(("flag", "as_int"), [(True, 1), (False, 0), (np.True_, 1), (np.False_, 0)])
+def test_boolean_actions_are_1_and_0_as_for_gymnasiums_discrete(flag, as_int):
+    """``Discrete(2).contains(True)`` is True: the single and the vector env take booleans as 1 and 0."""
+    import gymnasium as gym
+
+    from etc_gym.envs import EventTriggeredVectorEnv
+
+    assert gym.spaces.Discrete(2).contains(flag) or np.ndim(flag) == 0
+    by_flag, by_int = EventTriggeredEnv(plant="example1"), EventTriggeredEnv(plant="example1")
+    by_flag.reset(seed=0)
+    by_int.reset(seed=0)
+    for _ in range(3):
+        got, want = by_flag.step(flag), by_int.step(as_int)
+        assert got[0].tobytes() == want[0].tobytes() and got[4]["updated"] is want[4]["updated"] is bool(as_int)
+    flags, ints = EventTriggeredVectorEnv("example1", num_envs=3), EventTriggeredVectorEnv("example1", num_envs=3)
+    flags.reset(seed=1)
+    ints.reset(seed=1)
+    got = flags.step(np.array([flag, not flag, flag], dtype=bool))[0]
+    assert got.tobytes() == ints.step(np.array([as_int, 1 - as_int, as_int]))[0].tobytes()
 
 
 @pytest.mark.parametrize(

@@ -76,7 +76,10 @@ def test_train_py_runs_from_the_checkout(tmp_path):
     """``python train.py`` is a thin script over the same main: its help, and its exit code on a user error."""
     proc = run_train_script("--help", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "usage: train.py" in proc.stdout and "--plant" in proc.stdout and "--resume" in proc.stdout
+    assert "usage: train.py" in proc.stdout and "convert-trigger" in proc.stdout  # the commands
+    proc = run_train_script("train", "--help", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "usage: train.py train" in proc.stdout and "--plant" in proc.stdout and "--resume" in proc.stdout
     proc = run_train_script("--plant", "pendulum", cwd=tmp_path)
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert "error: " in proc.stderr and "unknown plant 'pendulum'" in proc.stderr

@@ -71,7 +71,7 @@ def test_commands_name_the_shipped_file():
 
 
 @pytest.mark.slow
-def test_tiny_rl_zoo_train_run(tmp_path):
+def test_tiny_rl_zoo_train_run(tmp_path, monkeypatch):
     # find_spec, not importorskip: importing rl_zoo3 patches gymnasium's TimeLimit in this
     # process (its gym_patches add "TimeLimit.truncated" to infos), which changes other tests
     if importlib.util.find_spec("rl_zoo3") is None:
@@ -84,15 +84,17 @@ def test_tiny_rl_zoo_train_run(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "Episode length: 8334.00" in out.stdout  # evaluated at the paper's 3 ms / 25 s
     assert list((tmp_path / "logs").rglob("etc_gym-CenterManifoldExample1-Train-v0.zip"))
-    # The zoo's files are pickles: convert them once (trusted: we just trained them), then evaluate
-    # the policy with etc-gym at the paper's settings without any pickle opt-in.
-    (best,) = (tmp_path / "logs").rglob("best_model.zip")
-    (stats,) = (tmp_path / "logs").rglob("vecnormalize.pkl")
-    converted = tmp_path / "zoo_trigger.zip"
-    assert (
-        main(["convert-trigger", str(best), str(converted), "--plant", "example1", "--vecnormalize", str(stats)]) == 0
-    )
-    trigger = load_trigger(converted)
+    # The zoo's files are pickles: convert them once (trusted: we just trained them), with the
+    # printed command, which names the files every run writes (not best_model.zip: a run shorter
+    # than its evaluation period has none), then evaluate the policy with etc-gym at the paper's
+    # settings without any pickle opt-in.
+    for best in (tmp_path / "logs").rglob("best_model.zip"):
+        best.unlink()
+    convert = shlex.split(zoo_commands("example1")["convert"])
+    assert convert[0] == "etc-gym" and convert[3] == "zoo_trigger_example1.zip"
+    monkeypatch.chdir(tmp_path)  # the commands' paths are relative to the folder the zoo ran in
+    assert main(convert[1:]) == 0
+    trigger = load_trigger(tmp_path / "zoo_trigger_example1.zip")
     assert trigger.obs_mean is not None and not np.allclose(trigger.obs_mean, 0.0)  # the zoo's statistics came along
     result = evaluate(trigger, "reference", config=EnvConfig(horizon=1.0))
     assert result.aggregate["updates_mean"] >= 1 and result.dt == get_plant("example1").task.dt == 0.003

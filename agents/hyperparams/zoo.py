@@ -146,9 +146,11 @@ def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None
             f"--algo ppo --env {env_id} -f logs/ -n 1000 --env-kwargs {evaluation}"
         ),
         # The zoo's model and statistics are pickles: convert them once (you trained them), then
-        # evaluate the trigger with etc-gym at the paper's settings beside the analytic rules.
+        # evaluate the trigger with etc-gym at the paper's settings beside the analytic rules.  The
+        # final model <run>.zip and its statistics are what every zoo run writes at its end
+        # (best_model.zip only exists after an evaluation, which a short run may not reach).
         "convert": (
-            f"etc-gym convert-trigger logs/ppo/{run}_1/best_model.zip zoo_trigger_{plant}.zip --plant {plant} "
+            f"etc-gym convert-trigger logs/ppo/{run}_1/{run}.zip zoo_trigger_{plant}.zip --plant {plant} "
             f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl"
         ),
         "evaluate": f"etc-gym evaluate --model zoo_trigger_{plant}.zip",

@@ -287,7 +287,7 @@ def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
 
 
 def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
-    """Actions as an int array of shape ``(batch,)``, or a clear error.
+    """Actions as an int array of shape ``(batch,)``, or a clear error (booleans are 0 and 1).
 
     :raises ValueError: if an action is not 0 (hold) or 1 (update), or the shape is wrong.
     """
@@ -296,7 +296,7 @@ def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
         arr = arr.reshape(1)
     if arr.shape != (batch,):
         raise ValueError(f"expected {batch} action(s) of shape ({batch},), got shape {arr.shape}")
-    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+    if not (arr.dtype == bool or np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise ValueError(f"actions must be 0 (hold) or 1 (update), got {actions!r}")
     as_int = arr.astype(np.int64)
     if not np.all((as_int == 0) | (as_int == 1)) or not np.all(as_int == arr):

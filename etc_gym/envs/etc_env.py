@@ -36,7 +36,8 @@ class EventTriggeredEnv(gym.Env):
     ## Action Space
 
     ``Discrete(2)``: ``0`` holds the last control value, ``1`` recomputes it from the current
-    state ``x(t_k)`` and then holds the new value over ``[t_k, t_k + dt]``.  ``reset`` computes
+    state ``x(t_k)`` and then holds the new value over ``[t_k, t_k + dt]`` (``False`` and
+    ``True``, numpy's too, are 0 and 1, as ``Discrete(2).contains`` takes them).  ``reset`` computes
     the first control value from the initial state: ``t_0`` is always an event.
 
     ## Observation Space
@@ -207,10 +208,9 @@ class EventTriggeredEnv(gym.Env):
             # Gymnasium's classic envs warn and keep stepping; past the end the state may have
             # diverged (observations outside the space), so this env stops instead.
             raise RuntimeError(f"the episode has ended (step returned {self._ended}=True): call reset() before step()")
-        if not (type(action) is int and 0 <= action <= 1) and (
-            isinstance(action, (bool, np.bool_))
-            or not (self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1)))
-        ):
+        if not (type(action) is int and 0 <= action <= 1) and not (
+            self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
+        ):  # True and np.True_ are 1, as for Gymnasium's Discrete(2)
             raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
         obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
         if self._history is not None:

@@ -13,11 +13,12 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from fractions import Fraction
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import scipy_linalg as linalg
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants import cache
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import (
@@ -42,13 +43,6 @@ from etc_gym.theory.center_manifold import (
     taylor_polynomials,
     to_coefficient,
 )
-
-if TYPE_CHECKING:
-    import sympy as sp
-    from scipy import linalg
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
-    linalg = lazy_module("scipy.linalg")
 
 __all__ = [
     "analyze",

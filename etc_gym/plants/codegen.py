@@ -11,16 +11,11 @@ import contextlib
 import functools
 import math
 from collections.abc import Callable, Iterator, Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported when an expression is printed
+from etc_gym._lazy import sympy as sp
 
 __all__ = [
     "FUNCTION_CHOICES",

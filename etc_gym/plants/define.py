@@ -4,7 +4,8 @@ A plant with a center manifold, written as sympy expressions, becomes a plant ob
 and an environment id in a second (the tutorial is ``docs/custom_plants.md``)::
 
     import gymnasium as gym
-        from etc_gym.plants import define_plant
+    import sympy as sp
+    from etc_gym.plants import define_plant
     from etc_gym.envs import register_plant
 
     y, z, u = sp.symbols("y z u")
@@ -31,21 +32,14 @@ trainer, the sweep); registering it is needed only for ``gymnasium.make`` by id.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy as sp
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
 from etc_gym.theory.center_manifold import coefficient_to_sympy, to_coefficient
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["define_plant"]
 

@@ -11,18 +11,12 @@ The paper's validity set is ``S_1 = {|y| <= 1/sqrt(6), |w| <= 1/6}``, where its 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["example1_spec", "example1_task", "paper_initial_states"]
 

@@ -12,18 +12,11 @@ reduced dynamics is ``y' = -5 y^3 + O(y^5)``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["example2_spec", "example2_task", "PAPER_P1", "PAPER_P2"]
 

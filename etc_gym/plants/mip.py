@@ -9,18 +9,12 @@ its default constants; the controller is the paper's ``part_control``.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["mip_spec", "mip_task", "MIP_CONSTANTS", "PART_CONTROL_GAINS", "pose_to_state", "paper_initial_states"]
 

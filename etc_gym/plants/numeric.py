@@ -11,22 +11,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
 from etc_gym.plants.codegen import Source, forced_function_choice
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["Plant", "MAX_MANIFOLD_ORDER"]
 

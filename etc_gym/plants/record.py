@@ -9,11 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec, center_symbols, stable_symbols
 from etc_gym.theory.bounds import sigma_bound_sigma_sf, sigma_bound_trig_4_simple
 from etc_gym.theory.center_manifold import (
@@ -22,11 +21,6 @@ from etc_gym.theory.center_manifold import (
     coefficient_to_sympy,
     to_coefficient,
 )
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
 
 __all__ = ["PlantAnalysis"]
 
@@ -104,9 +98,10 @@ class PlantAnalysis:
     def exact_manifold(self) -> sp.Matrix | None:
         """The spec's exact manifold ``h(y)`` as an ``(n - k, 1)`` matrix (checked against eq.
         ``partial`` when the analysis was computed), or None."""
-        if not self.has_exact_manifold:
+        given = self.spec.exact_manifold if self.has_exact_manifold else None
+        if given is None:
             return None
-        return sp.Matrix(self.spec.exact_manifold(self.y_symbols)).reshape(self.A.shape[0] - self.k, 1)
+        return sp.Matrix(given(self.y_symbols)).reshape(self.A.shape[0] - self.k, 1)
 
     @property
     def B2K1(self) -> np.ndarray:

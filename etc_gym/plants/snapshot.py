@@ -367,8 +367,8 @@ def check_kernel_source(lines: list[str], names: set[str]) -> None:
             raise ValueError(f"kernel function {function.name}: only plain arguments are allowed")
         known = {a.arg for a in arguments.args} | callable_names
         known |= {n.id for n in ast.walk(function) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
-        for node in ast.walk(function):
-            _check_node(node, function.name, known, callable_names)
+        for part in ast.walk(function):
+            _check_node(part, function.name, known, callable_names)
 
 
 def _check_node(node: ast.AST, function: str, known: set[str], callable_names: set[str]) -> None:

@@ -15,16 +15,11 @@ import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
+from etc_gym._lazy import sympy as sp
 
 __all__ = [
     "PlantSpec",

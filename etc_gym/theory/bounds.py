@@ -6,16 +6,10 @@ admissible thresholds (eqs. ``trig_4_simple`` and ``sigma_sf``) and the inter-ev
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
-
-if TYPE_CHECKING:
-    from scipy import linalg
-else:
-    linalg = lazy_module("scipy.linalg")  # imported at the first solve
+from etc_gym._lazy import scipy_linalg as linalg
 
 __all__ = [
     "solve_finde",

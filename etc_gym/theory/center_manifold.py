@@ -45,16 +45,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from etc_gym._lazy import lazy_module
-
-if TYPE_CHECKING:
-    import sympy as sp
-else:
-    sp = lazy_module("sympy")  # imported at the first symbolic operation
+from etc_gym._lazy import sympy as sp
 
 __all__ = [
     "CenterManifoldSeries",
