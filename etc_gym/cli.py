@@ -111,8 +111,7 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Train a PPO trigger, then compare it with the analytic rules.",
-        epilog="other commands: 'evaluate --model FILE' (a saved trigger), 'reproduce' (the paper's "
-        "experiments), 'sweep' (grids of trials); each has --help",
+        epilog=f"other commands: {', '.join(SUBCOMMANDS[1:])} ({prog.split()[0]} --help lists them); each has --help",
     )
     parser.add_argument("--plant", default=Args.plant, help="plant name (example1, example2, mip)")
     parser.add_argument("--timesteps", type=int, default=None, help="training steps (plant default if omitted)")

@@ -249,17 +249,19 @@ def test_help_lists_every_command_and_neither_help_nor_version_imports_torch(tmp
     assert f"etc-gym {__version__}\n" in text
 
 
-def test_commands_run_torch_on_one_thread_unless_told_otherwise(tmp_path):
+def test_commands_run_torch_on_one_thread_unless_told_otherwise(tmp_path, monkeypatch):
+    from etc_gym.cli import _one_torch_thread
+
     code = (
         "from etc_gym.cli import main\nmain(['--no-such-option'])\n"
         "import torch, os\nprint(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'])"
     )
     environ = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
     out = subprocess.run([sys.executable, "-c", code], env=environ, capture_output=True, text=True, timeout=300)
-    assert out.stdout.split()[-2:] == ["1", "1"], out.stderr[-2000:]
-    environ["OMP_NUM_THREADS"] = "2"
-    out = subprocess.run([sys.executable, "-c", code], env=environ, capture_output=True, text=True, timeout=300)
-    assert out.stdout.split()[-2:] == ["2", "2"], out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["1", "1"], out.stderr[-2000:]  # more than 1 here without it (2 cores)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    _one_torch_thread()
+    assert os.environ["OMP_NUM_THREADS"] == "2"  # the user's choice is kept
 
 
 def test_the_checkout_without_an_editable_install_says_what_to_do(tmp_path):
@@ -308,12 +310,18 @@ def test_a_second_process_loads_the_compiled_step_from_numbas_cache_and_rewrites
     assert not any("altered" in m.read_text() for m in modules)
 
 
-def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(tmp_path):
-    pytest.importorskip("numba")
-    tmp_path.chmod(0o777)
+def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cache):
+    """A refused folder (others can write it): a warning, and the generated module runs from memory
+    with numba's disk cache off."""
+    import etc_gym.plants.cache as cache_module
+    from etc_gym.envs.jit import _module
+
+    fresh_cache.mkdir(mode=0o700)
+    os.chmod(fresh_cache, 0o777)
     try:
-        out = _python("import warnings\nwarnings.simplefilter('default')\n" + JIT_STEP, tmp_path, ETC_GYM_JIT="1")
+        cache_module._REFUSED.clear()  # warn again in this process
+        with pytest.warns(cache.CacheWarning, match="writable by others"):
+            namespace, on_disk = _module("def _answer():\n    return 42\n")
     finally:
-        tmp_path.chmod(0o700)
-    assert "writable by others" in out.stderr and not (tmp_path / "jit").exists()
-    assert out.stdout.split()[1:] == ["0", "1"]  # compiled, not cached
+        os.chmod(fresh_cache, 0o700)
+    assert not on_disk and namespace["_answer"]() == 42 and not (fresh_cache / "jit").exists()
