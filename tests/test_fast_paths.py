@@ -333,7 +333,7 @@ def test_buffered_scenario_draws_are_each_episodes_own_draws_in_order(scenario):
             assert batch.measured.tobytes() == (batch.state + np.array(noise[k + 1]) * core._noise).tobytes()
 
 
-# -- the optional JIT (etc_gym/envs/jit.py; skipped without numba) ---------------------------------
+# -- the JIT (etc_gym/envs/jit.py; the default where numba is installed; skipped without numba) ------
 BIT_EXACT_UNDER_JIT = {"example1", "example2", "user", "mip@libm", "user_arctanh@libm"}  # numba's libm is the kernels'
 # (with a numpy function, the MIP's step is staged with one substep: numpy's values, bit for bit there too)
 

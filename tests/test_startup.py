@@ -325,3 +325,20 @@ def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cach
     finally:
         os.chmod(fresh_cache, 0o700)
     assert not on_disk and namespace["_answer"]() == 42 and not (fresh_cache / "jit").exists()
+
+
+def test_the_jits_own_helpers_compile_as_loaded_when_their_file_no_longer_holds_them(monkeypatch):
+    """The plant-independent helpers are cached from their source as read from etc_gym/envs/jit.py;
+    if that file was edited since the module was loaded, the loaded functions are compiled instead."""
+    pytest.importorskip("numba")
+    import etc_gym.envs.jit as jit
+
+    monkeypatch.setattr(jit, "_COMPILED", {})
+    monkeypatch.setattr(jit.inspect, "getsource", lambda fn: f"def {fn.__name__}(*args):\n    return None\n")
+    store = jit.store_log_features()
+    assert store.stats.cache_path is None  # compiled in memory, not from the edited file
+    logs = np.log10(np.array([[1e-3, 1e9], [1.0, np.nan], [2.0, 1e-20]]))
+    obs = np.zeros((2, 7), dtype=np.float32)
+    store(logs, -12.0, 6.0, obs, 4)
+    want = np.minimum(np.maximum(logs, -12.0), 6.0).T.astype(np.float32)
+    assert obs[:, 4:].tobytes() == want.tobytes()

@@ -24,9 +24,13 @@ process again.
 
 Threads: ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
 (:func:`jit_threads`): the same bits, on more cores.  It stays off by default because a
-parallel step waits for its slowest thread: on a machine whose cores are busy with other
-processes a thread that loses its core stalls the whole step (measured 50x slower than one thread
-under load on 2 cores), and the gain on a free machine is small (``benchmarks/throughput.py``).
+parallel step waits for its slowest thread, and a step is short (about 0.2 ms at N = 1024): on a
+machine whose cores are busy with other processes a thread that loses its core stalls every
+step.  numba's OpenMP threads also spin while they wait, against those processes: on the 2-core
+machine at load 6, two threads gave 0.02x to 0.08x of one thread's env-steps per second, and
+0.77x with ``OMP_WAIT_POLICY=PASSIVE`` (set it before the first threaded step); with no free
+core a second thread cannot gain, and on a free machine the gain is small
+(``benchmarks/throughput.py``, ``jit x2``).
 
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
@@ -687,7 +691,11 @@ def store_log_features() -> Any:
 
 def _compiled_once(key: str, *functions: Any) -> tuple[Any, ...]:
     """``functions`` (of this module, plant-independent) compiled by numba once per process (kept
-    under ``key``), from a generated module of their source (:func:`_module`: cached on disk)."""
+    under ``key``), from a generated module of their source (:func:`_module`: cached on disk).
+
+    The source is read from this module's file; where it no longer gives the very functions that
+    were loaded (the file was edited since), they are compiled as they are, in memory.
+    """
     if key not in _COMPILED:
         import numba
 
@@ -698,10 +706,24 @@ def _compiled_once(key: str, *functions: Any) -> tuple[Any, ...]:
                 *(inspect.getsource(fn) for fn in functions),
             ]
         )
-        namespace, on_disk = _module(text)
+        namespace: dict[str, Any] = {}
+        exec(compile(text, "<etc_gym jit check>", "exec"), namespace)
+        if all(_same_code(namespace.get(fn.__name__), fn) for fn in functions):
+            namespace, on_disk = _module(text)
+            functions = tuple(namespace[fn.__name__] for fn in functions)
+        else:
+            on_disk = False
         jit = numba.njit(cache=on_disk, nogil=True)
-        _COMPILED[key] = tuple(jit(namespace[fn.__name__]) for fn in functions)
+        _COMPILED[key] = tuple(jit(fn) for fn in functions)
     return _COMPILED[key]
+
+
+def _same_code(made: Any, loaded: Any) -> bool:
+    """Whether two functions have the same bytecode, constants and names."""
+    if made is None:
+        return False
+    a, b = made.__code__, loaded.__code__
+    return (a.co_code, a.co_consts, a.co_names, a.co_varnames) == (b.co_code, b.co_consts, b.co_names, b.co_varnames)
 
 
 def _store_log_features(logs: Any, low: float, high: float, obs: Any, first: int) -> None:
