@@ -24,13 +24,12 @@ process again.
 
 Threads: ``ETC_GYM_JIT_THREADS=k`` (default 1) splits the episodes over ``k`` threads
 (:func:`jit_threads`): the same bits, on more cores.  It stays off by default because a
-parallel step waits for its slowest thread, and a step is short (about 0.2 ms at N = 1024): on a
-machine whose cores are busy with other processes a thread that loses its core stalls every
-step.  numba's OpenMP threads also spin while they wait, against those processes: on the 2-core
-machine at load 6, two threads gave 0.02x to 0.08x of one thread's env-steps per second, and
-0.77x with ``OMP_WAIT_POLICY=PASSIVE`` (set it before the first threaded step); with no free
-core a second thread cannot gain, and on a free machine the gain is small
-(``benchmarks/throughput.py``, ``jit x2``).
+parallel step waits for its slowest thread, and a step is short (about 0.15 ms for Example 1 at
+N = 1024): on a machine whose cores are busy with other processes a thread that loses its core
+stalls every step.  numba's OpenMP threads also spin while they wait, against those processes:
+on the 2-core machine at load 3 to 6, two threads gave 0.02x to 0.2x of one thread's env-steps
+per second, and 0.7x to 0.8x with ``OMP_WAIT_POLICY=PASSIVE`` (set it before the first threaded
+step); with no free core a second thread cannot gain (``benchmarks/throughput.py``, ``jit x2``).
 
 Equality with the numpy path (tests/test_fast_paths.py): the arithmetic is the same IEEE
 operations in the same order (numba does not reassociate or fuse without ``fastmath``), so plants
