@@ -29,6 +29,8 @@ HYPERPARAMS: dict[str, PPOHyperparams] = {
 
 EVENT_HYPERPARAMS: dict[str, PPOHyperparams] = {
     "example1": example1.EVENT_HYPERPARAMS,
+    "example2": example2.EVENT_HYPERPARAMS,
+    "mip": mip.EVENT_HYPERPARAMS,
 }
 """Hyperparameters by plant name of event-level triggers (one decision per update, ``decisions="event"``)."""
 

@@ -40,3 +40,42 @@ HYPERPARAMS = PPOHyperparams(
     n_test_states=10,
     notes="dt 20 ms / 10 s episodes for training; evaluation at the plant's 2 ms / 20 s.",
 )
+
+EVENT_HYPERPARAMS = PPOHyperparams(
+    plant="example2",
+    decisions="event",
+    # One decision per update: 20 s episodes need 30-50 of them (the greedy certified rule about
+    # 45), so 100k decisions are some 2500 episodes.
+    total_timesteps=100_000,
+    # Updates are what is counted: one costs 1, in the reward's own unit.
+    update_cost=1.0,
+    shield_rho=0.0,
+    # As Example 1's: fractions of the certified hold, with what each leads to one update ahead.
+    hold_mode="fraction",
+    lookahead=True,
+    train_env={
+        # The plant's own check period and horizon: the trigger is used as trained.
+        "dt": 0.002,
+        "horizon": 20.0,
+        # J is ~3x Example 1's per second: state_cost 3 weighs it about as Example 1's 10 does.
+        "state_cost": 3.0,
+        "failure_penalty": 100.0,
+    },
+    n_envs=16,
+    n_steps=64,
+    batch_size=256,
+    n_epochs=10,
+    learning_rate=3e-4,
+    # Per decision, close to 1: a policy of many short holds must not look as cheap as few long ones.
+    gamma=0.999,
+    gae_lambda=0.95,
+    ent_coef=0.01,
+    net_arch=(64, 64),
+    normalize_observation=True,
+    normalize_reward=True,
+    eval_freq=20_000,
+    checkpoint_freq=10_000,
+    n_validation_states=8,
+    n_test_states=10,
+    notes="event level: one decision per update (a fraction of the certified hold), behind the shield, at 2 ms / 20 s.",
+)

@@ -51,3 +51,44 @@ HYPERPARAMS = PPOHyperparams(
     n_test_states=6,
     notes="dt 20 ms / 20 s episodes for training; evaluation at the plant's 2 ms / 50 s.",
 )
+
+EVENT_HYPERPARAMS = PPOHyperparams(
+    plant="mip",
+    decisions="event",
+    # The MIP's approach forces an update at most check periods (holding and updating both let V
+    # grow there, and the shield updates): about 800 of the best-known schedule's updates over 50 s
+    # are forced, so an episode is ~1000 decisions of which ~200 are choices.
+    total_timesteps=200_000,
+    update_cost=1.0,
+    shield_rho=0.0,
+    hold_mode="fraction",
+    lookahead=True,
+    # Holds of at most 5 s: the certified holds near the origin are below 2 s (measured from the
+    # reference start).
+    max_hold=5.0,
+    train_env={
+        "dt": 0.002,
+        # 20 s episodes (the approach and the first seconds near the origin) for more episodes
+        # per budget; evaluation runs the plant's 50 s.
+        "horizon": 20.0,
+        # J per second is ~10x Example 1's at the start: a small weight keeps it from dominating.
+        "state_cost": 1.0,
+        "failure_penalty": 100.0,
+    },
+    n_envs=16,
+    n_steps=256,
+    batch_size=1024,
+    n_epochs=4,
+    learning_rate=3e-4,
+    gamma=0.999,
+    gae_lambda=0.95,
+    ent_coef=0.01,
+    net_arch=(64, 64),
+    normalize_observation=True,
+    normalize_reward=True,
+    eval_freq=50_000,
+    checkpoint_freq=25_000,
+    n_validation_states=4,
+    n_test_states=6,
+    notes="event level: one decision per update (a fraction of the certified hold), behind the shield, 2 ms / 20 s.",
+)

@@ -34,8 +34,8 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
-import sympy as sp
 
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state

@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import sympy as sp
 
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 

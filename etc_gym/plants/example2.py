@@ -13,8 +13,8 @@ reduced dynamics is ``y' = -5 y^3 + O(y^5)``.
 from __future__ import annotations
 
 import numpy as np
-import sympy as sp
 
+from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 

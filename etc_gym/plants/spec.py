@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import sympy as sp
+
+from etc_gym._lazy import sympy as sp
 
 __all__ = [
     "PlantSpec",

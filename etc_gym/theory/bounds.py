@@ -8,7 +8,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import linalg
+
+from etc_gym._lazy import scipy_linalg as linalg
 
 __all__ = [
     "solve_finde",
