@@ -218,3 +218,29 @@ def test_a_trained_event_level_trigger_acts_per_check_as_in_its_env(tmp_path):
         counts += ~done
         done |= terminated | truncated
     assert counts.tolist() == [e.updates for e in per_check.episodes]
+
+
+def test_every_plant_has_an_event_level_id_for_make_and_make_vec():
+    import gymnasium as gym
+
+    from etc_gym.envs.registration import PLANT_OF_ID, events_id, register_plant, unregister_plant
+    from etc_gym.plants import define_plant
+
+    for env_id, plant in PLANT_OF_ID.items():
+        env = gym.make(events_id(env_id), horizon=1.0)
+        assert isinstance(env.unwrapped, EventLevelEnv) and env.unwrapped.plant.name == plant
+        vector = gym.make_vec(events_id(env_id), num_envs=2, vectorization_mode="vector_entry_point", horizon=1.0)
+        assert isinstance(vector, EventLevelVectorEnv) and vector.num_envs == 2
+    import sympy as sp
+
+    y, z, u = sp.symbols("y z u")
+    plant = define_plant("events_textbook", [y, z], [u], [y * z, z + u - y**2], gains=[[0, -2]], domain=0.5)
+    env_id = register_plant(plant, horizon=2.0)
+    try:
+        env = gym.make(events_id(env_id))
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(0)
+        assert info["hold"] == 1 and env.unwrapped.plant.same_model(plant)
+    finally:
+        unregister_plant(env_id)
+    assert events_id(env_id) not in gym.registry

@@ -34,6 +34,9 @@ __all__ = [
     "IdFamily",
     "ENTRY_POINT",
     "VECTOR_ENTRY_POINT",
+    "EVENTS_ENTRY_POINT",
+    "EVENTS_VECTOR_ENTRY_POINT",
+    "events_id",
     "DEFAULT_ID_PREFIX",
     "register_envs",
     "register_plant",
@@ -46,6 +49,10 @@ ENTRY_POINT = "etc_gym.envs.etc_env:EventTriggeredEnv"
 """Gymnasium entry point of every etc-gym id (single environment)."""
 VECTOR_ENTRY_POINT = "etc_gym.envs.vector_env:EventTriggeredVectorEnv"
 """Gymnasium vector entry point of every etc-gym id (natively batched environment)."""
+EVENTS_ENTRY_POINT = "etc_gym.baselines.events:EventLevelEnv"
+"""Gymnasium entry point of the event-level ids (``...-Events-v0``: one decision per update, behind the shield)."""
+EVENTS_VECTOR_ENTRY_POINT = "etc_gym.baselines.events:EventLevelVectorEnv"
+"""Gymnasium vector entry point of the event-level ids."""
 DEFAULT_ID_PREFIX = "etc_gym"
 """Namespace of the ids :func:`register_plant` makes unless told otherwise."""
 
@@ -114,11 +121,18 @@ class IdFamily:
 ID_FAMILIES: dict[str, IdFamily] = {
     "paper": IdFamily(),
     "train": IdFamily("-Train", TRAIN_SETTINGS, step_limit=True),
+    "events": IdFamily(
+        "-Events",
+        {plant: {} for plant in BUILTIN_ENV_NAMES},
+        entry_point=EVENTS_ENTRY_POINT,
+        vector_entry_point=EVENTS_VECTOR_ENTRY_POINT,
+    ),
 }
 """The families of built-in ids, each one id per built-in plant, registered by :func:`register_envs`
 when ``etc_gym`` is imported: ``"paper"``, the paper's settings (the plants' task defaults, no step
-limit); ``"train"``, the PPO training settings with ``max_episode_steps``.  Another family of ids
-is one more entry."""
+limit); ``"train"``, the PPO training settings with ``max_episode_steps``; ``"events"``, the
+event-level view (:mod:`etc_gym.baselines.events`: one decision per update, how long to hold,
+behind the shield) at the paper's settings.  Another family of ids is one more entry."""
 
 BUILTIN_IDS: dict[str, dict[str, str]] = {
     name: {family.env_id(plant): plant for plant in BUILTIN_ENV_NAMES} for name, family in ID_FAMILIES.items()
@@ -167,6 +181,17 @@ def register_envs() -> None:
             )
 
 
+def events_id(env_id: str) -> str:
+    """The event-level id beside a per-check id: ``"ns/Name-v0"`` -> ``"ns/Name-Events-v0"``.
+
+    :raises ValueError: an id without a ``-vN`` version.
+    """
+    match = re.fullmatch(r"(.*)-v(\d+)", env_id)
+    if match is None:
+        raise ValueError(f"{env_id!r} is not an id of the form 'Name-vN'")
+    return f"{match.group(1)}-Events-v{match.group(2)}"
+
+
 def env_name_for(plant_name: str) -> str:
     """The CamelCase environment name of a plant name: ``"khalil_cm"`` -> ``"KhalilCm"``."""
     return "".join(part[:1].upper() + part[1:] for part in re.split(r"_+", plant_name) if part)
@@ -181,14 +206,16 @@ def register_plant(
     overwrite: bool = False,
     **env_kwargs: Any,
 ) -> str:
-    """Register a user plant by name and as one Gymnasium id for single and batched environments.
+    """Register a user plant by name and as Gymnasium ids for single and batched environments.
 
     The id is ``f"{id_prefix}/{env_name}-v{version}"`` (``f"{env_name}-v{version}"`` when
     ``id_prefix`` is None, for ``gymnasium.make("mypkg.module:Name-v0")``).  It has
     ``entry_point`` :data:`ENTRY_POINT` (``gymnasium.make(id)``) and ``vector_entry_point``
     :data:`VECTOR_ENTRY_POINT` (``gymnasium.make_vec(id, num_envs=N,
     vectorization_mode="vector_entry_point")``); both receive ``plant=plant`` (the object) and
-    ``env_kwargs``.  The name goes into :data:`etc_gym.plants.REGISTRY`, so command-line tools
+    ``env_kwargs``.  The event-level id beside it, :func:`events_id` of it
+    (``.../<env_name>-Events-v<version>``), has :data:`EVENTS_ENTRY_POINT` and
+    :data:`EVENTS_VECTOR_ENTRY_POINT` with the same keywords.  The name goes into :data:`etc_gym.plants.REGISTRY`, so command-line tools
     and trigger files can name the plant in this process.  Registering the same plant and
     settings again is a no-op (safe on re-import).
 
@@ -226,37 +253,43 @@ def register_plant(
         raise ValueError(f"version must be a non-negative integer, got {version!r}")
     env_id = f"{id_prefix}/{name}-v{version}" if id_prefix else f"{name}-v{version}"
     REGISTRY.register(plant, overwrite=overwrite)
-    if env_id in gym.registry:
-        existing = gym.registry[env_id]
-        previous = existing.kwargs.get("plant")
-        same = (
-            existing.entry_point == ENTRY_POINT
-            and existing.vector_entry_point == VECTOR_ENTRY_POINT
-            and isinstance(previous, Plant)
-            and previous.same_model(plant)
-            and {k: v for k, v in existing.kwargs.items() if k != "plant"} == env_kwargs
-        )
-        if same:
-            _USER_IDS[env_id] = plant.name
-            return env_id
-        if not overwrite:
-            raise ValueError(
-                f"the Gymnasium id {env_id!r} is already registered; choose another or pass overwrite=True"
-            )
-        del gym.registry[env_id]
-    gym.register(
-        id=env_id,
-        entry_point=ENTRY_POINT,
-        vector_entry_point=VECTOR_ENTRY_POINT,
-        kwargs={"plant": plant, **env_kwargs},
-        disable_env_checker=False,
+    pairs = (
+        (env_id, ENTRY_POINT, VECTOR_ENTRY_POINT),
+        (events_id(env_id), EVENTS_ENTRY_POINT, EVENTS_VECTOR_ENTRY_POINT),
     )
-    _USER_IDS[env_id] = plant.name
+    for an_id, entry, vector_entry in pairs:
+        if an_id in gym.registry:
+            existing = gym.registry[an_id]
+            previous = existing.kwargs.get("plant")
+            same = (
+                existing.entry_point == entry
+                and existing.vector_entry_point == vector_entry
+                and isinstance(previous, Plant)
+                and previous.same_model(plant)
+                and {k: v for k, v in existing.kwargs.items() if k != "plant"} == env_kwargs
+            )
+            if same:
+                _USER_IDS[an_id] = plant.name
+                continue
+            if not overwrite:
+                raise ValueError(
+                    f"the Gymnasium id {an_id!r} is already registered; choose another or pass overwrite=True"
+                )
+            del gym.registry[an_id]
+        gym.register(
+            id=an_id,
+            entry_point=entry,
+            vector_entry_point=vector_entry,
+            kwargs={"plant": plant, **env_kwargs},
+            disable_env_checker=False,
+        )
+        _USER_IDS[an_id] = plant.name
     return env_id
 
 
 def unregister_plant(env_id: str) -> None:
-    """Remove an id made by :func:`register_plant` (and its plant name, if no other id uses it).
+    """Remove an id made by :func:`register_plant` and its event-level id (and its plant name, if
+    no other id uses it).
 
     :raises KeyError: ``env_id`` was not registered by :func:`register_plant`.
     """
@@ -266,6 +299,11 @@ def unregister_plant(env_id: str) -> None:
 
     plant_name = _USER_IDS.pop(env_id)
     gym.registry.pop(env_id, None)
+    if re.search(r"-Events-v\d+$", env_id) is None:
+        paired = events_id(env_id)
+        if _USER_IDS.get(paired) == plant_name:
+            _USER_IDS.pop(paired)
+            gym.registry.pop(paired, None)
     if plant_name not in _USER_IDS.values():
         REGISTRY.unregister(plant_name)
 
