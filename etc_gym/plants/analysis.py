@@ -256,6 +256,28 @@ def _closed_loop_taylor(
     return closed, a1, a_k
 
 
+def _leading_term(series: CenterManifoldSeries) -> tuple[int, np.ndarray]:
+    """``p`` and the leading coefficients of the reduced dynamics of ``series`` (see :class:`PlantAnalysis`).
+
+    :raises ReducedDynamicsDegenerate: the reduced dynamics vanish to the series' degree.
+    """
+    p = series.exponent
+    y_sym = series.y
+    leading = [float(sp.Poly(c, *y_sym).coeffs()[0]) if c != 0 else 0.0 for c in series.reduced_parts[p]]
+    return p, np.array(leading, dtype=float)
+
+
+def _lyapunov_q(spec: PlantSpec, stable: int) -> np.ndarray:
+    """``Q`` of the Lyapunov equation for a stable part of dimension ``stable`` (identity unless the spec sets it)."""
+    q = np.eye(stable) if spec.lyapunov_q is None else np.array(spec.lyapunov_q, dtype=float)
+    if q.shape != (stable, stable):
+        raise PlantError(
+            f"plant {spec.name!r}: lyapunov_q must be ({stable}, {stable}) (the stable part has dimension {stable}), "
+            f"got {q.shape}"
+        )
+    return q
+
+
 def _warn(message: str, category: type[Warning]) -> None:
     warnings.warn(message, category, stacklevel=4)
 
@@ -288,15 +310,8 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     series_for_p = PolynomialSeries(k=k, order=order, parts=raw.parts, reduced_parts=reduced_raw).to_sympy(
         y_sym, tolerance
     )
-    p = series_for_p.exponent  # raises ReducedDynamicsDegenerate
-    lead = series_for_p.reduced_parts[p]
-    leading = np.array([float(sp.Poly(c, *y_sym).coeffs()[0]) if c != 0 else 0.0 for c in lead], dtype=float)
-    q = np.eye(n - k) if spec.lyapunov_q is None else np.array(spec.lyapunov_q, dtype=float)
-    if q.shape != (n - k, n - k):
-        raise PlantError(
-            f"plant {spec.name!r}: lyapunov_q must be ({n - k}, {n - k}) (the stable part has dimension {n - k}), "
-            f"got {q.shape}"
-        )
+    p, leading = _leading_term(series_for_p)  # raises ReducedDynamicsDegenerate
+    q = _lyapunov_q(spec, n - k)
     p_mat = linalg.solve_continuous_lyapunov(parts["A_K"].T, -q)
     p_mat = 0.5 * (p_mat + p_mat.T)
     k1 = k_gain @ parts["M"]
@@ -340,7 +355,9 @@ def _check_exact_manifold(
     n = len(closed)
     assert spec.exact_manifold is not None
     try:
-        exact = sp.Matrix(spec.exact_manifold(y_sym))
+        exact = spec.exact_manifold_matrix(y_sym)
+    except PlantError:
+        raise
     except Exception as err:
         raise PlantError(
             f"plant {spec.name!r}: exact_manifold(y) failed for y = {y_sym}: {err!r}; it must take the tuple of "
@@ -469,14 +486,61 @@ def _analysis_from_data(spec: PlantSpec, order: int, data: dict[str, Any]) -> Pl
     ).to_sympy(y_sym, float(data["zero_tolerance"]))
     exact = None
     if spec.exact_manifold is not None:  # validated when the cache file was written
-        exact = sp.Matrix(spec.exact_manifold(y_sym)).reshape(len(spec.states) - k, 1)
+        exact = spec.exact_manifold_matrix(y_sym).reshape(len(spec.states) - k, 1)
     return _build_analysis(spec, order, data, series, exact)
+
+
+_LINEAR_PARTS = ("T", "A1", "A21", "A2", "B2", "K11", "K12", "A_K", "E", "M")
+
+
+def _check_linear_parts(spec: PlantSpec, a: PlantAnalysis) -> None:
+    """The linear algebra of ``a`` recomputed from ``spec`` (cheap: no series) and compared.
+
+    A cache entry whose checksum was recomputed after an edit still has to agree with the
+    equations it claims to come from: gains, split, ``E``, ``M``, ``K1``, ``Q``, the eigenvalues,
+    the polynomial flag and the Taylor degree.
+
+    :raises ValueError: naming the first quantity that differs.
+    """
+    a_lin, b_lin, k_lin = _linearize(spec)
+    parts = _split(a_lin, b_lin, k_lin, spec.name)
+    n = len(spec.states)
+    k = int(parts["k"])
+    if a.k != k:
+        raise ValueError(f"it has k = {a.k} center coordinates, the equations give {k}")
+    expected = {"A": a_lin, "B": b_lin, "K": k_lin, **{name: parts[name] for name in _LINEAR_PARTS}}
+    expected.update(M_inv=np.linalg.inv(parts["M"]), K1=k_lin @ parts["M"], Q=_lyapunov_q(spec, n - k))
+    for name, value in expected.items():
+        stored = np.asarray(getattr(a, name), dtype=float)
+        scale = max(1.0, float(np.abs(value).max(initial=0.0)))
+        if stored.shape != value.shape or not np.allclose(stored, value, rtol=1e-9, atol=1e-9 * scale):
+            raise ValueError(f"its {name} differs from the one the equations give")
+    eig = np.sort_complex(np.asarray(a.closed_loop_eigenvalues, dtype=complex))
+    if eig.shape != (n,) or not np.allclose(eig, np.sort_complex(parts["eigenvalues"]), rtol=1e-9, atol=1e-9):
+        raise ValueError("its closed-loop eigenvalues differ from those of the equations")
+    polynomial = spec.is_polynomial
+    taylor_degree = None if polynomial else a.series.order + 1
+    if a.is_polynomial != polynomial or a.taylor_degree != taylor_degree:
+        raise ValueError("its polynomial flag or Taylor degree differs from the equations'")
+
+
+def _check_leading_term(a: PlantAnalysis) -> None:
+    """``p`` and the leading coefficients stored beside the series are the series' own.
+
+    :raises ValueError: if they differ.
+    """
+    p, leading = _leading_term(a.series)
+    if a.reduced_exponent != p or not np.allclose(a.reduced_leading, leading, rtol=1e-9, atol=0.0):
+        raise ValueError(f"its reduced exponent p = {a.reduced_exponent} and leading term differ from its series'")
 
 
 def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-3) -> None:
     """Check an analysis against the plant's equations; raise ``ValueError`` naming what fails.
 
-    ``E`` solves eq. ``finde`` and ``P`` the Lyapunov equation (symmetric positive definite);
+    The linear parts are those of the spec (:func:`_check_linear_parts`: ``A``, ``B``, ``K``,
+    the split, ``E``, ``M``, ``K1 = K M``, ``Q``, the eigenvalues, ``p`` and the leading term of
+    the stored series, the Taylor degree); ``E`` solves eq. ``finde`` and ``P`` the Lyapunov
+    equation (symmetric positive definite);
     at ``|y| = scale`` the manifold satisfies the invariance equation (eq. ``partial``) and the
     reduced dynamics match ``y'`` on the manifold, to within 10 % of ``|A_K h|`` and ``|y'|``
     respectively (their truncation errors are of higher order).  Used on every analysis read from the disk cache.
@@ -491,6 +555,7 @@ def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-
         raise ValueError("P does not solve the Lyapunov equation A_K' P + P A_K = -Q")
     if not np.allclose(a.P, a.P.T) or np.linalg.eigvalsh(0.5 * (a.P + a.P.T)).min() <= 0:
         raise ValueError("P is not symmetric positive definite")
+    _check_linear_parts(spec, a)
     k, n = a.k, len(spec.states)
     y_sym = a.y_symbols
     h_expr = a.manifold(None if a.exact_manifold is not None else a.series.order)
@@ -513,6 +578,7 @@ def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-
         mismatch = y_dot - np.array(reduced(*y), dtype=float).reshape(k)
         if np.linalg.norm(mismatch) > 0.1 * np.linalg.norm(y_dot) + 1e-14:
             raise ValueError(f"the reduced dynamics do not match y' on the manifold at |y| = {scale:g}")
+    _check_leading_term(a)
 
 
 def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True) -> PlantAnalysis:

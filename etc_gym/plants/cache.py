@@ -4,10 +4,14 @@ A cache hit does no symbolic work at all (no linearization, no series, no sympy 
 live in ``$ETC_GYM_CACHE`` (default ``~/.cache/etc_gym``), one per spec fingerprint and order;
 they hold plain data only (numbers, exact fractions as ``"p/q"`` strings) and are written
 atomically.  Every file carries the fingerprint of the spec it was computed for and a SHA-256
-checksum of its own content; a file that is unreadable, stale, for another spec or altered is
-ignored with a :class:`CacheWarning` (the analysis is recomputed and rewritten).
-:func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations
-(``E`` and ``P`` solve their equations, the manifold and the reduced dynamics fit the vector field).
+checksum of its own content; a file that is unreadable, not a regular file, too large, stale, for
+another spec or altered is ignored with a :class:`CacheWarning` (the analysis is recomputed and
+rewritten).  The checksum only detects damage: whoever can write the file can recompute it.  So
+:func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations:
+the linear parts (``A``, ``B``, ``K``, the split, ``E``, ``M``, ``K1``, ``Q``, the eigenvalues)
+are recomputed from the spec and compared, ``p`` and the leading term must be the stored series',
+``E`` and ``P`` must solve their equations, and the manifold and the reduced dynamics must fit the
+vector field.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import warnings
 from fractions import Fraction
 from pathlib import Path
@@ -26,7 +31,7 @@ from etc_gym.atomic import atomic_write_text
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 from etc_gym.theory.center_manifold import Coefficient
 
-__all__ = ["ARRAY_KEYS", "CacheWarning", "cache_dir", "cache_path", "read_data", "write_data"]
+__all__ = ["ARRAY_KEYS", "MAX_CACHE_BYTES", "CacheWarning", "cache_dir", "cache_path", "read_data", "write_data"]
 
 
 class CacheWarning(UserWarning):
@@ -122,13 +127,41 @@ def _from_json(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
     return data
 
 
-def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
-    """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning)."""
-    path = cache_path(spec, order)
-    if not path.exists():
-        return None
+MAX_CACHE_BYTES = 64 * 1024**2
+"""Largest cache file read (the MIP at order 8 needs under 1 MiB)."""
+
+
+def _read_regular_file(path: Path) -> str | None:
+    """The text of ``path`` if it is a regular file of at most :data:`MAX_CACHE_BYTES`; None if absent.
+
+    Opened without blocking, so a FIFO or a device at the path is refused instead of waited on.
+
+    :raises ValueError: not a regular file, or too large.
+    """
     try:
-        return _from_json(spec, order, path.read_text())
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        return None
+    with os.fdopen(fd, "rb") as handle:
+        info = os.fstat(handle.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise ValueError("it is not a regular file")
+        if info.st_size > MAX_CACHE_BYTES:
+            raise ValueError(f"it has {info.st_size} bytes, more than {MAX_CACHE_BYTES}")
+        return handle.read(MAX_CACHE_BYTES + 1).decode("utf-8")
+
+
+def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
+    """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning).
+
+    A path that is not a regular file (a FIFO, a device, a folder) or larger than
+    :data:`MAX_CACHE_BYTES` is a bad file.  What a file holds is checked further against the spec by
+    :func:`etc_gym.plants.analysis.verify_analysis`.
+    """
+    path = cache_path(spec, order)
+    try:
+        text = _read_regular_file(path)
+        return None if text is None else _from_json(spec, order, text)
     except Exception as exc:  # noqa: BLE001 - any bad file: the caller recomputes and overwrites it
         warnings.warn(f"analysis cache {path} not used: {exc}; recomputing", CacheWarning, stacklevel=3)
         return None

@@ -36,6 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 import sympy as sp
 
+from etc_gym.plants.expressions import to_expression
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.spec import PlantError, PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
@@ -72,21 +73,35 @@ def _domain(domain: float | Sequence[float] | tuple[Sequence[float], Sequence[fl
 
 def _exact_if_simple(value: sp.Expr) -> sp.Expr:
     """A gain as an exact rational when it is a simple fraction (``0.5``, ``-2``), else a Float."""
-    value = sp.sympify(value)
     if value.is_Rational or not value.is_number:
         return value
     return coefficient_to_sympy(to_coefficient(float(value)))
+
+
+def _gain_entries(gains: Sequence[Sequence[float]] | np.ndarray | sp.MatrixBase) -> list:
+    """The gain matrix as nested lists of sympy numbers (number strings read by the safe parser)."""
+    if isinstance(gains, sp.MatrixBase):
+        return gains.tolist()
+    rows = gains.tolist() if isinstance(gains, np.ndarray) else gains
+    if not isinstance(rows, (list, tuple)):
+        raise PlantError(f"gains must be an m x n matrix of numbers, got {gains!r}")
+    return [
+        [to_expression(g, (), f"gains[{i}][{j}]") for j, g in enumerate(row)]
+        if isinstance(row, (list, tuple))
+        else to_expression(row, (), f"gains[{i}]")
+        for i, row in enumerate(rows)
+    ]
 
 
 def define_plant(
     name: str,
     states: Sequence[sp.Symbol],
     inputs: Sequence[sp.Symbol],
-    vector_field: Sequence[sp.Expr] | sp.Matrix,
+    vector_field: Sequence[sp.Expr | str] | sp.Matrix,
     *,
     domain: float | Sequence[float] | tuple[Sequence[float], Sequence[float]],
-    controller: Sequence[sp.Expr] | sp.Matrix | None = None,
-    gains: Sequence[Sequence[float]] | np.ndarray | None = None,
+    controller: Sequence[sp.Expr | str] | sp.Matrix | None = None,
+    gains: Sequence[Sequence[float | str]] | np.ndarray | None = None,
     exact_manifold: Callable[[tuple[sp.Symbol, ...]], Sequence[sp.Expr]] | None = None,
     manifold_order: int = 4,
     dt: float = 0.01,
@@ -107,17 +122,21 @@ def define_plant(
 
     :param name: identifier: a letter, then letters, digits or ``_``; also names the cache file and,
         in CamelCase, the Gymnasium id.
-    :param states: state symbols ``x`` (``sympy.symbols("x1:4")``).
+    :param states: state symbols ``x`` (``sympy.symbols("x1:4")``; from names, ``sympy.symbols("y z")``).
     :param inputs: input symbols ``u``.
     :param vector_field: ``f(x, u)``, one expression per state, numbers only besides the symbols.
+        Each expression is a sympy expression or a string such as ``"y*z + sin(z)"``, read by
+        :func:`etc_gym.plants.expressions.parse_expression`, which runs no Python: numbers, the
+        plant's symbols, ``+ - * / **``, and calls of a fixed list of functions only.
         Non-polynomial expressions (``sin``, ``exp``, ``atanh``, ...) are fine: the analysis
         expands them in a Taylor series (with a :class:`~etc_gym.plants.spec.NonPolynomialWarning`
         naming the degree) while the environment integrates the exact equations.
     :param domain: where the model is valid, an open box containing the origin: a number ``r``
         (``|x_i| < r``), ``n`` half-widths, or a pair ``(low, high)``.  Leaving it ends an episode.
-    :param controller: the fixed controller ``u = K(x)`` as expressions in the states (one per input),
+    :param controller: the fixed controller ``u = K(x)`` as expressions (or expression strings) in the states (one per input),
         e.g. ``u = K11 z + K12 y + Kn(y)``.  Give exactly one of ``controller`` and ``gains``.
-    :param gains: the controller as an ``m x n`` gain matrix, ``u = gains @ x``.
+    :param gains: the controller as an ``m x n`` gain matrix, ``u = gains @ x`` (numbers, or number
+        strings such as ``"-1/2"``).
     :param exact_manifold: optional known center manifold: a function of the tuple of center
         symbols ``y`` returning ``h(y)`` (one expression per stable coordinate ``v``) in the paper's
         ``(y; v)`` coordinates ``x = M (y; v)`` of the analysis.  It is checked against the
@@ -148,15 +167,17 @@ def define_plant(
         or a plant outside the paper's class: see :func:`etc_gym.plants.analysis.analyze` for each
         error.
     """
-    states = tuple(states) if isinstance(states, (list, tuple)) else (states,)  # type: ignore[assignment]
-    inputs = tuple(inputs) if isinstance(inputs, (list, tuple)) else (inputs,)  # type: ignore[assignment]
+    states = PlantSpec._symbols(states, "states")  # Symbols only: a string is refused, never parsed
+    inputs = PlantSpec._symbols(inputs, "inputs")
     n = len(states)
     if (controller is None) == (gains is None):
         raise PlantError("give exactly one of controller (expressions in the states) and gains (an m x n matrix)")
     if gains is not None:
         try:
-            gain_matrix = sp.Matrix(gains).applyfunc(_exact_if_simple)
-        except (TypeError, ValueError, sp.SympifyError) as err:
+            gain_matrix = sp.Matrix(_gain_entries(gains)).applyfunc(_exact_if_simple)
+        except (TypeError, ValueError) as err:
+            if isinstance(err, PlantError):
+                raise
             raise PlantError(f"gains must be an m x n matrix of numbers, got {gains!r}") from err
         if not all(g.is_number for g in gain_matrix):
             raise PlantError(f"gains must be numbers; use controller= for expressions, got {gains!r}")

@@ -61,21 +61,38 @@ class ReducedDynamicsWarning(UserWarning):
     """The leading term of the reduced dynamics does not make the origin asymptotically stable."""
 
 
-def _as_column(value: object, length: int, what: str, allowed: str) -> sp.Matrix:
-    """A sympy column of ``length`` entries from a sequence, column or row, or a clear error."""
+def _expression_entries(value: object, symbols: Sequence[sp.Symbol], what: str, depth: int = 0) -> Any:
+    """``value`` with every entry a sympy expression (strings read by the safe parser, never
+    ``sympify``); lists, tuples and arrays of at most two levels keep their nesting."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist() if value.ndim else value.item()
+    if isinstance(value, (list, tuple)):
+        if depth >= 2:
+            raise PlantError(f"{what} must be a list of expressions (a column or a row), got deeper nesting")
+        return [_expression_entries(v, symbols, f"{what}[{i}]", depth + 1) for i, v in enumerate(value)]
+    from etc_gym.plants.expressions import to_expression  # it imports PlantError from here
+
+    return to_expression(value, symbols, what)
+
+
+def _as_column(value: object, length: int, what: str, allowed: str, symbols: Sequence[sp.Symbol] = ()) -> sp.Matrix:
+    """A sympy column of ``length`` entries from a sequence, column or row, or a clear error.
+
+    Entries are sympy expressions, numbers or strings; strings are read by
+    :func:`etc_gym.plants.expressions.parse_expression` with ``symbols`` (no Python is run).
+    """
     if isinstance(value, sp.MatrixBase):
         matrix = sp.Matrix(value)
-    elif isinstance(value, np.ndarray):
-        matrix = sp.Matrix(value.tolist()) if value.ndim else sp.Matrix([value.item()])
-    elif isinstance(value, (list, tuple)):
+    elif isinstance(value, (list, tuple, np.ndarray)):
+        entries = _expression_entries(value, symbols, what)
         try:
-            matrix = sp.Matrix(list(value))
+            matrix = sp.Matrix(entries) if entries != [] else sp.Matrix(0, 1, [])
         except (TypeError, ValueError) as err:
             raise PlantError(f"{what} must be a list of {length} sympy expressions ({allowed}); got {value!r}") from err
+    elif length == 1:
+        matrix = sp.Matrix([_expression_entries(value, symbols, what)])
     else:
-        matrix = sp.Matrix([sp.sympify(value)]) if length == 1 else None
-        if matrix is None:
-            raise PlantError(f"{what} must be a list of {length} sympy expressions ({allowed}); got {value!r}")
+        raise PlantError(f"{what} must be a list of {length} sympy expressions ({allowed}); got {value!r}")
     if matrix.shape not in ((length, 1), (1, length)):
         raise PlantError(
             f"{what} must have exactly {length} entries, one per {allowed}; got an array of shape {matrix.shape}"
@@ -91,8 +108,9 @@ class PlantSpec:
         files and messages).
     :param states: the state symbols ``x``.
     :param inputs: the input symbols ``u``.
-    :param vector_field: ``f(x, u)``, one expression per state.
-    :param controller: the fixed controller ``u = K(x)``, one expression per input (use
+    :param vector_field: ``f(x, u)``, one expression per state: sympy expressions, numbers, or
+        strings read by :func:`etc_gym.plants.expressions.parse_expression` (which runs no Python).
+    :param controller: the fixed controller ``u = K(x)``, one expression (or string) per input (use
         :meth:`linear_controller` for gains).
     :param domain_low: lower corner of the open box of ``x`` in which the model is valid.
     :param domain_high: upper corner of that box.
@@ -144,8 +162,9 @@ class PlantSpec:
         if clash:
             raise PlantError(f"symbols {sorted(map(str, clash))} are both states and inputs; use distinct symbols")
         n, m = len(states), len(inputs)
-        f = _as_column(self.vector_field, n, "vector_field", "state")
-        k = _as_column(self.controller, m, "controller", "input")
+        parameter_symbols = [sp.Symbol(k) for k in dict(self.parameters) if isinstance(k, str)]
+        f = _as_column(self.vector_field, n, "vector_field", "state", (*states, *inputs, *parameter_symbols))
+        k = _as_column(self.controller, m, "controller", "input", (*states, *inputs))
         object.__setattr__(self, "vector_field", f)
         object.__setattr__(self, "controller", k)
         params = dict(self.parameters)
@@ -214,15 +233,16 @@ class PlantSpec:
 
     @staticmethod
     def _symbols(value: object, what: str) -> tuple[sp.Symbol, ...]:
+        """The symbols of ``value`` (sympy ``Symbol`` objects only: a string is refused, never parsed)."""
+        from etc_gym.plants.expressions import to_symbol  # it imports PlantError from here
+
         items = tuple(value) if isinstance(value, (list, tuple, sp.MatrixBase)) else (value,)
         if not items:
             raise PlantError(f"{what} must list at least one sympy Symbol")
-        bad = [s for s in items if not isinstance(s, sp.Symbol)]
-        if bad:
-            raise PlantError(f"{what} must be sympy Symbols (e.g. sympy.symbols('x1:3')), got {bad!r}")
-        if len(set(items)) != len(items):
-            raise PlantError(f"{what} contains a symbol twice: {[str(s) for s in items]}")
-        return items
+        symbols = tuple(to_symbol(s, what) for s in items)
+        if len(set(symbols)) != len(symbols):
+            raise PlantError(f"{what} contains a symbol twice: {[str(s) for s in symbols]}")
+        return symbols
 
     @staticmethod
     def _vector(value: object, length: int, what: str, allow_inf: bool = False) -> tuple[float, ...]:
@@ -238,11 +258,13 @@ class PlantSpec:
 
     @staticmethod
     def linear_controller(gains: Any, states: Sequence[sp.Symbol]) -> sp.Matrix:
-        """``u = K x`` as sympy expressions, from an ``m x n`` gain matrix."""
-        matrix = sp.Matrix(gains)
-        if matrix.shape[1] != len(states):
-            raise PlantError(f"gains must have one column per state ({len(states)}), got shape {matrix.shape}")
-        return matrix * sp.Matrix(list(states))
+        """``u = K x`` as sympy expressions, from an ``m x n`` gain matrix (numbers, sympy numbers or
+        number strings; see :mod:`etc_gym.plants.expressions`)."""
+        symbols = PlantSpec._symbols(states, "states")
+        matrix = gains if isinstance(gains, sp.MatrixBase) else sp.Matrix(_expression_entries(gains, (), "gains"))
+        if matrix.shape[1] != len(symbols):
+            raise PlantError(f"gains must have one column per state ({len(symbols)}), got shape {matrix.shape}")
+        return matrix * sp.Matrix(list(symbols))
 
     def with_parameters(self, factors: Mapping[str, float]) -> PlantSpec:
         """The same plant with its parameters multiplied by ``factors`` (a model-mismatch scenario).
@@ -276,6 +298,19 @@ class PlantSpec:
         symbols = (*self.states, *self.inputs)
         return all(e.is_polynomial(*symbols) for e in (*self.vector_field, *self.controller))
 
+    def exact_manifold_matrix(self, y_symbols: tuple[sp.Symbol, ...]) -> sp.Matrix:
+        """What :attr:`exact_manifold` returns for the center symbols, as a sympy matrix (its
+        entries read as plant expressions: a string is parsed safely, never evaluated).
+
+        :raises PlantError: no exact manifold, or entries that are not expressions.
+        """
+        if self.exact_manifold is None:
+            raise PlantError(f"plant {self.name!r} has no exact manifold")
+        value = self.exact_manifold(y_symbols)
+        if isinstance(value, sp.MatrixBase):
+            return sp.Matrix(value)
+        return sp.Matrix(_expression_entries(value, y_symbols, "exact_manifold(y)"))
+
     def fingerprint(self) -> str:
         """A hash of the equations and analysis settings (the cache key)."""
         cached = self.__dict__.get("_fingerprint")
@@ -285,7 +320,7 @@ class PlantSpec:
             exact = "none"
         else:
             try:
-                exact = sp.srepr(sp.Matrix(self.exact_manifold(center_symbols(len(self.states)))))
+                exact = sp.srepr(self.exact_manifold_matrix(center_symbols(len(self.states))))
             except Exception as err:  # analysis reports the problem; the key only needs to be stable
                 exact = f"error {type(err).__name__}"
         text = "|".join(

@@ -45,6 +45,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import sympy as sp
@@ -64,6 +65,7 @@ __all__ = [
     "to_coefficient",
     "compose",
     "jacobian_times",
+    "as_sympy",
 ]
 
 Coefficient = Fraction | float
@@ -272,6 +274,23 @@ def _power_coefficients(point: Coefficient, exponent: sp.Expr, count: int) -> li
     return [_number(sp.binomial(exponent, k) * at ** (exponent - k)) for k in range(count)]
 
 
+def as_sympy(value: Any) -> Any:
+    """``value`` (a number, a sympy object, or lists of them) made sympy; strings are refused.
+
+    ``sympy.sympify`` evaluates strings as Python, so this module never hands it one: plant
+    strings are parsed safely by :mod:`etc_gym.plants.expressions` before they get here.
+
+    :raises TypeError: a string anywhere in ``value``.
+    """
+    if isinstance(value, str):
+        raise TypeError(
+            f"expected a sympy expression or a number, got the string {value[:60]!r} (strings are not parsed here)"
+        )
+    if isinstance(value, (list, tuple)):
+        return [as_sympy(v) for v in value]
+    return sp.sympify(value)
+
+
 class _TaylorEvaluator:
     """Evaluates sympy expressions into truncated polynomials (memoized per subexpression)."""
 
@@ -280,7 +299,7 @@ class _TaylorEvaluator:
         self.memo: dict[sp.Expr, Polynomial] = dict(leaves)
 
     def __call__(self, expr: sp.Expr) -> Polynomial:
-        expr = sp.sympify(expr)
+        expr = as_sympy(expr)
         cached = self.memo.get(expr)
         if cached is not None:
             return cached
@@ -696,8 +715,8 @@ def solve_center_manifold(
     ring = TruncatedRing((1,) * k + (2,) * len(v), order + 1)
     leaves = {s: ring.variable(i) for i, s in enumerate((*y, *v))}
     field = taylor_polynomials([*f_y, *f_v], ring, leaves)
-    a1_c = [[_number(sp.sympify(e)) for e in sp.Matrix(a1).row(i)] for i in range(k)]
-    a_k_c = [[_number(sp.sympify(e)) for e in sp.Matrix(a_k).row(i)] for i in range(len(v))]
+    a1_c = [[_number(e) for e in sp.Matrix(as_sympy(a1)).row(i)] for i in range(k)]
+    a_k_c = [[_number(e) for e in sp.Matrix(as_sympy(a_k)).row(i)] for i in range(len(v))]
     raw = solve_center_manifold_polynomial(field, k, a1_c, a_k_c, order)
     exact = all(_is_exact(c) for p in field for c in p.values())
     return raw.to_sympy(y, 0.0 if exact else 1e-9 * _scale(field))

@@ -1,0 +1,269 @@
+"""Plant expressions from user input, without running Python: sympy objects, numbers, or safe strings.
+
+Every expression of a plant description (:class:`~etc_gym.plants.spec.PlantSpec`'s
+``vector_field`` and ``controller``, :func:`~etc_gym.plants.define.define_plant`'s ``gains``, the
+values an ``exact_manifold`` returns) goes through :func:`to_expression`.  A sympy expression or
+a number passes as it is.  A string is read by :func:`parse_expression`, a small parser on
+Python's :mod:`ast` that evaluates nothing: it builds the sympy expression node by node from
+
+* numbers (integers of at most :data:`MAX_INTEGER_DIGITS` digits, finite floats),
+* names: the plant's own symbols (states, inputs, parameters), the constants ``pi`` and ``E``;
+  any other name becomes a plain sympy ``Symbol`` of that name, which the plant's checks then
+  refuse as an unknown symbol,
+* ``+ - * / **`` and unary ``-`` / ``+``,
+* calls of the functions in :data:`FUNCTIONS` (``sin``, ``exp``, ``atanh``, ``sqrt``, ...) with
+  positional arguments only.
+
+Anything else (attribute access, subscripts, keyword arguments, lambdas, comprehensions,
+strings, comparisons, calls of other names) is refused with a :class:`PlantError` naming what
+was found and what is allowed, as are strings longer than :data:`MAX_EXPRESSION_LENGTH`
+characters, nested deeper than :data:`MAX_EXPRESSION_DEPTH`, and powers whose numeric result
+would exceed :data:`MAX_POWER_BITS` bits.  ``sympy.sympify`` (which calls ``eval``) is never used
+on user input.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from collections.abc import Callable, Mapping, Sequence
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import sympy as sp
+
+from etc_gym.plants.spec import PlantError
+
+__all__ = [
+    "FUNCTIONS",
+    "CONSTANTS",
+    "MAX_EXPRESSION_LENGTH",
+    "MAX_EXPRESSION_DEPTH",
+    "MAX_INTEGER_DIGITS",
+    "MAX_POWER_BITS",
+    "parse_expression",
+    "to_expression",
+    "to_symbol",
+]
+
+FUNCTIONS: dict[str, Callable[..., sp.Expr]] = {
+    "sin": sp.sin,
+    "cos": sp.cos,
+    "tan": sp.tan,
+    "asin": sp.asin,
+    "acos": sp.acos,
+    "atan": sp.atan,
+    "sinh": sp.sinh,
+    "cosh": sp.cosh,
+    "tanh": sp.tanh,
+    "asinh": sp.asinh,
+    "acosh": sp.acosh,
+    "atanh": sp.atanh,
+    "exp": sp.exp,
+    "log": sp.log,
+    "sqrt": sp.sqrt,
+}
+"""The functions a plant string may call (one or more positional arguments each, as sympy takes them)."""
+
+CONSTANTS: dict[str, sp.Expr] = {"pi": sp.pi, "E": sp.E}
+"""Names of constants in plant strings (a plant symbol of the same name takes precedence)."""
+
+MAX_EXPRESSION_LENGTH = 20_000
+"""Longest plant string accepted, in characters."""
+MAX_EXPRESSION_DEPTH = 64
+"""Deepest nesting of operations in a plant string."""
+MAX_INTEGER_DIGITS = 100
+"""Most digits of an integer literal in a plant string."""
+MAX_POWER_BITS = 4096
+"""Largest size, in bits, of the exact number a power of two numbers may produce (``10**10**10`` is refused)."""
+
+_OPERATORS: dict[type[ast.operator], Callable[[sp.Expr, sp.Expr], sp.Expr]] = {
+    ast.Add: lambda a, b: a + b,
+    ast.Sub: lambda a, b: a - b,
+    ast.Mult: lambda a, b: a * b,
+    ast.Div: lambda a, b: a / b,
+}
+_NODE_NAMES: dict[type[ast.AST], str] = {
+    ast.Attribute: "attribute access",
+    ast.Subscript: "a subscript",
+    ast.Lambda: "a lambda",
+    ast.Compare: "a comparison",
+    ast.BoolOp: "a boolean operation",
+    ast.IfExp: "a conditional expression",
+    ast.List: "a list",
+    ast.Tuple: "a tuple",
+    ast.Dict: "a dict",
+    ast.Set: "a set",
+    ast.ListComp: "a comprehension",
+    ast.SetComp: "a comprehension",
+    ast.DictComp: "a comprehension",
+    ast.GeneratorExp: "a generator",
+    ast.JoinedStr: "an f-string",
+    ast.NamedExpr: "an assignment expression",
+    ast.Starred: "a starred expression",
+    ast.UnaryOp: "the operator not or ~",
+}
+_ALLOWED = (
+    "numbers, the plant's symbols, pi, E, + - * / ** and unary minus, and calls of "
+    + ", ".join(sorted(FUNCTIONS))
+    + " with positional arguments"
+)
+
+
+def _refuse(what: str, text: str, found: str) -> PlantError:
+    shown = text if len(text) <= 80 else text[:77] + "..."
+    return PlantError(f"{what}: {found} is not allowed in a plant expression ({shown!r}); allowed: {_ALLOWED}")
+
+
+def _power_bits(base: sp.Expr, exponent: sp.Expr) -> float:
+    """An upper bound of the bits of ``base ** exponent`` for numbers (0 when it is not computed exactly)."""
+    if not (base.is_Number and exponent.is_Number):
+        return 0.0
+    if not exponent.is_Integer and not exponent.is_Rational:
+        return 0.0  # a float power is a float: no exact number grows
+    size = max(abs(base.p).bit_length(), abs(base.q).bit_length(), 1) if base.is_Rational else 64
+    return size * abs(float(exponent))
+
+
+class _Builder:
+    """Builds a sympy expression from a parsed tree, refusing every node it does not know."""
+
+    def __init__(self, text: str, names: Mapping[str, sp.Symbol], what: str) -> None:
+        self.text = text
+        self.names = names
+        self.what = what
+
+    def build(self, node: ast.AST, depth: int) -> sp.Expr:
+        if depth > MAX_EXPRESSION_DEPTH:
+            raise PlantError(
+                f"{self.what}: the plant expression is nested deeper than {MAX_EXPRESSION_DEPTH} levels; "
+                "simplify it or build it with sympy"
+            )
+        if isinstance(node, ast.Constant):
+            return self.number(node.value)
+        if isinstance(node, ast.Name):
+            if node.id in self.names:
+                return self.names[node.id]
+            if node.id in CONSTANTS:
+                return CONSTANTS[node.id]
+            if node.id in FUNCTIONS:
+                raise _refuse(self.what, self.text, f"the function name {node.id!r} without a call")
+            return sp.Symbol(node.id)  # an unknown symbol: the plant's own checks name it
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            operand = self.build(node.operand, depth + 1)
+            return -operand if isinstance(node.op, ast.USub) else operand
+        if isinstance(node, ast.BinOp):
+            left, right = self.build(node.left, depth + 1), self.build(node.right, depth + 1)
+            if isinstance(node.op, ast.Pow):
+                if _power_bits(left, right) > MAX_POWER_BITS:
+                    raise PlantError(
+                        f"{self.what}: the power {self.segment(node)!r} would be a number of more than "
+                        f"{MAX_POWER_BITS} bits; plant expressions take moderate powers"
+                    )
+                return left**right
+            operator = _OPERATORS.get(type(node.op))
+            if operator is None:
+                raise _refuse(self.what, self.text, f"the operator {type(node.op).__name__}")
+            if isinstance(node.op, ast.Div) and right == 0:
+                raise PlantError(f"{self.what}: division by zero in the plant expression {self.segment(node)!r}")
+            return operator(left, right)
+        if isinstance(node, ast.Call):
+            return self.call(node, depth)
+        kind = _NODE_NAMES.get(type(node), f"a {type(node).__name__} expression")
+        raise _refuse(self.what, self.text, f"{kind} ({self.segment(node)!r})")
+
+    def call(self, node: ast.Call, depth: int) -> sp.Expr:
+        if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
+            name = node.func.id if isinstance(node.func, ast.Name) else self.segment(node.func)
+            raise _refuse(self.what, self.text, f"a call of {name!r}")
+        if node.keywords or any(isinstance(a, ast.Starred) for a in node.args) or not node.args:
+            raise _refuse(self.what, self.text, f"the call {self.segment(node)!r} (keyword, starred or no arguments)")
+        args = [self.build(a, depth + 1) for a in node.args]
+        try:
+            return FUNCTIONS[node.func.id](*args)
+        except (TypeError, ValueError) as exc:
+            raise PlantError(f"{self.what}: {self.segment(node)!r} cannot be built: {exc}") from exc
+
+    def number(self, value: Any) -> sp.Expr:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _refuse(self.what, self.text, f"the literal {value!r}")
+        if isinstance(value, int):
+            if len(str(abs(value))) > MAX_INTEGER_DIGITS:
+                raise PlantError(f"{self.what}: an integer of more than {MAX_INTEGER_DIGITS} digits")
+            return sp.Integer(value)
+        if not math.isfinite(value):
+            raise PlantError(f"{self.what}: the number {value!r} is not finite")
+        return sp.Float(value)
+
+    def segment(self, node: ast.AST) -> str:
+        text = ast.get_source_segment(self.text, node) or type(node).__name__
+        return text if len(text) <= 60 else text[:57] + "..."
+
+
+def parse_expression(text: str, symbols: Sequence[sp.Symbol] = (), what: str = "expression") -> sp.Expr:
+    """The sympy expression of ``text``, built without evaluating any Python (see the module docstring).
+
+    :param text: the expression, e.g. ``"y*z + sin(z)"``.
+    :param symbols: the plant's symbols; a name in ``text`` resolves to the symbol of that name
+        (so its assumptions are kept).
+    :param what: the field being read, for messages (``"vector_field[0]"``).
+    :raises PlantError: anything outside the grammar, too long, too deep or too large.
+    """
+    if not isinstance(text, str):
+        raise PlantError(f"{what} must be a string here, got {type(text).__name__}")
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise PlantError(
+            f"{what}: the plant expression has {len(text)} characters, more than {MAX_EXPRESSION_LENGTH}; "
+            "build such an expression with sympy"
+        )
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except (SyntaxError, ValueError) as exc:
+        reason = exc.msg if isinstance(exc, SyntaxError) else str(exc)
+        raise PlantError(f"{what}: {text[:80]!r} is not an expression ({reason})") from None
+    except RecursionError:
+        raise PlantError(f"{what}: the plant expression is nested too deeply to parse") from None
+    names = {str(s): s for s in symbols}
+    try:
+        return _Builder(text.strip(), names, what).build(tree.body, 0)
+    except RecursionError:
+        raise PlantError(f"{what}: the plant expression is nested too deeply") from None
+
+
+def to_expression(value: object, symbols: Sequence[sp.Symbol], what: str) -> sp.Expr:
+    """One entry of a plant description as a sympy expression: sympy objects and numbers as they
+    are, strings through :func:`parse_expression`; anything else is a :class:`PlantError`."""
+    if isinstance(value, sp.Basic):
+        if not isinstance(value, sp.Expr):
+            raise PlantError(f"{what} must be an expression, got the sympy {type(value).__name__} {value}")
+        return value
+    if isinstance(value, str):
+        return parse_expression(value, symbols, what)
+    if isinstance(value, (bool, np.bool_)):
+        raise PlantError(f"{what} must be an expression or a number, got the boolean {value!r}")
+    if isinstance(value, (int, np.integer)):
+        return sp.Integer(int(value))
+    if isinstance(value, Fraction):
+        return sp.Rational(value.numerator, value.denominator)
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(float(value)):
+            raise PlantError(f"{what} must be finite, got {value!r}")
+        return sp.Float(float(value))
+    shown = repr(value)
+    raise PlantError(
+        f"{what} must be a sympy expression, a number or a string expression, got {type(value).__name__} {shown[:80]}"
+    )
+
+
+def to_symbol(value: object, what: str) -> sp.Symbol:
+    """A state or input symbol: a sympy ``Symbol``; anything else (a name string included) is a
+    :class:`PlantError` that says how to make symbols from names (``sympy.symbols("y z")``, which
+    splits names and evaluates nothing)."""
+    if isinstance(value, sp.Symbol):
+        return value
+    shown = repr(value)
+    raise PlantError(
+        f"{what} must be sympy Symbols (e.g. sympy.symbols('x1:3'), or sympy.symbols('y z') from names), "
+        f"got {type(value).__name__} {shown[:80]}"
+    )
