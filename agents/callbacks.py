@@ -6,6 +6,7 @@ steps), which is what a checkpoint stores and a resumed run continues from.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -18,29 +19,16 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
-from etc_gym.agents.checkpoint import RunState, save_checkpoint
+from etc_gym.agents.checkpoint import CURVE_FIELDS, RunState, save_checkpoint
 from etc_gym.agents.shielded import shielded
 from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
+from etc_gym.interrupts import deferred_interrupts
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["ProgressBarCallback", "EvaluationCallback", "CheckpointCallback", "CURVE_FIELDS", "write_curve_csv"]
-
-CURVE_FIELDS = (
-    "timesteps",
-    "train_seconds",
-    "train_episode_return",
-    "score",
-    "updates_mean",
-    "inter_event_mean",
-    "inter_event_min",
-    "failures",
-    "violation_rate",
-    "cost_ratio_mean",
-)
-"""Columns of ``learning_curve.csv`` (one row per evaluation on the validation states)."""
 
 
 def write_curve_csv(path: Path | str, curve: list[dict[str, Any]]) -> Path:
@@ -191,6 +179,11 @@ class EvaluationCallback(BaseCallback):
 class CheckpointCallback(BaseCallback):
     """Write an atomic checkpoint every ``checkpoint_freq`` steps (and on demand).
 
+    It also holds SIGINT and SIGTERM back while PPO updates the network on a collected rollout
+    (:func:`etc_gym.interrupts.deferred_interrupts`, from the rollout's end to the next one's
+    start), so an interruption finds the model either inside a rollout (unchanged since its
+    start: :attr:`collecting`) or right after an update, never half-way through one.
+
     :param state: the shared run state.
     :param path: checkpoint file.
     :param checkpoint_freq: environment steps between checkpoints.
@@ -204,15 +197,36 @@ class CheckpointCallback(BaseCallback):
         self.session_start = time.perf_counter() if session_start is None else session_start
         self.seconds_before = state.train_seconds
         self.last_rollout_start = 0
+        self.collecting = False  # True while a rollout is collected (the network is as at its start)
+        self._held_signals: contextlib.AbstractContextManager[None] | None = None
 
     def _on_training_start(self) -> None:
         self.last_rollout_start = self.model.num_timesteps
 
     def _on_rollout_start(self) -> None:
+        # A signal held back during the update arrives here, between rollouts: the network and
+        # Adam are then those after the update, and every step counted so far was trained on.
+        self.release_signals()
         # At the start of a rollout the model has been updated on every step counted so far.
         self.last_rollout_start = self.num_timesteps
+        self.collecting = True
         if self.num_timesteps >= self.state.next_checkpoint:
             self.save()
+
+    def _on_rollout_end(self) -> None:
+        # The update on this rollout comes next: SIGINT / SIGTERM wait until it is done.
+        self.collecting = False
+        self._held_signals = deferred_interrupts()
+        self._held_signals.__enter__()
+
+    def _on_training_end(self) -> None:
+        self.release_signals()
+
+    def release_signals(self) -> None:
+        """Deliver a signal held back during the last update (also called when ``learn`` stops)."""
+        held, self._held_signals = self._held_signals, None
+        if held is not None:
+            held.__exit__(None, None, None)
 
     def _on_step(self) -> bool:
         return True

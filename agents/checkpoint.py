@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from etc_gym.agents.hyperparams.base import PPOHyperparams
 from etc_gym.agents.serialization import (
     CHECKPOINT_FORMAT,
     TriggerFileError,
@@ -25,7 +26,15 @@ from etc_gym.agents.serialization import (
     save_checkpoint_archive,
 )
 
-__all__ = ["RunState", "Checkpoint", "save_checkpoint", "load_checkpoint", "read_run_state", "CHECKPOINT_FORMAT"]
+__all__ = [
+    "RunState",
+    "Checkpoint",
+    "save_checkpoint",
+    "load_checkpoint",
+    "read_run_state",
+    "CHECKPOINT_FORMAT",
+    "CURVE_FIELDS",
+]
 
 
 @dataclass
@@ -90,6 +99,21 @@ def save_checkpoint(path: Path | str, model: Any, vec_normalize: Any, state: Run
     return save_checkpoint_archive(path, model, vec_normalize, state.to_dict())
 
 
+CURVE_FIELDS = (
+    "timesteps",
+    "train_seconds",
+    "train_episode_return",
+    "score",
+    "updates_mean",
+    "inter_event_mean",
+    "inter_event_min",
+    "failures",
+    "violation_rate",
+    "cost_ratio_mean",
+)
+"""Columns of ``learning_curve.csv`` (one row per evaluation on the validation states)."""
+_CURVE_EXTRA = ("eval_seconds", "best")  # kept in the run state, not in the CSV
+
 _RUN_STATE_TYPES: dict[str, tuple[type, ...]] = {
     "plant": (str,),
     "seed": (int,),
@@ -104,12 +128,36 @@ _RUN_STATE_TYPES: dict[str, tuple[type, ...]] = {
 }
 
 
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _curve_problem(curve: list[Any]) -> str | None:
+    """Why ``curve`` is not a learning curve of this package (None when it is one)."""
+    allowed = (*CURVE_FIELDS, *_CURVE_EXTRA)
+    for i, point in enumerate(curve):
+        if not isinstance(point, dict):
+            return f"'curve'[{i}] must be an object"
+        unknown = sorted(map(str, set(point) - set(allowed)))
+        if unknown:
+            return f"'curve'[{i}] has unknown fields {unknown[:8]}; allowed: {list(allowed)}"
+        if not isinstance(point.get("timesteps"), int) or isinstance(point.get("timesteps"), bool):
+            return f"'curve'[{i}] lacks its integer 'timesteps'"
+        for key, value in point.items():
+            if key == "best":
+                if not isinstance(value, bool):
+                    return f"'curve'[{i}].best must be true or false"
+            elif value is not None and not _finite_number(value):
+                return f"'curve'[{i}].{key} must be a finite number or null, got {str(value)[:40]!r}"
+    return None
+
+
 def _run_state(data: dict[str, Any], path: Path | str) -> RunState:
     where = f"{path}: the run state"
     names = {f.name for f in fields(RunState)}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(map(str, set(data) - names))
     if unknown:
-        raise TriggerFileError(f"{where} has unknown keys {unknown}; allowed: {sorted(names)}")
+        raise TriggerFileError(f"{where} has unknown keys {unknown[:8]}; allowed: {sorted(names)}")
     for key in ("plant", "seed", "hyperparams"):
         if key not in data:
             raise TriggerFileError(f"{where} lacks {key!r}")
@@ -119,13 +167,34 @@ def _run_state(data: dict[str, Any], path: Path | str) -> RunState:
             raise TriggerFileError(
                 f"{where}: {key!r} has type {type(value).__name__}; expected {' or '.join(t.__name__ for t in allowed)}"
             )
-    if not all(isinstance(point, dict) for point in data.get("curve", [])):
-        raise TriggerFileError(f"{where}: 'curve' must be a list of objects")
+    for key, low in (("seed", 0), ("next_eval", 0), ("next_checkpoint", 0), ("sessions", 1), ("best_timesteps", 0)):
+        if data.get(key) is not None and data[key] < low:
+            raise TriggerFileError(f"{where}: {key!r} must be at least {low}, got {data[key]}")
+    if "train_seconds" in data and not (math.isfinite(data["train_seconds"]) and data["train_seconds"] >= 0):
+        raise TriggerFileError(f"{where}: 'train_seconds' must be a non-negative number, got {data['train_seconds']}")
+    best_key = data.get("best_key")
+    if best_key is not None and (len(best_key) != 2 or not all(map(_finite_number, best_key))):
+        raise TriggerFileError(f"{where}: 'best_key' must be null or two finite numbers")
+    problem = _curve_problem(data.get("curve", []))
+    if problem is not None:
+        raise TriggerFileError(f"{where}: {problem}")
+    try:
+        hyperparams = PPOHyperparams.from_dict(data["hyperparams"])
+    except (ValueError, TypeError) as exc:
+        raise TriggerFileError(f"{where}: 'hyperparams' {exc}") from None
+    if hyperparams.plant != data["plant"]:
+        raise TriggerFileError(
+            f"{where}: 'hyperparams' are for plant {hyperparams.plant!r}, the run for {data['plant']!r}"
+        )
     return RunState(**data)
 
 
 def read_run_state(path: Path | str, *, allow_pickle: bool = False) -> RunState:
     """The run state of a checkpoint, without building the model (checks the file before any work).
+
+    Every field is type- and range-checked: the counters, the learning curve (known fields,
+    finite numbers), the best score, and the hyperparameters (every field of
+    :class:`~etc_gym.agents.hyperparams.PPOHyperparams`, no unknown one).
 
     :raises TriggerFileError: missing, corrupt, malformed, or holding pickled data (without ``allow_pickle``).
     """

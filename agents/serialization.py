@@ -44,6 +44,7 @@ Every error is a :class:`TriggerFileError` (a ``ValueError``): the command line 
 
 from __future__ import annotations
 
+import collections
 import io
 import json
 import math
@@ -77,6 +78,8 @@ __all__ = [
     "save_checkpoint_archive",
     "load_checkpoint_archive",
     "convert_legacy_trigger",
+    "describe_old_trigger",
+    "OldTriggerFile",
     "read_checkpoint_run_state",
     "normalization_from_vec_normalize",
 ]
@@ -114,8 +117,27 @@ ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
 OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {"Adam": torch.optim.Adam}
 
 
+MAX_MESSAGE_CHARS = 1000
+"""Longest error message about a file (what a hostile file puts in a message is cut to fit, on one line)."""
+
+
+def one_line(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """``message`` on one line (newlines and tabs as spaces) and at most ``limit`` characters (the middle cut)."""
+    text = " ".join(str(message).split())
+    if len(text) <= limit:
+        return text
+    keep = (limit - 40) // 2
+    return f"{text[:keep]} ... [{len(text) - 2 * keep} characters omitted] ... {text[-keep:]}"
+
+
 class TriggerFileError(ValueError):
-    """A trigger or checkpoint file is missing, corrupt, unsafe, malformed, or made for another plant."""
+    """A trigger or checkpoint file is missing, corrupt, unsafe, malformed, or made for another plant.
+
+    Its message is one line of at most :data:`MAX_MESSAGE_CHARS` characters, whatever the file holds.
+    """
+
+    def __init__(self, message: object = "") -> None:
+        super().__init__(one_line(str(message)))
 
 
 class SafeArchiveError(TriggerFileError):
@@ -137,6 +159,20 @@ class SchemaError(SafeArchiveError):
 # --------------------------------------------------------------------------------------------
 # bounded zip reading and pickle detection
 # --------------------------------------------------------------------------------------------
+
+
+def _names(items: Any, limit: int = 8) -> str:
+    """A short list of names for a message: the first ``limit`` (each cut to 60 characters) and how many more."""
+    items = list(items)
+    shown = [repr(str(i)[:60]) for i in items[:limit]]
+    more = f", ... and {len(items) - limit} more" if len(items) > limit else ""
+    return "[" + ", ".join(shown) + more + "]"
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a hostile file's value may be megabytes)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _pickle_reason(name: str) -> str | None:
@@ -213,7 +249,8 @@ def _read_zip(
         infos = archive.infolist()
         seen = [i.filename for i in infos]
         if len(set(seen)) != len(seen):
-            raise SafeArchiveError(f"{where}: duplicate member names {sorted({n for n in seen if seen.count(n) > 1})}")
+            duplicates = sorted({n for n, c in collections.Counter(seen).items() if c > 1})
+            raise SafeArchiveError(f"{where}: duplicate member names {_names(duplicates)}")
         for info in infos:
             if info.flag_bits & 0x1:
                 raise SafeArchiveError(f"{where}: member {info.filename!r} is encrypted")
@@ -240,8 +277,9 @@ def _list_names(path: Path, where: str) -> list[str]:
 
 def _refuse_pickle(reasons: list[str], where: str) -> None:
     if reasons:
+        listed = "; ".join(reasons[:4]) + (f"; and {len(reasons) - 4} more" if len(reasons) > 4 else "")
         raise PickleRefusedError(
-            f"{where} holds pickled data, which would execute code when loaded: {'; '.join(reasons)}. "
+            f"{where} holds pickled data, which would execute code when loaded: {listed}. "
             f"Refused. To load it anyway pass {_OPT_IN}; an old etc-gym trigger file converts once with "
             "'etc-gym convert-trigger OLD NEW' (convert_legacy_trigger)."
         )
@@ -270,6 +308,10 @@ def _parse_json(data: bytes, where: str) -> Any:
         return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as exc:
         raise SchemaError(f"{where} is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise SchemaError(
+            f"{where} is nested too deeply (lists or objects inside each other) to be a settings file"
+        ) from None
 
 
 def _dump_json(obj: Any, where: str) -> bytes:
@@ -293,13 +335,13 @@ def _obj(value: Any, where: str) -> dict:
 
 def _key(obj: dict, key: str, where: str) -> Any:
     if key not in obj:
-        raise SchemaError(f"{where} lacks the required key {key!r} (keys present: {sorted(obj)})")
+        raise SchemaError(f"{where} lacks the required key {key!r} (keys present: {_names(sorted(map(str, obj)))})")
     return obj[key]
 
 
 def _int(value: Any, where: str, minimum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise SchemaError(f"{where} must be an integer, got {_tname(value)} {value!r}")
+        raise SchemaError(f"{where} must be an integer, got {_tname(value)} {_shown(value)}")
     if minimum is not None and value < minimum:
         raise SchemaError(f"{where} must be >= {minimum}, got {value}")
     return value
@@ -307,7 +349,7 @@ def _int(value: Any, where: str, minimum: int | None = None) -> int:
 
 def _float(value: Any, where: str, positive: bool = False, nonneg: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SchemaError(f"{where} must be a number, got {_tname(value)} {value!r}")
+        raise SchemaError(f"{where} must be a number, got {_tname(value)} {_shown(value)}")
     value = float(value)
     if not math.isfinite(value):
         raise SchemaError(f"{where} must be finite, got {value}")
@@ -320,15 +362,15 @@ def _float(value: Any, where: str, positive: bool = False, nonneg: bool = False)
 
 def _bool(value: Any, where: str) -> bool:
     if not isinstance(value, bool):
-        raise SchemaError(f"{where} must be true or false, got {_tname(value)} {value!r}")
+        raise SchemaError(f"{where} must be true or false, got {_tname(value)} {_shown(value)}")
     return value
 
 
 def _str(value: Any, where: str, allowed: tuple[str, ...] | None = None) -> str:
     if not isinstance(value, str):
-        raise SchemaError(f"{where} must be a string, got {_tname(value)} {value!r}")
+        raise SchemaError(f"{where} must be a string, got {_tname(value)} {_shown(value)}")
     if allowed is not None and value not in allowed:
-        raise SchemaError(f"{where} is {value!r}; allowed: {list(allowed)}")
+        raise SchemaError(f"{where} is {_shown(value)}; allowed: {list(allowed)}")
     return value
 
 
@@ -338,11 +380,60 @@ def _int_list(value: Any, where: str) -> list[int]:
     return [_int(v, f"{where}[{i}]", 1) for i, v in enumerate(value)]
 
 
+def _betas(value: Any, where: str) -> tuple[float, float]:
+    """Adam's ``betas``: two numbers in ``[0, 1)``."""
+    if not isinstance(value, list) or len(value) != 2:
+        raise SchemaError(f"{where} must be a list of 2 numbers in [0, 1)")
+    betas = (_float(value[0], where), _float(value[1], where))
+    if not all(0.0 <= b < 1.0 for b in betas):
+        raise SchemaError(f"{where} must be 2 numbers in [0, 1), got {list(betas)}")
+    return betas
+
+
+_METADATA_CHECKS: dict[str, Any] = {
+    "plant": lambda v, w: _str(v, w),
+    "seed": lambda v, w: _int(v, w, 0),
+    "timesteps": lambda v, w: _int(v, w, 0),
+    "update_cost": lambda v, w: _float(v, w, nonneg=True),
+    "train_dt": lambda v, w: None if v is None else _float(v, w, positive=True),
+    "shield_rho": lambda v, w: None if v is None else _rho(v, w),
+    "train_env": lambda v, w: dict(_obj(v, w)),
+    "train_scenarios": lambda v, w: None if v is None else [_str(x, f"{w}[{i}]") for i, x in enumerate(_list(v, w))],
+    "train_scenario_scale": lambda v, w: _float(v, w, positive=True),
+    "source": lambda v, w: _str(v, w),
+    "converted_from": lambda v, w: _str(v, w),
+}
+"""The training metadata of a trigger file that etc-gym reads, each with its type and range check."""
+
+
+def _rho(value: Any, where: str) -> float:
+    rho = _float(value, where)
+    if not 0.0 <= rho < 1.0:
+        raise SchemaError(f"{where} must be a number in [0, 1) (the certificate's rho), got {rho}")
+    return rho
+
+
+def _list(value: Any, where: str) -> list:
+    if not isinstance(value, list):
+        raise SchemaError(f"{where} must be a list, got a {_tname(value)}")
+    return value
+
+
+def _check_metadata(metadata: dict, where: str) -> dict:
+    """The training metadata with every field etc-gym reads type- and range-checked
+    (``train_dt > 0``, ``shield_rho`` in ``[0, 1)``, ...); other fields are kept as they are
+    (plain JSON, used by nothing).
+
+    :raises SchemaError: naming the field.
+    """
+    return {k: _METADATA_CHECKS[k](v, f"{where}.{k}") if k in _METADATA_CHECKS else v for k, v in metadata.items()}
+
+
 def _check_header(obj: Any, fmt: str, where: str) -> dict:
     obj = _obj(obj, where)
     got = _str(_key(obj, "format", where), f"{where} 'format'")
     if got != fmt:
-        raise SchemaError(f"{where} 'format' is {got!r}, expected {fmt!r}")
+        raise SchemaError(f"{where} 'format' is {_shown(got)}, expected {fmt!r}")
     version = _int(_key(obj, "version", where), f"{where} 'version'", 1)
     if version > FORMAT_VERSION:
         raise SchemaError(f"{where} has format version {version}; this code reads versions 1..{FORMAT_VERSION}")
@@ -355,16 +446,49 @@ def _save_npz(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+def _check_npy_header(blob: bytes, where: str) -> None:
+    """The ``.npy`` header of ``blob`` declares a numeric array whose data is exactly the rest of the
+    bytes (so reading it allocates no more than the file holds: a header of shape ``(10**13,)`` in a
+    small member is refused before any allocation).
+
+    :raises PickleRefusedError: an object array.
+    :raises SchemaError: a malformed header, another dtype, or a size that does not match.
+    """
+    stream = io.BytesIO(blob)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            raise SchemaError(f"{where} is a .npy file of version {version}; only versions 1.0 and 2.0 are read")
+    except (ValueError, EOFError, TypeError, SyntaxError) as exc:
+        raise SchemaError(f"{where} is not a valid .npy array: {exc}") from exc
+    if dtype.hasobject:
+        raise PickleRefusedError(f"{where} is an object (pickled) array; refused")
+    if dtype.kind not in "biuf" or dtype.fields is not None:
+        raise SchemaError(f"{where} has dtype {dtype}; only numeric arrays are allowed")
+    count = math.prod(int(k) for k in shape)
+    data_bytes = len(blob) - stream.tell()
+    if count * dtype.itemsize != data_bytes:
+        raise SchemaError(
+            f"{where} declares shape {_shown(tuple(shape))} of {dtype} ({count * dtype.itemsize} bytes) but holds "
+            f"{data_bytes} bytes of data"
+        )
+
+
 def _load_npz(data: bytes, where: str, max_member: int, max_total: int) -> dict[str, np.ndarray]:
     """Arrays of an .npz (sizes of its inner zip checked first; object arrays refused)."""
     with _open_zip(data, where) as inner:
         names = inner.namelist()
     bad = [n for n in names if not n.endswith(".npy")]
     if bad:
-        raise SchemaError(f"{where} holds members that are not .npy arrays: {bad}")
+        raise SchemaError(f"{where} holds members that are not .npy arrays: {_names(bad)}")
     raw = _read_zip(data, where, max_member, max_total)
     out: dict[str, np.ndarray] = {}
     for name, blob in raw.items():
+        _check_npy_header(blob, f"{where}:{name}")
         try:
             arr = np.lib.format.read_array(io.BytesIO(blob), allow_pickle=False)
         except ValueError as exc:
@@ -379,7 +503,7 @@ def _load_npz(data: bytes, where: str, max_member: int, max_total: int) -> dict[
 
 def _array(arrays: dict, key: str, where: str, shape: tuple, dtype: Any, finite: bool = True) -> np.ndarray:
     if key not in arrays:
-        raise SchemaError(f"{where} lacks array {key!r} (present: {sorted(arrays)})")
+        raise SchemaError(f"{where} lacks array {key!r} (present: {_names(sorted(arrays))})")
     arr = arrays[key]
     if arr.shape != tuple(shape):
         raise SchemaError(f"{where} array {key!r} has shape {arr.shape}, expected {tuple(shape)}")
@@ -508,16 +632,15 @@ def _policy_kwargs_from_json(obj: Any, where: str) -> dict:
     for k, v in opt_kwargs.items():
         w = f"{where} 'optimizer_kwargs'.{k}"
         if k == "betas":
-            if not isinstance(v, list) or len(v) != 2:
-                raise SchemaError(f"{w} must be a list of 2 numbers")
-            clean[k] = tuple(_float(x, w) for x in v)
+            clean[k] = _betas(v, w)
         elif k in ("amsgrad", "maximize", "foreach", "capturable", "differentiable", "fused"):
             clean[k] = None if v is None and k in ("foreach", "fused") else _bool(v, w)
-        elif k in ("eps", "weight_decay", "lr"):
+        elif k in ("eps", "weight_decay"):
             clean[k] = _float(v, w, nonneg=True)
         else:
             raise SchemaError(
-                f"{w}: unknown Adam option; allowed: betas, eps, weight_decay, amsgrad, maximize, foreach"
+                f"{w}: not an Adam option of a policy (the learning rate is the schedule's); allowed: betas, eps, "
+                "weight_decay, amsgrad, maximize, foreach, capturable, differentiable, fused"
             )
     return {
         "net_arch": arch,
@@ -580,17 +703,91 @@ def _state_dict_to_arrays(state_dict: dict[str, torch.Tensor]) -> dict[str, np.n
     return {k: v.detach().cpu().numpy().copy() for k, v in state_dict.items()}
 
 
+MAX_WEIGHT_MAGNITUDE = 1e6
+"""Largest weight magnitude accepted in a policy (trained networks stay far below; larger ones
+overflow float32 in the first layers, so the trigger would fail on first use)."""
+MAX_ROLLOUT_BYTES = 2 * 1024**3
+"""Largest PPO rollout buffer a checkpoint or a run may ask for (``n_steps x n_envs`` transitions)."""
+MAX_EPOCHS = 1000
+"""Most PPO epochs per rollout a checkpoint may ask for."""
+
+
+def policy_shapes(
+    observation_dim: int, action_n: int, net_arch: list[int] | dict[str, list[int]]
+) -> dict[str, tuple[int, ...]]:
+    """The ``state_dict`` shapes of SB3's ``ActorCriticPolicy`` for a flat observation of
+    ``observation_dim`` entries, ``Discrete(action_n)`` and ``net_arch`` (from the sizes alone,
+    before anything is allocated): the two MLPs of ``mlp_extractor`` (a linear layer at every
+    other index, activations between), ``action_net`` and ``value_net``."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    outputs = {}
+    for net, key in (("policy_net", "pi"), ("value_net", "vf")):
+        widths = list(net_arch[key] if isinstance(net_arch, dict) else net_arch)
+        inputs = observation_dim
+        for i, width in enumerate(widths):
+            shapes[f"mlp_extractor.{net}.{2 * i}.weight"] = (width, inputs)
+            shapes[f"mlp_extractor.{net}.{2 * i}.bias"] = (width,)
+            inputs = width
+        outputs[key] = inputs
+    shapes.update(
+        {
+            "action_net.weight": (action_n, outputs["pi"]),
+            "action_net.bias": (action_n,),
+            "value_net.weight": (1, outputs["vf"]),
+            "value_net.bias": (1,),
+        }
+    )
+    return shapes
+
+
+def policy_parameter_count(observation_dim: int, action_n: int, net_arch: list[int] | dict[str, list[int]]) -> int:
+    """Parameters of that policy (:func:`policy_shapes`)."""
+    return sum(math.prod(shape) for shape in policy_shapes(observation_dim, action_n, net_arch).values())
+
+
+def rollout_buffer_bytes(n_steps: int, n_envs: int, observation_dim: int) -> int:
+    """Bytes of SB3's rollout buffer: ``n_steps x n_envs`` transitions of a float32 observation and 8 float32s."""
+    return n_steps * n_envs * (observation_dim + 8) * 4
+
+
+def _check_weights(arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]], where: str) -> None:
+    """``arrays`` are exactly the weights of a network of these ``shapes``: the same names, each of its
+    shape, float32, finite and of magnitude at most :data:`MAX_WEIGHT_MAGNITUDE`.
+
+    Run on the shapes the settings describe before the network is built, so a small file cannot
+    make the loader allocate (and initialise) a huge network: every parameter must be a weight of
+    the file, whose size is bounded by ``max_member_bytes``.
+
+    :raises SchemaError: naming the first difference.
+    """
+    missing = sorted(set(shapes) - set(arrays))
+    extra = sorted(set(arrays) - set(shapes))
+    if missing or extra:
+        raise SchemaError(
+            f"{where} does not match the network of the settings: missing {_names(missing)}, unexpected {_names(extra)}"
+        )
+    for key, shape in shapes.items():
+        arr = _array(arrays, key, where, shape, np.float32)
+        if arr.size and float(np.abs(arr).max()) > MAX_WEIGHT_MAGNITUDE:
+            raise SchemaError(
+                f"{where} array {key!r} has weights of magnitude {float(np.abs(arr).max()):.3g}, more than "
+                f"{MAX_WEIGHT_MAGNITUDE:g} (no trained network has them; they overflow on first use)"
+            )
+
+
+def _check_network_size(
+    arrays: dict[str, np.ndarray], observation_space: Any, action_space: Any, net_arch: Any, where: str
+) -> None:
+    """:func:`_check_weights` against the network the settings describe, before it is built."""
+    _check_weights(arrays, policy_shapes(int(observation_space.shape[0]), int(action_space.n), net_arch), where)
+
+
 def _load_weights(policy: Any, arrays: dict[str, np.ndarray], where: str) -> None:
     expected = policy.state_dict()
-    missing = sorted(set(expected) - set(arrays))
-    extra = sorted(set(arrays) - set(expected))
-    if missing or extra:
-        raise SchemaError(f"{where} does not match the network of the settings: missing {missing}, unexpected {extra}")
-    tensors = {}
-    for key, ref in expected.items():
-        arr = _array(arrays, key, where, tuple(ref.shape), torch.empty((), dtype=ref.dtype).numpy().dtype)
-        tensors[key] = torch.from_numpy(arr.copy())
-    policy.load_state_dict(tensors, strict=True)
+    if any(ref.dtype != torch.float32 for ref in expected.values()):
+        raise SchemaError(f"{where}: only float32 networks can be loaded")
+    _check_weights(arrays, {key: tuple(ref.shape) for key, ref in expected.items()}, where)
+    policy.load_state_dict({key: torch.from_numpy(arrays[key].copy()) for key in expected}, strict=True)
 
 
 def _as_policy(model: Any) -> Any:
@@ -654,7 +851,7 @@ def _trigger_normalization_arrays(norm: dict, d: int) -> dict[str, np.ndarray]:
 def _check_trigger_normalization(arrays: dict, d: int, where: str) -> dict:
     extra = sorted(set(arrays) - {"mean", "var", "epsilon", "clip"})
     if extra:
-        raise SchemaError(f"{where} has unexpected arrays {extra}; allowed: mean, var, epsilon, clip")
+        raise SchemaError(f"{where} has unexpected arrays {_names(extra)}; allowed: mean, var, epsilon, clip")
     mean = _array(arrays, "mean", where, (d,), np.float64)
     var = _array(arrays, "var", where, (d,), np.float64)
     eps = _array(arrays, "epsilon", where, (), np.float64)
@@ -745,7 +942,7 @@ def load_trigger_archive(
     unknown = sorted(set(names) - set(TRIGGER_MEMBERS))
     if unknown:
         raise SafeArchiveError(
-            f"{where}: unexpected members {unknown}; a trigger file holds only {list(TRIGGER_MEMBERS)}"
+            f"{where}: unexpected members {_names(unknown)}; a trigger file holds only {list(TRIGGER_MEMBERS)}"
         )
     for required in ("trigger.json", "policy.npz"):
         if required not in names:
@@ -761,8 +958,10 @@ def load_trigger_archive(
     obs_space, act_space = _spaces_from_json(meta, w)
     policy_kwargs = _policy_kwargs_from_json(_key(meta, "policy", w), f"{w} 'policy'")
     metadata = _obj(meta.get("metadata", {}), f"{w} 'metadata'")
-    policy = _build_policy(obs_space, act_space, policy_kwargs)
+    metadata = _check_metadata(metadata, f"{w} 'metadata'")
     arrays = _load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
+    _check_network_size(arrays, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
+    policy = _build_policy(obs_space, act_space, policy_kwargs)
     _load_weights(policy, arrays, f"{where}:policy.npz")
     policy.set_training_mode(False)
     norm = None
@@ -792,7 +991,9 @@ def _load_trigger_with_pickle(path: Path, names: list[str], max_member: int, max
             model = _ppo_load_trusted(path)
             d = int(model.observation_space.shape[0])
             return TriggerArchive(model, model.policy, None, d, {}, {"source": "sb3"}, None, "sb3-pickle")
-        raise SafeArchiveError(f"{where} is neither an etc-gym trigger nor an SB3 model archive (members {names})")
+        raise SafeArchiveError(
+            f"{where} is neither an etc-gym trigger nor an SB3 model archive (members {_names(names)})"
+        )
     members = _read_zip(path, where, max_member, max_total)
     meta = _obj(_parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
     if "model.zip" not in members:
@@ -811,8 +1012,79 @@ def _load_trigger_with_pickle(path: Path, names: list[str], max_member: int, max
     if "normalization.npz" in members:
         stats = _load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
         norm = _check_trigger_normalization(stats, d, f"{where}:normalization.npz")
-    metadata = {k: v for k, v in meta.items() if k not in ("format", "version", "plant", "observation_dim")}
+    metadata = _check_metadata(
+        {k: v for k, v in meta.items() if k not in ("format", "version", "plant", "observation_dim")},
+        f"{where}:trigger.json",
+    )
     return TriggerArchive(model, model.policy, plant, d, meta, metadata, norm, "legacy-pickle")
+
+
+@dataclass(frozen=True)
+class OldTriggerFile:
+    """What an old (pickle-bearing) trigger file is, read without unpickling anything.
+
+    :param kind: ``"legacy"`` (an etc-gym trigger file with ``model.zip``), ``"sb3"`` (a plain
+        SB3 PPO zip) or ``"safe"`` (already this package's pickle-free format).
+    :param plant: the plant a legacy file names (None for the others).
+    :param observation_dim: the observation size its readable settings state (None if they state none).
+    :param action_n: the number of actions they state (None if none).
+    :param pickled: what loading it unpickles, for messages.
+    """
+
+    kind: str
+    plant: str | None
+    observation_dim: int | None
+    action_n: int | None
+    pickled: str
+
+
+def _sb3_readable_sizes(data: bytes, where: str) -> tuple[int | None, int | None]:
+    """Observation size and action count from the readable (not pickled) fields of an SB3 ``data`` JSON."""
+    meta = _parse_json(data, where)
+    if not isinstance(meta, dict):
+        raise SchemaError(f"{where} is not an SB3 'data' object")
+    obs, act = meta.get("observation_space"), meta.get("action_space")
+    shape = obs.get("_shape") if isinstance(obs, dict) else None
+    d = shape[0] if isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) else None
+    n_text = act.get("n") if isinstance(act, dict) else None
+    n = int(n_text) if isinstance(n_text, str) and n_text.isdigit() and len(n_text) < 10 else None
+    return d, n
+
+
+def describe_old_trigger(
+    path: Path | str,
+    *,
+    max_member_bytes: int = DEFAULT_MAX_MEMBER_BYTES,
+    max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES,
+) -> OldTriggerFile:
+    """What a trigger file to convert is (:class:`OldTriggerFile`), from its member names and JSON only.
+
+    Nothing is unpickled: a conversion checks its arguments against this before it opens the
+    file with the pickle opt-in.
+
+    :raises SafeArchiveError: missing, not a zip, or neither kind of trigger file.
+    """
+    path = _check_path(path)
+    where = str(path)
+    names = _list_names(path, where)
+    if not any(_pickle_reason(n) for n in names):
+        return OldTriggerFile("safe", None, None, None, "nothing")
+    if "trigger.json" in names and "model.zip" in names:
+        members = _read_zip(path, where, max_member_bytes, max_total_bytes, ["trigger.json", "model.zip"])
+        meta = _obj(_parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
+        plant = _str(_key(meta, "plant", f"{where}:trigger.json"), f"{where}:trigger.json 'plant'")
+        inner = _read_zip(members["model.zip"], f"{where}:model.zip", max_member_bytes, max_total_bytes, ["data"])
+        d, n = _sb3_readable_sizes(inner.get("data", b"{}"), f"{where}:model.zip:data")
+        return OldTriggerFile(
+            "legacy", plant, d, n, f"{path} (its model.zip: SB3's cloudpickle data and torch pickles)"
+        )
+    if "data" in names and "policy.pth" in names:
+        d, n = _sb3_readable_sizes(_read_zip(path, where, max_member_bytes, max_total_bytes, ["data"])["data"], where)
+        return OldTriggerFile("sb3", None, d, n, f"{path} (a plain SB3 model: cloudpickle data and torch pickles)")
+    raise SafeArchiveError(
+        f"{where} is neither an old etc-gym trigger file (trigger.json + model.zip) nor a plain SB3 model "
+        f"(data + policy.pth); members {_names(names)}"
+    )
 
 
 def convert_legacy_trigger(
@@ -827,11 +1099,12 @@ def convert_legacy_trigger(
     **This unpickles the old file** (``PPO.load`` with the ``allow_pickle=True`` opt-in inside): run it only on
     files you trust (ones you trained yourself). The new file loads without pickle afterwards.
     """
+    kind = describe_old_trigger(old_path, max_member_bytes=max_member_bytes, max_total_bytes=max_total_bytes).kind
+    if kind != "legacy":  # decided from names and JSON: nothing is unpickled for another kind of file
+        raise SafeArchiveError(f"{old_path} is not a legacy etc-gym trigger file (it is {kind!r})")
     old = load_trigger_archive(
         old_path, allow_pickle=True, max_member_bytes=max_member_bytes, max_total_bytes=max_total_bytes
     )
-    if old.source != "legacy-pickle":
-        raise SafeArchiveError(f"{old_path} is not a legacy etc-gym trigger file (it is {old.source!r})")
     settings = {"plant": old.plant, **old.metadata, "converted_from": "legacy etc-gym trigger (model.zip)"}
     return save_trigger_archive(new_path, old.model, settings, old.normalization)
 
@@ -896,9 +1169,7 @@ def _optimizer_from_parts(
                     raise SchemaError(f"{w} 'params' must be the list of parameter indices {rv}, got {v!r}")
                 out[k] = list(v)
             elif k == "betas":
-                if not isinstance(v, list) or len(v) != 2:
-                    raise SchemaError(f"{w} 'betas' must be a list of 2 numbers")
-                out[k] = tuple(_float(x, f"{w} 'betas'") for x in v)
+                out[k] = _betas(v, f"{w} 'betas'")
             elif isinstance(rv, bool):
                 out[k] = _bool(v, f"{w} {k!r}")
             elif rv is None:
@@ -1077,7 +1348,7 @@ def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_env
     nw = f"{where}:normalization.npz"
     extra = sorted(set(stats) - {"obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "returns"})
     if extra:
-        raise SchemaError(f"{nw} has unexpected arrays {extra}")
+        raise SchemaError(f"{nw} has unexpected arrays {_names(extra)}")
     out = {
         "obs_mean": _array(stats, "obs_mean", nw, (d,), np.float64),
         "obs_var": _array(stats, "obs_var", nw, (d,), np.float64),
@@ -1144,7 +1415,7 @@ def load_checkpoint_archive(
     unknown = sorted(set(names) - set(CHECKPOINT_MEMBERS))
     if unknown:
         raise SafeArchiveError(
-            f"{where}: unexpected members {unknown}; a checkpoint holds only {list(CHECKPOINT_MEMBERS)}"
+            f"{where}: unexpected members {_names(unknown)}; a checkpoint holds only {list(CHECKPOINT_MEMBERS)}"
         )
     for required in ("checkpoint.json", "policy.npz", "optimizer.npz"):
         if required not in names:
@@ -1160,6 +1431,10 @@ def load_checkpoint_archive(
     aw = f"{w} 'algorithm'"
     kwargs: dict[str, Any] = {k: _float(_key(algo, k, aw), f"{aw} {k!r}", nonneg=True) for k in _ALGO_FLOATS}
     kwargs.update({k: _int(_key(algo, k, aw), f"{aw} {k!r}", 1) for k in _ALGO_INTS})
+    if kwargs["n_epochs"] > MAX_EPOCHS:
+        raise SchemaError(f"{aw} 'n_epochs' is {kwargs['n_epochs']}; at most {MAX_EPOCHS} are allowed")
+    if kwargs["stats_window_size"] > 10**6:
+        raise SchemaError(f"{aw} 'stats_window_size' is {kwargs['stats_window_size']}; at most 1000000 are allowed")
     kwargs["learning_rate"] = _schedule_from_json(_key(algo, "learning_rate", aw), f"{aw} 'learning_rate'")
     kwargs["clip_range"] = _schedule_from_json(_key(algo, "clip_range", aw), f"{aw} 'clip_range'")
     kwargs["clip_range_vf"] = _schedule_from_json(
@@ -1179,6 +1454,13 @@ def load_checkpoint_archive(
     run_state = _obj(meta.get("run_state", {}), f"{w} 'run_state'")
     opt_arrays = _load_npz(members["optimizer.npz"], f"{where}:optimizer.npz", max_member_bytes, max_total_bytes)
     weights = _load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
+    _check_network_size(weights, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
+    buffer_bytes = rollout_buffer_bytes(kwargs["n_steps"], int(env.num_envs), int(obs_space.shape[0]))
+    if buffer_bytes > MAX_ROLLOUT_BYTES:
+        raise SchemaError(
+            f"{aw}: n_steps {kwargs['n_steps']} x {env.num_envs} envs needs a rollout buffer of {buffer_bytes} bytes, "
+            f"more than {MAX_ROLLOUT_BYTES}; refused before allocating it"
+        )
 
     # Same construction sequence as PPO.load: __init__ (wraps env), then _setup_model (seeds the RNGs
     # with the saved seed, builds the rollout buffer and the policy), then the state dicts.

@@ -22,10 +22,11 @@ disjoint, so the reported comparison is not the one the best model was selected 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,16 +44,25 @@ from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
+from etc_gym.agents.serialization import (
+    DEFAULT_MAX_MEMBER_BYTES,
+    MAX_ROLLOUT_BYTES,
+    policy_parameter_count,
+    rollout_buffer_bytes,
+)
 from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
 from etc_gym.envs.config import EnvConfig
+from etc_gym.interrupts import deferred_interrupts, exit_code
 from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "TrainResult",
     "ResumeError",
+    "SessionChanges",
+    "check_run_size",
     "train_trigger",
     "validation_initial_states",
     "comparison_initial_states",
@@ -116,7 +126,10 @@ class TrainResult:
     :param train_seconds: wall-clock training seconds in total (all sessions, evaluations included).
     :param curve: learning-curve points (see :data:`etc_gym.agents.callbacks.CURVE_FIELDS`).
     :param hyperparams: the settings of the run.
-    :param interrupted: training stopped early (KeyboardInterrupt); the checkpoint is current.
+    :param interrupted: training stopped early (KeyboardInterrupt, or SIGTERM under the command
+        line); the checkpoint is current.
+    :param interrupt_signal: the signal that stopped it (``signal.SIGINT`` for Ctrl-C or a plain
+        ``KeyboardInterrupt``, ``signal.SIGTERM``), None when it was not interrupted.
     """
 
     run_dir: Path
@@ -127,6 +140,7 @@ class TrainResult:
     curve: list[dict[str, Any]] = field(default_factory=list)
     hyperparams: PPOHyperparams | None = None
     interrupted: bool = False
+    interrupt_signal: int | None = None
 
     def trigger(self, best: bool = True, plant: Plant | None = None) -> LearnedTrigger | ShieldedTrigger:
         """Load the best (or last) trigger (for ``plant``; the trained plant's name if None);
@@ -207,6 +221,117 @@ def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str,
     atomic_write_bytes(run_dir / CONFIG_FILE, json.dumps(config, indent=2).encode())
 
 
+@dataclass(frozen=True)
+class SessionChanges:
+    """What a call of :func:`train_trigger` asks for beyond the run's own settings (None: keep)."""
+
+    total_timesteps: int | None
+    update_cost: float | None
+    n_envs: int | None
+    shield_rho: float | None
+    train_scenarios: tuple[str, ...] | None
+    train_scenario_scale: float | None
+    seed: int
+    hyperparams: PPOHyperparams | None
+
+
+@contextlib.contextmanager
+def _holding(lock: FolderLock, release: bool) -> Iterator[None]:
+    """``lock`` held inside the block (taken if it is not held yet); released after only if ``release``."""
+    if not lock.held:
+        lock.__enter__()  # acquire, with the note about a stale lock taken over
+    try:
+        yield
+    finally:
+        if release:
+            lock.release()
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer from 0 to 2**32 - 1, got {seed!r}")
+    return int(seed)
+
+
+def check_run_size(hp: PPOHyperparams, plant: Plant) -> None:
+    """Refuse settings whose network cannot be saved in a trigger file or whose rollout buffer is too large.
+
+    :raises ValueError: naming the sizes and the limits.
+    """
+    d = 2 * plant.n + 4
+    parameters = policy_parameter_count(d, 2, list(hp.net_arch))
+    if 4 * parameters > DEFAULT_MAX_MEMBER_BYTES:
+        raise ValueError(
+            f"net_arch {list(hp.net_arch)} has {parameters} parameters: its weights ({4 * parameters} bytes) would not "
+            f"fit a trigger file ({DEFAULT_MAX_MEMBER_BYTES} bytes per member)"
+        )
+    buffer = rollout_buffer_bytes(hp.n_steps, hp.n_envs, d)
+    if buffer > MAX_ROLLOUT_BYTES:
+        raise ValueError(
+            f"n_steps {hp.n_steps} x n_envs {hp.n_envs} needs a rollout buffer of {buffer} bytes, more than "
+            f"{MAX_ROLLOUT_BYTES}; use fewer steps per rollout or fewer environments"
+        )
+
+
+def _session(
+    plant: Plant, run_dir: Path, resume: bool, allow_pickle: bool, changes: SessionChanges
+) -> tuple[RunState, PPOHyperparams, int]:
+    """The run state, settings and seed of this session, every one checked (nothing is written).
+
+    :raises ResumeError: ``resume`` without a usable checkpoint, or a change a resumed run cannot take.
+    :raises ValueError: bad settings.
+    """
+    seed = _check_seed(changes.seed)
+    checkpoint_path = run_dir / CHECKPOINT_FILE
+    if resume:
+        if not checkpoint_path.exists():
+            raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
+        # The whole file is vetted (no pickled member, sizes, schema, hyperparameters) before any work.
+        state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
+        if state.plant != plant.name:
+            raise ResumeError(
+                f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
+            )
+        hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=changes.total_timesteps)
+        changed = {
+            "update_cost": changes.update_cost,
+            "n_envs": changes.n_envs,
+            "shield_rho": changes.shield_rho,
+            "train_scenarios": changes.train_scenarios,
+            "train_scenario_scale": changes.train_scenario_scale,
+        }
+        for name, value in changed.items():
+            if value is not None and value != getattr(hp, name):
+                raise ResumeError(
+                    f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
+                    f"{name}={getattr(hp, name)!r} (only the number of timesteps can change)"
+                )
+        if seed not in (0, state.seed):  # 0 is the default: resuming keeps the run's seed
+            raise ResumeError(f"cannot resume with seed={seed}: the run in {run_dir} has seed {state.seed}")
+        seed = state.seed
+        state.sessions += 1
+    else:
+        hp = (changes.hyperparams or hyperparams_for(plant)).with_overrides(
+            total_timesteps=changes.total_timesteps,
+            update_cost=changes.update_cost,
+            n_envs=changes.n_envs,
+            shield_rho=changes.shield_rho,
+            train_scenarios=changes.train_scenarios,
+            train_scenario_scale=changes.train_scenario_scale,
+        )
+        # "robust" in a hyperparameter file: the plant's own scenarios, stored expanded
+        hp = hp.with_overrides(train_scenarios=check_training_scenarios(hp.train_scenarios, plant))
+        if hp.plant != plant.name:
+            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
+        if hp.batch_size > hp.n_steps * hp.n_envs:
+            hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
+        state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
+        state.next_checkpoint = hp.checkpoint_freq
+    check_run_size(hp, plant)
+    EnvConfig(**hp.train_env).resolved(plant)  # the training env's settings for this plant
+    return state, hp, seed
+
+
 def train_trigger(
     plant: Plant,
     out_dir: Path | str = "runs/example1",
@@ -224,11 +349,22 @@ def train_trigger(
     shield_rho: float | None = None,
     train_scenarios: Sequence[str] | str | None = None,
     train_scenario_scale: float | None = None,
+    folder_lock: FolderLock | None = None,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
     The run folder is locked while the run writes to it (:class:`etc_gym.locks.FolderLock`): a
     second run on the same folder refuses at once instead of mixing its files with this one's.
+    Every setting (and a checkpoint to resume) is checked before the lock is taken, so a refused
+    run creates nothing.
+
+    An interruption (``KeyboardInterrupt``, or :class:`etc_gym.interrupts.Interrupted` for SIGTERM
+    under the command line) at any moment leaves the last good checkpoint on disk: during
+    training the run is checkpointed where it stopped (at the start of the unfinished rollout;
+    an update in progress is finished first), during the final validation it is checkpointed
+    unscored, and the final files are written with signals held back
+    (:func:`etc_gym.interrupts.deferred_interrupts`).  The result then has
+    ``interrupted=True`` and ``interrupt_signal`` set; continue with ``resume=True``.
 
     :param plant: the plant (its hyperparameters come from :func:`etc_gym.agents.hyperparams.hyperparams_for`
         unless ``hyperparams`` is given).
@@ -260,71 +396,38 @@ def train_trigger(
     :param train_scenario_scale: the largest training magnitude as a multiple of the named one
         (hyperparameters' ``train_scenario_scale``, 1, if None).
     :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``, an
-        unknown training scenario, a non-positive scenario scale).
+        unknown training scenario, a non-positive scenario scale, a negative seed, a network too
+        large for a trigger file or a rollout buffer above ``MAX_ROLLOUT_BYTES``).
+    :param folder_lock: a :class:`~etc_gym.locks.FolderLock` of ``out_dir`` that this function takes
+        after the settings are checked (if it is not held yet) and leaves held for the caller to
+        release: the command line holds the run folder so from training through the comparison.
+        None: a lock taken and released here.
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
     """
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
     run_dir = Path(out_dir)
+    if folder_lock is not None and not folder_lock.is_lock_of(run_dir):
+        raise ValueError(f"folder_lock must be the lock of {run_dir}, got the one of {folder_lock.folder}")
     train_scenarios = check_training_scenarios(train_scenarios, plant)
     if train_scenario_scale is not None:
         check_scenario_scale(train_scenario_scale)
-    if resume and not (run_dir / CHECKPOINT_FILE).exists():  # before the lock creates the folder
-        raise ResumeError(f"cannot resume: no checkpoint at {run_dir / CHECKPOINT_FILE} (train without --resume first)")
-    if resume:  # a checkpoint that is refused (pickled, too large, malformed) leaves the folder untouched
-        read_run_state(run_dir / CHECKPOINT_FILE, allow_pickle=allow_pickle)
-    with FolderLock(run_dir, "training run"):
+    changes = SessionChanges(
+        total_timesteps, update_cost, n_envs, shield_rho, train_scenarios, train_scenario_scale, seed, hyperparams
+    )
+    # Every setting (and a checkpoint to resume, vetted whole) is checked before the lock creates
+    # anything: a refused run leaves the folder as it was.
+    _session(plant, run_dir, resume, allow_pickle, changes)
+    with _holding(folder_lock or FolderLock(run_dir, "training run"), release=folder_lock is None):
         remove_stale_temp_files(run_dir)  # left by writes a kill -9 interrupted; we hold the lock
         torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
         checkpoint_path = run_dir / CHECKPOINT_FILE
-
-        if resume:
-            # The whole file is vetted (no pickled member, sizes, schema) before any work starts.
-            state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
-            if state.plant != plant.name:
-                raise ResumeError(
-                    f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
-                )
-            hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=total_timesteps)
-            changed = {
-                "update_cost": update_cost,
-                "n_envs": n_envs,
-                "shield_rho": shield_rho,
-                "train_scenarios": train_scenarios,
-                "train_scenario_scale": train_scenario_scale,
-            }
-            for name, value in changed.items():
-                if value is not None and value != getattr(hp, name):
-                    raise ResumeError(
-                        f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
-                        f"{name}={getattr(hp, name)!r} (only the number of timesteps can change)"
-                    )
-            if seed not in (0, state.seed):  # 0 is the default: resuming keeps the run's seed
-                raise ResumeError(f"cannot resume with seed={seed}: the run in {run_dir} has seed {state.seed}")
-            seed = state.seed
-            state.sessions += 1
-        else:
-            hp = (hyperparams or hyperparams_for(plant)).with_overrides(
-                total_timesteps=total_timesteps,
-                update_cost=update_cost,
-                n_envs=n_envs,
-                shield_rho=shield_rho,
-                train_scenarios=train_scenarios,
-                train_scenario_scale=train_scenario_scale,
+        state, hp, seed = _session(plant, run_dir, resume, allow_pickle, changes)  # again, under the lock
+        if not resume and checkpoint_path.exists():
+            print(
+                f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
             )
-            # "robust" in a hyperparameter file: the plant's own scenarios, stored expanded
-            hp = hp.with_overrides(train_scenarios=check_training_scenarios(hp.train_scenarios, plant))
-            if hp.plant != plant.name:
-                raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
-            if hp.batch_size > hp.n_steps * hp.n_envs:
-                hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
-            if checkpoint_path.exists():
-                print(
-                    f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
-                )
-            state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
-            state.next_checkpoint = hp.checkpoint_freq
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_config(run_dir, hp, seed, {"sessions": state.sessions})
 
@@ -376,40 +479,54 @@ def train_trigger(
             callbacks.append(callback)
 
         remaining = hp.total_timesteps - model.num_timesteps
-        interrupted = False
+        interrupt: KeyboardInterrupt | None = None
         if remaining > 0:
             try:
-                model.learn(
-                    total_timesteps=remaining,
-                    callback=CallbackList(callbacks),
-                    reset_num_timesteps=not resume,
-                    tb_log_name="ppo",
-                    progress_bar=False,
-                )
-            except KeyboardInterrupt:
-                # The steps of the unfinished rollout were never trained on: the run continues from
-                # the start of that rollout (network and optimizer are as they were there).
-                interrupted = True
-                steps = checkpointer.last_rollout_start
-                model.num_timesteps = steps
-                state.curve = [p for p in state.curve if p["timesteps"] <= steps]
+                try:
+                    model.learn(
+                        total_timesteps=remaining,
+                        callback=CallbackList(callbacks),
+                        reset_num_timesteps=not resume,
+                        tb_log_name="ppo",
+                        progress_bar=False,
+                    )
+                finally:
+                    checkpointer.release_signals()  # a signal held during the last update arrives here
+            except KeyboardInterrupt as exc:
+                interrupt = exc
+                if checkpointer.collecting:
+                    # The steps of the unfinished rollout were never trained on: the run continues
+                    # from the start of that rollout (network and optimizer are as they were there).
+                    steps = checkpointer.last_rollout_start
+                    model.num_timesteps = steps
+                    state.curve = [p for p in state.curve if p["timesteps"] <= steps]
+                # else: between an update and the next rollout (signals wait for updates to finish):
+                # every step counted was trained on.
+                steps = model.num_timesteps
                 state.next_eval = (steps // hp.eval_freq + 1) * hp.eval_freq
         if remaining <= 0:  # nothing to train: callbacks still need the model and a logger
             model.set_logger(configure_logger(None, []))
             for cb in (checkpointer, evaluator):
                 cb.init_callback(model)
         # A final evaluation so the last trigger is scored too (skipped if this step was just evaluated).
-        if not interrupted and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
-            evaluator.evaluate_now()
-        checkpointer.save()
-        final = LearnedTrigger.from_model(
-            model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
-        )
-        final.save(run_dir / FINAL_FILE)
-        best_path = run_dir / BEST_FILE
-        if not best_path.exists():
-            final.save(best_path)
-        write_curve_csv(run_dir / CURVE_FILE, state.curve)
+        if interrupt is None and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
+            scored = len(state.curve)
+            try:
+                evaluator.evaluate_now()
+            except KeyboardInterrupt as exc:  # the run is trained; only its last score is missing
+                interrupt = exc
+                del state.curve[scored:]
+                state.next_eval = model.num_timesteps  # resume scores it first
+        with deferred_interrupts():  # the checkpoint and the triggers are written whole, signals or not
+            checkpointer.save()
+            final = LearnedTrigger.from_model(
+                model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
+            )
+            final.save(run_dir / FINAL_FILE)
+            best_path = run_dir / BEST_FILE
+            if not best_path.exists():
+                final.save(best_path)
+            write_curve_csv(run_dir / CURVE_FILE, state.curve)
         venv.close()
         return TrainResult(
             run_dir=run_dir,
@@ -419,5 +536,6 @@ def train_trigger(
             train_seconds=float(state.train_seconds),
             curve=list(state.curve),
             hyperparams=hp,
-            interrupted=interrupted,
+            interrupted=interrupt is not None,
+            interrupt_signal=None if interrupt is None else exit_code(interrupt) - 128,
         )

@@ -28,7 +28,9 @@ from etc_gym.agents.serialization import (
     DEFAULT_MAX_TOTAL_BYTES,
     FORMAT_VERSION,
     TRIGGER_FORMAT,
+    OldTriggerFile,
     TriggerFileError,
+    describe_old_trigger,
     load_trigger_archive,
     normalization_from_vec_normalize,
     save_trigger_archive,
@@ -48,6 +50,7 @@ __all__ = [
     "LearnedTrigger",
     "load_trigger",
     "convert_trigger",
+    "check_conversion",
     "check_compatible",
 ]
 
@@ -321,7 +324,10 @@ def convert_trigger(
     the policy sees raw observations).
 
     **This unpickles the old files** (SB3's ``PPO.load`` inside, ``pickle`` for the statistics):
-    run it only on files you trust, e.g. ones you trained yourself.  The new file is checked by
+    run it only on files you trust, e.g. ones you trained yourself.  Every argument is checked
+    first (:func:`check_conversion`, which unpickles nothing), so a wrong plant, a missing
+    ``plant`` or a ``vecnormalize`` for a file that needs none is refused before any unpickling.
+    The new file is checked by
     loading it back (without pickle) and comparing the network's outputs on a batch of
     observations; it then opens anywhere without ``allow_pickle``.
 
@@ -329,24 +335,19 @@ def convert_trigger(
         or ``vecnormalize`` is not a VecNormalize file of the same observation size.
     """
     old_path, new_path = Path(old_path), Path(new_path)
-    if new_path.resolve() == old_path.resolve():
-        raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
+    check_conversion(old_path, new_path, plant=plant, vecnormalize=vecnormalize)  # before anything is unpickled
     old = load_trigger_archive(old_path, allow_pickle=True)
     if old.source == "legacy-pickle":
         if plant is not None and plant.name != old.plant:
             raise TriggerFileError(f"{old_path} is a trigger for plant {old.plant!r}, not {plant.name!r}")
-        if vecnormalize is not None:
-            raise TriggerFileError(f"{old_path} carries its own normalization: give no vecnormalize file")
         settings = {"plant": old.plant, **old.metadata, "converted_from": "etc-gym trigger file with model.zip"}
         normalization = old.normalization
-    elif old.source == "sb3-pickle":
-        if plant is None:
-            raise TriggerFileError(f"{old_path} is a plain SB3 model: say which plant it acts on (plant=, --plant)")
+    elif old.source == "sb3-pickle" and plant is not None:
         check_compatible(old.observation_dim, "", plant, old_path, int(old.model.action_space.n))
         normalization = None if vecnormalize is None else _vecnormalize_statistics(Path(vecnormalize), old)
         settings = {"plant": plant.name, "source": "sb3", "converted_from": f"plain SB3 model {old_path.name}"}
-    else:
-        raise TriggerFileError(f"{old_path} is already a pickle-free etc-gym trigger file; nothing to convert")
+    else:  # the file changed since it was checked
+        raise TriggerFileError(f"{old_path} changed while it was converted; nothing written")
     save_trigger_archive(new_path, old.model, settings, normalization)
     new = load_trigger_archive(new_path)
     obs = torch.as_tensor(np.random.default_rng(0).normal(size=(64, old.observation_dim)).astype(np.float32))
@@ -358,6 +359,43 @@ def convert_trigger(
         new_path.unlink(missing_ok=True)
         raise TriggerFileError(f"converting {old_path} changed the network's outputs; no file written")
     return new_path
+
+
+def check_conversion(
+    old_path: Path | str,
+    new_path: Path | str,
+    *,
+    plant: Plant | None = None,
+    vecnormalize: Path | str | None = None,
+) -> OldTriggerFile:
+    """Check the arguments of :func:`convert_trigger` without unpickling anything; returns what the
+    old file is (its kind, plant and sizes as its readable settings state, and what converting it
+    unpickles).
+
+    :raises TriggerFileError: the new file is the old one, the old file is already pickle-free or
+        neither kind, another plant than ``plant`` (or sized for another plant), a plain SB3 model
+        without ``plant``, a ``vecnormalize`` for a file that carries its own normalization, or a
+        ``vecnormalize`` that is not a file.
+    """
+    old_path, new_path = Path(old_path), Path(new_path)
+    if new_path.resolve() == old_path.resolve():
+        raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
+    info = describe_old_trigger(old_path)
+    if info.kind == "safe":
+        raise TriggerFileError(f"{old_path} is already a pickle-free etc-gym trigger file; nothing to convert")
+    if info.kind == "legacy":
+        if plant is not None and plant.name != info.plant:
+            raise TriggerFileError(f"{old_path} is a trigger for plant {info.plant!r}, not {plant.name!r}")
+        if vecnormalize is not None:
+            raise TriggerFileError(f"{old_path} carries its own normalization: give no vecnormalize file")
+        return info
+    if plant is None:
+        raise TriggerFileError(f"{old_path} is a plain SB3 model: say which plant it acts on (plant=, --plant)")
+    if info.observation_dim is not None:
+        check_compatible(info.observation_dim, "", plant, old_path, 2 if info.action_n is None else info.action_n)
+    if vecnormalize is not None and not Path(vecnormalize).is_file():
+        raise TriggerFileError(f"no such VecNormalize file: {vecnormalize}")
+    return info
 
 
 def _vecnormalize_statistics(path: Path, archive: Any) -> dict | None:

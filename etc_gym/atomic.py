@@ -2,8 +2,10 @@
 
 Every result, checkpoint, trigger, cache entry and plot of etc-gym is written through these
 functions: the data goes to a temporary file in the same folder, which then replaces the target
-with :func:`os.replace` (atomic on POSIX and Windows).  :func:`check_output_folder` refuses, before
-any work, an output folder that could not be written.
+with :func:`os.replace` (atomic on POSIX and Windows), so a symbolic link at the target is
+replaced, never written through.  :func:`check_output_folder` refuses, before any work, an output
+folder that could not be written; :func:`read_regular_file` reads a file only if it is a regular
+one of bounded size (a FIFO planted where a file is expected cannot hang the reader).
 """
 
 from __future__ import annotations
@@ -11,11 +13,14 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "read_regular_file",
+    "NotARegularFileError",
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_savefig",
@@ -50,6 +55,34 @@ def remove_stale_temp_files(folder: str | os.PathLike, recursive: bool = True) -
                 continue
             removed.append(path)
     return removed
+
+
+class NotARegularFileError(ValueError):
+    """A path to read is not a regular file (a FIFO, a device, a folder) or is larger than allowed."""
+
+
+def read_regular_file(path: str | os.PathLike, max_bytes: int) -> bytes | None:
+    """The bytes of ``path`` if it is a regular file of at most ``max_bytes``; None if it does not exist.
+
+    Opened without blocking, so a FIFO or a device planted at the path is refused instead of
+    waited on, and the size is checked before reading.
+
+    :raises NotARegularFileError: not a regular file, or larger than ``max_bytes``.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        return None
+    with os.fdopen(fd, "rb") as handle:
+        info = os.fstat(handle.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise NotARegularFileError(f"{path} is not a regular file")
+        if info.st_size > max_bytes:
+            raise NotARegularFileError(f"{path} has {info.st_size} bytes, more than {max_bytes}")
+        data = handle.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise NotARegularFileError(f"{path} has more than {max_bytes} bytes")
+    return data
 
 
 class OutputFolderError(ValueError):

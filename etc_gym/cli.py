@@ -154,8 +154,50 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
 
 
 def run_folder(args: Args) -> Path:
-    """The run folder: ``--out`` or ``runs/<plant>_seed<seed>``."""
-    return Path(args.out) if args.out else Path("runs") / f"{args.plant}_seed{args.seed}"
+    """The run folder: ``--out`` or ``runs/<plant>_seed<seed>``.
+
+    :raises UsageError: an empty ``--out``.
+    """
+    if args.out is not None:
+        return _named_folder(args.out, "--out")
+    return Path("runs") / f"{args.plant}_seed{args.seed}"
+
+
+def _named_folder(text: str, option: str) -> Path:
+    """The folder an option names; an empty or blank name is refused (it would silently mean another folder)."""
+    if not text.strip():
+        raise UsageError(f"{option} must name a folder, got {text!r}")
+    return Path(text)
+
+
+def _resume_command(plant: str, out_dir: Path, allow_pickle: bool) -> str:
+    """The command that continues (or finishes) the run in ``out_dir``."""
+    extra = " --allow-pickle" if allow_pickle else ""
+    return f"etc-gym train --resume --plant {plant} --out {out_dir}{extra}"
+
+
+def _interruption_note(stage: str, signum: int | None, out_dir: Path, args: Args) -> str:
+    """What an interruption of ``etc-gym train`` kept, and the command that continues the run."""
+    from etc_gym.agents.training import CHECKPOINT_FILE
+
+    name = signal_name(signum)
+    checkpoint = out_dir / CHECKPOINT_FILE
+    if not checkpoint.exists():
+        return f"interrupted ({name}) before the first checkpoint: nothing to resume; start the run again"
+    resume = _resume_command(args.plant, out_dir, args.allow_pickle)
+    if stage == "comparison":
+        return (
+            f"interrupted ({name}) during the comparison: training is complete and saved in {checkpoint}; "
+            f"write the comparison with: {resume}"
+        )
+    return f"interrupted ({name}) {stage}; the last checkpoint is {checkpoint}; continue with: {resume}"
+
+
+def signal_name(signum: int | None) -> str:
+    """``SIGINT`` (Ctrl-C, also for None) or ``SIGTERM``."""
+    import signal
+
+    return signal.Signals(signum or signal.SIGINT).name
 
 
 def compare_and_report(
@@ -220,41 +262,62 @@ def certified_report(trigger: Trigger, plant: Plant, out_dir: Path, states: np.n
 
 
 def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
-    """``etc-gym train``: train, then compare with the analytic rules."""
+    """``etc-gym train``: train, then compare with the analytic rules.
+
+    The run folder is locked from the start of training to the last file of the comparison
+    (nothing is created before every setting is checked).  Ctrl-C or SIGTERM at any moment: a
+    message, the last good checkpoint kept, the command that continues the run, exit 130 / 143.
+    """
+    from etc_gym.interrupts import exit_code
+    from etc_gym.locks import FolderLock
+
     args = parse_train_args(argv, prog)
     plant = get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
     out_dir = run_folder(args)
     check_output_folder(out_dir)
     hp = hyperparams_for(plant)
     start = time.perf_counter()
-    result = train_trigger(
-        plant,
-        out_dir=out_dir,
-        total_timesteps=args.timesteps,
-        seed=args.seed,
-        update_cost=args.update_cost,
-        n_envs=args.n_envs,
-        resume=args.resume,
-        progress_bar=args.progress,
-        tensorboard=args.tensorboard,
-        allow_pickle=args.allow_pickle,
-        shield_rho=args.shield_rho,
-        train_scenarios=args.scenarios,
-        train_scenario_scale=args.scenario_scale,
-    )
-    if result.interrupted:
-        print(f"interrupted at step {result.timesteps}; continue with: etc-gym train --resume --out {out_dir}")
-        return 130
-    print(
-        f"trained {result.timesteps} steps in {result.train_seconds:.0f} s (this session {time.perf_counter() - start:.0f} s)"
-        f"; best trigger: {result.best_path}"
-    )
-    if result.curve:
-        plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
-    trigger = result.trigger(best=True, plant=plant)
-    compare_and_report(
-        trigger, plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress, certified=args.certified
-    )
+    lock = FolderLock(out_dir, "training run")  # taken by train_trigger once the settings are checked
+    stage = "during training"
+    try:
+        result = train_trigger(
+            plant,
+            out_dir=out_dir,
+            total_timesteps=args.timesteps,
+            seed=args.seed,
+            update_cost=args.update_cost,
+            n_envs=args.n_envs,
+            resume=args.resume,
+            progress_bar=args.progress,
+            tensorboard=args.tensorboard,
+            allow_pickle=args.allow_pickle,
+            shield_rho=args.shield_rho,
+            train_scenarios=args.scenarios,
+            train_scenario_scale=args.scenario_scale,
+            folder_lock=lock,
+        )
+        if result.interrupted:
+            note = _interruption_note(f"at step {result.timesteps}", result.interrupt_signal, out_dir, args)
+            print(note, file=sys.stderr)
+            return exit_code(result.interrupt_signal)
+        print(
+            f"trained {result.timesteps} steps in {result.train_seconds:.0f} s (this session "
+            f"{time.perf_counter() - start:.0f} s); best trigger: {result.best_path}",
+            flush=True,
+        )
+        stage = "comparison"
+        if result.curve:
+            plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
+        trigger = result.trigger(best=True, plant=plant)
+        compare_and_report(
+            trigger, plant, out_dir, hp.n_test_states, args.sweep_baselines, args.progress, certified=args.certified
+        )
+    except KeyboardInterrupt as exc:
+        print(file=sys.stderr)
+        print(_interruption_note(stage, getattr(exc, "signum", None), out_dir, args), file=sys.stderr)
+        return exit_code(exc)
+    finally:
+        lock.release()
     return 0
 
 
@@ -276,26 +339,35 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument("--allow-pickle", action="store_true", help=ALLOW_PICKLE_HELP)
     args = parser.parse_args(argv)
+    from etc_gym.locks import FolderLock
+
     plant = None if args.plant is None else get_plant(args.plant)
-    model = Path(args.model)
+    model = _named_folder(args.model, "--model")
     if model.is_dir():
         raise UsageError(f"--model {model} is a folder; give a trigger file (e.g. {model / 'best_trigger.zip'})")
-    out_dir = Path(args.out) if args.out else model.parent / "evaluation"
+    out_dir = _named_folder(args.out, "--out") if args.out is not None else model.parent / "evaluation"
     check_output_folder(out_dir)
     trigger = load_trigger(model, plant=plant, allow_pickle=args.allow_pickle)
     plant = trigger.plant
     n_test = hyperparams_for(plant).n_test_states
-    compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress, certified=args.certified)
+    with FolderLock(out_dir, "evaluation"):  # one writer per folder: a second evaluation or a run refuses
+        compare_and_report(trigger, plant, out_dir, n_test, args.sweep, args.progress, certified=args.certified)
     return 0
 
 
 def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
-    """``etc-gym convert-trigger OLD NEW``: rewrite an old-format trigger file in the pickle-free format, once."""
+    """``etc-gym convert-trigger OLD NEW --trust``: rewrite an old-format trigger file in the pickle-free format, once.
+
+    Every argument is checked before OLD is opened with the pickle opt-in (nothing is unpickled
+    for a wrong or missing ``--plant``, a misplaced ``--vecnormalize``, an existing NEW, ...);
+    ``--trust`` (or ``--allow-pickle``) is required, and a warning names what will be unpickled.
+    """
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Convert a trigger file of the old format (a model.zip inside, pickled), or a plain "
-        "SB3 / RL Zoo PPO model with --plant (and --vecnormalize), to the pickle-free format.  This opens OLD with the pickle opt-in, i.e. it unpickles it: run it "
-        "only on files you trust (ones you trained yourself).  NEW then opens safely anywhere.",
+        "SB3 / RL Zoo PPO model with --plant (and --vecnormalize), to the pickle-free format.  This opens OLD "
+        "with the pickle opt-in, i.e. it unpickles it: run it only on files you trust (ones you trained "
+        "yourself), and say so with --trust.  NEW then opens safely anywhere.",
     )
     parser.add_argument("old", help="the old trigger file, or a plain SB3 / RL Zoo PPO .zip (trusted)")
     parser.add_argument("new", help="the new file to write")
@@ -307,11 +379,21 @@ def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
         help="for a plain SB3 / RL Zoo model: its VecNormalize statistics (the zoo's vecnormalize.pkl, trusted)",
     )
     parser.add_argument("--force", action="store_true", help="replace NEW if it exists")
+    parser.add_argument(
+        "--trust",
+        "--allow-pickle",
+        dest="trust",
+        action="store_true",
+        help="required: you trust OLD (and --vecnormalize), which are unpickled; unpickling runs any code they carry",
+    )
     args = parser.parse_args(argv)
-    old, new = Path(args.old), Path(args.new)
+    from etc_gym.agents.trigger import check_conversion
+    from etc_gym.locks import FolderLock
+
+    old, new = _named_folder(args.old, "OLD"), _named_folder(args.new, "NEW")
     if not old.is_file():
         raise UsageError(f"no such file: {old}" if not old.exists() else f"{old} is not a file")
-    vecnormalize = None if args.vecnormalize is None else Path(args.vecnormalize)
+    vecnormalize = None if args.vecnormalize is None else _named_folder(args.vecnormalize, "--vecnormalize")
     if vecnormalize is not None and not vecnormalize.is_file():
         raise UsageError(f"no such VecNormalize file: {vecnormalize}")
     plant = None if args.plant is None else get_plant(args.plant)
@@ -320,7 +402,16 @@ def convert_main(argv: list[str], prog: str = "etc-gym convert-trigger") -> int:
     if new.exists() and not args.force:
         raise UsageError(f"{new} exists; choose another name or pass --force")
     check_output_folder(new.parent, option="the folder of")
-    convert_trigger(old, new, plant=plant, vecnormalize=vecnormalize)
+    info = check_conversion(old, new, plant=plant, vecnormalize=vecnormalize)  # reads names and JSON only
+    unpickled = info.pickled + ("" if vecnormalize is None else f" and {vecnormalize} (a pickle)")
+    if not args.trust:
+        raise UsageError(
+            f"converting unpickles {unpickled}, which runs any code they carry; if you trust them "
+            "(you trained them yourself), pass --trust"
+        )
+    print(f"warning: unpickling {unpickled} (trusted with --trust)", file=sys.stderr)
+    with FolderLock(new.parent, "trigger conversion"):
+        convert_trigger(old, new, plant=plant, vecnormalize=vecnormalize)
     print(f"converted {old} -> {new} (pickle-free: it opens without --allow-pickle)")
     return 0
 
@@ -329,7 +420,9 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
     """Run one command (``train`` when the first argument is no command); returns the exit code.
 
     User errors (a bad plant, a missing or incompatible model file, a bad option, ...) print
-    ``error: ...`` and return 2; ``--help`` returns 0; Ctrl-C returns 130.
+    ``error: ...`` (one line) and return 2; ``--help`` returns 0; Ctrl-C returns 130 and SIGTERM
+    143 (both after a message; ``train`` also keeps its last checkpoint and prints the command
+    that continues the run).
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv.pop(0) if argv and argv[0] in SUBCOMMANDS else "train"
@@ -340,8 +433,11 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
         "reproduce": reproduce.main,
         "sweep": sweep.main,
     }
+    from etc_gym.interrupts import exit_code, signals_as_interrupts
+
     try:
-        return int(commands[command](argv, prog=f"{prog} {command}") or 0)
+        with signals_as_interrupts():  # SIGTERM (docker stop, schedulers) is handled as Ctrl-C is
+            return int(commands[command](argv, prog=f"{prog} {command}") or 0)
     except (
         TriggerFileError,
         ResumeError,
@@ -352,11 +448,13 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
         IsADirectoryError,
         NotADirectoryError,
     ) as exc:
-        # A user error (bad plant, missing or incompatible model, ...): a message, not a traceback.
-        print(f"error: {exc}", file=sys.stderr)
+        # A user error (bad plant, missing or incompatible model, ...): one line, not a traceback.
+        from etc_gym.agents.serialization import one_line
+
+        print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except SystemExit as exc:  # argparse: --help (0) or a bad option (2, message already printed)
         return exc.code if isinstance(exc.code, int) else 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"interrupted ({signal_name(getattr(exc, 'signum', None))})", file=sys.stderr)
+        return exit_code(exc)

@@ -12,6 +12,15 @@ time and command in JSON for the error message.  A lock file whose ``flock`` is 
 (its holder is gone) and is taken over, with a note naming the old holder.  The file itself is
 left in place after a run (removing it would race with a waiting writer).
 
+The lock file is created exclusively (``O_CREAT | O_EXCL``) and an existing one is opened with
+``O_NOFOLLOW``: a lock path that is a symbolic link, a hard link to another file (more than one
+link) or not a regular file is refused (:class:`UnsafeLockFileError`) and nothing is written
+through it, so a planted link cannot make a run overwrite a file outside its folder.
+
+A command that writes more than one step's files into a folder holds the lock for the whole
+command: ``etc-gym train`` takes it before training and keeps it through the comparison and
+its files (passing it to :func:`~etc_gym.agents.train_trigger` as ``folder_lock``).
+
 Locks are advisory and need ``fcntl`` (POSIX); on a file system without ``flock`` support, or
 on Windows, no lock is taken (a warning says so).
 """
@@ -19,9 +28,11 @@ on Windows, no lock is taken (a warning says so).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import socket
+import stat
 import sys
 import time
 import warnings
@@ -34,21 +45,59 @@ try:
 except ImportError:  # pragma: no cover - Windows
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["LOCK_NAME", "FolderLock", "FolderLockedError", "read_holder"]
+__all__ = ["LOCK_NAME", "FolderLock", "FolderLockedError", "UnsafeLockFileError", "read_holder"]
 
 LOCK_NAME = ".etc-gym.lock"
+_HOLDER_BYTES = 64 * 1024  # the holder's JSON is a few hundred bytes; more is not a lock file of ours
+_NO_FOLLOW = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
 
 
 class FolderLockedError(RuntimeError):
     """Another process (named in the message) is writing to this folder."""
 
 
-def read_holder(lock_path: Path) -> dict[str, Any]:
-    """The holder information of a lock file (empty if unreadable)."""
+class UnsafeLockFileError(FolderLockedError):
+    """The lock path is a symbolic link, a hard link or not a regular file: refused, nothing written through it."""
+
+
+def _open_no_follow(path: Path, flags: int, mode: int = 0o644) -> int:
+    """``os.open`` that never follows a symbolic link at ``path`` and accepts only a regular file
+    with one link.
+
+    :raises UnsafeLockFileError: a symbolic link, a hard link or not a regular file.
+    """
     try:
-        data = json.loads(Path(lock_path).read_text() or "{}")
-    except (OSError, ValueError):
+        fd = os.open(path, flags | _NO_FOLLOW, mode)
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.EMLINK) or os.path.islink(path):
+            raise UnsafeLockFileError(
+                f"{path} is a symbolic link; a lock file must be a regular file of its folder: remove the link "
+                "(nothing was written through it)"
+            ) from None
+        raise
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        os.close(fd)
+        what = "not a regular file" if not stat.S_ISREG(info.st_mode) else f"a file with {info.st_nlink} hard links"
+        raise UnsafeLockFileError(
+            f"{path} is {what}; a lock file must be a regular file of its folder with one link: remove it "
+            "(nothing was written to it)"
+        )
+    return fd
+
+
+def read_holder(lock_path: Path) -> dict[str, Any]:
+    """The holder information of a lock file (empty if unreadable, a link or not a regular file)."""
+    try:
+        fd = _open_no_follow(Path(lock_path), os.O_RDONLY)
+    except (OSError, FolderLockedError):
         return {}
+    try:
+        data = json.loads(os.read(fd, _HOLDER_BYTES) or b"{}")
+    except (OSError, ValueError, RecursionError):
+        return {}
+    finally:
+        os.close(fd)
     return data if isinstance(data, dict) else {}
 
 
@@ -90,7 +139,11 @@ class FolderLock:
         self._fd: int | None = None
 
     def acquire(self) -> FolderLock:
-        """Take the lock (see the class); returns self."""
+        """Take the lock (see the class); returns self.
+
+        :raises FolderLockedError: another process holds it.
+        :raises UnsafeLockFileError: the lock path is a link or not a regular file.
+        """
         if self._fd is not None:
             raise RuntimeError(f"{self.path} is already held by this object")
         if fcntl is None:  # pragma: no cover - Windows
@@ -98,7 +151,10 @@ class FolderLock:
             return self
         self.folder.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = _open_no_follow(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL)
+            except FileExistsError:
+                fd = _open_no_follow(self.path, os.O_RDWR)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -117,7 +173,7 @@ class FolderLock:
                 return self
             # The file may have been replaced between open and flock: hold the one at the path.
             try:
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+                same = os.fstat(fd).st_ino == os.lstat(self.path).st_ino
             except FileNotFoundError:
                 same = False
             if same:
@@ -152,6 +208,10 @@ class FolderLock:
     def held(self) -> bool:
         """True while this object holds the lock."""
         return self._fd is not None
+
+    def is_lock_of(self, folder: Path | str) -> bool:
+        """True if this is the lock of ``folder`` (the same folder, however its path is written)."""
+        return os.path.realpath(self.folder) == os.path.realpath(folder)
 
     def stale_note(self) -> str | None:
         """A note naming the holder whose stale lock was taken over, or None."""

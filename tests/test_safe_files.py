@@ -311,7 +311,8 @@ def test_plain_sb3_zip_opens_only_with_the_opt_in(tmp_path, model):
 def test_safe_files_load_with_every_unpickler_disabled(tmp_path, model, safe_trigger, monkeypatch):
     import cloudpickle
 
-    checkpoint = save_checkpoint(tmp_path / "ck.zip", model, None, RunState("example1", 0, {"plant": "example1"}))
+    state = RunState("example1", 0, hyperparams_for(EXAMPLE1).to_dict())  # a run state is checked whole on load
+    checkpoint = save_checkpoint(tmp_path / "ck.zip", model, None, state)
 
     def forbidden(*args, **kwargs):
         raise AssertionError("unpickling on the safe load path")
@@ -459,9 +460,11 @@ def test_convert_trigger_command(tmp_path, model, stats, cli):
         load_trigger(old)
     assert_user_error(cli("evaluate", "--model", str(old)), "convert-trigger")
     new = tmp_path / "new.zip"
-    code, out, err = cli("convert-trigger", str(old), str(new))
+    assert_user_error(cli("convert-trigger", str(old), str(new)), "unpickles", "model.zip", "--trust")
+    assert not new.exists()
+    code, out, err = cli("convert-trigger", str(old), str(new), "--trust")
     assert code == 0, err
-    assert "converted" in out
+    assert "converted" in out and "warning: unpickling" in err and str(old) in err
     with zipfile.ZipFile(new) as z:
         assert sorted(z.namelist()) == ["normalization.npz", "policy.npz", "trigger.json"]
     converted = load_trigger(new)
@@ -470,7 +473,7 @@ def test_convert_trigger_command(tmp_path, model, stats, cli):
     np.testing.assert_array_equal(converted.update_probability(obs), reference.update_probability(obs))
     assert converted.metadata["update_cost"] == 0.01 and converted.train_dt == 0.01
     # Errors: NEW exists, OLD is not an old-format file, OLD missing.
-    assert_user_error(cli("convert-trigger", str(old), str(new)), "exists", "--force")
+    assert_user_error(cli("convert-trigger", str(old), str(new), "--trust"), "exists", "--force")
     assert_user_error(cli("convert-trigger", str(new), str(tmp_path / "x.zip")), "already a pickle-free")
     assert_user_error(cli("convert-trigger", str(tmp_path / "nowhere.zip"), str(tmp_path / "y.zip")), "no such file")
     assert not (tmp_path / "x.zip").exists() and not (tmp_path / "y.zip").exists()
@@ -490,16 +493,24 @@ def test_convert_a_plain_sb3_model_with_its_vecnormalize_as_an_rl_zoo_run_writes
     model.save(zoo_zip)
     venv.save(zoo_pkl)
     new = tmp_path / "zoo_trigger.zip"
-    assert_user_error(cli("convert-trigger", str(zoo_zip), str(new)), "plain SB3 model", "--plant")
+    assert_user_error(cli("convert-trigger", str(zoo_zip), str(new), "--trust"), "plain SB3 model", "--plant")
     assert_user_error(
-        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example2"), "cannot act on plant 'example2'"
+        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example2", "--trust"),
+        "cannot act on plant 'example2'",
     )
     assert_user_error(
-        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_zip)),
-        "not a readable VecNormalize file",
+        cli("convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_pkl)),
+        "--trust",
+        str(zoo_pkl),
     )
+    code, _, err = cli(  # trusted, so unpickled after the warning: the "statistics" are no VecNormalize
+        "convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_zip), "--trust"
+    )
+    warning, error = err.splitlines()
+    assert code == 2 and warning.startswith("warning: unpickling") and "Traceback" not in err
+    assert error.startswith("error: ") and "not a readable VecNormalize file" in error
     code, out, err = cli(
-        "convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_pkl)
+        "convert-trigger", str(zoo_zip), str(new), "--plant", "example1", "--vecnormalize", str(zoo_pkl), "--trust"
     )
     assert code == 0, err
     converted = load_trigger(new, decision="argmax")  # no allow_pickle: the new file is safe

@@ -12,8 +12,9 @@ from typing import Any
 
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.baselines.certified import check_rho
+from etc_gym.envs.config import EnvConfig
 
-__all__ = ["PPOHyperparams"]
+__all__ = ["PPOHyperparams", "MAX_LAYERS", "MAX_LAYER_WIDTH"]
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,9 @@ class PPOHyperparams:
     train_scenario_scale: float = 1.0
     notes: str = ""
 
-    def __post_init__(self) -> None:
+    def __post_init__(self) -> None:  # noqa: C901 - one check per field
+        if not isinstance(self.plant, str) or not self.plant:
+            raise ValueError(f"plant must be a plant name, got {self.plant!r}")
         positive_ints = ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_freq")
         for name in (*positive_ints, "checkpoint_freq", "n_validation_states"):
             value = getattr(self, name)
@@ -97,24 +100,41 @@ class PPOHyperparams:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if isinstance(self.n_test_states, bool) or not isinstance(self.n_test_states, int) or self.n_test_states < 0:
             raise ValueError(f"n_test_states must be a non-negative integer, got {self.n_test_states!r}")
-        if not math.isfinite(self.update_cost) or self.update_cost < 0:
-            raise ValueError(f"update_cost must be a non-negative finite number, got {self.update_cost!r}")
+        for name in (*_POSITIVE_FLOATS, *_NON_NEGATIVE_FLOATS, "gamma", "gae_lambda"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in _NON_NEGATIVE_FLOATS:
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be a non-negative finite number, got {getattr(self, name)!r}")
         if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(
                 f"gamma must be in (0, 1) and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
             )
-        for name in ("learning_rate", "clip_range", "max_grad_norm", "clip_observation"):
+        for name in _POSITIVE_FLOATS:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("normalize_observation", "normalize_reward"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        object.__setattr__(self, "net_arch", _check_net_arch(self.net_arch))
+        horizon = self.eval_horizon
+        if horizon is not None and (
+            isinstance(horizon, bool)
+            or not isinstance(horizon, (int, float))
+            or not math.isfinite(horizon)
+            or horizon <= 0
+        ):
+            raise ValueError(f"eval_horizon must be a positive number of seconds or None, got {horizon!r}")
+        if not isinstance(self.notes, str):
+            raise ValueError(f"notes must be text, got {type(self.notes).__name__}")
+        _check_train_env(self.train_env)
         if self.shield_rho is not None:
             check_rho(self.shield_rho)
         object.__setattr__(self, "train_scenarios", check_training_scenarios(self.train_scenarios))
         object.__setattr__(self, "train_scenario_scale", check_scenario_scale(self.train_scenario_scale))
         if self.train_scenarios is not None and self.shield_rho is not None:
             raise ValueError("train_scenarios (robust training) cannot be combined with shield_rho (shielded training)")
-        forbidden = {"plant", "update_cost"} & set(self.train_env)
-        if forbidden:
-            raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
 
     def with_overrides(self, **overrides: Any) -> PPOHyperparams:
         """A copy with the given fields replaced (``None`` values are ignored).
@@ -136,9 +156,60 @@ class PPOHyperparams:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PPOHyperparams:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`.
+
+        :raises ValueError: not an object, an unknown or missing field, or a field of the wrong
+            type or range (every field is checked, see the class).
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"hyperparameters must be an object of fields, got {type(data).__name__}")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(map(str, set(data) - names))
+        if unknown:
+            raise ValueError(f"unknown hyperparameter(s) {unknown}; allowed: {sorted(names)}")
+        missing = sorted({"plant", "total_timesteps", "update_cost"} - set(data))
+        if missing:
+            raise ValueError(f"hyperparameters lack {missing}")
         data = dict(data)
-        data["net_arch"] = tuple(data.get("net_arch", (64, 64)))
-        if data.get("train_scenarios") is not None:
-            data["train_scenarios"] = tuple(data["train_scenarios"])
+        if "net_arch" in data:
+            data["net_arch"] = _check_net_arch(data["net_arch"])
+        scenarios = data.get("train_scenarios")
+        if scenarios is not None:
+            if not isinstance(scenarios, (list, tuple)):
+                raise ValueError(f"train_scenarios must be a list of scenario names or null, got {scenarios!r}")
+            data["train_scenarios"] = tuple(scenarios)
         return cls(**data)
+
+
+_POSITIVE_FLOATS = ("learning_rate", "clip_range", "max_grad_norm", "clip_observation")
+_NON_NEGATIVE_FLOATS = ("update_cost", "ent_coef", "vf_coef")
+MAX_LAYERS = 16
+"""Most hidden layers of ``net_arch``."""
+MAX_LAYER_WIDTH = 4096
+"""Widest hidden layer of ``net_arch`` (the network's size is also bounded by what a trigger file holds)."""
+
+
+def _check_net_arch(value: Any) -> tuple[int, ...]:
+    """``net_arch`` as a tuple of layer widths (positive integers), or a ``ValueError`` saying what is allowed."""
+    allowed = f"a list of at most {MAX_LAYERS} layer widths, integers from 1 to {MAX_LAYER_WIDTH}"
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"net_arch must be {allowed}, got {value!r}")
+    if len(value) > MAX_LAYERS or any(
+        isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= MAX_LAYER_WIDTH for w in value
+    ):
+        raise ValueError(f"net_arch must be {allowed}, got {list(value)!r}"[:300])
+    return tuple(value)
+
+
+def _check_train_env(train_env: Any) -> None:
+    """``train_env``: an object of :class:`~etc_gym.envs.config.EnvConfig` settings, each valid."""
+    if not isinstance(train_env, dict):
+        raise ValueError(f"train_env must be an object of environment settings, got {type(train_env).__name__}")
+    forbidden = {"plant", "update_cost"} & set(train_env)
+    if forbidden:
+        raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
+    allowed = {f.name for f in fields(EnvConfig)}
+    unknown = sorted(map(str, set(train_env) - allowed))
+    if unknown:
+        raise ValueError(f"train_env has unknown settings {unknown}; allowed: {sorted(allowed)}")
+    EnvConfig(**train_env)  # each setting's type and range (ValueError naming it)

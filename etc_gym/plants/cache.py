@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import stat
 import warnings
 from fractions import Fraction
 from pathlib import Path
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.atomic import atomic_write_text
+from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 from etc_gym.theory.center_manifold import Coefficient
 
@@ -131,26 +130,6 @@ MAX_CACHE_BYTES = 64 * 1024**2
 """Largest cache file read (the MIP at order 8 needs under 1 MiB)."""
 
 
-def _read_regular_file(path: Path) -> str | None:
-    """The text of ``path`` if it is a regular file of at most :data:`MAX_CACHE_BYTES`; None if absent.
-
-    Opened without blocking, so a FIFO or a device at the path is refused instead of waited on.
-
-    :raises ValueError: not a regular file, or too large.
-    """
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except FileNotFoundError:
-        return None
-    with os.fdopen(fd, "rb") as handle:
-        info = os.fstat(handle.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise ValueError("it is not a regular file")
-        if info.st_size > MAX_CACHE_BYTES:
-            raise ValueError(f"it has {info.st_size} bytes, more than {MAX_CACHE_BYTES}")
-        return handle.read(MAX_CACHE_BYTES + 1).decode("utf-8")
-
-
 def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
     """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning).
 
@@ -160,8 +139,8 @@ def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
     """
     path = cache_path(spec, order)
     try:
-        text = _read_regular_file(path)
-        return None if text is None else _from_json(spec, order, text)
+        data = read_regular_file(path, MAX_CACHE_BYTES)
+        return None if data is None else _from_json(spec, order, data.decode("utf-8"))
     except Exception as exc:  # noqa: BLE001 - any bad file: the caller recomputes and overwrites it
         warnings.warn(f"analysis cache {path} not used: {exc}; recomputing", CacheWarning, stacklevel=3)
         return None

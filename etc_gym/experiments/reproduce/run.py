@@ -15,6 +15,7 @@ from etc_gym.atomic import atomic_write_text, check_output_folder
 from etc_gym.experiments.reproduce.figures import plot_all
 from etc_gym.experiments.reproduce.jobs import run_all
 from etc_gym.experiments.reproduce.paper import format_table, merge_parts, rows, settings, stage1_jobs, stage2_jobs
+from etc_gym.locks import FolderLock
 
 __all__ = ["reproduce", "main", "add_arguments"]
 
@@ -28,10 +29,16 @@ def reproduce(
     :param quick: short horizons and fewer starts (seconds instead of minutes).
     :param workers: worker processes (1 runs in this process).
     :param plots: write the PNG figures.
+    :raises etc_gym.locks.FolderLockedError: another process is writing to ``out``.
     """
     start = time.perf_counter()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out, "reproduction"):  # one writer per folder: a second reproduction or run refuses
+        return _reproduce(out, quick, workers, plots, start)
+
+
+def _reproduce(out: Path, quick: bool, workers: int, plots: bool, start: float) -> dict[str, Any]:
+    """:func:`reproduce` inside its folder lock."""
     s = settings(quick)
     results = run_all(stage1_jobs(s), workers, "event-triggered runs")
     merge_parts(results)
@@ -76,6 +83,8 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym reproduce") -> int:
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error("--workers must be at least 1")
+    if not args.out.strip():
+        parser.error(f"--out must name a folder, got {args.out!r}")
     try:
         check_output_folder(Path(args.out))  # before minutes of computing
     except ValueError as exc:

@@ -16,6 +16,7 @@ from etc_gym.experiments.sweep.backends import RAY_CONNECT_TIMEOUT_S, run_trials
 from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
 from etc_gym.experiments.sweep.trials import read_record, record_path
+from etc_gym.interrupts import exit_code
 from etc_gym.plants.registry import get_plant
 
 __all__ = ["add_sweep_arguments", "run_sweep", "main"]
@@ -160,6 +161,9 @@ def run_sweep(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if not args.out.strip():
+        print(f"error: --out must name a folder, got {args.out!r}", file=sys.stderr)
+        return 2
     out_dir = Path(args.out)
     if not args.dry_run:
         try:
@@ -188,10 +192,10 @@ def run_sweep(args: argparse.Namespace) -> int:
     except (ValueError, RuntimeError, ConnectionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM under the command line
         done = sum(1 for t in trials if (read_record(record_path(out_dir, t)) or {}).get("status") == "ok")
         print(f"\ninterrupted: {done}/{len(trials)} trials done; run the same command to continue", file=sys.stderr)
-        return 130
+        return exit_code(exc)
     rows = merge_records(result.records)
     csv_path, json_path = write_table(rows, out_dir)
     plots = plot_pareto(rows, out_dir) + plot_pareto(rows, out_dir, y_metric="deviation_mean", stem="pareto_D")

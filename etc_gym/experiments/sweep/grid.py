@@ -11,6 +11,7 @@ from typing import Any, TypedDict
 
 from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
+from etc_gym.agents.training import check_run_size
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.plants.numeric import Plant
 
@@ -241,11 +242,14 @@ def expand_grid(
     :param eval_scenario: evaluate every trial under this named scenario (None: nominal).
     :param scenarios: robust training over these named scenarios for every PPO trial (``["robust"]``:
         every named scenario of each plant); None: nominal training.
-    :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials) or a
-        non-positive number.
+    :raises ValueError: on an empty grid, a plant without a hyperparameter file (PPO trials), a
+        non-positive number, a negative seed, or a hyperparameter override of the wrong type or
+        range (checked for every plant before any trial runs).
     """
     if not plants:
         raise ValueError("a sweep needs at least one plant")
+    if any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**32 for v in seeds):
+        raise ValueError(f"seeds must be integers from 0 to 2**32 - 1, got {list(seeds)}")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {list(seeds)}")
     for name, values in (
@@ -303,7 +307,8 @@ def expand_grid(
         if not ppo:
             continue
         # the plant's own file: the default budget, the scale of its update cost, every setting
-        file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names -> ValueError
+        file = hyperparams_for(plant).with_overrides(**(hyperparams or {}))  # unknown names, bad values -> ValueError
+        check_run_size(file, plant)  # a network or a rollout buffer too large fails here, not in every trial
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
         if resolved.get("train_scenario_scale") == 1.0:

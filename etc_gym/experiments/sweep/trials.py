@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.agents import PPOHyperparams, comparison_initial_states, hyperparams_for, train_trigger
-from etc_gym.atomic import atomic_write_text
+from etc_gym.agents.serialization import one_line
+from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
@@ -117,6 +118,10 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
             progress_bar=False,
             shield_rho=trial.shield_rho,
         )
+        if trained.interrupted:  # not a finished trial: the next run of the sweep does it again
+            raise RuntimeError(
+                f"training was interrupted (signal {trained.interrupt_signal}) at step {trained.timesteps}"
+            )
         trigger = trained.trigger(best=True, plant=plant)
     metrics = _evaluate(trigger, plant, trial, trial_dir)
     return {**metrics, "timesteps_trained": trained.timesteps, "train_seconds": trained.train_seconds}
@@ -222,6 +227,10 @@ def _limit_threads() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
+MAX_RECORD_BYTES = 16 * 1024**2
+"""Largest trial record read (records are a few KB)."""
+
+
 class RecordWarning(UserWarning):
     """A trial record on disk is not a valid record: it is ignored and its trial runs again."""
 
@@ -229,14 +238,22 @@ class RecordWarning(UserWarning):
 def read_record(path: Path) -> dict[str, Any] | None:
     """The trial record at ``path``, or None when it is missing, unreadable or not a valid record.
 
-    A record that parses but fails :func:`record_problem` (a hand-edited or truncated file, a
-    record of another trial) is ignored with a :class:`RecordWarning`, so the sweep runs the trial
-    again instead of crashing in the merge or trusting made-up metrics.
+    A record that does not parse (not JSON, nested too deeply, not a regular file, larger than
+    :data:`MAX_RECORD_BYTES`) or fails :func:`record_problem` (a hand-edited or truncated file, a
+    record of another trial, a non-finite or unknown metric) is ignored with a
+    :class:`RecordWarning` naming the file, so the sweep runs the trial again instead of crashing
+    in the merge or trusting made-up metrics.
     """
     try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None  # missing or unreadable (an interrupted non-atomic copy): run it again
+        data = read_regular_file(path, MAX_RECORD_BYTES)
+        if data is None:
+            return None  # not run yet
+        record = json.loads(data)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        # unreadable (an interrupted non-atomic copy, a planted FIFO, nested past the parser): run it again
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else one_line(str(exc), 200)
+        warnings.warn(f"ignoring trial record {path}: {reason}; the trial will run again", RecordWarning, stacklevel=2)
+        return None
     problem = record_problem(record, expected_id=path.stem)
     if problem is not None:
         warnings.warn(f"ignoring trial record {path}: {problem}; the trial will run again", RecordWarning, stacklevel=2)
@@ -249,7 +266,8 @@ def record_problem(record: Any, expected_id: str | None = None) -> str | None:
 
     Checks the schema :func:`run_trial` writes: a JSON object of this record version, whose
     ``trial`` parses and has the record's ``trial_id`` (and the file's name), ``status`` ``"ok"`` or
-    ``"failed"``, and for ``"ok"`` a number or null for every metric of :data:`METRICS`.
+    ``"failed"``, no metric outside :data:`METRICS`, and for ``"ok"`` a finite number or null for
+    every metric of :data:`METRICS`.
     """
     if not isinstance(record, dict):
         return f"a record is a JSON object, got {type(record).__name__}"
@@ -268,6 +286,9 @@ def record_problem(record: Any, expected_id: str | None = None) -> str | None:
     metrics = record.get("metrics")
     if not isinstance(metrics, dict):
         return "it has no 'metrics' object"
+    unknown = sorted(map(str, set(metrics) - set(METRICS)))
+    if unknown:
+        return f"metrics {unknown[:8]} are not metrics of a trial (known: {list(METRICS)})"
     if record["status"] == "ok":
         bad = [
             name
@@ -275,11 +296,15 @@ def record_problem(record: Any, expected_id: str | None = None) -> str | None:
             if name not in metrics
             or not (
                 metrics[name] is None
-                or (isinstance(metrics[name], (int, float)) and not isinstance(metrics[name], bool))
+                or (
+                    isinstance(metrics[name], (int, float))
+                    and not isinstance(metrics[name], bool)
+                    and math.isfinite(metrics[name])
+                )
             )
         ]
         if bad:
-            return f"metrics {bad} are missing or not numbers"
+            return f"metrics {bad} are missing or not numbers (finite numbers; null where undefined)"
     return None
 
 
