@@ -35,6 +35,7 @@ from etc_gym.agents.serialization import (
     normalization_from_vec_normalize,
     save_trigger_archive,
 )
+from etc_gym.envs.observation import finite_observations
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
@@ -145,7 +146,11 @@ class LearnedTrigger:
         return cls(model, plant, metadata=metadata, **kwargs)
 
     def normalize(self, observation: np.ndarray) -> np.ndarray:
-        """The observation as the network saw it in training (float32)."""
+        """The observation as the network saw it in training (float32).
+
+        :raises ValueError: an observation that is not finite (NaN, infinite, ``None``).
+        """
+        finite_observations(np.atleast_2d(np.asarray(observation)), f"ppo trigger for plant {self.plant_name!r}")
         obs = np.asarray(observation, dtype=np.float64)
         if self.obs_mean is not None and self.obs_var is not None:
             obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
@@ -170,8 +175,9 @@ class LearnedTrigger:
         :param state: the state returned by the previous call (``"hazard"`` decisions), or None.
         :param episode_start: ``(B,)`` flags of episodes that start at this observation.
         :param deterministic: False draws actions from the policy (``"sample"``).
-        :returns: actions and the new state.
-        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
+        :returns: actions and the new state (an empty batch ``(0, d)``: no actions).
+        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``, or is not
+            finite (NaN, infinite, ``None``; :func:`etc_gym.envs.observation.finite_observations`).
         """
         obs = np.asarray(observation)
         d = self.observation_dim
@@ -181,6 +187,9 @@ class LearnedTrigger:
                 f"got {obs.shape}"
             )
         batch = obs.reshape(-1, d)
+        if batch.shape[0] == 0:  # nothing to decide (torch refuses an empty batch)
+            hazard = deterministic and self.decision == "hazard"
+            return np.zeros(0, dtype=np.int64), (np.zeros((0, 2)) if hazard else state)
         p = self.update_probability(batch)
         new_state = state
         if not deterministic or self.decision == "sample":

@@ -50,6 +50,7 @@ from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.envs.jit import jit_requested
 from etc_gym.envs.jit import shield_decisions as jit_shield_decisions
 from etc_gym.envs.jit import shield_predictions as jit_shield_predictions
+from etc_gym.envs.observation import finite_observations
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -672,6 +673,8 @@ class Shield(TriggeringRule):
 
         :raises ShieldError: an observation of another length (another plant's env), or a policy
             that returns the wrong number of actions.
+        :raises ValueError: an observation that is not finite (NaN, infinite, ``None``), before the
+            wrapped policy is asked (:func:`etc_gym.envs.observation.finite_observations`).
         """
         obs = np.asarray(observation)
         d = self.codec.dim
@@ -681,7 +684,7 @@ class Shield(TriggeringRule):
                 f"got {obs.shape}: is the env simulating another plant?"
             )
         single = obs.ndim == 1
-        batch = obs.reshape(-1, d)
+        batch = finite_observations(obs.reshape(-1, d), f"the shield for plant {self.plant.name!r}")
         proposed, state = self.policy.predict(
             batch, state=state, episode_start=episode_start, deterministic=deterministic
         )

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
-from etc_gym.envs.observation import DecodedObservation, ObservationCodec
+from etc_gym.envs.observation import DecodedObservation, ObservationCodec, finite_observations
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -125,7 +125,8 @@ class TriggeringRule:
         """Actions for one observation ``(d,)`` (returns shape ``()``) or a batch ``(B, d)`` (returns ``(B,)``).
 
         :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)`` with
-            the plant's ``d = 2 n + 4``.
+            the plant's ``d = 2 n + 4``, or is not finite (NaN, infinite, ``None``).  An empty batch
+            ``(0, d)`` gives an empty array of actions.
         """
         decoded, single = self.decode_observation(observation)
         g = self.trigger_function(decoded.state, decoded.held_state, decoded.time_since_update)
@@ -136,7 +137,8 @@ class TriggeringRule:
         """The physical content of one observation ``(d,)`` or a batch ``(B, d)`` (as a batch), and
         whether it was a single one.
 
-        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
+        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``, or holds
+            a NaN, an infinity or ``None`` (:func:`etc_gym.envs.observation.finite_observations`).
         """
         obs = np.asarray(observation)
         d = self.codec.dim
@@ -145,7 +147,8 @@ class TriggeringRule:
                 f"{self.name}: observation for plant {self.plant.name!r} must have shape ({d},) or (B, {d}), "
                 f"got {obs.shape}"
             )
-        return self.codec.decode(obs.reshape(-1, d)), obs.ndim == 1
+        batch = finite_observations(obs.reshape(-1, d), f"{self.name} for plant {self.plant.name!r}")
+        return self.codec.decode(batch), obs.ndim == 1
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self.describe().items() if k != "rule")

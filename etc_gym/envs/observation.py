@@ -23,6 +23,7 @@ network can use.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,12 +31,47 @@ from gymnasium import spaces
 
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS"]
+__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS", "finite_observations"]
 
 LOG_FLOOR = 1e-12
 _LOG_LOW, _LOG_HIGH = -12.0, 6.0
 LOG_BOUNDS = (_LOG_LOW, _LOG_HIGH)
 """The range the logarithmic features are clipped to."""
+
+
+def finite_observations(batch: np.ndarray, who: str) -> np.ndarray:
+    """``batch`` (observations ``(B, d)``) if every entry is a finite number; the one check every
+    trigger of etc-gym (the analytic rules, the shield, the greedy and dynamic rules, the learned
+    triggers) applies before deciding.
+
+    A trigger refuses what it cannot decide on instead of holding silently: NaN, an infinity, or
+    ``None`` (an object array is converted as ``numpy.asarray(..., float)`` would: ``None`` is NaN).
+    The environments never produce such an observation: a step that diverges ends the episode
+    and its observation is made finite (``info["failed"]`` says why), and the evaluator and the
+    vector env do not decide on the observation of an ended episode.  Numeric arrays are
+    returned as they are (same dtype, no copy); other dtypes as float64.
+
+    :raises ValueError: naming the first offending rows and entries, and what is allowed.
+    """
+    if batch.dtype.kind not in "biuf":
+        try:
+            batch = np.asarray(batch, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{who}: observations must be numbers, got an array of {batch.dtype} ({exc})") from None
+    if batch.dtype.kind != "f":
+        return batch
+    # A NaN or an infinity makes the sum non-finite: the cheap test (on Python floats for a few
+    # entries, one call per decision of a single env); a sum that overflows is checked entry by entry.
+    total = sum(batch.ravel().tolist()) if batch.size <= 64 else batch.sum()
+    if math.isfinite(total) or np.isfinite(batch).all():
+        return batch
+    rows, entries = np.nonzero(~np.isfinite(batch))
+    shown = ", ".join(f"row {r} entry {e}" for r, e in zip(rows[:5].tolist(), entries[:5].tolist()))
+    more = f" and {rows.size - 5} more" if rows.size > 5 else ""
+    raise ValueError(
+        f"{who}: observations must be finite numbers; got NaN or infinite (or missing) values at {shown}{more} "
+        f"(of a batch of {batch.shape[0]})"
+    )
 
 
 @dataclass
