@@ -21,6 +21,7 @@ from typing import Any
 
 from etc_gym.atomic import remove_stale_temp_files
 from etc_gym.experiments.sweep.grid import Trial
+from etc_gym.experiments.sweep.reaper import start_reaper, stop_reaper
 from etc_gym.experiments.sweep.trials import (
     THREAD_VARS,
     failure_record,
@@ -180,7 +181,9 @@ def _run_ray(
     """Run ``trials`` as Ray Tune trials and ``handle`` each record as it arrives.
 
     Uses the running Ray session if there is one, else connects to ``address`` (or starts Ray on
-    this machine when ``address`` is None) and shuts it down at the end.
+    this machine when ``address`` is None) and shuts it down at the end.  A Ray started here is
+    watched by :mod:`etc_gym.experiments.sweep.reaper`: its helper processes end with this one,
+    even after ``kill -9``.
     """
     try:
         import ray
@@ -203,9 +206,16 @@ def _run_ray(
                 handle(record)
 
     started_here = not ray.is_initialized()
+    reaper = None
     if started_here:
         _check_ray_address(address, connect_timeout)
-        ray.init(address=address, include_dashboard=False)
+        if address is None:  # Ray started on this machine: its helpers end with this process (kill -9 too)
+            reaper = start_reaper()
+        try:
+            ray.init(address=address, include_dashboard=False)
+        except BaseException:
+            stop_reaper(reaper)
+            raise
     try:
         tuner = tune.Tuner(
             tune.with_resources(tune.with_parameters(_tune_trainable, plants=plants), {"cpu": cpus_per_trial}),
@@ -241,6 +251,7 @@ def _run_ray(
     finally:
         if started_here:
             ray.shutdown()
+            stop_reaper(reaper)
 
 
 @dataclass
