@@ -508,6 +508,8 @@ def train_trigger(
             model.set_logger(configure_logger(None, []))
             for cb in (checkpointer, evaluator):
                 cb.init_callback(model)
+        for cb in (checkpointer, evaluator):  # the step count the final score and checkpoint are for
+            cb.num_timesteps = model.num_timesteps
         # A final evaluation so the last trigger is scored too (skipped if this step was just evaluated).
         if interrupt is None and (not state.curve or state.curve[-1]["timesteps"] != model.num_timesteps):
             scored = len(state.curve)

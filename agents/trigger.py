@@ -126,7 +126,10 @@ class LearnedTrigger:
         self.decision = decision
         self.rng = np.random.default_rng(seed)
         train_dt = self.metadata.get("train_dt")
-        self.train_dt = float(plant.task.dt if train_dt is None else train_dt)
+        train_dt = plant.task.dt if train_dt is None else train_dt
+        if isinstance(train_dt, bool) or not isinstance(train_dt, (int, float)) or not 0 < train_dt < math.inf:
+            raise ValueError(f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}")
+        self.train_dt = float(train_dt)
 
     @property
     def plant_name(self) -> str:
