@@ -7,7 +7,7 @@
     etc-gym train --scenarios disturbed lossy --scenario-scale 1.5
     etc-gym evaluate --model runs/example1_seed0/best_trigger.zip
     etc-gym evaluate --model sb3_model.zip --plant example1 --allow-pickle   # a plain SB3 file you trust
-    etc-gym convert-trigger old_trigger.zip new_trigger.zip   # once, for trigger files of etc-gym 0.x
+    etc-gym convert-trigger old.zip new.zip --trust   # once, for trigger files of etc-gym 0.x you trust
     etc-gym reproduce                                 # the paper's experiments
     etc-gym sweep --help                              # grids over plants, seeds, costs
 
@@ -20,8 +20,12 @@ command line, resolves names (plants, rules) and calls them in order.  Layer 8, 
 Opening a file runs nothing from it: trigger files and checkpoints are pickle-free
 (:mod:`etc_gym.agents.serialization`).  Files holding pickled data (a plain SB3 ``.zip``, a
 trigger or checkpoint of the old format) are refused unless ``--allow-pickle`` is given, which
-is only for files you trust: unpickling runs whatever code the file carries.  Every user error
-(bad option, plant, file, output folder) prints ``error: ...`` and exits 2, before any work starts.
+is only for files you trust: unpickling runs whatever code the file carries (``convert-trigger``
+needs ``--trust`` and checks every argument before it unpickles anything).  Every user error
+(bad option, plant, file, output folder) prints ``error: ...`` on one line and exits 2, before any
+work starts and before anything is created; an output folder is locked for the whole command.
+Ctrl-C and SIGTERM end a command with a message and exit 130 / 143 (``train`` keeps its last
+checkpoint and prints the command that continues it).
 """
 
 from __future__ import annotations

@@ -90,7 +90,10 @@ def test_tiny_rl_zoo_train_run(tmp_path):
     (stats,) = (tmp_path / "logs").rglob("vecnormalize.pkl")
     converted = tmp_path / "zoo_trigger.zip"
     assert (
-        main(["convert-trigger", str(best), str(converted), "--plant", "example1", "--vecnormalize", str(stats)]) == 0
+        main(
+            ["convert-trigger", str(best), str(converted), "--plant", "example1", "--vecnormalize", str(stats), "--trust"]
+        )
+        == 0
     )
     trigger = load_trigger(converted)
     assert trigger.obs_mean is not None and not np.allclose(trigger.obs_mean, 0.0)  # the zoo's statistics came along

@@ -149,7 +149,7 @@ def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None
         # evaluate the trigger with etc-gym at the paper's settings beside the analytic rules.
         "convert": (
             f"etc-gym convert-trigger logs/ppo/{run}_1/best_model.zip zoo_trigger_{plant}.zip --plant {plant} "
-            f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl"
+            f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl --trust"
         ),
         "evaluate": f"etc-gym evaluate --model zoo_trigger_{plant}.zip",
     }
