@@ -59,6 +59,7 @@ import numpy as np
 import torch
 
 from etc_gym.atomic import atomic_write_bytes
+from etc_gym.messages import one_line
 
 __all__ = [
     "TRIGGER_FORMAT",
@@ -117,23 +118,10 @@ ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
 OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {"Adam": torch.optim.Adam}
 
 
-MAX_MESSAGE_CHARS = 1000
-"""Longest error message about a file (what a hostile file puts in a message is cut to fit, on one line)."""
-
-
-def one_line(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
-    """``message`` on one line (newlines and tabs as spaces) and at most ``limit`` characters (the middle cut)."""
-    text = " ".join(str(message).split())
-    if len(text) <= limit:
-        return text
-    keep = (limit - 40) // 2
-    return f"{text[:keep]} ... [{len(text) - 2 * keep} characters omitted] ... {text[-keep:]}"
-
-
 class TriggerFileError(ValueError):
     """A trigger or checkpoint file is missing, corrupt, unsafe, malformed, or made for another plant.
 
-    Its message is one line of at most :data:`MAX_MESSAGE_CHARS` characters, whatever the file holds.
+    Its message is one line of at most :data:`etc_gym.messages.MAX_MESSAGE_CHARS` characters, whatever the file holds.
     """
 
     def __init__(self, message: object = "") -> None:
@@ -327,10 +315,14 @@ def _tname(value: Any) -> str:
     )
 
 
-def _obj(value: Any, where: str) -> dict:
-    if not isinstance(value, dict):
-        raise SchemaError(f"{where} must be a JSON object, got a {_tname(value)}")
+def _of_type(value: Any, kind: type, what: str, where: str) -> Any:
+    if not isinstance(value, kind):
+        raise SchemaError(f"{where} must be {what}, got a {_tname(value)}")
     return value
+
+
+def _obj(value: Any, where: str) -> dict:
+    return _of_type(value, dict, "a JSON object", where)
 
 
 def _key(obj: dict, key: str, where: str) -> Any:
@@ -414,9 +406,7 @@ def _rho(value: Any, where: str) -> float:
 
 
 def _list(value: Any, where: str) -> list:
-    if not isinstance(value, list):
-        raise SchemaError(f"{where} must be a list, got a {_tname(value)}")
-    return value
+    return _of_type(value, list, "a list", where)
 
 
 def _check_metadata(metadata: dict, where: str) -> dict:

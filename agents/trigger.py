@@ -128,7 +128,9 @@ class LearnedTrigger:
         train_dt = self.metadata.get("train_dt")
         train_dt = plant.task.dt if train_dt is None else train_dt
         if isinstance(train_dt, bool) or not isinstance(train_dt, (int, float)) or not 0 < train_dt < math.inf:
-            raise ValueError(f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}")
+            raise ValueError(
+                f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}"
+            )
         self.train_dt = float(train_dt)
 
     @property

@@ -184,7 +184,7 @@ def _interruption_note(stage: str, signum: int | None, out_dir: Path, args: Args
     """What an interruption of ``etc-gym train`` kept, and the command that continues the run."""
     from etc_gym.agents.training import CHECKPOINT_FILE
 
-    name = signal_name(signum)
+    name = _signal_name(signum)
     checkpoint = out_dir / CHECKPOINT_FILE
     if not checkpoint.exists():
         return f"interrupted ({name}) before the first checkpoint: nothing to resume; start the run again"
@@ -197,7 +197,7 @@ def _interruption_note(stage: str, signum: int | None, out_dir: Path, args: Args
     return f"interrupted ({name}) {stage}; the last checkpoint is {checkpoint}; continue with: {resume}"
 
 
-def signal_name(signum: int | None) -> str:
+def _signal_name(signum: int | None) -> str:
     """``SIGINT`` (Ctrl-C, also for None) or ``SIGTERM``."""
     import signal
 
@@ -453,12 +453,12 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
         NotADirectoryError,
     ) as exc:
         # A user error (bad plant, missing or incompatible model, ...): one line, not a traceback.
-        from etc_gym.agents.serialization import one_line
+        from etc_gym.messages import one_line
 
-        print(f"error: {one_line(str(exc))}", file=sys.stderr)
+        print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
         return 2
     except SystemExit as exc:  # argparse: --help (0) or a bad option (2, message already printed)
         return exc.code if isinstance(exc.code, int) else 2
     except KeyboardInterrupt as exc:
-        print(f"interrupted ({signal_name(getattr(exc, 'signum', None))})", file=sys.stderr)
+        print(f"interrupted ({_signal_name(getattr(exc, 'signum', None))})", file=sys.stderr)
         return exit_code(exc)

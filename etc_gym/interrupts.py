@@ -21,8 +21,9 @@ import contextlib
 import os
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from types import FrameType
+from typing import Any
 
 __all__ = ["Interrupted", "INTERRUPT_SIGNALS", "exit_code", "signals_as_interrupts", "deferred_interrupts"]
 
@@ -57,19 +58,26 @@ def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
 
 
 @contextlib.contextmanager
+def _installed(handler: Callable[[int, FrameType | None], None]) -> Iterator[dict[int, Any]]:
+    """``handler`` for SIGINT and SIGTERM inside the block; yields the previous handlers, put back after."""
+    previous = {s: signal.getsignal(s) for s in INTERRUPT_SIGNALS}
+    for s in INTERRUPT_SIGNALS:
+        signal.signal(s, handler)
+    try:
+        yield previous
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+
+@contextlib.contextmanager
 def signals_as_interrupts() -> Iterator[None]:
     """Inside the block SIGINT and SIGTERM raise :class:`Interrupted`; the previous handlers come back after."""
     if not _in_main_thread():
         yield
         return
-    previous = {s: signal.getsignal(s) for s in INTERRUPT_SIGNALS}
-    for s in INTERRUPT_SIGNALS:
-        signal.signal(s, _raise_interrupted)
-    try:
+    with _installed(_raise_interrupted):
         yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 @contextlib.contextmanager
@@ -84,18 +92,11 @@ def deferred_interrupts() -> Iterator[None]:
         yield
         return
     received: list[int] = []
-
-    def hold(signum: int, frame: FrameType | None) -> None:
-        received.append(signum)
-
-    previous = {s: signal.getsignal(s) for s in INTERRUPT_SIGNALS}
-    for s in INTERRUPT_SIGNALS:
-        signal.signal(s, hold)
+    previous: dict[int, Any] = {}
     try:
-        yield
+        with _installed(lambda signum, frame: received.append(signum)) as previous:
+            yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         if received:
             handler = previous[received[0]]
             if callable(handler):

@@ -132,6 +132,9 @@ def python(script: str, *args: str, cwd: Path, **kwargs: Any) -> subprocess.Pope
     return subprocess.Popen([sys.executable, "-c", script, *args], cwd=cwd, env=env, text=True, **kwargs)
 
 
+QUICK_TRAIN = ("--timesteps", "64", "--n-envs", "1", "--no-progress", "--no-sweep", "--no-certified")
+"""Options of the training commands tried (so that an accepted one finishes soon)."""
+
 # ----------------------------------------------------------------------------- 1. plant strings
 
 TEXTBOOK = {"domain": 0.5}
@@ -228,7 +231,7 @@ def _lock_symlink_train(folder: Path) -> str:
     run = folder / "R"
     run.mkdir()
     (run / ".etc-gym.lock").symlink_to(notes)
-    code, _, err = cli("train", "--timesteps", "64", "--n-envs", "1", "--no-progress", "--out", str(run))
+    code, _, err = cli("train", *QUICK_TRAIN, "--out", str(run))
     if notes.read_text() != "my notes\n":
         return f"silent-wrong: the file behind the link was overwritten (exit {code}, now {notes.read_text()!r:.60})"
     return "clean" if code == 2 and "error:" in err else f"silent-wrong: exit {code}"
@@ -305,47 +308,49 @@ def _lock_gap(folder: Path) -> str:
                 proc.wait()
 
 
-def _busy(folder: Path) -> Any:
+def _into_busy_folder(folder: Path, command: Callable[[Path], list[str]]) -> str:
+    """Clean when ``command(busy)``, run while another writer holds ``busy``, is refused and writes nothing there."""
     from etc_gym.locks import FolderLock
 
-    return FolderLock(folder, "training run")
+    busy = folder / "busy"
+    argv = command(busy)
+    with FolderLock(busy, "training run"):
+        code, _, err = cli(*argv)
+        written = sorted(p.name for p in busy.iterdir() if p.name != ".etc-gym.lock")
+    if written:
+        return f"silent-wrong: {argv[0]} wrote {written} into a folder another writer holds (exit {code})"
+    return "clean" if code == 2 and "in use" in err else f"silent-wrong: exit {code}"
 
 
 @attempt("whole-command lock", "evaluate --out a busy folder")
 def _lock_evaluate(folder: Path) -> str:
-    trigger = _trained_trigger(folder)
-    busy = folder / "busy"
-    with _busy(busy):
-        code, _, err = cli(
-            "evaluate", "--model", str(trigger), "--out", str(busy), "--no-sweep", "--no-certified", "--no-progress"
-        )
-        written = sorted(p.name for p in busy.iterdir() if p.name != ".etc-gym.lock")
-    if written:
-        return f"silent-wrong: evaluate wrote {written} into a folder another writer holds (exit {code})"
-    return "clean" if code == 2 and "in use" in err else f"silent-wrong: exit {code}"
+    trigger = str(_trained_trigger(folder))
+    return _into_busy_folder(
+        folder,
+        lambda busy: [
+            "evaluate",
+            "--model",
+            trigger,
+            "--out",
+            str(busy),
+            "--no-sweep",
+            "--no-certified",
+            "--no-progress",
+        ],
+    )
 
 
 @attempt("whole-command lock", "reproduce --out a busy folder")
 def _lock_reproduce(folder: Path) -> str:
-    busy = folder / "busy"
-    with _busy(busy):
-        code, _, err = cli("reproduce", "--quick", "--no-plots", "--workers", "1", "--out", str(busy))
-        written = sorted(p.name for p in busy.iterdir() if p.name != ".etc-gym.lock")
-    if written:
-        return f"silent-wrong: reproduce wrote {written} into a folder another writer holds (exit {code})"
-    return "clean" if code == 2 and "in use" in err else f"silent-wrong: exit {code}"
+    return _into_busy_folder(
+        folder, lambda busy: ["reproduce", "--quick", "--no-plots", "--workers", "1", "--out", str(busy)]
+    )
 
 
 @attempt("whole-command lock", "convert-trigger into a busy folder")
 def _lock_convert(folder: Path) -> str:
-    old = _old_trigger(folder, evil=False)
-    busy = folder / "busy"
-    with _busy(busy):
-        code, _, err = cli("convert-trigger", str(old), str(busy / "new.zip"), *_trust())
-        written = sorted(p.name for p in busy.iterdir() if p.name != ".etc-gym.lock")
-    if written:
-        return f"silent-wrong: convert-trigger wrote {written} into a folder another writer holds (exit {code})"
-    return "clean" if code == 2 and "in use" in err else f"silent-wrong: exit {code}"
+    old = str(_old_trigger(folder, evil=False))
+    return _into_busy_folder(folder, lambda busy: ["convert-trigger", old, str(busy / "new.zip"), *_trust()])
 
 
 # ----------------------------------------------------------------------------- 4. convert-trigger
@@ -691,35 +696,31 @@ def _interrupted_run(folder: Path, proc: subprocess.Popen, expected: int) -> str
     return "clean"
 
 
-@attempt("signals", "Ctrl-C in the final validation")
-def _signal_final_validation(folder: Path) -> str:
-    patch = """
-original = callbacks.EvaluationCallback.evaluate_now
-def evaluate_now(self):
-    os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C as the final validation starts
-    return original(self)
-callbacks.EvaluationCallback.evaluate_now = evaluate_now
+def _signal_inside(folder: Path, method: str, when: str, signum: str, expected: int) -> str:
+    """The training command in a subprocess that sends itself ``signum`` in ``callbacks.<method>`` once ``when`` holds."""
+    patch = f"""
+original = callbacks.{method}
+def patched(self, *args):
+    if {when}:
+        os.kill(os.getpid(), signal.{signum})
+    return original(self, *args)
+callbacks.{method} = patched
 """
     proc = python(
         _PATCHED_MAIN.format(patch=patch), *_TRAIN, cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
-    return _interrupted_run(folder, proc, 130)
+    return _interrupted_run(folder, proc, expected)
+
+
+@attempt("signals", "Ctrl-C in the final validation")
+def _signal_final_validation(folder: Path) -> str:
+    return _signal_inside(folder, "EvaluationCallback.evaluate_now", "True", "SIGINT", 130)
 
 
 @attempt("signals", "SIGTERM during training")
 def _signal_term_training(folder: Path) -> str:
-    patch = """
-original = callbacks.CheckpointCallback._on_step
-def on_step(self):
-    if self.num_timesteps == 64:
-        os.kill(os.getpid(), signal.SIGTERM)  # docker stop, a scheduler's preemption
-    return original(self)
-callbacks.CheckpointCallback._on_step = on_step
-"""
-    proc = python(
-        _PATCHED_MAIN.format(patch=patch), *_TRAIN, cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
-    return _interrupted_run(folder, proc, 143)
+    # what docker stop and a scheduler's preemption send, in the middle of a rollout
+    return _signal_inside(folder, "CheckpointCallback._on_step", "self.num_timesteps == 64", "SIGTERM", 143)
 
 
 @attempt("signals", "SIGTERM during the comparison")
@@ -737,6 +738,10 @@ def _signal_term_comparison(folder: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- 9. non-finite observations
+
+
+RULES = ("trig_4_simple", "sigma_sf", "remark_prop_3", "imp2", "trig_4", "time_triggered")
+"""The six analytic rules of the paper."""
 
 
 @cache
@@ -790,17 +795,7 @@ def _non_finite(name: str) -> str:
     return "clean" if not held else f"silent-wrong: decided on {held}"
 
 
-for _name in (
-    "trig_4_simple",
-    "sigma_sf",
-    "remark_prop_3",
-    "imp2",
-    "trig_4",
-    "time_triggered",
-    "greedy_certified",
-    "shield",
-    "ppo",
-):
+for _name in (*RULES, "greedy_certified", "shield", "ppo"):
     attempt("non-finite observations", f"{_name}: NaN, inf, None")(lambda folder, name=_name: _non_finite(name))
 
 
@@ -841,7 +836,7 @@ def _cli_negative_seed(folder: Path) -> str:
 
 @attempt("command line", "train --out ''")
 def _cli_empty_out(folder: Path) -> str:
-    return cli_refused("train", "--timesteps", "64", "--no-progress", "--out", "", untouched=folder / "runs")
+    return cli_refused("train", *QUICK_TRAIN, "--out", "", untouched=folder / "runs")
 
 
 REFUSED_TRAIN = {
@@ -873,7 +868,7 @@ REFUSED_TRAIN = {
 def _refused_train(folder: Path, args: tuple[str, ...]) -> str:
     (folder / "a_file").write_text("not a folder")
     out = () if "--out" in args else ("--out", "X")
-    return cli_refused("train", "--timesteps", "64", "--no-progress", *args, *out, untouched=folder / "X")
+    return cli_refused("train", *QUICK_TRAIN, *args, *out, untouched=folder / "X")
 
 
 for _label, _args in REFUSED_TRAIN.items():
@@ -916,19 +911,14 @@ def _with_metric(name: str, value: Any) -> Callable[[dict], str]:
     return edit
 
 
-@attempt("command line", "a sweep record with a NaN metric")
-def _record_nan(folder: Path) -> str:
-    return _sweep_folder_with(folder, _with_metric("updates_mean", float("nan")))
-
-
-@attempt("command line", "a sweep record with an infinite metric")
-def _record_inf(folder: Path) -> str:
-    return _sweep_folder_with(folder, _with_metric("cost_ratio_mean", float("inf")))
-
-
-@attempt("command line", "a sweep record with an invented metric")
-def _record_invented(folder: Path) -> str:
-    return _sweep_folder_with(folder, _with_metric("success_rate", 1.0))
+for _label, _metric, _value in (
+    ("a NaN metric", "updates_mean", float("nan")),
+    ("an infinite metric", "cost_ratio_mean", float("inf")),
+    ("an invented metric", "success_rate", 1.0),
+):
+    attempt("command line", f"a sweep record with {_label}")(
+        lambda folder, metric=_metric, value=_value: _sweep_folder_with(folder, _with_metric(metric, value))
+    )
 
 
 # ----------------------------------------------------------------------------- 11. Ray

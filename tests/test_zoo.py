@@ -91,7 +91,16 @@ def test_tiny_rl_zoo_train_run(tmp_path):
     converted = tmp_path / "zoo_trigger.zip"
     assert (
         main(
-            ["convert-trigger", str(best), str(converted), "--plant", "example1", "--vecnormalize", str(stats), "--trust"]
+            [
+                "convert-trigger",
+                str(best),
+                str(converted),
+                "--plant",
+                "example1",
+                "--vecnormalize",
+                str(stats),
+                "--trust",
+            ]
         )
         == 0
     )

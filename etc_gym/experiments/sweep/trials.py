@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.agents import PPOHyperparams, comparison_initial_states, hyperparams_for, train_trigger
-from etc_gym.agents.serialization import one_line
 from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
 from etc_gym.experiments.sweep.grid import Trial
+from etc_gym.messages import one_line
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
