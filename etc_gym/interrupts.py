@@ -60,14 +60,14 @@ def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
 @contextlib.contextmanager
 def _installed(handler: Callable[[int, FrameType | None], None]) -> Iterator[dict[int, Any]]:
     """``handler`` for SIGINT and SIGTERM inside the block; yields the previous handlers, put back after."""
-    previous = {s: signal.getsignal(s) for s in INTERRUPT_SIGNALS}
+    previous: dict[int, Any] = {int(s): signal.getsignal(s) for s in INTERRUPT_SIGNALS}
     for s in INTERRUPT_SIGNALS:
         signal.signal(s, handler)
     try:
         yield previous
     finally:
-        for s, old in previous.items():
-            signal.signal(s, old)
+        for number, old in previous.items():
+            signal.signal(number, old)
 
 
 @contextlib.contextmanager

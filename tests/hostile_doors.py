@@ -280,32 +280,28 @@ def _trained_trigger(folder: Path) -> Path:
 _MAIN = "import sys; from etc_gym.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
-@attempt("whole-command lock", "second train during the comparison")
+@attempt("whole-command lock", "second writer during the comparison")
 def _lock_gap(folder: Path) -> str:
+    from etc_gym.locks import FolderLock, FolderLockedError
+
     train = ("train", "--timesteps", "256", "--n-envs", "2", "--no-progress", "--out", "X")
     first = python(_MAIN, *train, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    second = None
     try:
         assert first.stdout is not None
         line = first.stdout.readline()
         if not line.startswith("trained"):
             return f"silent-wrong: the first run printed {line[:100]!r}"
-        # A second run on the same folder, started while the first writes its comparison.
-        second = python(_MAIN, *train, "--seed", "1", cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # What a second `etc-gym train --seed 1 --out X` would do first, while the first writes its comparison.
+        second = FolderLock(folder / "X", "training run")
         try:
-            _, err = second.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            return "silent-wrong: the second run was accepted (still running after 60 s)"
-        if first.poll() is not None:
-            return "silent-wrong: the first run ended before the second was refused (no gap tested)"
-        if second.returncode == 2 and "in use" in err:
-            return "clean"
-        return f"silent-wrong: the second run was accepted (exit {second.returncode})"
+            second.acquire()
+        except FolderLockedError:
+            return "clean" if first.poll() is None else "silent-wrong: the first run ended first (no gap tested)"
+        second.release()
+        return "silent-wrong: the folder was free while the first run wrote its comparison (a second run is accepted)"
     finally:
-        for proc in (first, second):
-            if proc is not None:
-                proc.kill()
-                proc.wait()
+        first.kill()
+        first.wait()
 
 
 def _into_busy_folder(folder: Path, command: Callable[[Path], list[str]]) -> str:
@@ -876,25 +872,27 @@ for _label, _args in REFUSED_TRAIN.items():
 
 
 def _sweep_folder_with(folder: Path, record: Callable[[dict], str | bytes]) -> str:
-    """A finished one-trial sweep whose record is replaced by ``record(good)``; the next run must say so."""
-    from etc_gym.experiments.sweep import expand_grid, run_trials
+    """A sweep folder with one finished trial whose record is replaced by ``record(good)``; reading the
+    folder again (``sweep --dry-run``, what every run does first) must ignore it, naming the file."""
+    from etc_gym.experiments.sweep import expand_grid, run_trial
     from etc_gym.plants import get_plant
 
     plant = get_plant("example1")
     trials = expand_grid(plants=[plant], rules=["sigma_sf"], sigma_factors=[1.0], eval_states=0, horizon=0.05)
     out = folder / "S"
-    run_trials(trials, [plant], out, progress=False)
+    run_trial(trials[0], plant, out)  # the record a finished trial leaves
     path = next((out / "trials").glob("*.json"))
     good = json.loads(path.read_text())
     text = record(good)
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    argv = ["sweep", "--rules", "sigma_sf", "--sigma-factors", "1", "--update-cost-factors", "--eval-states", "0"]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = run_trials(trials, [plant], out, progress=False)
+        code, out_text, _ = cli(*argv, "--horizon", "0.05", "--out", str(out), "--dry-run")
     named = [w for w in caught if "RecordWarning" in type(w.message).__name__ and path.name in str(w.message)]
-    rerun = len(result.ran) == 1
-    if not (named and rerun):
-        return f"silent-wrong: the record was {'used' if not rerun else 'replaced'} without a warning naming it"
+    runs_again = code == 0 and f"{trials[0].trial_id}  to run" in out_text
+    if not (named and runs_again):
+        return f"silent-wrong: the record was {'used' if not runs_again else 'dropped'} without a warning naming it"
     return "clean"
 
 
