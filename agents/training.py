@@ -61,7 +61,6 @@ from etc_gym.plants.numeric import Plant
 __all__ = [
     "TrainResult",
     "ResumeError",
-    "SessionChanges",
     "check_run_size",
     "train_trigger",
     "validation_initial_states",
@@ -222,7 +221,7 @@ def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str,
 
 
 @dataclass(frozen=True)
-class SessionChanges:
+class _SessionChanges:
     """What a call of :func:`train_trigger` asks for beyond the run's own settings (None: keep)."""
 
     total_timesteps: int | None
@@ -274,7 +273,7 @@ def check_run_size(hp: PPOHyperparams, plant: Plant) -> None:
 
 
 def _session(
-    plant: Plant, run_dir: Path, resume: bool, allow_pickle: bool, changes: SessionChanges
+    plant: Plant, run_dir: Path, resume: bool, allow_pickle: bool, changes: _SessionChanges
 ) -> tuple[RunState, PPOHyperparams, int]:
     """The run state, settings and seed of this session, every one checked (nothing is written).
 
@@ -413,7 +412,7 @@ def train_trigger(
     train_scenarios = check_training_scenarios(train_scenarios, plant)
     if train_scenario_scale is not None:
         check_scenario_scale(train_scenario_scale)
-    changes = SessionChanges(
+    changes = _SessionChanges(
         total_timesteps, update_cost, n_envs, shield_rho, train_scenarios, train_scenario_scale, seed, hyperparams
     )
     # Every setting (and a checkpoint to resume, vetted whole) is checked before the lock creates

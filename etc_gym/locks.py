@@ -1,10 +1,11 @@
 """One writer per folder: a lock file that names its holder and dies with it.
 
-A training run (:func:`etc_gym.agents.train_trigger`) and a sweep
-(:func:`etc_gym.experiments.sweep.run_trials`) hold :class:`FolderLock` on their output folder
-while they write to it, so a second run or sweep on the same folder refuses at once
-(:class:`FolderLockedError`, which the command line prints as ``error: ...``, exit 2) instead
-of mixing its files with the first one's.
+A training run (:func:`etc_gym.agents.train_trigger`), a sweep
+(:func:`etc_gym.experiments.sweep.run_trials`), a reproduction
+(:func:`etc_gym.experiments.reproduce.reproduce`), ``etc-gym evaluate`` and ``etc-gym
+convert-trigger`` hold :class:`FolderLock` on their output folder while they write to it, so a
+second writer on the same folder refuses at once (:class:`FolderLockedError`, which the command
+line prints as ``error: ...``, exit 2) instead of mixing its files with the first one's.
 
 The lock is ``<folder>/.etc-gym.lock``, held with ``flock`` (the kernel releases it when the
 holder exits, however it ends, ``kill -9`` included) and holding the holder's pid, host, start
