@@ -505,8 +505,11 @@ def _file_lr(folder: Path) -> str:
 
 @attempt("trigger files", "100,000 extra members")
 def _file_members(folder: Path) -> str:
-    extra = {f"extra{i:06d}.txt": b"" for i in range(100_000)}
-    return _evaluate_refuses(_edit_trigger(folder, **extra))
+    path = _edit_trigger(folder)
+    with zipfile.ZipFile(path, "a", zipfile.ZIP_STORED) as z:  # stored: 100,000 members in a few seconds
+        for i in range(100_000):
+            z.writestr(f"extra{i:06d}.txt", b"")
+    return _evaluate_refuses(path)
 
 
 # ----------------------------------------------------------------------------- 6. metadata and run state
