@@ -19,6 +19,7 @@ run time the holds it was trained on.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from etc_gym.agents.serialization import TriggerFileError
 from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.baselines.certified import ShieldError
 from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
@@ -225,31 +227,53 @@ class EventLevelTrigger(HoldTrigger):
 def event_trigger_from_metadata(trigger: LearnedTrigger, dt: float | None = None) -> EventLevelTrigger:
     """The :class:`EventLevelTrigger` a trigger file trained with ``decisions="event"`` describes.
 
-    :raises ShieldError: metadata without ``train_dt`` and the holds (``hold_steps`` or ``fractions``).
+    :raises TriggerFileError: metadata without ``train_dt`` and the holds (``hold_steps`` or
+        ``fractions``), or with fields of the wrong type or range (one line naming the field).
     """
     meta = trigger.metadata
+    mode = meta.get("hold_mode", "steps")
+    if mode not in ("steps", "fraction"):
+        raise TriggerFileError(f"metadata.hold_mode must be 'steps' or 'fraction', got {_short(mode)}")
     train_dt = meta.get("train_dt")
-    if train_dt is None or ("hold_steps" not in meta and "fractions" not in meta):
-        raise ShieldError(
-            "an event-level trigger file must record train_dt and hold_steps or fractions in its metadata"
+    if (
+        isinstance(train_dt, bool)
+        or not isinstance(train_dt, (int, float))
+        or not math.isfinite(train_dt)
+        or train_dt <= 0
+    ):
+        raise TriggerFileError(f"metadata.train_dt must be a positive number of seconds, got {_short(train_dt)}")
+    key = "fractions" if mode == "fraction" else "hold_steps"
+    choices = meta.get(key)
+    if not isinstance(choices, list) or not choices or len(choices) != trigger.action_count:
+        raise TriggerFileError(
+            f"metadata.{key} must list one hold per action ({trigger.action_count}), got {_short(choices)}"
         )
-    rho = meta.get("shield_rho")
+    if mode == "fraction":
+        ok = all(not isinstance(f, bool) and isinstance(f, (int, float)) and 0 < f <= 1 for f in choices)
+        what = "numbers in (0, 1]"
+    else:
+        ok = all(not isinstance(h, bool) and isinstance(h, int) and h >= 1 for h in choices)
+        what = "positive integers"
+    if not ok or any(b <= a for a, b in zip(choices, choices[1:])):
+        raise TriggerFileError(f"metadata.{key} must be increasing {what}, got {_short(choices)}")
     longest = meta.get("longest_hold_steps")
+    if longest is not None and (isinstance(longest, bool) or not isinstance(longest, int) or longest < 1):
+        raise TriggerFileError(f"metadata.longest_hold_steps must be a positive integer, got {_short(longest)}")
+    lookahead = meta.get("lookahead", False)
+    if not isinstance(lookahead, bool):
+        raise TriggerFileError(f"metadata.lookahead must be true or false, got {_short(lookahead)}")
+    rho = meta.get("shield_rho")
+    rho = 0.0 if rho is None else float(rho)  # checked to lie in [0, 1) when the file was read
     longest_seconds = None if longest is None else float(longest) * float(train_dt)
-    if meta.get("hold_mode", "steps") == "fraction":
+    if mode == "fraction":
         return EventLevelTrigger(
-            trigger,
-            fractions=meta["fractions"],
-            longest_hold_seconds=longest_seconds,
-            lookahead=bool(meta.get("lookahead", False)),
-            rho=0.0 if rho is None else float(rho),
-            dt=dt,
+            trigger, fractions=choices, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, dt=dt
         )
-    seconds = np.asarray(meta["hold_steps"], dtype=float) * float(train_dt)
-    return EventLevelTrigger(
-        trigger,
-        hold_seconds=seconds,
-        longest_hold_seconds=longest_seconds,
-        rho=0.0 if rho is None else float(rho),
-        dt=dt,
-    )
+    seconds = np.asarray(choices, dtype=float) * float(train_dt)
+    return EventLevelTrigger(trigger, hold_seconds=seconds, longest_hold_seconds=longest_seconds, rho=rho, dt=dt)
+
+
+def _short(value: Any) -> str:
+    """``repr(value)``, cut to one short line (a file's field may be megabytes)."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."

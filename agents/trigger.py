@@ -28,11 +28,14 @@ from etc_gym.agents.serialization import (
     DEFAULT_MAX_TOTAL_BYTES,
     FORMAT_VERSION,
     TRIGGER_FORMAT,
+    OldTriggerFile,
     TriggerFileError,
+    describe_old_trigger,
     load_trigger_archive,
     normalization_from_vec_normalize,
     save_trigger_archive,
 )
+from etc_gym.envs.observation import finite_observations
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
@@ -49,6 +52,7 @@ __all__ = [
     "LearnedTrigger",
     "load_trigger",
     "convert_trigger",
+    "check_conversion",
     "check_compatible",
 ]
 
@@ -123,7 +127,12 @@ class LearnedTrigger:
         self.decision = decision
         self.rng = np.random.default_rng(seed)
         train_dt = self.metadata.get("train_dt")
-        self.train_dt = float(plant.task.dt if train_dt is None else train_dt)
+        train_dt = plant.task.dt if train_dt is None else train_dt
+        if isinstance(train_dt, bool) or not isinstance(train_dt, (int, float)) or not 0 < train_dt < math.inf:
+            raise ValueError(
+                f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}"
+            )
+        self.train_dt = float(train_dt)
 
     @property
     def plant_name(self) -> str:
@@ -143,7 +152,11 @@ class LearnedTrigger:
         return cls(model, plant, metadata=metadata, **kwargs)
 
     def normalize(self, observation: np.ndarray) -> np.ndarray:
-        """The observation as the network saw it in training (float32)."""
+        """The observation as the network saw it in training (float32).
+
+        :raises ValueError: an observation that is not finite (NaN, infinite, ``None``).
+        """
+        finite_observations(np.atleast_2d(np.asarray(observation)), f"ppo trigger for plant {self.plant_name!r}")
         obs = np.asarray(observation, dtype=np.float64)
         if self.obs_mean is not None and self.obs_var is not None:
             obs = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip, self.clip)
@@ -177,8 +190,9 @@ class LearnedTrigger:
         :param state: the state returned by the previous call (``"hazard"`` decisions), or None.
         :param episode_start: ``(B,)`` flags of episodes that start at this observation.
         :param deterministic: False draws actions from the policy (``"sample"``).
-        :returns: actions and the new state.
-        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``.
+        :returns: actions and the new state (an empty batch ``(0, d)``: no actions).
+        :raises ValueError: if the observation does not have shape ``(d,)`` or ``(B, d)``, or is not
+            finite (NaN, infinite, ``None``; :func:`etc_gym.envs.observation.finite_observations`).
         """
         obs = np.asarray(observation)
         d = self.observation_dim
@@ -188,6 +202,9 @@ class LearnedTrigger:
                 f"got {obs.shape}"
             )
         batch = obs.reshape(-1, d)
+        if batch.shape[0] == 0:  # nothing to decide (torch refuses an empty batch)
+            hazard = deterministic and self.decision == "hazard"
+            return np.zeros(0, dtype=np.int64), (np.zeros((0, 2)) if hazard else state)
         p = self.update_probability(batch)
         new_state = state
         if not deterministic or self.decision == "sample":
@@ -363,7 +380,10 @@ def convert_trigger(
     the policy sees raw observations).
 
     **This unpickles the old files** (SB3's ``PPO.load`` inside, ``pickle`` for the statistics):
-    run it only on files you trust, e.g. ones you trained yourself.  The new file is checked by
+    run it only on files you trust, e.g. ones you trained yourself.  Every argument is checked
+    first (:func:`check_conversion`, which unpickles nothing), so a wrong plant, a missing
+    ``plant`` or a ``vecnormalize`` for a file that needs none is refused before any unpickling.
+    The new file is checked by
     loading it back (without pickle) and comparing the network's outputs on a batch of
     observations; it then opens anywhere without ``allow_pickle``.
 
@@ -371,24 +391,19 @@ def convert_trigger(
         or ``vecnormalize`` is not a VecNormalize file of the same observation size.
     """
     old_path, new_path = Path(old_path), Path(new_path)
-    if new_path.resolve() == old_path.resolve():
-        raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
+    check_conversion(old_path, new_path, plant=plant, vecnormalize=vecnormalize)  # before anything is unpickled
     old = load_trigger_archive(old_path, allow_pickle=True)
     if old.source == "legacy-pickle":
         if plant is not None and plant.name != old.plant:
             raise TriggerFileError(f"{old_path} is a trigger for plant {old.plant!r}, not {plant.name!r}")
-        if vecnormalize is not None:
-            raise TriggerFileError(f"{old_path} carries its own normalization: give no vecnormalize file")
         settings = {"plant": old.plant, **old.metadata, "converted_from": "etc-gym trigger file with model.zip"}
         normalization = old.normalization
-    elif old.source == "sb3-pickle":
-        if plant is None:
-            raise TriggerFileError(f"{old_path} is a plain SB3 model: say which plant it acts on (plant=, --plant)")
+    elif old.source == "sb3-pickle" and plant is not None:
         check_compatible(old.observation_dim, "", plant, old_path, int(old.model.action_space.n))
         normalization = None if vecnormalize is None else _vecnormalize_statistics(Path(vecnormalize), old)
         settings = {"plant": plant.name, "source": "sb3", "converted_from": f"plain SB3 model {old_path.name}"}
-    else:
-        raise TriggerFileError(f"{old_path} is already a pickle-free etc-gym trigger file; nothing to convert")
+    else:  # the file changed since it was checked
+        raise TriggerFileError(f"{old_path} changed while it was converted; nothing written")
     save_trigger_archive(new_path, old.model, settings, normalization)
     new = load_trigger_archive(new_path)
     obs = torch.as_tensor(np.random.default_rng(0).normal(size=(64, old.observation_dim)).astype(np.float32))
@@ -400,6 +415,43 @@ def convert_trigger(
         new_path.unlink(missing_ok=True)
         raise TriggerFileError(f"converting {old_path} changed the network's outputs; no file written")
     return new_path
+
+
+def check_conversion(
+    old_path: Path | str,
+    new_path: Path | str,
+    *,
+    plant: Plant | None = None,
+    vecnormalize: Path | str | None = None,
+) -> OldTriggerFile:
+    """Check the arguments of :func:`convert_trigger` without unpickling anything; returns what the
+    old file is (its kind, plant and sizes as its readable settings state, and what converting it
+    unpickles).
+
+    :raises TriggerFileError: the new file is the old one, the old file is already pickle-free or
+        neither kind, another plant than ``plant`` (or sized for another plant), a plain SB3 model
+        without ``plant``, a ``vecnormalize`` for a file that carries its own normalization, or a
+        ``vecnormalize`` that is not a file.
+    """
+    old_path, new_path = Path(old_path), Path(new_path)
+    if new_path.resolve() == old_path.resolve():
+        raise TriggerFileError(f"convert-trigger writes a new file: {new_path} is the old one (choose another name)")
+    info = describe_old_trigger(old_path)
+    if info.kind == "safe":
+        raise TriggerFileError(f"{old_path} is already a pickle-free etc-gym trigger file; nothing to convert")
+    if info.kind == "legacy":
+        if plant is not None and plant.name != info.plant:
+            raise TriggerFileError(f"{old_path} is a trigger for plant {info.plant!r}, not {plant.name!r}")
+        if vecnormalize is not None:
+            raise TriggerFileError(f"{old_path} carries its own normalization: give no vecnormalize file")
+        return info
+    if plant is None:
+        raise TriggerFileError(f"{old_path} is a plain SB3 model: say which plant it acts on (plant=, --plant)")
+    if info.observation_dim is not None:
+        check_compatible(info.observation_dim, "", plant, old_path, 2 if info.action_n is None else info.action_n)
+    if vecnormalize is not None and not Path(vecnormalize).is_file():
+        raise TriggerFileError(f"no such VecNormalize file: {vecnormalize}")
+    return info
 
 
 def _vecnormalize_statistics(path: Path, archive: Any) -> dict | None:

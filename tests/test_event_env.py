@@ -244,3 +244,34 @@ def test_every_plant_has_an_event_level_id_for_make_and_make_vec():
     finally:
         unregister_plant(env_id)
     assert events_id(env_id) not in gym.registry
+
+
+def test_tampered_event_level_metadata_is_refused_with_one_line():
+    from stable_baselines3 import PPO
+
+    from etc_gym.agents.events import EventLevelTrigger, event_trigger_from_metadata, make_event_training_env
+    from etc_gym.agents.trigger import LearnedTrigger
+
+    venv = make_event_training_env(EX1, 2, 0, hold_mode="fraction", horizon=1.0)
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu")
+    fractions = [float(f) for f in venv.get_attr("fractions")[0]]
+    meta = {
+        "decisions": "event",
+        "hold_mode": "fraction",
+        "fractions": fractions,
+        "train_dt": 0.003,
+        "shield_rho": 0.0,
+        "longest_hold_steps": 100,
+    }
+    assert isinstance(event_trigger_from_metadata(LearnedTrigger(model, EX1, metadata=meta)), EventLevelTrigger)
+    bad_values = {
+        "fractions": fractions[::-1],
+        "hold_mode": "x" * 10_000,
+        "lookahead": "yes",
+        "longest_hold_steps": 0,
+        "train_dt": float("nan"),
+    }
+    for key, bad in bad_values.items():
+        with pytest.raises(ValueError, match=key) as caught:
+            event_trigger_from_metadata(LearnedTrigger(model, EX1, metadata={**meta, key: bad}))
+        assert "\n" not in str(caught.value) and len(str(caught.value)) < 300

@@ -151,7 +151,7 @@ def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None
         # (best_model.zip only exists after an evaluation, which a short run may not reach).
         "convert": (
             f"etc-gym convert-trigger logs/ppo/{run}_1/{run}.zip zoo_trigger_{plant}.zip --plant {plant} "
-            f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl"
+            f"--vecnormalize logs/ppo/{run}_1/{run}/vecnormalize.pkl --trust"
         ),
         "evaluate": f"etc-gym evaluate --model zoo_trigger_{plant}.zip",
     }

@@ -4,16 +4,22 @@ A cache hit does no symbolic work at all (no linearization, no series, no sympy 
 live in ``$ETC_GYM_CACHE`` (default ``~/.cache/etc_gym``), one per spec fingerprint and order;
 they hold plain data only (numbers, exact fractions as ``"p/q"`` strings) and are written
 atomically.  Every file carries the fingerprint of the spec it was computed for and a SHA-256
-checksum of its own content; a file that is unreadable, stale, for another spec or altered is
-ignored with a :class:`CacheWarning` (the analysis is recomputed and rewritten).
+checksum of its own content; a file that is unreadable, not a regular file, too large, stale, for
+another spec or altered is ignored with a :class:`CacheWarning` (the analysis is recomputed and
+rewritten).  The checksum only detects damage: whoever can write the file can recompute it.  So
+:func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations:
+the linear parts (``A``, ``B``, ``K``, the split, ``E``, ``M``, ``K1``, ``Q``, the eigenvalues)
+are recomputed from the spec and compared, ``p`` and the leading term must be the stored series',
+``E`` and ``P`` must solve their equations, and the manifold and the reduced dynamics must fit the
+vector field.
 
 Subfolders hold generated code (:func:`trusted_folder`): ``snapshots/`` the kernel source of the
 built-in plants (:mod:`etc_gym.plants.snapshot`), ``jit/`` the compiled step's modules and numba's
 cache files (:mod:`etc_gym.envs.jit`).  Code runs from them, so they are used only when they and
 the cache folder are owned by the user and writable by no one else, as Python's own ``.pyc``
-files are trusted.
-:func:`etc_gym.plants.analysis.analyze` also checks what it reads against the plant's equations
-(``E`` and ``P`` solve their equations, the manifold and the reduced dynamics fit the vector field).
+files are trusted.  A snapshot is bound to the analysis file it was written with: an edited
+analysis file is not read through its snapshot but through :func:`~etc_gym.plants.analysis.analyze`
+and its checks.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from etc_gym.atomic import atomic_write_text
+from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 
 if TYPE_CHECKING:
@@ -43,6 +49,7 @@ __all__ = [
     "cache_path",
     "code_folder",
     "content_checksum",
+    "MAX_CACHE_BYTES",
     "data_from_text",
     "read_data",
     "read_owned_text",
@@ -233,13 +240,21 @@ def data_from_text(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
     return _from_json(spec, order, text)
 
 
+MAX_CACHE_BYTES = 64 * 1024**2
+"""Largest cache file read (the MIP at order 8 needs under 1 MiB)."""
+
+
 def read_data(spec: PlantSpec, order: int) -> dict[str, Any] | None:
-    """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning)."""
+    """The cached analysis data of ``spec`` at ``order``, or None (no file; or a bad one, with a warning).
+
+    A path that is not a regular file (a FIFO, a device, a folder) or larger than
+    :data:`MAX_CACHE_BYTES` is a bad file.  What a file holds is checked further against the spec by
+    :func:`etc_gym.plants.analysis.verify_analysis`.
+    """
     path = cache_path(spec, order)
-    if not path.exists():
-        return None
     try:
-        return _from_json(spec, order, path.read_text())
+        data = read_regular_file(path, MAX_CACHE_BYTES)
+        return None if data is None else _from_json(spec, order, data.decode("utf-8"))
     except Exception as exc:  # noqa: BLE001 - any bad file: the caller recomputes and overwrites it
         warnings.warn(f"analysis cache {path} not used: {exc}; recomputing", CacheWarning, stacklevel=3)
         return None
