@@ -27,7 +27,14 @@ updates over the best-known schedule's mean on the same starts (learned rows: pe
 over seeds).  Per-seed rows have intervals over the
 starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
 and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
-trigger beats another only where the intervals separate.
+trigger beats another only where the intervals separate.  The paired verdicts compare two
+families on the same starts (each evaluation keeps its per-start updates and D): the ratio of
+mean updates, the mean per-start ratio and the difference of D, with 95 % intervals from a
+bootstrap that resamples the training seeds and the shared starts
+(:func:`etc_gym.evaluation.statistics.paired_seeds_starts_ci`); a claim holds where that
+interval excludes 1 (ratios) or 0 (D).  Unpaired intervals over heterogeneous starts (one start
+with ten times the updates of the others) rarely separate; the paired ones measure the same
+starts' differences.
 
     python benchmarks/certified_ppo.py                                  # example1, seeds 0..4
     python benchmarks/certified_ppo.py --plant example2
@@ -255,12 +262,13 @@ def evaluate_job(
     states = np.asarray(states, dtype=float)
     if cache.exists():
         saved = json.loads(cache.read_text())
-        if np.array_equal(np.asarray(saved["starts"]), states):
+        if np.array_equal(np.asarray(saved["starts"]), states) and "per_start" in saved:
             return saved
     plant = get_plant(plant_name)
     start = time.perf_counter()
     rate = None
     planning: dict[str, Any] | None = None
+    results: dict[str, Any] = {}
     if seed is None:  # the analytic certified frontier: best known, planner, greedy, dynamic, paper's, certified period
         frontier = analytic_frontier(plant, states, rho=0.0, schedule_budget=budget)
         comparison = certified_comparison(frontier, plant, states, seed=boot)
@@ -291,6 +299,9 @@ def evaluate_job(
             if SHIELDED in triggers
             else [*first_rows, *comparison.rows]
         )
+        if "unshielded" in variants:
+            results.update(first.results)
+    results.update(comparison.results)
     out = {
         "set": set_name,
         "seed": seed,
@@ -301,6 +312,13 @@ def evaluate_job(
         "rows": _rows_to_json(rows),
         "seconds": round(time.perf_counter() - start, 1),
         "planning": planning,
+        "per_start": {
+            name: {
+                "updates": [int(e.updates) for e in result.episodes],
+                "deviation": [float(e.deviation) for e in result.episodes],
+            }
+            for name, result in results.items()
+        },
     }
     atomic_write_text(cache, json.dumps(out, indent=1))
     return out
@@ -339,24 +357,82 @@ def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
     return out
 
 
+PAIRS = (
+    (EVENTS, GREEDY),
+    (PLANNER, GREEDY),
+    (EVENTS, PLANNER),
+    (SHIELDED, GREEDY),
+    (ADDED, GREEDY),
+    (BARE, TT),
+    (SHIELDED, TT),
+)
+"""The pairs of trigger families the verdicts compare (the first against the second)."""
+
+
 def comparisons(agg: dict[str, Any]) -> list[str]:
+    """Unpaired verdicts: the families' intervals (learned: over seeds; analytic: over starts)."""
     lines = []
-    pairs = (
-        (EVENTS, GREEDY),
-        (PLANNER, GREEDY),
-        (EVENTS, PLANNER),
-        (SHIELDED, GREEDY),
-        (ADDED, GREEDY),
-        (BARE, TT),
-        (SHIELDED, TT),
-    )
-    for a, b in pairs:
+    for a, b in PAIRS:
         if a in agg and b in agg:
             u = _verdict(agg[a]["updates"], agg[b]["updates"])
             d = _verdict(agg[a]["deviation"], agg[b]["deviation"])
             dominated = "-" in (u, d) and "+" not in (u, d)
             lines.append(f"{a} vs {b}: updates {u}, D {d}" + (f"  ({a} dominated)" if dominated else ""))
     return lines
+
+
+def per_start_arrays(
+    done: dict[tuple[str, int | None], Any], set_name: str, seeds: list[int], key: str
+) -> dict[str, np.ndarray]:
+    """Per family, ``key`` (``updates`` or ``deviation``) start by start: ``(seeds, starts)`` for
+    the learned families, one row for the analytic ones (the best-known schedule under its
+    family name :data:`~etc_gym.experiments.certified.BEST_KNOWN`)."""
+    from etc_gym.experiments.certified import BEST_KNOWN
+
+    out: dict[str, np.ndarray] = {}
+    for name, values in done[(set_name, None)]["per_start"].items():
+        out[BEST_KNOWN if name.startswith(BEST_KNOWN) else name] = np.asarray([values[key]], dtype=float)
+    learned: dict[str, list[list[float]]] = {}
+    for seed in seeds:
+        for name, values in done[(set_name, seed)]["per_start"].items():
+            learned.setdefault(name, []).append(values[key])
+    out.update({name: np.asarray(rows, dtype=float) for name, rows in learned.items()})
+    return out
+
+
+def paired_comparisons(
+    done: dict[tuple[str, int | None], Any], set_name: str, seeds: list[int], boot: int
+) -> tuple[list[str], dict[str, Any]]:
+    """Paired verdicts on the same starts (:func:`~etc_gym.evaluation.statistics.paired_seeds_starts_ci`:
+    seeds and starts resampled): updates as the ratio of mean updates (``+`` where its interval lies
+    below 1) and as the mean per-start ratio, D as the difference of means (``+`` below 0)."""
+    from etc_gym.evaluation.statistics import paired_seeds_starts_ci
+    from etc_gym.experiments.certified import BEST_KNOWN
+
+    updates = per_start_arrays(done, set_name, seeds, "updates")
+    deviation = per_start_arrays(done, set_name, seeds, "deviation")
+    lines, data = [], {}
+
+    def mark(ci: Any, neutral: float) -> str:
+        return "+" if ci.high < neutral else ("-" if ci.low > neutral else "=")
+
+    for a, b in (*PAIRS, *((family, BEST_KNOWN) for family in (EVENTS, PLANNER, GREEDY))):
+        if a not in updates or b not in updates:
+            continue
+        ratio = paired_seeds_starts_ci(updates[a], updates[b], "ratio_of_means", seed=boot)
+        per_start = paired_seeds_starts_ci(updates[a], updates[b], "mean_ratio", seed=boot)
+        diff = paired_seeds_starts_ci(deviation[a], deviation[b], "difference", seed=boot)
+        data[f"{a} vs {b}"] = {
+            "updates_ratio_of_means": ratio.to_dict(),
+            "updates_mean_ratio": per_start.to_dict(),
+            "deviation_difference": diff.to_dict(),
+        }
+        lines.append(
+            f"{a} / {b}: updates {ratio.mean:.3f} [{ratio.low:.3f}, {ratio.high:.3f}] {mark(ratio, 1.0)}, "
+            f"per start {per_start.mean:.3f} [{per_start.low:.3f}, {per_start.high:.3f}] {mark(per_start, 1.0)}; "
+            f"D {diff.mean:+.3g} [{diff.low:+.3g}, {diff.high:+.3g}] {mark(diff, 0.0)}"
+        )
+    return lines, data
 
 
 def plot_pareto(
@@ -511,6 +587,13 @@ def main(argv: list[str] | None = None) -> int:
             )
         text.extend(verdicts)
         text.append("(+: the first is lower with separated intervals; -: higher; =: the intervals overlap)")
+        paired_lines, paired = paired_comparisons(done, set_name, args.seeds, args.seed)
+        text.append(
+            "paired on the same starts (95 % intervals, seeds and starts resampled): updates as the ratio of "
+            "mean updates and as the mean per-start ratio, D as the difference of means"
+        )
+        text.extend(paired_lines)
+        text.append("(+: the first lower, the interval below 1 (ratios) or 0 (D); -: above; =: it contains it)")
         text.append("")
         planning = done[(set_name, None)].get("planning")
         if planning:
@@ -526,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
             "per_seed": per_seed,
             "aggregate": agg,
             "verdicts": verdicts,
+            "paired": paired,
         }
         plot_pareto(plant_dir / f"pareto_{set_name}.png", plant.name, set_name, len(states), per_seed, agg)
     report["evaluation_wall_seconds"] = round(time.perf_counter() - eval_start, 1)
