@@ -62,3 +62,24 @@ def test_the_same_seed_gives_the_same_interval():
 def test_bad_input_is_refused(a, b, kwargs, match):
     with pytest.raises(ValueError, match=match):
         paired_seeds_starts_ci(a, b, **kwargs)
+
+
+def test_the_certified_table_s_verdicts_pair_the_starts():
+    from types import SimpleNamespace
+
+    from etc_gym.experiments.certified import CertifiedComparison, CertifiedRow
+
+    rng = np.random.default_rng(4)
+    base = rng.uniform(10, 300, size=20)
+    updates = {"a": 0.9 * base, "b": base}
+    results, rows = {}, []
+    for name, values in updates.items():
+        episodes = [SimpleNamespace(updates=float(u), deviation=0.05) for u in values]
+        results[name] = SimpleNamespace(episodes=episodes)
+        rows.append(CertifiedRow(name, {}, mean_ci(values), mean_ci([0.05] * 20), mean_ci([1.0] * 20), 0, 0, 0, 20))
+    assert not separated(rows[0].updates, rows[1].updates)  # unpaired: a tie
+    paired = CertifiedComparison("p", 0.0, 0.01, 1.0, rows, results)
+    assert paired.verdict("a", "b", "updates") == "+" and paired.verdict("b", "a", "updates") == "-"
+    assert paired.verdict("a", "b", "deviation") == "="
+    assert CertifiedComparison("p", 0.0, 0.01, 1.0, rows, {}).verdict("a", "b", "updates") == "="
+    assert "vs a (upd/D)" in paired.table(focus="a") and paired.table(focus="b").splitlines()[2].endswith("-/=")

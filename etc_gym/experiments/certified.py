@@ -36,7 +36,7 @@ from etc_gym.baselines import make_rule
 from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
 from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
-from etc_gym.evaluation.statistics import Interval, beats, mean_ci
+from etc_gym.evaluation.statistics import Interval, beats, mean_ci, paired_difference_ci
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
@@ -107,9 +107,23 @@ class CertifiedComparison:
     rows: list[CertifiedRow]
     results: dict[str, EvaluationResult]
 
+    def verdict(self, first: str, second: str, key: str) -> str:
+        """``+`` where trigger ``first`` is lower than ``second`` on ``key`` (``updates`` or
+        ``deviation``), ``-`` where higher, ``=`` where undecided: paired on the same starts (the
+        95 % interval of the mean per-start difference excludes 0) where both evaluations are
+        here, else by separated intervals over the starts."""
+        a, b = self.results.get(first), self.results.get(second)
+        if a is not None and b is not None and len(a.episodes) == len(b.episodes):
+            diff = paired_difference_ci(
+                [getattr(e, key) for e in a.episodes], [getattr(e, key) for e in b.episodes], seed=0
+            )
+            return "+" if diff.high < 0 else ("-" if diff.low > 0 else "=")
+        rows = {row.name: row for row in self.rows}
+        return _verdict(rows[first], rows[second], key)
+
     def table(self, focus: str | None = None) -> str:
         """A printable table; with ``focus``, a column says where that trigger beats (+) or loses
-        to (-) each other trigger on updates / D (only where the 95 % intervals separate)."""
+        to (-) each other trigger on updates / D (:meth:`verdict`: paired on the same starts)."""
         lines = [
             f"{self.plant}: certified comparison, rho = {self.rho:g}, {self.rows[0].episodes} starts, "
             f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals)",
@@ -120,7 +134,7 @@ class CertifiedComparison:
         for row in self.rows:
             mark = ""
             if base is not None and row is not base:
-                mark = "  " + "/".join(_verdict(base, row, key) for key in ("updates", "deviation"))
+                mark = "  " + "/".join(self.verdict(base.name, row.name, key) for key in ("updates", "deviation"))
             ratio = "-" if row.vs_best is None else _fmt(row.vs_best, ".2f")
             lines.append(
                 f"{row.name:<34} {_fmt(row.updates, '.1f'):>26} {ratio:>22} {_fmt(row.deviation, '.3g'):>30} "
@@ -128,7 +142,10 @@ class CertifiedComparison:
                 f"{row.failures:>2d}/{row.episodes}{mark}"
             )
         if base is not None:
-            lines.append(f"(+: {focus} is lower with separated intervals; -: higher; =: the intervals overlap)")
+            lines.append(
+                f"(+: {focus} is lower, paired on the same starts: the 95 % interval of the mean per-start "
+                "difference lies below 0; -: above; =: it contains 0)"
+            )
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
