@@ -132,8 +132,11 @@ def test_readme_has_python_blocks() -> None:
 
 @pytest.mark.parametrize(
     "line,body",
-    [(line, body) for line, previous, body in README_BLOCKS if not previous.strip().startswith(SKIP_MARK)],
-    ids=lambda v: f"line{v}" if isinstance(v, int) else "",
+    [
+        pytest.param(line, body, id=f"README.md:{line}")
+        for line, previous, body in README_BLOCKS
+        if not previous.strip().startswith(SKIP_MARK)
+    ],
 )
 def test_readme_python_blocks_run(line: int, body: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)  # whatever a block writes stays out of the checkout
