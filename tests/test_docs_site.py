@@ -114,6 +114,8 @@ PAGES = [
     ("plants/mip.html", 1, "The Mobile Inverted Pendulum robot"),
 ]
 """Pages opened, the content images each must show at least, a heading each must show."""
+SECTIONS = {"results.html": "learned-against-analytic-triggers-behind-the-certificate"}
+"""A section of a page also photographed, scrolled into view."""
 
 
 def _check_page(driver, site: Path, page: str, min_images: int, heading: str) -> None:
@@ -136,6 +138,16 @@ def _check_page(driver, site: Path, page: str, min_images: int, heading: str) ->
     assert height > 800, f"{page} is {height} px high: not laid out"
     shot = _screenshot(driver, site, page.replace("/", "_").removesuffix(".html"))
     assert shot.stat().st_size > 20_000, f"the screenshot of {page} is nearly blank"
+    section = SECTIONS.get(page)
+    if section:
+        found = driver.execute_script(
+            "const s = document.getElementById(arguments[0]); if (!s) { return null; }"
+            " window.scrollTo({top: s.getBoundingClientRect().top + window.scrollY, behavior: 'instant'});"
+            " return window.scrollY;",
+            section,
+        )
+        assert found, f"{page} has no section #{section} (or it did not scroll there: {found})"
+        _screenshot(driver, site, f"{page.removesuffix('.html')}_{section[:40]}")
 
 
 def test_site_renders_in_chromium(site: Path, browser) -> None:
