@@ -18,6 +18,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from etc_gym.agents.scenario_mixture import ScenarioMixtureVecEnv
 from etc_gym.agents.shielded import ShieldedVecEnv
 from etc_gym.envs.sb3_adapter import make_sb3_vec_env
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["make_training_env"]
@@ -47,7 +48,7 @@ def make_training_env(
     """
     if scenarios is not None:
         if shield_rho is not None:
-            raise ValueError(
+            raise InvalidInputError(
                 "robust training (train_scenarios) behind the shield is not supported: the shield predicts "
                 "with one batched env's model; train with shield_rho=None or without train_scenarios"
             )

@@ -34,6 +34,7 @@ from etc_gym.baselines.certified import ShieldError
 from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.baselines.schedules import CertifiedModel
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EventLevelSB3VecEnv", "EventLevelTrigger", "make_event_training_env"]
@@ -54,9 +55,9 @@ class EventLevelSB3VecEnv(VecEnv):
 
     def __init__(self, venv: EventLevelVectorEnv) -> None:
         if not isinstance(venv, EventLevelVectorEnv):
-            raise ValueError(f"venv must be an EventLevelVectorEnv, got {type(venv).__name__}")
+            raise InvalidInputError(f"venv must be an EventLevelVectorEnv, got {type(venv).__name__}")
         if venv.autoreset_mode is not AutoresetMode.SAME_STEP:
-            raise ValueError("the SB3 adapter needs an EventLevelVectorEnv with autoreset_mode=SAME_STEP")
+            raise InvalidInputError("the SB3 adapter needs an EventLevelVectorEnv with autoreset_mode=SAME_STEP")
         self.venv = venv
         self.render_mode = None
         self._actions: np.ndarray | None = None

@@ -49,6 +49,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.sb3_adapter import EventTriggeredSB3VecEnv, make_sb3_vec_env
 from etc_gym.envs.scenario import NAMED_SCENARIOS, Scenario, named_scenario
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -91,24 +92,26 @@ def check_training_scenarios(names: Sequence[str] | str | None, plant: Plant | N
         return None
     items = (names,) if isinstance(names, str) else tuple(names)
     if not items or not all(isinstance(n, str) for n in items):
-        raise ValueError(
+        raise InvalidInputError(
             f"train_scenarios must be a non-empty list of scenario names or {ROBUST!r}; "
             f"allowed: {list(NAMED_SCENARIOS)} or {ROBUST!r}, got {names!r}"
         )
     if ROBUST in items:
         if len(items) > 1:
-            raise ValueError(f"{ROBUST!r} means every named scenario: give it alone, got {list(items)}")
+            raise InvalidInputError(f"{ROBUST!r} means every named scenario: give it alone, got {list(items)}")
         return robust_scenarios(plant) if plant is not None else (ROBUST,)
     unknown = [n for n in items if n not in NAMED_SCENARIOS]
     if unknown:
-        raise ValueError(f"unknown training scenario(s) {unknown}; allowed: {list(NAMED_SCENARIOS)} or {ROBUST!r}")
+        raise InvalidInputError(
+            f"unknown training scenario(s) {unknown}; allowed: {list(NAMED_SCENARIOS)} or {ROBUST!r}"
+        )
     if len(set(items)) != len(items):
-        raise ValueError(f"training scenarios must be distinct, got {list(items)}")
+        raise InvalidInputError(f"training scenarios must be distinct, got {list(items)}")
     if plant is not None:
         allowed = robust_scenarios(plant)
         missing = [n for n in items if n not in allowed]
         if missing:
-            raise ValueError(
+            raise InvalidInputError(
                 f"plant {plant.name!r} declares no parameters, so it has no {missing[0]!r} scenario; "
                 f"allowed for it: {list(allowed)}"
             )
@@ -118,7 +121,7 @@ def check_training_scenarios(names: Sequence[str] | str | None, plant: Plant | N
 def check_scenario_scale(scale: Any) -> float:
     """``scale`` as a positive finite float, or a clear error."""
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale <= 0:
-        raise ValueError(
+        raise InvalidInputError(
             "train_scenario_scale must be a positive finite number (the largest training magnitude as a "
             f"multiple of the named scenario's), got {scale!r}"
         )
@@ -199,7 +202,7 @@ class ScenarioSampler:
                 stacklevel=3,
             )
         if not levels:
-            raise ValueError(f"plant {plant.name!r}: no mismatched model can be built; drop 'mismatched'")
+            raise InvalidInputError(f"plant {plant.name!r}: no mismatched model can be built; drop 'mismatched'")
         return tuple(levels)
 
     def draw(self, rng: np.random.Generator) -> tuple[str, float, Scenario, int]:
@@ -262,9 +265,9 @@ class ScenarioMixtureVecEnv(VecEnv):
         **env_settings: Any,
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+            raise InvalidInputError(f"n_envs must be a positive integer, got {n_envs!r}")
         if "scenario" in env_settings or set(env_settings) & set(Scenario.__dataclass_fields__):
-            raise ValueError("a scenario mixture draws the scenarios itself: give no scenario settings")
+            raise InvalidInputError("a scenario mixture draws the scenarios itself: give no scenario settings")
         self.plant = plant
         self.sampler = ScenarioSampler(plant, names, env_settings, scale)
         self.env_settings = dict(env_settings)

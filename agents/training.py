@@ -55,6 +55,7 @@ from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
 from etc_gym.envs.config import EnvConfig
+from etc_gym.errors import EtcGymError, InvalidInputError, InvalidTypeError
 from etc_gym.interrupts import deferred_interrupts, exit_code
 from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
@@ -86,7 +87,7 @@ CURVE_FILE = "learning_curve.csv"
 CONFIG_FILE = "config.json"
 
 
-class ResumeError(ValueError):
+class ResumeError(EtcGymError, ValueError):
     """``resume=True`` but the run folder cannot be continued (no checkpoint, or another plant)."""
 
 
@@ -266,7 +267,7 @@ def _holding(lock: FolderLock, release: bool) -> Iterator[None]:
 
 def _check_seed(seed: Any) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
-        raise ValueError(f"seed must be an integer from 0 to 2**32 - 1, got {seed!r}")
+        raise InvalidInputError(f"seed must be an integer from 0 to 2**32 - 1, got {seed!r}")
     return int(seed)
 
 
@@ -278,13 +279,13 @@ def check_run_size(hp: PPOHyperparams, plant: Plant) -> None:
     d = 2 * plant.n + 4
     parameters = policy_parameter_count(d, 2, list(hp.net_arch))
     if 4 * parameters > DEFAULT_MAX_MEMBER_BYTES:
-        raise ValueError(
+        raise InvalidInputError(
             f"net_arch {list(hp.net_arch)} has {parameters} parameters: its weights ({4 * parameters} bytes) would not "
             f"fit a trigger file ({DEFAULT_MAX_MEMBER_BYTES} bytes per member)"
         )
     buffer = rollout_buffer_bytes(hp.n_steps, hp.n_envs, d)
     if buffer > MAX_ROLLOUT_BYTES:
-        raise ValueError(
+        raise InvalidInputError(
             f"n_steps {hp.n_steps} x n_envs {hp.n_envs} needs a rollout buffer of {buffer} bytes, more than "
             f"{MAX_ROLLOUT_BYTES}; use fewer steps per rollout or fewer environments"
         )
@@ -339,7 +340,7 @@ def _session(
         # "robust" in a hyperparameter file: the plant's own scenarios, stored expanded
         hp = hp.with_overrides(train_scenarios=check_training_scenarios(hp.train_scenarios, plant))
         if hp.plant != plant.name:
-            raise ValueError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
+            raise InvalidInputError(f"hyperparameters are for plant {hp.plant!r}, not {plant.name!r}")
         if hp.batch_size > hp.n_steps * hp.n_envs:
             hp = hp.with_overrides(batch_size=hp.n_steps * hp.n_envs)
         state = RunState(plant=plant.name, seed=seed, hyperparams=hp.to_dict(), next_eval=hp.eval_freq)
@@ -423,10 +424,12 @@ def train_trigger(
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
     """
     if not isinstance(plant, Plant):
-        raise TypeError(f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}")
+        raise InvalidTypeError(
+            f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
+        )
     run_dir = Path(out_dir)
     if folder_lock is not None and not folder_lock.is_lock_of(run_dir):
-        raise ValueError(f"folder_lock must be the lock of {run_dir}, got the one of {folder_lock.folder}")
+        raise InvalidInputError(f"folder_lock must be the lock of {run_dir}, got the one of {folder_lock.folder}")
     train_scenarios = check_training_scenarios(train_scenarios, plant)
     if train_scenario_scale is not None:
         check_scenario_scale(train_scenario_scale)

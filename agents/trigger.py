@@ -36,6 +36,7 @@ from etc_gym.agents.serialization import (
     save_trigger_archive,
 )
 from etc_gym.envs.observation import finite_observations
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
@@ -113,9 +114,9 @@ class LearnedTrigger:
         seed: int = 0,
     ) -> None:
         if decision not in DECISIONS:
-            raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
+            raise InvalidInputError(f"decision must be one of {DECISIONS}, got {decision!r}")
         if not isinstance(plant, Plant):
-            raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
+            raise InvalidTypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
         self.model = model
         self.plant = plant
         self.observation_dim = int(model.observation_space.shape[0])
@@ -129,7 +130,7 @@ class LearnedTrigger:
         train_dt = self.metadata.get("train_dt")
         train_dt = plant.task.dt if train_dt is None else train_dt
         if isinstance(train_dt, bool) or not isinstance(train_dt, (int, float)) or not 0 < train_dt < math.inf:
-            raise ValueError(
+            raise InvalidInputError(
                 f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}"
             )
         self.train_dt = float(train_dt)
@@ -197,7 +198,7 @@ class LearnedTrigger:
         obs = np.asarray(observation)
         d = self.observation_dim
         if obs.ndim not in (1, 2) or obs.shape[-1] != d:
-            raise ValueError(
+            raise InvalidInputError(
                 f"ppo trigger for plant {self.plant_name!r}: observation must have shape ({d},) or (B, {d}), "
                 f"got {obs.shape}"
             )

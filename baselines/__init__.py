@@ -62,6 +62,7 @@ from etc_gym.baselines.rules import (
     TriggeringRule,
 )
 from etc_gym.baselines.schedules import CertifiedModel, ScheduledTrigger, search_schedules
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -123,11 +124,11 @@ def make_rule(name: str, plant: Plant, **params: Any) -> TriggeringRule:
     :raises ValueError: for an unknown rule name (listing the known ones) or bad parameters.
     """
     if name not in RULE_CLASSES:
-        raise ValueError(f"unknown triggering rule {name!r}; known rules: {list(RULES)}")
+        raise InvalidInputError(f"unknown triggering rule {name!r}; known rules: {list(RULES)}")
     cls = RULE_CLASSES[name]
     try:
         return cls(plant, **params)
     except TypeError as exc:
         if "unexpected keyword" in str(exc) or "missing" in str(exc):
-            raise ValueError(f"bad parameters for rule {name!r}: {exc}") from exc
+            raise InvalidInputError(f"bad parameters for rule {name!r}: {exc}") from exc
         raise

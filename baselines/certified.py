@@ -51,6 +51,7 @@ from etc_gym.envs.jit import jit_requested
 from etc_gym.envs.jit import shield_decisions as jit_shield_decisions
 from etc_gym.envs.jit import shield_predictions as jit_shield_predictions
 from etc_gym.envs.observation import finite_observations
+from etc_gym.errors import EtcGymError
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -123,7 +124,7 @@ class _Kept:
         self.x, self.target, self.count = np.empty((size, n)), np.empty(size), 0
 
 
-class ShieldError(ValueError):
+class ShieldError(EtcGymError, ValueError):
     """Bad shield input: rho, a policy without ``predict``, or a plant / environment mismatch."""
 
 

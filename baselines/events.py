@@ -45,6 +45,7 @@ from etc_gym.baselines.certified import Shield, check_rho
 from etc_gym.baselines.schedules import CertifiedModel, certified_hold_limits, lookahead_holds
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import BatchState, EventTriggeredCore, SingleEpisode
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
@@ -76,9 +77,9 @@ def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hol
     """
     for name, value in (("count", count), ("min_hold_steps", min_hold_steps), ("max_hold_steps", max_hold_steps)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
     if min_hold_steps > max_hold_steps:
-        raise ValueError(f"min_hold_steps ({min_hold_steps}) must not exceed max_hold_steps ({max_hold_steps})")
+        raise InvalidInputError(f"min_hold_steps ({min_hold_steps}) must not exceed max_hold_steps ({max_hold_steps})")
     return np.unique(np.round(np.geomspace(min_hold_steps, max_hold_steps, count)).astype(np.int64))
 
 
@@ -88,21 +89,21 @@ def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.
     :raises ValueError: ``count < 1`` or ``smallest`` outside ``(0, 1]``.
     """
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count must be a positive integer, got {count!r}")
+        raise InvalidInputError(f"count must be a positive integer, got {count!r}")
     if not 0.0 < smallest <= 1.0:
-        raise ValueError(f"smallest must be in (0, 1], got {smallest!r}")
+        raise InvalidInputError(f"smallest must be in (0, 1], got {smallest!r}")
     return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
 
 
 def _check_holds(holds: Any, max_steps: int) -> np.ndarray:
     arr = np.asarray(holds)
     if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
-        raise ValueError(f"holds must be a non-empty 1-d sequence of integers (check periods), got {holds!r}")
+        raise InvalidInputError(f"holds must be a non-empty 1-d sequence of integers (check periods), got {holds!r}")
     arr = arr.astype(np.int64)
     if np.any(arr < 1) or np.any(np.diff(arr) <= 0):
-        raise ValueError(f"holds must be increasing positive numbers of check periods, got {arr.tolist()}")
+        raise InvalidInputError(f"holds must be increasing positive numbers of check periods, got {arr.tolist()}")
     if arr[-1] > max_steps:
-        raise ValueError(f"holds reach {int(arr[-1])} check periods, past the episode's {max_steps}")
+        raise InvalidInputError(f"holds reach {int(arr[-1])} check periods, past the episode's {max_steps}")
     return arr
 
 
@@ -172,39 +173,39 @@ class EventLevelVectorEnv(VectorEnv):
     ) -> None:
         mode = AutoresetMode(autoreset_mode)
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
+            raise InvalidInputError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
         self.autoreset_mode = mode
         self.metadata = {**self.metadata, "autoreset_mode": mode}
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+            raise InvalidInputError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.plant = resolve_plant(plant)
         self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(dict(kwargs)))
         if not self.core.nominal:
-            raise ValueError("the event-level environment simulates the nominal model only (no scenario)")
+            raise InvalidInputError("the event-level environment simulates the nominal model only (no scenario)")
         self.config = self.core.config
         self.max_steps = self.core.max_steps
         if hold_mode not in HOLD_MODES:
-            raise ValueError(f"hold_mode must be one of {HOLD_MODES}, got {hold_mode!r}")
+            raise InvalidInputError(f"hold_mode must be one of {HOLD_MODES}, got {hold_mode!r}")
         self.hold_mode = hold_mode
         seconds = 0.5 * self.core.horizon if max_hold is None else max_hold
         if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not seconds > 0:
-            raise ValueError(f"max_hold must be a positive number of seconds, got {max_hold!r}")
+            raise InvalidInputError(f"max_hold must be a positive number of seconds, got {max_hold!r}")
         self.longest_hold = min(self.max_steps, max(1, int(round(seconds / self.core.dt))))
         """The longest hold in check periods (``max_hold``)."""
         self.fractions: np.ndarray | None = None
         self.lookahead = bool(lookahead)
         if self.lookahead and hold_mode != "fraction":
-            raise ValueError("lookahead needs hold_mode='fraction'")
+            raise InvalidInputError("lookahead needs hold_mode='fraction'")
         if hold_mode == "fraction":
             if holds is not None:
-                raise ValueError("hold_mode='fraction' takes fractions=, not holds=")
+                raise InvalidInputError("hold_mode='fraction' takes fractions=, not holds=")
             chosen = fraction_choices(DEFAULT_FRACTION_CHOICES if hold_count is None else hold_count)
             self.fractions = _check_fractions(chosen if fractions is None else fractions)
             self.holds = np.arange(1, self.fractions.size + 1)  # (unused: the hold depends on the state)
             count = self.fractions.size
         else:
             if fractions is not None:
-                raise ValueError("fractions= needs hold_mode='fraction'")
+                raise InvalidInputError("fractions= needs hold_mode='fraction'")
             if holds is None:
                 holds = hold_choices(self.longest_hold, DEFAULT_HOLD_CHOICES if hold_count is None else hold_count)
             self.holds = _check_holds(holds, self.max_steps)
@@ -232,7 +233,7 @@ class EventLevelVectorEnv(VectorEnv):
         self._loop = None
         if want:
             if not usable:
-                raise ValueError("the compiled event loop shields with rho = 0 only; use compiled=False")
+                raise InvalidInputError("the compiled event loop shields with rho = 0 only; use compiled=False")
             try:
                 from etc_gym.envs.jit_schedule import event_loop
 
@@ -262,7 +263,7 @@ class EventLevelVectorEnv(VectorEnv):
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
             if len(seeds) != self.num_envs:
-                raise ValueError(f"reset(seed=...) takes one seed or {self.num_envs}, got {len(seeds)}")
+                raise InvalidInputError(f"reset(seed=...) takes one seed or {self.num_envs}, got {len(seeds)}")
             for i, s in enumerate(seeds):
                 if s is not None:
                     self._rngs[i], _ = seeding.np_random(int(s))
@@ -353,7 +354,7 @@ class EventLevelVectorEnv(VectorEnv):
             or np.any(arr.astype(np.int64) < 0)
             or np.any(arr.astype(np.int64) >= k)
         ):
-            raise ValueError(
+            raise InvalidInputError(
                 f"actions must be {self.num_envs} integers in [0, {k}) (indices of the holds), got {actions!r}"
             )
         return arr.astype(np.int64)
@@ -431,9 +432,9 @@ class EventLevelVectorEnv(VectorEnv):
 def _check_fractions(fractions: Any) -> np.ndarray:
     arr = np.asarray(fractions, dtype=float)
     if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr > 1):
-        raise ValueError(f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {fractions!r}")
+        raise InvalidInputError(f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {fractions!r}")
     if np.any(np.diff(arr) <= 0):
-        raise ValueError(f"fractions must be increasing, got {arr.tolist()}")
+        raise InvalidInputError(f"fractions must be increasing, got {arr.tolist()}")
     return arr
 
 
@@ -528,7 +529,7 @@ class EventLevelEnv(gym.Env):
             raise RuntimeError(f"the episode has ended (step returned {self._ended}=True): call reset() before step()")
         if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
             k = len(self.holds)
-            raise ValueError(f"action must be an integer in [0, {k}) (an index into holds), got {action!r}")
+            raise InvalidInputError(f"action must be an integer in [0, {k}) (an index into holds), got {action!r}")
         obs, rewards, terminated, truncated, info = self.vector.step(np.array([int(action)]))
         term, trunc = bool(terminated[0]), bool(truncated[0])
         if term or trunc:

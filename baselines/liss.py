@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 from etc_gym.theory.bounds import tau1_bound, tau3_bound
 
@@ -128,7 +129,7 @@ class LissConstants:
     def s4_radius(self, s_y: float = 0.5) -> float:
         """Radius of ``S_4 = {|y| : coupling |y| - s_y k_6 |y|^p >= 0}`` (eq. ``final_ball``)."""
         if not 0.0 < s_y < 1.0:
-            raise ValueError(f"s_y must lie in (0, 1), got {s_y}")
+            raise InvalidInputError(f"s_y must lie in (0, 1), got {s_y}")
         if self.p <= 1:
             return 0.0
         return float((self.coupling / (s_y * self.k6)) ** (1.0 / (self.p - 1)))
@@ -168,7 +169,7 @@ def perturbations(
     is evaluated through the plant's own vector field.
     """
     if coordinates not in ("w", "v"):
-        raise ValueError(f"coordinates must be 'w' or 'v', got {coordinates!r}")
+        raise InvalidInputError(f"coordinates must be 'w' or 'v', got {coordinates!r}")
     a = plant.analysis
     h = plant.manifold(y, order)
     v = s + h if coordinates == "w" else s
@@ -222,13 +223,13 @@ def estimate_liss_constants(
     :raises ValueError: for non-positive bounds, too few samples or unknown coordinates.
     """
     if coordinates not in ("w", "v"):
-        raise ValueError(f"coordinates must be 'w' or 'v', got {coordinates!r}")
+        raise InvalidInputError(f"coordinates must be 'w' or 'v', got {coordinates!r}")
     radius = default_radius(plant) if radius is None else float(radius)
     y_max = radius if y_max is None else float(y_max)
     w_max = radius if w_max is None else float(w_max)
     e_max = w_max if e_max is None else float(e_max)
     if not (y_max > 0 and w_max > 0 and e_max > 0) or samples < 10:
-        raise ValueError(
+        raise InvalidInputError(
             f"need y_max > 0, w_max > 0, e_max > 0 and samples >= 10, got {y_max}, {w_max}, {e_max}, {samples}"
         )
     s_f = plant.task.s_f if s_f is None else float(s_f)
@@ -297,7 +298,7 @@ def inter_event_bounds(
     """
     delta_yw = constants.radius if delta_yw is None else delta_yw
     if sigma <= 0 or delta_yw <= 0:
-        raise ValueError(f"sigma and delta_yw must be positive, got {sigma}, {delta_yw}")
+        raise InvalidInputError(f"sigma and delta_yw must be positive, got {sigma}, {delta_yw}")
     a = plant.analysis
     p = plant.reduced_exponent
     norm_ac = float(np.linalg.norm(a.A_K, 2))

@@ -26,6 +26,7 @@ import numpy as np
 
 from etc_gym.baselines.certified import Shield, ShieldError
 from etc_gym.baselines.schedules import CertifiedModel, search_schedules
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["HoldTrigger", "CertifiedPlanner"]
@@ -99,7 +100,7 @@ class HoldTrigger(Shield):
         if state is not None:
             arr = np.asarray(state)
             if arr.shape != (rows, 2):
-                raise ValueError(f"{self.name}: state must have shape ({rows}, 2), got {arr.shape}")
+                raise InvalidInputError(f"{self.name}: state must have shape ({rows}, 2), got {arr.shape}")
             countdown, replan = arr[:, 0].astype(np.int64), arr[:, 1].astype(bool)
         if episode_start is not None:
             start = np.asarray(episode_start, dtype=bool).reshape(rows)
@@ -122,7 +123,7 @@ class HoldTrigger(Shield):
             hold, flag = self.choose_holds(batch[updated], deterministic)
             hold = np.asarray(hold, dtype=np.int64).reshape(updated.size)
             if np.any(hold < 1):
-                raise ValueError(f"{self.name}: holds must be at least one check period, got {hold.min()}")
+                raise InvalidInputError(f"{self.name}: holds must be at least one check period, got {hold.min()}")
             next_countdown[updated] = hold - 1
             next_replan[updated] = np.asarray(flag, dtype=bool).reshape(updated.size)
             self.decisions += int(updated.size)
@@ -170,10 +171,10 @@ class CertifiedPlanner(HoldTrigger):
             or not math.isfinite(lookahead)
             or lookahead <= 0
         ):
-            raise ValueError(f"lookahead must be a positive number of seconds, got {lookahead!r}")
+            raise InvalidInputError(f"lookahead must be a positive number of seconds, got {lookahead!r}")
         for label, value, low in (("width", width, 1), ("candidates", candidates, 2)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{label} must be an integer of at least {low}, got {value!r}")
+                raise InvalidInputError(f"{label} must be an integer of at least {low}, got {value!r}")
         self.lookahead = float(lookahead)
         self.window = max(2, int(round(self.lookahead / self.dt)))
         self.width, self.candidates = int(width), int(candidates)

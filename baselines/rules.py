@@ -35,6 +35,7 @@ import numpy as np
 
 from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
 from etc_gym.envs.observation import DecodedObservation, ObservationCodec, finite_observations
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -64,12 +65,12 @@ def _check_sigma(plant: Plant, sigma: float | str | None, bound: Callable[[], fl
         return float(plant.reference_sigma)
     if isinstance(sigma, str):
         if sigma != "bound":
-            raise ValueError(f"sigma must be a positive number, None (paper's value) or 'bound', got {sigma!r}")
+            raise InvalidInputError(f"sigma must be a positive number, None (paper's value) or 'bound', got {sigma!r}")
         return float(bound())
     if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.floating, np.integer)):
-        raise ValueError(f"sigma must be a positive number, None or 'bound', got {sigma!r}")
+        raise InvalidInputError(f"sigma must be a positive number, None or 'bound', got {sigma!r}")
     if not math.isfinite(sigma) or sigma <= 0:
-        raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
+        raise InvalidInputError(f"sigma must be a positive finite number, got {sigma!r}")
     return float(sigma)
 
 
@@ -85,7 +86,7 @@ class TriggeringRule:
 
     def __init__(self, plant: Plant) -> None:
         if not isinstance(plant, Plant):
-            raise TypeError(
+            raise InvalidTypeError(
                 f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
             )
         self.plant = plant
@@ -143,7 +144,7 @@ class TriggeringRule:
         obs = np.asarray(observation)
         d = self.codec.dim
         if obs.ndim not in (1, 2) or obs.shape[-1] != d:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{self.name}: observation for plant {self.plant.name!r} must have shape ({d},) or (B, {d}), "
                 f"got {obs.shape}"
             )
@@ -180,17 +181,17 @@ class ThresholdRule(TriggeringRule):
         if manifold is None:
             manifold = "exact" if plant.analysis.has_exact_manifold else "approximate"
         if manifold not in MANIFOLD_CHOICES:
-            raise ValueError(f"manifold must be one of {MANIFOLD_CHOICES} or None, got {manifold!r}")
+            raise InvalidInputError(f"manifold must be one of {MANIFOLD_CHOICES} or None, got {manifold!r}")
         if manifold == "exact" and not plant.analysis.has_exact_manifold:
-            raise ValueError(
+            raise InvalidInputError(
                 f"plant {plant.name!r} has no known exact center manifold; use manifold='approximate' "
                 f"(with order=...) or manifold='v'"
             )
         if order is not None:
             if manifold != "approximate":
-                raise ValueError(f"order is only used with manifold='approximate', got manifold={manifold!r}")
+                raise InvalidInputError(f"order is only used with manifold='approximate', got manifold={manifold!r}")
             if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 2:
-                raise ValueError(f"order must be an integer >= 2 (order of h^a), got {order!r}")
+                raise InvalidInputError(f"order must be an integer >= 2 (order of h^a), got {order!r}")
         if manifold == "approximate" and order is None:
             order = plant.manifold_order
         self.manifold_knowledge = manifold
@@ -314,10 +315,10 @@ class SigmaSF(ThresholdRule):
             if not (isinstance(dead_zone_radius, (int, float)) and math.isfinite(dead_zone_radius)) or (
                 dead_zone_radius < 0
             ):
-                raise ValueError(f"dead_zone_radius must be a non-negative number, got {dead_zone_radius!r}")
+                raise InvalidInputError(f"dead_zone_radius must be a non-negative number, got {dead_zone_radius!r}")
             self.dead_zone_radius = float(dead_zone_radius)
         elif dead_zone_radius is not None:
-            raise ValueError("dead_zone_radius is only used with manifold='v'")
+            raise InvalidInputError("dead_zone_radius is only used with manifold='v'")
 
     def _exponent(self) -> float:
         return self.p + 1
@@ -363,9 +364,9 @@ class RemarkProp3(SigmaSF):
         p_e: float = 2.0,
     ) -> None:
         if isinstance(p_e, bool) or not isinstance(p_e, (int, float)) or not math.isfinite(p_e) or p_e < 1:
-            raise ValueError(f"p_e must be a finite number >= 1 (Remark remark_prop_3), got {p_e!r}")
+            raise InvalidInputError(f"p_e must be a finite number >= 1 (Remark remark_prop_3), got {p_e!r}")
         if manifold == "v":
-            raise ValueError("remark_prop_3 is stated with w (manifold='exact' or 'approximate'), not v")
+            raise InvalidInputError("remark_prop_3 is stated with w (manifold='exact' or 'approximate'), not v")
         self.p_e = float(p_e)
         super().__init__(plant, sigma, manifold, order)
 
@@ -399,7 +400,7 @@ class Imp2(ThresholdRule):
         r_s: float = 1e-3,
     ) -> None:
         if isinstance(r_s, bool) or not isinstance(r_s, (int, float)) or not math.isfinite(r_s) or r_s <= 0:
-            raise ValueError(f"r_s must be a positive number (radius of the ultimate bound), got {r_s!r}")
+            raise InvalidInputError(f"r_s must be a positive number (radius of the ultimate bound), got {r_s!r}")
         super().__init__(plant, sigma, manifold, order)
         eig = np.linalg.eigvalsh(plant.analysis.P)
         alpha1 = min(1.0, math.sqrt(eig.min()))
@@ -451,7 +452,7 @@ class Trig4(ThresholdRule):
         radius: float | None = None,
     ) -> None:
         if sigma is not None and not isinstance(sigma, str) and isinstance(sigma, (int, float)) and sigma >= 1:
-            raise ValueError(f"sigma of trig_4 must lie in (0, 1), got {sigma!r}")
+            raise InvalidInputError(f"sigma of trig_4 must lie in (0, 1), got {sigma!r}")
         super().__init__(plant, sigma, manifold, order)
         self.liss: LissConstants | None = None
         if alpha_d is None or beta_g is None:
@@ -466,7 +467,7 @@ class Trig4(ThresholdRule):
         self.beta_g = beta_g
 
     def _sigma_bound(self) -> float:
-        raise ValueError(
+        raise InvalidInputError(
             "trig_4 has no computed sigma bound: eq. trig_4 guarantees V' <= -(1 - sigma) alpha_D for every "
             "sigma in (0, 1); pass a number"
         )
@@ -503,7 +504,7 @@ class TimeTriggered(TriggeringRule):
     def __init__(self, plant: Plant, period: float) -> None:
         super().__init__(plant)
         if isinstance(period, bool) or not isinstance(period, (int, float)) or not math.isfinite(period) or period <= 0:
-            raise ValueError(f"period must be a positive number of seconds, got {period!r}")
+            raise InvalidInputError(f"period must be a positive number of seconds, got {period!r}")
         self.period = float(period)
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:

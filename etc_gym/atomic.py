@@ -18,6 +18,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from etc_gym.errors import EtcGymError
+
 __all__ = [
     "read_regular_file",
     "NotARegularFileError",
@@ -57,7 +59,7 @@ def remove_stale_temp_files(folder: str | os.PathLike, recursive: bool = True) -
     return removed
 
 
-class NotARegularFileError(ValueError):
+class NotARegularFileError(EtcGymError, ValueError):
     """A path to read is not a regular file (a FIFO, a device, a folder) or is larger than allowed."""
 
 
@@ -85,7 +87,7 @@ def read_regular_file(path: str | os.PathLike, max_bytes: int) -> bytes | None:
     return data
 
 
-class OutputFolderError(ValueError):
+class OutputFolderError(EtcGymError, ValueError):
     """An output folder that is a file, or cannot be created or written."""
 
 

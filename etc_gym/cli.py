@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 
 from etc_gym._version import __version__
 from etc_gym.atomic import check_output_folder
-from etc_gym.locks import FolderLockedError
+from etc_gym.errors import EtcGymError
 
 if TYPE_CHECKING:  # the commands import their libraries when they run: --help and --version answer at once
     import numpy as np
@@ -67,7 +67,20 @@ ALLOW_PICKLE_HELP = (
 )
 
 
-class UsageError(ValueError):
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    EtcGymError,
+    FileNotFoundError,
+    PermissionError,
+    IsADirectoryError,
+    NotADirectoryError,
+)
+"""What :func:`main` reports as one ``error: ...`` line and exit code 2: every exception etc-gym raises on
+purpose (:class:`~etc_gym.errors.EtcGymError`: bad input, a refused file, a locked folder) and the
+operating system's refusals of a path the user named (a missing ``--model``, an ``--out`` that cannot be
+written).  Every other exception is a bug and keeps its traceback."""
+
+
+class UsageError(EtcGymError, ValueError):
     """A bad command line (a model that is a folder, an existing output file, ...): ``error: ...``, exit 2."""
 
 
@@ -529,8 +542,8 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
 
     ``--help`` lists the commands, ``--version`` prints the version (neither imports PyTorch).
     Commands run PyTorch on one thread unless ``OMP_NUM_THREADS`` is set.  User errors (a bad
-    plant, a missing or incompatible model file, a bad option, ...) print ``error: ...`` (one
-    line) and return 2; ``--help`` returns 0; Ctrl-C returns 130 and SIGTERM 143 (both after a
+    plant, a missing or incompatible model file, a bad option, ...: :data:`USER_ERRORS`) print
+    ``error: ...`` (one line) and return 2; any other exception (a bug) keeps its traceback; ``--help`` returns 0; Ctrl-C returns 130 and SIGTERM 143 (both after a
     message; ``train`` also keeps its last checkpoint and prints the command that continues the run).
     """
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -554,15 +567,9 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
     try:
         with signals_as_interrupts():  # SIGTERM (docker stop, schedulers) is handled as Ctrl-C is
             return int(commands[command](argv, prog=f"{prog} {command}") or 0)
-    except (  # trigger-file and resume errors are ValueErrors too
-        FolderLockedError,
-        ValueError,
-        FileNotFoundError,
-        PermissionError,
-        IsADirectoryError,
-        NotADirectoryError,
-    ) as exc:
+    except USER_ERRORS as exc:
         # A user error (bad plant, missing or incompatible model, ...): one line, not a traceback.
+        # Anything else is a bug and keeps its traceback.
         from etc_gym.messages import one_line
 
         print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)

@@ -41,6 +41,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from etc_gym.errors import EtcGymError
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - Windows
@@ -53,7 +55,7 @@ _HOLDER_BYTES = 64 * 1024  # the holder's JSON is a few hundred bytes; more is n
 _NO_FOLLOW = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
 
 
-class FolderLockedError(RuntimeError):
+class FolderLockedError(EtcGymError, RuntimeError):
     """Another process (named in the message) is writing to this folder."""
 
 

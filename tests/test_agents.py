@@ -57,6 +57,7 @@ def trained(tmp_path_factory):
     return train_trigger(EXAMPLE1, out_dir=out, hyperparams=hp, seed=0, progress_bar=False)
 
 
+@pytest.mark.slow
 def test_short_training_updates_less_than_always_without_failures(trained):
     """A few seconds of PPO already update less than always-update, at the same cost, never losing the state."""
     trigger = trained.trigger(best=True)
@@ -176,6 +177,7 @@ class InterruptAt(BaseCallback):
         return True
 
 
+@pytest.mark.slow
 def test_resume_continues_step_count_and_learning_curve(tmp_path):
     hp = tiny(total_timesteps=3072, eval_freq=1024, checkpoint_freq=512)
     first = train_trigger(

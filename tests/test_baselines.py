@@ -142,6 +142,7 @@ def test_exact_manifold_unavailable_for_example2(ex2):
     assert make_rule("sigma_sf", ex2).manifold_knowledge == "approximate"
 
 
+@pytest.mark.slow
 def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
     core = EventTriggeredCore(ex1)
     rng = np.random.default_rng(1)

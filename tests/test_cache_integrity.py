@@ -24,7 +24,7 @@ def example2(tmp_path, monkeypatch):
 
 
 def _poison(path, resign: bool, p_too: bool = True) -> None:
-    """The attack of the issue: P set to 100, the sign of the reduced dynamics' coefficient flipped."""
+    """A poisoned cache entry: P set to 100, the sign of the reduced dynamics' coefficient flipped."""
     raw = json.loads(path.read_text())
     if p_too:
         raw["P"] = (100.0 * np.eye(len(raw["P"]))).tolist()

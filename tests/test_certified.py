@@ -153,6 +153,7 @@ def _independent_avoidable_growth(plant, result, rho: float) -> int:
     rho=st.sampled_from([0.0, 0.3, 0.9]),
     time_triggered=st.integers(0, 40),
 )
+@pytest.mark.slow
 def test_shield_never_lets_v_grow_where_updating_keeps_it(plant_name, p, seed, rho, time_triggered):
     plant = get_plant(plant_name)
     inner = (
@@ -410,6 +411,7 @@ class _NotAnEtcEnv:
     render_mode = None
 
 
+@pytest.mark.slow
 def test_shield_rho_trains_shielded_and_loads_shielded(tmp_path):
     import torch
 

@@ -206,6 +206,7 @@ def test_define_plant_errors(kwargs, message):
         _define("bad_plant", **kwargs)
 
 
+@pytest.mark.slow
 def test_import_path_registration_in_a_fresh_process(tmp_path):
     """``gym.make("module:Id-v0")`` imports the user's module, which registers on import; with the
     disk cache warm, the analysis in that fresh process is read, not recomputed."""
@@ -236,6 +237,7 @@ def test_import_path_registration_in_a_fresh_process(tmp_path):
     assert runs[1]["computed"] == 0  # warm: read from the disk cache
 
 
+@pytest.mark.slow
 def test_tutorial_in_the_docs_runs(tmp_path):
     """docs/custom_plants.md's twenty-line example runs as printed (with a smaller PPO budget) and
     prints the hand-derived h^a = -y^2 - 2 y^4, p = 3 and sigma bound 1/4 it claims."""
@@ -283,6 +285,7 @@ def test_unregistered_plant_object_works_everywhere():
     assert env.observation_space.contains(obs)
 
 
+@pytest.mark.slow
 def test_user_plant_vector_env_in_a_spawned_worker():
     """The plant pickles by value: a spawned process (no registration there) steps the same env."""
     import multiprocessing

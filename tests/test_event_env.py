@@ -79,6 +79,7 @@ def test_holds_of_a_per_check_trajectory_give_its_states_bit_for_bit(plant_name,
     assert at == len(states) and truncated
 
 
+@pytest.mark.slow
 def test_compiled_loops_and_the_reference_give_the_same_episodes():
     pytest.importorskip("numba")
     for name in ("example1", "mip"):
@@ -220,6 +221,7 @@ def test_a_trained_event_level_trigger_acts_per_check_as_in_its_env(tmp_path):
     assert counts.tolist() == [e.updates for e in per_check.episodes]
 
 
+@pytest.mark.slow
 def test_every_plant_has_an_event_level_id_for_make_and_make_vec():
     import gymnasium as gym
 

@@ -396,6 +396,7 @@ def test_jit_step_equals_the_numpy_step(name, substeps, monkeypatch):
     assert failed_rows >= 1  # the failure path of the compiled loop was compared too
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PLANTS)
 def test_threaded_jit_step_gives_the_serial_jit_bits(name, monkeypatch):
     """ETC_GYM_JIT_THREADS=2 splits the episodes over threads; each episode's arithmetic is the same."""

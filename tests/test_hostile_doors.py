@@ -17,7 +17,16 @@ from hostile_doors import ATTEMPTS, PWNED, Attempt
 pytestmark = [pytest.mark.faults, pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")]
 
 
-@pytest.mark.parametrize("attempt", ATTEMPTS, ids=[f"{a.door}: {a.name}" for a in ATTEMPTS])
+SLOW_DOORS = ("signals", "whole-command lock", "ray")
+"""Doors whose attempts run a training, a comparison or a sweep in a subprocess (marked slow)."""
+
+
+def _marked(attempt: Attempt) -> object:
+    slow = attempt.door in SLOW_DOORS or attempt.name == "100,000 extra members"
+    return pytest.param(attempt, marks=pytest.mark.slow) if slow else attempt
+
+
+@pytest.mark.parametrize("attempt", [_marked(a) for a in ATTEMPTS], ids=[f"{a.door}: {a.name}" for a in ATTEMPTS])
 def test_the_door_holds(attempt: Attempt, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     outcome = attempt.run(tmp_path)

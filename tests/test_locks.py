@@ -1,4 +1,4 @@
-"""One writer per run folder (issue 15): a training run or a sweep holds a lock on its folder; a
+"""One writer per run folder: a training run or a sweep holds a lock on its folder; a
 second writer refuses with the holder's pid and host; a lock whose holder died (``kill -9``) is
 taken over with a note."""
 

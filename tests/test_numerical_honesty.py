@@ -27,7 +27,7 @@ def _one_period_error(plant, dt: float, substeps: int) -> float:
 
 @pytest.mark.parametrize("name, dt", [("mip", 0.5), ("example2", 1.0)])
 def test_the_guard_warns_and_its_suggestion_is_accurate(name, dt):
-    """The issue's cases (MIP at 0.5 s: 40 % off; Example 2 at 1 s: 12 % off) are flagged, and the
+    """The two known inaccurate settings (MIP at 0.5 s: 40 % off; Example 2 at 1 s: 12 % off) are flagged, and the
     suggested number of substeps brings the step within 2e-5 of solve_ivp."""
     plant = get_plant(name)
     needed = suggested_substeps(plant, dt)

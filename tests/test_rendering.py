@@ -34,6 +34,7 @@ def _frames(env, n_steps: int, every: int) -> list[np.ndarray]:
     return frames
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", [*etc_gym.ENV_IDS, *etc_gym.TRAIN_ENV_IDS])
 def test_every_id_renders_frames_of_a_fixed_shape(env_id):
     env = gym.make(env_id, render_mode="rgb_array", horizon=0.3)  # episodes end: frames across a reset

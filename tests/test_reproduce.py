@@ -19,6 +19,7 @@ def quick(tmp_path_factory):
     return out, reproduce(out, quick=True, workers=1)
 
 
+@pytest.mark.slow
 def test_quick_reproduction_writes_table_numbers_and_figures(quick):
     out, summary = quick
     figures = {row["figure"] for row in summary["rows"]}

@@ -1,4 +1,4 @@
-"""Robust training (issue 12): every training episode under a scenario drawn at random.
+"""Robust training: every training episode under a scenario drawn at random.
 
 The mixture env's draws follow the seed and really are scenarios (not the nominal model); the
 same seed gives the same run; resume refuses another scenario set; the sweep's trial id changes

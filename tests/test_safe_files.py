@@ -1,4 +1,4 @@
-"""Trigger files and checkpoints that cannot run code (issue 15): hostile files are refused by every
+"""Trigger files and checkpoints that cannot run code: hostile files are refused by every
 loading path, in the library and on the command line, and their payload never runs.
 
 The malicious files are built here with a harmless payload that creates a marker file when it is

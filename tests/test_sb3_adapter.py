@@ -108,6 +108,7 @@ def _evaluate(model: PPO, env_kwargs: dict, deterministic: bool, episodes: int =
     return float(np.mean(updates)), float(np.mean(returns)), failures
 
 
+@pytest.mark.slow
 def test_ppo_learns_to_update_less_without_failing_through_the_adapter():
     """PPO on the batched env learns a trigger: far fewer updates than before, and no failure.
 

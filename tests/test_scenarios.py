@@ -1,4 +1,4 @@
-"""Scenarios: disturbances, measurement noise, model mismatch, delays and lost updates (issue 12)."""
+"""Scenarios: disturbances, measurement noise, model mismatch, delays and lost updates."""
 
 from __future__ import annotations
 

@@ -289,6 +289,7 @@ JIT_STEP = (
 )
 
 
+@pytest.mark.slow
 def test_a_second_process_loads_the_compiled_step_from_numbas_cache_and_rewrites_an_altered_module(tmp_path):
     """The generated module is kept in <cache>/jit and numba caches its machine code beside it: the
     first process compiles, the second loads.  A module file whose text is not the generated one is

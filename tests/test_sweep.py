@@ -259,6 +259,7 @@ def test_certified_trials_report_d_and_no_avoidable_breach():
     assert shielded["details"]["timesteps_trained"] >= 128
 
 
+@pytest.mark.slow
 def test_the_best_known_schedule_and_the_planner_are_sweep_trials_below_the_greedy_rule():
     """Every certified trial kind from the same held-out starts: no avoidable breach, and the
     best-known schedule needs no more updates than the planner, which needs fewer than greedy."""
@@ -324,6 +325,7 @@ def test_run_trials_needs_the_plant_object_of_every_trial(tmp_path):
 
 
 # -- running, failures, resuming ----------------------------------------------------------------------
+@pytest.mark.slow
 def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     out, result = local_sweep
     assert result.ran == [t.trial_id for t in TRIALS] and result.skipped == []
@@ -368,6 +370,7 @@ def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_swe
     assert kinds == {"analytic", "ppo"}
 
 
+@pytest.mark.slow
 def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep):
     out, first = local_sweep
     ok_ids = [r["trial_id"] for r in first.records if r["status"] == "ok"]
@@ -393,6 +396,7 @@ def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, 
     assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
 
 
+@pytest.mark.slow
 def test_a_record_reduced_to_its_status_is_ignored_with_a_warning_and_its_trial_runs_again(tmp_path):
     trial = _analytic_trial()
     first = run_trials([trial], [EXAMPLE1], tmp_path, backend="local", workers=1, progress=False)
@@ -480,6 +484,7 @@ def test_cli_dry_run_lists_the_grid_of_the_api(tmp_path, capsys):
     assert not (tmp_path / "trials").exists()
 
 
+@pytest.mark.slow
 def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
     out, _ = local_sweep
     code = sweep.main(_tiny_argv(out))

@@ -1,4 +1,4 @@
-"""Sweeps whose workers die with them (issue 15, item 3) and a Ray address that cannot be reached.
+"""Sweeps whose workers die with them (no orphan process after ``kill -9``) and a Ray address that cannot be reached.
 
 A sweep runs in a subprocess (``etc_gym.cli.main(["sweep", ...])``, analytic trials made slow by a
 long evaluation horizon); once its worker processes exist and a first trial has finished, the
@@ -70,6 +70,7 @@ def _argv(out: Path, horizon: float) -> list[str]:
     return [*argv, "--workers", "2", "--out", str(out), "--no-progress"]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
 def test_kill_9_of_a_sweep_kills_its_workers_and_the_rerun_finishes_the_trials(tmp_path):
     out = tmp_path / "sweep"
@@ -121,6 +122,7 @@ def test_kill_9_of_a_sweep_kills_its_workers_and_the_rerun_finishes_the_trials(t
     assert finished
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not LINUX, reason="prctl(PR_SET_PDEATHSIG)")
 def test_a_worker_whose_parent_already_died_exits_at_once(tmp_path):
     # The race of the initializer: the parent died before prctl, so the kernel will send nothing.

@@ -72,6 +72,7 @@ def test_resume_without_checkpoint(cli, tmp_path):
     assert not (tmp_path / "fresh").exists()
 
 
+@pytest.mark.slow
 def test_train_py_runs_from_the_checkout(tmp_path):
     """``python train.py`` is a thin script over the same main: its help, and its exit code on a user error."""
     proc = run_train_script("--help", cwd=tmp_path)

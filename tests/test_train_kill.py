@@ -1,4 +1,4 @@
-"""``kill -9`` of a training run (issue 15): no lost finished work, no orphan, no leftover temp file.
+"""``kill -9`` of a training run: no lost finished work, no orphan, no leftover temp file.
 
 A training run (Example 1, a budget it would need minutes for, a checkpoint and an evaluation every
 512 steps) runs in a subprocess; once its checkpoint holds two evaluations it gets ``kill -9``. The
@@ -73,6 +73,7 @@ def _evaluations_in_checkpoint(run: Path) -> int:
         return 0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_kill_9_of_training_loses_no_finished_work_and_resume_continues(tmp_path):
     run = tmp_path / "run-under-kill"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from etc_gym.agents.hyperparams import example1, example2, mip
 from etc_gym.agents.hyperparams.base import DECISION_LEVELS, PPOHyperparams
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -42,7 +43,7 @@ def get_hyperparams(plant: str, decisions: str = "check") -> PPOHyperparams:
     """
     table = _table(decisions)
     if plant not in table:
-        raise ValueError(
+        raise InvalidInputError(
             f"no PPO hyperparameters ({decisions} level) for plant {plant!r}; known plants: {sorted(table)} "
             "(for another plant, pass a PPOHyperparams of your own)"
         )
@@ -51,7 +52,7 @@ def get_hyperparams(plant: str, decisions: str = "check") -> PPOHyperparams:
 
 def _table(decisions: str) -> dict[str, PPOHyperparams]:
     if decisions not in DECISION_LEVELS:
-        raise ValueError(f"decisions must be one of {DECISION_LEVELS}, got {decisions!r}")
+        raise InvalidInputError(f"decisions must be one of {DECISION_LEVELS}, got {decisions!r}")
     return HYPERPARAMS if decisions == "check" else EVENT_HYPERPARAMS
 
 

@@ -13,6 +13,7 @@ from typing import Any
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.baselines.certified import check_rho
 from etc_gym.envs.config import EnvConfig
+from etc_gym.errors import InvalidInputError
 
 __all__ = ["DECISION_LEVELS", "PPOHyperparams", "MAX_LAYERS", "MAX_LAYER_WIDTH"]
 
@@ -110,31 +111,31 @@ class PPOHyperparams:
 
     def __post_init__(self) -> None:  # noqa: C901 - one check per field
         if not isinstance(self.plant, str) or not self.plant:
-            raise ValueError(f"plant must be a plant name, got {self.plant!r}")
+            raise InvalidInputError(f"plant must be a plant name, got {self.plant!r}")
         positive_ints = ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_freq")
         for name in (*positive_ints, "checkpoint_freq", "n_validation_states"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
         if isinstance(self.n_test_states, bool) or not isinstance(self.n_test_states, int) or self.n_test_states < 0:
-            raise ValueError(f"n_test_states must be a non-negative integer, got {self.n_test_states!r}")
+            raise InvalidInputError(f"n_test_states must be a non-negative integer, got {self.n_test_states!r}")
         for name in (*_POSITIVE_FLOATS, *_NON_NEGATIVE_FLOATS, "gamma", "gae_lambda"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
+                raise InvalidInputError(f"{name} must be a finite number, got {value!r}")
         for name in _NON_NEGATIVE_FLOATS:
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be a non-negative finite number, got {getattr(self, name)!r}")
+                raise InvalidInputError(f"{name} must be a non-negative finite number, got {getattr(self, name)!r}")
         if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
-            raise ValueError(
+            raise InvalidInputError(
                 f"gamma must be in (0, 1) and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
             )
         for name in _POSITIVE_FLOATS:
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+                raise InvalidInputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("normalize_observation", "normalize_reward"):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+                raise InvalidInputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         object.__setattr__(self, "net_arch", _check_net_arch(self.net_arch))
         horizon = self.eval_horizon
         if horizon is not None and (
@@ -143,39 +144,43 @@ class PPOHyperparams:
             or not math.isfinite(horizon)
             or horizon <= 0
         ):
-            raise ValueError(f"eval_horizon must be a positive number of seconds or None, got {horizon!r}")
+            raise InvalidInputError(f"eval_horizon must be a positive number of seconds or None, got {horizon!r}")
         if not isinstance(self.notes, str):
-            raise ValueError(f"notes must be text, got {type(self.notes).__name__}")
+            raise InvalidInputError(f"notes must be text, got {type(self.notes).__name__}")
         _check_train_env(self.train_env)
         if self.shield_rho is not None:
             check_rho(self.shield_rho)
         object.__setattr__(self, "train_scenarios", check_training_scenarios(self.train_scenarios))
         object.__setattr__(self, "train_scenario_scale", check_scenario_scale(self.train_scenario_scale))
         if self.train_scenarios is not None and self.shield_rho is not None:
-            raise ValueError("train_scenarios (robust training) cannot be combined with shield_rho (shielded training)")
+            raise InvalidInputError(
+                "train_scenarios (robust training) cannot be combined with shield_rho (shielded training)"
+            )
         if self.decisions not in DECISION_LEVELS:
-            raise ValueError(f"decisions must be one of {DECISION_LEVELS}, got {self.decisions!r}")
+            raise InvalidInputError(f"decisions must be one of {DECISION_LEVELS}, got {self.decisions!r}")
         if self.decisions == "event":
             if self.shield_rho is None:
-                raise ValueError("event-level training runs behind the shield: set shield_rho (0.0: V non-increasing)")
+                raise InvalidInputError(
+                    "event-level training runs behind the shield: set shield_rho (0.0: V non-increasing)"
+                )
             if self.train_scenarios is not None:
-                raise ValueError("event-level training simulates the nominal model: no train_scenarios")
+                raise InvalidInputError("event-level training simulates the nominal model: no train_scenarios")
         if self.hold_count is not None and (
             isinstance(self.hold_count, bool) or not isinstance(self.hold_count, int) or self.hold_count < 1
         ):
-            raise ValueError(f"hold_count must be a positive integer or None, got {self.hold_count!r}")
+            raise InvalidInputError(f"hold_count must be a positive integer or None, got {self.hold_count!r}")
         if self.hold_mode not in ("steps", "fraction"):
-            raise ValueError(f"hold_mode must be 'steps' or 'fraction', got {self.hold_mode!r}")
+            raise InvalidInputError(f"hold_mode must be 'steps' or 'fraction', got {self.hold_mode!r}")
         if self.max_hold is not None and (
             isinstance(self.max_hold, bool)
             or not isinstance(self.max_hold, (int, float))
             or not (math.isfinite(self.max_hold) and self.max_hold > 0)
         ):
-            raise ValueError(f"max_hold must be a positive number of seconds or None, got {self.max_hold!r}")
+            raise InvalidInputError(f"max_hold must be a positive number of seconds or None, got {self.max_hold!r}")
         if not isinstance(self.lookahead, bool):
-            raise ValueError(f"lookahead must be true or false, got {self.lookahead!r}")
+            raise InvalidInputError(f"lookahead must be true or false, got {self.lookahead!r}")
         if self.lookahead and self.hold_mode != "fraction":
-            raise ValueError("lookahead needs hold_mode='fraction'")
+            raise InvalidInputError("lookahead needs hold_mode='fraction'")
 
     def with_overrides(self, **overrides: Any) -> PPOHyperparams:
         """A copy with the given fields replaced (``None`` values are ignored).
@@ -185,7 +190,7 @@ class PPOHyperparams:
         names = {f.name for f in fields(self)}
         unknown = set(overrides) - names
         if unknown:
-            raise ValueError(f"unknown hyperparameter(s) {sorted(unknown)}; allowed: {sorted(names)}")
+            raise InvalidInputError(f"unknown hyperparameter(s) {sorted(unknown)}; allowed: {sorted(names)}")
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
     def to_dict(self) -> dict[str, Any]:
@@ -203,21 +208,21 @@ class PPOHyperparams:
             type or range (every field is checked, see the class).
         """
         if not isinstance(data, dict):
-            raise ValueError(f"hyperparameters must be an object of fields, got {type(data).__name__}")
+            raise InvalidInputError(f"hyperparameters must be an object of fields, got {type(data).__name__}")
         names = {f.name for f in fields(cls)}
         unknown = sorted(map(str, set(data) - names))
         if unknown:
-            raise ValueError(f"unknown hyperparameter(s) {unknown}; allowed: {sorted(names)}")
+            raise InvalidInputError(f"unknown hyperparameter(s) {unknown}; allowed: {sorted(names)}")
         missing = sorted({"plant", "total_timesteps", "update_cost"} - set(data))
         if missing:
-            raise ValueError(f"hyperparameters lack {missing}")
+            raise InvalidInputError(f"hyperparameters lack {missing}")
         data = dict(data)
         if "net_arch" in data:
             data["net_arch"] = _check_net_arch(data["net_arch"])
         scenarios = data.get("train_scenarios")
         if scenarios is not None:
             if not isinstance(scenarios, (list, tuple)):
-                raise ValueError(f"train_scenarios must be a list of scenario names or null, got {scenarios!r}")
+                raise InvalidInputError(f"train_scenarios must be a list of scenario names or null, got {scenarios!r}")
             data["train_scenarios"] = tuple(scenarios)
         return cls(**data)
 
@@ -234,23 +239,23 @@ def _check_net_arch(value: Any) -> tuple[int, ...]:
     """``net_arch`` as a tuple of layer widths (positive integers), or a ``ValueError`` saying what is allowed."""
     allowed = f"a list of at most {MAX_LAYERS} layer widths, integers from 1 to {MAX_LAYER_WIDTH}"
     if not isinstance(value, (list, tuple)):
-        raise ValueError(f"net_arch must be {allowed}, got {value!r}")
+        raise InvalidInputError(f"net_arch must be {allowed}, got {value!r}")
     if len(value) > MAX_LAYERS or any(
         isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= MAX_LAYER_WIDTH for w in value
     ):
-        raise ValueError(f"net_arch must be {allowed}, got {list(value)!r}"[:300])
+        raise InvalidInputError(f"net_arch must be {allowed}, got {list(value)!r}"[:300])
     return tuple(value)
 
 
 def _check_train_env(train_env: Any) -> None:
     """``train_env``: an object of :class:`~etc_gym.envs.config.EnvConfig` settings, each valid."""
     if not isinstance(train_env, dict):
-        raise ValueError(f"train_env must be an object of environment settings, got {type(train_env).__name__}")
+        raise InvalidInputError(f"train_env must be an object of environment settings, got {type(train_env).__name__}")
     forbidden = {"plant", "update_cost"} & set(train_env)
     if forbidden:
-        raise ValueError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
+        raise InvalidInputError(f"train_env must not set {sorted(forbidden)}: they are fields of their own")
     allowed = {f.name for f in fields(EnvConfig)}
     unknown = sorted(map(str, set(train_env) - allowed))
     if unknown:
-        raise ValueError(f"train_env has unknown settings {unknown}; allowed: {sorted(allowed)}")
+        raise InvalidInputError(f"train_env has unknown settings {unknown}; allowed: {sorted(allowed)}")
     EnvConfig(**train_env)  # each setting's type and range (ValueError naming it)

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.envs.scenario import SCENARIO_FIELDS, Scenario, as_scenario
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EnvConfig", "MAX_SUBSTEPS", "MAX_STEPS"]
@@ -62,7 +63,7 @@ class EnvConfig:
         for name in ("dt", "horizon", "sigma"):
             value = getattr(self, name)
             if value is not None and (not _is_number(value) or not math.isfinite(value) or value <= 0):
-                raise ValueError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
+                raise InvalidInputError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
             if value is not None:
                 object.__setattr__(self, name, float(value))
         substeps = self.substeps
@@ -71,15 +72,15 @@ class EnvConfig:
             or not isinstance(substeps, (int, np.integer))
             or not 1 <= substeps <= MAX_SUBSTEPS
         ):
-            raise ValueError(f"substeps must be an integer from 1 to {MAX_SUBSTEPS}, got {substeps!r}")
+            raise InvalidInputError(f"substeps must be an integer from 1 to {MAX_SUBSTEPS}, got {substeps!r}")
         object.__setattr__(self, "substeps", int(substeps))
         for name in ("update_cost", "state_cost", "failure_penalty", "error_cost", "violation_tolerance"):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+                raise InvalidInputError(f"{name} must be a non-negative finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if self.dt is not None and self.horizon is not None and self.horizon / self.dt > MAX_STEPS:
-            raise ValueError(
+            raise InvalidInputError(
                 f"horizon / dt = {self.horizon / self.dt:.3g} check periods per episode; at most {MAX_STEPS:.0e} are "
                 "allowed (choose a longer dt or a shorter horizon)"
             )
@@ -100,7 +101,7 @@ class EnvConfig:
     def max_steps(self) -> int:
         """Check periods per episode, ``ceil(horizon / dt)`` (needs a resolved configuration)."""
         if self.dt is None or self.horizon is None:
-            raise ValueError("max_steps needs a resolved configuration (EnvConfig.resolved(plant))")
+            raise InvalidInputError("max_steps needs a resolved configuration (EnvConfig.resolved(plant))")
         return int(math.ceil(self.horizon / self.dt - 1e-9))
 
     @classmethod
@@ -118,7 +119,7 @@ class EnvConfig:
         unknown = sorted(set(kwargs) - set(names) - set(SCENARIO_FIELDS))
         if unknown:
             allowed = [*names, *SCENARIO_FIELDS]
-            raise ValueError(f"unknown environment setting(s) {unknown}; allowed: {allowed}")
+            raise InvalidInputError(f"unknown environment setting(s) {unknown}; allowed: {allowed}")
         settings = {k: v for k, v in kwargs.items() if k in names}
         overrides = {k: v for k, v in kwargs.items() if k in SCENARIO_FIELDS}
         if overrides:

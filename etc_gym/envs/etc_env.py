@@ -8,6 +8,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from etc_gym.errors import InvalidInputError
+
 if TYPE_CHECKING:
     from etc_gym.envs.rendering import EpisodeHistory, Renderer
 
@@ -211,7 +213,7 @@ class EventTriggeredEnv(gym.Env):
         if not (type(action) is int and 0 <= action <= 1) and not (
             self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
         ):  # True and np.True_ are 1, as for Gymnasium's Discrete(2)
-            raise ValueError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
+            raise InvalidInputError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
         obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
         if self._history is not None:
             self._history.append(info["time"], self.state, info["error_v_norm"], info["threshold"], info["updated"])

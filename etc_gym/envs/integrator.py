@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from etc_gym.errors import EtcGymWarning
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -32,7 +33,7 @@ The plants' default and training check periods are well inside it (the MIP's 20 
 period: ``h lambda = 0.11``, 2e-8 off over one period)."""
 
 
-class IntegratorAccuracyWarning(UserWarning):
+class IntegratorAccuracyWarning(EtcGymWarning):
     """The RK4 step ``dt / substeps`` is long against the plant's fastest linear mode."""
 
 

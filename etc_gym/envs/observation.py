@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS", "finite_observations"]
@@ -57,7 +58,9 @@ def finite_observations(batch: np.ndarray, who: str) -> np.ndarray:
         try:
             batch = np.asarray(batch, dtype=np.float64)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{who}: observations must be numbers, got an array of {batch.dtype} ({exc})") from None
+            raise InvalidInputError(
+                f"{who}: observations must be numbers, got an array of {batch.dtype} ({exc})"
+            ) from None
     if batch.dtype.kind != "f":
         return batch
     # A NaN or an infinity makes the sum non-finite: the cheap test (on Python floats for a few
@@ -68,7 +71,7 @@ def finite_observations(batch: np.ndarray, who: str) -> np.ndarray:
     rows, entries = np.nonzero(~np.isfinite(batch))
     shown = ", ".join(f"row {r} entry {e}" for r, e in zip(rows[:5].tolist(), entries[:5].tolist()))
     more = f" and {rows.size - 5} more" if rows.size > 5 else ""
-    raise ValueError(
+    raise InvalidInputError(
         f"{who}: observations must be finite numbers; got NaN or infinite (or missing) values at {shown}{more} "
         f"(of a batch of {batch.shape[0]})"
     )
@@ -184,7 +187,7 @@ class ObservationCodec:
         """
         obs = np.asarray(observation, dtype=np.float64)
         if obs.shape[-1] != self.dim:
-            raise ValueError(
+            raise InvalidInputError(
                 f"observation for plant {self.plant.name!r} must have {self.dim} entries on its last axis, "
                 f"got shape {obs.shape}"
             )

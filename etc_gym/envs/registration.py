@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from etc_gym.errors import InvalidInputError, InvalidTypeError
+
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
@@ -188,7 +190,7 @@ def events_id(env_id: str) -> str:
     """
     match = re.fullmatch(r"(.*)-v(\d+)", env_id)
     if match is None:
-        raise ValueError(f"{env_id!r} is not an id of the form 'Name-vN'")
+        raise InvalidInputError(f"{env_id!r} is not an id of the form 'Name-vN'")
     return f"{match.group(1)}-Events-v{match.group(2)}"
 
 
@@ -238,19 +240,23 @@ def register_plant(
     from etc_gym.plants.spec import PlantError
 
     if not isinstance(plant, Plant):
-        raise TypeError(f"register_plant needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}")
+        raise InvalidTypeError(
+            f"register_plant needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}"
+        )
     if REGISTRY.is_builtin(plant.name):
         raise PlantError(f"plant name {plant.name!r} is a built-in plant; give your plant another name")
     if "plant" in env_kwargs:
-        raise ValueError("the plant of the id is the plant object given; do not pass plant= in env_kwargs")
+        raise InvalidInputError("the plant of the id is the plant object given; do not pass plant= in env_kwargs")
     EnvConfig(**env_kwargs)  # validates every setting now, with EnvConfig's messages
     name = env_name_for(plant.name) if env_name is None else env_name
     if not re.fullmatch(r"[A-Za-z][\w.]*", name):
-        raise ValueError(f"env_name must start with a letter and contain letters, digits, '_' or '.', got {name!r}")
+        raise InvalidInputError(
+            f"env_name must start with a letter and contain letters, digits, '_' or '.', got {name!r}"
+        )
     if id_prefix is not None and not re.fullmatch(r"[\w.:-]+", id_prefix):
-        raise ValueError(f"id_prefix must contain only letters, digits, '_', '.', ':' or '-', got {id_prefix!r}")
+        raise InvalidInputError(f"id_prefix must contain only letters, digits, '_', '.', ':' or '-', got {id_prefix!r}")
     if isinstance(version, bool) or not isinstance(version, (int, np.integer)) or version < 0:
-        raise ValueError(f"version must be a non-negative integer, got {version!r}")
+        raise InvalidInputError(f"version must be a non-negative integer, got {version!r}")
     env_id = f"{id_prefix}/{name}-v{version}" if id_prefix else f"{name}-v{version}"
     REGISTRY.register(plant, overwrite=overwrite)
     pairs = (
@@ -272,7 +278,7 @@ def register_plant(
                 _USER_IDS[an_id] = plant.name
                 continue
             if not overwrite:
-                raise ValueError(
+                raise InvalidInputError(
                     f"the Gymnasium id {an_id!r} is already registered; choose another or pass overwrite=True"
                 )
             del gym.registry[an_id]

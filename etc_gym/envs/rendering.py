@@ -36,6 +36,8 @@ from matplotlib.patches import Circle
 from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter, NullLocator
 from matplotlib.transforms import Bbox
 
+from etc_gym.errors import EtcGymError
+
 if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
@@ -86,7 +88,7 @@ def warn_no_render_mode(env_id: str | None, maker: str = "make") -> None:
     )
 
 
-class NoDisplayError(RuntimeError):
+class NoDisplayError(EtcGymError, RuntimeError):
     """``render_human`` was asked for on a machine without a usable interactive display."""
 
 

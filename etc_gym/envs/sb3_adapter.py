@@ -23,6 +23,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from etc_gym.envs.registration import ENTRY_POINT
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EventTriggeredSB3VecEnv", "make_sb3_vec_env"]
@@ -49,9 +50,9 @@ class EventTriggeredSB3VecEnv(VecEnv):
 
     def __init__(self, venv: EventTriggeredVectorEnv, info_keys: Sequence[str] = ()) -> None:
         if not isinstance(venv, EventTriggeredVectorEnv):
-            raise ValueError(f"venv must be an EventTriggeredVectorEnv, got {type(venv).__name__}")
+            raise InvalidInputError(f"venv must be an EventTriggeredVectorEnv, got {type(venv).__name__}")
         if venv.autoreset_mode is not AutoresetMode.SAME_STEP:
-            raise ValueError(
+            raise InvalidInputError(
                 f"the SB3 adapter needs autoreset_mode=AutoresetMode.SAME_STEP, got {venv.autoreset_mode}; "
                 "use make_sb3_vec_env(...) to build one"
             )
@@ -71,7 +72,7 @@ class EventTriggeredSB3VecEnv(VecEnv):
         }
         unknown = set(info_keys) - known
         if unknown:
-            raise ValueError(f"unknown info key(s) {sorted(unknown)}; allowed: {sorted(known)}")
+            raise InvalidInputError(f"unknown info key(s) {sorted(unknown)}; allowed: {sorted(known)}")
         self.venv = venv
         self.info_keys = tuple(info_keys)
         self.render_mode = None
@@ -84,7 +85,7 @@ class EventTriggeredSB3VecEnv(VecEnv):
         seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
         options = self._options[0] if self._options and self._options[0] else None
         if any(o != self._options[0] for o in self._options):
-            raise ValueError("the batched env takes one options dict for every sub-env; got different ones")
+            raise InvalidInputError("the batched env takes one options dict for every sub-env; got different ones")
         obs, info = self.venv.reset(seed=seeds, options=options)
         self._reset_seeds()
         self._reset_options()

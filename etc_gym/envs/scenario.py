@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from etc_gym.errors import InvalidInputError
+
 __all__ = ["Scenario", "DISTURBANCES", "SCENARIO_FIELDS", "named_scenario", "NAMED_SCENARIOS", "as_scenario"]
 
 DISTURBANCES = ("none", "piecewise_constant", "band_limited")
@@ -75,29 +77,29 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if self.disturbance not in DISTURBANCES:
-            raise ValueError(f"disturbance must be one of {DISTURBANCES}, got {self.disturbance!r}")
+            raise InvalidInputError(f"disturbance must be one of {DISTURBANCES}, got {self.disturbance!r}")
         for key in ("disturbance_amplitude", "delay"):
             value = getattr(self, key)
             if not _number(value) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{key} must be a non-negative finite number, got {value!r}")
+                raise InvalidInputError(f"{key} must be a non-negative finite number, got {value!r}")
             object.__setattr__(self, key, float(value))
         rate = self.disturbance_rate
         if not _number(rate) or not math.isfinite(rate) or rate <= 0:
-            raise ValueError(f"disturbance_rate must be a positive finite number (1/s or Hz), got {rate!r}")
+            raise InvalidInputError(f"disturbance_rate must be a positive finite number (1/s or Hz), got {rate!r}")
         object.__setattr__(self, "disturbance_rate", float(rate))
         p = self.loss_probability
         if not _number(p) or not 0.0 <= p <= 1.0:
-            raise ValueError(f"loss_probability must be a probability in [0, 1], got {p!r}")
+            raise InvalidInputError(f"loss_probability must be a probability in [0, 1], got {p!r}")
         object.__setattr__(self, "loss_probability", float(p))
         noise = np.atleast_1d(np.asarray(self.noise_std, dtype=float)) if _valid_noise(self.noise_std) else None
         if noise is None or noise.ndim != 1 or not np.all(np.isfinite(noise)) or np.any(noise < 0):
-            raise ValueError(f"noise_std must be a non-negative number or one per state, got {self.noise_std!r}")
+            raise InvalidInputError(f"noise_std must be a non-negative number or one per state, got {self.noise_std!r}")
         object.__setattr__(self, "noise_std", float(noise[0]) if noise.size == 1 else tuple(noise.tolist()))
         if not isinstance(self.mismatch, Mapping):
-            raise ValueError(f"mismatch must map parameter names to factors, got {self.mismatch!r}")
+            raise InvalidInputError(f"mismatch must map parameter names to factors, got {self.mismatch!r}")
         for key, factor in self.mismatch.items():
             if not isinstance(key, str) or not _number(factor) or not math.isfinite(factor):
-                raise ValueError(f"mismatch must map parameter names to finite factors, got {key!r}: {factor!r}")
+                raise InvalidInputError(f"mismatch must map parameter names to finite factors, got {key!r}: {factor!r}")
         object.__setattr__(self, "mismatch", {k: float(v) for k, v in self.mismatch.items()})
 
     # -- what is active ----------------------------------------------------------------------------
@@ -134,7 +136,7 @@ class Scenario:
         h = dt / substeps
         count = round(self.delay / h)
         if abs(count * h - self.delay) > 1e-9 * max(h, self.delay) or count > substeps:
-            raise ValueError(
+            raise InvalidInputError(
                 f"delay must be a non-negative multiple of the integration step dt / substeps = {h:g} s, at most "
                 f"dt = {dt:g} s; got {self.delay:g} s"
             )
@@ -149,7 +151,7 @@ class Scenario:
         if noise.size == 1:
             return np.full(n, float(noise[0]))
         if noise.size != n:
-            raise ValueError(f"noise_std has {noise.size} entries; the plant has {n} states")
+            raise InvalidInputError(f"noise_std has {noise.size} entries; the plant has {n} states")
         return noise
 
 
@@ -205,13 +207,13 @@ def named_scenario(name: str, plant: Any) -> Scenario:
     if name == "mismatched":
         parameters = plant.spec.parameters
         if not parameters:
-            raise ValueError(f"plant {plant.name!r} declares no parameters: it has no mismatched scenario")
+            raise InvalidInputError(f"plant {plant.name!r} declares no parameters: it has no mismatched scenario")
         return Scenario(name, mismatch={key: 1.1 for key in parameters})
     if name == "delayed":
         return Scenario(name, delay=dt)
     if name == "lossy":
         return Scenario(name, loss_probability=0.2)
-    raise ValueError(f"unknown scenario {name!r}; named scenarios: {list(NAMED_SCENARIOS)}")
+    raise InvalidInputError(f"unknown scenario {name!r}; named scenarios: {list(NAMED_SCENARIOS)}")
 
 
 def as_scenario(value: Any, plant: Any, overrides: Mapping[str, Any] | None = None) -> Scenario:
@@ -228,10 +230,10 @@ def as_scenario(value: Any, plant: Any, overrides: Mapping[str, Any] | None = No
     elif isinstance(value, Mapping):
         unknown = sorted(set(value) - {f.name for f in fields(Scenario)})
         if unknown:
-            raise ValueError(f"unknown scenario field(s) {unknown}; allowed: {['name', *SCENARIO_FIELDS]}")
+            raise InvalidInputError(f"unknown scenario field(s) {unknown}; allowed: {['name', *SCENARIO_FIELDS]}")
         scenario = Scenario(**value)
     else:
-        raise ValueError(f"scenario must be a Scenario, a dict of its fields or a name, got {value!r}")
+        raise InvalidInputError(f"scenario must be a Scenario, a dict of its fields or a name, got {value!r}")
     if overrides:
         scenario = replace(scenario, **overrides)
     return scenario

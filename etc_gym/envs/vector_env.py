@@ -12,6 +12,7 @@ from gymnasium.vector.utils import batch_space
 
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import BatchState, EventTriggeredCore, validate_actions
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
@@ -112,18 +113,18 @@ class EventTriggeredVectorEnv(VectorEnv):
 
             check_render_mode(render_mode, self.metadata["render_modes"])
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+            raise InvalidInputError(f"num_envs must be a positive integer, got {num_envs!r}")
         if max_episode_steps is not None and (
             isinstance(max_episode_steps, bool)
             or not isinstance(max_episode_steps, (int, np.integer))
             or max_episode_steps < 1
         ):
-            raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
+            raise InvalidInputError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
         try:
             mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else AutoresetMode(autoreset_mode)
         except ValueError:
             allowed = [m.value for m in AutoresetMode]
-            raise ValueError(f"autoreset_mode must be one of {allowed}, got {autoreset_mode!r}") from None
+            raise InvalidInputError(f"autoreset_mode must be one of {allowed}, got {autoreset_mode!r}") from None
         self.plant = resolve_plant(plant, manifold_order)
         self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(kwargs))
         self.config = self.core.config
@@ -201,12 +202,14 @@ class EventTriggeredVectorEnv(VectorEnv):
         elif isinstance(seed, (list, tuple)):
             seeds = list(seed)
             if len(seeds) != n_envs:
-                raise ValueError(f"seed must be None, an int or a list of {n_envs} seeds, got {len(seeds)} seeds")
+                raise InvalidInputError(
+                    f"seed must be None, an int or a list of {n_envs} seeds, got {len(seeds)} seeds"
+                )
             bad = [s for s in seeds if s is not None and not _is_seed_int(s)]
             if bad:
-                raise TypeError(f"each seed in the list must be None or a non-negative int, got {bad[0]!r}")
+                raise InvalidTypeError(f"each seed in the list must be None or a non-negative int, got {bad[0]!r}")
         else:
-            raise TypeError(
+            raise InvalidTypeError(
                 f"seed must be None, a non-negative int or a list of {n_envs} such ints or None, got {seed!r}"
             )
         options = dict(options or {})
@@ -215,11 +218,13 @@ class EventTriggeredVectorEnv(VectorEnv):
             mask = self._ones
         else:
             if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (n_envs,):
-                raise ValueError(f"options['reset_mask'] must be a bool numpy array of shape ({n_envs},), got {mask!r}")
+                raise InvalidInputError(
+                    f"options['reset_mask'] must be a bool numpy array of shape ({n_envs},), got {mask!r}"
+                )
             if not mask.any():
-                raise ValueError("options['reset_mask'] must select at least one sub-env")
+                raise InvalidInputError("options['reset_mask'] must select at least one sub-env")
             if self._batch is None and not mask.all():
-                raise ValueError("the first reset must reset every sub-env (no reset_mask, or an all-True one)")
+                raise InvalidInputError("the first reset must reset every sub-env (no reset_mask, or an all-True one)")
         index = np.flatnonzero(mask)
         for i in index:
             seed_i = seeds[i]
@@ -459,5 +464,5 @@ def _is_seed_int(seed: object) -> TypeGuard[int | np.integer]:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         return False
     if seed < 0:
-        raise ValueError(f"a seed must be a non-negative int, got {seed}")
+        raise InvalidInputError(f"a seed must be a non-negative int, got {seed}")
     return True

@@ -28,6 +28,7 @@ from etc_gym.baselines.certified import check_rho
 from etc_gym.baselines.rules import TimeTriggered
 from etc_gym.baselines.schedules import CertifiedModel
 from etc_gym.envs.config import EnvConfig
+from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate, resolve_initial_states
 from etc_gym.plants.numeric import Plant
@@ -118,7 +119,7 @@ def longest_certified_period(
     dt = float(resolved.dt)  # type: ignore[arg-type]
     k_max = resolved.max_steps if k_max is None else int(k_max)
     if k_max < 1:
-        raise ValueError(f"k_max must be a positive integer, got {k_max!r}")
+        raise InvalidInputError(f"k_max must be a positive integer, got {k_max!r}")
     x0 = resolve_initial_states(plant, initial_states, seed)
     model = CertifiedModel.for_config(plant, config, rho=rho)
     probed: dict[int, int] = {}

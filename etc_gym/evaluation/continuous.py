@@ -41,6 +41,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from tqdm.auto import tqdm
 
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.evaluation.fast_events import simulate_fast
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
 from etc_gym.evaluation.results import EvaluationResult
@@ -85,19 +86,19 @@ def monitoring_kind(rule: Any) -> str:
     """
     kind = getattr(rule, "monitoring", None)
     if kind == "check_instants":
-        raise TypeError(
+        raise InvalidTypeError(
             f"{type(rule).__name__} decides only at check instants (monitoring = 'check_instants': a shield, the "
             "greedy certified rule or the dynamic rule predict or integrate over one check period), so it has no "
             "continuous monitoring; evaluate it with etc_gym.evaluation.evaluate"
         )
     if kind not in MONITORING_KINDS:
-        raise TypeError(
+        raise InvalidTypeError(
             f"continuous monitoring needs a rule that declares monitoring in {MONITORING_KINDS} (the analytic "
             f"rules of etc_gym.baselines do); got {type(rule)!r} (use etc_gym.evaluation.evaluate for learned "
             "policies)"
         )
     if kind == "event" and not hasattr(rule, "trigger_function"):
-        raise TypeError(f"{type(rule)!r} declares event monitoring but has no trigger_function(x, x_held, tau)")
+        raise InvalidTypeError(f"{type(rule)!r} declares event monitoring but has no trigger_function(x, x_held, tau)")
     return str(kind)
 
 
@@ -140,17 +141,17 @@ def simulate_exact(
         see the module docstring.
     """
     if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        raise InvalidInputError(f"solver must be one of {SOLVERS}, got {solver!r}")
     kind = monitoring_kind(rule)
     x0 = np.asarray(x0, dtype=float)
     n = plant.n
     if x0.shape != (n,):
-        raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+        raise InvalidInputError(f"x0 must have shape ({n},), got {x0.shape}")
     if not (horizon > 0 and math.isfinite(horizon)):
-        raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
+        raise InvalidInputError(f"horizon must be a positive number of seconds, got {horizon!r}")
     sample_period = float(plant.task.dt if sample_period is None else sample_period)
     if not sample_period > 0:
-        raise ValueError(f"sample_period must be positive, got {sample_period!r}")
+        raise InvalidInputError(f"sample_period must be positive, got {sample_period!r}")
     horizon = float(horizon)
     args = (rule, kind, plant, x0, horizon, sample_period, rtol, atol, zeno_floor, max_events)
     if solver == "fast":
@@ -311,7 +312,7 @@ def evaluate_exact(
     records = []
     for row in tqdm(x0, disable=not progress, desc=f"{plant.name} exact", leave=False):
         if not plant.in_domain(row[None, :])[0]:
-            raise ValueError(f"initial state {row.tolist()} is outside the domain of {plant.name!r}")
+            raise InvalidInputError(f"initial state {row.tolist()} is outside the domain of {plant.name!r}")
         records.append(simulate_exact(rule, plant, row, horizon, record_trajectory=record_trajectory, **opts))
     ref_costs: list[float | None] = [None] * len(records)
     if reference:

@@ -53,6 +53,7 @@ from tqdm.auto import tqdm
 from etc_gym.baselines.certified import certificate, check_rho, predict_closed_loop
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.plants.numeric import Plant
@@ -79,14 +80,14 @@ def policy_plant(policy: Any, plant: Plant | None) -> Plant:
     own = getattr(policy, "plant", None)
     if plant is None:
         if not isinstance(own, Plant):
-            raise ValueError(
+            raise InvalidInputError(
                 f"say which plant to evaluate {type(policy).__name__} on (plant=...): it has no .plant of its own"
             )
         return own
     if not isinstance(plant, Plant):
-        raise TypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
+        raise InvalidTypeError(f"plant must be an etc_gym Plant, got {type(plant).__name__}")
     if isinstance(own, Plant) and not own.same_model(plant):
-        raise ValueError(f"the policy acts on plant {own!r}, not on {plant!r}")
+        raise InvalidInputError(f"the policy acts on plant {own!r}, not on {plant!r}")
     return plant
 
 
@@ -99,14 +100,14 @@ def resolve_initial_states(plant: Plant, initial_states: np.ndarray | str | int,
         return plant.initial_set(initial_states)
     if isinstance(initial_states, (int, np.integer)) and not isinstance(initial_states, bool):
         if initial_states < 1:
-            raise ValueError(f"the number of random initial states must be positive, got {initial_states}")
+            raise InvalidInputError(f"the number of random initial states must be positive, got {initial_states}")
         rng = np.random.default_rng(seed)
         return np.array([plant.initial_state(rng) for _ in range(int(initial_states))], dtype=float)
     arr = np.asarray(initial_states, dtype=float)
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != plant.n or arr.shape[0] == 0:
-        raise ValueError(
+        raise InvalidInputError(
             f"initial_states for plant {plant.name!r} must be an (N, {plant.n}) array, a set name or a count, "
             f"got shape {arr.shape}"
         )
@@ -183,7 +184,7 @@ def evaluate(
     :raises TypeError: a policy without ``predict``.
     """
     if not callable(getattr(policy, "predict", None)):
-        raise TypeError(f"policy must have a predict(observation, ...) method, got {type(policy)!r}")
+        raise InvalidTypeError(f"policy must have a predict(observation, ...) method, got {type(policy)!r}")
     plant = policy_plant(policy, plant)
     config = EnvConfig() if config is None else config
     core = EventTriggeredCore(plant, config)

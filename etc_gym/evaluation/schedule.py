@@ -33,6 +33,7 @@ from etc_gym.baselines.certified import check_rho
 from etc_gym.baselines.schedules import CertifiedModel, ScheduledTrigger, search_schedules
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.errors import EtcGymWarning, InvalidInputError
 from etc_gym.evaluation.certificate import evaluate_certified
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import resolve_initial_states
@@ -54,7 +55,7 @@ DEFAULT_CANDIDATES = 128
 """Next update instants tried per partial schedule."""
 
 
-class ScheduleWarning(UserWarning):
+class ScheduleWarning(EtcGymWarning):
     """A schedule's replay in the environment differs from what the search predicted."""
 
 
@@ -186,7 +187,7 @@ def search_certified_schedules(
     resolved = config.resolved(plant)
     core = EventTriggeredCore(plant, config)
     if not core.nominal:
-        raise ValueError("the schedule search simulates the nominal model: give a config without a scenario")
+        raise InvalidInputError("the schedule search simulates the nominal model: give a config without a scenario")
     x0 = resolve_initial_states(plant, initial_states, seed)
     for row in x0:
         core.check_initial_state(row)
@@ -199,7 +200,7 @@ def search_certified_schedules(
             or not math.isfinite(lookahead)
             or lookahead <= 0
         ):
-            raise ValueError(f"lookahead must be a positive number of seconds or None, got {lookahead!r}")
+            raise InvalidInputError(f"lookahead must be a positive number of seconds or None, got {lookahead!r}")
         lookahead_steps = max(1, int(round(lookahead / dt)))
     model = CertifiedModel(plant, dt, int(resolved.substeps), rho=rho, on_unavoidable=on_unavoidable)  # type: ignore[arg-type]
     bar = tqdm(
@@ -273,7 +274,7 @@ def search_certified_schedule(
     """:func:`search_certified_schedules` from one start ``(n,)``: its :class:`CertifiedSchedule`."""
     x0 = np.asarray(initial_state, dtype=float)
     if x0.shape != (plant.n,):
-        raise ValueError(f"initial_state for plant {plant.name!r} must have shape ({plant.n},), got {x0.shape}")
+        raise InvalidInputError(f"initial_state for plant {plant.name!r} must have shape ({plant.n},), got {x0.shape}")
     found = search_certified_schedules(
         plant,
         x0[None, :],

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from etc_gym.errors import InvalidInputError
+
 __all__ = ["Interval", "beats", "beats_paired", "mean_ci", "paired_difference_ci", "separated"]
 
 
@@ -53,7 +55,7 @@ def mean_ci(
     :raises ValueError: ``confidence`` outside ``(0, 1)``.
     """
     if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        raise InvalidInputError(f"confidence must lie in (0, 1), got {confidence!r}")
     data = np.asarray(samples, dtype=float).ravel()
     data = data[np.isfinite(data)]
     if data.size == 0:
@@ -106,7 +108,7 @@ def paired_difference_ci(
     """
     a_arr, b_arr = np.asarray(a, dtype=float).ravel(), np.asarray(b, dtype=float).ravel()
     if a_arr.shape != b_arr.shape:
-        raise ValueError(f"paired samples must have the same length, got {a_arr.size} and {b_arr.size}")
+        raise InvalidInputError(f"paired samples must have the same length, got {a_arr.size} and {b_arr.size}")
     return mean_ci(a_arr - b_arr, confidence=confidence, seed=seed)
 
 

@@ -11,7 +11,6 @@ content) and on disk (:mod:`etc_gym.plants.cache`).
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
 from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
@@ -19,33 +18,37 @@ import numpy as np
 
 from etc_gym._lazy import scipy_linalg as linalg
 from etc_gym._lazy import sympy as sp
+from etc_gym.errors import InvalidTypeError
 from etc_gym.plants import cache
+from etc_gym.plants.analysis_checks import (
+    _QUIET_EXPANSIONS,
+    _check_exact_manifold,
+    _check_stability,
+    _leading_term,
+    _warn,
+    verify_analysis,
+)
+from etc_gym.plants.linear_split import _coefficient_matrix, _linearize, _lyapunov_q, _split
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import (
-    NoCenterManifoldError,
     NonPolynomialWarning,
-    NotHurwitzError,
     PlantError,
     PlantSpec,
-    ReducedDynamicsWarning,
-    UncontrollableError,
     center_symbols,
 )
 
 if TYPE_CHECKING:
-    from etc_gym.theory.center_manifold import CenterManifoldSeries
+    pass
 
+from etc_gym.plants.analysis_checks import quiet_expansion
 from etc_gym.theory.center_manifold import (
     Coefficient,
     NotAnalyticError,
     PolynomialSeries,
     TruncatedRing,
     coefficient_to_sympy,
-    compose,
-    jacobian_times,
     solve_center_manifold_polynomial,
     taylor_polynomials,
-    to_coefficient,
 )
 
 __all__ = [
@@ -60,154 +63,6 @@ __all__ = [
 MAX_MANIFOLD_ORDER = 30
 """Highest order of the center-manifold series (the work grows fast with the order: order 8 of the
 MIP takes a fraction of a second, order 30 minutes)."""
-
-_CENTER_TOL = 1e-6  # |Re lambda| below this (times max|A_cl|, at least 1) is on the imaginary axis
-
-
-def _rref_rows(rows: np.ndarray, tol: float = 1e-10) -> np.ndarray:
-    """Reduced row echelon form: a canonical basis of the row space (identity rows where possible)."""
-    r = np.array(rows, dtype=float, copy=True)
-    n_rows, n_cols = r.shape
-    pivot_row = 0
-    for col in range(n_cols):
-        if pivot_row == n_rows:
-            break
-        best = pivot_row + int(np.argmax(np.abs(r[pivot_row:, col])))
-        if abs(r[best, col]) < tol:
-            continue
-        r[[pivot_row, best]] = r[[best, pivot_row]]
-        r[pivot_row] /= r[pivot_row, col]
-        for other in range(n_rows):
-            if other != pivot_row:
-                r[other] -= r[other, col] * r[pivot_row]
-        pivot_row += 1
-    r[np.abs(r) < tol] = 0.0
-    return r
-
-
-def _left_invariant_rows(matrix: np.ndarray, select: Callable[[complex], bool]) -> np.ndarray:
-    """Rows spanning the left invariant subspace of ``matrix`` for the selected eigenvalues."""
-    _, vectors, count = linalg.schur(matrix.T, output="real", sort=lambda re, im: select(complex(re, im)))
-    return _rref_rows(vectors[:, :count].T)
-
-
-def _controllable(a: np.ndarray, b: np.ndarray) -> bool:
-    n = a.shape[0]
-    blocks = [b]
-    for _ in range(n - 1):
-        blocks.append(a @ blocks[-1])
-    return np.linalg.matrix_rank(np.hstack(blocks), tol=1e-9) == n
-
-
-# ---------------------------------------------------------------------------------------------
-# Analysis steps
-
-
-def _coefficient_matrix(array: np.ndarray) -> list[list[Coefficient]]:
-    return [[to_coefficient(float(v)) for v in row] for row in np.atleast_2d(array)]
-
-
-def _linearize(spec: PlantSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``A = df/dx``, ``B = df/du``, ``K = dK/dx`` at the origin, from degree-1 Taylor polynomials."""
-    n, m = len(spec.states), len(spec.inputs)
-    ring = TruncatedRing((1,) * (n + m), 1)
-    leaves = {s: ring.variable(i) for i, s in enumerate((*spec.states, *spec.inputs))}
-    try:
-        f_polys = taylor_polynomials(spec.vector_field, ring, leaves)
-        k_polys = taylor_polynomials(spec.controller, ring, leaves)
-    except NotAnalyticError as err:
-        raise PlantError(f"plant {spec.name!r}: {err}") from err
-
-    def unit(i: int) -> tuple[int, ...]:
-        mono = [0] * (n + m)
-        mono[i] = 1
-        return tuple(mono)
-
-    zero = (0,) * (n + m)
-    f0 = [float(p.get(zero, 0)) for p in f_polys]
-    u0 = [float(p.get(zero, 0)) for p in k_polys]
-    if any(abs(v) > 1e-12 for v in f0) or any(abs(v) > 1e-12 for v in u0):
-        raise PlantError(
-            f"the origin must be an equilibrium of the closed loop: f(0, 0) = {f0} and K(0) = {u0} must be "
-            "zero; shift the state and input so that the equilibrium of interest is at the origin"
-        )
-    a = np.array([[float(p.get(unit(j), 0)) for j in range(n)] for p in f_polys])
-    b = np.array([[float(p.get(unit(n + j), 0)) for j in range(m)] for p in f_polys]).reshape(n, m)
-    k = np.array([[float(p.get(unit(j), 0)) for j in range(n)] for p in k_polys]).reshape(m, n)
-    return a, b, k
-
-
-def _split(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[str, Any]:
-    n = a.shape[0]
-    a_cl = a + b @ k_gain
-    eigenvalues = np.linalg.eigvals(a_cl)
-    # Relative tolerance: a nilpotent block of size j computed in floats has eigenvalues ~ eps^(1/j).
-    tol = _CENTER_TOL * max(1.0, float(np.max(np.abs(a_cl))))
-    center = np.abs(eigenvalues.real) < tol
-    shown = np.round(eigenvalues, 6).tolist()
-    if not center.any():
-        if np.all(eigenvalues.real < 0):
-            hint = (
-                "the controller makes the linearization Hurwitz, so the origin is exponentially stable and "
-                "there is no center manifold: this package is for closed loops with modes the input cannot "
-                "move (uncontrollable eigenvalues on the imaginary axis)"
-            )
-        else:
-            hint = "the closed loop is unstable; no center manifold to analyse"
-        raise NoCenterManifoldError(
-            f"plant {name!r}: the closed-loop linearization A + B K has no eigenvalue on the imaginary axis "
-            f"(eigenvalues {shown}): {hint}"
-        )
-    unstable = eigenvalues[~center]
-    if np.any(unstable.real >= 0):
-        raise NotHurwitzError(
-            f"plant {name!r}: A_K is not Hurwitz: the closed-loop eigenvalues off the imaginary axis must have "
-            f"negative real part, got {np.round(unstable, 6).tolist()} (all eigenvalues {shown}); change the "
-            "controller gains on the stable part (K11 in u = K11 z + K12 y) to place them in the open left "
-            "half-plane"
-        )
-    k = int(center.sum())
-    if k == n:
-        raise NoCenterManifoldError(
-            f"plant {name!r}: every closed-loop eigenvalue is on the imaginary axis ({shown}); the paper needs a "
-            "stable part z of dimension at least 1 for its triggering rules"
-        )
-    w_center = _left_invariant_rows(a_cl, lambda lam: abs(lam.real) < tol)
-    if w_center.shape[0] != k:
-        raise PlantError(f"plant {name!r}: could not separate the center subspace of the closed loop")
-    driven = np.max(np.abs(w_center @ b))
-    if driven > 1e-9:
-        raise UncontrollableError(
-            f"plant {name!r}: the center modes (closed-loop eigenvalues on the imaginary axis) are driven by the "
-            f"input at first order (|W_c B| = {driven:.3g}); the paper's form (eq. nocenter) needs them "
-            "uncontrollable. Controllable modes should be moved into the left half-plane by the gains instead"
-        )
-    # z coordinates: columns spanning ker(W_c), an A-invariant subspace since W_c A = A1 W_c.
-    _, _, vh = np.linalg.svd(w_center)
-    t_z = _rref_rows(vh[k:]).T
-    t_y = np.linalg.pinv(w_center)
-    t = np.hstack([t_y, t_z])
-    t_inv = np.linalg.inv(t)
-    a_new = t_inv @ a @ t
-    b_new = t_inv @ b
-    k_new = k_gain @ t
-    scale = max(1.0, float(np.max(np.abs(a_cl))))
-    a1, a21, a2 = a_new[:k, :k], a_new[k:, :k], a_new[k:, k:]
-    a1 = np.where(np.abs(a1) <= 1e-10 * scale, 0.0, a1)
-    b2 = b_new[k:]
-    if not _controllable(a2, b2):
-        raise UncontrollableError(
-            f"plant {name!r}: the stable part (A2, B2) is not controllable, as the paper assumes (eq. nocenter); "
-            "a stable mode the input cannot move is still allowed by center-manifold theory but not by the "
-            "paper's construction: remove it from the model or make it reachable through u"
-        )
-    k12, k11 = k_new[:, :k], k_new[:, k:]
-    a_k = a2 + b2 @ k11
-    # Generalization of eq. finde to an open-loop coupling A21 (zero in the paper's form):
-    # A_K E - E A1 + A21 + B2 K12 = 0 (scipy solves a X + X b = q).
-    e = linalg.solve_sylvester(a_k, -a1, -(a21 + b2 @ k12))
-    m = t @ np.block([[np.eye(k), np.zeros((k, n - k))], [e, np.eye(n - k)]])
-    return dict(k=k, eigenvalues=eigenvalues, T=t, A1=a1, A21=a21, A2=a2, B2=b2, K11=k11, K12=k12, A_K=a_k, E=e, M=m)
 
 
 def _closed_loop_taylor(
@@ -263,42 +118,6 @@ def _closed_loop_taylor(
     a1 = [row[:k] for row in linear[:k]]
     a_k = [row[k:] for row in linear[k:]]
     return closed, a1, a_k
-
-
-_QUIET_EXPANSIONS: set[str] = set()
-"""Fingerprints of the specs whose Taylor expansion is documented (the built-in plants): no warning."""
-
-
-def quiet_expansion(spec: PlantSpec) -> None:
-    """Issue no :class:`NonPolynomialWarning` for ``spec`` at any order (a built-in plant, whose
-    expansion is documented); user plants keep the warning."""
-    _QUIET_EXPANSIONS.add(spec.fingerprint())
-
-
-def _leading_term(series: CenterManifoldSeries) -> tuple[int, np.ndarray]:
-    """``p`` and the leading coefficients of the reduced dynamics of ``series`` (see :class:`PlantAnalysis`).
-
-    :raises ReducedDynamicsDegenerate: the reduced dynamics vanish to the series' degree.
-    """
-    p = series.exponent
-    y_sym = series.y
-    leading = [float(sp.Poly(c, *y_sym).coeffs()[0]) if c != 0 else 0.0 for c in series.reduced_parts[p]]
-    return p, np.array(leading, dtype=float)
-
-
-def _lyapunov_q(spec: PlantSpec, stable: int) -> np.ndarray:
-    """``Q`` of the Lyapunov equation for a stable part of dimension ``stable`` (identity unless the spec sets it)."""
-    q = np.eye(stable) if spec.lyapunov_q is None else np.array(spec.lyapunov_q, dtype=float)
-    if q.shape != (stable, stable):
-        raise PlantError(
-            f"plant {spec.name!r}: lyapunov_q must be ({stable}, {stable}) (the stable part has dimension {stable}), "
-            f"got {q.shape}"
-        )
-    return q
-
-
-def _warn(message: str, category: type[Warning]) -> None:
-    warnings.warn(message, category, stacklevel=4)
 
 
 def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]:
@@ -366,86 +185,6 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     return analysis, data
 
 
-def _check_exact_manifold(
-    spec: PlantSpec, closed: list[dict], k: int, y_sym: tuple[sp.Symbol, ...], order: int, tolerance: float
-) -> tuple[sp.Matrix, dict[int, list[dict]]]:
-    """Validate a user-given manifold against eq. ``partial`` to degree ``order + 1``; its reduced dynamics."""
-    n = len(closed)
-    assert spec.exact_manifold is not None
-    try:
-        exact = spec.exact_manifold_matrix(y_sym)
-    except PlantError:
-        raise
-    except Exception as err:
-        raise PlantError(
-            f"plant {spec.name!r}: exact_manifold(y) failed for y = {y_sym}: {err!r}; it must take the tuple of "
-            f"{k} center symbols and return the {n - k} components of h(y)"
-        ) from err
-    if exact.shape not in ((n - k, 1), (1, n - k)):
-        raise PlantError(
-            f"plant {spec.name!r}: exact_manifold must return {n - k} expressions (one per stable coordinate v), "
-            f"got shape {exact.shape}"
-        )
-    exact = exact.reshape(n - k, 1)
-    extra = exact.free_symbols - set(y_sym)
-    if extra:
-        raise PlantError(
-            f"plant {spec.name!r}: exact_manifold uses symbols {sorted(map(str, extra))}; it may use only the "
-            f"center symbols {[str(s) for s in y_sym]} it is given"
-        )
-    ring_y = TruncatedRing((1,) * k, order + 1)
-    try:
-        h = taylor_polynomials(exact, ring_y, {s: ring_y.variable(i) for i, s in enumerate(y_sym)})
-    except NotAnalyticError as err:
-        raise PlantError(f"plant {spec.name!r}: exact_manifold: {err}") from err
-    if any(sum(mono) < 2 and abs(float(c)) > tolerance for p in h for mono, c in p.items()):
-        raise PlantError(
-            f"plant {spec.name!r}: exact_manifold must satisfy h(0) = 0 and Dh(0) = 0 (eq. center_quad), "
-            f"got h(y) = {list(exact)}"
-        )
-    h = [{mono: c for mono, c in p.items() if sum(mono) >= 2} for p in h]
-    sub_y = compose(closed[:k], k, h, ring_y)
-    sub_v = compose(closed[k:], k, h, ring_y)
-    dh_fy = jacobian_times(h, sub_y, ring_y)
-    for d in range(2, order + 2):
-        for i in range(n - k):
-            residual = ring_y.homogeneous(ring_y.add(sub_v[i], dh_fy[i], -1), d)
-            worst = max((abs(float(c)) for c in residual.values()), default=0.0)
-            if worst > tolerance:
-                raise PlantError(
-                    f"plant {spec.name!r}: the exact_manifold given does not satisfy the invariance equation "
-                    f"(eq. partial) at degree {d} (component v{i + 1}, residual coefficient {worst:.3g}); note it "
-                    "must be written in the (y; v) coordinates of analyze(spec).M, not in the plant's x"
-                )
-    reduced = {d: [ring_y.homogeneous(r, d) for r in sub_y] for d in range(1, order + 2)}
-    return exact, reduced
-
-
-def _check_stability(analysis: PlantAnalysis, order: int) -> None:
-    if not analysis.a1_is_zero:
-        _warn(
-            f"plant {analysis.spec_name!r}: A1 = {analysis.A1.tolist()} is not zero (the center part has linear "
-            "dynamics y' = A1 y); the manifold and the reduced dynamics are computed, and p is the degree of their "
-            "leading nonlinear term, but the paper's Assumption 2 needs A1 = 0: its thresholds are not certified "
-            "and the leading term alone does not decide stability",
-            ReducedDynamicsWarning,
-        )
-        return
-    if analysis.reduced_stable:
-        return
-    shown = [f"{c:.6g} y^{analysis.reduced_exponent}" for c in analysis.reduced_leading]
-    if analysis.k > 1:
-        shown = [str(c) for c in analysis.series.reduced_parts[analysis.reduced_exponent]]
-    _warn(
-        f"plant {analysis.spec_name!r}: the leading term of the reduced dynamics y' = {shown} (degree "
-        f"{analysis.reduced_exponent}) does not make y = 0 asymptotically stable (Assumption 2 needs an odd p with "
-        "y' g_p(y) < 0): the closed loop is not locally asymptotically stable and the paper's thresholds are "
-        "not certified; change K12 or add a nonlinear term Kn(y) to the controller (section 'Choice of a "
-        "controller')",
-        ReducedDynamicsWarning,
-    )
-
-
 def analysis_from_data(spec: PlantSpec, order: int, data: dict[str, Any], has_exact_manifold: bool) -> PlantAnalysis:
     """The analysis of ``spec`` at ``order`` from its data (as :mod:`etc_gym.plants.cache` stores it),
     with no symbolic work and no checks (the sympy forms of the series and the exact manifold are
@@ -497,97 +236,6 @@ def clear_memory_cache() -> None:
     _MEMORY.clear()
 
 
-_LINEAR_PARTS = ("T", "A1", "A21", "A2", "B2", "K11", "K12", "A_K", "E", "M")
-
-
-def _check_linear_parts(spec: PlantSpec, a: PlantAnalysis) -> None:
-    """The linear algebra of ``a`` recomputed from ``spec`` (cheap: no series) and compared.
-
-    A cache entry whose checksum was recomputed after an edit still has to agree with the
-    equations it claims to come from: gains, split, ``E``, ``M``, ``K1``, ``Q``, the eigenvalues,
-    the polynomial flag and the Taylor degree.
-
-    :raises ValueError: naming the first quantity that differs.
-    """
-    a_lin, b_lin, k_lin = _linearize(spec)
-    parts = _split(a_lin, b_lin, k_lin, spec.name)
-    n = len(spec.states)
-    k = int(parts["k"])
-    if a.k != k:
-        raise ValueError(f"it has k = {a.k} center coordinates, the equations give {k}")
-    expected = {"A": a_lin, "B": b_lin, "K": k_lin, **{name: parts[name] for name in _LINEAR_PARTS}}
-    expected.update(M_inv=np.linalg.inv(parts["M"]), K1=k_lin @ parts["M"], Q=_lyapunov_q(spec, n - k))
-    for name, value in expected.items():
-        stored = np.asarray(getattr(a, name), dtype=float)
-        scale = max(1.0, float(np.abs(value).max(initial=0.0)))
-        if stored.shape != value.shape or not np.allclose(stored, value, rtol=1e-9, atol=1e-9 * scale):
-            raise ValueError(f"its {name} differs from the one the equations give")
-    eig = np.sort_complex(np.asarray(a.closed_loop_eigenvalues, dtype=complex))
-    if eig.shape != (n,) or not np.allclose(eig, np.sort_complex(parts["eigenvalues"]), rtol=1e-9, atol=1e-9):
-        raise ValueError("its closed-loop eigenvalues differ from those of the equations")
-    polynomial = spec.is_polynomial
-    taylor_degree = None if polynomial else a.series.order + 1
-    if a.is_polynomial != polynomial or a.taylor_degree != taylor_degree:
-        raise ValueError("its polynomial flag or Taylor degree differs from the equations'")
-
-
-def _check_leading_term(a: PlantAnalysis) -> None:
-    """``p`` and the leading coefficients stored beside the series are the series' own.
-
-    :raises ValueError: if they differ.
-    """
-    p, leading = _leading_term(a.series)
-    if a.reduced_exponent != p or not np.allclose(a.reduced_leading, leading, rtol=1e-9, atol=0.0):
-        raise ValueError(f"its reduced exponent p = {a.reduced_exponent} and leading term differ from its series'")
-
-
-def verify_analysis(spec: PlantSpec, analysis: PlantAnalysis, scale: float = 1e-3) -> None:
-    """Check an analysis against the plant's equations; raise ``ValueError`` naming what fails.
-
-    The linear parts are those of the spec (:func:`_check_linear_parts`: ``A``, ``B``, ``K``,
-    the split, ``E``, ``M``, ``K1 = K M``, ``Q``, the eigenvalues, ``p`` and the leading term of
-    the stored series, the Taylor degree); ``E`` solves eq. ``finde`` and ``P`` the Lyapunov
-    equation (symmetric positive definite);
-    at ``|y| = scale`` the manifold satisfies the invariance equation (eq. ``partial``) and the
-    reduced dynamics match ``y'`` on the manifold, to within 10 % of ``|A_K h|`` and ``|y'|``
-    respectively (their truncation errors are of higher order).  Used on every analysis read from the disk cache.
-    """
-    a = analysis
-    size = max(1.0, float(np.abs(a.A_K).max()), float(np.abs(a.A1).max()))
-    e_res = a.A_K @ a.E - a.E @ a.A1 + a.A21 + a.B2 @ a.K12
-    if np.abs(e_res).max() > 1e-8 * size * max(1.0, float(np.abs(a.E).max())):
-        raise ValueError("E does not solve eq. finde (A_K E - E A1 + A21 + B2 K12 = 0)")
-    p_res = a.A_K.T @ a.P + a.P @ a.A_K + a.Q
-    if np.abs(p_res).max() > 1e-8 * size * max(1.0, float(np.abs(a.P).max())):
-        raise ValueError("P does not solve the Lyapunov equation A_K' P + P A_K = -Q")
-    if not np.allclose(a.P, a.P.T) or np.linalg.eigvalsh(0.5 * (a.P + a.P.T)).min() <= 0:
-        raise ValueError("P is not symmetric positive definite")
-    _check_linear_parts(spec, a)
-    k, n = a.k, len(spec.states)
-    y_sym = a.y_symbols
-    h_expr = a.manifold(None if a.exact_manifold is not None else a.series.order)
-    f = sp.lambdify([*spec.states, *spec.inputs], list(spec.vector_field), modules="math")
-    control = sp.lambdify(list(spec.states), list(spec.controller), modules="math")
-    h = sp.lambdify(y_sym, list(h_expr), modules="math")
-    dh = sp.lambdify(y_sym, h_expr.jacobian(sp.Matrix(y_sym)).tolist(), modules="math")
-    reduced = sp.lambdify(y_sym, list(a.series.reduced(a.series.order + 1)), modules="math")
-    directions = np.random.default_rng(0).normal(size=(4, k))
-    for direction in directions / np.linalg.norm(directions, axis=1, keepdims=True):
-        y = scale * direction
-        v = np.array(h(*y), dtype=float).reshape(n - k)
-        x = a.M @ np.concatenate([y, v])
-        rates = a.M_inv @ np.array(f(*x, *control(*x)), dtype=float)
-        y_dot, v_dot = rates[:k], rates[k:]
-        invariance = v_dot - np.array(dh(*y), dtype=float).reshape(n - k, k) @ y_dot
-        # Each term of the invariance equation is O(|y|^2) (A_K h); its residual is O(|y|^(order+1)).
-        if np.linalg.norm(invariance) > 0.1 * np.linalg.norm(a.A_K @ v) + 1e-14:
-            raise ValueError(f"the manifold does not satisfy the invariance equation (eq. partial) at |y| = {scale:g}")
-        mismatch = y_dot - np.array(reduced(*y), dtype=float).reshape(k)
-        if np.linalg.norm(mismatch) > 0.1 * np.linalg.norm(y_dot) + 1e-14:
-            raise ValueError(f"the reduced dynamics do not match y' on the manifold at |y| = {scale:g}")
-    _check_leading_term(a)
-
-
 def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True) -> PlantAnalysis:
     """The paper's theory for ``spec`` with a center-manifold series of degree ``order``.
 
@@ -609,7 +257,7 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
     :warns ReducedDynamicsWarning: the leading term of the reduced dynamics is not stabilizing.
     """
     if not isinstance(spec, PlantSpec):
-        raise TypeError(f"analyze needs a PlantSpec, got {type(spec).__name__}")
+        raise InvalidTypeError(f"analyze needs a PlantSpec, got {type(spec).__name__}")
     order = spec.manifold_order if order is None else order
     if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or not 2 <= order <= MAX_MANIFOLD_ORDER:
         raise PlantError(

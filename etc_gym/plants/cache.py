@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from etc_gym.atomic import atomic_write_text, read_regular_file
+from etc_gym.errors import EtcGymError, EtcGymWarning, InvalidInputError
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 
 if TYPE_CHECKING:
@@ -58,7 +59,7 @@ __all__ = [
 ]
 
 
-class CacheWarning(UserWarning):
+class CacheWarning(EtcGymWarning):
     """A cached analysis was not used (unreadable, stale, for another spec, altered or inconsistent)."""
 
 
@@ -76,7 +77,7 @@ def cache_path(spec: PlantSpec, order: int) -> Path:
     return cache_dir() / f"{spec.name}-{spec.fingerprint()}-order{order}.json"
 
 
-class UntrustedCacheError(PermissionError):
+class UntrustedCacheError(EtcGymError, PermissionError):
     """A cache folder that others could write to (or that is not the user's): its code is not run."""
 
 
@@ -203,14 +204,14 @@ def _to_json(spec: PlantSpec, order: int, data: dict[str, Any]) -> str:
 def _from_json(spec: PlantSpec, order: int, text: str) -> dict[str, Any]:
     raw = json.loads(text)
     if not isinstance(raw, dict):
-        raise ValueError("not a JSON object")
+        raise InvalidInputError("not a JSON object")
     if raw.get("version") != SPEC_VERSION:
-        raise ValueError(f"stale cache format (version {raw.get('version')!r}, expected {SPEC_VERSION})")
+        raise InvalidInputError(f"stale cache format (version {raw.get('version')!r}, expected {SPEC_VERSION})")
     checksum = raw.pop("checksum", None)
     if checksum != _checksum(raw):
-        raise ValueError("its checksum does not match its content (the file was altered or damaged)")
+        raise InvalidInputError("its checksum does not match its content (the file was altered or damaged)")
     if raw.get("spec_fingerprint") != spec.fingerprint() or raw.get("order") != order:
-        raise ValueError("it was written for another spec or order")
+        raise InvalidInputError("it was written for another spec or order")
     n, m = len(spec.states), len(spec.inputs)
     data: dict[str, Any] = {key: np.array(raw[key], dtype=float) for key in ARRAY_KEYS}
     data["A"] = data["A"].reshape(n, n)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.errors import InvalidInputError
 
 __all__ = [
     "FUNCTION_CHOICES",
@@ -143,12 +144,12 @@ def forced_function_choice(choice: str | Mapping[str, str]) -> Iterator[None]:
     forced: Forced
     if isinstance(choice, str):
         if choice not in FUNCTION_CHOICES:
-            raise ValueError(f"function choice must be one of {FUNCTION_CHOICES}, got {choice!r}")
+            raise InvalidInputError(f"function choice must be one of {FUNCTION_CHOICES}, got {choice!r}")
         forced = None if choice == "probe" else choice
     else:
         bad = {k: v for k, v in dict(choice).items() if v not in ("libm", "numpy")}
         if bad:
-            raise ValueError(f"a forced function choice must be 'libm' or 'numpy', got {bad}")
+            raise InvalidInputError(f"a forced function choice must be 'libm' or 'numpy', got {bad}")
         forced = tuple(sorted(dict(choice).items()))
     previous, _forced_choice = _forced_choice, forced
     try:

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
@@ -97,7 +98,7 @@ def mip_spec(**constants: float) -> PlantSpec:
     """The symbolic MIP robot with the paper's controller; keyword arguments override constants."""
     unknown = set(constants) - set(MIP_CONSTANTS)
     if unknown:
-        raise ValueError(f"unknown MIP constants {sorted(unknown)}; allowed: {sorted(MIP_CONSTANTS)}")
+        raise InvalidInputError(f"unknown MIP constants {sorted(unknown)}; allowed: {sorted(MIP_CONSTANTS)}")
     c = {**MIP_CONSTANTS, **constants}
     b1, b2, b3, b4, b5, b, r, a_g = (sp.Float(c[name], 17) for name in ("b1", "b2", "b3", "b4", "b5", "b", "r", "a_g"))
     x1, x2, x3, x4, x5, x6 = xs = sp.symbols("x1:7")

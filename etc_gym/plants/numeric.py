@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
 from etc_gym.plants.codegen import Source, forced_function_choice
 from etc_gym.plants.kernels import PlantKernels
@@ -48,10 +49,10 @@ class Plant:
 
     def __init__(self, spec: PlantSpec, task: TaskDefaults | None = None, manifold_order: int | None = None) -> None:
         if not isinstance(spec, PlantSpec):
-            raise TypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
+            raise InvalidTypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
         task = TaskDefaults() if task is None else task
         if not isinstance(task, TaskDefaults):
-            raise TypeError(f"task must be a TaskDefaults, got {type(task).__name__}")
+            raise InvalidTypeError(f"task must be a TaskDefaults, got {type(task).__name__}")
         task.check_against(spec)
         order = spec.manifold_order if manifold_order is None else int(manifold_order)
         self._assemble(spec, task, manifold_order, analyze(spec, order))
@@ -109,7 +110,7 @@ class Plant:
             or not isinstance(manifold_order, (int, np.integer))
             or not 2 <= manifold_order <= MAX_MANIFOLD_ORDER
         ):
-            raise ValueError(
+            raise InvalidInputError(
                 f"manifold_order must be an integer from 2 to {MAX_MANIFOLD_ORDER} or None, got {manifold_order!r}"
             )
         if int(manifold_order) == self.manifold_order:
@@ -153,7 +154,7 @@ class Plant:
         if order is None and not self.analysis.has_exact_manifold:
             order = self.manifold_order
         if order is not None and (isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1):
-            raise ValueError(f"manifold order must be None, 'default' or a positive integer, got {order!r}")
+            raise InvalidInputError(f"manifold order must be None, 'default' or a positive integer, got {order!r}")
         return None if order is None else int(order)
 
     def manifold(self, y: np.ndarray, order: int | None | str = "default") -> np.ndarray:
@@ -218,7 +219,7 @@ class Plant:
         if name == "reference" and name not in sets and self.task.reference_set in sets:
             name = self.task.reference_set
         if name not in sets:
-            raise ValueError(f"unknown initial set {name!r} for plant {self.name!r}; known sets: {sorted(sets)}")
+            raise InvalidInputError(f"unknown initial set {name!r} for plant {self.name!r}; known sets: {sorted(sets)}")
         return np.array(sets[name], dtype=float)
 
     # -- derived functions (generated once, on demand) -----------------------------------------
@@ -263,9 +264,9 @@ class Plant:
         :raises ValueError: if ``spec`` has other states or inputs than this plant.
         """
         if not isinstance(spec, PlantSpec):
-            raise TypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
+            raise InvalidTypeError(f"spec must be a PlantSpec, got {type(spec).__name__}")
         if tuple(spec.states) != tuple(self.spec.states) or tuple(spec.inputs) != tuple(self.spec.inputs):
-            raise ValueError("the integrated model must have the plant's states and inputs")
+            raise InvalidInputError("the integrated model must have the plant's states and inputs")
         if spec == self.spec:
             return self
         twin = object.__new__(Plant)

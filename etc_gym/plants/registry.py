@@ -11,6 +11,7 @@ import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.analysis import quiet_expansion
 from etc_gym.plants.example1 import example1_spec, example1_task
 from etc_gym.plants.example2 import example2_spec, example2_task
@@ -74,7 +75,9 @@ class PlantRegistry:
         :raises PlantError: the name is a built-in plant's, or another model has it (unless ``overwrite``).
         """
         if not isinstance(plant, Plant):
-            raise TypeError(f"register needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}")
+            raise InvalidTypeError(
+                f"register needs a Plant (see etc_gym.plants.define_plant), got {type(plant).__name__}"
+            )
         name = plant.name
         if name in self._factories:
             raise PlantError(
@@ -106,7 +109,7 @@ class PlantRegistry:
         :raises ValueError: for an unknown name, listing the known ones.
         """
         if not isinstance(name, str):
-            raise TypeError(f"a plant name must be a string, got {type(name).__name__}")
+            raise InvalidTypeError(f"a plant name must be a string, got {type(name).__name__}")
         key = (name, None if manifold_order is None else int(manifold_order))
         plant = self._plants.get(key)
         if plant is not None:
@@ -125,7 +128,7 @@ class PlantRegistry:
                 self._plants[(name, None)] = built
             base = built
         else:
-            raise ValueError(f"unknown plant {name!r}; known plants: {self.names()}")
+            raise InvalidInputError(f"unknown plant {name!r}; known plants: {self.names()}")
         plant = self._plants[key] = base.with_manifold_order(manifold_order)
         return plant
 
@@ -151,4 +154,4 @@ def resolve_plant(plant: str | Plant, manifold_order: int | None = None) -> Plan
         return plant.with_manifold_order(manifold_order)
     if isinstance(plant, str):
         return get_plant(plant, manifold_order)
-    raise TypeError(f"plant must be a Plant or a plant name, got {type(plant).__name__}")
+    raise InvalidTypeError(f"plant must be a Plant or a plant name, got {type(plant).__name__}")

@@ -38,6 +38,7 @@ import numpy as np
 
 from etc_gym._version import __version__
 from etc_gym.atomic import atomic_write_text
+from etc_gym.errors import InvalidInputError
 from etc_gym.plants import cache
 from etc_gym.plants.analysis import analysis_from_data
 from etc_gym.plants.codegen import Source, numpy_function
@@ -345,15 +346,15 @@ def check_kernel_source(lines: list[str], names: set[str]) -> None:
     """
     for fqn in names:
         if not re.fullmatch(r"numpy\.[a-z0-9_]+", fqn) or not isinstance(numpy_function(fqn), np.ufunc):
-            raise ValueError(f"kernel source calls {fqn!r}, which is not a numpy ufunc")
+            raise InvalidInputError(f"kernel source calls {fqn!r}, which is not a numpy ufunc")
     try:
         module = ast.parse("\n".join(lines))
     except SyntaxError as exc:
-        raise ValueError(f"kernel source does not parse: {exc}") from exc
+        raise InvalidInputError(f"kernel source does not parse: {exc}") from exc
     functions = set()
     for node in module.body:
         if not isinstance(node, ast.FunctionDef) or not re.fullmatch(r"_[A-Za-z0-9_]+", node.name):
-            raise ValueError(
+            raise InvalidInputError(
                 f"kernel source line {getattr(node, 'lineno', '?')}: only function definitions are allowed"
             )
         functions.add(node.name)
@@ -362,9 +363,11 @@ def check_kernel_source(lines: list[str], names: set[str]) -> None:
         assert isinstance(function, ast.FunctionDef)
         arguments = function.args
         if function.decorator_list or function.returns or arguments.defaults or arguments.vararg or arguments.kwarg:
-            raise ValueError(f"kernel function {function.name}: decorators, annotations and defaults are not allowed")
+            raise InvalidInputError(
+                f"kernel function {function.name}: decorators, annotations and defaults are not allowed"
+            )
         if arguments.posonlyargs or arguments.kwonlyargs or any(a.annotation for a in arguments.args):
-            raise ValueError(f"kernel function {function.name}: only plain arguments are allowed")
+            raise InvalidInputError(f"kernel function {function.name}: only plain arguments are allowed")
         known = {a.arg for a in arguments.args} | callable_names
         known |= {n.id for n in ast.walk(function) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
         for part in ast.walk(function):
@@ -374,21 +377,21 @@ def check_kernel_source(lines: list[str], names: set[str]) -> None:
 def _check_node(node: ast.AST, function: str, known: set[str], callable_names: set[str]) -> None:
     where = f"kernel function {function}, line {getattr(node, 'lineno', '?')}"
     if not isinstance(node, _ALLOWED_NODES):
-        raise ValueError(f"{where}: {type(node).__name__} is not allowed")
+        raise InvalidInputError(f"{where}: {type(node).__name__} is not allowed")
     if isinstance(node, ast.Name) and node.id not in known:
-        raise ValueError(f"{where}: unknown name {node.id!r}")
+        raise InvalidInputError(f"{where}: unknown name {node.id!r}")
     if isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in callable_names or node.keywords:
-            raise ValueError(f"{where}: only calls of the generated and numpy functions are allowed")
+            raise InvalidInputError(f"{where}: only calls of the generated and numpy functions are allowed")
         if node.func.id == "float" and not (
             len(node.args) == 1
             and isinstance(node.args[0], ast.Constant)
             and node.args[0].value in ("inf", "-inf", "nan")
         ):
-            raise ValueError(f"{where}: float() only of 'inf', '-inf' or 'nan'")
+            raise InvalidInputError(f"{where}: float() only of 'inf', '-inf' or 'nan'")
     if isinstance(node, ast.Constant) and not (
         type(node.value) in (int, float) or node.value in ("inf", "-inf", "nan")
     ):
-        raise ValueError(f"{where}: constant {node.value!r} is not a number")
+        raise InvalidInputError(f"{where}: constant {node.value!r} is not a number")
     if isinstance(node, ast.Subscript) and not (isinstance(node.slice, ast.Constant) and type(node.slice.value) is int):
-        raise ValueError(f"{where}: only subscripts by an integer are allowed")
+        raise InvalidInputError(f"{where}: only subscripts by an integer are allowed")

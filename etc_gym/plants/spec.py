@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.errors import EtcGymError, EtcGymWarning, InvalidInputError
 
 __all__ = [
     "PlantSpec",
@@ -38,7 +39,7 @@ SPEC_VERSION = 2  # part of every fingerprint: bump when the analysis or its cac
 _NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
-class PlantError(ValueError):
+class PlantError(EtcGymError, ValueError):
     """A plant specification that is malformed or does not satisfy the paper's standing assumptions."""
 
 
@@ -54,11 +55,11 @@ class UncontrollableError(PlantError):
     """The center part is driven by the input, or ``(A2, B2)`` is not controllable."""
 
 
-class NonPolynomialWarning(UserWarning):
+class NonPolynomialWarning(EtcGymWarning):
     """The plant is not polynomial; its Taylor series is used to the degree named in the message."""
 
 
-class ReducedDynamicsWarning(UserWarning):
+class ReducedDynamicsWarning(EtcGymWarning):
     """The leading term of the reduced dynamics does not make the origin asymptotically stable."""
 
 
@@ -274,7 +275,7 @@ class PlantSpec:
         """
         unknown = sorted(set(factors) - set(self.parameters))
         if unknown:
-            raise ValueError(
+            raise InvalidInputError(
                 f"plant {self.name!r} has no parameter(s) {unknown}; its parameters: {sorted(self.parameters)}"
             )
         values = {k: v * float(factors.get(k, 1.0)) for k, v in self.parameters.items()}

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from etc_gym._lazy import scipy_linalg as linalg
+from etc_gym.errors import InvalidInputError
 
 __all__ = [
     "solve_finde",
@@ -35,7 +36,7 @@ def solve_lyapunov(a_k: np.ndarray, q: np.ndarray) -> np.ndarray:
     p = linalg.solve_continuous_lyapunov(np.asarray(a_k, float).T, -np.asarray(q, float))
     p = 0.5 * (p + p.T)
     if np.min(np.linalg.eigvalsh(p)) <= 0:
-        raise ValueError("Lyapunov solution is not positive definite: A_K is not Hurwitz")
+        raise InvalidInputError("Lyapunov solution is not positive definite: A_K is not Hurwitz")
     return p
 
 
@@ -54,7 +55,7 @@ def sigma_bound_trig_4_simple(p: np.ndarray, q: np.ndarray, b2_k1: np.ndarray) -
 def sigma_bound_sigma_sf(p: np.ndarray, q: np.ndarray, b2_k1: np.ndarray, s_f: float) -> float:
     """Largest ``sigma`` of eq. ``sigma_sf``: ``(1 - s_f) lmin(Q) / (2 ||P B K1||) sqrt(lmin(P)/lmax(P))``."""
     if not 0.0 < s_f < 1.0:
-        raise ValueError(f"s_f must lie in (0, 1), got {s_f}")
+        raise InvalidInputError(f"s_f must lie in (0, 1), got {s_f}")
     return (1.0 - s_f) * _common_factor(p, q, b2_k1) / 2.0
 
 
@@ -66,7 +67,7 @@ def tau1_bound(sigma: float, a1: float, a2: float, a3: float, a4: float) -> floa
     in every case, so we evaluate that.
     """
     if sigma <= 0:
-        raise ValueError(f"sigma must be positive, got {sigma}")
+        raise InvalidInputError(f"sigma must be positive, got {sigma}")
     from scipy import integrate  # lazy: keeps environment creation fast
 
     value, _ = integrate.quad(lambda phi: 1.0 / (a1 + (a2 + a3) * phi + a4 * phi * phi), 0.0, sigma)

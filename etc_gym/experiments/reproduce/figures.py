@@ -10,6 +10,7 @@ from matplotlib.figure import Figure
 
 from etc_gym.atomic import atomic_savefig
 from etc_gym.baselines import ThresholdRule, make_rule
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.evaluation.metrics import EpisodeRecord
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.plants.numeric import Plant
@@ -27,7 +28,7 @@ def _subplots(nrows: int = 1, ncols: int = 1, **kwargs: Any) -> tuple[Figure, An
 def _trajectory(record: EpisodeRecord) -> dict[str, np.ndarray]:
     """The recorded trajectory of ``record`` (its job must record trajectories)."""
     if record.trajectory is None:
-        raise ValueError("the figures need recorded trajectories; this episode has none")
+        raise InvalidInputError("the figures need recorded trajectories; this episode has none")
     return record.trajectory
 
 
@@ -35,7 +36,7 @@ def _threshold_rule(name: str, plant: Plant) -> ThresholdRule:
     """The paper's rule ``name`` for ``plant``; it has an error measure and a threshold."""
     rule = make_rule(name, plant)
     if not isinstance(rule, ThresholdRule):
-        raise TypeError(f"rule {name!r} has no error measure and threshold: {type(rule).__name__}")
+        raise InvalidTypeError(f"rule {name!r} has no error measure and threshold: {type(rule).__name__}")
     return rule
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from etc_gym.envs.config import EnvConfig
+from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.continuous import evaluate_exact
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate
@@ -73,7 +74,7 @@ def run_job(job: Job) -> EvaluationResult:
                 record_trajectory=job.record_trajectory,
             )
         else:
-            raise ValueError(f"unknown mode {job.mode!r}; allowed: 'continuous', 'check_instants'")
+            raise InvalidInputError(f"unknown mode {job.mode!r}; allowed: 'continuous', 'check_instants'")
     result.settings["wall_time_s"] = time.perf_counter() - start
     return result
 

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines import make_rule
+from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.metrics import EpisodeRecord, aggregate_metrics, inter_event_stats
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.experiments.reproduce.jobs import Job
@@ -64,7 +65,7 @@ def _intervals_between(result: EvaluationResult, start: float, stop: float) -> n
 def _trajectory(record: EpisodeRecord) -> dict[str, np.ndarray]:
     """The recorded trajectory of ``record`` (its job must record trajectories)."""
     if record.trajectory is None:
-        raise ValueError("comparing states needs recorded trajectories; this episode has none")
+        raise InvalidInputError("comparing states needs recorded trajectories; this episode has none")
     return record.trajectory
 
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from etc_gym.atomic import atomic_write_text, check_output_folder
+from etc_gym.atomic import OutputFolderError, atomic_write_text, check_output_folder
 from etc_gym.experiments.reproduce.figures import plot_all
 from etc_gym.experiments.reproduce.jobs import run_all
 from etc_gym.experiments.reproduce.paper import format_table, merge_parts, rows, settings, stage1_jobs, stage2_jobs
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym reproduce") -> int:
         parser.error(f"--out must name a folder, got {args.out!r}")
     try:
         check_output_folder(Path(args.out))  # before minutes of computing
-    except ValueError as exc:
+    except OutputFolderError as exc:
         parser.error(str(exc))
     summary = reproduce(args.out, quick=args.quick, workers=args.workers, plots=not args.no_plots)
     print(summary["table"])

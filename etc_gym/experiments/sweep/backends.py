@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.atomic import remove_stale_temp_files
+from etc_gym.errors import EtcGymError, InvalidInputError
 from etc_gym.experiments.sweep.grid import Trial
 from etc_gym.experiments.sweep.reaper import start_reaper, stop_reaper
 from etc_gym.experiments.sweep.trials import (
@@ -35,6 +36,15 @@ from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["SweepResult", "run_trials", "RAY_CONNECT_TIMEOUT_S"]
+
+
+class RayUnavailableError(EtcGymError, RuntimeError):
+    """The ray backend was asked for but Ray Tune is not installed."""
+
+
+class ClusterUnreachableError(EtcGymError, ConnectionError):
+    """The Ray cluster at the given address does not answer."""
+
 
 RAY_CONNECT_TIMEOUT_S = 30.0
 """How long a sweep waits for the Ray cluster at ``address`` before it fails (seconds)."""
@@ -153,7 +163,7 @@ def _check_ray_address(address: str | None, timeout: float) -> None:
             pass
     except OSError as exc:
         reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
-        raise ConnectionError(
+        raise ClusterUnreachableError(
             f"cannot reach the Ray cluster at {address!r} within {timeout:g} s ({reason}); "
             "is Ray running there (ray start --head) and the port open?"
         ) from exc
@@ -189,7 +199,7 @@ def _run_ray(
         import ray
         from ray import tune
     except ImportError as exc:  # pragma: no cover - depends on the install
-        raise RuntimeError('the ray backend needs Ray Tune: pip install "etc-gym[ray]"') from exc
+        raise RayUnavailableError('the ray backend needs Ray Tune: pip install "etc-gym[ray]"') from exc
 
     done: set[str] = set()
 
@@ -305,20 +315,20 @@ def run_trials(
     :raises etc_gym.locks.FolderLockedError: another sweep (or run) is writing to ``out_dir``.
     """
     if backend not in ("local", "ray"):
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+        raise InvalidInputError(f"backend must be 'local' or 'ray', got {backend!r}")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+        raise InvalidInputError(f"workers must be a positive integer, got {workers!r}")
     if not connect_timeout > 0:
-        raise ValueError(f"connect_timeout must be positive, got {connect_timeout!r}")
+        raise InvalidInputError(f"connect_timeout must be positive, got {connect_timeout!r}")
     if not cpus_per_trial > 0:
-        raise ValueError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
+        raise InvalidInputError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
-        raise ValueError("duplicate trials in the sweep")
+        raise InvalidInputError("duplicate trials in the sweep")
     by_name = {plant.name: plant for plant in plants}
     missing = sorted({t.plant for t in trials} - set(by_name))
     if missing:
-        raise ValueError(f"no plant object given for the trials of {missing}; pass them in plants=")
+        raise InvalidInputError(f"no plant object given for the trials of {missing}; pass them in plants=")
     start = time.perf_counter()
     out_dir = Path(out_dir).resolve()
     with FolderLock(out_dir, "sweep"):  # one sweep per folder: a second one refuses at once

@@ -11,6 +11,7 @@ from typing import Any
 
 from etc_gym import baselines
 from etc_gym.atomic import OutputFolderError, check_output_folder
+from etc_gym.errors import EtcGymError, InvalidInputError
 from etc_gym.experiments.options import add_scenario_options
 from etc_gym.experiments.sweep.backends import RAY_CONNECT_TIMEOUT_S, run_trials
 from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, expand_grid
@@ -138,7 +139,7 @@ def _parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
-            raise ValueError(f"--ppo-set takes NAME=VALUE, got {item!r}")
+            raise InvalidInputError(f"--ppo-set takes NAME=VALUE, got {item!r}")
         try:
             value = json.loads(text)
         except ValueError:
@@ -175,7 +176,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             eval_scenario=args.eval_scenario,
         )
         _check_rules(args.rules)
-    except ValueError as exc:
+    except EtcGymError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.out.strip():
@@ -206,7 +207,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             connect_timeout=args.ray_timeout,
         )
-    except (ValueError, RuntimeError, ConnectionError) as exc:
+    except EtcGymError as exc:  # bad input, a locked folder, Ray missing or unreachable
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM under the command line
@@ -235,10 +236,12 @@ def _check_rules(rules: Sequence[str]) -> None:
     sweepable = sorted(name for name, cls in baselines.RULE_CLASSES.items() if issubclass(cls, baselines.ThresholdRule))
     certified = [r for r in rules if r in CERTIFIED_RULES]
     if certified:
-        raise ValueError(f"rules {certified} take a certificate rho, not a sigma: use --certified-rhos")
+        raise InvalidInputError(f"rules {certified} take a certificate rho, not a sigma: use --certified-rhos")
     unknown = [r for r in rules if r not in sweepable]
     if unknown:
-        raise ValueError(f"rules {unknown} cannot be swept over sigma; rules with a threshold sigma: {sweepable}")
+        raise InvalidInputError(
+            f"rules {unknown} cannot be swept over sigma; rules with a threshold sigma: {sweepable}"
+        )
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "etc-gym sweep") -> int:

@@ -13,6 +13,7 @@ from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.training import check_run_size
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
@@ -94,53 +95,57 @@ class Trial:
 
     def __post_init__(self) -> None:
         if self.eval_scenario is not None and self.eval_scenario not in NAMED_SCENARIOS:
-            raise ValueError(f"unknown eval_scenario {self.eval_scenario!r}; named scenarios: {list(NAMED_SCENARIOS)}")
+            raise InvalidInputError(
+                f"unknown eval_scenario {self.eval_scenario!r}; named scenarios: {list(NAMED_SCENARIOS)}"
+            )
         if self.scenarios is not None:
             object.__setattr__(self, "scenarios", check_training_scenarios(self.scenarios))
             if self.kind != "ppo":
-                raise ValueError("an analytic trial takes no training scenarios")
+                raise InvalidInputError("an analytic trial takes no training scenarios")
             if self.shield_rho is not None:
-                raise ValueError("robust training (scenarios) cannot be combined with the shield (shield_rho)")
+                raise InvalidInputError("robust training (scenarios) cannot be combined with the shield (shield_rho)")
         for name in ("rho", "shield_rho"):
             value = getattr(self, name)
             if value is not None and not (
                 isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1.0
             ):
-                raise ValueError(f"{name} must be a number in [0, 1) or None, got {value!r}")
+                raise InvalidInputError(f"{name} must be a number in [0, 1) or None, got {value!r}")
         certified = self.kind == "analytic" and self.rule in CERTIFIED_RULES
         if certified and (self.rho is None or self.sigma is not None):
-            raise ValueError(f"a {self.rule} trial needs a rho and no sigma")
+            raise InvalidInputError(f"a {self.rule} trial needs a rho and no sigma")
         if self.rho is not None and not certified:
-            raise ValueError(f"only the rules {CERTIFIED_RULES} take a rho; {self.rule or 'ppo'} does not")
+            raise InvalidInputError(f"only the rules {CERTIFIED_RULES} take a rho; {self.rule or 'ppo'} does not")
         if self.shield_rho is not None and self.kind != "ppo":
-            raise ValueError("only PPO trials take a shield_rho (train behind the shield)")
+            raise InvalidInputError("only PPO trials take a shield_rho (train behind the shield)")
         if self.kind not in KINDS:
-            raise ValueError(f"trial kind must be one of {KINDS}, got {self.kind!r}")
+            raise InvalidInputError(f"trial kind must be one of {KINDS}, got {self.kind!r}")
         if not isinstance(self.plant, str) or not self.plant:
-            raise ValueError(f"plant must be a plant name, got {self.plant!r}")
+            raise InvalidInputError(f"plant must be a plant name, got {self.plant!r}")
         if self.kind == "analytic":
             if self.rule is None or (self.sigma is None and not certified):
-                raise ValueError("an analytic trial needs a rule and a sigma")
+                raise InvalidInputError("an analytic trial needs a rule and a sigma")
             if self.update_cost is not None or self.timesteps is not None or self.seed is not None:
-                raise ValueError("an analytic trial takes no seed, update_cost or timesteps")
+                raise InvalidInputError("an analytic trial takes no seed, update_cost or timesteps")
         else:
             if self.update_cost is None or self.timesteps is None or self.seed is None:
-                raise ValueError("a PPO trial needs a seed, an update_cost and timesteps")
+                raise InvalidInputError("a PPO trial needs a seed, an update_cost and timesteps")
             if self.rule is not None or self.sigma is not None:
-                raise ValueError("a PPO trial takes no rule or sigma")
+                raise InvalidInputError("a PPO trial takes no rule or sigma")
             forbidden = {"plant", "update_cost", "total_timesteps", "train_scenarios"} & set(self.hyperparams)
             if forbidden:
-                raise ValueError(f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own")
+                raise InvalidInputError(
+                    f"hyperparams must not set {sorted(forbidden)}: they are trial fields of their own"
+                )
         if self.kind == "analytic" and self.hyperparams:
-            raise ValueError("an analytic trial takes no PPO hyperparams")
+            raise InvalidInputError("an analytic trial takes no PPO hyperparams")
         if isinstance(self.eval_states, bool) or not isinstance(self.eval_states, int) or self.eval_states < 0:
-            raise ValueError(
+            raise InvalidInputError(
                 f"eval_states must be a non-negative number of random test states, got {self.eval_states!r}"
             )
         if self.horizon is not None and not (
             isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0
         ):
-            raise ValueError(f"horizon must be a positive number of seconds or None, got {self.horizon!r}")
+            raise InvalidInputError(f"horizon must be a positive number of seconds or None, got {self.horizon!r}")
 
     # Trials go to worker processes and Ray as plain dicts.
     def to_dict(self) -> dict[str, Any]:
@@ -161,7 +166,7 @@ class Trial:
         names = {f.name for f in fields(cls)}
         unknown = set(data) - names
         if unknown:
-            raise ValueError(f"unknown trial fields {sorted(unknown)}; allowed: {sorted(names)}")
+            raise InvalidInputError(f"unknown trial fields {sorted(unknown)}; allowed: {sorted(names)}")
         return cls(**data)
 
     @property
@@ -259,11 +264,11 @@ def expand_grid(
         range (checked for every plant before any trial runs).
     """
     if not plants:
-        raise ValueError("a sweep needs at least one plant")
+        raise InvalidInputError("a sweep needs at least one plant")
     if any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**32 for v in seeds):
-        raise ValueError(f"seeds must be integers from 0 to 2**32 - 1, got {list(seeds)}")
+        raise InvalidInputError(f"seeds must be integers from 0 to 2**32 - 1, got {list(seeds)}")
     if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct, got {list(seeds)}")
+        raise InvalidInputError(f"seeds must be distinct, got {list(seeds)}")
     for name, values in (
         ("update_costs", update_costs),
         ("update_cost_factors", update_cost_factors),
@@ -273,41 +278,43 @@ def expand_grid(
         bad = [v for v in values if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0)]
         if bad or (name.startswith("sigma") and any(v == 0 for v in values)):
             allowed = "positive" if name.startswith("sigma") else "non-negative"
-            raise ValueError(f"{name} must be {allowed} finite numbers, got {list(values)}")
+            raise InvalidInputError(f"{name} must be {allowed} finite numbers, got {list(values)}")
     if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
+        raise InvalidInputError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
     if set(rules) & set(CERTIFIED_RULES):
-        raise ValueError(f"{sorted(set(rules) & set(CERTIFIED_RULES))} take a rho, not a sigma: give certified_rhos")
+        raise InvalidInputError(
+            f"{sorted(set(rules) & set(CERTIFIED_RULES))} take a rho, not a sigma: give certified_rhos"
+        )
     if rules and not (sigma_factors or sigmas):
-        raise ValueError("analytic rules need thresholds: give sigma_factors or sigmas")
+        raise InvalidInputError("analytic rules need thresholds: give sigma_factors or sigmas")
     for name, values in (
         ("certified_rhos", certified_rhos),
         ("shield_rhos", [r for r in shield_rhos if r is not None]),
     ):
         if any(isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0 for r in values):
-            raise ValueError(f"{name} must be numbers in [0, 1), got {list(values)}")
+            raise InvalidInputError(f"{name} must be numbers in [0, 1), got {list(values)}")
     if not shield_rhos:
-        raise ValueError("shield_rhos must have at least one entry (None: unshielded)")
+        raise InvalidInputError("shield_rhos must have at least one entry (None: unshielded)")
     unknown = [r for r in certified_rules if r not in CERTIFIED_RULES]
     if unknown:
-        raise ValueError(f"unknown certified rules {unknown}; allowed: {list(CERTIFIED_RULES)}")
+        raise InvalidInputError(f"unknown certified rules {unknown}; allowed: {list(CERTIFIED_RULES)}")
     if decisions not in ("check", "event"):
-        raise ValueError(f"decisions must be 'check' or 'event', got {decisions!r}")
+        raise InvalidInputError(f"decisions must be 'check' or 'event', got {decisions!r}")
     if decisions == "event" and any(r is None for r in shield_rhos):
-        raise ValueError("event-level PPO trains behind the shield: give numbers in shield_rhos, not None")
+        raise InvalidInputError("event-level PPO trains behind the shield: give numbers in shield_rhos, not None")
     ppo = bool(update_costs or update_cost_factors)
     if ppo and not seeds:
-        raise ValueError("PPO trials need at least one seed")
+        raise InvalidInputError("PPO trials need at least one seed")
     if (
         ppo
         and timesteps is not None
         and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1)
     ):
-        raise ValueError(f"timesteps must be a positive integer or None, got {timesteps!r}")
+        raise InvalidInputError(f"timesteps must be a positive integer or None, got {timesteps!r}")
     trials: list[Trial] = []
     for plant in plants:
         if not isinstance(plant, Plant):
-            raise TypeError(f"plants must be etc_gym Plant objects, got {type(plant).__name__}")
+            raise InvalidTypeError(f"plants must be etc_gym Plant objects, got {type(plant).__name__}")
         reference_sigma = plant.reference_sigma
         plant_sigmas = sorted({_tidy(f * reference_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
         if eval_scenario is not None:
@@ -354,8 +361,10 @@ def expand_grid(
                         )
                     )
     if not trials:
-        raise ValueError("the grid is empty: give update costs (PPO), rules with sigmas or certified rhos (analytic)")
+        raise InvalidInputError(
+            "the grid is empty: give update costs (PPO), rules with sigmas or certified rhos (analytic)"
+        )
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
-        raise ValueError("the grid has duplicate trials (repeated rules, costs or sigmas)")
+        raise InvalidInputError("the grid has duplicate trials (repeated rules, costs or sigmas)")
     return trials

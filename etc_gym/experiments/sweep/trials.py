@@ -19,6 +19,7 @@ from etc_gym.agents import PPOHyperparams, comparison_initial_states, hyperparam
 from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
+from etc_gym.errors import EtcGymWarning, InvalidInputError
 from etc_gym.evaluation.runner import evaluate
 from etc_gym.evaluation.schedule import search_certified_schedules
 from etc_gym.experiments.sweep.grid import Trial
@@ -90,10 +91,10 @@ def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -
 def _run_analytic(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
     """The rule ``trial.rule`` at threshold ``trial.sigma`` (a certified rule: at ``trial.rho``), evaluated."""
     if trial.rule is None:
-        raise ValueError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
+        raise InvalidInputError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
     if trial.rule == "best_known_schedule":  # searched from the trial's own evaluation starts, then replayed
         if trial.eval_scenario is not None:
-            raise ValueError("the best-known schedule is searched on the nominal model: no eval_scenario")
+            raise InvalidInputError("the best-known schedule is searched on the nominal model: no eval_scenario")
         states = comparison_initial_states(plant, trial.eval_states)
         found = search_certified_schedules(
             plant, states, rho=trial.rho or 0.0, config=EnvConfig(horizon=trial.horizon), progress=False
@@ -109,7 +110,7 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
     """Train a PPO trigger with the trial's seed and update cost (behind the shield with
     ``trial.shield_rho``), then evaluate its best model (behind the same shield)."""
     if trial.seed is None:
-        raise ValueError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
+        raise InvalidInputError(f"trial {trial.trial_id} is not a PPO trial: it has no seed")
     settings = {**hyperparams_for(plant, trial.hyperparams.get("decisions", "check")).to_dict(), **trial.hyperparams}
     settings.update(plant=trial.plant, update_cost=trial.update_cost, total_timesteps=trial.timesteps)
     settings["train_scenarios"] = None if trial.scenarios is None else list(trial.scenarios)
@@ -201,7 +202,9 @@ def run_trial(trial: Trial | dict[str, Any], plant: Plant, out_dir: Path | str |
     start = time.perf_counter()
     try:
         if plant.name != trial.plant or (trial.model and plant.fingerprint != trial.model):
-            raise ValueError(f"trial {trial.trial_id} is for plant {trial.plant!r} ({trial.model}), not {plant!r}")
+            raise InvalidInputError(
+                f"trial {trial.trial_id} is for plant {trial.plant!r} ({trial.model}), not {plant!r}"
+            )
         metrics = RUNNERS[trial.kind](trial, plant, trial_dir)
         missing = [name for name in METRICS if name not in metrics]
         if missing:
@@ -241,7 +244,7 @@ MAX_RECORD_BYTES = 16 * 1024**2
 """Largest trial record read (records are a few KB)."""
 
 
-class RecordWarning(UserWarning):
+class RecordWarning(EtcGymWarning):
     """A trial record on disk is not a valid record: it is ignored and its trial runs again."""
 
 

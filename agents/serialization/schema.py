@@ -1,0 +1,171 @@
+"""Typed readers of the archives' JSON and arrays: each value checked for its type, range and shape, or a ``SchemaError`` naming where."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from etc_gym.agents.serialization.errors import SchemaError
+from etc_gym.agents.serialization.safe_zip import _names, _shown
+from etc_gym.errors import InvalidInputError
+
+FORMAT_VERSION = 1
+
+
+def _reject_constant(token: str) -> Any:
+    raise InvalidInputError(f"non-finite number {token} is not allowed in JSON")
+
+
+def _parse_json(data: bytes, where: str) -> Any:
+    try:
+        return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise SchemaError(f"{where} is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise SchemaError(
+            f"{where} is nested too deeply (lists or objects inside each other) to be a settings file"
+        ) from None
+
+
+def _dump_json(obj: Any, where: str) -> bytes:
+    try:
+        return json.dumps(obj, indent=1, allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise SchemaError(f"cannot write {where}: {exc} (only JSON values with finite numbers are allowed)") from exc
+
+
+def _tname(value: Any) -> str:
+    return {dict: "object", list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(value), "number" if isinstance(value, (int, float)) else type(value).__name__
+    )
+
+
+def _of_type(value: Any, kind: type, what: str, where: str) -> Any:
+    if not isinstance(value, kind):
+        raise SchemaError(f"{where} must be {what}, got a {_tname(value)}")
+    return value
+
+
+def _obj(value: Any, where: str) -> dict:
+    return _of_type(value, dict, "a JSON object", where)
+
+
+def _key(obj: dict, key: str, where: str) -> Any:
+    if key not in obj:
+        raise SchemaError(f"{where} lacks the required key {key!r} (keys present: {_names(sorted(map(str, obj)))})")
+    return obj[key]
+
+
+def _int(value: Any, where: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SchemaError(f"{where} must be an integer, got {_tname(value)} {_shown(value)}")
+    if minimum is not None and value < minimum:
+        raise SchemaError(f"{where} must be >= {minimum}, got {value}")
+    return value
+
+
+def _float(value: Any, where: str, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SchemaError(f"{where} must be a number, got {_tname(value)} {_shown(value)}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SchemaError(f"{where} must be finite, got {value}")
+    if positive and value <= 0:
+        raise SchemaError(f"{where} must be > 0, got {value}")
+    if nonneg and value < 0:
+        raise SchemaError(f"{where} must be >= 0, got {value}")
+    return value
+
+
+def _bool(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise SchemaError(f"{where} must be true or false, got {_tname(value)} {_shown(value)}")
+    return value
+
+
+def _str(value: Any, where: str, allowed: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str):
+        raise SchemaError(f"{where} must be a string, got {_tname(value)} {_shown(value)}")
+    if allowed is not None and value not in allowed:
+        raise SchemaError(f"{where} is {_shown(value)}; allowed: {list(allowed)}")
+    return value
+
+
+def _int_list(value: Any, where: str) -> list[int]:
+    if not isinstance(value, list):
+        raise SchemaError(f"{where} must be a list of positive integers, got {_tname(value)}")
+    return [_int(v, f"{where}[{i}]", 1) for i, v in enumerate(value)]
+
+
+def _betas(value: Any, where: str) -> tuple[float, float]:
+    """Adam's ``betas``: two numbers in ``[0, 1)``."""
+    if not isinstance(value, list) or len(value) != 2:
+        raise SchemaError(f"{where} must be a list of 2 numbers in [0, 1)")
+    betas = (_float(value[0], where), _float(value[1], where))
+    if not all(0.0 <= b < 1.0 for b in betas):
+        raise SchemaError(f"{where} must be 2 numbers in [0, 1), got {list(betas)}")
+    return betas
+
+
+_METADATA_CHECKS: dict[str, Any] = {
+    "plant": lambda v, w: _str(v, w),
+    "seed": lambda v, w: _int(v, w, 0),
+    "timesteps": lambda v, w: _int(v, w, 0),
+    "update_cost": lambda v, w: _float(v, w, nonneg=True),
+    "train_dt": lambda v, w: None if v is None else _float(v, w, positive=True),
+    "shield_rho": lambda v, w: None if v is None else _rho(v, w),
+    "train_env": lambda v, w: dict(_obj(v, w)),
+    "train_scenarios": lambda v, w: None if v is None else [_str(x, f"{w}[{i}]") for i, x in enumerate(_list(v, w))],
+    "train_scenario_scale": lambda v, w: _float(v, w, positive=True),
+    "source": lambda v, w: _str(v, w),
+    "converted_from": lambda v, w: _str(v, w),
+}
+"""The training metadata of a trigger file that etc-gym reads, each with its type and range check."""
+
+
+def _rho(value: Any, where: str) -> float:
+    rho = _float(value, where)
+    if not 0.0 <= rho < 1.0:
+        raise SchemaError(f"{where} must be a number in [0, 1) (the certificate's rho), got {rho}")
+    return rho
+
+
+def _list(value: Any, where: str) -> list:
+    return _of_type(value, list, "a list", where)
+
+
+def _check_metadata(metadata: dict, where: str) -> dict:
+    """The training metadata with every field etc-gym reads type- and range-checked
+    (``train_dt > 0``, ``shield_rho`` in ``[0, 1)``, ...); other fields are kept as they are
+    (plain JSON, used by nothing).
+
+    :raises SchemaError: naming the field.
+    """
+    return {k: _METADATA_CHECKS[k](v, f"{where}.{k}") if k in _METADATA_CHECKS else v for k, v in metadata.items()}
+
+
+def _check_header(obj: Any, fmt: str, where: str) -> dict:
+    obj = _obj(obj, where)
+    got = _str(_key(obj, "format", where), f"{where} 'format'")
+    if got != fmt:
+        raise SchemaError(f"{where} 'format' is {_shown(got)}, expected {fmt!r}")
+    version = _int(_key(obj, "version", where), f"{where} 'version'", 1)
+    if version > FORMAT_VERSION:
+        raise SchemaError(f"{where} has format version {version}; this code reads versions 1..{FORMAT_VERSION}")
+    return obj
+
+
+def _array(arrays: dict, key: str, where: str, shape: tuple, dtype: Any, finite: bool = True) -> np.ndarray:
+    if key not in arrays:
+        raise SchemaError(f"{where} lacks array {key!r} (present: {_names(sorted(arrays))})")
+    arr = arrays[key]
+    if arr.shape != tuple(shape):
+        raise SchemaError(f"{where} array {key!r} has shape {arr.shape}, expected {tuple(shape)}")
+    if arr.dtype != np.dtype(dtype):
+        raise SchemaError(f"{where} array {key!r} has dtype {arr.dtype}, expected {np.dtype(dtype)}")
+    if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise SchemaError(f"{where} array {key!r} contains NaN or infinite values")
+    return arr
