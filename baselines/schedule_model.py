@@ -1,4 +1,6 @@
-"""The certified model a schedule search runs: the environment's step, its ``V`` and the certificate's bound, on many candidate schedules at once."""
+"""The certified model a schedule search runs: the environment's step, its ``V`` and the
+certificate's bound, on many candidate schedules at once.
+"""
 
 from __future__ import annotations
 

@@ -13,6 +13,9 @@ Layers, each importing only those below it (``docs/architecture.md``): :mod:`etc
 :mod:`etc_gym.plants`, :mod:`etc_gym.envs`, :mod:`etc_gym.baselines` (analytic triggers),
 :mod:`etc_gym.evaluation`, :mod:`etc_gym.agents` (learned triggers), :mod:`etc_gym.experiments`,
 :mod:`etc_gym.cli`.
+
+Every exception etc-gym raises on purpose is an :class:`~etc_gym.errors.EtcGymError` (each also
+keeps its built-in base, e.g. ``ValueError``), every warning an :class:`~etc_gym.errors.EtcGymWarning`.
 """
 
 import os as _os
@@ -52,7 +55,17 @@ from etc_gym.envs.registration import (  # noqa: E402
     TRAIN_PLANT_OF_ID,
     register_envs,
 )
+from etc_gym.errors import EtcGymError, EtcGymWarning  # noqa: E402
 
-__all__ = ["ENV_IDS", "PLANT_OF_ID", "TRAIN_ENV_IDS", "TRAIN_PLANT_OF_ID", "register_envs", "__version__"]
+__all__ = [
+    "ENV_IDS",
+    "PLANT_OF_ID",
+    "TRAIN_ENV_IDS",
+    "TRAIN_PLANT_OF_ID",
+    "register_envs",
+    "EtcGymError",
+    "EtcGymWarning",
+    "__version__",
+]
 
 register_envs()

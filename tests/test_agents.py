@@ -51,7 +51,7 @@ def tiny(plant: str = "example1", **overrides):
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A short Example 1 run (shared by the tests that only read its outputs)."""
+    """A short Example 1 run (shared by the tests that only read its outputs; they are marked slow)."""
     out = tmp_path_factory.mktemp("run")
     hp = tiny(total_timesteps=8192, n_envs=8, n_steps=128, batch_size=512, eval_freq=4096)
     return train_trigger(EXAMPLE1, out_dir=out, hyperparams=hp, seed=0, progress_bar=False)
@@ -73,6 +73,7 @@ def test_short_training_updates_less_than_always_without_failures(trained):
     assert learned.aggregate["updates"] > len(states)
 
 
+@pytest.mark.slow
 def test_run_folder_contents_and_learning_curve(trained):
     for name in ("checkpoint.zip", "best_trigger.zip", "trigger.zip", "learning_curve.csv", "config.json"):
         assert (trained.run_dir / name).is_file(), name
@@ -83,6 +84,7 @@ def test_run_folder_contents_and_learning_curve(trained):
     assert len(lines) == 1 + len(trained.curve)
 
 
+@pytest.mark.slow
 def test_save_load_gives_identical_actions(trained, tmp_path):
     """Loading a trigger restores the network and the normalization: same actions and probabilities."""
     trigger = trained.trigger(best=False)
@@ -114,6 +116,7 @@ def test_save_load_gives_identical_actions(trained, tmp_path):
         np.testing.assert_array_equal(r1.event_times, r2.event_times)
 
 
+@pytest.mark.slow
 def test_normalization_is_applied_inside_the_trigger(trained):
     """predict() takes raw observations: it equals the model acting on VecNormalize's output."""
     trigger = trained.trigger(best=False)
@@ -221,6 +224,7 @@ def test_resume_errors(tmp_path):
         train_trigger(EXAMPLE1, out_dir=tmp_path / "empty", resume=True, progress_bar=False)
 
 
+@pytest.mark.slow
 def test_load_trigger_refuses_missing_corrupt_and_foreign_files(trained, tmp_path):
     with pytest.raises(TriggerFileError, match="no such file"):
         load_trigger(tmp_path / "missing.zip")
@@ -267,6 +271,7 @@ def test_hyperparameter_files_are_consistent(plant):
     assert hp.eval_horizon is None
 
 
+@pytest.mark.slow
 def test_learned_trigger_is_a_policy_like_the_rules(trained):
     """The evaluator treats the learned trigger exactly like an analytic rule."""
     trigger = trained.trigger()

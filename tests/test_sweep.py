@@ -69,6 +69,7 @@ TRIALS = [*_tiny_grid(), _failing_trial()]
 
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory):
+    """The tiny grid and a failing trial, run in two worker processes (the tests using it are marked slow)."""
     out = tmp_path_factory.mktemp("sweep_local")
     return out, run_trials(TRIALS, [EXAMPLE1], out, backend="local", workers=2, progress=False)
 
@@ -339,6 +340,7 @@ def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     assert not [p for p in (out / "trials").iterdir() if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow
 def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_sweep):
     """What a worker process reports equals the evaluator run here: the analytic rule at the trial's
     sigma, and the PPO trial's saved best trigger, on the PPO pipeline's held-out test states."""
@@ -382,6 +384,7 @@ def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep
     assert [r for r in again.records if r["status"] == "ok"] == [r for r in first.records if r["status"] == "ok"]
 
 
+@pytest.mark.slow
 def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, tmp_path):
     _, local = local_sweep
     result = run_trials(TRIALS, [EXAMPLE1], tmp_path, backend="ray", progress=False)
@@ -456,6 +459,7 @@ def test_merged_rows_give_mean_and_sample_std_over_seeds():
     assert math.isnan(single["updates_mean_std"])
 
 
+@pytest.mark.slow
 def test_table_and_plots_are_written(local_sweep, tmp_path):
     import csv
 

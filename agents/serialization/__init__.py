@@ -63,10 +63,7 @@ from etc_gym.agents.serialization.errors import (
     SchemaError,
     TriggerFileError,
 )
-from etc_gym.agents.serialization.safe_zip import (
-    DEFAULT_MAX_MEMBER_BYTES,
-    DEFAULT_MAX_TOTAL_BYTES,
-)
+from etc_gym.agents.serialization.safe_zip import DEFAULT_MAX_MEMBER_BYTES, DEFAULT_MAX_TOTAL_BYTES
 from etc_gym.agents.serialization.safe_zip import _pickle_reason as _pickle_reason
 from etc_gym.agents.serialization.safe_zip import _read_limited as _read_limited
 from etc_gym.agents.serialization.sb3_codec import ACTIVATIONS as ACTIVATIONS

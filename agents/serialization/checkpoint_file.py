@@ -1,4 +1,6 @@
-"""The checkpoint file: everything a PPO run needs to continue exactly (hyperparameters, optimizer, normalization, RNG, the caller's run state)."""
+"""The checkpoint file: everything a PPO run needs to continue exactly (hyperparameters, optimizer,
+normalization, RNG, the caller's run state).
+"""
 
 from __future__ import annotations
 

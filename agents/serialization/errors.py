@@ -1,4 +1,6 @@
-"""The errors of trigger and checkpoint files: one ``TriggerFileError`` family, each message one line."""
+"""The errors of trigger and checkpoint files: one ``TriggerFileError`` family, each message one
+line.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""Bounded zip reading: sizes checked before and while decompressing, pickled members refused, ``.npz`` without pickle."""
+"""Bounded zip reading: sizes checked before and while decompressing, pickled members refused,
+``.npz`` without pickle.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""Stable-Baselines3 objects to JSON and arrays and back: spaces, policy settings, schedules, weights, the inference PPO."""
+"""Stable-Baselines3 objects to JSON and arrays and back: spaces, policy settings, schedules,
+weights, the inference PPO.
+"""
 
 from __future__ import annotations
 

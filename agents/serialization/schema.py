@@ -1,4 +1,6 @@
-"""Typed readers of the archives' JSON and arrays: each value checked for its type, range and shape, or a ``SchemaError`` naming where."""
+"""Typed readers of the archives' JSON and arrays: each value checked for its type, range and
+shape, or a ``SchemaError`` naming where.
+"""
 
 from __future__ import annotations
 

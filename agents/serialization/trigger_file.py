@@ -1,4 +1,6 @@
-"""The trigger file: a policy and its normalization for inference (save, load, the pickled formats behind the opt-in, conversion)."""
+"""The trigger file: a policy and its normalization for inference (save, load, the pickled formats
+behind the opt-in, conversion).
+"""
 
 from __future__ import annotations
 

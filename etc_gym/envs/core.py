@@ -3,6 +3,12 @@
 :class:`EventTriggeredCore` holds a plant and a resolved :class:`~etc_gym.envs.config.EnvConfig`;
 :meth:`EventTriggeredCore.step` advances a :class:`BatchState` (the mutable state of ``B``
 episodes) by one check period in place and returns a :class:`StepOutput`.
+
+The step has one module per path, each holding methods of :class:`EventTriggeredCore`: the numpy
+step is here, the compiled nominal step in :mod:`etc_gym.envs.step_jit`, the step under a scenario
+in :mod:`etc_gym.envs.step_scenario` (its random numbers in :mod:`etc_gym.envs.draws`), one
+episode on Python floats in :mod:`etc_gym.envs.step_floats`; the batch state in
+:mod:`etc_gym.envs.batch` and the reward, written once for all of them, in :mod:`etc_gym.envs.reward`.
 """
 
 from __future__ import annotations

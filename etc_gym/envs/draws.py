@@ -1,4 +1,6 @@
-"""The scenario's random numbers: per-episode streams, read ahead in blocks (:class:`ScenarioDraws`)."""
+"""The scenario's random numbers: per-episode streams, read ahead in blocks
+(:class:`ScenarioDraws`).
+"""
 
 from __future__ import annotations
 

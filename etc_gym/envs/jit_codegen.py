@@ -1,4 +1,6 @@
-"""The generated source of a plant's compiled loops (the batched nominal step, the shield's predictions) and its staged form."""
+"""The generated source of a plant's compiled loops (the batched nominal step, the shield's
+predictions) and its staged form.
+"""
 
 from __future__ import annotations
 

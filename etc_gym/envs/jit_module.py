@@ -1,4 +1,6 @@
-"""Generated source run as a module, kept in the trusted cache folder so that numba caches its machine code on disk."""
+"""Generated source run as a module, kept in the trusted cache folder so that numba caches its
+machine code on disk.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""The step of one episode on Python floats, nominal and under a scenario (methods of :class:`~etc_gym.envs.core.EventTriggeredCore`)."""
+"""The step of one episode on Python floats, nominal and under a scenario (methods of
+:class:`~etc_gym.envs.core.EventTriggeredCore`).
+"""
 
 from __future__ import annotations
 

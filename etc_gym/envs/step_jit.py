@@ -1,4 +1,6 @@
-"""The nominal batched step through the compiled loop of :mod:`etc_gym.envs.jit` (methods of :class:`~etc_gym.envs.core.EventTriggeredCore`)."""
+"""The nominal batched step through the compiled loop of :mod:`etc_gym.envs.jit` (methods of
+:class:`~etc_gym.envs.core.EventTriggeredCore`).
+"""
 
 from __future__ import annotations
 
@@ -7,9 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from etc_gym.envs.batch import BatchState, StepOutput
-from etc_gym.envs.integrator import (
-    HeldStepResult,
-)
+from etc_gym.envs.integrator import HeldStepResult
 from etc_gym.envs.jit import nominal_step as jit_nominal_step
 from etc_gym.envs.jit import store_log_features as jit_store_log_features
 from etc_gym.envs.jit import use_threads

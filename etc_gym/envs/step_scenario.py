@@ -1,4 +1,6 @@
-"""The batched step under a scenario: noise, disturbance, mismatch, delay and lost updates (methods of :class:`~etc_gym.envs.core.EventTriggeredCore`)."""
+"""The batched step under a scenario: noise, disturbance, mismatch, delay and lost updates (methods
+of :class:`~etc_gym.envs.core.EventTriggeredCore`).
+"""
 
 from __future__ import annotations
 
@@ -8,10 +10,7 @@ import numpy as np
 
 from etc_gym.envs.batch import BatchState, StepOutput
 from etc_gym.envs.draws import ScenarioDraws
-from etc_gym.envs.integrator import (
-    HeldStepResult,
-    integrate_held_unchecked,
-)
+from etc_gym.envs.integrator import HeldStepResult, integrate_held_unchecked
 
 if TYPE_CHECKING:
     from etc_gym.envs.core import EventTriggeredCore

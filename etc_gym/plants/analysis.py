@@ -30,12 +30,7 @@ from etc_gym.plants.analysis_checks import (
 )
 from etc_gym.plants.linear_split import _coefficient_matrix, _linearize, _lyapunov_q, _split
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import (
-    NonPolynomialWarning,
-    PlantError,
-    PlantSpec,
-    center_symbols,
-)
+from etc_gym.plants.spec import NonPolynomialWarning, PlantError, PlantSpec, center_symbols
 
 if TYPE_CHECKING:
     pass

@@ -1,4 +1,6 @@
-"""Checks of a plant's analysis: the paper's stability assumption, an exact center manifold, and a stored analysis against its spec."""
+"""Checks of a plant's analysis: the paper's stability assumption, an exact center manifold, and a
+stored analysis against its spec.
+"""
 
 from __future__ import annotations
 
@@ -11,22 +13,12 @@ from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.linear_split import _linearize, _lyapunov_q, _split
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import (
-    PlantError,
-    PlantSpec,
-    ReducedDynamicsWarning,
-)
+from etc_gym.plants.spec import PlantError, PlantSpec, ReducedDynamicsWarning
 
 if TYPE_CHECKING:
     from etc_gym.theory.center_manifold import CenterManifoldSeries
 
-from etc_gym.theory.center_manifold import (
-    NotAnalyticError,
-    TruncatedRing,
-    compose,
-    jacobian_times,
-    taylor_polynomials,
-)
+from etc_gym.theory.center_manifold import NotAnalyticError, TruncatedRing, compose, jacobian_times, taylor_polynomials
 
 _QUIET_EXPANSIONS: set[str] = set()
 """Fingerprints of the specs whose Taylor expansion is documented (the built-in plants): no warning."""

@@ -1,4 +1,6 @@
-"""The linear steps of a plant's analysis: the linearization, the split into center and stable parts, ``P`` from the Lyapunov equation."""
+"""The linear steps of a plant's analysis: the linearization, the split into center and stable
+parts, ``P`` from the Lyapunov equation.
+"""
 
 from __future__ import annotations
 
@@ -8,13 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from etc_gym._lazy import scipy_linalg as linalg
-from etc_gym.plants.spec import (
-    NoCenterManifoldError,
-    NotHurwitzError,
-    PlantError,
-    PlantSpec,
-    UncontrollableError,
-)
+from etc_gym.plants.spec import NoCenterManifoldError, NotHurwitzError, PlantError, PlantSpec, UncontrollableError
 
 if TYPE_CHECKING:
     pass

@@ -1,4 +1,6 @@
-"""Truncated Taylor polynomials: their ring (exact while the numbers are rational), and the Taylor series of sympy expressions at the origin."""
+"""Truncated Taylor polynomials: their ring (exact while the numbers are rational), and the Taylor
+series of sympy expressions at the origin.
+"""
 
 from __future__ import annotations
 
