@@ -297,6 +297,7 @@ def test_user_plant_vector_env_in_a_spawned_worker():
     np.testing.assert_array_equal(here, there)
 
 
+@pytest.mark.slow
 def test_user_plant_vector_env_in_a_ray_worker():
     ray = pytest.importorskip("ray")
     plant = _define("ray_textbook")

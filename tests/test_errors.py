@@ -130,6 +130,7 @@ def test_a_bug_is_not_reported_as_a_user_error(cli, monkeypatch):
     assert not isinstance(caught.value, EtcGymError)
 
 
+@pytest.mark.slow  # a fresh interpreter that imports the training stack
 def test_a_bug_prints_its_traceback_and_exits_with_a_code_other_than_2(tmp_path):
     code = textwrap.dedent(
         """
