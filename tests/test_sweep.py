@@ -69,6 +69,7 @@ TRIALS = [*_tiny_grid(), _failing_trial()]
 
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory):
+    """The tiny grid and a failing trial, run in two worker processes (the tests using it are marked slow)."""
     out = tmp_path_factory.mktemp("sweep_local")
     return out, run_trials(TRIALS, [EXAMPLE1], out, backend="local", workers=2, progress=False)
 
@@ -259,6 +260,7 @@ def test_certified_trials_report_d_and_no_avoidable_breach():
     assert shielded["details"]["timesteps_trained"] >= 128
 
 
+@pytest.mark.slow
 def test_the_best_known_schedule_and_the_planner_are_sweep_trials_below_the_greedy_rule():
     """Every certified trial kind from the same held-out starts: no avoidable breach, and the
     best-known schedule needs no more updates than the planner, which needs fewer than greedy."""
@@ -324,6 +326,7 @@ def test_run_trials_needs_the_plant_object_of_every_trial(tmp_path):
 
 
 # -- running, failures, resuming ----------------------------------------------------------------------
+@pytest.mark.slow
 def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     out, result = local_sweep
     assert result.ran == [t.trial_id for t in TRIALS] and result.skipped == []
@@ -337,6 +340,7 @@ def test_local_sweep_records_every_trial_and_reports_the_failure(local_sweep):
     assert not [p for p in (out / "trials").iterdir() if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow
 def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_sweep):
     """What a worker process reports equals the evaluator run here: the analytic rule at the trial's
     sigma, and the PPO trial's saved best trigger, on the PPO pipeline's held-out test states."""
@@ -368,6 +372,7 @@ def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_swe
     assert kinds == {"analytic", "ppo"}
 
 
+@pytest.mark.slow
 def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep):
     out, first = local_sweep
     ok_ids = [r["trial_id"] for r in first.records if r["status"] == "ok"]
@@ -379,6 +384,7 @@ def test_second_run_skips_finished_trials_and_retries_the_failed_one(local_sweep
     assert [r for r in again.records if r["status"] == "ok"] == [r for r in first.records if r["status"] == "ok"]
 
 
+@pytest.mark.slow
 def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, tmp_path):
     _, local = local_sweep
     result = run_trials(TRIALS, [EXAMPLE1], tmp_path, backend="ray", progress=False)
@@ -393,6 +399,7 @@ def test_ray_tune_backend_gives_the_same_merged_table(local_sweep, ray_session, 
     assert {p.stem for p in (tmp_path / "trials").glob("*.json")} == {t.trial_id for t in TRIALS}
 
 
+@pytest.mark.slow
 def test_a_record_reduced_to_its_status_is_ignored_with_a_warning_and_its_trial_runs_again(tmp_path):
     trial = _analytic_trial()
     first = run_trials([trial], [EXAMPLE1], tmp_path, backend="local", workers=1, progress=False)
@@ -452,6 +459,7 @@ def test_merged_rows_give_mean_and_sample_std_over_seeds():
     assert math.isnan(single["updates_mean_std"])
 
 
+@pytest.mark.slow
 def test_table_and_plots_are_written(local_sweep, tmp_path):
     import csv
 
@@ -480,6 +488,7 @@ def test_cli_dry_run_lists_the_grid_of_the_api(tmp_path, capsys):
     assert not (tmp_path / "trials").exists()
 
 
+@pytest.mark.slow
 def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
     out, _ = local_sweep
     code = sweep.main(_tiny_argv(out))

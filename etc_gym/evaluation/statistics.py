@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from etc_gym.errors import InvalidInputError
+
 __all__ = [
     "Interval",
     "beats",
@@ -66,7 +68,7 @@ def mean_ci(
     :raises ValueError: ``confidence`` outside ``(0, 1)``.
     """
     if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        raise InvalidInputError(f"confidence must lie in (0, 1), got {confidence!r}")
     data = np.asarray(samples, dtype=float).ravel()
     data = data[np.isfinite(data)]
     if data.size == 0:
@@ -119,7 +121,7 @@ def paired_difference_ci(
     """
     a_arr, b_arr = np.asarray(a, dtype=float).ravel(), np.asarray(b, dtype=float).ravel()
     if a_arr.shape != b_arr.shape:
-        raise ValueError(f"paired samples must have the same length, got {a_arr.size} and {b_arr.size}")
+        raise InvalidInputError(f"paired samples must have the same length, got {a_arr.size} and {b_arr.size}")
     return mean_ci(a_arr - b_arr, confidence=confidence, seed=seed)
 
 
@@ -164,12 +166,12 @@ def paired_seeds_starts_ci(
         unknown statistic or ``confidence`` outside ``(0, 1)``.
     """
     if statistic not in PAIRED_STATISTICS:
-        raise ValueError(f"statistic must be one of {PAIRED_STATISTICS}, got {statistic!r}")
+        raise InvalidInputError(f"statistic must be one of {PAIRED_STATISTICS}, got {statistic!r}")
     if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        raise InvalidInputError(f"confidence must lie in (0, 1), got {confidence!r}")
     a_arr, b_arr = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if a_arr.ndim != 2 or b_arr.ndim != 2 or a_arr.shape[1] != b_arr.shape[1] or 0 in a_arr.shape + b_arr.shape:
-        raise ValueError(
+        raise InvalidInputError(
             f"a and b must be non-empty (seeds, starts) arrays over the same starts, got {a_arr.shape} and {b_arr.shape}"
         )
 
