@@ -5,24 +5,13 @@
     >>> rule = make_rule("sigma_sf", get_plant("example1"))          # the paper's rule, sigma = 1/16
     >>> rule = make_rule("sigma_sf", get_plant("example2"), manifold="approximate", order=4)
     >>> rule = make_rule("time_triggered", get_plant("example1"), period=0.03)
-    >>> actions, _ = rule.predict(observations)                         # (B, d) -> (B,)
+    >>> import numpy as np
+    >>> actions, _ = rule.predict(np.zeros((4, rule.codec.dim)))     # (B, d) observations -> (B,)
+    >>> actions.shape
+    (4,)
 
-Names (:data:`RULES`) and their parameters:
-
-================  =====================================================================
-``trig_4_simple``  ``sigma``, ``manifold`` ("exact" / "approximate" / "v"), ``order``
-``sigma_sf``       ``sigma``, ``manifold``, ``order``, ``dead_zone_radius``, ``s_y`` (for "v")
-``remark_prop_3``  ``sigma``, ``manifold``, ``order``, ``p_e`` (>= 1)
-``imp2``           ``sigma``, ``manifold``, ``order``, ``r_s``
-``trig_4``         ``sigma``, ``manifold``, ``order``, ``alpha_d``, ``beta_g``, ``radius``
-``time_triggered`` ``period``
-``always``         (none)
-``never``          (none)
-``greedy_certified`` ``rho`` in [0, 1), ``dt``, ``substeps``, ``on_unavoidable`` (check instants only)
-``dynamic_sigma_sf`` ``lam``, ``theta``, ``eta0``, ``sigma``, ``manifold``, ``order`` (check instants only)
-``certified_planner`` ``lookahead`` [s], ``width``, ``candidates``, ``rho``, ``dt``, ``substeps`` (check instants only)
-``scheduled``      ``schedules`` (one list of update steps per episode), ``config`` (check instants only)
-================  =====================================================================
+Names (:data:`RULES`), their parameters and monitoring (from :data:`RULE_CLASSES`, the registry
+of :mod:`etc_gym.baselines.registry`: each rule class registers itself with :func:`register_rule`):
 
 :class:`Shield` (:mod:`etc_gym.baselines.certified`) wraps any policy with the certificate
 ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``: ``Shield(policy, plant, rho=0.0)``.
@@ -34,6 +23,8 @@ the admissible bound of the rule's proposition.  See :mod:`etc_gym.baselines.rul
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 from typing import Any
 
 from etc_gym.baselines.certified import (
@@ -48,11 +39,20 @@ from etc_gym.baselines.certified import (
 )
 from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
 from etc_gym.baselines.planner import CertifiedPlanner, HoldTrigger
+from etc_gym.baselines.registry import (
+    RULE_CLASSES,
+    register_rule,
+    rule_parameters,
+    rules_table,
+    takes_rho,
+    unregister_rule,
+)
 from etc_gym.baselines.rules import (
     MANIFOLD_CHOICES,
     AlwaysUpdate,
     Imp2,
     NeverUpdate,
+    Quantities,
     RemarkProp3,
     SigmaSF,
     ThresholdRule,
@@ -68,6 +68,13 @@ __all__ = [
     "RULES",
     "RULE_CLASSES",
     "make_rule",
+    "register_rule",
+    "unregister_rule",
+    "discover",
+    "rule_parameters",
+    "takes_rho",
+    "rules_table",
+    "Quantities",
     "TriggeringRule",
     "ThresholdRule",
     "Trig4Simple",
@@ -96,25 +103,27 @@ __all__ = [
     "estimate_liss_constants",
 ]
 
-RULE_CLASSES: dict[str, type[TriggeringRule]] = {
-    cls.name: cls
-    for cls in (
-        Trig4Simple,
-        SigmaSF,
-        RemarkProp3,
-        Imp2,
-        Trig4,
-        TimeTriggered,
-        AlwaysUpdate,
-        NeverUpdate,
-        GreedyCertified,
-        DynamicSigmaSF,
-        CertifiedPlanner,
-        ScheduledTrigger,
-    )
-}
-RULES: tuple[str, ...] = tuple(RULE_CLASSES)
-"""Names accepted by :func:`make_rule`."""
+
+def discover() -> tuple[str, ...]:
+    """Import every module of this package not yet imported (each registers the rules it defines),
+    in name order, and return the names of every registered rule (also the new :data:`RULES`).
+
+    Runs when the package is imported; call it again after adding a folder to ``__path__``.
+    """
+    global RULES
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
+        if not info.name.startswith("_"):
+            importlib.import_module(f"{__name__}.{info.name}")
+    RULES = tuple(RULE_CLASSES)
+    return RULES
+
+
+RULES: tuple[str, ...] = discover()
+"""Names accepted by :func:`make_rule`: the rules of etc-gym (a rule registered later, e.g. in a
+module of your own, is in :data:`RULE_CLASSES` and :func:`make_rule` takes it too)."""
+
+if __doc__:
+    __doc__ = __doc__.replace("\n\n:class:`Shield`", "\n\n" + rules_table() + "\n\n:class:`Shield`", 1)
 
 
 def make_rule(name: str, plant: Plant, **params: Any) -> TriggeringRule:
@@ -123,7 +132,7 @@ def make_rule(name: str, plant: Plant, **params: Any) -> TriggeringRule:
     :raises ValueError: for an unknown rule name (listing the known ones) or bad parameters.
     """
     if name not in RULE_CLASSES:
-        raise ValueError(f"unknown triggering rule {name!r}; known rules: {list(RULES)}")
+        raise ValueError(f"unknown triggering rule {name!r}; known rules: {list(RULE_CLASSES)}")
     cls = RULE_CLASSES[name]
     try:
         return cls(plant, **params)

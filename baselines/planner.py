@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines.certified import Shield, ShieldError
+from etc_gym.baselines.registry import register_rule
 from etc_gym.baselines.schedules import CertifiedModel, search_schedules
 from etc_gym.plants.numeric import Plant
 
@@ -130,6 +131,7 @@ class HoldTrigger(Shield):
         return (actions[0] if single else actions), new_state
 
 
+@register_rule
 class CertifiedPlanner(HoldTrigger):
     """The certified planner: at each update, plan the next update instants with the nominal model
     (a schedule search over ``lookahead`` seconds from the current state) and hold until the first

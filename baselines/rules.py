@@ -34,12 +34,14 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
+from etc_gym.baselines.registry import register_rule
 from etc_gym.envs.observation import DecodedObservation, ObservationCodec, finite_observations
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "TriggeringRule",
     "ThresholdRule",
+    "Quantities",
     "Trig4Simple",
     "SigmaSF",
     "RemarkProp3",
@@ -71,6 +73,71 @@ def _check_sigma(plant: Plant, sigma: float | str | None, bound: Callable[[], fl
     if not math.isfinite(sigma) or sigma <= 0:
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
     return float(sigma)
+
+
+class Quantities:
+    """The norms a threshold rule's condition is written in, here as arrays ``(B,)`` of a batch.
+
+    A :class:`ThresholdRule` writes its condition once, as :meth:`~ThresholdRule.error_term`,
+    :meth:`~ThresholdRule.threshold_term` and :meth:`~ThresholdRule.dead_zone_term` of these
+    quantities with ``+ - * / **`` and :meth:`hypot` / :meth:`sqrt`;
+    :mod:`etc_gym.evaluation.fast_events` calls the same methods with quantities that write
+    source code, and compiles the result.  Each quantity is computed on first use:
+
+    * ``y``, ``w``: ``|y|`` and ``|w|`` (``w`` with the rule's manifold knowledge; ``|v|`` for ``manifold="v"``);
+    * ``e_y``, ``e_v``, ``e``: ``|e_y|``, ``|e_v|`` and ``|e| = |(e_y; e_v)|`` (``e = (y; v)(t_i) - (y; v)(t)``);
+    * ``x``: ``|x|``; ``tau``: the time since the last update.
+    """
+
+    def __init__(
+        self, rule: ThresholdRule, x: np.ndarray, x_held: np.ndarray | None = None, tau: np.ndarray | None = None
+    ) -> None:
+        self._rule, self._x, self._x_held, self._tau = rule, x, x_held, tau
+        self._cache: dict[str, np.ndarray] = {}
+
+    def _yw_norms(self) -> None:
+        y, w = self._rule._yw(self._x)
+        self._cache["y"], self._cache["w"] = _norm(y), _norm(w)
+
+    def _error_norms(self) -> None:
+        if self._x_held is None:
+            raise ValueError("this term has no held state: only error_term may use e_y, e_v and e")
+        e_y, e_v = self._rule._errors(self._x, self._x_held)
+        self._cache["e_y"], self._cache["e_v"] = _norm(e_y), _norm(e_v)
+
+    def _get(self, key: str) -> np.ndarray:
+        if key not in self._cache:
+            if key in ("y", "w"):
+                self._yw_norms()
+            elif key in ("e_y", "e_v"):
+                self._error_norms()
+            elif key == "e":
+                self._cache["e"] = np.sqrt(self.e_y**2 + self.e_v**2)
+            elif key == "x":
+                self._cache["x"] = _norm(self._x)
+            else:  # tau
+                if self._tau is None:
+                    raise ValueError("this term has no time since the update: only error_term may use tau")
+                self._cache["tau"] = np.atleast_1d(np.asarray(self._tau, dtype=float))
+        return self._cache[key]
+
+    y = property(lambda self: self._get("y"), doc="``|y|``, ``(B,)``.")
+    w = property(lambda self: self._get("w"), doc="``|w|`` (``|v|`` for ``manifold='v'``), ``(B,)``.")
+    e_y = property(lambda self: self._get("e_y"), doc="``|e_y|``, ``(B,)``.")
+    e_v = property(lambda self: self._get("e_v"), doc="``|e_v|``, ``(B,)``.")
+    e = property(lambda self: self._get("e"), doc="``|e| = sqrt(|e_y|^2 + |e_v|^2)``, ``(B,)``.")
+    x = property(lambda self: self._get("x"), doc="``|x|``, ``(B,)``.")
+    tau = property(lambda self: self._get("tau"), doc="Time since the last update, ``(B,)``.")
+
+    @staticmethod
+    def hypot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``sqrt(a^2 + b^2)``."""
+        return np.sqrt(a**2 + b**2)
+
+    @staticmethod
+    def sqrt(a: np.ndarray) -> np.ndarray:
+        """``sqrt(a)``."""
+        return np.sqrt(a)
 
 
 class TriggeringRule:
@@ -196,9 +263,14 @@ class ThresholdRule(TriggeringRule):
         self.manifold_knowledge = manifold
         self.order = None if order is None else int(order)
         self.p = plant.reduced_exponent
-        self.sigma = _check_sigma(plant, sigma, self._sigma_bound)
+        self.sigma = _check_sigma(plant, sigma, self.sigma_bound)
 
-    def _sigma_bound(self) -> float:
+    def sigma_bound(self) -> float:
+        """The admissible ``sigma`` of the rule's proposition (``sigma="bound"``): here eq.
+        ``sigma_sf``'s with the task's ``s_f``; a rule with another bound overrides this.
+
+        :raises ValueError: where the rule has no computed bound.
+        """
         return self.plant.sigma_bound_sigma_sf
 
     # -- coordinates -------------------------------------------------------------------------
@@ -214,23 +286,42 @@ class ThresholdRule(TriggeringRule):
         e_y, e_v = self._to_yv(x_held - x)
         return e_y, e_v
 
-    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
-        """The error norm the rule compares, ``(B,)``."""
+    # -- the triggering condition, written once (see Quantities) ---------------------------------
+    #: Whether :mod:`etc_gym.evaluation.fast_events` compiles the terms below (False for terms that
+    #: call arbitrary Python functions, such as user-given class-K functions).
+    compiles: bool = True
+
+    def error_term(self, q: Quantities) -> Any:
+        """The error norm the rule compares, from the quantities ``q``."""
         raise NotImplementedError
+
+    def threshold_term(self, q: Quantities) -> Any:
+        """``sigma`` times the threshold scale, from the quantities ``q`` (no error terms)."""
+        raise NotImplementedError
+
+    def dead_zone_term(self, q: Quantities) -> Any:
+        """Positive outside the dead zone (events allowed), negative inside, from ``q`` (no error
+        terms); None when there is none."""
+        return None
+
+    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
+        """The error norm the rule compares, ``(B,)`` (:meth:`error_term`)."""
+        return self.error_term(Quantities(self, np.atleast_2d(x), np.atleast_2d(x_held)))
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
-        """``sigma`` times the threshold scale, ``(B,)``."""
-        raise NotImplementedError
+        """``sigma`` times the threshold scale, ``(B,)`` (:meth:`threshold_term`)."""
+        return self.threshold_term(Quantities(self, np.atleast_2d(x)))
 
     def dead_zone_margin(self, x: np.ndarray) -> np.ndarray | None:
-        """Positive outside the dead zone (events allowed), negative inside; None when there is none."""
-        return None
+        """:meth:`dead_zone_term` of states ``x``, ``(B,)``, or None."""
+        return self.dead_zone_term(Quantities(self, np.atleast_2d(x)))
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, dtype=float))
         x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
-        g = self.error_measure(x, x_held) - self.threshold(x)
-        margin = self.dead_zone_margin(x)
+        q = Quantities(self, x, x_held, time_since_update)
+        g = self.error_term(q) - self.threshold_term(q)
+        margin = self.dead_zone_term(q)
         if margin is not None:
             g = np.minimum(g, margin)
         return g
@@ -242,6 +333,7 @@ class ThresholdRule(TriggeringRule):
         return out
 
 
+@register_rule
 class Trig4Simple(ThresholdRule):
     """``|e| >= sigma |(y; w)|`` (eq. ``trig_4_simple``, Proposition ``first_new_proposition``).
 
@@ -253,23 +345,21 @@ class Trig4Simple(ThresholdRule):
 
     name = "trig_4_simple"
 
-    def _sigma_bound(self) -> float:
+    def sigma_bound(self) -> float:
         if self.manifold_knowledge == "exact":
             return self.plant.sigma_bound_trig_4_simple
         return self.plant.sigma_bound_sigma_sf
 
-    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
-        e_y, e_v = self._errors(x, x_held)
-        return np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)
+    def error_term(self, q: Quantities) -> Any:
+        return q.e
 
-    def threshold(self, x: np.ndarray) -> np.ndarray:
-        y, w = self._yw(x)
-        y_norm, w_norm = _norm(y), _norm(w)
+    def threshold_term(self, q: Quantities) -> Any:
         if self.manifold_knowledge == "exact":
-            return self.sigma * np.sqrt(y_norm**2 + w_norm**2)
-        return self.sigma * (y_norm + w_norm)
+            return self.sigma * q.hypot(q.y, q.w)
+        return self.sigma * (q.y + q.w)
 
 
+@register_rule
 class SigmaSF(ThresholdRule):
     """``|e_v| >= sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``, Propositions ``second_new_proposition``
     and ``second_corollary``).
@@ -322,19 +412,16 @@ class SigmaSF(ThresholdRule):
     def _exponent(self) -> float:
         return self.p + 1
 
-    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
-        _, e_v = self._errors(x, x_held)
-        return _norm(e_v)
+    def error_term(self, q: Quantities) -> Any:
+        return q.e_v
 
-    def threshold(self, x: np.ndarray) -> np.ndarray:
-        y, w = self._yw(x)
-        return self.sigma * (_norm(w) + _norm(y) ** self.exponent)
+    def threshold_term(self, q: Quantities) -> Any:
+        return self.sigma * (q.w + q.y**self.exponent)
 
-    def dead_zone_margin(self, x: np.ndarray) -> np.ndarray | None:
+    def dead_zone_term(self, q: Quantities) -> Any:
         if self.dead_zone_radius is None:
             return None
-        y, _ = self._to_yv(x)
-        return _norm(y) - self.dead_zone_radius
+        return q.y - self.dead_zone_radius
 
     def describe(self) -> dict[str, Any]:
         out = super().describe()
@@ -343,6 +430,7 @@ class SigmaSF(ThresholdRule):
         return out
 
 
+@register_rule
 class RemarkProp3(SigmaSF):
     """``|e_v| >= sigma (|w| + |y|^(p + p_e))``, ``p_e >= 1`` (Remark ``remark_prop_3``).
 
@@ -376,6 +464,7 @@ class RemarkProp3(SigmaSF):
         return {**super().describe(), "p_e": self.p_e}
 
 
+@register_rule
 class Imp2(ThresholdRule):
     """Implementation ``imp2``: ``|e| >= sigma (|w| + |y|^(p+1))`` and ``(y; w)`` outside the ball
     ``S_2 = {|(y; w)| < r_1}``, ``r_1 = alpha_2^{-1}(alpha_1(r_s))`` (eq. ``eq_ball``), with
@@ -407,22 +496,20 @@ class Imp2(ThresholdRule):
         self.r_s = float(r_s)
         self.ball_radius = alpha1 * self.r_s / alpha2
 
-    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
-        e_y, e_v = self._errors(x, x_held)
-        return np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)
+    def error_term(self, q: Quantities) -> Any:
+        return q.e
 
-    def threshold(self, x: np.ndarray) -> np.ndarray:
-        y, w = self._yw(x)
-        return self.sigma * (_norm(w) + _norm(y) ** (self.p + 1))
+    def threshold_term(self, q: Quantities) -> Any:
+        return self.sigma * (q.w + q.y ** (self.p + 1))
 
-    def dead_zone_margin(self, x: np.ndarray) -> np.ndarray:
-        y, w = self._yw(x)
-        return np.sqrt(_norm(y) ** 2 + _norm(w) ** 2) - self.ball_radius
+    def dead_zone_term(self, q: Quantities) -> Any:
+        return q.hypot(q.y, q.w) - self.ball_radius
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "r_s": self.r_s, "ball_radius": self.ball_radius}
 
 
+@register_rule
 class Trig4(ThresholdRule):
     """Tabuada / Postoyan style ``beta_G(|e|) >= sigma alpha_D(|(y; w)|)`` (eq. ``trig_4``).
 
@@ -465,19 +552,20 @@ class Trig4(ThresholdRule):
         self.alpha_d = alpha_d
         self.beta_g = beta_g
 
-    def _sigma_bound(self) -> float:
+    #: the class-K functions are arbitrary Python callables: the array path only
+    compiles = False
+
+    def sigma_bound(self) -> float:
         raise ValueError(
             "trig_4 has no computed sigma bound: eq. trig_4 guarantees V' <= -(1 - sigma) alpha_D for every "
             "sigma in (0, 1); pass a number"
         )
 
-    def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
-        e_y, e_v = self._errors(x, x_held)
-        return np.asarray(self.beta_g(np.sqrt(_norm(e_y) ** 2 + _norm(e_v) ** 2)), dtype=float)
+    def error_term(self, q: Quantities) -> Any:
+        return np.asarray(self.beta_g(q.e), dtype=float)
 
-    def threshold(self, x: np.ndarray) -> np.ndarray:
-        y, w = self._yw(x)
-        return self.sigma * np.asarray(self.alpha_d(_norm(y), _norm(w)))
+    def threshold_term(self, q: Quantities) -> Any:
+        return self.sigma * np.asarray(self.alpha_d(q.y, q.w))
 
     def describe(self) -> dict[str, Any]:
         out = super().describe()
@@ -486,6 +574,7 @@ class Trig4(ThresholdRule):
         return out
 
 
+@register_rule
 class TimeTriggered(TriggeringRule):
     """Periodic updates: event when the time since the last update reaches ``period``.
 
@@ -518,6 +607,7 @@ class TimeTriggered(TriggeringRule):
         return {"rule": self.name, "period": self.period}
 
 
+@register_rule
 class AlwaysUpdate(TriggeringRule):
     """Update at every check instant (continuous control in continuous monitoring)."""
 
@@ -528,6 +618,7 @@ class AlwaysUpdate(TriggeringRule):
         return np.ones(np.atleast_2d(x).shape[0])
 
 
+@register_rule
 class NeverUpdate(TriggeringRule):
     """Never update after the first control value (computed at ``t_0`` by the environment)."""
 

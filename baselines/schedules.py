@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.baselines.certified import CHECK_INSTANTS, _lyapunov, check_rho, predict_closed_loop
+from etc_gym.baselines.registry import register_rule
 from etc_gym.baselines.rules import TriggeringRule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.integrator import integrate_held_unchecked
@@ -566,6 +567,7 @@ def check_schedule(steps: Any, max_steps: int | None = None, where: str = "sched
     return arr
 
 
+@register_rule
 class ScheduledTrigger(TriggeringRule):
     """Replays fixed update schedules: in a batch, episode ``i`` updates at the check instants
     ``schedules[i]`` (steps from its start), whatever it observes.

@@ -179,7 +179,7 @@ def test_mip_series_at_order_8_solves_the_invariance_equation_numerically():
     """Independent check of the non-polynomial expansion: with the *exact* equations (lambdified,
     no series), the residual R(y) = v' - h'(y) y' on v = h^a(y) must be O(|y|^(N+1)): halving y
     divides it by about 2^(N+1)."""
-    from etc_gym.plants.mip import mip_spec
+    from etc_gym.plants.builtin.mip import mip_spec
 
     spec = mip_spec()
     xs = sp.Matrix(spec.states)

@@ -14,7 +14,7 @@ import sympy as sp
 from scipy.integrate import solve_ivp
 
 from etc_gym.plants import get_plant
-from etc_gym.plants.mip import MIP_CONSTANTS, PART_CONTROL_GAINS, pose_to_state
+from etc_gym.plants.builtin.mip import MIP_CONSTANTS, PART_CONTROL_GAINS, pose_to_state
 from etc_gym.theory.bounds import tau1_bound, tau3_bound
 
 
@@ -61,7 +61,7 @@ def test_example1_theory_numbers():
 def test_example1_exact_manifold_from_the_series_solver():
     """Solving eq. partial to order 8 gives v = y^2 with every higher coefficient zero."""
     from etc_gym.plants import analyze
-    from etc_gym.plants.example1 import example1_spec
+    from etc_gym.plants.builtin.example1 import example1_spec
 
     a = analyze(example1_spec(), 8)
     y = a.y_symbols[0]
@@ -74,7 +74,7 @@ def test_example1_exact_manifold_from_the_series_solver():
 
 def test_example2_manifold_matches_paper_and_reduced_dynamics_to_order_7():
     from etc_gym.plants import analyze
-    from etc_gym.plants.example2 import example2_spec
+    from etc_gym.plants.builtin.example2 import example2_spec
 
     a = analyze(example2_spec(), 7)
     y = a.y_symbols[0]

@@ -1,13 +1,18 @@
-"""Per-plant PPO hyperparameters: one readable file per plant.
+"""Per-plant PPO hyperparameters, read from each built-in plant's module.
+
+A built-in plant's module (:mod:`etc_gym.plants.builtin`) gives its settings, with a comment
+beside every choice that says why, as ``ppo`` (per-check trigger) and ``ppo_events`` (event-level
+trigger) of its :class:`~etc_gym.plants.builtin.BuiltinPlant`; here they become
+:class:`PPOHyperparams`.
 
 Usage: ``get_hyperparams("example1").with_overrides(total_timesteps=50_000)``; for any plant,
-built-in or user-defined, :func:`hyperparams_for` (the plant's file, else generic defaults).
+built-in or user-defined, :func:`hyperparams_for` (the plant's declared ones, else generic defaults).
 """
 
 from __future__ import annotations
 
-from etc_gym.agents.hyperparams import example1, example2, mip
 from etc_gym.agents.hyperparams.base import DECISION_LEVELS, PPOHyperparams
+from etc_gym.plants.builtin import builtin_plants
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -20,25 +25,29 @@ __all__ = [
     "generic_hyperparams",
 ]
 
-HYPERPARAMS: dict[str, PPOHyperparams] = {
-    "example1": example1.HYPERPARAMS,
-    "example2": example2.HYPERPARAMS,
-    "mip": mip.HYPERPARAMS,
-}
+
+def _declared(decisions: str, table: dict[str, PPOHyperparams] | None = None) -> dict[str, PPOHyperparams]:
+    """``table`` with the hyperparameters of every built-in plant that declares them and is not in it yet."""
+    table = {} if table is None else table
+    key = "ppo" if decisions == "check" else "ppo_events"
+    for name, plant in builtin_plants().items():
+        settings = getattr(plant, key)
+        if settings is not None and name not in table:
+            table[name] = PPOHyperparams(plant=name, **settings)
+    return table
+
+
+HYPERPARAMS: dict[str, PPOHyperparams] = _declared("check")
 """Hyperparameters by plant name (triggers that decide at every check instant)."""
 
-EVENT_HYPERPARAMS: dict[str, PPOHyperparams] = {
-    "example1": example1.EVENT_HYPERPARAMS,
-    "example2": example2.EVENT_HYPERPARAMS,
-    "mip": mip.EVENT_HYPERPARAMS,
-}
+EVENT_HYPERPARAMS: dict[str, PPOHyperparams] = _declared("event")
 """Hyperparameters by plant name of event-level triggers (one decision per update, ``decisions="event"``)."""
 
 
 def get_hyperparams(plant: str, decisions: str = "check") -> PPOHyperparams:
     """The hyperparameters for ``plant`` (``decisions="event"``: of its event-level trigger).
 
-    :raises ValueError: if no file exists for that plant (lists the known ones) or an unknown ``decisions``.
+    :raises ValueError: if the plant declares none (lists the plants that do) or an unknown ``decisions``.
     """
     table = _table(decisions)
     if plant not in table:
@@ -52,11 +61,11 @@ def get_hyperparams(plant: str, decisions: str = "check") -> PPOHyperparams:
 def _table(decisions: str) -> dict[str, PPOHyperparams]:
     if decisions not in DECISION_LEVELS:
         raise ValueError(f"decisions must be one of {DECISION_LEVELS}, got {decisions!r}")
-    return HYPERPARAMS if decisions == "check" else EVENT_HYPERPARAMS
+    return _declared(decisions, HYPERPARAMS if decisions == "check" else EVENT_HYPERPARAMS)
 
 
 def generic_hyperparams(plant_name: str, decisions: str = "check") -> PPOHyperparams:
-    """Starting settings for a plant without a file of its own (a user plant).
+    """Starting settings for a plant that declares none (a user plant).
 
     SB3's PPO defaults on 16 batched envs, observation and reward normalization, at the plant's
     own check period and horizon: a place to start tuning, not tuned values.  Event level: 50k
@@ -88,5 +97,5 @@ def generic_hyperparams(plant_name: str, decisions: str = "check") -> PPOHyperpa
 
 
 def hyperparams_for(plant: Plant, decisions: str = "check") -> PPOHyperparams:
-    """The plant's hyperparameter file if it has one, else :func:`generic_hyperparams`."""
+    """The plant's declared hyperparameters if it has them, else :func:`generic_hyperparams`."""
     return _table(decisions).get(plant.name) or generic_hyperparams(plant.name, decisions)

@@ -1,7 +1,8 @@
 """The settings of one PPO trigger training run, as a plain frozen dataclass.
 
-Each plant has its own module in this package (``example1.py``, ``example2.py``, ``mip.py``)
-defining ``HYPERPARAMS``, with a comment beside every choice that says why.
+Each built-in plant's module (:mod:`etc_gym.plants.builtin`) gives its settings as plain
+keywords of this class (``ppo`` and ``ppo_events`` of its ``PLANT``), with a comment beside every
+choice that says why.
 """
 
 from __future__ import annotations

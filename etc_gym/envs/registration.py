@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
 if TYPE_CHECKING:
+    from etc_gym.plants.builtin import BuiltinPlant
     from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -56,36 +57,41 @@ EVENTS_VECTOR_ENTRY_POINT = "etc_gym.baselines.events:EventLevelVectorEnv"
 DEFAULT_ID_PREFIX = "etc_gym"
 """Namespace of the ids :func:`register_plant` makes unless told otherwise."""
 
-BUILTIN_ENV_NAMES: dict[str, str] = {
-    "example1": "CenterManifoldExample1",
-    "example2": "CenterManifoldExample2",
-    "mip": "MobileInvertedPendulum",
-}
-"""The environment name of each built-in plant in its ids (``etc_gym/<name><suffix>-v0``)."""
 
-TRAIN_SETTINGS: dict[str, dict[str, float]] = {
-    "example1": {"dt": 0.015, "horizon": 10.0, "state_cost": 100.0, "failure_penalty": 10.0, "update_cost": 0.01},
-    "example2": {"dt": 0.02, "horizon": 10.0, "state_cost": 20.0, "failure_penalty": 10.0, "update_cost": 0.01},
-    "mip": {
-        "dt": 0.02,
-        "horizon": 20.0,
-        "state_cost": 3.0,
-        "failure_penalty": 10.0,
-        "error_cost": 300.0,
-        "update_cost": 0.01,
-    },
+def _builtin_plants() -> dict[str, BuiltinPlant]:
+    from etc_gym.plants.builtin import builtin_plants
+
+    return builtin_plants()
+
+
+BUILTIN_ENV_NAMES: dict[str, str] = {name: plant.env_name for name, plant in _builtin_plants().items()}
+"""The environment name of each built-in plant in its ids (``etc_gym/<name><suffix>-v0``), from the
+plant's module (``env_name`` of its :class:`~etc_gym.plants.builtin.BuiltinPlant`)."""
+
+TRAIN_SETTINGS: dict[str, dict[str, Any]] = {
+    name: settings for name, plant in _builtin_plants().items() if (settings := plant.train_settings) is not None
 }
-"""Environment settings of the ``-Train-v0`` ids: the settings etc-gym's PPO trains on
-(``update_cost`` and ``train_env`` of :mod:`etc_gym.agents.hyperparams`, equal by a test)."""
+"""Environment settings of the ``-Train-v0`` ids: the settings etc-gym's PPO trains on, read from
+each plant's module (``train_env`` and ``update_cost`` of its ``ppo``)."""
+
+
+def _every_plant(plant: BuiltinPlant) -> Mapping[str, Any]:
+    return {}
+
+
+def _train_settings(plant: BuiltinPlant) -> Mapping[str, Any] | None:
+    return plant.train_settings
 
 
 @dataclass(frozen=True)
 class IdFamily:
-    """One Gymnasium id per built-in plant: ``etc_gym/<BUILTIN_ENV_NAMES[plant]><suffix>-v<version>``.
+    """One Gymnasium id per built-in plant: ``etc_gym/<env_name><suffix>-v<version>``, ``env_name``
+    from the plant's module.
 
     :param suffix: what the family's ids add to the plant's environment name (``""``, ``"-Train"``).
-    :param settings: per plant, the settings the ids register (keywords of ``gymnasium.make``,
-        i.e. of :class:`~etc_gym.envs.config.EnvConfig`); a plant left out registers none.
+    :param settings: the settings a plant's id registers (keywords of ``gymnasium.make``, i.e. of
+        :class:`~etc_gym.envs.config.EnvConfig`), from its :class:`~etc_gym.plants.builtin.BuiltinPlant`;
+        None: the plant has no id in this family.
     :param step_limit: register ``max_episode_steps``: the ``ceil(horizon / dt)`` check periods
         of the settings, so the step limit and the horizon truncate at the same step.
     :param entry_point: Gymnasium's ``entry_point`` (a ``"module:Class"`` string: nothing is
@@ -96,48 +102,49 @@ class IdFamily:
     """
 
     suffix: str = ""
-    settings: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    settings: Callable[[BuiltinPlant], Mapping[str, Any] | None] = _every_plant
     step_limit: bool = False
     entry_point: str = ENTRY_POINT
     vector_entry_point: str | None = VECTOR_ENTRY_POINT
     version: int = 0
 
+    def plants(self) -> list[str]:
+        """The built-in plants with an id in this family."""
+        return [name for name, plant in _builtin_plants().items() if self.settings(plant) is not None]
+
     def env_id(self, plant: str) -> str:
         """The id of ``plant`` in this family."""
-        return f"{DEFAULT_ID_PREFIX}/{BUILTIN_ENV_NAMES[plant]}{self.suffix}-v{self.version}"
+        return f"{DEFAULT_ID_PREFIX}/{_builtin_plants()[plant].env_name}{self.suffix}-v{self.version}"
 
     def kwargs(self, plant: str) -> dict[str, Any]:
         """The registered keywords of ``plant``'s id."""
-        return {"plant": plant, **self.settings.get(plant, {})}
+        return {"plant": plant, **(self.settings(_builtin_plants()[plant]) or {})}
 
     def max_episode_steps(self, plant: str) -> int | None:
         """The registered step limit of ``plant``'s id (None without :attr:`step_limit`)."""
         if not self.step_limit:
             return None
-        settings = self.settings[plant]
+        settings = self.kwargs(plant)
         return int(math.ceil(settings["horizon"] / settings["dt"] - 1e-9))
 
 
 ID_FAMILIES: dict[str, IdFamily] = {
     "paper": IdFamily(),
-    "train": IdFamily("-Train", TRAIN_SETTINGS, step_limit=True),
-    "events": IdFamily(
-        "-Events",
-        {plant: {} for plant in BUILTIN_ENV_NAMES},
-        entry_point=EVENTS_ENTRY_POINT,
-        vector_entry_point=EVENTS_VECTOR_ENTRY_POINT,
-    ),
+    "train": IdFamily("-Train", _train_settings, step_limit=True),
+    "events": IdFamily("-Events", entry_point=EVENTS_ENTRY_POINT, vector_entry_point=EVENTS_VECTOR_ENTRY_POINT),
 }
-"""The families of built-in ids, each one id per built-in plant, registered by :func:`register_envs`
-when ``etc_gym`` is imported: ``"paper"``, the paper's settings (the plants' task defaults, no step
-limit); ``"train"``, the PPO training settings with ``max_episode_steps``; ``"events"``, the
-event-level view (:mod:`etc_gym.baselines.events`: one decision per update, how long to hold,
-behind the shield) at the paper's settings.  Another family of ids is one more entry."""
+"""The families of built-in ids, registered by :func:`register_envs` when ``etc_gym`` is imported:
+``"paper"``, the paper's settings (the plants' task defaults, no step limit), every plant;
+``"train"``, the PPO training settings with ``max_episode_steps``, every plant whose module gives
+``ppo``; ``"events"``, the event-level view (:mod:`etc_gym.baselines.events`: one decision per
+update, how long to hold, behind the shield) at the paper's settings, every plant.  Another
+family of ids is one more entry."""
 
 BUILTIN_IDS: dict[str, dict[str, str]] = {
-    name: {family.env_id(plant): plant for plant in BUILTIN_ENV_NAMES} for name, family in ID_FAMILIES.items()
+    name: {family.env_id(plant): plant for plant in family.plants()} for name, family in ID_FAMILIES.items()
 }
-"""Per family of :data:`ID_FAMILIES`, its ids and the plant each one runs."""
+"""Per family of :data:`ID_FAMILIES`, its ids and the plant each one runs (a plant that
+:func:`etc_gym.plants.builtin.discover` adds later joins them when :func:`register_envs` runs)."""
 
 PLANT_OF_ID: dict[str, str] = BUILTIN_IDS["paper"]
 """Registered ids of the paper's plants and the plant each one runs."""
@@ -161,14 +168,16 @@ _USER_IDS: dict[str, str] = {}
 
 
 def register_envs() -> None:
-    """Register every built-in id of :data:`ID_FAMILIES` (idempotent).
+    """Register every built-in id of :data:`ID_FAMILIES` (idempotent): each family's id of every
+    plant of :func:`etc_gym.plants.builtin.builtin_plants` (one discovered since is added).
 
     By ``"module:Class"`` strings, as Gymnasium's own ids: nothing of the environments is imported
     (no plant is built) until one is made.
     """
-    for family in ID_FAMILIES.values():
-        for plant in BUILTIN_ENV_NAMES:
+    for key, family in ID_FAMILIES.items():
+        for plant in family.plants():
             env_id = family.env_id(plant)
+            BUILTIN_IDS[key][env_id] = plant
             if env_id in gym.registry:
                 continue
             gym.register(

@@ -8,40 +8,19 @@ plant field), through :func:`get_plant` or :func:`resolve_plant`.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
-from typing import NamedTuple
 
 from etc_gym.plants.analysis import quiet_expansion
-from etc_gym.plants.example1 import example1_spec, example1_task
-from etc_gym.plants.example2 import example2_spec, example2_task
-from etc_gym.plants.mip import mip_spec, mip_task
+from etc_gym.plants.builtin import BuiltinPlant, builtin_plants
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.snapshot import builtin_plant
-from etc_gym.plants.spec import NonPolynomialWarning, PlantError, PlantSpec
-from etc_gym.plants.task import TaskDefaults
+from etc_gym.plants.spec import NonPolynomialWarning, PlantError
 
 __all__ = ["PlantRegistry", "REGISTRY", "BUILTIN_PLANTS", "BuiltinPlant", "get_plant", "resolve_plant"]
 
 
-class BuiltinPlant(NamedTuple):
-    """How a built-in plant is made: its model (sympy work) and its task defaults (plain numbers).
-
-    Calling it gives both, ``(spec, task)``.
-    """
-
-    spec: Callable[[], PlantSpec]
-    task: Callable[[], TaskDefaults]
-
-    def __call__(self) -> tuple[PlantSpec, TaskDefaults]:
-        return self.spec(), self.task()
-
-
-BUILTIN_PLANTS: dict[str, BuiltinPlant] = {
-    "example1": BuiltinPlant(example1_spec, example1_task),
-    "example2": BuiltinPlant(example2_spec, example2_task),
-    "mip": BuiltinPlant(mip_spec, mip_task),
-}
-"""The paper's plants by name: each one's model and task defaults (:class:`BuiltinPlant`)."""
+BUILTIN_PLANTS: dict[str, BuiltinPlant] = builtin_plants()
+"""The paper's plants by name, each declared by its module in :mod:`etc_gym.plants.builtin` (its
+model, task defaults, training settings and drawing: :class:`BuiltinPlant`)."""
 
 
 class PlantRegistry:
@@ -50,11 +29,12 @@ class PlantRegistry:
     A built-in plant comes from its snapshot where one is cached (:mod:`etc_gym.plants.snapshot`:
     no sympy), and its documented Taylor expansion (the MIP's) does not warn.
 
-    :param builtins: name -> how to make each built-in plant.
+    :param builtins: name -> how to make each built-in plant (read live: a plant that
+        :func:`etc_gym.plants.builtin.discover` adds to :data:`BUILTIN_PLANTS` is known at once).
     """
 
     def __init__(self, builtins: dict[str, BuiltinPlant]) -> None:
-        self._factories = dict(builtins)
+        self._factories = builtins
         self._user: dict[str, Plant] = {}
         self._plants: dict[tuple[str, int | None], Plant] = {}
 

@@ -69,12 +69,12 @@ PLAIN_FIELDS = (
 @functools.lru_cache(maxsize=1)
 def code_key() -> str:
     """A hash of what a built-in plant's snapshot is made by: the source files of
-    :mod:`etc_gym.plants` and :mod:`etc_gym.theory`, etc-gym's and sympy's versions, the formats."""
+    :mod:`etc_gym.plants` (with the built-in plants' modules) and :mod:`etc_gym.theory`, etc-gym's and sympy's versions, the formats."""
     digest = hashlib.sha256(f"{SNAPSHOT_FORMAT}|{SPEC_VERSION}|{__version__}|sympy {_sympy_version()}".encode())
     package = Path(__file__).resolve().parent.parent
     for folder in ("plants", "theory"):
-        for path in sorted((package / folder).glob("*.py")):
-            digest.update(f"|{folder}/{path.name}|".encode())
+        for path in sorted((package / folder).rglob("*.py")):
+            digest.update(f"|{folder}/{path.relative_to(package / folder).as_posix()}|".encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()
 

@@ -12,19 +12,24 @@ from typing import Any, TypedDict
 from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.training import check_run_size
+from etc_gym.baselines.registry import RULE_CLASSES, takes_rho
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["KINDS", "CERTIFIED_RULES", "Trial", "expand_grid"]
+__all__ = ["KINDS", "BEST_KNOWN_SCHEDULE", "CERTIFIED_RULES", "Trial", "expand_grid"]
 
 
 KINDS = ("analytic", "ppo")
 """Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
 
-CERTIFIED_RULES = ("greedy_certified", "certified_planner", "best_known_schedule")
-"""Analytic triggers set by a certificate ``rho`` instead of a threshold sigma: the greedy certified
-rule, the certified planner, and the best-known certified schedule from each evaluation start
-(:func:`etc_gym.evaluation.search_certified_schedules`, at its default budget)."""
+BEST_KNOWN_SCHEDULE = "best_known_schedule"
+"""The sweep's name of the best-known certified schedule from each evaluation start
+(:func:`etc_gym.evaluation.search_certified_schedules`, at its default budget): not a rule, a search."""
+
+CERTIFIED_RULES = (*(name for name, cls in RULE_CLASSES.items() if takes_rho(cls)), BEST_KNOWN_SCHEDULE)
+"""Analytic triggers set by a certificate ``rho`` instead of a threshold sigma: every registered
+rule with a ``rho`` parameter (:func:`etc_gym.baselines.registry.takes_rho`: the greedy certified
+rule, the certified planner) and the best-known certified schedule (:data:`BEST_KNOWN_SCHEDULE`)."""
 
 
 class _CommonFields(TypedDict):
