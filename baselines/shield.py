@@ -284,7 +284,12 @@ class Shield(TriggeringRule):
             if decided is not None:
                 return decided
         hold_ok, update_ok = self._hold_and_update_ok(x, x_held)
-        proposed = np.asarray(proposed).reshape(-1).astype(np.int64)
+        return self._tally(np.asarray(proposed).reshape(-1).astype(np.int64), hold_ok, update_ok)
+
+    def _tally(
+        self, proposed: np.ndarray, hold_ok: np.ndarray, update_ok: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """:meth:`decide`'s actions, masks and counters from the policy's actions and the certificate."""
         unavoidable = ~hold_ok & ~update_ok
         need = ~hold_ok if self.on_unavoidable == "update" else (~hold_ok & update_ok)
         forced = (proposed == 0) & need
@@ -306,20 +311,7 @@ class Shield(TriggeringRule):
         except (ArithmeticError, ValueError, TypeError):
             return None
         action = int(proposed) if isinstance(proposed, (int, np.integer)) else int(np.asarray(proposed).reshape(-1)[0])
-        unavoidable = not hold_ok and not update_ok
-        need = not hold_ok if self.on_unavoidable == "update" else (not hold_ok and update_ok)
-        forced = action == 0 and need
-        self.checks += 1
-        self.policy_updates += int(action != 0)
-        self.forced += int(forced)
-        self.unavoidable += int(unavoidable)
-        masks = {
-            "hold_ok": np.array([hold_ok]),
-            "update_ok": np.array([update_ok]),
-            "forced": np.array([forced]),
-            "unavoidable": np.array([unavoidable]),
-        }
-        return np.array([1 if forced else action], dtype=np.int64), masks
+        return self._tally(np.array([action], dtype=np.int64), np.array([hold_ok]), np.array([update_ok]))
 
     def _hold_ok(self, x: np.ndarray, x_held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``hold_ok`` (with the margin) and the target, on arrays ``(B, n)``; call with errors ignored."""
@@ -336,10 +328,15 @@ class Shield(TriggeringRule):
         target = v_now
         if rho != 0.0:
             target = v_now - rho * (v_now - _lyapunov(plant, predict_closed_loop(plant, x, dt, substeps)))
-        hold_ok = np.isfinite(v_hold) & (v_hold <= target)
+        return self._hold_test(v_now, v_hold, target, np.isfinite), target
+
+    def _hold_test(self, v_now: Any, v_hold: Any, target: Any, isfinite: Any) -> Any:
+        """``V_hold`` finite and at most the target (less the margin): on arrays (``np.isfinite``)
+        or Python floats (``math.isfinite``), the same comparisons."""
+        hold_ok = isfinite(v_hold) & (v_hold <= target)
         if self.margin:
-            hold_ok &= v_hold <= target - self.margin * np.abs(v_now)
-        return hold_ok, target
+            hold_ok = hold_ok & (v_hold <= target - self.margin * abs(v_now))
+        return hold_ok
 
     def _update_ok(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """``update_ok`` of states ``x`` against their targets, on arrays; call with errors ignored."""
@@ -379,10 +376,7 @@ class Shield(TriggeringRule):
         target = v_now
         if self.rho != 0.0:
             target = v_now - self.rho * (v_now - _v_closed_loop_floats(plant, x, dt, substeps))
-        hold_ok = math.isfinite(v_hold) and v_hold <= target
-        if self.margin:
-            hold_ok = hold_ok and v_hold <= target - self.margin * abs(v_now)
-        return bool(hold_ok), target
+        return bool(self._hold_test(v_now, v_hold, target, math.isfinite)), target
 
     def _update_ok_floats(self, x: list[float], target: float) -> bool:
         plant = self.plant
