@@ -3,6 +3,7 @@ the ``etc_gym:`` form in a fresh process."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -18,11 +19,14 @@ from etc_gym.envs.registration import TRAIN_SETTINGS
 def test_train_id_has_the_training_settings_and_a_step_limit(env_id):
     plant = etc_gym.TRAIN_PLANT_OF_ID[env_id]
     hp = HYPERPARAMS[plant]
-    assert TRAIN_SETTINGS[plant] == {"update_cost": hp.update_cost, **hp.train_env}
     spec = gym.spec(env_id)
-    assert spec.kwargs == {"plant": plant, **TRAIN_SETTINGS[plant]}
     env = gym.make(env_id)
-    assert spec.max_episode_steps == env.unwrapped.core.max_steps  # ceil(horizon / dt)
+    # the id runs what PPO trains on: the env's own settings are the hyperparameters' training ones
+    core = env.unwrapped.core
+    assert core.dt == hp.train_env["dt"] and env.unwrapped.horizon == hp.train_env["horizon"]
+    assert core.config.update_cost == hp.update_cost
+    assert spec.kwargs == {"plant": plant, **TRAIN_SETTINGS[plant]}
+    assert spec.max_episode_steps == core.max_steps == math.ceil(hp.train_env["horizon"] / hp.train_env["dt"] - 1e-9)
 
 
 def test_step_limit_and_horizon_truncate_at_the_same_step():
