@@ -14,6 +14,14 @@ crossings of the triggering function, found by :mod:`etc_gym.evaluation.continuo
 ``"periodic"`` (every :attr:`TimeTriggered.period` seconds), ``"continuous"`` (the continuous
 controller) or ``"never"``.
 
+Each rule class here registers itself (:func:`~etc_gym.baselines.registry.register_rule`) under
+its :attr:`~TriggeringRule.name`.  A :class:`ThresholdRule` writes its condition once, as
+:meth:`~ThresholdRule.error_term`, :meth:`~ThresholdRule.threshold_term` and
+:meth:`~ThresholdRule.dead_zone_term` of the norms of
+:class:`~etc_gym.baselines.quantities.Quantities`: :meth:`TriggeringRule.predict` evaluates them
+on arrays and :mod:`etc_gym.evaluation.fast_events` compiles the same methods to float code.  Its
+admissible threshold is :meth:`~ThresholdRule.sigma_bound` (``sigma="bound"``).
+
 Errors follow the paper (section "Event-based control and measurement errors"):
 ``e_y = y(t_i) - y(t)``, ``e_v = v(t_i) - v(t)``, ``e = (e_y; e_v)``, all in the ``(y; v)``
 coordinates ``(y; v) = M^{-1} x`` of :meth:`Plant.to_yv`.
