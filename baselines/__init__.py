@@ -1,26 +1,10 @@
 """Analytic triggering rules of the paper as SB3-style policies.
 
-    >>> import gymnasium as gym
-    >>> import numpy as np
     >>> from etc_gym.plants import get_plant
     >>> from etc_gym.baselines import make_rule, RULES
-    >>> rule = make_rule("sigma_sf", get_plant("example1"))  # the paper's rule, sigma = 1/16
+    >>> rule = make_rule("sigma_sf", get_plant("example1"))          # the paper's rule, sigma = 1/16
     >>> rule = make_rule("sigma_sf", get_plant("example2"), manifold="approximate", order=4)
     >>> rule = make_rule("time_triggered", get_plant("example1"), period=0.03)
-``trig_4_simple``      ``sigma``, ``manifold`` ("exact" / "approximate" / "v"), ``order``
-``sigma_sf``           ``sigma``, ``manifold``, ``order``, ``dead_zone_radius``, ``s_y`` (for "v")
-``remark_prop_3``      ``sigma``, ``manifold``, ``order``, ``p_e`` (>= 1)
-``imp2``               ``sigma``, ``manifold``, ``order``, ``r_s``
-``trig_4``             ``sigma``, ``manifold``, ``order``, ``alpha_d``, ``beta_g``, ``radius``
-``time_triggered``     ``period``
-``always``             (none)
-``never``              (none)
-``greedy_certified``   ``rho`` in [0, 1), ``dt``, ``substeps``, ``on_unavoidable`` (check instants only)
-``dynamic_sigma_sf``   ``lam``, ``theta``, ``eta0``, ``sigma``, ``manifold``, ``order`` (check instants only)
-``certified_planner``  ``lookahead`` [s], ``width``, ``candidates``, ``rho``, ``dt``, ``substeps`` (check instants only)
-``scheduled``          ``schedules`` (one list of update steps per episode), ``config`` (check instants only)
-=====================  ================================================================================
-=======
     >>> import numpy as np
     >>> actions, _ = rule.predict(np.zeros((4, rule.codec.dim)))     # (B, d) observations -> (B,)
     >>> actions.shape
