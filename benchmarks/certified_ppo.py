@@ -22,9 +22,9 @@ certified schedule from each start (the limit; ``--schedule-width`` / ``--schedu
 ``--schedule-lookahead`` set the search's budget), the certified planner, the greedy certified
 rule at rho = 0, dynamic triggering, the paper's rule at its sigma, the longest time-triggered
 period with no avoidable breach from these starts) and time-triggered
-control at the unshielded PPO's own rate on that set.  ``updates / best known`` is a family's mean
-updates over the best-known schedule's mean on the same starts (learned rows: per seed, interval
-over seeds).  Per-seed rows have intervals over the
+control at the unshielded PPO's own rate on that set.  ``updates / best known`` is, for every
+family, the mean over the starts (and seeds) of its updates over the best-known schedule's from
+the same start, with the paired interval described below.  Per-seed rows have intervals over the
 starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
 and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
 trigger beats another only where the intervals separate.  The paired verdicts compare two
@@ -332,8 +332,8 @@ def _best_known(rows: dict[str, Any]) -> dict[str, Any] | None:
 
 def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
     """Per family: mean over seeds of the per-seed means, interval over seeds (analytic rows: over
-    starts); ``vs_best``: the family's mean updates over the best-known schedule's (learned: per
-    seed, interval over seeds; analytic: the per-start ratio's interval over the starts)."""
+    starts); ``vs_best`` here: the family's mean updates over the best-known schedule's mean
+    (replaced by :func:`vs_best_per_start` where the per-start updates are at hand)."""
     out: dict[str, Any] = {}
     families = list(dict.fromkeys(name for rows in per_seed.values() for name in rows))
     best = _best_known(next(iter(per_seed.values())))
@@ -398,6 +398,26 @@ def per_start_arrays(
             learned.setdefault(name, []).append(values[key])
     out.update({name: np.asarray(rows, dtype=float) for name, rows in learned.items()})
     return out
+
+
+def vs_best_per_start(
+    agg: dict[str, Any], done: dict[tuple[str, int | None], Any], set_name: str, seeds: list[int], boot: int
+) -> None:
+    """Every family's ``vs_best`` as one statistic: the mean per-start ratio of its updates to the
+    best-known schedule's from the same start, with the paired interval over seeds and starts
+    (:func:`~etc_gym.evaluation.statistics.paired_seeds_starts_ci`, ``mean_ratio``)."""
+    from etc_gym.evaluation.statistics import paired_seeds_starts_ci
+    from etc_gym.experiments.certified import BEST_KNOWN
+
+    updates = per_start_arrays(done, set_name, seeds, "updates")
+    if BEST_KNOWN not in updates:
+        return
+    for family, row in agg.items():
+        key = BEST_KNOWN if family.startswith(BEST_KNOWN) else family
+        if key in updates:
+            row["vs_best"] = paired_seeds_starts_ci(
+                updates[key], updates[BEST_KNOWN], "mean_ratio", seed=boot
+            ).to_dict()
 
 
 def paired_comparisons(
@@ -570,6 +590,7 @@ def main(argv: list[str] | None = None) -> int:
             text.append(comparison.table(focus=EVENTS if EVENTS in per_seed[seed] else SHIELDED))
             text.append("")
         agg = aggregate(per_seed, args.seed)
+        vs_best_per_start(agg, done, set_name, args.seeds, args.seed)
         verdicts = comparisons(agg)
         text.append(
             f"{plant.name}, {set_name} starts ({len(states)}): mean over {len(args.seeds)} training seeds, "
