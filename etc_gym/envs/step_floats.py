@@ -11,7 +11,7 @@ import numpy as np
 
 from etc_gym.envs.batch import SingleEpisode, scalar_info
 from etc_gym.envs.draws import BufferedDraws
-from etc_gym.envs.reward import REWARD_TERMS, error_term_one, reward_terms
+from etc_gym.envs.reward import error_term_one, reward_terms
 
 if TYPE_CHECKING:
     from etc_gym.envs.core import EventTriggeredCore
@@ -118,8 +118,10 @@ def _float_info(
     its order); ``inter_event`` None where no update took effect."""
     cfg = core.config
     error = error_term_one(False, error_norm, cfg.error_cost, core.dt)
-    *values, reward = reward_terms(action, cost, False, error, cfg.update_cost, cfg.state_cost, cfg.failure_penalty)
-    terms = dict(zip(REWARD_TERMS, values))
+    t_update, t_state, t_failure, t_error, reward = reward_terms(
+        action, cost, False, error, cfg.update_cost, cfg.state_cost, cfg.failure_penalty
+    )
+    terms = {"update": t_update, "state": t_state, "failure": t_failure, "error": t_error}  # REWARD_TERMS
     info: dict[str, Any] = {"updated": action == 1, "time": time}
     if inter_event is not None:
         info["inter_event_time"] = inter_event
