@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from etc_gym.agents.serialization import TriggerFileError
 from etc_gym.agents.trigger import LearnedTrigger
@@ -34,13 +34,14 @@ from etc_gym.baselines.certified import ShieldError
 from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.baselines.schedules import CertifiedModel
+from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EventLevelSB3VecEnv", "EventLevelTrigger", "make_event_training_env"]
 
 
-class EventLevelSB3VecEnv(VecEnv):
+class EventLevelSB3VecEnv(SharedBatchVecEnv):
     """An SB3 ``VecEnv`` of ``num_envs`` event-level episodes advanced together.
 
     As SB3's ``DummyVecEnv`` of :class:`~etc_gym.baselines.events.EventLevelEnv`: float32
@@ -87,25 +88,6 @@ class EventLevelSB3VecEnv(VecEnv):
         for i in np.flatnonzero(dones).tolist():
             infos[i]["terminal_observation"] = info["final_obs"][i]
         return obs, reward.astype(np.float32), dones, infos
-
-    def close(self) -> None:
-        self.venv.close()
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        setattr(self.venv, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
-        method = getattr(self.venv, method_name)
-        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [None for _ in range(self.num_envs)]
 
 
 def make_event_training_env(

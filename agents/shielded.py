@@ -26,20 +26,9 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.baselines.certified import Shield, ShieldError, find_core
+from etc_gym.baselines.planner import ProposedActions
 
 __all__ = ["ShieldedTrigger", "ShieldedVecEnv", "shielded"]
-
-
-class _Proposed:
-    """Stand-in policy inside the wrapper's shield: the agent's actions, set before each decision."""
-
-    def __init__(self) -> None:
-        self.actions = np.zeros(0, dtype=np.int64)
-
-    def predict(
-        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
-    ) -> tuple[np.ndarray, Any]:
-        return self.actions, state
 
 
 class ShieldedVecEnv(VecEnvWrapper):
@@ -56,7 +45,7 @@ class ShieldedVecEnv(VecEnvWrapper):
         if core is None:
             raise ShieldError(f"ShieldedVecEnv needs an etc-gym SB3 env, got {type(venv)!r}")
         super().__init__(venv)
-        self._proposed = _Proposed()
+        self._proposed = ProposedActions()
         self.shield = Shield(self._proposed, core.plant, rho=rho, dt=core.dt, substeps=core.config.substeps)
         self.shield.check_core(core)
         self._obs: np.ndarray | None = None

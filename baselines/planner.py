@@ -30,11 +30,12 @@ from etc_gym.baselines.schedules import CertifiedModel, search_schedules
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["HoldTrigger", "CertifiedPlanner"]
+__all__ = ["HoldTrigger", "CertifiedPlanner", "ProposedActions"]
 
 
-class _Proposals:
-    """The policy inside a :class:`HoldTrigger`'s shield: the proposals the trigger set."""
+class ProposedActions:
+    """A stand-in policy for a shield: it returns the actions set in :attr:`actions` before each
+    decision (the proposals of a :class:`HoldTrigger`, the agent's actions in a shielded env)."""
 
     def __init__(self) -> None:
         self.actions = np.zeros(0, dtype=np.int64)
@@ -60,7 +61,7 @@ class HoldTrigger(Shield):
     def __init__(self, plant: Plant, rho: float = 0.0, dt: float | None = None, substeps: int = 1) -> None:
         if not isinstance(plant, Plant):
             raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
-        super().__init__(_Proposals(), plant, rho=rho, dt=dt, substeps=substeps)
+        super().__init__(ProposedActions(), plant, rho=rho, dt=dt, substeps=substeps)
         self.decisions = 0
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:

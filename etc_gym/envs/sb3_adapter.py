@@ -26,10 +26,40 @@ from etc_gym.envs.vector_env import EventTriggeredVectorEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["EventTriggeredSB3VecEnv", "make_sb3_vec_env"]
+__all__ = ["EventTriggeredSB3VecEnv", "SharedBatchVecEnv", "make_sb3_vec_env"]
 
 
-class EventTriggeredSB3VecEnv(VecEnv):
+class SharedBatchVecEnv(VecEnv):
+    """The parts of SB3's ``VecEnv`` that one batched env ``self.venv`` serves for every sub-env
+    (attributes and methods are the batched env's, shared; no per-env wrappers, no images)."""
+
+    venv: Any
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The attribute of the (shared) batched env, once per selected sub-env."""
+        return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute of the batched env (shared by every sub-env)."""
+        setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
+        """Call a method of the batched env once per selected sub-env."""
+        method = getattr(self.venv, method_name)
+        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """No sub-env is wrapped (there are no per-env gymnasium wrappers)."""
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None for _ in range(self.num_envs)]
+
+
+class EventTriggeredSB3VecEnv(SharedBatchVecEnv):
     """An SB3 ``VecEnv`` whose ``num_envs`` episodes advance in one batched step.
 
     Behaves as SB3's ``DummyVecEnv`` of single :class:`~etc_gym.envs.etc_env.EventTriggeredEnv`
@@ -121,29 +151,6 @@ class EventTriggeredSB3VecEnv(VecEnv):
                         infos[i][key] = final_info[key][i].item()
                 self.reset_infos[i] = reset_infos[i]
         return obs, reward.astype(np.float32), dones, infos
-
-    def close(self) -> None:
-        self.venv.close()
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """The attribute of the (shared) batched env, once per selected sub-env."""
-        return [getattr(self.venv, attr_name) for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute of the batched env (shared by every sub-env)."""
-        setattr(self.venv, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
-        """Call a method of the batched env once per selected sub-env."""
-        method = getattr(self.venv, method_name)
-        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        """No sub-env is wrapped (there are no per-env gymnasium wrappers)."""
-        return [False for _ in self._get_indices(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [None for _ in range(self.num_envs)]
 
 
 def _per_env_reset_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
