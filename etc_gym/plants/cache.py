@@ -38,6 +38,7 @@ import numpy as np
 from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.errors import EtcGymError, EtcGymWarning, InvalidInputError
 from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
+from etc_gym.variables import cache_folder
 
 if TYPE_CHECKING:
     from etc_gym.theory.center_manifold import Coefficient
@@ -68,8 +69,9 @@ ARRAY_KEYS = ("A", "B", "K", "T", "A1", "A2", "B2", "K11", "K12", "A21", "A_K", 
 
 
 def cache_dir() -> Path:
-    """Directory of the on-disk analysis cache (``$ETC_GYM_CACHE`` or ``~/.cache/etc_gym``)."""
-    return Path(os.environ.get("ETC_GYM_CACHE", Path.home() / ".cache" / "etc_gym"))
+    """Directory of the on-disk analysis cache (``$ETC_GYM_CACHE`` or ``~/.cache/etc_gym``,
+    :func:`etc_gym.variables.cache_folder`)."""
+    return cache_folder()
 
 
 def cache_path(spec: PlantSpec, order: int) -> Path:

@@ -1,0 +1,159 @@
+"""One check for each kind of value a user passes: a finite number in a range, an integer in a range.
+
+Every function returns the value converted (``float`` or ``int``) or raises one clear error that
+names the argument, what is allowed and what was given (shortened: a value's ``repr`` is cut to
+:data:`REPR_LIMIT` characters, so a list of a million numbers does not make a megabyte message).
+Booleans are refused where a number is asked for (``dt=True`` is not one second), and so are
+strings, ``None``, NaN and infinities.  Python and numpy integers and floats are accepted; an
+integer too large for a float (``10**400``) is refused, not an ``OverflowError``.
+
+>>> positive_number(0.5, "dt")
+0.5
+>>> integer(3, "substeps", minimum=1, maximum=10_000)
+3
+>>> positive_number(-1, "dt")
+Traceback (most recent call last):
+...
+etc_gym.errors.InvalidInputError: dt must be a positive finite number, got -1
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Any
+
+from etc_gym.errors import InvalidInputError
+
+__all__ = [
+    "REPR_LIMIT",
+    "short_repr",
+    "is_real_number",
+    "real_number",
+    "positive_number",
+    "non_negative_number",
+    "integer",
+    "positive_integer",
+]
+
+REPR_LIMIT = 120
+"""Characters of a refused value's ``repr`` shown in an error message."""
+
+
+def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:
+    """``repr(value)``, cut to ``limit`` characters (with ``...`` and the full length) if longer."""
+    try:
+        text = repr(value)
+    except Exception:  # a user object whose repr raises
+        return f"<{type(value).__name__}>"
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit - 3]}... ({len(text)} characters)"
+
+
+def is_real_number(value: Any) -> bool:
+    """A real number of Python or numpy (``int``, ``float``, ``np.integer``, ``np.floating``), not a bool."""
+    if isinstance(value, bool) or type(value).__name__ == "bool_":
+        return False
+    return isinstance(value, numbers.Real)
+
+
+def _describe(kind: str, minimum: float | None, maximum: float | None, low_open: bool, high_open: bool) -> str:
+    if minimum is None and maximum is None:
+        return kind
+    if minimum is not None and maximum is not None:
+        left, right = "(" if low_open else "[", ")" if high_open else "]"
+        return f"{kind} in {left}{minimum:g}, {maximum:g}{right}"
+    if minimum is not None:
+        return f"{kind} {'above' if low_open else 'of at least'} {minimum:g}"
+    assert maximum is not None
+    return f"{kind} {'below' if high_open else 'of at most'} {maximum:g}"
+
+
+def real_number(
+    value: Any,
+    name: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    error: type[Exception] = InvalidInputError,
+    kind: str = "a finite number",
+) -> float:
+    """``value`` as a finite float within the bounds (``low_open``/``high_open``: the bound excluded).
+
+    :raises InvalidInputError: (or ``error``) otherwise, naming ``name`` and the allowed range.
+    """
+    ok = is_real_number(value)
+    number = math.nan
+    if ok:
+        try:
+            number = float(value)
+        except (OverflowError, ValueError, TypeError):
+            ok = False
+    ok = ok and math.isfinite(number)
+    if ok and minimum is not None:
+        ok = number > minimum if low_open else number >= minimum
+    if ok and maximum is not None:
+        ok = number < maximum if high_open else number <= maximum
+    if not ok:
+        raise error(f"{name} must be {_describe(kind, minimum, maximum, low_open, high_open)}, got {short_repr(value)}")
+    return number
+
+
+def positive_number(
+    value: Any, name: str, *, maximum: float | None = None, error: type[Exception] = InvalidInputError
+) -> float:
+    """``value`` as a finite float ``> 0`` (and ``<= maximum``)."""
+    if maximum is None:
+        try:
+            return real_number(value, name, minimum=0.0, low_open=True, error=error, kind="a positive finite number")
+        except error:
+            raise error(f"{name} must be a positive finite number, got {short_repr(value)}") from None
+    return real_number(value, name, minimum=0.0, maximum=maximum, low_open=True, error=error, kind="a number")
+
+
+def non_negative_number(
+    value: Any, name: str, *, maximum: float | None = None, error: type[Exception] = InvalidInputError
+) -> float:
+    """``value`` as a finite float ``>= 0`` (and ``<= maximum``)."""
+    if maximum is None:
+        try:
+            return real_number(value, name, minimum=0.0, error=error)
+        except error:
+            raise error(f"{name} must be a non-negative finite number, got {short_repr(value)}") from None
+    return real_number(value, name, minimum=0.0, maximum=maximum, error=error, kind="a number")
+
+
+def integer(
+    value: Any,
+    name: str,
+    *,
+    minimum: int | None = None,
+    maximum: int | None = None,
+    error: type[Exception] = InvalidInputError,
+) -> int:
+    """``value`` as an ``int`` (a Python or numpy integer, not a bool or a float) within the bounds."""
+    ok = is_real_number(value) and isinstance(value, numbers.Integral)
+    number = int(value) if ok else 0
+    if ok and minimum is not None:
+        ok = number >= minimum
+    if ok and maximum is not None:
+        ok = number <= maximum
+    if not ok:
+        bounds = _describe("an integer", minimum, maximum, False, False)
+        raise error(f"{name} must be {bounds}, got {short_repr(value)}")
+    return number
+
+
+def positive_integer(
+    value: Any, name: str, *, maximum: int | None = None, error: type[Exception] = InvalidInputError
+) -> int:
+    """``value`` as an ``int >= 1`` (and ``<= maximum``)."""
+    if maximum is None:
+        try:
+            return integer(value, name, minimum=1, error=error)
+        except error:
+            raise error(f"{name} must be a positive integer, got {short_repr(value)}") from None
+    return integer(value, name, minimum=1, maximum=maximum, error=error)
