@@ -1,11 +1,11 @@
 """Learned triggers that decide once per event: PPO on the event-level environment.
 
-The event-level environment (:mod:`etc_gym.baselines.events`) asks the agent for one decision per
+The event-level environment (:mod:`etc_gym.envs.event_env`) asks the agent for one decision per
 update: how many check periods to hold.  This module connects it to Stable-Baselines3 and back to
 the per-check world:
 
 * :class:`EventLevelSB3VecEnv`: an SB3 ``VecEnv`` over
-  :class:`~etc_gym.baselines.events.EventLevelVectorEnv` (``SAME_STEP`` autoreset, as SB3 expects);
+  :class:`~etc_gym.envs.event_env.EventLevelVectorEnv` (``SAME_STEP`` autoreset, as SB3 expects);
 * :class:`EventLevelTrigger`: a trained event-level network as a per-check trigger behind the
   shield it was trained with (a :class:`~etc_gym.baselines.planner.HoldTrigger`): at every update
   it picks the hold with the network's most probable action, so every evaluator, table and plot
@@ -13,7 +13,7 @@ the per-check world:
   file trained with ``decisions="event"``.
 
 In training the shield judges each hold on the observation's float32 state, as the per-check
-:class:`~etc_gym.baselines.certified.Shield` does at run time, so the trained trigger meets at
+:class:`~etc_gym.baselines.shield.Shield` does at run time, so the trained trigger meets at
 run time the holds it was trained on.
 """
 
@@ -30,10 +30,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from etc_gym.agents.serialization import TriggerFileError
 from etc_gym.agents.trigger import LearnedTrigger
-from etc_gym.baselines.certified import ShieldError
-from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
 from etc_gym.baselines.planner import HoldTrigger
-from etc_gym.baselines.schedules import CertifiedModel
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.event_env import EventLevelVectorEnv, decision_inputs
+from etc_gym.envs.rollouts import CertifiedModel, ShieldError
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -44,7 +44,7 @@ __all__ = ["EventLevelSB3VecEnv", "EventLevelTrigger", "make_event_training_env"
 class EventLevelSB3VecEnv(SharedBatchVecEnv):
     """An SB3 ``VecEnv`` of ``num_envs`` event-level episodes advanced together.
 
-    As SB3's ``DummyVecEnv`` of :class:`~etc_gym.baselines.events.EventLevelEnv`: float32
+    As SB3's ``DummyVecEnv`` of :class:`~etc_gym.envs.event_env.EventLevelEnv`: float32
     observations, float32 rewards, ``dones = terminated or truncated``, the last observation of an
     ended episode in ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]``;
     each info also has ``hold`` and ``forced``.  ``seed(s)`` seeds sub-env ``i`` with ``s + i`` at
@@ -133,15 +133,15 @@ class EventLevelTrigger(HoldTrigger):
     evaluation's check period, rounded to whole periods, at least one), or a fraction of the
     certified hold from the observed state (``"fraction"``, searched over at most
     ``longest_hold_seconds``), as the event-level environment turns actions into holds
-    (:func:`etc_gym.baselines.events.holds_for_actions`).
+    (:func:`etc_gym.envs.event_env.decision_inputs`).
 
     :param trigger: the learned network (:class:`~etc_gym.agents.trigger.LearnedTrigger` with one
         action per hold).
     :param hold_seconds: ``"steps"``: the hold of each action [s] (``metadata["hold_steps"] * train_dt``).
     :param fractions: ``"fraction"``: the fraction of the certified hold of each action.
     :param longest_hold_seconds: the longest hold [s] (``"fraction"``).
-    :param rho: the shield's ``rho`` (the trained one); :param dt: the evaluation's check period
-        (the plant's task default if None); :param substeps: the environment's RK4 steps per period.
+    :param rho: the shield's ``rho`` (the trained one); :param config: the settings of the
+        environment it acts in (its check period and substeps; the plant's task defaults where None).
     :raises ShieldError: a network whose action count is not the number of holds, or both or
         neither of ``hold_seconds`` and ``fractions``.
     """
@@ -156,14 +156,13 @@ class EventLevelTrigger(HoldTrigger):
         longest_hold_seconds: float | None = None,
         lookahead: bool = False,
         rho: float = 0.0,
-        dt: float | None = None,
-        substeps: int = 1,
+        config: EnvConfig | None = None,
     ) -> None:
         if not isinstance(trigger, LearnedTrigger):
             raise ShieldError(f"EventLevelTrigger wraps a LearnedTrigger, got {type(trigger)!r}")
         if (hold_seconds is None) == (fractions is None):
             raise ShieldError("give hold_seconds (hold_mode 'steps') or fractions (hold_mode 'fraction'), not both")
-        super().__init__(trigger.plant, rho=rho, dt=dt, substeps=substeps)
+        super().__init__(trigger.plant, rho=rho, config=config)
         self.trigger = trigger
         self.hold_mode = "steps" if fractions is None else "fraction"
         choices = np.asarray(hold_seconds if fractions is None else fractions, dtype=float)
@@ -175,7 +174,7 @@ class EventLevelTrigger(HoldTrigger):
         longest = longest_hold_seconds if longest_hold_seconds is not None else 0.5 * trigger.plant.task.horizon
         self.longest_hold = max(1, int(round(float(longest) / self.dt)))
         self.lookahead = bool(lookahead)
-        self.model = CertifiedModel(trigger.plant, self.dt, self.substeps)
+        self.model = CertifiedModel(trigger.plant, self.config)
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -207,7 +206,7 @@ class EventLevelTrigger(HoldTrigger):
         }
 
 
-def event_trigger_from_metadata(trigger: LearnedTrigger, dt: float | None = None) -> EventLevelTrigger:
+def event_trigger_from_metadata(trigger: LearnedTrigger, config: EnvConfig | None = None) -> EventLevelTrigger:
     """The :class:`EventLevelTrigger` a trigger file trained with ``decisions="event"`` describes.
 
     :raises TriggerFileError: metadata without ``train_dt`` and the holds (``hold_steps`` or
@@ -250,10 +249,10 @@ def event_trigger_from_metadata(trigger: LearnedTrigger, dt: float | None = None
     longest_seconds = None if longest is None else float(longest) * float(train_dt)
     if mode == "fraction":
         return EventLevelTrigger(
-            trigger, fractions=choices, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, dt=dt
+            trigger, fractions=choices, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, config=config
         )
     seconds = np.asarray(choices, dtype=float) * float(train_dt)
-    return EventLevelTrigger(trigger, hold_seconds=seconds, longest_hold_seconds=longest_seconds, rho=rho, dt=dt)
+    return EventLevelTrigger(trigger, hold_seconds=seconds, longest_hold_seconds=longest_seconds, rho=rho, config=config)
 
 
 def _short(value: Any) -> str:

@@ -1,7 +1,7 @@
 """Shielded training and shielded learned triggers.
 
 * :class:`ShieldedVecEnv` (an SB3 ``VecEnvWrapper``) applies a
-  :class:`~etc_gym.baselines.certified.Shield` to the agent's actions during training: where the
+  :class:`~etc_gym.baselines.shield.Shield` to the agent's actions during training: where the
   agent holds and holding would break ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` (nominal
   model, one check period ahead), the environment gets an update instead.  The environment
   charges ``update_cost`` for every update it performs, so a forced update costs the agent what
@@ -25,8 +25,10 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from etc_gym.agents.trigger import LearnedTrigger
-from etc_gym.baselines.certified import Shield, ShieldError, find_core
 from etc_gym.baselines.planner import ProposedActions
+from etc_gym.baselines.shield import Shield, find_core
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import ShieldError
 
 __all__ = ["ShieldedTrigger", "ShieldedVecEnv", "shielded"]
 
@@ -46,7 +48,7 @@ class ShieldedVecEnv(VecEnvWrapper):
             raise ShieldError(f"ShieldedVecEnv needs an etc-gym SB3 env, got {type(venv)!r}")
         super().__init__(venv)
         self._proposed = ProposedActions()
-        self.shield = Shield(self._proposed, core.plant, rho=rho, dt=core.dt, substeps=core.config.substeps)
+        self.shield = Shield(self._proposed, core.plant, rho=rho, config=core.config)
         self.shield.check_core(core)
         self._obs: np.ndarray | None = None
         self._forced = np.zeros(self.num_envs, dtype=bool)
@@ -80,15 +82,16 @@ class ShieldedVecEnv(VecEnvWrapper):
 class ShieldedTrigger(Shield):
     """A learned trigger behind the shield it was trained with.
 
-    :param trigger: the learned trigger; :param rho: the certificate's ``rho`` (the trained one).
+    :param trigger: the learned trigger; :param rho: the certificate's ``rho`` (the trained one);
+    :param config: the settings of the environment it acts in (the plant's task defaults where None).
     """
 
     name = "shielded_ppo"
 
-    def __init__(self, trigger: LearnedTrigger, rho: float = 0.0, dt: float | None = None, substeps: int = 1) -> None:
+    def __init__(self, trigger: LearnedTrigger, rho: float = 0.0, config: EnvConfig | None = None) -> None:
         if not isinstance(trigger, LearnedTrigger):
             raise ShieldError(f"ShieldedTrigger wraps a LearnedTrigger, got {type(trigger)!r}")
-        super().__init__(trigger, trigger.plant, rho=rho, dt=dt, substeps=substeps)
+        super().__init__(trigger, trigger.plant, rho=rho, config=config)
         self.trigger = trigger
 
     @property

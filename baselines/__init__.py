@@ -13,7 +13,7 @@
 Names (:data:`RULES`), their parameters and monitoring (from :data:`RULE_CLASSES`, the registry
 of :mod:`etc_gym.baselines.registry`: each rule class registers itself with :func:`register_rule`):
 
-:class:`Shield` (:mod:`etc_gym.baselines.certified`) wraps any policy with the certificate
+:class:`Shield` (:mod:`etc_gym.baselines.shield`) wraps any policy with the certificate
 ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``: ``Shield(policy, plant, rho=0.0)``.
 
 ``sigma=None`` is the plant's reference value (``plant.reference_sigma``: the paper's for its
@@ -27,19 +27,12 @@ import importlib
 import pkgutil
 from typing import Any
 
-from etc_gym.baselines.certified import (
-    CHECK_INSTANTS,
-    DynamicSigmaSF,
-    GreedyCertified,
-    Shield,
-    ShieldError,
-    certificate,
-    check_rho,
-    dynamic_gain,
-)
+from etc_gym.baselines.certified import DynamicSigmaSF, GreedyCertified, dynamic_gain
 from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
+from etc_gym.baselines.nominal import certificate
 from etc_gym.baselines.planner import CertifiedPlanner, HoldTrigger
 from etc_gym.baselines.registry import (
+    CHECK_INSTANTS,
     RULE_CLASSES,
     register_rule,
     rule_parameters,
@@ -61,7 +54,9 @@ from etc_gym.baselines.rules import (
     Trig4Simple,
     TriggeringRule,
 )
-from etc_gym.baselines.schedules import CertifiedModel, ScheduledTrigger, search_schedules
+from etc_gym.baselines.schedules import ScheduledTrigger, search_schedules
+from etc_gym.baselines.shield import Shield
+from etc_gym.envs.rollouts import CertifiedModel, ShieldError, check_rho
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 

@@ -1,14 +1,13 @@
-"""Certified triggers: a shield for any trigger, the greedy certified rule, dynamic triggering.
+"""Certified triggers: the greedy certified rule and dynamic triggering.
 
-* :class:`Shield` wraps any trigger policy (the batched SB3 ``predict``) and forces an update at
-  a check instant where holding the control would break the certificate
+* :class:`~etc_gym.baselines.shield.Shield` wraps any trigger policy (the batched SB3 ``predict``)
+  and forces an update at a check instant where holding the control would break the certificate
 
       ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``,   ``rho`` in ``[0, 1)``,
 
-  predicted with the nominal model over one check period: ``V`` held / updated with the plant's
-  generated RK4 step (:attr:`PlantKernels.substep`, the function the environment integrates
-  with, the same ``substeps``), ``V_cont`` with the closed-loop step
-  (:attr:`PlantKernels.closed_loop_substep`: ``x' = f(x, K(x))``, ``K`` recomputed at every RK4
+  predicted with the nominal model over one check period: ``V`` held / updated with the
+  environment's own step (:func:`etc_gym.envs.step.hold_test`: the same RK4 substeps), ``V_cont``
+  with the continuous controller's closed loop (``x' = f(x, K(x))``, ``K`` recomputed at every RK4
   stage) from the *current* state.  ``rho = 0`` asks only that ``V`` not grow.
 * :class:`GreedyCertified` (rule ``"greedy_certified"``) is the shield around "never update":
   update only where holding would break the certificate.
@@ -43,36 +42,16 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.baselines.nominal import (
-    ShieldError,
-    _lyapunov,
-    _lyapunov_now_and_held,
-    certificate,
-    check_rho,
-    predict_closed_loop,
-    predict_held,
-)
 from etc_gym.baselines.registry import CHECK_INSTANTS, register_rule
 from etc_gym.baselines.rules import NeverUpdate, SigmaSF, TriggeringRule
-from etc_gym.baselines.shield import PENDING_ROWS, Shield, find_core
-from etc_gym.errors import InvalidInputError, InvalidTypeError
+from etc_gym.baselines.shield import Shield
+from etc_gym.checks import non_negative_number, positive_number
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import ShieldError
+from etc_gym.errors import InvalidTypeError
 from etc_gym.plants.numeric import Plant
 
-__all__ = [
-    "CHECK_INSTANTS",
-    "DynamicSigmaSF",
-    "GreedyCertified",
-    "PENDING_ROWS",
-    "Shield",
-    "ShieldError",
-    "certificate",
-    "check_rho",
-    "dynamic_gain",
-    "find_core",
-    "predict_closed_loop",
-    "predict_held",
-]
-_PRIVATE_REEXPORTS = (_lyapunov, _lyapunov_now_and_held)  # imported from here by older code and tests
+__all__ = ["DynamicSigmaSF", "GreedyCertified", "dynamic_gain"]
 
 
 @register_rule
@@ -89,13 +68,12 @@ class GreedyCertified(Shield):
         self,
         plant: Plant,
         rho: float = 0.0,
-        dt: float | None = None,
-        substeps: int = 1,
+        config: EnvConfig | None = None,
         on_unavoidable: str = "update",
     ) -> None:
         if not isinstance(plant, Plant):
             raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
-        super().__init__(NeverUpdate(plant), plant, rho=rho, dt=dt, substeps=substeps, on_unavoidable=on_unavoidable)
+        super().__init__(NeverUpdate(plant), plant, rho=rho, config=config, on_unavoidable=on_unavoidable)
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"rule": self.name, "rho": self.rho}
@@ -148,7 +126,8 @@ class DynamicSigmaSF(TriggeringRule):
 
     :param plant: the plant; ``sigma``, ``manifold``, ``order``: as for ``sigma_sf``.
     :param lam: decay rate ``lambda > 0`` [1/s]; :param theta: ``theta > 0`` [s];
-    :param eta0: ``eta(0) >= 0``; :param dt: check period (the plant's task default if None).
+    :param eta0: ``eta(0) >= 0``; :param config: the environment's settings (its check period; the
+        plant's task defaults where None).
     :raises ValueError: for non-positive ``lam`` / ``theta`` or negative ``eta0``.
     """
 
@@ -164,21 +143,16 @@ class DynamicSigmaSF(TriggeringRule):
         sigma: float | str | None = None,
         manifold: str | None = None,
         order: int | None = None,
-        dt: float | None = None,
+        config: EnvConfig | None = None,
     ) -> None:
         super().__init__(plant)
-        for label, val in (("lam", lam), ("theta", theta)):
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
-                raise InvalidInputError(f"{label} must be a positive finite number, got {val!r}")
-        if isinstance(eta0, bool) or not isinstance(eta0, (int, float)) or not math.isfinite(eta0) or eta0 < 0:
-            raise InvalidInputError(f"eta0 must be a non-negative number, got {eta0!r}")
-        self.lam, self.theta, self.eta0 = float(lam), float(theta), float(eta0)
+        self.lam, self.theta = positive_number(lam, "lam"), positive_number(theta, "theta")
+        self.eta0 = non_negative_number(eta0, "eta0")
         self.static = SigmaSF(plant, sigma=sigma, manifold=manifold, order=order)
         self.sigma = self.static.sigma
-        dt = plant.task.dt if dt is None else dt
-        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
-            raise InvalidInputError(f"dt must be a positive number of seconds, got {dt!r}")
-        self.dt = float(dt)
+        if config is not None and not isinstance(config, EnvConfig):
+            raise InvalidTypeError(f"config must be an EnvConfig or None, got {type(config).__name__}")
+        self.dt = float((EnvConfig() if config is None else config).resolved(plant).dt)  # type: ignore[arg-type]
         self.a = math.exp(-self.lam * self.dt)
         self.b = -math.expm1(-self.lam * self.dt) / self.lam
         self.gain = dynamic_gain(plant)

@@ -24,9 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.baselines.certified import Shield, ShieldError
 from etc_gym.baselines.registry import register_rule
-from etc_gym.baselines.schedules import CertifiedModel, search_schedules
+from etc_gym.baselines.schedules import MAX_CANDIDATES, MAX_WIDTH, search_schedules
+from etc_gym.baselines.shield import Shield
+from etc_gym.checks import integer, positive_number
+from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import CertifiedModel, ShieldError
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
@@ -52,16 +55,16 @@ class HoldTrigger(Shield):
     Subclasses implement :meth:`choose_holds` (and, to plan again where a hold ends without an
     update, :meth:`replan`).
 
-    :param plant: the plant; :param rho: the certificate's ``rho``; :param dt: the check period
-        (the plant's task default if None); :param substeps: the environment's RK4 steps per period.
+    :param plant: the plant; :param rho: the certificate's ``rho``; :param config: the
+        environment's settings (check period, substeps; the plant's task defaults where None).
     """
 
     name = "hold_trigger"
 
-    def __init__(self, plant: Plant, rho: float = 0.0, dt: float | None = None, substeps: int = 1) -> None:
+    def __init__(self, plant: Plant, rho: float = 0.0, config: EnvConfig | None = None) -> None:
         if not isinstance(plant, Plant):
             raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
-        super().__init__(ProposedActions(), plant, rho=rho, dt=dt, substeps=substeps)
+        super().__init__(ProposedActions(), plant, rho=rho, config=config)
         self.decisions = 0
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -146,9 +149,11 @@ class CertifiedPlanner(HoldTrigger):
     :param plant: the plant.
     :param lookahead: the planning window [s] (None: ``LOOKAHEAD_CHECKS`` check periods).
     :param width: partial schedules kept per level; :param candidates: next update instants tried each.
-    :param rho: the certificate's ``rho``; :param dt: the check period (the plant's task default if
-        None); :param substeps: the environment's RK4 steps per period.
-    :raises ValueError: a non-positive lookahead, width or candidates.
+    :param rho: the certificate's ``rho``; :param config: the environment's settings (check period,
+        substeps; the plant's task defaults where None).
+    :raises ValueError: a non-positive lookahead (or one past the episode), width or candidates
+        (or more than :data:`~etc_gym.baselines.schedules.MAX_WIDTH` /
+        :data:`~etc_gym.baselines.schedules.MAX_CANDIDATES`).
     """
 
     name = "certified_planner"
@@ -162,26 +167,17 @@ class CertifiedPlanner(HoldTrigger):
         width: int = 4,
         candidates: int = 16,
         rho: float = 0.0,
-        dt: float | None = None,
-        substeps: int = 1,
+        config: EnvConfig | None = None,
     ) -> None:
-        super().__init__(plant, rho=rho, dt=dt, substeps=substeps)
+        super().__init__(plant, rho=rho, config=config)
+        horizon = float(self.config.horizon)  # type: ignore[arg-type]
         if lookahead is None:
-            lookahead = self.LOOKAHEAD_CHECKS * self.dt
-        if (
-            isinstance(lookahead, bool)
-            or not isinstance(lookahead, (int, float))
-            or not math.isfinite(lookahead)
-            or lookahead <= 0
-        ):
-            raise InvalidInputError(f"lookahead must be a positive number of seconds, got {lookahead!r}")
-        for label, value, low in (("width", width, 1), ("candidates", candidates, 2)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise InvalidInputError(f"{label} must be an integer of at least {low}, got {value!r}")
-        self.lookahead = float(lookahead)
+            lookahead = min(self.LOOKAHEAD_CHECKS * self.dt, horizon)
+        self.lookahead = positive_number(lookahead, "lookahead", maximum=horizon)
         self.window = max(2, int(round(self.lookahead / self.dt)))
-        self.width, self.candidates = int(width), int(candidates)
-        self.model = CertifiedModel(plant, self.dt, self.substeps, rho=self.rho)
+        self.width = integer(width, "width", minimum=1, maximum=MAX_WIDTH)
+        self.candidates = integer(candidates, "candidates", minimum=2, maximum=MAX_CANDIDATES)
+        self.model = CertifiedModel(plant, self.config, rho=self.rho)
         self.planning_seconds = 0.0
 
     def _plan(self, observation: np.ndarray, held: bool) -> list[np.ndarray]:

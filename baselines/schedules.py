@@ -34,11 +34,10 @@ seconds after the node's last update instead of at the horizon (cheaper; scores 
 the updates inside a window).  Every start of a batch is searched at once (one array step per
 check period for all rows of all starts).
 
-The simulation is the environment's own: the plant's generated RK4 step
-(:func:`~etc_gym.envs.integrator.integrate_held_unchecked`, the numpy step of
-:class:`~etc_gym.envs.core.EventTriggeredCore`) with its check period and substeps, and ``V`` from
-the same kernels; a schedule replayed in the environment (:class:`ScheduledTrigger`) meets the same
-states bit for bit, so the certificate measured there (:func:`etc_gym.evaluation.evaluate_certified`)
+The simulation is the environment's own: the step of :mod:`etc_gym.envs.step` (its RK4 substeps
+and ``V``, compiled, :class:`~etc_gym.envs.rollouts.CertifiedModel`) with its check period and
+substeps; a schedule replayed in the environment (:class:`ScheduledTrigger`) meets the same states
+bit for bit, so the certificate measured there (:func:`etc_gym.evaluation.evaluate_certified`)
 agrees with the search's.
 """
 
@@ -51,24 +50,20 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.baselines.certified import CHECK_INSTANTS
-from etc_gym.baselines.registry import register_rule
+from etc_gym.baselines.registry import CHECK_INSTANTS, register_rule
 from etc_gym.baselines.rules import TriggeringRule
-from etc_gym.baselines.schedule_model import ON_UNAVOIDABLE, CertifiedModel, _Simulator
+from etc_gym.checks import integer, short_repr
 from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import CertifiedModel
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = [
-    "ON_UNAVOIDABLE",
-    "CertifiedModel",
-    "ScheduleSearchResult",
-    "ScheduledTrigger",
-    "certified_hold_limits",
-    "lookahead_holds",
-    "check_schedule",
-    "search_schedules",
-]
+__all__ = ["ScheduleSearchResult", "ScheduledTrigger", "check_schedule", "search_schedules", "MAX_WIDTH", "MAX_CANDIDATES"]
+
+MAX_WIDTH = 4096
+"""Largest beam width of :func:`search_schedules` (partial schedules kept per level and start)."""
+MAX_CANDIDATES = 4096
+"""Largest number of next update instants tried per partial schedule."""
 
 
 @dataclass
@@ -121,7 +116,6 @@ def search_schedules(
     width: int = 16,
     candidates: int = 128,
     lookahead_steps: int | None = None,
-    compiled: bool | None = None,
     progress: Callable[[int, list[float]], None] | None = None,
 ) -> list[ScheduleSearchResult]:
     """The best certified schedule found by beam search from each of ``states`` (see the module docstring).
@@ -138,8 +132,6 @@ def search_schedules(
         periods after the latest candidate update (None: at ``end_steps``); the scores then count
         the updates up to that check, the same for every candidate of the start, and the result is
         the best schedule that reached the end.
-    :param compiled: run the compiled loops (True), numpy (False), or the compiled loops where
-        numba is installed and ``ETC_GYM_JIT`` is not ``0`` (None).
     :param progress: called after each level with the level and the best score per start.
     :raises ValueError: bad shapes, width or candidates.
     """
@@ -148,18 +140,16 @@ def search_schedules(
     plant = model.plant
     if n != plant.n:
         raise InvalidInputError(f"states must have shape (P, {plant.n}) for plant {plant.name!r}, got {states.shape}")
-    for name, value, low in (("width", width, 1), ("candidates", candidates, 2)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise InvalidInputError(f"{name} must be an integer of at least {low}, got {value!r}")
-    if lookahead_steps is not None and (
-        isinstance(lookahead_steps, bool) or not isinstance(lookahead_steps, (int, np.integer)) or lookahead_steps < 1
-    ):
-        raise InvalidInputError(f"lookahead_steps must be a positive integer or None, got {lookahead_steps!r}")
+    width = integer(width, "width", minimum=1, maximum=MAX_WIDTH)
+    candidates = integer(candidates, "candidates", minimum=2, maximum=MAX_CANDIDATES)
+    if lookahead_steps is not None:
+        lookahead_steps = integer(lookahead_steps, "lookahead_steps", minimum=1, maximum=model.config.max_steps)
     start = np.zeros(problems, dtype=np.int64) if start_steps is None else np.asarray(start_steps, dtype=np.int64)
     end = np.asarray(end_steps, dtype=np.int64).reshape(-1)
     if start.shape != (problems,) or end.shape != (problems,) or np.any(end <= start):
         raise InvalidInputError(f"start_steps and end_steps must give each of the {problems} starts a non-empty window")
-    sim = _Simulator(model, compiled)
+    sim = model
+    row_steps_before = model.row_steps
 
     def stack(
         nodes: list[_Node], ends: list[int] | None = None
@@ -259,59 +249,10 @@ def search_schedules(
             greedy_steps=greedy[p],
             failed=not math.isfinite(best_score[p]),
             levels=levels,
-            row_steps=sim.row_steps,
+            row_steps=sim.row_steps - row_steps_before,
         )
         for p in range(problems)
     ]
-
-
-def certified_hold_limits(
-    model: CertifiedModel, states: np.ndarray, window: int, compiled: bool | None = None
-) -> np.ndarray:
-    """Per state, the longest certified hold after an update there, in check periods: the update
-    (``u = K(x)``) and its step, then holding while holding is allowed, up to ``window`` periods
-    (the greedy certified rule's next hold; at least 1).
-
-    :raises ValueError: a non-positive ``window``.
-    """
-    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
-        raise InvalidInputError(f"window must be a positive number of check periods, got {window!r}")
-    x = np.atleast_2d(np.asarray(states, dtype=float))
-    u = model.control(x)
-    after, failed = model.step(x, u)
-    stops, _ = _Simulator(model, compiled).expand(
-        after, u, np.ones(x.shape[0], dtype=np.int64), np.full(x.shape[0], window, dtype=np.int64)
-    )
-    return np.where(failed, 1, np.maximum(stops, 1)).astype(np.int64)
-
-
-def lookahead_holds(
-    model: CertifiedModel, states: np.ndarray, fractions: np.ndarray, window: int, compiled: bool | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per state and fraction: the hold ``max(1, round(f m))`` (``m`` the certified hold after an
-    update at the state, :func:`certified_hold_limits`) and the certified hold after the next
-    update, made at its end, ``(B, K)`` each: what each choice of fraction leads to, one update ahead.
-    """
-    x = np.atleast_2d(np.asarray(states, dtype=float))
-    rows = x.shape[0]
-    fractions = np.asarray(fractions, dtype=float)
-    sim = _Simulator(model, compiled)
-    u = model.control(x)
-    after, failed = model.step(x, u)
-    window_end = np.full(rows, window, dtype=np.int64)
-    stops, _ = sim.expand(after, u, np.ones(rows, dtype=np.int64), window_end)
-    limits = np.where(failed, 1, np.maximum(stops, 1))
-    holds = np.maximum(1, np.round(fractions[None, :] * limits[:, None])).astype(np.int64)
-    picks = [np.unique(h) for h in holds]
-    on_the_way = sim.states_at(after, u, np.ones(rows, dtype=np.int64), picks)
-    flat = np.concatenate(on_the_way)
-    next_limits = certified_hold_limits(model, flat, window, compiled)
-    following = np.empty_like(holds)
-    at = 0
-    for r, p in enumerate(picks):
-        following[r] = next_limits[at + np.searchsorted(p, holds[r])]
-        at += p.size
-    return holds, following
 
 
 def check_schedule(steps: Any, max_steps: int | None = None, where: str = "schedule") -> np.ndarray:
@@ -322,7 +263,9 @@ def check_schedule(steps: Any, max_steps: int | None = None, where: str = "sched
     """
     arr = np.asarray(steps)
     if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
-        raise InvalidInputError(f"{where} must be a non-empty 1-d sequence of integer check instants, got {steps!r}")
+        raise InvalidInputError(
+            f"{where} must be a non-empty 1-d sequence of integer check instants, got {short_repr(steps)}"
+        )
     arr = arr.astype(np.int64)
     if arr[0] != 0:
         raise InvalidInputError(

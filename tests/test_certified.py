@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from etc_gym.baselines import DynamicSigmaSF, GreedyCertified, Shield, ShieldError, make_rule
+from etc_gym.baselines import DynamicSigmaSF, GreedyCertified, Shield, ShieldError, certificate, make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.integrator import integrate_held
 from etc_gym.evaluation import (
@@ -60,19 +60,19 @@ def _rk4_closed_loop(plant, x, h):
     return x + h / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
 
 
-# -- the generated closed-loop kernel ----------------------------------------------------------------
+# -- the certificate's target ------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["example1", "example2", "mip"])
-def test_closed_loop_kernel_is_rk4_on_the_closed_loop_field(name):
+def test_the_target_uses_one_rk4_step_of_the_closed_loop(name):
+    """``target = V - rho (V - V(x_cont(t + dt)))`` with one RK4 step of the continuous
+    controller's closed loop (written out here, numpy's functions: equal to 1e-12)."""
     plant = get_plant(name)
     x = _starts(plant, 3, 16)
     h = plant.task.dt
-    out = plant.kernels.closed_loop_substep(*[x[:, i] for i in range(plant.n)], h)
-    new = np.stack(out[: plant.n], axis=-1)
-    np.testing.assert_allclose(new, _rk4_closed_loop(plant, x, h), rtol=1e-12, atol=1e-14)
-    np.testing.assert_array_equal(out[plant.n], plant.in_domain(new))
-    np.testing.assert_allclose(out[plant.n + 1], 0.5 * h * ((x * x).sum(-1) + (new * new).sum(-1)), rtol=1e-12)
-    one = plant.kernels.closed_loop_substep.rows((x[:1],), (h,))  # the float path agrees bit for bit
-    np.testing.assert_array_equal(np.asarray(one[: plant.n]).ravel(), new[0])
+    cert = certificate(plant, x, x, rho=0.4)
+    v = plant.lyapunov(x)
+    expected = v - 0.4 * (v - plant.lyapunov(_rk4_closed_loop(plant, x, h)))
+    np.testing.assert_allclose(cert["target"], expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(certificate(plant, x, x)["target"], cert["V"])  # rho = 0: V itself
 
 
 # -- bad input -------------------------------------------------------------------------------------
@@ -102,7 +102,7 @@ def test_shield_for_another_plant():
     with pytest.raises(ShieldError, match="another plant"):
         shield.predict(obs)
     with pytest.raises(ShieldError, match="dt"):
-        Shield(RandomPolicy(0.5, 0), EX2, dt=0.003).check_env(env)
+        Shield(RandomPolicy(0.5, 0), EX2, config=EnvConfig(dt=0.003)).check_env(env)
     assert Shield(RandomPolicy(0.5, 0), EX2).check_env(env) is not None
     with pytest.raises(ValueError, match="plant"):  # the evaluator refuses a shield of another plant
         evaluate(Shield(RandomPolicy(0.5, 0), EX1), "reference", plant=EX2)
@@ -176,33 +176,34 @@ def test_shield_never_lets_v_grow_where_updating_keeps_it(plant_name, p, seed, r
     ("rho", "margin", "on_unavoidable"), [(0.0, 0.0, "update"), (0.3, 0.0, "policy"), (0.1, 0.001, "update")]
 )
 def test_shield_decides_as_the_full_certificate_says(plant_name, rho, margin, on_unavoidable):
-    """The shield predicts only what it needs; its decisions and counters follow the full certificate."""
-    from etc_gym.baselines.certified import certificate
+    """The shield's actions, masks and counters follow the certificate of the numpy oracle
+    (``tests/oracle.py``) on the observations' float32 states, one observation or a batch."""
+    from oracle import certificate as oracle_certificate
 
     plant = get_plant(plant_name)
     rng = np.random.default_rng(7)
     scale = np.abs(plant.initial_set("reference")).max(axis=0) + 1e-3
     x = rng.uniform(-1, 1, size=(400, plant.n)) * scale
     x_held = x + rng.normal(size=x.shape) * scale * rng.choice([0.0, 0.05, 0.5], size=(400, 1))
-    proposed = rng.integers(0, 2, size=400)
-    cert = certificate(plant, x, x_held, plant.task.dt, 1, rho)
-    hold_ok = cert["hold_ok"] & (cert["V_hold"] <= cert["target"] - margin * np.abs(cert["V"]))
-    unavoidable = ~hold_ok & ~cert["update_ok"]
-    need = ~hold_ok if on_unavoidable == "update" else ~hold_ok & cert["update_ok"]
+    x = x[plant.in_domain(x)]
+    x_held = x_held[: len(x)]
+    obs = np.concatenate([x, x_held - x, np.zeros((len(x), 4))], axis=1).astype(np.float32)
+    seen = obs[:, : plant.n].astype(np.float64)
+    held = seen + obs[:, plant.n : 2 * plant.n].astype(np.float64)
+    proposed = rng.integers(0, 2, size=len(x))
+    cert = oracle_certificate(plant, EnvConfig(), seen, held, rho, margin)
+    hold_ok, update_ok = cert["hold_ok"], cert["update_ok"]
+    unavoidable = ~hold_ok & ~update_ok
+    need = ~hold_ok if on_unavoidable == "update" else ~hold_ok & update_ok
     expected = np.where((proposed == 0) & need, 1, proposed)
-    assert 0 < np.count_nonzero(~hold_ok) < 400  # both branches are exercised
+    assert 0 < np.count_nonzero(~hold_ok) < len(x)  # both branches are exercised
     batched = Shield(make_rule("never", plant), plant, rho=rho, margin=margin, on_unavoidable=on_unavoidable)
-    actions, masks = batched.decide(x, x_held, proposed)
+    actions, masks = batched.decide(obs, proposed)
     np.testing.assert_array_equal(actions, expected)
     np.testing.assert_array_equal(masks["unavoidable"], unavoidable)
     assert batched.forced == np.count_nonzero((proposed == 0) & need)
     assert batched.unavoidable == np.count_nonzero(unavoidable)
-    single = Shield(make_rule("never", plant), plant, rho=rho, margin=margin, on_unavoidable=on_unavoidable)
-    for i in range(0, 400, 7):  # a batch of one takes the float path
-        action, masks = single.decide(x[i : i + 1], x_held[i : i + 1], proposed[i : i + 1])
-        assert action[0] == expected[i] and masks["unavoidable"][0] == unavoidable[i], i
-    # From observations: one at a time (decoded on floats) as in a batch (decoded by the codec).
-    obs = np.concatenate([x, x_held - x, np.zeros((400, 4))], axis=1).astype(np.float32)
+    # predict: one observation at a time as in a batch
     policy = make_rule("time_triggered", plant, period=3 * plant.task.dt)
     batch_actions, _ = Shield(policy, plant, rho=rho, margin=margin).predict(obs)
     one = Shield(policy, plant, rho=rho, margin=margin)

@@ -142,9 +142,9 @@ def test_info_reports_every_term_and_the_reward_is_their_sum():
     assert info["inter_event_time"] == 0.0  # reset at t0 is an event; update again at t0
     terms = info["reward_terms"]
     assert set(terms) == {"update", "state", "failure", "error"}
-    from etc_gym.envs.reward import REWARD_TERMS
+    from etc_gym.envs.step import REWARD_TERMS
 
-    assert tuple(terms) == REWARD_TERMS  # the float step's keys, in the batched step's order
+    assert tuple(terms) == REWARD_TERMS  # the step's terms, in their order
     assert terms["error"] == 0.0  # error_cost defaults to 0: the holding error is not priced
     assert reward == pytest.approx(sum(terms.values()))
     assert terms["update"] == -0.5

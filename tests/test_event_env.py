@@ -1,8 +1,8 @@
 """The event-level environment: one decision per update, behind the shield.
 
 * Holds equal to a per-check trajectory's inter-event times give that trajectory's states bit for
-  bit (with the shield on a certified trajectory, and without it on any), through the compiled
-  loops and through the reference.
+  bit (with the shield on a certified trajectory, and without it on any): the event loop's holds
+  are the per-check env's steps and its shield is the per-check shield.
 * The vector env equals ``SyncVectorEnv`` of single envs step for step; seeds reproduce; the
   environment checkers of Gymnasium and Stable-Baselines3 pass.
 * A trained event-level trigger acts on per-check observations as it acted in its env.
@@ -15,21 +15,11 @@ import pytest
 from gymnasium.vector import SyncVectorEnv
 
 from etc_gym.baselines import make_rule
-from etc_gym.baselines.events import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
+from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.plants import get_plant
 
 EX1 = get_plant("example1")
-ENGINES = [True, False]  # the compiled loops, the reference
-
-
-def _engines():
-    out = []
-    for compiled in ENGINES:
-        if compiled:
-            pytest.importorskip("numba")
-        out.append(compiled)
-    return out
 
 
 def _per_check_run(plant, policy, x0, horizon):
@@ -50,11 +40,8 @@ def _per_check_run(plant, policy, x0, horizon):
             return updates, states
 
 
-@pytest.mark.parametrize("compiled", ENGINES)
 @pytest.mark.parametrize(("plant_name", "shielded"), [("example1", True), ("example2", True), ("example1", False)])
-def test_holds_of_a_per_check_trajectory_give_its_states_bit_for_bit(plant_name, shielded, compiled):
-    if compiled:
-        pytest.importorskip("numba")
+def test_holds_of_a_per_check_trajectory_give_its_states_bit_for_bit(plant_name, shielded):
     plant = get_plant(plant_name)
     horizon = 4.0
     x0 = plant.initial_set("reference")[0]
@@ -65,8 +52,7 @@ def test_holds_of_a_per_check_trajectory_give_its_states_bit_for_bit(plant_name,
     updates, states = _per_check_run(plant, policy, x0, horizon)
     inter = np.diff(updates + [len(states)])
     holds = np.unique(inter)
-    env = EventLevelEnv(plant, holds=holds, horizon=horizon, shield_rho=0.0 if shielded else None, compiled=compiled)
-    assert env.vector.compiled == compiled
+    env = EventLevelEnv(plant, holds=holds, horizon=horizon, shield_rho=0.0 if shielded else None)
     env.reset(seed=0, options={"initial_state": x0})
     at = 0
     for i, hold in enumerate(inter.tolist()):
@@ -77,23 +63,6 @@ def test_holds_of_a_per_check_trajectory_give_its_states_bit_for_bit(plant_name,
         if terminated or truncated:
             break
     assert at == len(states) and truncated
-
-
-@pytest.mark.slow
-def test_compiled_loops_and_the_reference_give_the_same_episodes():
-    pytest.importorskip("numba")
-    for name in ("example1", "mip"):
-        envs = [EventLevelVectorEnv(name, num_envs=3, compiled=c, horizon=3.0) for c in (True, False)]
-        first = [e.reset(seed=5)[0] for e in envs]
-        assert first[0].tobytes() == first[1].tobytes()
-        rng = np.random.default_rng(1)
-        for k in range(25):
-            actions = rng.integers(0, len(envs[0].holds), 3)
-            a, b = (e.step(actions) for e in envs)
-            for x, y in zip(a[:4], b[:4]):
-                assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k)
-            assert a[4]["hold"].tolist() == b[4]["hold"].tolist()
-            assert a[4]["forced"].tolist() == b[4]["forced"].tolist()
 
 
 @pytest.mark.parametrize("hold_mode", ["steps", "fraction"])

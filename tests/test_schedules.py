@@ -2,7 +2,7 @@
 
 * The search's simulation is the environment's: a schedule replayed through
   :func:`evaluate_certified` meets the states the search predicted (same updates, no avoidable
-  breach), and the numpy and compiled searches find the same schedules.
+  breach).
 * The beam search against an exhaustive search of every schedule with up to three updates on a
   short horizon (where the optimum is known by enumeration).
 * The certified planner never holds through an avoidable breach (hypothesis over starts).
@@ -18,14 +18,9 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from etc_gym.baselines import make_rule
-from etc_gym.baselines.schedules import (
-    CertifiedModel,
-    ScheduledTrigger,
-    certified_hold_limits,
-    check_schedule,
-    search_schedules,
-)
+from etc_gym.baselines.schedules import ScheduledTrigger, check_schedule, search_schedules
 from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits
 from etc_gym.evaluation import evaluate_certified, search_certified_schedules
 from etc_gym.plants import get_plant
 
@@ -56,7 +51,7 @@ def test_the_greedy_schedule_of_the_search_is_certified_and_each_hold_is_maximal
     """The search's greedy schedule holds each time until holding would break the certificate:
     replayed, it has no avoidable breach, and delaying any of its updates by one check period
     makes one (at that check instant holding breaks V)."""
-    model = CertifiedModel.for_config(EX1, SHORT)
+    model = CertifiedModel(EX1, SHORT)
     x0 = EX1.initial_set("paper")[1:2]
     (found,) = search_schedules(model, x0, [SHORT.resolved(EX1).max_steps], width=1, candidates=2)
     greedy = found.greedy_steps
@@ -78,7 +73,7 @@ def test_beam_search_finds_the_optimum_an_exhaustive_search_finds(start):
     with the model and checked with the certificate, against the beam search: the same fewest
     updates (2 or 3), below the greedy rule's (4)."""
     config = EnvConfig(horizon=3.0, dt=0.02)
-    model = CertifiedModel.for_config(EX1, config)
+    model = CertifiedModel(EX1, config)
     steps = config.resolved(EX1).max_steps
     x0 = EX1.initial_set("paper")[start : start + 1] * SCALE
     optimum = None
@@ -115,21 +110,8 @@ def _certified(model, x0, schedules, steps):
     return ok
 
 
-def test_compiled_and_numpy_searches_find_the_same_schedules():
-    pytest.importorskip("numba")
-    model = CertifiedModel.for_config(EX1, SHORT)
-    x0 = EX1.initial_set("paper")[:4] * 2.0
-    end = [SHORT.resolved(EX1).max_steps] * 4
-    fast = search_schedules(model, x0, end, width=4, candidates=16, compiled=True)
-    slow = search_schedules(model, x0, end, width=4, candidates=16, compiled=False)
-    for a, b in zip(fast, slow):
-        assert a.update_steps.tolist() == b.update_steps.tolist()
-        assert a.greedy_steps.tolist() == b.greedy_steps.tolist()
-    assert fast[0].row_steps == slow[0].row_steps  # the same check periods simulated
-
-
 def test_certified_hold_limit_is_the_greedy_schedule_s_first_hold():
-    model = CertifiedModel.for_config(EX1)
+    model = CertifiedModel(EX1)
     x0 = EX1.initial_set("paper")
     limits = certified_hold_limits(model, x0, 10_000)
     found = search_schedules(model, x0, [EnvConfig().resolved(EX1).max_steps] * len(x0), width=1, candidates=2)
@@ -155,7 +137,7 @@ def test_bad_schedules_are_refused(schedule, match):
 
 @pytest.mark.parametrize(("kwargs", "match"), [({"width": 0}, "width"), ({"candidates": 1}, "candidates")])
 def test_bad_search_budgets_are_refused(kwargs, match):
-    model = CertifiedModel.for_config(EX1, SHORT)
+    model = CertifiedModel(EX1, SHORT)
     with pytest.raises(ValueError, match=match):
         search_schedules(model, EX1.initial_set("paper")[:1], [10], **kwargs)
 

@@ -51,7 +51,9 @@ def test_import_etc_gym_imports_no_sympy_scipy_torch_or_sb3(tmp_path):
 
 def test_making_every_env_with_a_warm_cache_imports_no_sympy_and_no_sb3(tmp_path):
     """The first process builds the plants from their equations (sympy) and writes their analyses and
-    snapshots; the second makes, resets and steps every id (single and batched, numpy step) from them."""
+    snapshots; the second makes, resets and steps every id (single and batched) from them: it imports
+    numba (the compiled step; numba itself imports scipy, for its version check and the BLAS of its
+    ``np.linalg``) but none of sympy, torch, SB3 and matplotlib."""
     make = (
         "import gymnasium as gym, numpy as np, etc_gym\n"
         "for env_id in (*etc_gym.ENV_IDS, *etc_gym.TRAIN_ENV_IDS):\n"
@@ -59,10 +61,10 @@ def test_making_every_env_with_a_warm_cache_imports_no_sympy_and_no_sb3(tmp_path
         "    vec = gym.make_vec(env_id, num_envs=3, vectorization_mode='vector_entry_point')\n"
         "    vec.reset(seed=0); vec.step(np.ones(3, dtype=int))\n"
     )
-    cold = _python(make + REPORT, tmp_path, ETC_GYM_JIT="0")
+    cold = _python(make + REPORT, tmp_path)
     assert "sympy" in _imported(cold)
-    warm = _python(make + REPORT, tmp_path, ETC_GYM_JIT="0")
-    assert _imported(warm) == []
+    warm = _python(make + REPORT, tmp_path)
+    assert sorted(_imported(warm)) == ["numba", "scipy"]
     assert sorted(p.name.split("-")[0] for p in (tmp_path / "snapshots").iterdir()) == ["example1", "example2", "mip"]
 
 
@@ -76,16 +78,12 @@ def fresh_cache(tmp_path, monkeypatch):
 
 
 def _step_bytes(plant, steps=40):
-    """Observations and rewards of a few batched numpy steps and single-env float steps."""
+    """Observations and rewards of a few batched steps and single-env steps."""
     from etc_gym.envs.config import EnvConfig
     from etc_gym.envs.core import EventTriggeredCore
     from etc_gym.envs.etc_env import EventTriggeredEnv
 
-    os.environ["ETC_GYM_JIT"] = "0"
-    try:
-        core = EventTriggeredCore(plant, EnvConfig())
-    finally:
-        del os.environ["ETC_GYM_JIT"]
+    core = EventTriggeredCore(plant, EnvConfig())
     batch = core.initial_batch(np.repeat(plant.initial_set("reference")[:1], 4, axis=0))
     env = EventTriggeredEnv(plant)
     env.reset(seed=0, options={"initial_set": "reference", "index": 0})
@@ -110,7 +108,6 @@ def test_a_plant_from_its_snapshot_is_the_plant_from_its_equations(name, fresh_c
     assert loaded.fingerprint == built.fingerprint and loaded.state_labels == built.state_labels
     for key in cache.ARRAY_KEYS:
         assert getattr(loaded.analysis, key).tobytes() == getattr(built.analysis, key).tobytes(), key
-    assert loaded.kernels.function_choice == built.kernels.function_choice
     assert _step_bytes(loaded) == _step_bytes(built)
     assert loaded.spec.yw_domain == built.spec.yw_domain and loaded.spec.parameters == built.spec.parameters
     # the symbolic parts are built on first use, from the plant's own equations
@@ -285,7 +282,7 @@ JIT_STEP = (
     "import numpy as np\nfrom etc_gym.envs import EventTriggeredVectorEnv\n"
     "env = EventTriggeredVectorEnv('example1', num_envs=4)\nenv.reset(seed=0)\n"
     "print(env.step(np.array([1, 0, 1, 1]))[0].tobytes().hex())\n"
-    "stats = env.core._jit.stats\nprint(sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))"
+    "stats = env.core.loops.step_rows.stats\nprint(sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))"
 )
 
 
@@ -298,7 +295,7 @@ def test_a_second_process_loads_the_compiled_step_from_numbas_cache_and_rewrites
     pytest.importorskip("numba")
     runs = []
     for _ in range(2):
-        runs.append(_python(JIT_STEP, tmp_path, ETC_GYM_JIT="1").stdout.split())
+        runs.append(_python(JIT_STEP, tmp_path).stdout.split())
     (cold_obs, cold_hits, cold_misses), (warm_obs, warm_hits, warm_misses) = runs
     assert (int(cold_hits), int(warm_misses)) == (0, 0) and int(cold_misses) > 0 and int(warm_hits) > 0
     assert warm_obs == cold_obs
@@ -306,7 +303,7 @@ def test_a_second_process_loads_the_compiled_step_from_numbas_cache_and_rewrites
     assert modules and all(m.stat().st_mode & 0o022 == 0 for m in [tmp_path / "jit", *modules])
     for module in modules:
         module.write_text(module.read_text() + "\nraise SystemExit('an altered module ran')\n")
-    altered_obs, _, _ = _python(JIT_STEP, tmp_path, ETC_GYM_JIT="1").stdout.split()
+    altered_obs, _, _ = _python(JIT_STEP, tmp_path).stdout.split()
     assert altered_obs == cold_obs
     assert not any("altered" in m.read_text() for m in modules)
 
@@ -315,7 +312,7 @@ def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cach
     """A refused folder (others can write it): a warning, and the generated module runs from memory
     with numba's disk cache off."""
     import etc_gym.plants.cache as cache_module
-    from etc_gym.envs.jit import _module
+    from etc_gym.envs.jit_module import _module
 
     fresh_cache.mkdir(mode=0o700)
     os.chmod(fresh_cache, 0o777)
@@ -326,20 +323,3 @@ def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cach
     finally:
         os.chmod(fresh_cache, 0o700)
     assert not on_disk and namespace["_answer"]() == 42 and not (fresh_cache / "jit").exists()
-
-
-def test_the_jits_own_helpers_compile_as_loaded_when_their_file_no_longer_holds_them(monkeypatch):
-    """The plant-independent helpers are cached from their source as read from etc_gym/envs/jit.py;
-    if that file was edited since the module was loaded, the loaded functions are compiled instead."""
-    pytest.importorskip("numba")
-    import etc_gym.envs.jit as jit
-
-    monkeypatch.setattr(jit, "_COMPILED", {})
-    monkeypatch.setattr(jit.inspect, "getsource", lambda fn: f"def {fn.__name__}(*args):\n    return None\n")
-    store = jit.store_log_features()
-    assert store.stats.cache_path is None  # compiled in memory, not from the edited file
-    logs = np.log10(np.array([[1e-3, 1e9], [1.0, np.nan], [2.0, 1e-20]]))
-    obs = np.zeros((2, 7), dtype=np.float32)
-    store(logs, -12.0, 6.0, obs, 4)
-    want = np.minimum(np.maximum(logs, -12.0), 6.0).T.astype(np.float32)
-    assert obs[:, 4:].tobytes() == want.tobytes()

@@ -12,8 +12,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
-from etc_gym.baselines.certified import check_rho
 from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import check_rho
 from etc_gym.errors import InvalidInputError
 
 __all__ = ["DECISION_LEVELS", "PPOHyperparams", "MAX_LAYERS", "MAX_LAYER_WIDTH"]
@@ -65,14 +65,14 @@ class PPOHyperparams:
         multiple of the named scenario's (magnitudes are uniform in ``[0, scale x named]``).
     :param decisions: ``"check"``: the agent decides at every check instant (update or hold);
         ``"event"``: once per update, choosing how long to hold, on the event-level environment
-        (:mod:`etc_gym.baselines.events`; behind the shield, ``shield_rho`` required).
+        (:mod:`etc_gym.envs.event_env`; behind the shield, ``shield_rho`` required).
     :param hold_mode: with ``decisions="event"``: ``"steps"`` (an action is a hold in check
         periods) or ``"fraction"`` (a fraction of the certified hold from the update's state).
     :param hold_count: with ``decisions="event"``: holds to choose from (log-spaced; None: 24
         check-period holds or 16 fractions).
     :param max_hold: with ``decisions="event"``: the longest hold [s] (None: half the training horizon).
     :param lookahead: with ``hold_mode="fraction"``: the agent also sees, per action, the certified
-        hold after the next update (:func:`etc_gym.baselines.events.decision_inputs`).
+        hold after the next update (:func:`etc_gym.envs.event_env.decision_inputs`).
     :param notes: free text shown in ``config.json``.
     """
 

@@ -1,8 +1,7 @@
-"""The state of a batch of episodes and of one episode, the step's output, and the actions' check."""
+"""The state of a batch of episodes, the step's output, and the actions' check."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -10,6 +9,8 @@ import numpy as np
 
 from etc_gym.envs.draws import ScenarioDraws
 from etc_gym.errors import InvalidInputError
+
+__all__ = ["RESET_OPTIONS", "BatchState", "StepOutput", "validate_actions", "update_mask"]
 
 RESET_OPTIONS = ("initial_state", "initial_set", "index")
 """Keys accepted in ``reset(options=...)`` by every environment."""
@@ -57,57 +58,6 @@ class BatchState:
 
 
 @dataclass
-class SingleEpisode:
-    """The state of one nominal episode as Python floats (the single env's fast path).
-
-    The same content as a :class:`BatchState` of one row (:meth:`from_batch`, :meth:`to_batch`; the
-    random streams are shared, not copied); ``lyapunov`` is ``V(state)``, the next step's ``V`` before.
-    """
-
-    state: list[float]
-    held_state: list[float]
-    held_input: Sequence[float]
-    time: float
-    last_event_time: float
-    steps: int
-    lyapunov: float
-    measured: list[float] | None = None
-    disturbance: list[float] | None = None
-    streams: ScenarioDraws | None = field(default=None, repr=False, compare=False)
-
-    @classmethod
-    def from_batch(cls, batch: BatchState, lyapunov: float) -> SingleEpisode:
-        return cls(
-            batch.state[0].tolist(),
-            batch.held_state[0].tolist(),
-            batch.held_input[0].tolist(),
-            float(batch.time[0]),
-            float(batch.last_event_time[0]),
-            int(batch.steps[0]),
-            float(lyapunov),
-            None if batch.measured is None else batch.measured[0].tolist(),
-            None if batch.disturbance is None else batch.disturbance[0].tolist(),
-            batch.streams,
-        )
-
-    def to_batch(self) -> BatchState:
-        """A :class:`BatchState` of one row with the same values (new arrays)."""
-        batch = BatchState(
-            state=np.array([self.state]),
-            held_state=np.array([self.held_state]),
-            held_input=np.array([self.held_input]),
-            time=np.array([self.time]),
-            last_event_time=np.array([self.last_event_time]),
-            steps=np.array([self.steps], dtype=np.int64),
-            measured=None if self.measured is None else np.array([self.measured]),
-            disturbance=None if self.disturbance is None else np.array([self.disturbance]),
-            streams=self.streams,
-        )
-        batch.cache["lyapunov"] = (batch.state, np.array([self.lyapunov]))
-        return batch
-
-
-@dataclass
 class StepOutput:
     """Batched result of one check period (arrays of shape ``(B,)`` unless noted)."""
 
@@ -116,23 +66,6 @@ class StepOutput:
     terminated: np.ndarray
     truncated: np.ndarray
     info: dict[str, np.ndarray | dict[str, np.ndarray]]
-
-
-def scalar_info(info: dict[str, Any], index: int = 0) -> dict[str, Any]:
-    """Element ``index`` of a batched info dict, as Python scalars (the single env's info)."""
-    out: dict[str, Any] = {}
-    for key, value in info.items():
-        if key == "inter_event_time":
-            if info["updated"].item(index) and np.isfinite(value.item(index)):  # not for a lost update
-                out[key] = float(value.item(index))
-        elif isinstance(value, np.ndarray) and value.ndim > 1:  # e.g. the true state under a scenario
-            out[key] = value[index].copy()
-        elif isinstance(value, dict):
-            out[key] = {k: float(v.item(index)) for k, v in value.items()}
-        else:
-            item = value.item(index)  # a Python bool for bool arrays, else a number
-            out[key] = item if type(item) is bool else float(item)
-    return out
 
 
 def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
@@ -153,7 +86,7 @@ def validate_actions(actions: np.ndarray, batch: int) -> np.ndarray:
     return as_int
 
 
-def _update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
+def update_mask(actions: np.ndarray, batch: int) -> np.ndarray:
     """``validate_actions(actions, batch)`` as a bool mask, with a fast path for integer arrays."""
     if isinstance(actions, np.ndarray) and actions.shape == (batch,) and actions.dtype.kind in "iu":
         if batch <= 8:  # a few values: checking them in Python is cheaper than array operations

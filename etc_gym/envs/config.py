@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym.envs.scenario import SCENARIO_FIELDS, Scenario, as_scenario
+from etc_gym.envs.step import BAND_LIMITED, NO_DISTURBANCE, PIECEWISE_CONSTANT, StepSettings
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
@@ -95,6 +96,54 @@ class EnvConfig:
             horizon=float(task.horizon if self.horizon is None else self.horizon),
             sigma=float(plant.reference_sigma if self.sigma is None else self.sigma),
             scenario=as_scenario(base, plant, overrides),
+        )
+
+    def step_settings(self, plant: Plant, *, rho: float = 0.0, margin: float = 0.0) -> StepSettings:
+        """The numbers the step of :mod:`etc_gym.envs.step` runs with for ``plant`` under this
+        configuration (resolved here), with the certificate's ``rho`` and ``margin``: the one place a
+        configuration becomes the step's settings (the environments, the shield, the schedule
+        search, the planner and the event-level environment all take theirs from here)."""
+        cfg = self.resolved(plant)
+        sc: Scenario = cfg.scenario
+        dt, substeps = float(cfg.dt), int(cfg.substeps)  # type: ignore[arg-type]
+        h = dt / substeps
+        delay = sc.delay_substeps(dt, substeps)
+        # The substeps before the delayed update takes effect, and after: each part is one held
+        # period of ``j h`` (``(S - j) h``) split into steps, as the environment has always split it.
+        h_first = (h * delay) / delay if delay else h
+        h_then = (h * (substeps - delay)) / (substeps - delay) if 0 < delay < substeps else h
+        kind = {"none": NO_DISTURBANCE, "piecewise_constant": PIECEWISE_CONSTANT, "band_limited": BAND_LIMITED}
+        disturbed = sc.disturbed
+        decay = math.exp(-2.0 * math.pi * sc.disturbance_rate * dt)
+        return StepSettings(
+            dt=dt,
+            substeps=substeps,
+            h=h,
+            delay_substeps=delay,
+            h_first=h_first,
+            h_then=h_then,
+            max_steps=cfg.max_steps,
+            update_cost=float(cfg.update_cost),
+            state_cost=float(cfg.state_cost),
+            failure_penalty=float(cfg.failure_penalty),
+            error_cost=float(cfg.error_cost),
+            sigma=float(cfg.sigma),  # type: ignore[arg-type]
+            violation_tolerance=float(cfg.violation_tolerance),
+            scenario=not sc.is_nominal,
+            mismatched=sc.mismatched,
+            noisy=sc.noisy,
+            noise_scale=tuple(float(v) for v in sc.noise_vector(plant.n)),
+            disturbance_kind=kind[sc.disturbance] if disturbed else NO_DISTURBANCE,
+            disturbance_amplitude=float(sc.disturbance_amplitude),
+            switch_probability=1.0 - math.exp(-sc.disturbance_rate * dt),
+            band_decay=decay,
+            band_gain=math.sqrt(1.0 - decay * decay) * float(sc.disturbance_amplitude),
+            loss_probability=float(sc.loss_probability),
+            zero_state=(0.0,) * plant.n,
+            zero_input=(0.0,) * plant.m,
+            zero_draws=(0.0,) * (plant.m + 1),
+            rho=float(rho),
+            margin=float(margin),
         )
 
     @property

@@ -1,60 +1,54 @@
-"""The one batched update-or-hold step shared by the single env, the vector env and the evaluator.
+"""The batched update-or-hold step shared by the single env, the vector env and the evaluator.
 
 :class:`EventTriggeredCore` holds a plant and a resolved :class:`~etc_gym.envs.config.EnvConfig`;
-:meth:`EventTriggeredCore.step` advances a :class:`BatchState` (the mutable state of ``B``
-episodes) by one check period in place and returns a :class:`StepOutput`.
-
-The step has one module per path, each holding methods of :class:`EventTriggeredCore`: the numpy
-step is here, the compiled nominal step in :mod:`etc_gym.envs.step_jit`, the step under a scenario
-in :mod:`etc_gym.envs.step_scenario` (its random numbers in :mod:`etc_gym.envs.draws`), one
-episode on Python floats in :mod:`etc_gym.envs.step_floats`; the batch state in
-:mod:`etc_gym.envs.batch` and the reward, written once for all of them, in :mod:`etc_gym.envs.reward`.
+:meth:`EventTriggeredCore.step` advances a :class:`~etc_gym.envs.batch.BatchState` (the mutable
+state of ``B`` episodes) by one check period in place and returns a
+:class:`~etc_gym.envs.batch.StepOutput`.  The step itself is :func:`etc_gym.envs.step.check_period`,
+written once; the core runs its compiled loop (:func:`etc_gym.envs.loops.step_rows`, compiled with
+the plant's kernels by :mod:`etc_gym.envs.compiled`) over the rows of the batch, for a batch of
+one (the single env, :meth:`EventTriggeredCore.step_single`) as for a thousand.
 """
 
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
-from etc_gym.envs import step_floats, step_jit, step_scenario
-from etc_gym.envs.batch import (
-    RESET_OPTIONS,
-    BatchState,
-    SingleEpisode,
-    StepOutput,
-    _update_mask,
-    scalar_info,
-    validate_actions,
-)
+from etc_gym.envs.batch import RESET_OPTIONS, BatchState, StepOutput, update_mask
+from etc_gym.envs.compiled import CompiledPlant, compiled_plant, entry_point
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.draws import DRAW_BLOCK_STEPS as DRAW_BLOCK_STEPS
-from etc_gym.envs.draws import BufferedDraws as BufferedDraws
 from etc_gym.envs.draws import ScenarioDraws, ScenarioStreams
-from etc_gym.envs.integrator import (
-    HeldStepResult,
-    IntegratorAccuracyWarning,
-    integrate_held_unchecked,
-    suggested_substeps,
-)
-from etc_gym.envs.jit import jit_requested, jit_threads
+from etc_gym.envs.integrator import IntegratorAccuracyWarning, suggested_substeps
 from etc_gym.envs.observation import ObservationCodec
-from etc_gym.envs.reward import REWARD_TERMS, error_term_rows, reward_terms
 from etc_gym.envs.scenario import Scenario
+from etc_gym.envs.step import INFO_FIELDS, REWARD_TERMS, StepSettings
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
+from etc_gym.variables import jit_threads
 
-__all__ = [
-    "BatchState",
-    "SingleEpisode",
-    "StepOutput",
-    "EventTriggeredCore",
-    "validate_actions",
-    "scalar_info",
-    "REWARD_TERMS",
-    "RESET_OPTIONS",
-]
+__all__ = ["EventTriggeredCore", "RECORD_ROWS", "INFO_COLUMN", "FLAG_FIELDS"]
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """A pool of ``threads`` worker threads, one per count and process."""
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="etc_gym_step")
+    return _POOLS[threads]
+
+RECORD_ROWS = (*INFO_FIELDS, *(f"reward_{name}" for name in REWARD_TERMS))
+"""The rows of a step's record: the fields of :class:`~etc_gym.envs.step.PeriodInfo`, then the reward's terms."""
+INFO_COLUMN = {name: j for j, name in enumerate(RECORD_ROWS)}
+"""The row of each field in a step's record."""
+FLAG_FIELDS = ("updated", "stability_violation", "failed", "non_finite", "lost")
+"""The fields of the record that are flags (0.0 / 1.0; booleans in the info)."""
+_INFO_KEYS = ("error_norm", "error_v_norm", "threshold", "lyapunov_before", "lyapunov_after")
+_REWARD = [(name, INFO_COLUMN["reward_" + name]) for name in REWARD_TERMS]
+_C = INFO_COLUMN
 
 
 class EventTriggeredCore:
@@ -87,61 +81,39 @@ class EventTriggeredCore:
             )
         self.scenario: Scenario = self.config.scenario
         self.nominal = self.scenario.is_nominal
-        self._noise = self.scenario.noise_vector(plant.n)
-        self._noise_list = self._noise.tolist()
-        sc = self.scenario  # its derived constants, for the float step (step_one)
-        self._noisy, self._disturbed, self._stochastic = sc.noisy, sc.disturbed, sc.stochastic
-        self._switch = 1.0 - np.exp(-sc.disturbance_rate * self.dt)  # as _next_disturbance computes them
-        a = np.exp(-2.0 * np.pi * sc.disturbance_rate * self.dt)
-        self._band = (float(a), float(np.sqrt(1.0 - a * a) * sc.disturbance_amplitude))
-        self._draw_needs = [
-            (kind, need)
-            for kind, need, used in (
-                ("noise", plant.n, self._noisy),
-                ("disturbance", 1 + plant.m, self._disturbed),
-                ("loss", 1, sc.loss_probability > 0),
-            )
-            if used
-        ]
-        self._delay_substeps = self.scenario.delay_substeps(self.dt, self.config.substeps)
+        self.settings: StepSettings = self.config.step_settings(plant)
+        """The step's settings (:meth:`EnvConfig.step_settings <etc_gym.envs.config.EnvConfig.step_settings>`)."""
         # Model mismatch: the integrated plant; the controller, rules and theory keep ``plant``.
         self.true_plant = plant
         if self.scenario.mismatched:
             self.true_plant = plant.integrating(plant.spec.with_parameters(self.scenario.mismatch))
         self.codec = ObservationCodec(plant, self.horizon, self.dt)
         self.observation_space = self.codec.space
-        self._substep_length = self.dt / self.config.substeps  # as integrate_held_unchecked computes it
-        self._floats_need_errstate = plant.kernels.numpy_on_floats or self.true_plant.kernels.numpy_on_floats
-        self._jit: Any = None
-        self._jit_staged = False
-        self._jit_logs: Any = None
-        cfg = self.config
-        self._jit_weights = np.array(
-            [cfg.update_cost, cfg.state_cost, cfg.failure_penalty, cfg.error_cost, cfg.sigma, cfg.violation_tolerance],
-            dtype=float,
-        )
-        # The compiled batched step (etc_gym/envs/jit.py), where numba is installed unless ETC_GYM_JIT=0: the
-        # threads it runs on (0: the numpy step), read now; compiled (or loaded from numba's cache) at the first
-        # step of two or more episodes, so a single env never imports numba.
-        self._jit_threads = jit_threads() if self.nominal and jit_requested() else 0
+        self._draw_needs = {
+            "noise": plant.n,
+            "disturbance": plant.m + 1,  # a period reads m + 1 (the switch draw and m values)
+            "loss": 1,
+        }
+        self._jit_threads = jit_threads()
+        self._loops: CompiledPlant | None = None
+        self._single: dict[str, Any] | None = None  # the single env's reused buffers (step_single)
 
     @property
     def jit_threads(self) -> int:
-        """The threads of the compiled step for batches of two or more episodes; 0: the numpy step."""
+        """The threads the batched step runs on (``ETC_GYM_JIT_THREADS``; 1: a serial loop)."""
         return self._jit_threads
 
-    # The step's paths, each in its module: the compiled nominal step, the scenario step, the float step.
-    _build_jit = step_jit._build_jit
-    _step_jit = step_jit._step_jit
+    @property
+    def loops(self) -> CompiledPlant:
+        """The plant's compiled loops (:func:`etc_gym.envs.compiled.compiled_plant`), built at first use."""
+        if self._loops is None:
+            self._loops = compiled_plant(self.plant, None if self.true_plant is self.plant else self.true_plant)
+        return self._loops
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_jit"] = state["_jit_logs"] = None  # compiled code: built again at the next batched step
+        state["_loops"] = state["_single"] = None  # compiled code and buffers: made again at the next step
         return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._jit_threads = state.get("_jit_threads", 0)  # (a core pickled before the JIT had the field)
 
     # -- initial states ----------------------------------------------------------------------
     def check_initial_state(self, x0: np.ndarray) -> np.ndarray:
@@ -212,24 +184,32 @@ class EventTriggeredCore:
         return self.check_initial_state(self.plant.initial_state(rng))
 
     def initial_batch(
-        self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None, _rows: int | None = None
+        self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None, rows: int | None = None
     ) -> BatchState:
         """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``.
 
         :param rngs: one generator per episode (needed under a random scenario: the episode's
             streams are seeded from it; with measurement noise ``u = K(x0 + noise)``).
+        :param rows: the size of the batch the episodes join (it sets the draws' buffer widths).
         """
-        x0 = np.array(x0, dtype=float)
+        x0 = np.array(x0, dtype=float, order="C")
         batch = x0.shape[0]
+        loops, s = self.loops, self.settings
+        lyapunov = np.empty(batch)
+        loops.lyapunov_rows(x0, s, lyapunov)
         if self.nominal:
-            return BatchState(
+            held_input = np.empty((batch, self.plant.m))
+            loops.control_rows(x0, s, held_input)
+            out = BatchState(
                 state=x0,
                 held_state=x0.copy(),
-                held_input=self.plant.control(x0),
+                held_input=held_input,
                 time=np.zeros(batch),
                 last_event_time=np.zeros(batch),
                 steps=np.zeros(batch, dtype=np.int64),
             )
+            out.cache["lyapunov"] = (out.state, lyapunov)
+            return out
         if self.scenario.stochastic and (rngs is None or len(rngs) != batch):
             raise InvalidInputError(
                 f"scenario {self.scenario.name!r} is random: give one generator per episode ({batch})"
@@ -241,13 +221,18 @@ class EventTriggeredCore:
                 self.plant.n,
                 self.plant.m,
                 self.scenario.disturbance == "band_limited",
-                _rows,
+                rows,
             )
-        measured = self._measure(x0, streams)
-        return BatchState(
+        measured = x0.copy()
+        if self.settings.noisy and streams is not None:
+            streams.noise.ensure(self.plant.n)
+            loops.measure_rows(x0, streams.noise.values, streams.noise.position, s, measured)
+        held_input = np.empty((batch, self.plant.m))
+        loops.control_rows(measured, s, held_input)
+        out = BatchState(
             state=x0,
             held_state=measured.copy(),
-            held_input=self.plant.control(measured),
+            held_input=held_input,
             time=np.zeros(batch),
             last_event_time=np.zeros(batch),
             steps=np.zeros(batch, dtype=np.int64),
@@ -255,6 +240,8 @@ class EventTriggeredCore:
             disturbance=np.zeros((batch, self.plant.m)),
             streams=streams,
         )
+        out.cache["lyapunov"] = (out.state, lyapunov)
+        return out
 
     def reset_episodes(
         self, batch: BatchState, index: np.ndarray, x0: np.ndarray, rngs: list[np.random.Generator] | None = None
@@ -264,27 +251,39 @@ class EventTriggeredCore:
         Each restarted row is exactly what :meth:`initial_batch` would give for its ``x0``.
         """
         x0 = np.array(x0, dtype=float).reshape(len(index), self.plant.n)
-        cached = self._cached_lyapunov(batch)
+        lyapunov = self.lyapunov(batch)
         fresh = self.initial_batch(x0, rngs, len(batch.streams) if batch.streams is not None else None)
         for name in fresh.row_fields():
             getattr(batch, name)[index] = getattr(fresh, name)
         if fresh.streams is not None and batch.streams is not None:
             batch.streams.replace(index, fresh.streams)
-        batch.cache.pop("jit_arguments", None)  # derived from the rows just replaced
-        if cached is not None:
-            lyapunov = cached.copy()
-            lyapunov[index] = self.plant.lyapunov(x0)
-            batch.cache["lyapunov"] = (batch.state, lyapunov)
+        lyapunov = lyapunov.copy()
+        lyapunov[index] = fresh.cache["lyapunov"][1]
+        batch.cache["lyapunov"] = (batch.state, lyapunov)
+
+    def lyapunov(self, batch: BatchState) -> np.ndarray:
+        """``V`` of every episode's state (kept from the last step while ``batch.state`` is the same array)."""
+        entry = batch.cache.get("lyapunov")
+        if entry is not None and entry[0] is batch.state:
+            return entry[1]
+        values = np.empty(batch.state.shape[0])
+        self.loops.lyapunov_rows(np.ascontiguousarray(batch.state, dtype=float), self.settings, values)
+        batch.cache["lyapunov"] = (batch.state, values)
+        return values
 
     def observe(self, batch: BatchState) -> np.ndarray:
         """Observations of the batch, ``(B, 2 n + 4)`` float32 (of the measured state under noise)."""
         seen = batch.state if batch.measured is None else batch.measured
-        return self.codec.encode(seen, batch.held_state, batch.time - batch.last_event_time)
-
-    _measure = step_scenario._measure
-    _next_disturbance = step_scenario._next_disturbance
-    _step_scenario = step_scenario._step_scenario
-    _integrate_delayed = step_scenario._integrate_delayed
+        obs = np.empty((seen.shape[0], self.codec.dim), dtype=np.float32)
+        self.loops.observe_rows(
+            np.ascontiguousarray(seen, dtype=float),
+            np.ascontiguousarray(batch.held_state, dtype=float),
+            batch.time,
+            batch.last_event_time,
+            self.settings,
+            obs,
+        )
+        return obs
 
     def threshold(self, state: np.ndarray) -> np.ndarray:
         """The paper's threshold ``sigma (|w| + |y|^(p+1))`` (eq. ``sigma_sf``) at ``state``."""
@@ -294,143 +293,168 @@ class EventTriggeredCore:
             return self.config.sigma * self.plant.kernels.diagnostics(*columns, *columns)[3]
 
     # -- the step ------------------------------------------------------------------------------
-    @staticmethod
-    def _cached_lyapunov(batch: BatchState) -> np.ndarray | None:
-        entry = batch.cache.get("lyapunov")
-        return entry[1] if entry is not None and entry[0] is batch.state else None
+    def _draws(self, batch: BatchState) -> tuple[np.ndarray, ...]:
+        """The draws of every kind and their positions, each row holding a check period's worth."""
+        streams = batch.streams
+        if streams is None:
+            empty, at = np.empty((batch.state.shape[0], 0)), np.zeros(batch.state.shape[0], dtype=np.int64)
+            return empty, at, empty, at.copy(), empty, at.copy()
+        out: list[np.ndarray] = []
+        for kind in ("noise", "disturbance", "loss"):
+            buffer = getattr(streams, kind)
+            buffer.ensure(self._draw_needs[kind])
+            out += [buffer.values, buffer.position]
+        return tuple(out)
+
+    def _arguments(self, batch: BatchState, update: np.ndarray, out: dict[str, np.ndarray]) -> tuple[Any, ...]:
+        """The arguments of the compiled loop :func:`~etc_gym.envs.loops.step_rows`: the batch's
+        arrays (C-ordered), the actions, the draws, the settings and the output arrays ``out``."""
+        state = np.ascontiguousarray(batch.state)
+        measured = state if batch.measured is None else batch.measured
+        disturbance = batch.disturbance if batch.disturbance is not None else out["disturbance"]
+        return (
+            state, np.ascontiguousarray(batch.held_state), np.ascontiguousarray(batch.held_input), measured,
+            disturbance, batch.time, batch.last_event_time, batch.steps, self.lyapunov(batch), update,
+            *self._draws(batch), self.settings, out["state"], out["held_state"], out["held_input"], out["measured"],
+            out["disturbance"], out["time"], out["last_event_time"], out["steps"], out["lyapunov"], out["record"],
+            out["observation"],
+        )  # fmt: skip
+
+    def _run(self, arguments: tuple[Any, ...]) -> None:
+        """The compiled loop over the rows (in blocks on ``ETC_GYM_JIT_THREADS`` threads for a large batch)."""
+        step = self.loops.step_rows
+        rows = arguments[0].shape[0]
+        threads = min(self._jit_threads, rows // 64)
+        if threads < 2:
+            step(*arguments)
+            return
+        # Rows in blocks, one per thread (the compiled loop releases the GIL): the same operations per row.
+        bounds = np.linspace(0, rows, threads + 1).astype(int).tolist()
+        settings = arguments.index(self.settings)
+
+        def run(block: tuple[int, int]) -> None:
+            a, b = block
+            step(*(value if j == settings else value[a:b] for j, value in enumerate(arguments)))
+
+        list(_pool(threads).map(run, list(zip(bounds[:-1], bounds[1:]))))
+
+    def _outputs(self, rows: int, nominal_measured: bool) -> dict[str, np.ndarray]:
+        n, m = self.plant.n, self.plant.m
+        out = {
+            "state": np.empty((rows, n)),
+            "held_state": np.empty((rows, n)),
+            "held_input": np.empty((rows, m)),
+            "disturbance": np.zeros((rows, m)),
+            "time": np.empty(rows),
+            "last_event_time": np.empty(rows),
+            "steps": np.empty(rows, dtype=np.int64),
+            "lyapunov": np.empty(rows),
+            "record": np.empty((rows, len(RECORD_ROWS))),
+            "observation": np.empty((rows, self.codec.dim), dtype=np.float32),
+        }
+        out["measured"] = out["state"] if nominal_measured else np.empty((rows, n))
+        return out
+
+    def _commit(self, batch: BatchState, out: dict[str, np.ndarray]) -> None:
+        batch.state, batch.held_state, batch.held_input = out["state"], out["held_state"], out["held_input"]
+        batch.time, batch.last_event_time, batch.steps = out["time"], out["last_event_time"], out["steps"]
+        if batch.measured is not None:
+            batch.measured, batch.disturbance = out["measured"], out["disturbance"]
+        batch.cache["lyapunov"] = (batch.state, out["lyapunov"])
+
+    def _keep_in_space(self, observation: np.ndarray, failed: np.ndarray) -> None:
+        """A diverging step may leave the observation box (or overflow float32): the failed rows'
+        observations are kept finite and in the space; ``info["failed"]`` says why."""
+        space = self.codec.space
+        rows = np.flatnonzero(failed)
+        observation[rows] = np.clip(np.nan_to_num(observation[rows], nan=0.0), space.low, space.high)
 
     def step(self, batch: BatchState, actions: np.ndarray) -> StepOutput:
         """Advance every episode by one check period; mutates ``batch`` in place.
 
-        Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value.
-        Under a scenario (:mod:`etc_gym.envs.scenario`) the step is :meth:`_step_scenario`.
+        Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value
+        (:func:`etc_gym.envs.step.check_period`).
+
+        :raises ValueError: actions that are not 0 or 1, or of the wrong shape.
         """
-        plant = self.plant
-        cfg = self.config
-        n_batch = batch.state.shape[0]
-        update = _update_mask(actions, n_batch)
+        rows = batch.state.shape[0]
+        update = update_mask(actions, rows)
+        out = self._outputs(rows, batch.measured is None)
+        self._run(self._arguments(batch, update, out))
+        self._commit(batch, out)
+        record = out["record"].T  # (R, B): the fields' values (strided views)
+        failed = record[_C["failed"]] != 0
+        observation = out["observation"]
+        if failed.any():
+            self._keep_in_space(observation, failed)
+        info: dict[str, Any] = {"updated": update, "time": record[_C["time"]]}
+        info["inter_event_time"] = record[_C["inter_event_time"]]
+        for key in _INFO_KEYS:
+            info[key] = record[_C[key]]
+        info["stability_violation"] = record[_C["stability_violation"]] != 0
+        info["failed"] = failed
+        info["non_finite"] = record[_C["non_finite"]] != 0
+        info["state_cost"] = record[_C["state_cost"]]
+        info["reward_terms"] = {name: record[j] for name, j in _REWARD}
         if not self.nominal:
-            return self._step_scenario(batch, update)
-        if self._jit_threads and n_batch > 1:
-            if self._jit is None:
-                self._build_jit()
-            return self._step_jit(batch, update)
-        kernels = plant.kernels
-        with np.errstate(all="ignore"):
-            v_before = self._cached_lyapunov(batch)
-            if v_before is None:
-                v_before = kernels.lyapunov.rows((np.asarray(batch.state, dtype=float),))[0]
-            n_update = np.count_nonzero(update)
-            if n_update:
-                # Computing K(x) on every row and selecting is cheaper than masked indexing; it is
-                # the same elementwise function, so the updated rows get the same values either way.
-                control = np.asarray(kernels.control.rows((batch.state,))).T
-            if n_update == n_batch:
-                inter_event = batch.time - batch.last_event_time
-                batch.held_state = batch.state.copy(order="K")
-                batch.held_input = control
-                batch.last_event_time = batch.time.copy()
-            elif n_update:
-                # Selected on the rows (n, B): the new arrays are transposes of rows, as the state
-                # is, so that the kernels read contiguous columns.
-                inter_event = np.where(update, batch.time - batch.last_event_time, np.nan)
-                batch.held_input = np.where(update, control.T, batch.held_input.T).T
-                batch.held_state = np.where(update, batch.state.T, batch.held_state.T).T
-                batch.last_event_time = np.where(update, batch.time, batch.last_event_time)
-            else:
-                inter_event = np.full(n_batch, np.nan)
-            result = integrate_held_unchecked(plant, batch.state, batch.held_input, self.dt, cfg.substeps)
-            batch.state = result.state
-            batch.time = batch.time + self.dt
-            batch.steps = batch.steps + 1
-            v_after, error_norm, error_v_norm, threshold_scale, yw_norm = kernels.diagnostics.rows(
-                (batch.state, batch.held_state)
-            )
-            batch.cache["lyapunov"] = (batch.state, v_after.copy())
-            violation = v_after > v_before * (1.0 + cfg.violation_tolerance) + 1e-12
-            observation = self.codec.assemble(
-                batch.state,
-                batch.held_state,
-                batch.time - batch.last_event_time,
-                error_v_norm,
-                threshold_scale,
-                yw_norm,
-                errors_ignored=True,
-            )
-        terms, reward = self._rewards(update, result, error_norm)
-        return self._outputs(
-            batch,
-            update,
-            inter_event,
-            result,
-            observation,
-            v_before,
-            v_after,
-            error_norm,
-            error_v_norm,
-            cfg.sigma * threshold_scale,
-            violation,
-            terms,
-            reward,
+            info["lost"] = record[_C["lost"]] != 0
+            info["state"] = batch.state.copy()
+            info["disturbance"] = batch.disturbance.copy()  # type: ignore[union-attr]
+        truncated = ~failed & (batch.steps >= self.max_steps)
+        return StepOutput(
+            observation=observation, reward=record[_C["reward"]], terminated=failed.copy(), truncated=truncated, info=info
         )
 
-    step_one = step_floats.step_one
-    _step_floats = step_floats._step_floats
-    _float_info = step_floats._float_info
-    _integrate_floats = step_floats._integrate_floats
-    _step_floats_scenario = step_floats._step_floats_scenario
+    def _single_run(self, batch: BatchState) -> dict[str, Any]:
+        """The single env's loop: ``batch``'s arrays become the loop's outputs too (stepping in place,
+        each row read before it is written), so its arguments are built once per episode."""
+        out = self._outputs(1, batch.measured is None)
+        out["update"] = np.zeros(1, dtype=bool)
+        for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
+            out[name][...] = getattr(batch, name)
+        if batch.measured is not None:
+            out["measured"][...] = batch.measured
+            out["disturbance"][...] = batch.disturbance
+        out["lyapunov"][...] = self.lyapunov(batch)
+        self._commit(batch, out)
+        out["arguments"] = self._arguments(batch, out["update"], out)
+        out["step"] = entry_point(self.loops.step_rows, out["arguments"])
+        out["batch"] = batch
+        return out
 
-    def _rewards(
-        self, update: np.ndarray, result: HeldStepResult, error_norm: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        """The reward terms (:data:`REWARD_TERMS`) and their sum, per row (the numpy step paths)."""
-        cfg = self.config
-        error = error_term_rows(result.failed, error_norm, cfg.error_cost, self.dt)
-        *values, reward = reward_terms(
-            update, result.state_cost, result.failed, error, cfg.update_cost, cfg.state_cost, cfg.failure_penalty
-        )
-        return dict(zip(REWARD_TERMS, values)), reward
+    def step_single(self, batch: BatchState, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """:meth:`step` of a batch of one with Python values: the single env's
+        ``(observation, reward, terminated, truncated, info)`` (the same compiled loop; the output
+        arrays are kept between calls).
 
-    def _outputs(
-        self,
-        batch: BatchState,
-        update: np.ndarray,
-        inter_event: np.ndarray,
-        result: HeldStepResult,
-        observation: np.ndarray,
-        v_before: np.ndarray,
-        v_after: np.ndarray,
-        error_norm: np.ndarray,
-        error_v_norm: np.ndarray,
-        threshold: np.ndarray,
-        violation: np.ndarray,
-        terms: dict[str, np.ndarray],
-        reward: np.ndarray,
-        extra: dict[str, np.ndarray] | None = None,
-    ) -> StepOutput:
-        """Episode ends and the info arrays of one step, from its rewards (shared by every step path)."""
-        terminated = result.failed
-        if np.count_nonzero(terminated):
-            # A diverging step may leave the observation box (or overflow float32): the failed
-            # rows' observations are kept finite and in the space; info["failed"] says why.
-            space = self.codec.space
-            np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high, out=observation)
-        truncated = ~terminated & (batch.steps >= self.max_steps)
-        info = {
-            "updated": update,
-            "time": batch.time.copy(),
-            "inter_event_time": inter_event,
-            "error_norm": error_norm,
-            "error_v_norm": error_v_norm,
-            "threshold": threshold,
-            "lyapunov_before": v_before,
-            "lyapunov_after": v_after,
-            "stability_violation": violation,
-            "failed": terminated.copy(),
-            "non_finite": result.non_finite,
-            "state_cost": result.state_cost,
-            "reward_terms": terms,
-        }
-        if extra:
-            info.update(extra)
-        return StepOutput(observation=observation, reward=reward, terminated=terminated, truncated=truncated, info=info)
+        :param action: 0 (hold) or 1 (update), already validated.
+        """
+        single = self._single
+        if single is None or single["batch"] is not batch or single["state"] is not batch.state:
+            single = self._single = self._single_run(batch)
+        single["update"][0] = action
+        if batch.streams is not None:
+            self._draws(batch)  # refill the draws' buffers in place where a period's worth is not left
+        single["step"](*single["arguments"])
+        buffers = single
+        values = buffers["record"][0].tolist()
+        observation = buffers["observation"][0].copy()
+        failed = values[_C["failed"]] != 0.0
+        if failed:
+            self._keep_in_space(observation[None, :], np.ones(1, dtype=bool))
+        info: dict[str, Any] = {"updated": action == 1, "time": values[_C["time"]]}
+        if action == 1 and values[_C["lost"]] == 0.0:
+            info["inter_event_time"] = values[_C["inter_event_time"]]
+        for key in _INFO_KEYS:
+            info[key] = values[_C[key]]
+        info["stability_violation"] = values[_C["stability_violation"]] != 0.0
+        info["failed"] = failed
+        info["non_finite"] = values[_C["non_finite"]] != 0.0
+        info["state_cost"] = values[_C["state_cost"]]
+        info["reward_terms"] = {name: values[j] for name, j in _REWARD}
+        if not self.nominal:
+            info["lost"] = values[_C["lost"]] != 0.0
+            info["state"] = batch.state[0].copy()
+            info["disturbance"] = batch.disturbance[0].copy()  # type: ignore[index]
+        truncated = not failed and int(batch.steps[0]) >= self.max_steps
+        return observation, values[_C["reward"]], failed, truncated, info

@@ -13,12 +13,13 @@ from etc_gym.errors import InvalidInputError
 if TYPE_CHECKING:
     from etc_gym.envs.rendering import EpisodeHistory, Renderer
 
+from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.core import RESET_OPTIONS, BatchState, EventTriggeredCore, SingleEpisode, scalar_info
+from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
-__all__ = ["EventTriggeredEnv", "RESET_OPTIONS", "scalar_info"]
+__all__ = ["EventTriggeredEnv"]
 
 
 class EventTriggeredEnv(gym.Env):
@@ -164,7 +165,7 @@ class EventTriggeredEnv(gym.Env):
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space
         self.render_mode = render_mode
-        self._episode: SingleEpisode | None = None  # the episode as Python floats (core.step_one)
+        self._episode: BatchState | None = None  # the episode, a batch of one (core.step_single)
         self._ended: str | None = None  # how the episode ended ("terminated"/"truncated"), if it did
         if render_mode is not None:  # only a rendering env records its history
             self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
@@ -183,11 +184,9 @@ class EventTriggeredEnv(gym.Env):
         super().reset(seed=seed)
         x0 = self._initial_state(options or {})
         batch = self.core.initial_batch(x0[None, :], [self.np_random])
-        with np.errstate(all="ignore"):  # V before the first step, as core.step computes it
-            v0 = self.plant.kernels.lyapunov.rows((batch.state,))[0][0]
-        self._episode = SingleEpisode.from_batch(batch, v0)
+        self._episode = batch
         self._ended = None
-        info = {"time": 0.0, "lyapunov": float(self.plant.lyapunov(x0[None, :])[0]), "initial_state": x0.copy()}
+        info = {"time": 0.0, "lyapunov": float(self.core.lyapunov(batch)[0]), "initial_state": x0.copy()}
         if self._history is not None:
             self._history.clear()  # t_0 is an event
             self._history.append(0.0, x0, 0.0, float(self.core.threshold(x0[None, :])[0]), True)
@@ -200,8 +199,8 @@ class EventTriggeredEnv(gym.Env):
 
     @property
     def _batch(self) -> BatchState | None:
-        """The episode as a batch of one (a copy: read it, do not edit it)."""
-        return None if self._episode is None else self._episode.to_batch()
+        """The episode as a batch of one (read it, do not edit it)."""
+        return self._episode
 
     def step(self, action):
         if self._episode is None:
@@ -214,7 +213,7 @@ class EventTriggeredEnv(gym.Env):
             self.action_space.contains(action) or (np.ndim(action) == 0 and action in (0, 1))
         ):  # True and np.True_ are 1, as for Gymnasium's Discrete(2)
             raise InvalidInputError(f"action must be 0 (hold the last control) or 1 (update it), got {action!r}")
-        obs, reward, terminated, truncated, info = self.core.step_one(self._episode, int(action))
+        obs, reward, terminated, truncated, info = self.core.step_single(self._episode, int(action))
         if self._history is not None:
             self._history.append(info["time"], self.state, info["error_v_norm"], info["threshold"], info["updated"])
             if self.render_mode == "human":
@@ -228,7 +227,7 @@ class EventTriggeredEnv(gym.Env):
         """Current plant state ``x`` (float64 copy)."""
         if self._episode is None:
             raise RuntimeError("call reset() first")
-        return np.array(self._episode.state)
+        return self._episode.state[0].copy()
 
     def render(self) -> np.ndarray | None:
         """The current frame (``rgb_array``), or draw it in a window (``human``); see ## Rendering."""

@@ -1,7 +1,8 @@
-"""Integration of the plant under a held input.
+"""Integration of the plant under a held input: the accuracy guard of the fixed step, and references.
 
-:func:`integrate_held` is the fixed-step batched integrator every environment uses;
-:func:`solve_ivp_held` is the tight-tolerance reference used to check it.
+:func:`integrate_held` runs the environment's own integration (the RK4 substeps of
+:func:`etc_gym.envs.step.advance`) on a batch; :func:`solve_ivp_held` is the tight-tolerance
+reference used to check it; :func:`suggested_substeps` is the guard every environment applies.
 """
 
 from __future__ import annotations
@@ -18,8 +19,6 @@ __all__ = [
     "IntegratorAccuracyWarning",
     "ACCURATE_STEP",
     "integrate_held",
-    "integrate_held_unchecked",
-    "rk4_substep",
     "solve_ivp_held",
     "fastest_rate",
     "suggested_substeps",
@@ -67,72 +66,27 @@ class HeldStepResult:
     non_finite: np.ndarray
 
 
-def rk4_substep(plant: Plant, x: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
-    """One classical Runge-Kutta step of length ``h`` with ``u`` held, batched over ``x`` (``(..., n)``).
-
-    Evaluates the plant's generated RK4 step (:attr:`Plant.kernels.substep`), the function
-    :func:`integrate_held` uses.
-    """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    out = plant.kernels.substep(*[x[..., i] for i in range(plant.n)], *[u[..., j] for j in range(plant.m)], h)
-    return np.stack(np.broadcast_arrays(*out[: plant.n]), axis=-1)
-
-
 def integrate_held(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
-    """Advance a batch ``x`` (shape ``(B, n)``) by ``dt`` with ``u`` (``(B, m)``) held.
+    """Advance a batch ``x`` (shape ``(B, n)``) by ``dt`` with ``u`` (``(B, m)``) held: the
+    environment's own integration (:func:`etc_gym.envs.step.advance`, compiled,
+    :func:`etc_gym.envs.loops.advance_rows`), ``substeps`` RK4 steps of ``dt / substeps``.
 
-    ``substeps`` RK4 steps of ``dt / substeps``.  A batch element that leaves the domain stops at
-    the first substep outside it (its state is reported there, its cost up to there).
+    A batch element that leaves the domain stops at the first substep outside it (its state is
+    reported there, its cost up to there; a non-finite one at its last finite state).
+
+    :raises ValueError: a bad ``dt`` or ``substeps``.
     """
-    with np.errstate(all="ignore"):
-        return integrate_held_unchecked(plant, np.asarray(x, dtype=float), np.asarray(u, dtype=float), dt, substeps)
+    from etc_gym.envs.compiled import compiled_plant
+    from etc_gym.envs.config import EnvConfig
 
-
-def integrate_held_unchecked(plant: Plant, x: np.ndarray, u: np.ndarray, dt: float, substeps: int) -> HeldStepResult:
-    """:func:`integrate_held` for float arrays, to be called with floating-point errors ignored (the hot path)."""
-    n = plant.n
-    kernel = plant.kernels.substep
-    h = dt / substeps
-    scalars = (h,)
-    cost = None
-    alive = None  # None while every element is alive and finite (the common case, no masks needed)
-    for _ in range(substeps):
-        out = kernel.rows((x, u), scalars)
-        x_new = np.asarray(out[:n]).T
-        inside = np.asarray(out[n], dtype=bool)
-        increment = out[n + 1]  # h/2 (|x|^2 + |x_new|^2): the trapezoidal rule on this substep
-        if alive is None and np.count_nonzero(inside) == inside.shape[0]:
-            x = x_new
-            cost = increment if cost is None else cost + increment
-            continue
-        if alive is None:
-            alive = np.ones(x.shape[0], dtype=bool)
-            failed = np.zeros(x.shape[0], dtype=bool)
-            non_finite = np.zeros(x.shape[0], dtype=bool)
-            if cost is None:
-                cost = np.zeros(x.shape[0])
-        finite = np.all(np.isfinite(x_new), axis=-1)
-        if not finite.all():
-            non_finite |= alive & ~finite
-            x_new = np.where(finite[:, None], x_new, x)
-            sq = x[:, 0] * x[:, 0]  # |x|^2 summed left to right, as the compiled step (etc_gym/envs/jit.py) sums it
-            for i in range(1, x.shape[1]):
-                sq = sq + x[:, i] * x[:, i]
-            increment = np.where(finite, increment, (0.5 * h) * (sq + sq))
-        x_new = np.where(alive[:, None], x_new, x)
-        cost = cost + np.where(alive, increment, 0.0)
-        failed |= alive & ~inside
-        alive &= inside
-        x = x_new
-        if not alive.any():
-            break
-    if alive is None:
-        failed = np.zeros(x.shape[0], dtype=bool)
-        non_finite = np.zeros(x.shape[0], dtype=bool)
-    if cost is None:  # substeps >= 1 always sets it; for the type checker
-        cost = np.zeros(x.shape[0])
-    return HeldStepResult(state=x, state_cost=cost, failed=failed, non_finite=non_finite)
+    settings = EnvConfig(dt=dt, horizon=dt, substeps=substeps).step_settings(plant)
+    x = np.ascontiguousarray(np.atleast_2d(np.asarray(x, dtype=float)))
+    u = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(x.shape[0], plant.m))
+    rows = x.shape[0]
+    state, cost = np.empty_like(x), np.empty(rows)
+    failed, non_finite = np.empty(rows, dtype=bool), np.empty(rows, dtype=bool)
+    compiled_plant(plant).advance_rows(x, u, settings, state, cost, failed, non_finite)
+    return HeldStepResult(state=state, state_cost=cost, failed=failed, non_finite=non_finite)
 
 
 def solve_ivp_held(

@@ -29,14 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
+from etc_gym.envs.step import LOG_HIGH, LOG_LOW
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["ObservationCodec", "DecodedObservation", "LOG_FLOOR", "LOG_BOUNDS", "finite_observations"]
+__all__ = ["ObservationCodec", "DecodedObservation", "LOG_BOUNDS", "finite_observations"]
 
-LOG_FLOOR = 1e-12
-_LOG_LOW, _LOG_HIGH = -12.0, 6.0
-LOG_BOUNDS = (_LOG_LOW, _LOG_HIGH)
+LOG_BOUNDS = (LOG_LOW, LOG_HIGH)
 """The range the logarithmic features are clipped to."""
 
 
@@ -104,81 +103,27 @@ class ObservationCodec:
         self.n = plant.n
         self.dim = 2 * plant.n + 4
         bound = plant.observation_bound
-        high = np.concatenate([bound, 2 * bound, [horizon + dt], np.full(3, _LOG_HIGH)]).astype(np.float32)
-        low = np.concatenate([-bound, -2 * bound, [0.0], np.full(3, _LOG_LOW)]).astype(np.float32)
+        high = np.concatenate([bound, 2 * bound, [horizon + dt], np.full(3, LOG_HIGH)]).astype(np.float32)
+        low = np.concatenate([-bound, -2 * bound, [0.0], np.full(3, LOG_LOW)]).astype(np.float32)
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)
 
     def encode(self, state: np.ndarray, held_state: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
-        """Observation(s) of shape ``(..., 2 n + 4)`` as float32."""
+        """Observation(s) of shape ``(..., 2 n + 4)`` as float32: what the environments observe at
+        these states (the step's own encoding, :func:`etc_gym.envs.step.write_observation`, compiled)."""
+        from etc_gym.envs.compiled import compiled_plant
+        from etc_gym.envs.config import EnvConfig
+
         state = np.asarray(state, dtype=float)
         held_state = np.asarray(held_state, dtype=float)
         tau = np.asarray(time_since_update, dtype=float)
         shape = np.broadcast_shapes(state.shape[:-1], held_state.shape[:-1], tau.shape)
-        state = np.broadcast_to(state, shape + (self.n,)).reshape(-1, self.n)
-        held_state = np.broadcast_to(held_state, shape + (self.n,)).reshape(-1, self.n)
-        tau = np.broadcast_to(tau, shape).reshape(-1)
-        _, _, e_v, threshold_scale, yw_norm = self.plant.kernels.diagnostics.rows((state, held_state))
-        obs = self.assemble(state, held_state, tau, e_v, threshold_scale, yw_norm)
+        state = np.ascontiguousarray(np.broadcast_to(state, shape + (self.n,)).reshape(-1, self.n))
+        held_state = np.ascontiguousarray(np.broadcast_to(held_state, shape + (self.n,)).reshape(-1, self.n))
+        tau = np.ascontiguousarray(np.broadcast_to(tau, shape).reshape(-1))
+        obs = np.empty((state.shape[0], self.dim), dtype=np.float32)
+        settings = EnvConfig().step_settings(self.plant)
+        compiled_plant(self.plant).observe_rows(state, held_state, tau, np.zeros_like(tau), settings, obs)
         return obs.reshape(shape + (self.dim,))
-
-    def assemble(
-        self,
-        state: np.ndarray,
-        held_state: np.ndarray,
-        time_since_update: np.ndarray,
-        error_v_norm: np.ndarray,
-        threshold_scale: np.ndarray,
-        yw_norm: np.ndarray,
-        *,
-        errors_ignored: bool = False,
-    ) -> np.ndarray:
-        """Observations ``(B, 2 n + 4)`` float32 from states ``(B, n)`` and precomputed norms ``(B,)``.
-
-        The step of :class:`~etc_gym.envs.core.EventTriggeredCore` computes the norms once (for the
-        info too) and builds the observation here; :meth:`encode` does both.  ``errors_ignored``:
-        the caller has numpy's floating-point errors ignored already (the step's hot path), so the
-        logarithm of a zero norm needs no ``errstate`` of its own.
-        """
-        if not errors_ignored:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                return self.assemble(
-                    state, held_state, time_since_update, error_v_norm, threshold_scale, yw_norm, errors_ignored=True
-                )
-        n = self.n
-        # Rows of one float64 block, written contiguously, then one transposing cast to float32.
-        block = np.empty((self.dim, state.shape[0]))
-        block[:n] = state.T
-        np.subtract(held_state.T, state.T, out=block[n : 2 * n])
-        block[2 * n] = time_since_update
-        block[2 * n + 1] = error_v_norm
-        block[2 * n + 2] = threshold_scale
-        block[2 * n + 3] = yw_norm
-        logs = block[2 * n + 1 :]
-        logs += LOG_FLOOR
-        np.log10(logs, out=logs)
-        np.maximum(logs, _LOG_LOW, out=logs)
-        np.minimum(logs, _LOG_HIGH, out=logs)
-        return np.ascontiguousarray(block.T, dtype=np.float32)
-
-    def assemble_one(
-        self,
-        state: list[float],
-        held_state: list[float],
-        time_since_update: float,
-        error_v_norm: float,
-        threshold_scale: float,
-        yw_norm: float,
-    ) -> np.ndarray:
-        """:meth:`assemble` of one row from Python floats, with the same values bit for bit.
-
-        The differences, the sum with the floor and the clipping are the same float operations on
-        Python floats; ``log10`` stays numpy's (its SIMD version may differ from ``math.log10``).
-        """
-        logs = np.log10(np.array((error_v_norm + LOG_FLOOR, threshold_scale + LOG_FLOOR, yw_norm + LOG_FLOOR)))
-        values = [*state, *[z - x for z, x in zip(held_state, state)], time_since_update]
-        for v in logs.tolist():  # np.maximum / np.minimum with the bounds (NaN stays NaN)
-            values.append(_LOG_LOW if v < _LOG_LOW else (_LOG_HIGH if v > _LOG_HIGH else v))
-        return np.array(values, dtype=np.float32)
 
     def decode(self, observation: np.ndarray) -> DecodedObservation:
         """Recover state, error and time since update from observation(s).

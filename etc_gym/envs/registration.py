@@ -52,9 +52,9 @@ ENTRY_POINT = "etc_gym.envs.etc_env:EventTriggeredEnv"
 """Gymnasium entry point of every etc-gym id (single environment)."""
 VECTOR_ENTRY_POINT = "etc_gym.envs.vector_env:EventTriggeredVectorEnv"
 """Gymnasium vector entry point of every etc-gym id (natively batched environment)."""
-EVENTS_ENTRY_POINT = "etc_gym.baselines.events:EventLevelEnv"
+EVENTS_ENTRY_POINT = "etc_gym.envs.event_env:EventLevelEnv"
 """Gymnasium entry point of the event-level ids (``...-Events-v0``: one decision per update, behind the shield)."""
-EVENTS_VECTOR_ENTRY_POINT = "etc_gym.baselines.events:EventLevelVectorEnv"
+EVENTS_VECTOR_ENTRY_POINT = "etc_gym.envs.event_env:EventLevelVectorEnv"
 """Gymnasium vector entry point of the event-level ids."""
 DEFAULT_ID_PREFIX = "etc_gym"
 """Namespace of the ids :func:`register_plant` makes unless told otherwise."""
@@ -138,7 +138,7 @@ ID_FAMILIES: dict[str, IdFamily] = {
 """The families of built-in ids, registered by :func:`register_envs` when ``etc_gym`` is imported:
 ``"paper"``, the paper's settings (the plants' task defaults, no step limit), every plant;
 ``"train"``, the PPO training settings with ``max_episode_steps``, every plant whose module gives
-``ppo``; ``"events"``, the event-level view (:mod:`etc_gym.baselines.events`: one decision per
+``ppo``; ``"events"``, the event-level view (:mod:`etc_gym.envs.event_env`: one decision per
 update, how long to hold, behind the shield) at the paper's settings, every plant.  Another
 family of ids is one more entry."""
 

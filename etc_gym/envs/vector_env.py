@@ -10,8 +10,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from etc_gym.envs.batch import BatchState, validate_actions
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.core import BatchState, EventTriggeredCore, validate_actions
+from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant

@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.baselines.certified import check_rho
+from etc_gym.baselines.nominal import certificate
 from etc_gym.baselines.rules import TimeTriggered
-from etc_gym.baselines.schedules import CertifiedModel
 from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.rollouts import CertifiedModel, check_rho
 from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate, resolve_initial_states
@@ -121,7 +121,7 @@ def longest_certified_period(
     if k_max < 1:
         raise InvalidInputError(f"k_max must be a positive integer, got {k_max!r}")
     x0 = resolve_initial_states(plant, initial_states, seed)
-    model = CertifiedModel.for_config(plant, config, rho=rho)
+    model = CertifiedModel(plant, config, rho=rho)
     probed: dict[int, int] = {}
 
     def avoidable(k: int) -> int:
@@ -164,36 +164,22 @@ def periodic_avoidable_breaches(
     """Avoidable breaches of time-triggered control every ``k`` check periods from the starts
     ``x0``, counted as :func:`evaluate_certified` counts them (a held check period where ``V`` broke
     the certificate and updating would have kept it, on the exact states, tolerance ``rtol``),
-    with the environment's step on the nominal model (:class:`~etc_gym.baselines.schedules.CertifiedModel`),
-    all starts side by side; episodes that leave the domain stop there."""
+    with the environment's step on the nominal model, all starts side by side; episodes that
+    leave the domain stop there."""
     x = np.array(x0, dtype=float)
-    u = model.control(x)
+    held = x.copy()
     alive = np.ones(x.shape[0], dtype=bool)
     count = 0
-    v = model.lyapunov(x)
     for step in range(max_steps):
         rows = np.flatnonzero(alive)
         if not rows.size:
             break
-        xs, vs = x[rows], v[rows]
-        target = model.target(xs, vs)
-        slack = rtol * np.abs(vs)
         if step % k == 0:
-            u[rows] = model.control(xs)
-            nxt, failed = model.step(xs, u[rows])
-            v_next = model.lyapunov(nxt)
+            held[rows] = x[rows]
         else:
-            nxt, failed = model.step(xs, u[rows])
-            v_next = model.lyapunov(nxt)
-            with np.errstate(invalid="ignore"):
-                kept = v_next <= target + slack
-            broken = np.flatnonzero(~kept)
-            if broken.size:
-                updated, _ = model.step(xs[broken], model.control(xs[broken]))
-                v_u = model.lyapunov(updated)
-                with np.errstate(invalid="ignore"):
-                    count += int(np.count_nonzero(np.isfinite(v_u) & (v_u <= target[broken] + slack[broken])))
-        x[rows], v[rows] = nxt, v_next
+            cert = certificate(model.plant, x[rows], held[rows], model.config, rho=model.rho, rtol=rtol)
+            count += int(np.count_nonzero(~cert["hold_ok"] & cert["update_ok"]))
+        x[rows], failed = model.step(x[rows], model.control(held[rows]))
         alive[rows[failed]] = False
     return count
 

@@ -3,42 +3,19 @@ dense output and ``select_initial_step`` as straight-line Python on floats for o
 the plant's vector field inlined at every stage.
 
 Every function appends lines to a list; :class:`etc_gym.evaluation.fast_events._PlantCode`
-compiles them with the plant's kernel source (``math`` functions for numpy's, :data:`MATH_NAMES`).
+compiles them with the plant's kernel source (``math`` functions for numpy's,
+:func:`etc_gym.plants.codegen.float_function`).
 """
 
 from __future__ import annotations
 
 import ast
 import copy
-import math
 from typing import Any
 
 import numpy as np
 
 __all__: list[str] = []
-
-# numpy functions of the plant's kernel source -> math equivalents on floats
-MATH_NAMES = {
-    "numpy.sqrt": math.sqrt,
-    "numpy.sin": math.sin,
-    "numpy.cos": math.cos,
-    "numpy.tan": math.tan,
-    "numpy.exp": math.exp,
-    "numpy.log": math.log,
-    "numpy.tanh": math.tanh,
-    "numpy.sinh": math.sinh,
-    "numpy.cosh": math.cosh,
-    "numpy.arctanh": math.atanh,
-    "numpy.arctan": math.atan,
-    "numpy.arcsin": math.asin,
-    "numpy.arccos": math.acos,
-    "numpy.arcsinh": math.asinh,
-    "numpy.arccosh": math.acosh,
-    "numpy.arctan2": math.atan2,
-    "numpy.expm1": math.expm1,
-    "numpy.log1p": math.log1p,
-}
-
 
 def _lin(coefs: list[float], names: list[str]) -> str:
     terms = [f"{c!r}*{v}" for c, v in zip(coefs, names) if c != 0.0]

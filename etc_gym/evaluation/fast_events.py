@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 
 from etc_gym.evaluation.fast_codegen import (
-    MATH_NAMES,
     _f_call,
     _f_definition,
     _gen_dop853,
@@ -55,7 +54,7 @@ from etc_gym.evaluation.fast_codegen import (
 )
 from etc_gym.evaluation.fast_terms import Source, SourceQuantities, compiles
 from etc_gym.evaluation.metrics import EpisodeRecord
-from etc_gym.plants.codegen import _const_scalar, _resolve
+from etc_gym.plants.codegen import const_scalar, float_function
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["simulate_fast"]
@@ -90,8 +89,8 @@ class _PlantCode:
         src = kern.scalar_source()
         ns: dict[str, Any] = {}
         for fqn in src.names | {"numpy.sqrt"}:
-            ns["_" + fqn.replace(".", "_")] = MATH_NAMES.get(fqn) or _resolve(fqn, True)
-        ns["_const"] = _const_scalar
+            ns["_" + fqn.replace(".", "_")] = float_function(fqn)
+        ns["_const"] = const_scalar
         exec(compile("\n".join(src.lines), "<fast_events plant kernels>", "exec"), ns)
         for order in self._orders:
             ns[_manifold_name(order)] = ns[names[order]]

@@ -50,9 +50,10 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from etc_gym.baselines.certified import certificate, check_rho, predict_closed_loop
+from etc_gym.baselines.nominal import certificate
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.rollouts import check_rho
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
 from etc_gym.evaluation.results import EvaluationResult
@@ -230,23 +231,14 @@ class _Measure:
         self.rtol = rtol
 
 
-def _closed_loop_under(core: EventTriggeredCore, x: np.ndarray, disturbance: np.ndarray) -> np.ndarray:
-    """One check period of the continuous controller ``u = K(x(t)) + d`` on the integrated plant
-    (RK4 with the core's substeps): the reference of ``D`` under a scenario."""
-    true, nominal = core.true_plant, core.plant
-    h = core.dt / core.config.substeps
-
-    def field(z: np.ndarray) -> np.ndarray:
-        return true.vector_field(z, nominal.control(z) + disturbance)
-
-    with np.errstate(all="ignore"):
-        for _ in range(core.config.substeps):
-            k1 = field(x)
-            k2 = field(x + 0.5 * h * k1)
-            k3 = field(x + 0.5 * h * k2)
-            k4 = field(x + h * k3)
-            x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-    return x
+def _continuous_reference(core: EventTriggeredCore, x: np.ndarray, disturbance: np.ndarray | None) -> np.ndarray:
+    """One check period of the continuous controller ``u = K(x(t))`` (plus the scenario's
+    disturbance, on the integrated plant): the reference of ``D`` (:func:`etc_gym.envs.step.continuous_reference`)."""
+    x = np.ascontiguousarray(x, dtype=float)
+    d = np.zeros((x.shape[0], core.plant.m)) if disturbance is None else np.ascontiguousarray(disturbance)
+    out = np.empty_like(x)
+    core.loops.reference_rows(x, d, core.settings, out)
+    return out
 
 
 def _run_lockstep(
@@ -263,7 +255,6 @@ def _run_lockstep(
     measure = _Measure() if measure is None else measure
     n_episodes, n = x0.shape
     plant = core.plant
-    substeps = core.config.substeps
     if measure.deviation:
         x_cont = np.array(x0, dtype=float)
         dev_num = np.zeros(n_episodes)
@@ -303,7 +294,7 @@ def _run_lockstep(
             actions, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
             if measure.rho is not None:
                 cert = certificate(
-                    plant, batch.state, batch.held_state, dt, substeps, measure.rho, measure.rtol, lazy=True
+                    plant, batch.state, batch.held_state, core.config, rho=measure.rho, rtol=measure.rtol
                 )
             if measure.deviation:
                 x_before = batch.state
@@ -321,10 +312,8 @@ def _run_lockstep(
                 norms = np.linalg.norm(batch.state, axis=-1)
                 late_max[ids] = np.fmax(late_max[ids], norms)
             if measure.deviation:
-                if core.nominal:
-                    cont_after = predict_closed_loop(plant, cont_before, dt, substeps)
-                else:  # the continuous controller under the same disturbance, on the integrated plant
-                    cont_after = _closed_loop_under(core, cont_before, np.asarray(info["disturbance"]))
+                # under a scenario: the continuous controller under the same disturbance, on the integrated plant
+                cont_after = _continuous_reference(core, cont_before, info.get("disturbance"))
                 x_cont[ids] = cont_after
                 e0 = np.einsum("bi,bi->b", x_before - cont_before, x_before - cont_before)
                 e1 = np.einsum("bi,bi->b", batch.state - cont_after, batch.state - cont_after)

@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from etc_gym.baselines.certified import check_rho
-from etc_gym.baselines.schedules import CertifiedModel, ScheduledTrigger, search_schedules
+from etc_gym.baselines.schedules import ScheduledTrigger, search_schedules
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.rollouts import CertifiedModel, check_rho
 from etc_gym.errors import EtcGymWarning, InvalidInputError
 from etc_gym.evaluation.certificate import evaluate_certified
 from etc_gym.evaluation.results import EvaluationResult
@@ -49,6 +49,8 @@ __all__ = [
     "search_certified_schedules",
 ]
 
+BREACH_RTOL = 1e-9
+"""The evaluator's relative tolerance of a breach, which ``on_unavoidable="hold"`` allows for."""
 DEFAULT_WIDTH = 16
 """Partial schedules kept per level and start."""
 DEFAULT_CANDIDATES = 128
@@ -161,7 +163,6 @@ def search_certified_schedules(
     on_unavoidable: str = "update",
     seed: int = 0,
     progress: bool = True,
-    compiled: bool | None = None,
 ) -> CertifiedSchedules:
     """The best-known certified schedule from each start, verified by replay (see the module docstring).
 
@@ -179,7 +180,6 @@ def search_certified_schedules(
         the schedule updates, as the shield) or ``"hold"`` (it may hold there).
     :param seed: seed of the draws when ``initial_states`` is a count.
     :param progress: a progress bar over the search's levels (one update each).
-    :param compiled: the search's compiled loops (True / False; None: where numba is installed).
     :raises ValueError: bad settings, a scenario in ``config`` or initial states outside the domain.
     """
     rho = check_rho(rho)
@@ -202,7 +202,7 @@ def search_certified_schedules(
         ):
             raise InvalidInputError(f"lookahead must be a positive number of seconds or None, got {lookahead!r}")
         lookahead_steps = max(1, int(round(lookahead / dt)))
-    model = CertifiedModel(plant, dt, int(resolved.substeps), rho=rho, on_unavoidable=on_unavoidable)  # type: ignore[arg-type]
+    model = CertifiedModel(plant, config, rho=rho, on_unavoidable=on_unavoidable, rtol=BREACH_RTOL)
     bar = tqdm(
         desc=f"schedule search ({plant.name}, {len(x0)} starts)", unit="level", disable=not progress, leave=False
     )
@@ -221,7 +221,6 @@ def search_certified_schedules(
             width=width,
             candidates=candidates,
             lookahead_steps=lookahead_steps,
-            compiled=compiled,
             progress=report,
         )
     finally:
@@ -269,7 +268,6 @@ def search_certified_schedule(
     lookahead: float | None = None,
     on_unavoidable: str = "update",
     progress: bool = True,
-    compiled: bool | None = None,
 ) -> CertifiedSchedule:
     """:func:`search_certified_schedules` from one start ``(n,)``: its :class:`CertifiedSchedule`."""
     x0 = np.asarray(initial_state, dtype=float)
@@ -285,6 +283,5 @@ def search_certified_schedule(
         lookahead=lookahead,
         on_unavoidable=on_unavoidable,
         progress=progress,
-        compiled=compiled,
     )
     return found.schedules[0]

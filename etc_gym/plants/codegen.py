@@ -1,34 +1,33 @@
 """Code generation: Python source for a plant's functions from its sympy expressions.
 
-The same source text is compiled twice, for numpy arrays and for Python floats, so a batch of one
-can be evaluated on floats (fast) with bit-for-bit the same values as the array path.
-:class:`Kernel` is one generated function with both compiled forms.
+The same source text is compiled for numpy arrays (analysis, rules, plots), for Python floats
+and, with the step, by numba (:mod:`etc_gym.envs.compiled`); on floats and compiled, a printed
+numpy function is libm's (:data:`MATH_FUNCTIONS`).  :class:`Kernel` is one generated function
+with its array and float forms.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
-from etc_gym.errors import InvalidInputError
 
 __all__ = [
-    "FUNCTION_CHOICES",
+    "MATH_FUNCTIONS",
     "Kernel",
     "Source",
-    "forced_function_choice",
+    "compiled_function_source",
+    "const_scalar",
+    "float_function",
     "lincomb",
     "norm_source",
     "numpy_function",
     "power_source",
-    "probed_choice",
-    "scalar_function",
 ]
 
 
@@ -44,8 +43,8 @@ def _printer_class() -> type:
         Only ``+ - * /``, ``abs`` and calls of names resolved at compile time appear: integer powers
         are written as products (``y**3`` -> ``y*y*y``), so a Python float and a float64 array element
         go through the same correctly rounded operations; every other function is a numpy ufunc in
-        both modes (on floats :func:`scalar_function`: ``math.sqrt``, correctly rounded as numpy's, and
-        ``math`` counterparts only where they agree with numpy bit for bit).  Constants are
+        both modes (on floats :func:`float_function`: ``math.sqrt``, correctly rounded as numpy's, and
+        the other ``math`` counterparts, libm's).  Constants are
         printed as exact ``repr`` of their double.
         """
 
@@ -88,97 +87,37 @@ def _printer_class() -> type:
     return _KernelPrinter
 
 
-# numpy functions with a ``math`` counterpart, and where to compare them: (counterpart, low, high).
-_MATH_EQUIVALENTS: dict[str, tuple[Callable[[float], float], float, float]] = {
-    "numpy.sin": (math.sin, -8.0, 8.0),
-    "numpy.cos": (math.cos, -8.0, 8.0),
-    "numpy.tan": (math.tan, -1.5, 1.5),
-    "numpy.exp": (math.exp, -30.0, 30.0),
-    "numpy.log": (math.log, 1e-6, 1e6),
-    "numpy.tanh": (math.tanh, -5.0, 5.0),
-    "numpy.sinh": (math.sinh, -5.0, 5.0),
-    "numpy.cosh": (math.cosh, -5.0, 5.0),
-    "numpy.arctanh": (math.atanh, -0.999, 0.999),
-    "numpy.arctan": (math.atan, -50.0, 50.0),
-    "numpy.arcsin": (math.asin, -1.0, 1.0),
-    "numpy.arccos": (math.acos, -1.0, 1.0),
+# numpy functions with a ``math`` counterpart (libm's function on floats and in compiled code).
+MATH_FUNCTIONS: dict[str, Callable[[float], float]] = {
+    "numpy.sqrt": math.sqrt,
+    "numpy.sin": math.sin,
+    "numpy.cos": math.cos,
+    "numpy.tan": math.tan,
+    "numpy.exp": math.exp,
+    "numpy.log": math.log,
+    "numpy.tanh": math.tanh,
+    "numpy.sinh": math.sinh,
+    "numpy.cosh": math.cosh,
+    "numpy.arctanh": math.atanh,
+    "numpy.arctan": math.atan,
+    "numpy.arcsin": math.asin,
+    "numpy.arccos": math.acos,
+    "numpy.arcsinh": math.asinh,
+    "numpy.arccosh": math.acosh,
+    "numpy.arctan2": math.atan2,
+    "numpy.expm1": math.expm1,
+    "numpy.log1p": math.log1p,
 }
-
-FUNCTION_CHOICES = ("probe", "libm", "numpy")
-"""How the generated kernels evaluate a transcendental function (``numpy.sin``, ``numpy.arctanh``, ...).
-
-* ``"libm"``: the C library's function everywhere: ``math`` on floats, numpy's ufunc on arrays
-  (the same values where numpy's loop calls libm), numba's libm call under the JIT;
-* ``"numpy"``: numpy's ufunc everywhere (on floats called on the Python float, under the JIT
-  evaluated by numpy between the compiled passes, :mod:`etc_gym.envs.jit`);
-* ``"probe"`` (the default): ``"libm"`` where numpy's ufunc gives libm's values bit for bit on
-  4096 points of the function's domain, ``"numpy"`` elsewhere.  Which one that is depends on the
-  machine: numpy's SIMD loops (SVML on CPUs with AVX-512: ``arctanh``, ``log10``, ...) may differ
-  from libm in the last ulp, while on other CPUs the same loops call libm.
-
-Both outcomes give the same step on floats, on arrays and under the JIT up to the last bit of
-those functions; the tests force each (:func:`forced_function_choice`) on every machine.
-"""
-Forced = str | tuple[tuple[str, str], ...] | None  # None: the probe
-_forced_choice: Forced = None
-_PROBED: dict[str, str] = {}
-
-
-@contextlib.contextmanager
-def forced_function_choice(choice: str | Mapping[str, str]) -> Iterator[None]:
-    """Generate the kernels of plants built inside the block with ``choice`` for every function.
-
-    For tests and for comparing the outcomes of the probe on one machine: ``"libm"`` makes the
-    array path evaluate the C library's function too (element by element: slow, but the values a
-    machine whose numpy calls libm computes), ``"numpy"`` makes floats and the JIT use numpy's
-    ufunc (the values a machine with numpy's SIMD loops computes).  A mapping forces some
-    functions (``{"numpy.arctanh": "numpy"}``: a machine whose numpy has a SIMD ``arctanh`` and
-    calls libm for the others); the functions it leaves out are ``"libm"``.  Plants built before
-    or after the block keep the probe's choice; a plant keeps its choice for its lifetime, and
-    so do its copies (:attr:`Source.forced_choice`).
-
-    :raises ValueError: for a choice not in :data:`FUNCTION_CHOICES` (or, in a mapping, not
-        ``"libm"`` or ``"numpy"``).
-    """
-    global _forced_choice
-    forced: Forced
-    if isinstance(choice, str):
-        if choice not in FUNCTION_CHOICES:
-            raise InvalidInputError(f"function choice must be one of {FUNCTION_CHOICES}, got {choice!r}")
-        forced = None if choice == "probe" else choice
-    else:
-        bad = {k: v for k, v in dict(choice).items() if v not in ("libm", "numpy")}
-        if bad:
-            raise InvalidInputError(f"a forced function choice must be 'libm' or 'numpy', got {bad}")
-        forced = tuple(sorted(dict(choice).items()))
-    previous, _forced_choice = _forced_choice, forced
-    try:
-        yield
-    finally:
-        _forced_choice = previous
-
-
-def probed_choice(fqn: str) -> str:
-    """``"libm"`` if numpy's ``fqn`` equals its ``math`` counterpart bit for bit on 4096 points of
-    its domain on this machine, else ``"numpy"`` (also for functions without a counterpart).  The
-    check runs once per function and process."""
-    if fqn not in _MATH_EQUIVALENTS:
-        return "numpy"
-    if fqn not in _PROBED:
-        counterpart, low, high = _MATH_EQUIVALENTS[fqn]
-        sample = np.random.default_rng(12345).uniform(low, high, 4096)
-        with np.errstate(all="ignore"):
-            reference = numpy_function(fqn)(sample)
-        try:
-            same = np.array_equal(np.array([counterpart(v) for v in sample.tolist()]), reference)
-        except (ValueError, OverflowError):
-            same = False
-        _PROBED[fqn] = "libm" if same else "numpy"
-    return _PROBED[fqn]
+"""How the generated kernels evaluate a printed numpy function on Python floats and in the compiled
+step: the C library's function (``math.sin`` for ``numpy.sin``; numba compiles both as libm
+calls), so the simulation gives the same values on every CPU.  On arrays the kernels call
+numpy's ufuncs, which on CPUs with numpy's SIMD loops (AVX-512: ``arctanh``, ``log10``, ...) may
+differ from libm in the last bit; no simulation result uses the array forms
+(:mod:`etc_gym.envs.compiled`)."""
 
 
 def _float_of(fn: Any) -> Callable[[float], float]:
-    """``fn`` (a numpy ufunc) returning a Python float: later float arithmetic stays fast."""
+    """``fn`` (a numpy ufunc without a ``math`` counterpart) returning a Python float."""
 
     def call(value: float) -> float:
         return float(fn(value))
@@ -187,71 +126,31 @@ def _float_of(fn: Any) -> Callable[[float], float]:
     return call
 
 
-def _libm_on_arrays(counterpart: Callable[[float], float], ufunc: Any) -> Callable[[Any], Any]:
-    """``counterpart`` element by element on arrays (numpy's value where it raises: NaN or inf)."""
-
-    def one(value: float) -> float:
-        try:
-            return counterpart(value)
-        except (ValueError, OverflowError):
-            with np.errstate(all="ignore"):
-                return float(ufunc(value))
-
-    vectorized = np.frompyfunc(one, 1, 1)
-
-    def call(values: Any) -> Any:
-        out = vectorized(np.asarray(values, dtype=float))
-        return np.asarray(out, dtype=float) if isinstance(out, np.ndarray) else float(out)
-
-    return call
-
-
 def numpy_function(fqn: str) -> Any:
-    """The numpy (or ``math``) object of a printed name, e.g. ``np.arctanh`` for ``"numpy.arctanh"``
-    (what numba compiles: a libm call for a transcendental ufunc)."""
+    """The numpy (or ``math``) object of a printed name, e.g. ``np.arctanh`` for ``"numpy.arctanh"``."""
     obj: Any = {"numpy": np, "math": math}[fqn.split(".")[0]]
     for part in fqn.split(".")[1:]:
         obj = getattr(obj, part)
     return obj
 
 
-def _choice_for(fqn: str, forced: Forced) -> str:
-    if fqn not in _MATH_EQUIVALENTS:
-        return "numpy"
-    if forced is None:
-        return probed_choice(fqn)
-    return forced if isinstance(forced, str) else dict(forced).get(fqn, "libm")
-
-
-def _function_object(fqn: str, scalar: bool, choice: str, forced: bool) -> Any:
-    """What a printed name stands for, on floats or on arrays, under ``choice``."""
+def float_function(fqn: str) -> Any:
+    """What a printed name stands for on Python floats: the ``math`` counterpart (libm) where there
+    is one (:data:`MATH_FUNCTIONS`), else numpy's function returning a Python float.  It may raise
+    where numpy returns NaN or inf (``math.atanh(1.0)``): the kernels built from it do not (:class:`Kernel`)."""
+    if fqn in MATH_FUNCTIONS:
+        return MATH_FUNCTIONS[fqn]
     fn = numpy_function(fqn)
-    if fqn == "numpy.sqrt":  # correctly rounded in both libraries
-        return math.sqrt if scalar else fn
-    if not fqn.startswith("numpy.") or not isinstance(fn, np.ufunc):
-        return fn
-    if choice == "libm" and fqn in _MATH_EQUIVALENTS:
-        counterpart = _MATH_EQUIVALENTS[fqn][0]
-        if scalar:
-            return counterpart
-        return _libm_on_arrays(counterpart, fn) if forced else fn  # probed: numpy's loop is libm's
-    return _float_of(fn) if scalar else fn
+    return _float_of(fn) if isinstance(fn, np.ufunc) else fn
 
 
-def scalar_function(fqn: str) -> Any:
-    """The float-mode object for the numpy function ``fqn`` under the probe (:data:`FUNCTION_CHOICES`).
-
-    ``math.sqrt`` for ``numpy.sqrt`` (both correctly rounded); the ``math`` counterpart of a
-    transcendental function where :func:`probed_choice` says ``"libm"``; otherwise numpy's
-    function returning a Python float.  It may raise where numpy returns NaN or inf
-    (``math.atanh(1.0)``): the kernels built from it do not (:class:`Kernel`).
-    """
-    return _function_object(fqn, True, _choice_for(fqn, None), False)
-
-
-def _resolve(fqn: str, scalar: bool) -> Any:
-    """The object a printed name stands for under the probe (on floats: :func:`scalar_function`)."""
-    return _function_object(fqn, scalar, _choice_for(fqn, None), False)
+def compiled_function_source(fqn: str) -> str:
+    """The expression a compiled module binds a printed name to: ``math.atanh`` for
+    ``"numpy.arctanh"`` (libm, as on floats), ``np.<name>`` for a numpy function without a ``math``
+    counterpart (numba compiles it)."""
+    if fqn in MATH_FUNCTIONS:
+        return f"math.{MATH_FUNCTIONS[fqn].__name__}"
+    return "np." + fqn.split(".", 1)[1]
 
 
 def lincomb(row: np.ndarray, names: list[str]) -> str:
@@ -283,22 +182,19 @@ def power_source(name: str, k: int) -> str:
 class Source:
     """Accumulates generated functions; compiled for arrays and for floats from the same text.
 
-    The choice of each transcendental function (:data:`FUNCTION_CHOICES`) is made when the source
-    is created (the probe's, or the one forced by :func:`forced_function_choice`) and kept.
+    On floats a printed numpy function is libm's (:func:`float_function`), on arrays numpy's.
     """
 
     def __init__(self) -> None:
         self.names: set[str] = set()
         """The numpy functions the source calls (fully qualified, ``"numpy.arctanh"``)."""
         self.lines: list[str] = []
-        self._forced = _forced_choice
         self._printer: Any = None
 
     @classmethod
     def from_text(cls, lines: list[str], names: set[str]) -> Source:
         """A source of generated ``lines`` that call the numpy functions ``names`` (text generated before,
-        e.g. cached by :mod:`etc_gym.plants.snapshot`); the choice of each function is made now, as
-        for a new source."""
+        e.g. cached by :mod:`etc_gym.plants.snapshot`)."""
         src = cls()
         src.lines = list(lines)
         src.names = set(names)
@@ -311,20 +207,9 @@ class Source:
             self._printer = _printer_class()(self.names)
         return self._printer
 
-    @property
-    def forced_choice(self) -> str | dict[str, str] | None:
-        """The choice forced when the source was created (as given to :func:`forced_function_choice`),
-        None under the probe."""
-        return self._forced if self._forced is None or isinstance(self._forced, str) else dict(self._forced)
-
-    @property
-    def function_choice(self) -> dict[str, str]:
-        """``"libm"`` or ``"numpy"`` for every numpy function the source calls (``sqrt`` aside)."""
-        return {fqn: _choice_for(fqn, self._forced) for fqn in sorted(self.names - {"numpy.sqrt"})}
-
     def function_object(self, fqn: str, scalar: bool) -> Any:
         """What the printed name of ``fqn`` stands for in this source's float or array form."""
-        return _function_object(fqn, scalar, _choice_for(fqn, self._forced), self._forced is not None)
+        return float_function(fqn) if scalar else numpy_function(fqn)
 
     def expression_function(self, name: str, args: list[str], exprs: list[sp.Expr], symbols: list[sp.Symbol]) -> None:
         """``def name(*args)`` returning ``exprs`` (in ``symbols`` = ``args``), with common subexpressions."""
@@ -356,12 +241,12 @@ class Source:
         ns: dict[str, Any] = dict(namespace or {})
         for fqn in self.names | {"numpy.sqrt"}:
             ns["_" + fqn.replace(".", "_")] = self.function_object(fqn, scalar)
-        ns["_const"] = _const_scalar if scalar else _const_array
+        ns["_const"] = const_scalar if scalar else _const_array
         exec(compile("\n".join(self.lines), f"<etc_gym kernels {'float' if scalar else 'array'}>", "exec"), ns)
         return ns
 
 
-def _const_scalar(_ref: Any, value: float) -> float:
+def const_scalar(_ref: Any, value: float) -> float:
     return value
 
 
@@ -373,12 +258,11 @@ class Kernel:
     """One generated function of component values, callable on arrays or (fast) on floats.
 
     ``kernel(*columns)`` evaluates it on arrays of any common shape and returns a tuple of
-    outputs.  :attr:`scalar_fn` evaluates it on Python floats (the same source text, so bit for
-    bit the values of the array path) and never raises where the array path gives NaN or inf: a
-    float operation that raises (a division by zero, ``math.atanh(1.0)``, ``math.exp(1000.0)``)
-    makes it evaluate that call on one-element arrays instead.  :meth:`rows` is the hot path of
-    the environments: inputs ``(B, k)`` arrays and scalars, outputs ``(B,)`` arrays; for
-    ``B == 1`` it evaluates on floats.
+    outputs (numpy's functions); :meth:`rows` on the columns of ``(B, k)`` arrays.
+    :attr:`scalar_fn` evaluates it on Python floats (libm's functions) and never raises where the
+    array form gives NaN or inf: a float operation that raises (a division by zero,
+    ``math.atanh(1.0)``, ``math.exp(1000.0)``) makes it evaluate that call on one-element arrays
+    instead.
     """
 
     def __init__(self, name: str, array_fn: Callable[..., tuple], scalar_fn: Callable[..., tuple], n_out: int) -> None:
@@ -401,17 +285,8 @@ class Kernel:
     def __call__(self, *columns: Any) -> tuple:
         return self.array_fn(*columns)
 
-    def rows(self, arrays: tuple[np.ndarray, ...], scalars: tuple[float, ...] = ()) -> np.ndarray | list[np.ndarray]:
-        """Evaluate on the columns of ``(B, k)`` arrays (and scalars).
-
-        :returns: ``n_out`` arrays of shape ``(B,)`` (a list, or for ``B == 1`` the rows of one
-            ``(n_out, 1)`` float array; either way ``out[i]`` and ``out[i:j]`` work).
-        """
-        if arrays[0].shape[0] == 1:
-            args: list[Any] = []
-            for a in arrays:
-                args += a.ravel().tolist()
-            return np.array(self.scalar_fn(*args, *scalars), dtype=float).reshape(self.n_out, 1)
+    def rows(self, arrays: tuple[np.ndarray, ...], scalars: tuple[float, ...] = ()) -> list[np.ndarray]:
+        """Evaluate on the columns of ``(B, k)`` arrays (and scalars): ``n_out`` arrays of shape ``(B,)``."""
         columns: list[np.ndarray] = []
         for a in arrays:
             columns += list(a.T)

@@ -27,17 +27,11 @@ class PlantKernels:
 
     * ``vector_field(x, u) -> f``; ``control(x) -> u``; ``to_yv(x) -> (y, v)``; ``from_yv(y, v) -> x``;
     * ``to_yw(x) -> (y, w)`` (default manifold); ``lyapunov(x) -> (V,)``; ``inside(x) -> (ok,)``;
-    * ``substep(x, u, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4 step with
-      ``u`` held, its domain check and the trapezoidal state-cost increment;
-    * ``closed_loop_substep(x, h) -> (x_new, inside(x_new), h/2 (|x|^2 + |x_new|^2))``: one RK4
-      step of the continuous controller's closed loop ``x' = f(x, K(x))`` (``K`` recomputed at
-      every stage), generated from the same expressions as ``_substep``;
-    * ``rk4(x, u, h) -> x_new`` and ``closed_loop_rk4(x, h) -> x_new``: the new states of ``substep``
-      and ``closed_loop_substep`` alone (the same generated lines, without the domain check and the
-      cost), for predictions (the shield);
-    * ``lyapunov_now_and_held(x, z, h) -> (V(x), V(rk4(x, K(z), h)))`` and ``lyapunov_updated(x, h) ->
-      (V(rk4(x, K(x), h)),)``: the shield's one-step predictions, composed of the functions above;
     * ``diagnostics(x, z) -> (V, |z - x|, |e_v|, |w| + |y|^(p+1), |(y; w)|)`` with ``z`` the held state.
+
+    These are the plant's equations; the integration (RK4 with the input held), the step and the
+    certificate's predictions are written once for every plant in :mod:`etc_gym.envs.step`,
+    compiled with this source (:mod:`etc_gym.envs.compiled`).
     """
 
     def __init__(self, plant: Plant, source: Source | None = None) -> None:
@@ -65,12 +59,6 @@ class PlantKernels:
         self.to_yw = self._kernel("_to_yw", n)
         self.lyapunov = self._kernel("_lyapunov", 1)
         self.inside = self._kernel("_inside", 1)
-        self.substep = self._kernel("_substep", n + 2)
-        self.closed_loop_substep = self._kernel("_closed_loop_substep", n + 2)
-        self.rk4 = self._kernel("_rk4", n)
-        self.closed_loop_rk4 = self._kernel("_closed_loop_rk4", n)
-        self.lyapunov_now_and_held = self._kernel("_lyapunov_now_and_held", 2)
-        self.lyapunov_updated = self._kernel("_lyapunov_updated", 1)
         self.diagnostics = self._kernel("_diagnostics", 5)
         self._order_kernels: dict[Any, tuple[Kernel, Kernel, Kernel]] = {}
 
@@ -78,7 +66,7 @@ class PlantKernels:
         """The source of every kernel, from the plant's equations and analysis (sympy work)."""
         plant, src = self.plant, self._src
         spec, analysis = plant.spec, plant.analysis
-        n, m, k = plant.n, plant.m, plant.k
+        n, k = plant.n, plant.k
         xs, zs, us, ys, vs, ws = self._x, self._z, self._u, self._y, self._v, self._w
         src.expression_function("_f", xs + us, list(spec.vector_field), [*spec.states, *spec.inputs])
         src.expression_function("_control", xs, list(spec.controller), list(spec.states))
@@ -131,72 +119,6 @@ class PlantKernels:
                 f"    ok = ok & ({norm_source(ys)} <= {float(spec.yw_domain[0])!r}) & ({norm_source(ws)} <= {float(spec.yw_domain[1])!r})\n"
             )
         src.raw(inside + "    return (ok,)")
-        args = ", ".join(xs + us)
-
-        def stage(j: int, scale: str, prev: int) -> str:
-            shifted = ", ".join(f"{x} + {scale}*k{prev}_{i}" for i, x in enumerate(xs))
-            return f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({shifted}, {', '.join(us)})\n"
-
-        held_stages = (
-            "    hh = 0.5*h\n"
-            f"    {', '.join(f'k1_{i}' for i in range(n))}, = _f({args})\n"
-            + stage(2, "hh", 1)
-            + stage(3, "hh", 2)
-            + stage(4, "h", 3)
-            + "    h6 = h/6.0\n"
-            + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
-        )
-        new_states = ", ".join(f"n{i}" for i in range(n))
-        check_and_cost = (
-            f"    ok, = _inside({new_states})\n"
-            + f"    inc = hh*(({' + '.join(f'{x}*{x}' for x in xs)}) + ({' + '.join(f'n{i}*n{i}' for i in range(n))}))\n"
-            + f"    return ({new_states}, ok, inc)"
-        )
-        src.raw(f"def _substep({args}, h):\n" + held_stages + check_and_cost)
-        src.raw(f"def _rk4({args}, h):\n" + held_stages + f"    return ({new_states},)")
-
-        def closed_loop_stage(j: int, base: list[str]) -> str:
-            return (
-                f"    {', '.join(f'c{j}_{i}' for i in range(m))}, = _control({', '.join(base)})\n"
-                f"    {', '.join(f'k{j}_{i}' for i in range(n))}, = _f({', '.join(base)}, "
-                f"{', '.join(f'c{j}_{i}' for i in range(m))})\n"
-            )
-
-        def shifted(scale: str, prev: int) -> tuple[list[str], str]:
-            return [f"a{prev}_{i}" for i in range(n)], "".join(
-                f"    a{prev}_{i} = {x} + {scale}*k{prev}_{i}\n" for i, x in enumerate(xs)
-            )
-
-        a1, s1 = shifted("hh", 1)
-        a2, s2 = shifted("hh", 2)
-        a3, s3 = shifted("h", 3)
-        closed_loop_stages = (
-            "    hh = 0.5*h\n"
-            + closed_loop_stage(1, xs)
-            + s1
-            + closed_loop_stage(2, a1)
-            + s2
-            + closed_loop_stage(3, a2)
-            + s3
-            + closed_loop_stage(4, a3)
-            + "    h6 = h/6.0\n"
-            + "".join(f"    n{i} = {x} + h6*(k1_{i} + 2.0*(k2_{i} + k3_{i}) + k4_{i})\n" for i, x in enumerate(xs))
-        )
-        src.raw(f"def _closed_loop_substep({', '.join(xs)}, h):\n" + closed_loop_stages + check_and_cost)
-        src.raw(f"def _closed_loop_rk4({', '.join(xs)}, h):\n" + closed_loop_stages + f"    return ({new_states},)")
-        new_states_list = [f"n{i}" for i in range(n)]
-        src.raw(
-            f"def _lyapunov_now_and_held({', '.join(xs + zs)}, h):\n"
-            f"    {', '.join(us)}, = _control({', '.join(zs)})\n"
-            f"    {', '.join(new_states_list)}, = _rk4({args}, h)\n"
-            f"    return (_lyapunov({', '.join(xs)})[0], _lyapunov({new_states})[0])"
-        )
-        src.raw(
-            f"def _lyapunov_updated({', '.join(xs)}, h):\n"
-            f"    {', '.join(us)}, = _control({', '.join(xs)})\n"
-            f"    {', '.join(new_states_list)}, = _rk4({args}, h)\n"
-            f"    return (_lyapunov({new_states})[0],)"
-        )
         es = [f"e{i}" for i in range(n)]
         src.raw(
             f"def _diagnostics({', '.join(xs + zs)}):\n"
@@ -213,18 +135,6 @@ class PlantKernels:
         self._array_ns = self._src.compile(scalar=False)
         self._scalar_ns = self._src.compile(scalar=True)
         self.numpy_on_floats = self._src.numpy_on_floats()
-
-    @property
-    def function_choice(self) -> dict[str, str]:
-        """How each transcendental function of the kernels is evaluated, ``"libm"`` or ``"numpy"``
-        (:data:`etc_gym.plants.codegen.FUNCTION_CHOICES`), fixed when the plant was built."""
-        return self._src.function_choice
-
-    @property
-    def forced_choice(self) -> str | dict[str, str] | None:
-        """The choice forced by :func:`~etc_gym.plants.codegen.forced_function_choice` when the
-        plant was built, None under the probe; copies keep it."""
-        return self._src.forced_choice
 
     def _kernel(self, name: str, n_out: int) -> Kernel:
         return Kernel(name, self._array_ns[name], self._scalar_ns[name], n_out)

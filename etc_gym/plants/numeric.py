@@ -18,7 +18,7 @@ import numpy as np
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
-from etc_gym.plants.codegen import Source, forced_function_choice
+from etc_gym.plants.codegen import Source
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
 from etc_gym.plants.spec import PlantError, PlantSpec
@@ -115,7 +115,7 @@ class Plant:
             )
         if int(manifold_order) == self.manifold_order:
             return self
-        return _built_under(self.kernels.forced_choice or "probe", self.spec, self.task, int(manifold_order))
+        return Plant(self.spec, self.task, int(manifold_order))
 
     @property
     def fingerprint(self) -> str:
@@ -273,8 +273,7 @@ class Plant:
         twin.__dict__.update(self.__dict__)
         twin.spec = spec
         twin.__dict__["_nominal"] = self  # read by __reduce__
-        with forced_function_choice(self.kernels.forced_choice or "probe"):
-            twin.kernels = PlantKernels(twin)
+        twin.kernels = PlantKernels(twin)
         return twin
 
     # -- value semantics -------------------------------------------------------------------------
@@ -283,9 +282,6 @@ class Plant:
         nominal = self.__dict__.get("_nominal")
         if nominal is not None:  # the true plant of a mismatch: its nominal plant and equations
             return (_integrating, (nominal, self.spec))
-        forced = self.kernels.forced_choice
-        if forced is not None:  # built under a forced function choice: the copy is too
-            return (_built_under, (forced, self.spec, self.task, self._manifold_order_arg))
         builtin = self.__dict__.get("_builtin")
         if builtin is not None:  # a built-in plant of the registry: by name (its snapshot on the other side)
             return (_builtin_plant, (builtin,))
@@ -299,14 +295,6 @@ class Plant:
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
-
-
-def _built_under(
-    choice: str | dict[str, str], spec: PlantSpec, task: TaskDefaults, manifold_order: int | None
-) -> Plant:
-    """Unpickle a plant built under :func:`~etc_gym.plants.codegen.forced_function_choice`."""
-    with forced_function_choice(choice):
-        return Plant(spec, task, manifold_order)
 
 
 def _builtin_plant(name: str) -> Plant:

@@ -9,19 +9,15 @@ multiples of the check period).  The environment then holds that long, behind th
 let ``V`` grow over the next check period the shield updates early, which ends the hold and hands
 the next choice back.  The reward is the per-check environment's reward summed over the hold.
 
-This module lives with the certified triggers because the environment is built on the shield (the
-layers of :mod:`etc_gym` import only downward); it needs no torch.
+The shield's test is the step's own (:func:`etc_gym.envs.step.hold_test`, judged on the state
+as the observation shows it, as :class:`~etc_gym.baselines.shield.Shield` judges it at run time);
+the holds run in one compiled loop over the step (:func:`etc_gym.envs.loops.event_rows`).
 
 * :class:`EventLevelVectorEnv`: ``num_envs`` such episodes (a native ``gymnasium.vector.VectorEnv``);
 * :class:`EventLevelEnv`: one (a ``gymnasium.Env``); ids ``etc_gym/<Plant>-Events-v0``.
 
-Both step through compiled loops (:func:`etc_gym.envs.jit_schedule.event_loop`: the environment's
-step and the shield's test, one row after another) where numba is installed and ``ETC_GYM_JIT`` is
-not ``0``, else through the reference (the per-check core, :meth:`EventTriggeredCore.step_one`,
-and :meth:`Shield.predict` on its observations, check by check); the two give the same episodes
-bit for bit where the plant's kernels use libm's functions (every built-in plant but the MIP
-under a SIMD ``arctanh``, :data:`etc_gym.plants.codegen.FUNCTION_CHOICES`).  Rows of a vector
-env run until each reaches its next decision, so one vector step costs the longest hold of the batch.
+Rows of a vector env run until each reaches its next decision, so one vector step costs the
+longest hold of the batch.
 
 Observation: the per-check observation at the update instant (the state, the error and the time
 since the previous update, the log features; :mod:`etc_gym.envs.observation`), so a trained
@@ -31,7 +27,6 @@ event-level trigger acts on per-check observations at run time
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import gymnasium as gym
@@ -41,10 +36,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from etc_gym.baselines.certified import Shield, check_rho
-from etc_gym.baselines.schedules import CertifiedModel, certified_hold_limits, lookahead_holds
+from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.core import BatchState, EventTriggeredCore, SingleEpisode
+from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, lookahead_holds
+from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
@@ -66,7 +62,6 @@ DEFAULT_FRACTION_CHOICES = 16
 """Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
 HOLD_MODES = ("steps", "fraction")
 """What an action names: a hold in check periods, or a fraction of the certified hold."""
-TERMS = ("update", "state", "failure", "error")
 
 
 def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hold_steps: int = 1) -> np.ndarray:
@@ -122,7 +117,7 @@ class EventLevelVectorEnv(VectorEnv):
     ## Rewards and info
 
     The per-check reward summed over the hold (the update at its start, the state cost, a failure,
-    the error cost); ``info["reward_terms"]`` the four terms summed, ``info["hold"]`` the check
+    the error cost); ``info["reward_terms"]`` each term summed, ``info["hold"]`` the check
     periods held, ``info["forced"]`` whether the shield ended the hold early, ``info["time"]``.
 
     ## Episode end
@@ -141,14 +136,12 @@ class EventLevelVectorEnv(VectorEnv):
     ## Arguments
 
     ``EventLevelVectorEnv(plant, num_envs=16, holds=None, hold_count=None, max_hold=None,
-    hold_mode="steps", fractions=None, shield_rho=0.0, compiled=None, autoreset_mode=NEXT_STEP,
-    **env_config)``: ``holds`` the hold lengths in check periods (else ``hold_count``, default 24,
-    log-spaced from one check period to ``max_hold`` seconds, default half the horizon);
-    ``fractions`` (``hold_mode="fraction"``) the fractions of the certified hold (else
-    ``hold_count``, default 16, log-spaced from 0.02 to 1), the certified hold searched over at
-    most ``max_hold`` seconds; ``compiled`` True / False forces the compiled loops or the reference (None: compiled
-    where numba is installed, ``ETC_GYM_JIT`` not ``0``, and ``shield_rho`` is 0 or None); every
-    :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
+    hold_mode="steps", fractions=None, shield_rho=0.0, autoreset_mode=NEXT_STEP, **env_config)``:
+    ``holds`` the hold lengths in check periods (else ``hold_count``, default 24, log-spaced from
+    one check period to ``max_hold`` seconds, default half the horizon); ``fractions``
+    (``hold_mode="fraction"``) the fractions of the certified hold (else ``hold_count``, default 16,
+    log-spaced from 0.02 to 1), the certified hold searched over at most ``max_hold`` seconds;
+    every :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
 
     :raises ValueError: bad holds, ``shield_rho`` outside ``[0, 1)``, or a scenario.
     """
@@ -167,7 +160,6 @@ class EventLevelVectorEnv(VectorEnv):
         fractions: Any = None,
         lookahead: bool = False,
         shield_rho: float | None = 0.0,
-        compiled: bool | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **kwargs: Any,
     ) -> None:
@@ -223,25 +215,9 @@ class EventLevelVectorEnv(VectorEnv):
             )
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self._shield = (
-            None
-            if self.shield_rho is None
-            else Shield(_Never(), self.plant, rho=self.shield_rho, dt=self.core.dt, substeps=self.config.substeps)
-        )
-        usable = self.shield_rho in (None, 0.0)
-        want = compiled if compiled is not None else (usable and os.environ.get("ETC_GYM_JIT", "").strip() != "0")
-        self._loop = None
-        if want:
-            if not usable:
-                raise InvalidInputError("the compiled event loop shields with rho = 0 only; use compiled=False")
-            try:
-                from etc_gym.envs.jit_schedule import event_loop
-
-                self._loop = event_loop(self.plant)
-            except ImportError:
-                if compiled:
-                    raise
-        self.model = CertifiedModel(self.plant, self.core.dt, self.config.substeps)
+        self._settings = self.config.step_settings(self.plant, rho=self.shield_rho or 0.0)
+        """The step's settings, with the shield's ``rho``."""
+        self.model = CertifiedModel(self.plant, self.config)
         """The nominal model the holds (``"fraction"``) are computed with."""
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
         self._batch: BatchState | None = None
@@ -249,14 +225,7 @@ class EventLevelVectorEnv(VectorEnv):
         self._seen = np.zeros((self.num_envs, self.single_observation_space.shape[0]), dtype=np.float32)
         self._holds = np.ones((self.num_envs, count), dtype=np.int64)
         self._ended = np.zeros(self.num_envs, dtype=bool)
-        self._weights = np.array(
-            [self.config.update_cost, self.config.state_cost, self.config.failure_penalty, self.config.error_cost]
-        )
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the holds run through the compiled loops (else the reference)."""
-        return self._loop is not None
 
     # -- reset ------------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -293,7 +262,7 @@ class EventLevelVectorEnv(VectorEnv):
         truncated = np.zeros(self.num_envs, dtype=bool)
         hold = np.zeros(self.num_envs, dtype=np.int64)
         forced = np.zeros(self.num_envs, dtype=bool)
-        terms = np.zeros((self.num_envs, 4))
+        terms = np.zeros((self.num_envs, len(REWARD_TERMS)))
         if rows.size:
             holds = self._holds[rows, actions[rows]]
             sums, taken, forced_rows, ended = self._hold(rows, holds)
@@ -331,7 +300,7 @@ class EventLevelVectorEnv(VectorEnv):
             "_forced": live,
             "time": batch.time.copy(),
             "_time": np.ones(self.num_envs, dtype=bool),
-            "reward_terms": {name: terms[:, j] for j, name in enumerate(TERMS)},
+            "reward_terms": {name: terms[:, j] for j, name in enumerate(REWARD_TERMS)},
             "_reward_terms": live,
             **extra,
         }
@@ -362,71 +331,26 @@ class EventLevelVectorEnv(VectorEnv):
     def _hold(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
         """Update rows ``rows`` of the batch now and hold each for ``holds`` check periods (see the
         class docstring); the batch's rows are advanced in place.  Returns the summed reward and
-        terms ``(k, 5)``, the periods taken, whether the shield ended the hold, and how the episode
+        terms ``(k, 1 + len(REWARD_TERMS))``, the periods taken, whether the shield ended the hold, and how the episode
         ended (0 on, 1 terminated, 2 truncated)."""
-        if self._loop is not None:
-            return self._hold_compiled(rows, holds)
-        return self._hold_reference(rows, holds)
-
-    def _hold_compiled(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
-        batch, core = self._batch, self.core
-        assert batch is not None and self._loop is not None
-        k, n, m = rows.size, self.plant.n, self.plant.m
-        out = [
-            np.empty((k, n)),
-            np.empty((k, n)),
-            np.empty((k, m)),
-            np.empty(k),
-            np.empty(k),
-            np.empty(k, dtype=np.int64),
-        ]
+        batch = self._batch
+        assert batch is not None
+        k = rows.size
+        arrays = [np.ascontiguousarray(getattr(batch, name)[rows]) for name in _EPISODE_FIELDS]
         taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
-        sums = np.empty((k, 5))
-        self._loop(
-            np.ascontiguousarray(batch.state[rows]), np.ascontiguousarray(batch.held_state[rows]),
-            np.ascontiguousarray(batch.held_input[rows]), batch.time[rows], batch.last_event_time[rows],
-            batch.steps[rows], np.ascontiguousarray(holds), self.max_steps, self._shield is not None,
-            core._substep_length, self.config.substeps, core.dt, self._weights, *out, taken, forced, ended, sums,
+        sums = np.empty((k, 1 + len(REWARD_TERMS)))
+        self.core.loops.event_rows(
+            *arrays, np.ascontiguousarray(holds, dtype=np.int64), self.shield_rho is not None, self._settings,
+            taken, forced, ended, sums,
         )  # fmt: skip
-        for name, value in zip(("state", "held_state", "held_input", "time", "last_event_time", "steps"), out):
+        for name, value in zip(_EPISODE_FIELDS, arrays):
             getattr(batch, name)[rows] = value
         batch.cache.clear()
         return sums, taken, forced, ended
 
-    def _hold_reference(self, rows: np.ndarray, holds: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The per-check core (:meth:`EventTriggeredCore.step_one`) and the shield's ``predict``
-        on its observations, one row and check at a time."""
-        batch, core = self._batch, self.core
-        assert batch is not None
-        k = rows.size
-        sums, taken = np.zeros((k, 5)), np.zeros(k, dtype=np.int64)
-        forced, ended = np.zeros(k, dtype=bool), np.zeros(k, dtype=np.int64)
-        for r, row in enumerate(rows.tolist()):
-            one = _row(batch, row)
-            with np.errstate(all="ignore"):
-                v0 = float(self.plant.kernels.lyapunov.rows((one.state,))[0][0])
-            episode = SingleEpisode.from_batch(one, v0)
-            action = 1
-            while True:
-                obs, reward, terminated, truncated, info = core.step_one(episode, action)
-                terms = info["reward_terms"]
-                step_sums = np.array([reward, *(terms[name] for name in TERMS)])
-                sums[r] = step_sums if taken[r] == 0 else sums[r] + step_sums
-                taken[r] += 1
-                action = 0
-                if terminated or truncated:
-                    ended[r] = 1 if terminated else 2
-                    break
-                if taken[r] >= holds[r]:
-                    break
-                if self._shield is not None and int(self._shield.predict(obs)[0]) == 1:
-                    forced[r] = True
-                    break
-            back = episode.to_batch()
-            for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
-                getattr(batch, name)[row] = getattr(back, name)[0]
-        batch.cache.clear()
-        return sums, taken, forced, ended
+
+_EPISODE_FIELDS = ("state", "held_state", "held_input", "time", "last_event_time", "steps")
+"""The fields of a nominal batch the event loop advances."""
 
 
 def _check_fractions(fractions: Any) -> np.ndarray:
@@ -465,27 +389,6 @@ def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.
     holds, following = lookahead_holds(env.model, states, env.fractions, env.longest_hold)
     features = np.log10(following.astype(np.float64)).astype(np.float32)
     return np.concatenate([obs.astype(np.float32), features], axis=1), holds
-
-
-def _row(batch: BatchState, row: int) -> BatchState:
-    """Row ``row`` of a nominal batch as a batch of one (copies)."""
-    return BatchState(
-        state=batch.state[row : row + 1].copy(),
-        held_state=batch.held_state[row : row + 1].copy(),
-        held_input=batch.held_input[row : row + 1].copy(),
-        time=batch.time[row : row + 1].copy(),
-        last_event_time=batch.last_event_time[row : row + 1].copy(),
-        steps=batch.steps[row : row + 1].copy(),
-    )
-
-
-class _Never:
-    """The proposals inside the event env's shield: hold (the shield alone decides to update)."""
-
-    def predict(
-        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
-    ):
-        return np.zeros(np.shape(observation)[0] if np.ndim(observation) == 2 else 1, dtype=np.int64), state
 
 
 class EventLevelEnv(gym.Env):

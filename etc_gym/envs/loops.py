@@ -1,0 +1,348 @@
+"""The loops over the step: every compiled driver of etc-gym.
+
+Each function here runs the step of :mod:`etc_gym.envs.step` (or one of its parts) over the rows
+of a batch, and is compiled with it and the plant's kernels by :mod:`etc_gym.envs.compiled`:
+
+* :func:`step_rows`: one check period of every episode of a batch (the single, the batched and
+  the SB3 environments, the evaluator);
+* :func:`observe_rows`, :func:`lyapunov_rows`, :func:`control_rows`, :func:`measure_rows`: what a
+  reset needs (the first observation, ``V``, ``u = K(x)``, the first measurement);
+* :func:`certificate_rows`: the certificate on the exact states (the evaluator's breach counts);
+* :func:`reference_rows`: the continuous controller's trajectory (the evaluator's deviation ``D``);
+* :func:`shield_rows`: the shield's decisions on observations;
+* :func:`event_rows`: the event-level environment's holds (check periods until the next decision);
+* :func:`hold_rows`, :func:`states_at_rows`, :func:`certified_hold_rows`: the certified schedule
+  search's rollouts and the certified hold after an update;
+* :func:`advance_rows`: one check period with the input held (:func:`etc_gym.envs.integrator.integrate_held`).
+
+Arrays are float64 (observations float32, counters int64); a state is read from a row into a
+tuple and written back.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # in the compiled module these are the same module's functions (etc_gym.envs.compiled)
+    from etc_gym.envs.step import (
+        Episode,
+        StepSettings,
+        _control,
+        advance,
+        as_observed,
+        certificate_target,
+        check_period,
+        continuous_reference,
+        decode_observation,
+        flag,
+        hold_test,
+        lyapunov,
+        measure,
+        observation_features,
+        read,
+        write_observation,
+    )
+
+__all__ = [
+    "step_rows",
+    "observe_rows",
+    "lyapunov_rows",
+    "control_rows",
+    "measure_rows",
+    "certificate_rows",
+    "reference_rows",
+    "shield_rows",
+    "event_rows",
+    "hold_rows",
+    "states_at_rows",
+    "certified_hold_rows",
+    "advance_rows",
+    "CERTIFICATE_COLUMNS",
+    "SHIELD_COUNTERS",
+]
+
+CERTIFICATE_COLUMNS = ("V", "target", "V_hold", "hold_ok", "V_update", "update_ok")
+"""The columns :func:`certificate_rows` writes."""
+SHIELD_COUNTERS = ("checks", "policy_updates", "forced", "unavoidable")
+"""The counters :func:`shield_rows` adds to."""
+
+
+def write(out: Any, b: int, values: tuple) -> None:
+    """``out[b, :len(values)] = values``."""
+    for i in range(len(values)):
+        out[b, i] = values[i]
+
+
+def load_episode(X: Any, Z: Any, U: Any, M: Any, D: Any, T: Any, TL: Any, S: Any, VB: Any, b: int, s: StepSettings) -> Episode:
+    """Row ``b`` of a batch as an :class:`~etc_gym.envs.step.Episode`."""
+    return Episode(
+        read(X, b, 0, s.zero_state),
+        read(Z, b, 0, s.zero_state),
+        read(U, b, 0, s.zero_input),
+        read(M, b, 0, s.zero_state),
+        read(D, b, 0, s.zero_input),
+        T[b],
+        TL[b],
+        S[b],
+        VB[b],
+    )
+
+
+def step_rows(
+    X: Any, Z: Any, U: Any, M: Any, D: Any, T: Any, TL: Any, S: Any, VB: Any, update: Any,
+    noise: Any, noise_at: Any, dist: Any, dist_at: Any, loss: Any, loss_at: Any, s: StepSettings,
+    Xo: Any, Zo: Any, Uo: Any, Mo: Any, Do: Any, To: Any, TLo: Any, So: Any, VBo: Any, record: Any, obs: Any,
+) -> None:  # fmt: skip
+    """One check period of every row: the episodes' state in ``X .. VB`` (state, held state, held
+    input, measured state, disturbance, time, last event time, steps, ``V``), the actions
+    ``update``, the draws and their positions (advanced in place); the new state into ``Xo .. VBo``
+    (each row is read before it is written: the outputs may be the inputs),
+    the period's :class:`~etc_gym.envs.step.PeriodInfo` and the reward's terms into the row
+    ``record[b]`` and the observation into ``obs[b]`` (row-major: one row's values together, as
+    the columns of a column-major record would fall into the same cache sets)."""
+    for b in range(X.shape[0]):
+        ep = load_episode(X, Z, U, M, D, T, TL, S, VB, b, s)
+        if s.scenario:  # the episode's next draws (the buffers hold a period's worth)
+            noise_draws, dist_draws, loss_draw = s.zero_state, s.zero_draws, 0.0
+            if s.noisy:
+                noise_draws = read(noise, b, noise_at[b], s.zero_state)
+            if s.disturbance_kind != 0:
+                dist_draws = read(dist, b, dist_at[b], s.zero_draws)
+            if s.loss_probability > 0.0:
+                loss_draw = loss[b, loss_at[b]]
+            after, info, terms, features, used = check_period(ep, update[b], (noise_draws, dist_draws, loss_draw), s)
+        else:
+            after, info, terms, features, used = check_period(ep, update[b], None, s)
+        write(Xo, b, after.state)
+        write(Zo, b, after.held_state)
+        write(Uo, b, after.held_input)
+        write(Mo, b, after.measured)
+        write(Do, b, after.disturbance)
+        To[b] = after.time
+        TLo[b] = after.last_event_time
+        So[b] = after.steps
+        VBo[b] = after.lyapunov
+        for j in range(len(info)):
+            record[b, j] = info[j]
+        for j in range(len(terms)):
+            record[b, len(info) + j] = terms[j]
+        write_observation(obs, b, after.measured, after.held_state, after.time - after.last_event_time, features)
+        noise_at[b] += used[0]
+        dist_at[b] += used[1]
+        loss_at[b] += used[2]
+
+
+def observe_rows(M: Any, Z: Any, T: Any, TL: Any, s: StepSettings, obs: Any) -> None:
+    """The observations of measured states ``M`` with held states ``Z`` (a reset's first observation)."""
+    for b in range(M.shape[0]):
+        seen, held = read(M, b, 0, s.zero_state), read(Z, b, 0, s.zero_state)
+        write_observation(obs, b, seen, held, T[b] - TL[b], observation_features(seen, held))
+
+
+def lyapunov_rows(X: Any, s: StepSettings, out: Any) -> None:
+    """``V`` of every row."""
+    for b in range(X.shape[0]):
+        out[b] = lyapunov(read(X, b, 0, s.zero_state))
+
+
+def control_rows(X: Any, s: StepSettings, out: Any) -> None:
+    """``u = K(x)`` of every row."""
+    for b in range(X.shape[0]):
+        write(out, b, _control(*read(X, b, 0, s.zero_state)))
+
+
+def measure_rows(X: Any, noise: Any, noise_at: Any, s: StepSettings, out: Any) -> None:
+    """Every row as the sensor sees it (the draws' positions advanced in place)."""
+    for b in range(X.shape[0]):
+        seen, used = measure(read(X, b, 0, s.zero_state), read(noise, b, noise_at[b], s.zero_state), s)
+        noise_at[b] += used
+        write(out, b, seen)
+
+
+def certificate_rows(X: Any, Z: Any, s: StepSettings, out: Any) -> None:
+    """The certificate at the check instant of every row, on the exact states ``X`` with the input
+    ``K(Z)`` held: the columns of :data:`CERTIFICATE_COLUMNS` (``V``, the target, ``V`` after
+    holding and whether that keeps the certificate, ``V`` after updating and whether that does;
+    the update is predicted only where holding breaks it: elsewhere NaN and 1)."""
+    for b in range(X.shape[0]):
+        x = read(X, b, 0, s.zero_state)
+        v = lyapunov(x)
+        target = certificate_target(x, v, s)
+        _, v_hold, hold_ok, _ = hold_test(x, _control(*read(Z, b, 0, s.zero_state)), v, target, s)
+        v_update, update_ok = math.nan, True
+        if not hold_ok:
+            _, v_update, update_ok, _ = hold_test(x, _control(*x), v, target, s)
+        write(out, b, (v, target, v_hold, flag(hold_ok), v_update, flag(update_ok)))
+
+
+def reference_rows(Xc: Any, D: Any, s: StepSettings, out: Any) -> None:
+    """The continuous controller's trajectory one check period on, under the disturbance ``D``."""
+    for b in range(Xc.shape[0]):
+        write(out, b, continuous_reference(read(Xc, b, 0, s.zero_state), read(D, b, 0, s.zero_input), s))
+
+
+def shield_rows(obs: Any, proposed: Any, s: StepSettings, keep_unavoidable: bool, actions: Any, masks: Any, counters: Any) -> None:
+    """The shield's decision on every observation: the observed state and held state (as a
+    trigger decodes them), the certificate's hold test, and where it fails the update's; a
+    proposed hold (``proposed[b] == 0``) becomes an update where holding fails, unless updating
+    fails too and ``keep_unavoidable``.  ``actions[b]``: the shielded action; ``masks[b]``:
+    ``(hold_ok, update_ok, forced, unavoidable)``; ``counters`` += the counts of
+    :data:`SHIELD_COUNTERS`."""
+    for b in range(obs.shape[0]):
+        x, z = decode_observation(obs, b, s.zero_state)
+        v = lyapunov(x)
+        target = certificate_target(x, v, s)
+        _, _, hold_ok, _ = hold_test(x, _control(*z), v, target, s)
+        update_ok = True
+        if not hold_ok:
+            _, _, update_ok, _ = hold_test(x, _control(*x), v, target, s)
+        unavoidable = not hold_ok and not update_ok
+        action = proposed[b]
+        forced = action == 0 and not hold_ok and (update_ok or not keep_unavoidable)
+        actions[b] = 1 if forced else action
+        masks[b, 0], masks[b, 1], masks[b, 2], masks[b, 3] = hold_ok, update_ok, forced, unavoidable
+        counters[0] += 1
+        counters[1] += action != 0
+        counters[2] += forced
+        counters[3] += unavoidable
+
+
+def event_rows(
+    X: Any, Z: Any, U: Any, T: Any, TL: Any, S: Any, hold: Any, shield: bool, s: StepSettings,
+    taken: Any, forced: Any, ended: Any, sums: Any,
+) -> None:  # fmt: skip
+    """The event-level environment's holds, row by row, in place: update now (``u = K(x)``), then
+    hold for ``hold[b]`` check periods (the step of :func:`~etc_gym.envs.step.check_period`),
+    fewer where the episode ends (``ended[b]``: 1 terminated, 2 truncated at ``max_steps``) or,
+    with ``shield``, where the certificate's hold test fails at a check instant (on the state as
+    the observation shows it, as the shield judges it; ``forced[b]``).  ``taken[b]``: the check
+    periods held; ``sums[b]``: the reward and each of its terms summed over them."""
+    for b in range(X.shape[0]):
+        x = read(X, b, 0, s.zero_state)
+        ep = Episode(x, read(Z, b, 0, s.zero_state), read(U, b, 0, s.zero_input), x, s.zero_input, T[b], TL[b], S[b], lyapunov(x))
+        k, end, cut = 0, 0, False
+        while True:
+            ep, info, terms, _, _ = check_period(ep, k == 0, None, s)
+            if k == 0:
+                sums[b, 0] = info.reward
+            else:
+                sums[b, 0] = sums[b, 0] + info.reward
+            for j in range(len(terms)):
+                sums[b, 1 + j] = terms[j] if k == 0 else sums[b, 1 + j] + terms[j]
+            k += 1
+            if info.failed:
+                end = 1
+                break
+            if ep.steps >= s.max_steps:
+                end = 2
+                break
+            if k >= hold[b]:
+                break
+            if shield:
+                seen, held = as_observed(ep.state, ep.held_state)
+                v = lyapunov(seen)
+                _, _, ok, _ = hold_test(seen, _control(*held), v, certificate_target(seen, v, s), s)
+                if not ok:
+                    cut = True
+                    break
+        write(X, b, ep.state)
+        write(Z, b, ep.held_state)
+        write(U, b, ep.held_input)
+        T[b], TL[b], S[b] = ep.time, ep.last_event_time, ep.steps
+        taken[b], forced[b], ended[b] = k, cut, end
+
+
+def allowed_hold(x: tuple, u: tuple, v: float, s: StepSettings, hold_unavoidable: bool, rtol: float) -> tuple[tuple, float, bool, bool]:
+    """Holding ``u`` one check period from ``x`` (``V(x) = v``) in a schedule: ``(x next, V next,
+    allowed, failed)``; allowed where holding keeps the certificate, or (``hold_unavoidable``)
+    where updating would break it too (by more than ``rtol |V|``)."""
+    target = certificate_target(x, v, s)
+    x_next, v_next, ok, failed = hold_test(x, u, v, target, s)
+    if not ok and not failed and hold_unavoidable:
+        _, v_update, _, failed_update = hold_test(x, _control(*x), v, target, s)
+        if not (not failed_update and v_update <= target + rtol * abs(v)):
+            ok = True
+    return x_next, v_next, ok, failed
+
+
+def hold_rows(
+    X: Any, U: Any, start: Any, end: Any, greedy: bool, s: StepSettings, hold_unavoidable: bool, rtol: float,
+    stop: Any, failed: Any, counts: Any, steps: Any, state_out: Any,
+) -> None:  # fmt: skip
+    """Rollouts of the certified schedule search: row ``b`` at check ``start[b]`` (state ``X[b]``,
+    held input ``U[b]``) holds while holding is allowed (:func:`allowed_hold`), up to check
+    ``end[b]``.  Where it is not, the row stops there (``stop[b]``; ``end[b]`` if never) or, with
+    ``greedy``, updates (``u = K(x)``), records the check in ``steps[b, counts[b]]`` (while there is
+    room) and goes on.  ``failed[b]``: the state left the domain on an update's period;
+    ``state_out[b]``: the state where the row stopped or ended."""
+    cap = steps.shape[1]
+    for b in range(X.shape[0]):
+        x, u = read(X, b, 0, s.zero_state), read(U, b, 0, s.zero_input)
+        v = lyapunov(x)
+        i = start[b]
+        stop[b], failed[b], counts[b] = end[b], False, 0
+        while i < end[b]:
+            x_next, v_next, ok, _ = allowed_hold(x, u, v, s, hold_unavoidable, rtol)
+            if not ok:
+                if not greedy:
+                    stop[b] = i
+                    break
+                u = _control(*x)
+                x_next, _, failed_update, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
+                v_next = lyapunov(x_next)
+                if counts[b] < cap:
+                    steps[b, counts[b]] = i
+                counts[b] += 1
+                if failed_update:
+                    failed[b] = True
+                    stop[b] = i
+                    break
+            x, v = x_next, v_next
+            i += 1
+        write(state_out, b, x)
+
+
+def states_at_rows(X: Any, U: Any, start: Any, picks: Any, counts: Any, s: StepSettings, out: Any) -> None:
+    """Row ``b`` holds ``U[b]`` from check ``start[b]`` (state ``X[b]``); the states at the checks
+    ``picks[b, :counts[b]]`` (increasing) into ``out[b]``."""
+    for b in range(X.shape[0]):
+        x, u = read(X, b, 0, s.zero_state), read(U, b, 0, s.zero_input)
+        i = start[b]
+        for c in range(counts[b]):
+            while i < picks[b, c]:
+                x, _, _, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
+                i += 1
+            for j in range(len(x)):
+                out[b, c, j] = x[j]
+
+
+def certified_hold_rows(X: Any, window: int, s: StepSettings, out: Any) -> None:
+    """The longest certified hold after an update at each state, in check periods (at least 1, at
+    most ``window``): the update's period, then holding while holding keeps the certificate (the
+    greedy certified rule's next hold)."""
+    for b in range(X.shape[0]):
+        x = read(X, b, 0, s.zero_state)
+        u = _control(*x)
+        x, _, failed, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
+        held = 1
+        if not failed:
+            v = lyapunov(x)
+            while held < window:
+                x_next, v_next, ok, _ = allowed_hold(x, u, v, s, False, 0.0)
+                if not ok:
+                    break
+                x, v = x_next, v_next
+                held += 1
+        out[b] = held
+
+
+def advance_rows(X: Any, U: Any, s: StepSettings, Xo: Any, cost: Any, failed: Any, non_finite: Any) -> None:
+    """One check period of every row with its input ``U[b]`` held (:func:`~etc_gym.envs.step.advance`
+    on the integrated model): the state, its cost, whether it failed and whether it turned non-finite."""
+    for b in range(X.shape[0]):
+        u = read(U, b, 0, s.zero_input)
+        x, cost[b], failed[b], non_finite[b] = advance(
+            read(X, b, 0, s.zero_state), u, u, 0, s.h, s.h, s.substeps, s.mismatched
+        )
+        write(Xo, b, x)
