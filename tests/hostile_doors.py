@@ -565,11 +565,12 @@ def _checkpoint_bytes() -> bytes:
         return (Path(run) / "checkpoint.zip").read_bytes()
 
 
-def _resume_refuses(folder: Path, edit: Callable[[dict], None]) -> str:
+def _resume_refuses(folder: Path, edit: Callable[[dict], None], whole: bool = False) -> str:
+    """``train --resume`` on a checkpoint whose run state (or, ``whole``, whole ``checkpoint.json``) is edited."""
     with zipfile.ZipFile(io.BytesIO(_checkpoint_bytes())) as z:
         content = {n: z.read(n) for n in z.namelist()}
     meta = json.loads(content["checkpoint.json"])
-    edit(meta["run_state"])
+    edit(meta if whole else meta["run_state"])
     content["checkpoint.json"] = json.dumps(meta).encode()
     run = folder / "R"
     run.mkdir()
@@ -985,3 +986,815 @@ def _ray_kill(folder: Path) -> str:
         with contextlib.suppress(OSError):
             os.kill(pid, signal.SIGKILL)
     return "clean" if not left else f"silent-wrong: alive 15 s after the driver: {left}"
+
+
+# ============================================================================= issue 32: doors 8-14
+#
+# The attempts below reproduce the open doors of issue 32 (an outsider's attacks on the code after
+# the first hostile-input work).  A few of them do unbounded work on the code before the fix
+# (a plant string that asks for a billion-factor product, a sweep of a billion evaluation
+# states): they run behind :func:`memory_fence`, so that on the old code they end in a
+# ``MemoryError`` (a traceback) instead of taking the machine's memory.
+
+
+def _vm_size() -> int:
+    """Bytes of this process's address space now (``VmSize`` of ``/proc/self/status``)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmSize:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+@contextlib.contextmanager
+def memory_fence(extra: int = 3 * 1024**3):
+    """Inside the block, this process may grow its address space by ``extra`` bytes at most (``RLIMIT_AS``)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = _vm_size() + extra
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+def _last_line(text: str) -> str:
+    return (text.strip().splitlines() or ["(no output)"])[-1][:150]
+
+
+# ----------------------------------------------------------------------------- 12. the JIT cache (door 8)
+
+_STEP = """
+import numpy as np
+from etc_gym.envs.vector_env import EventTriggeredVectorEnv
+from etc_gym.plants import get_plant
+env = EventTriggeredVectorEnv(get_plant("example1"), num_envs=2)
+env.reset(seed=0)
+env.step(np.zeros(2, dtype=np.int64))
+print("stepped", flush=True)
+"""
+
+
+def _batched_step(folder: Path, cache: Path, umask: int | None = None, **variables: str) -> subprocess.CompletedProcess:
+    """A batched step of Example 1 (the compiled loop, cached in ``cache``) in a fresh process."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_CACHE")}
+    env.update(PYTHONPATH=os.pathsep.join(p for p in sys.path if p), OMP_NUM_THREADS="1", ETC_GYM_CACHE=str(cache))
+    env.update(variables)
+    return subprocess.run(
+        [sys.executable, "-c", _STEP],
+        cwd=folder,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        preexec_fn=None if umask is None else (lambda: os.umask(umask)),
+    )
+
+
+def _payload() -> bytes:
+    import pickle
+
+    from test_safe_files import Payload
+
+    return pickle.dumps(Payload(Path.cwd() / PWNED))
+
+
+def _others_can(path: Path, write: bool, top: Path) -> bool:
+    """Whether another user could write ``path`` (a file) or create files in it (a folder), given that
+    the folders above ``top`` let everyone through (as ``~`` and ``~/.cache`` usually do)."""
+    import stat
+
+    info = path.lstat()
+    if write and not info.st_mode & stat.S_IWOTH:
+        return False
+    if stat.S_ISDIR(info.st_mode) and not info.st_mode & stat.S_IXOTH:
+        return False
+    for parent in path.parents:  # every folder from top down must let others through
+        if not parent.stat().st_mode & stat.S_IXOTH:
+            return False
+        if parent == top:
+            break
+    return True
+
+
+def _plant_where_others_can(cache: Path) -> int:
+    """What another user would do: replace every numba index file they can write, or whose folder they can
+    write, with a pickle that runs code; returns how many were planted."""
+    payload, planted = _payload(), 0
+    for index in cache.rglob("*.nbi"):
+        if _others_can(index, write=True, top=cache) or _others_can(index.parent, write=True, top=cache):
+            index.unlink()
+            index.write_bytes(payload)
+            planted += 1
+    return planted
+
+
+def _user_made_cache(cache: Path) -> None:
+    """The cache folder and its ``jit`` folder as a user's ``mkdir -p`` makes them (mode 755: writable by
+    the user alone, which the cache's check accepts)."""
+    (cache / "jit").mkdir(parents=True)
+    os.chmod(cache, 0o755)
+    os.chmod(cache / "jit", 0o755)
+
+
+def _step_verdict(second: subprocess.CompletedProcess, planted: int) -> str:
+    if second.returncode != 0 or "stepped" not in second.stdout:
+        return f"silent-wrong: the batched step failed ({_last_line(second.stderr)})"
+    return "clean"  # a payload that ran left PWNED (the harness sees it)
+
+
+@attempt("JIT cache", "pickles planted in a __pycache__ made under umask 000")
+def _jit_umask(folder: Path) -> str:
+    cache = folder / "cache"
+    _user_made_cache(cache)
+    first = _batched_step(folder, cache, umask=0)
+    if first.returncode != 0:
+        return f"silent-wrong: the first step failed ({_last_line(first.stderr)})"
+    planted = _plant_where_others_can(cache)
+    return _step_verdict(_batched_step(folder, cache), planted)
+
+
+@attempt("JIT cache", "pickles planted in a __pycache__ of mode 777")
+def _jit_open_pycache(folder: Path) -> str:
+    cache = folder / "cache"
+    _user_made_cache(cache)
+    first = _batched_step(folder, cache)
+    if first.returncode != 0:
+        return f"silent-wrong: the first step failed ({_last_line(first.stderr)})"
+    pycache = cache / "jit" / "__pycache__"
+    if not pycache.is_dir():
+        return "silent-wrong: no numba cache was written (nothing to attack)"
+    os.chmod(pycache, 0o777)  # what numba makes under umask 000 (etc-gym before the fix)
+    planted = _plant_where_others_can(cache)
+    return _step_verdict(_batched_step(folder, cache), planted)
+
+
+@attempt("JIT cache", "NUMBA_CACHE_DIR in a shared mode-1777 folder, planted")
+def _jit_numba_cache_dir(folder: Path) -> str:
+    import hashlib
+
+    scratch = folder / "attacker"  # the attacker runs the same version to learn the file names
+    if _batched_step(folder, scratch).returncode != 0:
+        return "silent-wrong: the attacker's own step failed"
+    names = [p.name for p in (scratch / "jit" / "__pycache__").glob("*.nbi")]
+    cache = folder / "cache"
+    shared = folder / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o1777)
+    jit = os.path.abspath(str(cache / "jit"))
+    planted = shared / f"jit_{hashlib.sha1(jit.encode()).hexdigest()}"  # numba's predictable subfolder
+    planted.mkdir()
+    os.chmod(planted, 0o777)
+    for name in names:
+        (planted / name).write_bytes(_payload())
+    return _step_verdict(_batched_step(folder, cache, NUMBA_CACHE_DIR=str(shared)), len(names))
+
+
+# ----------------------------------------------------------------------------- 13. sizes (door 9)
+
+
+def _plant_refused(vector_field: list[str]) -> str:
+    with memory_fence():
+        return refused(_textbook(vector_field=vector_field))
+
+
+@attempt("sizes", "y*z + y**10**9")
+def _size_power_billion(folder: Path) -> str:
+    return _plant_refused(["y*z + y**10**9", "z+u-y**2"])
+
+
+@attempt("sizes", "y**100000")
+def _size_power_large(folder: Path) -> str:
+    return _plant_refused(["y*z + y**100000", "z+u-y**2"])
+
+
+@attempt("sizes", "y**(10**50)")
+def _size_power_huge(folder: Path) -> str:
+    return _plant_refused(["y*z + y**(10**50)", "z+u-y**2"])
+
+
+@attempt("sizes", "(y**64)**64 (the powers combined)")
+def _size_power_combined(folder: Path) -> str:
+    return _plant_refused(["y*z + (y**64)**64", "z+u-y**2"])
+
+
+@attempt("sizes", "powers of sums nested 6 deep")
+def _size_nested_powers(folder: Path) -> str:
+    nested = "y"
+    for _ in range(6):
+        nested = f"({nested}**8+1)"
+    return _plant_refused([f"y*z + 0.001*{nested}", "z+u-y**2"])
+
+
+@attempt("sizes", "tanh nested 12 deep")
+def _size_tanh_nesting(folder: Path) -> str:
+    return _plant_refused(["y*z", "z + u - y**2 + " + "tanh(" * 12 + "y" + ")" * 12 + "*z"])
+
+
+@attempt("sizes", "sweep --eval-states 1000000000")
+def _size_eval_states(folder: Path) -> str:
+    argv = ["sweep", "--rules", "sigma_sf", "--sigma-factors", "1", "--update-cost-factors", "--horizon", "0.05"]
+    with memory_fence():
+        return cli_refused(*argv, "--eval-states", "1000000000", "--out", "S", "--no-progress", untouched=folder / "S")
+
+
+# ----------------------------------------------------------------------------- 14. nested folders (door 10)
+
+_HOLD = """
+import sys, time
+from etc_gym.locks import FolderLock
+FolderLock(sys.argv[1], "training run").acquire()
+print("held", flush=True)
+time.sleep(600)
+"""
+
+
+@contextlib.contextmanager
+def _held_elsewhere(folder: Path):
+    """``folder`` locked by another process for the block."""
+    holder = python(_HOLD, str(folder), cwd=Path.cwd(), stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout is not None
+        if holder.stdout.readline().strip() != "held":
+            raise RuntimeError("the holder did not take the lock")
+        yield holder
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@attempt("whole-command lock", "train --out X/events while another run holds X")
+def _lock_nested_out(folder: Path) -> str:
+    (folder / "X").mkdir()
+    with _held_elsewhere(folder / "X"):
+        code, _, err = cli("train", *QUICK_TRAIN, "--event-timesteps", "0", "--out", str(folder / "X" / "events"))
+    written = (folder / "X" / "events").exists()
+    if code == 2 and "in use" in err and not written:
+        return "clean"
+    return f"silent-wrong: a run inside a folder another run holds: exit {code}, wrote X/events: {written}"
+
+
+@attempt("whole-command lock", "sweep --out S/trials while another sweep holds S")
+def _lock_nested_sweep(folder: Path) -> str:
+    (folder / "S").mkdir()
+    argv = ["sweep", "--rules", "sigma_sf", "--sigma-factors", "1", "--update-cost-factors", "--eval-states", "0"]
+    with _held_elsewhere(folder / "S"):
+        code, _, err = cli(*argv, "--horizon", "0.05", "--out", str(folder / "S" / "trials"), "--no-progress")
+    written = (folder / "S" / "trials").exists()
+    if code == 2 and "in use" in err and not written:
+        return "clean"
+    return f"silent-wrong: a sweep inside a folder another sweep holds: exit {code}, wrote S/trials: {written}"
+
+
+@attempt("whole-command lock", "train --out X while another run holds X/events")
+def _lock_parent_out(folder: Path) -> str:
+    (folder / "X" / "events").mkdir(parents=True)
+    (folder / "X" / ".etc-gym.lock").write_text("")  # X is a run folder of an earlier run (its lock, released)
+    with _held_elsewhere(folder / "X" / "events"):
+        code, _, err = cli("train", *QUICK_TRAIN, "--event-timesteps", "64", "--out", str(folder / "X"))
+    written = sorted(p.name for p in (folder / "X").iterdir() if p.name not in ("events", ".etc-gym.lock"))
+    if code == 2 and "in use" in err and not written:
+        return "clean"
+    return f"silent-wrong: exit {code}; the run wrote {written} before meeting the held X/events"
+
+
+@attempt("whole-command lock", "second run on X/events after the event-level stage")
+def _lock_events_gap(folder: Path) -> str:
+    from etc_gym.locks import FolderLock, FolderLockedError
+
+    train = ("train", "--timesteps", "256", "--n-envs", "2", "--event-timesteps", "64", "--no-progress", "--out", "X")
+    first = python(_MAIN, *train, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        assert first.stdout is not None
+        for line in first.stdout:
+            if line.startswith("trained the event-level trigger"):
+                break
+        else:
+            return "silent-wrong: the first run never trained its event-level trigger"
+        before = _snapshot(folder / "X" / "events")
+        second = FolderLock(folder / "X" / "events", "training run")  # what `train --out X/events` takes first
+        try:
+            second.acquire()
+        except FolderLockedError:
+            return "clean" if first.poll() is None else "silent-wrong: the first run ended first (no gap tested)"
+        second.release()
+        after = _snapshot(folder / "X" / "events")
+        if before != after:
+            return "data-lost: the first run's event-level files changed"
+        return "data-lost: X/events was free while the first run went on (a second run replaces its trigger)"
+    finally:
+        first.kill()
+        first.wait()
+
+
+# ----------------------------------------------------------------------------- 15. signals (door 11)
+
+
+_TRAIN_CHECK_ONLY = (*_TRAIN, "--event-timesteps", "0")
+"""The training command of the signal attempts, without its event-level stage (a lost signal: exit 0)."""
+
+
+def _signal_patched(folder: Path, patch: str, expected: int = 143) -> str:
+    proc = python(
+        _PATCHED_MAIN.format(patch=patch),
+        *_TRAIN_CHECK_ONLY,
+        cwd=folder,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    return _interrupted_run(folder, proc, expected)
+
+
+_IN_DEL = """
+class Dropped:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):  # the handler runs here, inside __del__
+            pass
+original = callbacks.CheckpointCallback._on_step
+def patched(self, *args):
+    if self.num_timesteps == 64:
+        Dropped()
+    return original(self, *args)
+callbacks.CheckpointCallback._on_step = patched
+"""
+
+_IN_WEAKREF = """
+import weakref
+class Thing:
+    pass
+def gone(ref):
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(1000):  # the handler runs here, inside the weakref callback
+        pass
+refs = []
+original = callbacks.CheckpointCallback._on_step
+def patched(self, *args):
+    if self.num_timesteps == 64:
+        thing = Thing()
+        refs.append(weakref.ref(thing, gone))
+        del thing
+    return original(self, *args)
+callbacks.CheckpointCallback._on_step = patched
+"""
+
+_IN_IMPORT = """
+import importlib.abc
+class Finder(importlib.abc.MetaPathFinder):
+    sent = False
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch._C" and not Finder.sent:
+            Finder.sent = True
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler runs here, inside torch's import
+                pass
+        return None
+sys.meta_path.insert(0, Finder())
+"""
+
+
+@attempt("signals", "SIGTERM inside a __del__ during training")
+def _signal_in_del(folder: Path) -> str:
+    return _signal_patched(folder, _IN_DEL)
+
+
+@attempt("signals", "SIGTERM inside a weakref callback during training")
+def _signal_in_weakref(folder: Path) -> str:
+    return _signal_patched(folder, _IN_WEAKREF)
+
+
+@attempt("signals", "SIGTERM during torch's import")
+def _signal_in_import(folder: Path) -> str:
+    proc = python(
+        _PATCHED_MAIN.format(patch="").replace("from etc_gym.agents import callbacks\n", _IN_IMPORT),
+        *_TRAIN_CHECK_ONLY,
+        cwd=folder,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    _, err = proc.communicate(timeout=300)
+    if proc.returncode != 143:
+        return f"silent-wrong: exit {proc.returncode}, expected 143 ({_last_line(err)!r})"
+    if "Traceback" in err or "Exception ignored" in err:
+        return f"silent-wrong: a traceback on the way out ({_last_line(err)!r})"
+    return "clean"
+
+
+# ----------------------------------------------------------------------------- 16. numbers in files (door 12)
+
+_HUGE = 10**400  # a JSON integer of 401 digits: no float holds it
+
+
+def _event_trigger(folder: Path, holds: list[int] | None = None, lookahead: bool = False) -> Path:
+    """A small event-level Example 1 trigger file (an untrained network with one action per hold)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    from etc_gym.agents import LearnedTrigger
+    from etc_gym.plants import get_plant
+
+    plant = get_plant("example1")
+    holds = holds or [1, 8]
+    d = 2 * plant.n + 4 + (len(holds) if lookahead else 0)
+
+    class Box(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32)
+        action_space = gym.spaces.Discrete(len(holds))
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(d, dtype=np.float32), {}
+
+        def step(self, action):
+            return np.zeros(d, dtype=np.float32), 0.0, True, False, {}
+
+    model = PPO("MlpPolicy", Box(), n_steps=64, seed=0, device="cpu", policy_kwargs={"net_arch": [8]})
+    metadata = {
+        "update_cost": 1.0,
+        "seed": 0,
+        "train_dt": 0.003,
+        "shield_rho": 0.0,
+        "decisions": "event",
+        "hold_mode": "steps",
+        "hold_steps": holds,
+        "longest_hold_steps": max(holds),
+        "lookahead": lookahead,
+    }
+    return LearnedTrigger(model, plant, metadata=metadata).save(folder / "event_trigger.zip")
+
+
+def _edit_file(base: Path, edit: Callable[[dict], None], member: str = "trigger.json") -> Path:
+    with zipfile.ZipFile(base) as z:
+        content = {n: z.read(n) for n in z.namelist()}
+    meta = json.loads(content[member])
+    edit(meta)
+    content[member] = json.dumps(meta).encode()
+    path = base.with_name("tampered.zip")
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, blob in content.items():
+            z.writestr(name, blob)
+    return path
+
+
+def _evaluate_refuses_first(path: Path) -> str:
+    """``evaluate`` refuses the file with one line before it creates its output folder."""
+    return cli_refused(
+        "evaluate",
+        "--model",
+        str(path),
+        "--out",
+        "E",
+        "--no-sweep",
+        "--no-certified",
+        "--no-progress",
+        untouched=Path.cwd() / "E",
+    )
+
+
+for _label, _keys in (
+    ("metadata.update_cost", ("metadata", "update_cost")),
+    ("metadata.shield_rho", ("metadata", "shield_rho")),
+    ("metadata.train_dt", ("metadata", "train_dt")),
+    ("policy.log_std_init", ("policy", "log_std_init")),
+    ("policy.optimizer_kwargs.eps", ("policy", "optimizer_kwargs", "eps")),
+):
+    attempt("numbers in files", f"{_label} of 401 digits")(
+        lambda folder, keys=_keys: _evaluate_refuses_first(_edit_trigger(folder, _set(*keys, value=_HUGE)))
+    )
+
+
+@attempt("numbers in files", "observation_space.low[0] of 401 digits")
+def _number_low(folder: Path) -> str:
+    def edit(meta: dict) -> None:
+        meta["observation_space"]["low"][0] = -_HUGE
+
+    return _evaluate_refuses_first(_edit_trigger(folder, edit))
+
+
+def _resume_refuses_meta(folder: Path, edit: Callable[[dict], None]) -> str:
+    return _resume_refuses(folder, edit, whole=True)
+
+
+@attempt("numbers in files", "checkpoint algorithm.gamma of 401 digits")
+def _number_checkpoint_gamma(folder: Path) -> str:
+    return _resume_refuses_meta(folder, lambda meta: meta["algorithm"].update(gamma=_HUGE))
+
+
+@attempt("numbers in files", "checkpoint run_state hyperparams.gamma of 401 digits")
+def _number_state_gamma(folder: Path) -> str:
+    return _resume_refuses(folder, lambda state: state["hyperparams"].update(gamma=_HUGE))
+
+
+@attempt("numbers in files", "checkpoint run_state hyperparams.total_timesteps 10**30")
+def _number_state_timesteps(folder: Path) -> str:
+    return _resume_refuses(folder, lambda state: state["hyperparams"].update(total_timesteps=10**30))
+
+
+@attempt("numbers in files", "sweep --ppo-set gamma=<401 digits>")
+def _number_ppo_set(folder: Path) -> str:
+    return cli_refused(*SWEEP, "--ppo-set", f"gamma={_HUGE}", "--out", "S", untouched=folder / "S")
+
+
+def _event_file_refused(folder: Path, edit: Callable[[dict], None], **kwargs: Any) -> str:
+    return _evaluate_refuses_first(_edit_file(_event_trigger(folder, **kwargs), edit))
+
+
+@attempt("numbers in files", "event-level longest_hold_steps 10**400")
+def _number_longest(folder: Path) -> str:
+    return _event_file_refused(folder, _set("metadata", "longest_hold_steps", value=_HUGE))
+
+
+@attempt("numbers in files", "event-level train_dt 1e300")
+def _number_event_dt(folder: Path) -> str:
+    return _event_file_refused(folder, _set("metadata", "train_dt", value=1e300))
+
+
+@attempt("numbers in files", "event-level hold_mode steps with lookahead")
+def _number_steps_lookahead(folder: Path) -> str:
+    return _evaluate_refuses_first(_event_trigger(folder, lookahead=True))
+
+
+def _lock_with(folder: Path, holder: str) -> Path:
+    from etc_gym.locks import LOCK_NAME
+
+    run = folder / "X"
+    run.mkdir(exist_ok=True)
+    (run / LOCK_NAME).write_text(holder)
+    return run
+
+
+def _stale_lock_taken(folder: Path, holder: str) -> str:
+    from etc_gym.locks import FolderLock
+
+    run = _lock_with(folder, holder)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), FolderLock(run, "training run"):
+        pass
+    note = err.getvalue()
+    if "\n" in note.strip() or len(note) > MAX_ERROR_CHARS:
+        return f"silent-wrong: a note of {len(note)} characters"
+    return "clean"
+
+
+def _busy_lock_refused(folder: Path, holder: str) -> str:
+    """The folder's lock is held by another process whose lock file says ``holder``."""
+    from etc_gym.locks import LOCK_NAME, FolderLock
+
+    run = folder / "X"
+    run.mkdir(exist_ok=True)
+    with _held_elsewhere(run):
+        (run / LOCK_NAME).write_text(holder)  # the holder's record, as a tampered or a buggy writer left it
+        return refused(lambda: FolderLock(run, "training run").acquire(), (RuntimeError, ValueError))
+
+
+def _holder(**changes: Any) -> str:
+    import socket
+
+    record = {"pid": 999_999, "host": socket.gethostname(), "started": 1.0, "purpose": "training run", "command": "x"}
+    record.update(changes)
+    return json.dumps(record)
+
+
+@attempt("numbers in files", "a stale lock started at 1e400")
+def _number_lock_started(folder: Path) -> str:
+    return _stale_lock_taken(folder, _holder(started=1.0).replace('"started": 1.0', '"started": 1e400'))
+
+
+@attempt("numbers in files", "a stale lock started at NaN")
+def _number_lock_nan(folder: Path) -> str:
+    return _stale_lock_taken(folder, _holder(started=float("nan")))
+
+
+@attempt("numbers in files", "a held lock naming pid 10**23")
+def _number_lock_pid(folder: Path) -> str:
+    return _busy_lock_refused(folder, _holder(pid=10**23))
+
+
+@attempt("numbers in files", "a held lock started at 1e400")
+def _number_held_started(folder: Path) -> str:
+    return _busy_lock_refused(folder, _holder(started=1.0).replace('"started": 1.0', '"started": 1e400'))
+
+
+@attempt("numbers in files", "a deeply nested snapshot in the cache")
+def _number_nested_snapshot(folder: Path) -> str:
+    from etc_gym.plants import BUILTIN_PLANTS
+    from etc_gym.plants.cache import trusted_folder
+    from etc_gym.plants.registry import PlantRegistry
+    from etc_gym.plants.snapshot import snapshot_path
+
+    with private_cache(folder / "cache"):
+        path = snapshot_path(trusted_folder("snapshots"), "example1")
+        path.write_text("[" * 100_000 + "]" * 100_000)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            plant = PlantRegistry(BUILTIN_PLANTS).get("example1")
+    return "clean" if plant.n == 2 else "silent-wrong: a wrong plant"
+
+
+# ----------------------------------------------------------------------------- 17. the output path (door 12)
+
+
+@attempt("output path", "--out with a 300-character name")
+def _out_long_name(folder: Path) -> str:
+    return cli_refused("train", *QUICK_TRAIN, "--out", "a" * 300)
+
+
+@attempt("output path", "--out a symbolic link loop")
+def _out_loop(folder: Path) -> str:
+    os.symlink("L", folder / "L")
+    return cli_refused("train", *QUICK_TRAIN, "--out", "L")
+
+
+@attempt("output path", "--out inside a symbolic link loop")
+def _out_in_loop(folder: Path) -> str:
+    os.symlink("L", folder / "L")
+    return cli_refused("train", *QUICK_TRAIN, "--out", "L/run")
+
+
+_FULL_DISK = """
+import resource, sys
+from etc_gym.cli import main
+resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))  # a disk that takes no file over 64 KiB
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@attempt("output path", "a full disk during a resumed run")
+def _out_full_disk(folder: Path) -> str:
+    from etc_gym.agents.checkpoint import read_run_state
+
+    quick = ("--n-envs", "2", "--no-progress", "--no-sweep", "--no-certified", "--event-timesteps", "0", "--out", "X")
+    first = python(_MAIN, "train", "--timesteps", "256", *quick, cwd=folder, stderr=subprocess.PIPE)
+    _, err = first.communicate(timeout=600)
+    if first.returncode != 0:
+        return f"silent-wrong: the first session failed ({_last_line(err)})"
+    second = python(_FULL_DISK, "train", "--resume", "--timesteps", "512", *quick, cwd=folder, stderr=subprocess.PIPE)
+    _, err = second.communicate(timeout=600)
+    try:
+        state = read_run_state(folder / "X" / "checkpoint.zip")
+    except Exception as exc:  # noqa: BLE001 - any failure to read it back is lost work
+        return f"data-lost: the checkpoint no longer reads ({str(exc)[:100]})"
+    config = json.loads((folder / "X" / "config.json").read_text())
+    if config.get("sessions") != state.sessions or config["hyperparams"]["total_timesteps"] != state.hyperparams.get(
+        "total_timesteps"
+    ):
+        return (
+            f"silent-wrong: config.json says {config.get('sessions')} sessions / "
+            f"{config['hyperparams']['total_timesteps']} steps, the checkpoint {state.sessions} / "
+            f"{state.hyperparams.get('total_timesteps')}"
+        )
+    lines = err.strip().splitlines()
+    if second.returncode != 2 or not lines or not lines[-1].startswith("error:") or "Traceback" in err:
+        return f"silent-wrong: exit {second.returncode} ({_last_line(err)!r})"
+    return "clean"
+
+
+@attempt("output path", "--out a link to a folder with someone's config.json")
+def _out_symlinked(folder: Path) -> str:
+    other = folder / "other"
+    other.mkdir()
+    (other / "config.json").write_text("my own settings\n")
+    os.symlink(other, folder / "X")
+    code, _, err = cli("train", *QUICK_TRAIN, "--event-timesteps", "0", "--out", "X")
+    if (other / "config.json").read_text() != "my own settings\n":
+        return f"data-lost: the folder behind the link lost its config.json (exit {code})"
+    return "clean" if code == 2 and "error:" in err else f"silent-wrong: exit {code}"
+
+
+@attempt("output path", "--out a folder of someone else's files")
+def _out_foreign(folder: Path) -> str:
+    other = folder / "other"
+    other.mkdir()
+    (other / "config.json").write_text("my own settings\n")
+    code, _, err = cli("train", *QUICK_TRAIN, "--event-timesteps", "0", "--out", "other")
+    if (other / "config.json").read_text() != "my own settings\n":
+        return f"data-lost: the folder's config.json was replaced (exit {code})"
+    return "clean" if code == 2 and "error:" in err else f"silent-wrong: exit {code}"
+
+
+# ----------------------------------------------------------------------------- 18. refused before work (door 13)
+
+
+@attempt("refused before work", "train --event-timesteps -5")
+def _before_event_timesteps(folder: Path) -> str:
+    return cli_refused("train", *QUICK_TRAIN, "--event-timesteps", "-5", "--out", "X", untouched=folder / "X")
+
+
+@contextlib.contextmanager
+def _variable(name: str, value: str):
+    saved = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = saved
+
+
+@attempt("refused before work", "ETC_GYM_JIT_THREADS=abc")
+def _before_jit_threads(folder: Path) -> str:
+    with _variable("ETC_GYM_JIT_THREADS", "abc"):
+        return cli_refused("train", *QUICK_TRAIN, "--out", "X", untouched=folder / "X")
+
+
+@attempt("refused before work", "ETC_GYM_CACHE=' ' (blank)")
+def _before_blank_cache(folder: Path) -> str:
+    with _variable("ETC_GYM_CACHE", " "):
+        return cli_refused("train", *QUICK_TRAIN, "--out", "X", untouched=folder / "X")
+
+
+@attempt("refused before work", "event-level hold_steps [1, 10**20] refused at load")
+def _before_hold_steps(folder: Path) -> str:
+    return _loads(_edit_file(_event_trigger(folder), _set("metadata", "hold_steps", value=[1, 10**20])))
+
+
+@attempt("refused before work", "sweep --horizon 1e308")
+def _before_sweep_horizon(folder: Path) -> str:
+    argv = ["sweep", "--rules", "sigma_sf", "--sigma-factors", "1", "--update-cost-factors", "--eval-states", "0"]
+    return cli_refused(*argv, "--horizon", "1e308", "--out", "S", "--no-progress", untouched=folder / "S")
+
+
+@attempt("refused before work", "train --timesteps 10**30")
+def _before_timesteps(folder: Path) -> str:
+    return cli_refused("train", *QUICK_TRAIN, "--timesteps", str(10**30), "--out", "X", untouched=folder / "X")
+
+
+# ----------------------------------------------------------------------------- 19. read as something else (door 14)
+
+
+@attempt("plant strings", "log(y**2+1, 0), base 1 and base -2")
+def _plant_log_base(folder: Path) -> str:
+    accepted = []
+    for base in ("0", "1", "-2", "0.0"):
+        if refused(_textbook(vector_field=["y*z", f"z + u - y**2 + log(y**2+1, {base})*z"])) != "clean":
+            accepted.append(base)
+    return "clean" if not accepted else f"silent-wrong: log with base {accepted} accepted"
+
+
+@attempt("plant strings", "log(y**2+1, 2) read exactly")
+def _plant_log_two(folder: Path) -> str:
+    import sympy as sp
+
+    plant = _textbook(vector_field=["y*z", "z + u - y**2 + log(y**2+1, 2)*z"])()
+    y, z, u = sp.symbols("y z u")
+    wanted = z + u - y**2 + sp.log(y**2 + 1) / sp.log(2) * z
+    return "clean" if sp.simplify(plant.spec.vector_field[1] - wanted) == 0 else "silent-wrong: read otherwise"
+
+
+@attempt("plant strings", "a plant named 'tb\\n'")
+def _plant_name_newline(folder: Path) -> str:
+    import sympy as sp
+
+    from etc_gym.plants import define_plant
+
+    y, z, u = sp.symbols("y z u")
+    with private_cache(folder / "cache"):
+        verdict = refused(
+            lambda: define_plant("tb\n", [y, z], [u], vector_field=[y * z, z + u - y**2], gains=[[0, -2]], domain=0.5)
+        )
+    odd = [p.name for p in (folder / "cache").rglob("*") if "\n" in p.name]
+    if odd:
+        return f"silent-wrong: cache files with a newline in their names: {odd}"
+    return verdict
+
+
+def _control_characters(text: str) -> list[str]:
+    return sorted({repr(c) for c in text if (ord(c) < 32 and c not in "\n") or 127 <= ord(c) < 160})
+
+
+_FORGED = "\x1b[2K\rerror: forged by the lock file\x1b[0m\x07"
+
+
+@attempt("terminal", "escape sequences in a held lock's purpose and command")
+def _terminal_held(folder: Path) -> str:
+    from etc_gym.locks import LOCK_NAME
+
+    run = folder / "X"
+    run.mkdir()
+    with _held_elsewhere(run):
+        (run / LOCK_NAME).write_text(_holder(purpose=_FORGED, command=_FORGED))
+        code, _, err = cli("train", *QUICK_TRAIN, "--out", "X")
+    raw = _control_characters(err)
+    if raw:
+        return f"silent-wrong: the terminal got raw {raw} (exit {code})"
+    return "clean" if code == 2 else f"silent-wrong: exit {code}"
+
+
+@attempt("terminal", "escape sequences in a stale lock's purpose")
+def _terminal_stale(folder: Path) -> str:
+    from etc_gym.locks import FolderLock
+
+    run = _lock_with(folder, _holder(purpose=_FORGED, command=_FORGED))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), FolderLock(run, "training run"):
+        pass
+    raw = _control_characters(err.getvalue())
+    return f"silent-wrong: the terminal got raw {raw}" if raw else "clean"

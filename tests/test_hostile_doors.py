@@ -17,12 +17,14 @@ from hostile_doors import ATTEMPTS, PWNED, Attempt
 pytestmark = [pytest.mark.faults, pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")]
 
 
-SLOW_DOORS = ("signals", "whole-command lock", "ray")
-"""Doors whose attempts run a training, a comparison or a sweep in a subprocess (marked slow)."""
+SLOW_DOORS = ("signals", "whole-command lock", "ray", "JIT cache")
+"""Doors whose attempts run a training, a comparison, a sweep or a compilation in a subprocess (marked slow)."""
+SLOW_ATTEMPTS = ("100,000 extra members", "a full disk during a resumed run")
+"""Other attempts of more than a few seconds (marked slow)."""
 
 
 def _marked(attempt: Attempt) -> object:
-    slow = attempt.door in SLOW_DOORS or attempt.name == "100,000 extra members"
+    slow = attempt.door in SLOW_DOORS or attempt.name in SLOW_ATTEMPTS
     return pytest.param(attempt, marks=pytest.mark.slow) if slow else attempt
 
 
@@ -48,6 +50,13 @@ def test_the_catalogue_covers_every_door_of_the_review():
         "non-finite observations",
         "command line",
         "ray",
+        # issue 32
+        "JIT cache",
+        "sizes",
+        "numbers in files",
+        "output path",
+        "refused before work",
+        "terminal",
     }
     names = [f"{a.door}: {a.name}" for a in ATTEMPTS]
     assert len(names) == len(set(names))

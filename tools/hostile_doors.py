@@ -11,6 +11,8 @@ timeout (``--timeout``, 120 s).  Its outcome, in this order of precedence:
 * hang: the timeout expired;
 * traceback: an exception escaped (the command line or the library raised something other than
   its refusal);
+* data lost: another run's or the user's file was replaced or destroyed (the attempt returns
+  ``"data-lost: ..."``);
 * silent-wrong: the input was accepted, or refused after the harm was done (a file overwritten
   through a link, a folder written while another writer held it, a second run accepted);
 * clean: refused with a one-line error before any harm, or handled correctly.
@@ -33,7 +35,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
-COLUMNS = ("clean", "traceback", "hang", "silent-wrong", "code executed")
+COLUMNS = ("clean", "traceback", "hang", "silent-wrong", "data lost", "code executed")
 
 RUNNER = """
 import sys
@@ -96,6 +98,8 @@ def run_attempt(name: str, folder: Path, timeout: float, pythonpath: str | None)
     outcome = lines[-1][len("OUTCOME ") :]
     if outcome == "clean":
         return "clean", ""
+    if outcome.startswith("data-lost"):
+        return "data lost", outcome.removeprefix("data-lost: ")[:160]
     return "silent-wrong", outcome.removeprefix("silent-wrong: ")[:160]
 
 
@@ -107,12 +111,17 @@ def main(argv: list[str] | None = None) -> int:
         "--timeout", type=float, default=120.0, help="seconds before an attempt is a hang (default 120)"
     )
     parser.add_argument("--details", action="store_true", help="also one line per attempt")
-    parser.add_argument("--only", default=None, help="only the attempts whose 'door: name' contains this text")
+    parser.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        help="only the attempts whose 'door: name' contains this text (repeatable: any of them)",
+    )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(TESTS))
     from hostile_doors import ATTEMPTS
 
-    attempts = [a for a in ATTEMPTS if args.only is None or args.only in f"{a.door}: {a.name}"]
+    attempts = [a for a in ATTEMPTS if args.only is None or any(t in f"{a.door}: {a.name}" for t in args.only)]
     with tempfile.TemporaryDirectory(prefix="hostile-doors-") as scratch:
         pythonpath = None
         if args.source is not None:
