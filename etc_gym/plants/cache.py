@@ -14,10 +14,12 @@ are recomputed from the spec and compared, ``p`` and the leading term must be th
 vector field.
 
 Subfolders hold generated code (:func:`trusted_folder`): ``snapshots/`` the kernel source of the
-built-in plants (:mod:`etc_gym.plants.snapshot`), ``jit/`` the compiled step's modules and numba's
-cache files (:mod:`etc_gym.envs.jit`).  Code runs from them, so they are used only when they and
-the cache folder are owned by the user and writable by no one else, as Python's own ``.pyc``
-files are trusted.  A snapshot is bound to the analysis file it was written with: an edited
+built-in plants (:mod:`etc_gym.plants.snapshot`), ``jit/`` the compiled step's modules and, in
+``jit/__pycache__`` (or a subfolder of ``$NUMBA_CACHE_DIR``), numba's cache files, which numba
+unpickles (:mod:`etc_gym.envs.jit_module`).  Code runs from them, so every one of these folders
+is used only when it is owned by the user and writable by no one else (:func:`trusted_subfolder`,
+:func:`trusted_external_folder`; missing ones are created owner-only, whatever the umask), as
+Python's own ``.pyc`` files are trusted.  A snapshot is bound to the analysis file it was written with: an edited
 analysis file is not read through its snapshot but through :func:`~etc_gym.plants.analysis.analyze`
 and its checks.
 """
@@ -55,7 +57,10 @@ __all__ = [
     "data_from_text",
     "read_data",
     "read_owned_text",
+    "trusted_external_folder",
     "trusted_folder",
+    "trusted_subfolder",
+    "warn_refused",
     "write_data",
 ]
 
@@ -119,6 +124,36 @@ def trusted_folder(name: str) -> Path:
     return folder
 
 
+def trusted_subfolder(folder: Path, name: str) -> Path:
+    """``folder / name`` (``folder`` already checked, e.g. by :func:`trusted_folder`), created owner-only
+    (mode 700) if missing, and checked: not a symbolic link, the user's, writable by no one else.
+
+    :raises UntrustedCacheError: if it is not; :raises OSError: if it cannot be created.
+    """
+    sub = folder / name
+    try:
+        sub.mkdir(mode=0o700)
+    except FileExistsError:
+        pass
+    _check_owned(sub, follow=False)
+    return sub
+
+
+def trusted_external_folder(path: Path, variable: str) -> Path:
+    """A folder outside the cache that an environment variable names (``NUMBA_CACHE_DIR``), created
+    owner-only if missing, and checked as the cache folder is (a link to a folder is followed): the
+    user's, writable by no one else (a shared ``/tmp``-like folder of mode 1777 is refused).
+
+    :raises UntrustedCacheError: if it is not (naming ``variable``); :raises OSError: if it cannot be created.
+    """
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        _check_owned(path, follow=True)
+    except UntrustedCacheError as exc:
+        raise UntrustedCacheError(f"{variable}: {exc} (or point {variable} to a folder of your own)") from None
+    return path
+
+
 _REFUSED: set[str] = set()
 
 
@@ -128,11 +163,16 @@ def code_folder(name: str) -> Path | None:
     try:
         return trusted_folder(name)
     except OSError as exc:
-        reason = str(exc)
-        if reason not in _REFUSED:
-            _REFUSED.add(reason)
-            warnings.warn(f"etc-gym's cache of generated code is not used: {reason}", CacheWarning, stacklevel=3)
+        warn_refused(exc)
         return None
+
+
+def warn_refused(exc: OSError) -> None:
+    """A :class:`CacheWarning` that a folder of generated code is not used, and why (once per reason)."""
+    reason = str(exc)
+    if reason not in _REFUSED:
+        _REFUSED.add(reason)
+        warnings.warn(f"etc-gym's cache of generated code is not used: {reason}", CacheWarning, stacklevel=4)
 
 
 def content_checksum(content: dict[str, Any]) -> str:
@@ -142,7 +182,8 @@ def content_checksum(content: dict[str, Any]) -> str:
 
 def read_owned_text(path: Path) -> str | None:
     """The text of ``path`` if it is a regular file of the user's (opened without following a symbolic
-    link), else None (missing, a link, someone else's, unreadable or not UTF-8)."""
+    link) of at most :data:`MAX_CACHE_BYTES`, else None (missing, a link, someone else's, too large,
+    unreadable or not UTF-8)."""
     flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0)
     try:
         fd = os.open(path, flags)
@@ -152,8 +193,10 @@ def read_owned_text(path: Path) -> str | None:
         info = os.fstat(handle.fileno())
         if not stat.S_ISREG(info.st_mode) or (hasattr(os, "getuid") and info.st_uid != os.getuid()):
             return None
+        if info.st_size > MAX_CACHE_BYTES:
+            return None
         try:
-            return handle.read().decode("utf-8")
+            return handle.read(MAX_CACHE_BYTES + 1).decode("utf-8")
         except (OSError, UnicodeDecodeError):
             return None
 
