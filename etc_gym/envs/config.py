@@ -6,8 +6,7 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-import numpy as np
-
+from etc_gym.checks import integer, non_negative_number, positive_number, short_repr
 from etc_gym.envs.scenario import SCENARIO_FIELDS, Scenario, as_scenario
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -20,9 +19,12 @@ MAX_STEPS = 10_000_000
 """Largest number of check periods per episode."""
 
 
-def _is_number(value: Any) -> bool:
-    """A real number: Python or numpy ints and floats, not a bool (``dt=True`` is not 1 s)."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+def _set(config: Any, name: str, check: Any, value: Any, message: str) -> None:
+    """``config.name = check(value, name)``, or :class:`InvalidInputError` with ``message`` and the value."""
+    try:
+        object.__setattr__(config, name, check(value, name))
+    except InvalidInputError:
+        raise InvalidInputError(f"{message}, got {short_repr(value)}") from None
 
 
 @dataclass(frozen=True)
@@ -62,23 +64,17 @@ class EnvConfig:
     def __post_init__(self) -> None:
         for name in ("dt", "horizon", "sigma"):
             value = getattr(self, name)
-            if value is not None and (not _is_number(value) or not math.isfinite(value) or value <= 0):
-                raise InvalidInputError(f"{name} must be a positive finite number of seconds or None, got {value!r}")
             if value is not None:
-                object.__setattr__(self, name, float(value))
-        substeps = self.substeps
-        if (
-            isinstance(substeps, bool)
-            or not isinstance(substeps, (int, np.integer))
-            or not 1 <= substeps <= MAX_SUBSTEPS
-        ):
-            raise InvalidInputError(f"substeps must be an integer from 1 to {MAX_SUBSTEPS}, got {substeps!r}")
-        object.__setattr__(self, "substeps", int(substeps))
+                _set(self, name, positive_number, value, f"{name} must be a positive finite number of seconds or None")
+        _set(
+            self,
+            "substeps",
+            lambda v, n: integer(v, n, minimum=1, maximum=MAX_SUBSTEPS),
+            self.substeps,
+            f"substeps must be an integer from 1 to {MAX_SUBSTEPS}",
+        )
         for name in ("update_cost", "state_cost", "failure_penalty", "error_cost", "violation_tolerance"):
-            value = getattr(self, name)
-            if not _is_number(value) or not math.isfinite(value) or value < 0:
-                raise InvalidInputError(f"{name} must be a non-negative finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
+            _set(self, name, non_negative_number, getattr(self, name), f"{name} must be a non-negative finite number")
         if self.dt is not None and self.horizon is not None and self.horizon / self.dt > MAX_STEPS:
             raise InvalidInputError(
                 f"horizon / dt = {self.horizon / self.dt:.3g} check periods per episode; at most {MAX_STEPS:.0e} are "

@@ -314,7 +314,7 @@ def unregister_plant(env_id: str) -> None:
 
     plant_name = _USER_IDS.pop(env_id)
     gym.registry.pop(env_id, None)
-    if re.search(r"-Events-v\d+$", env_id) is None:
+    if re.search(r"-Events-v\d+\Z", env_id) is None:
         paired = events_id(env_id)
         if _USER_IDS.get(paired) == plant_name:
             _USER_IDS.pop(paired)

@@ -20,7 +20,10 @@ from etc_gym.errors import InvalidInputError
 
 __all__ = [
     "FUNCTION_CHOICES",
+    "MAX_GENERATED_OPERATIONS",
     "Kernel",
+    "check_generated_size",
+    "generated_size",
     "Source",
     "forced_function_choice",
     "lincomb",
@@ -276,6 +279,49 @@ def norm_source(names: list[str]) -> str:
     return "_numpy_sqrt(" + " + ".join(f"{v}*{v}" for v in names) + ")"
 
 
+MAX_GENERATED_OPERATIONS = 100_000
+"""Largest expression the code generator writes, in operations with every integer power written out
+as its product (``y**3`` counts 3 factors; the plants of the paper need a few hundred): a bound on
+the source's size and on its compilation, checked before anything is printed."""
+
+
+def generated_size(expr: sp.Expr, limit: int = MAX_GENERATED_OPERATIONS) -> int:
+    """Operations of ``expr`` as the generated source writes it: an integer power ``b**k`` counts
+    ``|k|`` times ``b``'s operations, anything else one plus its arguments' (shared subexpressions
+    counted each time they appear).  Counting stops once past ``limit`` (``limit + 1`` is returned)."""
+    memo: dict[Any, int] = {}
+
+    def size(e: Any, depth: int) -> int:
+        if e in memo:
+            return memo[e]
+        if depth > 2000:  # deeper than any generated code could compile
+            return limit + 1
+        if not e.args:
+            total = 1
+        elif e.is_Pow and e.exp.is_Integer:
+            total = 1 + abs(int(e.exp)) * size(e.base, depth + 1)
+        else:
+            total = 1
+            for arg in e.args:
+                total += size(arg, depth + 1)
+                if total > limit:
+                    break
+        total = min(total, limit + 1)
+        memo[e] = total
+        return total
+
+    return size(expr, 0)
+
+
+def check_generated_size(expr: sp.Expr, what: str = "an expression") -> None:
+    """:raises InvalidInputError: if ``expr`` is larger than :data:`MAX_GENERATED_OPERATIONS` as generated code."""
+    if generated_size(expr) > MAX_GENERATED_OPERATIONS:
+        raise InvalidInputError(
+            f"{what} would be more than {MAX_GENERATED_OPERATIONS} operations as generated code (integer powers "
+            "are written as products); plant expressions take moderate powers and sizes"
+        )
+
+
 def power_source(name: str, k: int) -> str:
     return "(" + "*".join([name] * k) + ")" if k > 1 else name
 
@@ -330,6 +376,8 @@ class Source:
         """``def name(*args)`` returning ``exprs`` (in ``symbols`` = ``args``), with common subexpressions."""
         rename = {s: sp.Symbol(a) for s, a in zip(symbols, args)}
         exprs = [sp.sympify(e).xreplace(rename) for e in exprs]
+        for i, e in enumerate(exprs):
+            check_generated_size(e, f"output {i} of {name}")
         replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_c"), order="none")
         self.lines.append(f"def {name}({', '.join(args)}):")
         for sym, value in replacements:

@@ -16,10 +16,23 @@ Python's :mod:`ast` that evaluates nothing: it builds the sympy expression node 
 
 Anything else (attribute access, subscripts, keyword arguments, lambdas, comprehensions,
 strings, comparisons, calls of other names) is refused with a :class:`PlantError` naming what
-was found and what is allowed, as are strings longer than :data:`MAX_EXPRESSION_LENGTH`
-characters, nested deeper than :data:`MAX_EXPRESSION_DEPTH`, and powers whose numeric result
-would exceed :data:`MAX_POWER_BITS` bits.  ``sympy.sympify`` (which calls ``eval``) is never used
-on user input.
+was found and what is allowed.  So is anything whose size would make the work on it unbounded,
+each with a one-line refusal that names the limit, before any of that work:
+
+* strings longer than :data:`MAX_EXPRESSION_LENGTH` characters, nested deeper than
+  :data:`MAX_EXPRESSION_DEPTH` (a sum or product of many terms is one level: ``a + b + c``);
+* calls nested more than :data:`MAX_CALL_DEPTH` deep (``tanh(tanh(tanh(tanh(tanh(y)))))``: sympy's
+  automatic evaluation of nested functions costs about twice as much per level), or more than
+  :data:`MAX_CALLS` calls in one string;
+* powers whose numeric result would exceed :data:`MAX_POWER_BITS` bits (``10**10**10``), and
+  integer powers of an expression above :data:`MAX_EXPONENT` (``y**10**9``: the code generator
+  writes ``y**k`` as ``k`` factors), also where sympy combines them (``(y**64)**64``);
+* an expression of more than :data:`~etc_gym.plants.codegen.MAX_GENERATED_OPERATIONS` operations as
+  generated code (powers of sums nested in each other: ``((y**8+1)**8+1)**8 ...``).
+
+``log(x, base)`` is sympy's ``log(x) / log(base)``: a numeric base must be a positive number other
+than 1 (``log(x, 0)``, which sympy reads as 0, is refused).  ``sympy.sympify`` (which calls
+``eval``) is never used on user input.
 """
 
 from __future__ import annotations
@@ -33,6 +46,7 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
+from etc_gym.plants.codegen import MAX_GENERATED_OPERATIONS, generated_size
 from etc_gym.plants.spec import PlantError
 
 __all__ = [
@@ -42,6 +56,9 @@ __all__ = [
     "MAX_EXPRESSION_DEPTH",
     "MAX_INTEGER_DIGITS",
     "MAX_POWER_BITS",
+    "MAX_EXPONENT",
+    "MAX_CALL_DEPTH",
+    "MAX_CALLS",
     "parse_expression",
     "to_expression",
     "to_symbol",
@@ -77,6 +94,14 @@ MAX_INTEGER_DIGITS = 100
 """Most digits of an integer literal in a plant string."""
 MAX_POWER_BITS = 4096
 """Largest size, in bits, of the exact number a power of two numbers may produce (``10**10**10`` is refused)."""
+MAX_EXPONENT = 64
+"""Largest integer exponent of a power of an expression that is not a number (``y**64``; the paper's
+plants use at most 3): the generated code writes ``y**k`` as ``k`` products."""
+MAX_CALL_DEPTH = 4
+"""Deepest nesting of function calls (``sin(exp(tanh(sqrt(y))))``): building a nested call costs sympy
+about twice as much per level (12 levels of ``tanh`` took minutes)."""
+MAX_CALLS = 64
+"""Most function calls in one plant string (each one is a series to expand in the analysis)."""
 
 _OPERATORS: dict[type[ast.operator], Callable[[sp.Expr, sp.Expr], sp.Expr]] = {
     ast.Add: lambda a, b: a + b,
@@ -133,6 +158,8 @@ class _Builder:
         self.text = text
         self.names = names
         self.what = what
+        self.calls = 0
+        self.call_depth = 0
 
     def build(self, node: ast.AST, depth: int) -> sp.Expr:
         if depth > MAX_EXPRESSION_DEPTH:
@@ -153,6 +180,10 @@ class _Builder:
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
             operand = self.build(node.operand, depth + 1)
             return -operand if isinstance(node.op, ast.USub) else operand
+        if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Add, ast.Sub)):
+            return self.chain(node, depth, (ast.Add, ast.Sub))
+        if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Mult, ast.Div)):
+            return self.chain(node, depth, (ast.Mult, ast.Div))
         if isinstance(node, ast.BinOp):
             left, right = self.build(node.left, depth + 1), self.build(node.right, depth + 1)
             if isinstance(node.op, ast.Pow):
@@ -161,7 +192,9 @@ class _Builder:
                         f"{self.what}: the power {self.segment(node)!r} would be a number of more than "
                         f"{MAX_POWER_BITS} bits; plant expressions take moderate powers"
                     )
-                return left**right
+                power = left**right
+                self.check_powers(power, node)
+                return power
             operator = _OPERATORS.get(type(node.op))
             if operator is None:
                 raise _refuse(self.what, self.text, f"the operator {type(node.op).__name__}")
@@ -173,13 +206,60 @@ class _Builder:
         kind = _NODE_NAMES.get(type(node), f"a {type(node).__name__} expression")
         raise _refuse(self.what, self.text, f"{kind} ({self.segment(node)!r})")
 
+    def chain(self, node: ast.BinOp, depth: int, operators: tuple[type[ast.operator], ...]) -> sp.Expr:
+        """``a + b - c + ...`` (or ``a * b / c ...``) as one level: its operands at ``depth + 1``."""
+        operands: list[tuple[ast.operator | None, ast.AST]] = []
+        current: ast.AST = node
+        while isinstance(current, ast.BinOp) and isinstance(current.op, operators):
+            operands.append((current.op, current.right))
+            current = current.left
+        operands.append((None, current))
+        operands.reverse()
+        terms = []
+        for op, operand in operands:
+            value = self.build(operand, depth + 1)
+            if isinstance(op, ast.Sub):
+                value = -value
+            elif isinstance(op, ast.Div):
+                if value == 0:
+                    raise PlantError(f"{self.what}: division by zero in the plant expression {self.segment(node)!r}")
+                value = sp.Pow(value, -1)
+            terms.append(value)
+        result = sp.Add(*terms) if operators[0] is ast.Add else sp.Mul(*terms)
+        if operators[0] is ast.Mult:
+            self.check_powers(result, node)  # y**40 * y**40 is y**80
+        return result
+
+    def check_powers(self, expr: sp.Expr, node: ast.AST) -> None:
+        """Refuse an integer power above :data:`MAX_EXPONENT` of an expression in ``expr``'s top levels."""
+        for term in (expr, *expr.args):
+            if term.is_Pow and term.exp.is_Integer and not term.base.is_Number and abs(int(term.exp)) > MAX_EXPONENT:
+                raise PlantError(
+                    f"{self.what}: the power {self.segment(node)!r} has the exponent {_shown_integer(term.exp)}; "
+                    f"plant expressions take integer powers up to {MAX_EXPONENT}"
+                )
+
     def call(self, node: ast.Call, depth: int) -> sp.Expr:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             name = node.func.id if isinstance(node.func, ast.Name) else self.segment(node.func)
             raise _refuse(self.what, self.text, f"a call of {name!r}")
         if node.keywords or any(isinstance(a, ast.Starred) for a in node.args) or not node.args:
             raise _refuse(self.what, self.text, f"the call {self.segment(node)!r} (keyword, starred or no arguments)")
-        args = [self.build(a, depth + 1) for a in node.args]
+        self.calls += 1
+        if self.calls > MAX_CALLS:
+            raise PlantError(f"{self.what}: more than {MAX_CALLS} function calls in one plant expression")
+        if self.call_depth >= MAX_CALL_DEPTH:
+            raise PlantError(
+                f"{self.what}: function calls nested more than {MAX_CALL_DEPTH} deep in {self.segment(node)!r}; "
+                "give the inner part a symbol of its own or build the expression with sympy"
+            )
+        self.call_depth += 1
+        try:
+            args = [self.build(a, depth + 1) for a in node.args]
+        finally:
+            self.call_depth -= 1
+        if node.func.id == "log" and len(args) == 2:
+            _check_log_base(args[1], self.what, self.segment(node))
         try:
             return FUNCTIONS[node.func.id](*args)
         except (TypeError, ValueError) as exc:
@@ -199,6 +279,22 @@ class _Builder:
     def segment(self, node: ast.AST) -> str:
         text = ast.get_source_segment(self.text, node) or type(node).__name__
         return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _shown_integer(value: sp.Integer) -> str:
+    text = str(value)
+    return text if len(text) <= 20 else f"{text[:8]}...({len(text)} digits)"
+
+
+def _check_log_base(base: sp.Expr, what: str, segment: str) -> None:
+    """``log(x, base)`` is ``log(x) / log(base)``: a numeric base must be a positive real number other than 1."""
+    if not base.is_number:
+        return  # a symbol's log: defined where the plant's checks let it be
+    positive = base.is_extended_real and base.is_positive
+    if positive is not True or base.equals(1):
+        raise PlantError(
+            f"{what}: the base of {segment!r} is {base}; a logarithm's base must be a positive number other than 1"
+        )
 
 
 def parse_expression(text: str, symbols: Sequence[sp.Symbol] = (), what: str = "expression") -> sp.Expr:
@@ -226,9 +322,21 @@ def parse_expression(text: str, symbols: Sequence[sp.Symbol] = (), what: str = "
         raise PlantError(f"{what}: the plant expression is nested too deeply to parse") from None
     names = {str(s): s for s in symbols}
     try:
-        return _Builder(text.strip(), names, what).build(tree.body, 0)
+        expr = _Builder(text.strip(), names, what).build(tree.body, 0)
     except RecursionError:
         raise PlantError(f"{what}: the plant expression is nested too deeply") from None
+    for power in expr.atoms(sp.Pow):  # powers sympy combined beyond the ones built (y**64 inside sin(y)**64 ...)
+        if power.exp.is_Integer and not power.base.is_Number and abs(int(power.exp)) > MAX_EXPONENT:
+            raise PlantError(
+                f"{what}: the plant expression has the power {str(power)[:60]!r}; plant expressions take integer "
+                f"powers up to {MAX_EXPONENT}"
+            )
+    if generated_size(expr) > MAX_GENERATED_OPERATIONS:
+        raise PlantError(
+            f"{what}: the plant expression would be more than {MAX_GENERATED_OPERATIONS} operations as generated "
+            "code (its integer powers written as products, nested in each other); simplify it"
+        )
+    return expr
 
 
 def to_expression(value: object, symbols: Sequence[sp.Symbol], what: str) -> sp.Expr:

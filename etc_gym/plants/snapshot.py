@@ -223,8 +223,10 @@ def _read_snapshot(path: Path, name: str, factory: Callable[[], PlantSpec], task
         lines, names = list(raw["kernels"]["lines"]), set(raw["kernels"]["names"])
         check_kernel_source(lines, names)
         return Plant.assembled(spec, task, analysis, Source.from_text(lines, names), tuple(raw["state_labels"]))
-    except (ValueError, KeyError, TypeError, AttributeError, IndexError):
-        return None  # not a snapshot of this code: the plant is built from its equations
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError, OverflowError, RecursionError):
+        # not a snapshot of this code (nested too deeply to parse, numbers no float holds, ...): the plant
+        # is built from its equations
+        return None
 
 
 def _plain_fields(stored: Mapping[str, Any]) -> dict[str, Any]:

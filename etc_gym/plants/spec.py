@@ -36,7 +36,7 @@ __all__ = [
 ]
 
 SPEC_VERSION = 2  # part of every fingerprint: bump when the analysis or its cache format changes
-_NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # whole names only (fullmatch: no trailing newline)
 
 
 class PlantError(EtcGymError, ValueError):
@@ -152,7 +152,7 @@ class PlantSpec:
     description: str = ""
 
     def __post_init__(self) -> None:  # noqa: C901 - one check per field, in order
-        if not isinstance(self.name, str) or not _NAME_PATTERN.match(self.name):
+        if not isinstance(self.name, str) or not _NAME_PATTERN.fullmatch(self.name):
             raise PlantError(
                 f"name must start with a letter and contain only letters, digits and '_', got {self.name!r}"
             )
