@@ -19,7 +19,6 @@ run time the holds it was trained on.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,11 +28,14 @@ from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from etc_gym.agents.serialization import TriggerFileError
+from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
 from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.baselines.certified import ShieldError
 from etc_gym.baselines.events import EventLevelVectorEnv, decision_inputs
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.baselines.schedules import CertifiedModel
+from etc_gym.checks import integer, real_number, short_repr
+from etc_gym.envs.config import MAX_STEPS
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -210,53 +212,66 @@ class EventLevelTrigger(HoldTrigger):
 def event_trigger_from_metadata(trigger: LearnedTrigger, dt: float | None = None) -> EventLevelTrigger:
     """The :class:`EventLevelTrigger` a trigger file trained with ``decisions="event"`` describes.
 
-    :raises TriggerFileError: metadata without ``train_dt`` and the holds (``hold_steps`` or
-        ``fractions``), or with fields of the wrong type or range (one line naming the field).
+    Every field is checked before anything is built: ``hold_mode`` is ``"steps"`` or
+    ``"fraction"``, ``train_dt`` a number of seconds in ``(0, MAX_TRAIN_DT]``, ``hold_steps``
+    increasing integers from 1 to :data:`~etc_gym.envs.config.MAX_STEPS` (or ``fractions``
+    increasing numbers in ``(0, 1]``), one per action, ``longest_hold_steps`` an integer from 1 to
+    ``MAX_STEPS``, ``lookahead`` a boolean (and only with ``hold_mode="fraction"``, as the
+    event-level environment has it).
+
+    :raises TriggerFileError: naming the first field of the wrong type or range (one line).
     """
     meta = trigger.metadata
     mode = meta.get("hold_mode", "steps")
     if mode not in ("steps", "fraction"):
         raise TriggerFileError(f"metadata.hold_mode must be 'steps' or 'fraction', got {_short(mode)}")
-    train_dt = meta.get("train_dt")
-    if (
-        isinstance(train_dt, bool)
-        or not isinstance(train_dt, (int, float))
-        or not math.isfinite(train_dt)
-        or train_dt <= 0
-    ):
-        raise TriggerFileError(f"metadata.train_dt must be a positive number of seconds, got {_short(train_dt)}")
+    train_dt = real_number(
+        meta.get("train_dt"),
+        "metadata.train_dt",
+        minimum=0.0,
+        low_open=True,
+        maximum=MAX_TRAIN_DT,
+        kind="a number of seconds",
+        error=TriggerFileError,
+    )
     key = "fractions" if mode == "fraction" else "hold_steps"
     choices = meta.get(key)
     if not isinstance(choices, list) or not choices or len(choices) != trigger.action_count:
         raise TriggerFileError(
             f"metadata.{key} must list one hold per action ({trigger.action_count}), got {_short(choices)}"
         )
+    values: list[Any]
     if mode == "fraction":
-        ok = all(not isinstance(f, bool) and isinstance(f, (int, float)) and 0 < f <= 1 for f in choices)
-        what = "numbers in (0, 1]"
+        values = [
+            real_number(f, f"metadata.fractions[{i}]", minimum=0.0, low_open=True, maximum=1.0, error=TriggerFileError)
+            for i, f in enumerate(choices)
+        ]
     else:
-        ok = all(not isinstance(h, bool) and isinstance(h, int) and h >= 1 for h in choices)
-        what = "positive integers"
-    if not ok or any(b <= a for a, b in zip(choices, choices[1:])):
-        raise TriggerFileError(f"metadata.{key} must be increasing {what}, got {_short(choices)}")
+        values = [
+            integer(h, f"metadata.hold_steps[{i}]", minimum=1, maximum=MAX_STEPS, error=TriggerFileError)
+            for i, h in enumerate(choices)
+        ]
+    if any(b <= a for a, b in zip(values, values[1:])):
+        raise TriggerFileError(f"metadata.{key} must be increasing, got {_short(choices)}")
     longest = meta.get("longest_hold_steps")
-    if longest is not None and (isinstance(longest, bool) or not isinstance(longest, int) or longest < 1):
-        raise TriggerFileError(f"metadata.longest_hold_steps must be a positive integer, got {_short(longest)}")
+    if longest is not None:
+        longest = integer(longest, "metadata.longest_hold_steps", minimum=1, maximum=MAX_STEPS, error=TriggerFileError)
     lookahead = meta.get("lookahead", False)
     if not isinstance(lookahead, bool):
         raise TriggerFileError(f"metadata.lookahead must be true or false, got {_short(lookahead)}")
+    if lookahead and mode != "fraction":
+        raise TriggerFileError("metadata.lookahead is true, but lookahead needs hold_mode 'fraction' (it is 'steps')")
     rho = meta.get("shield_rho")
     rho = 0.0 if rho is None else float(rho)  # checked to lie in [0, 1) when the file was read
-    longest_seconds = None if longest is None else float(longest) * float(train_dt)
+    longest_seconds = None if longest is None else float(longest) * train_dt
     if mode == "fraction":
         return EventLevelTrigger(
-            trigger, fractions=choices, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, dt=dt
+            trigger, fractions=values, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, dt=dt
         )
-    seconds = np.asarray(choices, dtype=float) * float(train_dt)
+    seconds = np.asarray(values, dtype=float) * train_dt
     return EventLevelTrigger(trigger, hold_seconds=seconds, longest_hold_seconds=longest_seconds, rho=rho, dt=dt)
 
 
 def _short(value: Any) -> str:
     """``repr(value)``, cut to one short line (a file's field may be megabytes)."""
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
+    return short_repr(value, 80)

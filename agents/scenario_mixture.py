@@ -36,7 +36,6 @@ scenario's own random streams), in that order, so the same seed gives the same r
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections import deque
 from collections.abc import Sequence
@@ -46,6 +45,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from etc_gym.checks import positive_number, short_repr
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.sb3_adapter import EventTriggeredSB3VecEnv, make_sb3_vec_env
 from etc_gym.envs.scenario import NAMED_SCENARIOS, Scenario, named_scenario
@@ -120,12 +120,13 @@ def check_training_scenarios(names: Sequence[str] | str | None, plant: Plant | N
 
 def check_scenario_scale(scale: Any) -> float:
     """``scale`` as a positive finite float, or a clear error."""
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale <= 0:
+    try:
+        return positive_number(scale, "train_scenario_scale")
+    except InvalidInputError:
         raise InvalidInputError(
             "train_scenario_scale must be a positive finite number (the largest training magnitude as a "
-            f"multiple of the named scenario's), got {scale!r}"
-        )
-    return float(scale)
+            f"multiple of the named scenario's), got {short_repr(scale)}"
+        ) from None
 
 
 def delay_substeps(train_dt: float, delay: float, substeps: int) -> int:

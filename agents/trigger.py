@@ -35,6 +35,7 @@ from etc_gym.agents.serialization import (
     normalization_from_vec_normalize,
     save_trigger_archive,
 )
+from etc_gym.checks import positive_number
 from etc_gym.envs.observation import finite_observations
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
@@ -129,11 +130,7 @@ class LearnedTrigger:
         self.rng = np.random.default_rng(seed)
         train_dt = self.metadata.get("train_dt")
         train_dt = plant.task.dt if train_dt is None else train_dt
-        if isinstance(train_dt, bool) or not isinstance(train_dt, (int, float)) or not 0 < train_dt < math.inf:
-            raise InvalidInputError(
-                f"metadata train_dt (the training check period) must be a positive number, got {train_dt!r}"
-            )
-        self.train_dt = float(train_dt)
+        self.train_dt = positive_number(train_dt, "metadata train_dt (the training check period)")
 
     @property
     def plant_name(self) -> str:

@@ -7,12 +7,12 @@ choice that says why.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.baselines.certified import check_rho
+from etc_gym.checks import integer, positive_number, real_number, short_repr
 from etc_gym.envs.config import EnvConfig
 from etc_gym.errors import InvalidInputError
 
@@ -112,18 +112,19 @@ class PPOHyperparams:
 
     def __post_init__(self) -> None:  # noqa: C901 - one check per field
         if not isinstance(self.plant, str) or not self.plant:
-            raise InvalidInputError(f"plant must be a plant name, got {self.plant!r}")
-        positive_ints = ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_freq")
-        for name in (*positive_ints, "checkpoint_freq", "n_validation_states"):
+            raise InvalidInputError(f"plant must be a plant name, got {short_repr(self.plant)}")
+        for name, maximum in _INTEGER_LIMITS.items():
+            low = 0 if name == "n_test_states" else 1
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
-        if isinstance(self.n_test_states, bool) or not isinstance(self.n_test_states, int) or self.n_test_states < 0:
-            raise InvalidInputError(f"n_test_states must be a non-negative integer, got {self.n_test_states!r}")
+            try:
+                integer(value, name, minimum=low, maximum=maximum)
+            except InvalidInputError:
+                kind = "a non-negative integer" if low == 0 else "a positive integer"
+                raise InvalidInputError(
+                    f"{name} must be {kind} of at most {maximum:g}, got {short_repr(value)}"
+                ) from None
         for name in (*_POSITIVE_FLOATS, *_NON_NEGATIVE_FLOATS, "gamma", "gae_lambda"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InvalidInputError(f"{name} must be a finite number, got {value!r}")
+            real_number(getattr(self, name), name)  # a finite number (a 400-digit integer is refused, not overflowed)
         for name in _NON_NEGATIVE_FLOATS:
             if getattr(self, name) < 0:
                 raise InvalidInputError(f"{name} must be a non-negative finite number, got {getattr(self, name)!r}")
@@ -136,20 +137,16 @@ class PPOHyperparams:
                 raise InvalidInputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("normalize_observation", "normalize_reward"):
             if not isinstance(getattr(self, name), bool):
-                raise InvalidInputError(f"{name} must be true or false, got {getattr(self, name)!r}")
+                raise InvalidInputError(f"{name} must be true or false, got {short_repr(getattr(self, name))}")
         object.__setattr__(self, "net_arch", _check_net_arch(self.net_arch))
         horizon = self.eval_horizon
-        if horizon is not None and (
-            isinstance(horizon, bool)
-            or not isinstance(horizon, (int, float))
-            or not math.isfinite(horizon)
-            or horizon <= 0
-        ):
-            raise InvalidInputError(f"eval_horizon must be a positive number of seconds or None, got {horizon!r}")
+        if horizon is not None:
+            positive_number(horizon, "eval_horizon (a number of seconds, or None)")
         if not isinstance(self.notes, str):
             raise InvalidInputError(f"notes must be text, got {type(self.notes).__name__}")
         _check_train_env(self.train_env)
         if self.shield_rho is not None:
+            real_number(self.shield_rho, "shield_rho", minimum=0.0, maximum=1.0, high_open=True)
             check_rho(self.shield_rho)
         object.__setattr__(self, "train_scenarios", check_training_scenarios(self.train_scenarios))
         object.__setattr__(self, "train_scenario_scale", check_scenario_scale(self.train_scenario_scale))
@@ -166,18 +163,12 @@ class PPOHyperparams:
                 )
             if self.train_scenarios is not None:
                 raise InvalidInputError("event-level training simulates the nominal model: no train_scenarios")
-        if self.hold_count is not None and (
-            isinstance(self.hold_count, bool) or not isinstance(self.hold_count, int) or self.hold_count < 1
-        ):
-            raise InvalidInputError(f"hold_count must be a positive integer or None, got {self.hold_count!r}")
+        if self.hold_count is not None:
+            integer(self.hold_count, "hold_count (or None)", minimum=1, maximum=MAX_HOLD_COUNT)
         if self.hold_mode not in ("steps", "fraction"):
             raise InvalidInputError(f"hold_mode must be 'steps' or 'fraction', got {self.hold_mode!r}")
-        if self.max_hold is not None and (
-            isinstance(self.max_hold, bool)
-            or not isinstance(self.max_hold, (int, float))
-            or not (math.isfinite(self.max_hold) and self.max_hold > 0)
-        ):
-            raise InvalidInputError(f"max_hold must be a positive number of seconds or None, got {self.max_hold!r}")
+        if self.max_hold is not None:
+            positive_number(self.max_hold, "max_hold (a number of seconds, or None)")
         if not isinstance(self.lookahead, bool):
             raise InvalidInputError(f"lookahead must be true or false, got {self.lookahead!r}")
         if self.lookahead and self.hold_mode != "fraction":
@@ -228,6 +219,24 @@ class PPOHyperparams:
         return cls(**data)
 
 
+MAX_TIMESTEPS = 10**12
+"""Largest training budget (a million times the built-in plants'; SB3 counts steps in int64)."""
+MAX_STATES = 10_000
+"""Most validation or test initial states (each one an episode of every evaluation)."""
+MAX_HOLD_COUNT = 1024
+"""Most hold choices of an event-level trigger (its actions)."""
+_INTEGER_LIMITS = {
+    "total_timesteps": MAX_TIMESTEPS,
+    "n_envs": 2**31 - 1,
+    "n_steps": 2**31 - 1,
+    "batch_size": 2**31 - 1,
+    "n_epochs": 1000,
+    "eval_freq": MAX_TIMESTEPS,
+    "checkpoint_freq": MAX_TIMESTEPS,
+    "n_validation_states": MAX_STATES,
+    "n_test_states": MAX_STATES,
+}
+"""The integer fields and their largest values (the rollout buffer is bounded apart, ``check_run_size``)."""
 _POSITIVE_FLOATS = ("learning_rate", "clip_range", "max_grad_norm", "clip_observation")
 _NON_NEGATIVE_FLOATS = ("update_cost", "ent_coef", "vf_coef")
 MAX_LAYERS = 16

@@ -5,13 +5,13 @@ shape, or a ``SchemaError`` naming where.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
 
 import numpy as np
 
 from etc_gym.agents.serialization.errors import SchemaError
 from etc_gym.agents.serialization.safe_zip import _names, _shown
+from etc_gym.checks import integer, real_number
 from etc_gym.errors import InvalidInputError
 
 FORMAT_VERSION = 1
@@ -61,25 +61,28 @@ def _key(obj: dict, key: str, where: str) -> Any:
     return obj[key]
 
 
-def _int(value: Any, where: str, minimum: int | None = None) -> int:
+MAX_TRAIN_DT = 1000.0
+"""Longest training check period [s] a trigger file may state (the built-in plants train at 3 to 15 ms)."""
+MAX_FILE_INTEGER = 2**63 - 1
+"""Largest integer a field of a trigger file or a checkpoint may hold (int64, what numpy and torch count in)."""
+
+
+def _int(value: Any, where: str, minimum: int | None = None, maximum: int = MAX_FILE_INTEGER) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise SchemaError(f"{where} must be an integer, got {_tname(value)} {_shown(value)}")
-    if minimum is not None and value < minimum:
-        raise SchemaError(f"{where} must be >= {minimum}, got {value}")
-    return value
+    low = -MAX_FILE_INTEGER - 1 if minimum is None else minimum
+    return integer(value, where, minimum=low, maximum=maximum, error=SchemaError)
 
 
-def _float(value: Any, where: str, positive: bool = False, nonneg: bool = False) -> float:
+def _float(value: Any, where: str, positive: bool = False, nonneg: bool = False, maximum: float | None = None) -> float:
+    """A finite number (a JSON integer too large for a float is refused, not an ``OverflowError``)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SchemaError(f"{where} must be a number, got {_tname(value)} {_shown(value)}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise SchemaError(f"{where} must be finite, got {value}")
-    if positive and value <= 0:
-        raise SchemaError(f"{where} must be > 0, got {value}")
-    if nonneg and value < 0:
-        raise SchemaError(f"{where} must be >= 0, got {value}")
-    return value
+    if positive:
+        return real_number(value, where, minimum=0.0, low_open=True, maximum=maximum, error=SchemaError)
+    if nonneg:
+        return real_number(value, where, minimum=0.0, maximum=maximum, error=SchemaError)
+    return real_number(value, where, maximum=maximum, error=SchemaError)
 
 
 def _bool(value: Any, where: str) -> bool:
@@ -114,10 +117,10 @@ def _betas(value: Any, where: str) -> tuple[float, float]:
 
 _METADATA_CHECKS: dict[str, Any] = {
     "plant": lambda v, w: _str(v, w),
-    "seed": lambda v, w: _int(v, w, 0),
+    "seed": lambda v, w: _int(v, w, 0, 2**32 - 1),
     "timesteps": lambda v, w: _int(v, w, 0),
     "update_cost": lambda v, w: _float(v, w, nonneg=True),
-    "train_dt": lambda v, w: None if v is None else _float(v, w, positive=True),
+    "train_dt": lambda v, w: None if v is None else _float(v, w, positive=True, maximum=MAX_TRAIN_DT),
     "shield_rho": lambda v, w: None if v is None else _rho(v, w),
     "train_env": lambda v, w: dict(_obj(v, w)),
     "train_scenarios": lambda v, w: None if v is None else [_str(x, f"{w}[{i}]") for i, x in enumerate(_list(v, w))],

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, TypedDict
@@ -13,6 +12,8 @@ from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.training import check_run_size
 from etc_gym.baselines.registry import RULE_CLASSES, takes_rho
+from etc_gym.checks import integer, positive_number, real_number, short_repr
+from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
@@ -111,10 +112,13 @@ class Trial:
                 raise InvalidInputError("robust training (scenarios) cannot be combined with the shield (shield_rho)")
         for name in ("rho", "shield_rho"):
             value = getattr(self, name)
-            if value is not None and not (
-                isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1.0
-            ):
-                raise InvalidInputError(f"{name} must be a number in [0, 1) or None, got {value!r}")
+            if value is not None:
+                try:
+                    real_number(value, name, minimum=0.0, maximum=1.0, high_open=True)
+                except InvalidInputError:
+                    raise InvalidInputError(
+                        f"{name} must be a number in [0, 1) or None, got {short_repr(value)}"
+                    ) from None
         certified = self.kind == "analytic" and self.rule in CERTIFIED_RULES
         if certified and (self.rho is None or self.sigma is not None):
             raise InvalidInputError(f"a {self.rule} trial needs a rho and no sigma")
@@ -143,14 +147,8 @@ class Trial:
                 )
         if self.kind == "analytic" and self.hyperparams:
             raise InvalidInputError("an analytic trial takes no PPO hyperparams")
-        if isinstance(self.eval_states, bool) or not isinstance(self.eval_states, int) or self.eval_states < 0:
-            raise InvalidInputError(
-                f"eval_states must be a non-negative number of random test states, got {self.eval_states!r}"
-            )
-        if self.horizon is not None and not (
-            isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0
-        ):
-            raise InvalidInputError(f"horizon must be a positive number of seconds or None, got {self.horizon!r}")
+        _check_eval_states(self.eval_states)
+        _check_horizon(self.horizon)
 
     # Trials go to worker processes and Ray as plain dicts.
     def to_dict(self) -> dict[str, Any]:
@@ -212,6 +210,41 @@ class Trial:
         return json.dumps({k: v for k, v in self.to_dict().items() if k != "seed"}, sort_keys=True)
 
 
+MAX_EVAL_STATES = 10_000
+"""Most random test states of a sweep's evaluations (each is an episode of every trial; the
+paper's comparisons use 10)."""
+MAX_TRIALS = 100_000
+"""Most trials of one sweep (a grid is refused before any trial runs)."""
+
+
+def _non_negative(value: Any) -> bool:
+    try:
+        real_number(value, "value", minimum=0.0)
+    except InvalidInputError:
+        return False
+    return True
+
+
+def _check_eval_states(value: Any) -> int:
+    try:
+        return integer(value, "eval_states", minimum=0, maximum=MAX_EVAL_STATES)
+    except InvalidInputError:
+        raise InvalidInputError(
+            f"eval_states must be a number of random test states from 0 to {MAX_EVAL_STATES}, got {short_repr(value)}"
+        ) from None
+
+
+def _check_horizon(value: Any) -> float | None:
+    if value is None:
+        return None
+    try:
+        return positive_number(value, "horizon")
+    except InvalidInputError:
+        raise InvalidInputError(
+            f"horizon must be a positive number of seconds or None, got {short_repr(value)}"
+        ) from None
+
+
 _TRIAL_OWN_HYPERPARAMS = ("plant", "update_cost", "total_timesteps", "notes", "train_scenarios")
 """PPO hyperparameters a trial does not carry: its own fields, and free text."""
 
@@ -270,6 +303,15 @@ def expand_grid(
     """
     if not plants:
         raise InvalidInputError("a sweep needs at least one plant")
+    eval_states = _check_eval_states(eval_states)
+    horizon = _check_horizon(horizon)
+    ppo_points = (len(update_costs) + len(update_cost_factors)) * len(shield_rhos) * len(seeds)
+    analytic_points = len(rules) * (len(sigma_factors) + len(sigmas)) + len(certified_rules) * len(certified_rhos)
+    if len(plants) * (ppo_points + analytic_points) > MAX_TRIALS:
+        raise InvalidInputError(
+            f"the grid has {len(plants) * (ppo_points + analytic_points)} points, more than {MAX_TRIALS}; split it "
+            "into several sweeps"
+        )
     if any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**32 for v in seeds):
         raise InvalidInputError(f"seeds must be integers from 0 to 2**32 - 1, got {list(seeds)}")
     if len(set(seeds)) != len(seeds):
@@ -280,12 +322,10 @@ def expand_grid(
         ("sigma_factors", sigma_factors),
         ("sigmas", sigmas),
     ):
-        bad = [v for v in values if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0)]
+        bad = [v for v in values if not _non_negative(v)]
         if bad or (name.startswith("sigma") and any(v == 0 for v in values)):
             allowed = "positive" if name.startswith("sigma") else "non-negative"
-            raise InvalidInputError(f"{name} must be {allowed} finite numbers, got {list(values)}")
-    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise InvalidInputError(f"horizon must be a positive number of seconds or None, got {horizon!r}")
+            raise InvalidInputError(f"{name} must be {allowed} finite numbers, got {short_repr(list(values))}")
     if set(rules) & set(CERTIFIED_RULES):
         raise InvalidInputError(
             f"{sorted(set(rules) & set(CERTIFIED_RULES))} take a rho, not a sigma: give certified_rhos"
@@ -324,6 +364,7 @@ def expand_grid(
         plant_sigmas = sorted({_tidy(f * reference_sigma) for f in sigma_factors} | {_tidy(s) for s in sigmas})
         if eval_scenario is not None:
             named_scenario(eval_scenario, plant)  # unknown, or mismatched without parameters -> ValueError
+        EnvConfig(horizon=horizon).resolved(plant)  # at most MAX_STEPS check periods per episode
         common: _CommonFields = {
             "model": plant.fingerprint,
             "eval_states": eval_states,
@@ -344,6 +385,7 @@ def expand_grid(
         )  # unknown names, bad values -> ValueError
         check_run_size(file, plant)  # a network or a rollout buffer too large fails here, not in every trial
         budget = int(timesteps if timesteps is not None else file.total_timesteps)
+        file.with_overrides(total_timesteps=budget)  # the budget's own range (at most MAX_TIMESTEPS)
         resolved = {k: v for k, v in file.to_dict().items() if k not in _TRIAL_OWN_HYPERPARAMS}
         if resolved.get("train_scenario_scale") == 1.0:
             del resolved["train_scenario_scale"]  # the default: the ids of nominal trials stay as they were
