@@ -25,7 +25,7 @@ from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
-from etc_gym.interrupts import deferred_interrupts
+from etc_gym.interrupts import check_interrupt, deferred_interrupts
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["ProgressBarCallback", "EvaluationCallback", "CheckpointCallback", "CURVE_FIELDS", "write_curve_csv"]
@@ -127,7 +127,12 @@ class EvaluationCallback(BaseCallback):
         return LearnedTrigger.from_model(self.model, self.plant, self.model.get_vec_normalize_env(), meta)
 
     def evaluate_now(self) -> dict[str, Any]:
-        """Evaluate, append a curve point, save the trigger if it is the best; returns the point."""
+        """Evaluate, append a curve point, save the trigger if it is the best; returns the point.
+
+        A safe point before and after the evaluation (:func:`etc_gym.interrupts.check_interrupt`): a
+        signal that arrived stops the run before anything of this evaluation is written.
+        """
+        check_interrupt()
         eval_start = time.perf_counter()
         trigger = self.current_trigger()
         policy = shielded(trigger)  # a trigger trained shielded is validated behind its shield
@@ -135,6 +140,7 @@ class EvaluationCallback(BaseCallback):
         result = evaluate(
             policy, self.initial_states, config=EnvConfig(horizon=self.horizon), reference=True, deviation=False
         )
+        check_interrupt()
         agg = result.aggregate
         w = self.weights
         score = -(
@@ -187,10 +193,20 @@ class CheckpointCallback(BaseCallback):
     :param state: the shared run state.
     :param path: checkpoint file.
     :param checkpoint_freq: environment steps between checkpoints.
+    :param on_save: called after each checkpoint is written (the run's ``config.json``, which
+        describes what the checkpoint holds, is written so: never ahead of it).
     """
 
-    def __init__(self, state: RunState, path: Path, checkpoint_freq: int, session_start: float | None = None) -> None:
+    def __init__(
+        self,
+        state: RunState,
+        path: Path,
+        checkpoint_freq: int,
+        session_start: float | None = None,
+        on_save: Callable[[], Any] | None = None,
+    ) -> None:
         super().__init__()
+        self.on_save = on_save
         self.state = state
         self.path = Path(path)
         self.checkpoint_freq = checkpoint_freq
@@ -229,6 +245,7 @@ class CheckpointCallback(BaseCallback):
             held.__exit__(None, None, None)
 
     def _on_step(self) -> bool:
+        check_interrupt()  # a safe point at every step: SIGTERM / Ctrl-C stop the rollout here
         return True
 
     def save(self) -> Path:
@@ -236,7 +253,10 @@ class CheckpointCallback(BaseCallback):
         self.state.train_seconds = self.seconds_before + (time.perf_counter() - self.session_start)
         while self.state.next_checkpoint <= self.num_timesteps:
             self.state.next_checkpoint += self.checkpoint_freq
-        return save_checkpoint(self.path, self.model, self.model.get_vec_normalize_env(), self.state)
+        path = save_checkpoint(self.path, self.model, self.model.get_vec_normalize_env(), self.state)
+        if self.on_save is not None:
+            self.on_save()
+        return path
 
 
 def _finite(value: Any) -> float | None:

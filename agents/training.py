@@ -64,6 +64,7 @@ __all__ = [
     "TrainResult",
     "ResumeError",
     "check_run_size",
+    "check_train_settings",
     "train_trigger",
     "validation_initial_states",
     "comparison_initial_states",
@@ -350,6 +351,42 @@ def _session(
     return state, hp, seed
 
 
+def check_train_settings(
+    plant: Plant,
+    out_dir: Path | str,
+    total_timesteps: int | None = None,
+    seed: int = 0,
+    update_cost: float | None = None,
+    n_envs: int | None = None,
+    resume: bool = False,
+    hyperparams: PPOHyperparams | None = None,
+    allow_pickle: bool = False,
+    shield_rho: float | None = None,
+    train_scenarios: Sequence[str] | str | None = None,
+    train_scenario_scale: float | None = None,
+) -> PPOHyperparams:
+    """Every setting :func:`train_trigger` would take checked (with ``resume``, the checkpoint read and
+    vetted whole), nothing written; the hyperparameters of the run.
+
+    A caller that runs several trainings (``etc-gym train``: the per-check trigger, then the
+    event-level one) checks them all first, so a bad setting of the second is refused before the
+    first writes anything.
+
+    :raises ValueError: bad settings; :raises ResumeError: ``resume`` without a usable checkpoint.
+    """
+    if not isinstance(plant, Plant):
+        raise InvalidTypeError(
+            f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
+        )
+    scenarios = check_training_scenarios(train_scenarios, plant)
+    if train_scenario_scale is not None:
+        check_scenario_scale(train_scenario_scale)
+    changes = _SessionChanges(
+        total_timesteps, update_cost, n_envs, shield_rho, scenarios, train_scenario_scale, seed, hyperparams
+    )
+    return _session(plant, Path(out_dir), resume, allow_pickle, changes)[1]
+
+
 def train_trigger(
     plant: Plant,
     out_dir: Path | str = "runs/example1",
@@ -449,7 +486,6 @@ def train_trigger(
                 f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
             )
         run_dir.mkdir(parents=True, exist_ok=True)
-        _write_config(run_dir, hp, seed, {"sessions": state.sessions})
 
         tensorboard_dir = None
         if tensorboard:
@@ -488,7 +524,15 @@ def train_trigger(
         if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)
             metadata["train_scenarios"] = list(hp.train_scenarios)
             metadata["train_scenario_scale"] = hp.train_scenario_scale
-        checkpointer = CheckpointCallback(state, checkpoint_path, hp.checkpoint_freq, session_start)
+        # config.json describes the run its checkpoint holds: written after each checkpoint (a refused write,
+        # e.g. a full disk, leaves the previous config.json beside the previous checkpoint)
+        checkpointer = CheckpointCallback(
+            state,
+            checkpoint_path,
+            hp.checkpoint_freq,
+            session_start,
+            on_save=lambda: _write_config(run_dir, hp, seed, {"sessions": state.sessions}),
+        )
         evaluator = EvaluationCallback(
             state,
             plant,
@@ -549,7 +593,7 @@ def train_trigger(
                 del state.curve[scored:]
                 state.next_eval = model.num_timesteps  # resume scores it first
         with deferred_interrupts():  # the checkpoint and the triggers are written whole, signals or not
-            checkpointer.save()
+            checkpointer.save()  # and config.json after it
             final = LearnedTrigger.from_model(
                 model, plant, model.get_vec_normalize_env(), {**metadata, "timesteps": int(model.num_timesteps)}
             )

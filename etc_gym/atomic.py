@@ -3,9 +3,13 @@
 Every result, checkpoint, trigger, cache entry and plot of etc-gym is written through these
 functions: the data goes to a temporary file in the same folder, which then replaces the target
 with :func:`os.replace` (atomic on POSIX and Windows), so a symbolic link at the target is
-replaced, never written through.  :func:`check_output_folder` refuses, before any work, an output
-folder that could not be written; :func:`read_regular_file` reads a file only if it is a regular
-one of bounded size (a FIFO planted where a file is expected cannot hang the reader).
+replaced, never written through.  A write the operating system refuses (a full disk, a file-size
+limit, a name too long) raises :class:`OutputWriteError`, which names the file (the command line
+prints it as one ``error:`` line); the previous file is left as it was.
+:func:`check_output_folder` refuses, before any work, an output folder that could not be written,
+that is a symbolic link, or (for a command's own folder) that holds files etc-gym did not write;
+:func:`read_regular_file` reads a file only if it is a regular one of bounded size (a FIFO planted
+where a file is expected cannot hang the reader).
 """
 
 from __future__ import annotations
@@ -28,11 +32,12 @@ __all__ = [
     "atomic_savefig",
     "check_output_folder",
     "OutputFolderError",
+    "OutputWriteError",
     "remove_stale_temp_files",
 ]
 
 # ``.<name>.<8 random characters of mkstemp><suffix>``: the suffix is ".tmp" or the target's own.
-_TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]+)$")
+_TEMP_NAME = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]+)")  # fullmatch
 
 
 def remove_stale_temp_files(folder: str | os.PathLike, recursive: bool = True) -> list[Path]:
@@ -47,7 +52,7 @@ def remove_stale_temp_files(folder: str | os.PathLike, recursive: bool = True) -
         return []
     removed = []
     for path in folder.rglob(".*") if recursive else folder.glob(".*"):
-        match = _TEMP_NAME.match(path.name)
+        match = _TEMP_NAME.fullmatch(path.name)
         if match is None or not path.is_file() or path.is_symlink():
             continue
         if match["suffix"] == ".tmp" or match["suffix"] == Path(match["name"]).suffix:
@@ -88,22 +93,57 @@ def read_regular_file(path: str | os.PathLike, max_bytes: int) -> bytes | None:
 
 
 class OutputFolderError(EtcGymError, ValueError):
-    """An output folder that is a file, or cannot be created or written."""
+    """An output folder that is a file or a link, cannot be created or written, or holds others' files."""
 
 
-def check_output_folder(path: Path, option: str = "--out") -> None:
-    """Refuse, before any work, an output folder that is a file or cannot be created or written.
+class OutputWriteError(EtcGymError, OSError):
+    """The operating system refused a write (a full disk, a file-size limit, a name too long, a read-only
+    folder); the message names the file.  An ``OSError``, so ``except OSError`` still catches it."""
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+def check_output_folder(path: Path, option: str = "--out", written_by: str | None = None) -> None:
+    """Refuse, before any work, an output folder that is a file or a symbolic link, cannot be created or
+    written, or (with ``written_by``) holds files that no etc-gym command wrote.
 
     Creates nothing: a folder that does not exist yet is probed by a temporary folder in its
     nearest existing parent, removed at once.
 
+    :param written_by: the name of the file every etc-gym command leaves in its folder (the lock
+        file, :data:`etc_gym.locks.LOCK_NAME`): an existing folder that has entries but not this
+        one holds someone else's files, which the command's own would replace (``config.json``,
+        ...), and is refused.  None: any folder is fine (a command that writes one named file).
     :raises OutputFolderError: with the reason (a ``ValueError``: the command line's ``error: ...``, exit 2).
     """
     path = Path(path)
+    try:
+        _check_output_folder(path, option, written_by)
+    except OSError as exc:  # a name too long, a loop of links, a folder that cannot be read
+        raise OutputFolderError(f"{option} {path} cannot be used ({_reason(exc)})") from exc
+
+
+def _check_output_folder(path: Path, option: str, written_by: str | None) -> None:
+    if os.path.islink(path):
+        raise OutputFolderError(
+            f"{option} {path} is a symbolic link (to {os.readlink(path)}); name the folder itself, not a link to it"
+        )
     if path.exists() and not path.is_dir():
         raise OutputFolderError(f"{option} {path} is an existing file, not a folder")
+    if written_by is not None and path.is_dir():
+        entries = sorted(entry.name for entry in os.scandir(path))
+        if entries and written_by not in entries:
+            shown = ", ".join(entries[:5]) + (f" and {len(entries) - 5} more" if len(entries) > 5 else "")
+            raise OutputFolderError(
+                f"{option} {path} holds files no etc-gym command wrote ({shown}); choose a new or an empty folder "
+                "(its files would be replaced)"
+            )
     existing = path
     while not existing.exists() and existing != existing.parent:
+        if os.path.islink(existing):  # a link to nowhere (or a loop): exists() is False
+            raise OutputFolderError(f"{option} {path} cannot be a folder: {existing} is a broken symbolic link")
         existing = existing.parent
     if not existing.is_dir():
         raise OutputFolderError(f"{option} {path} cannot be a folder: {existing} is a file")
@@ -114,7 +154,7 @@ def check_output_folder(path: Path, option: str = "--out") -> None:
         else:
             shutil.rmtree(tempfile.mkdtemp(prefix=".etc-gym-probe-", dir=existing))
     except OSError as exc:
-        raise OutputFolderError(f"{option} {path} is not writable ({exc.strerror or exc})") from exc
+        raise OutputFolderError(f"{option} {path} is not writable ({_reason(exc)})") from exc
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -123,8 +163,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     The file is readable by everyone (``0o644``): results are meant to be shared.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputWriteError(f"cannot write {path}: {_reason(exc)}") from exc
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
@@ -132,9 +175,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             os.fsync(handle.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, OutputWriteError):
+            raise OutputWriteError(f"cannot write {path}: {_reason(exc)} (the previous file is kept)") from exc
         raise
     return path
 
@@ -147,15 +192,20 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def atomic_savefig(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Path:
     """Save a matplotlib figure to ``path`` atomically (format from the suffix); returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    except OSError as exc:
+        raise OutputWriteError(f"cannot write {path}: {_reason(exc)}") from exc
     os.close(fd)
     try:
         fig.savefig(tmp, **savefig_kwargs)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, OutputWriteError):
+            raise OutputWriteError(f"cannot write {path}: {_reason(exc)} (the previous file is kept)") from exc
         raise
     return path

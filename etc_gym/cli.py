@@ -34,6 +34,7 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -41,6 +42,7 @@ from typing import TYPE_CHECKING
 from etc_gym._version import __version__
 from etc_gym.atomic import check_output_folder
 from etc_gym.errors import EtcGymError
+from etc_gym.variables import check_variables
 
 if TYPE_CHECKING:  # the commands import their libraries when they run: --help and --version answer at once
     import numpy as np
@@ -134,7 +136,9 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
         epilog=f"other commands: {', '.join(SUBCOMMANDS[1:])} ({prog.split()[0]} --help lists them); each has --help",
     )
     parser.add_argument("--plant", default=Args.plant, help="plant name (example1, example2, mip)")
-    parser.add_argument("--timesteps", type=int, default=None, help="training steps (plant default if omitted)")
+    parser.add_argument(
+        "--timesteps", type=_step_count(1), default=None, help="training steps (plant default if omitted)"
+    )
     parser.add_argument("--seed", type=int, default=Args.seed, help="training seed")
     parser.add_argument("--update-cost", type=float, default=None, help="reward cost of one update")
     parser.add_argument("--n-envs", type=int, default=None, help="parallel training environments")
@@ -157,7 +161,7 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     )
     parser.add_argument(
         "--event-timesteps",
-        type=int,
+        type=_step_count(0),
         default=None,
         help="decisions of the event-level trigger (one decision per update, behind the shield) trained "
         "beside the per-check one in <run folder>/events (default: the plant's file; 0: none)",
@@ -175,6 +179,27 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
     if values["scenario_scale"] is not None and values["scenarios"] is None and not values["resume"]:
         parser.error("--scenario-scale needs --scenarios or --robust")
     return Args(**values)
+
+
+def _step_count(minimum: int) -> Callable[[str], int]:
+    """An ``argparse`` type: a whole number of steps from ``minimum`` to the largest training budget."""
+
+    def parse(text: str) -> int:
+        from etc_gym.agents.hyperparams.base import MAX_TIMESTEPS
+        from etc_gym.checks import integer, short_repr
+
+        try:
+            value = int(text) if len(text) <= 40 else None
+        except ValueError:
+            value = None
+        try:
+            return integer(value, "steps", minimum=minimum, maximum=MAX_TIMESTEPS)
+        except EtcGymError:
+            raise argparse.ArgumentTypeError(
+                f"a whole number of steps from {minimum} to {MAX_TIMESTEPS:.0e}, got {short_repr(text, 60)}"
+            ) from None
+
+    return parse
 
 
 def run_folder(args: Args) -> Path:
@@ -323,23 +348,58 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     (nothing is created before every setting is checked).  Ctrl-C or SIGTERM at any moment: a
     message, the last good checkpoint kept, the command that continues the run, exit 130 / 143.
     """
-    from etc_gym.interrupts import exit_code
-    from etc_gym.locks import FolderLock
+    from etc_gym.interrupts import check_interrupt, exit_code
+    from etc_gym.locks import LOCK_NAME, FolderLock
 
     args = parse_train_args(argv, prog)
     from etc_gym.agents import hyperparams_for, train_trigger
     from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS
+    from etc_gym.agents.training import check_train_settings
     from etc_gym.experiments.plots import plot_learning_curve
     from etc_gym.plants import get_plant
 
     plant = get_plant(args.plant)  # an unknown plant fails here, with the list of known ones
     out_dir = run_folder(args)
-    check_output_folder(out_dir)
+    # A new run replaces the folder's files: the folder must be new, empty or an etc-gym run folder (its lock
+    # file).  --resume continues the checkpoint in it, which is vetted whole before any work.
+    check_output_folder(out_dir, written_by=None if args.resume else LOCK_NAME)
     hp = hyperparams_for(plant)
+    event_dir = out_dir / "events"
+    events_stage = args.event_timesteps != 0 and (args.event_timesteps is not None or plant.name in EVENT_HYPERPARAMS)
+    # Both stages' settings (a checkpoint to resume included) before the first file: a bad event-level
+    # setting is refused before the per-check trigger is trained.
+    check_train_settings(
+        plant,
+        out_dir,
+        total_timesteps=args.timesteps,
+        seed=args.seed,
+        update_cost=args.update_cost,
+        n_envs=args.n_envs,
+        resume=args.resume,
+        allow_pickle=args.allow_pickle,
+        shield_rho=args.shield_rho,
+        train_scenarios=args.scenarios,
+        train_scenario_scale=args.scenario_scale,
+    )
+    event_settings: dict = {}
+    if events_stage:
+        event_settings = dict(
+            total_timesteps=args.event_timesteps,
+            seed=args.seed,
+            resume=args.resume and (event_dir / "checkpoint.zip").exists(),
+            hyperparams=hyperparams_for(plant, "event"),
+        )
+        check_train_settings(plant, event_dir, **event_settings)
     start = time.perf_counter()
-    lock = FolderLock(out_dir, "training run")  # taken by train_trigger once the settings are checked
+    # One lock over every folder the command writes, for the whole command: the run folder and, when an
+    # event-level trigger is trained, its folder (a second run on X/events is refused from the start).
+    lock = FolderLock(out_dir, "training run")
+    event_lock = FolderLock(event_dir, "training run (event-level stage)") if events_stage else None
     stage = "during training"
     try:
+        lock.__enter__()
+        if event_lock is not None:
+            event_lock.__enter__()
         result = train_trigger(
             plant,
             out_dir=out_dir,
@@ -369,18 +429,12 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
             plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
         trigger = result.trigger(best=True, plant=plant)
         event_trigger = None
-        if args.event_timesteps != 0 and (args.event_timesteps or plant.name in EVENT_HYPERPARAMS):
+        if event_lock is not None:
             stage = "during the event-level training"
-            event_dir = out_dir / "events"
+            check_interrupt()
             started = time.perf_counter()
             events = train_trigger(
-                plant,
-                out_dir=event_dir,
-                total_timesteps=args.event_timesteps,
-                seed=args.seed,
-                resume=args.resume and (event_dir / "checkpoint.zip").exists(),
-                progress_bar=args.progress,
-                hyperparams=hyperparams_for(plant, "event"),
+                plant, out_dir=event_dir, progress_bar=args.progress, folder_lock=event_lock, **event_settings
             )
             if events.interrupted:
                 note = _interruption_note(f"at decision {events.timesteps}", events.interrupt_signal, out_dir, args)
@@ -393,6 +447,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
             )
             event_trigger = events.trigger(best=True, plant=plant)
         stage = "comparison"
+        check_interrupt()
         compare_and_report(
             trigger,
             plant,
@@ -408,6 +463,8 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         print(_interruption_note(stage, getattr(exc, "signum", None), out_dir, args), file=sys.stderr)
         return exit_code(exc)
     finally:
+        if event_lock is not None:
+            event_lock.release()
         lock.release()
     return 0
 
@@ -431,7 +488,7 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     parser.add_argument("--allow-pickle", action="store_true", help=ALLOW_PICKLE_HELP)
     args = parser.parse_args(argv)
     from etc_gym.agents import hyperparams_for, load_trigger
-    from etc_gym.locks import FolderLock
+    from etc_gym.locks import LOCK_NAME, FolderLock
     from etc_gym.plants import get_plant
 
     plant = None if args.plant is None else get_plant(args.plant)
@@ -439,7 +496,7 @@ def evaluate_main(argv: list[str], prog: str = "etc-gym evaluate") -> int:
     if model.is_dir():
         raise UsageError(f"--model {model} is a folder; give a trigger file (e.g. {model / 'best_trigger.zip'})")
     out_dir = _named_folder(args.out, "--out") if args.out is not None else model.parent / "evaluation"
-    check_output_folder(out_dir)
+    check_output_folder(out_dir, written_by=LOCK_NAME)
     trigger = load_trigger(model, plant=plant, allow_pickle=args.allow_pickle)
     plant = trigger.plant
     n_test = hyperparams_for(plant).n_test_states
@@ -554,6 +611,13 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
         print(f"etc-gym {__version__}")
         return 0
     _one_torch_thread()
+    from etc_gym.messages import one_line
+
+    try:
+        check_variables()  # every environment variable, before any work (a retired one: a warning)
+    except EtcGymError as exc:
+        print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
+        return 2
     command = argv.pop(0) if argv and argv[0] in SUBCOMMANDS else "train"
     commands = {
         "train": train_main,
@@ -562,23 +626,35 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym") -> int:
         "reproduce": _run_reproduce,
         "sweep": _run_sweep,
     }
-    from etc_gym.interrupts import exit_code, signals_as_interrupts
+    from etc_gym.interrupts import check_interrupt, exit_code, signals_as_interrupts
 
     try:
         with signals_as_interrupts():  # SIGTERM (docker stop, schedulers) is handled as Ctrl-C is
-            return int(commands[command](argv, prog=f"{prog} {command}") or 0)
+            code = int(commands[command](argv, prog=f"{prog} {command}") or 0)
+            check_interrupt()  # a signal that came after the last safe point still ends the command so
+            return code
     except USER_ERRORS as exc:
         # A user error (bad plant, missing or incompatible model, ...): one line, not a traceback.
         # Anything else is a bug and keeps its traceback.
-        from etc_gym.messages import one_line
-
         print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.filename is None:  # not about a path: a bug, with its traceback
+            raise
+        # The operating system refused a path of the command (a name too long, a loop of links, a full disk)
+        print(f"error: {one_line(_os_error(exc), limit=2000)}", file=sys.stderr)
         return 2
     except SystemExit as exc:  # argparse: --help (0) or a bad option (2, message already printed)
         return exc.code if isinstance(exc.code, int) else 2
     except KeyboardInterrupt as exc:
         print(f"interrupted ({_signal_name(getattr(exc, 'signum', None))})", file=sys.stderr)
         return exit_code(exc)
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for an ``OSError`` on a path: the path(s) and the system's reason."""
+    where = str(exc.filename) if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+    return f"cannot use {where}: {exc.strerror or exc}"
 
 
 def _one_torch_thread() -> None:

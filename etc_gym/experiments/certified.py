@@ -37,6 +37,7 @@ from etc_gym.evaluation.certificate import evaluate_certified, longest_certified
 from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
 from etc_gym.evaluation.statistics import Interval, beats, mean_ci, paired_difference_ci
+from etc_gym.interrupts import check_interrupt, immediate_interrupts
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
@@ -230,9 +231,10 @@ def analytic_frontier(
     if schedule:
         width = int(budget.pop("width", DEFAULT_WIDTH))
         candidates = int(budget.pop("candidates", DEFAULT_CANDIDATES))
-        found = search_certified_schedules(
-            plant, initial_states, rho=rho, width=width, candidates=candidates, progress=progress, **budget
-        )
+        with immediate_interrupts():  # a search of minutes without safe points, that writes nothing
+            found = search_certified_schedules(
+                plant, initial_states, rho=rho, width=width, candidates=candidates, progress=progress, **budget
+            )
         label = (
             f"{BEST_KNOWN} (w {width}, c {candidates}"
             + (f", {budget['lookahead']:g} s" if budget.get("lookahead") else "")
@@ -245,6 +247,7 @@ def analytic_frontier(
     frontier[f"dynamic_sigma_sf ({lam:g}, {theta:g})"] = make_rule("dynamic_sigma_sf", plant, lam=lam, theta=theta)
     frontier["sigma_sf (paper's sigma)"] = make_rule("sigma_sf", plant)
     if period_search:
+        check_interrupt()
         found_period = longest_certified_period(plant, initial_states, rho=rho)
         if found_period.k > 0:
             frontier[f"time_triggered @ {found_period.period * 1e3:g} ms (certified)"] = make_rule(
@@ -265,6 +268,7 @@ def certified_comparison(
     ``updates / best known`` where a row named :data:`BEST_KNOWN` is among them)."""
     results: dict[str, EvaluationResult] = {}
     for name, trigger in tqdm(triggers.items(), desc=f"certified ({plant.name})", disable=not progress, leave=False):
+        check_interrupt()  # a safe point between rows (SIGTERM, Ctrl-C)
         results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
     first = next(iter(results.values()))
     best_name = next((name for name in results if name.startswith(BEST_KNOWN)), None)

@@ -30,6 +30,7 @@ from etc_gym import baselines
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate
+from etc_gym.interrupts import check_interrupt
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
@@ -220,6 +221,7 @@ def compare(
     results: dict[str, Any] = {}
     rows = []
     for name, policy in tqdm(policies.items(), desc=f"evaluate ({plant.name})", disable=not progress, leave=False):
+        check_interrupt()  # a safe point between rows (SIGTERM, Ctrl-C)
         result = (known_results or {}).get(name)
         if result is None and policy is reference and name not in record:
             result = ref
@@ -275,6 +277,7 @@ def pareto_series(
     config = EnvConfig(horizon=horizon)
     line: dict[str, Any] = {"label": label, "params": [], "updates": [], "cost_ratio": [], "failures": []}
     for param, policy in policies.items():
+        check_interrupt()  # a safe point between points
         result = evaluate(policy, initial_states, plant=plant, config=config, reference=False)
         costs = np.array([e.cost for e in result.episodes])
         line["params"].append(param)

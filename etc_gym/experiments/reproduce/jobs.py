@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +16,7 @@ from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.continuous import evaluate_exact
 from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.evaluation.runner import evaluate
+from etc_gym.interrupts import check_interrupt, completed_interruptibly
 from etc_gym.protocols import Trigger
 
 __all__ = ["Job", "run_job", "run_all"]
@@ -86,12 +87,13 @@ def run_all(jobs: list[Job], workers: int, desc: str) -> dict[str, EvaluationRes
     with tqdm(total=total, desc=desc, unit="run-s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} [{elapsed}]") as bar:
         if workers <= 1:
             for job in jobs:
+                check_interrupt()  # a safe point between jobs
                 results[job.key] = run_job(job)
                 bar.update(job.weight)
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futures = {pool.submit(run_job, job): job for job in sorted(jobs, key=lambda j: -j.weight)}
-                for fut in as_completed(futures):
+                for fut in completed_interruptibly(futures):
                     job = futures[fut]
                     results[job.key] = fut.result()
                     bar.update(job.weight)

@@ -15,9 +15,13 @@ from etc_gym.atomic import OutputFolderError, atomic_write_text, check_output_fo
 from etc_gym.experiments.reproduce.figures import plot_all
 from etc_gym.experiments.reproduce.jobs import run_all
 from etc_gym.experiments.reproduce.paper import format_table, merge_parts, rows, settings, stage1_jobs, stage2_jobs
-from etc_gym.locks import FolderLock
+from etc_gym.locks import LOCK_NAME, FolderLock
 
 __all__ = ["reproduce", "main", "add_arguments"]
+
+
+MAX_WORKERS = 4096
+"""Most worker processes of a reproduction (more than any one machine has cores)."""
 
 
 def reproduce(
@@ -81,12 +85,12 @@ def main(argv: list[str] | None = None, prog: str = "etc-gym reproduce") -> int:
     """Command line: ``[--out DIR] [--quick] [--workers N] [--no-plots]``; prints the table."""
     parser = add_arguments(argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0]))
     args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error("--workers must be at least 1")
+    if not 1 <= args.workers <= MAX_WORKERS:
+        parser.error(f"--workers must be from 1 to {MAX_WORKERS}")
     if not args.out.strip():
         parser.error(f"--out must name a folder, got {args.out!r}")
     try:
-        check_output_folder(Path(args.out))  # before minutes of computing
+        check_output_folder(Path(args.out), written_by=LOCK_NAME)  # before minutes of computing
     except OutputFolderError as exc:
         parser.error(str(exc))
     summary = reproduce(args.out, quick=args.quick, workers=args.workers, plots=not args.no_plots)

@@ -14,12 +14,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from etc_gym.atomic import remove_stale_temp_files
+from etc_gym.checks import positive_integer, positive_number
 from etc_gym.errors import EtcGymError, InvalidInputError
 from etc_gym.experiments.sweep.grid import Trial
 from etc_gym.experiments.sweep.reaper import start_reaper, stop_reaper
@@ -32,6 +33,7 @@ from etc_gym.experiments.sweep.trials import (
     run_trial,
     write_record,
 )
+from etc_gym.interrupts import completed_interruptibly, immediate_interrupts
 from etc_gym.locks import FolderLock
 from etc_gym.plants.numeric import Plant
 
@@ -48,6 +50,10 @@ class ClusterUnreachableError(EtcGymError, ConnectionError):
 
 RAY_CONNECT_TIMEOUT_S = 30.0
 """How long a sweep waits for the Ray cluster at ``address`` before it fails (seconds)."""
+MAX_CONNECT_TIMEOUT_S = 3600.0
+"""Longest wait for a Ray cluster (an hour; a socket takes no infinite timeout)."""
+MAX_WORKERS = 4096
+"""Most local worker processes, or CPUs per Ray trial (more than any one machine has cores)."""
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 _WATCHDOG_PERIOD_S = 0.5
@@ -107,7 +113,7 @@ def _run_local(
             futures = {
                 pool.submit(run_trial, trial.to_dict(), plants[trial.plant], str(out_dir)): trial for trial in trials
             }
-        for future in as_completed(futures):
+        for future in completed_interruptibly(futures):
             try:
                 record = future.result()
             except Exception as exc:  # noqa: BLE001 - the worker died (crash, killed): record it
@@ -245,7 +251,8 @@ def _run_ray(
                 verbose=0,
             ),
         )
-        results = tuner.fit()
+        with immediate_interrupts():  # Tune blocks for the whole sweep and has no safe points of ours
+            results = tuner.fit()
         # ResultGrid is a sequence by __len__/__getitem__ only (not typed as iterable), so index it.
         # A trial with neither record nor error was stopped (Ctrl-C): run it next time.
         for i in range(len(results)):
@@ -316,12 +323,10 @@ def run_trials(
     """
     if backend not in ("local", "ray"):
         raise InvalidInputError(f"backend must be 'local' or 'ray', got {backend!r}")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise InvalidInputError(f"workers must be a positive integer, got {workers!r}")
-    if not connect_timeout > 0:
-        raise InvalidInputError(f"connect_timeout must be positive, got {connect_timeout!r}")
-    if not cpus_per_trial > 0:
-        raise InvalidInputError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
+    if workers is not None:
+        positive_integer(workers, "workers", maximum=MAX_WORKERS)
+    positive_number(connect_timeout, "connect_timeout (seconds)", maximum=MAX_CONNECT_TIMEOUT_S)
+    positive_number(cpus_per_trial, "cpus_per_trial", maximum=MAX_WORKERS)
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
         raise InvalidInputError("duplicate trials in the sweep")

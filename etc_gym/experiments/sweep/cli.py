@@ -18,6 +18,8 @@ from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, expand_grid
 from etc_gym.experiments.sweep.report import format_table, merge_records, plot_pareto, write_table
 from etc_gym.experiments.sweep.trials import read_record, record_path
 from etc_gym.interrupts import exit_code
+from etc_gym.locks import LOCK_NAME
+from etc_gym.messages import one_line
 from etc_gym.plants.registry import get_plant
 
 __all__ = ["add_sweep_arguments", "run_sweep", "main"]
@@ -177,7 +179,7 @@ def run_sweep(args: argparse.Namespace) -> int:
         )
         _check_rules(args.rules)
     except EtcGymError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
         return 2
     if not args.out.strip():
         print(f"error: --out must name a folder, got {args.out!r}", file=sys.stderr)
@@ -185,9 +187,9 @@ def run_sweep(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     if not args.dry_run:
         try:
-            check_output_folder(out_dir)
+            check_output_folder(out_dir, written_by=LOCK_NAME)
         except OutputFolderError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
             return 2
     print(f"sweep: {len(trials)} trials -> {out_dir.resolve()} (backend {args.backend})")
     if args.dry_run:
@@ -208,7 +210,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             connect_timeout=args.ray_timeout,
         )
     except EtcGymError as exc:  # bad input, a locked folder, Ray missing or unreachable
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(str(exc), limit=2000)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM under the command line
         done = sum(1 for t in trials if (read_record(record_path(out_dir, t)) or {}).get("status") == "ok")
