@@ -2,14 +2,15 @@
 tampered trigger files, checkpoints and caches, signals, non-finite observations, bad command lines.
 
 Each :class:`Attempt` runs in an empty folder (the current directory) and returns ``"clean"``
-(refused with a one-line error, or handled correctly) or ``"silent-wrong: <what happened>"``;
-an exception escaping it is a traceback.  A payload that runs creates the file ``PWNED`` in that
+(refused with a one-line error, or handled correctly), ``"silent-wrong: <what happened>"`` or
+``"data-lost: <whose file>"``; an exception escaping it is a traceback.  A payload that runs creates the file ``PWNED`` in that
 folder.  ``tests/test_hostile_doors.py`` runs every attempt (each must be clean and run no code);
 ``tools/hostile_doors.py`` runs each in a subprocess against a checkout of the package and
-prints the table door x (tried, clean, traceback, hang, silent-wrong, code executed).
+prints the table door x (tried, clean, traceback, hang, silent-wrong, data lost, code executed).
 
 The attempts use only interfaces that exist on the main branch before the hostile-input work
-(commit 389bfdb), so the same catalogue measures the code before and after; where an option is
+(commit 389bfdb; the attempts of issue 32's doors 8-14, those before its fixes, commit 974bc70),
+so the same catalogue measures the code before and after; where an option is
 new (``convert-trigger --trust``) the attempt adds it only if the command knows it.
 """
 
