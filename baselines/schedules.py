@@ -58,7 +58,14 @@ from etc_gym.envs.rollouts import CertifiedModel
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["ScheduleSearchResult", "ScheduledTrigger", "check_schedule", "search_schedules", "MAX_WIDTH", "MAX_CANDIDATES"]
+__all__ = [
+    "ScheduleSearchResult",
+    "ScheduledTrigger",
+    "check_schedule",
+    "search_schedules",
+    "MAX_WIDTH",
+    "MAX_CANDIDATES",
+]
 
 MAX_WIDTH = 4096
 """Largest beam width of :func:`search_schedules` (partial schedules kept per level and start)."""

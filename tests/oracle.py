@@ -227,7 +227,9 @@ class OracleStep:
         t_state = -cfg.state_cost * held.cost
         t_failure = -cfg.failure_penalty * held.failed
         with np.errstate(all="ignore"):
-            t_error = np.where(held.failed | (cfg.error_cost == 0.0), 0.0, -cfg.error_cost * (error_norm * error_norm) * self.dt)
+            t_error = np.where(
+                held.failed | (cfg.error_cost == 0.0), 0.0, -cfg.error_cost * (error_norm * error_norm) * self.dt
+            )
         reward = ((t_update + t_state) + t_failure) + t_error
         obs = observation(plant, seen, z, t - last)
         if held.failed.any():  # a failed row's observation is kept finite and in the space

@@ -15,8 +15,8 @@ import pytest
 from gymnasium.vector import SyncVectorEnv
 
 from etc_gym.baselines import make_rule
-from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
 from etc_gym.envs.etc_env import EventTriggeredEnv
+from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
 from etc_gym.plants import get_plant
 
 EX1 = get_plant("example1")

@@ -8,6 +8,7 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 stage="$(mktemp -d)"
 trap 'rm -rf "$stage"' EXIT
+rm -rf "$root/build"  # setuptools keeps files of earlier builds there (removed modules included)
 pip install --quiet --no-deps --no-build-isolation --target "$stage" "$root" 2>/dev/null
 cd "$stage"
 echo "== lint-imports (layers import only downward)"

@@ -84,7 +84,6 @@ def entry_point(function: Any, arguments: tuple[Any, ...]) -> Any:
 _COMPILED: dict[tuple[str, ...], CompiledPlant] = {}
 
 
-
 def _source(module: Any) -> str:
     """A module's source without its ``from __future__`` import (the generated text has its own)."""
     lines = inspect.getsource(module).splitlines()
@@ -168,7 +167,7 @@ def _compile(plant: Plant, true_plant: Plant | None) -> CompiledPlant:
 
     text = module_text(plant, true_plant)
     namespace, on_disk = _module(text)
-    if not numba.config.DISABLE_JIT:
+    if not numba.config.DISABLE_JIT:  # type: ignore[attr-defined]
         from numba.cpython.unsafe.tuple import tuple_setitem
 
         namespace["tuple_setitem"] = tuple_setitem

@@ -40,6 +40,7 @@ def _pool(threads: int) -> ThreadPoolExecutor:
         _POOLS[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="etc_gym_step")
     return _POOLS[threads]
 
+
 RECORD_ROWS = (*INFO_FIELDS, *(f"reward_{name}" for name in REWARD_TERMS))
 """The rows of a step's record: the fields of :class:`~etc_gym.envs.step.PeriodInfo`, then the reward's terms."""
 INFO_COLUMN = {name: j for j, name in enumerate(RECORD_ROWS)}
@@ -402,13 +403,17 @@ class EventTriggeredCore:
             info["disturbance"] = batch.disturbance.copy()  # type: ignore[union-attr]
         truncated = ~failed & (batch.steps >= self.max_steps)
         return StepOutput(
-            observation=observation, reward=record[_C["reward"]], terminated=failed.copy(), truncated=truncated, info=info
+            observation=observation,
+            reward=record[_C["reward"]],
+            terminated=failed.copy(),
+            truncated=truncated,
+            info=info,
         )
 
     def _single_run(self, batch: BatchState) -> dict[str, Any]:
         """The single env's loop: ``batch``'s arrays become the loop's outputs too (stepping in place,
         each row read before it is written), so its arguments are built once per episode."""
-        out = self._outputs(1, batch.measured is None)
+        out: dict[str, Any] = self._outputs(1, batch.measured is None)
         out["update"] = np.zeros(1, dtype=bool)
         for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
             out[name][...] = getattr(batch, name)

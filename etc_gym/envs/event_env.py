@@ -226,7 +226,6 @@ class EventLevelVectorEnv(VectorEnv):
         self._holds = np.ones((self.num_envs, count), dtype=np.int64)
         self._ended = np.zeros(self.num_envs, dtype=bool)
 
-
     # -- reset ------------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
         if seed is not None:

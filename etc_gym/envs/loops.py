@@ -74,7 +74,9 @@ def write(out: Any, b: int, values: tuple) -> None:
         out[b, i] = values[i]
 
 
-def load_episode(X: Any, Z: Any, U: Any, M: Any, D: Any, T: Any, TL: Any, S: Any, VB: Any, b: int, s: StepSettings) -> Episode:
+def load_episode(
+    X: Any, Z: Any, U: Any, M: Any, D: Any, T: Any, TL: Any, S: Any, VB: Any, b: int, s: StepSettings
+) -> Episode:
     """Row ``b`` of a batch as an :class:`~etc_gym.envs.step.Episode`."""
     return Episode(
         read(X, b, 0, s.zero_state),
@@ -182,7 +184,9 @@ def reference_rows(Xc: Any, D: Any, s: StepSettings, out: Any) -> None:
         write(out, b, continuous_reference(read(Xc, b, 0, s.zero_state), read(D, b, 0, s.zero_input), s))
 
 
-def shield_rows(obs: Any, proposed: Any, s: StepSettings, keep_unavoidable: bool, actions: Any, masks: Any, counters: Any) -> None:
+def shield_rows(
+    obs: Any, proposed: Any, s: StepSettings, keep_unavoidable: bool, actions: Any, masks: Any, counters: Any
+) -> None:
     """The shield's decision on every observation: the observed state and held state (as a
     trigger decodes them), the certificate's hold test, and where it fails the update's; a
     proposed hold (``proposed[b] == 0``) becomes an update where holding fails, unless updating
@@ -220,7 +224,9 @@ def event_rows(
     periods held; ``sums[b]``: the reward and each of its terms summed over them."""
     for b in range(X.shape[0]):
         x = read(X, b, 0, s.zero_state)
-        ep = Episode(x, read(Z, b, 0, s.zero_state), read(U, b, 0, s.zero_input), x, s.zero_input, T[b], TL[b], S[b], lyapunov(x))
+        ep = Episode(
+            x, read(Z, b, 0, s.zero_state), read(U, b, 0, s.zero_input), x, s.zero_input, T[b], TL[b], S[b], lyapunov(x)
+        )
         k, end, cut = 0, 0, False
         while True:
             ep, info, terms, _, _ = check_period(ep, k == 0, None, s)
@@ -253,7 +259,9 @@ def event_rows(
         taken[b], forced[b], ended[b] = k, cut, end
 
 
-def allowed_hold(x: tuple, u: tuple, v: float, s: StepSettings, hold_unavoidable: bool, rtol: float) -> tuple[tuple, float, bool, bool]:
+def allowed_hold(
+    x: tuple, u: tuple, v: float, s: StepSettings, hold_unavoidable: bool, rtol: float
+) -> tuple[tuple, float, bool, bool]:
     """Holding ``u`` one check period from ``x`` (``V(x) = v``) in a schedule: ``(x next, V next,
     allowed, failed)``; allowed where holding keeps the certificate, or (``hold_unavoidable``)
     where updating would break it too (by more than ``rtol |V|``)."""

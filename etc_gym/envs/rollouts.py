@@ -157,7 +157,9 @@ class CertifiedModel:
         stop, failed, _, _ = self._hold(x, u, start, end, greedy=False)
         return stop, failed
 
-    def greedy(self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray) -> tuple[list[list[int]], np.ndarray]:
+    def greedy(
+        self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray
+    ) -> tuple[list[list[int]], np.ndarray]:
         """Per row, the greedy rule's update steps from ``start`` to ``end`` and whether it failed."""
         _, failed, counts, steps = self._hold(x, u, start, end, greedy=True)
         return [steps[r, : counts[r]].tolist() for r in range(steps.shape[0])], failed

@@ -17,6 +17,7 @@ import numpy as np
 
 __all__: list[str] = []
 
+
 def _lin(coefs: list[float], names: list[str]) -> str:
     terms = [f"{c!r}*{v}" for c, v in zip(coefs, names) if c != 0.0]
     return " + ".join(terms) if terms else "0.0"

@@ -313,7 +313,7 @@ def _run_lockstep(
                 late_max[ids] = np.fmax(late_max[ids], norms)
             if measure.deviation:
                 # under a scenario: the continuous controller under the same disturbance, on the integrated plant
-                cont_after = _continuous_reference(core, cont_before, info.get("disturbance"))
+                cont_after = _continuous_reference(core, cont_before, info.get("disturbance"))  # type: ignore[arg-type]
                 x_cont[ids] = cont_after
                 e0 = np.einsum("bi,bi->b", x_before - cont_before, x_before - cont_before)
                 e1 = np.einsum("bi,bi->b", batch.state - cont_after, batch.state - cont_after)
