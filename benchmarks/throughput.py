@@ -3,17 +3,15 @@
 Prints, in one run on the same machine:
 
 * single-env steps per second for every plant (``gymnasium.make``, random actions) beside
-  ``gymnasium.make("CartPole-v1")``, with the targets Example 1 >= 0.33x, MIP >= 0.25x (goal 0.5x);
+  ``gymnasium.make("CartPole-v1")``, with the target Example 1 >= 0.9x;
 * batched env-steps per second of :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv` at
   N = 1024 and 8192 (``--sizes``) beside Gymnasium's ``CartPoleVectorEnv`` at the same N (targets:
-  Example 1 at N = 1024 >= 0.75x, goal 1x; MIP >= 0.4x), on the numpy step (``ETC_GYM_JIT=0``,
-  the default before the JIT was) and, where numba is installed, on the JIT (the default) on one
-  thread and (``jit x2``, ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one
-  thread, as CartPole runs;
+  Example 1 at N = 1024 >= 1.0x; MIP >= 0.5x), the compiled step on one thread and (``x2``,
+  ``ETC_GYM_JIT_THREADS=2``) on two; the targets are judged on one thread, as CartPole runs;
 * the shielded configuration (:class:`etc_gym.baselines.certified.Shield` around random actions)
   and the disturbed and noisy scenarios (``scenario="disturbed"`` / ``"noisy"``) as the cost of
-  one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x),
-  and the shielded one against the plain one under the JIT (both compiled); settled (after
+  one step relative to the plain step, for the single env and at N = 1024 (target: at most 2x);
+  settled (after
   :data:`SETTLED_AFTER` steps) and, shielded, in the episodes' approach to the origin as well
   (:data:`APPROACH_WINDOW`), where the shield's cost is highest;
 * a profile (cProfile, by own time) of the single env and of N = 1024: where the time goes;
@@ -31,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import importlib.util
 import io
 import os
 import platform
@@ -49,7 +46,6 @@ import etc_gym
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
 
 PLANT_IDS = {plant: env_id for env_id, plant in etc_gym.PLANT_OF_ID.items()}
-HAS_JIT = importlib.util.find_spec("etc_gym.envs.jit") is not None and importlib.util.find_spec("numba") is not None
 
 
 def _rate(run: Callable[[int], int], seconds: float) -> float:
@@ -75,35 +71,22 @@ def _alternate(measures: dict[str, Callable[[], float]], rounds: int) -> dict[st
 
 
 @contextmanager
-def _jit(on: bool, threads: int = 1):
-    """``ETC_GYM_JIT`` set to 1 (or 0), and ``ETC_GYM_JIT_THREADS``, while environments are built
-    (the core reads them then)."""
-    names = ("ETC_GYM_JIT", "ETC_GYM_JIT_THREADS")
-    old = {name: os.environ.get(name) for name in names}
-    os.environ["ETC_GYM_JIT"] = "1" if on else "0"
+def _threads(threads: int):
+    """``ETC_GYM_JIT_THREADS`` set while environments are built (the core reads it then)."""
+    old = os.environ.get("ETC_GYM_JIT_THREADS")
     os.environ["ETC_GYM_JIT_THREADS"] = str(threads)
     try:
         yield
     finally:
-        for name, value in old.items():
-            if value is None:
-                del os.environ[name]
-            else:
-                os.environ[name] = value
+        if old is None:
+            del os.environ["ETC_GYM_JIT_THREADS"]
+        else:
+            os.environ["ETC_GYM_JIT_THREADS"] = old
 
 
-def _jit_variants() -> list[tuple[str, bool, int]]:
-    """The batched step's paths measured here: numpy, and the JIT (the default) on one thread and on two."""
-    if not HAS_JIT:
-        return [("numpy", False, 1)]
-    import numba
-
-    two = [("jit x2", True, 2)] if numba.config.NUMBA_NUM_THREADS >= 2 else []
-    return [("numpy", False, 1), ("jit", True, 1), *two]
-
-
-DEFAULT_PATH = "jit" if HAS_JIT else "numpy"
-"""The path an environment runs unless ``ETC_GYM_JIT`` says otherwise."""
+def _variants() -> list[tuple[str, int]]:
+    """The batched step's variants measured here: one thread (the default) and two."""
+    return [("serial", 1), ("x2", 2)] if (os.cpu_count() or 1) >= 2 else [("serial", 1)]
 
 
 class RandomPolicy:
@@ -124,11 +107,11 @@ class RandomPolicy:
 
 
 def _shield_for(env, plant_name: str):
-    from etc_gym.baselines.certified import Shield
+    from etc_gym.baselines.shield import Shield
     from etc_gym.plants import get_plant
 
     core = env.unwrapped.core
-    return Shield(RandomPolicy(), get_plant(plant_name), rho=0.0, dt=core.dt, substeps=core.config.substeps)
+    return Shield(RandomPolicy(), get_plant(plant_name), rho=0.0, config=core.config)
 
 
 def single_env_runner(env_id: str, shielded: str | None = None, **kwargs) -> Callable[[int], int]:
@@ -154,7 +137,6 @@ def single_env_runner(env_id: str, shielded: str | None = None, **kwargs) -> Cal
             if terminated or truncated:
                 obs, _ = reset()
         current[0] = obs
-        shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k
 
     run.shield = shield  # type: ignore[attr-defined]
@@ -177,7 +159,6 @@ def vector_runner(env, n_envs: int, shielded: str | None = None) -> Callable[[in
         for _ in range(k):
             obs = step(shield.predict(obs)[0])[0]
         current[0] = obs
-        shield.unavoidable  # noqa: B018 - the deferred certificate work is part of the shielded step
         return k * n_envs
 
     run.shield = shield  # type: ignore[attr-defined]
@@ -205,16 +186,13 @@ def bench_single(plants: list[str], seconds: float, rounds: int) -> None:
     print(f"{'env':<14}{'steps/s':>12}{'vs CartPole':>14}{'us/step':>10}")
     for name, rate in rates.items():
         print(f"{name:<14}{rate:>12,.0f}{rate / ref:>14.3f}{1e6 / rate:>10.1f}")
-    for plant, target in (("example1", 0.33), ("mip", 0.25)):
-        if plant in rates:
-            print(f"target: single env {plant} vs CartPole-v1: {_verdict(rates[plant] / ref, target, 0.5)}")
+    if "example1" in rates:
+        print(f"target: single env example1 vs CartPole-v1: {_verdict(rates['example1'] / ref, 0.9)}")
 
 
 def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: int) -> None:
     print("\n== Batched environments, env-steps/s (NEXT_STEP autoreset, random actions) ==")
-    variants = _jit_variants()
-    if not HAS_JIT:
-        print("(the JIT is not available here: numba is not installed; the numpy step is the default)")
+    variants = _variants()
     print(
         f"{'plant':<10}{'path':<8}{'N':>6}{'env-steps/s':>14}{'ns/env-step':>13}{'CartPoleVec':>14}"
         f"{'ns/env-step':>13}{'ratio':>8}"
@@ -223,28 +201,25 @@ def bench_batched(plants: list[str], sizes: list[int], seconds: float, rounds: i
     for n_envs in sizes:
         measures = {"cartpole": vector_runner(cartpole_vector(n_envs), n_envs)}
         for plant in plants:
-            for path, on, threads in variants:
-                with _jit(on, threads):
+            for path, threads in variants:
+                with _threads(threads):
                     measures[f"{plant}/{path}"] = vector_runner(EventTriggeredVectorEnv(plant, num_envs=n_envs), n_envs)
         rates = _alternate({name: (lambda r=r: _rate(r, seconds)) for name, r in measures.items()}, rounds)
         ref = rates["cartpole"]
         for plant in plants:
-            for path, _, threads in variants:
+            for path, threads in variants:
                 rate = rates[f"{plant}/{path}"]
                 print(
                     f"{plant:<10}{path:<8}{n_envs:>6}{rate:>14,.0f}{1e9 / rate:>13.1f}{ref:>14,.0f}"
                     f"{1e9 / ref:>13.1f}{rate / ref:>8.3f}"
                 )
                 if n_envs == 1024 and plant in ("example1", "mip") and threads == 1:
-                    target, goal = (0.75, 1.0) if plant == "example1" else (0.4, None)
-                    which = f"{path}, the default" if path == DEFAULT_PATH else path
-                    verdicts.append(
-                        f"target: {plant} at N=1024 ({which}) vs CartPoleVectorEnv: {_verdict(rate / ref, target, goal)}"
-                    )
+                    target = 1.0 if plant == "example1" else 0.5
+                    verdicts.append(f"target: {plant} at N=1024 vs CartPoleVectorEnv: {_verdict(rate / ref, target)}")
     for line in verdicts:
         print(line)
-    if any(threads > 1 for *_, threads in variants):
-        print("(jit x2 runs on two threads against CartPoleVectorEnv's one: shown, not judged against the targets)")
+    if any(threads > 1 for _, threads in variants):
+        print("(x2 runs on two threads against CartPoleVectorEnv's one: shown, not judged against the targets)")
 
 
 SETTLED_AFTER = {"single": 8000, "batched": 6000}
@@ -285,9 +260,8 @@ def _configuration_runner(plant: str, kind: str, kwargs: dict, shield: str | Non
     """A fresh runner of one configuration (it counts env-steps; the figures count batch steps)."""
     if kind == "single":
         return single_env_runner(PLANT_IDS[plant], plant if shield else None, **kwargs)
-    with _jit(kind.endswith("jit")):  # the env and the shield read ETC_GYM_JIT when built (numpy otherwise)
-        env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
-        return vector_runner(env, n_envs, plant if shield else None)
+    env = EventTriggeredVectorEnv(plant, num_envs=n_envs, **kwargs)
+    return vector_runner(env, n_envs, plant if shield else None)
 
 
 def _held_checks_breaking(run) -> str:
@@ -308,7 +282,7 @@ def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
     print(f"{'plant':<10}{'env':<14}{'configuration':<20}{'us/step':>11}{'x plain':>9}  shield: holding breaks V at")
     configurations = [("plain", {}, None), ("shielded", {}, "shield"), ("disturbed", {"scenario": "disturbed"}, None)]
     configurations.append(("noisy", {"scenario": "noisy"}, None))
-    kinds = ["single", f"N={n_envs}"] + ([f"N={n_envs} jit"] if HAS_JIT else [])  # N=...: the numpy step
+    kinds = ["single", f"N={n_envs}"]
     worst: dict[str, float] = {}
     for plant in plants:
         for kind in kinds:
@@ -316,8 +290,6 @@ def bench_configurations(plants: list[str], n_envs: int, rounds: int) -> None:
             start, steps = _settled_window(plant, group, rounds)
             runs = {}
             for name, kwargs, shield in configurations:
-                if kind.endswith("jit") and name not in ("plain", "shielded"):
-                    continue  # the JIT runs nominal batches only (a scenario steps on numpy)
                 run = _configuration_runner(plant, kind, kwargs, shield, n_envs)
                 run(start)
                 if run.shield is not None:
@@ -382,12 +354,10 @@ def bench_profile(seconds: float) -> None:
     print("\n== Profile: where the time goes (cProfile; the profiler itself adds a cost per Python call) ==")
     _profile("single env, Example 1 (gymnasium.make)", single_env_runner(PLANT_IDS["example1"]), 20000, 14)
     _profile("single env, MIP (gymnasium.make)", single_env_runner(PLANT_IDS["mip"]), 10000, 14)
-    for path, on, _ in _jit_variants()[:2]:  # numpy, and the JIT (the default) where numba is installed
-        with _jit(on):
-            example1 = vector_runner(EventTriggeredVectorEnv("example1", num_envs=1024), 1024)
-            mip = vector_runner(EventTriggeredVectorEnv("mip", num_envs=1024), 1024)
-        _profile(f"batched, Example 1, N = 1024, {path}", example1, 300, 14)
-        _profile(f"batched, MIP, N = 1024, {path}", mip, 100, 14)
+    example1 = vector_runner(EventTriggeredVectorEnv("example1", num_envs=1024), 1024)
+    mip = vector_runner(EventTriggeredVectorEnv("mip", num_envs=1024), 1024)
+    _profile("batched, Example 1, N = 1024", example1, 300, 14)
+    _profile("batched, MIP, N = 1024", mip, 100, 14)
 
 
 def bench_ppo(total_steps: int, n_envs: int, rounds: int) -> None:
@@ -510,8 +480,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"etc-gym {etc_gym.__version__} throughput; python {platform.python_version()}, numpy {np.__version__}, "
         f"gymnasium {gym.__version__}, {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} "
-        f"{load[2]:.2f} at start (other processes share the machine: compare the ratios); JIT "
-        f"{'available' if HAS_JIT else 'not available'}"
+        f"{load[2]:.2f} at start (other processes share the machine: compare the ratios)"
     )
     print("command: " + " ".join([os.path.basename(sys.executable), *sys.argv]))
     for plant in plants:  # build (and cache) every plant before timing

@@ -19,6 +19,7 @@ import numpy as np
 
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.scenario import Scenario
+from etc_gym.envs.step import log10_values
 from etc_gym.plants.numeric import Plant
 
 LOG_FLOOR, LOG_LOW, LOG_HIGH = 1e-12, -12.0, 6.0
@@ -105,18 +106,14 @@ def diagnostics(plant: Plant, x: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
 
 
 def observation(plant: Plant, seen: np.ndarray, z: np.ndarray, since: np.ndarray) -> np.ndarray:
-    """The float32 observation (log features with libm's ``log10``, clipped)."""
+    """The float32 observation (the log features with the step's ``log10``,
+    :func:`etc_gym.envs.step.log10_values`, tested against libm's in tests/test_step.py; clipped)."""
     _, _, ev, ts, yw = diagnostics(plant, seen, z)
 
     def feature(values: np.ndarray) -> np.ndarray:
-        out = []
-        for v in values.tolist():
-            try:
-                value = math.log10(v + LOG_FLOOR)
-            except ValueError:  # log10 of a negative or NaN argument
-                value = math.nan
-            out.append(LOG_LOW if value < LOG_LOW else (LOG_HIGH if value > LOG_HIGH else value))
-        return np.array(out)
+        logs = np.empty(values.shape[0])
+        log10_values(np.asarray(values, dtype=float) + LOG_FLOOR, logs)
+        return np.array([LOG_LOW if v < LOG_LOW else (LOG_HIGH if v > LOG_HIGH else v) for v in logs.tolist()])
 
     columns = [seen, z - seen, since[:, None], feature(ev)[:, None], feature(ts)[:, None], feature(yw)[:, None]]
     return np.concatenate(columns, axis=1).astype(np.float32)

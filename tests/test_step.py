@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -264,3 +265,20 @@ def test_the_interpreted_step_gives_the_compiled_bits(name, tmp_path):
         assert done.returncode == 0, done.stderr[-2000:]
         outputs.append(json.loads(done.stdout.strip().splitlines()[-1]))
     assert outputs[0] == outputs[1]
+
+
+def test_the_step_s_log10_is_libm_s_to_two_ulp_and_keeps_nan():
+    """The observation's logarithm (:func:`etc_gym.envs.step.log10_values`: fdlibm's kernel in plain
+    arithmetic) against ``math.log10`` over the features' range, the clipping's ends included."""
+    from etc_gym.envs.step import log10_values
+
+    rng = np.random.default_rng(0)
+    values = np.concatenate([10 ** rng.uniform(-13, 7, 100_000), [1e-12, 1.0, 10.0, 1e6, 2.0**-40, np.nan, np.inf]])
+    out = np.empty_like(values)
+    log10_values(values, out)
+    finite = np.isfinite(values)
+    expected = np.array([math.log10(v) for v in values[finite]])
+    ulps = np.abs(out[finite] - expected) / np.spacing(np.abs(expected) + 1e-300)
+    assert ulps.max() <= 2.0 and np.mean(ulps == 0) > 0.98
+    assert np.isnan(out[np.isnan(values)]).all()
+    assert out[np.isposinf(values)][0] > 300  # clipped to LOG_HIGH by the observation

@@ -47,6 +47,8 @@ INFO_COLUMN = {name: j for j, name in enumerate(RECORD_ROWS)}
 """The row of each field in a step's record."""
 FLAG_FIELDS = ("updated", "stability_violation", "failed", "non_finite", "lost")
 """The fields of the record that are flags (0.0 / 1.0; booleans in the info)."""
+_FLAG_COLUMNS = [INFO_COLUMN[name] for name in FLAG_FIELDS]
+_FLAG = {name: j for j, name in enumerate(FLAG_FIELDS)}
 _INFO_KEYS = ("error_norm", "error_v_norm", "threshold", "lyapunov_before", "lyapunov_after")
 _REWARD = [(name, INFO_COLUMN["reward_" + name]) for name in REWARD_TERMS]
 _C = INFO_COLUMN
@@ -384,7 +386,8 @@ class EventTriggeredCore:
         self._run(self._arguments(batch, update, out))
         self._commit(batch, out)
         record = out["record"].T  # (R, B): the fields' values (strided views)
-        failed = record[_C["failed"]] != 0
+        flags = (out["record"][:, _FLAG_COLUMNS] != 0).T  # the flags at once, (F, B)
+        failed = flags[_FLAG["failed"]]
         observation = out["observation"]
         if failed.any():
             self._keep_in_space(observation, failed)
@@ -392,13 +395,13 @@ class EventTriggeredCore:
         info["inter_event_time"] = record[_C["inter_event_time"]]
         for key in _INFO_KEYS:
             info[key] = record[_C[key]]
-        info["stability_violation"] = record[_C["stability_violation"]] != 0
+        info["stability_violation"] = flags[_FLAG["stability_violation"]]
         info["failed"] = failed
-        info["non_finite"] = record[_C["non_finite"]] != 0
+        info["non_finite"] = flags[_FLAG["non_finite"]]
         info["state_cost"] = record[_C["state_cost"]]
         info["reward_terms"] = {name: record[j] for name, j in _REWARD}
         if not self.nominal:
-            info["lost"] = record[_C["lost"]] != 0
+            info["lost"] = flags[_FLAG["lost"]]
             info["state"] = batch.state.copy()
             info["disturbance"] = batch.disturbance.copy()  # type: ignore[union-attr]
         truncated = ~failed & (batch.steps >= self.max_steps)

@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 if TYPE_CHECKING:  # in the compiled module these are the same module's functions (etc_gym.envs.compiled)
     from etc_gym.envs.step import (
         Episode,
@@ -37,6 +39,7 @@ if TYPE_CHECKING:  # in the compiled module these are the same module's function
         decode_observation,
         flag,
         hold_test,
+        log_features,
         lyapunov,
         measure,
         observation_features,
@@ -103,6 +106,7 @@ def step_rows(
     the period's :class:`~etc_gym.envs.step.PeriodInfo` and the reward's terms into the row
     ``record[b]`` and the observation into ``obs[b]`` (row-major: one row's values together, as
     the columns of a column-major record would fall into the same cache sets)."""
+    raw = np.empty((X.shape[0], 3))
     for b in range(X.shape[0]):
         ep = load_episode(X, Z, U, M, D, T, TL, S, VB, b, s)
         if s.scenario:  # the episode's next draws (the buffers hold a period's worth)
@@ -129,17 +133,20 @@ def step_rows(
             record[b, j] = info[j]
         for j in range(len(terms)):
             record[b, len(info) + j] = terms[j]
-        write_observation(obs, b, after.measured, after.held_state, after.time - after.last_event_time, features)
+        write_observation(obs, b, after.measured, after.held_state, after.time - after.last_event_time, features, raw)
         noise_at[b] += used[0]
         dist_at[b] += used[1]
         loss_at[b] += used[2]
+    log_features(raw, obs, 2 * len(s.zero_state) + 1)
 
 
 def observe_rows(M: Any, Z: Any, T: Any, TL: Any, s: StepSettings, obs: Any) -> None:
     """The observations of measured states ``M`` with held states ``Z`` (a reset's first observation)."""
+    raw = np.empty((M.shape[0], 3))
     for b in range(M.shape[0]):
         seen, held = read(M, b, 0, s.zero_state), read(Z, b, 0, s.zero_state)
-        write_observation(obs, b, seen, held, T[b] - TL[b], observation_features(seen, held))
+        write_observation(obs, b, seen, held, T[b] - TL[b], observation_features(seen, held), raw)
+    log_features(raw, obs, 2 * len(s.zero_state) + 1)
 
 
 def lyapunov_rows(X: Any, s: StepSettings, out: Any) -> None:

@@ -51,6 +51,8 @@ __all__ = [
     "total",
     "violation",
     "observation_features",
+    "log10_values",
+    "log_features",
     "write_observation",
 ]
 
@@ -279,14 +281,29 @@ def vector_field(x: tuple, u: tuple, true_model: bool) -> tuple:
     return _f(*(x + u))
 
 
-def rk4(x: tuple, u: tuple, h: float, true_model: bool) -> tuple:
-    """One classical Runge-Kutta step of length ``h`` with the input ``u`` held."""
+def rk4(x: tuple, u: tuple | None, h: float, true_model: bool, d: tuple, disturbed: bool) -> tuple:
+    """One classical Runge-Kutta step of length ``h``: with the input ``u`` held, or (``u`` None)
+    of the continuous controller's closed loop ``x' = f(x, K(x))``, ``K`` recomputed at every stage
+    (plus the disturbance ``d`` where ``disturbed``).  numba compiles the two cases apart (its
+    branches on ``u is None`` are pruned by type)."""
     hh = 0.5 * h
-    k1 = vector_field(x, u, true_model)
-    k2 = vector_field(axpy(x, hh, k1), u, true_model)
-    k3 = vector_field(axpy(x, hh, k2), u, true_model)
-    k4 = vector_field(axpy(x, h, k3), u, true_model)
+    k1 = vector_field(x, stage_input(x, u, d, disturbed), true_model)
+    p2 = axpy(x, hh, k1)
+    k2 = vector_field(p2, stage_input(p2, u, d, disturbed), true_model)
+    p3 = axpy(x, hh, k2)
+    k3 = vector_field(p3, stage_input(p3, u, d, disturbed), true_model)
+    p4 = axpy(x, h, k3)
+    k4 = vector_field(p4, stage_input(p4, u, d, disturbed), true_model)
     return rk4_combine(x, h / 6.0, k1, k2, k3, k4)
+
+
+def stage_input(x: tuple, u: tuple | None, d: tuple, disturbed: bool) -> tuple:
+    """The input at an RK4 stage point ``x``: ``u`` held, or (``u`` None) the continuous
+    controller's ``K(x)``, plus the disturbance ``d`` where ``disturbed``."""
+    if u is None:
+        k = _control(*x)
+        return add(k, d) if disturbed else k
+    return u
 
 
 def rk4_combine(x: tuple, h6: float, k1: tuple, k2: tuple, k3: tuple, k4: tuple) -> tuple:
@@ -295,26 +312,6 @@ def rk4_combine(x: tuple, h6: float, k1: tuple, k2: tuple, k3: tuple, k4: tuple)
     for i in range(len(x)):
         out = tuple_setitem(out, i, x[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]))
     return out
-
-
-def closed_loop_input(x: tuple, d: tuple, disturbed: bool) -> tuple:
-    """The continuous controller's input at ``x``: ``K(x)``, plus the disturbance ``d`` if ``disturbed``."""
-    u = _control(*x)
-    return add(u, d) if disturbed else u
-
-
-def closed_loop_rk4(x: tuple, d: tuple, h: float, disturbed: bool, true_model: bool) -> tuple:
-    """One RK4 step of the continuous controller's closed loop ``x' = f(x, K(x) (+ d))``, ``K``
-    recomputed at every stage."""
-    hh = 0.5 * h
-    k1 = vector_field(x, closed_loop_input(x, d, disturbed), true_model)
-    p2 = axpy(x, hh, k1)
-    k2 = vector_field(p2, closed_loop_input(p2, d, disturbed), true_model)
-    p3 = axpy(x, hh, k2)
-    k3 = vector_field(p3, closed_loop_input(p3, d, disturbed), true_model)
-    p4 = axpy(x, h, k3)
-    k4 = vector_field(p4, closed_loop_input(p4, d, disturbed), true_model)
-    return rk4_combine(x, h / 6.0, k1, k2, k3, k4)
 
 
 def advance(
@@ -345,7 +342,7 @@ def advance(
         before = s < switch
         u = u_first if before else u_then
         h = h_first if before else h_then
-        x_new = rk4(x, u, h, true_model)
+        x_new = rk4(x, u, h, true_model, u, False)
         increment = (0.5 * h) * (square_norm(x) + square_norm(x_new))
         if not _inside(*x_new)[0]:
             failed = True
@@ -377,7 +374,7 @@ def certificate_target(x: tuple, v_now: float, s: StepSettings) -> float:
         return v_now
     xc = x
     for _ in range(s.substeps):
-        xc = closed_loop_rk4(xc, s.zero_input, s.h, False, False)
+        xc = rk4(xc, None, s.h, False, s.zero_input, False)
     return v_now - s.rho * (v_now - lyapunov(xc))
 
 
@@ -398,7 +395,7 @@ def continuous_reference(xc: tuple, d: tuple, s: StepSettings) -> tuple:
     """The continuous controller's trajectory one check period on, under the scenario's
     disturbance ``d`` on the integrated model (the reference of the deviation ``D``)."""
     for _ in range(s.substeps):
-        xc = closed_loop_rk4(xc, d, s.h, s.scenario, s.mismatched)
+        xc = rk4(xc, None, s.h, s.mismatched, d, s.scenario)
     return xc
 
 
@@ -435,24 +432,74 @@ def observation_features(seen: tuple, held: tuple) -> tuple[float, float, float]
     return diag[2], diag[3], diag[4]
 
 
-def log_feature(value: float) -> float:
-    """``log10(value + LOG_FLOOR)`` clipped to ``[LOG_LOW, LOG_HIGH]`` (NaN stays NaN)."""
-    v = math.log10(value + LOG_FLOOR)
-    return LOG_LOW if v < LOG_LOW else (LOG_HIGH if v > LOG_HIGH else v)
+# fdlibm's logarithm (e_log.c): the coefficients of its minimax polynomial in s^2, s = f / (2 + f)
+_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
+_LG4, _LG5, _LG6 = 2.222219843214978396e-01, 1.818357216161805012e-01, 1.531383769920937332e-01
+_LG7 = 1.479819860511658591e-01
+_LOG10_2_HI, _LOG10_2_LO = 3.01029995663611771306e-01, 3.69423907715893078616e-13
+_INV_LN10 = 4.34294481903251816668e-01
+_SQRT2 = 1.4142135623730951
+_MANTISSA, _EXPONENT_ONE = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000
 
 
-def write_observation(obs: Any, b: int, seen: tuple, held: tuple, since_update: float, features: tuple) -> None:
-    """Row ``b`` of the float32 observations: the observed state, the error ``held - seen``, the
-    time since the last update and the three logarithmic features (layout:
-    :mod:`etc_gym.envs.observation`)."""
+def log10_values(values: Any, out: Any) -> None:
+    """``out[i] = log10(values[i])`` for positive (or NaN) ``values``, to 2 ulp of libm's ``log10``,
+    with the same bits on every CPU: fdlibm's logarithm written out in ``+ - * /`` and integer
+    operations (no library call), which the compiler turns into vector instructions, eight to ten
+    times faster than libm's ``log10`` (the observation's three features of every row, each step).
+
+    ``x = m 2^e`` with ``m`` in ``[sqrt(1/2), sqrt(2))``; ``log(m)`` from fdlibm's kernel;
+    ``log10(x) = e log10(2) + log(m) / ln(10)``."""
+    bits = values.view(np.int64)
+    count = values.shape[0]
+    mantissa = np.empty(count)
+    mantissa_bits = mantissa.view(np.int64)
+    exponent = np.empty(count)
+    for i in range(count):
+        b = bits[i]
+        mantissa_bits[i] = (b & _MANTISSA) | _EXPONENT_ONE
+        exponent[i] = float(((b >> 52) & 0x7FF) - 1023)
+    for i in range(count):
+        m, e = mantissa[i], exponent[i]
+        if m > _SQRT2:
+            m, e = m * 0.5, e + 1.0
+        f = m - 1.0
+        s = f / (2.0 + f)
+        z = s * s
+        w = z * z
+        r = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7))) + w * (_LG2 + w * (_LG4 + w * _LG6))
+        half_square = 0.5 * f * f
+        log_m = f - (half_square - s * (half_square + r))
+        x = values[i]
+        out[i] = e * _LOG10_2_HI + (e * _LOG10_2_LO + log_m * _INV_LN10) if x == x else x
+
+
+def log_features(raw: Any, obs: Any, first: int) -> None:
+    """``obs[b, first + j] = log10(raw[b, j] + LOG_FLOOR)`` clipped to ``[LOG_LOW, LOG_HIGH]`` (NaN
+    stays NaN), for the ``(B, 3)`` raw features (:func:`log10_values`, in one pass over the batch)."""
+    values = raw.reshape(-1) + LOG_FLOOR
+    logs = np.empty(values.shape[0])
+    log10_values(values, logs)
+    width = raw.shape[1]
+    for i in range(logs.shape[0]):
+        v = logs[i]
+        obs[i // width, first + i % width] = LOG_LOW if v < LOG_LOW else (LOG_HIGH if v > LOG_HIGH else v)
+
+
+def write_observation(
+    obs: Any, b: int, seen: tuple, held: tuple, since_update: float, features: tuple, raw: Any
+) -> None:
+    """Row ``b`` of the float32 observations: the observed state, the error ``held - seen`` and the
+    time since the last update (layout: :mod:`etc_gym.envs.observation`); the three features of the
+    logarithmic entries go to ``raw[b]`` (:func:`log_features` writes those entries for the batch)."""
     n = len(seen)
     for i in range(n):
         obs[b, i] = seen[i]
         obs[b, n + i] = held[i] - seen[i]
     obs[b, 2 * n] = since_update
-    obs[b, 2 * n + 1] = log_feature(features[0])
-    obs[b, 2 * n + 2] = log_feature(features[1])
-    obs[b, 2 * n + 3] = log_feature(features[2])
+    raw[b, 0] = features[0]
+    raw[b, 1] = features[1]
+    raw[b, 2] = features[2]
 
 
 # -- the scenario's effects --------------------------------------------------------------------------
