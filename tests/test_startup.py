@@ -323,3 +323,31 @@ def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cach
     finally:
         os.chmod(fresh_cache, 0o700)
     assert not on_disk and namespace["_answer"]() == 42 and not (fresh_cache / "jit").exists()
+
+
+@pytest.mark.slow
+def test_a_process_loads_one_plant_module_that_another_process_compiled_beside_others(tmp_path):
+    """The named tuples of the step are the importable classes of etc_gym.envs.step: a cache entry
+    written by a process that compiled several plants' modules (here: a plant and two settings of
+    one scenario, one module) is loaded by a process that imports only one of them."""
+    mismatched = (
+        "import sys, numpy as np\nfrom etc_gym.envs.core import EventTriggeredCore\nfrom etc_gym.envs.config import EnvConfig\n"
+        "from etc_gym.plants import get_plant\np = get_plant('mip')\n"
+        "for f in [float(v) for v in sys.argv[1:]]:\n"
+        "    cfg = EnvConfig.from_kwargs({'scenario': 'mismatched', 'mismatch': {k: f for k in p.spec.parameters}})\n"
+        "    core = EventTriggeredCore(p, cfg)\n"
+        "    b = core.initial_batch(p.initial_set('paper'))\n"
+        "    core.step(b, np.ones(1, dtype=np.int64))\n"
+        "print(sum(core.loops.step_rows.stats.cache_hits.values()))"
+    )
+
+    def run(*factors: str) -> int:
+        environ = {**os.environ, "ETC_GYM_CACHE": str(tmp_path)}
+        out = subprocess.run(
+            [sys.executable, "-c", mismatched, *factors], env=environ, capture_output=True, text=True, timeout=600
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        return int(out.stdout.split()[-1])
+
+    assert run("1.05", "1.1") == 0  # two mismatched models: two modules, compiled
+    assert run("1.1") > 0  # one of them alone, loaded from numba's cache

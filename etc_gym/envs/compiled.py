@@ -85,9 +85,31 @@ _COMPILED: dict[tuple[str, ...], CompiledPlant] = {}
 
 
 def _source(module: Any) -> str:
-    """A module's source without its ``from __future__`` import (the generated text has its own)."""
-    lines = inspect.getsource(module).splitlines()
-    return "\n".join(line for line in lines if not line.startswith("from __future__"))
+    """A module's source without its ``from __future__`` import (the generated text has its own),
+    its classes imported from the module instead of defined again.
+
+    numba types a named tuple by its class and pickles that type into its cache by the class's
+    module and name: the classes of :mod:`etc_gym.envs.step` (``StepSettings``, ``Episode``,
+    ``PeriodInfo``) must be the importable ones, shared by every plant's module (a class defined
+    in one generated module would be looked up in it when another process loads a cache entry).
+    The text keeps their source as comments, so that a change to them still changes the module's
+    text, and with it its name and numba's cache."""
+    source = inspect.getsource(module)
+    lines = source.splitlines()
+    tree = ast.parse(source)
+    classes = [node for node in tree.body if isinstance(node, ast.ClassDef)]
+    drop: set[int] = set()
+    for node in classes:
+        drop.update(range(node.lineno - 1, node.end_lineno or node.lineno))
+    first = classes[0].lineno - 1 if classes else -1
+    kept = []
+    for i, line in enumerate(lines):
+        if i == first:
+            names = ", ".join(node.name for node in classes)
+            kept.append(f"from {module.__name__} import {names}  # the classes below, shared by every plant's module")
+        if not line.startswith("from __future__"):
+            kept.append("# " + line if i in drop else line)
+    return "\n".join(kept)
 
 
 def _renamed(lines: list[str], prefix: str) -> str:
