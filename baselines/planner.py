@@ -29,11 +29,11 @@ from etc_gym.baselines.schedules import MAX_CANDIDATES, MAX_WIDTH, search_schedu
 from etc_gym.baselines.shield import Shield
 from etc_gym.checks import integer, positive_number
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.rollouts import CertifiedModel, ShieldError
+from etc_gym.envs.rollouts import CertifiedModel, Ensemble, ShieldError
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["HoldTrigger", "CertifiedPlanner", "ProposedActions"]
+__all__ = ["HoldTrigger", "CertifiedPlanner", "RobustPlanner", "ProposedActions"]
 
 
 class ProposedActions:
@@ -241,4 +241,102 @@ class CertifiedPlanner(HoldTrigger):
             "lookahead": self.lookahead,
             "width": self.width,
             "candidates": self.candidates,
+        }
+
+
+@register_rule
+class RobustPlanner(HoldTrigger):
+    """The robust receding-horizon planner: at each update, plan the next update instant on an
+    ensemble around the current state and hold until it, behind the shield.
+
+    The ensemble (:class:`~etc_gym.envs.rollouts.Ensemble`): the observed state, ``copies``
+    perturbed copies of relative size ``eps`` in seeded directions, and (``fine_integrator``) the
+    state integrated with twice the environment's substeps; each member takes its control from its
+    own state at an update, and a hold is allowed only where it keeps the certificate for every
+    member (:func:`etc_gym.envs.loops.plan_rows`).  Every allowed next update instant ``j`` after
+    the update (every ``stride``-th; ``candidates`` of them at most) is scored by its updates over
+    the next ``lookahead`` seconds (the update at ``j`` and the greedy certified rule after it, on
+    the ensemble); the fewest win, ties going to the later ``j``.  A hold certified to the window's
+    end is held to it, and the planner plans again there (updating).  Because it plans again from
+    the state it meets at each update, its count does not hang on the model being exact (the
+    best-known *open-loop* schedules do: :mod:`etc_gym.evaluation.schedule`), so it is the limit a
+    feedback trigger can reach (the certified tables divide by it).
+
+    Cost per decision: at most ``candidates`` greedy completions of ``lookahead`` seconds, on
+    ``1 + copies + fine_integrator`` members (each about one step of the plant per check period),
+    a completion stopped as soon as it cannot beat the best so far.
+
+    :param plant: the plant; :param lookahead: the planning window [s] (None: half the horizon,
+        at most :data:`LOOKAHEAD_CHECKS` check periods); :param candidates: next update instants
+        tried at most (None: every allowed one); :param copies: perturbed copies; :param eps: their
+        relative size; :param fine_integrator: add the finer integrator's member; :param seed: the
+        copies' directions; :param rho: the certificate's ``rho``; :param config: the environment's
+        settings (check period, substeps, horizon; the plant's task defaults where None).
+    :raises ValueError: a non-positive lookahead (or one past the episode), a bad ensemble, or
+        ``candidates`` below 1.
+    """
+
+    name = "robust_planner"
+    LOOKAHEAD_CHECKS = 4000
+    """The longest default window in check periods (12 s at Example 1's 3 ms)."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        lookahead: float | None = None,
+        candidates: int | None = None,
+        copies: int = 8,
+        eps: float = 1e-6,
+        fine_integrator: bool = True,
+        seed: int = 0,
+        rho: float = 0.0,
+        config: EnvConfig | None = None,
+    ) -> None:
+        super().__init__(plant, rho=rho, config=config)
+        horizon = float(self.config.horizon)  # type: ignore[arg-type]
+        if lookahead is None:
+            lookahead = min(0.5 * horizon, self.LOOKAHEAD_CHECKS * self.dt)
+        self.lookahead = positive_number(lookahead, "lookahead", maximum=horizon)
+        self.window = max(2, int(round(self.lookahead / self.dt)))
+        self.candidates = (
+            None if candidates is None else integer(candidates, "candidates", minimum=1, maximum=MAX_CANDIDATES)
+        )
+        self.ensemble = Ensemble(copies=copies, eps=eps, fine_integrator=fine_integrator, seed=seed)
+        self.model = CertifiedModel(plant, self.config, rho=self.rho, ensemble=self.ensemble)
+        self.planning_seconds = 0.0
+
+    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(self.codec.decode(observation).state, dtype=float)
+        began = time.perf_counter()
+        if self.candidates is None:
+            holds, _ = self.model.plan(x, self.window)
+        else:  # every stride-th instant of the certified hold, at most `candidates` of them
+            limits = self.model.certified_holds(x, self.window)
+            holds = np.empty(x.shape[0], dtype=np.int64)
+            for stride in np.unique(np.maximum(1, -(-limits // self.candidates))).tolist():
+                rows = np.flatnonzero(np.maximum(1, -(-limits // self.candidates)) == stride)
+                holds[rows], _ = self.model.plan(x[rows], self.window, stride)
+        self.planning_seconds += time.perf_counter() - began
+        return holds, holds >= self.window
+
+    def reset_counters(self) -> None:
+        super().reset_counters()
+        self.decisions = 0
+        self.planning_seconds = 0.0
+
+    @property
+    def planning_cost(self) -> dict[str, float]:
+        """Holds planned, the seconds spent planning and their ratio, since the counters were reset."""
+        per = self.planning_seconds / self.decisions if self.decisions else math.nan
+        return {"decisions": self.decisions, "planning_seconds": self.planning_seconds, "seconds_per_decision": per}
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "rule": self.name,
+            "rho": self.rho,
+            "lookahead": self.lookahead,
+            "candidates": self.candidates,
+            "copies": self.ensemble.copies,
+            "eps": self.ensemble.eps,
+            "fine_integrator": self.ensemble.fine_integrator,
         }

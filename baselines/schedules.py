@@ -107,8 +107,8 @@ class _Node:
     problem: int
     schedule: tuple[int, ...]  # the update steps so far
     check: int  # the first check instant still to decide
-    state: np.ndarray  # the state there
-    held: np.ndarray  # the held input there
+    state: np.ndarray  # the members' states there (E, n)
+    held: np.ndarray  # their held inputs there (E, m)
     score: float = math.inf  # updates of schedule + greedy completion
     completion: tuple[int, ...] = ()  # the greedy completion's update steps
 
@@ -127,7 +127,9 @@ def search_schedules(
 ) -> list[ScheduleSearchResult]:
     """The best certified schedule found by beam search from each of ``states`` (see the module docstring).
 
-    :param model: the simulation and certificate (:class:`CertifiedModel`).
+    :param model: the simulation and certificate (:class:`~etc_gym.envs.rollouts.CertifiedModel`;
+        with an :class:`~etc_gym.envs.rollouts.Ensemble`, every schedule is certified for all
+        of its members: a robust open-loop schedule).
     :param states: ``(P, n)`` states at the starts.
     :param end_steps: per start, the check instant where its episode (or window) ends.
     :param start_steps: per start, its check instant (default 0).
@@ -162,8 +164,8 @@ def search_schedules(
         nodes: list[_Node], ends: list[int] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return (
-            np.array([nd.state for nd in nodes]).reshape(len(nodes), n),
-            np.array([nd.held for nd in nodes]).reshape(len(nodes), plant.m),
+            np.array([nd.state for nd in nodes]).reshape(len(nodes), size, n),
+            np.array([nd.held for nd in nodes]).reshape(len(nodes), size, plant.m),
             np.array([nd.check for nd in nodes], dtype=np.int64),
             np.array([end[nd.problem] for nd in nodes] if ends is None else ends, dtype=np.int64),
         )
@@ -175,13 +177,16 @@ def search_schedules(
             nd.completion = tuple(updates[r])
             nd.score = math.inf if failed[r] or failed_before[r] else len(nd.schedule) + len(nd.completion)
 
+    members = model.members(states)  # (P, E, n): one member for the exact model
+    size = members.shape[1]
     if held_inputs is None:  # each start is an event: it updates, then decides from the next check
-        inputs = model.control(states)
-        after, failed0 = model.step(states, inputs)
+        inputs = model.control(members)
+        after, failed0 = model.step(members, inputs)
         roots = [_Node(p, (int(start[p]),), int(start[p]) + 1, after[p], inputs[p]) for p in range(problems)]
-    else:
-        inputs = np.asarray(held_inputs, dtype=float).reshape(problems, plant.m)
-        roots = [_Node(p, (), int(start[p]), states[p], inputs[p]) for p in range(problems)]
+    else:  # every member holds the start's input
+        held = np.asarray(held_inputs, dtype=float).reshape(problems, 1, plant.m)
+        inputs = np.repeat(held, size, axis=1)
+        roots = [_Node(p, (), int(start[p]), members[p], inputs[p]) for p in range(problems)]
         failed0 = np.zeros(problems, dtype=bool)
     complete(roots, failed0)  # the greedy schedule of every start: the first complete schedule
     greedy = [np.array(r.schedule + r.completion, dtype=np.int64) for r in roots]

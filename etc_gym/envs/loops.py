@@ -30,12 +30,12 @@ if TYPE_CHECKING:  # in the compiled module these are the same module's function
     from etc_gym.envs.step import (
         Episode,
         StepSettings,
-        _control,
         advance,
         as_observed,
         certificate_target,
         check_period,
         continuous_reference,
+        control,
         decode_observation,
         flag,
         hold_test,
@@ -44,6 +44,7 @@ if TYPE_CHECKING:  # in the compiled module these are the same module's function
         measure,
         observation_features,
         read,
+        tuple_setitem,
         write_observation,
     )
 
@@ -60,6 +61,7 @@ __all__ = [
     "hold_rows",
     "states_at_rows",
     "certified_hold_rows",
+    "plan_rows",
     "advance_rows",
     "CERTIFICATE_COLUMNS",
     "SHIELD_COUNTERS",
@@ -158,7 +160,7 @@ def lyapunov_rows(X: Any, s: StepSettings, out: Any) -> None:
 def control_rows(X: Any, s: StepSettings, out: Any) -> None:
     """``u = K(x)`` of every row."""
     for b in range(X.shape[0]):
-        write(out, b, _control(*read(X, b, 0, s.zero_state)))
+        write(out, b, control(read(X, b, 0, s.zero_state)))
 
 
 def measure_rows(X: Any, noise: Any, noise_at: Any, s: StepSettings, out: Any) -> None:
@@ -178,10 +180,10 @@ def certificate_rows(X: Any, Z: Any, s: StepSettings, out: Any) -> None:
         x = read(X, b, 0, s.zero_state)
         v = lyapunov(x)
         target = certificate_target(x, v, s)
-        _, v_hold, hold_ok, _ = hold_test(x, _control(*read(Z, b, 0, s.zero_state)), v, target, s)
+        _, v_hold, hold_ok, _ = hold_test(x, control(read(Z, b, 0, s.zero_state)), v, target, s)
         v_update, update_ok = math.nan, True
         if not hold_ok:
-            _, v_update, update_ok, _ = hold_test(x, _control(*x), v, target, s)
+            _, v_update, update_ok, _ = hold_test(x, control(x), v, target, s)
         write(out, b, (v, target, v_hold, flag(hold_ok), v_update, flag(update_ok)))
 
 
@@ -204,10 +206,10 @@ def shield_rows(
         x, z = decode_observation(obs, b, s.zero_state)
         v = lyapunov(x)
         target = certificate_target(x, v, s)
-        _, _, hold_ok, _ = hold_test(x, _control(*z), v, target, s)
+        _, _, hold_ok, _ = hold_test(x, control(z), v, target, s)
         update_ok = True
         if not hold_ok:
-            _, _, update_ok, _ = hold_test(x, _control(*x), v, target, s)
+            _, _, update_ok, _ = hold_test(x, control(x), v, target, s)
         unavoidable = not hold_ok and not update_ok
         action = proposed[b]
         forced = action == 0 and not hold_ok and (update_ok or not keep_unavoidable)
@@ -255,7 +257,7 @@ def event_rows(
             if shield:
                 seen, held = as_observed(ep.state, ep.held_state)
                 v = lyapunov(seen)
-                _, _, ok, _ = hold_test(seen, _control(*held), v, certificate_target(seen, v, s), s)
+                _, _, ok, _ = hold_test(seen, control(held), v, certificate_target(seen, v, s), s)
                 if not ok:
                     cut = True
                     break
@@ -275,81 +277,210 @@ def allowed_hold(
     target = certificate_target(x, v, s)
     x_next, v_next, ok, failed = hold_test(x, u, v, target, s)
     if not ok and not failed and hold_unavoidable:
-        _, v_update, _, failed_update = hold_test(x, _control(*x), v, target, s)
+        _, v_update, _, failed_update = hold_test(x, control(x), v, target, s)
         if not (not failed_update and v_update <= target + rtol * abs(v)):
             ok = True
     return x_next, v_next, ok, failed
 
 
+# -- rollouts of an ensemble: the certified schedule search, the planners, the certified hold ---------
+# A row is one plan's ensemble: ``E`` members (the nominal state, perturbed copies, a finer
+# integrator), each with its own state and held input (``XE[r, e]``, ``UE[r, e]``); an update is
+# at the same check instant for every member, each computing ``K`` from its own state; a hold is
+# allowed where it is allowed for every member.  Member ``e`` runs with ``s_fine`` where
+# ``fine[e]`` (more substeps), else with ``s``.  A nominal plan is an ensemble of one.  The
+# members live in tuples (``like``: ``E`` zero states, ``like_u``: ``E`` zero inputs, ``fine``:
+# ``E`` flags), which numba keeps in registers: a plan of one member costs what a single state does.
+
+
+def read_members(XE: Any, r: int, like: tuple) -> tuple:
+    """The members' states (or inputs) of row ``r``, ``XE[r]``, as a tuple of tuples."""
+    out = like
+    for e in range(len(like)):
+        member = like[e]
+        for i in range(len(member)):
+            member = tuple_setitem(member, i, float(XE[r, e, i]))
+        out = tuple_setitem(out, e, member)
+    return out
+
+
+def members_lyapunov(W: tuple, like_v: tuple) -> tuple:
+    """``V`` of every member's state."""
+    out = like_v
+    for e in range(len(W)):
+        out = tuple_setitem(out, e, lyapunov(W[e]))
+    return out
+
+
+def members_hold(
+    W: tuple, UW: tuple, VW: tuple, s: StepSettings, s_fine: StepSettings, fine: tuple, hold_unavoidable: bool,
+    rtol: float,
+) -> tuple[bool, tuple, tuple]:  # fmt: skip
+    """Every member holds its input one check period (:func:`allowed_hold`): ``(allowed for every
+    member, the next states, their V)`` (stopping at the first member not allowed)."""
+    XN, VN = W, VW
+    for e in range(len(W)):
+        se = s_fine if fine[e] else s
+        x_next, v_next, ok, _ = allowed_hold(W[e], UW[e], VW[e], se, hold_unavoidable, rtol)
+        if not ok:
+            return False, W, VW
+        XN = tuple_setitem(XN, e, x_next)
+        VN = tuple_setitem(VN, e, v_next)
+    return True, XN, VN
+
+
+def members_update(
+    W: tuple, UW: tuple, VW: tuple, s: StepSettings, s_fine: StepSettings, fine: tuple
+) -> tuple[bool, tuple, tuple, tuple]:
+    """Every member updates (``u = K(x)`` of its own state) and holds the new input one check
+    period: ``(some member left the domain, the new inputs, the next states, their V)``."""
+    left = False
+    XN, UN, VN = W, UW, VW
+    for e in range(len(W)):
+        se = s_fine if fine[e] else s
+        u = control(W[e])
+        x_next, _, failed, _ = advance(W[e], u, u, 0, se.h, se.h, se.substeps, False)
+        UN = tuple_setitem(UN, e, u)
+        XN = tuple_setitem(XN, e, x_next)
+        VN = tuple_setitem(VN, e, lyapunov(x_next))
+        left = left or failed
+    return left, UN, XN, VN
+
+
 def hold_rows(
-    X: Any, U: Any, start: Any, end: Any, greedy: bool, s: StepSettings, hold_unavoidable: bool, rtol: float,
-    stop: Any, failed: Any, counts: Any, steps: Any, state_out: Any,
+    XE: Any, UE: Any, start: Any, end: Any, greedy: bool, s: StepSettings, s_fine: StepSettings, fine: tuple,
+    like: tuple, like_u: tuple, like_v: tuple, hold_unavoidable: bool, rtol: float, stop: Any, failed: Any,
+    counts: Any, steps: Any,
 ) -> None:  # fmt: skip
-    """Rollouts of the certified schedule search: row ``b`` at check ``start[b]`` (state ``X[b]``,
-    held input ``U[b]``) holds while holding is allowed (:func:`allowed_hold`), up to check
-    ``end[b]``.  Where it is not, the row stops there (``stop[b]``; ``end[b]`` if never) or, with
-    ``greedy``, updates (``u = K(x)``), records the check in ``steps[b, counts[b]]`` (while there is
-    room) and goes on.  ``failed[b]``: the state left the domain on an update's period;
-    ``state_out[b]``: the state where the row stopped or ended."""
+    """Rollouts of the certified schedule search: row ``r``'s ensemble at check ``start[r]`` holds
+    while holding is allowed for every member, up to check ``end[r]``.  Where it is not, the row
+    stops there (``stop[r]``; ``end[r]`` if never) or, with ``greedy``, every member updates, the
+    check is recorded in ``steps[r, counts[r]]`` (while there is room) and the row goes on.
+    ``failed[r]``: a member left the domain on an update's period."""
     cap = steps.shape[1]
-    for b in range(X.shape[0]):
-        x, u = read(X, b, 0, s.zero_state), read(U, b, 0, s.zero_input)
-        v = lyapunov(x)
-        i = start[b]
-        stop[b], failed[b], counts[b] = end[b], False, 0
-        while i < end[b]:
-            x_next, v_next, ok, _ = allowed_hold(x, u, v, s, hold_unavoidable, rtol)
+    for r in range(XE.shape[0]):
+        W, UW = read_members(XE, r, like), read_members(UE, r, like_u)
+        VW = members_lyapunov(W, like_v)
+        i = start[r]
+        stop[r], failed[r], counts[r] = end[r], False, 0
+        while i < end[r]:
+            ok, XN, VN = members_hold(W, UW, VW, s, s_fine, fine, hold_unavoidable, rtol)
             if not ok:
                 if not greedy:
-                    stop[b] = i
+                    stop[r] = i
                     break
-                u = _control(*x)
-                x_next, _, failed_update, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
-                v_next = lyapunov(x_next)
-                if counts[b] < cap:
-                    steps[b, counts[b]] = i
-                counts[b] += 1
-                if failed_update:
-                    failed[b] = True
-                    stop[b] = i
+                left, UW, XN, VN = members_update(W, UW, VW, s, s_fine, fine)
+                if counts[r] < cap:
+                    steps[r, counts[r]] = i
+                counts[r] += 1
+                if left:
+                    failed[r] = True
+                    stop[r] = i
                     break
-            x, v = x_next, v_next
+            W, VW = XN, VN
             i += 1
-        write(state_out, b, x)
 
 
-def states_at_rows(X: Any, U: Any, start: Any, picks: Any, counts: Any, s: StepSettings, out: Any) -> None:
-    """Row ``b`` holds ``U[b]`` from check ``start[b]`` (state ``X[b]``); the states at the checks
-    ``picks[b, :counts[b]]`` (increasing) into ``out[b]``."""
-    for b in range(X.shape[0]):
-        x, u = read(X, b, 0, s.zero_state), read(U, b, 0, s.zero_input)
-        i = start[b]
-        for c in range(counts[b]):
-            while i < picks[b, c]:
-                x, _, _, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
-                i += 1
-            for j in range(len(x)):
-                out[b, c, j] = x[j]
+def states_at_rows(
+    XE: Any, UE: Any, start: Any, picks: Any, counts: Any, s: StepSettings, s_fine: StepSettings, fine: tuple,
+    like: tuple, like_u: tuple, out: Any,
+) -> None:  # fmt: skip
+    """Row ``r``'s ensemble holds ``UE[r]`` from check ``start[r]``; the members' states at the checks
+    ``picks[r, :counts[r]]`` (increasing) into ``out[r, c]`` (``(E, n)`` each)."""
+    for r in range(XE.shape[0]):
+        W, UW = read_members(XE, r, like), read_members(UE, r, like_u)
+        for e in range(len(W)):
+            se = s_fine if fine[e] else s
+            x, u = W[e], UW[e]
+            k = start[r]
+            for c in range(counts[r]):
+                while k < picks[r, c]:
+                    x, _, _, _ = advance(x, u, u, 0, se.h, se.h, se.substeps, False)
+                    k += 1
+                for j in range(len(x)):
+                    out[r, c, e, j] = x[j]
 
 
-def certified_hold_rows(X: Any, window: int, s: StepSettings, out: Any) -> None:
-    """The longest certified hold after an update at each state, in check periods (at least 1, at
-    most ``window``): the update's period, then holding while holding keeps the certificate (the
-    greedy certified rule's next hold)."""
-    for b in range(X.shape[0]):
-        x = read(X, b, 0, s.zero_state)
-        u = _control(*x)
-        x, _, failed, _ = advance(x, u, u, 0, s.h, s.h, s.substeps, False)
+def certified_hold_rows(
+    XE: Any, window: int, s: StepSettings, s_fine: StepSettings, fine: tuple, like: tuple, like_u: tuple,
+    like_v: tuple, out: Any,
+) -> None:  # fmt: skip
+    """The longest certified hold of each row's ensemble after an update at its states, in check
+    periods (at least 1, at most ``window``): the update's period, then holding while holding is
+    allowed for every member (the greedy certified rule's next hold)."""
+    for r in range(XE.shape[0]):
+        W = read_members(XE, r, like)
+        left, UW, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
         held = 1
-        if not failed:
-            v = lyapunov(x)
+        if not left:
             while held < window:
-                x_next, v_next, ok, _ = allowed_hold(x, u, v, s, False, 0.0)
+                ok, W, VW = members_hold(W, UW, VW, s, s_fine, fine, False, 0.0)
                 if not ok:
                     break
-                x, v = x_next, v_next
                 held += 1
-        out[b] = held
+        out[r] = held
+
+
+def plan_rows(
+    XE: Any, window: Any, stride: int, s: StepSettings, s_fine: StepSettings, fine: tuple, like: tuple,
+    like_u: tuple, like_v: tuple, holds: Any, scores: Any,
+) -> None:  # fmt: skip
+    """The receding-horizon planner's next hold for each row's ensemble, updating now.
+
+    The ensemble's certified hold ``m`` after the update (as :func:`certified_hold_rows`, the
+    members' states on the way kept); every ``stride``-th candidate next update ``j`` in
+    ``(0, m]`` (``m`` always among them, tried first), each scored by its updates up to check
+    ``window[r]``: the update at ``j`` and the greedy rule's after it (for every member; a
+    completion stops where it cannot beat the best so far); the least count wins, ties going to
+    the later ``j``.  ``holds[r]``: the chosen ``j``; ``window[r]`` where holding is certified to
+    the window's end (the caller plans again there); ``scores[r]``: its count (0 then)."""
+    E, n = XE.shape[1], XE.shape[2]
+    longest = 1
+    for r in range(XE.shape[0]):
+        longest = max(longest, window[r])
+    path = np.empty((longest + 1, E, n))
+    for r in range(XE.shape[0]):
+        end = window[r]
+        W = read_members(XE, r, like)
+        left, UW, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
+        write_members(path, 1, W)
+        held = 1
+        if not left:
+            while held < end:
+                ok, W, VW = members_hold(W, UW, VW, s, s_fine, fine, False, 0.0)
+                if not ok:
+                    break
+                held += 1
+                write_members(path, held, W)
+        if held >= end:
+            holds[r], scores[r] = end, 0
+            continue
+        best, best_j = 1 << 60, held
+        j = held
+        while j >= 1:
+            W = read_members(path, j, like)
+            count = 1  # the update at j
+            left, UJ, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
+            i = j + 1
+            while not left and i < end and count < best:
+                ok, XN, VN = members_hold(W, UJ, VW, s, s_fine, fine, False, 0.0)
+                if not ok:
+                    left, UJ, XN, VN = members_update(W, UJ, VW, s, s_fine, fine)
+                    count += 1
+                W, VW = XN, VN
+                i += 1
+            if not left and count < best:
+                best, best_j = count, j
+            j -= stride
+        holds[r], scores[r] = best_j, best
+
+
+def write_members(out: Any, k: int, W: tuple) -> None:
+    """``out[k, e] = W[e]`` for every member."""
+    for e in range(len(W)):
+        member = W[e]
+        for i in range(len(member)):
+            out[k, e, i] = member[i]
 
 
 def advance_rows(X: Any, U: Any, s: StepSettings, Xo: Any, cost: Any, failed: Any, non_finite: Any) -> None:

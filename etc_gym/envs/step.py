@@ -45,6 +45,8 @@ __all__ = [
     "check_period",
     "advance",
     "hold_test",
+    "control",
+    "lyapunov",
     "certificate_target",
     "continuous_reference",
     "reward_terms",
@@ -301,7 +303,7 @@ def stage_input(x: tuple, u: tuple | None, d: tuple, disturbed: bool) -> tuple:
     """The input at an RK4 stage point ``x``: ``u`` held, or (``u`` None) the continuous
     controller's ``K(x)``, plus the disturbance ``d`` where ``disturbed``."""
     if u is None:
-        k = _control(*x)
+        k = control(x)
         return add(k, d) if disturbed else k
     return u
 
@@ -364,6 +366,11 @@ def advance(
 def lyapunov(x: tuple) -> float:
     """``V(x)``."""
     return _lyapunov(*x)[0]
+
+
+def control(x: tuple) -> tuple:
+    """``u = K(x)``."""
+    return _control(*x)
 
 
 # -- the certificate -----------------------------------------------------------------------------------
@@ -575,7 +582,7 @@ def check_period(
     if effective:
         inter_event = t - ep.last_event_time
         z = ep.measured
-        u = _control(*z)
+        u = control(z)
         t_last = t
     else:
         inter_event = math.nan
