@@ -27,7 +27,7 @@ from etc_gym.plants import (
     UncontrollableError,
     analyze,
 )
-from etc_gym.theory.center_manifold import homogeneous_part
+from etc_gym.theory.taylor import homogeneous_part
 
 
 @pytest.fixture(autouse=True)

@@ -70,7 +70,7 @@ def test_the_common_base_keeps_the_built_in_bases():
     from etc_gym.atomic import OutputFolderError
     from etc_gym.locks import FolderLockedError, UnsafeLockFileError
     from etc_gym.plants.cache import UntrustedCacheError
-    from etc_gym.plants.spec import NotHurwitzError, PlantError
+    from etc_gym.plants.errors import NotHurwitzError, PlantError
 
     expected = {
         PlantError: ValueError,

@@ -36,8 +36,8 @@ from etc_gym.interrupts import (
 from etc_gym.locks import LOCK_NAME, FolderLock, FolderLockedError, held_folders
 from etc_gym.messages import one_line, printable
 from etc_gym.plants.codegen import MAX_GENERATED_OPERATIONS, generated_size
+from etc_gym.plants.errors import PlantError
 from etc_gym.plants.expressions import MAX_CALL_DEPTH, MAX_CALLS, MAX_EXPONENT, parse_expression
-from etc_gym.plants.spec import PlantError
 
 pytestmark = pytest.mark.faults
 

@@ -104,7 +104,7 @@ def test_a_mismatch_the_nominal_controller_cannot_stabilise_is_still_simulated()
 
     import sympy as sp
 
-    from etc_gym.plants.spec import NotHurwitzError
+    from etc_gym.plants.errors import NotHurwitzError
 
     mip = get_plant("mip")
     scenario = named_scenario("mismatched", mip)

@@ -20,9 +20,9 @@ import pytest
 
 from etc_gym.plants import cache
 from etc_gym.plants.analysis import clear_memory_cache
+from etc_gym.plants.errors import NonPolynomialWarning
 from etc_gym.plants.registry import BUILTIN_PLANTS
 from etc_gym.plants.snapshot import SnapshotSpec, builtin_plant, check_kernel_source, snapshot_path
-from etc_gym.plants.spec import NonPolynomialWarning
 
 HEAVY = ("sympy", "scipy", "torch", "stable_baselines3", "numba", "matplotlib")
 

@@ -244,9 +244,9 @@ def register_plant(
     import numpy as np
 
     from etc_gym.envs.config import EnvConfig
+    from etc_gym.plants.errors import PlantError
     from etc_gym.plants.numeric import Plant
     from etc_gym.plants.registry import REGISTRY
-    from etc_gym.plants.spec import PlantError
 
     if not isinstance(plant, Plant):
         raise InvalidTypeError(

@@ -18,37 +18,38 @@ if TYPE_CHECKING:
     from etc_gym.plants.analysis import analyze, clear_memory_cache
     from etc_gym.plants.cache import cache_dir
     from etc_gym.plants.define import define_plant
-    from etc_gym.plants.numeric import Plant
-    from etc_gym.plants.record import PlantAnalysis
-    from etc_gym.plants.registry import BUILTIN_PLANTS, REGISTRY, PlantRegistry, get_plant, resolve_plant
-    from etc_gym.plants.spec import (
+    from etc_gym.plants.errors import (
         NoCenterManifoldError,
         NonPolynomialWarning,
         NotHurwitzError,
         PlantError,
-        PlantSpec,
         ReducedDynamicsWarning,
         UncontrollableError,
     )
+    from etc_gym.plants.numeric import Plant
+    from etc_gym.plants.record import PlantAnalysis
+    from etc_gym.plants.registry import BUILTIN_PLANTS, REGISTRY, PlantRegistry, get_plant, resolve_plant
+    from etc_gym.plants.spec import PlantSpec
     from etc_gym.plants.task import TaskDefaults
-    from etc_gym.theory.center_manifold import NotAnalyticError, ReducedDynamicsDegenerate
+    from etc_gym.theory.center_manifold import ReducedDynamicsDegenerate
+    from etc_gym.theory.taylor import NotAnalyticError
 
 _EXPORTS = {
     "BUILTIN_PLANTS": "etc_gym.plants.registry",
     "REGISTRY": "etc_gym.plants.registry",
-    "NoCenterManifoldError": "etc_gym.plants.spec",
-    "NonPolynomialWarning": "etc_gym.plants.spec",
-    "NotAnalyticError": "etc_gym.theory.center_manifold",
-    "NotHurwitzError": "etc_gym.plants.spec",
+    "NoCenterManifoldError": "etc_gym.plants.errors",
+    "NonPolynomialWarning": "etc_gym.plants.errors",
+    "NotAnalyticError": "etc_gym.theory.taylor",
+    "NotHurwitzError": "etc_gym.plants.errors",
     "Plant": "etc_gym.plants.numeric",
     "PlantAnalysis": "etc_gym.plants.record",
-    "PlantError": "etc_gym.plants.spec",
+    "PlantError": "etc_gym.plants.errors",
     "PlantRegistry": "etc_gym.plants.registry",
     "PlantSpec": "etc_gym.plants.spec",
     "ReducedDynamicsDegenerate": "etc_gym.theory.center_manifold",
-    "ReducedDynamicsWarning": "etc_gym.plants.spec",
+    "ReducedDynamicsWarning": "etc_gym.plants.errors",
     "TaskDefaults": "etc_gym.plants.task",
-    "UncontrollableError": "etc_gym.plants.spec",
+    "UncontrollableError": "etc_gym.plants.errors",
     "analyze": "etc_gym.plants.analysis",
     "cache_dir": "etc_gym.plants.cache",
     "clear_memory_cache": "etc_gym.plants.analysis",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warnings
 from fractions import Fraction
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -21,37 +21,24 @@ from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidTypeError
 from etc_gym.plants import cache
 from etc_gym.plants.analysis_checks import (
-    _QUIET_EXPANSIONS,
-    _check_exact_manifold,
-    _check_stability,
-    _leading_term,
-    _warn,
+    check_exact_manifold,
+    check_stability,
+    expansion_is_quiet,
+    leading_term,
     verify_analysis,
+    warn_analysis,
 )
-from etc_gym.plants.linear_split import _coefficient_matrix, _linearize, _lyapunov_q, _split
+from etc_gym.plants.errors import NonPolynomialWarning, PlantError
+from etc_gym.plants.linear_split import coefficient_matrix, linearize, lyapunov_q, split_center_stable
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import NonPolynomialWarning, PlantError, PlantSpec, center_symbols
-
-if TYPE_CHECKING:
-    pass
-
-from etc_gym.plants.analysis_checks import quiet_expansion
-from etc_gym.theory.center_manifold import (
-    Coefficient,
-    NotAnalyticError,
-    PolynomialSeries,
-    TruncatedRing,
-    coefficient_to_sympy,
-    solve_center_manifold_polynomial,
-    taylor_polynomials,
-)
+from etc_gym.plants.spec import PlantSpec, center_symbols
+from etc_gym.theory.center_manifold import PolynomialSeries, solve_center_manifold_polynomial
+from etc_gym.theory.taylor import Coefficient, NotAnalyticError, TruncatedRing, coefficient_to_sympy, taylor_polynomials
 
 __all__ = [
     "analyze",
     "analysis_from_data",
     "clear_memory_cache",
-    "quiet_expansion",
-    "verify_analysis",
     "MAX_MANIFOLD_ORDER",
 ]
 
@@ -69,7 +56,7 @@ def _closed_loop_taylor(
         two blocks as coefficient matrices.
     """
     n = len(spec.states)
-    m_c = _coefficient_matrix(m)
+    m_c = coefficient_matrix(m)
     if all(isinstance(v, Fraction) for row in m_c for v in row):
         inv = sp.Matrix([[coefficient_to_sympy(v) for v in row] for row in m_c]).inv()
         m_inv_c: list[list[Coefficient]] = [[Fraction(int(v.p), int(v.q)) for v in inv.row(i)] for i in range(n)]
@@ -116,15 +103,15 @@ def _closed_loop_taylor(
 
 
 def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]:
-    a, b, k_gain = _linearize(spec)
-    parts = _split(a, b, k_gain, spec.name)
+    a, b, k_gain = linearize(spec)
+    parts = split_center_stable(a, b, k_gain, spec.name)
     k = int(parts["k"])
     n = len(spec.states)
     y_sym = center_symbols(k)
     polynomial = spec.is_polynomial
     taylor_degree = None if polynomial else order + 1
-    if not polynomial and spec.fingerprint() not in _QUIET_EXPANSIONS:
-        _warn(
+    if not polynomial and not expansion_is_quiet(spec):
+        warn_analysis(
             f"plant {spec.name!r} is not polynomial: its closed loop is expanded in a Taylor series to degree "
             f"{order + 1} (weighted: y counts 1, v counts 2) for the center manifold of order {order} and the "
             f"reduced dynamics to degree {order + 1}; the environment itself integrates the exact equations",
@@ -138,12 +125,12 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
     reduced_raw = raw.reduced_parts
     exact_manifold = None
     if spec.exact_manifold is not None:
-        exact_manifold, reduced_raw = _check_exact_manifold(spec, closed, k, y_sym, order, tolerance)
+        exact_manifold, reduced_raw = check_exact_manifold(spec, closed, k, y_sym, order, tolerance)
     series_for_p = PolynomialSeries(k=k, order=order, parts=raw.parts, reduced_parts=reduced_raw).to_sympy(
         y_sym, tolerance
     )
-    p, leading = _leading_term(series_for_p)  # raises ReducedDynamicsDegenerate
-    q = _lyapunov_q(spec, n - k)
+    p, leading = leading_term(series_for_p)  # raises ReducedDynamicsDegenerate
+    q = lyapunov_q(spec, n - k)
     p_mat = linalg.solve_continuous_lyapunov(parts["A_K"].T, -q)
     p_mat = 0.5 * (p_mat + p_mat.T)
     k1 = k_gain @ parts["M"]
@@ -176,7 +163,7 @@ def _analyze_uncached(spec: PlantSpec, order: int) -> tuple[PlantAnalysis, dict]
         series_reduced=raw.reduced_parts,
     )
     analysis = analysis_from_data(spec, order, data, exact_manifold is not None)
-    _check_stability(analysis, order)
+    check_stability(analysis, order)
     return analysis, data
 
 

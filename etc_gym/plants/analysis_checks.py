@@ -5,32 +5,44 @@ stored analysis against its spec.
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidInputError
-from etc_gym.plants.linear_split import _linearize, _lyapunov_q, _split
+from etc_gym.plants.errors import PlantError, ReducedDynamicsWarning
+from etc_gym.plants.linear_split import linearize, lyapunov_q, split_center_stable
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import PlantError, PlantSpec, ReducedDynamicsWarning
+from etc_gym.plants.spec import PlantSpec
+from etc_gym.theory.center_manifold import CenterManifoldSeries, compose, jacobian_times
+from etc_gym.theory.taylor import NotAnalyticError, TruncatedRing, taylor_polynomials
 
-if TYPE_CHECKING:
-    from etc_gym.theory.center_manifold import CenterManifoldSeries
-
-from etc_gym.theory.center_manifold import NotAnalyticError, TruncatedRing, compose, jacobian_times, taylor_polynomials
+__all__ = [
+    "quiet_expansion",
+    "expansion_is_quiet",
+    "leading_term",
+    "warn_analysis",
+    "check_exact_manifold",
+    "check_stability",
+    "verify_analysis",
+]
 
 _QUIET_EXPANSIONS: set[str] = set()
 """Fingerprints of the specs whose Taylor expansion is documented (the built-in plants): no warning."""
 
 
 def quiet_expansion(spec: PlantSpec) -> None:
-    """Issue no :class:`NonPolynomialWarning` for ``spec`` at any order (a built-in plant, whose
-    expansion is documented); user plants keep the warning."""
+    """Issue no :class:`~etc_gym.plants.errors.NonPolynomialWarning` for ``spec`` at any order (a
+    built-in plant, whose expansion is documented); user plants keep the warning."""
     _QUIET_EXPANSIONS.add(spec.fingerprint())
 
 
-def _leading_term(series: CenterManifoldSeries) -> tuple[int, np.ndarray]:
+def expansion_is_quiet(spec: PlantSpec) -> bool:
+    """Whether ``spec``'s Taylor expansion is documented (:func:`quiet_expansion`): no warning for it."""
+    return spec.fingerprint() in _QUIET_EXPANSIONS
+
+
+def leading_term(series: CenterManifoldSeries) -> tuple[int, np.ndarray]:
     """``p`` and the leading coefficients of the reduced dynamics of ``series`` (see :class:`PlantAnalysis`).
 
     :raises ReducedDynamicsDegenerate: the reduced dynamics vanish to the series' degree.
@@ -41,11 +53,12 @@ def _leading_term(series: CenterManifoldSeries) -> tuple[int, np.ndarray]:
     return p, np.array(leading, dtype=float)
 
 
-def _warn(message: str, category: type[Warning]) -> None:
+def warn_analysis(message: str, category: type[Warning]) -> None:
+    """Warn with ``category``, attributed to the code that asked for the analysis (``stacklevel=4``)."""
     warnings.warn(message, category, stacklevel=4)
 
 
-def _check_exact_manifold(
+def check_exact_manifold(
     spec: PlantSpec, closed: list[dict], k: int, y_sym: tuple[sp.Symbol, ...], order: int, tolerance: float
 ) -> tuple[sp.Matrix, dict[int, list[dict]]]:
     """Validate a user-given manifold against eq. ``partial`` to degree ``order + 1``; its reduced dynamics."""
@@ -100,9 +113,12 @@ def _check_exact_manifold(
     return exact, reduced
 
 
-def _check_stability(analysis: PlantAnalysis, order: int) -> None:
+def check_stability(analysis: PlantAnalysis, order: int) -> None:
+    """Warn (:class:`~etc_gym.plants.errors.ReducedDynamicsWarning`) where the paper's Assumption 2 does
+    not hold: ``A1`` is not zero, or the leading term of the reduced dynamics does not make ``y = 0``
+    asymptotically stable."""
     if not analysis.a1_is_zero:
-        _warn(
+        warn_analysis(
             f"plant {analysis.spec_name!r}: A1 = {analysis.A1.tolist()} is not zero (the center part has linear "
             "dynamics y' = A1 y); the manifold and the reduced dynamics are computed, and p is the degree of their "
             "leading nonlinear term, but the paper's Assumption 2 needs A1 = 0: its thresholds are not certified "
@@ -115,7 +131,7 @@ def _check_stability(analysis: PlantAnalysis, order: int) -> None:
     shown = [f"{c:.6g} y^{analysis.reduced_exponent}" for c in analysis.reduced_leading]
     if analysis.k > 1:
         shown = [str(c) for c in analysis.series.reduced_parts[analysis.reduced_exponent]]
-    _warn(
+    warn_analysis(
         f"plant {analysis.spec_name!r}: the leading term of the reduced dynamics y' = {shown} (degree "
         f"{analysis.reduced_exponent}) does not make y = 0 asymptotically stable (Assumption 2 needs an odd p with "
         "y' g_p(y) < 0): the closed loop is not locally asymptotically stable and the paper's thresholds are "
@@ -137,14 +153,14 @@ def _check_linear_parts(spec: PlantSpec, a: PlantAnalysis) -> None:
 
     :raises ValueError: naming the first quantity that differs.
     """
-    a_lin, b_lin, k_lin = _linearize(spec)
-    parts = _split(a_lin, b_lin, k_lin, spec.name)
+    a_lin, b_lin, k_lin = linearize(spec)
+    parts = split_center_stable(a_lin, b_lin, k_lin, spec.name)
     n = len(spec.states)
     k = int(parts["k"])
     if a.k != k:
         raise InvalidInputError(f"it has k = {a.k} center coordinates, the equations give {k}")
     expected = {"A": a_lin, "B": b_lin, "K": k_lin, **{name: parts[name] for name in _LINEAR_PARTS}}
-    expected.update(M_inv=np.linalg.inv(parts["M"]), K1=k_lin @ parts["M"], Q=_lyapunov_q(spec, n - k))
+    expected.update(M_inv=np.linalg.inv(parts["M"]), K1=k_lin @ parts["M"], Q=lyapunov_q(spec, n - k))
     for name, value in expected.items():
         stored = np.asarray(getattr(a, name), dtype=float)
         scale = max(1.0, float(np.abs(value).max(initial=0.0)))
@@ -164,7 +180,7 @@ def _check_leading_term(a: PlantAnalysis) -> None:
 
     :raises ValueError: if they differ.
     """
-    p, leading = _leading_term(a.series)
+    p, leading = leading_term(a.series)
     if a.reduced_exponent != p or not np.allclose(a.reduced_leading, leading, rtol=1e-9, atol=0.0):
         raise InvalidInputError(
             f"its reduced exponent p = {a.reduced_exponent} and leading term differ from its series'"

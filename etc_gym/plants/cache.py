@@ -43,7 +43,7 @@ from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 from etc_gym.variables import cache_folder
 
 if TYPE_CHECKING:
-    from etc_gym.theory.center_manifold import Coefficient
+    from etc_gym.theory.taylor import Coefficient
 
 __all__ = [
     "ARRAY_KEYS",

@@ -47,7 +47,7 @@ import numpy as np
 import sympy as sp
 
 from etc_gym.plants.codegen import MAX_GENERATED_OPERATIONS, generated_size
-from etc_gym.plants.spec import PlantError
+from etc_gym.plants.errors import PlantError
 
 __all__ = [
     "FUNCTIONS",

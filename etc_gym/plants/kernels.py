@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import numpy as np
 
 from etc_gym.plants.analysis import analyze
 from etc_gym.plants.codegen import Kernel, Source, lincomb, norm_source, power_source
-
-if TYPE_CHECKING:
-    from etc_gym.plants.numeric import Plant
+from etc_gym.plants.record import PlantAnalysis
+from etc_gym.plants.spec import PlantSpec
 
 __all__ = ["PlantKernels"]
 
@@ -32,11 +33,32 @@ class PlantKernels:
     These are the plant's equations; the integration (RK4 with the input held), the step and the
     certificate's predictions are written once for every plant in :mod:`etc_gym.envs.step`,
     compiled with this source (:mod:`etc_gym.envs.compiled`).
+
+    Made by :class:`~etc_gym.plants.numeric.Plant` from its parts:
+
+    :param spec: the equations (of the integrated model: a mismatch's, see ``Plant.integrating``).
+    :param analysis: the analysis the coordinates, the manifold and ``P`` come from.
+    :param manifold_order: the default order of ``h^a`` (used where the manifold is not exact).
+    :param domain: ``(low, high)`` corners of the domain box, ``(n,)`` each.
+    :param source: the kernels' source generated before (a snapshot of the plant:
+        :mod:`etc_gym.plants.snapshot`); None generates it from ``spec`` and ``analysis``.
     """
 
-    def __init__(self, plant: Plant, source: Source | None = None) -> None:
-        self.plant = plant
-        n, m, k = plant.n, plant.m, plant.k
+    def __init__(
+        self,
+        spec: PlantSpec,
+        analysis: PlantAnalysis,
+        manifold_order: int,
+        domain: tuple[np.ndarray, np.ndarray],
+        source: Source | None = None,
+    ) -> None:
+        self.spec, self.analysis = spec, analysis
+        self.n, self.m = analysis.B.shape
+        self.k = analysis.k
+        self.default_order: int | None = None if analysis.has_exact_manifold else int(manifold_order)
+        """The manifold order of ``to_yw`` and ``lyapunov`` (None: the exact manifold)."""
+        self._domain_low, self._domain_high = domain
+        n, m, k = self.n, self.m, self.k
         self._x = [f"x{i}" for i in range(n)]
         self._z = [f"z{i}" for i in range(n)]
         self._u = [f"u{i}" for i in range(m)]
@@ -49,8 +71,7 @@ class PlantKernels:
             self._generate()
         else:  # generated before (a snapshot of the plant: etc_gym.plants.snapshot)
             self._src = source
-            default = plant._resolve_order("default")
-            self._manifold_names[default] = _manifold_name(default)
+            self._manifold_names[self.default_order] = _manifold_name(self.default_order)
         self._compile()
         self.vector_field = self._kernel("_f", n)
         self.control = self._kernel("_control", m)
@@ -64,9 +85,8 @@ class PlantKernels:
 
     def _generate(self) -> None:
         """The source of every kernel, from the plant's equations and analysis (sympy work)."""
-        plant, src = self.plant, self._src
-        spec, analysis = plant.spec, plant.analysis
-        n, k = plant.n, plant.k
+        src, spec, analysis = self._src, self.spec, self.analysis
+        n, k = self.n, self.k
         xs, zs, us, ys, vs, ws = self._x, self._z, self._u, self._y, self._v, self._w
         src.expression_function("_f", xs + us, list(spec.vector_field), [*spec.states, *spec.inputs])
         src.expression_function("_control", xs, list(spec.controller), list(spec.states))
@@ -81,11 +101,10 @@ class PlantKernels:
             + ", ".join(lincomb(m_mat[i], ys + vs) for i in range(n))
             + ",)"
         )
-        default = plant._resolve_order("default")
-        self._manifold_function(default)
-        h_default = self._manifold_names[default]
-        r = plant._p_sqrt
-        p1 = plant.reduced_exponent + 1
+        self._manifold_function(self.default_order)
+        h_default = self._manifold_names[self.default_order]
+        r = np.linalg.cholesky(analysis.P).T  # P = R^T R, sqrt(w'Pw) = |R w|
+        p1 = analysis.reduced_exponent + 1
         src.raw(
             f"def _to_yw({', '.join(xs)}):\n"
             f"    {', '.join(ys + vs)}, = _to_yv({', '.join(xs)})\n"
@@ -102,7 +121,7 @@ class PlantKernels:
         src.raw(f"def _lyapunov({', '.join(xs)}):\n    return (_lyapunov_yw(*_to_yw({', '.join(xs)}))[0],)")
         checks = []
         for i, x in enumerate(xs):
-            lo, hi = float(plant.domain_low[i]), float(plant.domain_high[i])
+            lo, hi = float(self._domain_low[i]), float(self._domain_high[i])
             if math.isfinite(hi) and lo == -hi:
                 checks.append(f"(abs({x}) < {hi!r})")  # a symmetric box: one comparison (NaN fails it)
                 continue
@@ -143,12 +162,11 @@ class PlantKernels:
         if order in self._manifold_names:
             return
         name = _manifold_name(order)
-        plant = self.plant
-        if order is not None and order > plant.analysis.series_data.order:
-            expr = analyze(plant.spec, int(order)).manifold(order)
+        if order is not None and order > self.analysis.series_data.order:
+            expr = analyze(self.spec, int(order)).manifold(order)
         else:
-            expr = plant.analysis.manifold(order)
-        self._src.expression_function(name, self._y, list(expr), list(plant.analysis.y_symbols))
+            expr = self.analysis.manifold(order)
+        self._src.expression_function(name, self._y, list(expr), list(self.analysis.y_symbols))
         self._manifold_names[order] = name
 
     def scalar_source(self) -> Source:
@@ -171,9 +189,9 @@ class PlantKernels:
     def for_order(self, order: int | None) -> tuple[Kernel, Kernel, Kernel]:
         """``(manifold(y), to_yw(x), lyapunov(x))`` for manifold ``order`` (``None``: exact), generated on demand."""
         if order not in self._order_kernels:
-            if order == self.plant._resolve_order("default"):
+            if order == self.default_order:
                 h = self._manifold_names[order]
-                self._order_kernels[order] = (self._kernel(h, self.plant.n - self.plant.k), self.to_yw, self.lyapunov)
+                self._order_kernels[order] = (self._kernel(h, self.n - self.k), self.to_yw, self.lyapunov)
             else:
                 self._manifold_function(order)
                 h = self._manifold_names[order]
@@ -189,7 +207,7 @@ class PlantKernels:
                     f"    return (_lyapunov_yw(*_to_yw_{tag}({', '.join(xs)}))[0],)"
                 )
                 self._compile()
-                n, k = self.plant.n, self.plant.k
+                n, k = self.n, self.k
                 self._order_kernels[order] = (
                     self._kernel(h, n - k),
                     self._kernel(f"_to_yw_{tag}", n),

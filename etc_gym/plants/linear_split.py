@@ -5,23 +5,16 @@ parts, ``P`` from the Lyapunov equation.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from etc_gym._lazy import scipy_linalg as linalg
-from etc_gym.plants.spec import NoCenterManifoldError, NotHurwitzError, PlantError, PlantSpec, UncontrollableError
+from etc_gym.plants.errors import NoCenterManifoldError, NotHurwitzError, PlantError, UncontrollableError
+from etc_gym.plants.spec import PlantSpec
+from etc_gym.theory.taylor import Coefficient, NotAnalyticError, TruncatedRing, taylor_polynomials, to_coefficient
 
-if TYPE_CHECKING:
-    pass
-
-from etc_gym.theory.center_manifold import (
-    Coefficient,
-    NotAnalyticError,
-    TruncatedRing,
-    taylor_polynomials,
-    to_coefficient,
-)
+__all__ = ["coefficient_matrix", "linearize", "split_center_stable", "lyapunov_q"]
 
 _CENTER_TOL = 1e-6  # |Re lambda| below this (times max|A_cl|, at least 1) is on the imaginary axis
 
@@ -65,11 +58,12 @@ def _controllable(a: np.ndarray, b: np.ndarray) -> bool:
 # Analysis steps
 
 
-def _coefficient_matrix(array: np.ndarray) -> list[list[Coefficient]]:
+def coefficient_matrix(array: np.ndarray) -> list[list[Coefficient]]:
+    """A float matrix (a 1-D array as one row) as rows of Taylor coefficients."""
     return [[to_coefficient(float(v)) for v in row] for row in np.atleast_2d(array)]
 
 
-def _linearize(spec: PlantSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def linearize(spec: PlantSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``A = df/dx``, ``B = df/du``, ``K = dK/dx`` at the origin, from degree-1 Taylor polynomials."""
     n, m = len(spec.states), len(spec.inputs)
     ring = TruncatedRing((1,) * (n + m), 1)
@@ -99,7 +93,15 @@ def _linearize(spec: PlantSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a, b, k
 
 
-def _split(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[str, Any]:
+def split_center_stable(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[str, Any]:
+    """The split ``x = T (y; z)`` of the closed loop ``A + B K`` into center and stable parts (eq.
+    ``nocenter``), with ``E`` of eq. ``finde`` and ``M``.
+
+    :returns: ``k``, ``eigenvalues`` and the matrices ``T, A1, A21, A2, B2, K11, K12, A_K, E, M``.
+    :raises NoCenterManifoldError: no closed-loop eigenvalue on the imaginary axis, or all of them.
+    :raises NotHurwitzError: an eigenvalue off the axis with a non-negative real part.
+    :raises UncontrollableError: center modes driven by ``u``, or ``(A2, B2)`` not controllable.
+    """
     n = a.shape[0]
     a_cl = a + b @ k_gain
     eigenvalues = np.linalg.eigvals(a_cl)
@@ -172,7 +174,7 @@ def _split(a: np.ndarray, b: np.ndarray, k_gain: np.ndarray, name: str) -> dict[
     return dict(k=k, eigenvalues=eigenvalues, T=t, A1=a1, A21=a21, A2=a2, B2=b2, K11=k11, K12=k12, A_K=a_k, E=e, M=m)
 
 
-def _lyapunov_q(spec: PlantSpec, stable: int) -> np.ndarray:
+def lyapunov_q(spec: PlantSpec, stable: int) -> np.ndarray:
     """``Q`` of the Lyapunov equation for a stable part of dimension ``stable`` (identity unless the spec sets it)."""
     q = np.eye(stable) if spec.lyapunov_q is None else np.array(spec.lyapunov_q, dtype=float)
     if q.shape != (stable, stable):

@@ -19,9 +19,10 @@ from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
 from etc_gym.plants.codegen import Source
+from etc_gym.plants.errors import PlantError
 from etc_gym.plants.kernels import PlantKernels
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import PlantError, PlantSpec
+from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
 
 __all__ = ["Plant", "MAX_MANIFOLD_ORDER"]
@@ -94,8 +95,7 @@ class Plant:
         if not np.all(np.isfinite(bound)) or np.any(bound < np.maximum(-self.domain_low, self.domain_high)):
             raise PlantError("observation_bound must be finite and contain the domain box")
         self.observation_bound = bound
-        self._p_sqrt = np.linalg.cholesky(self.analysis.P).T  # P = R^T R, sqrt(w'Pw) = |R w|
-        self.kernels = PlantKernels(self, source)
+        self.kernels = PlantKernels(spec, analysis, self.manifold_order, (self.domain_low, self.domain_high), source)
         """Generated component-wise functions (:class:`PlantKernels`) behind every method below."""
 
     def with_manifold_order(self, manifold_order: int | None) -> Plant:
@@ -273,7 +273,7 @@ class Plant:
         twin.__dict__.update(self.__dict__)
         twin.spec = spec
         twin.__dict__["_nominal"] = self  # read by __reduce__
-        twin.kernels = PlantKernels(twin)
+        twin.kernels = PlantKernels(spec, self.analysis, self.manifold_order, (self.domain_low, self.domain_high))
         return twin
 
     # -- value semantics -------------------------------------------------------------------------
@@ -282,10 +282,15 @@ class Plant:
         nominal = self.__dict__.get("_nominal")
         if nominal is not None:  # the true plant of a mismatch: its nominal plant and equations
             return (_integrating, (nominal, self.spec))
-        builtin = self.__dict__.get("_builtin")
-        if builtin is not None:  # a built-in plant of the registry: by name (its snapshot on the other side)
-            return (_builtin_plant, (builtin,))
+        by_name = self.__dict__.get("_by_name")
+        if by_name is not None:  # a built-in plant of the registry: by name (its snapshot on the other side)
+            return by_name
         return (Plant, (self.spec, self.task, self._manifold_order_arg))
+
+    def pickle_by_name(self, rebuild: Callable[[str], Plant], name: str) -> None:
+        """Make this plant pickle as the call ``rebuild(name)``: how the registry sends a built-in
+        plant (:func:`etc_gym.plants.registry.get_plant`; the other process builds it from its snapshot)."""
+        self.__dict__["_by_name"] = (rebuild, (name,))
 
     def __copy__(self) -> Plant:
         return self  # immutable
@@ -295,13 +300,6 @@ class Plant:
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, n={self.n}, m={self.m}, k={self.k}, manifold_order={self.manifold_order})"
-
-
-def _builtin_plant(name: str) -> Plant:
-    """Unpickle a built-in plant of the registry."""
-    from etc_gym.plants.registry import get_plant
-
-    return get_plant(name)
 
 
 def _integrating(nominal: Plant, spec: PlantSpec) -> Plant:

@@ -15,12 +15,8 @@ import numpy as np
 from etc_gym._lazy import sympy as sp
 from etc_gym.plants.spec import PlantSpec, center_symbols, stable_symbols
 from etc_gym.theory.bounds import sigma_bound_sigma_sf, sigma_bound_trig_4_simple
-from etc_gym.theory.center_manifold import (
-    CenterManifoldSeries,
-    PolynomialSeries,
-    coefficient_to_sympy,
-    to_coefficient,
-)
+from etc_gym.theory.center_manifold import CenterManifoldSeries, PolynomialSeries
+from etc_gym.theory.taylor import coefficient_to_sympy, to_coefficient
 
 __all__ = ["PlantAnalysis"]
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 import warnings
 
 from etc_gym.errors import InvalidInputError, InvalidTypeError
-from etc_gym.plants.analysis import quiet_expansion
+from etc_gym.plants.analysis_checks import quiet_expansion
 from etc_gym.plants.builtin import BuiltinPlant, builtin_plants
+from etc_gym.plants.errors import NonPolynomialWarning, PlantError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.snapshot import builtin_plant
-from etc_gym.plants.spec import NonPolynomialWarning, PlantError
 
 __all__ = ["PlantRegistry", "REGISTRY", "BUILTIN_PLANTS", "BuiltinPlant", "get_plant", "resolve_plant"]
 
@@ -104,7 +104,7 @@ class PlantRegistry:
                     warnings.filterwarnings("ignore", category=NonPolynomialWarning)
                     built = builtin_plant(name, parts.spec, parts.task)
                 quiet_expansion(built.spec)  # other orders of its analysis do not warn either
-                built.__dict__["_builtin"] = name  # pickled by name (Plant.__reduce__)
+                built.pickle_by_name(get_plant, name)
                 self._plants[(name, None)] = built
             base = built
         else:

@@ -42,9 +42,10 @@ from etc_gym.errors import InvalidInputError
 from etc_gym.plants import cache
 from etc_gym.plants.analysis import analysis_from_data
 from etc_gym.plants.codegen import Source, numpy_function
+from etc_gym.plants.errors import PlantError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.record import PlantAnalysis
-from etc_gym.plants.spec import SPEC_VERSION, PlantError, PlantSpec
+from etc_gym.plants.spec import SPEC_VERSION, PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
 __all__ = ["SNAPSHOT_FORMAT", "SnapshotSpec", "builtin_plant", "check_kernel_source", "code_key", "snapshot_path"]

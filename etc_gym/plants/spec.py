@@ -1,11 +1,11 @@
-"""The symbolic model of a plant: :class:`PlantSpec` (equations, domain, analysis choices) and its errors.
+"""The symbolic model of a plant: :class:`PlantSpec` (equations, domain, analysis choices).
 
 A :class:`PlantSpec` holds the plant as sympy expressions: the state and input symbols, the vector
 field ``f(x, u)``, the fixed controller ``u = K(x)``, the domain where the model is valid and the
 choices of the paper's analysis (``Q`` of the Lyapunov equation, a known exact manifold, the
 default order of ``h^a``).  Task settings (check period, horizon, initial states, reference
 thresholds) are not part of the model: they live in :class:`etc_gym.plants.task.TaskDefaults`.
-Bad input raises :class:`PlantError` naming the field.
+Bad input raises :class:`~etc_gym.plants.errors.PlantError` naming the field.
 """
 
 from __future__ import annotations
@@ -20,16 +20,11 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
-from etc_gym.errors import EtcGymError, EtcGymWarning, InvalidInputError
+from etc_gym.errors import InvalidInputError
+from etc_gym.plants.errors import PlantError
 
 __all__ = [
     "PlantSpec",
-    "PlantError",
-    "NoCenterManifoldError",
-    "NotHurwitzError",
-    "UncontrollableError",
-    "NonPolynomialWarning",
-    "ReducedDynamicsWarning",
     "SPEC_VERSION",
     "center_symbols",
     "stable_symbols",
@@ -37,30 +32,6 @@ __all__ = [
 
 SPEC_VERSION = 2  # part of every fingerprint: bump when the analysis or its cache format changes
 _NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # whole names only (fullmatch: no trailing newline)
-
-
-class PlantError(EtcGymError, ValueError):
-    """A plant specification that is malformed or does not satisfy the paper's standing assumptions."""
-
-
-class NoCenterManifoldError(PlantError):
-    """The closed loop has no eigenvalue on the imaginary axis, so there is no center manifold."""
-
-
-class NotHurwitzError(PlantError):
-    """``A_K`` (the closed-loop stable part) has an eigenvalue with positive real part."""
-
-
-class UncontrollableError(PlantError):
-    """The center part is driven by the input, or ``(A2, B2)`` is not controllable."""
-
-
-class NonPolynomialWarning(EtcGymWarning):
-    """The plant is not polynomial; its Taylor series is used to the degree named in the message."""
-
-
-class ReducedDynamicsWarning(EtcGymWarning):
-    """The leading term of the reduced dynamics does not make the origin asymptotically stable."""
 
 
 def _expression_entries(value: object, symbols: Sequence[sp.Symbol], what: str, depth: int = 0) -> Any:
@@ -72,7 +43,7 @@ def _expression_entries(value: object, symbols: Sequence[sp.Symbol], what: str, 
         if depth >= 2:
             raise PlantError(f"{what} must be a list of expressions (a column or a row), got deeper nesting")
         return [_expression_entries(v, symbols, f"{what}[{i}]", depth + 1) for i, v in enumerate(value)]
-    from etc_gym.plants.expressions import to_expression  # it imports PlantError from here
+    from etc_gym.plants.expressions import to_expression  # imports sympy: only where a field is given
 
     return to_expression(value, symbols, what)
 
@@ -236,7 +207,7 @@ class PlantSpec:
     @staticmethod
     def _symbols(value: object, what: str) -> tuple[sp.Symbol, ...]:
         """The symbols of ``value`` (sympy ``Symbol`` objects only: a string is refused, never parsed)."""
-        from etc_gym.plants.expressions import to_symbol  # it imports PlantError from here
+        from etc_gym.plants.expressions import to_symbol  # imports sympy: only where a field is given
 
         items = tuple(value) if isinstance(value, (list, tuple, sp.MatrixBase)) else (value,)
         if not items:

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.plants.spec import PlantError, PlantSpec, reduce_by_value
+from etc_gym.plants.errors import PlantError
+from etc_gym.plants.spec import PlantSpec, reduce_by_value
 
 __all__ = ["TaskDefaults", "InitialSampler", "default_initial_state"]
 

@@ -27,7 +27,8 @@ The reduced dynamics (eq. ``dynamics_center``) ``y' = F_y(y, h(y))`` is then cor
 How it is fast
 --------------
 Nothing here calls ``sympy.series``.  The closed loop is expanded *once* into a truncated
-multivariate Taylor polynomial by walking its expression tree (:func:`taylor_polynomials`):
+multivariate Taylor polynomial by walking its expression tree
+(:func:`~etc_gym.theory.taylor.taylor_polynomials`):
 sums and products are truncated polynomial arithmetic, and an analytic function ``g`` of an
 argument ``c + p(s)`` (``c`` its constant term) becomes ``sum_k g^(k)(c) / k! p^k``.  The
 truncation is *weighted*: ``y`` has weight 1 and ``v`` weight 2, because on the manifold
@@ -50,35 +51,27 @@ from etc_gym._lazy import sympy as sp
 from etc_gym.errors import EtcGymError, InvalidInputError
 from etc_gym.theory.taylor import (
     Coefficient,
-    NotAnalyticError,
     Polynomial,
     TruncatedRing,
-    _is_exact,
-    _number,
     as_sympy,
     coefficient_to_sympy,
-    homogeneous_part,
+    is_exact,
+    number_coefficient,
     polynomial_to_sympy,
     taylor_polynomials,
-    to_coefficient,
+)
+from etc_gym.theory.taylor import (
+    to_coefficient as to_coefficient,  # PENDING: etc_gym/plants/define.py imports it from here
 )
 
 __all__ = [
     "CenterManifoldSeries",
     "ReducedDynamicsDegenerate",
-    "NotAnalyticError",
-    "TruncatedRing",
-    "Coefficient",
+    "PolynomialSeries",
     "solve_center_manifold",
     "solve_center_manifold_polynomial",
-    "taylor_polynomials",
-    "homogeneous_part",
-    "polynomial_to_sympy",
-    "coefficient_to_sympy",
-    "to_coefficient",
     "compose",
     "jacobian_times",
-    "as_sympy",
 ]
 
 
@@ -189,7 +182,7 @@ def _monomials(k: int, degree: int) -> list[tuple[int, ...]]:
 
 
 def _all_exact(values: Iterable[Coefficient]) -> bool:
-    return all(_is_exact(v) for v in values)
+    return all(is_exact(v) for v in values)
 
 
 def _solve_linear(matrix: list[list[Coefficient]], rhs: list[list[Coefficient]]) -> list[list[Coefficient]]:
@@ -378,10 +371,10 @@ def solve_center_manifold(
     ring = TruncatedRing((1,) * k + (2,) * len(v), order + 1)
     leaves = {s: ring.variable(i) for i, s in enumerate((*y, *v))}
     field = taylor_polynomials([*f_y, *f_v], ring, leaves)
-    a1_c = [[_number(e) for e in sp.Matrix(as_sympy(a1)).row(i)] for i in range(k)]
-    a_k_c = [[_number(e) for e in sp.Matrix(as_sympy(a_k)).row(i)] for i in range(len(v))]
+    a1_c = [[number_coefficient(e) for e in sp.Matrix(as_sympy(a1)).row(i)] for i in range(k)]
+    a_k_c = [[number_coefficient(e) for e in sp.Matrix(as_sympy(a_k)).row(i)] for i in range(len(v))]
     raw = solve_center_manifold_polynomial(field, k, a1_c, a_k_c, order)
-    exact = all(_is_exact(c) for p in field for c in p.values())
+    exact = all(is_exact(c) for p in field for c in p.values())
     return raw.to_sympy(y, 0.0 if exact else 1e-9 * _scale(field))
 
 

@@ -15,6 +15,21 @@ from typing import Any
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import EtcGymError, InvalidTypeError
 
+__all__ = [
+    "Coefficient",
+    "Polynomial",
+    "NotAnalyticError",
+    "TruncatedRing",
+    "is_exact",
+    "number_coefficient",
+    "to_coefficient",
+    "coefficient_to_sympy",
+    "as_sympy",
+    "taylor_polynomials",
+    "polynomial_to_sympy",
+    "homogeneous_part",
+]
+
 Coefficient = Fraction | float
 """A Taylor coefficient: exact while the plant's numbers are rational, a float otherwise."""
 
@@ -132,12 +147,16 @@ class TruncatedRing:
         return {m: c for m, c in p.items() if self.weight(m) <= max_weight}
 
 
-def _is_exact(value: Coefficient) -> bool:
+def is_exact(value: Coefficient) -> bool:
+    """True for an exact (rational) coefficient, False for a float."""
     return isinstance(value, Fraction)
 
 
-def _number(expr: sp.Expr) -> Coefficient:
-    """A sympy number as a :data:`Coefficient` (exact when rational)."""
+def number_coefficient(expr: sp.Expr) -> Coefficient:
+    """A sympy number as a :data:`Coefficient` (exact when rational).
+
+    :raises NotAnalyticError: a number that is not a finite real one.
+    """
     if expr.is_Rational:
         return Fraction(int(expr.p), int(expr.q))
     value = complex(sp.N(expr, 30))
@@ -196,17 +215,17 @@ def _univariate_coefficients(func: type, point: Coefficient, count: int) -> tupl
             terms = [sp.sympify(func.taylor_term(k, t)) for k in range(count)]
             values = [sp.expand(term / t**k) for k, term in enumerate(terms)]
             if all(v.is_number for v in values):
-                return tuple(_number(v) for v in values)
+                return tuple(number_coefficient(v) for v in values)
         except (TypeError, ValueError, NotImplementedError, AttributeError):
             pass
-    at = coefficient_to_sympy(point) if _is_exact(point) else sp.Float(point, 30)
+    at = coefficient_to_sympy(point) if is_exact(point) else sp.Float(point, 30)
     expr = func(t)
     out: list[Coefficient] = []
     for k in range(count):
         value = expr.subs(t, at)
         if value.has(sp.zoo, sp.oo, -sp.oo, sp.nan) or not value.is_number:
             raise NotAnalyticError(f"{func.__name__} has no Taylor series at {at} (derivative {k} is {value})")
-        out.append(_number(value / sp.factorial(k)))
+        out.append(number_coefficient(value / sp.factorial(k)))
         if k + 1 < count:
             expr = sp.diff(expr, t)
     return tuple(out)
@@ -214,10 +233,10 @@ def _univariate_coefficients(func: type, point: Coefficient, count: int) -> tupl
 
 def _power_coefficients(point: Coefficient, exponent: sp.Expr, count: int) -> list[Coefficient]:
     """Taylor coefficients of ``t^exponent`` at ``t = point != 0``: ``binom(exponent, k) point^(exponent-k)``."""
-    at = coefficient_to_sympy(point) if _is_exact(point) else sp.Float(point, 30)
+    at = coefficient_to_sympy(point) if is_exact(point) else sp.Float(point, 30)
     if not exponent.is_integer and at.is_negative:
         raise NotAnalyticError(f"t**{exponent} is not real near t = {at}")
-    return [_number(sp.binomial(exponent, k) * at ** (exponent - k)) for k in range(count)]
+    return [number_coefficient(sp.binomial(exponent, k) * at ** (exponent - k)) for k in range(count)]
 
 
 def as_sympy(value: Any) -> Any:
@@ -264,7 +283,7 @@ class _TaylorEvaluator:
         if expr.is_Symbol:
             raise NotAnalyticError(f"unknown symbol {expr} (not a state or an input)")
         if expr.is_number:
-            return ring.constant(_number(expr))
+            return ring.constant(number_coefficient(expr))
         if expr.is_Add:
             out: Polynomial = {}
             for arg in expr.args:
@@ -305,7 +324,7 @@ class _TaylorEvaluator:
         ring = self.ring
         parts = [ring.split_constant(self(a)) for a in expr.args]
         dummies = sp.symbols(f"_t0:{len(parts)}", cls=sp.Dummy)
-        at = {d: (coefficient_to_sympy(c) if _is_exact(c) else sp.Float(c, 30)) for d, (c, _) in zip(dummies, parts)}
+        at = {d: (coefficient_to_sympy(c) if is_exact(c) else sp.Float(c, 30)) for d, (c, _) in zip(dummies, parts)}
         generic = expr.func(*dummies)
         min_w = [ring.min_weight(p) for _, p in parts]
         out: Polynomial = {}
@@ -320,7 +339,7 @@ class _TaylorEvaluator:
             value = derivative.subs(at)
             if value.has(sp.zoo, sp.oo, -sp.oo, sp.nan) or not value.is_number:
                 raise NotAnalyticError(f"{expr} has no Taylor series at the origin")
-            coefficient = _number(value / sp.prod([sp.factorial(a) for a in alpha]))
+            coefficient = number_coefficient(value / sp.prod([sp.factorial(a) for a in alpha]))
             if coefficient == 0:
                 continue
             term = ring.constant(coefficient)
