@@ -31,6 +31,7 @@ from etc_gym.baselines.certified import DynamicSigmaSF, GreedyCertified, dynamic
 from etc_gym.baselines.liss import LissConstants, estimate_liss_constants
 from etc_gym.baselines.nominal import certificate
 from etc_gym.baselines.planner import CertifiedPlanner, HoldTrigger
+from etc_gym.baselines.quantities import Quantities
 from etc_gym.baselines.registry import (
     CHECK_INSTANTS,
     RULE_CLASSES,
@@ -45,7 +46,6 @@ from etc_gym.baselines.rules import (
     AlwaysUpdate,
     Imp2,
     NeverUpdate,
-    Quantities,
     RemarkProp3,
     SigmaSF,
     ThresholdRule,

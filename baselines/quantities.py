@@ -6,16 +6,18 @@ on arrays here, as float source in :mod:`etc_gym.evaluation.fast_terms`.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 
 from etc_gym.errors import InvalidInputError
 
-if TYPE_CHECKING:
-    from etc_gym.baselines.rules import ThresholdRule
+__all__ = ["Quantities", "Coordinates", "Errors"]
 
-__all__ = ["Quantities"]
+Coordinates = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""``(y, w)`` of states ``(B, n)`` with a rule's manifold knowledge (``ThresholdRule`` passes its own)."""
+Errors = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""``(e_y, e_v)`` of states and held states ``(B, n)``, in the ``(y; v)`` coordinates."""
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
@@ -35,22 +37,33 @@ class Quantities:
     * ``y``, ``w``: ``|y|`` and ``|w|`` (``w`` with the rule's manifold knowledge; ``|v|`` for ``manifold="v"``);
     * ``e_y``, ``e_v``, ``e``: ``|e_y|``, ``|e_v|`` and ``|e| = |(e_y; e_v)|`` (``e = (y; v)(t_i) - (y; v)(t)``);
     * ``x``: ``|x|``; ``tau``: the time since the last update.
+
+    :param coordinates: ``(y, w)`` of states with the rule's manifold knowledge.
+    :param errors: ``(e_y, e_v)`` of states and held states.
+    :param x: the states ``(B, n)``; :param x_held: the held states (only for the error term);
+    :param tau: the times since the last update (only for the error term).
     """
 
     def __init__(
-        self, rule: ThresholdRule, x: np.ndarray, x_held: np.ndarray | None = None, tau: np.ndarray | None = None
+        self,
+        coordinates: Coordinates,
+        errors: Errors,
+        x: np.ndarray,
+        x_held: np.ndarray | None = None,
+        tau: np.ndarray | None = None,
     ) -> None:
-        self._rule, self._x, self._x_held, self._tau = rule, x, x_held, tau
+        self._coordinates, self._errors = coordinates, errors
+        self._x, self._x_held, self._tau = x, x_held, tau
         self._cache: dict[str, np.ndarray] = {}
 
     def _yw_norms(self) -> None:
-        y, w = self._rule._yw(self._x)
+        y, w = self._coordinates(self._x)
         self._cache["y"], self._cache["w"] = _norm(y), _norm(w)
 
     def _error_norms(self) -> None:
         if self._x_held is None:
             raise InvalidInputError("this term has no held state: only error_term may use e_y, e_v and e")
-        e_y, e_v = self._rule._errors(self._x, self._x_held)
+        e_y, e_v = self._errors(self._x, self._x_held)
         self._cache["e_y"], self._cache["e_v"] = _norm(e_y), _norm(e_v)
 
     def _get(self, key: str) -> np.ndarray:

@@ -10,7 +10,7 @@ about it is read from the class:
   (:func:`takes_rho`: the sweep's ``certified_rhos`` apply to it);
 * :attr:`~etc_gym.baselines.rules.TriggeringRule.monitoring`: how continuous monitoring runs it;
 * for a threshold rule (:class:`~etc_gym.baselines.rules.ThresholdRule`), its triggering
-  condition, written once in terms of the norms of :class:`~etc_gym.baselines.rules.Quantities`:
+  condition, written once in terms of the norms of :class:`~etc_gym.baselines.quantities.Quantities`:
   the array path and the compiled one of :mod:`etc_gym.evaluation.fast_events` both evaluate it;
 * any admissible threshold: its :meth:`~etc_gym.baselines.rules.ThresholdRule.sigma_bound`
   (``sigma="bound"``).
@@ -27,6 +27,7 @@ import inspect
 from typing import Any, TypeVar
 
 from etc_gym.errors import InvalidInputError, InvalidTypeError
+from etc_gym.protocols import Trigger
 
 __all__ = [
     "CHECK_INSTANTS",
@@ -59,20 +60,27 @@ def register_rule(cls: RuleClass) -> RuleClass:
 
     Registering the same class again (a module reloaded) replaces the entry.
 
-    :raises TypeError: ``cls`` is not a :class:`~etc_gym.baselines.rules.TriggeringRule` subclass,
-        or its ``__init__`` does not take the plant first.
+    The registry sits below the rules it registers, so it checks what it reads rather than the
+    base class: a class with the SB3 ``predict`` (:class:`etc_gym.protocols.Trigger`; every
+    :class:`~etc_gym.baselines.rules.TriggeringRule` has it), its own ``name``, a ``monitoring``
+    and an ``__init__`` that takes the plant first.
+
+    :raises TypeError: ``cls`` is not a class with ``predict`` (a
+        :class:`~etc_gym.baselines.rules.TriggeringRule` subclass), or its ``__init__`` does not
+        take the plant first.
     :raises ValueError: a name that is not an identifier, one taken by another rule, or a
         ``monitoring`` outside :data:`MONITORING_KINDS`.
     """
-    from etc_gym.baselines.rules import TriggeringRule
-
-    if not (isinstance(cls, type) and issubclass(cls, TriggeringRule)):
-        raise InvalidTypeError(f"register_rule decorates TriggeringRule subclasses, got {cls!r}")
+    if not (isinstance(cls, type) and issubclass(cls, Trigger)):
+        raise InvalidTypeError(
+            f"register_rule decorates rule classes (TriggeringRule subclasses, with predict), got {cls!r}"
+        )
     name = cls.__dict__.get("name")
     if not isinstance(name, str) or not name.isidentifier():
         raise InvalidInputError(f"{cls.__qualname__} must set its own name (an identifier), got {name!r}")
-    if cls.monitoring not in MONITORING_KINDS:
-        raise InvalidInputError(f"{name}: monitoring must be one of {MONITORING_KINDS}, got {cls.monitoring!r}")
+    monitoring = getattr(cls, "monitoring", None)
+    if monitoring not in MONITORING_KINDS:
+        raise InvalidInputError(f"{name}: monitoring must be one of {MONITORING_KINDS}, got {monitoring!r}")
     params = list(inspect.signature(cls.__init__).parameters)
     if len(params) < 2 or params[1] != "plant":
         raise InvalidTypeError(f"{name}: __init__ must take the plant as its first argument, as make_rule passes it")

@@ -51,7 +51,6 @@ from etc_gym.plants.numeric import Plant
 __all__ = [
     "TriggeringRule",
     "ThresholdRule",
-    "Quantities",
     "Trig4Simple",
     "SigmaSF",
     "RemarkProp3",
@@ -246,20 +245,20 @@ class ThresholdRule(TriggeringRule):
 
     def error_measure(self, x: np.ndarray, x_held: np.ndarray) -> np.ndarray:
         """The error norm the rule compares, ``(B,)`` (:meth:`error_term`)."""
-        return self.error_term(Quantities(self, np.atleast_2d(x), np.atleast_2d(x_held)))
+        return self.error_term(Quantities(self._yw, self._errors, np.atleast_2d(x), np.atleast_2d(x_held)))
 
     def threshold(self, x: np.ndarray) -> np.ndarray:
         """``sigma`` times the threshold scale, ``(B,)`` (:meth:`threshold_term`)."""
-        return self.threshold_term(Quantities(self, np.atleast_2d(x)))
+        return self.threshold_term(Quantities(self._yw, self._errors, np.atleast_2d(x)))
 
     def dead_zone_margin(self, x: np.ndarray) -> np.ndarray | None:
         """:meth:`dead_zone_term` of states ``x``, ``(B,)``, or None."""
-        return self.dead_zone_term(Quantities(self, np.atleast_2d(x)))
+        return self.dead_zone_term(Quantities(self._yw, self._errors, np.atleast_2d(x)))
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, dtype=float))
         x_held = np.atleast_2d(np.asarray(x_held, dtype=float))
-        q = Quantities(self, x, x_held, time_since_update)
+        q = Quantities(self._yw, self._errors, x, x_held, time_since_update)
         g = self.error_term(q) - self.threshold_term(q)
         margin = self.dead_zone_term(q)
         if margin is not None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from etc_gym.baselines import RULES, ThresholdRule, make_rule
+from etc_gym.baselines.quantities import Quantities
 from etc_gym.baselines.registry import (
     MONITORING_KINDS,
     RULE_CLASSES,
@@ -18,7 +19,7 @@ from etc_gym.baselines.registry import (
     takes_rho,
     unregister_rule,
 )
-from etc_gym.baselines.rules import Quantities, SigmaSF
+from etc_gym.baselines.rules import SigmaSF
 from etc_gym.evaluation.fast_events import _plant_code
 from etc_gym.evaluation.fast_terms import compiles
 from etc_gym.experiments.sweep.grid import BEST_KNOWN_SCHEDULE, CERTIFIED_RULES
