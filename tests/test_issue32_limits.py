@@ -384,17 +384,17 @@ def test_a_retired_variable_warns_before_any_work(tmp_path, monkeypatch, capsys)
 
 def test_file_numbers_are_range_checked_not_overflowed():
     from etc_gym.agents.serialization import SchemaError
-    from etc_gym.agents.serialization.schema import MAX_FILE_INTEGER, _check_metadata, _float, _int
+    from etc_gym.agents.serialization.schema import MAX_FILE_INTEGER, check_metadata, read_float, read_int
 
     with pytest.raises(SchemaError, match="must be a finite number"):
-        _float(10**400, "metadata.update_cost")
+        read_float(10**400, "metadata.update_cost")
     with pytest.raises(SchemaError, match="integer in"):
-        _int(MAX_FILE_INTEGER + 1, "progress.num_timesteps", 0)
-    assert _int(MAX_FILE_INTEGER, "x", 0) == MAX_FILE_INTEGER
+        read_int(MAX_FILE_INTEGER + 1, "progress.num_timesteps", 0)
+    assert read_int(MAX_FILE_INTEGER, "x", 0) == MAX_FILE_INTEGER
     with pytest.raises(SchemaError, match="train_dt"):
-        _check_metadata({"train_dt": 1e300}, "metadata")
+        check_metadata({"train_dt": 1e300}, "metadata")
     with pytest.raises(SchemaError, match="seed"):
-        _check_metadata({"seed": 2**32}, "metadata")
+        check_metadata({"seed": 2**32}, "metadata")
 
 
 def test_event_level_metadata_is_checked_at_load():

@@ -27,6 +27,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from etc_gym.agents import serialization as sp
+from etc_gym.agents.serialization.safe_zip import pickle_reason, read_limited
 
 pytestmark = pytest.mark.faults
 
@@ -432,11 +433,11 @@ def test_total_size_limit(tmp_path, trained):
 
 def test_chunked_read_guard():
     with pytest.raises(sp.ArchiveTooLargeError, match="declared size"):
-        sp._read_limited(io.BytesIO(bytes(3 << 20)), 1 << 20, 1 << 30, "m", 0, 1 << 30)
+        read_limited(io.BytesIO(bytes(3 << 20)), 1 << 20, 1 << 30, "m", 0, 1 << 30)
     with pytest.raises(sp.ArchiveTooLargeError, match="max_member_bytes"):
-        sp._read_limited(io.BytesIO(bytes(3 << 20)), 1 << 30, 2 << 20, "m", 0, 1 << 30)
+        read_limited(io.BytesIO(bytes(3 << 20)), 1 << 30, 2 << 20, "m", 0, 1 << 30)
     with pytest.raises(sp.ArchiveTooLargeError, match="max_total_bytes"):
-        sp._read_limited(io.BytesIO(bytes(3 << 20)), 1 << 30, 1 << 30, "m", 1 << 20, 2 << 20)
+        read_limited(io.BytesIO(bytes(3 << 20)), 1 << 30, 1 << 30, "m", 1 << 20, 2 << 20)
 
 
 # ----------------------------------------------------------------------------- schema errors
@@ -602,7 +603,7 @@ def test_convert_legacy_trigger(tmp_path, trained):
     assert legacy.source == "legacy-pickle"
     new = sp.convert_legacy_trigger(old, tmp_path / "new.zip")
     with zipfile.ZipFile(new) as z:
-        assert not any(sp._pickle_reason(n) for n in z.namelist())
+        assert not any(pickle_reason(n) for n in z.namelist())
     loaded = sp.load_trigger_archive(new)
     obs = np.random.default_rng(2).normal(size=(200, 4)).astype(np.float32)
     assert all(np.array_equal(a, b) for a, b in zip(outputs(model.policy, obs), outputs(loaded.policy, obs)))

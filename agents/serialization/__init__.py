@@ -43,7 +43,7 @@ Every error is a :class:`TriggerFileError` (an :class:`~etc_gym.errors.EtcGymErr
 
 The package has one module per job: :mod:`.errors`, :mod:`.safe_zip` (bounded zip reading),
 :mod:`.schema` (typed JSON readers), :mod:`.sb3_codec` (SB3 objects to JSON and arrays),
-:mod:`.trigger_file` and :mod:`.checkpoint_file`; every name is importable from here.
+:mod:`.trigger_file` and :mod:`.checkpoint_file`; the names of the two formats are importable from here.
 """
 
 from __future__ import annotations
@@ -64,8 +64,6 @@ from etc_gym.agents.serialization.errors import (
     TriggerFileError,
 )
 from etc_gym.agents.serialization.safe_zip import DEFAULT_MAX_MEMBER_BYTES, DEFAULT_MAX_TOTAL_BYTES
-from etc_gym.agents.serialization.safe_zip import _pickle_reason as _pickle_reason
-from etc_gym.agents.serialization.safe_zip import _read_limited as _read_limited
 from etc_gym.agents.serialization.sb3_codec import ACTIVATIONS as ACTIVATIONS
 from etc_gym.agents.serialization.sb3_codec import MAX_EPOCHS as MAX_EPOCHS
 from etc_gym.agents.serialization.sb3_codec import MAX_ROLLOUT_BYTES as MAX_ROLLOUT_BYTES

@@ -18,49 +18,49 @@ from etc_gym.agents.serialization.errors import SafeArchiveError, SchemaError
 from etc_gym.agents.serialization.safe_zip import (
     DEFAULT_MAX_MEMBER_BYTES,
     DEFAULT_MAX_TOTAL_BYTES,
-    _atomic_write,
-    _check_path,
-    _check_sizes,
-    _content_pickle_reason,
-    _list_names,
-    _load_npz,
-    _names,
-    _open_zip,
-    _pickle_reason,
-    _read_zip,
-    _refuse_pickle,
-    _save_npz,
+    check_sizes,
+    content_pickle_reason,
+    existing_file,
+    load_npz,
+    member_names,
+    npz_bytes,
+    open_zip,
+    pickle_reason,
+    read_zip,
+    refuse_pickle,
+    short_names,
+    write_zip_atomically,
 )
 from etc_gym.agents.serialization.sb3_codec import (
     MAX_EPOCHS,
     MAX_ROLLOUT_BYTES,
-    _check_network_size,
-    _load_weights,
-    _policy_kwargs_from_json,
-    _policy_to_json,
-    _ppo_load_trusted,
-    _sb3_version,
-    _schedule_from_json,
-    _schedule_to_json,
-    _spaces_from_json,
-    _spaces_to_json,
-    _state_dict_to_arrays,
+    check_network_size,
+    load_weights,
+    policy_kwargs_from_json,
+    policy_to_json,
+    ppo_load_trusted,
     rollout_buffer_bytes,
+    sb3_version,
+    schedule_from_json,
+    schedule_to_json,
+    spaces_from_json,
+    spaces_to_json,
+    state_dict_to_arrays,
 )
 from etc_gym.agents.serialization.schema import (
     FORMAT_VERSION,
-    _array,
-    _betas,
-    _bool,
-    _check_header,
-    _dump_json,
-    _float,
-    _int,
-    _key,
-    _obj,
-    _parse_json,
-    _str,
-    _tname,
+    check_header,
+    checked_array,
+    dump_json,
+    json_type_name,
+    parse_json,
+    read_betas,
+    read_bool,
+    read_float,
+    read_int,
+    read_object,
+    read_str,
+    required_key,
 )
 
 CHECKPOINT_FORMAT = "etc-gym-ppo-checkpoint-safe"
@@ -108,11 +108,11 @@ def _optimizer_from_parts(
 ) -> None:
     ref = optimizer.state_dict()["param_groups"]
     if not isinstance(groups, list) or len(groups) != len(ref):
-        raise SchemaError(f"{where} 'param_groups' must be a list of {len(ref)} objects, got {_tname(groups)}")
+        raise SchemaError(f"{where} 'param_groups' must be a list of {len(ref)} objects, got {json_type_name(groups)}")
     clean_groups = []
     for i, (g, r) in enumerate(zip(groups, ref)):
         w = f"{where} 'param_groups'[{i}]"
-        g = _obj(g, w)
+        g = read_object(g, w)
         if set(g) != set(r):
             raise SchemaError(f"{w} keys {sorted(g)} differ from Adam's {sorted(r)}")
         out: dict[str, Any] = {}
@@ -123,15 +123,15 @@ def _optimizer_from_parts(
                     raise SchemaError(f"{w} 'params' must be the list of parameter indices {rv}, got {v!r}")
                 out[k] = list(v)
             elif k == "betas":
-                out[k] = _betas(v, f"{w} 'betas'")
+                out[k] = read_betas(v, f"{w} 'betas'")
             elif isinstance(rv, bool):
-                out[k] = _bool(v, f"{w} {k!r}")
+                out[k] = read_bool(v, f"{w} {k!r}")
             elif rv is None:
                 if v is not None and not isinstance(v, bool):
                     raise SchemaError(f"{w} {k!r} must be null or a boolean")
                 out[k] = v
             elif isinstance(rv, (int, float)):
-                out[k] = _float(v, f"{w} {k!r}", nonneg=True)
+                out[k] = read_float(v, f"{w} {k!r}", nonneg=True)
             else:
                 raise SchemaError(f"{w} {k!r}: unsupported option type {type(rv).__name__}")
         clean_groups.append(out)
@@ -149,7 +149,7 @@ def _optimizer_from_parts(
             )
         p = index_to_param[int(idx_s)]
         shape = () if name == "step" else tuple(p.shape)
-        _array(arrays, key, f"{where} optimizer.npz", shape, np.float32)
+        checked_array(arrays, key, f"{where} optimizer.npz", shape, np.float32)
         state.setdefault(int(idx_s), {})[name] = torch.from_numpy(arr.copy())
     for idx, st in state.items():
         if not {"step", "exp_avg", "exp_avg_sq"} <= set(st):
@@ -178,9 +178,9 @@ def save_checkpoint_archive(path: Path | str, model: Any, vec_normalize: Any, ru
     algorithm.update({k: int(getattr(model, k)) for k in ("n_steps", "batch_size", "n_epochs")})
     algorithm.update(
         stats_window_size=int(model._stats_window_size),
-        learning_rate=_schedule_to_json(model.learning_rate, "learning_rate"),
-        clip_range=_schedule_to_json(model.clip_range, "clip_range"),
-        clip_range_vf=_schedule_to_json(model.clip_range_vf, "clip_range_vf"),
+        learning_rate=schedule_to_json(model.learning_rate, "learning_rate"),
+        clip_range=schedule_to_json(model.clip_range, "clip_range"),
+        clip_range_vf=schedule_to_json(model.clip_range_vf, "clip_range_vf"),
         normalize_advantage=bool(model.normalize_advantage),
         target_kl=None if model.target_kl is None else float(model.target_kl),
         seed=None if model.seed is None else int(model.seed),
@@ -210,8 +210,8 @@ def save_checkpoint_archive(path: Path | str, model: Any, vec_normalize: Any, ru
     meta = {
         "format": CHECKPOINT_FORMAT,
         "version": FORMAT_VERSION,
-        **_spaces_to_json(model.observation_space, model.action_space),
-        "policy": _policy_to_json(policy),
+        **spaces_to_json(model.observation_space, model.action_space),
+        "policy": policy_to_json(policy),
         "algorithm": algorithm,
         "progress": progress,
         "optimizer": {"class": "Adam", "param_groups": groups},
@@ -223,18 +223,18 @@ def save_checkpoint_archive(path: Path | str, model: Any, vec_normalize: Any, ru
             "numpy": {"pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
         },
         "vec_normalize": None,
-        "sb3_version": _sb3_version(),
+        "sb3_version": sb3_version(),
         "run_state": run_state,
     }
     members = {
-        "policy.npz": _save_npz(_state_dict_to_arrays(policy.state_dict())),
-        "optimizer.npz": _save_npz(opt_arrays),
-        "resume.npz": _save_npz(resume),
+        "policy.npz": npz_bytes(state_dict_to_arrays(policy.state_dict())),
+        "optimizer.npz": npz_bytes(opt_arrays),
+        "resume.npz": npz_bytes(resume),
     }
     if vec_normalize is not None:
         meta["vec_normalize"] = {k: getattr(vec_normalize, k) for k in _VECNORM_SETTINGS}
         meta["vec_normalize"].update(training=bool(vec_normalize.training))
-        members["normalization.npz"] = _save_npz(
+        members["normalization.npz"] = npz_bytes(
             {
                 "obs_mean": np.asarray(vec_normalize.obs_rms.mean, dtype=np.float64),
                 "obs_var": np.asarray(vec_normalize.obs_rms.var, dtype=np.float64),
@@ -245,8 +245,8 @@ def save_checkpoint_archive(path: Path | str, model: Any, vec_normalize: Any, ru
                 "returns": np.asarray(vec_normalize.returns, dtype=np.float64),
             }
         )
-    members["checkpoint.json"] = _dump_json(meta, "checkpoint.json")
-    return _atomic_write(path, members)
+    members["checkpoint.json"] = dump_json(meta, "checkpoint.json")
+    return write_zip_atomically(path, members)
 
 
 def read_checkpoint_run_state(
@@ -263,37 +263,37 @@ def read_checkpoint_run_state(
     checkpoint before starting any work.  With ``allow_pickle=True`` a legacy checkpoint's
     ``state.json`` is read (still without unpickling anything).
     """
-    path = _check_path(path)
+    path = existing_file(path)
     where = str(path)
-    names = _list_names(path, where)
-    reasons = [f"member {n!r} is {r}" for n in names if (r := _pickle_reason(n))]
-    _refuse_pickle(reasons if not allow_pickle else [], where)
-    with _open_zip(path, where) as archive:
-        _check_sizes(archive.infolist(), max_member_bytes, max_total_bytes, where)
+    names = member_names(path, where)
+    reasons = [f"member {n!r} is {r}" for n in names if (r := pickle_reason(n))]
+    refuse_pickle(reasons if not allow_pickle else [], where)
+    with open_zip(path, where) as archive:
+        check_sizes(archive.infolist(), max_member_bytes, max_total_bytes, where)
     if reasons:
         if "state.json" not in names:
             raise SafeArchiveError(f"{where} is not an etc-gym checkpoint (no checkpoint.json or state.json inside)")
-        blob = _read_zip(path, where, max_member_bytes, max_member_bytes, ["state.json"])["state.json"]
-        state = dict(_obj(_parse_json(blob, f"{where}:state.json"), f"{where}:state.json"))
+        blob = read_zip(path, where, max_member_bytes, max_member_bytes, ["state.json"])["state.json"]
+        state = dict(read_object(parse_json(blob, f"{where}:state.json"), f"{where}:state.json"))
         state.pop("format", None)
         return state
     if "checkpoint.json" not in names:
         raise SafeArchiveError(f"{where} is not a safe etc-gym checkpoint: it lacks 'checkpoint.json'")
-    blob = _read_zip(path, where, max_member_bytes, max_member_bytes, ["checkpoint.json"])["checkpoint.json"]
-    _refuse_pickle([r] if (r := _content_pickle_reason("checkpoint.json", blob)) else [], where)
+    blob = read_zip(path, where, max_member_bytes, max_member_bytes, ["checkpoint.json"])["checkpoint.json"]
+    refuse_pickle([r] if (r := content_pickle_reason("checkpoint.json", blob)) else [], where)
     w = f"{where}:checkpoint.json"
-    meta = _check_header(_parse_json(blob, w), CHECKPOINT_FORMAT, w)
-    return dict(_obj(meta.get("run_state", {}), f"{w} 'run_state'"))
+    meta = check_header(parse_json(blob, w), CHECKPOINT_FORMAT, w)
+    return dict(read_object(meta.get("run_state", {}), f"{w} 'run_state'"))
 
 
 def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_envs: int, where: str) -> dict:
     w = f"{where} 'vec_normalize'"
-    s = _obj(settings, w)
+    s = read_object(settings, w)
     for k in ("norm_obs", "norm_reward"):
-        _bool(_key(s, k, w), f"{w} {k!r}")
+        read_bool(required_key(s, k, w), f"{w} {k!r}")
     for k in ("clip_obs", "clip_reward", "epsilon"):
-        _float(_key(s, k, w), f"{w} {k!r}", positive=True)
-    _float(_key(s, "gamma", w), f"{w} 'gamma'", nonneg=True)
+        read_float(required_key(s, k, w), f"{w} {k!r}", positive=True)
+    read_float(required_key(s, "gamma", w), f"{w} 'gamma'", nonneg=True)
     mismatch = {k: (s[k], getattr(venv, k)) for k in _VECNORM_SETTINGS if float(s[k]) != float(getattr(venv, k))}
     if mismatch:
         raise SchemaError(
@@ -302,15 +302,15 @@ def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_env
     nw = f"{where}:normalization.npz"
     extra = sorted(set(stats) - {"obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "returns"})
     if extra:
-        raise SchemaError(f"{nw} has unexpected arrays {_names(extra)}")
+        raise SchemaError(f"{nw} has unexpected arrays {short_names(extra)}")
     out = {
-        "obs_mean": _array(stats, "obs_mean", nw, (d,), np.float64),
-        "obs_var": _array(stats, "obs_var", nw, (d,), np.float64),
-        "obs_count": _array(stats, "obs_count", nw, (), np.float64),
-        "ret_mean": _array(stats, "ret_mean", nw, (), np.float64),
-        "ret_var": _array(stats, "ret_var", nw, (), np.float64),
-        "ret_count": _array(stats, "ret_count", nw, (), np.float64),
-        "returns": _array(stats, "returns", nw, stats.get("returns", np.zeros(0)).shape, np.float64),
+        "obs_mean": checked_array(stats, "obs_mean", nw, (d,), np.float64),
+        "obs_var": checked_array(stats, "obs_var", nw, (d,), np.float64),
+        "obs_count": checked_array(stats, "obs_count", nw, (), np.float64),
+        "ret_mean": checked_array(stats, "ret_mean", nw, (), np.float64),
+        "ret_var": checked_array(stats, "ret_var", nw, (), np.float64),
+        "ret_count": checked_array(stats, "ret_count", nw, (), np.float64),
+        "returns": checked_array(stats, "returns", nw, stats.get("returns", np.zeros(0)).shape, np.float64),
     }
     if np.any(out["obs_var"] < 0) or out["ret_var"] < 0 or out["obs_count"] <= 0 or out["ret_count"] <= 0:
         raise SchemaError(f"{nw}: variances must be >= 0 and counts > 0")
@@ -320,7 +320,7 @@ def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_env
     venv.ret_rms.mean = out["ret_mean"].copy()
     venv.ret_rms.var = out["ret_var"].copy()
     venv.ret_rms.count = float(out["ret_count"])
-    venv.training = _bool(s.get("training", True), f"{w} 'training'")
+    venv.training = read_bool(s.get("training", True), f"{w} 'training'")
     if out["returns"].shape == (n_envs,):
         venv.returns = out["returns"].copy()
     return out
@@ -359,56 +359,60 @@ def load_checkpoint_archive(
         raise SafeArchiveError(
             "load_checkpoint_archive needs the training env (use load_trigger_archive for inference)"
         )
-    path = _check_path(path)
+    path = existing_file(path)
     where = str(path)
-    names = _list_names(path, where)
-    reasons = [f"member {n!r} is {r}" for n in names if (r := _pickle_reason(n))]
+    names = member_names(path, where)
+    reasons = [f"member {n!r} is {r}" for n in names if (r := pickle_reason(n))]
     if reasons:
-        _refuse_pickle(reasons if not allow_pickle else [], where)
+        refuse_pickle(reasons if not allow_pickle else [], where)
         return _load_checkpoint_with_pickle(path, env, names, max_member_bytes, max_total_bytes, tensorboard_log)
     unknown = sorted(set(names) - set(CHECKPOINT_MEMBERS))
     if unknown:
         raise SafeArchiveError(
-            f"{where}: unexpected members {_names(unknown)}; a checkpoint holds only {list(CHECKPOINT_MEMBERS)}"
+            f"{where}: unexpected members {short_names(unknown)}; a checkpoint holds only {list(CHECKPOINT_MEMBERS)}"
         )
     for required in ("checkpoint.json", "policy.npz", "optimizer.npz"):
         if required not in names:
             raise SafeArchiveError(f"{where} is not a safe etc-gym checkpoint: it lacks {required!r}")
-    members = _read_zip(path, where, max_member_bytes, max_total_bytes)
+    members = read_zip(path, where, max_member_bytes, max_total_bytes)
     for name, blob in members.items():
-        _refuse_pickle([r] if (r := _content_pickle_reason(name, blob)) else [], where)
+        refuse_pickle([r] if (r := content_pickle_reason(name, blob)) else [], where)
     w = f"{where}:checkpoint.json"
-    meta = _check_header(_parse_json(members["checkpoint.json"], w), CHECKPOINT_FORMAT, w)
-    obs_space, act_space = _spaces_from_json(meta, w)
-    policy_kwargs = _policy_kwargs_from_json(_key(meta, "policy", w), f"{w} 'policy'")
-    algo = _obj(_key(meta, "algorithm", w), f"{w} 'algorithm'")
+    meta = check_header(parse_json(members["checkpoint.json"], w), CHECKPOINT_FORMAT, w)
+    obs_space, act_space = spaces_from_json(meta, w)
+    policy_kwargs = policy_kwargs_from_json(required_key(meta, "policy", w), f"{w} 'policy'")
+    algo = read_object(required_key(meta, "algorithm", w), f"{w} 'algorithm'")
     aw = f"{w} 'algorithm'"
-    kwargs: dict[str, Any] = {k: _float(_key(algo, k, aw), f"{aw} {k!r}", nonneg=True) for k in _ALGO_FLOATS}
-    kwargs.update({k: _int(_key(algo, k, aw), f"{aw} {k!r}", 1) for k in _ALGO_INTS})
+    kwargs: dict[str, Any] = {
+        k: read_float(required_key(algo, k, aw), f"{aw} {k!r}", nonneg=True) for k in _ALGO_FLOATS
+    }
+    kwargs.update({k: read_int(required_key(algo, k, aw), f"{aw} {k!r}", 1) for k in _ALGO_INTS})
     if kwargs["n_epochs"] > MAX_EPOCHS:
         raise SchemaError(f"{aw} 'n_epochs' is {kwargs['n_epochs']}; at most {MAX_EPOCHS} are allowed")
     if kwargs["stats_window_size"] > 10**6:
         raise SchemaError(f"{aw} 'stats_window_size' is {kwargs['stats_window_size']}; at most 1000000 are allowed")
-    kwargs["learning_rate"] = _schedule_from_json(_key(algo, "learning_rate", aw), f"{aw} 'learning_rate'")
-    kwargs["clip_range"] = _schedule_from_json(_key(algo, "clip_range", aw), f"{aw} 'clip_range'")
-    kwargs["clip_range_vf"] = _schedule_from_json(
-        _key(algo, "clip_range_vf", aw), f"{aw} 'clip_range_vf'", optional=True
+    kwargs["learning_rate"] = schedule_from_json(required_key(algo, "learning_rate", aw), f"{aw} 'learning_rate'")
+    kwargs["clip_range"] = schedule_from_json(required_key(algo, "clip_range", aw), f"{aw} 'clip_range'")
+    kwargs["clip_range_vf"] = schedule_from_json(
+        required_key(algo, "clip_range_vf", aw), f"{aw} 'clip_range_vf'", optional=True
     )
-    kwargs["normalize_advantage"] = _bool(_key(algo, "normalize_advantage", aw), f"{aw} 'normalize_advantage'")
-    target_kl = _key(algo, "target_kl", aw)
-    kwargs["target_kl"] = None if target_kl is None else _float(target_kl, f"{aw} 'target_kl'", positive=True)
-    seed = _key(algo, "seed", aw)
-    seed = None if seed is None else _int(seed, f"{aw} 'seed'", 0)
-    prog = _obj(_key(meta, "progress", w), f"{w} 'progress'")
+    kwargs["normalize_advantage"] = read_bool(
+        required_key(algo, "normalize_advantage", aw), f"{aw} 'normalize_advantage'"
+    )
+    target_kl = required_key(algo, "target_kl", aw)
+    kwargs["target_kl"] = None if target_kl is None else read_float(target_kl, f"{aw} 'target_kl'", positive=True)
+    seed = required_key(algo, "seed", aw)
+    seed = None if seed is None else read_int(seed, f"{aw} 'seed'", 0)
+    prog = read_object(required_key(meta, "progress", w), f"{w} 'progress'")
     pw = f"{w} 'progress'"
-    progress = {k: _int(_key(prog, k, pw), f"{pw} {k!r}", 0) for k in _PROGRESS_INTS}
-    remaining = _float(_key(prog, "_current_progress_remaining", pw), f"{pw} '_current_progress_remaining'")
-    opt = _obj(_key(meta, "optimizer", w), f"{w} 'optimizer'")
-    _str(_key(opt, "class", f"{w} 'optimizer'"), f"{w} 'optimizer' 'class'", ("Adam",))
-    run_state = _obj(meta.get("run_state", {}), f"{w} 'run_state'")
-    opt_arrays = _load_npz(members["optimizer.npz"], f"{where}:optimizer.npz", max_member_bytes, max_total_bytes)
-    weights = _load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
-    _check_network_size(weights, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
+    progress = {k: read_int(required_key(prog, k, pw), f"{pw} {k!r}", 0) for k in _PROGRESS_INTS}
+    remaining = read_float(required_key(prog, "_current_progress_remaining", pw), f"{pw} '_current_progress_remaining'")
+    opt = read_object(required_key(meta, "optimizer", w), f"{w} 'optimizer'")
+    read_str(required_key(opt, "class", f"{w} 'optimizer'"), f"{w} 'optimizer' 'class'", ("Adam",))
+    run_state = read_object(meta.get("run_state", {}), f"{w} 'run_state'")
+    opt_arrays = load_npz(members["optimizer.npz"], f"{where}:optimizer.npz", max_member_bytes, max_total_bytes)
+    weights = load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
+    check_network_size(weights, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
     buffer_bytes = rollout_buffer_bytes(kwargs["n_steps"], int(env.num_envs), int(obs_space.shape[0]))
     if buffer_bytes > MAX_ROLLOUT_BYTES:
         raise SchemaError(
@@ -432,10 +436,10 @@ def load_checkpoint_archive(
     check_for_correct_spaces(model.env, obs_space, act_space)  # type: ignore[arg-type]
     model.observation_space, model.action_space = obs_space, act_space
     model._setup_model()
-    _load_weights(model.policy, weights, f"{where}:policy.npz")
+    load_weights(model.policy, weights, f"{where}:policy.npz")
     _optimizer_from_parts(
         model.policy.optimizer,
-        _key(opt, "param_groups", f"{w} 'optimizer'"),
+        required_key(opt, "param_groups", f"{w} 'optimizer'"),
         opt_arrays,
         list(model.policy.parameters()),
         f"{w} 'optimizer'",
@@ -443,7 +447,7 @@ def load_checkpoint_archive(
     for k, v in progress.items():
         setattr(model, k, v)
     model._current_progress_remaining = remaining
-    if _bool(meta.get("has_ep_buffers", False), f"{w} 'has_ep_buffers'"):
+    if read_bool(meta.get("has_ep_buffers", False), f"{w} 'has_ep_buffers'"):
         model.ep_info_buffer = deque(
             _episode_list(meta.get("ep_info_buffer", []), f"{w} 'ep_info_buffer'"), maxlen=kwargs["stats_window_size"]
         )
@@ -462,23 +466,25 @@ def load_checkpoint_archive(
             raise SafeArchiveError(
                 f"{where} was trained with VecNormalize but env has none: wrap it in VecNormalize to resume"
             )
-        stats = _load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member_bytes, max_total_bytes)
+        stats = load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member_bytes, max_total_bytes)
         normalization = _restore_vec_normalize(vecnorm, saved_vn, stats, obs_space.shape[0], model.n_envs, where)
     elif vecnorm is not None:
         raise SafeArchiveError(f"{where} has no normalization statistics but env has a VecNormalize wrapper")
 
     if "resume.npz" in members and (restore_rng or not force_reset):
-        resume = _load_npz(members["resume.npz"], f"{where}:resume.npz", max_member_bytes, max_total_bytes)
+        resume = load_npz(members["resume.npz"], f"{where}:resume.npz", max_member_bytes, max_total_bytes)
         rw = f"{where}:resume.npz"
         if not force_reset and "last_obs" in resume:
             shape = (model.n_envs, obs_space.shape[0])
             obs_dtype = resume["last_obs"].dtype
             if obs_dtype.kind != "f":
                 raise SchemaError(f"{rw} array 'last_obs' has dtype {obs_dtype}; expected float32 or float64")
-            model._last_obs = _array(resume, "last_obs", rw, shape, obs_dtype).copy()
-            model._last_episode_starts = _array(resume, "last_episode_starts", rw, (model.n_envs,), np.bool_).copy()
+            model._last_obs = checked_array(resume, "last_obs", rw, shape, obs_dtype).copy()
+            model._last_episode_starts = checked_array(
+                resume, "last_episode_starts", rw, (model.n_envs,), np.bool_
+            ).copy()
             if "last_original_obs" in resume:
-                model._last_original_obs = _array(
+                model._last_original_obs = checked_array(
                     resume, "last_original_obs", rw, shape, resume["last_original_obs"].dtype
                 ).copy()
         if restore_rng:
@@ -488,37 +494,37 @@ def load_checkpoint_archive(
 
 def _episode_list(items: Any, where: str) -> list:
     if not isinstance(items, list):
-        raise SchemaError(f"{where} must be a list, got {_tname(items)}")
+        raise SchemaError(f"{where} must be a list, got {json_type_name(items)}")
     out: list[Any] = []
     for i, item in enumerate(items):
         if isinstance(item, dict):
-            out.append({k: _float(v, f"{where}[{i}].{k}") for k, v in item.items()})
+            out.append({k: read_float(v, f"{where}[{i}].{k}") for k, v in item.items()})
         elif isinstance(item, bool):
             out.append(item)
         else:
-            out.append(_float(item, f"{where}[{i}]"))
+            out.append(read_float(item, f"{where}[{i}]"))
     return out
 
 
 def _restore_rng(meta: dict, resume: dict, w: str, rw: str) -> None:
-    rng = _obj(_key(meta, "rng", w), f"{w} 'rng'")
-    py = _key(rng, "python", f"{w} 'rng'")
+    rng = read_object(required_key(meta, "rng", w), f"{w} 'rng'")
+    py = required_key(rng, "python", f"{w} 'rng'")
     if not (isinstance(py, list) and len(py) == 3 and isinstance(py[1], list) and len(py[1]) == 625):
         raise SchemaError(f"{w} 'rng'.python must be [version, list of 625 integers, gauss_next]")
-    version = _int(py[0], f"{w} 'rng'.python[0]")
-    internal = tuple(_int(v, f"{w} 'rng'.python[1]", 0) for v in py[1])
-    gauss = None if py[2] is None else _float(py[2], f"{w} 'rng'.python[2]")
-    npm = _obj(_key(rng, "numpy", f"{w} 'rng'"), f"{w} 'rng'.numpy")
-    key = _array(resume, "numpy_rng_key", rw, (624,), np.uint32)
-    torch_state = _array(
+    version = read_int(py[0], f"{w} 'rng'.python[0]")
+    internal = tuple(read_int(v, f"{w} 'rng'.python[1]", 0) for v in py[1])
+    gauss = None if py[2] is None else read_float(py[2], f"{w} 'rng'.python[2]")
+    npm = read_object(required_key(rng, "numpy", f"{w} 'rng'"), f"{w} 'rng'.numpy")
+    key = checked_array(resume, "numpy_rng_key", rw, (624,), np.uint32)
+    torch_state = checked_array(
         resume, "torch_rng", rw, resume["torch_rng"].shape if "torch_rng" in resume else (0,), np.uint8
     )
     np_state = (
         "MT19937",
         key.copy(),
-        _int(_key(npm, "pos", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.pos", 0),
-        _int(_key(npm, "has_gauss", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.has_gauss", 0),
-        _float(_key(npm, "cached_gaussian", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.cached_gaussian"),
+        read_int(required_key(npm, "pos", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.pos", 0),
+        read_int(required_key(npm, "has_gauss", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.has_gauss", 0),
+        read_float(required_key(npm, "cached_gaussian", f"{w} 'rng'.numpy"), f"{w} 'rng'.numpy.cached_gaussian"),
     )
     try:
         torch.set_rng_state(torch.from_numpy(torch_state.copy()))
@@ -535,18 +541,18 @@ def _load_checkpoint_with_pickle(
     from stable_baselines3.common.vec_env import unwrap_vec_normalize
 
     where = str(path)
-    _check_sizes(_open_zip(path, where).infolist(), max_member, max_total, where)
+    check_sizes(open_zip(path, where).infolist(), max_member, max_total, where)
     if "data" in names and "policy.pth" in names:
-        model = _ppo_load_trusted(path, env, tensorboard_log=tensorboard_log)
+        model = ppo_load_trusted(path, env, tensorboard_log=tensorboard_log)
         return CheckpointArchive(model, {}, {}, {}, "sb3-pickle")
-    members = _read_zip(path, where, max_member, max_total)
+    members = read_zip(path, where, max_member, max_total)
     if "model.zip" not in members:
         raise SafeArchiveError(f"{where}: legacy checkpoint lacks 'model.zip'")
-    state = _obj(_parse_json(members.get("state.json", b"{}"), f"{where}:state.json"), f"{where}:state.json")
-    model = _ppo_load_trusted(io.BytesIO(members["model.zip"]), env, tensorboard_log=tensorboard_log)
+    state = read_object(parse_json(members.get("state.json", b"{}"), f"{where}:state.json"), f"{where}:state.json")
+    model = ppo_load_trusted(io.BytesIO(members["model.zip"]), env, tensorboard_log=tensorboard_log)
     normalization: dict[str, np.ndarray] = {}
     if "normalization.npz" in members:
-        normalization = _load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
+        normalization = load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
         vn: Any = unwrap_vec_normalize(model.env) if model.env is not None else None
         if vn is not None:
             vn.obs_rms.mean = normalization["obs_mean"].copy()

@@ -15,9 +15,33 @@ import numpy as np
 
 from etc_gym.agents.serialization.errors import ArchiveTooLargeError, PickleRefusedError, SafeArchiveError, SchemaError
 from etc_gym.atomic import atomic_write_bytes
+from etc_gym.checks import short_repr
+
+__all__ = [
+    "DEFAULT_MAX_MEMBER_BYTES",
+    "DEFAULT_MAX_TOTAL_BYTES",
+    "SHOWN_CHARACTERS",
+    "short_names",
+    "pickle_reason",
+    "content_pickle_reason",
+    "read_limited",
+    "check_sizes",
+    "open_zip",
+    "read_zip",
+    "member_names",
+    "refuse_pickle",
+    "existing_file",
+    "npz_bytes",
+    "load_npz",
+    "write_zip_atomically",
+]
 
 DEFAULT_MAX_MEMBER_BYTES = 64 * 1024**2
+"""Largest uncompressed member of an archive read by default (checked before decompression)."""
 DEFAULT_MAX_TOTAL_BYTES = 256 * 1024**2
+"""Largest uncompressed total of an archive read by default."""
+SHOWN_CHARACTERS = 80
+"""Characters of a file's value shown in an error message (a hostile file's value may be megabytes)."""
 _CHUNK = 1 << 20
 _OPT_IN = (
     "allow_pickle=True (command line: --allow-pickle; only for files you trust: it runs SB3's PPO.load, "
@@ -25,7 +49,7 @@ _OPT_IN = (
 )
 
 
-def _names(items: Any, limit: int = 8) -> str:
+def short_names(items: Any, limit: int = 8) -> str:
     """A short list of names for a message: the first ``limit`` (each cut to 60 characters) and how many more."""
     items = list(items)
     shown = [repr(str(i)[:60]) for i in items[:limit]]
@@ -33,13 +57,7 @@ def _names(items: Any, limit: int = 8) -> str:
     return "[" + ", ".join(shown) + more + "]"
 
 
-def _shown(value: Any, limit: int = 80) -> str:
-    """``repr(value)`` cut to ``limit`` characters (a hostile file's value may be megabytes)."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _pickle_reason(name: str) -> str | None:
+def pickle_reason(name: str) -> str | None:
     """Why a member of this name carries pickled data, or None."""
     base = name.rsplit("/", 1)[-1]
     lower = base.lower()
@@ -54,7 +72,7 @@ def _pickle_reason(name: str) -> str | None:
     return None
 
 
-def _content_pickle_reason(name: str, data: bytes) -> str | None:
+def content_pickle_reason(name: str, data: bytes) -> str | None:
     """Why these bytes look pickled (pickle protocol 2+ opcode, torch zip, ':serialized:'), or None."""
     if len(data) >= 2 and data[0] == 0x80 and 2 <= data[1] <= 5:
         return f"{name!r} is raw pickle data (protocol {data[1]})"
@@ -63,7 +81,7 @@ def _content_pickle_reason(name: str, data: bytes) -> str | None:
     return None
 
 
-def _read_limited(stream: Any, declared: int, limit: int, name: str, total_so_far: int, max_total: int) -> bytes:
+def read_limited(stream: Any, declared: int, limit: int, name: str, total_so_far: int, max_total: int) -> bytes:
     """Read ``stream`` in chunks, refusing more than ``declared``/``limit`` bytes or the total budget."""
     buf = bytearray()
     while True:
@@ -82,7 +100,12 @@ def _read_limited(stream: Any, declared: int, limit: int, name: str, total_so_fa
     return bytes(buf)
 
 
-def _check_sizes(infos: list[zipfile.ZipInfo], max_member: int, max_total: int, where: str) -> None:
+def check_sizes(infos: list[zipfile.ZipInfo], max_member: int, max_total: int, where: str) -> None:
+    """Refuse members whose declared uncompressed sizes exceed ``max_member`` each or ``max_total``
+    together, before anything is decompressed.
+
+    :raises ArchiveTooLargeError: naming ``where`` and the member.
+    """
     total = 0
     for info in infos:
         if info.file_size > max_member:
@@ -98,34 +121,43 @@ def _check_sizes(infos: list[zipfile.ZipInfo], max_member: int, max_total: int, 
         )
 
 
-def _open_zip(source: Path | bytes, where: str) -> zipfile.ZipFile:
+def open_zip(source: Path | bytes, where: str) -> zipfile.ZipFile:
+    """The zip archive at ``source`` (a path, or the bytes of a member that is itself a zip).
+
+    :raises SafeArchiveError: not a readable zip archive.
+    """
     try:
         return zipfile.ZipFile(io.BytesIO(source) if isinstance(source, bytes) else source)
     except (zipfile.BadZipFile, OSError, EOFError) as exc:
         raise SafeArchiveError(f"{where} is not a readable zip archive (corrupt or not a zip): {exc}") from exc
 
 
-def _read_zip(
+def read_zip(
     source: Path | bytes, where: str, max_member: int, max_total: int, names: list[str] | None = None
 ) -> dict[str, bytes]:
-    """Members of a zip, bounded in size (checked before decompression and while reading)."""
-    with _open_zip(source, where) as archive:
+    """Members of a zip (those in ``names``, or all), bounded in size (checked before decompression
+    and while reading); duplicate names and encrypted members are refused.
+
+    :raises SafeArchiveError: a corrupt archive, duplicate or encrypted members.
+    :raises ArchiveTooLargeError: a member or the total over its bound.
+    """
+    with open_zip(source, where) as archive:
         infos = archive.infolist()
         seen = [i.filename for i in infos]
         if len(set(seen)) != len(seen):
             duplicates = sorted({n for n, c in collections.Counter(seen).items() if c > 1})
-            raise SafeArchiveError(f"{where}: duplicate member names {_names(duplicates)}")
+            raise SafeArchiveError(f"{where}: duplicate member names {short_names(duplicates)}")
         for info in infos:
             if info.flag_bits & 0x1:
                 raise SafeArchiveError(f"{where}: member {info.filename!r} is encrypted")
         wanted = [i for i in infos if names is None or i.filename in names]
-        _check_sizes(wanted, max_member, max_total, where)
+        check_sizes(wanted, max_member, max_total, where)
         out: dict[str, bytes] = {}
         total = 0
         try:
             for info in wanted:
                 with archive.open(info) as stream:
-                    out[info.filename] = _read_limited(
+                    out[info.filename] = read_limited(
                         stream, info.file_size, max_member, f"{where}:{info.filename}", total, max_total
                     )
                 total += len(out[info.filename])
@@ -134,12 +166,14 @@ def _read_zip(
     return out
 
 
-def _list_names(path: Path, where: str) -> list[str]:
-    with _open_zip(path, where) as archive:
+def member_names(path: Path, where: str) -> list[str]:
+    """The member names of the zip at ``path`` (nothing decompressed)."""
+    with open_zip(path, where) as archive:
         return archive.namelist()
 
 
-def _refuse_pickle(reasons: list[str], where: str) -> None:
+def refuse_pickle(reasons: list[str], where: str) -> None:
+    """Raise :class:`PickleRefusedError` listing ``reasons`` (why members are pickled), if there are any."""
     if reasons:
         listed = "; ".join(reasons[:4]) + (f"; and {len(reasons) - 4} more" if len(reasons) > 4 else "")
         raise PickleRefusedError(
@@ -149,7 +183,11 @@ def _refuse_pickle(reasons: list[str], where: str) -> None:
         )
 
 
-def _check_path(path: Path | str) -> Path:
+def existing_file(path: Path | str) -> Path:
+    """``path`` as a :class:`~pathlib.Path` of an existing regular file.
+
+    :raises SafeArchiveError: no such file, or not a file.
+    """
     path = Path(path)
     if not path.exists():
         raise SafeArchiveError(f"no such file: {path}")
@@ -158,7 +196,8 @@ def _check_path(path: Path | str) -> Path:
     return path
 
 
-def _save_npz(arrays: dict[str, np.ndarray]) -> bytes:
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """The ``.npz`` file of ``arrays`` (numeric arrays, no pickle) as bytes."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)  # type: ignore[arg-type]
     return buf.getvalue()
@@ -191,19 +230,19 @@ def _check_npy_header(blob: bytes, where: str) -> None:
     data_bytes = len(blob) - stream.tell()
     if count * dtype.itemsize != data_bytes:
         raise SchemaError(
-            f"{where} declares shape {_shown(tuple(shape))} of {dtype} ({count * dtype.itemsize} bytes) but holds "
+            f"{where} declares shape {short_repr(tuple(shape), SHOWN_CHARACTERS)} of {dtype} ({count * dtype.itemsize} bytes) but holds "
             f"{data_bytes} bytes of data"
         )
 
 
-def _load_npz(data: bytes, where: str, max_member: int, max_total: int) -> dict[str, np.ndarray]:
+def load_npz(data: bytes, where: str, max_member: int, max_total: int) -> dict[str, np.ndarray]:
     """Arrays of an .npz (sizes of its inner zip checked first; object arrays refused)."""
-    with _open_zip(data, where) as inner:
+    with open_zip(data, where) as inner:
         names = inner.namelist()
     bad = [n for n in names if not n.endswith(".npy")]
     if bad:
-        raise SchemaError(f"{where} holds members that are not .npy arrays: {_names(bad)}")
-    raw = _read_zip(data, where, max_member, max_total)
+        raise SchemaError(f"{where} holds members that are not .npy arrays: {short_names(bad)}")
+    raw = read_zip(data, where, max_member, max_total)
     out: dict[str, np.ndarray] = {}
     for name, blob in raw.items():
         _check_npy_header(blob, f"{where}:{name}")
@@ -219,7 +258,8 @@ def _load_npz(data: bytes, where: str, max_member: int, max_total: int) -> dict[
     return out
 
 
-def _atomic_write(path: Path | str, members: dict[str, bytes]) -> Path:
+def write_zip_atomically(path: Path | str, members: dict[str, bytes]) -> Path:
+    """Write a deflated zip of ``members`` (name -> bytes) to ``path`` atomically; returns the path."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         for name, blob in members.items():

@@ -11,8 +11,45 @@ import numpy as np
 import torch
 
 from etc_gym.agents.serialization.errors import SafeArchiveError, SchemaError
-from etc_gym.agents.serialization.safe_zip import _names
-from etc_gym.agents.serialization.schema import _array, _betas, _bool, _float, _int, _int_list, _key, _obj, _str, _tname
+from etc_gym.agents.serialization.safe_zip import short_names
+from etc_gym.agents.serialization.schema import (
+    checked_array,
+    json_type_name,
+    read_betas,
+    read_bool,
+    read_float,
+    read_int,
+    read_int_list,
+    read_object,
+    read_str,
+    required_key,
+)
+
+__all__ = [
+    "ACTIVATIONS",
+    "OPTIMIZERS",
+    "MAX_WEIGHT_MAGNITUDE",
+    "MAX_ROLLOUT_BYTES",
+    "MAX_EPOCHS",
+    "spaces_to_json",
+    "spaces_from_json",
+    "policy_to_json",
+    "policy_kwargs_from_json",
+    "schedule_to_json",
+    "schedule_from_json",
+    "state_dict_to_arrays",
+    "policy_shapes",
+    "policy_parameter_count",
+    "rollout_buffer_bytes",
+    "check_network_size",
+    "load_weights",
+    "policy_of",
+    "build_policy",
+    "normalization_from_vec_normalize",
+    "sb3_version",
+    "inference_ppo",
+    "ppo_load_trusted",
+]
 
 ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
     cls.__name__: cls
@@ -30,7 +67,9 @@ ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
         torch.nn.SELU,
     )
 }
+"""The activations a stored policy may name (torch classes by name)."""
 OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {"Adam": torch.optim.Adam}
+"""The optimizers a stored policy may name."""
 
 
 def _enc_bound(x: float) -> float | str:
@@ -40,10 +79,14 @@ def _enc_bound(x: float) -> float | str:
 def _dec_bound(x: Any, where: str) -> float:
     if x in ("inf", "-inf"):
         return float(x)
-    return _float(x, where)
+    return read_float(x, where)
 
 
-def _spaces_to_json(observation_space: Any, action_space: Any) -> dict:
+def spaces_to_json(observation_space: Any, action_space: Any) -> dict:
+    """A 1-D ``Box`` observation space and a ``Discrete(n)`` action space as JSON settings.
+
+    :raises SchemaError: other spaces.
+    """
     from gymnasium import spaces
 
     if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
@@ -62,28 +105,39 @@ def _spaces_to_json(observation_space: Any, action_space: Any) -> dict:
     }
 
 
-def _spaces_from_json(obj: dict, where: str) -> tuple[Any, Any]:
+def spaces_from_json(obj: dict, where: str) -> tuple[Any, Any]:
+    """The observation and action spaces of :func:`spaces_to_json`'s settings, each value checked.
+
+    :raises SchemaError: naming the field.
+    """
     from gymnasium import spaces
 
-    d = _int(_key(obj, "observation_dim", where), f"{where} 'observation_dim'", 1)
-    box = _obj(_key(obj, "observation_space", where), f"{where} 'observation_space'")
+    d = read_int(required_key(obj, "observation_dim", where), f"{where} 'observation_dim'", 1)
+    box = read_object(required_key(obj, "observation_space", where), f"{where} 'observation_space'")
     w = f"{where} 'observation_space'"
-    _str(_key(box, "type", w), f"{w} 'type'", ("Box",))
-    dtype = _str(_key(box, "dtype", w), f"{w} 'dtype'", ("float32", "float64"))
+    read_str(required_key(box, "type", w), f"{w} 'type'", ("Box",))
+    dtype = read_str(required_key(box, "dtype", w), f"{w} 'dtype'", ("float32", "float64"))
     bounds = {}
     for k in ("low", "high"):
-        values = _key(box, k, w)
+        values = required_key(box, k, w)
         if not isinstance(values, list) or len(values) != d:
-            raise SchemaError(f"{w} '{k}' must be a list of {d} numbers (or 'inf'/'-inf'), got {_tname(values)}")
+            raise SchemaError(
+                f"{w} '{k}' must be a list of {d} numbers (or 'inf'/'-inf'), got {json_type_name(values)}"
+            )
         bounds[k] = np.array([_dec_bound(v, f"{w} '{k}'[{i}]") for i, v in enumerate(values)], dtype=dtype)
     if np.any(bounds["low"] > bounds["high"]):
         raise SchemaError(f"{w}: 'low' exceeds 'high'")
-    n = _int(_key(obj, "action_n", where), f"{where} 'action_n'", 2)
+    n = read_int(required_key(obj, "action_n", where), f"{where} 'action_n'", 2)
     box_space: Any = spaces.Box(bounds["low"], bounds["high"], shape=(d,), dtype=dtype)  # type: ignore[call-overload]
     return box_space, spaces.Discrete(n)
 
 
-def _policy_to_json(policy: Any) -> dict:
+def policy_to_json(policy: Any) -> dict:
+    """The settings of SB3's ``ActorCriticPolicy`` (net_arch, activation, optimizer, ...) as JSON.
+
+    :raises SchemaError: a policy that cannot be rebuilt from settings alone (another class,
+        activation, optimizer or features extractor, gSDE).
+    """
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
@@ -122,27 +176,31 @@ def _policy_to_json(policy: Any) -> dict:
     }
 
 
-def _policy_kwargs_from_json(obj: Any, where: str) -> dict:
-    obj = _obj(obj, where)
-    _str(_key(obj, "class", where), f"{where} 'class'", ("ActorCriticPolicy",))
-    arch = _key(obj, "net_arch", where)
+def policy_kwargs_from_json(obj: Any, where: str) -> dict:
+    """The ``ActorCriticPolicy`` keyword arguments of :func:`policy_to_json`'s settings, each checked.
+
+    :raises SchemaError: naming the field.
+    """
+    obj = read_object(obj, where)
+    read_str(required_key(obj, "class", where), f"{where} 'class'", ("ActorCriticPolicy",))
+    arch = required_key(obj, "net_arch", where)
     if isinstance(arch, dict):
         extra = set(arch) - {"pi", "vf"}
         if extra:
             raise SchemaError(f"{where} 'net_arch' object has unknown keys {sorted(extra)}; allowed: ['pi', 'vf']")
-        arch = {k: _int_list(arch.get(k, []), f"{where} 'net_arch'.{k}") for k in ("pi", "vf")}
+        arch = {k: read_int_list(arch.get(k, []), f"{where} 'net_arch'.{k}") for k in ("pi", "vf")}
     else:
-        arch = _int_list(arch, f"{where} 'net_arch'")
-    opt_kwargs = _obj(_key(obj, "optimizer_kwargs", where), f"{where} 'optimizer_kwargs'")
+        arch = read_int_list(arch, f"{where} 'net_arch'")
+    opt_kwargs = read_object(required_key(obj, "optimizer_kwargs", where), f"{where} 'optimizer_kwargs'")
     clean: dict[str, Any] = {}
     for k, v in opt_kwargs.items():
         w = f"{where} 'optimizer_kwargs'.{k}"
         if k == "betas":
-            clean[k] = _betas(v, w)
+            clean[k] = read_betas(v, w)
         elif k in ("amsgrad", "maximize", "foreach", "capturable", "differentiable", "fused"):
-            clean[k] = None if v is None and k in ("foreach", "fused") else _bool(v, w)
+            clean[k] = None if v is None and k in ("foreach", "fused") else read_bool(v, w)
         elif k in ("eps", "weight_decay"):
-            clean[k] = _float(v, w, nonneg=True)
+            clean[k] = read_float(v, w, nonneg=True)
         else:
             raise SchemaError(
                 f"{w}: not an Adam option of a policy (the learning rate is the schedule's); allowed: betas, eps, "
@@ -151,22 +209,26 @@ def _policy_kwargs_from_json(obj: Any, where: str) -> dict:
     return {
         "net_arch": arch,
         "activation_fn": ACTIVATIONS[
-            _str(_key(obj, "activation_fn", where), f"{where} 'activation_fn'", tuple(ACTIVATIONS))
+            read_str(required_key(obj, "activation_fn", where), f"{where} 'activation_fn'", tuple(ACTIVATIONS))
         ],
-        "ortho_init": _bool(_key(obj, "ortho_init", where), f"{where} 'ortho_init'"),
-        "log_std_init": _float(_key(obj, "log_std_init", where), f"{where} 'log_std_init'"),
-        "share_features_extractor": _bool(
-            _key(obj, "share_features_extractor", where), f"{where} 'share_features_extractor'"
+        "ortho_init": read_bool(required_key(obj, "ortho_init", where), f"{where} 'ortho_init'"),
+        "log_std_init": read_float(required_key(obj, "log_std_init", where), f"{where} 'log_std_init'"),
+        "share_features_extractor": read_bool(
+            required_key(obj, "share_features_extractor", where), f"{where} 'share_features_extractor'"
         ),
-        "normalize_images": _bool(_key(obj, "normalize_images", where), f"{where} 'normalize_images'"),
+        "normalize_images": read_bool(required_key(obj, "normalize_images", where), f"{where} 'normalize_images'"),
         "optimizer_class": OPTIMIZERS[
-            _str(_key(obj, "optimizer_class", where), f"{where} 'optimizer_class'", tuple(OPTIMIZERS))
+            read_str(required_key(obj, "optimizer_class", where), f"{where} 'optimizer_class'", tuple(OPTIMIZERS))
         ],
         "optimizer_kwargs": clean,
     }
 
 
-def _schedule_to_json(value: Any, name: str) -> dict | None:
+def schedule_to_json(value: Any, name: str) -> dict | None:
+    """A PPO schedule (a float, ``ConstantSchedule`` or ``LinearSchedule``) as JSON (None stays None).
+
+    :raises SchemaError: any other schedule (it would need pickle).
+    """
     from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
 
     if value is None:
@@ -189,23 +251,28 @@ def _schedule_to_json(value: Any, name: str) -> dict | None:
     )
 
 
-def _schedule_from_json(obj: Any, where: str, optional: bool = False) -> Any:
+def schedule_from_json(obj: Any, where: str, optional: bool = False) -> Any:
+    """The schedule of :func:`schedule_to_json`'s settings (None where ``optional``).
+
+    :raises SchemaError: naming the field.
+    """
     from stable_baselines3.common.utils import LinearSchedule
 
     if obj is None and optional:
         return None
-    obj = _obj(obj, where)
-    kind = _str(_key(obj, "type", where), f"{where} 'type'", ("constant", "linear"))
+    obj = read_object(obj, where)
+    kind = read_str(required_key(obj, "type", where), f"{where} 'type'", ("constant", "linear"))
     if kind == "constant":
-        return _float(_key(obj, "value", where), f"{where} 'value'")
+        return read_float(required_key(obj, "value", where), f"{where} 'value'")
     return LinearSchedule(
-        _float(_key(obj, "start", where), f"{where} 'start'"),
-        _float(_key(obj, "end", where), f"{where} 'end'"),
-        _float(_key(obj, "end_fraction", where), f"{where} 'end_fraction'", positive=True),
+        read_float(required_key(obj, "start", where), f"{where} 'start'"),
+        read_float(required_key(obj, "end", where), f"{where} 'end'"),
+        read_float(required_key(obj, "end_fraction", where), f"{where} 'end_fraction'", positive=True),
     )
 
 
-def _state_dict_to_arrays(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+def state_dict_to_arrays(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """A torch ``state_dict`` as numpy arrays (copies, on the CPU)."""
     return {k: v.detach().cpu().numpy().copy() for k, v in state_dict.items()}
 
 
@@ -270,10 +337,10 @@ def _check_weights(arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int, .
     extra = sorted(set(arrays) - set(shapes))
     if missing or extra:
         raise SchemaError(
-            f"{where} does not match the network of the settings: missing {_names(missing)}, unexpected {_names(extra)}"
+            f"{where} does not match the network of the settings: missing {short_names(missing)}, unexpected {short_names(extra)}"
         )
     for key, shape in shapes.items():
-        arr = _array(arrays, key, where, shape, np.float32)
+        arr = checked_array(arrays, key, where, shape, np.float32)
         if arr.size and float(np.abs(arr).max()) > MAX_WEIGHT_MAGNITUDE:
             raise SchemaError(
                 f"{where} array {key!r} has weights of magnitude {float(np.abs(arr).max()):.3g}, more than "
@@ -281,14 +348,22 @@ def _check_weights(arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int, .
             )
 
 
-def _check_network_size(
+def check_network_size(
     arrays: dict[str, np.ndarray], observation_space: Any, action_space: Any, net_arch: Any, where: str
 ) -> None:
-    """:func:`_check_weights` against the network the settings describe, before it is built."""
+    """The weights ``arrays`` are exactly those of the network the settings describe (names, shapes,
+    float32, finite, bounded magnitude), checked before the network is built.
+
+    :raises SchemaError: naming the first difference.
+    """
     _check_weights(arrays, policy_shapes(int(observation_space.shape[0]), int(action_space.n), net_arch), where)
 
 
-def _load_weights(policy: Any, arrays: dict[str, np.ndarray], where: str) -> None:
+def load_weights(policy: Any, arrays: dict[str, np.ndarray], where: str) -> None:
+    """Load the checked weights ``arrays`` into ``policy`` (strict: every parameter from the file).
+
+    :raises SchemaError: a network that is not float32 or weights that do not match it.
+    """
     expected = policy.state_dict()
     if any(ref.dtype != torch.float32 for ref in expected.values()):
         raise SchemaError(f"{where}: only float32 networks can be loaded")
@@ -296,7 +371,8 @@ def _load_weights(policy: Any, arrays: dict[str, np.ndarray], where: str) -> Non
     policy.load_state_dict({key: torch.from_numpy(arrays[key].copy()) for key in expected}, strict=True)
 
 
-def _as_policy(model: Any) -> Any:
+def policy_of(model: Any) -> Any:
+    """The policy of an SB3 model (``model.policy``), or ``model`` itself if it is one."""
     return getattr(model, "policy", model)
 
 
@@ -304,7 +380,8 @@ def _lr_schedule_stub(_: float) -> float:
     return 0.0
 
 
-def _build_policy(observation_space: Any, action_space: Any, policy_kwargs: dict, lr_schedule: Any = None) -> Any:
+def build_policy(observation_space: Any, action_space: Any, policy_kwargs: dict, lr_schedule: Any = None) -> Any:
+    """A new ``ActorCriticPolicy`` of these spaces and settings (a learning-rate stub where ``lr_schedule`` is None)."""
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     return ActorCriticPolicy(observation_space, action_space, lr_schedule or _lr_schedule_stub, **policy_kwargs)
@@ -318,13 +395,14 @@ def normalization_from_vec_normalize(vec_normalize: Any) -> dict | None:
     return {"mean": rms.mean, "var": rms.var, "epsilon": vec_normalize.epsilon, "clip": vec_normalize.clip_obs}
 
 
-def _sb3_version() -> str:
+def sb3_version() -> str:
+    """The installed Stable-Baselines3 version (recorded in every file)."""
     import stable_baselines3
 
     return stable_baselines3.__version__
 
 
-def _inference_ppo(policy: Any) -> Any:
+def inference_ppo(policy: Any) -> Any:
     """A PPO object without env around a policy (``predict`` works; ``learn`` needs ``set_env``)."""
     from stable_baselines3 import PPO
 
@@ -337,7 +415,7 @@ def _inference_ppo(policy: Any) -> Any:
     return model
 
 
-def _ppo_load_trusted(source: Any, env: Any = None, **kwargs: Any) -> Any:
+def ppo_load_trusted(source: Any, env: Any = None, **kwargs: Any) -> Any:
     """``PPO.load`` -- unpickles: call only after the caller opted in with allow_pickle=True."""
     from stable_baselines3 import PPO
 

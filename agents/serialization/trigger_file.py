@@ -15,44 +15,44 @@ from etc_gym.agents.serialization.errors import SafeArchiveError, SchemaError
 from etc_gym.agents.serialization.safe_zip import (
     DEFAULT_MAX_MEMBER_BYTES,
     DEFAULT_MAX_TOTAL_BYTES,
-    _atomic_write,
-    _check_path,
-    _check_sizes,
-    _content_pickle_reason,
-    _list_names,
-    _load_npz,
-    _names,
-    _open_zip,
-    _pickle_reason,
-    _read_zip,
-    _refuse_pickle,
-    _save_npz,
+    check_sizes,
+    content_pickle_reason,
+    existing_file,
+    load_npz,
+    member_names,
+    npz_bytes,
+    open_zip,
+    pickle_reason,
+    read_zip,
+    refuse_pickle,
+    short_names,
+    write_zip_atomically,
 )
 from etc_gym.agents.serialization.sb3_codec import (
-    _as_policy,
-    _build_policy,
-    _check_network_size,
-    _inference_ppo,
-    _load_weights,
-    _policy_kwargs_from_json,
-    _policy_to_json,
-    _ppo_load_trusted,
-    _sb3_version,
-    _spaces_from_json,
-    _spaces_to_json,
-    _state_dict_to_arrays,
+    build_policy,
+    check_network_size,
+    inference_ppo,
+    load_weights,
+    policy_kwargs_from_json,
+    policy_of,
+    policy_to_json,
+    ppo_load_trusted,
+    sb3_version,
+    spaces_from_json,
+    spaces_to_json,
+    state_dict_to_arrays,
 )
 from etc_gym.agents.serialization.schema import (
     FORMAT_VERSION,
-    _array,
-    _check_header,
-    _check_metadata,
-    _dump_json,
-    _int,
-    _key,
-    _obj,
-    _parse_json,
-    _str,
+    check_header,
+    check_metadata,
+    checked_array,
+    dump_json,
+    parse_json,
+    read_int,
+    read_object,
+    read_str,
+    required_key,
 )
 
 TRIGGER_FORMAT = "etc-gym-ppo-trigger-safe"
@@ -94,11 +94,11 @@ def _trigger_normalization_arrays(norm: dict, d: int) -> dict[str, np.ndarray]:
 def _check_trigger_normalization(arrays: dict, d: int, where: str) -> dict:
     extra = sorted(set(arrays) - {"mean", "var", "epsilon", "clip"})
     if extra:
-        raise SchemaError(f"{where} has unexpected arrays {_names(extra)}; allowed: mean, var, epsilon, clip")
-    mean = _array(arrays, "mean", where, (d,), np.float64)
-    var = _array(arrays, "var", where, (d,), np.float64)
-    eps = _array(arrays, "epsilon", where, (), np.float64)
-    clip = _array(arrays, "clip", where, (), np.float64)
+        raise SchemaError(f"{where} has unexpected arrays {short_names(extra)}; allowed: mean, var, epsilon, clip")
+    mean = checked_array(arrays, "mean", where, (d,), np.float64)
+    var = checked_array(arrays, "var", where, (d,), np.float64)
+    eps = checked_array(arrays, "epsilon", where, (), np.float64)
+    clip = checked_array(arrays, "clip", where, (), np.float64)
     if np.any(var < 0):
         raise SchemaError(f"{where} 'var' has negative entries")
     if not (eps > 0 and clip > 0):
@@ -114,30 +114,30 @@ def save_trigger_archive(path: Path | str, model: Any, settings: dict, normaliza
     :param normalization: ``{"mean", "var", "epsilon", "clip"}`` of the observation normalization, or None
         (see :func:`normalization_from_vec_normalize`).
     """
-    settings = dict(_obj(settings, "settings"))
-    plant = _str(_key(settings, "plant", "settings"), "settings 'plant'")
-    metadata = dict(_obj(settings.pop("metadata", {}), "settings 'metadata'"))
+    settings = dict(read_object(settings, "settings"))
+    plant = read_str(required_key(settings, "plant", "settings"), "settings 'plant'")
+    metadata = dict(read_object(settings.pop("metadata", {}), "settings 'metadata'"))
     metadata.update({k: v for k, v in settings.items() if k not in ("plant", "metadata", "format", "version")})
-    policy = _as_policy(model)
-    spaces_json = _spaces_to_json(policy.observation_space, policy.action_space)
+    policy = policy_of(model)
+    spaces_json = spaces_to_json(policy.observation_space, policy.action_space)
     meta = {
         "format": TRIGGER_FORMAT,
         "version": FORMAT_VERSION,
         "plant": plant,
         **spaces_json,
-        "policy": _policy_to_json(policy),
-        "sb3_version": _sb3_version(),
+        "policy": policy_to_json(policy),
+        "sb3_version": sb3_version(),
         "metadata": metadata,
     }
     members = {
-        "trigger.json": _dump_json(meta, "trigger.json"),
-        "policy.npz": _save_npz(_state_dict_to_arrays(policy.state_dict())),
+        "trigger.json": dump_json(meta, "trigger.json"),
+        "policy.npz": npz_bytes(state_dict_to_arrays(policy.state_dict())),
     }
     if normalization is not None:
-        members["normalization.npz"] = _save_npz(
+        members["normalization.npz"] = npz_bytes(
             _trigger_normalization_arrays(normalization, spaces_json["observation_dim"])
         )
-    return _atomic_write(path, members)
+    return write_zip_atomically(path, members)
 
 
 def load_trigger_archive(
@@ -156,77 +156,77 @@ def load_trigger_archive(
     :raises SchemaError: a JSON field or array is malformed (the message names it and what is allowed).
     :raises SafeArchiveError: missing, not a zip, or lacking members.
     """
-    path = _check_path(path)
+    path = existing_file(path)
     where = str(path)
-    names = _list_names(path, where)
-    reasons = [f"member {n!r} is {r}" for n in names if (r := _pickle_reason(n))]
+    names = member_names(path, where)
+    reasons = [f"member {n!r} is {r}" for n in names if (r := pickle_reason(n))]
     if reasons:
-        _refuse_pickle(reasons if not allow_pickle else [], where)
+        refuse_pickle(reasons if not allow_pickle else [], where)
         return _load_trigger_with_pickle(path, names, max_member_bytes, max_total_bytes)
     unknown = sorted(set(names) - set(TRIGGER_MEMBERS))
     if unknown:
         raise SafeArchiveError(
-            f"{where}: unexpected members {_names(unknown)}; a trigger file holds only {list(TRIGGER_MEMBERS)}"
+            f"{where}: unexpected members {short_names(unknown)}; a trigger file holds only {list(TRIGGER_MEMBERS)}"
         )
     for required in ("trigger.json", "policy.npz"):
         if required not in names:
             raise SafeArchiveError(f"{where} is not a safe etc-gym trigger file: it lacks {required!r}")
-    members = _read_zip(path, where, max_member_bytes, max_total_bytes)
+    members = read_zip(path, where, max_member_bytes, max_total_bytes)
     for name, blob in members.items():
-        _refuse_pickle([r] if (r := _content_pickle_reason(name, blob)) else [], where)
-    meta = _check_header(
-        _parse_json(members["trigger.json"], f"{where}:trigger.json"), TRIGGER_FORMAT, f"{where}:trigger.json"
+        refuse_pickle([r] if (r := content_pickle_reason(name, blob)) else [], where)
+    meta = check_header(
+        parse_json(members["trigger.json"], f"{where}:trigger.json"), TRIGGER_FORMAT, f"{where}:trigger.json"
     )
     w = f"{where}:trigger.json"
-    plant = _str(_key(meta, "plant", w), f"{w} 'plant'")
-    obs_space, act_space = _spaces_from_json(meta, w)
-    policy_kwargs = _policy_kwargs_from_json(_key(meta, "policy", w), f"{w} 'policy'")
-    metadata = _obj(meta.get("metadata", {}), f"{w} 'metadata'")
-    metadata = _check_metadata(metadata, f"{w} 'metadata'")
-    arrays = _load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
-    _check_network_size(arrays, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
-    policy = _build_policy(obs_space, act_space, policy_kwargs)
-    _load_weights(policy, arrays, f"{where}:policy.npz")
+    plant = read_str(required_key(meta, "plant", w), f"{w} 'plant'")
+    obs_space, act_space = spaces_from_json(meta, w)
+    policy_kwargs = policy_kwargs_from_json(required_key(meta, "policy", w), f"{w} 'policy'")
+    metadata = read_object(meta.get("metadata", {}), f"{w} 'metadata'")
+    metadata = check_metadata(metadata, f"{w} 'metadata'")
+    arrays = load_npz(members["policy.npz"], f"{where}:policy.npz", max_member_bytes, max_total_bytes)
+    check_network_size(arrays, obs_space, act_space, policy_kwargs["net_arch"], f"{where}:policy.npz")
+    policy = build_policy(obs_space, act_space, policy_kwargs)
+    load_weights(policy, arrays, f"{where}:policy.npz")
     policy.set_training_mode(False)
     norm = None
     if "normalization.npz" in members:
-        stats = _load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member_bytes, max_total_bytes)
+        stats = load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member_bytes, max_total_bytes)
         norm = _check_trigger_normalization(stats, obs_space.shape[0], f"{where}:normalization.npz")
     return TriggerArchive(
-        _inference_ppo(policy), policy, plant, int(obs_space.shape[0]), meta, dict(metadata), norm, "safe"
+        inference_ppo(policy), policy, plant, int(obs_space.shape[0]), meta, dict(metadata), norm, "safe"
     )
 
 
 def _load_trigger_with_pickle(path: Path, names: list[str], max_member: int, max_total: int) -> TriggerArchive:
     where = str(path)
-    _check_sizes(_open_zip(path, where).infolist(), max_member, max_total, where)
+    check_sizes(open_zip(path, where).infolist(), max_member, max_total, where)
     if "trigger.json" not in names:
         if "data" in names and "policy.pth" in names:
-            model = _ppo_load_trusted(path)
+            model = ppo_load_trusted(path)
             d = int(model.observation_space.shape[0])
             return TriggerArchive(model, model.policy, None, d, {}, {"source": "sb3"}, None, "sb3-pickle")
         raise SafeArchiveError(
-            f"{where} is neither an etc-gym trigger nor an SB3 model archive (members {_names(names)})"
+            f"{where} is neither an etc-gym trigger nor an SB3 model archive (members {short_names(names)})"
         )
-    members = _read_zip(path, where, max_member, max_total)
-    meta = _obj(_parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
+    members = read_zip(path, where, max_member, max_total)
+    meta = read_object(parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
     if "model.zip" not in members:
         raise SafeArchiveError(f"{where}: legacy trigger file lacks 'model.zip'")
-    _check_sizes(
-        _open_zip(members["model.zip"], f"{where}:model.zip").infolist(), max_member, max_total, f"{where}:model.zip"
+    check_sizes(
+        open_zip(members["model.zip"], f"{where}:model.zip").infolist(), max_member, max_total, f"{where}:model.zip"
     )
-    model = _ppo_load_trusted(io.BytesIO(members["model.zip"]))
+    model = ppo_load_trusted(io.BytesIO(members["model.zip"]))
     d = int(model.observation_space.shape[0])
-    if "observation_dim" in meta and _int(meta["observation_dim"], f"{where}:trigger.json 'observation_dim'") != d:
+    if "observation_dim" in meta and read_int(meta["observation_dim"], f"{where}:trigger.json 'observation_dim'") != d:
         raise SchemaError(
             f"{where}: trigger.json 'observation_dim' disagrees with the model ({meta['observation_dim']} vs {d})"
         )
-    plant = _str(_key(meta, "plant", f"{where}:trigger.json"), f"{where}:trigger.json 'plant'")
+    plant = read_str(required_key(meta, "plant", f"{where}:trigger.json"), f"{where}:trigger.json 'plant'")
     norm = None
     if "normalization.npz" in members:
-        stats = _load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
+        stats = load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
         norm = _check_trigger_normalization(stats, d, f"{where}:normalization.npz")
-    metadata = _check_metadata(
+    metadata = check_metadata(
         {k: v for k, v in meta.items() if k not in ("format", "version", "plant", "observation_dim")},
         f"{where}:trigger.json",
     )
@@ -254,7 +254,7 @@ class OldTriggerFile:
 
 def _sb3_readable_sizes(data: bytes, where: str) -> tuple[int | None, int | None]:
     """Observation size and action count from the readable (not pickled) fields of an SB3 ``data`` JSON."""
-    meta = _parse_json(data, where)
+    meta = parse_json(data, where)
     if not isinstance(meta, dict):
         raise SchemaError(f"{where} is not an SB3 'data' object")
     obs, act = meta.get("observation_space"), meta.get("action_space")
@@ -278,26 +278,26 @@ def describe_old_trigger(
 
     :raises SafeArchiveError: missing, not a zip, or neither kind of trigger file.
     """
-    path = _check_path(path)
+    path = existing_file(path)
     where = str(path)
-    names = _list_names(path, where)
-    if not any(_pickle_reason(n) for n in names):
+    names = member_names(path, where)
+    if not any(pickle_reason(n) for n in names):
         return OldTriggerFile("safe", None, None, None, "nothing")
     if "trigger.json" in names and "model.zip" in names:
-        members = _read_zip(path, where, max_member_bytes, max_total_bytes, ["trigger.json", "model.zip"])
-        meta = _obj(_parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
-        plant = _str(_key(meta, "plant", f"{where}:trigger.json"), f"{where}:trigger.json 'plant'")
-        inner = _read_zip(members["model.zip"], f"{where}:model.zip", max_member_bytes, max_total_bytes, ["data"])
+        members = read_zip(path, where, max_member_bytes, max_total_bytes, ["trigger.json", "model.zip"])
+        meta = read_object(parse_json(members["trigger.json"], f"{where}:trigger.json"), f"{where}:trigger.json")
+        plant = read_str(required_key(meta, "plant", f"{where}:trigger.json"), f"{where}:trigger.json 'plant'")
+        inner = read_zip(members["model.zip"], f"{where}:model.zip", max_member_bytes, max_total_bytes, ["data"])
         d, n = _sb3_readable_sizes(inner.get("data", b"{}"), f"{where}:model.zip:data")
         return OldTriggerFile(
             "legacy", plant, d, n, f"{path} (its model.zip: SB3's cloudpickle data and torch pickles)"
         )
     if "data" in names and "policy.pth" in names:
-        d, n = _sb3_readable_sizes(_read_zip(path, where, max_member_bytes, max_total_bytes, ["data"])["data"], where)
+        d, n = _sb3_readable_sizes(read_zip(path, where, max_member_bytes, max_total_bytes, ["data"])["data"], where)
         return OldTriggerFile("sb3", None, d, n, f"{path} (a plain SB3 model: cloudpickle data and torch pickles)")
     raise SafeArchiveError(
         f"{where} is neither an old etc-gym trigger file (trigger.json + model.zip) nor a plain SB3 model "
-        f"(data + policy.pth); members {_names(names)}"
+        f"(data + policy.pth); members {short_names(names)}"
     )
 
 
