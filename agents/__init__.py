@@ -22,7 +22,8 @@ checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized trainin
 """
 
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
-from etc_gym.agents.serialization import PickleRefusedError
+from etc_gym.agents.learned import LearnedTrigger
+from etc_gym.agents.serialization import PickleRefusedError, TriggerFileError
 from etc_gym.agents.shielded import ShieldedTrigger, ShieldedVecEnv, shielded
 from etc_gym.agents.training import (
     ResumeError,
@@ -31,7 +32,7 @@ from etc_gym.agents.training import (
     train_trigger,
     validation_initial_states,
 )
-from etc_gym.agents.trigger import LearnedTrigger, TriggerFileError, convert_trigger, load_trigger
+from etc_gym.agents.trigger import convert_trigger, load_trigger
 
 __all__ = [
     "HYPERPARAMS",

@@ -20,8 +20,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from etc_gym.agents.checkpoint import CURVE_FIELDS, RunState, save_checkpoint
+from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.shielded import shielded
-from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.atomic import atomic_write_bytes
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation.runner import evaluate

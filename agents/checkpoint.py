@@ -19,7 +19,6 @@ import numpy as np
 
 from etc_gym.agents.hyperparams.base import PPOHyperparams
 from etc_gym.agents.serialization import (
-    CHECKPOINT_FORMAT,
     TriggerFileError,
     load_checkpoint_archive,
     read_checkpoint_run_state,
@@ -32,7 +31,6 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "read_run_state",
-    "CHECKPOINT_FORMAT",
     "CURVE_FIELDS",
 ]
 

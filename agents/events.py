@@ -27,9 +27,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization import TriggerFileError
 from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
-from etc_gym.agents.trigger import LearnedTrigger
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.checks import integer, real_number, short_repr
 from etc_gym.envs.config import MAX_STEPS, EnvConfig
@@ -136,7 +136,7 @@ class EventLevelTrigger(HoldTrigger):
     ``longest_hold_seconds``), as the event-level environment turns actions into holds
     (:func:`etc_gym.envs.event_env.decision_inputs`).
 
-    :param trigger: the learned network (:class:`~etc_gym.agents.trigger.LearnedTrigger` with one
+    :param trigger: the learned network (:class:`~etc_gym.agents.learned.LearnedTrigger` with one
         action per hold).
     :param hold_seconds: ``"steps"``: the hold of each action [s] (``metadata["hold_steps"] * train_dt``).
     :param fractions: ``"fraction"``: the fraction of the certified hold of each action.

@@ -24,7 +24,8 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from etc_gym.agents.trigger import LearnedTrigger
+from etc_gym.agents.events import event_trigger_from_metadata
+from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.baselines.planner import ProposedActions
 from etc_gym.baselines.shield import Shield, find_core
 from etc_gym.envs.config import EnvConfig
@@ -111,8 +112,6 @@ def shielded(trigger: LearnedTrigger, rho: float | None = None) -> Any:
     the bare trigger when neither is set.  An event-level network (``decisions="event"`` in its
     metadata) becomes the per-check :class:`~etc_gym.agents.events.EventLevelTrigger` behind its shield."""
     if trigger.metadata.get("decisions") == "event":
-        from etc_gym.agents.events import event_trigger_from_metadata  # that module imports this one's
-
         return event_trigger_from_metadata(trigger)
     if rho is None:
         rho = trigger.metadata.get("shield_rho")

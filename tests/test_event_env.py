@@ -221,7 +221,7 @@ def test_tampered_event_level_metadata_is_refused_with_one_line():
     from stable_baselines3 import PPO
 
     from etc_gym.agents.events import EventLevelTrigger, event_trigger_from_metadata, make_event_training_env
-    from etc_gym.agents.trigger import LearnedTrigger
+    from etc_gym.agents.learned import LearnedTrigger
 
     venv = make_event_training_env(EX1, 2, 0, hold_mode="fraction", horizon=1.0)
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu")
