@@ -16,8 +16,9 @@ from gymnasium.utils.env_checker import check_env
 
 import etc_gym
 from etc_gym.envs import EventTriggeredEnv, EventTriggeredVectorEnv
+from etc_gym.envs.history import EpisodeHistory
 from etc_gym.envs.registration import register_plant, unregister_plant
-from etc_gym.envs.rendering import EpisodeHistory, Renderer
+from etc_gym.envs.rendering import Renderer
 from etc_gym.plants import define_plant
 
 SHAPES = {"example1": (500, 800, 3), "example2": (500, 800, 3), "mip": (620, 1000, 3)}

@@ -312,14 +312,14 @@ def test_the_jit_compiles_in_memory_where_the_cache_folder_is_refused(fresh_cach
     """A refused folder (others can write it): a warning, and the generated module runs from memory
     with numba's disk cache off."""
     import etc_gym.plants.cache as cache_module
-    from etc_gym.envs.jit_module import _module
+    from etc_gym.envs.jit_module import run_module
 
     fresh_cache.mkdir(mode=0o700)
     os.chmod(fresh_cache, 0o777)
     try:
         cache_module._REFUSED.clear()  # warn again in this process
         with pytest.warns(cache.CacheWarning, match="writable by others"):
-            namespace, on_disk = _module("def _answer():\n    return 42\n")
+            namespace, on_disk = run_module("def _answer():\n    return 42\n")
     finally:
         os.chmod(fresh_cache, 0o700)
     assert not on_disk and namespace["_answer"]() == 42 and not (fresh_cache / "jit").exists()

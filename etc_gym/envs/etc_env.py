@@ -11,11 +11,12 @@ from gymnasium import spaces
 from etc_gym.errors import InvalidInputError
 
 if TYPE_CHECKING:
-    from etc_gym.envs.rendering import EpisodeHistory, Renderer
+    from etc_gym.envs.rendering import Renderer
 
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.history import EpisodeHistory
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
@@ -155,7 +156,7 @@ class EventTriggeredEnv(gym.Env):
         self._history: EpisodeHistory | None = None
         self._renderer: Renderer | None = None
         if render_mode is not None:  # matplotlib is imported only by a rendering env
-            from etc_gym.envs.rendering import EpisodeHistory, check_render_mode
+            from etc_gym.envs.rendering import check_render_mode
 
             check_render_mode(render_mode, self.metadata["render_modes"])
         self.plant = resolve_plant(plant, manifold_order)

@@ -24,6 +24,8 @@ from typing import Any
 from etc_gym.atomic import atomic_write_text
 from etc_gym.plants import cache
 
+__all__ = ["run_module"]
+
 
 def _numba_cache_folder(folder: Path) -> Path | None:
     """The folder numba will read and write the cache of a module kept in ``folder``, created and
@@ -48,7 +50,7 @@ def _numba_cache_folder(folder: Path) -> Path | None:
     return numba_folder
 
 
-def _module(text: str) -> tuple[dict[str, Any], bool]:
+def run_module(text: str) -> tuple[dict[str, Any], bool]:
     """The namespace of the generated module ``text``, and whether numba may cache it on disk.
 
     In the trusted cache folder the text is kept as ``etc_gym_jit_<sha256>.py`` (written, or
@@ -72,3 +74,6 @@ def _module(text: str) -> tuple[dict[str, Any], bool]:
     sys.modules[name] = module  # numba looks the module up by name when it loads from its cache
     exec(compile(text, module.__file__, "exec"), module.__dict__)
     return module.__dict__, path is not None
+
+
+_module = run_module  # PENDING: etc_gym/envs/compiled.py imports this old name; remove once it imports run_module

@@ -47,7 +47,6 @@ if TYPE_CHECKING:
     from etc_gym.plants.numeric import Plant
 
 __all__ = [
-    "EpisodeHistory",
     "Renderer",
     "NoDisplayError",
     "plant_kinds",

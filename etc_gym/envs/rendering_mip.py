@@ -16,7 +16,8 @@ import numpy as np
 from matplotlib.patches import Circle
 from matplotlib.ticker import MaxNLocator
 
-from etc_gym.envs.rendering import GlyphFont, Renderer, split_template
+from etc_gym.envs.glyphs import GlyphFont, split_template
+from etc_gym.envs.rendering import Renderer
 
 __all__ = ["MipRenderer"]
 

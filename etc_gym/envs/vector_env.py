@@ -13,12 +13,13 @@ from gymnasium.vector.utils import batch_space
 from etc_gym.envs.batch import BatchState, validate_actions
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.history import EpisodeHistory
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
 if TYPE_CHECKING:
-    from etc_gym.envs.rendering import EpisodeHistory, Renderer
+    from etc_gym.envs.rendering import Renderer
 
 __all__ = ["EventTriggeredVectorEnv"]
 
@@ -110,7 +111,7 @@ class EventTriggeredVectorEnv(VectorEnv):
         self._history: EpisodeHistory | None = None
         self._renderer: Renderer | None = None
         if render_mode is not None:  # matplotlib is imported only by a rendering env
-            from etc_gym.envs.rendering import EpisodeHistory, check_render_mode
+            from etc_gym.envs.rendering import check_render_mode
 
             check_render_mode(render_mode, self.metadata["render_modes"])
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:

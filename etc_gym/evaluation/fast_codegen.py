@@ -2,7 +2,7 @@
 dense output and ``select_initial_step`` as straight-line Python on floats for one plant, with
 the plant's vector field inlined at every stage.
 
-Every function appends lines to a list; :class:`etc_gym.evaluation.fast_events._PlantCode`
+Every ``generate_*`` function appends lines to a list; :mod:`etc_gym.evaluation.fast_events`
 compiles them with the plant's kernel source (``math`` functions for numpy's,
 :func:`etc_gym.plants.codegen.float_function`).
 """
@@ -15,21 +15,34 @@ from typing import Any
 
 import numpy as np
 
-__all__: list[str] = []
+__all__ = [
+    "linear_combination_source",
+    "euclidean_norm_source",
+    "generate_initial_step",
+    "dense_output_lines",
+    "vector_field_definition",
+    "inline_vector_field",
+    "solver_manifold_name",
+    "vector_field_call",
+    "generate_dop853",
+    "generate_dop853_dense_output",
+]
 
 
-def _lin(coefs: list[float], names: list[str]) -> str:
+def linear_combination_source(coefs: list[float], names: list[str]) -> str:
+    """``sum_j coefs[j] * names[j]`` as source, zero terms left out (``0.0`` if all are zero)."""
     terms = [f"{c!r}*{v}" for c, v in zip(coefs, names) if c != 0.0]
     return " + ".join(terms) if terms else "0.0"
 
 
-def _norm_src(names: list[str]) -> str:
+def euclidean_norm_source(names: list[str]) -> str:
+    """The Euclidean norm of the named values as source, with the solver's ``_sqrt`` (``abs`` for one value)."""
     if len(names) == 1:
         return f"abs({names[0]})"
     return "_sqrt(" + " + ".join(f"{v}*{v}" for v in names) + ")"
 
 
-def _gen_initial_step(lines: list[str], n: int, closed: bool) -> None:
+def generate_initial_step(lines: list[str], n: int, closed: bool) -> None:
     """scipy's ``select_initial_step`` (``max_step = inf``) as straight-line code; ``p = 1/(order+1)``."""
     m = n + 1
     tag = "cl" if closed else "held"
@@ -48,7 +61,7 @@ def _gen_initial_step(lines: list[str], n: int, closed: bool) -> None:
     ys = [f"Y{i}" for i in range(n)]
     for i in range(n):
         lines.append(f"    Y{i} = X{i} + h0*F{i}")
-    lines.append(f"    {', '.join(f'G{i}' for i in range(n))}, = {_f_call(ys, closed)}")
+    lines.append(f"    {', '.join(f'G{i}' for i in range(n))}, = {vector_field_call(ys, closed)}")
     lines.append(f"    G{n} = {' + '.join(f'{v}*{v}' for v in ys)}")
     lines.append(f"    d2 = _sqrt(({' + '.join(f'((G{i} - F{i})/c{i})**2' for i in range(m))})/{float(m)!r})/h0")
     lines.append("    if d1 <= 1e-15 and d2 <= 1e-15:")
@@ -59,7 +72,7 @@ def _gen_initial_step(lines: list[str], n: int, closed: bool) -> None:
     lines.append("")
 
 
-def _interp_lines(n: int) -> list[str]:
+def dense_output_lines(n: int) -> list[str]:
     """Lines setting ``x0..`` to the dense output at ``th`` (as ``_interp_x``)."""
     out = ["    th1 = 1 - th"]
     for i in range(n):
@@ -71,7 +84,7 @@ def _interp_lines(n: int) -> list[str]:
     return out
 
 
-def _f_definition(plant: Any) -> Any:
+def vector_field_definition(plant: Any) -> Any:
     """The AST of the plant's generated ``_f`` (straight-line code), or None."""
     src = plant.kernels.scalar_source()
     try:
@@ -93,7 +106,7 @@ def _f_definition(plant: Any) -> Any:
     return None
 
 
-def _inline_vector_field(lines: list[str], fdef: Any, n: int) -> list[str]:
+def inline_vector_field(lines: list[str], fdef: Any, n: int) -> list[str]:
     """Replace the lines ``K.., = _f(a.., *U)`` / ``_f(a.., *_control(a..))`` by the body of ``_f``
     (temporaries renamed per site): saves a call and a tuple per stage."""
     params = [a.arg for a in fdef.args.args]
@@ -141,11 +154,13 @@ def _inline_vector_field(lines: list[str], fdef: Any, n: int) -> list[str]:
     return out
 
 
-def _manifold_name(order: Any) -> str:
+def solver_manifold_name(order: Any) -> str:
+    """The solver's name of the manifold function of ``order`` (None: the exact manifold)."""
     return "_h_exact" if order is None else f"_h_{int(order)}"
 
 
-def _f_call(args: list[str], closed: bool) -> str:
+def vector_field_call(args: list[str], closed: bool) -> str:
+    """The call of ``_f`` at the states ``args``: under ``_control`` (``closed``) or the held input ``U``."""
     if closed:
         return f"_f({', '.join(args)}, *_control({', '.join(args)}))"
     return f"_f({', '.join(args)}, *U)"
@@ -157,7 +172,7 @@ def _stage_lines(lines: list[str], n: int, closed: bool, s: int, coefs: list[flo
         comb = " + ".join(f"{c!r}*K{j}_{i}" for j, c in enumerate(coefs) if c != 0.0) or "0.0"
         lines.append(f"    a{i} = X{i} + ({comb})*h")
     ax = [f"a{i}" for i in range(n)]
-    lines.append(f"    {', '.join(f'K{s}_{i}' for i in range(n))}, = {_f_call(ax, closed)}")
+    lines.append(f"    {', '.join(f'K{s}_{i}' for i in range(n))}, = {vector_field_call(ax, closed)}")
     lines.append(f"    K{s}_{n} = {' + '.join(f'{v}*{v}' for v in ax)}")
 
 
@@ -167,7 +182,7 @@ def _dop853_coefficients() -> Any:
     return d
 
 
-def _gen_dop853(lines: list[str], n: int, closed: bool) -> None:
+def generate_dop853(lines: list[str], n: int, closed: bool) -> None:
     """DOP853 step as scipy's: returns ``err, Y, f(Y), K`` (the 13 stages, flat, for the dense output)."""
     d = _dop853_coefficients()
     m = n + 1
@@ -184,7 +199,7 @@ def _gen_dop853(lines: list[str], n: int, closed: bool) -> None:
         comb = " + ".join(f"{c!r}*K{j}_{i}" for j, c in enumerate(B.tolist()) if c != 0.0)
         lines.append(f"    Y{i} = X{i} + h*({comb})")
     ys = [f"Y{i}" for i in range(n)]
-    lines.append(f"    {', '.join(f'K{ns}_{i}' for i in range(n))}, = {_f_call(ys, closed)}")
+    lines.append(f"    {', '.join(f'K{ns}_{i}' for i in range(n))}, = {vector_field_call(ys, closed)}")
     lines.append(f"    K{ns}_{n} = {' + '.join(f'{v}*{v}' for v in ys)}")
     for i in range(m):
         lines.append(f"    sc = abs(X{i})")
@@ -226,7 +241,7 @@ def _gen_dop853(lines: list[str], n: int, closed: bool) -> None:
     lines.append("")
 
 
-def _gen_dop853_interp(lines: list[str], n: int) -> None:
+def generate_dop853_dense_output(lines: list[str], n: int) -> None:
     """scipy's ``Dop853DenseOutput``: Horner in ``x`` and ``1 - x`` alternately over ``F6 .. F0``."""
     for name, count in (("_interp", n + 1), ("_interp_x", n)):
         lines.append(f"def {name}(x, h, X, F):")

@@ -41,16 +41,16 @@ from typing import Any
 import numpy as np
 
 from etc_gym.evaluation.fast_codegen import (
-    _f_call,
-    _f_definition,
-    _gen_dop853,
-    _gen_dop853_interp,
-    _gen_initial_step,
-    _inline_vector_field,
-    _interp_lines,
-    _lin,
-    _manifold_name,
-    _norm_src,
+    dense_output_lines,
+    euclidean_norm_source,
+    generate_dop853,
+    generate_dop853_dense_output,
+    generate_initial_step,
+    inline_vector_field,
+    linear_combination_source,
+    solver_manifold_name,
+    vector_field_call,
+    vector_field_definition,
 )
 from etc_gym.evaluation.fast_terms import Source, SourceQuantities, compiles
 from etc_gym.evaluation.metrics import EpisodeRecord
@@ -93,7 +93,7 @@ class _PlantCode:
         ns["_const"] = const_scalar
         exec(compile("\n".join(src.lines), "<fast_events plant kernels>", "exec"), ns)
         for order in self._orders:
-            ns[_manifold_name(order)] = ns[names[order]]
+            ns[solver_manifold_name(order)] = ns[names[order]]
         return ns
 
     def _build(self) -> None:
@@ -101,17 +101,17 @@ class _PlantCode:
         xs = [f"x{i}" for i in range(n)]
         lines: list[str] = []
         for closed in (False, True):
-            _gen_dop853(lines, n, closed)
-            _gen_initial_step(lines, n, closed)
+            generate_dop853(lines, n, closed)
+            generate_initial_step(lines, n, closed)
             name = "_rhs_cl" if closed else "_rhs_held"
             lines.append(f"def {name}(X, U):")
             lines.append(f"    {', '.join(xs)}, = X[:{n}]")
-            lines.append(f"    return {_f_call(xs, closed)} + ({' + '.join(f'{v}*{v}' for v in xs)},)")
+            lines.append(f"    return {vector_field_call(xs, closed)} + ({' + '.join(f'{v}*{v}' for v in xs)},)")
             lines.append("")
-        _gen_dop853_interp(lines, n)
-        fdef = _f_definition(self.plant)
+        generate_dop853_dense_output(lines, n)
+        fdef = vector_field_definition(self.plant)
         if fdef is not None and len(fdef.args.args) == n + self.plant.m:
-            lines = _inline_vector_field(lines, fdef, n)
+            lines = inline_vector_field(lines, fdef, n)
         # domain margin (as exact_events.domain_margin)
         plant = self.plant
         terms = []
@@ -131,7 +131,9 @@ class _PlantCode:
             ws_ = [f"w{i}" for i in range(n - k)]
             r0, r1 = (float(r) for r in plant.spec.yw_domain)
             lines.append(f"    {', '.join(ys_ + ws_)}, = _to_yw({', '.join(xs)})")
-            lines.append(f"    m = min(m, {r0!r} - {_norm_src(ys_)}, {r1!r} - {_norm_src(ws_)})")
+            lines.append(
+                f"    m = min(m, {r0!r} - {euclidean_norm_source(ys_)}, {r1!r} - {euclidean_norm_source(ws_)})"
+            )
         lines.append("    return m")
         lines.append("")
         self._own_lines = lines
@@ -181,7 +183,7 @@ class _PlantCode:
         hy = [f"hy{i}" for i in range(k)]
         hv = [f"hv{i}" for i in range(n - k)]
         m_inv = np.asarray(self.plant.analysis.M_inv, dtype=float)
-        body = [f"    {c} = {_lin(m_inv[i].tolist(), xs)}" for i, c in enumerate(ys + vs)]
+        body = [f"    {c} = {linear_combination_source(m_inv[i].tolist(), xs)}" for i, c in enumerate(ys + vs)]
         if manifold == "v":
             ws = vs
         else:
@@ -190,7 +192,7 @@ class _PlantCode:
             if order not in self._orders:
                 self._orders.add(order)
                 self._compile()
-            hname = _manifold_name(order)
+            hname = solver_manifold_name(order)
             ws = [f"w{j}" for j in range(n - k)]
             body.append(f"    hm = {hname}({', '.join(ys)})")
             body += [f"    w{j} = v{j} - hm[{j}]" for j in range(n - k)]
@@ -199,12 +201,12 @@ class _PlantCode:
         eys = [f"ey{i}" for i in range(k)]
         evs = [f"ev{j}" for j in range(n - k)]
         norms = {
-            "ny": _norm_src(ys),
-            "nw": _norm_src(ws),
-            "ney": _norm_src(eys),
-            "nev": _norm_src(evs),
+            "ny": euclidean_norm_source(ys),
+            "nw": euclidean_norm_source(ws),
+            "ney": euclidean_norm_source(eys),
+            "nev": euclidean_norm_source(evs),
             "ne": f"_sqrt(({' + '.join(f'{e}*{e}' for e in eys + evs)}))",
-            "nx": _norm_src(xs),
+            "nx": euclidean_norm_source(xs),
         }
         body += [f"    {name} = {norms[name]}" for name in norms if name in q.used]
         body.append(f"    g = {error.text} - {threshold.wrapped}")
@@ -214,7 +216,7 @@ class _PlantCode:
         held = ", ".join(hy + hv)
         src = f"def _trig({held}, tau, {', '.join(xs)}):\n" + "\n".join(body) + "\n\n"
         # the same at a point of a step's dense output (one call per root-finder iteration)
-        src += f"def _trig_dense({held}, X, F, th, h, tau):\n" + "\n".join(_interp_lines(n) + body) + "\n"
+        src += f"def _trig_dense({held}, X, F, th, h, tau):\n" + "\n".join(dense_output_lines(n) + body) + "\n"
         ns = dict(self.ns)
         exec(compile(src, f"<fast_events trigger {rule.name}>", "exec"), ns)
         trig, trig_dense, to_yv = ns["_trig"], ns["_trig_dense"], self.to_yv
