@@ -24,6 +24,7 @@ from etc_gym.agents.serialization import (
     read_checkpoint_run_state,
     save_checkpoint_archive,
 )
+from etc_gym.moved import module_getattr
 
 __all__ = [
     "RunState",
@@ -217,3 +218,6 @@ def load_checkpoint(
     return Checkpoint(
         model=archive.model, state=_run_state(archive.run_state, path), normalization=archive.normalization
     )
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

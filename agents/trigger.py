@@ -36,6 +36,7 @@ from etc_gym.agents.serialization import (
     save_trigger_archive,
 )
 from etc_gym.agents.shielded import ShieldedTrigger
+from etc_gym.moved import module_getattr
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import get_plant
 
@@ -258,3 +259,6 @@ def _vecnormalize_statistics(path: Path, archive: Any) -> dict | None:
             f"{path} normalizes observations of shape {np.shape(stats['mean'])}, the model takes ({archive.observation_dim},)"
         )
     return stats
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

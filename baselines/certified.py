@@ -42,20 +42,21 @@ from typing import Any
 
 import numpy as np
 
+from etc_gym.baselines import shield  # the module, not its names: the old path certified.Shield warns
 from etc_gym.baselines.registry import CHECK_INSTANTS, register_rule
 from etc_gym.baselines.rules import NeverUpdate, SigmaSF, TriggeringRule
-from etc_gym.baselines.shield import Shield
 from etc_gym.checks import non_negative_number, positive_number
+from etc_gym.envs import rollouts  # (as for shield: certified.ShieldError warns)
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.rollouts import ShieldError
 from etc_gym.errors import InvalidTypeError
+from etc_gym.moved import module_getattr
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["DynamicSigmaSF", "GreedyCertified", "dynamic_gain"]
 
 
 @register_rule
-class GreedyCertified(Shield):
+class GreedyCertified(shield.Shield):
     """The greedy certified rule: the shield around "never update" (update only where holding
     would break ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))``); myopic, one check period ahead.
 
@@ -72,7 +73,7 @@ class GreedyCertified(Shield):
         on_unavoidable: str = "update",
     ) -> None:
         if not isinstance(plant, Plant):
-            raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
+            raise rollouts.ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
         super().__init__(NeverUpdate(plant), plant, rho=rho, config=config, on_unavoidable=on_unavoidable)
 
     def describe(self) -> dict[str, Any]:
@@ -200,3 +201,6 @@ class DynamicSigmaSF(TriggeringRule):
 
     def describe(self) -> dict[str, Any]:
         return {"rule": self.name, "sigma": self.sigma, "lam": self.lam, "theta": self.theta, "eta0": self.eta0}
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

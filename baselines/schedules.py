@@ -53,9 +53,10 @@ import numpy as np
 from etc_gym.baselines.registry import CHECK_INSTANTS, register_rule
 from etc_gym.baselines.rules import TriggeringRule
 from etc_gym.checks import integer, short_repr
+from etc_gym.envs import rollouts  # the module, not its names: the old path schedules.CertifiedModel warns
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.rollouts import CertifiedModel
 from etc_gym.errors import InvalidInputError
+from etc_gym.moved import module_getattr
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
@@ -114,7 +115,7 @@ class _Node:
 
 
 def search_schedules(
-    model: CertifiedModel,
+    model: rollouts.CertifiedModel,
     states: np.ndarray,
     end_steps: Sequence[int] | np.ndarray,
     *,
@@ -127,7 +128,7 @@ def search_schedules(
 ) -> list[ScheduleSearchResult]:
     """The best certified schedule found by beam search from each of ``states`` (see the module docstring).
 
-    :param model: the simulation and certificate (:class:`CertifiedModel`).
+    :param model: the simulation and certificate (:class:`~etc_gym.envs.rollouts.CertifiedModel`).
     :param states: ``(P, n)`` states at the starts.
     :param end_steps: per start, the check instant where its episode (or window) ends.
     :param start_steps: per start, its check instant (default 0).
@@ -350,3 +351,6 @@ class ScheduledTrigger(TriggeringRule):
 
     def describe(self) -> dict[str, Any]:
         return {"rule": self.name, "schedules": len(self.schedules)}
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

@@ -19,6 +19,7 @@ import numpy as np
 from etc_gym._lazy import scipy_linalg as linalg
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidTypeError
+from etc_gym.moved import module_getattr
 from etc_gym.plants import cache
 from etc_gym.plants.analysis_checks import (
     check_exact_manifold,
@@ -270,3 +271,6 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
     if use_cache:
         _MEMORY[key] = analysis
     return analysis
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

@@ -21,6 +21,7 @@ import numpy as np
 
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import InvalidInputError
+from etc_gym.moved import module_getattr
 from etc_gym.plants.errors import PlantError
 
 __all__ = [
@@ -346,3 +347,6 @@ def _from_blob(blob: bytes) -> Any:
 
     cls, fields = pickle.loads(blob)
     return _restore(cls, fields)
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

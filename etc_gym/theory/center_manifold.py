@@ -49,6 +49,7 @@ import numpy as np
 
 from etc_gym._lazy import sympy as sp
 from etc_gym.errors import EtcGymError, InvalidInputError
+from etc_gym.moved import module_getattr
 from etc_gym.theory.taylor import (
     Coefficient,
     Polynomial,
@@ -380,3 +381,6 @@ def solve_center_manifold(
 
 def _scale(field: Sequence[Polynomial]) -> float:
     return max([1.0, *(abs(float(c)) for p in field for c in p.values())])
+
+
+__getattr__ = module_getattr(__name__)  # the names that moved away warn and resolve (etc_gym.moved.MOVED)

@@ -1,0 +1,5 @@
+"""Moved to :mod:`etc_gym.envs.step` (the old names warn: :data:`etc_gym.moved.MOVED`)."""
+
+from etc_gym.moved import module_getattr
+
+__getattr__ = module_getattr(__name__)
