@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# Layer contract (import-linter) and type check (mypy) on a staged install of etc-gym.
+# Structure rules (tools/check_structure.py: no import cycle, no private name imported across modules,
+# every import from the defining module), layer contract (import-linter) and type check (mypy) on a
+# staged install of etc-gym.
 #
 # The repository keeps agents/ and baselines/ at the top level while the wheel installs them as
-# etc_gym.agents and etc_gym.baselines; both tools read packages from the file system, so they run
+# etc_gym.agents and etc_gym.baselines; import-linter and mypy read packages from the file system, so they run
 # on the package tree exactly as the wheel lays it out (pip install --target into a temp folder).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
+echo "== check_structure (no cycles, no private or re-exported imports)"
+python "$root/tools/check_structure.py"
 stage="$(mktemp -d)"
 trap 'rm -rf "$stage"' EXIT
 rm -rf "$root/build"  # setuptools keeps files of earlier builds there (removed modules included)
