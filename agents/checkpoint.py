@@ -24,6 +24,8 @@ from etc_gym.agents.serialization import (
     read_checkpoint_run_state,
     save_checkpoint_archive,
 )
+from etc_gym.checks import non_negative_number, real_number
+from etc_gym.errors import InvalidInputError
 from etc_gym.moved import module_getattr
 
 __all__ = [
@@ -128,7 +130,12 @@ _RUN_STATE_TYPES: dict[str, tuple[type, ...]] = {
 
 
 def _finite_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite number of a JSON file (not a boolean; an integer too large for a float is not one)."""
+    try:
+        real_number(value, "value")
+    except InvalidInputError:
+        return False
+    return True
 
 
 def _curve_problem(curve: list[Any]) -> str | None:
@@ -169,8 +176,8 @@ def _run_state(data: dict[str, Any], path: Path | str) -> RunState:
     for key, low in (("seed", 0), ("next_eval", 0), ("next_checkpoint", 0), ("sessions", 1), ("best_timesteps", 0)):
         if data.get(key) is not None and data[key] < low:
             raise TriggerFileError(f"{where}: {key!r} must be at least {low}, got {data[key]}")
-    if "train_seconds" in data and not (math.isfinite(data["train_seconds"]) and data["train_seconds"] >= 0):
-        raise TriggerFileError(f"{where}: 'train_seconds' must be a non-negative number, got {data['train_seconds']}")
+    if "train_seconds" in data:
+        non_negative_number(data["train_seconds"], f"{where}: 'train_seconds'", error=TriggerFileError)
     best_key = data.get("best_key")
     if best_key is not None and (len(best_key) != 2 or not all(map(_finite_number, best_key))):
         raise TriggerFileError(f"{where}: 'best_key' must be null or two finite numbers")

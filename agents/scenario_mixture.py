@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from etc_gym.checks import positive_number, short_repr
+from etc_gym.checks import positive_integer, positive_number, short_repr
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.sb3_adapter import EventTriggeredSB3VecEnv, make_sb3_vec_env
 from etc_gym.envs.scenario import NAMED_SCENARIOS, Scenario, named_scenario
@@ -265,8 +265,7 @@ class ScenarioMixtureVecEnv(VecEnv):
         history: int = 10_000,
         **env_settings: Any,
     ) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-            raise InvalidInputError(f"n_envs must be a positive integer, got {n_envs!r}")
+        positive_integer(n_envs, "n_envs")
         if "scenario" in env_settings or set(env_settings) & set(Scenario.__dataclass_fields__):
             raise InvalidInputError("a scenario mixture draws the scenarios itself: give no scenario settings")
         self.plant = plant

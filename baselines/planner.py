@@ -2,7 +2,7 @@
 
 :class:`HoldTrigger` is the per-check face of a trigger that acts once per update: at each update
 it chooses how many check periods to hold (:meth:`HoldTrigger.choose_holds`), proposes the next
-update when the hold has run out, and the :class:`~etc_gym.baselines.certified.Shield` it is
+update when the hold has run out, and the :class:`~etc_gym.baselines.shield.Shield` it is
 forces an earlier update wherever holding would break the certificate (a forced update starts a
 new hold, chosen at that instant).  Its recurrent state is the countdown of each episode's hold
 (``(B, 2)``: check periods left, and whether the hold ends in a re-plan rather than an update),

@@ -44,6 +44,7 @@ import numpy as np
 from etc_gym.baselines.liss import LissConstants, default_radius, estimate_liss_constants
 from etc_gym.baselines.quantities import Quantities
 from etc_gym.baselines.registry import register_rule
+from etc_gym.checks import integer, non_negative_number, positive_number, real_number
 from etc_gym.envs.observation import DecodedObservation, ObservationCodec, finite_observations
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
@@ -72,11 +73,7 @@ def _check_sigma(plant: Plant, sigma: float | str | None, bound: Callable[[], fl
         if sigma != "bound":
             raise InvalidInputError(f"sigma must be a positive number, None (paper's value) or 'bound', got {sigma!r}")
         return float(bound())
-    if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.floating, np.integer)):
-        raise InvalidInputError(f"sigma must be a positive number, None or 'bound', got {sigma!r}")
-    if not math.isfinite(sigma) or sigma <= 0:
-        raise InvalidInputError(f"sigma must be a positive finite number, got {sigma!r}")
-    return float(sigma)
+    return positive_number(sigma, "sigma", alternatives="None (paper's value) or 'bound'")
 
 
 class TriggeringRule:
@@ -195,8 +192,7 @@ class ThresholdRule(TriggeringRule):
         if order is not None:
             if manifold != "approximate":
                 raise InvalidInputError(f"order is only used with manifold='approximate', got manifold={manifold!r}")
-            if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 2:
-                raise InvalidInputError(f"order must be an integer >= 2 (order of h^a), got {order!r}")
+            integer(order, "order (of h^a)", minimum=2)
         if manifold == "approximate" and order is None:
             order = plant.manifold_order
         self.manifold_knowledge = manifold
@@ -340,11 +336,7 @@ class SigmaSF(ThresholdRule):
                         stacklevel=2,
                     )
                 dead_zone_radius = radius
-            if not (isinstance(dead_zone_radius, (int, float)) and math.isfinite(dead_zone_radius)) or (
-                dead_zone_radius < 0
-            ):
-                raise InvalidInputError(f"dead_zone_radius must be a non-negative number, got {dead_zone_radius!r}")
-            self.dead_zone_radius = float(dead_zone_radius)
+            self.dead_zone_radius = non_negative_number(dead_zone_radius, "dead_zone_radius")
         elif dead_zone_radius is not None:
             raise InvalidInputError("dead_zone_radius is only used with manifold='v'")
 
@@ -389,8 +381,7 @@ class RemarkProp3(SigmaSF):
         order: int | None = None,
         p_e: float = 2.0,
     ) -> None:
-        if isinstance(p_e, bool) or not isinstance(p_e, (int, float)) or not math.isfinite(p_e) or p_e < 1:
-            raise InvalidInputError(f"p_e must be a finite number >= 1 (Remark remark_prop_3), got {p_e!r}")
+        p_e = real_number(p_e, "p_e (Remark remark_prop_3)", minimum=1.0)
         if manifold == "v":
             raise InvalidInputError("remark_prop_3 is stated with w (manifold='exact' or 'approximate'), not v")
         self.p_e = float(p_e)
@@ -426,8 +417,7 @@ class Imp2(ThresholdRule):
         order: int | None = None,
         r_s: float = 1e-3,
     ) -> None:
-        if isinstance(r_s, bool) or not isinstance(r_s, (int, float)) or not math.isfinite(r_s) or r_s <= 0:
-            raise InvalidInputError(f"r_s must be a positive number (radius of the ultimate bound), got {r_s!r}")
+        r_s = positive_number(r_s, "r_s (radius of the ultimate bound)")
         super().__init__(plant, sigma, manifold, order)
         eig = np.linalg.eigvalsh(plant.analysis.P)
         alpha1 = min(1.0, math.sqrt(eig.min()))
@@ -530,9 +520,7 @@ class TimeTriggered(TriggeringRule):
 
     def __init__(self, plant: Plant, period: float) -> None:
         super().__init__(plant)
-        if isinstance(period, bool) or not isinstance(period, (int, float)) or not math.isfinite(period) or period <= 0:
-            raise InvalidInputError(f"period must be a positive number of seconds, got {period!r}")
-        self.period = float(period)
+        self.period = positive_number(period, "period [s]")
 
     def trigger_function(self, x: np.ndarray, x_held: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         tau = np.atleast_1d(np.asarray(time_since_update, dtype=float))

@@ -58,16 +58,24 @@ def is_real_number(value: Any) -> bool:
     return isinstance(value, numbers.Real)
 
 
+def _or(alternatives: str | None) -> str:
+    return f" or {alternatives}" if alternatives else ""
+
+
+def _bound(value: float) -> str:
+    return str(value) if isinstance(value, int) else f"{value:g}"  # an integer bound exactly (2**32 - 1)
+
+
 def _describe(kind: str, minimum: float | None, maximum: float | None, low_open: bool, high_open: bool) -> str:
     if minimum is None and maximum is None:
         return kind
     if minimum is not None and maximum is not None:
         left, right = "(" if low_open else "[", ")" if high_open else "]"
-        return f"{kind} in {left}{minimum:g}, {maximum:g}{right}"
+        return f"{kind} in {left}{_bound(minimum)}, {_bound(maximum)}{right}"
     if minimum is not None:
-        return f"{kind} {'above' if low_open else 'of at least'} {minimum:g}"
+        return f"{kind} {'above' if low_open else 'of at least'} {_bound(minimum)}"
     assert maximum is not None
-    return f"{kind} {'below' if high_open else 'of at most'} {maximum:g}"
+    return f"{kind} {'below' if high_open else 'of at most'} {_bound(maximum)}"
 
 
 def real_number(
@@ -80,9 +88,12 @@ def real_number(
     high_open: bool = False,
     error: type[Exception] = InvalidInputError,
     kind: str = "a finite number",
+    alternatives: str | None = None,
 ) -> float:
     """``value`` as a finite float within the bounds (``low_open``/``high_open``: the bound excluded).
 
+    :param alternatives: what else the caller accepts before calling this (``"None"``, ``"'bound'"``),
+        named in the message: ``sigma must be a positive finite number or None, got -1``.
     :raises InvalidInputError: (or ``error``) otherwise, naming ``name`` and the allowed range.
     """
     ok = is_real_number(value)
@@ -98,32 +109,56 @@ def real_number(
     if ok and maximum is not None:
         ok = number < maximum if high_open else number <= maximum
     if not ok:
-        raise error(f"{name} must be {_describe(kind, minimum, maximum, low_open, high_open)}, got {short_repr(value)}")
+        allowed = _describe(kind, minimum, maximum, low_open, high_open) + _or(alternatives)
+        raise error(f"{name} must be {allowed}, got {short_repr(value)}")
     return number
 
 
 def positive_number(
-    value: Any, name: str, *, maximum: float | None = None, error: type[Exception] = InvalidInputError
+    value: Any,
+    name: str,
+    *,
+    maximum: float | None = None,
+    error: type[Exception] = InvalidInputError,
+    alternatives: str | None = None,
 ) -> float:
-    """``value`` as a finite float ``> 0`` (and ``<= maximum``)."""
+    """``value`` as a finite float ``> 0`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
     if maximum is None:
         try:
             return real_number(value, name, minimum=0.0, low_open=True, error=error, kind="a positive finite number")
         except error:
-            raise error(f"{name} must be a positive finite number, got {short_repr(value)}") from None
-    return real_number(value, name, minimum=0.0, maximum=maximum, low_open=True, error=error, kind="a number")
+            allowed = "a positive finite number" + _or(alternatives)
+            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
+    return real_number(
+        value,
+        name,
+        minimum=0.0,
+        maximum=maximum,
+        low_open=True,
+        error=error,
+        kind="a number",
+        alternatives=alternatives,
+    )
 
 
 def non_negative_number(
-    value: Any, name: str, *, maximum: float | None = None, error: type[Exception] = InvalidInputError
+    value: Any,
+    name: str,
+    *,
+    maximum: float | None = None,
+    error: type[Exception] = InvalidInputError,
+    alternatives: str | None = None,
 ) -> float:
-    """``value`` as a finite float ``>= 0`` (and ``<= maximum``)."""
+    """``value`` as a finite float ``>= 0`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
     if maximum is None:
         try:
             return real_number(value, name, minimum=0.0, error=error)
         except error:
-            raise error(f"{name} must be a non-negative finite number, got {short_repr(value)}") from None
-    return real_number(value, name, minimum=0.0, maximum=maximum, error=error, kind="a number")
+            allowed = "a non-negative finite number" + _or(alternatives)
+            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
+    return real_number(
+        value, name, minimum=0.0, maximum=maximum, error=error, kind="a number", alternatives=alternatives
+    )
 
 
 def integer(
@@ -133,8 +168,10 @@ def integer(
     minimum: int | None = None,
     maximum: int | None = None,
     error: type[Exception] = InvalidInputError,
+    alternatives: str | None = None,
 ) -> int:
-    """``value`` as an ``int`` (a Python or numpy integer, not a bool or a float) within the bounds."""
+    """``value`` as an ``int`` (a Python or numpy integer, not a bool or a float) within the bounds;
+    ``alternatives`` as for :func:`real_number`."""
     ok = is_real_number(value) and isinstance(value, numbers.Integral)
     number = int(value) if ok else 0
     if ok and minimum is not None:
@@ -142,18 +179,24 @@ def integer(
     if ok and maximum is not None:
         ok = number <= maximum
     if not ok:
-        bounds = _describe("an integer", minimum, maximum, False, False)
-        raise error(f"{name} must be {bounds}, got {short_repr(value)}")
+        allowed = _describe("an integer", minimum, maximum, False, False) + _or(alternatives)
+        raise error(f"{name} must be {allowed}, got {short_repr(value)}")
     return number
 
 
 def positive_integer(
-    value: Any, name: str, *, maximum: int | None = None, error: type[Exception] = InvalidInputError
+    value: Any,
+    name: str,
+    *,
+    maximum: int | None = None,
+    error: type[Exception] = InvalidInputError,
+    alternatives: str | None = None,
 ) -> int:
-    """``value`` as an ``int >= 1`` (and ``<= maximum``)."""
+    """``value`` as an ``int >= 1`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
     if maximum is None:
         try:
             return integer(value, name, minimum=1, error=error)
         except error:
-            raise error(f"{name} must be a positive integer, got {short_repr(value)}") from None
-    return integer(value, name, minimum=1, maximum=maximum, error=error)
+            allowed = "a positive integer" + _or(alternatives)
+            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
+    return integer(value, name, minimum=1, maximum=maximum, error=error, alternatives=alternatives)

@@ -751,7 +751,8 @@ def _policies() -> dict[str, Any]:
 
     from etc_gym.agents import LearnedTrigger
     from etc_gym.baselines import make_rule
-    from etc_gym.baselines.certified import GreedyCertified, Shield
+    from etc_gym.baselines.certified import GreedyCertified
+    from etc_gym.baselines.shield import Shield
     from etc_gym.envs.etc_env import EventTriggeredEnv
     from etc_gym.plants import get_plant
 

@@ -347,10 +347,10 @@ def _valid_defaults(y, v, u):
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"s_f": 1.5}, r"s_f must lie in \(0, 1\)"),
-        ({"dt": -1.0}, "dt must be a positive finite number"),
+        ({"s_f": 1.5}, r"s_f \(eq. sigma_sf\) must be a finite number in \(0, 1\)"),
+        ({"dt": -1.0}, r"dt \[s\] must be a positive finite number"),
         ({"dt": 1.0, "horizon": 0.5}, "must be at least one check period"),
-        ({"reference_sigma": 0.0}, "reference_sigma must be a positive number"),
+        ({"reference_sigma": 0.0}, "reference_sigma must be a positive finite number or None"),
         ({"initial_sets": {"a": [[0.0, np.nan]]}, "reference_set": "a"}, "finite"),
         ({"initial_sets": {"a": [[0.1, 0.1]]}, "reference_set": "b"}, "reference_set 'b' is not one of"),
     ],
@@ -373,5 +373,5 @@ def test_bad_orders_are_rejected():
     y, v, u = sp.symbols("y v u")
     spec = _spec("orders", [y, v], [u], [-y * v, v + u + y**2 - 2 * v**2], [-2 * v])
     for bad in (1, 2.5, "3", True):
-        with pytest.raises(PlantError, match="manifold order must be an integer of at least 2"):
+        with pytest.raises(PlantError, match=r"manifold order must be an integer in \[2, 30\]"):
             analyze(spec, bad)

@@ -45,6 +45,29 @@ def test_integers_refuse_floats_bools_and_out_of_range():
         positive_integer(0, "substeps")
 
 
+def test_integer_bounds_are_shown_exactly():
+    with pytest.raises(InvalidInputError, match=r"seed must be an integer in \[0, 4294967295\], got -1"):
+        integer(-1, "seed", minimum=0, maximum=2**32 - 1)
+
+
+@pytest.mark.parametrize(
+    ("check", "message"),
+    [
+        (
+            lambda: positive_number(-1, "sigma", alternatives="None or 'bound'"),
+            "positive finite number or None or 'bound'",
+        ),
+        (lambda: non_negative_number(-1, "eta", alternatives="None"), "non-negative finite number or None"),
+        (lambda: real_number(2, "rho", minimum=0, maximum=1, alternatives="None"), r"number in \[0, 1\] or None"),
+        (lambda: integer(1, "order", minimum=2, alternatives="None"), "integer of at least 2 or None"),
+        (lambda: positive_integer(0, "steps", alternatives="None"), "positive integer or None"),
+    ],
+)
+def test_what_else_a_caller_accepts_is_named_in_the_message(check, message):
+    with pytest.raises(InvalidInputError, match=message):
+        check()
+
+
 def test_long_values_are_shortened_in_messages():
     value = [0.5] * 10**6
     with pytest.raises(InvalidInputError) as caught:

@@ -214,7 +214,7 @@ def test_boolean_actions_are_1_and_0_as_for_gymnasiums_discrete(flag, as_int):
         ({"substeps": 0}, "substeps must be an integer from 1 to 10000"),
         ({"update_cost": -1.0}, "update_cost must be a non-negative"),
         ({"sigma": -0.1}, "sigma must be a positive"),
-        ({"manifold_order": 1}, "manifold_order must be an integer from 2 to 30"),
+        ({"manifold_order": 1}, r"manifold_order must be an integer in \[2, 30\] or None"),
         ({"plant": "cartpole"}, "unknown plant 'cartpole'; known plants: \\['example1', 'example2', 'mip'"),
         ({"not_an_option": 1}, r"unknown environment setting\(s\) \['not_an_option'\]; allowed: \['dt', 'horizon'"),
     ],

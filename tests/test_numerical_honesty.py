@@ -82,7 +82,7 @@ def test_numpy_scalars_are_numbers():
 
 def test_huge_manifold_order_is_refused_at_once():
     start = time.perf_counter()
-    with pytest.raises(ValueError, match="manifold_order must be an integer from 2 to 30"):
+    with pytest.raises(ValueError, match=r"manifold_order must be an integer in \[2, 30\] or None"):
         gym.make("etc_gym/CenterManifoldExample1-v0", manifold_order=10**6)
     assert time.perf_counter() - start < 5.0
 

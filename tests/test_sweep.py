@@ -164,7 +164,10 @@ def test_trial_ids_are_stable_and_cover_every_setting():
         ({"kind": "analytic", "rule": "greedy_certified"}, "needs a rho and no sigma"),
         ({"kind": "analytic", "rule": "greedy_certified", "rho": 0.1, "sigma": 0.1}, "needs a rho and no sigma"),
         ({"kind": "analytic", "rule": "sigma_sf", "sigma": 0.1, "rho": 0.1}, "only the rules"),
-        ({"kind": "analytic", "rule": "greedy_certified", "rho": 1.0}, r"rho must be a number in \[0, 1\)"),
+        (
+            {"kind": "analytic", "rule": "greedy_certified", "rho": 1.0},
+            r"rho must be a finite number in \[0, 1\) or None",
+        ),
         ({"kind": "ppo", "seed": 0, "update_cost": 0.1, "timesteps": 5, "shield_rho": -0.1}, "shield_rho must be"),
         ({"kind": "analytic", "rule": "sigma_sf", "sigma": 0.1, "shield_rho": 0.0}, "only PPO trials"),
     ],
@@ -506,7 +509,7 @@ def test_cli_resumes_the_sweep_and_writes_table_and_plots(local_sweep, capsys):
         (["--ppo-set", "n_envs"], "NAME=VALUE"),
         (["--address", "auto"], "--backend ray"),
         (["--rules", "greedy_certified"], "give certified_rhos"),
-        (["--certified-rhos", "1.2"], "certified_rhos must be numbers in [0, 1)"),
+        (["--certified-rhos", "1.2"], "certified_rhos[0] must be a finite number in [0, 1), got 1.2"),
     ],
 )
 def test_cli_bad_input_exits_2_with_a_message(argv, message, capsys, tmp_path):

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
-from etc_gym.checks import integer, positive_number, real_number, short_repr
+from etc_gym.checks import integer, non_negative_number, positive_number, real_number, short_repr
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.rollouts import check_rho
 from etc_gym.errors import InvalidInputError
@@ -123,18 +123,13 @@ class PPOHyperparams:
                 raise InvalidInputError(
                     f"{name} must be {kind} of at most {maximum:g}, got {short_repr(value)}"
                 ) from None
-        for name in (*_POSITIVE_FLOATS, *_NON_NEGATIVE_FLOATS, "gamma", "gae_lambda"):
-            real_number(getattr(self, name), name)  # a finite number (a 400-digit integer is refused, not overflowed)
+        # finite numbers (a 400-digit integer is refused, not overflowed)
         for name in _NON_NEGATIVE_FLOATS:
-            if getattr(self, name) < 0:
-                raise InvalidInputError(f"{name} must be a non-negative finite number, got {getattr(self, name)!r}")
-        if not 0.0 < self.gamma < 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
-            raise InvalidInputError(
-                f"gamma must be in (0, 1) and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
-            )
+            non_negative_number(getattr(self, name), name)
+        real_number(self.gamma, "gamma", minimum=0.0, maximum=1.0, low_open=True, high_open=True)
+        real_number(self.gae_lambda, "gae_lambda", minimum=0.0, maximum=1.0)
         for name in _POSITIVE_FLOATS:
-            if not getattr(self, name) > 0:
-                raise InvalidInputError(f"{name} must be positive, got {getattr(self, name)!r}")
+            positive_number(getattr(self, name), name)
         for name in ("normalize_observation", "normalize_reward"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidInputError(f"{name} must be true or false, got {short_repr(getattr(self, name))}")
@@ -248,13 +243,11 @@ MAX_LAYER_WIDTH = 4096
 def _check_net_arch(value: Any) -> tuple[int, ...]:
     """``net_arch`` as a tuple of layer widths (positive integers), or a ``ValueError`` saying what is allowed."""
     allowed = f"a list of at most {MAX_LAYERS} layer widths, integers from 1 to {MAX_LAYER_WIDTH}"
-    if not isinstance(value, (list, tuple)):
-        raise InvalidInputError(f"net_arch must be {allowed}, got {value!r}")
-    if len(value) > MAX_LAYERS or any(
-        isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= MAX_LAYER_WIDTH for w in value
-    ):
-        raise InvalidInputError(f"net_arch must be {allowed}, got {list(value)!r}"[:300])
-    return tuple(value)
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_LAYERS:
+        raise InvalidInputError(f"net_arch must be {allowed}, got {short_repr(value)}")
+    return tuple(
+        integer(w, f"net_arch[{i}] (a layer width)", minimum=1, maximum=MAX_LAYER_WIDTH) for i, w in enumerate(value)
+    )
 
 
 def _check_train_env(train_env: Any) -> None:

@@ -103,7 +103,7 @@ MAX_FILE_INTEGER = 2**63 - 1
 
 def read_int(value: Any, where: str, minimum: int | None = None, maximum: int = MAX_FILE_INTEGER) -> int:
     """A JSON integer (not a boolean or a float) in ``[minimum, maximum]``; else a :class:`SchemaError`."""
-    if isinstance(value, bool) or not isinstance(value, int):
+    if json_type_name(value) != "number" or not isinstance(value, int):  # a boolean, a float, a string, ...
         raise SchemaError(
             f"{where} must be an integer, got {json_type_name(value)} {short_repr(value, SHOWN_CHARACTERS)}"
         )
@@ -119,7 +119,7 @@ def read_float(
 
     :raises SchemaError: naming ``where``.
     """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if json_type_name(value) != "number":  # a boolean, a string, null, ...
         raise SchemaError(
             f"{where} must be a number, got {json_type_name(value)} {short_repr(value, SHOWN_CHARACTERS)}"
         )

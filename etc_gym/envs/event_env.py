@@ -36,6 +36,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from etc_gym.checks import positive_integer, positive_number, real_number
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
@@ -71,8 +72,7 @@ def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hol
     :raises ValueError: ``count < 1`` or ``1 <= min_hold_steps <= max_hold_steps`` not holding.
     """
     for name, value in (("count", count), ("min_hold_steps", min_hold_steps), ("max_hold_steps", max_hold_steps)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
+        positive_integer(value, name)
     if min_hold_steps > max_hold_steps:
         raise InvalidInputError(f"min_hold_steps ({min_hold_steps}) must not exceed max_hold_steps ({max_hold_steps})")
     return np.unique(np.round(np.geomspace(min_hold_steps, max_hold_steps, count)).astype(np.int64))
@@ -83,10 +83,8 @@ def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.
 
     :raises ValueError: ``count < 1`` or ``smallest`` outside ``(0, 1]``.
     """
-    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
-        raise InvalidInputError(f"count must be a positive integer, got {count!r}")
-    if not 0.0 < smallest <= 1.0:
-        raise InvalidInputError(f"smallest must be in (0, 1], got {smallest!r}")
+    positive_integer(count, "count")
+    real_number(smallest, "smallest", minimum=0.0, maximum=1.0, low_open=True)
     return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
 
 
@@ -168,8 +166,7 @@ class EventLevelVectorEnv(VectorEnv):
             raise InvalidInputError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
         self.autoreset_mode = mode
         self.metadata = {**self.metadata, "autoreset_mode": mode}
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InvalidInputError(f"num_envs must be a positive integer, got {num_envs!r}")
+        positive_integer(num_envs, "num_envs")
         self.plant = resolve_plant(plant)
         self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(dict(kwargs)))
         if not self.core.nominal:
@@ -180,8 +177,7 @@ class EventLevelVectorEnv(VectorEnv):
             raise InvalidInputError(f"hold_mode must be one of {HOLD_MODES}, got {hold_mode!r}")
         self.hold_mode = hold_mode
         seconds = 0.5 * self.core.horizon if max_hold is None else max_hold
-        if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not seconds > 0:
-            raise InvalidInputError(f"max_hold must be a positive number of seconds, got {max_hold!r}")
+        seconds = positive_number(seconds, "max_hold [s]")
         self.longest_hold = min(self.max_steps, max(1, int(round(seconds / self.core.dt))))
         """The longest hold in check periods (``max_hold``)."""
         self.fractions: np.ndarray | None = None
@@ -367,10 +363,10 @@ def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.
 
     * ``hold_mode="steps"``: the observation itself; ``holds[a] = env.holds[a]``.
     * ``"fraction"``: ``holds[a] = max(1, round(env.fractions[a] m))``, ``m`` the certified hold
-      from the observed (float32) state (:func:`~etc_gym.baselines.schedules.certified_hold_limits`,
+      from the observed (float32) state (:func:`~etc_gym.envs.rollouts.certified_hold_limits`,
       over at most ``env.longest_hold`` periods); with ``env.lookahead`` the observation is
       followed, for each action, by ``log10`` of the certified hold after the next update (made
-      at the end of this action's hold; :func:`~etc_gym.baselines.schedules.lookahead_holds`):
+      at the end of this action's hold; :func:`~etc_gym.envs.rollouts.lookahead_holds`):
       what each choice leads to, one update ahead.
 
     ``env`` is an :class:`EventLevelVectorEnv` or anything with its ``hold_mode``, ``holds``,

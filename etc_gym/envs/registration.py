@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from etc_gym.checks import integer
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 
 if TYPE_CHECKING:
@@ -241,7 +242,6 @@ def register_plant(
     :raises PlantError: the name belongs to a built-in plant, or is taken by another plant.
     :raises ValueError: a bad id part or an invalid environment setting.
     """
-    import numpy as np
 
     from etc_gym.envs.config import EnvConfig
     from etc_gym.plants.errors import PlantError
@@ -264,8 +264,7 @@ def register_plant(
         )
     if id_prefix is not None and not re.fullmatch(r"[\w.:-]+", id_prefix):
         raise InvalidInputError(f"id_prefix must contain only letters, digits, '_', '.', ':' or '-', got {id_prefix!r}")
-    if isinstance(version, bool) or not isinstance(version, (int, np.integer)) or version < 0:
-        raise InvalidInputError(f"version must be a non-negative integer, got {version!r}")
+    integer(version, "version", minimum=0)
     env_id = f"{id_prefix}/{name}-v{version}" if id_prefix else f"{name}-v{version}"
     REGISTRY.register(plant, overwrite=overwrite)
     pairs = (

@@ -32,23 +32,19 @@ order per episode, so the vector env equals ``SyncVectorEnv`` of single envs bit
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
+from etc_gym.checks import is_real_number, non_negative_number, positive_number, real_number
 from etc_gym.errors import InvalidInputError
 
 __all__ = ["Scenario", "DISTURBANCES", "SCENARIO_FIELDS", "named_scenario", "NAMED_SCENARIOS", "as_scenario"]
 
 DISTURBANCES = ("none", "piecewise_constant", "band_limited")
 """Input disturbance models."""
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -79,18 +75,11 @@ class Scenario:
         if self.disturbance not in DISTURBANCES:
             raise InvalidInputError(f"disturbance must be one of {DISTURBANCES}, got {self.disturbance!r}")
         for key in ("disturbance_amplitude", "delay"):
-            value = getattr(self, key)
-            if not _number(value) or not math.isfinite(value) or value < 0:
-                raise InvalidInputError(f"{key} must be a non-negative finite number, got {value!r}")
-            object.__setattr__(self, key, float(value))
-        rate = self.disturbance_rate
-        if not _number(rate) or not math.isfinite(rate) or rate <= 0:
-            raise InvalidInputError(f"disturbance_rate must be a positive finite number (1/s or Hz), got {rate!r}")
-        object.__setattr__(self, "disturbance_rate", float(rate))
-        p = self.loss_probability
-        if not _number(p) or not 0.0 <= p <= 1.0:
-            raise InvalidInputError(f"loss_probability must be a probability in [0, 1], got {p!r}")
-        object.__setattr__(self, "loss_probability", float(p))
+            object.__setattr__(self, key, non_negative_number(getattr(self, key), key))
+        rate = positive_number(self.disturbance_rate, "disturbance_rate (1/s or Hz)")
+        object.__setattr__(self, "disturbance_rate", rate)
+        p = real_number(self.loss_probability, "loss_probability", minimum=0.0, maximum=1.0, kind="a probability")
+        object.__setattr__(self, "loss_probability", p)
         noise = np.atleast_1d(np.asarray(self.noise_std, dtype=float)) if _valid_noise(self.noise_std) else None
         if noise is None or noise.ndim != 1 or not np.all(np.isfinite(noise)) or np.any(noise < 0):
             raise InvalidInputError(f"noise_std must be a non-negative number or one per state, got {self.noise_std!r}")
@@ -98,8 +87,9 @@ class Scenario:
         if not isinstance(self.mismatch, Mapping):
             raise InvalidInputError(f"mismatch must map parameter names to factors, got {self.mismatch!r}")
         for key, factor in self.mismatch.items():
-            if not isinstance(key, str) or not _number(factor) or not math.isfinite(factor):
-                raise InvalidInputError(f"mismatch must map parameter names to finite factors, got {key!r}: {factor!r}")
+            if not isinstance(key, str):
+                raise InvalidInputError(f"mismatch must map parameter names to finite factors, got the key {key!r}")
+            real_number(factor, f"the mismatch factor of {key!r}")
         object.__setattr__(self, "mismatch", {k: float(v) for k, v in self.mismatch.items()})
 
     # -- what is active ----------------------------------------------------------------------------
@@ -156,9 +146,9 @@ class Scenario:
 
 
 def _valid_noise(value: Any) -> bool:
-    if _number(value):
+    if is_real_number(value):
         return True
-    return isinstance(value, (list, tuple, np.ndarray)) and all(_number(v) for v in np.ravel(value))
+    return isinstance(value, (list, tuple, np.ndarray)) and all(is_real_number(v) for v in np.ravel(value))
 
 
 SCENARIO_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Scenario) if f.name != "name")

@@ -10,6 +10,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from etc_gym.checks import positive_integer
 from etc_gym.envs.batch import BatchState, validate_actions
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
@@ -114,14 +115,9 @@ class EventTriggeredVectorEnv(VectorEnv):
             from etc_gym.envs.rendering import check_render_mode
 
             check_render_mode(render_mode, self.metadata["render_modes"])
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InvalidInputError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if max_episode_steps is not None and (
-            isinstance(max_episode_steps, bool)
-            or not isinstance(max_episode_steps, (int, np.integer))
-            or max_episode_steps < 1
-        ):
-            raise InvalidInputError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
+        positive_integer(num_envs, "num_envs")
+        if max_episode_steps is not None:
+            positive_integer(max_episode_steps, "max_episode_steps", alternatives="None")
         try:
             mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else AutoresetMode(autoreset_mode)
         except ValueError:

@@ -33,7 +33,6 @@ is stopped there and the record says so in ``truncated_by_max_events``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +40,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from tqdm.auto import tqdm
 
+from etc_gym.checks import positive_number
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.evaluation.fast_events import simulate_fast
 from etc_gym.evaluation.metrics import ZENO_MIN_RUN, EpisodeRecord, aggregate_metrics, episode_metrics
@@ -147,11 +147,8 @@ def simulate_exact(
     n = plant.n
     if x0.shape != (n,):
         raise InvalidInputError(f"x0 must have shape ({n},), got {x0.shape}")
-    if not (horizon > 0 and math.isfinite(horizon)):
-        raise InvalidInputError(f"horizon must be a positive number of seconds, got {horizon!r}")
-    sample_period = float(plant.task.dt if sample_period is None else sample_period)
-    if not sample_period > 0:
-        raise InvalidInputError(f"sample_period must be positive, got {sample_period!r}")
+    horizon = positive_number(horizon, "horizon [s]")
+    sample_period = positive_number(plant.task.dt if sample_period is None else sample_period, "sample_period [s]")
     horizon = float(horizon)
     args = (rule, kind, plant, x0, horizon, sample_period, rtol, atol, zeno_floor, max_events)
     if solver == "fast":

@@ -9,12 +9,10 @@ in the same order as on arrays, as Python source that the fast solver compiles.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
-import numpy as np
-
 from etc_gym.baselines.rules import ThresholdRule
+from etc_gym.checks import real_number
 from etc_gym.errors import InvalidTypeError
 
 __all__ = ["Source", "SourceQuantities", "compiles"]
@@ -52,11 +50,7 @@ class Source:
         """``value`` as source: a term, or a finite number (else TypeError: not compilable)."""
         if isinstance(value, Source):
             return value
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise InvalidTypeError(f"cannot write {type(value).__name__} as float source")
-        number = float(value)
-        if not math.isfinite(number):
-            raise InvalidTypeError("a non-finite constant")
+        number = real_number(value, "a constant of compiled float source", error=InvalidTypeError)
         return Source(repr(number), atomic=number >= 0)
 
     def _op(self, op: str, other: Any, reflected: bool = False) -> Source:

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from etc_gym.baselines.schedules import ScheduledTrigger, search_schedules
+from etc_gym.checks import positive_number
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.envs.rollouts import CertifiedModel, check_rho
@@ -194,14 +195,8 @@ def search_certified_schedules(
     dt, max_steps = float(resolved.dt), resolved.max_steps  # type: ignore[arg-type]
     lookahead_steps = None
     if lookahead is not None:
-        if (
-            isinstance(lookahead, bool)
-            or not isinstance(lookahead, (int, float))
-            or not math.isfinite(lookahead)
-            or lookahead <= 0
-        ):
-            raise InvalidInputError(f"lookahead must be a positive number of seconds or None, got {lookahead!r}")
-        lookahead_steps = max(1, int(round(lookahead / dt)))
+        seconds = positive_number(lookahead, "lookahead [s]", alternatives="None")
+        lookahead_steps = max(1, int(round(seconds / dt)))
     model = CertifiedModel(plant, config, rho=rho, on_unavoidable=on_unavoidable, rtol=BREACH_RTOL)
     bar = tqdm(
         desc=f"schedule search ({plant.name}, {len(x0)} starts)", unit="level", disable=not progress, leave=False

@@ -18,6 +18,7 @@ import numpy as np
 
 from etc_gym._lazy import scipy_linalg as linalg
 from etc_gym._lazy import sympy as sp
+from etc_gym.checks import integer
 from etc_gym.errors import InvalidTypeError
 from etc_gym.moved import module_getattr
 from etc_gym.plants import cache
@@ -242,11 +243,7 @@ def analyze(spec: PlantSpec, order: int | None = None, *, use_cache: bool = True
     if not isinstance(spec, PlantSpec):
         raise InvalidTypeError(f"analyze needs a PlantSpec, got {type(spec).__name__}")
     order = spec.manifold_order if order is None else order
-    if not isinstance(order, (int, np.integer)) or isinstance(order, bool) or not 2 <= order <= MAX_MANIFOLD_ORDER:
-        raise PlantError(
-            f"manifold order must be an integer of at least 2 (at most {MAX_MANIFOLD_ORDER}), got {order!r}"
-        )
-    order = int(order)
+    order = integer(order, "manifold order", minimum=2, maximum=MAX_MANIFOLD_ORDER, error=PlantError)
     key = (spec.fingerprint(), order)
     if use_cache and key in _MEMORY:
         return _MEMORY[key]

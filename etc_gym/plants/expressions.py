@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
+from etc_gym.checks import is_real_number
 from etc_gym.plants.codegen import MAX_GENERATED_OPERATIONS, generated_size
 from etc_gym.plants.errors import PlantError
 
@@ -266,7 +267,7 @@ class _Builder:
             raise PlantError(f"{self.what}: {self.segment(node)!r} cannot be built: {exc}") from exc
 
     def number(self, value: Any) -> sp.Expr:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if not is_real_number(value):  # a complex, string or boolean literal
             raise _refuse(self.what, self.text, f"the literal {value!r}")
         if isinstance(value, int):
             if len(str(abs(value))) > MAX_INTEGER_DIGITS:

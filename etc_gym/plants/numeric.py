@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.checks import integer
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER, analyze
 from etc_gym.plants.codegen import Source
@@ -105,17 +106,10 @@ class Plant:
         """
         if manifold_order is None:
             return self
-        if (
-            isinstance(manifold_order, bool)
-            or not isinstance(manifold_order, (int, np.integer))
-            or not 2 <= manifold_order <= MAX_MANIFOLD_ORDER
-        ):
-            raise InvalidInputError(
-                f"manifold_order must be an integer from 2 to {MAX_MANIFOLD_ORDER} or None, got {manifold_order!r}"
-            )
-        if int(manifold_order) == self.manifold_order:
+        order = integer(manifold_order, "manifold_order", minimum=2, maximum=MAX_MANIFOLD_ORDER, alternatives="None")
+        if order == self.manifold_order:
             return self
-        return Plant(self.spec, self.task, int(manifold_order))
+        return Plant(self.spec, self.task, order)
 
     @property
     def fingerprint(self) -> str:
@@ -153,9 +147,7 @@ class Plant:
             order = None if self.analysis.has_exact_manifold else self.manifold_order
         if order is None and not self.analysis.has_exact_manifold:
             order = self.manifold_order
-        if order is not None and (isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1):
-            raise InvalidInputError(f"manifold order must be None, 'default' or a positive integer, got {order!r}")
-        return None if order is None else int(order)
+        return None if order is None else integer(order, "manifold order", minimum=1, alternatives="None or 'default'")
 
     def manifold(self, y: np.ndarray, order: int | None | str = "default") -> np.ndarray:
         """``h(y)``: ``order=None`` gives the exact manifold (if known, else the default order),

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from etc_gym._lazy import sympy as sp
+from etc_gym.checks import integer
 from etc_gym.errors import InvalidInputError
 from etc_gym.moved import module_getattr
 from etc_gym.plants.errors import PlantError
@@ -195,8 +196,7 @@ class PlantSpec:
             if np.min(np.linalg.eigvalsh(q)) <= 0:
                 raise PlantError("lyapunov_q must be positive definite")
             object.__setattr__(self, "lyapunov_q", tuple(tuple(float(v) for v in row) for row in q))
-        if not isinstance(self.manifold_order, (int, np.integer)) or self.manifold_order < 2:
-            raise PlantError(f"manifold_order must be an integer of at least 2, got {self.manifold_order!r}")
+        integer(self.manifold_order, "manifold_order", minimum=2, error=PlantError)
         if self.exact_manifold is not None and not callable(self.exact_manifold):
             raise PlantError("exact_manifold must be a function of the center symbols y returning h(y)")
         if self.state_labels is not None:

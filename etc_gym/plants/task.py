@@ -9,13 +9,13 @@ estimates) use for that plant.  User plants get a set called ``"reference"``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from etc_gym.checks import positive_number, real_number
 from etc_gym.plants.errors import PlantError
 from etc_gym.plants.spec import PlantSpec, reduce_by_value
 
@@ -62,18 +62,14 @@ class TaskDefaults:
 
     def __post_init__(self) -> None:
         for name in ("dt", "horizon"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise PlantError(f"{name} must be a positive finite number of seconds, got {value!r}")
+            positive_number(getattr(self, name), f"{name} [s]", error=PlantError)
         if self.horizon < self.dt:
             raise PlantError(f"horizon ({self.horizon}) must be at least one check period dt ({self.dt})")
-        if isinstance(self.s_f, bool) or not isinstance(self.s_f, (int, float)) or not 0.0 < self.s_f < 1.0:
-            raise PlantError(f"s_f must lie in (0, 1) (eq. sigma_sf), got {self.s_f!r}")
-        sigma = self.reference_sigma
-        if sigma is not None and not (
-            isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and math.isfinite(sigma) and sigma > 0
-        ):
-            raise PlantError(f"reference_sigma must be a positive number or None, got {sigma!r}")
+        real_number(
+            self.s_f, "s_f (eq. sigma_sf)", minimum=0.0, maximum=1.0, low_open=True, high_open=True, error=PlantError
+        )
+        if self.reference_sigma is not None:
+            positive_number(self.reference_sigma, "reference_sigma", error=PlantError, alternatives="None")
         sets = {}
         for set_name, rows in dict(self.initial_sets).items():
             arr = np.atleast_2d(np.asarray(rows, dtype=float))

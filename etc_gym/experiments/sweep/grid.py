@@ -12,7 +12,7 @@ from etc_gym.agents.hyperparams import hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.training import check_run_size
 from etc_gym.baselines.registry import RULE_CLASSES, takes_rho
-from etc_gym.checks import integer, positive_number, real_number, short_repr
+from etc_gym.checks import integer, positive_integer, positive_number, real_number, short_repr
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.errors import InvalidInputError, InvalidTypeError
@@ -113,12 +113,7 @@ class Trial:
         for name in ("rho", "shield_rho"):
             value = getattr(self, name)
             if value is not None:
-                try:
-                    real_number(value, name, minimum=0.0, maximum=1.0, high_open=True)
-                except InvalidInputError:
-                    raise InvalidInputError(
-                        f"{name} must be a number in [0, 1) or None, got {short_repr(value)}"
-                    ) from None
+                real_number(value, name, minimum=0.0, maximum=1.0, high_open=True, alternatives="None")
         certified = self.kind == "analytic" and self.rule in CERTIFIED_RULES
         if certified and (self.rho is None or self.sigma is not None):
             raise InvalidInputError(f"a {self.rule} trial needs a rho and no sigma")
@@ -217,6 +212,11 @@ MAX_TRIALS = 100_000
 """Most trials of one sweep (a grid is refused before any trial runs)."""
 
 
+def _rho(value: Any, name: str) -> float:
+    """A certificate's ``rho``: a number in ``[0, 1)``."""
+    return real_number(value, name, minimum=0.0, maximum=1.0, high_open=True)
+
+
 def _non_negative(value: Any) -> bool:
     try:
         real_number(value, "value", minimum=0.0)
@@ -312,8 +312,7 @@ def expand_grid(
             f"the grid has {len(plants) * (ppo_points + analytic_points)} points, more than {MAX_TRIALS}; split it "
             "into several sweeps"
         )
-    if any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**32 for v in seeds):
-        raise InvalidInputError(f"seeds must be integers from 0 to 2**32 - 1, got {list(seeds)}")
+    seeds = [integer(seed, f"seeds[{i}]", minimum=0, maximum=2**32 - 1) for i, seed in enumerate(seeds)]
     if len(set(seeds)) != len(seeds):
         raise InvalidInputError(f"seeds must be distinct, got {list(seeds)}")
     for name, values in (
@@ -332,12 +331,8 @@ def expand_grid(
         )
     if rules and not (sigma_factors or sigmas):
         raise InvalidInputError("analytic rules need thresholds: give sigma_factors or sigmas")
-    for name, values in (
-        ("certified_rhos", certified_rhos),
-        ("shield_rhos", [r for r in shield_rhos if r is not None]),
-    ):
-        if any(isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0 for r in values):
-            raise InvalidInputError(f"{name} must be numbers in [0, 1), got {list(values)}")
+    certified_rhos = [_rho(r, f"certified_rhos[{i}]") for i, r in enumerate(certified_rhos)]
+    shield_rhos = [None if r is None else _rho(r, f"shield_rhos[{i}]") for i, r in enumerate(shield_rhos)]
     if not shield_rhos:
         raise InvalidInputError("shield_rhos must have at least one entry (None: unshielded)")
     unknown = [r for r in certified_rules if r not in CERTIFIED_RULES]
@@ -350,12 +345,8 @@ def expand_grid(
     ppo = bool(update_costs or update_cost_factors)
     if ppo and not seeds:
         raise InvalidInputError("PPO trials need at least one seed")
-    if (
-        ppo
-        and timesteps is not None
-        and (isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1)
-    ):
-        raise InvalidInputError(f"timesteps must be a positive integer or None, got {timesteps!r}")
+    if ppo and timesteps is not None:
+        positive_integer(timesteps, "timesteps", alternatives="None")
     trials: list[Trial] = []
     for plant in plants:
         if not isinstance(plant, Plant):
