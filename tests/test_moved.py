@@ -13,26 +13,13 @@ import pytest
 
 from etc_gym.moved import MOVED, REMOVED, MovedNameWarning, moved_attribute
 
-# etc_gym/envs/core.py is being rewritten (the step rewrite) and has no __getattr__ yet; it also
-# binds BatchState, StepOutput and RESET_OPTIONS for its own use, so those resolve without a warning.
-_WAITING = "etc_gym/envs/core.py needs `__getattr__ = module_getattr(__name__)` (and module-qualified batch names)"
-
 
 def _resolve(path: str) -> object:
     module, _, name = path.rpartition(".")
     return getattr(importlib.import_module(module), name)
 
 
-def _params(paths: list[str]) -> list:
-    return [
-        pytest.param(p, marks=pytest.mark.xfail(strict=True, reason=_WAITING))
-        if p.startswith("etc_gym.envs.core.")
-        else p
-        for p in paths
-    ]
-
-
-@pytest.mark.parametrize("old", _params(sorted(MOVED)))
+@pytest.mark.parametrize("old", sorted(MOVED))
 def test_an_old_path_warns_with_the_new_home_and_gives_the_same_object(old):
     module, _, name = old.rpartition(".")
     imported = importlib.import_module(module)
@@ -57,7 +44,7 @@ def test_from_import_of_an_old_path_warns_at_the_importing_line():
     assert issubclass(warning.category, DeprecationWarning) and warning.filename == __file__
 
 
-@pytest.mark.parametrize("old", _params(sorted(REMOVED)))
+@pytest.mark.parametrize("old", sorted(REMOVED))
 def test_a_removed_name_says_what_to_use_instead(old):
     module, _, name = old.rpartition(".")
     with pytest.raises(AttributeError, match=f"^{old} was removed: "):

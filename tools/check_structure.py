@@ -26,12 +26,6 @@ PACKAGES = {"etc_gym": ROOT / "etc_gym", "etc_gym.agents": ROOT / "agents", "etc
 
 _STEP_REWRITE = "(another change is rewriting this file now)"
 WAITING: dict[str, str] = {
-    "etc_gym/envs/compiled.py: imports the private name _module of etc_gym.envs.jit_module": (
-        f"import run_module from etc_gym.envs.jit_module, then delete its alias _module {_STEP_REWRITE}"
-    ),
-    "etc_gym/envs/loops.py: imports the private name _control of etc_gym.envs.step": (
-        f"rename step._control to a public name (in step's __all__, documented) and import that {_STEP_REWRITE}"
-    ),
     "etc_gym/plants/define.py: imports PlantError from etc_gym.plants.spec, which does not define it": (
         f"from etc_gym.plants.errors import PlantError {_STEP_REWRITE}"
     ),

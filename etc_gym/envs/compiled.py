@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from etc_gym.envs import loops, step
-from etc_gym.envs.jit_module import _module
+from etc_gym.envs.jit_module import run_module
 from etc_gym.plants.codegen import compiled_function_source
 
 if TYPE_CHECKING:
@@ -188,7 +188,7 @@ def _compile(plant: Plant, true_plant: Plant | None) -> CompiledPlant:
     import numba
 
     text = module_text(plant, true_plant)
-    namespace, on_disk = _module(text)
+    namespace, on_disk = run_module(text)
     if not numba.config.DISABLE_JIT:  # type: ignore[attr-defined]
         from numba.cpython.unsafe.tuple import tuple_setitem
 

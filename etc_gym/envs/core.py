@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.envs.batch import RESET_OPTIONS, BatchState, StepOutput, update_mask
+from etc_gym.envs import batch as batch_state
 from etc_gym.envs.compiled import CompiledPlant, compiled_plant, entry_point
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.draws import ScenarioDraws, ScenarioStreams
@@ -26,6 +26,7 @@ from etc_gym.envs.observation import ObservationCodec
 from etc_gym.envs.scenario import Scenario
 from etc_gym.envs.step import INFO_FIELDS, REWARD_TERMS, StepSettings
 from etc_gym.errors import InvalidInputError, InvalidTypeError
+from etc_gym.moved import module_getattr
 from etc_gym.plants.numeric import Plant
 from etc_gym.variables import jit_threads
 
@@ -152,9 +153,11 @@ class EventTriggeredCore:
             an initial state outside the domain.
         """
         options = options or {}
-        unknown = set(options) - set(RESET_OPTIONS)
+        unknown = set(options) - set(batch_state.RESET_OPTIONS)
         if unknown:
-            raise InvalidInputError(f"unknown reset option(s) {sorted(unknown)}; allowed: {list(RESET_OPTIONS)}")
+            raise InvalidInputError(
+                f"unknown reset option(s) {sorted(unknown)}; allowed: {list(batch_state.RESET_OPTIONS)}"
+            )
         if "initial_state" in options:
             if "initial_set" in options or "index" in options:
                 raise InvalidInputError(
@@ -188,7 +191,7 @@ class EventTriggeredCore:
 
     def initial_batch(
         self, x0: np.ndarray, rngs: list[np.random.Generator] | None = None, rows: int | None = None
-    ) -> BatchState:
+    ) -> batch_state.BatchState:
         """Fresh episodes starting at ``x0`` (``(B, n)``); ``t_0`` is an event: ``u = K(x0)``.
 
         :param rngs: one generator per episode (needed under a random scenario: the episode's
@@ -203,7 +206,7 @@ class EventTriggeredCore:
         if self.nominal:
             held_input = np.empty((batch, self.plant.m))
             loops.control_rows(x0, s, held_input)
-            out = BatchState(
+            out = batch_state.BatchState(
                 state=x0,
                 held_state=x0.copy(),
                 held_input=held_input,
@@ -232,7 +235,7 @@ class EventTriggeredCore:
             loops.measure_rows(x0, streams.noise.values, streams.noise.position, s, measured)
         held_input = np.empty((batch, self.plant.m))
         loops.control_rows(measured, s, held_input)
-        out = BatchState(
+        out = batch_state.BatchState(
             state=x0,
             held_state=measured.copy(),
             held_input=held_input,
@@ -247,7 +250,11 @@ class EventTriggeredCore:
         return out
 
     def reset_episodes(
-        self, batch: BatchState, index: np.ndarray, x0: np.ndarray, rngs: list[np.random.Generator] | None = None
+        self,
+        batch: batch_state.BatchState,
+        index: np.ndarray,
+        x0: np.ndarray,
+        rngs: list[np.random.Generator] | None = None,
     ) -> None:
         """Start fresh episodes at ``x0`` (``(len(index), n)``) in rows ``index`` of ``batch``, in place.
 
@@ -264,7 +271,7 @@ class EventTriggeredCore:
         lyapunov[index] = fresh.cache["lyapunov"][1]
         batch.cache["lyapunov"] = (batch.state, lyapunov)
 
-    def lyapunov(self, batch: BatchState) -> np.ndarray:
+    def lyapunov(self, batch: batch_state.BatchState) -> np.ndarray:
         """``V`` of every episode's state (kept from the last step while ``batch.state`` is the same array)."""
         entry = batch.cache.get("lyapunov")
         if entry is not None and entry[0] is batch.state:
@@ -274,7 +281,7 @@ class EventTriggeredCore:
         batch.cache["lyapunov"] = (batch.state, values)
         return values
 
-    def observe(self, batch: BatchState) -> np.ndarray:
+    def observe(self, batch: batch_state.BatchState) -> np.ndarray:
         """Observations of the batch, ``(B, 2 n + 4)`` float32 (of the measured state under noise)."""
         seen = batch.state if batch.measured is None else batch.measured
         obs = np.empty((seen.shape[0], self.codec.dim), dtype=np.float32)
@@ -296,7 +303,7 @@ class EventTriggeredCore:
             return self.config.sigma * self.plant.kernels.diagnostics(*columns, *columns)[3]
 
     # -- the step ------------------------------------------------------------------------------
-    def _draws(self, batch: BatchState) -> tuple[np.ndarray, ...]:
+    def _draws(self, batch: batch_state.BatchState) -> tuple[np.ndarray, ...]:
         """The draws of every kind and their positions, each row holding a check period's worth."""
         streams = batch.streams
         if streams is None:
@@ -309,7 +316,9 @@ class EventTriggeredCore:
             out += [buffer.values, buffer.position]
         return tuple(out)
 
-    def _arguments(self, batch: BatchState, update: np.ndarray, out: dict[str, np.ndarray]) -> tuple[Any, ...]:
+    def _arguments(
+        self, batch: batch_state.BatchState, update: np.ndarray, out: dict[str, np.ndarray]
+    ) -> tuple[Any, ...]:
         """The arguments of the compiled loop :func:`~etc_gym.envs.loops.step_rows`: the batch's
         arrays (C-ordered), the actions, the draws, the settings and the output arrays ``out``."""
         state = np.ascontiguousarray(batch.state)
@@ -358,7 +367,7 @@ class EventTriggeredCore:
         out["measured"] = out["state"] if nominal_measured else np.empty((rows, n))
         return out
 
-    def _commit(self, batch: BatchState, out: dict[str, np.ndarray]) -> None:
+    def _commit(self, batch: batch_state.BatchState, out: dict[str, np.ndarray]) -> None:
         batch.state, batch.held_state, batch.held_input = out["state"], out["held_state"], out["held_input"]
         batch.time, batch.last_event_time, batch.steps = out["time"], out["last_event_time"], out["steps"]
         if batch.measured is not None:
@@ -372,7 +381,7 @@ class EventTriggeredCore:
         rows = np.flatnonzero(failed)
         observation[rows] = np.clip(np.nan_to_num(observation[rows], nan=0.0), space.low, space.high)
 
-    def step(self, batch: BatchState, actions: np.ndarray) -> StepOutput:
+    def step(self, batch: batch_state.BatchState, actions: np.ndarray) -> batch_state.StepOutput:
         """Advance every episode by one check period; mutates ``batch`` in place.
 
         Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value
@@ -381,7 +390,7 @@ class EventTriggeredCore:
         :raises ValueError: actions that are not 0 or 1, or of the wrong shape.
         """
         rows = batch.state.shape[0]
-        update = update_mask(actions, rows)
+        update = batch_state.update_mask(actions, rows)
         out = self._outputs(rows, batch.measured is None)
         self._run(self._arguments(batch, update, out))
         self._commit(batch, out)
@@ -405,7 +414,7 @@ class EventTriggeredCore:
             info["state"] = batch.state.copy()
             info["disturbance"] = batch.disturbance.copy()  # type: ignore[union-attr]
         truncated = ~failed & (batch.steps >= self.max_steps)
-        return StepOutput(
+        return batch_state.StepOutput(
             observation=observation,
             reward=record[_C["reward"]],
             terminated=failed.copy(),
@@ -413,7 +422,7 @@ class EventTriggeredCore:
             info=info,
         )
 
-    def _single_run(self, batch: BatchState) -> dict[str, Any]:
+    def _single_run(self, batch: batch_state.BatchState) -> dict[str, Any]:
         """The single env's loop: ``batch``'s arrays become the loop's outputs too (stepping in place,
         each row read before it is written), so its arguments are built once per episode."""
         out: dict[str, Any] = self._outputs(1, batch.measured is None)
@@ -430,7 +439,9 @@ class EventTriggeredCore:
         out["batch"] = batch
         return out
 
-    def step_single(self, batch: BatchState, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step_single(
+        self, batch: batch_state.BatchState, action: int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """:meth:`step` of a batch of one with Python values: the single env's
         ``(observation, reward, terminated, truncated, info)`` (the same compiled loop; the output
         arrays are kept between calls).
@@ -466,3 +477,6 @@ class EventTriggeredCore:
             info["disturbance"] = batch.disturbance[0].copy()  # type: ignore[index]
         truncated = not failed and int(batch.steps[0]) >= self.max_steps
         return observation, values[_C["reward"]], failed, truncated, info
+
+
+__getattr__ = module_getattr(__name__)

@@ -76,4 +76,3 @@ def run_module(text: str) -> tuple[dict[str, Any], bool]:
     return module.__dict__, path is not None
 
 
-_module = run_module  # PENDING: etc_gym/envs/compiled.py imports this old name; remove once it imports run_module
