@@ -74,5 +74,3 @@ def run_module(text: str) -> tuple[dict[str, Any], bool]:
     sys.modules[name] = module  # numba looks the module up by name when it loads from its cache
     exec(compile(text, module.__file__, "exec"), module.__dict__)
     return module.__dict__, path is not None
-
-

@@ -140,7 +140,9 @@ class CertifiedModel:
         self.ensemble = Ensemble() if ensemble is None else ensemble
         self.settings: StepSettings = self.config.step_settings(plant, rho=self.rho)
         fine_substeps = min(2 * int(self.config.substeps), MAX_SUBSTEPS)
-        self.fine_settings: StepSettings = replace(self.config, substeps=fine_substeps).step_settings(plant, rho=self.rho)
+        self.fine_settings: StepSettings = replace(self.config, substeps=fine_substeps).step_settings(
+            plant, rho=self.rho
+        )
         size = self.ensemble.size
         self.fine = tuple(e >= 1 + self.ensemble.copies for e in range(size))
         """Per member, whether it runs with the finer integrator."""
@@ -257,7 +259,9 @@ class CertifiedModel:
         stop, failed, _, _ = self._hold(x, u, start, end, greedy=False)
         return stop, failed
 
-    def greedy(self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray) -> tuple[list[list[int]], np.ndarray]:
+    def greedy(
+        self, x: np.ndarray, u: np.ndarray, start: np.ndarray, end: np.ndarray
+    ) -> tuple[list[list[int]], np.ndarray]:
         """Per plan, the greedy rule's update steps from ``start`` to ``end`` and whether it failed."""
         _, failed, counts, steps = self._hold(x, u, start, end, greedy=True)
         return [steps[r, : counts[r]].tolist() for r in range(steps.shape[0])], failed
