@@ -37,7 +37,7 @@ def _random_pairs(rng, count, scale):
 
 
 def test_registry_lists_every_rule_of_the_issue():
-    assert set(RULES) == {
+    assert set(RULES) >= {  # and any rule added since (a module of baselines/ registers itself)
         "trig_4_simple",
         "sigma_sf",
         "remark_prop_3",

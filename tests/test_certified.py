@@ -26,6 +26,7 @@ from etc_gym.evaluation import (
     separated,
 )
 from etc_gym.plants import get_plant
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 EX1 = get_plant("example1")
 EX2 = get_plant("example2")
@@ -61,7 +62,7 @@ def _rk4_closed_loop(plant, x, h):
 
 
 # -- the certificate's target ------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("name", list(BUILTIN_PLANTS))
 def test_the_target_uses_one_rk4_step_of_the_closed_loop(name):
     """``target = V - rho (V - V(x_cont(t + dt)))`` with one RK4 step of the continuous
     controller's closed loop (written out here, numpy's functions: equal to 1e-12)."""
@@ -171,7 +172,7 @@ def test_shield_never_lets_v_grow_where_updating_keeps_it(plant_name, p, seed, r
     assert res.settings["shield"]["checks"] == res.aggregate["steps"]
 
 
-@pytest.mark.parametrize("plant_name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("plant_name", list(BUILTIN_PLANTS))
 @pytest.mark.parametrize(
     ("rho", "margin", "on_unavoidable"), [(0.0, 0.0, "update"), (0.3, 0.0, "policy"), (0.1, 0.001, "update")]
 )

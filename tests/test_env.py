@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import warnings
@@ -15,6 +16,8 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import etc_gym
 from etc_gym.envs.etc_env import EventTriggeredEnv
+from etc_gym.envs.registration import ID_FAMILIES
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 IDS = list(etc_gym.ENV_IDS)
 
@@ -114,7 +117,7 @@ def test_error_cost_prices_the_distance_moved_since_the_last_update(plant):
     x0 = np.asarray(env.plant.initial_set("reference")[0], dtype=float)
     env.reset(seed=0, options={"initial_state": x0})
     plain.reset(seed=0, options={"initial_state": x0})
-    vec = gym.make_vec(IDS[["example1", "example2", "mip"].index(plant)], num_envs=2, error_cost=cost)
+    vec = gym.make_vec(ID_FAMILIES["paper"].env_id(plant), num_envs=2, error_cost=cost)
     vec.reset(seed=0, options={"initial_state": x0})
     held = previous = x0
     for action in [1, 0, 0, 0, 1, 0, 0]:
@@ -215,7 +218,7 @@ def test_boolean_actions_are_1_and_0_as_for_gymnasiums_discrete(flag, as_int):
         ({"update_cost": -1.0}, "update_cost must be a non-negative"),
         ({"sigma": -0.1}, "sigma must be a positive"),
         ({"manifold_order": 1}, "manifold_order must be an integer from 2 to 30"),
-        ({"plant": "cartpole"}, "unknown plant 'cartpole'; known plants: \\['example1', 'example2', 'mip'"),
+        ({"plant": "cartpole"}, "unknown plant 'cartpole'; known plants: " + re.escape(str(list(BUILTIN_PLANTS))[:-1])),
         ({"not_an_option": 1}, r"unknown environment setting\(s\) \['not_an_option'\]; allowed: \['dt', 'horizon'"),
     ],
 )

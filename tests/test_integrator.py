@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.integrator import solve_ivp_held
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 # Relative error bound per episode (max over the episode, relative to the state's scale).
 TOLERANCE = {"example1": 1e-8, "example2": 1e-7, "mip": 1e-7}
@@ -50,7 +51,7 @@ def test_integrator_matches_solve_ivp(name, pattern):
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    name=st.sampled_from(["example1", "example2", "mip"]),
+    name=st.sampled_from(list(BUILTIN_PLANTS)),
     seed=st.integers(0, 2**31 - 1),
     actions=st.lists(st.integers(0, 1), min_size=1, max_size=60),
 )

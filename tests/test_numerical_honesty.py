@@ -14,6 +14,7 @@ import etc_gym  # noqa: F401 - registers the ids
 from etc_gym.envs import EnvConfig, EventTriggeredCore
 from etc_gym.envs.integrator import IntegratorAccuracyWarning, integrate_held, solve_ivp_held, suggested_substeps
 from etc_gym.plants import get_plant
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 
 def _one_period_error(plant, dt: float, substeps: int) -> float:
@@ -41,7 +42,7 @@ def test_the_guard_warns_and_its_suggestion_is_accurate(name, dt):
         EventTriggeredCore(plant, EnvConfig(dt=dt, substeps=needed))
 
 
-@pytest.mark.parametrize("name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("name", list(BUILTIN_PLANTS))
 def test_the_default_check_periods_need_no_warning(name):
     with warnings.catch_warnings():
         warnings.simplefilter("error", IntegratorAccuracyWarning)

@@ -16,11 +16,14 @@ from gymnasium.utils.env_checker import check_env
 
 import etc_gym
 from etc_gym.envs import EventTriggeredEnv, EventTriggeredVectorEnv
-from etc_gym.envs.registration import register_plant, unregister_plant
+from etc_gym.envs.registration import ID_FAMILIES, register_plant, unregister_plant
 from etc_gym.envs.rendering import EpisodeHistory, Renderer
 from etc_gym.plants import define_plant
 
-SHAPES = {"example1": (500, 800, 3), "example2": (500, 800, 3), "mip": (620, 1000, 3)}
+SHAPES = {"mip": (620, 1000, 3)}
+"""Frame shapes of the plants with a drawing of their own; every other plant's is the generic one."""
+GENERIC_SHAPE = (500, 800, 3)
+EXAMPLE1_ID = ID_FAMILIES["paper"].env_id("example1")
 
 
 def _frames(env, n_steps: int, every: int) -> list[np.ndarray]:
@@ -40,7 +43,7 @@ def test_every_id_renders_frames_of_a_fixed_shape(env_id):
     env = gym.make(env_id, render_mode="rgb_array", horizon=0.3)  # episodes end: frames across a reset
     env.reset(seed=0)
     frames = _frames(env, 300, 25)
-    shape = SHAPES[{**etc_gym.PLANT_OF_ID, **etc_gym.TRAIN_PLANT_OF_ID}[env_id]]
+    shape = SHAPES.get({**etc_gym.PLANT_OF_ID, **etc_gym.TRAIN_PLANT_OF_ID}[env_id], GENERIC_SHAPE)
     assert {f.shape for f in frames} == {shape}
     assert all(f.dtype == np.uint8 for f in frames)
     assert not np.array_equal(frames[1], frames[2])  # the picture moves
@@ -55,7 +58,7 @@ def test_unknown_render_mode_raises_gymnasiums_assertion(maker):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # gym.make's own "not in the possible render_modes" warning
             if maker == "make":
-                gym.make(etc_gym.ENV_IDS[0], render_mode="ansi")
+                gym.make(EXAMPLE1_ID, render_mode="ansi")
             else:
                 EventTriggeredEnv("example1", render_mode="ansi")
     with pytest.raises(AssertionError, match="Render mode: ansi"):
@@ -63,7 +66,7 @@ def test_unknown_render_mode_raises_gymnasiums_assertion(maker):
 
 
 def test_unrendered_env_records_nothing_and_warns_on_render():
-    env = gym.make(etc_gym.ENV_IDS[0])
+    env = gym.make(EXAMPLE1_ID)
     env.reset(seed=0)
     env.step(1)
     assert env.unwrapped._history is None and env.unwrapped._renderer is None
@@ -87,7 +90,7 @@ def test_unrendered_env_does_not_import_matplotlib():
 def test_env_checker_with_render_check(monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)  # "human" without a display warns and shows nothing
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    env = gym.make(etc_gym.ENV_IDS[0], render_mode="rgb_array")
+    env = gym.make(EXAMPLE1_ID, render_mode="rgb_array")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         check_env(env.unwrapped)  # also makes one env per declared render mode and renders it
@@ -123,10 +126,10 @@ def test_user_plant_renders():
 
 def test_vector_env_renders_sub_env_0_across_autoresets():
     v = gym.make_vec(
-        etc_gym.ENV_IDS[0], num_envs=3, vectorization_mode="vector_entry_point", render_mode="rgb_array", horizon=0.1
+        EXAMPLE1_ID, num_envs=3, vectorization_mode="vector_entry_point", render_mode="rgb_array", horizon=0.1
     )
     v.reset(seed=0)
-    single = gym.make(etc_gym.ENV_IDS[0], render_mode="rgb_array", horizon=0.1)
+    single = gym.make(EXAMPLE1_ID, render_mode="rgb_array", horizon=0.1)
     single.reset(seed=0)
     for _ in range(5):
         v.step(np.ones(3, dtype=np.int64))
@@ -171,7 +174,7 @@ def test_record_video_writes_a_file(tmp_path):
     from gymnasium.wrappers import RecordVideo
 
     env = RecordVideo(
-        gym.make(etc_gym.ENV_IDS[0], render_mode="rgb_array", horizon=0.5),
+        gym.make(EXAMPLE1_ID, render_mode="rgb_array", horizon=0.5),
         video_folder=str(tmp_path / "videos"),
         episode_trigger=lambda _: True,
     )

@@ -9,8 +9,10 @@ import pytest
 import etc_gym  # noqa: F401 - registers the ids
 from etc_gym.envs import EnvConfig, EventTriggeredCore
 from etc_gym.envs.integrator import integrate_held
+from etc_gym.envs.registration import ID_FAMILIES
 from etc_gym.envs.scenario import Scenario, named_scenario
 from etc_gym.plants import get_plant
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 EX1 = "etc_gym/CenterManifoldExample1-v0"
 MIP = "etc_gym/MobileInvertedPendulum-v0"
@@ -193,12 +195,10 @@ def test_bad_scenarios_give_clear_errors(kwargs, message):
 
 @pytest.mark.parametrize("name", ["nominal", "disturbed", "noisy", "delayed", "lossy"])
 def test_named_scenarios_run_on_every_plant(name):
-    for plant_name in ("example1", "example2", "mip"):
+    for plant_name in BUILTIN_PLANTS:
         plant = get_plant(plant_name)
         scenario = named_scenario(name, plant)
-        env = gym.make(
-            f"etc_gym:{etc_gym.ENV_IDS[('example1', 'example2', 'mip').index(plant_name)]}", horizon=0.05, scenario=name
-        )
+        env = gym.make(f"etc_gym:{ID_FAMILIES['paper'].env_id(plant_name)}", horizon=0.05, scenario=name)
         env.reset(seed=0)
         for _ in range(5):
             env.step(1)

@@ -65,7 +65,7 @@ def test_making_every_env_with_a_warm_cache_imports_no_sympy_and_no_sb3(tmp_path
     assert "sympy" in _imported(cold)
     warm = _python(make + REPORT, tmp_path)
     assert sorted(_imported(warm)) == ["numba", "scipy"]
-    assert sorted(p.name.split("-")[0] for p in (tmp_path / "snapshots").iterdir()) == ["example1", "example2", "mip"]
+    assert sorted(p.name.split("-")[0] for p in (tmp_path / "snapshots").iterdir()) == sorted(BUILTIN_PLANTS)
 
 
 @pytest.fixture

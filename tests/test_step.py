@@ -52,6 +52,9 @@ def _arctanh_plant():
 
 
 PLANTS = [*sorted(BUILTIN_PLANTS), "user_arctanh"]
+FAILING_STARTS = ("example1", "example2", "mip", "user_arctanh")
+"""Plants whose stretched starts (:func:`_starts`) are known to leave the domain when held: the step's
+failure rule is compared on them (any other built-in plant is compared on the starts it has)."""
 
 
 def _plant(name):
@@ -144,7 +147,7 @@ def test_compiled_step_equals_the_numpy_oracle_bit_for_bit(name):
                     assert _same(got, value), (where, key, got, value)
             assert _same(batch.state, reference.state) and _same(batch.held_input, reference.held_input), where
             failures += int(np.count_nonzero(out.terminated))
-        if scenario == "nominal":
+        if scenario == "nominal" and name in FAILING_STARTS:
             assert failures > 0, f"{name}: no episode failed; the failure rule is not exercised"
 
 
@@ -196,7 +199,7 @@ def _row_info(info, i):
 
 
 def test_every_path_reports_every_reward_term_summing_to_the_reward():
-    plant = get_plant(sorted(BUILTIN_PLANTS)[0])
+    plant = get_plant("example1")
     env = EventTriggeredEnv(plant, error_cost=1.0)
     env.reset(seed=0)
     _, reward, *_, info = env.step(1)

@@ -15,6 +15,7 @@ from scipy.integrate import solve_ivp
 
 from etc_gym.plants import get_plant
 from etc_gym.plants.builtin.mip import MIP_CONSTANTS, PART_CONTROL_GAINS, pose_to_state
+from etc_gym.plants.registry import BUILTIN_PLANTS
 from etc_gym.theory.bounds import tau1_bound, tau3_bound
 
 
@@ -27,7 +28,7 @@ def _poly_coeffs(expr: sp.Expr, y: sp.Symbol, max_degree: int) -> list[float]:
 # E (eq. finde) and P (Lyapunov) solve their equations, on every plant
 
 
-@pytest.mark.parametrize("name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("name", list(BUILTIN_PLANTS))
 def test_e_solves_sylvester_and_p_solves_lyapunov(name):
     a = get_plant(name).analysis
     residual_e = a.A_K @ a.E - a.E @ a.A1 + a.A21 + a.B2 @ a.K12

@@ -9,10 +9,13 @@ from gymnasium.vector import AutoresetMode
 
 import etc_gym
 from etc_gym.envs.etc_env import EventTriggeredEnv
+from etc_gym.envs.registration import ID_FAMILIES
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
 from etc_gym.plants import get_plant
 
 IDS = list(etc_gym.ENV_IDS)
+EXAMPLE1_ID = ID_FAMILIES["paper"].env_id("example1")
+EXAMPLE2_ID = ID_FAMILIES["paper"].env_id("example2")
 PLANT = etc_gym.PLANT_OF_ID
 
 
@@ -93,7 +96,7 @@ def test_batched_env_equals_sync_with_a_step_limit(env_id):
 
 
 def test_partial_reset_with_autoreset_disabled_matches_sync():
-    env_id = IDS[0]
+    env_id = EXAMPLE1_ID
     kwargs = {"horizon": 0.03}
     ref = gym.make_vec(
         env_id, num_envs=3, vectorization_mode="sync", vector_kwargs={"autoreset_mode": "Disabled"}, **kwargs
@@ -116,7 +119,7 @@ def test_partial_reset_with_autoreset_disabled_matches_sync():
 
 def test_make_vec_returns_the_native_env_with_its_arguments():
     for mode in ("vector_entry_point", None):
-        env = gym.make_vec(IDS[1], num_envs=4, vectorization_mode=mode, horizon=0.5)
+        env = gym.make_vec(EXAMPLE2_ID, num_envs=4, vectorization_mode=mode, horizon=0.5)
         assert isinstance(env.unwrapped, EventTriggeredVectorEnv)
         assert env.num_envs == 4 and env.unwrapped.plant.name == "example2" and env.unwrapped.horizon == 0.5
         assert env.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
@@ -124,7 +127,7 @@ def test_make_vec_returns_the_native_env_with_its_arguments():
         assert obs.shape == (4, 2 * 3 + 4) and obs.dtype == np.float32 and env.observation_space.contains(obs)
         obs, reward, term, trunc, _ = env.step(env.action_space.sample())
         assert env.observation_space.contains(obs) and reward.shape == term.shape == trunc.shape == (4,)
-    env = gym.make_vec(IDS[0], num_envs=2, vector_kwargs=None, autoreset_mode=AutoresetMode.SAME_STEP)
+    env = gym.make_vec(EXAMPLE1_ID, num_envs=2, vector_kwargs=None, autoreset_mode=AutoresetMode.SAME_STEP)
     assert env.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
 
 
