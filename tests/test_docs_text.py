@@ -1,8 +1,8 @@
 """The README and the documentation say what the code does, and only what belongs in them.
 
-The README's rule list is ``RULES``, its id table names every id of ``ID_FAMILIES``, its test
-command is the one CI runs; every page the site lists exists and every plant page shows its
-picture; no tracker references and no commit hashes outside ``CHANGELOG.md``.
+The README's test command is the one CI runs; every page the site lists exists and every plant
+page shows its picture; no tracker references and no commit hashes outside ``CHANGELOG.md``.  The
+tables of plants, ids and rules are generated from the registries: ``tests/test_docs_tables.py``.
 """
 
 from __future__ import annotations
@@ -13,9 +13,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-
-from etc_gym.baselines import RULES
-from etc_gym.envs.registration import BUILTIN_IDS, ID_FAMILIES
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -45,30 +42,6 @@ def test_readme_is_short_and_starts_with_the_two_commands() -> None:
     assert TEST_COMMAND in [line.strip() for line in ci], ".ci/run runs the README's test command"
 
 
-def test_readme_rule_list_is_rules() -> None:
-    text = README.read_text()
-    match = re.search(r"Rules \(`etc_gym\.baselines\.RULES`[^)]*\):(.*?)\. Each has", text, re.S)
-    assert match, "the README lists the rules after 'Rules (`etc_gym.baselines.RULES`, ...):'"
-    listed = re.findall(r"`([a-z_0-9]+)`", match.group(1))
-    assert sorted(listed) == sorted(RULES)
-    assert len(listed) == len(set(listed))
-
-
-def test_rules_page_has_a_row_per_rule() -> None:
-    text = (DOCS / "rules.md").read_text()
-    rows = re.findall(r"^\| `([a-z_0-9]+)` \|", text, re.M)
-    assert sorted(rows) == sorted(RULES)
-
-
-@pytest.mark.parametrize("page", ["README.md", "docs/environments.md"])
-def test_every_builtin_id_is_in_the_id_tables(page: str) -> None:
-    text = (ROOT / page).read_text()
-    assert set(BUILTIN_IDS) == set(ID_FAMILIES)
-    for family, ids in BUILTIN_IDS.items():
-        for env_id in ids:
-            assert f"`{env_id}`" in text, f"{page} lacks {env_id} (family {family!r})"
-
-
 def test_every_page_is_in_a_toctree_and_exists() -> None:
     index = (DOCS / "index.md").read_text()
     entries = []
@@ -88,7 +61,7 @@ def test_every_page_is_in_a_toctree_and_exists() -> None:
         assert name in reached, f"docs/{name}.md is in no toctree"
 
 
-@pytest.mark.parametrize("plant", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("plant", sorted(p.stem for p in (DOCS / "plants").glob("*.md")))
 def test_each_plant_page_shows_its_picture(plant: str) -> None:
     text = (DOCS / "plants" / f"{plant}.md").read_text()
     assert f"](../render_{plant}.png)" in text
