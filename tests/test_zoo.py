@@ -17,8 +17,17 @@ from torch import nn
 
 import etc_gym
 from etc_gym.agents import load_trigger
-from etc_gym.agents.hyperparams import HYPERPARAMS
-from etc_gym.agents.hyperparams.zoo import YAML_PATH, eval_env_kwargs, zoo_commands, zoo_entry, zoo_yaml
+from etc_gym.agents.hyperparams import HYPERPARAMS, zoo
+from etc_gym.agents.hyperparams.zoo import (
+    YAML_PATH,
+    conf_file,
+    eval_env_kwargs,
+    shipped_plants,
+    zoo_commands,
+    zoo_entry,
+    zoo_yaml,
+)
+from etc_gym.agents.hyperparams.zoo import main as main_zoo
 from etc_gym.cli import main
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation import evaluate
@@ -33,19 +42,51 @@ def _shipped() -> dict:
     return yaml.load(YAML_PATH.read_text(), Loader=yaml.UnsafeLoader)  # the zoo's loader
 
 
-def test_shipped_yaml_is_the_generated_one():
-    assert YAML_PATH.read_text() == zoo_yaml(), "run: python -m etc_gym.agents.hyperparams.zoo --write"
+PAPER_PLANTS = ("example1", "example2", "mip")
+"""The shipped file has their entries; a built-in plant added since may have none."""
+
+
+def _entries() -> dict:
+    """The zoo file's entries for every built-in plant with hyperparameters (the shipped file, or the
+    one written for a plant it lacks)."""
+    yaml = pytest.importorskip("yaml")
+    entries = {}
+    for plant in HYPERPARAMS:
+        entries.update(yaml.load(conf_file(plant).read_text(), Loader=yaml.UnsafeLoader))
+    return entries
+
+
+def test_shipped_yaml_is_the_generated_one_for_the_plants_it_lists():
+    listed = shipped_plants()
+    assert set(PAPER_PLANTS) <= set(listed) <= set(HYPERPARAMS)
+    assert YAML_PATH.read_text() == zoo_yaml(listed), "run: python -m etc_gym.agents.hyperparams.zoo --write"
+    assert main_zoo(["--check"]) == 0
 
 
 def test_every_plant_has_an_entry_under_its_train_id():
-    assert set(_shipped()) == set(etc_gym.TRAIN_ENV_IDS)
+    assert [etc_gym.TRAIN_PLANT_OF_ID[env_id] for env_id in _shipped()] == shipped_plants()  # keys: train ids
     for env_id, plant in etc_gym.TRAIN_PLANT_OF_ID.items():
-        assert _shipped()[env_id] == zoo_entry(HYPERPARAMS[plant])
+        assert _entries()[env_id] == zoo_entry(HYPERPARAMS[plant])
+
+
+def test_a_plant_the_shipped_file_lacks_gets_a_file_with_its_entry(tmp_path, monkeypatch):
+    """What a plant added as the tutorial says gets from the zoo commands, without regenerating."""
+    yaml = pytest.importorskip("yaml")
+    monkeypatch.setenv("ETC_GYM_CACHE", str(tmp_path / "cache"))
+    shipped = tmp_path / "ppo.yml"
+    shipped.write_text(zoo_yaml(["example1"]))
+    monkeypatch.setattr(zoo, "YAML_PATH", shipped)  # a shipped file with the entry of example1 only
+    assert conf_file("example1") == shipped
+    written = conf_file("example2")
+    assert written == tmp_path / "cache" / "zoo" / "ppo.yml" and oct(written.parent.stat().st_mode & 0o777) == "0o700"
+    assert written.read_text() == zoo_yaml()
+    assert str(written) in zoo_commands("example2")["train"]
+    assert yaml.load(written.read_text(), Loader=yaml.UnsafeLoader)["etc_gym/CenterManifoldExample2-Train-v0"]
 
 
 @pytest.mark.parametrize("env_id", list(etc_gym.TRAIN_ENV_IDS))
 def test_entries_are_valid_zoo_and_ppo_settings(env_id):
-    entry = _shipped()[env_id]
+    entry = _entries()[env_id]
     hp = HYPERPARAMS[etc_gym.TRAIN_PLANT_OF_ID[env_id]]
     ppo_args = set(inspect.signature(PPO.__init__).parameters)
     assert set(entry) - ZOO_KEYS <= ppo_args
