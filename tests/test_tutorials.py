@@ -1,34 +1,61 @@
-"""The tutorials "add a rule" and "add a plant" run as written: each page's code blocks are taken
-from the markdown, the module is put where the page says (a folder added to the package's
-``__path__``, found by the same discovery that runs at import), and the page's own test is run."""
+"""The tutorials "add a rule" and "add a plant" run as written.
+
+Each page's files are taken from the markdown by ``tools/apply_tutorials.py`` (the tool CI uses to
+put them in place in a copy of the checkout before it runs the whole suite there).  In a checkout
+without them, the module is put where the page says (a folder added to the package's ``__path__``,
+found by the same discovery that runs at import) and removed after; in CI's copy, where the files
+are in place, the module is the one discovery found at import and must be the page's text.  Then
+the page's own test is run.
+"""
 
 from __future__ import annotations
 
-import re
+import importlib.util
 import sys
 from pathlib import Path
 
 import gymnasium as gym
+import pytest
 
 import etc_gym.baselines
 import etc_gym.plants.builtin
+from etc_gym import cli
 from etc_gym.baselines.registry import RULE_CLASSES, unregister_rule
 from etc_gym.envs import registration
+from etc_gym.errors import EtcGymError
 
-TUTORIALS = Path(__file__).resolve().parent.parent / "docs" / "tutorials"
-
-
-def _python_blocks(page: str) -> list[str]:
-    """The ```python blocks of a tutorial page, in order."""
-    text = (TUTORIALS / page).read_text()
-    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+ROOT = Path(__file__).resolve().parent.parent
+PLANT_PAGE = "docs/tutorials/add_a_plant.md"
+RULE_PAGE = "docs/tutorials/add_a_rule.md"
 
 
-def _module_path(page: str) -> str:
-    """The file the page asks to create first ("Create `path` with this content")."""
-    match = re.search(r"Create `([\w/]+\.py)` with this content", (TUTORIALS / page).read_text())
-    assert match, f"{page} names no file to create"
-    return match.group(1)
+def _load_tool():
+    spec = importlib.util.spec_from_file_location("apply_tutorials", ROOT / "tools" / "apply_tutorials.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+apply_tutorials = _load_tool()
+
+
+def _files(page: str) -> tuple[str, str, str]:
+    """The page's module path, the module's text and its test's text."""
+    files = apply_tutorials.tutorial_files(page)
+    (module, module_src), (test, test_src) = files.items()
+    assert test.startswith("tests/test_") and Path(test).stem == f"test_{Path(module).stem}"
+    return module, module_src, test_src
+
+
+def _in_place(path: str, text: str) -> bool:
+    """Whether the tutorial's file is in place (CI's copy); if so it must be the page's text."""
+    target = ROOT / path
+    if target.exists():
+        assert target.read_text() == text, f"{path} is not the tutorial's file"
+        return True
+    return False
 
 
 def _run_test_block(source: str, name: str) -> None:
@@ -45,27 +72,58 @@ def _forget_modules(prefix: str) -> None:
         del sys.modules[key]
 
 
-def test_add_a_rule_tutorial(tmp_path):
-    module_src, test_src = _python_blocks("add_a_rule.md")
-    target = _module_path("add_a_rule.md")
+def test_each_tutorial_names_the_files_it_adds_and_nothing_else():
+    assert apply_tutorials.touched_files(PLANT_PAGE) == [
+        "etc_gym/plants/builtin/cubic_decay.py",
+        "tests/test_cubic_decay.py",
+    ]
+    assert apply_tutorials.touched_files(RULE_PAGE) == ["baselines/mixed_threshold.py", "tests/test_mixed_threshold.py"]
+    for page in (PLANT_PAGE, RULE_PAGE):
+        text = (ROOT / page).read_text()
+        assert "Nothing else" in text and "regenerate" not in text.split("## What the newcomer's change touches")[1]
+
+
+def _check_rule(module_name: str, test_src: str, monkeypatch, capsys) -> None:
+    from etc_gym.evaluation.fast_terms import compiles
+    from etc_gym.plants import get_plant
+
+    cls = RULE_CLASSES["mixed_sigma_sf"]
+    assert cls.__module__ == f"etc_gym.baselines.{module_name}"
+    # declared once, read everywhere: its parameters and the docs' table
+    assert etc_gym.baselines.rule_parameters(cls) == ("sigma", "manifold", "order", "eta")
+    assert "``mixed_sigma_sf``" in etc_gym.baselines.rules_table()
+    # its condition is compiled by continuous monitoring (no second definition)
+    assert compiles(etc_gym.baselines.make_rule("mixed_sigma_sf", get_plant("example1")))
+    # its bad input is a user error: the command line prints one line and exits with 2, no traceback
+    with pytest.raises(EtcGymError):
+        etc_gym.baselines.make_rule("mixed_sigma_sf", get_plant("example1"), eta=-1)
+
+    def evaluate_with_a_bad_floor(argv: list[str], prog: str) -> int:
+        etc_gym.baselines.make_rule("mixed_sigma_sf", get_plant("example1"), eta=float(argv[0]))
+        return 0
+
+    monkeypatch.setattr(cli, "evaluate_main", evaluate_with_a_bad_floor)
+    assert cli.main(["evaluate", "-0.5"]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: eta must be a non-negative finite number, got -0.5\n"
+    _run_test_block(test_src, "add_a_rule")
+
+
+def test_add_a_rule_tutorial(tmp_path, monkeypatch, capsys):
+    target, module_src, test_src = _files(RULE_PAGE)
     assert target.startswith("baselines/"), "a rule's file goes into baselines/ (etc_gym.baselines)"
     module_name = Path(target).stem
+    if _in_place(target, module_src):  # found by the discovery at import
+        assert "mixed_sigma_sf" in etc_gym.baselines.RULES
+        _check_rule(module_name, test_src, monkeypatch, capsys)
+        return
     (tmp_path / f"{module_name}.py").write_text(module_src)
     path = etc_gym.baselines.__path__
     path.append(str(tmp_path))
     try:
         rules = etc_gym.baselines.discover()
         assert rules[-1] == "mixed_sigma_sf" and etc_gym.baselines.RULES == rules  # the new module, found
-        cls = RULE_CLASSES["mixed_sigma_sf"]
-        # declared once, read everywhere: its parameters and the docs' table
-        assert etc_gym.baselines.rule_parameters(cls) == ("sigma", "manifold", "order", "eta")
-        assert "``mixed_sigma_sf``" in etc_gym.baselines.rules_table()
-        # its condition is compiled by continuous monitoring (no second definition)
-        from etc_gym.evaluation.fast_terms import compiles
-        from etc_gym.plants import get_plant
-
-        assert compiles(etc_gym.baselines.make_rule("mixed_sigma_sf", get_plant("example1")))
-        _run_test_block(test_src, "add_a_rule")
+        _check_rule(module_name, test_src, monkeypatch, capsys)
     finally:
         path.remove(str(tmp_path))
         if "mixed_sigma_sf" in RULE_CLASSES:
@@ -74,17 +132,24 @@ def test_add_a_rule_tutorial(tmp_path):
         etc_gym.baselines.discover()
 
 
+PLANT_IDS = {"etc_gym/CubicDecay-v0", "etc_gym/CubicDecay-Train-v0", "etc_gym/CubicDecay-Events-v0"}
+
+
 def test_add_a_plant_tutorial(tmp_path, monkeypatch):
-    module_src, test_src = _python_blocks("add_a_plant.md")
-    target = _module_path("add_a_plant.md")
+    target, module_src, test_src = _files(PLANT_PAGE)
     assert target.startswith("etc_gym/plants/builtin/"), "a plant's module goes into etc_gym/plants/builtin/"
     module_name = Path(target).stem
-    monkeypatch.setenv("ETC_GYM_CACHE", str(tmp_path / "cache"))  # its analysis is cached here
-    (tmp_path / f"{module_name}.py").write_text(module_src)
     from etc_gym.agents import hyperparams
     from etc_gym.plants.builtin import _FOUND, _MODULES
     from etc_gym.plants.registry import REGISTRY
 
+    if _in_place(target, module_src):  # found by the discovery at import, its ids registered with the others
+        assert REGISTRY.is_builtin("cubic_decay") and PLANT_IDS <= set(gym.registry)
+        assert "cubic_decay" in hyperparams.HYPERPARAMS
+        _run_test_block(test_src, "add_a_plant")
+        return
+    monkeypatch.setenv("ETC_GYM_CACHE", str(tmp_path / "cache"))  # its analysis is cached here
+    (tmp_path / f"{module_name}.py").write_text(module_src)
     path = etc_gym.plants.builtin.__path__
     path.append(str(tmp_path))
     before = set(gym.registry)
@@ -92,12 +157,7 @@ def test_add_a_plant_tutorial(tmp_path, monkeypatch):
         found = etc_gym.plants.builtin.discover()
         assert "cubic_decay" in found and REGISTRY.is_builtin("cubic_decay")
         registration.register_envs()
-        added = set(gym.registry) - before
-        assert added == {
-            "etc_gym/CubicDecay-v0",
-            "etc_gym/CubicDecay-Train-v0",
-            "etc_gym/CubicDecay-Events-v0",
-        }
+        assert set(gym.registry) - before == PLANT_IDS
         _run_test_block(test_src, "add_a_plant")
     finally:
         path.remove(str(tmp_path))
