@@ -11,7 +11,8 @@ repository's ``agents/`` folder::
     actions, _ = trigger.predict(observations)           # raw observations, like any analytic rule
 
 Modules: :mod:`~etc_gym.agents.hyperparams` (one file per plant), :mod:`~etc_gym.agents.training`
-(:func:`train_trigger`, held-out initial states), :mod:`~etc_gym.agents.trigger`
+(:func:`train_trigger`, held-out initial states), :mod:`~etc_gym.agents.train_settings` (its grouped
+settings: :class:`TrainSettings`, :class:`TrainReporting`, :class:`Resume`), :mod:`~etc_gym.agents.trigger`
 (:class:`LearnedTrigger`, the one-file save format, :func:`load_trigger`, :func:`convert_trigger`),
 :mod:`~etc_gym.agents.serialization` (the pickle-free trigger and checkpoint archives: loading a
 file executes nothing from it; pickled files only with ``allow_pickle=True``),
@@ -24,6 +25,7 @@ checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized trainin
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
 from etc_gym.agents.serialization import PickleRefusedError
 from etc_gym.agents.shielded import ShieldedTrigger, ShieldedVecEnv, shielded
+from etc_gym.agents.train_settings import Resume, TrainReporting, TrainSettings
 from etc_gym.agents.training import (
     ResumeError,
     TrainResult,
@@ -49,6 +51,9 @@ __all__ = [
     "ResumeError",
     "TrainResult",
     "train_trigger",
+    "TrainSettings",
+    "TrainReporting",
+    "Resume",
     "comparison_initial_states",
     "validation_initial_states",
 ]

@@ -5,8 +5,13 @@ Usage::
     from etc_gym.agents import train_trigger
     from etc_gym.plants import get_plant
 
-    result = train_trigger(get_plant("example1"), out_dir="runs/demo", total_timesteps=200_000)
+    result = train_trigger(get_plant("example1"), out_dir="runs/demo", seed=0)
     trigger = result.trigger()                          # a policy like any analytic rule
+    shorter = train_trigger(get_plant("example1"), out_dir="runs/short", settings=TrainSettings(total_timesteps=50_000))
+
+The settings are grouped (:mod:`etc_gym.agents.train_settings`): :class:`TrainSettings` (what to
+train), :class:`TrainReporting` (progress bar, TensorBoard, verbosity, a callback) and
+:class:`Resume` (``resume=True``, or ``Resume(allow_pickle=True)`` for an old checkpoint).
 
 A run folder holds ``config.json``, ``checkpoint.zip`` (resumable, atomic), ``best_trigger.zip``
 (best on the validation states), ``trigger.zip`` (last), ``learning_curve.csv`` and, when
@@ -26,7 +31,7 @@ import contextlib
 import json
 import platform
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,7 +49,7 @@ from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.events import EventLevelTrigger, make_event_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
-from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
+from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.serialization import (
     DEFAULT_MAX_MEMBER_BYTES,
     MAX_ROLLOUT_BYTES,
@@ -52,6 +57,7 @@ from etc_gym.agents.serialization import (
     rollout_buffer_bytes,
 )
 from etc_gym.agents.shielded import ShieldedTrigger
+from etc_gym.agents.train_settings import Resume, TrainReporting, TrainSettings, refuse_moved
 from etc_gym.agents.trigger import LearnedTrigger, load_trigger
 from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
 from etc_gym.envs.config import EnvConfig
@@ -240,20 +246,6 @@ def _write_config(run_dir: Path, hp: PPOHyperparams, seed: int, extra: dict[str,
     atomic_write_bytes(run_dir / CONFIG_FILE, json.dumps(config, indent=2).encode())
 
 
-@dataclass(frozen=True)
-class _SessionChanges:
-    """What a call of :func:`train_trigger` asks for beyond the run's own settings (None: keep)."""
-
-    total_timesteps: int | None
-    update_cost: float | None
-    n_envs: int | None
-    shield_rho: float | None
-    train_scenarios: tuple[str, ...] | None
-    train_scenario_scale: float | None
-    seed: int
-    hyperparams: PPOHyperparams | None
-
-
 @contextlib.contextmanager
 def _holding(lock: FolderLock, release: bool) -> Iterator[None]:
     """``lock`` held inside the block (taken if it is not held yet); released after only if ``release``."""
@@ -293,33 +285,27 @@ def check_run_size(hp: PPOHyperparams, plant: Plant) -> None:
 
 
 def _session(
-    plant: Plant, run_dir: Path, resume: bool, allow_pickle: bool, changes: _SessionChanges
+    plant: Plant, run_dir: Path, resume: Resume | None, settings: TrainSettings, seed: int
 ) -> tuple[RunState, PPOHyperparams, int]:
-    """The run state, settings and seed of this session, every one checked (nothing is written).
+    """The run state, hyperparameters and seed of this session, every one checked (nothing is written).
 
     :raises ResumeError: ``resume`` without a usable checkpoint, or a change a resumed run cannot take.
     :raises ValueError: bad settings.
     """
-    seed = _check_seed(changes.seed)
+    seed = _check_seed(seed)
+    changes = {**settings.overrides(), "train_scenarios": check_training_scenarios(settings.train_scenarios, plant)}
     checkpoint_path = run_dir / CHECKPOINT_FILE
-    if resume:
+    if resume is not None:
         if not checkpoint_path.exists():
             raise ResumeError(f"cannot resume: no checkpoint at {checkpoint_path} (train without --resume first)")
         # The whole file is vetted (no pickled member, sizes, schema, hyperparameters) before any work.
-        state = read_run_state(checkpoint_path, allow_pickle=allow_pickle)
+        state = read_run_state(checkpoint_path, allow_pickle=resume.allow_pickle)
         if state.plant != plant.name:
             raise ResumeError(
                 f"cannot resume: {checkpoint_path} is a run for plant {state.plant!r}, not {plant.name!r}"
             )
-        hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=changes.total_timesteps)
-        changed = {
-            "update_cost": changes.update_cost,
-            "n_envs": changes.n_envs,
-            "shield_rho": changes.shield_rho,
-            "train_scenarios": changes.train_scenarios,
-            "train_scenario_scale": changes.train_scenario_scale,
-        }
-        for name, value in changed.items():
+        hp = PPOHyperparams.from_dict(state.hyperparams).with_overrides(total_timesteps=changes.pop("total_timesteps"))
+        for name, value in changes.items():
             if value is not None and value != getattr(hp, name):
                 raise ResumeError(
                     f"cannot resume with {name}={value!r}: the run in {run_dir} was started with "
@@ -330,14 +316,7 @@ def _session(
         seed = state.seed
         state.sessions += 1
     else:
-        hp = (changes.hyperparams or hyperparams_for(plant)).with_overrides(
-            total_timesteps=changes.total_timesteps,
-            update_cost=changes.update_cost,
-            n_envs=changes.n_envs,
-            shield_rho=changes.shield_rho,
-            train_scenarios=changes.train_scenarios,
-            train_scenario_scale=changes.train_scenario_scale,
-        )
+        hp = (settings.hyperparams or hyperparams_for(plant)).with_overrides(**changes)
         # "robust" in a hyperparameter file: the plant's own scenarios, stored expanded
         hp = hp.with_overrides(train_scenarios=check_training_scenarios(hp.train_scenarios, plant))
         if hp.plant != plant.name:
@@ -351,60 +330,54 @@ def _session(
     return state, hp, seed
 
 
+def _check_plant(plant: Any) -> None:
+    if not isinstance(plant, Plant):
+        raise InvalidTypeError(
+            f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
+        )
+
+
+def _check_settings(settings: Any) -> TrainSettings:
+    if settings is None:
+        return TrainSettings()
+    if not isinstance(settings, TrainSettings):
+        raise InvalidTypeError(f"settings must be a TrainSettings, got {type(settings).__name__}")
+    return settings
+
+
 def check_train_settings(
     plant: Plant,
     out_dir: Path | str,
-    total_timesteps: int | None = None,
+    *,
     seed: int = 0,
-    update_cost: float | None = None,
-    n_envs: int | None = None,
-    resume: bool = False,
-    hyperparams: PPOHyperparams | None = None,
-    allow_pickle: bool = False,
-    shield_rho: float | None = None,
-    train_scenarios: Sequence[str] | str | None = None,
-    train_scenario_scale: float | None = None,
+    settings: TrainSettings | None = None,
+    resume: bool | Resume = False,
+    **moved: Any,
 ) -> PPOHyperparams:
     """Every setting :func:`train_trigger` would take checked (with ``resume``, the checkpoint read and
     vetted whole), nothing written; the hyperparameters of the run.
 
     A caller that runs several trainings (``etc-gym train``: the per-check trigger, then the
     event-level one) checks them all first, so a bad setting of the second is refused before the
-    first writes anything.
+    first writes anything.  The arguments are those of :func:`train_trigger`.
 
     :raises ValueError: bad settings; :raises ResumeError: ``resume`` without a usable checkpoint.
     """
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(
-            f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
-        )
-    scenarios = check_training_scenarios(train_scenarios, plant)
-    if train_scenario_scale is not None:
-        check_scenario_scale(train_scenario_scale)
-    changes = _SessionChanges(
-        total_timesteps, update_cost, n_envs, shield_rho, scenarios, train_scenario_scale, seed, hyperparams
-    )
-    return _session(plant, Path(out_dir), resume, allow_pickle, changes)[1]
+    refuse_moved("check_train_settings", moved)
+    _check_plant(plant)
+    return _session(plant, Path(out_dir), Resume.of(resume), _check_settings(settings), seed)[1]
 
 
 def train_trigger(
     plant: Plant,
     out_dir: Path | str = "runs/example1",
-    total_timesteps: int | None = None,
+    *,
     seed: int = 0,
-    update_cost: float | None = None,
-    n_envs: int | None = None,
-    resume: bool = False,
-    progress_bar: bool = True,
-    tensorboard: bool = False,
-    hyperparams: PPOHyperparams | None = None,
-    verbose: int = 0,
-    callback: Any = None,
-    allow_pickle: bool = False,
-    shield_rho: float | None = None,
-    train_scenarios: Sequence[str] | str | None = None,
-    train_scenario_scale: float | None = None,
+    settings: TrainSettings | None = None,
+    resume: bool | Resume = False,
+    report: TrainReporting | None = None,
     folder_lock: FolderLock | None = None,
+    **moved: Any,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
@@ -422,85 +395,76 @@ def train_trigger(
     ``interrupted=True`` and ``interrupt_signal`` set; continue with ``resume=True``.
 
     :param plant: the plant (its hyperparameters come from :func:`etc_gym.agents.hyperparams.hyperparams_for`
-        unless ``hyperparams`` is given).
+        unless ``settings.hyperparams`` is given).
     :param out_dir: run folder.
-    :param total_timesteps: target number of environment steps (hyperparameter file if None);
-        with ``resume`` it counts the steps already trained.
-    :param seed: training seed (network initialization, sampling, training initial states).
-    :param update_cost: reward cost of one update (hyperparameter file if None).
-    :param n_envs: parallel environments (hyperparameter file if None).
-    :param resume: continue from ``out_dir/checkpoint.zip``: the step count, the learning curve,
-        the best score and the normalization statistics continue; the hyperparameters of the
-        checkpoint are kept (only ``total_timesteps`` may change).
-    :param progress_bar: show a tqdm bar.
-    :param tensorboard: write TensorBoard logs to ``out_dir/tensorboard`` (ignored, with a
-        message, if ``tensorboard`` is not installed).
-    :param hyperparams: use these instead of the plant's file (overrides above still apply).
-    :param verbose: SB3 verbosity.
-    :param callback: an extra SB3 callback.
-    :param allow_pickle: with ``resume``, also accept a checkpoint of the old format (SB3
-        ``model.zip`` inside, which is unpickled): **only for run folders you trust**.
-    :param shield_rho: train behind the shield with this ``rho`` in ``[0, 1)`` (hyperparameters'
-        ``shield_rho`` if None; see :class:`~etc_gym.agents.shielded.ShieldedVecEnv`); the saved
-        trigger records it and loads shielded.
-    :param train_scenarios: robust training: each training episode runs under a scenario drawn
-        from these named ones, with a random magnitude (``"robust"``: every named scenario of the
-        plant; see :mod:`etc_gym.agents.scenario_mixture`); hyperparameters' ``train_scenarios`` if
-        None (nominal training in the plants' files).  Stored, expanded, in ``config.json`` and the
-        checkpoint; ``resume`` refuses another set.
-    :param train_scenario_scale: the largest training magnitude as a multiple of the named one
-        (hyperparameters' ``train_scenario_scale``, 1, if None).
-    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``, an
-        unknown training scenario, a non-positive scenario scale, a negative seed, a network too
-        large for a trigger file or a rollout buffer above ``MAX_ROLLOUT_BYTES``).
+    :param seed: training seed (network initialization, sampling, training initial states), an
+        integer from 0 to ``2**32 - 1``; resuming keeps the run's (0, the default, or the same).
+    :param settings: what to train (:class:`~etc_gym.agents.train_settings.TrainSettings`: the
+        hyperparameters, ``total_timesteps``, ``update_cost``, ``n_envs``, ``shield_rho``, robust
+        training); None: the plant's hyperparameters as they are.
+    :param resume: continue from ``out_dir/checkpoint.zip`` (True, or a
+        :class:`~etc_gym.agents.train_settings.Resume` to accept an old pickled checkpoint): the step
+        count, the learning curve, the best score and the normalization statistics continue; the
+        hyperparameters of the checkpoint are kept (only ``settings.total_timesteps`` may change).
+    :param report: how the run reports (:class:`~etc_gym.agents.train_settings.TrainReporting`:
+        progress bar, TensorBoard logs, SB3's verbosity, an extra callback); None: a progress bar.
     :param folder_lock: a :class:`~etc_gym.locks.FolderLock` of ``out_dir`` that this function takes
         after the settings are checked (if it is not held yet) and leaves held for the caller to
         release: the command line holds the run folder so from training through the comparison.
         None: a lock taken and released here.
+    :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``, an
+        unknown training scenario, a non-positive scenario scale, a negative seed, a network too
+        large for a trigger file or a rollout buffer above ``MAX_ROLLOUT_BYTES``).
+    :raises TypeError: a keyword of the old flat signature (``total_timesteps=``, ``progress_bar=``,
+        ...): the message names the settings object it moved to.
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
     """
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(
-            f"plant must be an etc_gym Plant (e.g. etc_gym.plants.get_plant(name)), got {type(plant)!r}"
-        )
+    refuse_moved("train_trigger", moved)
+    _check_plant(plant)
     run_dir = Path(out_dir)
     if folder_lock is not None and not folder_lock.is_lock_of(run_dir):
         raise InvalidInputError(f"folder_lock must be the lock of {run_dir}, got the one of {folder_lock.folder}")
-    train_scenarios = check_training_scenarios(train_scenarios, plant)
-    if train_scenario_scale is not None:
-        check_scenario_scale(train_scenario_scale)
-    changes = _SessionChanges(
-        total_timesteps, update_cost, n_envs, shield_rho, train_scenarios, train_scenario_scale, seed, hyperparams
-    )
+    settings = _check_settings(settings)
+    resumed = Resume.of(resume)
+    if report is None:
+        report = TrainReporting()
+    elif not isinstance(report, TrainReporting):
+        raise InvalidTypeError(f"report must be a TrainReporting, got {type(report).__name__}")
+    resuming = resumed is not None
+    allow_pickle = resumed is not None and resumed.allow_pickle
     # Every setting (and a checkpoint to resume, vetted whole) is checked before the lock creates
     # anything: a refused run leaves the folder as it was.
-    _session(plant, run_dir, resume, allow_pickle, changes)
+    _session(plant, run_dir, resumed, settings, seed)
     with _holding(folder_lock or FolderLock(run_dir, "training run"), release=folder_lock is None):
         remove_stale_temp_files(run_dir)  # left by writes a kill -9 interrupted; we hold the lock
         torch.set_num_threads(1)  # the machine is shared; small networks gain nothing from threads
         checkpoint_path = run_dir / CHECKPOINT_FILE
-        state, hp, seed = _session(plant, run_dir, resume, allow_pickle, changes)  # again, under the lock
-        if not resume and checkpoint_path.exists():
+        state, hp, seed = _session(plant, run_dir, resumed, settings, seed)  # again, under the lock
+        if not resuming and checkpoint_path.exists():
             print(
                 f"note: starting a new run in {run_dir}; its previous checkpoint is replaced (use resume to continue)"
             )
         run_dir.mkdir(parents=True, exist_ok=True)
 
         tensorboard_dir = None
-        if tensorboard:
+        if report.tensorboard:
             if tensorboard_available():
                 tensorboard_dir = str(run_dir / "tensorboard")
             else:
                 print("tensorboard is not installed: no TensorBoard logs (pip install tensorboard)")
 
         venv = _build_env(hp, plant, seed)
-        if resume:
+        if resuming:
             model = load_checkpoint(
-                checkpoint_path, venv, allow_pickle=allow_pickle, tensorboard_log=tensorboard_dir, verbose=verbose
+                checkpoint_path,
+                venv,
+                allow_pickle=allow_pickle,
+                tensorboard_log=tensorboard_dir,
+                verbose=report.verbose,
             ).model
         else:
-            model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
+            model = _new_model(hp, venv, seed, tensorboard_dir, report.verbose)
 
         session_start = time.perf_counter()
         train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
@@ -546,10 +510,10 @@ def train_trigger(
             horizon=hp.eval_horizon,
         )
         callbacks = [checkpointer, evaluator]
-        if progress_bar:
+        if report.progress_bar:
             callbacks.append(ProgressBarCallback(hp.total_timesteps))
-        if callback is not None:
-            callbacks.append(callback)
+        if report.callback is not None:
+            callbacks.append(report.callback)
 
         remaining = hp.total_timesteps - model.num_timesteps
         interrupt: KeyboardInterrupt | None = None
@@ -559,7 +523,7 @@ def train_trigger(
                     model.learn(
                         total_timesteps=remaining,
                         callback=CallbackList(callbacks),
-                        reset_num_timesteps=not resume,
+                        reset_num_timesteps=not resuming,
                         tb_log_name="ppo",
                         progress_bar=False,
                     )

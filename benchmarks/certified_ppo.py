@@ -132,6 +132,7 @@ def _train_one(
     import torch
 
     from etc_gym.agents import hyperparams_for, train_trigger
+    from etc_gym.agents.train_settings import QUIET, TrainSettings
     from etc_gym.agents.training import CHECKPOINT_FILE
     from etc_gym.plants import get_plant
 
@@ -139,16 +140,18 @@ def _train_one(
     start = time.perf_counter()
     plant = get_plant(plant_name)
     if (Path(run_dir) / CHECKPOINT_FILE).exists():  # an interrupted run of this script: continue it
-        result = train_trigger(plant, out_dir=run_dir, resume=True, total_timesteps=timesteps, progress_bar=False)
+        result = train_trigger(
+            plant, out_dir=run_dir, settings=TrainSettings(total_timesteps=timesteps), resume=True, report=QUIET
+        )
     else:
         result = train_trigger(
             plant,
             out_dir=run_dir,
             seed=seed,
-            shield_rho=rho,
-            total_timesteps=timesteps,
-            progress_bar=False,
-            hyperparams=hyperparams_for(plant, decisions),
+            settings=TrainSettings(
+                hyperparams=hyperparams_for(plant, decisions), total_timesteps=timesteps, shield_rho=rho
+            ),
+            report=QUIET,
         )
     info = {
         "seed": seed,

@@ -61,6 +61,7 @@ def train_or_reuse(plant: Any, cost: float, seed: int, timesteps: int | None, ou
     """A trained trigger for (plant, cost, seed) and its training seconds; an existing finished run is reused."""
     from etc_gym.agents import get_hyperparams, load_trigger, train_trigger
     from etc_gym.agents.checkpoint import read_run_state
+    from etc_gym.agents.train_settings import TrainReporting, TrainSettings
 
     run_dir = out / "runs" / f"{plant.name}_cost{cost:g}_seed{seed}"
     target = timesteps or get_hyperparams(plant.name).total_timesteps
@@ -73,11 +74,10 @@ def train_or_reuse(plant: Any, cost: float, seed: int, timesteps: int | None, ou
     result = train_trigger(
         plant,
         out_dir=run_dir,
-        total_timesteps=target,
         seed=seed,
-        update_cost=cost,
+        settings=TrainSettings(total_timesteps=target, update_cost=cost),
         resume=checkpoint.exists(),
-        progress_bar=progress,
+        report=TrainReporting(progress_bar=progress),
     )
     return result.trigger(best=True, plant=plant), result.train_seconds, result.timesteps
 

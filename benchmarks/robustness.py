@@ -100,6 +100,7 @@ def train_missing(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     import torch
 
     from etc_gym.agents import train_trigger
+    from etc_gym.agents.train_settings import QUIET, TrainSettings
     from etc_gym.atomic import atomic_write_text
     from etc_gym.plants import get_plant
 
@@ -121,16 +122,21 @@ def train_missing(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
                 plant = get_plant(name)
                 if (run_dir / "checkpoint.zip").exists():
                     result = train_trigger(
-                        plant, out_dir=run_dir, resume=True, total_timesteps=args.timesteps, progress_bar=False
+                        plant,
+                        out_dir=run_dir,
+                        settings=TrainSettings(total_timesteps=args.timesteps),
+                        resume=True,
+                        report=QUIET,
                     )
                 else:
                     result = train_trigger(
                         plant,
                         out_dir=run_dir,
                         seed=seed,
-                        total_timesteps=args.timesteps,
-                        train_scenarios="robust" if variant == "robust" else None,
-                        progress_bar=False,
+                        settings=TrainSettings(
+                            total_timesteps=args.timesteps, train_scenarios="robust" if variant == "robust" else None
+                        ),
+                        report=QUIET,
                     )
                 info = {
                     "seed": seed,

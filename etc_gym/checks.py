@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from typing import Any
 
-from etc_gym.errors import InvalidInputError
+from etc_gym.errors import InvalidInputError, InvalidTypeError
 
 __all__ = [
     "REPR_LIMIT",
@@ -34,6 +35,7 @@ __all__ = [
     "non_negative_number",
     "integer",
     "positive_integer",
+    "refuse_moved_keywords",
 ]
 
 REPR_LIMIT = 120
@@ -157,3 +159,21 @@ def positive_integer(
         except error:
             raise error(f"{name} must be a positive integer, got {short_repr(value)}") from None
     return integer(value, name, minimum=1, maximum=maximum, error=error)
+
+
+def refuse_moved_keywords(function: str, given: Mapping[str, Any], moved: Mapping[str, str]) -> None:
+    """Refuse the keywords ``given`` that ``function`` does not take (its ``**moved`` catch-all), naming,
+    for a keyword of an older signature, where it went (``moved``: keyword -> its new home, e.g.
+    ``"settings=TrainSettings"``).
+
+    :raises InvalidTypeError: for any keyword in ``given``.
+    """
+    if not given:
+        return
+    parts = []
+    for name, value in given.items():
+        home = moved.get(name)
+        if home is None:
+            raise InvalidTypeError(f"{function}() got an unexpected keyword argument {name!r}")
+        parts.append(f"{name}={short_repr(value, 40)} is now {home}({name}=...)")
+    raise InvalidTypeError(f"{function}(): " + "; ".join(parts))

@@ -354,6 +354,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     args = parse_train_args(argv, prog)
     from etc_gym.agents import hyperparams_for, train_trigger
     from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS
+    from etc_gym.agents.train_settings import Resume, TrainReporting, TrainSettings
     from etc_gym.agents.training import check_train_settings
     from etc_gym.experiments.plots import plot_learning_curve
     from etc_gym.plants import get_plant
@@ -368,28 +369,24 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     events_stage = args.event_timesteps != 0 and (args.event_timesteps is not None or plant.name in EVENT_HYPERPARAMS)
     # Both stages' settings (a checkpoint to resume included) before the first file: a bad event-level
     # setting is refused before the per-check trigger is trained.
-    check_train_settings(
-        plant,
-        out_dir,
+    settings = TrainSettings(
         total_timesteps=args.timesteps,
-        seed=args.seed,
         update_cost=args.update_cost,
         n_envs=args.n_envs,
-        resume=args.resume,
-        allow_pickle=args.allow_pickle,
         shield_rho=args.shield_rho,
         train_scenarios=args.scenarios,
         train_scenario_scale=args.scenario_scale,
     )
-    event_settings: dict = {}
+    resume = Resume(allow_pickle=args.allow_pickle) if args.resume else False
+    check_train_settings(plant, out_dir, seed=args.seed, settings=settings, resume=resume)
+    event_run: dict = {}
     if events_stage:
-        event_settings = dict(
-            total_timesteps=args.event_timesteps,
+        event_run = dict(
             seed=args.seed,
+            settings=TrainSettings(hyperparams=hyperparams_for(plant, "event"), total_timesteps=args.event_timesteps),
             resume=args.resume and (event_dir / "checkpoint.zip").exists(),
-            hyperparams=hyperparams_for(plant, "event"),
         )
-        check_train_settings(plant, event_dir, **event_settings)
+        check_train_settings(plant, event_dir, **event_run)
     start = time.perf_counter()
     # One lock over every folder the command writes, for the whole command: the run folder and, when an
     # event-level trigger is trained, its folder (a second run on X/events is refused from the start).
@@ -403,17 +400,10 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
         result = train_trigger(
             plant,
             out_dir=out_dir,
-            total_timesteps=args.timesteps,
             seed=args.seed,
-            update_cost=args.update_cost,
-            n_envs=args.n_envs,
-            resume=args.resume,
-            progress_bar=args.progress,
-            tensorboard=args.tensorboard,
-            allow_pickle=args.allow_pickle,
-            shield_rho=args.shield_rho,
-            train_scenarios=args.scenarios,
-            train_scenario_scale=args.scenario_scale,
+            settings=settings,
+            resume=resume,
+            report=TrainReporting(progress_bar=args.progress, tensorboard=args.tensorboard),
             folder_lock=lock,
         )
         if result.interrupted:
@@ -434,7 +424,11 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
             check_interrupt()
             started = time.perf_counter()
             events = train_trigger(
-                plant, out_dir=event_dir, progress_bar=args.progress, folder_lock=event_lock, **event_settings
+                plant,
+                out_dir=event_dir,
+                report=TrainReporting(progress_bar=args.progress),
+                folder_lock=event_lock,
+                **event_run,
             )
             if events.interrupted:
                 note = _interruption_note(f"at decision {events.timesteps}", events.interrupt_signal, out_dir, args)

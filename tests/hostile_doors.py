@@ -550,6 +550,7 @@ def _checkpoint_bytes() -> bytes:
 
     from etc_gym.agents import train_trigger
     from etc_gym.agents.hyperparams import HYPERPARAMS
+    from etc_gym.agents.train_settings import QUIET, TrainSettings
     from etc_gym.plants import get_plant
 
     hp = HYPERPARAMS["example1"].with_overrides(
@@ -562,7 +563,7 @@ def _checkpoint_bytes() -> bytes:
         n_validation_states=1,
     )
     with tempfile.TemporaryDirectory() as run:
-        train_trigger(get_plant("example1"), out_dir=run, hyperparams=hp, progress_bar=False)
+        train_trigger(get_plant("example1"), out_dir=run, settings=TrainSettings(hyperparams=hp), report=QUIET)
         return (Path(run) / "checkpoint.zip").read_bytes()
 
 
@@ -674,6 +675,7 @@ def _cache_fifo(folder: Path) -> str:
 
 _PATCHED_MAIN = """
 import os, signal, sys
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.agents import callbacks
 from etc_gym.cli import main
 {patch}

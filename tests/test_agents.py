@@ -22,6 +22,7 @@ from etc_gym.agents import (
     validation_initial_states,
 )
 from etc_gym.agents.hyperparams import HYPERPARAMS
+from etc_gym.agents.train_settings import QUIET, TrainReporting, TrainSettings
 from etc_gym.envs.config import EnvConfig
 from etc_gym.evaluation import evaluate
 from etc_gym.plants import get_plant
@@ -54,7 +55,7 @@ def trained(tmp_path_factory):
     """A short Example 1 run (shared by the tests that only read its outputs; they are marked slow)."""
     out = tmp_path_factory.mktemp("run")
     hp = tiny(total_timesteps=8192, n_envs=8, n_steps=128, batch_size=512, eval_freq=4096)
-    return train_trigger(EXAMPLE1, out_dir=out, hyperparams=hp, seed=0, progress_bar=False)
+    return train_trigger(EXAMPLE1, out_dir=out, seed=0, settings=TrainSettings(hyperparams=hp), report=QUIET)
 
 
 @pytest.mark.slow
@@ -184,7 +185,11 @@ class InterruptAt(BaseCallback):
 def test_resume_continues_step_count_and_learning_curve(tmp_path):
     hp = tiny(total_timesteps=3072, eval_freq=1024, checkpoint_freq=512)
     first = train_trigger(
-        EXAMPLE1, out_dir=tmp_path, hyperparams=hp, seed=3, progress_bar=False, callback=InterruptAt(2100)
+        EXAMPLE1,
+        out_dir=tmp_path,
+        seed=3,
+        settings=TrainSettings(hyperparams=hp),
+        report=TrainReporting(progress_bar=False, callback=InterruptAt(2100)),
     )
     assert first.interrupted
     # Interrupted in the rollout that started at 2048 steps: the run continues from there.
@@ -193,10 +198,12 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     assert before == [1024, 2048]
 
     # Interrupted again at once: nothing is lost or invented, the run is still at 2048 steps.
-    again = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, progress_bar=False, callback=InterruptAt(0))
+    again = train_trigger(
+        EXAMPLE1, out_dir=tmp_path, resume=True, report=TrainReporting(progress_bar=False, callback=InterruptAt(0))
+    )
     assert again.interrupted and again.timesteps == 2048 and again.curve == first.curve
 
-    second = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, progress_bar=False)
+    second = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, report=QUIET)
     assert not second.interrupted
     assert second.timesteps == 3072
     after = [p["timesteps"] for p in second.curve]
@@ -209,19 +216,21 @@ def test_resume_continues_step_count_and_learning_curve(tmp_path):
     assert second.hyperparams.total_timesteps == 3072 and second.hyperparams.n_envs == 4
 
     # A longer budget on a second resume trains only the difference.
-    third = train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, total_timesteps=4096, progress_bar=False)
+    third = train_trigger(
+        EXAMPLE1, out_dir=tmp_path, settings=TrainSettings(total_timesteps=4096), resume=True, report=QUIET
+    )
     assert third.timesteps == 4096
     assert [p["timesteps"] for p in third.curve] == [1024, 2048, 3072, 4096]
     # Resuming keeps the run's settings: asking for others is an error, not a silent mix.
     with pytest.raises(ResumeError, match="update_cost"):
-        train_trigger(EXAMPLE1, out_dir=tmp_path, resume=True, update_cost=0.5, progress_bar=False)
+        train_trigger(EXAMPLE1, out_dir=tmp_path, settings=TrainSettings(update_cost=0.5), resume=True, report=QUIET)
     with pytest.raises(ResumeError, match="plant 'example1', not 'example2'"):
-        train_trigger(EXAMPLE2, out_dir=tmp_path, resume=True, progress_bar=False)
+        train_trigger(EXAMPLE2, out_dir=tmp_path, resume=True, report=QUIET)
 
 
 def test_resume_errors(tmp_path):
     with pytest.raises(ResumeError, match="no checkpoint"):
-        train_trigger(EXAMPLE1, out_dir=tmp_path / "empty", resume=True, progress_bar=False)
+        train_trigger(EXAMPLE1, out_dir=tmp_path / "empty", resume=True, report=QUIET)
 
 
 @pytest.mark.slow

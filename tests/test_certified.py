@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.baselines import DynamicSigmaSF, GreedyCertified, Shield, ShieldError, certificate, make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.integrator import integrate_held
@@ -432,7 +433,9 @@ def test_shield_rho_trains_shielded_and_loads_shielded(tmp_path):
         eval_horizon=1.0,
         n_validation_states=2,
     )
-    result = train_trigger(EX1, out_dir=tmp_path, hyperparams=hp, seed=0, progress_bar=False, shield_rho=0.0)
+    result = train_trigger(
+        EX1, out_dir=tmp_path, seed=0, settings=TrainSettings(hyperparams=hp, shield_rho=0.0), report=QUIET
+    )
     assert result.hyperparams is not None and result.hyperparams.shield_rho == 0.0
     trigger = result.trigger()
     assert isinstance(trigger, ShieldedTrigger) and trigger.rho == 0.0

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import SyncVectorEnv
 
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.baselines import make_rule
 from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
@@ -168,7 +169,7 @@ def test_a_trained_event_level_trigger_acts_per_check_as_in_its_env(tmp_path):
         total_timesteps=2048, eval_freq=1024, checkpoint_freq=1024, n_validation_states=2, eval_horizon=4.0
     )
     hp = hp.with_overrides(train_env={**hp.train_env, "horizon": 4.0})
-    result = train_trigger(EX1, out_dir=tmp_path / "run", hyperparams=hp, progress_bar=False)
+    result = train_trigger(EX1, out_dir=tmp_path / "run", settings=TrainSettings(hyperparams=hp), report=QUIET)
     trigger = load_trigger(result.best_path)
     assert isinstance(trigger, EventLevelTrigger)
     starts = EX1.initial_set("paper")[:3]

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from etc_gym.agents import train_trigger
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.cli import main
 from etc_gym.experiments.sweep import expand_grid, run_trials
 from etc_gym.locks import LOCK_NAME, FolderLock, FolderLockedError, read_holder
@@ -79,7 +80,7 @@ def test_training_run_and_cli_refuse_a_busy_folder(tmp_path, capsys, monkeypatch
     run = tmp_path / "run"
     with FolderLock(run, "training run"):
         with pytest.raises(FolderLockedError, match="in use by another training run"):
-            train_trigger(EXAMPLE1, out_dir=run, total_timesteps=64, progress_bar=False)
+            train_trigger(EXAMPLE1, out_dir=run, settings=TrainSettings(total_timesteps=64), report=QUIET)
         assert main(["train", "--out", str(run), "--timesteps", "64", "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and "in use by another training run" in err and "Traceback" not in err

@@ -23,6 +23,7 @@ from etc_gym.agents.scenario_mixture import (
     check_training_scenarios,
     robust_scenarios,
 )
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.envs.sb3_adapter import make_sb3_vec_env
 from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.experiments.sweep import Trial, expand_grid
@@ -137,9 +138,13 @@ def tiny(**overrides):
 
 
 def test_robust_training_is_stored_reproducible_and_resume_checks_it(tmp_path):
-    a = train_trigger(EXAMPLE1, tmp_path / "a", hyperparams=tiny(), train_scenarios="robust", progress_bar=False)
-    b = train_trigger(EXAMPLE1, tmp_path / "b", hyperparams=tiny(), train_scenarios="robust", progress_bar=False)
-    nominal = train_trigger(EXAMPLE1, tmp_path / "n", hyperparams=tiny(), progress_bar=False)
+    a = train_trigger(
+        EXAMPLE1, tmp_path / "a", settings=TrainSettings(hyperparams=tiny(), train_scenarios="robust"), report=QUIET
+    )
+    b = train_trigger(
+        EXAMPLE1, tmp_path / "b", settings=TrainSettings(hyperparams=tiny(), train_scenarios="robust"), report=QUIET
+    )
+    nominal = train_trigger(EXAMPLE1, tmp_path / "n", settings=TrainSettings(hyperparams=tiny()), report=QUIET)
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["hyperparams"]["train_scenarios"] == list(robust_scenarios(EXAMPLE1))
     assert a.trigger().metadata["train_scenarios"] == list(robust_scenarios(EXAMPLE1))
@@ -157,10 +162,22 @@ def test_robust_training_is_stored_reproducible_and_resume_checks_it(tmp_path):
     last = [t.trigger(best=False).update_probability(obs) for t in (a, nominal)]
     assert not np.array_equal(*last)  # the scenarios changed what was trained on
     with pytest.raises(ResumeError, match="train_scenarios"):
-        train_trigger(EXAMPLE1, tmp_path / "a", total_timesteps=1024, resume=True, train_scenarios=["noisy"])
+        train_trigger(
+            EXAMPLE1,
+            tmp_path / "a",
+            settings=TrainSettings(total_timesteps=1024, train_scenarios=["noisy"]),
+            resume=True,
+        )
     with pytest.raises(ResumeError, match="train_scenarios"):
-        train_trigger(EXAMPLE1, tmp_path / "n", total_timesteps=1024, resume=True, train_scenarios="robust")
-    resumed = train_trigger(EXAMPLE1, tmp_path / "a", total_timesteps=1024, resume=True, progress_bar=False)
+        train_trigger(
+            EXAMPLE1,
+            tmp_path / "n",
+            settings=TrainSettings(total_timesteps=1024, train_scenarios="robust"),
+            resume=True,
+        )
+    resumed = train_trigger(
+        EXAMPLE1, tmp_path / "a", settings=TrainSettings(total_timesteps=1024), resume=True, report=QUIET
+    )
     assert resumed.timesteps == 1024 and resumed.hyperparams.train_scenarios == robust_scenarios(EXAMPLE1)
 
 

@@ -21,6 +21,7 @@ import pytest
 
 from etc_gym.agents import load_trigger, train_trigger
 from etc_gym.agents.checkpoint import read_run_state
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.agents.training import BEST_FILE, CHECKPOINT_FILE
 from etc_gym.atomic import _TEMP_NAME
 from etc_gym.plants import get_plant
@@ -42,10 +43,11 @@ SETTINGS = dict(
 SCRIPT = f"""
 import sys
 from etc_gym.agents import train_trigger
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.agents.hyperparams import HYPERPARAMS
 from etc_gym.plants import get_plant
 hp = HYPERPARAMS["example1"].with_overrides(**{SETTINGS!r})
-train_trigger(get_plant("example1"), out_dir=sys.argv[1], hyperparams=hp, seed=5, progress_bar=False)
+train_trigger(get_plant("example1"), out_dir=sys.argv[1], seed=5, settings=TrainSettings(hyperparams=hp), report=QUIET)
 """
 
 
@@ -102,7 +104,9 @@ def test_kill_9_of_training_loses_no_finished_work_and_resume_continues(tmp_path
     # What an interrupted write leaves (the kill may or may not have hit one): the next run removes it.
     (run / f".{CHECKPOINT_FILE}.k9abcdef.tmp").write_bytes(b"half a checkpoint")
     total = ROLLOUT * (len(kept) + 2)
-    resumed = train_trigger(get_plant("example1"), out_dir=run, resume=True, total_timesteps=total, progress_bar=False)
+    resumed = train_trigger(
+        get_plant("example1"), out_dir=run, settings=TrainSettings(total_timesteps=total), resume=True, report=QUIET
+    )
     assert not resumed.interrupted and resumed.timesteps == total
     assert resumed.curve[: len(kept)] == kept  # the learning curve continues, point for point
     assert [p["timesteps"] for p in resumed.curve] == [ROLLOUT * (i + 1) for i in range(total // ROLLOUT)]

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.agents import PPOHyperparams, comparison_initial_states, hyperparams_for, train_trigger
+from etc_gym.agents.train_settings import TrainReporting, TrainSettings
 from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
@@ -122,12 +123,14 @@ def _run_ppo(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, fl
         trained = train_trigger(
             plant,
             out_dir=run_dir,
-            total_timesteps=trial.timesteps,
             seed=trial.seed,
-            update_cost=trial.update_cost,
-            hyperparams=PPOHyperparams.from_dict(settings),
-            progress_bar=False,
-            shield_rho=trial.shield_rho,
+            settings=TrainSettings(
+                hyperparams=PPOHyperparams.from_dict(settings),
+                total_timesteps=trial.timesteps,
+                update_cost=trial.update_cost,
+                shield_rho=trial.shield_rho,
+            ),
+            report=TrainReporting(progress_bar=False),
         )
         if trained.interrupted:  # not a finished trial: the next run of the sweep does it again
             raise RuntimeError(
