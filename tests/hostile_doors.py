@@ -191,7 +191,9 @@ def _plant_state_string(folder: Path) -> str:
 
 @attempt("plant strings", "code from exact_manifold")
 def _plant_exact_manifold(folder: Path) -> str:
-    return refused(_textbook(exact_manifold=lambda ys: [f"-{ys[0]}**2+0*{CODE}"]))
+    from etc_gym.plants import AnalysisChoices
+
+    return refused(_textbook(analysis=AnalysisChoices(exact_manifold=lambda ys: [f"-{ys[0]}**2+0*{CODE}"])))
 
 
 @attempt("plant strings", "attribute access")

@@ -20,12 +20,20 @@ import pytest
 import sympy as sp
 
 from etc_gym.envs.registration import env_name_for, register_plant, registered_plants, unregister_plant
-from etc_gym.plants import PlantError, analyze, clear_memory_cache, define_plant, get_plant
+from etc_gym.plants import (
+    AnalysisChoices,
+    PlantError,
+    TaskChoices,
+    analyze,
+    clear_memory_cache,
+    define_plant,
+    get_plant,
+)
 
 PLANT_CODE = """
 import sympy as sp
 from etc_gym.envs import register_plant
-from etc_gym.plants import define_plant
+from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant
 
 y, z, u = sp.symbols("y z u")
 PLANT = define_plant(
@@ -35,9 +43,8 @@ PLANT = define_plant(
     vector_field=[y * z, z + u - y**2],
     gains=[[0, -2]],
     domain=0.5,
-    manifold_order=6,
-    dt=0.05,
-    horizon=5.0,
+    analysis=AnalysisChoices(manifold_order=6),
+    task=TaskChoices(dt=0.05, horizon=5.0),
 )
 ENV_ID = register_plant(PLANT, id_prefix={prefix!r})
 """
@@ -51,9 +58,8 @@ def _define(name: str = "textbook_cm", **kw):
         vector_field=[y * z, z + u - y**2],
         gains=[[0, -2]],
         domain=0.5,
-        manifold_order=6,
-        dt=0.05,
-        horizon=5.0,
+        analysis=AnalysisChoices(manifold_order=6),
+        task=TaskChoices(dt=0.05, horizon=5.0),
     )
     args.update(kw)
     return define_plant(name, **args)
@@ -195,10 +201,10 @@ def test_registration_errors(env_id):
         ({"gains": None}, "exactly one of controller"),
         ({"controller": [sp.Symbol("z")]}, "exactly one of controller"),
         ({"gains": [[0, -2, 1]]}, r"gains must be an \(inputs x states\) = \(1, 2\) matrix"),
-        ({"domain": -1.0}, "domain must be positive"),
+        ({"domain": -1.0}, "domain must be a positive finite number, got -1.0"),
         ({"domain": [[0.1, 0.1], [1.0, 1.0]]}, "must contain the origin"),
         ({"vector_field": [sp.Symbol("y")]}, "vector_field must have exactly 2 entries"),
-        ({"initial_states": [[0.9, 0.0]]}, "outside the domain box"),
+        ({"task": TaskChoices(initial_states=[[0.9, 0.0]])}, "outside the domain box"),
     ],
 )
 def test_define_plant_errors(kwargs, message):

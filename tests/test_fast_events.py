@@ -16,7 +16,7 @@ import sympy as sp
 from etc_gym.baselines import make_rule
 from etc_gym.evaluation import evaluate_exact, fast_events
 from etc_gym.evaluation.continuous import SOLVERS, simulate_exact
-from etc_gym.plants import define_plant, get_plant
+from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant, get_plant
 
 T_TOL = 1e-9
 
@@ -129,9 +129,8 @@ def _user_plant(name, trig):
         vector_field=field,
         gains=[[0, -2]],
         domain=0.5,
-        manifold_order=6,
-        dt=0.05,
-        horizon=5.0,
+        analysis=AnalysisChoices(manifold_order=6),
+        task=TaskChoices(dt=0.05, horizon=5.0),
     )
 
 

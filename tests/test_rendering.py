@@ -18,7 +18,7 @@ import etc_gym
 from etc_gym.envs import EventTriggeredEnv, EventTriggeredVectorEnv
 from etc_gym.envs.registration import ID_FAMILIES, register_plant, unregister_plant
 from etc_gym.envs.rendering import EpisodeHistory, Renderer
-from etc_gym.plants import define_plant
+from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant
 
 SHAPES = {"mip": (620, 1000, 3)}
 """Frame shapes of the plants with a drawing of their own; every other plant's is the generic one."""
@@ -106,9 +106,8 @@ def test_user_plant_renders():
         vector_field=[y * z, z + u - y**2],
         gains=[[0, -2]],
         domain=0.5,
-        manifold_order=6,
-        dt=0.05,
-        horizon=5.0,
+        analysis=AnalysisChoices(manifold_order=6),
+        task=TaskChoices(dt=0.05, horizon=5.0),
     )
     env_id = register_plant(plant)
     try:

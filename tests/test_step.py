@@ -29,7 +29,7 @@ from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.event_env import EventLevelEnv
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
-from etc_gym.plants import define_plant, get_plant
+from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant, get_plant
 from etc_gym.plants.registry import BUILTIN_PLANTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,9 +45,8 @@ def _arctanh_plant():
         vector_field=[y * z, z + u - y**2 + sp.Rational(1, 100) * sp.atanh(z) + sp.atanh(sp.sin(y * z) / 2) / 1000],
         gains=[[0, -2]],
         domain=0.5,
-        manifold_order=4,
-        dt=0.05,
-        horizon=5.0,
+        analysis=AnalysisChoices(manifold_order=4),
+        task=TaskChoices(dt=0.05, horizon=5.0),
     )
 
 

@@ -3,7 +3,8 @@
 Layer 2 of etc-gym (above :mod:`etc_gym.theory`): a :class:`PlantSpec` (equations) and its
 :class:`TaskDefaults` (check period, horizon, initial sets) become a :class:`Plant` (analysis plus
 batched functions).  The paper's plants are ``example1``, ``example2`` and ``mip``
-(:func:`get_plant`); :func:`define_plant` makes a user plant from sympy expressions.  The names
+(:func:`get_plant`); :func:`define_plant` makes a user plant from sympy expressions (its optional settings grouped in
+:class:`PlantDomain`, :class:`ModelDetails`, :class:`AnalysisChoices` and :class:`TaskChoices`).  The names
 below are imported on first use, and sympy only when symbolic work is done (a built-in plant whose
 analysis and kernels are cached is built without it: :mod:`etc_gym.plants.snapshot`).
 """
@@ -17,7 +18,7 @@ from etc_gym._lazy import lazy_exports
 if TYPE_CHECKING:
     from etc_gym.plants.analysis import analyze, clear_memory_cache
     from etc_gym.plants.cache import cache_dir
-    from etc_gym.plants.define import define_plant
+    from etc_gym.plants.define import AnalysisChoices, ModelDetails, PlantDomain, TaskChoices, define_plant
     from etc_gym.plants.numeric import Plant
     from etc_gym.plants.record import PlantAnalysis
     from etc_gym.plants.registry import BUILTIN_PLANTS, REGISTRY, PlantRegistry, get_plant, resolve_plant
@@ -34,6 +35,10 @@ if TYPE_CHECKING:
     from etc_gym.theory.center_manifold import NotAnalyticError, ReducedDynamicsDegenerate
 
 _EXPORTS = {
+    "AnalysisChoices": "etc_gym.plants.define",
+    "ModelDetails": "etc_gym.plants.define",
+    "PlantDomain": "etc_gym.plants.define",
+    "TaskChoices": "etc_gym.plants.define",
     "BUILTIN_PLANTS": "etc_gym.plants.registry",
     "REGISTRY": "etc_gym.plants.registry",
     "NoCenterManifoldError": "etc_gym.plants.spec",
@@ -58,6 +63,10 @@ _EXPORTS = {
 }
 
 __all__ = [
+    "AnalysisChoices",
+    "ModelDetails",
+    "PlantDomain",
+    "TaskChoices",
     "BUILTIN_PLANTS",
     "REGISTRY",
     "NoCenterManifoldError",
