@@ -677,7 +677,6 @@ def _cache_fifo(folder: Path) -> str:
 
 _PATCHED_MAIN = """
 import os, signal, sys
-from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.agents import callbacks
 from etc_gym.cli import main
 {patch}
