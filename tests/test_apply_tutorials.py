@@ -74,11 +74,15 @@ def test_the_files_go_into_a_copy_and_never_into_the_checkout(tmp_path):
     assert (copy / "pyproject.toml").read_text() == (ROOT / "pyproject.toml").read_text()
     assert (copy / "tests" / "test_tutorials.py").is_file() and (copy / "tools" / "apply_tutorials.py").is_file()
     assert not (copy / ".git").exists() and not (copy / ".ci-venv").exists()
+    files = {path: text for page in tool.TUTORIALS for path, text in tool.tutorial_files(page).items()}
     written = tool.apply(copy)
-    assert len(written) == 4
-    for path in written:
-        assert (copy / path).read_text() in {t for page in tool.TUTORIALS for t in tool.tutorial_files(page).values()}
-    with pytest.raises(tool.TutorialError, match="already"):
+    # all four, unless this checkout is CI's copy with the tutorials in place (then copied with it)
+    assert written == [path for path, there in before.items() if not there]
+    for path, text in files.items():
+        assert (copy / path).read_text() == text
+    assert tool.apply(copy) == []  # applied twice: nothing changes
+    (copy / "baselines" / "mixed_threshold.py").write_text("# another rule of the same name\n")
+    with pytest.raises(tool.TutorialError, match=r"\['baselines/mixed_threshold.py'\] already, not as the tutorials"):
         tool.apply(copy)  # new files only
     with pytest.raises(tool.TutorialError, match="not empty"):
         tool.copy_checkout(copy)
@@ -94,7 +98,11 @@ def test_the_command_copies_applies_and_lists(tmp_path):
         timeout=120,
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.splitlines()[0] == f"wrote {copy / 'etc_gym/plants/builtin/cubic_decay.py'}"
+    lines = out.stdout.splitlines()
+    paths = ["etc_gym/plants/builtin/cubic_decay.py", "tests/test_cubic_decay.py", "baselines/mixed_threshold.py"]
+    paths.append("tests/test_mixed_threshold.py")
+    in_place = (ROOT / paths[0]).exists()  # CI's copy: the checkout has them, the copy of it too
+    assert lines == [f"{'in place:' if in_place else 'wrote'} {copy / path}" for path in paths]
     assert (copy / "baselines" / "mixed_threshold.py").is_file()
     again = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "apply_tutorials.py"), "--copy-to", str(copy)],

@@ -110,23 +110,28 @@ def copy_checkout(dest: Path, root: Path = ROOT) -> None:
 
 
 def apply(dest: Path, pages: tuple[str, ...] = TUTORIALS, root: Path = ROOT) -> list[str]:
-    """Write the files of ``pages`` (read in ``root``) into the copy ``dest``; the paths written.
+    """Write the files of ``pages`` (read in ``root``) into the copy ``dest``; the paths written (a
+    file already there with the page's text is left as it is: applying twice changes nothing).
 
-    :raises TutorialError: ``dest`` is the checkout itself, a file exists already there, or a page's
-        files cannot be told.
+    :raises TutorialError: ``dest`` is the checkout itself, a file of another text is there already
+        (the tutorials add new files only), or a page's files cannot be told.
     """
     dest = Path(dest)
     if dest.resolve() == root.resolve():
         raise TutorialError(f"{dest} is the checkout itself: apply the tutorials to a copy (--copy-to)")
     files = {path: text for page in pages for path, text in tutorial_files(page, root).items()}
-    existing = [path for path in files if (dest / path).exists()]
-    if existing:
-        raise TutorialError(f"{dest} has {existing} already: the tutorials add new files only")
+    other = [path for path, text in files.items() if (dest / path).exists() and (dest / path).read_text() != text]
+    if other:
+        raise TutorialError(f"{dest} has {other} already, not as the tutorials write them: they add new files only")
+    written = []
     for path, text in files.items():
         target = dest / path
+        if target.exists():
+            continue  # in place already (the checkout copied had the tutorials applied)
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(text)
-    return list(files)
+        written.append(path)
+    return written
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,8 +148,10 @@ def main(argv: list[str] | None = None) -> int:
         for page in TUTORIALS:
             tutorial_files(page)  # every page readable before anything is copied
         copy_checkout(args.copy_to)
-        for path in apply(args.copy_to):
-            print(f"wrote {args.copy_to / path}")
+        written = apply(args.copy_to)
+        for page in TUTORIALS:
+            for path in tutorial_files(page):
+                print(f"{'wrote' if path in written else 'in place:'} {args.copy_to / path}")
     except TutorialError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
