@@ -2,12 +2,12 @@
 
 Usage::
 
-    from etc_gym.agents import train_trigger
+    from etc_gym.agents import TrainSettings, train_trigger
     from etc_gym.plants import get_plant
 
     result = train_trigger(get_plant("example1"), out_dir="runs/demo", seed=0)
     trigger = result.trigger()                          # a policy like any analytic rule
-    shorter = train_trigger(get_plant("example1"), out_dir="runs/short", settings=TrainSettings(total_timesteps=50_000))
+    short = train_trigger(get_plant("example1"), out_dir="runs/short", settings=TrainSettings(total_timesteps=50_000))
 
 The settings are grouped (:mod:`etc_gym.agents.train_settings`): :class:`TrainSettings` (what to
 train), :class:`TrainReporting` (progress bar, TensorBoard, verbosity, a callback) and
