@@ -5,8 +5,10 @@ it chooses how many check periods to hold (:meth:`HoldTrigger.choose_holds`), pr
 update when the hold has run out, and the :class:`~etc_gym.baselines.shield.Shield` it is
 forces an earlier update wherever holding would break the certificate (a forced update starts a
 new hold, chosen at that instant).  Its recurrent state is the countdown of each episode's hold
-(``(B, 2)``: check periods left, and whether the hold ends in a re-plan rather than an update),
-passed back in by :func:`etc_gym.evaluation.evaluate`.
+(``(B, 3)``: check periods left, whether the hold ends in a re-plan rather than an update, and
+the check periods since the episode began), passed back in by :func:`etc_gym.evaluation.evaluate`;
+before it chooses, :attr:`HoldTrigger.remaining` holds the check periods left in each deciding
+episode (a planner plans no further than the episode's end).
 
 :class:`CertifiedPlanner` (rule ``"certified_planner"``) chooses each hold by planning: from the
 state at the update it runs the schedule search of :mod:`etc_gym.baselines.schedules` over a
@@ -66,6 +68,8 @@ class HoldTrigger(Shield):
             raise ShieldError(f"plant must be an etc_gym Plant, got {type(plant)!r}")
         super().__init__(ProposedActions(), plant, rho=rho, config=config)
         self.decisions = 0
+        self.remaining = np.zeros(0, dtype=np.int64)
+        """Check periods left in each episode :meth:`choose_holds` or :meth:`replan` decides for."""
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Holds for episodes that update at this check instant (raw observations ``(k, d)``):
@@ -86,8 +90,8 @@ class HoldTrigger(Shield):
         deterministic: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Actions for one observation ``(d,)`` (shape ``()``) or a batch ``(B, d)`` (``(B,)``) and
-        the new ``(B, 2)`` state (countdown, re-plan flag); ``state=None`` or ``episode_start``
-        starts an episode: an update at this check instant.
+        the new ``(B, 3)`` state (countdown, re-plan flag, check periods elapsed); ``state=None`` or
+        ``episode_start`` starts an episode: an update at this check instant.
 
         :raises ShieldError: an observation of another length.
         :raises ValueError: a state of the wrong shape.
@@ -102,20 +106,24 @@ class HoldTrigger(Shield):
         batch = obs.reshape(-1, d)
         rows = batch.shape[0]
         countdown, replan = np.zeros(rows, dtype=np.int64), np.zeros(rows, dtype=bool)
+        elapsed = np.zeros(rows, dtype=np.int64)
         if state is not None:
             arr = np.asarray(state)
-            if arr.shape != (rows, 2):
-                raise InvalidInputError(f"{self.name}: state must have shape ({rows}, 2), got {arr.shape}")
-            countdown, replan = arr[:, 0].astype(np.int64), arr[:, 1].astype(bool)
+            if arr.shape != (rows, 3):
+                raise InvalidInputError(f"{self.name}: state must have shape ({rows}, 3), got {arr.shape}")
+            countdown, replan, elapsed = arr[:, 0].astype(np.int64), arr[:, 1].astype(bool), arr[:, 2].astype(np.int64)
         if episode_start is not None:
             start = np.asarray(episode_start, dtype=bool).reshape(rows)
             countdown, replan = np.where(start, 0, countdown), replan & ~start
+            elapsed = np.where(start, 0, elapsed)
+        left = np.maximum(1, int(self.config.max_steps) - elapsed)  # type: ignore[arg-type]
         due = countdown <= 0
         proposed = due.astype(np.int64)
         next_countdown = countdown - 1
         next_replan = replan.copy()
         again = np.flatnonzero(due & replan)
         if again.size:  # a hold that ended in a re-plan: plan from here with the control held
+            self.remaining = left[again]
             update, hold, flag = self.replan(batch[again])
             proposed[again] = update.astype(np.int64)
             keep = ~update
@@ -125,6 +133,7 @@ class HoldTrigger(Shield):
         actions = np.asarray(Shield.predict(self, batch)[0]).reshape(rows)
         updated = np.flatnonzero(actions)
         if updated.size:
+            self.remaining = left[updated]
             hold, flag = self.choose_holds(batch[updated], deterministic)
             hold = np.asarray(hold, dtype=np.int64).reshape(updated.size)
             if np.any(hold < 1):
@@ -132,7 +141,7 @@ class HoldTrigger(Shield):
             next_countdown[updated] = hold - 1
             next_replan[updated] = np.asarray(flag, dtype=bool).reshape(updated.size)
             self.decisions += int(updated.size)
-        new_state = np.stack([next_countdown, next_replan.astype(np.int64)], axis=1)
+        new_state = np.stack([next_countdown, next_replan.astype(np.int64), elapsed + 1], axis=1)
         return (actions[0] if single else actions), new_state
 
 
@@ -188,7 +197,7 @@ class CertifiedPlanner(HoldTrigger):
         found = search_schedules(
             self.model,
             x,
-            np.full(x.shape[0], self.window),
+            np.minimum(self.window, self.remaining),
             held_inputs=inputs,
             width=self.width,
             candidates=self.candidates,
@@ -200,14 +209,15 @@ class CertifiedPlanner(HoldTrigger):
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         holds, replans = [], []
-        for steps in self._plan(observation, held=False):  # steps[0] == 0: the update now
-            holds.append(int(steps[1]) if steps.size > 1 else self.window)
-            replans.append(steps.size <= 1)
+        windows = np.minimum(self.window, self.remaining)
+        for steps, window, left in zip(self._plan(observation, held=False), windows.tolist(), self.remaining.tolist()):
+            holds.append(int(steps[1]) if steps.size > 1 else window)  # steps[0] == 0: the update now
+            replans.append(steps.size <= 1 and window < left)  # at the episode's end: no re-plan
         return np.array(holds, dtype=np.int64), np.array(replans, dtype=bool)
 
     def replan(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         update, holds, replans = [], [], []
-        for steps in self._plan(observation, held=True):
+        for steps, left in zip(self._plan(observation, held=True), self.remaining.tolist()):
             now = steps.size > 0 and steps[0] == 0
             update.append(now)
             if now:  # the hold after it is chosen by choose_holds at this update
@@ -217,8 +227,8 @@ class CertifiedPlanner(HoldTrigger):
                 holds.append(int(steps[0]))
                 replans.append(False)
             else:
-                holds.append(self.window)
-                replans.append(True)
+                holds.append(min(self.window, left))
+                replans.append(self.window < left)
         return np.array(update, dtype=bool), np.array(holds, dtype=np.int64), np.array(replans, dtype=bool)
 
     def reset_counters(self) -> None:
@@ -285,9 +295,9 @@ class RobustPlanner(HoldTrigger):
         plant: Plant,
         lookahead: float | None = None,
         candidates: int | None = None,
-        copies: int = 8,
-        eps: float = 1e-6,
-        fine_integrator: bool = True,
+        copies: int = 0,
+        eps: float = 0.0,
+        fine_integrator: bool = False,
         seed: int = 0,
         rho: float = 0.0,
         config: EnvConfig | None = None,
@@ -305,19 +315,38 @@ class RobustPlanner(HoldTrigger):
         self.model = CertifiedModel(plant, self.config, rho=self.rho, ensemble=self.ensemble)
         self.planning_seconds = 0.0
 
-    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        x = np.asarray(self.codec.decode(observation).state, dtype=float)
+    def _plan(self, observation: np.ndarray, held: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Next update instants from the decoded states (after an update now, or ``held``: going
+        on with the held control, 0 = update now) and whether each ends at its window (which is
+        the episode's end where that comes first)."""
+        decoded = self.codec.decode(observation)
+        x = np.asarray(decoded.state, dtype=float)
+        inputs = self.model.control(np.asarray(decoded.held_state, dtype=float)) if held else None
+        windows = np.minimum(self.window, self.remaining)
         began = time.perf_counter()
         if self.candidates is None:
-            holds, _ = self.model.plan(x, self.window)
-        else:  # every stride-th instant of the certified hold, at most `candidates` of them
-            limits = self.model.certified_holds(x, self.window)
+            holds, _ = self.model.plan(x, windows, held_inputs=inputs)
+        else:  # every stride-th instant of the window, about `candidates` of them
             holds = np.empty(x.shape[0], dtype=np.int64)
-            for stride in np.unique(np.maximum(1, -(-limits // self.candidates))).tolist():
-                rows = np.flatnonzero(np.maximum(1, -(-limits // self.candidates)) == stride)
-                holds[rows], _ = self.model.plan(x[rows], self.window, stride)
+            strides = np.maximum(1, -(-windows // self.candidates))
+            for stride in np.unique(strides).tolist():
+                rows = np.flatnonzero(strides == stride)
+                holds[rows], _ = self.model.plan(
+                    x[rows], windows[rows], stride, held_inputs=None if inputs is None else inputs[rows]
+                )
         self.planning_seconds += time.perf_counter() - began
-        return holds, holds >= self.window
+        if held:  # a re-plan without an update (updates are counted where they happen)
+            self.decisions += x.shape[0]
+        return holds, holds >= windows
+
+    def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        holds, to_window = self._plan(observation, held=False)
+        return holds, to_window & (holds < self.remaining)  # at the episode's end: no re-plan
+
+    def replan(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        holds, to_window = self._plan(observation, held=True)
+        update = holds == 0  # the next hold is then chosen by choose_holds, at this update
+        return update, np.maximum(holds, 1), to_window & ~update & (holds < self.remaining)
 
     def reset_counters(self) -> None:
         super().reset_counters()

@@ -354,6 +354,23 @@ class ScheduledTrigger(TriggeringRule):
         new_state = np.stack([episodes, steps + 1], axis=1)
         return (actions[0] if single else actions), new_state
 
+    def for_episodes(self, index: Sequence[int] | np.ndarray) -> ScheduledTrigger:
+        """The trigger whose episode ``k`` replays schedule ``index[k]`` (e.g. every perturbed copy
+        of a start replays that start's schedule: :func:`etc_gym.evaluation.check_robustness`).
+
+        :raises ValueError: an index that names no schedule.
+        """
+        picks = np.asarray(index, dtype=np.int64).reshape(-1)
+        if picks.size == 0 or picks.min() < 0 or picks.max() >= len(self.schedules):
+            raise InvalidInputError(
+                f"index must name schedules 0..{len(self.schedules) - 1}, got {short_repr(np.asarray(index).tolist())}"
+            )
+        out = ScheduledTrigger.__new__(ScheduledTrigger)
+        out.__dict__.update(self.__dict__)
+        out.schedules = [self.schedules[i] for i in picks.tolist()]
+        out._sets = [self._sets[i] for i in picks.tolist()]
+        return out
+
     def describe(self) -> dict[str, Any]:
         return {"rule": self.name, "schedules": len(self.schedules)}
 

@@ -17,14 +17,16 @@ sets of held-out starts, never used in training:
 
 Triggers per seed: shielded-trained PPO (loaded behind its shield), unshielded PPO bare and with
 the shield added, the event-level PPO behind its shield, the analytic certified frontier of
-:func:`etc_gym.experiments.certified.analytic_frontier` (seed-independent: the best-known
-certified schedule from each start (the limit; ``--schedule-width`` / ``--schedule-candidates`` /
-``--schedule-lookahead`` set the search's budget), the certified planner, the greedy certified
-rule at rho = 0, dynamic triggering, the paper's rule at its sigma, the longest time-triggered
-period with no avoidable breach from these starts) and time-triggered
-control at the unshielded PPO's own rate on that set.  ``updates / best known`` is, for every
-family, the mean over the starts (and seeds) of its updates over the best-known schedule's from
-the same start, with the paired interval described below.  Per-seed rows have intervals over the
+:func:`etc_gym.experiments.certified.analytic_frontier` (seed-independent: the limit, the robust
+planner; the open-loop schedule on the exact model, a diagnostic (``--schedule-width`` /
+``--schedule-candidates`` / ``--schedule-lookahead`` set its search's budget); the certified
+planner, the greedy certified rule at rho = 0, dynamic triggering, the paper's rule at its sigma,
+the longest time-triggered period with no avoidable breach from these starts) and time-triggered
+control at the unshielded PPO's own rate on that set.  Every row carries the robustness column
+(the same trigger from 8 perturbed copies of every start at ``eps = 1e-6`` and with twice the
+substeps), strict breach counts, the smallest certificate margin and the trigger's wall time per
+update.  ``updates / limit`` is, for every family, the mean over the starts (and seeds) of its
+updates over the limit's from the same start, with the paired interval described below.  Per-seed rows have intervals over the
 starts; the aggregate per trigger family is the mean over seeds of the per-seed means of updates
 and D, with a 95 % bootstrap interval over seeds (deterministic baselines: over the starts).  A
 trigger beats another only where the intervals separate.  The paired verdicts compare two
@@ -233,7 +235,8 @@ def _rows_from_json(data: list[dict[str, Any]]) -> list[Any]:
     rows = []
     for row in data:
         fields = dict(row)
-        for key in ("updates", "deviation", "cost_ratio", "vs_best"):
+        fields.pop("flagged", None)  # a property of the row, written for readers of the JSON
+        for key in ("updates", "deviation", "cost_ratio", "vs_limit"):
             if fields.get(key) is not None:
                 fields[key] = Interval(**fields[key])
         rows.append(CertifiedRow(**fields))
@@ -257,7 +260,7 @@ def evaluate_job(
     from etc_gym.agents.shielded import shielded
     from etc_gym.agents.training import BEST_FILE
     from etc_gym.baselines import make_rule
-    from etc_gym.experiments.certified import analytic_frontier, certified_comparison
+    from etc_gym.experiments.certified import LIMIT, analytic_frontier, certified_comparison
     from etc_gym.plants import get_plant
 
     torch.set_num_threads(1)
@@ -272,11 +275,11 @@ def evaluate_job(
     rate = None
     planning: dict[str, Any] | None = None
     results: dict[str, Any] = {}
-    if seed is None:  # the analytic certified frontier: best known, planner, greedy, dynamic, paper's, certified period
+    if seed is None:  # the analytic certified frontier: the limit, open-loop schedule, planner, greedy, dynamic, ...
         frontier = analytic_frontier(plant, states, rho=0.0, schedule_budget=budget)
         comparison = certified_comparison(frontier, plant, states, seed=boot)
         rows = comparison.rows
-        planner = frontier.get(PLANNER)
+        planner = frontier.get(LIMIT)
         if planner is not None:
             planning = {**planner.planning_cost, "episodes": len(states)}  # type: ignore[attr-defined]
     else:
@@ -327,36 +330,43 @@ def evaluate_job(
     return out
 
 
-def _best_known(rows: dict[str, Any]) -> dict[str, Any] | None:
-    from etc_gym.experiments.certified import BEST_KNOWN
+def _limit_row(rows: dict[str, Any]) -> dict[str, Any] | None:
+    from etc_gym.experiments.certified import LIMIT
 
-    return next((row for name, row in rows.items() if name.startswith(BEST_KNOWN)), None)
+    return rows.get(LIMIT)
 
 
 def aggregate(per_seed: dict[int, dict[str, Any]], boot: int) -> dict[str, Any]:
     """Per family: mean over seeds of the per-seed means, interval over seeds (analytic rows: over
-    starts); ``vs_best`` here: the family's mean updates over the best-known schedule's mean
-    (replaced by :func:`vs_best_per_start` where the per-start updates are at hand)."""
+    starts); ``vs_limit`` here: the family's mean updates over the limit's mean (the robust
+    planner; replaced by :func:`vs_limit_per_start` where the per-start updates are at hand)."""
     out: dict[str, Any] = {}
     families = list(dict.fromkeys(name for rows in per_seed.values() for name in rows))
-    best = _best_known(next(iter(per_seed.values())))
-    best_mean = None if best is None else best["updates"]["mean"]
+    limit = _limit_row(next(iter(per_seed.values())))
+    limit_mean = None if limit is None else limit["updates"]["mean"]
     for family in families:
         rows = [rows[family] for rows in per_seed.values() if family in rows]
         if family not in LEARNED:  # deterministic and seed-independent: its interval over the starts
             out[family] = {"updates": rows[0]["updates"], "deviation": rows[0]["deviation"], "over": "starts"}
-            out[family]["vs_best"] = rows[0].get("vs_best")
+            out[family]["vs_limit"] = rows[0].get("vs_limit")
         else:
             out[family] = {
                 "updates": _ci([r["updates"]["mean"] for r in rows], boot),
                 "deviation": _ci([r["deviation"]["mean"] for r in rows], boot),
                 "over": "seeds",
             }
-            if best_mean:
-                out[family]["vs_best"] = _ci([r["updates"]["mean"] / best_mean for r in rows], boot)
+            if limit_mean:
+                out[family]["vs_limit"] = _ci([r["updates"]["mean"] / limit_mean for r in rows], boot)
         out[family]["breaches_avoidable"] = [int(r["breaches_avoidable"]) for r in rows]
         out[family]["breaches_unavoidable"] = [int(r["breaches_unavoidable"]) for r in rows]
         out[family]["failures"] = [int(r["failures"]) for r in rows]
+        out[family]["breaches_at_updates"] = [int(r.get("breaches_at_updates", 0)) for r in rows]
+        out[family]["margin_min"] = min(float(r.get("margin_min", math.nan)) for r in rows)
+        out[family]["ms_per_update"] = float(
+            np.mean([1e3 * float(r.get("seconds_per_update", math.nan)) for r in rows])
+        )
+        out[family]["flagged"] = any(bool(r.get("flagged")) for r in rows)
+        out[family]["robustness"] = [r.get("robustness") for r in rows]
     return out
 
 
@@ -388,13 +398,13 @@ def per_start_arrays(
     done: dict[tuple[str, int | None], Any], set_name: str, seeds: list[int], key: str
 ) -> dict[str, np.ndarray]:
     """Per family, ``key`` (``updates`` or ``deviation``) start by start: ``(seeds, starts)`` for
-    the learned families, one row for the analytic ones (the best-known schedule under its
-    family name :data:`~etc_gym.experiments.certified.BEST_KNOWN`)."""
-    from etc_gym.experiments.certified import BEST_KNOWN
+    the learned families, one row for the analytic ones (the open-loop schedule under its family
+    name :data:`~etc_gym.experiments.certified.OPEN_LOOP`)."""
+    from etc_gym.experiments.certified import OPEN_LOOP
 
     out: dict[str, np.ndarray] = {}
     for name, values in done[(set_name, None)]["per_start"].items():
-        out[BEST_KNOWN if name.startswith(BEST_KNOWN) else name] = np.asarray([values[key]], dtype=float)
+        out[OPEN_LOOP if name.startswith(OPEN_LOOP) else name] = np.asarray([values[key]], dtype=float)
     learned: dict[str, list[list[float]]] = {}
     for seed in seeds:
         for name, values in done[(set_name, seed)]["per_start"].items():
@@ -403,24 +413,22 @@ def per_start_arrays(
     return out
 
 
-def vs_best_per_start(
+def vs_limit_per_start(
     agg: dict[str, Any], done: dict[tuple[str, int | None], Any], set_name: str, seeds: list[int], boot: int
 ) -> None:
-    """Every family's ``vs_best`` as one statistic: the mean per-start ratio of its updates to the
-    best-known schedule's from the same start, with the paired interval over seeds and starts
-    (:func:`~etc_gym.evaluation.statistics.paired_seeds_starts_ci`, ``mean_ratio``)."""
+    """Every family's ``vs_limit`` as one statistic: the mean per-start ratio of its updates to the
+    limit's (the robust planner's) from the same start, with the paired interval over seeds and
+    starts (:func:`~etc_gym.evaluation.statistics.paired_seeds_starts_ci`, ``mean_ratio``)."""
     from etc_gym.evaluation.statistics import paired_seeds_starts_ci
-    from etc_gym.experiments.certified import BEST_KNOWN
+    from etc_gym.experiments.certified import LIMIT, OPEN_LOOP
 
     updates = per_start_arrays(done, set_name, seeds, "updates")
-    if BEST_KNOWN not in updates:
+    if LIMIT not in updates:
         return
     for family, row in agg.items():
-        key = BEST_KNOWN if family.startswith(BEST_KNOWN) else family
+        key = OPEN_LOOP if family.startswith(OPEN_LOOP) else family
         if key in updates:
-            row["vs_best"] = paired_seeds_starts_ci(
-                updates[key], updates[BEST_KNOWN], "mean_ratio", seed=boot
-            ).to_dict()
+            row["vs_limit"] = paired_seeds_starts_ci(updates[key], updates[LIMIT], "mean_ratio", seed=boot).to_dict()
 
 
 def paired_comparisons(
@@ -430,7 +438,7 @@ def paired_comparisons(
     seeds and starts resampled): updates as the ratio of mean updates (``+`` where its interval lies
     below 1) and as the mean per-start ratio, D as the difference of means (``+`` below 0)."""
     from etc_gym.evaluation.statistics import paired_seeds_starts_ci
-    from etc_gym.experiments.certified import BEST_KNOWN
+    from etc_gym.experiments.certified import LIMIT
 
     updates = per_start_arrays(done, set_name, seeds, "updates")
     deviation = per_start_arrays(done, set_name, seeds, "deviation")
@@ -439,7 +447,7 @@ def paired_comparisons(
     def mark(ci: Any, neutral: float) -> str:
         return "+" if ci.high < neutral else ("-" if ci.low > neutral else "=")
 
-    for a, b in (*PAIRS, *((family, BEST_KNOWN) for family in (EVENTS, PLANNER, GREEDY))):
+    for a, b in (*PAIRS, *((family, LIMIT) for family in (EVENTS, PLANNER, GREEDY))):
         if a not in updates or b not in updates:
             continue
         ratio = paired_seeds_starts_ci(updates[a], updates[b], "ratio_of_means", seed=boot)
@@ -593,21 +601,23 @@ def main(argv: list[str] | None = None) -> int:
             text.append(comparison.table(focus=EVENTS if EVENTS in per_seed[seed] else SHIELDED))
             text.append("")
         agg = aggregate(per_seed, args.seed)
-        vs_best_per_start(agg, done, set_name, args.seeds, args.seed)
+        vs_limit_per_start(agg, done, set_name, args.seeds, args.seed)
         verdicts = comparisons(agg)
         text.append(
             f"{plant.name}, {set_name} starts ({len(states)}): mean over {len(args.seeds)} training seeds, "
             "95 % bootstrap interval over seeds (analytic triggers: over starts)"
         )
         text.append(
-            f"{'trigger':<42} {'updates':>26} {'upd / best known':>22} {'D':>32}  "
-            "avoidable breaches per seed / unavoidable / failures"
+            f"{'trigger':<42} {'updates':>26} {'upd / limit':>22} {'D':>32} {'ms/upd':>8} {'margin':>9}  "
+            "avoidable breaches per seed / at updates / unavoidable / failures"
         )
         for family, row in agg.items():
-            ratio = "-" if not row.get("vs_best") else _fmt(row["vs_best"], ".2f")
+            ratio = "-" if not row.get("vs_limit") else _fmt(row["vs_limit"], ".2f")
             text.append(
-                f"{family:<42} {_fmt(row['updates'], '.1f'):>26} {ratio:>22} {_fmt(row['deviation'], '.3g'):>32}  "
-                f"{row['breaches_avoidable']} / {row['breaches_unavoidable']} / {row['failures']}"
+                f"{family:<42} {_fmt(row['updates'], '.1f'):>26} {ratio:>22} {_fmt(row['deviation'], '.3g'):>32} "
+                f"{row['ms_per_update']:>8.3g} {row['margin_min']:>9.2g}  {row['breaches_avoidable']} / "
+                f"{row['breaches_at_updates']} / {row['breaches_unavoidable']} / {row['failures']}"
+                + ("  ! breaches or failures under perturbation" if row["flagged"] else "")
             )
         text.extend(verdicts)
         text.append("(+: the first is lower with separated intervals; -: higher; =: the intervals overlap)")
@@ -622,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
         planning = done[(set_name, None)].get("planning")
         if planning:
             text.append(
-                f"certified planner: {planning['decisions']} planned holds in {planning['planning_seconds']:.1f} s of planning "
+                f"robust planner (the limit): {planning['decisions']} planned holds in {planning['planning_seconds']:.1f} s of planning "
                 f"({1e3 * planning['seconds_per_decision']:.1f} ms per decision, "
                 f"{planning['planning_seconds'] / planning['episodes']:.2f} s per episode)"
             )

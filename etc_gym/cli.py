@@ -311,9 +311,9 @@ def certified_report(
     event_trigger: Trigger | None = None,
 ) -> None:
     """The certified comparison (rho = 0): the learned trigger bare and behind the shield (an
-    event-level one behind its shield), beside the analytic certified frontier and the
-    best-known schedule (:data:`~etc_gym.experiments.certified.MAIN_JOB_BUDGET`); printed,
-    written as JSON and drawn (updates against D)."""
+    event-level one behind its shield), beside the analytic certified frontier (the limit, the
+    robust planner, and the open-loop schedule at :data:`~etc_gym.experiments.certified.MAIN_JOB_BUDGET`),
+    every row with its robustness column; printed, written as JSON and drawn (updates against D)."""
     from etc_gym.agents import LearnedTrigger
     from etc_gym.agents.events import EventLevelTrigger
     from etc_gym.agents.shielded import ShieldedTrigger, shielded

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from etc_gym.baselines import RULES, make_rule
+from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.baselines.rules import Imp2, SigmaSF, TimeTriggered, Trig4Simple
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
@@ -48,7 +49,8 @@ def test_registry_lists_every_rule_of_the_issue():
         "never",
         "greedy_certified",  # the certified frontier (tests/test_certified.py)
         "dynamic_sigma_sf",
-        "certified_planner",  # schedules and the planner (tests/test_schedules.py)
+        "certified_planner",  # schedules and the planners (tests/test_schedules.py)
+        "robust_planner",
         "scheduled",
     }
 
@@ -152,7 +154,8 @@ def test_predict_single_and_batch_agree_and_reject_bad_shapes(ex1):
     for name in RULES:
         rule = make_rule(name, ex1, **params.get(name, {}))
         batch, state = rule.predict(obs)
-        stateful = name in ("dynamic_sigma_sf", "certified_planner", "scheduled")  # eta, holds, steps
+        # eta, the hold's countdown, the schedule's step
+        stateful = name in ("dynamic_sigma_sf", "scheduled") or isinstance(rule, HoldTrigger)
         assert batch.shape == (64,) and (state is None) == (not stateful)
         assert set(np.unique(batch)) <= {0, 1}
         singles = [rule.predict(o)[0] for o in obs]

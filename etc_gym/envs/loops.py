@@ -422,18 +422,21 @@ def certified_hold_rows(
 
 
 def plan_rows(
-    XE: Any, window: Any, stride: int, s: StepSettings, s_fine: StepSettings, fine: tuple, like: tuple,
-    like_u: tuple, like_v: tuple, holds: Any, scores: Any,
+    XE: Any, UE: Any, window: Any, stride: int, update_now: bool, s: StepSettings, s_fine: StepSettings,
+    fine: tuple, like: tuple, like_u: tuple, like_v: tuple, holds: Any, scores: Any,
 ) -> None:  # fmt: skip
-    """The receding-horizon planner's next hold for each row's ensemble, updating now.
+    """The receding-horizon planner's next update instant for each row's ensemble.
 
-    The ensemble's certified hold ``m`` after the update (as :func:`certified_hold_rows`, the
-    members' states on the way kept); every ``stride``-th candidate next update ``j`` in
-    ``(0, m]`` (``m`` always among them, tried first), each scored by its updates up to check
-    ``window[r]``: the update at ``j`` and the greedy rule's after it (for every member; a
-    completion stops where it cannot beat the best so far); the least count wins, ties going to
-    the later ``j``.  ``holds[r]``: the chosen ``j``; ``window[r]`` where holding is certified to
-    the window's end (the caller plans again there); ``scores[r]``: its count (0 then)."""
+    With ``update_now`` every member updates at the row's check (``UE`` unused) and the hold ``m``
+    after it is the ensemble's certified hold (as :func:`certified_hold_rows`); without, the
+    members go on holding ``UE[r]`` and ``m`` is how long that stays allowed (0: not even one
+    period).  The members' states on the way are kept.  Every ``stride``-th candidate next update
+    ``j`` in ``(0, m]`` (``[0, m]`` without ``update_now``: ``j = 0`` updates now; ``m`` always
+    among them, tried first) is scored by its updates up to check ``window[r]``: the update at
+    ``j`` and the greedy rule's after it (for every member; a completion stops where it cannot
+    beat the best so far); the least count wins, ties going to the later ``j``.  ``holds[r]``: the
+    chosen ``j``, or ``window[r]`` where holding is allowed to the window's end (the caller plans
+    again there, or the episode ends); ``scores[r]``: its count (0 then)."""
     E, n = XE.shape[1], XE.shape[2]
     longest = 1
     for r in range(XE.shape[0]):
@@ -442,9 +445,14 @@ def plan_rows(
     for r in range(XE.shape[0]):
         end = window[r]
         W = read_members(XE, r, like)
-        left, UW, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
-        write_members(path, 1, W)
-        held = 1
+        write_members(path, 0, W)
+        held, first = 0, 0
+        if update_now:
+            left, UW, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
+            write_members(path, 1, W)
+            held, first = 1, 1
+        else:
+            left, UW, VW = False, read_members(UE, r, like_u), members_lyapunov(W, like_v)
         if not left:
             while held < end:
                 ok, W, VW = members_hold(W, UW, VW, s, s_fine, fine, False, 0.0)
@@ -457,7 +465,7 @@ def plan_rows(
             continue
         best, best_j = 1 << 60, held
         j = held
-        while j >= 1:
+        while j >= first:
             W = read_members(path, j, like)
             count = 1  # the update at j
             left, UJ, W, VW = members_update(W, like_u, like_v, s, s_fine, fine)
@@ -471,7 +479,9 @@ def plan_rows(
                 i += 1
             if not left and count < best:
                 best, best_j = count, j
-            j -= stride
+            if j == first:
+                break
+            j = max(first, j - stride)
         holds[r], scores[r] = best_j, best
 
 

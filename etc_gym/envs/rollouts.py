@@ -91,6 +91,12 @@ class Ensemble:
         d = np.random.default_rng(self.seed).standard_normal((self.copies, n))
         return d / np.linalg.norm(d, axis=1, keepdims=True).clip(1e-300)
 
+    def perturb(self, x: np.ndarray) -> np.ndarray:
+        """The copies of states ``x`` (``(P, n)``): ``(P, copies, n)``, ``x + eps |x| d_k``."""
+        x = np.asarray(x, dtype=float)
+        scale = self.eps * np.linalg.norm(x, axis=1)
+        return x[:, None, :] + scale[:, None, None] * self.directions(x.shape[1])[None]
+
 
 MAX_COPIES = 256
 """Most perturbed copies an :class:`Ensemble` may have."""
@@ -147,7 +153,6 @@ class CertifiedModel:
         self.fine = tuple(e >= 1 + self.ensemble.copies for e in range(size))
         """Per member, whether it runs with the finer integrator."""
         self._like = ((0.0,) * plant.n,) * size, ((0.0,) * plant.m,) * size, (0.0,) * size
-        self._directions = self.ensemble.directions(plant.n)
         self.dt = self.settings.dt
         self.substeps = self.settings.substeps
         self.row_steps = 0
@@ -172,8 +177,7 @@ class CertifiedModel:
         x = _rows(x, self.plant.n)
         out = np.repeat(x[:, None, :], self.ensemble.size, axis=1)
         if self.ensemble.copies:
-            scale = self.ensemble.eps * np.linalg.norm(x, axis=1)
-            out[:, 1 : 1 + self.ensemble.copies] += scale[:, None, None] * self._directions[None]
+            out[:, 1 : 1 + self.ensemble.copies] = self.ensemble.perturb(x)
         return out
 
     def _ensembles(self, x: np.ndarray, width: int) -> np.ndarray:
@@ -293,18 +297,26 @@ class CertifiedModel:
         self.loops.certified_hold_rows(xe, window, self.settings, self.fine_settings, self.fine, *self._like, out)
         return out
 
-    def plan(self, x: np.ndarray, windows: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """The receding-horizon planner's next hold after an update at each plan's states (its
-        members made by :meth:`members`), over ``windows`` check periods, every ``stride``-th next
-        update tried (:func:`etc_gym.envs.loops.plan_rows`): ``(holds, scores)``; a hold equal to
-        its window means holding is certified to the window's end."""
+    def plan(
+        self, x: np.ndarray, windows: np.ndarray | int, stride: int = 1, held_inputs: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The receding-horizon planner's next update instant from each plan's states (its members
+        made by :meth:`members`), over ``windows`` check periods, every ``stride``-th instant tried
+        (:func:`etc_gym.envs.loops.plan_rows`): ``(holds, scores)``.  Without ``held_inputs`` the
+        plan updates now and ``holds`` are the check periods to its next update (at least 1); with
+        them (``(P, m)``, held by every member) it may go on holding, and a hold of 0 means
+        "update now".  A hold equal to its window: holding is certified to the window's end."""
         stride = positive_integer(stride, "stride")
         xe = self.members(x)
+        update_now = held_inputs is None
+        inputs = np.zeros((xe.shape[0], self.plant.m)) if held_inputs is None else held_inputs
+        ue = self._ensembles(inputs, self.plant.m)
         windows = np.ascontiguousarray(np.broadcast_to(np.asarray(windows, dtype=np.int64), (xe.shape[0],)))
         holds, scores = np.empty(xe.shape[0], dtype=np.int64), np.empty(xe.shape[0], dtype=np.int64)
         self.loops.plan_rows(
-            xe, windows, stride, self.settings, self.fine_settings, self.fine, *self._like, holds, scores
-        )
+            xe, ue, windows, stride, update_now, self.settings, self.fine_settings, self.fine, *self._like, holds,
+            scores,
+        )  # fmt: skip
         return holds, scores
 
 

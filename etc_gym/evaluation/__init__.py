@@ -8,6 +8,8 @@
 * :mod:`~etc_gym.evaluation.results`: :class:`EvaluationResult` (table, JSON, CSV);
 * :mod:`~etc_gym.evaluation.certificate`: :func:`evaluate_certified` (avoidable / unavoidable
   breaches of the certificate on exact states), :func:`longest_certified_period`;
+* :mod:`~etc_gym.evaluation.robustness`: :func:`check_robustness` (the same trigger from perturbed
+  starts and with a finer integrator);
 * :mod:`~etc_gym.evaluation.schedule`: :func:`search_certified_schedules`, the best-known
   certified schedule from each start (a beam search, replayed and verified in the environment);
 * :mod:`~etc_gym.evaluation.statistics`: :func:`mean_ci` (seeded bootstrap), :func:`separated`,
@@ -25,6 +27,7 @@ from etc_gym.evaluation.metrics import (
     inter_event_stats,
 )
 from etc_gym.evaluation.results import EvaluationResult
+from etc_gym.evaluation.robustness import Perturbation, RobustnessCheck, check_robustness, perturbed_starts
 from etc_gym.evaluation.runner import evaluate, policy_description, policy_plant, resolve_initial_states
 from etc_gym.evaluation.schedule import (
     CertifiedSchedule,
@@ -71,4 +74,8 @@ __all__ = [
     "policy_plant",
     "resolve_initial_states",
     "simulate_exact",
+    "Perturbation",
+    "RobustnessCheck",
+    "check_robustness",
+    "perturbed_starts",
 ]

@@ -47,7 +47,7 @@ def evaluate_certified(
     seed: int = 0,
     reference: bool = True,
     deviation: bool = True,
-    rtol: float = 1e-9,
+    rtol: float = 0.0,
     record_trajectory: bool = False,
 ) -> EvaluationResult:
     """:func:`etc_gym.evaluation.evaluate` counting avoidable and unavoidable breaches of the
@@ -159,7 +159,7 @@ def longest_certified_period(
 
 
 def periodic_avoidable_breaches(
-    model: CertifiedModel, x0: np.ndarray, k: int, max_steps: int, rtol: float = 1e-9
+    model: CertifiedModel, x0: np.ndarray, k: int, max_steps: int, rtol: float = 0.0
 ) -> int:
     """Avoidable breaches of time-triggered control every ``k`` check periods from the starts
     ``x0``, counted as :func:`evaluate_certified` counts them (a held check period where ``V`` broke

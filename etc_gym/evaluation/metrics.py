@@ -27,11 +27,15 @@ Definitions (per episode in :class:`EpisodeMetrics`; pooled by :func:`aggregate_
   both integrals by the trapezoidal rule on the check instants, over the episode's duration).
   Holding prices here, where ``J`` can fall when the control is updated less.  NaN where not
   measured (continuous monitoring).
-* ``breaches_avoidable`` / ``breaches_unavoidable`` (only where a certificate with ``rho`` is
-  evaluated, :mod:`etc_gym.evaluation.certificate`; else None): check periods where the action
-  taken broke ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` on the exact states while
-  holding and updating would have kept it, and check instants where holding and updating both
-  break it.  Aggregates: totals, and ``deviation_mean`` over episodes.
+* ``breaches_avoidable`` / ``breaches_unavoidable`` / ``breaches_at_updates`` (only where a
+  certificate with ``rho`` is evaluated, :mod:`etc_gym.evaluation.certificate`; else None): held
+  check periods where ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` broke on the exact
+  states while updating would have kept it; check instants where holding and updating both break
+  it (whatever the trigger did); check periods that began with an update and broke it.  Counted
+  strictly by default (``V(t + dt) > target``, no tolerance).
+* ``certificate_margin``: the smallest ``(target - V(t + dt)) / V(t)`` over the held check periods
+  of the episode (negative: a breach; NaN where not measured or never held).  Aggregates: totals,
+  the smallest margin, and ``deviation_mean`` over episodes.
 """
 
 from __future__ import annotations
@@ -91,6 +95,8 @@ class EpisodeRecord:
     deviation: float = math.nan
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
+    breaches_at_updates: int | None = None
+    certificate_margin: float = math.nan
     ultimate_bound: float = math.nan
     hold_error: float = math.nan
 
@@ -126,6 +132,8 @@ class EpisodeMetrics:
     deviation: float = math.nan
     breaches_avoidable: int | None = None
     breaches_unavoidable: int | None = None
+    breaches_at_updates: int | None = None
+    certificate_margin: float = math.nan
     ultimate_bound: float = math.nan
     hold_error: float = math.nan
 
@@ -196,6 +204,8 @@ def episode_metrics(
         hold_error=float(record.hold_error),
         breaches_avoidable=None if record.breaches_avoidable is None else int(record.breaches_avoidable),
         breaches_unavoidable=None if record.breaches_unavoidable is None else int(record.breaches_unavoidable),
+        breaches_at_updates=None if record.breaches_at_updates is None else int(record.breaches_at_updates),
+        certificate_margin=float(record.certificate_margin),
     )
 
 
@@ -221,6 +231,7 @@ def aggregate_metrics(
     measured = [e for e in episodes if e.breaches_avoidable is not None]
     bounds = np.array([e.ultimate_bound for e in episodes], dtype=float)
     hold_errors = np.array([e.hold_error for e in episodes], dtype=float)
+    margins = np.array([e.certificate_margin for e in episodes], dtype=float)
     return {
         "episodes": len(episodes),
         "failures": int(sum(e.failed for e in episodes)),
@@ -247,6 +258,8 @@ def aggregate_metrics(
         "hold_error_mean": float(np.nanmean(hold_errors)) if np.isfinite(hold_errors).any() else math.nan,
         "breaches_avoidable": int(sum(e.breaches_avoidable or 0 for e in measured)) if measured else None,
         "breaches_unavoidable": int(sum(e.breaches_unavoidable or 0 for e in measured)) if measured else None,
+        "breaches_at_updates": int(sum(e.breaches_at_updates or 0 for e in measured)) if measured else None,
+        "certificate_margin_min": float(np.nanmin(margins)) if np.isfinite(margins).any() else math.nan,
         "histogram": {
             "edges": edges.tolist(),
             "counts": np.histogram(pooled, bins=edges)[0].tolist(),

@@ -35,7 +35,11 @@ reference=True, record_trajectory=False, deterministic=True, zeno_min_run=10) <e
   (:mod:`etc_gym.evaluation.metrics`; one closed-loop RK4 step per check period and episode).
 * ``certificate_rho``: also count avoidable and unavoidable breaches of the certificate
   ``V(t + dt) <= V(t) - rho (V(t) - V_cont(t + dt))`` on the exact states
-  (:func:`etc_gym.evaluation.certificate.evaluate_certified` is the named entry point).
+  (:func:`etc_gym.evaluation.certificate.evaluate_certified` is the named entry point), strictly
+  by default (``certificate_rtol=0``).
+
+``result.settings["trigger_seconds"]`` is the wall time spent in the policy's ``predict`` (all
+episodes, batched): the trigger's cost, over ``aggregate["updates"]`` the cost per update.
 
 All ``N`` episodes run in lockstep through one :class:`~etc_gym.envs.core.EventTriggeredCore`
 (one ``(B, d)`` observation array per check instant); an episode that fails leaves the batch.
@@ -44,6 +48,8 @@ The metrics are defined in :mod:`etc_gym.evaluation.metrics`.
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import asdict
 from typing import Any
 
@@ -162,7 +168,7 @@ def evaluate(
     zeno_min_run: int = ZENO_MIN_RUN,
     deviation: bool = True,
     certificate_rho: float | None = None,
-    certificate_rtol: float = 1e-9,
+    certificate_rtol: float = 0.0,
 ) -> EvaluationResult:
     """Run ``policy`` from every initial state in lockstep and measure it (see the module docstring).
 
@@ -179,7 +185,8 @@ def evaluate(
     :param zeno_min_run: run length of check-period inter-event times that makes an episode Zeno-like.
     :param deviation: measure ``D`` against the continuous-control trajectory from the same start.
     :param certificate_rho: count breaches of the certificate with this ``rho`` (None: not measured).
-    :param certificate_rtol: relative tolerance of a breach (``V_next > target + rtol |V|``).
+    :param certificate_rtol: relative tolerance of a breach (``V_next > target + rtol |V|``; 0, the
+        default, counts strictly).
     :raises ValueError: bad initial states, settings, a plant other than the policy's, actions
         that are not 0/1, or ``certificate_rho`` outside ``[0, 1)``.
     :raises TypeError: a policy without ``predict``.
@@ -218,6 +225,7 @@ def evaluate(
             "reference": reference,
             "zeno_min_run": zeno_min_run,
             "certificate_rho": rho,
+            "trigger_seconds": measure.trigger_seconds,
         },
     )
 
@@ -225,10 +233,11 @@ def evaluate(
 class _Measure:
     """What the lockstep run measures besides the environment's own info: ``D`` and breaches."""
 
-    def __init__(self, deviation: bool = False, rho: float | None = None, rtol: float = 1e-9) -> None:
+    def __init__(self, deviation: bool = False, rho: float | None = None, rtol: float = 0.0) -> None:
         self.deviation = deviation
         self.rho = rho
         self.rtol = rtol
+        self.trigger_seconds = 0.0  # wall time in the policy's predict (the trigger's cost)
 
 
 def _continuous_reference(core: EventTriggeredCore, x: np.ndarray, disturbance: np.ndarray | None) -> np.ndarray:
@@ -262,6 +271,8 @@ def _run_lockstep(
     if measure.rho is not None:
         avoidable = np.zeros(n_episodes, dtype=np.int64)
         unavoidable = np.zeros(n_episodes, dtype=np.int64)
+        at_updates = np.zeros(n_episodes, dtype=np.int64)
+        margin = np.full(n_episodes, np.nan)
     max_steps = core.max_steps
     dt = core.dt
     late_from = int(np.ceil(0.75 * max_steps))  # the last quarter of the horizon: the ultimate bound
@@ -291,7 +302,9 @@ def _run_lockstep(
             if record_trajectory:
                 traj_state[ids, k] = batch.state
                 traj_held[ids, k] = batch.held_state
+            began = time.perf_counter()
             actions, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+            measure.trigger_seconds += time.perf_counter() - began
             if measure.rho is not None:
                 cert = certificate(
                     plant, batch.state, batch.held_state, core.config, rho=measure.rho, rtol=measure.rtol
@@ -307,6 +320,10 @@ def _run_lockstep(
                 held = ~np.asarray(info["updated"], dtype=bool)
                 avoidable[ids] += ~kept & held & cert["update_ok"]
                 unavoidable[ids] += ~cert["update_ok"] & ~cert["hold_ok"]
+                at_updates[ids] += ~kept & ~held
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    relative = (cert["target"] - np.asarray(info["lyapunov_after"])) / np.abs(cert["V"])
+                margin[ids] = np.fmin(margin[ids], np.where(held, relative, np.nan))
             late = k + 1 >= late_from
             if late:
                 norms = np.linalg.norm(batch.state, axis=-1)
@@ -377,6 +394,8 @@ def _run_lockstep(
                 deviation=float(dev_num[i] / dev_den[i]) if measure.deviation and dev_den[i] > 0 else float("nan"),
                 breaches_avoidable=int(avoidable[i]) if measure.rho is not None else None,
                 breaches_unavoidable=int(unavoidable[i]) if measure.rho is not None else None,
+                breaches_at_updates=int(at_updates[i]) if measure.rho is not None else None,
+                certificate_margin=float(margin[i]) if measure.rho is not None else math.nan,
                 ultimate_bound=float(late_max[i]),
             )
         )

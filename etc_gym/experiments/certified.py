@@ -2,21 +2,29 @@
 
 Every trigger runs from the same starts at the plant's check period and horizon, through
 :func:`etc_gym.evaluation.certificate.evaluate_certified` (the certificate of
-:mod:`etc_gym.baselines.certified` with ``rho``).  Per trigger: updates per episode, the
-deviation ``D = int |x - x_cont|^2 / int |x_cont|^2`` from the continuous controller's trajectory,
-``J / J_always`` (means over the starts with seeded 95 % bootstrap intervals,
-:func:`etc_gym.evaluation.statistics.mean_ci`), avoidable and unavoidable breaches (summed over
-the starts) and failures.  A trigger "beats" another only where their intervals separate
-(:func:`etc_gym.evaluation.statistics.beats`); the table marks it.
+:mod:`etc_gym.baselines.certified` with ``rho``, breaches counted strictly).  Per trigger: updates
+per episode, the deviation ``D = int |x - x_cont|^2 / int |x_cont|^2`` from the continuous
+controller's trajectory, ``J / J_always`` (means over the starts with seeded 95 % bootstrap
+intervals, :func:`etc_gym.evaluation.statistics.mean_ci`), the breaches (avoidable, at updates,
+unavoidable; summed over the starts), the smallest certificate margin, failures, the trigger's
+wall time per update (its ``predict`` over the evaluation, batched, over its updates), and the
+**robustness column** (:func:`etc_gym.evaluation.robustness.check_robustness`: the same trigger
+from 8 perturbed copies of every start at ``eps = 1e-6`` and with twice the substeps; updates and
+avoidable breaches; a row that breaches or fails there is flagged with ``!``).  A trigger
+"beats" another only where their intervals separate (:func:`etc_gym.evaluation.statistics.beats`);
+the table marks it.
 
-The analytic frontier (:func:`analytic_frontier`): the best-known certified schedule from each
-start (:func:`etc_gym.evaluation.search_certified_schedules`: the limit row, a schedule found by
-search on the nominal model and replayed), the certified planner (receding horizon), the greedy
-certified rule (the shield around "never update": the sparsest choice at each check instant, not
-over an episode), dynamic event triggering on the paper's threshold, the paper's rule at its
-sigma, and time-triggered control at the longest period with no avoidable breach from these
-starts.  Every row also gives its updates per start over the best-known schedule's (``updates /
-best known``, mean and interval over the starts).
+The analytic frontier (:func:`analytic_frontier`): **the limit** (:data:`LIMIT`), the robust
+receding-horizon planner (:class:`~etc_gym.baselines.planner.RobustPlanner`: a feedback trigger
+whose count survives perturbed starts and a finer integrator, the best-known certified feedback
+trigger), the certified planner (beam search), the greedy certified rule (the shield around
+"never update": the sparsest choice at each check instant, not over an episode), dynamic event
+triggering on the paper's threshold, the paper's rule at its sigma, time-triggered control at the
+longest period with no avoidable breach from these starts, and, as a labelled diagnostic, the
+open-loop schedule searched on the exact model (:data:`OPEN_LOOP`,
+:func:`etc_gym.evaluation.search_certified_schedules`): a list of update instants that is only as
+good as the model's 16th digit (its robustness column shows it).  Every row gives its updates per
+start over the limit's from the same start (``upd/limit``, mean and interval over the starts).
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from etc_gym.atomic import atomic_savefig, atomic_write_text
 from etc_gym.baselines import make_rule
 from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
 from etc_gym.evaluation.results import EvaluationResult, jsonable
+from etc_gym.evaluation.robustness import Perturbation, RobustnessCheck, check_robustness
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
 from etc_gym.evaluation.statistics import Interval, beats, mean_ci, paired_difference_ci
 from etc_gym.interrupts import check_interrupt, immediate_interrupts
@@ -42,19 +51,27 @@ from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
 __all__ = [
-    "BEST_KNOWN",
+    "LIMIT",
+    "OPEN_LOOP",
     "MAIN_JOB_BUDGET",
+    "ROBUSTNESS",
     "CertifiedRow",
     "CertifiedComparison",
     "analytic_frontier",
     "certified_comparison",
 ]
 
-BEST_KNOWN = "best-known schedule"
-"""Name prefix of the limit row (the best-known certified schedule from each start)."""
+LIMIT = "robust_planner (limit)"
+"""Name of the limit row: the robust planner, the best-known certified feedback trigger."""
+OPEN_LOOP = "open-loop schedule (exact model)"
+"""Name prefix of the open-loop schedule's row, a diagnostic (not a limit: it breaks under a 1e-15
+perturbation of its start)."""
 MAIN_JOB_BUDGET = {"width": 8, "candidates": 64}
-"""The schedule search's budget in the main job and ``etc-gym evaluate`` (the benchmarks run
-:data:`~etc_gym.evaluation.schedule.DEFAULT_WIDTH` / ``DEFAULT_CANDIDATES``)."""
+"""The open-loop schedule search's budget in the main job and ``etc-gym evaluate`` (the benchmarks
+run :data:`~etc_gym.evaluation.schedule.DEFAULT_WIDTH` / ``DEFAULT_CANDIDATES``)."""
+
+ROBUSTNESS = Perturbation()
+"""The robustness column's settings: 8 copies of every start at ``eps = 1e-6``, twice the substeps."""
 
 DYNAMIC_DEFAULT = (0.01, 1.0)
 """``(lam, theta)`` of the dynamic rule in the frontier (the sparsest of those measured on Examples 1 and 2)."""
@@ -73,16 +90,32 @@ class CertifiedRow:
     breaches_unavoidable: int
     failures: int
     episodes: int
-    vs_best: Interval | None = None
-    """Updates per start over the best-known schedule's from that start (None without that row)."""
+    vs_limit: Interval | None = None
+    """Updates per start over the limit's from that start (None without that row)."""
+    breaches_at_updates: int = 0
+    """Check periods that began with an update and broke the certificate."""
+    margin_min: float = math.nan
+    """The smallest relative certificate margin over the held check periods (negative: a breach)."""
+    seconds_per_update: float = math.nan
+    """The trigger's wall time (its ``predict``, batched over the starts) per update."""
+    robustness: dict[str, Any] | None = None
+    """:meth:`etc_gym.evaluation.robustness.RobustnessCheck.summary` (None: not checked)."""
+
+    @property
+    def flagged(self) -> bool:
+        """Breaches or failures under the robustness check."""
+        return bool(self.robustness and self.robustness.get("flagged"))
 
 
-def _row(name: str, result: EvaluationResult, seed: int, best: list[int] | None = None) -> CertifiedRow:
+def _row(
+    name: str, result: EvaluationResult, seed: int, limit: list[int] | None = None, robustness: Any = None
+) -> CertifiedRow:
     eps = result.episodes
     agg = result.aggregate
-    vs_best = None
-    if best is not None and len(best) == len(eps):
-        vs_best = mean_ci([e.updates / b for e, b in zip(eps, best)], seed=seed)
+    vs_limit = None
+    if limit is not None and len(limit) == len(eps):
+        vs_limit = mean_ci([e.updates / b for e, b in zip(eps, limit)], seed=seed)
+    updates = int(agg["updates"])
     return CertifiedRow(
         name=name,
         policy=result.policy,
@@ -93,7 +126,11 @@ def _row(name: str, result: EvaluationResult, seed: int, best: list[int] | None 
         breaches_unavoidable=int(agg["breaches_unavoidable"]),
         failures=int(agg["failures"]),
         episodes=len(eps),
-        vs_best=vs_best,
+        vs_limit=vs_limit,
+        breaches_at_updates=int(agg.get("breaches_at_updates") or 0),
+        margin_min=float(agg.get("certificate_margin_min", math.nan)),
+        seconds_per_update=float(result.settings.get("trigger_seconds", math.nan)) / updates if updates else math.nan,
+        robustness=None if robustness is None else robustness.summary(),
     )
 
 
@@ -125,22 +162,36 @@ class CertifiedComparison:
     def table(self, focus: str | None = None) -> str:
         """A printable table; with ``focus``, a column says where that trigger beats (+) or loses
         to (-) each other trigger on updates / D (:meth:`verdict`: paired on the same starts)."""
+        robust = next((r.robustness for r in self.rows if r.robustness), None)
         lines = [
             f"{self.plant}: certified comparison, rho = {self.rho:g}, {self.rows[0].episodes} starts, "
-            f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals)",
-            f"{'trigger':<34} {'updates':>26} {'upd/best known':>22} {'D':>30} {'J/J_always':>26} {'avoid.':>7} "
-            f"{'unavoid.':>8} {'fail':>5}" + ("  vs " + focus + " (upd/D)" if focus else ""),
+            f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals; "
+            "breaches counted strictly)",
+            f"{'trigger':<34} {'updates':>24} {'upd/limit':>20} {'D':>28} {'J/J_always':>25} {'avoid.':>6} "
+            f"{'at upd.':>7} {'unavoid.':>8} {'margin':>9} {'fail':>5} {'ms/upd':>8}"
+            + (f" {'perturbed: upd, avoid.':>23} {'finer: upd, avoid.':>19}" if robust else "")
+            + ("  vs " + focus + " (upd/D)" if focus else ""),
         ]
         base = next((r for r in self.rows if r.name == focus), None)
         for row in self.rows:
             mark = ""
             if base is not None and row is not base:
                 mark = "  " + "/".join(self.verdict(base.name, row.name, key) for key in ("updates", "deviation"))
-            ratio = "-" if row.vs_best is None else _fmt(row.vs_best, ".2f")
+            ratio = "-" if row.vs_limit is None else _fmt(row.vs_limit, ".2f")
+            line = (
+                f"{row.name:<34} {_fmt(row.updates, '.1f'):>24} {ratio:>20} {_fmt(row.deviation, '.3g'):>28} "
+                f"{_fmt(row.cost_ratio, '.4f'):>25} {row.breaches_avoidable:>6d} {row.breaches_at_updates:>7d} "
+                f"{row.breaches_unavoidable:>8d} {row.margin_min:>9.2g} {row.failures:>2d}/{row.episodes:<2d} "
+                f"{row.seconds_per_update * 1e3:>8.3g}"
+            )
+            if robust:
+                line += _robustness_cells(row.robustness)
+            lines.append(line + mark)
+        if robust:
+            settings = robust["settings"]
             lines.append(
-                f"{row.name:<34} {_fmt(row.updates, '.1f'):>26} {ratio:>22} {_fmt(row.deviation, '.3g'):>30} "
-                f"{_fmt(row.cost_ratio, '.4f'):>26} {row.breaches_avoidable:>7d} {row.breaches_unavoidable:>8d} "
-                f"{row.failures:>2d}/{row.episodes}{mark}"
+                f"(robustness: {settings['copies']} copies of every start at eps = {settings['eps']:g}, and "
+                f"{settings['finer']}x the substeps; ! marks a row with breaches or failures there)"
             )
         if base is not None:
             lines.append(
@@ -156,7 +207,8 @@ class CertifiedComparison:
             data = asdict(row)
             for key in ("updates", "deviation", "cost_ratio"):
                 data[key] = getattr(row, key).to_dict()
-            data["vs_best"] = None if row.vs_best is None else row.vs_best.to_dict()
+            data["vs_limit"] = None if row.vs_limit is None else row.vs_limit.to_dict()
+            data["flagged"] = row.flagged
             rows.append(data)
         return jsonable({"plant": self.plant, "rho": self.rho, "dt": self.dt, "horizon": self.horizon, "rows": rows})
 
@@ -173,7 +225,7 @@ class CertifiedComparison:
             u, d = row.updates, row.deviation
             if not (math.isfinite(u.mean) and math.isfinite(d.mean)) or d.mean <= 0:
                 continue
-            marker = "x" if row.breaches_avoidable else ("*" if row.name.startswith("ppo") else "o")
+            marker = "x" if row.breaches_avoidable or row.flagged else ("*" if "ppo" in row.name else "o")
             ax.errorbar(
                 [u.mean],
                 [d.mean],
@@ -185,10 +237,24 @@ class CertifiedComparison:
                 label=row.name,
             )
         ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
-        ax.set_title(f"{self.plant}: certified comparison (x: avoidable breaches; bars: 95 % intervals)", fontsize=9)
+        ax.set_title(
+            f"{self.plant}: certified comparison (x: breaches, here or under perturbation; bars: 95 % intervals)",
+            fontsize=9,
+        )
         ax.legend(fontsize=7)
         fig.tight_layout()
         return atomic_savefig(fig, path, dpi=120)
+
+
+def _robustness_cells(summary: dict[str, Any] | None) -> str:
+    if not summary:
+        return f" {'-':>23} {'-':>19}"
+    cells = []
+    for key, width in (("perturbed", 23), ("finer", 19)):
+        part = summary[key]
+        flag = "!" if part["breaches_avoidable"] or part["failures"] else " "
+        cells.append(f"{part['updates_mean']:.1f}, {part['breaches_avoidable']:d}{flag}".rjust(width))
+    return " " + " ".join(cells)
 
 
 def _fmt(interval: Interval, spec: str) -> str:
@@ -215,18 +281,23 @@ def analytic_frontier(
     schedule: bool = True,
     schedule_budget: dict[str, Any] | None = None,
     planner: bool = True,
+    limit: bool = True,
     progress: bool = False,
 ) -> dict[str, Trigger]:
     """The certified analytic baselines for ``plant`` from ``initial_states`` (see the module docstring).
 
-    :param schedule: include the best-known schedule (a search from every start: the slowest row).
+    :param schedule: include the open-loop schedule on the exact model (a search from every
+        start: the slowest row; a diagnostic, not the limit).
     :param schedule_budget: ``width`` / ``candidates`` / ``lookahead`` of that search (the
         defaults of :func:`~etc_gym.evaluation.search_certified_schedules` where missing).
     :param planner: include the certified planner (its defaults).
+    :param limit: include the limit, the robust planner (its defaults).
     :param progress: progress bars.
     """
     lam, theta = dynamic
     frontier: dict[str, Trigger] = {}
+    if limit:
+        frontier[LIMIT] = make_rule("robust_planner", plant, rho=rho)
     budget = dict(schedule_budget or {})
     if schedule:
         width = int(budget.pop("width", DEFAULT_WIDTH))
@@ -236,7 +307,7 @@ def analytic_frontier(
                 plant, initial_states, rho=rho, width=width, candidates=candidates, progress=progress, **budget
             )
         label = (
-            f"{BEST_KNOWN} (w {width}, c {candidates}"
+            f"{OPEN_LOOP} (w {width}, c {candidates}"
             + (f", {budget['lookahead']:g} s" if budget.get("lookahead") else "")
             + ")"
         )
@@ -263,15 +334,30 @@ def certified_comparison(
     rho: float = 0.0,
     seed: int = 0,
     progress: bool = False,
+    robustness: Perturbation | None = ROBUSTNESS,
+    limit_updates: list[int] | None = None,
 ) -> CertifiedComparison:
-    """Evaluate every trigger from the same starts with the certificate ``rho``; one row each (with
-    ``updates / best known`` where a row named :data:`BEST_KNOWN` is among them)."""
+    """Evaluate every trigger from the same starts with the certificate ``rho``; one row each, with
+    ``upd/limit`` where the :data:`LIMIT` row is among them (or ``limit_updates``, its per-start
+    updates, are given) and the robustness column (``robustness``: its settings; None: skipped)."""
     results: dict[str, EvaluationResult] = {}
+    checks: dict[str, RobustnessCheck] = {}
     for name, trigger in tqdm(triggers.items(), desc=f"certified ({plant.name})", disable=not progress, leave=False):
         check_interrupt()  # a safe point between rows (SIGTERM, Ctrl-C)
         results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
+        if robustness is not None:
+            check_interrupt()
+            checks[name] = check_robustness(
+                trigger,
+                plant,
+                initial_states,
+                rho=rho,
+                perturbation=robustness,
+                seed=seed,
+                updates=results[name].aggregate["updates_mean"],
+            )
     first = next(iter(results.values()))
-    best_name = next((name for name in results if name.startswith(BEST_KNOWN)), None)
-    best = None if best_name is None else [e.updates for e in results[best_name].episodes]
-    rows = [_row(name, result, seed, best) for name, result in results.items()]
+    if LIMIT in results:
+        limit_updates = [e.updates for e in results[LIMIT].episodes]
+    rows = [_row(name, result, seed, limit_updates, checks.get(name)) for name, result in results.items()]
     return CertifiedComparison(plant.name, float(rho), first.dt, first.horizon, rows, results)
