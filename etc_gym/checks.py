@@ -203,6 +203,7 @@ def positive_integer(
             raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
     return integer(value, name, minimum=1, maximum=maximum, error=error, alternatives=alternatives)
 
+
 def refuse_moved_keywords(function: str, given: Mapping[str, Any], moved: Mapping[str, str]) -> None:
     """Refuse the keywords ``given`` that ``function`` does not take (its ``**moved`` catch-all), naming,
     for a keyword of an older signature, where it went (``moved``: keyword -> its new home, e.g.

@@ -22,7 +22,7 @@ from etc_gym.baselines.registry import (
 from etc_gym.baselines.rules import SigmaSF
 from etc_gym.evaluation.fast_events import _plant_code
 from etc_gym.evaluation.fast_terms import compiles
-from etc_gym.experiments.sweep.grid import BEST_KNOWN_SCHEDULE, CERTIFIED_RULES
+from etc_gym.experiments.sweep.grid import CERTIFIED_RULES, EXACT_SCHEDULE
 from etc_gym.plants import get_plant
 
 
@@ -38,9 +38,9 @@ def test_every_rule_is_registered_under_its_own_name():
 
 
 def test_the_sweeps_certified_rules_are_the_rules_that_take_rho(ex1):
-    rho_rules = [name for name in CERTIFIED_RULES if name != BEST_KNOWN_SCHEDULE]
+    rho_rules = [name for name in CERTIFIED_RULES if name != EXACT_SCHEDULE]
     assert set(rho_rules) == {name for name, cls in RULE_CLASSES.items() if "rho" in rule_parameters(cls)}
-    assert {"greedy_certified", "certified_planner"} <= set(rho_rules)
+    assert {"greedy_certified", "certified_planner", "robust_planner"} <= set(rho_rules)
     for name in rho_rules:
         assert make_rule(name, ex1, rho=0.25).rho == 0.25
     assert not takes_rho(SigmaSF)

@@ -16,6 +16,7 @@ import pytest
 
 from etc_gym.experiments import sweep
 from etc_gym.experiments.sweep import Trial, expand_grid, merge_records, run_trial, run_trials
+from etc_gym.experiments.sweep.trials import ROBUSTNESS_METRICS
 from etc_gym.plants import get_plant
 
 PAPER_SIGMA_EXAMPLE1 = 1.0 / 16.0  # the paper's Example 1 threshold (section "Simulations")
@@ -264,24 +265,33 @@ def test_certified_trials_report_d_and_no_avoidable_breach():
 
 
 @pytest.mark.slow
-def test_the_best_known_schedule_and_the_planner_are_sweep_trials_below_the_greedy_rule():
-    """Every certified trial kind from the same held-out starts: no avoidable breach, and the
-    best-known schedule needs no more updates than the planner, which needs fewer than greedy."""
-    trials = expand_grid(
-        [EXAMPLE1],
-        certified_rhos=[0.0],
-        certified_rules=["greedy_certified", "certified_planner", "best_known_schedule"],
-        horizon=6.0,
-        eval_states=2,
-    )
-    assert [t.policy for t in trials] == ["greedy_certified", "certified_planner", "best_known_schedule"]
+def test_the_schedule_and_the_planners_are_sweep_trials_below_the_greedy_rule():
+    """Every certified trial kind from the same held-out starts: no avoidable breach (strictly
+    counted), the open-loop schedule needs no more updates than the planner, which needs fewer
+    than greedy; the feedback triggers keep 0 breaches in the robustness columns (perturbed
+    starts, a finer integrator), and only certified trials have those columns."""
+    rules = ["greedy_certified", "certified_planner", "robust_planner", "exact_schedule"]
+    trials = expand_grid([EXAMPLE1], certified_rhos=[0.0], certified_rules=rules, horizon=6.0, eval_states=2)
+    assert [t.policy for t in trials] == rules
     records = {t.policy: run_trial(t, EXAMPLE1) for t in trials}
     for name, record in records.items():
         assert record["status"] == "ok", (name, record["error"])
         assert record["metrics"]["breaches_avoidable"] == 0
+        assert record["metrics"]["certificate_margin_min"] >= 0.0
     updates = {name: r["metrics"]["updates_mean"] for name, r in records.items()}
-    assert updates["best_known_schedule"] <= updates["certified_planner"] < updates["greedy_certified"]
-    assert records["best_known_schedule"]["details"]["verified"] == 1.0
+    assert updates["exact_schedule"] <= updates["certified_planner"] < updates["greedy_certified"]
+    assert updates["robust_planner"] < updates["greedy_certified"]
+    assert records["exact_schedule"]["details"]["verified"] == 1.0
+    for name in ("greedy_certified", "certified_planner", "robust_planner"):
+        metrics = records[name]["metrics"]
+        assert metrics["perturbed_breaches_avoidable"] == 0 and metrics["finer_breaches_avoidable"] == 0, name
+        assert metrics["perturbed_failures"] == 0 and metrics["finer_failures"] == 0, name
+        assert metrics["perturbed_updates_mean"] > 0
+    plain = expand_grid([EXAMPLE1], rules=["sigma_sf"], sigmas=[0.1], horizon=2.0, eval_states=2)[0]
+    uncertified = run_trial(plain, EXAMPLE1)
+    assert all(
+        uncertified["metrics"][name] is None or math.isnan(uncertified["metrics"][name]) for name in ROBUSTNESS_METRICS
+    )
     event = expand_grid([EXAMPLE1], update_costs=[1.0], shield_rhos=[0.0], decisions="event", timesteps=64)
     assert event[0].policy == "event_ppo+shield" and event[0].hyperparams["decisions"] == "event"
     assert "-event-ppo-cost1-shield0-seed0-" in event[0].trial_id
@@ -369,6 +379,9 @@ def test_trial_metrics_are_the_evaluator_s_on_the_held_out_test_states(local_swe
         kinds.add(trial.kind)
         direct = evaluate(policy, states, config=EnvConfig(horizon=HORIZON), certificate_rho=0.0)
         for name in sweep.METRICS:
+            if name in ROBUSTNESS_METRICS:  # uncertified trials: no robustness column
+                assert record["metrics"][name] is None, name
+                continue
             expected = direct.aggregate[name]
             got = record["metrics"][name]
             assert (got is None and math.isnan(expected)) or got == pytest.approx(expected, rel=1e-12), name

@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 
 from etc_gym.atomic import atomic_savefig, atomic_write_text
 from etc_gym.baselines import make_rule
+from etc_gym.envs.rollouts import Ensemble
 from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
 from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.robustness import Perturbation, RobustnessCheck, check_robustness
@@ -53,6 +54,7 @@ from etc_gym.protocols import Trigger
 __all__ = [
     "LIMIT",
     "OPEN_LOOP",
+    "ROBUST_OPEN_LOOP",
     "MAIN_JOB_BUDGET",
     "ROBUSTNESS",
     "CertifiedRow",
@@ -66,6 +68,8 @@ LIMIT = "robust_planner (limit)"
 OPEN_LOOP = "open-loop schedule (exact model)"
 """Name prefix of the open-loop schedule's row, a diagnostic (not a limit: it breaks under a 1e-15
 perturbation of its start)."""
+ROBUST_OPEN_LOOP = "open-loop schedule (robust)"
+"""Name prefix of the open-loop schedule searched on an ensemble (``analytic_frontier(robust_schedule=...)``)."""
 MAIN_JOB_BUDGET = {"width": 8, "candidates": 64}
 """The open-loop schedule search's budget in the main job and ``etc-gym evaluate`` (the benchmarks
 run :data:`~etc_gym.evaluation.schedule.DEFAULT_WIDTH` / ``DEFAULT_CANDIDATES``)."""
@@ -280,6 +284,7 @@ def analytic_frontier(
     period_search: bool = True,
     schedule: bool = True,
     schedule_budget: dict[str, Any] | None = None,
+    robust_schedule: Ensemble | None = None,
     planner: bool = True,
     limit: bool = True,
     progress: bool = False,
@@ -290,6 +295,9 @@ def analytic_frontier(
         start: the slowest row; a diagnostic, not the limit).
     :param schedule_budget: ``width`` / ``candidates`` / ``lookahead`` of that search (the
         defaults of :func:`~etc_gym.evaluation.search_certified_schedules` where missing).
+    :param robust_schedule: also the open-loop schedule searched on this ensemble (the row
+        :data:`ROBUST_OPEN_LOOP`; about ``robust_schedule.size`` times the exact search's cost);
+        None: not searched.
     :param planner: include the certified planner (its defaults).
     :param limit: include the limit, the robust planner (its defaults).
     :param progress: progress bars.
@@ -303,15 +311,26 @@ def analytic_frontier(
         width = int(budget.pop("width", DEFAULT_WIDTH))
         candidates = int(budget.pop("candidates", DEFAULT_CANDIDATES))
         with immediate_interrupts():  # a search of minutes without safe points, that writes nothing
-            found = search_certified_schedules(
-                plant, initial_states, rho=rho, width=width, candidates=candidates, progress=progress, **budget
-            )
-        label = (
-            f"{OPEN_LOOP} (w {width}, c {candidates}"
-            + (f", {budget['lookahead']:g} s" if budget.get("lookahead") else "")
-            + ")"
-        )
-        frontier[label] = found.trigger(plant)
+            for name, ensemble in ((OPEN_LOOP, None), (ROBUST_OPEN_LOOP, robust_schedule)):
+                if name == ROBUST_OPEN_LOOP and ensemble is None:
+                    continue
+                found = search_certified_schedules(
+                    plant,
+                    initial_states,
+                    rho=rho,
+                    width=width,
+                    candidates=candidates,
+                    progress=progress,
+                    robust=ensemble,
+                    validation=None,  # the comparison's robustness column replays every row perturbed
+                    **budget,
+                )
+                label = (
+                    f"{name} (w {width}, c {candidates}"
+                    + (f", {budget['lookahead']:g} s" if budget.get("lookahead") else "")
+                    + ")"
+                )
+                frontier[label] = found.trigger(plant)
     if planner:
         frontier["certified_planner"] = make_rule("certified_planner", plant, rho=rho)
     frontier[f"greedy_certified (rho={rho:g})"] = make_rule("greedy_certified", plant, rho=rho)

@@ -76,8 +76,9 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         nargs="+",
         choices=list(CERTIFIED_RULES),
         default=["greedy_certified"],
-        help="with --certified-rhos: greedy_certified, certified_planner, best_known_schedule (the best-known "
-        "certified schedule from each evaluation start, found by search and replayed; default: greedy_certified)",
+        help="with --certified-rhos: greedy_certified, certified_planner, robust_planner (the limit), "
+        "exact_schedule (the open-loop schedule searched on the exact model from each evaluation start and "
+        "replayed, a diagnostic; default: greedy_certified)",
     )
     grid.add_argument(
         "--decisions",

@@ -18,20 +18,23 @@ from etc_gym.envs.scenario import NAMED_SCENARIOS, named_scenario
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["KINDS", "BEST_KNOWN_SCHEDULE", "CERTIFIED_RULES", "Trial", "expand_grid"]
+__all__ = ["KINDS", "EXACT_SCHEDULE", "CERTIFIED_RULES", "Trial", "expand_grid"]
 
 
 KINDS = ("analytic", "ppo")
 """Trial kinds: an analytic rule at a threshold sigma, or a PPO trigger trained at an update cost."""
 
-BEST_KNOWN_SCHEDULE = "best_known_schedule"
-"""The sweep's name of the best-known certified schedule from each evaluation start
-(:func:`etc_gym.evaluation.search_certified_schedules`, at its default budget): not a rule, a search."""
+EXACT_SCHEDULE = "exact_schedule"
+"""The sweep's name of the open-loop certified schedule searched on the exact model from each
+evaluation start (:func:`etc_gym.evaluation.search_certified_schedules`, at its default budget):
+not a rule, a search, and a diagnostic (its robustness columns show how it breaks under
+perturbation); the limit is the rule ``robust_planner``."""
 
-CERTIFIED_RULES = (*(name for name, cls in RULE_CLASSES.items() if takes_rho(cls)), BEST_KNOWN_SCHEDULE)
+CERTIFIED_RULES = (*(name for name, cls in RULE_CLASSES.items() if takes_rho(cls)), EXACT_SCHEDULE)
 """Analytic triggers set by a certificate ``rho`` instead of a threshold sigma: every registered
 rule with a ``rho`` parameter (:func:`etc_gym.baselines.registry.takes_rho`: the greedy certified
-rule, the certified planner) and the best-known certified schedule (:data:`BEST_KNOWN_SCHEDULE`)."""
+rule, the certified planner, the robust planner) and the open-loop exact-model schedule
+(:data:`EXACT_SCHEDULE`)."""
 
 
 class _CommonFields(TypedDict):

@@ -37,7 +37,8 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     Rows are sorted by plant, kind, policy, sigma and update cost. A row has the
     :data:`KEY_COLUMNS`, ``trials``, ``ok``, ``failed``, ``seeds`` (of the ``ok`` trials) and,
     for every metric ``m`` of :data:`METRICS`, ``m_mean`` and ``m_std`` over the ``ok`` trials
-    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none).
+    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none or
+    where no trial has the metric).
     """
     import numpy as np
 
@@ -59,7 +60,8 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         )
         for name in METRICS:
             values = np.array([r["metrics"][name] for r in ok], dtype=float)  # null -> NaN
-            row[f"{name}_mean"] = float(values.mean()) if values.size else math.nan
+            defined = values.size and not np.isnan(values).all()  # a metric no trial has (robustness of a sigma rule)
+            row[f"{name}_mean"] = float(values.mean()) if defined else math.nan
             row[f"{name}_std"] = float(values.std(ddof=1)) if values.size > 1 else math.nan
         rows.append(row)
 
@@ -94,6 +96,10 @@ TABLE_METRICS = (
     "cost_ratio_mean",
     "deviation_mean",
     "breaches_avoidable",
+    "breaches_at_updates",
+    "perturbed_updates_mean",
+    "perturbed_breaches_avoidable",
+    "finer_breaches_avoidable",
 )
 
 

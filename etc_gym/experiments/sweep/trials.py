@@ -21,14 +21,17 @@ from etc_gym.atomic import atomic_write_text, read_regular_file
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.errors import EtcGymWarning, InvalidInputError
+from etc_gym.evaluation.robustness import Perturbation, check_robustness
 from etc_gym.evaluation.runner import evaluate
 from etc_gym.evaluation.schedule import search_certified_schedules
-from etc_gym.experiments.sweep.grid import Trial
+from etc_gym.experiments.sweep.grid import EXACT_SCHEDULE, Trial
 from etc_gym.messages import one_line
 from etc_gym.plants.numeric import Plant
 
 __all__ = [
     "METRICS",
+    "ROBUSTNESS_METRICS",
+    "SWEEP_ROBUSTNESS",
     "RUNNERS",
     "run_trial",
     "record_path",
@@ -43,9 +46,26 @@ __all__ = [
 ]
 
 
-RECORD_VERSION = 2
-"""2: the certificate metrics (``deviation_mean``, breaches) joined :data:`METRICS`."""
+RECORD_VERSION = 3
+"""2: the certificate metrics (``deviation_mean``, breaches) joined :data:`METRICS`; 3: strict
+counting (breaches at updates, the smallest certificate margin) and the robustness metrics."""
 
+
+ROBUSTNESS_METRICS: tuple[str, ...] = (
+    "perturbed_updates_mean",
+    "perturbed_breaches_avoidable",
+    "perturbed_failures",
+    "finer_updates_mean",
+    "finer_breaches_avoidable",
+    "finer_failures",
+)
+"""The robustness column of a certified trial (a rule of ``CERTIFIED_RULES`` or a PPO trial behind
+the shield): the same trigger from :data:`SWEEP_ROBUSTNESS`'s perturbed copies of the evaluation
+starts and with its finer integrator (:func:`etc_gym.evaluation.check_robustness`); null for
+the other trials."""
+
+SWEEP_ROBUSTNESS = Perturbation()
+"""The robustness check's settings: 8 copies per start at ``eps = 1e-6``, 2x the substeps."""
 
 METRICS: tuple[str, ...] = (
     "updates_mean",
@@ -61,44 +81,63 @@ METRICS: tuple[str, ...] = (
     "deviation_mean",
     "breaches_avoidable",
     "breaches_unavoidable",
+    "breaches_at_updates",
+    "certificate_margin_min",
+    *ROBUSTNESS_METRICS,
 )
 """Metrics a trial reports: keys of ``etc_gym.evaluation.EvaluationResult.aggregate`` (pooled over
-the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions).  ``D``
-(``deviation_mean``) is measured against the continuous controller from the same start, the
-breaches against the certificate with :data:`SWEEP_CERTIFICATE_RHO`."""
+the trial's evaluation episodes; see :mod:`etc_gym.evaluation` for their definitions), and the
+:data:`ROBUSTNESS_METRICS`.  ``D`` (``deviation_mean``) is measured against the continuous
+controller from the same start, the breaches (strictly: any growth of ``V``) against the
+certificate with :data:`SWEEP_CERTIFICATE_RHO`."""
 
 SWEEP_CERTIFICATE_RHO = 0.0
 """The certificate every trial's breaches are counted against (``V`` non-increasing at checks)."""
 
 
 def _evaluate(policy: Any, plant: Plant, trial: Trial, trial_dir: Path | None) -> dict[str, float]:
-    """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator."""
+    """Evaluate ``policy`` on the trial's held-out test states with the project's one evaluator
+    (and, for a certified trial on the nominal model, its robustness check)."""
     states = comparison_initial_states(plant, trial.eval_states)
-    result = evaluate(
-        policy,
-        states,
-        plant=plant,
-        config=EnvConfig(horizon=trial.horizon)
+    config = (
+        EnvConfig(horizon=trial.horizon)
         if trial.eval_scenario is None
-        else EnvConfig(horizon=trial.horizon, scenario=trial.eval_scenario),
-        certificate_rho=SWEEP_CERTIFICATE_RHO,
+        else EnvConfig(horizon=trial.horizon, scenario=trial.eval_scenario)
     )
+    result = evaluate(policy, states, plant=plant, config=config, certificate_rho=SWEEP_CERTIFICATE_RHO)
     if trial_dir is not None:
         trial_dir.mkdir(parents=True, exist_ok=True)
         result.to_json(trial_dir / "evaluation.json", include_events=False)
-    return {name: result.aggregate[name] for name in METRICS}
+    metrics = {name: result.aggregate[name] for name in METRICS if name not in ROBUSTNESS_METRICS}
+    robust = {name: math.nan for name in ROBUSTNESS_METRICS}
+    certified = trial.rho is not None or trial.shield_rho is not None
+    if certified and trial.eval_scenario is None:
+        check = check_robustness(
+            policy, plant, states, rho=SWEEP_CERTIFICATE_RHO, config=config, perturbation=SWEEP_ROBUSTNESS
+        )
+        summary = check.summary()
+        for name in ("perturbed", "finer"):
+            robust[f"{name}_updates_mean"] = summary[name]["updates_mean"]
+            robust[f"{name}_breaches_avoidable"] = summary[name]["breaches_avoidable"]
+            robust[f"{name}_failures"] = summary[name]["failures"]
+    return {**metrics, **robust}
 
 
 def _run_analytic(trial: Trial, plant: Plant, trial_dir: Path | None) -> dict[str, float]:
     """The rule ``trial.rule`` at threshold ``trial.sigma`` (a certified rule: at ``trial.rho``), evaluated."""
     if trial.rule is None:
         raise InvalidInputError(f"trial {trial.trial_id} is not an analytic trial: it has no rule")
-    if trial.rule == "best_known_schedule":  # searched from the trial's own evaluation starts, then replayed
+    if trial.rule == EXACT_SCHEDULE:  # searched from the trial's own evaluation starts, then replayed
         if trial.eval_scenario is not None:
-            raise InvalidInputError("the best-known schedule is searched on the nominal model: no eval_scenario")
+            raise InvalidInputError("the open-loop schedule is searched on the nominal model: no eval_scenario")
         states = comparison_initial_states(plant, trial.eval_states)
         found = search_certified_schedules(
-            plant, states, rho=trial.rho or 0.0, config=EnvConfig(horizon=trial.horizon), progress=False
+            plant,
+            states,
+            rho=trial.rho or 0.0,
+            config=EnvConfig(horizon=trial.horizon),
+            validation=None,  # the robustness metrics replay it perturbed
+            progress=False,
         )
         metrics = _evaluate(found.trigger(plant, EnvConfig(horizon=trial.horizon)), plant, trial, trial_dir)
         return {**metrics, "search_seconds": found.seconds, "verified": float(found.verified)}
