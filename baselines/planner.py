@@ -274,7 +274,13 @@ class RobustPlanner(HoldTrigger):
 
     Cost per decision: at most ``candidates`` greedy completions of ``lookahead`` seconds, on
     ``1 + copies + fine_integrator`` members (each about one step of the plant per check period),
-    a completion stopped as soon as it cannot beat the best so far.
+    a completion stopped as soon as it cannot beat the best so far.  The defaults are the exact
+    model (no copies, no finer integrator): measured on a shared 2-core machine, Example 1's paper
+    starts need 8.0 updates at about 25 ms per decision (7.96 from 8 perturbed copies per start at
+    ``eps = 1e-6``, 8.2 with 2 RK4 substeps; 0 breaches); the MIP's first 5 s 385 updates at 8 ms
+    per decision (``candidates=64``: 427 at 2.5 ms).  An ensemble costs updates and time (an
+    earlier, horizon-unaware window: 2 copies at ``eps = 1e-6`` 9.2 updates at about 250 ms per
+    decision; 8 copies and the finer integrator 10.8 at about 1.1 s): docs/certified.md.
 
     :param plant: the plant; :param lookahead: the planning window [s] (None: half the horizon,
         at most :data:`LOOKAHEAD_CHECKS` check periods); :param candidates: next update instants

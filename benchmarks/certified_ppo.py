@@ -99,6 +99,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sets", nargs="+", choices=["in", "out"], default=["in", "out"], help="sets of starts")
     parser.add_argument("--train-only", action="store_true", help="train the missing runs, evaluate nothing")
     parser.add_argument(
+        "--analytic-only",
+        action="store_true",
+        help="train nothing, evaluate the analytic certified frontier only (its tables and paired verdicts)",
+    )
+    parser.add_argument(
         "--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), help="learned triggers to train"
     )
     parser.add_argument("--event-timesteps", type=int, default=None, help="event-level decisions (file if omitted)")
@@ -520,6 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     from etc_gym.plants import get_plant
 
     plant = get_plant(args.plant)
+    if args.analytic_only:
+        args.seeds, args.variants = [], []
     plant_dir = Path(args.out) / plant.name
     plant_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -599,6 +606,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"[{set_name} starts, training seed {seed}; tt period {1e3 / rate if rate else math.inf:.4g} ms]"
             )
             text.append(comparison.table(focus=EVENTS if EVENTS in per_seed[seed] else SHIELDED))
+            text.append("")
+        if not args.seeds:  # --analytic-only: the frontier's own rows
+            result = done[(set_name, None)]
+            comparison = CertifiedComparison(plant.name, 0.0, result["dt"], result["horizon"], analytic_rows, {})
+            per_seed[-1] = {row["name"]: row for row in comparison.to_dict()["rows"]}
+            text.append(f"[{set_name} starts, analytic triggers]")
+            text.append(comparison.table())
             text.append("")
         agg = aggregate(per_seed, args.seed)
         vs_limit_per_start(agg, done, set_name, args.seeds, args.seed)

@@ -10,8 +10,9 @@
   breaches of the certificate on exact states), :func:`longest_certified_period`;
 * :mod:`~etc_gym.evaluation.robustness`: :func:`check_robustness` (the same trigger from perturbed
   starts and with a finer integrator);
-* :mod:`~etc_gym.evaluation.schedule`: :func:`search_certified_schedules`, the best-known
-  certified schedule from each start (a beam search, replayed and verified in the environment);
+* :mod:`~etc_gym.evaluation.schedule`: :func:`search_certified_schedules`, the open-loop
+  certified schedule with the fewest updates found from each start (a beam search on the exact
+  model or on an ensemble, replayed in the environment and validated on fresh perturbations);
 * :mod:`~etc_gym.evaluation.statistics`: :func:`mean_ci` (seeded bootstrap), :func:`separated`,
   :func:`beats`.
 """
