@@ -277,15 +277,17 @@ class RobustPlanner(HoldTrigger):
     a completion stopped as soon as it cannot beat the best so far.  The defaults are the exact
     model (no copies, no finer integrator): measured on a shared 2-core machine, Example 1's paper
     starts need 8.0 updates at about 25 ms per decision (7.96 from 8 perturbed copies per start at
-    ``eps = 1e-6``, 8.2 with 2 RK4 substeps; 0 breaches); the MIP's first 5 s 385 updates at 8 ms
-    per decision (``candidates=64``: 427 at 2.5 ms).  An ensemble costs updates and time (an
-    earlier, horizon-unaware window: 2 copies at ``eps = 1e-6`` 9.2 updates at about 250 ms per
-    decision; 8 copies and the finer integrator 10.8 at about 1.1 s): docs/certified.md.
+    ``eps = 1e-6``, 8.2 with 2 RK4 substeps; 0 breaches); the MIP's paper start over 50 s 549
+    updates at about 130 ms per decision, 609 at about 11 ms with its default ``candidates=64``.
+    An ensemble costs updates and time (an earlier, horizon-unaware window: 2 copies at
+    ``eps = 1e-6`` 9.2 updates at about 250 ms per decision; 8 copies and the finer integrator
+    10.8 at about 1.1 s): docs/certified.md.
 
     :param plant: the plant; :param lookahead: the planning window [s] (None: half the horizon,
         at most :data:`LOOKAHEAD_CHECKS` check periods); :param candidates: next update instants
-        tried at most (None: every allowed one); :param copies: perturbed copies; :param eps: their
-        relative size; :param fine_integrator: add the finer integrator's member; :param seed: the
+        tried at most (None: the plant's ``TaskDefaults.planner_candidates``, and every allowed
+        instant where that is None); :param copies: perturbed copies; :param eps: their relative
+        size; :param fine_integrator: add the finer integrator's member; :param seed: the
         copies' directions; :param rho: the certificate's ``rho``; :param config: the environment's
         settings (check period, substeps, horizon; the plant's task defaults where None).
     :raises ValueError: a non-positive lookahead (or one past the episode), a bad ensemble, or
@@ -314,6 +316,8 @@ class RobustPlanner(HoldTrigger):
             lookahead = min(0.5 * horizon, self.LOOKAHEAD_CHECKS * self.dt)
         self.lookahead = positive_number(lookahead, "lookahead", maximum=horizon)
         self.window = max(2, int(round(self.lookahead / self.dt)))
+        if candidates is None:  # the plant's default (None there: every allowed instant)
+            candidates = plant.task.planner_candidates
         self.candidates = (
             None if candidates is None else integer(candidates, "candidates", minimum=1, maximum=MAX_CANDIDATES)
         )

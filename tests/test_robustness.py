@@ -163,3 +163,16 @@ def test_a_schedule_reported_robust_replays_clean_from_fresh_perturbations(sched
 def test_bad_robustness_settings_are_refused_with_what_is_allowed(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_the_robust_planner_takes_its_candidates_from_the_plant_unless_given():
+    from etc_gym.plants.errors import PlantError
+    from etc_gym.plants.task import TaskDefaults
+
+    for name in ("example1", "example2", "mip"):
+        plant = get_plant(name)
+        assert make_rule("robust_planner", plant).candidates == plant.task.planner_candidates
+        assert make_rule("robust_planner", plant, candidates=7).candidates == 7
+    assert EX1.task.planner_candidates is None  # Example 1 tries every allowed instant
+    with pytest.raises(PlantError, match="planner_candidates"):
+        TaskDefaults(planner_candidates=0)

@@ -16,7 +16,7 @@ from etc_gym.plants import get_plant
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("total_timesteps", 0, r"total_timesteps must be an integer in \[1, 1e\+12\], got 0"),
+        ("total_timesteps", 0, r"total_timesteps must be an integer in \[1, 1000000000000\], got 0"),
         ("total_timesteps", 2.5, "total_timesteps must be an integer"),
         ("total_timesteps", True, "total_timesteps must be an integer"),
         ("update_cost", -0.1, "update_cost must be a non-negative finite number, got -0.1"),

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from etc_gym.checks import positive_number, real_number
+from etc_gym.checks import integer, positive_number, real_number
 from etc_gym.plants.errors import PlantError
 from etc_gym.plants.spec import PlantSpec, reduce_by_value
 
@@ -49,6 +49,9 @@ class TaskDefaults:
     :param reference_sigma: the threshold of the paper's rules used by default (the paper's
         value for its plants; ``None``: the admissible bound of eq. ``sigma_sf``).
     :param s_f: the constant ``s_f`` in ``(0, 1)`` of eq. ``sigma_sf`` (admissible-sigma bound).
+    :param planner_candidates: the robust planner's default number of next update instants tried
+        per decision (every ``stride``-th allowed one; ``None``: every allowed instant).  A cap
+        for plants whose long windows make the exhaustive plan slow (the MIP).
     :raises PlantError: for a bad value, naming the field.
     """
 
@@ -59,6 +62,7 @@ class TaskDefaults:
     sample_initial_state: InitialSampler | None = None
     reference_sigma: float | None = None
     s_f: float = 0.5
+    planner_candidates: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("dt", "horizon"):
@@ -70,6 +74,8 @@ class TaskDefaults:
         )
         if self.reference_sigma is not None:
             positive_number(self.reference_sigma, "reference_sigma", error=PlantError, alternatives="None")
+        if self.planner_candidates is not None:
+            integer(self.planner_candidates, "planner_candidates", minimum=1, maximum=1_000_000, error=PlantError)
         sets = {}
         for set_name, rows in dict(self.initial_sets).items():
             arr = np.atleast_2d(np.asarray(rows, dtype=float))

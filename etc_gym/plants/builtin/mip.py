@@ -103,6 +103,11 @@ def mip_task() -> TaskDefaults:
         sample_initial_state=_sample,
         reference_sigma=1e-4,
         s_f=0.5,
+        # The robust planner's window is 4000 checks (8 s) and the robot's holds grow long after its
+        # transient: trying every allowed instant costs about 0.13 s per decision (549 updates from
+        # the paper's start over 50 s); every stride-th of 64 about 11 ms (609 updates), measured on
+        # a loaded 2-core machine (docs/certified.md).
+        planner_candidates=64,
     )
 
 
