@@ -18,9 +18,12 @@ file executes nothing from it; pickled files only with ``allow_pickle=True``),
 :mod:`~etc_gym.agents.shielded` (shielded training: :class:`ShieldedVecEnv`, ``shield_rho``;
 :class:`ShieldedTrigger`), :mod:`~etc_gym.agents.callbacks` (progress bar, evaluation with
 best-model saving, atomic
-checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments).
+checkpoints), :mod:`~etc_gym.agents.envs` (the one factory of vectorized training environments),
+:mod:`~etc_gym.agents.events` (event-level PPO: :func:`make_event_training_env`,
+:class:`EventLevelSB3VecEnv`, :class:`EventLevelTrigger`).
 """
 
+from etc_gym.agents.events import EventLevelSB3VecEnv, EventLevelTrigger, make_event_training_env
 from etc_gym.agents.hyperparams import HYPERPARAMS, PPOHyperparams, get_hyperparams, hyperparams_for
 from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization import PickleRefusedError, TriggerFileError
@@ -52,4 +55,7 @@ __all__ = [
     "train_trigger",
     "comparison_initial_states",
     "validation_initial_states",
+    "EventLevelSB3VecEnv",
+    "EventLevelTrigger",
+    "make_event_training_env",
 ]

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization import TriggerFileError
@@ -51,6 +51,11 @@ class EventLevelSB3VecEnv(SharedBatchVecEnv):
     each info also has ``hold`` and ``forced``.  ``seed(s)`` seeds sub-env ``i`` with ``s + i`` at
     the next ``reset()``.
 
+    Action masks for sb3-contrib's ``MaskablePPO``: :meth:`action_masks` and
+    ``env_method("action_masks")`` (what ``sb3_contrib.common.maskable.utils.get_action_masks``
+    calls on a ``VecEnv``) give each sub-env's row of
+    :meth:`EventLevelVectorEnv.action_masks() <etc_gym.envs.event_env.EventLevelVectorEnv.action_masks>`.
+
     :param venv: the event-level vector env, in ``SAME_STEP`` autoreset mode.
     :raises ValueError: for another env or autoreset mode.
     """
@@ -74,6 +79,18 @@ class EventLevelSB3VecEnv(SharedBatchVecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions).reshape(self.num_envs)
+
+    def action_masks(self) -> np.ndarray:
+        """``(num_envs, K)`` booleans: the actions whose hold the shield would not cut short."""
+        return self.venv.action_masks()
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
+        """Call a method of the batched env once per selected sub-env; ``"action_masks"`` gives
+        each selected sub-env its own row (as SB3's ``DummyVecEnv`` of single envs would)."""
+        if method_name == "action_masks":
+            masks = self.venv.action_masks(*method_args, **method_kwargs)
+            return [masks[i] for i in self._get_indices(indices)]
+        return super().env_method(method_name, *method_args, indices=indices, **method_kwargs)
 
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:

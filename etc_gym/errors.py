@@ -8,12 +8,14 @@ line and exit code 2: it is the user's input (a plant, an option, a file) that i
 other exception is a bug of etc-gym or of a library under it and keeps its traceback.
 
 A deliberate check of a value raises :class:`InvalidInputError` (a ``ValueError``) or
-:class:`InvalidTypeError` (a ``TypeError``) when no more specific class fits.
+:class:`InvalidTypeError` (a ``TypeError``) when no more specific class fits; an unknown keyword
+argument raises :class:`UnknownKeywordError`, both (a ``TypeError`` as Python's own "unexpected
+keyword argument", which Gymnasium's ``make`` and SB3's ``make_vec_env`` expect).
 """
 
 from __future__ import annotations
 
-__all__ = ["EtcGymError", "EtcGymWarning", "InvalidInputError", "InvalidTypeError"]
+__all__ = ["EtcGymError", "EtcGymWarning", "InvalidInputError", "InvalidTypeError", "UnknownKeywordError"]
 
 
 class EtcGymError(Exception):
@@ -30,3 +32,12 @@ class InvalidInputError(EtcGymError, ValueError):
 
 class InvalidTypeError(EtcGymError, TypeError):
     """An argument of the wrong type (a plant that is not a Plant, a name that is not a string)."""
+
+
+class UnknownKeywordError(InvalidInputError, TypeError):
+    """A keyword argument the callee does not take (an unknown environment setting).
+
+    A ``TypeError``, as Python raises for an unexpected keyword argument: Gymnasium's conventions
+    and SB3's ``make_vec_env`` (which retries ``gymnasium.make`` without ``render_mode`` only on a
+    ``TypeError``) expect one; and a ``ValueError`` (:class:`InvalidInputError`), as before.
+    """

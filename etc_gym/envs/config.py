@@ -9,7 +9,7 @@ from typing import Any
 from etc_gym.checks import integer, non_negative_number, positive_number, short_repr
 from etc_gym.envs.scenario import SCENARIO_FIELDS, Scenario, as_scenario
 from etc_gym.envs.step import BAND_LIMITED, NO_DISTURBANCE, PIECEWISE_CONSTANT, StepSettings
-from etc_gym.errors import InvalidInputError
+from etc_gym.errors import InvalidInputError, UnknownKeywordError
 from etc_gym.plants.numeric import Plant
 
 __all__ = ["EnvConfig", "MAX_SUBSTEPS", "MAX_STEPS"]
@@ -158,13 +158,14 @@ class EnvConfig:
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvConfig:
         """A configuration from keyword arguments, with an error that lists the allowed names.
 
-        :raises ValueError: for an unknown keyword or a bad value.
+        :raises UnknownKeywordError: for an unknown keyword (a ``TypeError`` and a ``ValueError``).
+        :raises ValueError: for a bad value.
         """
         names = cls.field_names()
         unknown = sorted(set(kwargs) - set(names) - set(SCENARIO_FIELDS))
         if unknown:
             allowed = [*names, *SCENARIO_FIELDS]
-            raise InvalidInputError(f"unknown environment setting(s) {unknown}; allowed: {allowed}")
+            raise UnknownKeywordError(f"unknown environment setting(s) {unknown}; allowed: {allowed}")
         settings = {k: v for k, v in kwargs.items() if k in names}
         overrides = {k: v for k, v in kwargs.items() if k in SCENARIO_FIELDS}
         if overrides:

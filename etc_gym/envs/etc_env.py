@@ -16,6 +16,7 @@ if TYPE_CHECKING:
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.display import declared_render_modes
 from etc_gym.envs.history import EpisodeHistory
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
@@ -135,6 +136,9 @@ class EventTriggeredEnv(gym.Env):
     of its position trail.  The history is recorded only when a render mode is set, so unrendered
     stepping costs nothing extra.  An unknown mode raises the ``AssertionError`` of Gymnasium's
     environment checker (``"... unsupported render mode. Render mode: ..., modes: [...]"``).
+    ``metadata["render_modes"]`` lists ``"human"`` only where a display exists (on a headless
+    machine ``["rgb_array"]``, unless the env was made with ``"human"``), so Gymnasium's
+    environment checker, which renders every declared mode, passes there without a warning.
     ``gymnasium.wrappers.RecordVideo`` works with ``rgb_array`` (video encoding needs moviepy:
     ``pip install "etc-gym[render]"``).
 
@@ -166,6 +170,7 @@ class EventTriggeredEnv(gym.Env):
         self.action_space = spaces.Discrete(2)
         self.observation_space = self.core.observation_space
         self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_modes": declared_render_modes(render_mode)}
         self._episode: BatchState | None = None  # the episode, a batch of one (core.step_single)
         self._ended: str | None = None  # how the episode ended ("terminated"/"truncated"), if it did
         if render_mode is not None:  # only a rendering env records its history

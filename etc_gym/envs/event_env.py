@@ -27,7 +27,8 @@ event-level trigger acts on per-check observations at run time
 
 from __future__ import annotations
 
-from typing import Any
+import itertools
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -40,19 +41,26 @@ from etc_gym.checks import positive_integer, positive_number, real_number
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.display import ALL_RENDER_MODES, declared_render_modes
+from etc_gym.envs.history import EpisodeHistory
 from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, lookahead_holds
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
+if TYPE_CHECKING:
+    from etc_gym.envs.rendering import Renderer
+
 __all__ = [
+    "RENDER_FPS",
     "DEFAULT_FRACTION_CHOICES",
     "DEFAULT_HOLD_CHOICES",
     "HOLD_MODES",
     "EventLevelEnv",
     "EventLevelVectorEnv",
     "fraction_choices",
+    "frame_window",
     "hold_choices",
     "decision_inputs",
 ]
@@ -63,6 +71,9 @@ DEFAULT_FRACTION_CHOICES = 16
 """Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
 HOLD_MODES = ("steps", "fraction")
 """What an action names: a hold in check periods, or a fraction of the certified hold."""
+RENDER_FPS = 4
+"""Frames per second of an event-level video or window: one frame per decision, so an episode of
+20 decisions plays for 5 s."""
 
 
 def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hold_steps: int = 1) -> np.ndarray:
@@ -131,20 +142,64 @@ class EventLevelVectorEnv(VectorEnv):
     Sub-env ``i`` draws its initial states from its own stream, seeded with ``seed + i`` (as
     ``SyncVectorEnv`` of :class:`EventLevelEnv`).
 
+    ## Action masks
+
+    :meth:`action_masks` returns ``(num_envs, K)`` booleans: True for the actions whose hold the
+    shield would leave whole from the current state, False for those it would cut short (the
+    mask sb3-contrib's ``MaskablePPO`` reads).  It is the shield's own test: the event loop
+    (:func:`etc_gym.envs.loops.event_rows`, the step of :mod:`etc_gym.envs.step` with
+    :func:`~etc_gym.envs.step.hold_test` on the observed state) run on a copy of each episode for
+    the longest hold its actions stand for; where the shield would cut that hold after ``c``
+    check periods, the holds longer than ``c`` are masked.  The model is the nominal one, which is
+    the one this environment simulates, so a masked action's hold is exactly one the next step
+    would cut (``info["forced"]``), and an allowed one's is held in full (or until the episode
+    ends: holds past the horizon are allowed).  Without a shield (``shield_rho=None``) every
+    action is allowed; where every hold would be cut (possible with ``hold_mode="fraction"``) the
+    shortest stays allowed, so a mask never forbids every action.  The masks of a decision are
+    computed once, on the first call (one hold of simulation).
+
+    ## Rendering
+
+    ``render_mode="rgb_array"`` or ``"human"`` (sub-env 0, as
+    :class:`~etc_gym.envs.vector_env.EventTriggeredVectorEnv`): **one frame per decision**.  After a
+    step the frame shows the last ``render_window`` seconds up to the current decision instant,
+    sampled at every check instant: the per-check environment's frame
+    (:class:`~etc_gym.envs.rendering.Renderer`: the states, ``|e_v|`` against the paper's
+    threshold, the update instants as ticks, the plant's drawing), in which the hold just taken
+    runs from the last tick to the right edge.  ``render()`` returns a list of one
+    ``(H, W, 3)`` uint8 frame (Gymnasium's vector convention; :class:`EventLevelEnv` returns the
+    frame); ``"human"`` draws it at every ``reset`` and ``step``.  ``render_window=None`` (the
+    default) fits the window to the episode: the first of 2, 5, 10, 20, 50, ... s that holds its
+    longest hold so far (:func:`frame_window`), so the hold just taken is always whole in the
+    frame and the time scale changes only when a longer hold comes.  Only the holds
+    (their start and length) are recorded; their check instants are recomputed when a frame is
+    drawn, with the model's rollout of the step (:meth:`~etc_gym.envs.rollouts.CertifiedModel.states_at`,
+    the states of the nominal step, bit for bit), so a render mode costs nothing until
+    ``render()`` is called.  ``metadata["render_fps"]`` is :data:`RENDER_FPS`.
+
     ## Arguments
 
     ``EventLevelVectorEnv(plant, num_envs=16, holds=None, hold_count=None, max_hold=None,
-    hold_mode="steps", fractions=None, shield_rho=0.0, autoreset_mode=NEXT_STEP, **env_config)``:
+    hold_mode="steps", fractions=None, shield_rho=0.0, autoreset_mode=NEXT_STEP, render_mode=None,
+    render_window=None, **env_config)``:
     ``holds`` the hold lengths in check periods (else ``hold_count``, default 24, log-spaced from
     one check period to ``max_hold`` seconds, default half the horizon); ``fractions``
     (``hold_mode="fraction"``) the fractions of the certified hold (else ``hold_count``, default 16,
     log-spaced from 0.02 to 1), the certified hold searched over at most ``max_hold`` seconds;
-    every :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
+    ``render_mode`` None, ``"rgb_array"`` or ``"human"`` and ``render_window`` seconds (see
+    ## Rendering); every :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
 
     :raises ValueError: bad holds, ``shield_rho`` outside ``[0, 1)``, or a scenario.
+    :raises TypeError: an unknown keyword (:class:`~etc_gym.errors.UnknownKeywordError`, also a
+        ``ValueError``), as Gymnasium's ``make`` and SB3's ``make_vec_env`` expect.
+    :raises AssertionError: an unknown render mode (the message of Gymnasium's environment checker).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    metadata = {
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "render_modes": list(ALL_RENDER_MODES),
+        "render_fps": RENDER_FPS,
+    }
 
     def __init__(
         self,
@@ -159,13 +214,20 @@ class EventLevelVectorEnv(VectorEnv):
         lookahead: bool = False,
         shield_rho: float | None = 0.0,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        render_window: float | None = None,
         **kwargs: Any,
     ) -> None:
+        if render_mode is not None:  # matplotlib is imported only by a rendering env
+            from etc_gym.envs.rendering import check_render_mode
+
+            check_render_mode(render_mode, ALL_RENDER_MODES)
         mode = AutoresetMode(autoreset_mode)
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
             raise InvalidInputError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
         self.autoreset_mode = mode
-        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "autoreset_mode": mode, "render_modes": declared_render_modes(render_mode)}
         positive_integer(num_envs, "num_envs")
         self.plant = resolve_plant(plant)
         self.core = EventTriggeredCore(self.plant, EnvConfig.from_kwargs(dict(kwargs)))
@@ -221,6 +283,15 @@ class EventLevelVectorEnv(VectorEnv):
         self._seen = np.zeros((self.num_envs, self.single_observation_space.shape[0]), dtype=np.float32)
         self._holds = np.ones((self.num_envs, count), dtype=np.int64)
         self._ended = np.zeros(self.num_envs, dtype=bool)
+        self._masks: np.ndarray | None = None
+        """The action masks of the current decision (computed on the first :meth:`action_masks`)."""
+        self.render_window = None if render_window is None else positive_number(render_window, "render_window [s]")
+        """Seconds of history in a frame (None: fitted to the holds, ## Rendering)."""
+        self._drawn: list[tuple[float, np.ndarray, int]] = []
+        """Sub-env 0's holds of this episode, with a render mode: (time, state at the update, periods held)."""
+        self._renderer: Renderer | None = None
+        self.render_title: str | None = None
+        """The title of a frame (None: the id of ``gymnasium.make_vec``, if any)."""
 
     # -- reset ------------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -236,11 +307,15 @@ class EventLevelVectorEnv(VectorEnv):
         self._obs = self.core.observe(self._batch)
         self._decide(np.arange(self.num_envs))
         self._ended[:] = False
+        self._drawn.clear()
+        if self.render_mode == "human":
+            self.render()
         info = {"time": np.zeros(self.num_envs), "_time": np.ones(self.num_envs, dtype=bool)}
         return self._seen.copy(), info
 
     def _decide(self, rows: np.ndarray) -> None:
         """The agent's observations and the holds of its actions at the update instants of ``rows``."""
+        self._masks = None
         if rows.size:
             self._seen[rows], self._holds[rows] = decision_inputs(self, self._obs[rows])
 
@@ -258,12 +333,16 @@ class EventLevelVectorEnv(VectorEnv):
         hold = np.zeros(self.num_envs, dtype=np.int64)
         forced = np.zeros(self.num_envs, dtype=bool)
         terms = np.zeros((self.num_envs, len(REWARD_TERMS)))
+        drawn = self.render_mode is not None and not self._ended[0]
+        start = (float(batch.time[0]), batch.state[0].copy()) if drawn else None
         if rows.size:
             holds = self._holds[rows, actions[rows]]
             sums, taken, forced_rows, ended = self._hold(rows, holds)
             rewards[rows], terms[rows] = sums[:, 0], sums[:, 1:]
             hold[rows], forced[rows] = taken, forced_rows
             terminated[rows], truncated[rows] = ended == 1, ended == 2
+        if start is not None:
+            self._drawn.append((*start, int(hold[0])))
         if restart.size:  # NEXT_STEP autoreset: the new episode's first observation
             self._restart(restart)
         self._obs = self.core.observe(batch)
@@ -288,6 +367,8 @@ class EventLevelVectorEnv(VectorEnv):
             self._ended = np.zeros(self.num_envs, dtype=bool)
         else:
             self._ended = done
+        if self.render_mode == "human":
+            self.render()
         info = {
             "hold": hold,
             "_hold": live,
@@ -304,6 +385,8 @@ class EventLevelVectorEnv(VectorEnv):
     def _restart(self, rows: np.ndarray) -> None:
         """New episodes in ``rows`` (each from its own stream)."""
         assert self._batch is not None
+        if rows.size and rows[0] == 0:
+            self._drawn.clear()
         x0 = np.array([self.core.sample_initial_state(self._rngs[i], None) for i in rows.tolist()])
         self.core.reset_episodes(self._batch, rows, x0)
 
@@ -343,9 +426,119 @@ class EventLevelVectorEnv(VectorEnv):
         batch.cache.clear()
         return sums, taken, forced, ended
 
+    # -- action masks -----------------------------------------------------------------------------
+    def action_masks(self) -> np.ndarray:
+        """``(num_envs, K)`` booleans: True where the action's hold would not be cut short by the
+        shield from the current state (see ## Action masks); a new array on every call.
+
+        :raises RuntimeError: before ``reset()``.
+        """
+        if self._batch is None:
+            raise RuntimeError("call reset() before action_masks()")
+        if self._masks is None:
+            self._masks = self._shield_masks()
+        return self._masks.copy()
+
+    def _shield_masks(self) -> np.ndarray:
+        """The masks of the current decision: the event loop on a copy of every live row, for the
+        longest hold of its actions, behind the shield; the holds past its cut are masked."""
+        batch = self._batch
+        assert batch is not None
+        masks = np.ones(self._holds.shape, dtype=bool)
+        rows = np.flatnonzero(~self._ended)  # an ended row's next action is ignored: all allowed
+        if self.shield_rho is None or rows.size == 0:
+            return masks
+        k = rows.size
+        arrays = [np.array(getattr(batch, name)[rows], order="C") for name in _EPISODE_FIELDS]  # copies
+        longest = np.ascontiguousarray(self._holds[rows].max(axis=1), dtype=np.int64)
+        taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
+        sums = np.empty((k, 1 + len(REWARD_TERMS)))
+        self.core.loops.event_rows(*arrays, longest, True, self._settings, taken, forced, ended, sums)
+        cut = np.where(forced, taken, np.iinfo(np.int64).max)
+        allowed = self._holds[rows] <= cut[:, None]
+        allowed[:, 0] |= ~allowed.any(axis=1)  # never forbid every action: the shortest hold stays
+        masks[rows] = allowed
+        return masks
+
+    # -- rendering (sub-env 0) --------------------------------------------------------------------
+    def render(self) -> list[np.ndarray] | None:  # type: ignore[override]
+        """Sub-env 0's frame as a list of one (``rgb_array``), or draw it in a window (``human``);
+        see ## Rendering."""
+        from etc_gym.envs.rendering import Renderer, warn_no_render_mode
+
+        env_id = self.render_title or (self.spec.id if self.spec is not None else None)
+        if self.render_mode is None:
+            warn_no_render_mode(env_id, "make_vec")
+            return None
+        if self._batch is None:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            self._renderer = Renderer.for_plant(self.plant, self.core.dt, env_id, self.metadata["render_fps"])
+        history = self.render_history()
+        if self.render_mode == "rgb_array":
+            return [self._renderer.render_rgb(history)]
+        self._renderer.render_human(history)
+        return None
+
+    def render_history(self) -> EpisodeHistory:
+        """Sub-env 0's last ``render_window`` seconds at every check instant, as a frame draws them:
+        each recorded hold's states (the update's check instant flagged, as an update tick), from
+        the model's rollout of the step with the update's input held, then the current state.
+
+        :raises RuntimeError: without a render mode or before ``reset()``.
+        """
+        if self.render_mode is None or self._batch is None:
+            raise RuntimeError("render_history() needs a render mode and reset()")
+        batch, dt = self._batch, self.core.dt
+        window = self.render_window
+        if window is None:  # the whole of the episode's longest hold so far, with a tenth to spare
+            window = frame_window(1.1 * dt * max((held for _, _, held in self._drawn), default=1))
+        history = EpisodeHistory(self.plant.n, dt, window=window)
+        start = float(batch.time[0]) - history.window - dt
+        for time, x, held in self._drawn:
+            if time + held * dt < start:
+                continue  # the hold ended before the window
+            states = self.model.states_at(x[None, :], self.model.control(x[None, :]), np.zeros(1), [np.arange(held)])[0]
+            updated = np.zeros(held, dtype=bool)
+            updated[0] = True
+            history.extend(time + dt * np.arange(held), states, *self._norms(states, x), updated)
+        now = batch.state[0][None, :]
+        history.extend(batch.time[:1], now, *self._norms(now, batch.held_state[0]), np.zeros(1, dtype=bool))
+        return history
+
+    def _norms(self, states: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``|e_v|`` and the paper's threshold at ``states`` (``(k, n)``) with the input of ``held`` held."""
+        columns = [states[:, i] for i in range(self.plant.n)]
+        held_columns = [np.full(states.shape[0], held[i]) for i in range(self.plant.n)]
+        with np.errstate(all="ignore"):
+            diagnostics = self.plant.kernels.diagnostics(*columns, *held_columns)
+        return np.asarray(diagnostics[2], dtype=float), self.config.sigma * np.asarray(diagnostics[3], dtype=float)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a matplotlib figure: made again on the next render()
+        return state
+
+    def close(self, **kwargs: Any) -> None:
+        """Close the render window, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(**kwargs)
+
 
 _EPISODE_FIELDS = ("state", "held_state", "held_input", "time", "last_event_time", "steps")
 """The fields of a nominal batch the event loop advances."""
+
+
+def frame_window(seconds: float) -> float:
+    """The first of 2, 5, 10, 20, 50, ... seconds that is at least ``seconds``: the default
+    ``render_window`` of a frame, so that a scale changes only when a longer hold comes."""
+    window = 2.0
+    factors = itertools.cycle((2.5, 2.0, 2.0))  # 2 -> 5 -> 10 -> 20 -> 50 ...
+    while window < seconds:
+        window *= next(factors)
+    return window
 
 
 def _check_fractions(fractions: Any) -> np.ndarray:
@@ -389,30 +582,59 @@ def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.
 class EventLevelEnv(gym.Env):
     """One event-level episode (a ``gymnasium.Env``): :class:`EventLevelVectorEnv` with one row.
 
-    ``gymnasium.make("etc_gym/CenterManifoldExample1-Events-v0")``; arguments, spaces, rewards and
-    episode end as :class:`EventLevelVectorEnv`.  ``step(a)`` updates now and holds ``holds[a]``
-    check periods (fewer where the shield updates early or the episode ends); the returned
-    observation is the per-check observation at the next update.
+    ``gymnasium.make("etc_gym/CenterManifoldExample1-Events-v0")``; arguments, spaces, rewards,
+    episode end, action masks and rendering as :class:`EventLevelVectorEnv`.  ``step(a)`` updates
+    now and holds ``holds[a]`` check periods (fewer where the shield updates early or the episode
+    ends); the returned observation is the per-check observation at the next update.
+
+    ## Info
+
+    ``reset``: ``time`` (0.0), ``initial_state`` (the state ``x(0)``, float64) and ``lyapunov``
+    (``V(x(0))``).  ``step``: ``hold`` (check periods held, an int), ``forced`` (True where the
+    shield ended the hold early), ``time`` (seconds, at the next decision) and ``reward_terms``
+    (each term of the per-check reward, ``update``, ``state``, ``failure``, ``error``, summed over
+    the hold).
+
+    ## Action masks and rendering
+
+    :meth:`action_masks` is row 0 of :meth:`EventLevelVectorEnv.action_masks` (``(K,)``
+    booleans, for sb3-contrib's ``MaskablePPO``).  ``render_mode="rgb_array"``: ``render()``
+    returns one ``(H, W, 3)`` uint8 frame per decision, showing the hold just taken at every check
+    instant (``gymnasium.wrappers.RecordVideo`` records one frame at ``reset`` and one per step,
+    at ``metadata["render_fps"]`` = :data:`RENDER_FPS`); ``"human"`` shows it in a window.
 
     ## Version History
 
-    * v0: initial release.
+    * v0: initial release; ``render_mode``, ``render_fps`` and ``action_masks()`` added later
+      (the dynamics are unchanged).
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": list(ALL_RENDER_MODES), "render_fps": RENDER_FPS}
 
-    def __init__(self, plant: str | Plant = "example1", **kwargs: Any) -> None:
-        self.vector = EventLevelVectorEnv(plant, num_envs=1, **kwargs)
+    def __init__(
+        self,
+        plant: str | Plant = "example1",
+        *,
+        render_mode: str | None = None,
+        render_window: float | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self.vector = EventLevelVectorEnv(
+            plant, num_envs=1, render_mode=render_mode, render_window=render_window, **kwargs
+        )
         self.plant = self.vector.plant
         self.holds = self.vector.holds
         self.action_space = self.vector.single_action_space
         self.observation_space = self.vector.single_observation_space
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_modes": declared_render_modes(render_mode)}
         self._ended: str | None = None
         self._started = False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.vector._rngs[0] = self.np_random
+        self.vector.render_title = self.spec.id if self.spec is not None else None
         obs, _ = self.vector.reset(options=options)
         self._ended, self._started = None, True
         batch = self.vector._batch
@@ -446,3 +668,30 @@ class EventLevelEnv(gym.Env):
         if self.vector._batch is None:
             raise RuntimeError("call reset() first")
         return self.vector._batch.state[0].copy()
+
+    def action_masks(self) -> np.ndarray:
+        """``(K,)`` booleans: True where the action's hold would not be cut short by the shield
+        from the current state (:meth:`EventLevelVectorEnv.action_masks`).
+
+        :raises RuntimeError: before ``reset()``.
+        """
+        if not self._started:
+            raise RuntimeError("call reset() before action_masks()")
+        return self.vector.action_masks()[0]
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        """The frame of the current decision (``rgb_array``), or draw it in a window (``human``)."""
+        if self.render_mode is None:
+            from etc_gym.envs.rendering import warn_no_render_mode
+
+            warn_no_render_mode(self.spec.id if self.spec is not None else None, "make")
+            return None
+        if not self._started:
+            raise RuntimeError("call reset() before render()")
+        frames = self.vector.render()
+        return None if frames is None else frames[0]
+
+    def close(self) -> None:
+        """Close the render window, if any."""
+        self.vector.close()
+        super().close()

@@ -75,6 +75,22 @@ class EpisodeHistory:
         if self._count < self.capacity:
             self._count += 1
 
+    def extend(self, times, states, errors_v, thresholds, updated) -> None:
+        """Record many check instants at once, in time order, as :meth:`append` one by one would
+        (the oldest dropped first once the buffer is full; arrays of one length, ``states``
+        ``(m, n)``)."""
+        times = np.asarray(times, dtype=float)
+        m = times.shape[0]
+        if m == 0:
+            return
+        columns = (times, np.asarray(states, dtype=float), errors_v, thresholds, updated)
+        keep = min(m, self.capacity)
+        at = (self._i + np.arange(m - keep, m)) % self.capacity
+        for buffer, values in zip((self._t, self._x, self._ev, self._thr, self._upd), columns):
+            buffer[at] = np.asarray(values)[m - keep :]
+        self._i = int((self._i + m) % self.capacity)
+        self._count = min(self.capacity, self._count + m)
+
     def _ordered(self, a: np.ndarray) -> np.ndarray:
         if self._count < self.capacity:
             return a[: self._count]

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import importlib
 import math
-import os
-import sys
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -39,6 +37,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter, NullLocator
 from matplotlib.transforms import Bbox
 
+from etc_gym.envs.display import ALL_RENDER_MODES, NON_INTERACTIVE_BACKENDS, display_problem
 from etc_gym.envs.glyphs import GlyphFont, split_template, status_parts
 from etc_gym.envs.history import EpisodeHistory
 from etc_gym.errors import EtcGymError, InvalidInputError, InvalidTypeError
@@ -55,8 +54,8 @@ __all__ = [
     "warn_no_render_mode",
 ]
 
-RENDER_MODES = ["human", "rgb_array"]
-"""The render modes of every etc-gym environment."""
+RENDER_MODES = ALL_RENDER_MODES
+"""The render modes every etc-gym environment accepts (those it declares: :func:`etc_gym.envs.display.declared_render_modes`)."""
 
 
 def plant_kinds() -> tuple[str, ...]:
@@ -167,17 +166,16 @@ def _sticky_decades(cur: tuple[int, int] | None, values: np.ndarray) -> tuple[in
     return lo, max(hi, lo + 2)
 
 
-_NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}
-
-
 def _display_problem() -> str | None:
-    """Why no interactive window can be opened here, or None if one probably can."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    """Why no interactive window can be opened here, or None if one probably can (the
+    environment variables, :func:`etc_gym.envs.display.display_problem`, then pyplot's backend)."""
+    problem = display_problem()
+    if problem is not None:
+        return problem
     import matplotlib.pyplot as plt  # noqa: PLC0415 - only for human rendering
 
     backend = str(plt.get_backend()).lower()
-    if backend in _NON_INTERACTIVE or "inline" in backend:
+    if backend in NON_INTERACTIVE_BACKENDS or "inline" in backend:
         return f"matplotlib's backend {backend!r} is not interactive"
     return None
 

@@ -293,7 +293,7 @@ class CertifiedModel:
         self.loops.certified_hold_rows(xe, window, self.settings, self.fine_settings, self.fine, *self._like, out)
         return out
 
-    def plan(self, x: np.ndarray, windows: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    def plan(self, x: np.ndarray, windows: np.ndarray | int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """The receding-horizon planner's next hold after an update at each plan's states (its
         members made by :meth:`members`), over ``windows`` check periods, every ``stride``-th next
         update tried (:func:`etc_gym.envs.loops.plan_rows`): ``(holds, scores)``; a hold equal to

@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from etc_gym.envs.registration import ENTRY_POINT
+from etc_gym.envs.registration import ENTRY_POINT, EVENTS_ENTRY_POINT
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -187,10 +187,18 @@ def make_sb3_vec_env(
         :class:`EventTriggeredSB3VecEnv`).
     :param max_episode_steps: optional step limit on top of the horizon.
     :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings (``dt``, ``update_cost``, ...).
-    :raises ValueError: for an unknown plant or id, or bad settings.
+    :raises ValueError: for an unknown plant or id, an event-level id (``...-Events-v0``: the
+        message names :func:`etc_gym.agents.make_event_training_env`, its batched builder), or bad
+        settings.
     """
     if isinstance(plant, str):
         env_id = plant.split(":", 1)[1] if plant.startswith("etc_gym:") else plant
+        if env_id in gym.registry and gym.registry[env_id].entry_point == EVENTS_ENTRY_POINT:
+            raise InvalidInputError(
+                f"{plant!r} is an event-level id (one decision per update); make_sb3_vec_env builds per-check "
+                "envs: use etc_gym.agents.make_event_training_env(plant, n_envs, seed) for a batched SB3 VecEnv "
+                f"of it, or stable_baselines3's make_vec_env({plant!r}, n_envs)"
+            )
         if env_id in gym.registry and gym.registry[env_id].entry_point == ENTRY_POINT:
             id_kwargs = dict(gym.registry[env_id].kwargs)
             plant = id_kwargs.pop("plant")

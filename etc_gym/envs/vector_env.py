@@ -14,6 +14,7 @@ from etc_gym.checks import positive_integer
 from etc_gym.envs.batch import BatchState, validate_actions
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
+from etc_gym.envs.display import declared_render_modes
 from etc_gym.envs.history import EpisodeHistory
 from etc_gym.errors import InvalidInputError, InvalidTypeError
 from etc_gym.plants.numeric import Plant
@@ -130,7 +131,11 @@ class EventTriggeredVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.autoreset_mode = mode
-        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.metadata = {
+            **type(self).metadata,
+            "autoreset_mode": mode,
+            "render_modes": declared_render_modes(render_mode),
+        }
         self.render_mode = render_mode
         if render_mode is not None:  # sub-env 0's history
             self._history = EpisodeHistory(self.plant.n, self.dt, window=render_window)
