@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import inspect
+import os
 import shlex
 import subprocess
 import sys
@@ -16,11 +17,12 @@ from stable_baselines3 import PPO
 from torch import nn
 
 import etc_gym
-from etc_gym.agents import load_trigger
-from etc_gym.agents.hyperparams import HYPERPARAMS
+from etc_gym.agents import load_trigger, make_event_training_env
+from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS, HYPERPARAMS
 from etc_gym.agents.hyperparams.zoo import YAML_PATH, eval_env_kwargs, zoo_commands, zoo_entry, zoo_yaml
 from etc_gym.cli import main
 from etc_gym.envs.config import EnvConfig
+from etc_gym.envs.registration import BUILTIN_IDS
 from etc_gym.evaluation import evaluate
 from etc_gym.plants import get_plant
 
@@ -37,10 +39,49 @@ def test_shipped_yaml_is_the_generated_one():
     assert YAML_PATH.read_text() == zoo_yaml(), "run: python -m etc_gym.agents.hyperparams.zoo --write"
 
 
-def test_every_plant_has_an_entry_under_its_train_id():
-    assert set(_shipped()) == set(etc_gym.TRAIN_ENV_IDS)
+EVENT_IDS = BUILTIN_IDS["events"]
+
+
+def test_every_plant_has_an_entry_under_its_train_id_and_its_events_id():
+    assert set(_shipped()) == set(etc_gym.TRAIN_ENV_IDS) | set(EVENT_IDS)
     for env_id, plant in etc_gym.TRAIN_PLANT_OF_ID.items():
         assert _shipped()[env_id] == zoo_entry(HYPERPARAMS[plant])
+    for env_id, plant in EVENT_IDS.items():
+        assert _shipped()[env_id] == zoo_entry(EVENT_HYPERPARAMS[plant])
+
+
+@pytest.mark.parametrize("env_id", list(EVENT_IDS))
+def test_event_level_entries_train_and_evaluate_the_plants_event_level_trigger(env_id):
+    """The entry's settings are the plant's ppo_events (what etc-gym's own event-level training
+    runs with), and its evaluation env has the training env's actions and observations."""
+    entry = _shipped()[env_id]
+    hp = EVENT_HYPERPARAMS[EVENT_IDS[env_id]]
+    ppo_args = set(inspect.signature(PPO.__init__).parameters)
+    assert set(entry) - ZOO_KEYS <= ppo_args
+    assert (entry["n_envs"], entry["n_timesteps"], entry["gamma"]) == (hp.n_envs, hp.total_timesteps, hp.gamma)
+    train = gym.make(env_id, **entry["env_kwargs"]).unwrapped
+    ours = make_event_training_env(get_plant(hp.plant), 1, 0, **{
+        "shield_rho": hp.shield_rho, "hold_count": hp.hold_count, "max_hold": hp.max_hold,
+        "hold_mode": hp.hold_mode, "lookahead": hp.lookahead, "update_cost": hp.update_cost, **hp.train_env,
+    })  # fmt: skip
+    assert train.observation_space == ours.observation_space and train.action_space == ours.action_space
+    assert train.vector.longest_hold == ours.venv.longest_hold and train.vector.config == ours.venv.config
+    evaluation = gym.make(env_id, **eval_env_kwargs(hp)).unwrapped
+    paper = get_plant(hp.plant).task
+    assert (evaluation.vector.core.dt, evaluation.vector.core.horizon) == (paper.dt, paper.horizon)
+    # the same actions; the observations' bounds differ only where the horizons do (the time since
+    # the last update is bounded by the horizon), so record_video runs at the training settings
+    assert evaluation.action_space == train.action_space
+    assert evaluation.observation_space.shape == train.observation_space.shape
+    assert (evaluation.observation_space == train.observation_space) == (paper.horizon == train.vector.core.horizon)
+    commands = zoo_commands(hp.plant, decisions="event")
+    assert set(commands) == {"train", "enjoy", "record_video"} and env_id in commands["train"]
+    words = shlex.split(commands["train"])  # the shell's words: the zoo evaluates each value as Python
+    values = dict(w.split(":", 1) for w in words[words.index("--eval-env-kwargs") + 1 :])
+    assert {k: eval(v) for k, v in values.items()} == eval_env_kwargs(hp)
+    words = shlex.split(commands["record_video"])
+    values = dict(w.split(":", 1) for w in words[words.index("--env-kwargs") + 1 :])
+    assert {k: eval(v) for k, v in values.items()} == entry["env_kwargs"]
 
 
 @pytest.mark.parametrize("env_id", list(etc_gym.TRAIN_ENV_IDS))
@@ -98,3 +139,38 @@ def test_tiny_rl_zoo_train_run(tmp_path, monkeypatch):
     assert trigger.obs_mean is not None and not np.allclose(trigger.obs_mean, 0.0)  # the zoo's statistics came along
     result = evaluate(trigger, "reference", config=EnvConfig(horizon=1.0))
     assert result.aggregate["updates_mean"] >= 1 and result.dt == get_plant("example1").task.dt == 0.003
+
+
+@pytest.mark.slow
+def test_tiny_rl_zoo_train_enjoy_and_record_video_on_an_events_id(tmp_path):
+    """The printed commands of an event-level entry, as a user runs them (tiny: 2 envs, 256
+    decisions); enjoy without --no-render (headless: the human mode warns and shows nothing);
+    record_video writes one frame per decision."""
+    if importlib.util.find_spec("rl_zoo3") is None:
+        pytest.skip("rl_zoo3 is not installed (the zoo extra)")
+    pytest.importorskip("moviepy")
+    commands = zoo_commands("example1", timesteps=256, decisions="event")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("DISPLAY", None)
+
+    def run(name: str, *extra: str) -> subprocess.CompletedProcess:
+        command = shlex.split(commands[name])
+        command[0] = sys.executable
+        out = subprocess.run([*command, *extra], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return out
+
+    train = run("train", "--eval-freq", "128", "--eval-episodes", "1", "--seed", "0", "--device", "cpu",
+                "--num-threads", "1", "-params", "n_envs:2", "n_steps:64", "batch_size:64")  # fmt: skip
+    assert "Episode length:" in train.stdout  # evaluated at the paper's 3 ms / 25 s, one decision a step
+    run_dir = tmp_path / "logs" / "ppo" / "etc_gym-CenterManifoldExample1-Events-v0_1"
+    assert (run_dir / "etc_gym-CenterManifoldExample1-Events-v0.zip").is_file()
+    enjoy = run("enjoy", "-n", "30", "--deterministic", "--device", "cpu", "--num-threads", "1")
+    assert "cannot open a window" in enjoy.stderr  # human mode, headless: one warning, no crash
+    run("record_video", "-n", "30", "-o", str(tmp_path / "videos"), "--deterministic")
+    (video,) = (tmp_path / "videos").glob("*.mp4")
+    from moviepy import VideoFileClip
+
+    with VideoFileClip(str(video)) as clip:
+        assert clip.n_frames == 31 and clip.fps == 4  # the first frame and one per decision
+    assert video.stat().st_size > 10_000

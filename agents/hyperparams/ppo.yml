@@ -79,3 +79,90 @@
     state_cost: 3.0
     failure_penalty: 10.0
     error_cost: 300.0
+
+# example1, event level (one decision per update, behind the shield): train at its ppo_events settings, evaluate at etc_gym/CenterManifoldExample1-v0's check period and horizon
+# eval: --eval-env-kwargs update_cost:1.0 shield_rho:0.0 'hold_mode:"fraction"' max_hold:12.5 lookahead:True dt:0.003 horizon:25.0 state_cost:10.0 failure_penalty:100.0
+"etc_gym/CenterManifoldExample1-Events-v0":
+  n_envs: 16
+  n_timesteps: 100000
+  policy: "MlpPolicy"
+  n_steps: 64
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: 0.0003
+  gamma: 0.999
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  normalize: "dict(norm_obs=True, norm_reward=True, clip_obs=10.0)"
+  policy_kwargs: "dict(net_arch=[64, 64], activation_fn=nn.Tanh)"
+  env_kwargs:
+    update_cost: 1.0
+    shield_rho: 0.0
+    hold_mode: "fraction"
+    max_hold: 12.5
+    lookahead: true
+    dt: 0.003
+    horizon: 25.0
+    state_cost: 10.0
+    failure_penalty: 100.0
+
+# example2, event level (one decision per update, behind the shield): train at its ppo_events settings, evaluate at etc_gym/CenterManifoldExample2-v0's check period and horizon
+# eval: --eval-env-kwargs update_cost:1.0 shield_rho:0.0 'hold_mode:"fraction"' max_hold:10.0 lookahead:True dt:0.002 horizon:20.0 state_cost:3.0 failure_penalty:100.0
+"etc_gym/CenterManifoldExample2-Events-v0":
+  n_envs: 16
+  n_timesteps: 100000
+  policy: "MlpPolicy"
+  n_steps: 64
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: 0.0003
+  gamma: 0.999
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  normalize: "dict(norm_obs=True, norm_reward=True, clip_obs=10.0)"
+  policy_kwargs: "dict(net_arch=[64, 64], activation_fn=nn.Tanh)"
+  env_kwargs:
+    update_cost: 1.0
+    shield_rho: 0.0
+    hold_mode: "fraction"
+    max_hold: 10.0
+    lookahead: true
+    dt: 0.002
+    horizon: 20.0
+    state_cost: 3.0
+    failure_penalty: 100.0
+
+# mip, event level (one decision per update, behind the shield): train at its ppo_events settings, evaluate at etc_gym/MobileInvertedPendulum-v0's check period and horizon
+# eval: --eval-env-kwargs update_cost:1.0 shield_rho:0.0 'hold_mode:"fraction"' max_hold:5.0 lookahead:True dt:0.002 horizon:50.0 state_cost:1.0 failure_penalty:100.0
+"etc_gym/MobileInvertedPendulum-Events-v0":
+  n_envs: 16
+  n_timesteps: 200000
+  policy: "MlpPolicy"
+  n_steps: 256
+  batch_size: 1024
+  n_epochs: 4
+  learning_rate: 0.0003
+  gamma: 0.999
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  normalize: "dict(norm_obs=True, norm_reward=True, clip_obs=10.0)"
+  policy_kwargs: "dict(net_arch=[64, 64], activation_fn=nn.Tanh)"
+  env_kwargs:
+    update_cost: 1.0
+    shield_rho: 0.0
+    hold_mode: "fraction"
+    max_hold: 5.0
+    lookahead: true
+    dt: 0.002
+    horizon: 20.0
+    state_cost: 1.0
+    failure_penalty: 100.0

@@ -1,10 +1,15 @@
 """RL Zoo (``rl_zoo3``) hyperparameters generated from :mod:`etc_gym.agents.hyperparams`.
 
 The shipped file ``ppo.yml`` beside this module is :func:`zoo_yaml` (a test keeps them equal);
-regenerate it with ``python -m etc_gym.agents.hyperparams.zoo --write``.  Its entries are keyed
-by the ``-Train-v0`` ids, whose registered settings are the training settings (check period,
-horizon, reward weights) and whose ``max_episode_steps`` makes episodes end; ``env_kwargs``
-repeats those settings so the file says what is trained.
+regenerate it with ``python -m etc_gym.agents.hyperparams.zoo --write``.  Its per-check entries
+are keyed by the ``-Train-v0`` ids, whose registered settings are the training settings (check
+period, horizon, reward weights) and whose ``max_episode_steps`` makes episodes end; ``env_kwargs``
+repeats those settings so the file says what is trained.  Its event-level entries (one decision
+per update) are keyed by the ``-Events-v0`` ids and generated from each plant's ``ppo_events``
+(:data:`~etc_gym.agents.hyperparams.EVENT_HYPERPARAMS`): ``env_kwargs`` holds the event-level
+settings (``shield_rho``, ``hold_mode``, ``lookahead``, the longest hold ``max_hold`` spelled
+out, so training and evaluation envs have the same action grid and observation space) and the
+training settings.
 
 Ids in the zoo's commands (rl_zoo3 2.9.2): ``rl_zoo3.train`` accepts only ids already in the
 registry, so it takes the plain id with ``--gym-packages etc_gym`` (and the default ``--vec-env
@@ -23,27 +28,48 @@ train, enjoy and record_video commands; ``python -m etc_gym.agents.hyperparams.z
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
 
-from etc_gym.agents.hyperparams import HYPERPARAMS
+from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS, HYPERPARAMS
 from etc_gym.agents.hyperparams.base import PPOHyperparams
-from etc_gym.envs.registration import PLANT_OF_ID, TRAIN_PLANT_OF_ID
+from etc_gym.envs.registration import BUILTIN_IDS, PLANT_OF_ID, TRAIN_PLANT_OF_ID
 from etc_gym.plants.registry import get_plant
 
-__all__ = ["YAML_PATH", "zoo_entry", "eval_env_kwargs", "zoo_yaml", "zoo_commands", "main"]
+__all__ = ["YAML_PATH", "zoo_id", "zoo_entry", "eval_env_kwargs", "zoo_yaml", "zoo_commands", "main"]
 
 YAML_PATH = Path(__file__).with_name("ppo.yml")
 """The shipped RL Zoo file (``-conf`` / ``--conf-file`` of ``rl_zoo3.train``)."""
 
 _TRAIN_ID = {plant: env_id for env_id, plant in TRAIN_PLANT_OF_ID.items()}
 _PAPER_ID = {plant: env_id for env_id, plant in PLANT_OF_ID.items()}
+_EVENTS_ID = {plant: env_id for env_id, plant in BUILTIN_IDS["events"].items()}
+
+
+def zoo_id(hp: PPOHyperparams) -> str:
+    """The id a plant's zoo entry is keyed by: its ``-Train-v0`` id, or (``decisions="event"``)
+    its ``-Events-v0`` id."""
+    return (_EVENTS_ID if hp.decisions == "event" else _TRAIN_ID)[hp.plant]
 
 
 def _train_settings(hp: PPOHyperparams) -> dict[str, Any]:
-    return {"update_cost": hp.update_cost, **hp.train_env}
+    """The keywords of the training env: the reward's and ``train_env``; event level, first the
+    event-level settings as :func:`etc_gym.agents.make_event_training_env` gets them, the
+    longest hold in seconds spelled out (its default is half the env's horizon, which the
+    evaluation env changes)."""
+    if hp.decisions != "event":
+        return {"update_cost": hp.update_cost, **hp.train_env}
+    horizon = float(hp.train_env.get("horizon", get_plant(hp.plant).task.horizon))
+    settings: dict[str, Any] = {"update_cost": hp.update_cost, "shield_rho": hp.shield_rho, "hold_mode": hp.hold_mode}
+    if hp.hold_count is not None:
+        settings["hold_count"] = hp.hold_count
+    settings["max_hold"] = float(hp.max_hold) if hp.max_hold is not None else 0.5 * horizon
+    settings["lookahead"] = hp.lookahead
+    return {**settings, **hp.train_env}
 
 
 def zoo_entry(hp: PPOHyperparams) -> dict[str, Any]:
@@ -77,6 +103,8 @@ def eval_env_kwargs(hp: PPOHyperparams) -> dict[str, Any]:
     training reward weights, and the step limit of the paper horizon."""
     task = get_plant(hp.plant).task
     dt, horizon = float(task.dt), float(task.horizon)
+    if hp.decisions == "event":  # the ids have no step limit: the horizon ends an episode
+        return {**_train_settings(hp), "dt": dt, "horizon": horizon}
     return {
         **_train_settings(hp),
         "dt": dt,
@@ -96,7 +124,10 @@ def _scalar(value: Any) -> str:
 
 
 def _kwargs_arg(kwargs: dict[str, Any]) -> str:
-    return " ".join(f"{key}:{value!r}" for key, value in kwargs.items())
+    """``key:value`` words for the zoo's ``--env-kwargs`` (it evaluates each value as Python),
+    quoted for a POSIX shell where needed (a text value: ``'hold_mode:"fraction"'``)."""
+    words = (f"{key}:{json.dumps(value) if isinstance(value, str) else repr(value)}" for key, value in kwargs.items())
+    return " ".join(shlex.quote(word) for word in words)
 
 
 def zoo_yaml() -> str:
@@ -108,13 +139,21 @@ def zoo_yaml() -> str:
         "#             --eval-env-kwargs <the entry's eval line>",
         "# Evaluation settings are not read from this file by the zoo: pass them with --eval-env-kwargs.",
     ]
-    for plant, hp in HYPERPARAMS.items():
+    entries = [*HYPERPARAMS.values(), *(hp for plant, hp in EVENT_HYPERPARAMS.items() if plant in _EVENTS_ID)]
+    for hp in entries:
+        plant = hp.plant
         lines.append("")
-        lines.append(
-            f"# {plant}: train at the -Train-v0 settings, evaluate on {_PAPER_ID[plant]}'s check period and horizon"
-        )
+        if hp.decisions == "event":
+            lines.append(
+                f"# {plant}, event level (one decision per update, behind the shield): train at its ppo_events "
+                f"settings, evaluate at {_PAPER_ID[plant]}'s check period and horizon"
+            )
+        else:
+            lines.append(
+                f"# {plant}: train at the -Train-v0 settings, evaluate on {_PAPER_ID[plant]}'s check period and horizon"
+            )
         lines.append(f"# eval: --eval-env-kwargs {_kwargs_arg(eval_env_kwargs(hp))}")
-        lines.append(f'"{_TRAIN_ID[plant]}":')
+        lines.append(f'"{zoo_id(hp)}":')
         for key, value in zoo_entry(hp).items():
             if isinstance(value, dict):
                 lines.append(f"  {key}:")
@@ -124,27 +163,43 @@ def zoo_yaml() -> str:
     return "\n".join(lines) + "\n"
 
 
-def zoo_commands(plant: str, conf: str | Path = YAML_PATH, timesteps: int | None = None) -> dict[str, str]:
-    """The ``rl_zoo3`` train, enjoy and record_video commands for a built-in plant, and the
-    etc-gym commands that convert the zoo's run to a trigger file and evaluate it.
+def zoo_commands(
+    plant: str, conf: str | Path = YAML_PATH, timesteps: int | None = None, decisions: str = "check"
+) -> dict[str, str]:
+    """The ``rl_zoo3`` train, enjoy and record_video commands for a built-in plant, and (per-check
+    triggers) the etc-gym commands that convert the zoo's run to a trigger file and evaluate it.
 
-    ``enjoy``, ``record_video`` and ``evaluate`` run at the paper's settings.
+    ``enjoy`` and ``evaluate`` run at the paper's settings, ``record_video`` at the training
+    settings: it loads the model with its env, and SB3 refuses an env whose observation bounds
+    differ from the model's (the bound of the time since the last update is the horizon, and the
+    paper's horizon is not always the training one).  ``decisions="event"``:
+    the commands of the plant's ``-Events-v0`` entry (train, enjoy, record_video: a video of one
+    frame per decision; the zoo's event-level model is not converted, etc-gym's own event-level
+    training writes trigger files, ``etc-gym train --event-timesteps``).
+
+    :raises KeyError: a plant without an entry at that decision level.
     """
-    hp = HYPERPARAMS[plant]
-    env_id = _TRAIN_ID[plant]
+    hp = (EVENT_HYPERPARAMS if decisions == "event" else HYPERPARAMS)[plant]
+    env_id = zoo_id(hp)
     evaluation = _kwargs_arg(eval_env_kwargs(hp))
     steps = f" -n {timesteps}" if timesteps else ""
     run = env_id.replace("/", "-")  # the zoo's folder name for the id
     common = f"--algo ppo --env {env_id} --gym-packages etc_gym"
-    return {
+    frames = 100 if decisions == "event" else 1000  # a frame per decision: 100 is some 5 episodes
+    commands = {
         "train": f"python -m rl_zoo3.train {common} -conf {conf}{steps} --eval-env-kwargs {evaluation}",
         "enjoy": f"python -m rl_zoo3.enjoy {common} -f logs/ --env-kwargs {evaluation}",
         # record_video has no --gym-packages and looks the id up in the registry before making
         # the env (even the etc_gym: form fails): run it in a process that imported etc-gym.
         "record_video": (
             "python -c \"import runpy, etc_gym; runpy.run_module('rl_zoo3.record_video', run_name='__main__')\" "
-            f"--algo ppo --env {env_id} -f logs/ -n 1000 --env-kwargs {evaluation}"
+            f"--algo ppo --env {env_id} -f logs/ -n {frames} --env-kwargs {_kwargs_arg(_train_settings(hp))}"
         ),
+    }
+    if decisions == "event":
+        return commands
+    return {
+        **commands,
         # The zoo's model and statistics are pickles: convert them once (you trained them), then
         # evaluate the trigger with etc-gym at the paper's settings beside the analytic rules.  The
         # final model <run>.zip and its statistics are what every zoo run writes at its end
@@ -176,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     for plant in HYPERPARAMS:
         for name, command in zoo_commands(plant).items():
             print(f"# {plant} {name}\n{command}")
+    for plant in EVENT_HYPERPARAMS:
+        if plant in _EVENTS_ID:
+            for name, command in zoo_commands(plant, decisions="event").items():
+                print(f"# {plant} event level {name}\n{command}")
     return 0
 
 
