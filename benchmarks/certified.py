@@ -129,6 +129,8 @@ def plot(path: Path, plant: str, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from etc_gym.experiments.plots import log_ticks
+
     fig, ax = plt.subplots(figsize=(7, 4.8))
     for r in rows:
         u, d = r["updates"], r["deviation"]
@@ -147,6 +149,7 @@ def plot(path: Path, plant: str, rows: list[dict[str, Any]]) -> None:
         )
     ax.set_xscale("log")
     ax.set_yscale("log")
+    log_ticks(ax.xaxis, ax.yaxis)
     ax.set_xlabel("updates per episode (log)")
     ax.set_ylabel("D = int |x - x_cont|^2 / int |x_cont|^2 (log)")
     ax.set_title(f"{plant}: certified frontier (x: avoidable breaches; bars: 95 % CI)")

@@ -463,6 +463,7 @@ def plot_pareto(
     from matplotlib.figure import Figure
 
     from etc_gym.atomic import atomic_savefig
+    from etc_gym.experiments.plots import log_ticks
 
     fig = Figure(figsize=(8, 5.2))
     ax = fig.subplots()
@@ -493,6 +494,7 @@ def plot_pareto(
             label=family,
         )
     ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
+    log_ticks(ax.xaxis, ax.yaxis)
     ax.set_title(
         f"{plant}, {set_name} starts ({n_starts}): means, 95 % intervals (learned: over seeds, dots = seeds); "
         "x: avoidable breaches",

@@ -154,3 +154,45 @@ def test_site_renders_in_chromium(site: Path, browser) -> None:
     """One test for every page, so that a parallel run builds the site and starts the browser once."""
     for page, min_images, heading in PAGES:
         _check_page(browser, site, page, min_images, heading)
+
+
+def test_every_source_link_back_to_the_docs_lands_on_an_anchor(site: Path) -> None:
+    """The "[docs]" links of the highlighted source pages (sphinx.ext.viewcode) name an anchor that
+    exists on the page they point to (an object documented under two packages once broke one)."""
+    import re
+    from urllib.parse import urlsplit
+
+    anchors: dict[Path, set[str]] = {}
+    broken, links = [], 0
+    for source in sorted((site / "_modules").rglob("*.html")):
+        for href in re.findall(r'class="viewcode-back" href="([^"]+)"', source.read_text(encoding="utf-8")):
+            links += 1
+            parts = urlsplit(href)
+            page = (source.parent / parts.path).resolve()
+            if page not in anchors:
+                text = page.read_text(encoding="utf-8") if page.is_file() else ""
+                anchors[page] = set(re.findall(r'id="([^"]+)"', text))
+            if parts.fragment not in anchors[page]:
+                broken.append(f"{source.relative_to(site)} -> {href}")
+    assert links > 50, f"only {links} source links found"
+    assert not broken, broken
+
+
+def test_tables_fit_and_frames_are_links_at_1280_px(site: Path, browser) -> None:
+    """At the browser's 1280 px no table of the environments page is wider than its column, and the
+    index's frames are shown at the content's width and link to the plant pages."""
+    _open(browser, site / "environments.html")
+    overflowing = browser.execute_script(
+        "return Array.from(document.querySelectorAll('article table')).filter("
+        "t => t.scrollWidth > t.parentElement.clientWidth + 1).map(t => t.innerText.slice(0, 80))"
+    )
+    assert not overflowing, f"tables wider than the page at 1280 px: {overflowing}"
+    _open(browser, site / "index.html")
+    frames = browser.execute_script(
+        "return Array.from(document.querySelectorAll('article img')).filter(i => i.src.includes('render_'))"
+        ".map(i => [i.closest('a') ? i.closest('a').getAttribute('href') : null, i.getBoundingClientRect().width])"
+    )
+    assert len(frames) == 3, frames
+    for href, width in frames:
+        assert href is not None and href.startswith("plants/"), frames
+        assert width >= 600, f"a frame shown {width:.0f} px wide is not readable: {frames}"

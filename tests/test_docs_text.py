@@ -43,6 +43,11 @@ def test_readme_is_short_and_starts_with_the_two_commands() -> None:
     assert first_block[1].endswith(f"&& {TEST_COMMAND}")
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert TEST_COMMAND in [line.strip() for line in ci], ".ci/run runs the README's test command"
+    # the same extras as CI (the docs extra too), so a fresh machine skips nothing CI runs for a package
+    extras = re.compile(r'pip install (?:--quiet )?-e "\.\[([a-z,]+)\]"')
+    readme_extras = set(extras.search(first_block[1]).group(1).split(","))  # type: ignore[union-attr]
+    ci_extras = {e for line in ci if (m := extras.search(line)) for e in m.group(1).split(",")}
+    assert readme_extras == ci_extras, (readme_extras, ci_extras)
 
 
 def test_readme_rule_list_is_rules() -> None:

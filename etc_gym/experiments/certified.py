@@ -37,6 +37,7 @@ from etc_gym.evaluation.certificate import evaluate_certified, longest_certified
 from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
 from etc_gym.evaluation.statistics import Interval, beats, mean_ci, paired_difference_ci
+from etc_gym.experiments.plots import log_ticks
 from etc_gym.interrupts import check_interrupt, immediate_interrupts
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
@@ -185,6 +186,7 @@ class CertifiedComparison:
                 label=row.name,
             )
         ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
+        log_ticks(ax.xaxis, ax.yaxis)
         ax.set_title(f"{self.plant}: certified comparison (x: avoidable breaches; bars: 95 % intervals)", fontsize=9)
         ax.legend(fontsize=7)
         fig.tight_layout()

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from etc_gym.atomic import atomic_savefig
 
-__all__ = ["plot_pareto", "plot_trajectories", "plot_learning_curve", "ParetoSeries"]
+__all__ = ["plot_pareto", "plot_trajectories", "plot_learning_curve", "ParetoSeries", "log_ticks"]
 
 ParetoSeries = dict[str, Any]
 """``{"label": str, "updates": [...], "cost_ratio": [...], "params": [...]}``: one line of a Pareto plot."""
@@ -27,6 +27,34 @@ def _figure(
     """A figure drawn with the Agg canvas (no pyplot state, no backend switch)."""
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def _tick_text(value: float, _position: Any = None) -> str:
+    """A log axis's tick label in plain numbers: 30, 0.002, 1e+04 (``%g``)."""
+    return f"{value:g}"
+
+
+def _minor_tick_text(value: float, _position: Any = None) -> str:
+    """A minor tick's label on a log axis: only at 2 and 5 times a power of ten (30 and 40 would
+    collide over a narrow range, where matplotlib's default labels every minor tick)."""
+    if not (value > 0 and math.isfinite(value)):
+        return ""
+    mantissa = value / 10.0 ** math.floor(math.log10(value) + 1e-9)
+    return _tick_text(value) if round(mantissa, 6) in (2.0, 5.0) else ""
+
+
+def log_ticks(*axes: Any) -> None:
+    """Readable labels on log-scaled matplotlib axes (``ax.xaxis``, ``ax.yaxis``): every power of
+    ten and, within a range of a few decades, its 2x and 5x, in plain numbers; no label at the
+    other minor ticks.  Call after ``set_xscale("log")`` / ``set_yscale("log")``."""
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    for axis in axes:
+        axis.set_major_formatter(FuncFormatter(_tick_text))
+        axis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0), numticks=12))
+        low, high = sorted(axis.get_view_interval())
+        decades = math.log10(high / low) if low > 0 and high > 0 else math.inf
+        axis.set_minor_formatter(FuncFormatter(_minor_tick_text if decades <= 3 else lambda *_: ""))
 
 
 def _save(fig: Any, path: Path | str) -> Path:
@@ -85,6 +113,7 @@ def plot_pareto(
     if finite:
         ax.set_ylim(min(min(finite), 0.95) - 0.02, min(max(max(finite), 1.12), top) + 0.02)
     ax.set_xscale("log")
+    log_ticks(ax.xaxis)
     ax.axhline(1.1, color="grey", ls=":", lw=1, label="J = 1.1 J_always")
     ax.set_xlabel("updates per episode (log)")
     ax.set_ylabel("J / J_always")

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.atomic import atomic_savefig, atomic_write_text
+from etc_gym.experiments.plots import log_ticks
 from etc_gym.experiments.sweep.grid import KINDS, Trial
 from etc_gym.experiments.sweep.trials import METRICS, json_safe
 
@@ -209,6 +210,7 @@ def plot_pareto(
         ax.set_ylabel(_AXIS_LABELS.get(y_metric, y_metric))
         if y_metric == "deviation_mean":
             ax.set_yscale("log")
+            log_ticks(ax.yaxis)
         ax.set_title(f"{plant}: updates against {y_metric.removesuffix('_mean')} (bars: std over seeds; x: breaches)")
         ax.grid(True, alpha=0.3)
         if plant_rows:
