@@ -191,7 +191,9 @@ def _plant_state_string(folder: Path) -> str:
 
 @attempt("plant strings", "code from exact_manifold")
 def _plant_exact_manifold(folder: Path) -> str:
-    return refused(_textbook(exact_manifold=lambda ys: [f"-{ys[0]}**2+0*{CODE}"]))
+    from etc_gym.plants import AnalysisChoices
+
+    return refused(_textbook(analysis=AnalysisChoices(exact_manifold=lambda ys: [f"-{ys[0]}**2+0*{CODE}"])))
 
 
 @attempt("plant strings", "attribute access")
@@ -550,6 +552,7 @@ def _checkpoint_bytes() -> bytes:
 
     from etc_gym.agents import train_trigger
     from etc_gym.agents.hyperparams import HYPERPARAMS
+    from etc_gym.agents.train_settings import QUIET, TrainSettings
     from etc_gym.plants import get_plant
 
     hp = HYPERPARAMS["example1"].with_overrides(
@@ -562,7 +565,7 @@ def _checkpoint_bytes() -> bytes:
         n_validation_states=1,
     )
     with tempfile.TemporaryDirectory() as run:
-        train_trigger(get_plant("example1"), out_dir=run, hyperparams=hp, progress_bar=False)
+        train_trigger(get_plant("example1"), out_dir=run, settings=TrainSettings(hyperparams=hp), report=QUIET)
         return (Path(run) / "checkpoint.zip").read_bytes()
 
 

@@ -1,11 +1,15 @@
 """RL Zoo (``rl_zoo3``) hyperparameters generated from :mod:`etc_gym.agents.hyperparams`.
 
-The shipped file ``ppo.yml`` beside this module is :func:`zoo_yaml` (a test keeps them equal);
-regenerate it with ``python -m etc_gym.agents.hyperparams.zoo --write``.  Its per-check entries
-are keyed by the ``-Train-v0`` ids, whose registered settings are the training settings (check
-period, horizon, reward weights) and whose ``max_episode_steps`` makes episodes end; ``env_kwargs``
-repeats those settings so the file says what is trained.  Its event-level entries (one decision
-per update) are keyed by the ``-Events-v0`` ids and generated from each plant's ``ppo_events``
+The shipped file ``ppo.yml`` beside this module (``agents/hyperparams/ppo.yml`` in a checkout,
+``etc_gym/agents/hyperparams/ppo.yml`` in an installed package) is :func:`zoo_yaml` of the plants it
+lists, the paper's among them (a test keeps them equal); ``python -m etc_gym.agents.hyperparams.zoo
+--write`` regenerates it for every built-in plant.  A built-in plant added since has no entry in it
+until then, and needs none: :func:`conf_file` (what :func:`zoo_commands` names) is then a file of
+every plant's entries written to the cache folder.  Its entries are keyed
+by the ``-Train-v0`` ids, whose registered settings are the training settings (check period,
+horizon, reward weights) and whose ``max_episode_steps`` makes episodes end; ``env_kwargs``
+repeats those settings so the file says what is trained.  A plant's event-level entry (one
+decision per update) is keyed by its ``-Events-v0`` id and generated from its ``ppo_events``
 (:data:`~etc_gym.agents.hyperparams.EVENT_HYPERPARAMS`): ``env_kwargs`` holds the event-level
 settings (``shield_rho``, ``hold_mode``, ``lookahead``, the longest hold ``max_hold`` spelled
 out, so training and evaluation envs have the same action grid and observation space) and the
@@ -30,30 +34,62 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shlex
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS, HYPERPARAMS
 from etc_gym.agents.hyperparams.base import PPOHyperparams
+from etc_gym.atomic import atomic_write_text
 from etc_gym.envs.registration import BUILTIN_IDS, PLANT_OF_ID, TRAIN_PLANT_OF_ID
+from etc_gym.errors import InvalidInputError
+from etc_gym.plants.cache import trusted_folder
 from etc_gym.plants.registry import get_plant
 
-__all__ = ["YAML_PATH", "zoo_id", "zoo_entry", "eval_env_kwargs", "zoo_yaml", "zoo_commands", "main"]
+__all__ = [
+    "YAML_PATH",
+    "zoo_id",
+    "zoo_entry",
+    "eval_env_kwargs",
+    "zoo_yaml",
+    "shipped_plants",
+    "conf_file",
+    "zoo_commands",
+    "main",
+]
 
 YAML_PATH = Path(__file__).with_name("ppo.yml")
 """The shipped RL Zoo file (``-conf`` / ``--conf-file`` of ``rl_zoo3.train``)."""
 
-_TRAIN_ID = {plant: env_id for env_id, plant in TRAIN_PLANT_OF_ID.items()}
-_PAPER_ID = {plant: env_id for env_id, plant in PLANT_OF_ID.items()}
-_EVENTS_ID = {plant: env_id for env_id, plant in BUILTIN_IDS["events"].items()}
+
+def _train_id(plant: str) -> str:
+    return {p: env_id for env_id, p in TRAIN_PLANT_OF_ID.items()}[plant]
+
+
+def _paper_id(plant: str) -> str:
+    return {p: env_id for env_id, p in PLANT_OF_ID.items()}[plant]
+
+
+def _events_id(plant: str) -> str | None:
+    """The plant's ``-Events-v0`` id, or None for a plant without one."""
+    return {p: env_id for env_id, p in BUILTIN_IDS["events"].items()}.get(plant)
 
 
 def zoo_id(hp: PPOHyperparams) -> str:
     """The id a plant's zoo entry is keyed by: its ``-Train-v0`` id, or (``decisions="event"``)
-    its ``-Events-v0`` id."""
-    return (_EVENTS_ID if hp.decisions == "event" else _TRAIN_ID)[hp.plant]
+    its ``-Events-v0`` id.
+
+    :raises KeyError: an event-level entry of a plant without an ``-Events-v0`` id.
+    """
+    if hp.decisions != "event":
+        return _train_id(hp.plant)
+    env_id = _events_id(hp.plant)
+    if env_id is None:
+        raise KeyError(f"plant {hp.plant!r} has no -Events-v0 id")
+    return env_id
 
 
 def _train_settings(hp: PPOHyperparams) -> dict[str, Any]:
@@ -130,8 +166,15 @@ def _kwargs_arg(kwargs: dict[str, Any]) -> str:
     return " ".join(shlex.quote(word) for word in words)
 
 
-def zoo_yaml() -> str:
-    """The text of the shipped ``ppo.yml`` (every built-in plant with a hyperparameter file)."""
+def _event_entries(plants: Iterable[str]) -> list[PPOHyperparams]:
+    """The event-level hyperparameters of ``plants`` that have an ``-Events-v0`` id."""
+    return [EVENT_HYPERPARAMS[p] for p in plants if p in EVENT_HYPERPARAMS and _events_id(p) is not None]
+
+
+def zoo_yaml(plants: Iterable[str] | None = None) -> str:
+    """The text of ``ppo.yml`` with the entries of ``plants`` (default: every built-in plant with
+    hyperparameters, in the registry's order): their per-check entries, then the event-level ones
+    of those with ``ppo_events``."""
     lines = [
         "# RL Zoo (rl_zoo3) hyperparameters for etc-gym, generated by etc_gym.agents.hyperparams.zoo",
         "# from etc_gym.agents.hyperparams (do not edit: python -m etc_gym.agents.hyperparams.zoo --write).",
@@ -139,18 +182,18 @@ def zoo_yaml() -> str:
         "#             --eval-env-kwargs <the entry's eval line>",
         "# Evaluation settings are not read from this file by the zoo: pass them with --eval-env-kwargs.",
     ]
-    entries = [*HYPERPARAMS.values(), *(hp for plant, hp in EVENT_HYPERPARAMS.items() if plant in _EVENTS_ID)]
-    for hp in entries:
+    chosen = list(HYPERPARAMS if plants is None else plants)
+    for hp in [*(HYPERPARAMS[plant] for plant in chosen), *_event_entries(chosen)]:
         plant = hp.plant
         lines.append("")
         if hp.decisions == "event":
             lines.append(
                 f"# {plant}, event level (one decision per update, behind the shield): train at its ppo_events "
-                f"settings, evaluate at {_PAPER_ID[plant]}'s check period and horizon"
+                f"settings, evaluate at {_paper_id(plant)}'s check period and horizon"
             )
         else:
             lines.append(
-                f"# {plant}: train at the -Train-v0 settings, evaluate on {_PAPER_ID[plant]}'s check period and horizon"
+                f"# {plant}: train at the -Train-v0 settings, evaluate on {_paper_id(plant)}'s check period and horizon"
             )
         lines.append(f"# eval: --eval-env-kwargs {_kwargs_arg(eval_env_kwargs(hp))}")
         lines.append(f'"{zoo_id(hp)}":')
@@ -163,8 +206,32 @@ def zoo_yaml() -> str:
     return "\n".join(lines) + "\n"
 
 
+def shipped_plants(path: Path | None = None) -> list[str]:
+    """The plants with an entry in the zoo file ``path`` (None: the shipped :data:`YAML_PATH`), in
+    its order; a key that is no built-in plant's ``-Train-v0`` id is skipped."""
+    keys = re.findall(r'^"([^"]+)":$', (YAML_PATH if path is None else path).read_text(), re.M)
+    return [TRAIN_PLANT_OF_ID[key] for key in keys if key in TRAIN_PLANT_OF_ID]
+
+
+def conf_file(plant: str) -> Path:
+    """A zoo file with ``plant``'s entry: the shipped :data:`YAML_PATH` when it has one, else (a
+    built-in plant added since the file was generated) the entries of every plant written to
+    ``<cache>/zoo/ppo.yml`` (an owner-only folder: the zoo evaluates the file's ``normalize`` and
+    ``policy_kwargs``).
+
+    :raises InvalidInputError: a plant without PPO hyperparameters (the zoo has no entry for it).
+    """
+    if plant not in HYPERPARAMS:
+        raise InvalidInputError(f"no PPO hyperparameters for plant {plant!r}; known plants: {sorted(HYPERPARAMS)}")
+    if plant in shipped_plants():
+        return YAML_PATH
+    path = trusted_folder("zoo") / "ppo.yml"
+    atomic_write_text(path, zoo_yaml())
+    return path
+
+
 def zoo_commands(
-    plant: str, conf: str | Path = YAML_PATH, timesteps: int | None = None, decisions: str = "check"
+    plant: str, conf: str | Path | None = None, timesteps: int | None = None, decisions: str = "check"
 ) -> dict[str, str]:
     """The ``rl_zoo3`` train, enjoy and record_video commands for a built-in plant, and (per-check
     triggers) the etc-gym commands that convert the zoo's run to a trigger file and evaluate it.
@@ -172,15 +239,20 @@ def zoo_commands(
     ``enjoy`` and ``evaluate`` run at the paper's settings, ``record_video`` at the training
     settings: it loads the model with its env, and SB3 refuses an env whose observation bounds
     differ from the model's (the bound of the time since the last update is the horizon, and the
-    paper's horizon is not always the training one).  ``decisions="event"``:
-    the commands of the plant's ``-Events-v0`` entry (train, enjoy, record_video: a video of one
-    frame per decision; the zoo's event-level model is not converted, etc-gym's own event-level
-    training writes trigger files, ``etc-gym train --event-timesteps``).
+    paper's horizon is not always the training one).  ``conf``: the zoo file (default:
+    :func:`conf_file` of the plant).  ``decisions="event"``: the commands of the plant's
+    ``-Events-v0`` entry (train, enjoy, record_video: a video of one frame per decision; the zoo's
+    event-level model is not converted, etc-gym's own event-level training writes trigger files,
+    ``etc-gym train --event-timesteps``).
 
     :raises KeyError: a plant without an entry at that decision level.
+    :raises InvalidInputError: ``decisions`` other than ``"check"`` or ``"event"``.
     """
+    if decisions not in ("check", "event"):
+        raise InvalidInputError(f"decisions must be 'check' or 'event', got {decisions!r}")
     hp = (EVENT_HYPERPARAMS if decisions == "event" else HYPERPARAMS)[plant]
     env_id = zoo_id(hp)
+    conf = conf_file(plant) if conf is None else conf
     evaluation = _kwargs_arg(eval_env_kwargs(hp))
     steps = f" -n {timesteps}" if timesteps else ""
     run = env_id.replace("/", "-")  # the zoo's folder name for the id
@@ -215,26 +287,30 @@ def zoo_commands(
 def main(argv: list[str] | None = None) -> int:
     """Print the YAML path and the commands, or ``--write`` / ``--check`` the shipped file."""
     parser = argparse.ArgumentParser(description="RL Zoo hyperparameters of etc-gym")
-    parser.add_argument("--write", action="store_true", help="regenerate the shipped ppo.yml")
-    parser.add_argument("--check", action="store_true", help="fail if the shipped ppo.yml is out of date")
+    parser.add_argument("--write", action="store_true", help="regenerate the shipped ppo.yml for every built-in plant")
+    parser.add_argument(
+        "--check", action="store_true", help="fail if an entry of the shipped ppo.yml is not the generated one"
+    )
     args = parser.parse_args(argv)
-    text = zoo_yaml()
     if args.write:
-        YAML_PATH.write_text(text)
+        YAML_PATH.write_text(zoo_yaml())
         print(f"wrote {YAML_PATH}")
         return 0
+    listed = shipped_plants()
     if args.check:
-        ok = YAML_PATH.read_text() == text
+        ok = YAML_PATH.read_text() == zoo_yaml(listed)
         print(f"{YAML_PATH}: {'up to date' if ok else 'OUT OF DATE (run with --write)'}")
+        missing = [plant for plant in HYPERPARAMS if plant not in listed]
+        if ok and missing:
+            print(f"(no entry for {missing}: the zoo commands write a file with them; --write adds them)")
         return 0 if ok else 1
-    print(f"# hyperparameter file: {YAML_PATH}")
     for plant in HYPERPARAMS:
+        print(f"# {plant}: hyperparameter file {conf_file(plant)}")
         for name, command in zoo_commands(plant).items():
             print(f"# {plant} {name}\n{command}")
-    for plant in EVENT_HYPERPARAMS:
-        if plant in _EVENTS_ID:
-            for name, command in zoo_commands(plant, decisions="event").items():
-                print(f"# {plant} event level {name}\n{command}")
+    for hp in _event_entries(HYPERPARAMS):
+        for name, command in zoo_commands(hp.plant, decisions="event").items():
+            print(f"# {hp.plant} event level {name}\n{command}")
     return 0
 
 
