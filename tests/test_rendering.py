@@ -73,7 +73,12 @@ def test_unrendered_env_records_nothing_and_warns_on_render():
     assert env.unwrapped._history is None and env.unwrapped._renderer is None
     with pytest.warns(UserWarning, match="without specifying any render mode"):
         assert env.render() is None
-    assert env.metadata["render_modes"] == ["human", "rgb_array"] and env.metadata["render_fps"] == 30
+    # every mode is accepted (the class's metadata); the env declares "human" only where a window can open
+    assert type(env.unwrapped).metadata["render_modes"] == ["human", "rgb_array"]
+    from etc_gym.envs.display import display_problem
+
+    declared = ["rgb_array"] if display_problem() is not None else ["human", "rgb_array"]
+    assert env.metadata["render_modes"] == declared and env.metadata["render_fps"] == 30
 
 
 def test_unrendered_env_does_not_import_matplotlib():
