@@ -141,9 +141,9 @@ def test_bad_settings_are_refused(kwargs, match):
 
 
 def test_bad_hold_counts_and_actions_are_refused():
-    with pytest.raises(ValueError, match="count must be a positive integer"):
+    with pytest.raises(ValueError, match=r"count \(hold_count\) must be an integer in \[1, 1024\], got 0"):
         hold_choices(100, 0)
-    with pytest.raises(ValueError, match="count must be a positive integer"):
+    with pytest.raises(ValueError, match=r"count \(hold_count\) must be an integer in \[1, 1024\], got 0"):
         fraction_choices(0)
     env = EventLevelEnv("example1", horizon=1.0)
     env.reset(seed=0)

@@ -275,3 +275,52 @@ def test_make_sb3_vec_env_points_to_the_event_level_builder():
     ) as caught:
         make_sb3_vec_env(EVENTS_ID, 2)
     assert "\n" not in str(caught.value)
+
+
+# -- sizes bounded before work ---------------------------------------------------------------------
+def test_the_number_of_holds_is_bounded_at_its_edge():
+    """1024 actions are taken, 1025 refused in one line (with a count, or as a list of holds or
+    fractions), before any array of that size is made."""
+    from etc_gym.envs.event_env import MAX_HOLD_CHOICES
+
+    assert MAX_HOLD_CHOICES == 1024
+    holds = list(range(1, MAX_HOLD_CHOICES + 1))
+    assert EventLevelVectorEnv("example1", num_envs=1, holds=holds, horizon=5.0).single_action_space.n == 1024
+    fractions = list(np.linspace(1e-3, 1.0, MAX_HOLD_CHOICES))
+    env = EventLevelVectorEnv("example1", num_envs=1, hold_mode="fraction", fractions=fractions, horizon=1.0)
+    assert env.single_action_space.n == 1024
+    with pytest.raises(InvalidInputError, match=r"^holds has 1,025 entries; an event-level env takes at most 1024$"):
+        EventLevelVectorEnv("example1", num_envs=1, holds=[*holds, 1025], horizon=5.0)
+    with pytest.raises(InvalidInputError, match=r"^fractions has 1,025 entries"):
+        EventLevelVectorEnv("example1", num_envs=1, hold_mode="fraction", fractions=[*fractions, 1.0])
+    for mode in ("steps", "fraction"):
+        with pytest.raises(InvalidInputError, match=r"hold_count\) must be an integer in \[1, 1024\], got 1000000000$"):
+            EventLevelVectorEnv("example1", num_envs=1, hold_mode=mode, hold_count=10**9)
+    message = ""
+    try:
+        EventLevelVectorEnv("example1", num_envs=1, holds=[5] * 1000)  # not increasing: a long list in the message
+    except InvalidInputError as error:
+        message = str(error)
+    assert "increasing" in message and len(message) < 400
+
+
+def test_a_render_window_is_bounded_by_the_history_a_frame_keeps():
+    """A render window of at most a million check periods is taken (by both env kinds), a longer one
+    refused at construction, before the history's buffers are allocated; infinity and NaN too."""
+    from etc_gym.envs.history import MAX_HISTORY_STEPS, EpisodeHistory
+
+    dt = EX1.task.dt
+    limit = MAX_HISTORY_STEPS * dt
+    assert EpisodeHistory(2, dt, window=limit).capacity == MAX_HISTORY_STEPS + 1
+    for window in (limit * 1.001, 1e300, float("inf"), float("nan")):
+        with pytest.raises(InvalidInputError):
+            EpisodeHistory(2, dt, window=window)
+        with pytest.raises(InvalidInputError, match="render"):
+            EventTriggeredEnv("example1", render_mode="rgb_array", render_window=window)
+        with pytest.raises(InvalidInputError, match="render_window"):
+            EventLevelEnv("example1", render_mode="rgb_array", render_window=window)
+    with pytest.raises(InvalidInputError, match=r"from 2 to 1,000,001 samples, got 1000002"):
+        EpisodeHistory(2, dt, window_steps=MAX_HISTORY_STEPS + 2)
+    env = EventLevelEnv("example1", render_mode="rgb_array", render_window=limit, horizon=1.0)
+    env.reset(seed=0)
+    assert env.vector.render_history().capacity == MAX_HISTORY_STEPS + 1

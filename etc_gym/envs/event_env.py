@@ -37,12 +37,12 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from etc_gym.checks import positive_integer, positive_number, real_number
+from etc_gym.checks import integer, positive_integer, positive_number, real_number, short_repr
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.envs.display import ALL_RENDER_MODES, declared_render_modes
-from etc_gym.envs.history import EpisodeHistory
+from etc_gym.envs.history import MAX_HISTORY_STEPS, EpisodeHistory
 from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, lookahead_holds
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.errors import InvalidInputError
@@ -57,6 +57,7 @@ __all__ = [
     "DEFAULT_FRACTION_CHOICES",
     "DEFAULT_HOLD_CHOICES",
     "HOLD_MODES",
+    "MAX_HOLD_CHOICES",
     "EventLevelEnv",
     "EventLevelVectorEnv",
     "fraction_choices",
@@ -71,6 +72,9 @@ DEFAULT_FRACTION_CHOICES = 16
 """Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
 HOLD_MODES = ("steps", "fraction")
 """What an action names: a hold in check periods, or a fraction of the certified hold."""
+MAX_HOLD_CHOICES = 1024
+"""The most actions (holds or fractions) an event-level env takes: every decision simulates each
+fraction's certified hold (``hold_mode="fraction"``) and the action masks span them all."""
 RENDER_FPS = 4
 """Frames per second of an event-level video or window: one frame per decision, so an episode of
 20 decisions plays for 5 s."""
@@ -80,8 +84,10 @@ def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hol
     """``count`` hold lengths in check periods, log-spaced from ``min_hold_steps`` to
     ``max_hold_steps`` (rounded; repeated values dropped, so there may be fewer).
 
-    :raises ValueError: ``count < 1`` or ``1 <= min_hold_steps <= max_hold_steps`` not holding.
+    :raises ValueError: ``count`` outside ``[1, MAX_HOLD_CHOICES]`` or ``1 <= min_hold_steps <= max_hold_steps``
+        not holding.
     """
+    integer(count, "count (hold_count)", minimum=1, maximum=MAX_HOLD_CHOICES)
     for name, value in (("count", count), ("min_hold_steps", min_hold_steps), ("max_hold_steps", max_hold_steps)):
         positive_integer(value, name)
     if min_hold_steps > max_hold_steps:
@@ -92,20 +98,32 @@ def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hol
 def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.02) -> np.ndarray:
     """``count`` fractions of the certified hold, log-spaced from ``smallest`` to 1.
 
-    :raises ValueError: ``count < 1`` or ``smallest`` outside ``(0, 1]``.
+    :raises ValueError: ``count`` outside ``[1, MAX_HOLD_CHOICES]`` or ``smallest`` outside ``(0, 1]``.
     """
-    positive_integer(count, "count")
+    integer(count, "count (hold_count)", minimum=1, maximum=MAX_HOLD_CHOICES)
     real_number(smallest, "smallest", minimum=0.0, maximum=1.0, low_open=True)
     return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
 
 
+def _check_choice_count(values: Any, name: str) -> None:
+    """Refuse more than :data:`MAX_HOLD_CHOICES` holds or fractions before they are converted."""
+    size = len(values) if hasattr(values, "__len__") else None
+    if size is not None and size > MAX_HOLD_CHOICES:
+        raise InvalidInputError(f"{name} has {size:,} entries; an event-level env takes at most {MAX_HOLD_CHOICES}")
+
+
 def _check_holds(holds: Any, max_steps: int) -> np.ndarray:
+    _check_choice_count(holds, "holds")
     arr = np.asarray(holds)
     if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
-        raise InvalidInputError(f"holds must be a non-empty 1-d sequence of integers (check periods), got {holds!r}")
+        raise InvalidInputError(
+            f"holds must be a non-empty 1-d sequence of integers (check periods), got {short_repr(holds)}"
+        )
     arr = arr.astype(np.int64)
     if np.any(arr < 1) or np.any(np.diff(arr) <= 0):
-        raise InvalidInputError(f"holds must be increasing positive numbers of check periods, got {arr.tolist()}")
+        raise InvalidInputError(
+            f"holds must be increasing positive numbers of check periods, got {short_repr(arr.tolist())}"
+        )
     if arr[-1] > max_steps:
         raise InvalidInputError(f"holds reach {int(arr[-1])} check periods, past the episode's {max_steps}")
     return arr
@@ -185,11 +203,15 @@ class EventLevelVectorEnv(VectorEnv):
     ``holds`` the hold lengths in check periods (else ``hold_count``, default 24, log-spaced from
     one check period to ``max_hold`` seconds, default half the horizon); ``fractions``
     (``hold_mode="fraction"``) the fractions of the certified hold (else ``hold_count``, default 16,
-    log-spaced from 0.02 to 1), the certified hold searched over at most ``max_hold`` seconds;
-    ``render_mode`` None, ``"rgb_array"`` or ``"human"`` and ``render_window`` seconds (see
-    ## Rendering); every :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
+    log-spaced from 0.02 to 1), the certified hold searched over at most ``max_hold`` seconds
+    (a ``max_hold`` past the horizon means the whole episode: a hold ends with it); at most
+    :data:`MAX_HOLD_CHOICES` holds or fractions; ``render_mode`` None, ``"rgb_array"`` or
+    ``"human"`` and ``render_window`` seconds (at most
+    :data:`~etc_gym.envs.history.MAX_HISTORY_STEPS` check periods; see ## Rendering); every
+    :class:`~etc_gym.envs.config.EnvConfig` setting (nominal scenarios only).
 
-    :raises ValueError: bad holds, ``shield_rho`` outside ``[0, 1)``, or a scenario.
+    :raises ValueError: bad holds (or more than :data:`MAX_HOLD_CHOICES`), ``shield_rho`` outside
+        ``[0, 1)``, a ``render_window`` past its limit, or a scenario.
     :raises TypeError: an unknown keyword (:class:`~etc_gym.errors.UnknownKeywordError`, also a
         ``ValueError``), as Gymnasium's ``make`` and SB3's ``make_vec_env`` expect.
     :raises AssertionError: an unknown render mode (the message of Gymnasium's environment checker).
@@ -286,6 +308,11 @@ class EventLevelVectorEnv(VectorEnv):
         self._masks: np.ndarray | None = None
         """The action masks of the current decision (computed on the first :meth:`action_masks`)."""
         self.render_window = None if render_window is None else positive_number(render_window, "render_window [s]")
+        if self.render_window is not None and self.render_window / self.core.dt > MAX_HISTORY_STEPS:
+            raise InvalidInputError(
+                f"render_window must be at most {MAX_HISTORY_STEPS * self.core.dt:g} s ({MAX_HISTORY_STEPS:,} check "
+                f"periods of {self.core.dt:g} s), got {render_window!r}"
+            )
         """Seconds of history in a frame (None: fitted to the holds, ## Rendering)."""
         self._drawn: list[tuple[float, np.ndarray, int]] = []
         """Sub-env 0's holds of this episode, with a render mode: (time, state at the update, periods held)."""
@@ -493,6 +520,7 @@ class EventLevelVectorEnv(VectorEnv):
         window = self.render_window
         if window is None:  # the whole of the episode's longest hold so far, with a tenth to spare
             window = frame_window(1.1 * dt * max((held for _, _, held in self._drawn), default=1))
+            window = min(window, MAX_HISTORY_STEPS * dt)  # a frame's most (far past any practical hold)
         history = EpisodeHistory(self.plant.n, dt, window=window)
         start = float(batch.time[0]) - history.window - dt
         for time, x, held in self._drawn:
@@ -542,11 +570,17 @@ def frame_window(seconds: float) -> float:
 
 
 def _check_fractions(fractions: Any) -> np.ndarray:
-    arr = np.asarray(fractions, dtype=float)
+    _check_choice_count(fractions, "fractions")
+    try:
+        arr = np.asarray(fractions, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        arr = np.zeros(0)  # refused just below
     if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr > 1):
-        raise InvalidInputError(f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {fractions!r}")
+        raise InvalidInputError(
+            f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {short_repr(fractions)}"
+        )
     if np.any(np.diff(arr) <= 0):
-        raise InvalidInputError(f"fractions must be increasing, got {arr.tolist()}")
+        raise InvalidInputError(f"fractions must be increasing, got {short_repr(arr.tolist())}")
     return arr
 
 

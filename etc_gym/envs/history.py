@@ -10,7 +10,11 @@ import numpy as np
 
 from etc_gym.errors import InvalidInputError
 
-__all__ = ["EpisodeHistory"]
+__all__ = ["EpisodeHistory", "MAX_HISTORY_STEPS"]
+
+MAX_HISTORY_STEPS = 1_000_000
+"""The most check instants a history (a frame's window) keeps: a million samples, some 50 MB for
+the MIP's six states; a longer ``render_window`` is refused (a frame could not show them apart)."""
 
 
 class EpisodeHistory:
@@ -33,11 +37,18 @@ class EpisodeHistory:
         if not dt > 0:
             raise InvalidInputError(f"dt must be > 0, got {dt}")
         if window_steps is None:
-            if not window > 0:
-                raise InvalidInputError(f"window must be > 0 seconds, got {window}")
+            if not (window > 0 and np.isfinite(window)):
+                raise InvalidInputError(f"render window must be a positive finite number of seconds, got {window}")
+            if window / dt > MAX_HISTORY_STEPS:
+                raise InvalidInputError(
+                    f"render window {window:g} s is {window / dt:.3g} check periods of {dt:g} s; a frame keeps at most "
+                    f"{MAX_HISTORY_STEPS:,} (a window of at most {MAX_HISTORY_STEPS * dt:g} s)"
+                )
             window_steps = int(round(window / dt)) + 1
-        if window_steps < 2:
-            raise InvalidInputError(f"the history must hold at least 2 samples, got {window_steps}")
+        if not 2 <= window_steps <= MAX_HISTORY_STEPS + 1:
+            raise InvalidInputError(
+                f"the history must hold from 2 to {MAX_HISTORY_STEPS + 1:,} samples, got {window_steps}"
+            )
         self.n = int(n_states)
         self.dt = float(dt)
         self.capacity = int(window_steps)
