@@ -47,7 +47,8 @@ myst_heading_anchors = 3
 
 html_theme = "furo"
 html_title = f"etc-gym {release}"
-html_static_path: list[str] = []
+html_static_path: list[str] = ["_static"]
+html_css_files = ["etc_gym.css"]  # long ids in tables wrap instead of widening the page
 html_show_sourcelink = False
 
 autodoc_default_options = {"members": True, "undoc-members": False, "show-inheritance": True}
