@@ -47,6 +47,7 @@ from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.robustness import Perturbation, RobustnessCheck, check_robustness
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
 from etc_gym.evaluation.statistics import Interval, beats, mean_ci, paired_difference_ci
+from etc_gym.experiments.plots import log_ticks
 from etc_gym.interrupts import check_interrupt, immediate_interrupts
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
@@ -241,6 +242,7 @@ class CertifiedComparison:
                 label=row.name,
             )
         ax.set(xscale="log", yscale="log", xlabel="updates per episode", ylabel="D (deviation from continuous control)")
+        log_ticks(ax.xaxis, ax.yaxis)
         ax.set_title(
             f"{self.plant}: certified comparison (x: breaches, here or under perturbation; bars: 95 % intervals)",
             fontsize=9,
