@@ -220,7 +220,7 @@ def test_every_path_reports_every_reward_term_summing_to_the_reward():
 @pytest.mark.parametrize("name", ["example1", "mip"])
 def test_the_threaded_step_gives_the_serial_bits(name, monkeypatch):
     plant = get_plant(name)
-    x0 = _starts(plant, 64, 4)
+    x0 = _starts(plant, 160, 4)  # 160 rows: two blocks of at least 64 (the threaded path)
     results = []
     for threads in ("1", "2"):
         monkeypatch.setenv("ETC_GYM_JIT_THREADS", threads)
@@ -231,6 +231,7 @@ def test_the_threaded_step_gives_the_serial_bits(name, monkeypatch):
             out = core.step(batch, update.astype(np.int64))
             steps.append(out.observation.tobytes() + out.reward.tobytes() + batch.state.tobytes())
         results.append(steps)
+        assert min(core._jit_threads, len(x0) // 64) == int(threads)  # the path under test was taken
     assert results[0] == results[1]
 
 

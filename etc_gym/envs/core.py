@@ -342,7 +342,7 @@ class EventTriggeredCore:
             return
         # Rows in blocks, one per thread (the compiled loop releases the GIL): the same operations per row.
         bounds = np.linspace(0, rows, threads + 1).astype(int).tolist()
-        settings = arguments.index(self.settings)
+        settings = next(j for j, value in enumerate(arguments) if value is self.settings)  # by identity: arrays
 
         def run(block: tuple[int, int]) -> None:
             a, b = block
