@@ -159,24 +159,20 @@ def test_ppo_learns_to_save_updates(env_id):
     assert elapsed < 60
 
 
-def test_cached_analysis_round_trip_and_in_process_speed(env_id):
+def test_cached_analysis_round_trip(env_id):
+    """The analysis read back from the disk cache equals a fresh one, term for term and bit for bit
+    (how fast it loads is benchmarks/startup.py's business, not a timed test's)."""
     spec = get_plant("textbook_cm").spec
     fresh = analyze(spec, 6, use_cache=False)
     clear_memory_cache()
-    start = time.perf_counter()
     from_disk = analyze(spec, 6)  # the disk cache written by the fixture's first analysis
-    disk_time = time.perf_counter() - start
     for d in fresh.series.parts:
         assert fresh.series.parts[d] == from_disk.series.parts[d]
     for d in fresh.series.reduced_parts:
         assert fresh.series.reduced_parts[d] == from_disk.series.reduced_parts[d]
     for key in ("A", "B", "K", "T", "E", "M", "M_inv", "A_K", "P", "K1"):
         assert np.array_equal(getattr(fresh, key), getattr(from_disk, key)), key
-    assert disk_time < 0.2
-    gym.make(env_id)
-    start = time.perf_counter()
     gym.make(env_id).reset(seed=0)
-    assert time.perf_counter() - start < 0.2
 
 
 def test_registration_errors(env_id):
