@@ -36,11 +36,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from etc_gym.checks import positive_integer, positive_number, real_number
+from etc_gym.checks import integer, positive_integer, positive_number, real_number
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
-from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, lookahead_holds
+from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, following_holds
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -52,8 +52,13 @@ __all__ = [
     "HOLD_MODES",
     "EventLevelEnv",
     "EventLevelVectorEnv",
+    "HOLD_GRIDS",
+    "check_grid",
+    "edge_choices",
     "fraction_choices",
+    "fraction_holds",
     "hold_choices",
+    "refine_holds",
     "decision_inputs",
 ]
 
@@ -63,6 +68,9 @@ DEFAULT_FRACTION_CHOICES = 16
 """Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
 HOLD_MODES = ("steps", "fraction")
 """What an action names: a hold in check periods, or a fraction of the certified hold."""
+HOLD_GRIDS = ("log", "edge")
+"""The named grids of ``hold_mode="fraction"``: log-spaced fractions (:func:`fraction_choices`), or
+a grid dense at the certified hold's end (:func:`edge_choices`)."""
 
 
 def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hold_steps: int = 1) -> np.ndarray:
@@ -86,6 +94,40 @@ def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.
     positive_integer(count, "count")
     real_number(smallest, "smallest", minimum=0.0, maximum=1.0, low_open=True)
     return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
+
+
+def edge_choices(count: int, smallest: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
+    """A grid of ``count`` holds dense where a planner updates: at and just before the end of the
+    certified hold ``m``.  ``(fractions, offsets)``; action ``a`` holds ``max(1, round(fractions[a]
+    m) - offsets[a])`` check periods.  A quarter of the actions (at least one) end exactly
+    ``0, 1, 2, ...`` check periods before ``m`` (``fractions`` 1); the others are fractions of
+    ``m``: a third of them log-spaced from ``smallest`` to 1/2, the rest ``1 - g`` with ``g``
+    log-spaced from 1/2 down to ``smallest``.
+
+    Why: a planner's holds are mostly the certified hold or a few check periods short of it
+    (Example 1: half of them exactly ``m``), and the next certified hold after an update changes
+    steeply with its instant there (one check period earlier than the planner costs it about 40 %
+    more updates on Example 1), so a grid of log-spaced fractions rounds away what the planner
+    gains (measured: ``docs/imitation.md``).
+
+    :raises ValueError: ``count < 2`` or ``smallest`` outside ``(0, 1/2)``.
+    """
+    count = positive_integer(count, "count")
+    if count < 2:
+        raise InvalidInputError(f"an edge grid needs at least 2 holds, got count={count}")
+    real_number(smallest, "smallest", minimum=0.0, maximum=0.5, low_open=True, high_open=True)
+    exact = max(1, count // 4)
+    body = count - exact
+    low = body // 3
+    fractions = np.concatenate(
+        [
+            np.geomspace(smallest, 0.5, low, endpoint=False),
+            1.0 - np.geomspace(0.5, smallest, body - low),
+            np.ones(exact),
+        ]
+    )
+    offsets = np.concatenate([np.zeros(body, dtype=np.int64), np.arange(exact - 1, -1, -1, dtype=np.int64)])
+    return fractions, offsets
 
 
 def _check_holds(holds: Any, max_steps: int) -> np.ndarray:
@@ -156,7 +198,11 @@ class EventLevelVectorEnv(VectorEnv):
         max_hold: float | None = None,
         hold_mode: str = "steps",
         fractions: Any = None,
+        offsets: Any = None,
+        hold_grid: str = "log",
+        refine: int = 0,
         lookahead: bool = False,
+        certified_feature: bool = False,
         shield_rho: float | None = 0.0,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **kwargs: Any,
@@ -184,29 +230,49 @@ class EventLevelVectorEnv(VectorEnv):
         self.lookahead = bool(lookahead)
         if self.lookahead and hold_mode != "fraction":
             raise InvalidInputError("lookahead needs hold_mode='fraction'")
+        if not isinstance(certified_feature, (bool, np.bool_)):
+            raise InvalidInputError(f"certified_feature must be True or False, got {certified_feature!r}")
+        self.certified_feature = bool(certified_feature)
+        if hold_grid not in HOLD_GRIDS:
+            raise InvalidInputError(f"hold_grid must be one of {HOLD_GRIDS}, got {hold_grid!r}")
+        self.hold_grid = hold_grid
+        self.offsets: np.ndarray | None = None
         if hold_mode == "fraction":
             if holds is not None:
                 raise InvalidInputError("hold_mode='fraction' takes fractions=, not holds=")
-            chosen = fraction_choices(DEFAULT_FRACTION_CHOICES if hold_count is None else hold_count)
-            self.fractions = _check_fractions(chosen if fractions is None else fractions)
+            count = DEFAULT_FRACTION_CHOICES if hold_count is None else hold_count
+            if hold_grid == "edge":
+                chosen, chosen_offsets = edge_choices(count)
+            else:
+                chosen, chosen_offsets = fraction_choices(count), None
+            if fractions is not None:
+                chosen, chosen_offsets = fractions, offsets
+            elif offsets is not None:
+                raise InvalidInputError("offsets= go with fractions= (one offset per fraction)")
+            self.fractions, self.offsets = check_grid(chosen, chosen_offsets)
             self.holds = np.arange(1, self.fractions.size + 1)  # (unused: the hold depends on the state)
             count = self.fractions.size
         else:
-            if fractions is not None:
-                raise InvalidInputError("fractions= needs hold_mode='fraction'")
+            if fractions is not None or offsets is not None or hold_grid != "log":
+                raise InvalidInputError("fractions=, offsets= and hold_grid= need hold_mode='fraction'")
             if holds is None:
                 holds = hold_choices(self.longest_hold, DEFAULT_HOLD_CHOICES if hold_count is None else hold_count)
             self.holds = _check_holds(holds, self.max_steps)
             count = self.holds.size
+        self.refine = integer(refine, "refine (check periods)", minimum=0, maximum=self.longest_hold)
+        """Check periods around the chosen hold searched for the longest reach (0: none; :func:`refine_holds`)."""
         self.shield_rho = None if shield_rho is None else check_rho(shield_rho)
         self.num_envs = int(num_envs)
         self.single_action_space = spaces.Discrete(count)
         self.single_observation_space = self.core.observation_space
-        if self.lookahead:  # the per-check observation, then log10 of the next certified hold per action
+        # the per-check observation, then log10 of the certified hold (certified_feature) and of the
+        # next certified hold per action (lookahead)
+        extra = int(self.certified_feature) + (count if self.lookahead else 0)
+        if extra:
             base = self.core.observation_space
             self.single_observation_space = spaces.Box(
-                low=np.concatenate([base.low, np.zeros(count, dtype=np.float32)]),
-                high=np.concatenate([base.high, np.full(count, np.log10(self.longest_hold), dtype=np.float32)]),
+                low=np.concatenate([base.low, np.zeros(extra, dtype=np.float32)]),
+                high=np.concatenate([base.high, np.full(extra, np.log10(self.longest_hold), dtype=np.float32)]),
                 dtype=np.float32,
             )
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -239,6 +305,17 @@ class EventLevelVectorEnv(VectorEnv):
         info = {"time": np.zeros(self.num_envs), "_time": np.ones(self.num_envs, dtype=bool)}
         return self._seen.copy(), info
 
+    @property
+    def decision_observations(self) -> np.ndarray:
+        """The per-check observation at each row's current decision (its update instant): what a
+        per-check trigger (an expert planner) sees there, ``(num_envs, d)``."""
+        return self._obs.copy()
+
+    @property
+    def decision_holds(self) -> np.ndarray:
+        """The hold in check periods each action stands for at each row's current decision, ``(num_envs, K)``."""
+        return self._holds.copy()
+
     def _decide(self, rows: np.ndarray) -> None:
         """The agent's observations and the holds of its actions at the update instants of ``rows``."""
         if rows.size:
@@ -260,6 +337,8 @@ class EventLevelVectorEnv(VectorEnv):
         terms = np.zeros((self.num_envs, len(REWARD_TERMS)))
         if rows.size:
             holds = self._holds[rows, actions[rows]]
+            if self.refine:
+                holds = refine_holds(self, self._obs[rows], holds)
             sums, taken, forced_rows, ended = self._hold(rows, holds)
             rewards[rows], terms[rows] = sums[:, 0], sums[:, 1:]
             hold[rows], forced[rows] = taken, forced_rows
@@ -348,13 +427,37 @@ _EPISODE_FIELDS = ("state", "held_state", "held_input", "time", "last_event_time
 """The fields of a nominal batch the event loop advances."""
 
 
-def _check_fractions(fractions: Any) -> np.ndarray:
+def check_grid(fractions: Any, offsets: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The grid's fractions and offsets (None: all 0), checked: fractions in ``(0, 1]``, offsets
+    non-negative integers, one per fraction, the holds ``round(f m) - offset`` increasing with
+    the action for a long certified hold (fractions non-decreasing, offsets decreasing where equal)."""
     arr = np.asarray(fractions, dtype=float)
     if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr > 1):
         raise InvalidInputError(f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {fractions!r}")
-    if np.any(np.diff(arr) <= 0):
-        raise InvalidInputError(f"fractions must be increasing, got {arr.tolist()}")
-    return arr
+    if offsets is None:
+        if np.any(np.diff(arr) <= 0):
+            raise InvalidInputError(f"fractions must be increasing, got {arr.tolist()}")
+        return arr, None
+    off = np.asarray(offsets)
+    if off.shape != arr.shape or off.dtype.kind not in "iu" or np.any(off < 0):
+        raise InvalidInputError(
+            f"offsets must be non-negative integers (check periods), one per fraction ({arr.size}), got {offsets!r}"
+        )
+    off = off.astype(np.int64)
+    steps, drops = np.diff(arr), np.diff(off)
+    if np.any(steps < 0) or np.any((steps == 0) & (drops >= 0)):
+        raise InvalidInputError(
+            "the grid's holds must increase with the action: fractions non-decreasing, offsets decreasing where the fractions are equal"
+        )
+    return arr, off
+
+
+def fraction_holds(fractions: np.ndarray, offsets: np.ndarray | None, limits: np.ndarray) -> np.ndarray:
+    """The holds ``max(1, round(f m) - offset)`` of every fraction at every certified hold ``m``, ``(B, K)``."""
+    holds = np.round(np.asarray(fractions)[None, :] * np.asarray(limits)[:, None]).astype(np.int64)
+    if offsets is not None:
+        holds -= np.asarray(offsets, dtype=np.int64)[None, :]
+    return np.maximum(1, holds)
 
 
 def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -375,15 +478,60 @@ def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.
     compute the same inputs."""
     obs = np.asarray(observations)
     rows = obs.shape[0]
-    if env.hold_mode == "steps":
-        return obs, np.broadcast_to(np.asarray(env.holds, dtype=np.int64), (rows, len(env.holds)))
+    certified = bool(getattr(env, "certified_feature", False))
     states = np.asarray(obs[:, : env.plant.n], dtype=np.float64)
-    if not env.lookahead:
+    if env.hold_mode == "steps":
+        holds = np.broadcast_to(np.asarray(env.holds, dtype=np.int64), (rows, len(env.holds)))
+        if not certified:
+            return obs, holds
         limits = certified_hold_limits(env.model, states, env.longest_hold)
-        return obs, np.maximum(1, np.round(env.fractions[None, :] * limits[:, None])).astype(np.int64)
-    holds, following = lookahead_holds(env.model, states, env.fractions, env.longest_hold)
-    features = np.log10(following.astype(np.float64)).astype(np.float32)
-    return np.concatenate([obs.astype(np.float32), features], axis=1), holds
+        return _with_features(obs, limits, None), holds
+    limits = certified_hold_limits(env.model, states, env.longest_hold)
+    holds = fraction_holds(env.fractions, getattr(env, "offsets", None), limits)
+    if not env.lookahead:
+        return (_with_features(obs, limits, None) if certified else obs), holds
+    following = following_holds(env.model, states, holds, env.longest_hold)
+    return _with_features(obs, limits if certified else None, following), holds
+
+
+def refine_holds(env: Any, observations: np.ndarray, holds: np.ndarray) -> np.ndarray:
+    """The chosen holds refined by a local search on the model: per row, among the holds ``j``
+    within ``env.refine`` check periods of ``holds[b]`` that keep the certificate (``j <= m``, the
+    certified hold from the observed state), the one whose *reach* ``j + n(j)`` is longest, ``n(j)``
+    the certified hold after the next update, made at ``j`` (the latest on ties).  The reach is when
+    the second update after this one falls due: the quantity the planner's gains come from, and
+    one that changes within a check period near the end of the certified hold (``docs/imitation.md``).
+
+    Cost: the hold's rollout and ``2 refine + 1`` certified holds per row (compiled loops of
+    :class:`~etc_gym.envs.rollouts.CertifiedModel`).  ``env`` as :func:`decision_inputs`, with ``refine``.
+    """
+    obs = np.asarray(observations)
+    holds = np.asarray(holds, dtype=np.int64).reshape(-1)
+    delta = int(env.refine)
+    if not delta or not holds.size:
+        return holds
+    states = np.asarray(obs[:, : env.plant.n], dtype=np.float64)
+    limits = certified_hold_limits(env.model, states, env.longest_hold)
+    lows = np.maximum(1, np.minimum(holds, limits) - delta)
+    highs = np.maximum(lows, np.minimum(limits, holds + delta))
+    picks = [np.arange(lo, hi + 1) for lo, hi in zip(lows.tolist(), highs.tolist())]
+    following = following_holds(env.model, states, picks, env.longest_hold)
+    out = np.empty_like(holds)
+    for r, (js, n) in enumerate(zip(picks, following)):
+        reach = js + n
+        out[r] = js[js.size - 1 - int(np.argmax(reach[::-1]))]
+    return out
+
+
+def _with_features(obs: np.ndarray, limits: np.ndarray | None, following: np.ndarray | None) -> np.ndarray:
+    """The observation followed by ``log10`` of the certified hold (``limits``) and of the next
+    certified hold per action (``following``), where given (float32)."""
+    parts = [np.asarray(obs, dtype=np.float32)]
+    if limits is not None:
+        parts.append(np.log10(np.asarray(limits, dtype=np.float64)).astype(np.float32)[:, None])
+    if following is not None:
+        parts.append(np.log10(following.astype(np.float64)).astype(np.float32))
+    return np.concatenate(parts, axis=1)
 
 
 class EventLevelEnv(gym.Env):

@@ -36,6 +36,7 @@ __all__ = [
     "CertifiedModel",
     "certified_hold_limits",
     "lookahead_holds",
+    "following_holds",
     "check_rho",
     "ShieldError",
 ]
@@ -324,25 +325,38 @@ def certified_hold_limits(model: CertifiedModel, states: np.ndarray, window: int
 
 
 def lookahead_holds(
-    model: CertifiedModel, states: np.ndarray, fractions: np.ndarray, window: int
+    model: CertifiedModel, states: np.ndarray, fractions: np.ndarray, window: int, limits: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per state and fraction: the hold ``max(1, round(f m))`` (``m`` the certified hold after an
-    update at the state, :func:`certified_hold_limits`) and the certified hold after the next
-    update, made at its end, ``(B, K)`` each: what each choice of fraction leads to, one update ahead.
+    update at the state, :func:`certified_hold_limits`, or ``limits`` where the caller has them)
+    and the certified hold after the next update, made at its end, ``(B, K)`` each: what each
+    choice of fraction leads to, one update ahead.
     """
     x = _rows(states, model.plant.n)
-    rows = x.shape[0]
     fractions = np.asarray(fractions, dtype=float)
-    limits = certified_hold_limits(model, x, window)
+    if limits is None:
+        limits = certified_hold_limits(model, x, window)
     holds = np.maximum(1, np.round(fractions[None, :] * limits[:, None])).astype(np.int64)
+    return holds, following_holds(model, x, holds, window)
+
+
+def following_holds(model: CertifiedModel, states: np.ndarray, holds: Any, window: int) -> Any:
+    """Per state and hold ``holds[b, a]`` after an update there: the certified hold after the next
+    update, made at the hold's end (:func:`certified_hold_limits`), ``(B, K)``; ``holds`` may also
+    be a list of one array of holds per state (then a list of arrays is returned)."""
+    x = _rows(states, model.plant.n)
+    rows = x.shape[0]
+    per_row = [np.asarray(h, dtype=np.int64) for h in holds]
+    if not rows:
+        return [] if isinstance(holds, list) else np.zeros((0, np.shape(holds)[-1]), dtype=np.int64)
     u = model.control(x)
     after, _ = model.step(x, u)
-    picks = [np.unique(h) for h in holds]
+    picks = [np.unique(h) for h in per_row]
     on_the_way = model.states_at(after, u, np.ones(rows, dtype=np.int64), picks)
     next_limits = certified_hold_limits(model, np.concatenate(on_the_way), window)
-    following = np.empty_like(holds)
+    following = []
     at = 0
-    for r, p in enumerate(picks):
-        following[r] = next_limits[at + np.searchsorted(p, holds[r])]
+    for h, p in zip(per_row, picks):
+        following.append(next_limits[at + np.searchsorted(p, h)])
         at += p.size
-    return holds, following
+    return following if isinstance(holds, list) else np.array(following, dtype=np.int64).reshape(rows, -1)
