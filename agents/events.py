@@ -27,19 +27,27 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from etc_gym.agents.hyperparams.base import PPOHyperparams
 from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization import TriggerFileError
 from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.checks import integer, real_number, short_repr
 from etc_gym.envs.config import MAX_STEPS, EnvConfig
-from etc_gym.envs.event_env import EventLevelVectorEnv, decision_inputs
+from etc_gym.envs.event_env import EventLevelVectorEnv, check_grid, decision_inputs, refine_holds
 from etc_gym.envs.rollouts import CertifiedModel, ShieldError
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
-__all__ = ["EventLevelSB3VecEnv", "EventLevelTrigger", "make_event_training_env"]
+__all__ = [
+    "EventLevelSB3VecEnv",
+    "EventLevelTrigger",
+    "make_event_training_env",
+    "event_env_settings",
+    "event_metadata",
+    "event_trigger_from_metadata",
+]
 
 
 class EventLevelSB3VecEnv(SharedBatchVecEnv):
@@ -101,6 +109,9 @@ def make_event_training_env(
     max_hold: float | None = None,
     hold_mode: str = "steps",
     lookahead: bool = False,
+    hold_grid: str = "log",
+    refine: int = 0,
+    certified_feature: bool = False,
     **env_kwargs: Any,
 ) -> EventLevelSB3VecEnv:
     """``n_envs`` event-level training episodes of ``plant`` as one SB3 ``VecEnv``, seeded (``seed + i``).
@@ -108,6 +119,8 @@ def make_event_training_env(
     :param shield_rho: the shield's ``rho`` (None: no shield); :param hold_count: hold lengths to
         choose from; :param max_hold: the longest hold [s] (None: half the horizon);
     :param hold_mode: ``"steps"`` or ``"fraction"`` (of the certified hold);
+    :param lookahead: :param hold_grid: :param refine: :param certified_feature: as
+        :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`;
     :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings.
     """
     venv = EventLevelVectorEnv(
@@ -117,6 +130,9 @@ def make_event_training_env(
         max_hold=max_hold,
         hold_mode=hold_mode,
         lookahead=lookahead,
+        hold_grid=hold_grid,
+        refine=refine,
+        certified_feature=certified_feature,
         shield_rho=shield_rho,
         autoreset_mode=AutoresetMode.SAME_STEP,
         **env_kwargs,
@@ -124,6 +140,48 @@ def make_event_training_env(
     vec = EventLevelSB3VecEnv(venv)
     vec.seed(seed)
     return vec
+
+
+def event_env_settings(hp: PPOHyperparams) -> dict[str, Any]:
+    """The :class:`~etc_gym.envs.event_env.EventLevelVectorEnv` keywords of an event-level run's
+    training env (its holds, features, shield, reward and :attr:`PPOHyperparams.train_env`)."""
+    return {
+        "shield_rho": hp.shield_rho,
+        "hold_count": hp.hold_count,
+        "max_hold": hp.max_hold,
+        "hold_mode": hp.hold_mode,
+        "lookahead": hp.lookahead,
+        "hold_grid": hp.hold_grid,
+        "refine": hp.refine,
+        "certified_feature": hp.certified_feature,
+        "update_cost": hp.update_cost,
+        **hp.train_env,
+    }
+
+
+def event_metadata(hp: PPOHyperparams, venv: Any) -> dict[str, Any]:
+    """What a trigger file of an event-level run records about its actions and inputs (read back by
+    :func:`event_trigger_from_metadata`): ``venv`` is its training env (SB3 ``VecEnv`` or
+    :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`)."""
+    get = venv.get_attr if hasattr(venv, "get_attr") else (lambda name: [getattr(venv, name)])
+    meta: dict[str, Any] = {
+        "decisions": "event",
+        "hold_mode": hp.hold_mode,
+        "longest_hold_steps": int(get("longest_hold")[0]),
+        "lookahead": hp.lookahead,
+    }
+    if hp.certified_feature:  # recorded only where set: files of earlier runs read back as before
+        meta["certified_feature"] = True
+    if hp.refine:
+        meta["refine"] = int(hp.refine)
+    if hp.hold_mode == "fraction":
+        meta["fractions"] = [float(f) for f in get("fractions")[0]]
+        offsets = get("offsets")[0]
+        if offsets is not None:
+            meta["offsets"] = [int(o) for o in offsets]
+    else:
+        meta["hold_steps"] = [int(h) for h in get("holds")[0]]
+    return meta
 
 
 class EventLevelTrigger(HoldTrigger):
@@ -141,6 +199,12 @@ class EventLevelTrigger(HoldTrigger):
     :param hold_seconds: ``"steps"``: the hold of each action [s] (``metadata["hold_steps"] * train_dt``).
     :param fractions: ``"fraction"``: the fraction of the certified hold of each action.
     :param longest_hold_seconds: the longest hold [s] (``"fraction"``).
+    :param lookahead: :param certified_feature: the network's extra inputs (as the event-level
+        environment's options of these names).
+    :param offsets: ``"fraction"``: check periods taken off each action's hold (the event-level
+        environment's ``offsets``; None: none).
+    :param refine: check periods around the chosen hold searched for the longest reach (the
+        event-level environment's ``refine``, :func:`~etc_gym.envs.event_env.refine_holds`; 0: none).
     :param rho: the shield's ``rho`` (the trained one); :param config: the settings of the
         environment it acts in (its check period and substeps; the plant's task defaults where None).
     :raises ShieldError: a network whose action count is not the number of holds, or both or
@@ -158,6 +222,9 @@ class EventLevelTrigger(HoldTrigger):
         lookahead: bool = False,
         rho: float = 0.0,
         config: EnvConfig | None = None,
+        certified_feature: bool = False,
+        offsets: Sequence[int] | np.ndarray | None = None,
+        refine: int = 0,
     ) -> None:
         if not isinstance(trigger, LearnedTrigger):
             raise ShieldError(f"EventLevelTrigger wraps a LearnedTrigger, got {type(trigger)!r}")
@@ -170,11 +237,21 @@ class EventLevelTrigger(HoldTrigger):
         if choices.ndim != 1 or choices.size != trigger.action_count:
             raise ShieldError(f"the network has {trigger.action_count} actions but {choices.size} holds were given")
         self.fractions = None if fractions is None else choices
+        self.offsets = None
+        if offsets is not None:
+            if fractions is None:
+                raise ShieldError("offsets go with fractions (hold_mode 'fraction')")
+            try:
+                _, self.offsets = check_grid(choices, np.asarray(offsets))
+            except InvalidInputError as exc:
+                raise ShieldError(str(exc)) from None
         self.hold_seconds = None if hold_seconds is None else choices
         self.holds = np.maximum(1, np.round(choices / self.dt)).astype(np.int64) if fractions is None else None
         longest = longest_hold_seconds if longest_hold_seconds is not None else 0.5 * trigger.plant.task.horizon
         self.longest_hold = max(1, int(round(float(longest) / self.dt)))
         self.lookahead = bool(lookahead)
+        self.certified_feature = bool(certified_feature)
+        self.refine = integer(refine, "refine (check periods)", minimum=0, maximum=MAX_STEPS, error=ShieldError)
         self.model = CertifiedModel(trigger.plant, self.config)
 
     @property
@@ -191,7 +268,10 @@ class EventLevelTrigger(HoldTrigger):
             picks = np.minimum(
                 (self.trigger.rng.random((probs.shape[0], 1)) > cumulative).sum(axis=1), probs.shape[1] - 1
             )
-        return holds[np.arange(picks.size), picks], np.zeros(picks.size, dtype=bool)
+        chosen = holds[np.arange(picks.size), picks]
+        if self.refine:
+            chosen = refine_holds(self, np.asarray(observation), chosen)
+        return chosen, np.zeros(picks.size, dtype=bool)
 
     def save(self, path: Path | str) -> Path:
         """Save the network (its metadata record the holds and the shield's ``rho``)."""
@@ -249,7 +329,22 @@ def event_trigger_from_metadata(trigger: LearnedTrigger, config: EnvConfig | Non
             integer(h, f"metadata.hold_steps[{i}]", minimum=1, maximum=MAX_STEPS, error=TriggerFileError)
             for i, h in enumerate(choices)
         ]
-    if any(b <= a for a, b in zip(values, values[1:])):
+    offsets = meta.get("offsets")
+    if offsets is not None:
+        if mode != "fraction" or not isinstance(offsets, list) or len(offsets) != len(values):
+            raise TriggerFileError(
+                f"metadata.offsets must list one offset per fraction ({len(values)}) with hold_mode 'fraction', "
+                f"got {_short(offsets)}"
+            )
+        offsets = [
+            integer(o, f"metadata.offsets[{i}]", minimum=0, maximum=MAX_STEPS, error=TriggerFileError)
+            for i, o in enumerate(offsets)
+        ]
+        try:
+            check_grid(np.asarray(values, dtype=float), np.asarray(offsets, dtype=np.int64))
+        except InvalidInputError as exc:
+            raise TriggerFileError(f"metadata.fractions and offsets: {exc}") from None
+    elif any(b <= a for a, b in zip(values, values[1:])):
         raise TriggerFileError(f"metadata.{key} must be increasing, got {_short(choices)}")
     longest = meta.get("longest_hold_steps")
     if longest is not None:
@@ -259,16 +354,34 @@ def event_trigger_from_metadata(trigger: LearnedTrigger, config: EnvConfig | Non
         raise TriggerFileError(f"metadata.lookahead must be true or false, got {_short(lookahead)}")
     if lookahead and mode != "fraction":
         raise TriggerFileError("metadata.lookahead is true, but lookahead needs hold_mode 'fraction' (it is 'steps')")
+    certified_feature = meta.get("certified_feature", False)
+    if not isinstance(certified_feature, bool):
+        raise TriggerFileError(f"metadata.certified_feature must be true or false, got {_short(certified_feature)}")
+    refine = integer(meta.get("refine", 0), "metadata.refine", minimum=0, maximum=MAX_STEPS, error=TriggerFileError)
     rho = meta.get("shield_rho")
     rho = 0.0 if rho is None else float(rho)  # checked to lie in [0, 1) when the file was read
     longest_seconds = None if longest is None else float(longest) * train_dt
     if mode == "fraction":
         return EventLevelTrigger(
-            trigger, fractions=values, longest_hold_seconds=longest_seconds, lookahead=lookahead, rho=rho, config=config
+            trigger,
+            fractions=values,
+            longest_hold_seconds=longest_seconds,
+            lookahead=lookahead,
+            rho=rho,
+            config=config,
+            certified_feature=certified_feature,
+            offsets=offsets,
+            refine=refine,
         )
     seconds = np.asarray(values, dtype=float) * train_dt
     return EventLevelTrigger(
-        trigger, hold_seconds=seconds, longest_hold_seconds=longest_seconds, rho=rho, config=config
+        trigger,
+        hold_seconds=seconds,
+        longest_hold_seconds=longest_seconds,
+        rho=rho,
+        config=config,
+        certified_feature=certified_feature,
+        refine=refine,
     )
 
 

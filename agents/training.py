@@ -26,7 +26,7 @@ import contextlib
 import json
 import platform
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
-from etc_gym.agents.events import EventLevelTrigger, make_event_training_env
+from etc_gym.agents.events import EventLevelTrigger, event_env_settings, event_metadata, make_event_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.scenario_mixture import check_scenario_scale, check_training_scenarios
 from etc_gym.agents.serialization import (
@@ -168,19 +168,7 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
 
 def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
     if hp.decisions == "event":
-        venv: Any = VecMonitor(
-            make_event_training_env(
-                plant,
-                hp.n_envs,
-                seed,
-                shield_rho=hp.shield_rho,
-                hold_count=hp.hold_count,
-                max_hold=hp.max_hold,
-                hold_mode=hp.hold_mode,
-                lookahead=hp.lookahead,
-                **_env_settings(hp),
-            )
-        )
+        venv: Any = VecMonitor(make_event_training_env(plant, hp.n_envs, seed, **event_env_settings(hp)))
     else:
         venv = make_training_env(
             plant,
@@ -405,6 +393,7 @@ def train_trigger(
     train_scenarios: Sequence[str] | str | None = None,
     train_scenario_scale: float | None = None,
     folder_lock: FolderLock | None = None,
+    initialize: Callable[[Any], None] | None = None,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
 
@@ -457,6 +446,9 @@ def train_trigger(
         after the settings are checked (if it is not held yet) and leaves held for the caller to
         release: the command line holds the run folder so from training through the comparison.
         None: a lock taken and released here.
+    :param initialize: called with a new PPO model (not on ``resume``) before training, e.g. to load
+        a cloned network (:func:`etc_gym.agents.imitation.train_imitation`); the initial network is
+        then validated first, at the first step, so the best trigger is never worse than it.
     :raises ResumeError: ``resume`` without a usable checkpoint.
     :raises etc_gym.locks.FolderLockedError: another process (a run or a sweep) is writing to ``out_dir``.
     """
@@ -501,6 +493,9 @@ def train_trigger(
             ).model
         else:
             model = _new_model(hp, venv, seed, tensorboard_dir, verbose)
+            if initialize is not None:
+                initialize(model)
+                state.next_eval = 0  # the initial network is scored first
 
         session_start = time.perf_counter()
         train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
@@ -513,14 +508,7 @@ def train_trigger(
             "shield_rho": hp.shield_rho,
         }
         if hp.decisions == "event":  # one decision per update: the holds the actions stand for
-            metadata["decisions"] = "event"
-            metadata["hold_mode"] = hp.hold_mode
-            metadata["longest_hold_steps"] = int(venv.get_attr("longest_hold")[0])
-            metadata["lookahead"] = hp.lookahead
-            if hp.hold_mode == "fraction":
-                metadata["fractions"] = [float(f) for f in venv.get_attr("fractions")[0]]
-            else:
-                metadata["hold_steps"] = [int(h) for h in venv.get_attr("holds")[0]]
+            metadata.update(event_metadata(hp, venv))
         if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)
             metadata["train_scenarios"] = list(hp.train_scenarios)
             metadata["train_scenario_scale"] = hp.train_scenario_scale

@@ -133,7 +133,8 @@ def load_trigger(
         path,
         int(archive.model.action_space.n),
         expected_actions=len(holds) if holds else 2,
-        extra_inputs=len(holds) if holds and archive.metadata.get("lookahead") else 0,
+        extra_inputs=(len(holds) if holds and archive.metadata.get("lookahead") is True else 0)
+        + int(bool(holds) and archive.metadata.get("certified_feature") is True),
     )
     norm: dict[str, Any] = {}
     if archive.normalization is not None:

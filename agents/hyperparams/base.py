@@ -73,6 +73,13 @@ class PPOHyperparams:
     :param max_hold: with ``decisions="event"``: the longest hold [s] (None: half the training horizon).
     :param lookahead: with ``hold_mode="fraction"``: the agent also sees, per action, the certified
         hold after the next update (:func:`etc_gym.envs.event_env.decision_inputs`).
+    :param hold_grid: with ``hold_mode="fraction"``: ``"log"`` (``hold_count`` fractions log-spaced
+        from 0.02 to 1) or ``"edge"`` (dense at the certified hold's end, where a planner updates:
+        :func:`etc_gym.envs.event_env.edge_choices`).
+    :param refine: with ``decisions="event"``: check periods around the chosen hold searched on
+        the model for the longest reach (:func:`etc_gym.envs.event_env.refine_holds`; 0: none).
+    :param certified_feature: with ``decisions="event"``: the agent also sees ``log10`` of the
+        certified hold from the update's state (one entry, computed anyway in ``"fraction"`` mode).
     :param notes: free text shown in ``config.json``.
     """
 
@@ -108,6 +115,9 @@ class PPOHyperparams:
     hold_count: int | None = None
     max_hold: float | None = None
     lookahead: bool = False
+    hold_grid: str = "log"
+    refine: int = 0
+    certified_feature: bool = False
     notes: str = ""
 
     def __post_init__(self) -> None:  # noqa: C901 - one check per field
@@ -168,6 +178,17 @@ class PPOHyperparams:
             raise InvalidInputError(f"lookahead must be true or false, got {self.lookahead!r}")
         if self.lookahead and self.hold_mode != "fraction":
             raise InvalidInputError("lookahead needs hold_mode='fraction'")
+        if self.hold_grid not in ("log", "edge"):
+            raise InvalidInputError(f"hold_grid must be 'log' or 'edge', got {short_repr(self.hold_grid)}")
+        if self.hold_grid != "log" and self.hold_mode != "fraction":
+            raise InvalidInputError("hold_grid='edge' needs hold_mode='fraction'")
+        integer(self.refine, "refine (check periods)", minimum=0, maximum=MAX_TIMESTEPS)
+        if self.refine and self.decisions != "event":
+            raise InvalidInputError("refine needs decisions='event'")
+        if not isinstance(self.certified_feature, bool):
+            raise InvalidInputError(
+                f"certified_feature must be true or false, got {short_repr(self.certified_feature)}"
+            )
 
     def with_overrides(self, **overrides: Any) -> PPOHyperparams:
         """A copy with the given fields replaced (``None`` values are ignored).
