@@ -12,6 +12,7 @@ built-in or user-defined, :func:`hyperparams_for` (the plant's declared ones, el
 from __future__ import annotations
 
 from etc_gym.agents.hyperparams.base import DECISION_LEVELS, PPOHyperparams
+from etc_gym.agents.hyperparams.imitation import ImitationSettings
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.builtin import builtin_plants
 from etc_gym.plants.numeric import Plant
@@ -24,6 +25,9 @@ __all__ = [
     "get_hyperparams",
     "hyperparams_for",
     "generic_hyperparams",
+    "ImitationSettings",
+    "imitation_settings_for",
+    "declares_imitation",
 ]
 
 
@@ -100,3 +104,24 @@ def generic_hyperparams(plant_name: str, decisions: str = "check") -> PPOHyperpa
 def hyperparams_for(plant: Plant, decisions: str = "check") -> PPOHyperparams:
     """The plant's declared hyperparameters if it has them, else :func:`generic_hyperparams`."""
     return _table(decisions).get(plant.name) or generic_hyperparams(plant.name, decisions)
+
+
+def declares_imitation(plant: Plant) -> bool:
+    """True where the plant's module declares settings of learning from a planner."""
+    declared = builtin_plants().get(plant.name)
+    return declared is not None and declared.imitation is not None
+
+
+def imitation_settings_for(plant: Plant) -> ImitationSettings:
+    """The plant's settings of learning from a planner (``imitation`` of its module), else generic
+    ones: the plant's event-level hyperparameters (:func:`hyperparams_for`) on the ``"edge"`` grid
+    of 40 holds with the certified-hold feature, 200 expert episodes of the nominal robust planner,
+    PPO fine-tuning for a fifth of the event-level budget."""
+    declared = builtin_plants().get(plant.name)
+    if declared is not None and declared.imitation is not None:
+        return ImitationSettings(plant=plant.name, **dict(declared.imitation))
+    event = hyperparams_for(plant, "event").with_overrides(
+        hold_mode="fraction", hold_grid="edge", hold_count=40, certified_feature=True
+    )
+    ppo = event.with_overrides(total_timesteps=max(1, event.total_timesteps // 5), normalize_reward=False)
+    return ImitationSettings(plant=plant.name, ppo=ppo, episodes=200, notes="generic imitation settings")

@@ -45,6 +45,8 @@ class BuiltinPlant:
         and ``train_env`` are the settings of the ``-Train-v0`` id.  None: the generic
         defaults, and no ``-Train-v0`` id.
     :param ppo_events: the same for the event-level trigger (``decisions="event"``).
+    :param imitation: the keywords of :class:`etc_gym.agents.hyperparams.imitation.ImitationSettings`
+        (all but ``plant``) of the event-level trigger learned from a planner (None: the generic ones).
     :param renderer: ``"module:Class"`` of a :class:`etc_gym.envs.rendering.Renderer` subclass
         that draws the plant (None: the generic states-and-error panels).
     """
@@ -55,6 +57,7 @@ class BuiltinPlant:
     task: Callable[[], TaskDefaults]
     ppo: Mapping[str, Any] | None = field(default=None, repr=False)
     ppo_events: Mapping[str, Any] | None = field(default=None, repr=False)
+    imitation: Mapping[str, Any] | None = field(default=None, repr=False)
     renderer: str | None = None
 
     def __post_init__(self) -> None:
@@ -67,6 +70,8 @@ class BuiltinPlant:
         for label, settings in (("ppo", self.ppo), ("ppo_events", self.ppo_events)):
             if settings is not None and not {"update_cost", "train_env"} <= set(settings):
                 raise InvalidInputError(f"{self.name}: {label} must give at least update_cost and train_env")
+        if self.imitation is not None and "ppo" not in self.imitation:
+            raise InvalidInputError(f"{self.name}: imitation must give at least ppo (the learner's settings)")
 
     def __call__(self) -> tuple[PlantSpec, TaskDefaults]:
         return self.spec(), self.task()

@@ -20,7 +20,7 @@ from etc_gym.plants.builtin import BuiltinPlant
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["PLANT", "PPO", "PPO_EVENTS", "example1_spec", "example1_task", "paper_initial_states"]
+__all__ = ["PLANT", "PPO", "PPO_EVENTS", "IMITATION", "example1_spec", "example1_task", "paper_initial_states"]
 
 
 def paper_initial_states() -> np.ndarray:
@@ -183,6 +183,48 @@ PPO_EVENTS: dict[str, Any] = dict(
     notes="event level: one decision per update (how long to hold), behind the shield, at 3 ms / 25 s.",
 )
 
+# Learning the event-level trigger from a planner (etc_gym.agents.imitation.train_imitation;
+# etc_gym.agents.hyperparams.imitation.ImitationSettings keywords; measured: docs/imitation.md).
+IMITATION: dict[str, Any] = dict(
+    # The expert: the receding-horizon planner on the nominal model (no ensemble, one integrator):
+    # 9.3 updates per episode from the training distribution, greedy 19.1, the beam-search planner 11.8.
+    expert="robust_planner",
+    expert_settings={"copies": 0, "fine_integrator": False},
+    # 200 episodes: about 2,500 labelled decisions (2.5 min of planning on the loaded 2-core machine).
+    episodes=200,
+    # The clone: 200 passes of cross-entropy (40 fitted too little: 40 % of the labels; 500
+    # overfitted: 84 % of the labels but more updates), Adam 1e-3, minibatches of 256.
+    epochs=200,
+    batch_size=256,
+    learning_rate=1e-3,
+    value_epochs=100,
+    finetune=True,
+    ppo=dict(
+        PPO_EVENTS,
+        # 40 holds dense at the certified hold's end, where the planner updates (a quarter exactly
+        # 0..9 check periods before it): the planner's holds rounded to today's 16 log-spaced
+        # fractions need 15.9 updates where its own need 10.9, on this grid 13.2.
+        hold_grid="edge",
+        hold_count=40,
+        # ... and each chosen hold moved, within 32 check periods, to the instant whose reach (the
+        # hold plus the certified hold after the next update) is longest: one check period earlier
+        # than the planner's instant costs it 40 % more updates, which no grid of 40 resolves.
+        refine=32,
+        certified_feature=True,
+        # PPO starts from the clone: a small step size, no entropy bonus (the clone is already
+        # sharp), rewards unscaled (the value network is fitted to the clone's raw returns).
+        total_timesteps=20_000,
+        learning_rate=1e-4,
+        ent_coef=0.0,
+        n_epochs=4,
+        clip_range=0.1,
+        normalize_reward=False,
+        eval_freq=5_000,
+        checkpoint_freq=5_000,
+        notes="event level, learned from the planner (clone, then PPO), behind the shield, at 3 ms / 25 s.",
+    ),
+)
+
 PLANT = BuiltinPlant(
     name="example1",
     env_name="CenterManifoldExample1",
@@ -190,5 +232,6 @@ PLANT = BuiltinPlant(
     task=example1_task,
     ppo=PPO,
     ppo_events=PPO_EVENTS,
+    imitation=IMITATION,
 )
 """Example 1's declaration: what the registry, the ids, the hyperparameters and the renderer read."""
