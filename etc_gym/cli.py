@@ -123,7 +123,16 @@ class Args:
     """with resume: accept an old-format checkpoint (unpickles it; only for run folders you trust)"""
     event_timesteps: int | None = None
     """decisions of the event-level trigger trained beside (in <run folder>/events; default: the
-    plant's event-level hyperparameters; 0: none)"""
+    plant's event-level hyperparameters; 0: none); learned from a planner: its PPO fine-tuning's"""
+    decisions: str = "both"
+    """which triggers: "check" (deciding at every check instant), "event" (once per update, in the
+    run folder itself) or "both" (the event-level one in <run folder>/events)"""
+    imitate: str = "auto"
+    """the event-level trigger learns from this planner first ("planner": the plant's expert, or a rule
+    name such as robust_planner, certified_planner; "none": PPO alone; "auto": the plant's expert where
+    its module declares imitation settings)"""
+    imitation_episodes: int | None = None
+    """expert episodes of learning from a planner (default: the plant's imitation settings)"""
 
 
 def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
@@ -165,6 +174,26 @@ def parse_train_args(argv: list[str], prog: str = "etc-gym train") -> Args:
         default=None,
         help="decisions of the event-level trigger (one decision per update, behind the shield) trained "
         "beside the per-check one in <run folder>/events (default: the plant's file; 0: none)",
+    )
+    parser.add_argument(
+        "--decisions",
+        choices=("check", "event", "both"),
+        default=Args.decisions,
+        help="train the trigger deciding at every check instant, the event-level one (one decision per update, "
+        "in the run folder itself), or both (the event-level one in <run folder>/events; the default)",
+    )
+    parser.add_argument(
+        "--imitate",
+        default=Args.imitate,
+        help="the event-level trigger learns from a planner first, then PPO fine-tunes it: 'planner' (the "
+        "plant's expert), a rule name (robust_planner, certified_planner), 'none' (PPO alone), or 'auto' "
+        "(the default: the plant's expert where its module declares imitation settings)",
+    )
+    parser.add_argument(
+        "--imitation-episodes",
+        type=_step_count(1),
+        default=None,
+        help="expert episodes of learning from a planner (default: the plant's imitation settings)",
     )
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     parser.add_argument(
@@ -258,9 +287,10 @@ def compare_and_report(
     progress: bool,
     certified: bool = True,
     event_trigger: Trigger | None = None,
+    event_label: str = "event-level ppo + shield",
 ) -> None:
     """Evaluate the trigger and every analytic rule on the test states; print and write the results
-    (with ``event_trigger``, an event-level trigger, in the certified comparison too)."""
+    (with ``event_trigger``, an event-level trigger, in the certified comparison too, as ``event_label``)."""
     from etc_gym import baselines
     from etc_gym.agents.training import comparison_initial_states
     from etc_gym.evaluation import evaluate
@@ -299,7 +329,9 @@ def compare_and_report(
     plot_trajectories(out_dir / "trajectories.png", plant, comparison.results, ("ppo", PAPER_RULE))
     print(f"wrote {paths['json']}, {paths['csv']}, {out_dir / 'pareto.png'}, {out_dir / 'trajectories.png'}")
     if certified:
-        certified_report(trigger, plant, out_dir, states, progress, event_trigger=event_trigger)
+        certified_report(
+            trigger, plant, out_dir, states, progress, event_trigger=event_trigger, event_label=event_label
+        )
 
 
 def certified_report(
@@ -309,6 +341,7 @@ def certified_report(
     states: np.ndarray,
     progress: bool,
     event_trigger: Trigger | None = None,
+    event_label: str = "event-level ppo + shield",
 ) -> None:
     """The certified comparison (rho = 0): the learned trigger bare and behind the shield (an
     event-level one behind its shield), beside the analytic certified frontier and the
@@ -330,8 +363,8 @@ def certified_report(
             triggers["ppo + shield (rho=0)"] = shielded(learned, rho=0.0)
             focus = "ppo + shield (rho=0)"
     if event_trigger is not None:
-        triggers["event-level ppo + shield"] = event_trigger
-        focus = "event-level ppo + shield"
+        triggers[event_label] = event_trigger
+        focus = event_label
     triggers.update(analytic_frontier(plant, states, rho=0.0, schedule_budget=MAIN_JOB_BUDGET, progress=progress))
     comparison = certified_comparison(triggers, plant, states, rho=0.0, progress=progress)
     print()
@@ -352,8 +385,9 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     from etc_gym.locks import LOCK_NAME, FolderLock
 
     args = parse_train_args(argv, prog)
-    from etc_gym.agents import hyperparams_for, train_trigger
+    from etc_gym.agents import hyperparams_for, load_trigger, train_trigger
     from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS
+    from etc_gym.agents.imitation import imitation_plan, train_imitation
     from etc_gym.agents.training import check_train_settings
     from etc_gym.experiments.plots import plot_learning_curve
     from etc_gym.plants import get_plant
@@ -364,99 +398,123 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     # file).  --resume continues the checkpoint in it, which is vetted whole before any work.
     check_output_folder(out_dir, written_by=None if args.resume else LOCK_NAME)
     hp = hyperparams_for(plant)
-    event_dir = out_dir / "events"
-    events_stage = args.event_timesteps != 0 and (args.event_timesteps is not None or plant.name in EVENT_HYPERPARAMS)
+    per_check = args.decisions != "event"
+    event_dir = out_dir / "events" if per_check else out_dir
+    imitation = imitation_plan(plant, args.imitate, args.imitation_episodes, args.event_timesteps)
+    events_stage = args.decisions == "event" or (
+        args.decisions == "both"
+        and args.event_timesteps != 0
+        and (args.event_timesteps is not None or plant.name in EVENT_HYPERPARAMS or imitation is not None)
+    )
     # Both stages' settings (a checkpoint to resume included) before the first file: a bad event-level
     # setting is refused before the per-check trigger is trained.
-    check_train_settings(
-        plant,
-        out_dir,
-        total_timesteps=args.timesteps,
-        seed=args.seed,
-        update_cost=args.update_cost,
-        n_envs=args.n_envs,
-        resume=args.resume,
-        allow_pickle=args.allow_pickle,
-        shield_rho=args.shield_rho,
-        train_scenarios=args.scenarios,
-        train_scenario_scale=args.scenario_scale,
-    )
-    event_settings: dict = {}
-    if events_stage:
-        event_settings = dict(
-            total_timesteps=args.event_timesteps,
-            seed=args.seed,
-            resume=args.resume and (event_dir / "checkpoint.zip").exists(),
-            hyperparams=hyperparams_for(plant, "event"),
-        )
-        check_train_settings(plant, event_dir, **event_settings)
-    start = time.perf_counter()
-    # One lock over every folder the command writes, for the whole command: the run folder and, when an
-    # event-level trigger is trained, its folder (a second run on X/events is refused from the start).
-    lock = FolderLock(out_dir, "training run")
-    event_lock = FolderLock(event_dir, "training run (event-level stage)") if events_stage else None
-    stage = "during training"
-    try:
-        lock.__enter__()
-        if event_lock is not None:
-            event_lock.__enter__()
-        result = train_trigger(
+    if per_check:
+        check_train_settings(
             plant,
-            out_dir=out_dir,
+            out_dir,
             total_timesteps=args.timesteps,
             seed=args.seed,
             update_cost=args.update_cost,
             n_envs=args.n_envs,
             resume=args.resume,
-            progress_bar=args.progress,
-            tensorboard=args.tensorboard,
             allow_pickle=args.allow_pickle,
             shield_rho=args.shield_rho,
             train_scenarios=args.scenarios,
             train_scenario_scale=args.scenario_scale,
-            folder_lock=lock,
         )
-        if result.interrupted:
-            note = _interruption_note(f"at step {result.timesteps}", result.interrupt_signal, out_dir, args)
-            print(note, file=sys.stderr)
-            return exit_code(result.interrupt_signal)
-        print(
-            f"trained {result.timesteps} steps in {result.train_seconds:.0f} s (this session "
-            f"{time.perf_counter() - start:.0f} s); best trigger: {result.best_path}",
-            flush=True,
-        )
-        if result.curve:
-            plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
-        trigger = result.trigger(best=True, plant=plant)
-        event_trigger = None
+    event_resume = args.resume and (event_dir / "checkpoint.zip").exists()
+    event_settings: dict = dict(
+        total_timesteps=None if imitation is not None else args.event_timesteps,
+        seed=args.seed,
+        resume=event_resume,
+        hyperparams=hyperparams_for(plant, "event") if imitation is None else imitation.ppo,
+    )
+    if events_stage:
+        check_train_settings(plant, event_dir, **event_settings)
+    start = time.perf_counter()
+    # One lock over every folder the command writes, for the whole command: the run folder and, when an
+    # event-level trigger is trained beside, its folder (a second run on X/events is refused from the start).
+    lock = FolderLock(out_dir, "training run")
+    event_lock = FolderLock(event_dir, "training run (event-level stage)") if events_stage and per_check else None
+    stage = "during training"
+    try:
+        lock.__enter__()
         if event_lock is not None:
+            event_lock.__enter__()
+        trigger = None
+        if per_check:
+            result = train_trigger(
+                plant,
+                out_dir=out_dir,
+                total_timesteps=args.timesteps,
+                seed=args.seed,
+                update_cost=args.update_cost,
+                n_envs=args.n_envs,
+                resume=args.resume,
+                progress_bar=args.progress,
+                tensorboard=args.tensorboard,
+                allow_pickle=args.allow_pickle,
+                shield_rho=args.shield_rho,
+                train_scenarios=args.scenarios,
+                train_scenario_scale=args.scenario_scale,
+                folder_lock=lock,
+            )
+            if result.interrupted:
+                note = _interruption_note(f"at step {result.timesteps}", result.interrupt_signal, out_dir, args)
+                print(note, file=sys.stderr)
+                return exit_code(result.interrupt_signal)
+            print(
+                f"trained {result.timesteps} steps in {result.train_seconds:.0f} s (this session "
+                f"{time.perf_counter() - start:.0f} s); best trigger: {result.best_path}",
+                flush=True,
+            )
+            if result.curve:
+                plot_learning_curve(out_dir / "learning_curve.png", result.curve, args.plant)
+            trigger = result.trigger(best=True, plant=plant)
+        event_trigger = None
+        event_label = "event-level ppo + shield"
+        if events_stage:
             stage = "during the event-level training"
             check_interrupt()
             started = time.perf_counter()
-            events = train_trigger(
-                plant, out_dir=event_dir, progress_bar=args.progress, folder_lock=event_lock, **event_settings
-            )
-            if events.interrupted:
-                note = _interruption_note(f"at decision {events.timesteps}", events.interrupt_signal, out_dir, args)
-                print(note, file=sys.stderr)
-                return exit_code(events.interrupt_signal)
+            folder = event_lock or lock
+            if imitation is not None:
+                learned = train_imitation(
+                    plant, event_dir, seed=args.seed, settings=imitation, progress=args.progress,
+                    folder_lock=folder, resume=event_resume,
+                )  # fmt: skip
+                interrupted, signum, best = learned.interrupted, learned.interrupt_signal, learned.best_path
+                what = (
+                    f"from {imitation.expert}: {learned.expert_episodes} expert episodes, {learned.decisions} decisions"
+                )
+                event_label = "event-level ppo from planner + shield"
+            else:
+                events = train_trigger(
+                    plant, out_dir=event_dir, progress_bar=args.progress, folder_lock=folder, **event_settings
+                )
+                interrupted, signum, best = events.interrupted, events.interrupt_signal, events.best_path
+                what = f"{events.timesteps} decisions in {events.train_seconds:.0f} s"
+            if interrupted:
+                print(_interruption_note("during the event-level training", signum, out_dir, args), file=sys.stderr)
+                return exit_code(signum)
             print(
-                f"trained the event-level trigger: {events.timesteps} decisions in {events.train_seconds:.0f} s "
-                f"(this session {time.perf_counter() - started:.0f} s); best: {events.best_path}",
+                f"trained the event-level trigger ({what}; this session {time.perf_counter() - started:.0f} s); "
+                f"best: {best}",
                 flush=True,
             )
-            event_trigger = events.trigger(best=True, plant=plant)
+            event_trigger = load_trigger(best, plant=plant)
         stage = "comparison"
         check_interrupt()
         compare_and_report(
-            trigger,
+            trigger if trigger is not None else event_trigger,  # type: ignore[arg-type]
             plant,
             out_dir,
             hp.n_test_states,
             args.sweep_baselines,
             args.progress,
             certified=args.certified,
-            event_trigger=event_trigger,
+            event_trigger=event_trigger if trigger is not None else None,
+            event_label=event_label,
         )
     except KeyboardInterrupt as exc:
         print(file=sys.stderr)
