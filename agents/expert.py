@@ -232,9 +232,13 @@ def _run_episode(
     rows: dict[str, list[Any]] = {name: [] for name in _ARRAYS if name != "episodes"}
     forced = 0
     total = 0.0
+    elapsed = 0
     while True:
         raw = env.vector.decision_observations
         table = env.vector.decision_holds
+        # the check periods left in the episode, as the expert's own per-check run tells it
+        # (HoldTrigger.predict): a horizon-aware planner shortens its window near the end
+        expert.remaining = np.array([max(1, int(env.vector.max_steps) - elapsed)], dtype=np.int64)
         expert_hold, _ = expert.choose_holds(raw)
         label = int(label_actions(table, expert_hold)[0])
         action = label if learner is None else int(np.asarray(learner(obs[None, :])).reshape(-1)[0])
@@ -251,6 +255,7 @@ def _run_episode(
         obs, reward, terminated, truncated, info = env.step(action)
         rows["rewards"].append(reward)
         rows["taken"].append(int(info["hold"]))
+        elapsed += int(info["hold"])
         total += reward
         forced += int(info["forced"])
         if terminated or truncated:

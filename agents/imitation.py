@@ -52,6 +52,7 @@ from etc_gym.agents.hyperparams.base import PPOHyperparams
 from etc_gym.agents.hyperparams.imitation import ImitationSettings
 from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization.sb3_codec import build_policy, inference_ppo
+from etc_gym.agents.train_settings import TrainReporting, TrainSettings
 from etc_gym.agents.training import BEST_FILE, CHECKPOINT_FILE, FINAL_FILE, train_trigger
 from etc_gym.atomic import atomic_write_text
 from etc_gym.envs.config import EnvConfig
@@ -422,8 +423,8 @@ def _train(
                 vec_normalize.obs_rms.count = norm.count
 
         result = train_trigger(
-            plant, out_dir=run_dir, seed=seed, hyperparams=hp, progress_bar=progress, folder_lock=lock,
-            resume=resume, initialize=initialize,
+            plant, out_dir=run_dir, seed=seed, settings=TrainSettings(hyperparams=hp),
+            report=TrainReporting(progress_bar=progress), folder_lock=lock, resume=resume, initialize=initialize,
         )  # fmt: skip
         interrupted, signum = result.interrupted, result.interrupt_signal
         seconds["finetune"] = round(time.perf_counter() - started, 2)

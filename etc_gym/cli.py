@@ -344,9 +344,9 @@ def certified_report(
     event_label: str = "event-level ppo + shield",
 ) -> None:
     """The certified comparison (rho = 0): the learned trigger bare and behind the shield (an
-    event-level one behind its shield), beside the analytic certified frontier and the
-    best-known schedule (:data:`~etc_gym.experiments.certified.MAIN_JOB_BUDGET`); printed,
-    written as JSON and drawn (updates against D)."""
+    event-level one behind its shield), beside the analytic certified frontier (the limit, the
+    robust planner, and the open-loop schedule at :data:`~etc_gym.experiments.certified.MAIN_JOB_BUDGET`),
+    every row with its robustness column; printed, written as JSON and drawn (updates against D)."""
     from etc_gym.agents import LearnedTrigger
     from etc_gym.agents.events import EventLevelTrigger
     from etc_gym.agents.shielded import ShieldedTrigger, shielded
@@ -388,6 +388,7 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     from etc_gym.agents import hyperparams_for, load_trigger, train_trigger
     from etc_gym.agents.hyperparams import EVENT_HYPERPARAMS
     from etc_gym.agents.imitation import imitation_plan, train_imitation
+    from etc_gym.agents.train_settings import Resume, TrainReporting, TrainSettings
     from etc_gym.agents.training import check_train_settings
     from etc_gym.experiments.plots import plot_learning_curve
     from etc_gym.plants import get_plant
@@ -408,29 +409,28 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     )
     # Both stages' settings (a checkpoint to resume included) before the first file: a bad event-level
     # setting is refused before the per-check trigger is trained.
+    settings = TrainSettings(
+        total_timesteps=args.timesteps,
+        update_cost=args.update_cost,
+        n_envs=args.n_envs,
+        shield_rho=args.shield_rho,
+        train_scenarios=args.scenarios,
+        train_scenario_scale=args.scenario_scale,
+    )
+    resume = Resume(allow_pickle=args.allow_pickle) if args.resume else False
     if per_check:
-        check_train_settings(
-            plant,
-            out_dir,
-            total_timesteps=args.timesteps,
-            seed=args.seed,
-            update_cost=args.update_cost,
-            n_envs=args.n_envs,
-            resume=args.resume,
-            allow_pickle=args.allow_pickle,
-            shield_rho=args.shield_rho,
-            train_scenarios=args.scenarios,
-            train_scenario_scale=args.scenario_scale,
-        )
+        check_train_settings(plant, out_dir, seed=args.seed, settings=settings, resume=resume)
     event_resume = args.resume and (event_dir / "checkpoint.zip").exists()
-    event_settings: dict = dict(
-        total_timesteps=None if imitation is not None else args.event_timesteps,
+    event_run: dict = dict(
         seed=args.seed,
+        settings=TrainSettings(
+            hyperparams=hyperparams_for(plant, "event") if imitation is None else imitation.ppo,
+            total_timesteps=None if imitation is not None else args.event_timesteps,
+        ),
         resume=event_resume,
-        hyperparams=hyperparams_for(plant, "event") if imitation is None else imitation.ppo,
     )
     if events_stage:
-        check_train_settings(plant, event_dir, **event_settings)
+        check_train_settings(plant, event_dir, **event_run)
     start = time.perf_counter()
     # One lock over every folder the command writes, for the whole command: the run folder and, when an
     # event-level trigger is trained beside, its folder (a second run on X/events is refused from the start).
@@ -446,17 +446,10 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
             result = train_trigger(
                 plant,
                 out_dir=out_dir,
-                total_timesteps=args.timesteps,
                 seed=args.seed,
-                update_cost=args.update_cost,
-                n_envs=args.n_envs,
-                resume=args.resume,
-                progress_bar=args.progress,
-                tensorboard=args.tensorboard,
-                allow_pickle=args.allow_pickle,
-                shield_rho=args.shield_rho,
-                train_scenarios=args.scenarios,
-                train_scenario_scale=args.scenario_scale,
+                settings=settings,
+                resume=resume,
+                report=TrainReporting(progress_bar=args.progress, tensorboard=args.tensorboard),
                 folder_lock=lock,
             )
             if result.interrupted:
@@ -490,7 +483,11 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
                 event_label = "event-level ppo from planner + shield"
             else:
                 events = train_trigger(
-                    plant, out_dir=event_dir, progress_bar=args.progress, folder_lock=folder, **event_settings
+                    plant,
+                    out_dir=event_dir,
+                    report=TrainReporting(progress_bar=args.progress),
+                    folder_lock=folder,
+                    **event_run,
                 )
                 interrupted, signum, best = events.interrupted, events.interrupt_signal, events.best_path
                 what = f"{events.timesteps} decisions in {events.train_seconds:.0f} s"

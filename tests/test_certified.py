@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.baselines import DynamicSigmaSF, GreedyCertified, Shield, ShieldError, certificate, make_rule
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.integrator import integrate_held
@@ -26,6 +27,7 @@ from etc_gym.evaluation import (
     separated,
 )
 from etc_gym.plants import get_plant
+from etc_gym.plants.registry import BUILTIN_PLANTS
 
 EX1 = get_plant("example1")
 EX2 = get_plant("example2")
@@ -61,7 +63,7 @@ def _rk4_closed_loop(plant, x, h):
 
 
 # -- the certificate's target ------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("name", list(BUILTIN_PLANTS))
 def test_the_target_uses_one_rk4_step_of_the_closed_loop(name):
     """``target = V - rho (V - V(x_cont(t + dt)))`` with one RK4 step of the continuous
     controller's closed loop (written out here, numpy's functions: equal to 1e-12)."""
@@ -171,7 +173,7 @@ def test_shield_never_lets_v_grow_where_updating_keeps_it(plant_name, p, seed, r
     assert res.settings["shield"]["checks"] == res.aggregate["steps"]
 
 
-@pytest.mark.parametrize("plant_name", ["example1", "example2", "mip"])
+@pytest.mark.parametrize("plant_name", list(BUILTIN_PLANTS))
 @pytest.mark.parametrize(
     ("rho", "margin", "on_unavoidable"), [(0.0, 0.0, "update"), (0.3, 0.0, "policy"), (0.1, 0.001, "update")]
 )
@@ -431,7 +433,9 @@ def test_shield_rho_trains_shielded_and_loads_shielded(tmp_path):
         eval_horizon=1.0,
         n_validation_states=2,
     )
-    result = train_trigger(EX1, out_dir=tmp_path, hyperparams=hp, seed=0, progress_bar=False, shield_rho=0.0)
+    result = train_trigger(
+        EX1, out_dir=tmp_path, seed=0, settings=TrainSettings(hyperparams=hp, shield_rho=0.0), report=QUIET
+    )
     assert result.hyperparams is not None and result.hyperparams.shield_rho == 0.0
     trigger = result.trigger()
     assert isinstance(trigger, ShieldedTrigger) and trigger.rho == 0.0

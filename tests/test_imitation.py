@@ -49,8 +49,12 @@ def edge_data(expert, edge_settings):
     return collect_expert_data(EX1, expert, edge_settings, 3, seed=0, progress=False)
 
 
-def test_labels_on_a_grid_of_every_hold_are_the_planners_own_episode(expert):
-    settings = {"holds": np.arange(1, LONGEST + 1), "horizon": HORIZON}
+def test_labels_on_a_grid_of_every_hold_are_the_planners_own_episode():
+    """A planner whose window reaches the episode's end never re-plans without an update, and a grid
+    of every hold up to the episode's length holds each of its holds exactly."""
+    expert = make_expert("robust_planner", EX1, lookahead=HORIZON, config=EnvConfig(horizon=HORIZON))
+    steps = round(HORIZON / EX1.task.dt)
+    settings = {"holds": np.arange(1, steps + 1), "max_hold": HORIZON, "horizon": HORIZON}
     data = collect_expert_data(EX1, expert, settings, 2, seed=0, progress=False)
     assert np.array_equal(data.holds, data.expert_holds)  # every hold is on the grid: labels are exact
     starts = np.array([e["start"] for e in data.info["episodes"]])
@@ -89,7 +93,7 @@ def test_cloning_is_deterministic_under_a_seed_and_the_clone_fits_its_labels(edg
 
     def fitted(seed: int) -> tuple[dict, dict]:
         policy = new_policy(hp, venv.single_observation_space, venv.single_action_space, seed)
-        fit = clone_policy(policy, obs, edge_data.actions, epochs=60, learning_rate=3e-3, seed=seed)
+        fit = clone_policy(policy, obs, edge_data.actions, epochs=300, learning_rate=3e-3, seed=seed)
         return policy.state_dict(), fit
 
     first, fit = fitted(1)

@@ -30,7 +30,7 @@ from etc_gym.envs.etc_env import EventTriggeredEnv
 from etc_gym.envs.event_env import EventLevelEnv
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.envs.vector_env import EventTriggeredVectorEnv
-from etc_gym.plants import define_plant, get_plant
+from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant, get_plant
 from etc_gym.plants.registry import BUILTIN_PLANTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,13 +46,15 @@ def _arctanh_plant():
         vector_field=[y * z, z + u - y**2 + sp.Rational(1, 100) * sp.atanh(z) + sp.atanh(sp.sin(y * z) / 2) / 1000],
         gains=[[0, -2]],
         domain=0.5,
-        manifold_order=4,
-        dt=0.05,
-        horizon=5.0,
+        analysis=AnalysisChoices(manifold_order=4),
+        task=TaskChoices(dt=0.05, horizon=5.0),
     )
 
 
 PLANTS = [*sorted(BUILTIN_PLANTS), "user_arctanh"]
+FAILING_STARTS = ("example1", "example2", "mip", "user_arctanh")
+"""Plants whose stretched starts (:func:`_starts`) are known to leave the domain when held: the step's
+failure rule is compared on them (any other built-in plant is compared on the starts it has)."""
 
 
 def _plant(name):
@@ -145,7 +147,7 @@ def test_compiled_step_equals_the_numpy_oracle_bit_for_bit(name):
                     assert _same(got, value), (where, key, got, value)
             assert _same(batch.state, reference.state) and _same(batch.held_input, reference.held_input), where
             failures += int(np.count_nonzero(out.terminated))
-        if scenario == "nominal":
+        if scenario == "nominal" and name in FAILING_STARTS:
             assert failures > 0, f"{name}: no episode failed; the failure rule is not exercised"
 
 
@@ -197,7 +199,7 @@ def _row_info(info, i):
 
 
 def test_every_path_reports_every_reward_term_summing_to_the_reward():
-    plant = get_plant(sorted(BUILTIN_PLANTS)[0])
+    plant = get_plant("example1")
     env = EventTriggeredEnv(plant, error_cost=1.0)
     env.reset(seed=0)
     _, reward, *_, info = env.step(1)
