@@ -16,7 +16,8 @@ figures are wall-clock seconds on the machine at hand, meant as ratios.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -28,7 +29,7 @@ from etc_gym.evaluation.runner import evaluate
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
-__all__ = ["DecisionCost", "decision_cost"]
+__all__ = ["DecisionCost", "DecisionClock", "counting_decisions", "decision_cost"]
 
 
 @dataclass(frozen=True)
@@ -72,21 +73,64 @@ class DecisionCost:
         }
 
 
-def _timed(function: Callable[..., Any], clock: list[float], count: list[int], rows_of: Callable[..., int]) -> Any:
-    def timed(*args: Any, **kwargs: Any) -> Any:
-        began = time.perf_counter()
-        try:
-            return function(*args, **kwargs)
-        finally:
-            clock[0] += time.perf_counter() - began
-            count[0] += rows_of(*args, **kwargs)
+class DecisionClock:
+    """Counters :func:`counting_decisions` fills: rows and seconds in ``predict`` and (a hold
+    trigger) in ``choose_holds``."""
 
-    return timed
+    def __init__(self, hold: bool) -> None:
+        self.hold = hold
+        self.predict_seconds = 0.0
+        self.predict_rows = 0
+        self.choose_seconds = 0.0
+        self.choose_rows = 0
+
+    def cost(self, updates: int) -> DecisionCost:
+        """The counts as a :class:`DecisionCost` (``updates``: the episodes' control updates)."""
+        if self.hold:
+            return DecisionCost(self.choose_rows, self.choose_seconds, self.predict_rows, self.predict_seconds, updates)
+        return DecisionCost(self.predict_rows, self.predict_seconds, self.predict_rows, self.predict_seconds, updates)
 
 
-def _rows(observation: Any, *_: Any, **__: Any) -> int:
+def _rows(observation: Any) -> int:
     arr = np.asarray(observation)
     return 1 if arr.ndim == 1 else int(arr.shape[0])
+
+
+@contextmanager
+def counting_decisions(trigger: Trigger) -> Iterator[DecisionClock]:
+    """Time ``trigger``'s ``predict`` (and, a hold trigger, ``choose_holds``) while the block runs:
+    the methods are wrapped on the instance and restored after (see the module docstring)."""
+    clock = DecisionClock(isinstance(trigger, HoldTrigger))
+    saved = {name: trigger.__dict__.get(name) for name in ("predict", "choose_holds")}
+    predict, choose = trigger.predict, getattr(trigger, "choose_holds", None)
+
+    def timed_predict(observation: Any, *args: Any, **kwargs: Any) -> Any:
+        began = time.perf_counter()
+        try:
+            return predict(observation, *args, **kwargs)
+        finally:
+            clock.predict_seconds += time.perf_counter() - began
+            clock.predict_rows += _rows(observation)
+
+    def timed_choose(observation: Any, *args: Any, **kwargs: Any) -> Any:
+        began = time.perf_counter()
+        try:
+            return choose(observation, *args, **kwargs)  # type: ignore[misc]
+        finally:
+            clock.choose_seconds += time.perf_counter() - began
+            clock.choose_rows += _rows(observation)
+
+    trigger.predict = timed_predict  # type: ignore[method-assign]
+    if clock.hold:
+        trigger.choose_holds = timed_choose  # type: ignore[attr-defined]
+    try:
+        yield clock
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                trigger.__dict__.pop(name, None)
+            else:
+                trigger.__dict__[name] = value
 
 
 def decision_cost(
@@ -103,25 +147,10 @@ def decision_cost(
         deployed trigger makes it); False runs them in lockstep (batched decisions).
     """
     states = np.atleast_2d(np.asarray(initial_states, dtype=float))
-    hold = isinstance(trigger, HoldTrigger)
-    predict_clock, predict_rows = [0.0], [0]
-    choose_clock, choose_rows = [0.0], [0]
-    saved = {name: trigger.__dict__.get(name) for name in ("predict", "choose_holds")}
-    trigger.predict = _timed(trigger.predict, predict_clock, predict_rows, _rows)  # type: ignore[method-assign]
-    if hold:
-        trigger.choose_holds = _timed(trigger.choose_holds, choose_clock, choose_rows, _rows)  # type: ignore[attr-defined]
     updates = 0
-    try:
+    with counting_decisions(trigger) as clock:
         batches = [states[i : i + 1] for i in range(len(states))] if one_at_a_time else [states]
         for batch in batches:
             result = evaluate(trigger, batch, plant=plant, config=config, reference=False, deviation=False)
             updates += int(sum(e.updates for e in result.episodes))
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                trigger.__dict__.pop(name, None)
-            else:
-                trigger.__dict__[name] = value
-    if hold:
-        return DecisionCost(choose_rows[0], choose_clock[0], predict_rows[0], predict_clock[0], updates)
-    return DecisionCost(predict_rows[0], predict_clock[0], predict_rows[0], predict_clock[0], updates)
+    return clock.cost(updates)

@@ -7,7 +7,9 @@ per episode, the deviation ``D = int |x - x_cont|^2 / int |x_cont|^2`` from the 
 controller's trajectory, ``J / J_always`` (means over the starts with seeded 95 % bootstrap
 intervals, :func:`etc_gym.evaluation.statistics.mean_ci`), the breaches (avoidable, at updates,
 unavoidable; summed over the starts), the smallest certificate margin, failures, the trigger's
-wall time per update (its ``predict`` over the evaluation, batched, over its updates), and the
+wall time per update (its ``predict`` over the evaluation, batched, over its updates) and per
+decision of its own (``ms/dec``: a hold trigger's choice of a hold, any other trigger's check
+instant; :func:`etc_gym.evaluation.cost.counting_decisions`), and the
 **robustness column** (:func:`etc_gym.evaluation.robustness.check_robustness`: the same trigger
 from 8 perturbed copies of every start at ``eps = 1e-6`` and with twice the substeps; updates and
 avoidable breaches; a row that breaches or fails there is flagged with ``!``).  A trigger
@@ -42,6 +44,7 @@ from tqdm.auto import tqdm
 from etc_gym.atomic import atomic_savefig, atomic_write_text
 from etc_gym.baselines import make_rule
 from etc_gym.evaluation.certificate import evaluate_certified, longest_certified_period
+from etc_gym.evaluation.cost import counting_decisions
 from etc_gym.evaluation.results import EvaluationResult, jsonable
 from etc_gym.evaluation.robustness import Perturbation, RobustnessCheck, check_robustness
 from etc_gym.evaluation.schedule import DEFAULT_CANDIDATES, DEFAULT_WIDTH, search_certified_schedules
@@ -98,6 +101,12 @@ class CertifiedRow:
     """The smallest relative certificate margin over the held check periods (negative: a breach)."""
     seconds_per_update: float = math.nan
     """The trigger's wall time (its ``predict``, batched over the starts) per update."""
+    seconds_per_decision: float = math.nan
+    """The trigger's wall time per decision of its own, batched over the starts
+    (:func:`etc_gym.evaluation.cost.counting_decisions`): a hold trigger's per hold chosen (the
+    planner's search; a learned event-level trigger's features, network and refinement; its
+    shield's test at the check instants between is in ``seconds_per_update``), any other
+    trigger's per check instant (its ``predict``: the network and the shield's test)."""
     robustness: dict[str, Any] | None = None
     """:meth:`etc_gym.evaluation.robustness.RobustnessCheck.summary` (None: not checked)."""
 
@@ -108,7 +117,12 @@ class CertifiedRow:
 
 
 def _row(
-    name: str, result: EvaluationResult, seed: int, limit: list[int] | None = None, robustness: Any = None
+    name: str,
+    result: EvaluationResult,
+    seed: int,
+    limit: list[int] | None = None,
+    robustness: Any = None,
+    seconds_per_decision: float = math.nan,
 ) -> CertifiedRow:
     eps = result.episodes
     agg = result.aggregate
@@ -131,6 +145,7 @@ def _row(
         margin_min=float(agg.get("certificate_margin_min", math.nan)),
         seconds_per_update=float(result.settings.get("trigger_seconds", math.nan)) / updates if updates else math.nan,
         robustness=None if robustness is None else robustness.summary(),
+        seconds_per_decision=seconds_per_decision,
     )
 
 
@@ -168,7 +183,7 @@ class CertifiedComparison:
             f"dt = {self.dt * 1e3:g} ms, horizon = {self.horizon:g} s (means with 95 % bootstrap intervals; "
             "breaches counted strictly)",
             f"{'trigger':<34} {'updates':>24} {'upd/limit':>20} {'D':>28} {'J/J_always':>25} {'avoid.':>6} "
-            f"{'at upd.':>7} {'unavoid.':>8} {'margin':>9} {'fail':>5} {'ms/upd':>8}"
+            f"{'at upd.':>7} {'unavoid.':>8} {'margin':>9} {'fail':>5} {'ms/upd':>8} {'ms/dec':>8}"
             + (f" {'perturbed: upd, avoid.':>23} {'finer: upd, avoid.':>19}" if robust else "")
             + ("  vs " + focus + " (upd/D)" if focus else ""),
         ]
@@ -182,7 +197,7 @@ class CertifiedComparison:
                 f"{row.name:<34} {_fmt(row.updates, '.1f'):>24} {ratio:>20} {_fmt(row.deviation, '.3g'):>28} "
                 f"{_fmt(row.cost_ratio, '.4f'):>25} {row.breaches_avoidable:>6d} {row.breaches_at_updates:>7d} "
                 f"{row.breaches_unavoidable:>8d} {row.margin_min:>9.2g} {row.failures:>2d}/{row.episodes:<2d} "
-                f"{row.seconds_per_update * 1e3:>8.3g}"
+                f"{row.seconds_per_update * 1e3:>8.3g} {row.seconds_per_decision * 1e3:>8.3g}"
             )
             if robust:
                 line += _robustness_cells(row.robustness)
@@ -342,9 +357,12 @@ def certified_comparison(
     updates, are given) and the robustness column (``robustness``: its settings; None: skipped)."""
     results: dict[str, EvaluationResult] = {}
     checks: dict[str, RobustnessCheck] = {}
+    per_decision: dict[str, float] = {}
     for name, trigger in tqdm(triggers.items(), desc=f"certified ({plant.name})", disable=not progress, leave=False):
         check_interrupt()  # a safe point between rows (SIGTERM, Ctrl-C)
-        results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
+        with counting_decisions(trigger) as clock:
+            results[name] = evaluate_certified(trigger, initial_states, rho=rho, plant=plant, seed=seed)
+        per_decision[name] = clock.cost(0).seconds_per_decision
         if robustness is not None:
             check_interrupt()
             checks[name] = check_robustness(
@@ -359,5 +377,8 @@ def certified_comparison(
     first = next(iter(results.values()))
     if LIMIT in results:
         limit_updates = [e.updates for e in results[LIMIT].episodes]
-    rows = [_row(name, result, seed, limit_updates, checks.get(name)) for name, result in results.items()]
+    rows = [
+        _row(name, result, seed, limit_updates, checks.get(name), per_decision[name])
+        for name, result in results.items()
+    ]
     return CertifiedComparison(plant.name, float(rho), first.dt, first.horizon, rows, results)
