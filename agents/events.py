@@ -260,10 +260,10 @@ class EventLevelTrigger(HoldTrigger):
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         seen, holds = decision_inputs(self, np.asarray(observation))
-        probs = self.trigger.action_probabilities(seen)
-        if deterministic:
-            picks = np.argmax(probs, axis=1)
+        if deterministic:  # the forward pass alone: the arg-max of the logits is the probabilities'
+            picks = np.argmax(self.trigger.action_logits(seen), axis=1)
         else:
+            probs = self.trigger.action_probabilities(seen)
             cumulative = np.cumsum(probs, axis=1)
             picks = np.minimum(
                 (self.trigger.rng.random((probs.shape[0], 1)) > cumulative).sum(axis=1), probs.shape[1] - 1

@@ -136,6 +136,16 @@ class LearnedTrigger:
             dist = self.model.policy.get_distribution(torch.as_tensor(self.normalize(observation)))
             return dist.distribution.probs.numpy().astype(np.float64)
 
+    def action_logits(self, observation: np.ndarray) -> np.ndarray:
+        """The policy's action logits at each raw observation of a batch ``(B, d)``, ``(B, K)``: the
+        actor's forward pass alone (no distribution object), whose arg-max is the deterministic action."""
+        policy = self.model.policy
+        with torch.no_grad():
+            features = policy.extract_features(
+                torch.as_tensor(self.normalize(observation)), policy.pi_features_extractor
+            )
+            return policy.action_net(policy.mlp_extractor.forward_actor(features)).numpy().astype(np.float64)
+
     def update_probability(self, observation: np.ndarray) -> np.ndarray:
         """The policy's probability of updating at each raw observation of a batch ``(B, d)``, ``(B,)``."""
         return self.action_probabilities(observation)[:, 1]

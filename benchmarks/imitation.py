@@ -80,7 +80,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--cost-starts", type=int, default=5, help="starts of the cost measurement")
     parser.add_argument("--boot", type=int, default=4999, help="bootstrap resamples")
     parser.add_argument("--out", default="runs/benchmark_imitation")
+    parser.add_argument(
+        "--ppo",
+        default="{}",
+        help="JSON object of learner settings (PPOHyperparams fields: hold grid, features, refine) for every variant",
+    )
+    parser.add_argument("--tag", default="", help="suffix of the run folders (a variant of the settings)")
     parser.add_argument("--train-only", action="store_true")
+    parser.add_argument(
+        "--existing-only", action="store_true", help="train nothing: report the runs of these seeds already trained"
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_false")
     return parser.parse_args(argv)
 
@@ -98,10 +107,10 @@ def starts(plant: Any, args: argparse.Namespace) -> dict[str, np.ndarray]:
 def imitation_settings(plant: Any, variant: str, args: argparse.Namespace) -> Any:
     from etc_gym.agents.hyperparams import imitation_settings_for
 
-    settings = imitation_settings_for(plant).with_overrides(
-        episodes=args.episodes,
-        ppo=None if args.finetune_timesteps is None else {"total_timesteps": args.finetune_timesteps},
-    )
+    ppo = json.loads(args.ppo)
+    if args.finetune_timesteps is not None:
+        ppo["total_timesteps"] = args.finetune_timesteps
+    settings = imitation_settings_for(plant).with_overrides(episodes=args.episodes, ppo=ppo or None)
     if variant == "bc":
         return settings.with_overrides(finetune=False)
     if variant == "dagger_ppo":
@@ -116,7 +125,7 @@ def scratch_hyperparams(plant: Any, variant: str, args: argparse.Namespace) -> A
     if variant == "ppo_log":
         hp = event
     else:  # the new grid and features, PPO's from-scratch step sizes
-        grid = imitation_settings_for(plant).ppo
+        grid = imitation_settings_for(plant).ppo.with_overrides(**json.loads(args.ppo))
         hp = event.with_overrides(
             hold_mode="fraction",
             hold_grid=grid.hold_grid,
@@ -130,7 +139,7 @@ def scratch_hyperparams(plant: Any, variant: str, args: argparse.Namespace) -> A
 
 def train(plant: Any, variant: str, seed: int, args: argparse.Namespace, plant_dir: Path) -> dict[str, Any]:
     """Train one variant for one seed (or reuse its folder): the best trigger's path and the seconds."""
-    run_dir = plant_dir / f"{variant}_seed{seed}"
+    run_dir = plant_dir / f"{variant}{args.tag}_seed{seed}"
     record = run_dir / "bench.json"
     if record.exists() and (run_dir / "best_trigger.zip").exists():
         return json.loads(record.read_text())
@@ -298,9 +307,12 @@ def main(argv: list[str] | None = None) -> int:
     sets = starts(plant, args)
     runs: dict[str, list[dict[str, Any]]] = {}
     for variant in args.variants:
+        variant_name = variant + args.tag
         for seed in args.seeds:
+            if args.existing_only and not (plant_dir / f"{variant_name}_seed{seed}" / "bench.json").exists():
+                continue
             print(f"== {variant} seed {seed}", flush=True)
-            runs.setdefault(variant, []).append(train(plant, variant, seed, args, plant_dir))
+            runs.setdefault(variant_name, []).append(train(plant, variant, seed, args, plant_dir))
     if args.train_only:
         return 0
     key = f"{args.in_starts}-{args.ood_starts}-{args.ood_scale:g}"
@@ -321,8 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     costs = measure_costs(plant, triggers, sets["in"][: args.cost_starts])
     summary, text = report(plant, sets, rows, runs, evals, costs, args.boot)
     summary["command"] = " ".join(sys.argv)
-    atomic_write_text(plant_dir / "imitation.json", json.dumps(summary, indent=1, default=float))
-    atomic_write_text(plant_dir / "table.txt", text + "\n")
+    atomic_write_text(plant_dir / f"imitation{args.tag}.json", json.dumps(summary, indent=1, default=float))
+    atomic_write_text(plant_dir / f"table{args.tag}.txt", text + "\n")
     print(text)
     return 0
 

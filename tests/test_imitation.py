@@ -124,6 +124,10 @@ def test_a_cloned_trigger_saved_and_loaded_acts_the_same(tmp_path, edge_data, ed
         loaded.trigger.action_probabilities(edge_data.observations), clone.action_probabilities(edge_data.observations)
     )
     assert np.array_equal(loaded.choose_holds(raw)[0], in_memory.choose_holds(raw)[0])
+    seen = edge_data.observations  # the deterministic path's forward pass picks the most probable action
+    assert np.array_equal(
+        np.argmax(loaded.trigger.action_logits(seen), axis=1), np.argmax(clone.action_probabilities(seen), axis=1)
+    )
     starts = np.array([e["start"] for e in edge_data.info["episodes"]])
     config = EnvConfig(horizon=HORIZON)
     a = evaluate(in_memory, starts, config=config, reference=False, deviation=False)
@@ -201,3 +205,22 @@ def test_every_plant_declaring_imitation_settings_gives_valid_ones():
         assert settings.ppo.decisions == "event" and settings.plant == name
         assert imitation_plan(plant, "none") is None
         assert imitation_plan(plant, "planner", episodes=3).episodes == 3
+
+
+def test_the_command_line_refuses_an_expert_that_is_not_a_hold_trigger_before_any_work(tmp_path, monkeypatch, capsys):
+    from etc_gym import cli
+
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["train", "--decisions", "event", "--imitate", "greedy_certified", "--out", "X"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "not a hold trigger" in err and err.count("\n") == 1
+    assert not (tmp_path / "X").exists()
+
+
+def test_the_command_line_parses_event_decisions_learned_from_the_planner():
+    from etc_gym.cli import parse_train_args
+
+    args = parse_train_args(["--decisions", "event", "--imitate", "planner", "--imitation-episodes", "7"])
+    assert (args.decisions, args.imitate, args.imitation_episodes) == ("event", "planner", 7)
+    plan = imitation_plan(EX1, args.imitate, args.imitation_episodes, 1234)
+    assert plan.episodes == 7 and plan.ppo.total_timesteps == 1234 and plan.expert == "robust_planner"
