@@ -184,16 +184,18 @@ PPO_EVENTS: dict[str, Any] = dict(
 )
 
 # Learning the event-level trigger from a planner (etc_gym.agents.imitation.train_imitation;
-# etc_gym.agents.hyperparams.imitation.ImitationSettings keywords; measured: docs/imitation.md).
+# etc_gym.agents.hyperparams.imitation.ImitationSettings keywords). Measured (docs/imitation.md,
+# benchmarks/imitation.py): this recipe needs 8.9 updates from the 20 'in' starts against the
+# robust planner's 8.4 (paired ratio 1.06 [0.98, 1.15], five seeds), greedy's 19.8.
 IMITATION: dict[str, Any] = dict(
-    # The expert: the receding-horizon planner on the nominal model (no ensemble, one integrator):
-    # 9.3 updates per episode from the training distribution, greedy 19.1, the beam-search planner 11.8.
+    # The expert: the robust receding-horizon planner on the exact model (no ensemble, one
+    # integrator), the limit row of the certified tables.
     expert="robust_planner",
     expert_settings={"copies": 0, "fine_integrator": False},
-    # 200 episodes: about 2,500 labelled decisions (2.5 min of planning on the loaded 2-core machine).
+    # 200 episodes: about 2,100 labelled decisions, 1-2 min of planning on a loaded 2-core machine.
     episodes=200,
-    # The clone: 200 passes of cross-entropy (40 fitted too little: 40 % of the labels; 500
-    # overfitted: 84 % of the labels but more updates), Adam 1e-3, minibatches of 256.
+    # The clone: 200 passes of cross-entropy, Adam 1e-3, minibatches of 256 (it matches about half
+    # of the labels exactly; most misses are a neighbouring hold of the dense grid).
     epochs=200,
     batch_size=256,
     learning_rate=1e-3,
@@ -202,14 +204,18 @@ IMITATION: dict[str, Any] = dict(
     ppo=dict(
         PPO_EVENTS,
         # 40 holds dense at the certified hold's end, where the planner updates (a quarter exactly
-        # 0..9 check periods before it): the planner's holds rounded to today's 16 log-spaced
-        # fractions need 15.9 updates where its own need 10.9, on this grid 13.2.
+        # 0..9 check periods before it); today's 16 log-spaced fractions jump from 0.77 to 1.
         hold_grid="edge",
         hold_count=40,
-        # ... and each chosen hold moved, within 32 check periods, to the instant whose reach (the
-        # hold plus the certified hold after the next update) is longest: one check period earlier
-        # than the planner's instant costs it 40 % more updates, which no grid of 40 resolves.
-        refine=32,
+        # ... and each chosen hold moved, within 16 check periods, to the instant whose reach (the
+        # hold plus the certified hold after the next update) is longest. The same networks
+        # evaluated without it need 14-94 updates (the next certified hold changes within a check
+        # period near the end of the certified hold, finer than the grid); with 16, clone + PPO
+        # needed 8.9-9.7 on three seeds, with 32 8.3-19.1, at twice the decision's cost.
+        refine=16,
+        # The certified hold from the update's state as a feature; the lookahead features of
+        # PPO_EVENTS are kept (without them the clone matched a third of the labels; clones needed
+        # 41 updates, clone + PPO 18, means over three seeds).
         certified_feature=True,
         # PPO starts from the clone: a small step size, no entropy bonus (the clone is already
         # sharp), rewards unscaled (the value network is fitted to the clone's raw returns).
