@@ -51,6 +51,7 @@ PACKAGE_RULES = (
     "dynamic_sigma_sf",
     "scheduled",
     "certified_planner",
+    "robust_planner",
 )
 """The rules etc-gym ships (the paper's five first): every rules table lists them."""
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from etc_gym.atomic import atomic_savefig, atomic_write_text
+from etc_gym.experiments.plots import log_ticks
 from etc_gym.experiments.sweep.grid import KINDS, Trial
 from etc_gym.experiments.sweep.trials import METRICS, json_safe
 
@@ -37,7 +38,8 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     Rows are sorted by plant, kind, policy, sigma and update cost. A row has the
     :data:`KEY_COLUMNS`, ``trials``, ``ok``, ``failed``, ``seeds`` (of the ``ok`` trials) and,
     for every metric ``m`` of :data:`METRICS`, ``m_mean`` and ``m_std`` over the ``ok`` trials
-    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none).
+    (sample standard deviation, ``ddof=1``; NaN with fewer than two, the mean NaN with none or
+    where no trial has the metric).
     """
     import numpy as np
 
@@ -59,7 +61,8 @@ def merge_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         )
         for name in METRICS:
             values = np.array([r["metrics"][name] for r in ok], dtype=float)  # null -> NaN
-            row[f"{name}_mean"] = float(values.mean()) if values.size else math.nan
+            defined = values.size and not np.isnan(values).all()  # a metric no trial has (robustness of a sigma rule)
+            row[f"{name}_mean"] = float(values.mean()) if defined else math.nan
             row[f"{name}_std"] = float(values.std(ddof=1)) if values.size > 1 else math.nan
         rows.append(row)
 
@@ -94,6 +97,10 @@ TABLE_METRICS = (
     "cost_ratio_mean",
     "deviation_mean",
     "breaches_avoidable",
+    "breaches_at_updates",
+    "perturbed_updates_mean",
+    "perturbed_breaches_avoidable",
+    "finer_breaches_avoidable",
 )
 
 
@@ -209,6 +216,7 @@ def plot_pareto(
         ax.set_ylabel(_AXIS_LABELS.get(y_metric, y_metric))
         if y_metric == "deviation_mean":
             ax.set_yscale("log")
+            log_ticks(ax.yaxis)
         ax.set_title(f"{plant}: updates against {y_metric.removesuffix('_mean')} (bars: std over seeds; x: breaches)")
         ax.grid(True, alpha=0.3)
         if plant_rows:
