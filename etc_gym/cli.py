@@ -401,7 +401,9 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     hp = hyperparams_for(plant)
     per_check = args.decisions != "event"
     event_dir = out_dir / "events" if per_check else out_dir
-    imitation = imitation_plan(plant, args.imitate, args.imitation_episodes, args.event_timesteps)
+    imitation = None  # (--event-timesteps 0: no event-level stage beside the per-check one)
+    if args.event_timesteps != 0 or args.decisions == "event":
+        imitation = imitation_plan(plant, args.imitate, args.imitation_episodes, args.event_timesteps)
     events_stage = args.decisions == "event" or (
         args.decisions == "both"
         and args.event_timesteps != 0
@@ -421,15 +423,16 @@ def train_main(argv: list[str], prog: str = "etc-gym train") -> int:
     if per_check:
         check_train_settings(plant, out_dir, seed=args.seed, settings=settings, resume=resume)
     event_resume = args.resume and (event_dir / "checkpoint.zip").exists()
-    event_run: dict = dict(
-        seed=args.seed,
-        settings=TrainSettings(
-            hyperparams=hyperparams_for(plant, "event") if imitation is None else imitation.ppo,
-            total_timesteps=None if imitation is not None else args.event_timesteps,
-        ),
-        resume=event_resume,
-    )
+    event_run: dict = {}
     if events_stage:
+        event_run = dict(
+            seed=args.seed,
+            settings=TrainSettings(
+                hyperparams=hyperparams_for(plant, "event") if imitation is None else imitation.ppo,
+                total_timesteps=None if imitation is not None else args.event_timesteps,
+            ),
+            resume=event_resume,
+        )
         check_train_settings(plant, event_dir, **event_run)
     start = time.perf_counter()
     # One lock over every folder the command writes, for the whole command: the run folder and, when an
