@@ -31,7 +31,7 @@ import contextlib
 import json
 import platform
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,7 +47,7 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from etc_gym.agents.callbacks import CheckpointCallback, EvaluationCallback, ProgressBarCallback, write_curve_csv
 from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
-from etc_gym.agents.events import EventLevelTrigger, make_event_training_env
+from etc_gym.agents.events import EventLevelTrigger, event_env_settings, event_metadata, make_event_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.serialization import (
@@ -174,19 +174,7 @@ def _score_weights(hp: PPOHyperparams) -> dict[str, float]:
 
 def _build_env(hp: PPOHyperparams, plant: Plant, seed: int) -> Any:
     if hp.decisions == "event":
-        venv: Any = VecMonitor(
-            make_event_training_env(
-                plant,
-                hp.n_envs,
-                seed,
-                shield_rho=hp.shield_rho,
-                hold_count=hp.hold_count,
-                max_hold=hp.max_hold,
-                hold_mode=hp.hold_mode,
-                lookahead=hp.lookahead,
-                **_env_settings(hp),
-            )
-        )
+        venv: Any = VecMonitor(make_event_training_env(plant, hp.n_envs, seed, **event_env_settings(hp)))
     else:
         venv = make_training_env(
             plant,
@@ -377,6 +365,7 @@ def train_trigger(
     resume: bool | Resume = False,
     report: TrainReporting | None = None,
     folder_lock: FolderLock | None = None,
+    initialize: Callable[[Any], None] | None = None,
     **moved: Any,
 ) -> TrainResult:
     """Train (or continue training) a PPO trigger for ``plant``.
@@ -412,6 +401,9 @@ def train_trigger(
         after the settings are checked (if it is not held yet) and leaves held for the caller to
         release: the command line holds the run folder so from training through the comparison.
         None: a lock taken and released here.
+    :param initialize: called with a new PPO model (not on ``resume``) before training, e.g. to load
+        a cloned network (:func:`etc_gym.agents.imitation.train_imitation`); the initial network is
+        then validated first, at the first step, so the best trigger is never worse than it.
     :raises ValueError: unknown plant or bad settings (also ``shield_rho`` outside ``[0, 1)``, an
         unknown training scenario, a non-positive scenario scale, a negative seed, a network too
         large for a trigger file or a rollout buffer above ``MAX_ROLLOUT_BYTES``).
@@ -465,6 +457,9 @@ def train_trigger(
             ).model
         else:
             model = _new_model(hp, venv, seed, tensorboard_dir, report.verbose)
+            if initialize is not None:
+                initialize(model)
+                state.next_eval = 0  # the initial network is scored first
 
         session_start = time.perf_counter()
         train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
@@ -477,14 +472,7 @@ def train_trigger(
             "shield_rho": hp.shield_rho,
         }
         if hp.decisions == "event":  # one decision per update: the holds the actions stand for
-            metadata["decisions"] = "event"
-            metadata["hold_mode"] = hp.hold_mode
-            metadata["longest_hold_steps"] = int(venv.get_attr("longest_hold")[0])
-            metadata["lookahead"] = hp.lookahead
-            if hp.hold_mode == "fraction":
-                metadata["fractions"] = [float(f) for f in venv.get_attr("fractions")[0]]
-            else:
-                metadata["hold_steps"] = [int(h) for h in venv.get_attr("holds")[0]]
+            metadata.update(event_metadata(hp, venv))
         if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)
             metadata["train_scenarios"] = list(hp.train_scenarios)
             metadata["train_scenario_scale"] = hp.train_scenario_scale

@@ -20,7 +20,7 @@ from etc_gym.plants.builtin import BuiltinPlant
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["PLANT", "PPO", "PPO_EVENTS", "example1_spec", "example1_task", "paper_initial_states"]
+__all__ = ["PLANT", "PPO", "PPO_EVENTS", "IMITATION", "example1_spec", "example1_task", "paper_initial_states"]
 
 
 def paper_initial_states() -> np.ndarray:
@@ -183,6 +183,54 @@ PPO_EVENTS: dict[str, Any] = dict(
     notes="event level: one decision per update (how long to hold), behind the shield, at 3 ms / 25 s.",
 )
 
+# Learning the event-level trigger from a planner (etc_gym.agents.imitation.train_imitation;
+# etc_gym.agents.hyperparams.imitation.ImitationSettings keywords). Measured (docs/imitation.md,
+# benchmarks/imitation.py): this recipe needs 8.9 updates from the 20 'in' starts against the
+# robust planner's 8.4 (paired ratio 1.06 [0.98, 1.15], five seeds), greedy's 19.8.
+IMITATION: dict[str, Any] = dict(
+    # The expert: the robust receding-horizon planner on the exact model (no ensemble, one
+    # integrator), the limit row of the certified tables.
+    expert="robust_planner",
+    expert_settings={"copies": 0, "fine_integrator": False},
+    # 200 episodes: about 2,100 labelled decisions, 1-2 min of planning on a loaded 2-core machine.
+    episodes=200,
+    # The clone: 200 passes of cross-entropy, Adam 1e-3, minibatches of 256 (it matches about half
+    # of the labels exactly; most misses are a neighbouring hold of the dense grid).
+    epochs=200,
+    batch_size=256,
+    learning_rate=1e-3,
+    value_epochs=100,
+    finetune=True,
+    ppo=dict(
+        PPO_EVENTS,
+        # 40 holds dense at the certified hold's end, where the planner updates (a quarter exactly
+        # 0..9 check periods before it); today's 16 log-spaced fractions jump from 0.77 to 1.
+        hold_grid="edge",
+        hold_count=40,
+        # ... and each chosen hold moved, within 16 check periods, to the instant whose reach (the
+        # hold plus the certified hold after the next update) is longest. The same networks
+        # evaluated without it need 14-94 updates (the next certified hold changes within a check
+        # period near the end of the certified hold, finer than the grid); with 16, clone + PPO
+        # needed 8.9-9.7 on three seeds, with 32 8.3-19.1, at twice the decision's cost.
+        refine=16,
+        # The certified hold from the update's state as a feature; the lookahead features of
+        # PPO_EVENTS are kept (without them the clone matched a third of the labels; clones needed
+        # 41 updates, clone + PPO 18, means over three seeds).
+        certified_feature=True,
+        # PPO starts from the clone: a small step size, no entropy bonus (the clone is already
+        # sharp), rewards unscaled (the value network is fitted to the clone's raw returns).
+        total_timesteps=20_000,
+        learning_rate=1e-4,
+        ent_coef=0.0,
+        n_epochs=4,
+        clip_range=0.1,
+        normalize_reward=False,
+        eval_freq=5_000,
+        checkpoint_freq=5_000,
+        notes="event level, learned from the planner (clone, then PPO), behind the shield, at 3 ms / 25 s.",
+    ),
+)
+
 PLANT = BuiltinPlant(
     name="example1",
     env_name="CenterManifoldExample1",
@@ -190,5 +238,6 @@ PLANT = BuiltinPlant(
     task=example1_task,
     ppo=PPO,
     ppo_events=PPO_EVENTS,
+    imitation=IMITATION,
 )
 """Example 1's declaration: what the registry, the ids, the hyperparameters and the renderer read."""
