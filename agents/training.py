@@ -49,6 +49,7 @@ from etc_gym.agents.checkpoint import RunState, load_checkpoint, read_run_state
 from etc_gym.agents.envs import make_training_env
 from etc_gym.agents.events import EventLevelTrigger, event_env_settings, event_metadata, make_event_training_env
 from etc_gym.agents.hyperparams import PPOHyperparams, hyperparams_for
+from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.scenario_mixture import check_training_scenarios
 from etc_gym.agents.serialization import (
     DEFAULT_MAX_MEMBER_BYTES,
@@ -58,7 +59,7 @@ from etc_gym.agents.serialization import (
 )
 from etc_gym.agents.shielded import ShieldedTrigger
 from etc_gym.agents.train_settings import Resume, TrainReporting, TrainSettings, refuse_moved
-from etc_gym.agents.trigger import LearnedTrigger, load_trigger
+from etc_gym.agents.trigger import load_trigger
 from etc_gym.atomic import atomic_write_bytes, remove_stale_temp_files
 from etc_gym.envs.config import EnvConfig
 from etc_gym.errors import EtcGymError, InvalidInputError, InvalidTypeError

@@ -24,25 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"etc_gym": ROOT / "etc_gym", "etc_gym.agents": ROOT / "agents", "etc_gym.baselines": ROOT / "baselines"}
 
-_STEP_REWRITE = "(another change is rewriting this file now)"
-WAITING: dict[str, str] = {
-    "etc_gym/plants/define.py: imports PlantError from etc_gym.plants.spec, which does not define it": (
-        f"from etc_gym.plants.errors import PlantError {_STEP_REWRITE}"
-    ),
-    "etc_gym/plants/define.py: imports coefficient_to_sympy from etc_gym.theory.center_manifold, which does not define it": (
-        f"from etc_gym.theory.taylor import coefficient_to_sympy, to_coefficient {_STEP_REWRITE}"
-    ),
-    "etc_gym/plants/define.py: imports to_coefficient from etc_gym.theory.center_manifold, which does not define it": (
-        f"as above {_STEP_REWRITE}"
-    ),
-    "etc_gym/theory/center_manifold.py: to_coefficient is imported from etc_gym.theory.taylor but not used here "
-    "(a re-export: import it from where it is defined)": (
-        "kept for etc_gym/plants/define.py; delete the import once define.py imports it from taylor"
-    ),
-    "agents/training.py: imports LearnedTrigger from etc_gym.agents.trigger, which does not define it": (
-        f"from etc_gym.agents.learned import LearnedTrigger {_STEP_REWRITE}"
-    ),
-}
+WAITING: dict[str, str] = {}
 """Breaches waiting for a file under another change, by ``path: message`` (no line number), with the fix."""
 
 

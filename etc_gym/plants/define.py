@@ -46,11 +46,12 @@ import numpy as np
 from etc_gym._lazy import sympy as sp
 from etc_gym.checks import integer, positive_number, real_number, refuse_moved_keywords, short_repr
 from etc_gym.plants.analysis import MAX_MANIFOLD_ORDER
+from etc_gym.plants.errors import PlantError
 from etc_gym.plants.expressions import to_expression
 from etc_gym.plants.numeric import Plant
-from etc_gym.plants.spec import PlantError, PlantSpec
+from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults, default_initial_state
-from etc_gym.theory.center_manifold import coefficient_to_sympy, to_coefficient
+from etc_gym.theory.taylor import coefficient_to_sympy, to_coefficient
 
 __all__ = ["define_plant", "PlantDomain", "ModelDetails", "AnalysisChoices", "TaskChoices"]
 

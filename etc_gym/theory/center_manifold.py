@@ -61,9 +61,6 @@ from etc_gym.theory.taylor import (
     polynomial_to_sympy,
     taylor_polynomials,
 )
-from etc_gym.theory.taylor import (
-    to_coefficient as to_coefficient,  # PENDING: etc_gym/plants/define.py imports it from here
-)
 
 __all__ = [
     "CenterManifoldSeries",
