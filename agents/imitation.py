@@ -381,9 +381,13 @@ def _train(
     started = time.perf_counter()
     for round_ in range(1, settings.dagger_rounds + 1):
         learner = clone_trigger(policy, plant, norm, base_meta)
+
+        def act(obs: np.ndarray, trigger: Any = learner) -> np.ndarray:
+            return np.argmax(trigger.action_probabilities(obs), axis=1)
+
         visited = collect_expert_data(
             plant, expert, env_settings, settings.dagger_episodes, seed=seed, stream=(DAGGER_STREAM, round_),
-            learner=lambda obs, t=learner: np.argmax(t.action_probabilities(obs), axis=1),
+            learner=act,
             learner_key=_weights_key(policy, norm), directory=cache, progress=progress, description=f"dagger{round_}",
         )  # fmt: skip
         parts.append(visited)
