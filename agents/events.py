@@ -133,11 +133,14 @@ def make_event_training_env(
 ) -> EventLevelSB3VecEnv:
     """``n_envs`` event-level training episodes of ``plant`` as one SB3 ``VecEnv``, seeded (``seed + i``).
 
-    :param shield_rho: the shield's ``rho`` (None: no shield); :param hold_count: hold lengths to
-        choose from; :param max_hold: the longest hold [s] (None: half the horizon);
-    :param hold_mode: ``"steps"`` or ``"fraction"`` (of the certified hold);
-    :param lookahead: :param hold_grid: :param refine: :param certified_feature: as
-        :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`;
+    :param shield_rho: the shield's ``rho`` (None: no shield).
+    :param hold_count: hold lengths to choose from.
+    :param max_hold: the longest hold [s] (None: half the horizon).
+    :param hold_mode: ``"steps"`` or ``"fraction"`` (of the certified hold).
+    :param lookahead: as :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`.
+    :param hold_grid: as :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`.
+    :param refine: as :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`.
+    :param certified_feature: as :class:`~etc_gym.envs.event_env.EventLevelVectorEnv`.
     :param env_kwargs: :class:`~etc_gym.envs.config.EnvConfig` settings.
     """
     venv = EventLevelVectorEnv(
@@ -216,14 +219,16 @@ class EventLevelTrigger(HoldTrigger):
     :param hold_seconds: ``"steps"``: the hold of each action [s] (``metadata["hold_steps"] * train_dt``).
     :param fractions: ``"fraction"``: the fraction of the certified hold of each action.
     :param longest_hold_seconds: the longest hold [s] (``"fraction"``).
-    :param lookahead: :param certified_feature: the network's extra inputs (as the event-level
-        environment's options of these names).
+    :param lookahead: the network's lookahead inputs (as the event-level environment's option).
+    :param certified_feature: the network's certified-hold input (as the event-level
+        environment's option).
     :param offsets: ``"fraction"``: check periods taken off each action's hold (the event-level
         environment's ``offsets``; None: none).
     :param refine: check periods around the chosen hold searched for the longest reach (the
         event-level environment's ``refine``, :func:`~etc_gym.envs.event_env.refine_holds`; 0: none).
-    :param rho: the shield's ``rho`` (the trained one); :param config: the settings of the
-        environment it acts in (its check period and substeps; the plant's task defaults where None).
+    :param rho: the shield's ``rho`` (the trained one).
+    :param config: the settings of the environment it acts in (its check period and substeps; the
+        plant's task defaults where None).
     :raises ShieldError: a network whose action count is not the number of holds, or both or
         neither of ``hold_seconds`` and ``fractions``.
     """
