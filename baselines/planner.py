@@ -145,8 +145,30 @@ class HoldTrigger(Shield):
         return (actions[0] if single else actions), new_state
 
 
+class PlanningTrigger(HoldTrigger):
+    """A hold trigger that plans its holds on the model: it counts the holds planned and the time
+    spent planning (:attr:`planning_cost`), for both planners."""
+
+    def __init__(self, plant: Plant, rho: float = 0.0, config: EnvConfig | None = None) -> None:
+        super().__init__(plant, rho=rho, config=config)
+        self.planning_seconds = 0.0
+
+    def reset_counters(self) -> None:
+        super().reset_counters()
+        self.decisions = 0
+        self.planning_seconds = 0.0
+
+    @property
+    def planning_cost(self) -> dict[str, float]:
+        """Holds planned (``decisions``, re-plans included), the seconds spent planning and their
+        ratio, since the counters were last reset (:func:`etc_gym.evaluation.evaluate_certified`
+        resets them)."""
+        per = self.planning_seconds / self.decisions if self.decisions else math.nan
+        return {"decisions": self.decisions, "planning_seconds": self.planning_seconds, "seconds_per_decision": per}
+
+
 @register_rule
-class CertifiedPlanner(HoldTrigger):
+class CertifiedPlanner(PlanningTrigger):
     """The certified planner: at each update, plan the next update instants with the nominal model
     (a schedule search over ``lookahead`` seconds from the current state) and hold until the first
     of them, behind the shield (see the module docstring).
@@ -187,7 +209,6 @@ class CertifiedPlanner(HoldTrigger):
         self.width = integer(width, "width", minimum=1, maximum=MAX_WIDTH)
         self.candidates = integer(candidates, "candidates", minimum=2, maximum=MAX_CANDIDATES)
         self.model = CertifiedModel(plant, self.config, rho=self.rho)
-        self.planning_seconds = 0.0
 
     def _plan(self, observation: np.ndarray, held: bool) -> list[np.ndarray]:
         decoded = self.codec.decode(observation)
@@ -231,19 +252,6 @@ class CertifiedPlanner(HoldTrigger):
                 replans.append(self.window < left)
         return np.array(update, dtype=bool), np.array(holds, dtype=np.int64), np.array(replans, dtype=bool)
 
-    def reset_counters(self) -> None:
-        super().reset_counters()
-        self.decisions = 0
-        self.planning_seconds = 0.0
-
-    @property
-    def planning_cost(self) -> dict[str, float]:
-        """Holds planned (``decisions``, re-plans included), the seconds spent planning and their
-        ratio, since the counters were last reset (:func:`etc_gym.evaluation.evaluate_certified`
-        resets them)."""
-        per = self.planning_seconds / self.decisions if self.decisions else math.nan
-        return {"decisions": self.decisions, "planning_seconds": self.planning_seconds, "seconds_per_decision": per}
-
     def describe(self) -> dict[str, Any]:
         return {
             "rule": self.name,
@@ -255,7 +263,7 @@ class CertifiedPlanner(HoldTrigger):
 
 
 @register_rule
-class RobustPlanner(HoldTrigger):
+class RobustPlanner(PlanningTrigger):
     """The robust receding-horizon planner: at each update, plan the next update instant on an
     ensemble around the current state and hold until it, behind the shield.
 
@@ -323,7 +331,6 @@ class RobustPlanner(HoldTrigger):
         )
         self.ensemble = Ensemble(copies=copies, eps=eps, fine_integrator=fine_integrator, seed=seed)
         self.model = CertifiedModel(plant, self.config, rho=self.rho, ensemble=self.ensemble)
-        self.planning_seconds = 0.0
 
     def _plan(self, observation: np.ndarray, held: bool) -> tuple[np.ndarray, np.ndarray]:
         """Next update instants from the decoded states (after an update now, or ``held``: going
@@ -357,17 +364,6 @@ class RobustPlanner(HoldTrigger):
         holds, to_window = self._plan(observation, held=True)
         update = holds == 0  # the next hold is then chosen by choose_holds, at this update
         return update, np.maximum(holds, 1), to_window & ~update & (holds < self.remaining)
-
-    def reset_counters(self) -> None:
-        super().reset_counters()
-        self.decisions = 0
-        self.planning_seconds = 0.0
-
-    @property
-    def planning_cost(self) -> dict[str, float]:
-        """Holds planned, the seconds spent planning and their ratio, since the counters were reset."""
-        per = self.planning_seconds / self.decisions if self.decisions else math.nan
-        return {"decisions": self.decisions, "planning_seconds": self.planning_seconds, "seconds_per_decision": per}
 
     def describe(self) -> dict[str, Any]:
         return {
