@@ -45,6 +45,12 @@ __all__ = ["CompiledPlant", "compiled_plant", "entry_point", "module_text", "NUM
 NUMBA_OPTIONS: dict[str, Any] = {"nogil": True, "error_model": "numpy"}
 """numba's options for every compiled function (``error_model="numpy"``: ``x / 0`` is inf, as in numpy)."""
 
+INLINED = frozenset({"check_period", "advance", "rk4", "hold_test", "allowed_hold", "members_hold", "members_update"})
+"""Functions numba inlines into their callers (``inline="always"``, in numba's own IR: the same
+operations in the same order).  LLVM leaves these large functions as calls, and a call passes the
+settings (:class:`~etc_gym.envs.step.StepSettings`) and the episode by value, on every row of
+every loop: inlined, the batched step of Example 1 takes about a tenth less time."""
+
 _NOT_COMPILED = {"tuple_setitem"}
 """Functions of the module text that numba does not compile (numba's own intrinsic replaces it)."""
 
@@ -203,7 +209,8 @@ def _compile(plant: Plant, true_plant: Plant | None) -> CompiledPlant:
     for name, function in python.items():
         if name == "_true_f" and true_plant is None:
             continue
-        compiled[name] = numba.njit(cache=on_disk, **NUMBA_OPTIONS)(function)
+        inline = "always" if name in INLINED else "never"
+        compiled[name] = numba.njit(cache=on_disk, inline=inline, **NUMBA_OPTIONS)(function)
     if true_plant is None:
         compiled["_true_f"] = compiled["_f"]
     namespace.update(compiled)

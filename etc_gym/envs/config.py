@@ -28,6 +28,11 @@ def _set(config: Any, name: str, check: Any, value: Any, message: str) -> None:
         raise InvalidInputError(f"{message}, got {short_repr(value)}") from None
 
 
+_STEP_SETTINGS: dict[tuple[Any, ...], tuple[Plant, StepSettings]] = {}
+""":meth:`EnvConfig.step_settings` already built, by configuration, plant, ``rho`` and ``margin``."""
+_STEP_SETTINGS_SIZE = 256
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Every setting of an event-triggered environment, validated in one place.
@@ -98,7 +103,24 @@ class EnvConfig:
         """The numbers the step of :mod:`etc_gym.envs.step` runs with for ``plant`` under this
         configuration (resolved here), with the certificate's ``rho`` and ``margin``: the one place a
         configuration becomes the step's settings (the environments, the shield, the schedule
-        search, the planner and the event-level environment all take theirs from here)."""
+        search, the planner and the event-level environment all take theirs from here).  Built
+        once per configuration, plant, ``rho`` and ``margin`` (a small cache: callers such as the
+        certificate's test ask for them at every check instant)."""
+        try:  # by the plant's identity (the entry keeps the plant alive, so its id is not reused)
+            key: tuple[Any, ...] | None = (self, id(plant), float(rho), float(margin))
+            hit = _STEP_SETTINGS.get(key)  # type: ignore[arg-type]
+        except TypeError:  # a configuration that cannot be hashed (e.g. scenario overrides in a dict)
+            key, hit = None, None
+        if hit is not None and hit[0] is plant:
+            return hit[1]
+        settings = self._step_settings(plant, rho=rho, margin=margin)
+        if key is not None:
+            if len(_STEP_SETTINGS) >= _STEP_SETTINGS_SIZE:
+                _STEP_SETTINGS.clear()
+            _STEP_SETTINGS[key] = (plant, settings)
+        return settings
+
+    def _step_settings(self, plant: Plant, *, rho: float, margin: float) -> StepSettings:
         cfg = self.resolved(plant)
         sc: Scenario = cfg.scenario
         dt, substeps = float(cfg.dt), int(cfg.substeps)  # type: ignore[arg-type]

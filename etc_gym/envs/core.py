@@ -11,6 +11,7 @@ one (the single env, :meth:`EventTriggeredCore.step_single`) as for a thousand.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -53,6 +54,8 @@ _FLAG = {name: j for j, name in enumerate(FLAG_FIELDS)}
 _INFO_KEYS = ("error_norm", "error_v_norm", "threshold", "lyapunov_before", "lyapunov_after")
 _REWARD = [(name, INFO_COLUMN["reward_" + name]) for name in REWARD_TERMS]
 _C = INFO_COLUMN
+_TWO_D_OUTPUTS = frozenset({"state", "held_state", "held_input", "disturbance", "record"})
+"""The step's outputs of shape ``(rows, width)`` (the others are ``(rows,)``)."""
 
 
 class EventTriggeredCore:
@@ -101,6 +104,7 @@ class EventTriggeredCore:
         self._jit_threads = jit_threads()
         self._loops: CompiledPlant | None = None
         self._single: dict[str, Any] | None = None  # the single env's reused buffers (step_single)
+        self._no_draws: tuple[np.ndarray, ...] | None = None  # the nominal step's empty draws (_draws)
 
     @property
     def jit_threads(self) -> int:
@@ -306,9 +310,12 @@ class EventTriggeredCore:
     def _draws(self, batch: batch_state.BatchState) -> tuple[np.ndarray, ...]:
         """The draws of every kind and their positions, each row holding a check period's worth."""
         streams = batch.streams
-        if streams is None:
-            empty, at = np.empty((batch.state.shape[0], 0)), np.zeros(batch.state.shape[0], dtype=np.int64)
-            return empty, at, empty, at.copy(), empty, at.copy()
+        if streams is None:  # no draws (the loop reads none and adds 0 to the positions): shared arrays
+            rows = batch.state.shape[0]
+            if self._no_draws is None or self._no_draws[0].shape[0] != rows:
+                empty, at = np.empty((rows, 0)), np.zeros(rows, dtype=np.int64)
+                self._no_draws = (empty, at, empty, at, empty, at)
+            return self._no_draws
         out: list[np.ndarray] = []
         for kind in ("noise", "disturbance", "loss"):
             buffer = getattr(streams, kind)
@@ -336,10 +343,10 @@ class EventTriggeredCore:
         """The compiled loop over the rows (in blocks on ``ETC_GYM_JIT_THREADS`` threads for a large batch)."""
         step = self.loops.step_rows
         rows = arguments[0].shape[0]
-        threads = min(self._jit_threads, rows // 64)
-        if threads < 2:
+        if self._jit_threads < 2 or rows < 128:
             step(*arguments)
             return
+        threads = min(self._jit_threads, rows // 64)
         # Rows in blocks, one per thread (the compiled loop releases the GIL): the same operations per row.
         bounds = np.linspace(0, rows, threads + 1).astype(int).tolist()
         settings = next(j for j, value in enumerate(arguments) if value is self.settings)  # by identity: arrays
@@ -351,21 +358,29 @@ class EventTriggeredCore:
         list(_pool(threads).map(run, list(zip(bounds[:-1], bounds[1:]))))
 
     def _outputs(self, rows: int, nominal_measured: bool) -> dict[str, np.ndarray]:
-        n, m = self.plant.n, self.plant.m
-        out = {
-            "state": np.empty((rows, n)),
-            "held_state": np.empty((rows, n)),
-            "held_input": np.empty((rows, m)),
-            "disturbance": np.zeros((rows, m)),
-            "time": np.empty(rows),
-            "last_event_time": np.empty(rows),
-            "steps": np.empty(rows, dtype=np.int64),
-            "lyapunov": np.empty(rows),
-            "record": np.empty((rows, len(RECORD_ROWS))),
-            "observation": np.empty((rows, self.codec.dim), dtype=np.float32),
-        }
-        out["measured"] = out["state"] if nominal_measured else np.empty((rows, n))
+        # The float64 outputs as consecutive C-ordered pieces of one block (one allocation, not nine).
+        widths = self._output_widths
+        block = np.empty(rows * sum(widths.values()))
+        out: dict[str, np.ndarray] = {}
+        at = 0
+        for name, width in widths.items():
+            piece = block[at : at + rows * width]
+            out[name] = piece.reshape(rows, width) if width > 1 or name in _TWO_D_OUTPUTS else piece
+            at += rows * width
+        out["disturbance"][...] = 0.0
+        out["steps"] = np.empty(rows, dtype=np.int64)
+        out["observation"] = np.empty((rows, self.codec.dim), dtype=np.float32)
+        out["measured"] = out["state"] if nominal_measured else np.empty((rows, self.plant.n))
         return out
+
+    @functools.cached_property
+    def _output_widths(self) -> dict[str, int]:
+        """Columns per row of each float64 output of the step (:meth:`_outputs`)."""
+        n, m = self.plant.n, self.plant.m
+        return {
+            "state": n, "held_state": n, "held_input": m, "disturbance": m, "time": 1, "last_event_time": 1,
+            "lyapunov": 1, "record": len(RECORD_ROWS),
+        }  # fmt: skip
 
     def _commit(self, batch: batch_state.BatchState, out: dict[str, np.ndarray]) -> None:
         batch.state, batch.held_state, batch.held_input = out["state"], out["held_state"], out["held_input"]

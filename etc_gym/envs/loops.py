@@ -290,7 +290,10 @@ def allowed_hold(
 # allowed where it is allowed for every member.  Member ``e`` runs with ``s_fine`` where
 # ``fine[e]`` (more substeps), else with ``s``.  A nominal plan is an ensemble of one.  The
 # members live in tuples (``like``: ``E`` zero states, ``like_u``: ``E`` zero inputs, ``fine``:
-# ``E`` flags), which numba keeps in registers: a plan of one member costs what a single state does.
+# ``E`` flags).  A loop over the members indexes the tuples at a run-time index, which numba
+# compiles to a copy of the tuple on the stack per access: the member functions of the hold loop
+# take a plan of one member (the exact model: the schedule search, the exact planner) without the
+# loop, about a fifth faster.
 
 
 def read_members(XE: Any, r: int, like: tuple) -> tuple:
@@ -318,6 +321,11 @@ def members_hold(
 ) -> tuple[bool, tuple, tuple]:  # fmt: skip
     """Every member holds its input one check period (:func:`allowed_hold`): ``(allowed for every
     member, the next states, their V)`` (stopping at the first member not allowed)."""
+    if len(W) == 1:  # one member (the exact model): constant indices, no loop (the note above)
+        x_next, v_next, ok, _ = allowed_hold(W[0], UW[0], VW[0], s_fine if fine[0] else s, hold_unavoidable, rtol)
+        if not ok:
+            return False, W, VW
+        return True, tuple_setitem(W, 0, x_next), tuple_setitem(VW, 0, v_next)
     XN, VN = W, VW
     for e in range(len(W)):
         se = s_fine if fine[e] else s
@@ -334,6 +342,11 @@ def members_update(
 ) -> tuple[bool, tuple, tuple, tuple]:
     """Every member updates (``u = K(x)`` of its own state) and holds the new input one check
     period: ``(some member left the domain, the new inputs, the next states, their V)``."""
+    if len(W) == 1:  # one member: constant indices, no loop (the note above)
+        se = s_fine if fine[0] else s
+        u = control(W[0])
+        x_next, _, failed, _ = advance(W[0], u, u, 0, se.h, se.h, se.substeps, False)
+        return failed, tuple_setitem(UW, 0, u), tuple_setitem(W, 0, x_next), tuple_setitem(VW, 0, lyapunov(x_next))
     left = False
     XN, UN, VN = W, UW, VW
     for e in range(len(W)):

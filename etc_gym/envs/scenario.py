@@ -92,6 +92,11 @@ class Scenario:
             real_number(factor, f"the mismatch factor of {key!r}")
         object.__setattr__(self, "mismatch", {k: float(v) for k, v in self.mismatch.items()})
 
+    def __hash__(self) -> int:
+        """A hash of every field, the mismatch by its items (equal scenarios hash alike)."""
+        values = tuple(getattr(self, f.name) for f in fields(self) if f.name != "mismatch")
+        return hash((values, tuple(sorted(self.mismatch.items()))))
+
     # -- what is active ----------------------------------------------------------------------------
     @property
     def disturbed(self) -> bool:
