@@ -34,7 +34,9 @@ from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.checks import integer, real_number, short_repr
 from etc_gym.envs.config import MAX_STEPS, EnvConfig
-from etc_gym.envs.event_env import EventLevelVectorEnv, check_grid, decision_inputs, refine_holds
+from etc_gym.envs.event_env import EventLevelVectorEnv
+from etc_gym.envs.event_grid import check_grid
+from etc_gym.envs.event_inputs import decision_inputs, refine_holds
 from etc_gym.envs.rollouts import CertifiedModel, ShieldError
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
@@ -212,7 +214,7 @@ class EventLevelTrigger(HoldTrigger):
     evaluation's check period, rounded to whole periods, at least one), or a fraction of the
     certified hold from the observed state (``"fraction"``, searched over at most
     ``longest_hold_seconds``), as the event-level environment turns actions into holds
-    (:func:`etc_gym.envs.event_env.decision_inputs`).
+    (:func:`etc_gym.envs.event_inputs.decision_inputs`).
 
     :param trigger: the learned network (:class:`~etc_gym.agents.learned.LearnedTrigger` with one
         action per hold).
@@ -225,7 +227,7 @@ class EventLevelTrigger(HoldTrigger):
     :param offsets: ``"fraction"``: check periods taken off each action's hold (the event-level
         environment's ``offsets``; None: none).
     :param refine: check periods around the chosen hold searched for the longest reach (the
-        event-level environment's ``refine``, :func:`~etc_gym.envs.event_env.refine_holds`; 0: none).
+        event-level environment's ``refine``, :func:`~etc_gym.envs.event_inputs.refine_holds`; 0: none).
     :param rho: the shield's ``rho`` (the trained one).
     :param config: the settings of the environment it acts in (its check period and substeps; the
         plant's task defaults where None).

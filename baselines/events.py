@@ -1,4 +1,5 @@
-"""Moved to :mod:`etc_gym.envs.event_env` (the old names warn: :data:`etc_gym.moved.MOVED`)."""
+"""Moved to :mod:`etc_gym.envs.event_env`, :mod:`etc_gym.envs.event_grid` and
+:mod:`etc_gym.envs.event_inputs` (the old names warn: :data:`etc_gym.moved.MOVED`)."""
 
 from etc_gym.moved import module_getattr
 

@@ -37,7 +37,11 @@ class MovedNameWarning(EtcGymWarning, DeprecationWarning):
     """An old import path of etc-gym was used; the message names the new one (the old path will go)."""
 
 
-_EVENT_ENV = ("DEFAULT_FRACTION_CHOICES", "DEFAULT_HOLD_CHOICES", "HOLD_MODES", "EventLevelEnv", "EventLevelVectorEnv")
+_EVENT_GRID = ("DEFAULT_FRACTION_CHOICES", "DEFAULT_HOLD_CHOICES", "hold_choices", "fraction_choices")
+_EVENT_ENV_SPLIT = {  # the event-level env's action grid, decision inputs and frames in modules of their own
+    **{n: "event_grid" for n in (*_EVENT_GRID, "MAX_HOLD_CHOICES", "check_grid", "edge_choices", "fraction_holds")},
+    "frame_window": "event_frames",
+}
 _ROLLOUTS = ("CertifiedModel", "certified_hold_limits", "lookahead_holds", "ON_UNAVOIDABLE")
 _PLANT_ERRORS = (
     "NoCenterManifoldError",
@@ -49,11 +53,12 @@ _PLANT_ERRORS = (
 
 MOVED: dict[str, str] = {
     # the event-level env beside the other envs (the step rewrite)
-    **{f"etc_gym.baselines.events.{n}": f"etc_gym.envs.event_env.{n}" for n in _EVENT_ENV},
     **{
-        f"etc_gym.baselines.events.{n}": f"etc_gym.envs.event_env.{n}"
-        for n in ("hold_choices", "fraction_choices", "decision_inputs")
+        f"etc_gym.baselines.events.{n}": f"etc_gym.envs.event_env.{n}" for n in ("EventLevelEnv", "EventLevelVectorEnv")
     },
+    **{f"etc_gym.baselines.events.{n}": f"etc_gym.envs.event_grid.{n}" for n in (*_EVENT_GRID, "HOLD_MODES")},
+    "etc_gym.baselines.events.decision_inputs": "etc_gym.envs.event_inputs.decision_inputs",
+    **{f"etc_gym.envs.event_env.{n}": f"etc_gym.envs.{home}.{n}" for n, home in _EVENT_ENV_SPLIT.items()},
     # the shield, the certificate and the rollouts each in the module that defines them
     "etc_gym.baselines.certified.Shield": "etc_gym.baselines.shield.Shield",
     "etc_gym.baselines.certified.find_core": "etc_gym.baselines.shield.find_core",

@@ -17,7 +17,8 @@ from gymnasium.vector import SyncVectorEnv
 from etc_gym.agents.train_settings import QUIET, TrainSettings
 from etc_gym.baselines import make_rule
 from etc_gym.envs.etc_env import EventTriggeredEnv
-from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, fraction_choices, hold_choices
+from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv
+from etc_gym.envs.event_grid import fraction_choices, hold_choices
 from etc_gym.plants import get_plant
 
 EX1 = get_plant("example1")

@@ -22,7 +22,8 @@ import pytest
 
 from etc_gym.envs.display import declared_render_modes
 from etc_gym.envs.etc_env import EventTriggeredEnv
-from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, frame_window
+from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv
+from etc_gym.envs.event_frames import frame_window
 from etc_gym.errors import InvalidInputError, UnknownKeywordError
 from etc_gym.plants import get_plant
 
@@ -281,7 +282,7 @@ def test_make_sb3_vec_env_points_to_the_event_level_builder():
 def test_the_number_of_holds_is_bounded_at_its_edge():
     """1024 actions are taken, 1025 refused in one line (with a count, or as a list of holds or
     fractions), before any array of that size is made."""
-    from etc_gym.envs.event_env import MAX_HOLD_CHOICES
+    from etc_gym.envs.event_grid import MAX_HOLD_CHOICES
 
     assert MAX_HOLD_CHOICES == 1024
     holds = list(range(1, MAX_HOLD_CHOICES + 1))

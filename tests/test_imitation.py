@@ -23,7 +23,9 @@ from etc_gym.agents.hyperparams.imitation import ImitationSettings
 from etc_gym.agents.imitation import Normalization, clone_policy, clone_trigger, imitation_plan, new_policy
 from etc_gym.baselines import make_rule
 from etc_gym.envs.config import EnvConfig
-from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv, edge_choices, fraction_holds, refine_holds
+from etc_gym.envs.event_env import EventLevelEnv, EventLevelVectorEnv
+from etc_gym.envs.event_grid import edge_choices, fraction_holds
+from etc_gym.envs.event_inputs import refine_holds
 from etc_gym.evaluation import evaluate
 from etc_gym.plants import get_plant
 

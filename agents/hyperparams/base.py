@@ -72,12 +72,12 @@ class PPOHyperparams:
         check-period holds or 16 fractions).
     :param max_hold: with ``decisions="event"``: the longest hold [s] (None: half the training horizon).
     :param lookahead: with ``hold_mode="fraction"``: the agent also sees, per action, the certified
-        hold after the next update (:func:`etc_gym.envs.event_env.decision_inputs`).
+        hold after the next update (:func:`etc_gym.envs.event_inputs.decision_inputs`).
     :param hold_grid: with ``hold_mode="fraction"``: ``"log"`` (``hold_count`` fractions log-spaced
         from 0.02 to 1) or ``"edge"`` (dense at the certified hold's end, where a planner updates:
-        :func:`etc_gym.envs.event_env.edge_choices`).
+        :func:`etc_gym.envs.event_grid.edge_choices`).
     :param refine: with ``decisions="event"``: check periods around the chosen hold searched on
-        the model for the longest reach (:func:`etc_gym.envs.event_env.refine_holds`; 0: none).
+        the model for the longest reach (:func:`etc_gym.envs.event_inputs.refine_holds`; 0: none).
     :param certified_feature: with ``decisions="event"``: the agent also sees ``log10`` of the
         certified hold from the update's state (one entry, computed anyway in ``"fraction"`` mode).
     :param notes: free text shown in ``config.json``.

@@ -27,8 +27,7 @@ event-level trigger acts on per-check observations at run time
 
 from __future__ import annotations
 
-import itertools
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -37,136 +36,28 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from etc_gym.checks import integer, positive_integer, positive_number, real_number, short_repr
+from etc_gym.checks import integer, positive_integer, positive_number
 from etc_gym.envs.batch import BatchState
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.core import EventTriggeredCore
 from etc_gym.envs.display import ALL_RENDER_MODES, declared_render_modes
-from etc_gym.envs.history import MAX_HISTORY_STEPS, EpisodeHistory
-from etc_gym.envs.rollouts import CertifiedModel, certified_hold_limits, check_rho, following_holds
+from etc_gym.envs.event_frames import RENDER_FPS, EventFrames
+from etc_gym.envs.event_grid import HOLD_GRIDS, HOLD_MODES, action_grid
+from etc_gym.envs.event_inputs import decision_inputs, refine_holds
+from etc_gym.envs.history import EpisodeHistory
+from etc_gym.envs.rollouts import CertifiedModel, check_rho
 from etc_gym.envs.step import REWARD_TERMS
 from etc_gym.errors import InvalidInputError
+from etc_gym.moved import module_getattr
 from etc_gym.plants.numeric import Plant
 from etc_gym.plants.registry import resolve_plant
 
-if TYPE_CHECKING:
-    from etc_gym.envs.rendering import Renderer
+__all__ = ["EventLevelEnv", "EventLevelVectorEnv"]
 
-__all__ = [
-    "RENDER_FPS",
-    "DEFAULT_FRACTION_CHOICES",
-    "DEFAULT_HOLD_CHOICES",
-    "HOLD_MODES",
-    "MAX_HOLD_CHOICES",
-    "EventLevelEnv",
-    "EventLevelVectorEnv",
-    "HOLD_GRIDS",
-    "check_grid",
-    "edge_choices",
-    "fraction_choices",
-    "fraction_holds",
-    "frame_window",
-    "hold_choices",
-    "refine_holds",
-    "decision_inputs",
-]
+__getattr__ = module_getattr(__name__)  # the grid's, inputs' and frames' names that moved (etc_gym.moved.MOVED)
 
-DEFAULT_HOLD_CHOICES = 24
-"""Hold lengths an agent chooses from by default (``hold_mode="steps"``)."""
-DEFAULT_FRACTION_CHOICES = 16
-"""Fractions of the certified hold an agent chooses from by default (``hold_mode="fraction"``)."""
-HOLD_MODES = ("steps", "fraction")
-"""What an action names: a hold in check periods, or a fraction of the certified hold."""
-HOLD_GRIDS = ("log", "edge")
-"""The named grids of ``hold_mode="fraction"``: log-spaced fractions (:func:`fraction_choices`), or
-a grid dense at the certified hold's end (:func:`edge_choices`)."""
-MAX_HOLD_CHOICES = 1024
-"""The most actions (holds or fractions) an event-level env takes: every decision simulates each
-fraction's certified hold (``hold_mode="fraction"``) and the action masks span them all."""
-RENDER_FPS = 4
-"""Frames per second of an event-level video or window: one frame per decision, so an episode of
-20 decisions plays for 5 s."""
-
-
-def hold_choices(max_hold_steps: int, count: int = DEFAULT_HOLD_CHOICES, min_hold_steps: int = 1) -> np.ndarray:
-    """``count`` hold lengths in check periods, log-spaced from ``min_hold_steps`` to
-    ``max_hold_steps`` (rounded; repeated values dropped, so there may be fewer).
-
-    :raises ValueError: ``count`` outside ``[1, MAX_HOLD_CHOICES]`` or ``1 <= min_hold_steps <= max_hold_steps``
-        not holding.
-    """
-    integer(count, "count (hold_count)", minimum=1, maximum=MAX_HOLD_CHOICES)
-    for name, value in (("count", count), ("min_hold_steps", min_hold_steps), ("max_hold_steps", max_hold_steps)):
-        positive_integer(value, name)
-    if min_hold_steps > max_hold_steps:
-        raise InvalidInputError(f"min_hold_steps ({min_hold_steps}) must not exceed max_hold_steps ({max_hold_steps})")
-    return np.unique(np.round(np.geomspace(min_hold_steps, max_hold_steps, count)).astype(np.int64))
-
-
-def fraction_choices(count: int = DEFAULT_FRACTION_CHOICES, smallest: float = 0.02) -> np.ndarray:
-    """``count`` fractions of the certified hold, log-spaced from ``smallest`` to 1.
-
-    :raises ValueError: ``count`` outside ``[1, MAX_HOLD_CHOICES]`` or ``smallest`` outside ``(0, 1]``.
-    """
-    integer(count, "count (hold_count)", minimum=1, maximum=MAX_HOLD_CHOICES)
-    real_number(smallest, "smallest", minimum=0.0, maximum=1.0, low_open=True)
-    return np.geomspace(smallest, 1.0, count) if count > 1 else np.ones(1)
-
-
-def edge_choices(count: int, smallest: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
-    """A grid of ``count`` holds dense where a planner updates: at and just before the end of the
-    certified hold ``m``.  ``(fractions, offsets)``; action ``a`` holds ``max(1, round(fractions[a]
-    m) - offsets[a])`` check periods.  A quarter of the actions (at least one) end exactly
-    ``0, 1, 2, ...`` check periods before ``m`` (``fractions`` 1); the others are fractions of
-    ``m``: a third of them log-spaced from ``smallest`` to 1/2, the rest ``1 - g`` with ``g``
-    log-spaced from 1/2 down to ``smallest``.
-
-    Why: a planner's holds are mostly the certified hold or a few check periods short of it
-    (Example 1: half of them exactly ``m``), and the next certified hold after an update changes
-    steeply with its instant there (one check period earlier than the planner costs it about 40 %
-    more updates on Example 1), so a grid of log-spaced fractions rounds away what the planner
-    gains (measured: ``docs/imitation.md``).
-
-    :raises ValueError: ``count`` outside ``[2, MAX_HOLD_CHOICES]`` or ``smallest`` outside ``(0, 1/2)``.
-    """
-    count = integer(count, "count (hold_count)", minimum=2, maximum=MAX_HOLD_CHOICES)
-    real_number(smallest, "smallest", minimum=0.0, maximum=0.5, low_open=True, high_open=True)
-    exact = max(1, count // 4)
-    body = count - exact
-    low = body // 3
-    fractions = np.concatenate(
-        [
-            np.geomspace(smallest, 0.5, low, endpoint=False),
-            1.0 - np.geomspace(0.5, smallest, body - low),
-            np.ones(exact),
-        ]
-    )
-    offsets = np.concatenate([np.zeros(body, dtype=np.int64), np.arange(exact - 1, -1, -1, dtype=np.int64)])
-    return fractions, offsets
-
-
-def _check_choice_count(values: Any, name: str) -> None:
-    """Refuse more than :data:`MAX_HOLD_CHOICES` holds or fractions before they are converted."""
-    size = len(values) if hasattr(values, "__len__") else None
-    if size is not None and size > MAX_HOLD_CHOICES:
-        raise InvalidInputError(f"{name} has {size:,} entries; an event-level env takes at most {MAX_HOLD_CHOICES}")
-
-
-def _check_holds(holds: Any, max_steps: int) -> np.ndarray:
-    _check_choice_count(holds, "holds")
-    arr = np.asarray(holds)
-    if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
-        raise InvalidInputError(
-            f"holds must be a non-empty 1-d sequence of integers (check periods), got {short_repr(holds)}"
-        )
-    arr = arr.astype(np.int64)
-    if np.any(arr < 1) or np.any(np.diff(arr) <= 0):
-        raise InvalidInputError(
-            f"holds must be increasing positive numbers of check periods, got {short_repr(arr.tolist())}"
-        )
-    if arr[-1] > max_steps:
-        raise InvalidInputError(f"holds reach {int(arr[-1])} check periods, past the episode's {max_steps}")
-    return arr
+_EPISODE_FIELDS = ("state", "held_state", "held_input", "time", "last_event_time", "steps")
+"""The fields of a nominal batch the event loop advances."""
 
 
 class EventLevelVectorEnv(VectorEnv):
@@ -308,7 +199,6 @@ class EventLevelVectorEnv(VectorEnv):
         seconds = positive_number(seconds, "max_hold [s]")
         self.longest_hold = min(self.max_steps, max(1, int(round(seconds / self.core.dt))))
         """The longest hold in check periods (``max_hold``)."""
-        self.fractions: np.ndarray | None = None
         self.lookahead = bool(lookahead)
         if self.lookahead and hold_mode != "fraction":
             raise InvalidInputError("lookahead needs hold_mode='fraction'")
@@ -318,29 +208,10 @@ class EventLevelVectorEnv(VectorEnv):
         if hold_grid not in HOLD_GRIDS:
             raise InvalidInputError(f"hold_grid must be one of {HOLD_GRIDS}, got {hold_grid!r}")
         self.hold_grid = hold_grid
-        self.offsets: np.ndarray | None = None
-        if hold_mode == "fraction":
-            if holds is not None:
-                raise InvalidInputError("hold_mode='fraction' takes fractions=, not holds=")
-            count = DEFAULT_FRACTION_CHOICES if hold_count is None else hold_count
-            if hold_grid == "edge":
-                chosen, chosen_offsets = edge_choices(count)
-            else:
-                chosen, chosen_offsets = fraction_choices(count), None
-            if fractions is not None:
-                chosen, chosen_offsets = fractions, offsets
-            elif offsets is not None:
-                raise InvalidInputError("offsets= go with fractions= (one offset per fraction)")
-            self.fractions, self.offsets = check_grid(chosen, chosen_offsets)
-            self.holds = np.arange(1, self.fractions.size + 1)  # (unused: the hold depends on the state)
-            count = self.fractions.size
-        else:
-            if fractions is not None or offsets is not None or hold_grid != "log":
-                raise InvalidInputError("fractions=, offsets= and hold_grid= need hold_mode='fraction'")
-            if holds is None:
-                holds = hold_choices(self.longest_hold, DEFAULT_HOLD_CHOICES if hold_count is None else hold_count)
-            self.holds = _check_holds(holds, self.max_steps)
-            count = self.holds.size
+        self.holds, self.fractions, self.offsets = action_grid(
+            hold_mode, self.longest_hold, self.max_steps, holds, hold_count, fractions, offsets, hold_grid
+        )
+        count = self.holds.size
         self.refine = integer(refine, "refine (check periods)", minimum=0, maximum=self.longest_hold)
         """Check periods around the chosen hold searched for the longest reach (0: none; :func:`refine_holds`)."""
         self.shield_rho = None if shield_rho is None else check_rho(shield_rho)
@@ -371,16 +242,10 @@ class EventLevelVectorEnv(VectorEnv):
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._masks: np.ndarray | None = None
         """The action masks of the current decision (computed on the first :meth:`action_masks`)."""
-        self.render_window = None if render_window is None else positive_number(render_window, "render_window [s]")
-        if self.render_window is not None and self.render_window / self.core.dt > MAX_HISTORY_STEPS:
-            raise InvalidInputError(
-                f"render_window must be at most {MAX_HISTORY_STEPS * self.core.dt:g} s ({MAX_HISTORY_STEPS:,} check "
-                f"periods of {self.core.dt:g} s), got {render_window!r}"
-            )
+        self._frames = EventFrames(self.plant, self.config, self.model, self.core.dt, render_window)
+        """Sub-env 0's holds of this episode, with a render mode, and the frames drawn from them."""
+        self.render_window = self._frames.window
         """Seconds of history in a frame (None: fitted to the holds, ## Rendering)."""
-        self._drawn: list[tuple[float, np.ndarray, int]] = []
-        """Sub-env 0's holds of this episode, with a render mode: (time, state at the update, periods held)."""
-        self._renderer: Renderer | None = None
         self.render_title: str | None = None
         """The title of a frame (None: the id of ``gymnasium.make_vec``, if any)."""
 
@@ -398,7 +263,7 @@ class EventLevelVectorEnv(VectorEnv):
         self._obs = self.core.observe(self._batch)
         self._decide(np.arange(self.num_envs))
         self._ended[:] = False
-        self._drawn.clear()
+        self._frames.clear()
         if self.render_mode == "human":
             self.render()
         info = {"time": np.zeros(self.num_envs), "_time": np.ones(self.num_envs, dtype=bool)}
@@ -446,7 +311,7 @@ class EventLevelVectorEnv(VectorEnv):
             hold[rows], forced[rows] = taken, forced_rows
             terminated[rows], truncated[rows] = ended == 1, ended == 2
         if start is not None:
-            self._drawn.append((*start, int(hold[0])))
+            self._frames.record(*start, int(hold[0]))
         if restart.size:  # NEXT_STEP autoreset: the new episode's first observation
             self._restart(restart)
         self._obs = self.core.observe(batch)
@@ -490,7 +355,7 @@ class EventLevelVectorEnv(VectorEnv):
         """New episodes in ``rows`` (each from its own stream)."""
         assert self._batch is not None
         if rows.size and rows[0] == 0:
-            self._drawn.clear()
+            self._frames.clear()
         x0 = np.array([self.core.sample_initial_state(self._rngs[i], None) for i in rows.tolist()])
         self.core.reset_episodes(self._batch, rows, x0)
 
@@ -517,18 +382,25 @@ class EventLevelVectorEnv(VectorEnv):
         ended (0 on, 1 terminated, 2 truncated)."""
         batch = self._batch
         assert batch is not None
-        k = rows.size
-        arrays = [np.ascontiguousarray(getattr(batch, name)[rows]) for name in _EPISODE_FIELDS]
-        taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
-        sums = np.empty((k, 1 + len(REWARD_TERMS)))
-        self.core.loops.event_rows(
-            *arrays, np.ascontiguousarray(holds, dtype=np.int64), self.shield_rho is not None, self._settings,
-            taken, forced, ended, sums,
-        )  # fmt: skip
+        arrays, *out = self._event_loop(rows, holds, self.shield_rho is not None)
         for name, value in zip(_EPISODE_FIELDS, arrays):
             getattr(batch, name)[rows] = value
         batch.cache.clear()
-        return sums, taken, forced, ended
+        return tuple(out)
+
+    def _event_loop(self, rows: np.ndarray, holds: np.ndarray, shielded: bool) -> tuple[Any, ...]:
+        """The event loop (:func:`etc_gym.envs.loops.event_rows`) on copies of the batch's rows
+        ``rows`` (indices), each held ``holds`` check periods: the advanced copies of
+        :data:`_EPISODE_FIELDS`, then the sums, periods taken, forced and ended (as :meth:`_hold`)."""
+        assert self._batch is not None
+        k = rows.size
+        arrays = [np.ascontiguousarray(getattr(self._batch, name)[rows]) for name in _EPISODE_FIELDS]  # copies
+        taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
+        sums = np.empty((k, 1 + len(REWARD_TERMS)))
+        self.core.loops.event_rows(
+            *arrays, np.ascontiguousarray(holds, dtype=np.int64), shielded, self._settings, taken, forced, ended, sums
+        )
+        return arrays, sums, taken, forced, ended
 
     # -- action masks -----------------------------------------------------------------------------
     def action_masks(self) -> np.ndarray:
@@ -552,12 +424,7 @@ class EventLevelVectorEnv(VectorEnv):
         rows = np.flatnonzero(~self._ended)  # an ended row's next action is ignored: all allowed
         if self.shield_rho is None or rows.size == 0:
             return masks
-        k = rows.size
-        arrays = [np.array(getattr(batch, name)[rows], order="C") for name in _EPISODE_FIELDS]  # copies
-        longest = np.ascontiguousarray(self._holds[rows].max(axis=1), dtype=np.int64)
-        taken, forced, ended = np.empty(k, dtype=np.int64), np.empty(k, dtype=bool), np.empty(k, dtype=np.int64)
-        sums = np.empty((k, 1 + len(REWARD_TERMS)))
-        self.core.loops.event_rows(*arrays, longest, True, self._settings, taken, forced, ended, sums)
+        _, _, taken, forced, _ = self._event_loop(rows, self._holds[rows].max(axis=1), True)
         cut = np.where(forced, taken, np.iinfo(np.int64).max)
         allowed = self._holds[rows] <= cut[:, None]
         allowed[:, 0] |= ~allowed.any(axis=1)  # never forbid every action: the shortest hold stays
@@ -568,7 +435,7 @@ class EventLevelVectorEnv(VectorEnv):
     def render(self) -> list[np.ndarray] | None:  # type: ignore[override]
         """Sub-env 0's frame as a list of one (``rgb_array``), or draw it in a window (``human``);
         see ## Rendering."""
-        from etc_gym.envs.rendering import Renderer, warn_no_render_mode
+        from etc_gym.envs.rendering import warn_no_render_mode
 
         env_id = self.render_title or (self.spec.id if self.spec is not None else None)
         if self.render_mode is None:
@@ -576,198 +443,25 @@ class EventLevelVectorEnv(VectorEnv):
             return None
         if self._batch is None:
             raise RuntimeError("call reset() before render()")
-        if self._renderer is None:
-            self._renderer = Renderer.for_plant(self.plant, self.core.dt, env_id, self.metadata["render_fps"])
-        history = self.render_history()
-        if self.render_mode == "rgb_array":
-            return [self._renderer.render_rgb(history)]
-        self._renderer.render_human(history)
-        return None
+        return self._frames.draw(self.render_mode, self.render_history(), env_id, self.metadata["render_fps"])
 
     def render_history(self) -> EpisodeHistory:
         """Sub-env 0's last ``render_window`` seconds at every check instant, as a frame draws them:
         each recorded hold's states (the update's check instant flagged, as an update tick), from
-        the model's rollout of the step with the update's input held, then the current state.
+        the model's rollout of the step with the update's input held, then the current state
+        (:meth:`~etc_gym.envs.event_frames.EventFrames.history`).
 
         :raises RuntimeError: without a render mode or before ``reset()``.
         """
         if self.render_mode is None or self._batch is None:
             raise RuntimeError("render_history() needs a render mode and reset()")
-        batch, dt = self._batch, self.core.dt
-        window = self.render_window
-        if window is None:  # the whole of the episode's longest hold so far, with a tenth to spare
-            window = frame_window(1.1 * dt * max((held for _, _, held in self._drawn), default=1))
-            window = min(window, MAX_HISTORY_STEPS * dt)  # a frame's most (far past any practical hold)
-        history = EpisodeHistory(self.plant.n, dt, window=window)
-        start = float(batch.time[0]) - history.window - dt
-        for time, x, held in self._drawn:
-            if time + held * dt < start:
-                continue  # the hold ended before the window
-            states = self.model.states_at(x[None, :], self.model.control(x[None, :]), np.zeros(1), [np.arange(held)])[0]
-            updated = np.zeros(held, dtype=bool)
-            updated[0] = True
-            history.extend(time + dt * np.arange(held), states, *self._norms(states, x), updated)
-        now = batch.state[0][None, :]
-        history.extend(batch.time[:1], now, *self._norms(now, batch.held_state[0]), np.zeros(1, dtype=bool))
-        return history
-
-    def _norms(self, states: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``|e_v|`` and the paper's threshold at ``states`` (``(k, n)``) with the input of ``held`` held."""
-        columns = [states[:, i] for i in range(self.plant.n)]
-        held_columns = [np.full(states.shape[0], held[i]) for i in range(self.plant.n)]
-        with np.errstate(all="ignore"):
-            diagnostics = self.plant.kernels.diagnostics(*columns, *held_columns)
-        return np.asarray(diagnostics[2], dtype=float), self.config.sigma * np.asarray(diagnostics[3], dtype=float)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_renderer"] = None  # a matplotlib figure: made again on the next render()
-        return state
+        batch = self._batch
+        return self._frames.history(batch.time[:1], batch.state[0], batch.held_state[0])
 
     def close(self, **kwargs: Any) -> None:
         """Close the render window, if any."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._frames.close()
         super().close(**kwargs)
-
-
-_EPISODE_FIELDS = ("state", "held_state", "held_input", "time", "last_event_time", "steps")
-"""The fields of a nominal batch the event loop advances."""
-
-
-def frame_window(seconds: float) -> float:
-    """The first of 2, 5, 10, 20, 50, ... seconds that is at least ``seconds``: the default
-    ``render_window`` of a frame, so that a scale changes only when a longer hold comes."""
-    window = 2.0
-    factors = itertools.cycle((2.5, 2.0, 2.0))  # 2 -> 5 -> 10 -> 20 -> 50 ...
-    while window < seconds:
-        window *= next(factors)
-    return window
-
-
-def _fraction_values(fractions: Any) -> np.ndarray:
-    """The fractions as an array, checked to be a non-empty 1-d sequence of numbers in ``(0, 1]``."""
-    _check_choice_count(fractions, "fractions")
-    try:
-        arr = np.asarray(fractions, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        arr = np.zeros(0)  # refused just below
-    if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr > 1):
-        raise InvalidInputError(
-            f"fractions must be a non-empty 1-d sequence of numbers in (0, 1], got {short_repr(fractions)}"
-        )
-    return arr
-
-
-def _check_fractions(fractions: Any) -> np.ndarray:
-    arr = _fraction_values(fractions)
-    if np.any(np.diff(arr) <= 0):
-        raise InvalidInputError(f"fractions must be increasing, got {short_repr(arr.tolist())}")
-    return arr
-
-
-def check_grid(fractions: Any, offsets: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """The grid's fractions and offsets (None: all 0), checked: fractions in ``(0, 1]``, offsets
-    non-negative integers, one per fraction, the holds ``round(f m) - offset`` increasing with
-    the action for a long certified hold (fractions non-decreasing, offsets decreasing where equal)."""
-    if offsets is None:
-        return _check_fractions(fractions), None
-    arr = _fraction_values(fractions)
-    off = np.asarray(offsets)
-    if off.shape != arr.shape or off.dtype.kind not in "iu" or np.any(off < 0):
-        raise InvalidInputError(
-            f"offsets must be non-negative integers (check periods), one per fraction ({arr.size}), got {short_repr(offsets)}"
-        )
-    off = off.astype(np.int64)
-    steps, drops = np.diff(arr), np.diff(off)
-    if np.any(steps < 0) or np.any((steps == 0) & (drops >= 0)):
-        raise InvalidInputError(
-            "the grid's holds must increase with the action: fractions non-decreasing, offsets decreasing where the fractions are equal"
-        )
-    return arr, off
-
-
-def fraction_holds(fractions: np.ndarray, offsets: np.ndarray | None, limits: np.ndarray) -> np.ndarray:
-    """The holds ``max(1, round(f m) - offset)`` of every fraction at every certified hold ``m``, ``(B, K)``."""
-    holds = np.round(np.asarray(fractions)[None, :] * np.asarray(limits)[:, None]).astype(np.int64)
-    if offsets is not None:
-        holds -= np.asarray(offsets, dtype=np.int64)[None, :]
-    return np.maximum(1, holds)
-
-
-def decision_inputs(env: Any, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What an agent sees at the update instants observed in ``observations`` and the hold each of
-    its actions stands for there: ``(agent observations, holds (B, K))``.
-
-    * ``hold_mode="steps"``: the observation itself; ``holds[a] = env.holds[a]``.
-    * ``"fraction"``: ``holds[a] = max(1, round(env.fractions[a] m))``, ``m`` the certified hold
-      from the observed (float32) state (:func:`~etc_gym.envs.rollouts.certified_hold_limits`,
-      over at most ``env.longest_hold`` periods); with ``env.lookahead`` the observation is
-      followed, for each action, by ``log10`` of the certified hold after the next update (made
-      at the end of this action's hold; :func:`~etc_gym.envs.rollouts.lookahead_holds`):
-      what each choice leads to, one update ahead.
-
-    ``env`` is an :class:`EventLevelVectorEnv` or anything with its ``hold_mode``, ``holds``,
-    ``fractions``, ``lookahead``, ``longest_hold``, ``plant`` and a ``CertifiedModel`` ``model``
-    (the per-check :class:`~etc_gym.agents.EventLevelTrigger`), so that training and run time
-    compute the same inputs."""
-    obs = np.asarray(observations)
-    rows = obs.shape[0]
-    certified = bool(getattr(env, "certified_feature", False))
-    states = np.asarray(obs[:, : env.plant.n], dtype=np.float64)
-    if env.hold_mode == "steps":
-        holds = np.broadcast_to(np.asarray(env.holds, dtype=np.int64), (rows, len(env.holds)))
-        if not certified:
-            return obs, holds
-        limits = certified_hold_limits(env.model, states, env.longest_hold)
-        return _with_features(obs, limits, None), holds
-    limits = certified_hold_limits(env.model, states, env.longest_hold)
-    holds = fraction_holds(env.fractions, getattr(env, "offsets", None), limits)
-    if not env.lookahead:
-        return (_with_features(obs, limits, None) if certified else obs), holds
-    following = following_holds(env.model, states, holds, env.longest_hold)
-    return _with_features(obs, limits if certified else None, following), holds
-
-
-def refine_holds(env: Any, observations: np.ndarray, holds: np.ndarray) -> np.ndarray:
-    """The chosen holds refined by a local search on the model: per row, among the holds ``j``
-    within ``env.refine`` check periods of ``holds[b]`` that keep the certificate (``j <= m``, the
-    certified hold from the observed state), the one whose *reach* ``j + n(j)`` is longest, ``n(j)``
-    the certified hold after the next update, made at ``j`` (the latest on ties).  The reach is when
-    the second update after this one falls due: the quantity the planner's gains come from, and
-    one that changes within a check period near the end of the certified hold (``docs/imitation.md``).
-
-    Cost: the hold's rollout and ``2 refine + 1`` certified holds per row (compiled loops of
-    :class:`~etc_gym.envs.rollouts.CertifiedModel`).  ``env`` as :func:`decision_inputs`, with ``refine``.
-    """
-    obs = np.asarray(observations)
-    holds = np.asarray(holds, dtype=np.int64).reshape(-1)
-    delta = int(env.refine)
-    if not delta or not holds.size:
-        return holds
-    states = np.asarray(obs[:, : env.plant.n], dtype=np.float64)
-    limits = certified_hold_limits(env.model, states, env.longest_hold)
-    lows = np.maximum(1, np.minimum(holds, limits) - delta)
-    highs = np.maximum(lows, np.minimum(limits, holds + delta))
-    picks = [np.arange(lo, hi + 1) for lo, hi in zip(lows.tolist(), highs.tolist())]
-    following = following_holds(env.model, states, picks, env.longest_hold)
-    out = np.empty_like(holds)
-    for r, (js, n) in enumerate(zip(picks, following)):
-        reach = js + n
-        out[r] = js[js.size - 1 - int(np.argmax(reach[::-1]))]
-    return out
-
-
-def _with_features(obs: np.ndarray, limits: np.ndarray | None, following: np.ndarray | None) -> np.ndarray:
-    """The observation followed by ``log10`` of the certified hold (``limits``) and of the next
-    certified hold per action (``following``), where given (float32)."""
-    parts = [np.asarray(obs, dtype=np.float32)]
-    if limits is not None:
-        parts.append(np.log10(np.asarray(limits, dtype=np.float64)).astype(np.float32)[:, None])
-    if following is not None:
-        parts.append(np.log10(following.astype(np.float64)).astype(np.float32))
-    return np.concatenate(parts, axis=1)
 
 
 class EventLevelEnv(gym.Env):
