@@ -82,6 +82,11 @@ MOVED: dict[str, str] = {
     "etc_gym.agents.trigger.HAZARD_THRESHOLD": "etc_gym.agents.learned.HAZARD_THRESHOLD",
     "etc_gym.agents.trigger.TRIGGER_FORMAT": "etc_gym.agents.serialization.trigger_file.TRIGGER_FORMAT",
     "etc_gym.agents.checkpoint.CHECKPOINT_FORMAT": "etc_gym.agents.serialization.checkpoint_file.CHECKPOINT_FORMAT",
+    # the command line a package, one module per command (and check_output_folder where it is defined)
+    "etc_gym.cli.check_output_folder": "etc_gym.atomic.check_output_folder",
+    "etc_gym.cli.ALLOW_PICKLE_HELP": "etc_gym.cli.common.ALLOW_PICKLE_HELP",
+    "etc_gym.cli.run_folder": "etc_gym.cli.train.run_folder",
+    "etc_gym.cli.certified_report": "etc_gym.cli.report.certified_report",
 }
 """Old dotted path -> new dotted path of every name that moved and still exists."""
 
