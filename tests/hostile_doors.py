@@ -376,7 +376,7 @@ def _sb3_model() -> Any:
 
 
 def _evil_sb3(folder: Path) -> Path:
-    from test_safe_files import evil_sb3_zip
+    from hostile_files import evil_sb3_zip
 
     path = folder / "evil_model.zip"
     path.write_bytes(evil_sb3_zip(_sb3_model(), Path(PWNED)))
@@ -384,7 +384,8 @@ def _evil_sb3(folder: Path) -> Path:
 
 
 def _old_trigger(folder: Path, evil: bool) -> Path:
-    from test_safe_files import evil_sb3_zip, old_trigger_bytes, sb3_bytes
+    from hostile_files import evil_sb3_zip, sb3_bytes
+    from test_safe_files import old_trigger_bytes
 
     model = _sb3_model()
     inner = evil_sb3_zip(model, Path(PWNED)) if evil else sb3_bytes(model)
@@ -396,7 +397,7 @@ def _old_trigger(folder: Path, evil: bool) -> Path:
 def _evil_pickle(folder: Path) -> Path:
     import pickle
 
-    from test_safe_files import Payload
+    from hostile_files import Payload
 
     path = folder / "vecnormalize.pkl"
     path.write_bytes(pickle.dumps(Payload(Path(PWNED))))
@@ -1062,7 +1063,7 @@ def _batched_step(folder: Path, cache: Path, umask: int | None = None, **variabl
 def _payload() -> bytes:
     import pickle
 
-    from test_safe_files import Payload
+    from hostile_files import Payload
 
     return pickle.dumps(Payload(Path.cwd() / PWNED))
 

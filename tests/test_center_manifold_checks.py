@@ -306,15 +306,7 @@ def test_non_smooth_and_non_equilibrium_plants():
 )
 def test_plant_spec_validation(change, message):
     y, v, u, a = sp.symbols("y v u a")
-    kwargs = dict(
-        name="valid",
-        states=(y, v),
-        inputs=(u,),
-        vector_field=sp.Matrix([-y * v, v + u + y**2]),
-        controller=sp.Matrix([-2 * v]),
-        domain_low=(-1.0, -1.0),
-        domain_high=(1.0, 1.0),
-    )
+    kwargs = _valid_spec(y, v, u)
     special = {
         None: sp.Matrix([-y * v]),
         "param": sp.Matrix([-a * y * v, v + u]),
@@ -329,7 +321,8 @@ def test_plant_spec_validation(change, message):
     PlantSpec(**{**kwargs, **_valid_defaults(y, v, u)})  # the unchanged spec is fine
 
 
-def _valid_defaults(y, v, u):
+def _valid_spec(y, v, u):
+    """A valid plant spec's keywords (the optional settings left at their defaults)."""
     return dict(
         name="valid",
         states=(y, v),
@@ -338,10 +331,11 @@ def _valid_defaults(y, v, u):
         controller=sp.Matrix([-2 * v]),
         domain_low=(-1.0, -1.0),
         domain_high=(1.0, 1.0),
-        lyapunov_q=None,
-        observation_bound=None,
-        manifold_order=4,
     )
+
+
+def _valid_defaults(y, v, u):
+    return {**_valid_spec(y, v, u), "lyapunov_q": None, "observation_bound": None, "manifold_order": 4}
 
 
 @pytest.mark.parametrize(

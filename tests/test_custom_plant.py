@@ -18,10 +18,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import sympy as sp
+from plant_helpers import textbook_plant
 
 from etc_gym.envs.registration import env_name_for, register_plant, registered_plants, unregister_plant
 from etc_gym.plants import (
-    AnalysisChoices,
     PlantError,
     TaskChoices,
     analyze,
@@ -50,26 +50,11 @@ ENV_ID = register_plant(PLANT, id_prefix={prefix!r})
 """
 
 
-def _define(name: str = "textbook_cm", **kw):
-    y, z, u = sp.symbols("y z u")
-    args = dict(
-        states=[y, z],
-        inputs=[u],
-        vector_field=[y * z, z + u - y**2],
-        gains=[[0, -2]],
-        domain=0.5,
-        analysis=AnalysisChoices(manifold_order=6),
-        task=TaskChoices(dt=0.05, horizon=5.0),
-    )
-    args.update(kw)
-    return define_plant(name, **args)
-
-
 @pytest.fixture(scope="module")
 def env_id(tmp_path_factory):
     patch = pytest.MonkeyPatch()
     patch.setenv("ETC_GYM_CACHE", str(tmp_path_factory.mktemp("cache")))
-    plant = _define()
+    plant = textbook_plant()
     env_id = register_plant(plant)
     yield env_id
     unregister_plant(env_id)
@@ -179,7 +164,7 @@ def test_registration_errors(env_id):
     plant = get_plant("textbook_cm")
     assert register_plant(plant) == env_id  # same plant again: no-op
     with pytest.raises(PlantError, match="built-in plant"):
-        register_plant(_define("mip"))
+        register_plant(textbook_plant("mip"))
     y, z, u = sp.symbols("y z u")
     other = define_plant(
         "textbook_cm", states=[y, z], inputs=[u], vector_field=[y * z, z + u - 2 * y**2], gains=[[0, -2]], domain=0.5
@@ -205,7 +190,7 @@ def test_registration_errors(env_id):
 )
 def test_define_plant_errors(kwargs, message):
     with pytest.raises(PlantError, match=message):
-        _define("bad_plant", **kwargs)
+        textbook_plant("bad_plant", **kwargs)
 
 
 @pytest.mark.slow
@@ -275,7 +260,7 @@ def test_unregistered_plant_object_works_everywhere():
     from etc_gym.envs.etc_env import EventTriggeredEnv
     from etc_gym.evaluation import evaluate
 
-    plant = _define("never_registered")
+    plant = textbook_plant("never_registered")
     assert "never_registered" not in get_plant.__globals__["REGISTRY"].names()
     result = evaluate(make_rule("sigma_sf", plant), "reference")
     assert result.plant == "never_registered" and result.aggregate["episodes"] == 10
@@ -292,7 +277,7 @@ def test_user_plant_vector_env_in_a_spawned_worker():
     """The plant pickles by value: a spawned process (no registration there) steps the same env."""
     import multiprocessing
 
-    plant = _define("spawned_textbook")
+    plant = textbook_plant("spawned_textbook")
     here = _vector_rollout(plant)
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         there = pool.apply(_vector_rollout, (plant,))
@@ -302,7 +287,7 @@ def test_user_plant_vector_env_in_a_spawned_worker():
 @pytest.mark.slow
 def test_user_plant_vector_env_in_a_ray_worker():
     ray = pytest.importorskip("ray")
-    plant = _define("ray_textbook")
+    plant = textbook_plant("ray_textbook")
     here = _vector_rollout(plant)
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     # Ray's workers cannot import this test module: ship its functions by value.

@@ -4,12 +4,11 @@ whether the tables are regenerated or not."""
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
+from tool_modules import load_tool
 
 from etc_gym.baselines.registry import register_rule, unregister_rule
 from etc_gym.baselines.rules import SigmaSF
@@ -19,16 +18,7 @@ from etc_gym.plants.registry import BUILTIN_PLANTS
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("docs_tables", ROOT / "tools" / "docs_tables.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-docs_tables = _load_tool()
+docs_tables = load_tool("docs_tables")
 
 
 @pytest.fixture

@@ -11,15 +11,14 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-import sympy as sp
 from gymnasium.utils.env_checker import check_env
+from plant_helpers import textbook_plant
 
 import etc_gym
 from etc_gym.envs import EventTriggeredEnv, EventTriggeredVectorEnv
 from etc_gym.envs.history import EpisodeHistory
 from etc_gym.envs.registration import ID_FAMILIES, register_plant, unregister_plant
 from etc_gym.envs.rendering import Renderer
-from etc_gym.plants import AnalysisChoices, TaskChoices, define_plant
 
 SHAPES = {"mip": (620, 1000, 3)}
 """Frame shapes of the plants with a drawing of their own; every other plant's is the generic one."""
@@ -104,17 +103,7 @@ def test_env_checker_with_render_check(monkeypatch):
 
 
 def test_user_plant_renders():
-    y, z, u = sp.symbols("y z u")
-    plant = define_plant(
-        "render_textbook_cm",
-        states=[y, z],
-        inputs=[u],
-        vector_field=[y * z, z + u - y**2],
-        gains=[[0, -2]],
-        domain=0.5,
-        analysis=AnalysisChoices(manifold_order=6),
-        task=TaskChoices(dt=0.05, horizon=5.0),
-    )
+    plant = textbook_plant("render_textbook_cm")
     env_id = register_plant(plant)
     try:
         env = gym.make(env_id, render_mode="rgb_array")

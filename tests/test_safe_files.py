@@ -10,7 +10,6 @@ exit 2 of the command line for each case.
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 import pickle
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from cli_helpers import assert_user_error
+from hostile_files import Payload, evil_pth, evil_sb3_zip, rewrite_zip, sb3_bytes
 from stable_baselines3 import PPO
 
 from etc_gym.agents import LearnedTrigger, PickleRefusedError, TriggerFileError, convert_trigger, load_trigger
@@ -39,54 +39,7 @@ EXAMPLE1 = get_plant("example1")
 GiB = 1 << 30
 
 
-class Payload:
-    """Unpickling this creates the marker file: a harmless stand-in for arbitrary code."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
 # ----------------------------------------------------------------------------- file builders
-
-
-def rewrite_zip(src: Path | bytes, dst: Path, replace=None, drop=(), add=None) -> Path:
-    data = src.read_bytes() if isinstance(src, Path) else src
-    with zipfile.ZipFile(io.BytesIO(data)) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
-        for name in zin.namelist():
-            if name not in drop:
-                zout.writestr(name, (replace or {}).get(name, zin.read(name)))
-        for name, blob in (add or {}).items():
-            zout.writestr(name, blob)
-    return dst
-
-
-def sb3_bytes(model) -> bytes:
-    buf = io.BytesIO()
-    model.save(buf)
-    return buf.getvalue()
-
-
-def evil_sb3_zip(model, marker: Path) -> bytes:
-    """A plain SB3 zip whose ``data`` JSON has one extra ``":serialized:"`` entry (base64 pickle of the payload)."""
-    raw = sb3_bytes(model)
-    with zipfile.ZipFile(io.BytesIO(raw)) as z:
-        data = json.loads(z.read("data"))
-    data["evil"] = {":type:": "<class 'x'>", ":serialized:": base64.b64encode(pickle.dumps(Payload(marker))).decode()}
-    out = io.BytesIO()
-    with zipfile.ZipFile(io.BytesIO(raw)) as zin, zipfile.ZipFile(out, "w") as zout:
-        for name in zin.namelist():
-            zout.writestr(name, json.dumps(data) if name == "data" else zin.read(name))
-    return out.getvalue()
-
-
-def evil_pth(marker: Path) -> bytes:
-    """A torch ``.pth`` whose unpickling runs the payload (``__reduce__``)."""
-    buf = io.BytesIO()
-    torch.save(Payload(marker), buf)
-    return buf.getvalue()
 
 
 def old_trigger_bytes(model_zip: bytes, mean: np.ndarray, var: np.ndarray) -> bytes:

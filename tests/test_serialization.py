@@ -8,7 +8,6 @@ test_safe_files.py.
 
 from __future__ import annotations
 
-import base64
 import copy
 import io
 import json
@@ -20,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hostile_files import Payload, evil_pth, evil_sb3_zip, rewrite_zip, sb3_bytes
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -38,16 +38,6 @@ GiB = 1024**3
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-class Payload:
-    """Unpickling this creates the marker file (harmless stand-in for arbitrary code)."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 def make_plain_venv(env_id: str = "CartPole-v1", seed: int = 0, n_envs: int = 2, **env_kwargs) -> DummyVecEnv:
@@ -82,42 +72,7 @@ def trained():
     return model, venv
 
 
-def rewrite_zip(src: Path | bytes, dst: Path, replace: dict[str, bytes] | None = None, drop=(), add=None) -> Path:
-    data = src.read_bytes() if isinstance(src, Path) else src
-    with zipfile.ZipFile(io.BytesIO(data)) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
-        for name in zin.namelist():
-            if name in drop:
-                continue
-            zout.writestr(name, (replace or {}).get(name, zin.read(name)))
-        for name, blob in (add or {}).items():
-            zout.writestr(name, blob)
-    return dst
-
-
-def sb3_zip_bytes(model) -> bytes:
-    buf = io.BytesIO()
-    model.save(buf)
-    return buf.getvalue()
-
-
-def evil_sb3_data(model, marker: Path) -> bytes:
-    """An SB3 zip whose 'data' JSON has one extra ':serialized:' entry: base64 pickle of a file-creating call."""
-    raw = sb3_zip_bytes(model)
-    with zipfile.ZipFile(io.BytesIO(raw)) as z:
-        data = json.loads(z.read("data"))
-    data["evil"] = {":type:": "<class 'x'>", ":serialized:": base64.b64encode(pickle.dumps(Payload(marker))).decode()}
-    out = io.BytesIO()
-    rewrite_zip(raw, out, replace={"data": json.dumps(data).encode()})
-    return out.getvalue()
-
-
-def evil_pth(marker: Path) -> bytes:
-    buf = io.BytesIO()
-    torch.save(Payload(marker), buf)
-    return buf.getvalue()
-
-
-def legacy_trigger_bytes(model, venv, sb3_bytes: bytes | None = None) -> bytes:
+def legacy_trigger_bytes(model, venv, model_zip: bytes | None = None) -> bytes:
     """The layout LearnedTrigger.save (agents/trigger.py) writes today."""
     meta = {
         "format": "etc-gym-ppo-trigger",
@@ -133,7 +88,7 @@ def legacy_trigger_bytes(model, venv, sb3_bytes: bytes | None = None) -> bytes:
     out = io.BytesIO()
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("trigger.json", json.dumps(meta))
-        z.writestr("model.zip", sb3_bytes if sb3_bytes is not None else sb3_zip_bytes(model))
+        z.writestr("model.zip", model_zip if model_zip is not None else sb3_bytes(model))
         z.writestr("normalization.npz", norm.getvalue())
     return out.getvalue()
 
@@ -321,7 +276,7 @@ def test_payloads_are_live(tmp_path, trained):
     """Sanity: the malicious files really run code through SB3 / torch (so the refusals below mean something)."""
     model, _ = trained
     m1 = tmp_path / "m1"
-    (tmp_path / "evil.zip").write_bytes(evil_sb3_data(model, m1))
+    (tmp_path / "evil.zip").write_bytes(evil_sb3_zip(model, m1, zipfile.ZIP_DEFLATED))
     try:
         PPO.load(tmp_path / "evil.zip", device="cpu")
     except Exception:
@@ -337,12 +292,10 @@ def test_payloads_are_live(tmp_path, trained):
 
 def malicious_files(tmp_path: Path, model, venv, marker: Path) -> dict[str, Path]:
     files = {}
-    sb3_evil = evil_sb3_data(model, marker)
+    sb3_evil = evil_sb3_zip(model, marker, zipfile.ZIP_DEFLATED)
     files["sb3_data"] = tmp_path / "sb3_data.zip"
     files["sb3_data"].write_bytes(sb3_evil)
-    files["sb3_pth"] = rewrite_zip(
-        sb3_zip_bytes(model), tmp_path / "sb3_pth.zip", replace={"policy.pth": evil_pth(marker)}
-    )
+    files["sb3_pth"] = rewrite_zip(sb3_bytes(model), tmp_path / "sb3_pth.zip", replace={"policy.pth": evil_pth(marker)})
     files["legacy"] = tmp_path / "legacy.zip"
     files["legacy"].write_bytes(legacy_trigger_bytes(model, venv, sb3_evil))
     safe = sp.save_trigger_archive(tmp_path / "safe.zip", model, {"plant": "p"})
@@ -654,7 +607,7 @@ def test_legacy_checkpoint_with_opt_in(tmp_path, trained):
     path = tmp_path / "legacy_ck.zip"
     with zipfile.ZipFile(path, "w") as z:
         z.writestr("state.json", json.dumps({"format": "etc-gym-ppo-checkpoint", "plant": "p", "seed": 0}))
-        z.writestr("model.zip", sb3_zip_bytes(model))
+        z.writestr("model.zip", sb3_bytes(model))
         z.writestr("normalization.npz", norm.getvalue())
     with pytest.raises(sp.PickleRefusedError):
         sp.load_checkpoint_archive(path, make_venv())

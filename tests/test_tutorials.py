@@ -10,12 +10,12 @@ the page's own test is run.
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
+from tool_modules import load_tool
 
 import etc_gym.baselines
 import etc_gym.plants.builtin
@@ -29,16 +29,7 @@ PLANT_PAGE = "docs/tutorials/add_a_plant.md"
 RULE_PAGE = "docs/tutorials/add_a_rule.md"
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("apply_tutorials", ROOT / "tools" / "apply_tutorials.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-apply_tutorials = _load_tool()
+apply_tutorials = load_tool("apply_tutorials")
 
 
 def _files(page: str) -> tuple[str, str, str]:
