@@ -53,9 +53,8 @@ from etc_gym.agents.hyperparams.imitation import ImitationSettings
 from etc_gym.agents.learned import LearnedTrigger
 from etc_gym.agents.serialization.sb3_codec import build_policy, inference_ppo
 from etc_gym.agents.train_settings import TrainReporting, TrainSettings
-from etc_gym.agents.training import BEST_FILE, CHECKPOINT_FILE, FINAL_FILE, train_trigger
+from etc_gym.agents.training import BEST_FILE, CHECKPOINT_FILE, FINAL_FILE, run_metadata, train_trigger
 from etc_gym.atomic import atomic_write_text
-from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.event_env import EventLevelVectorEnv
 from etc_gym.errors import InvalidTypeError
 from etc_gym.locks import FolderLock
@@ -452,14 +451,8 @@ def _metadata(
 ) -> dict[str, Any]:
     """The clone's trigger metadata: what :func:`~etc_gym.agents.train_trigger` records for an
     event-level run, and how it was learned."""
-    train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
     return {
-        "plant": plant.name,
-        "seed": seed,
-        "update_cost": hp.update_cost,
-        "train_env": hp.train_env,
-        "train_dt": train_dt,
-        "shield_rho": hp.shield_rho,
+        **run_metadata(plant, seed, hp),
         **event_metadata(hp, venv),
         "imitation": {
             "expert": settings.expert,

@@ -73,6 +73,7 @@ __all__ = [
     "check_run_size",
     "check_train_settings",
     "train_trigger",
+    "run_metadata",
     "validation_initial_states",
     "comparison_initial_states",
     "tensorboard_available",
@@ -251,6 +252,20 @@ def _check_seed(seed: Any) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
         raise InvalidInputError(f"seed must be an integer from 0 to 2**32 - 1, got {seed!r}")
     return int(seed)
+
+
+def run_metadata(plant: Plant, seed: int, hp: PPOHyperparams) -> dict[str, Any]:
+    """The metadata every trigger file of a run starts with: the plant, the seed, the update cost,
+    the training env's settings and its check period, the shield's ``rho``."""
+    train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
+    return {
+        "plant": plant.name,
+        "seed": seed,
+        "update_cost": hp.update_cost,
+        "train_env": hp.train_env,
+        "train_dt": train_dt,
+        "shield_rho": hp.shield_rho,
+    }
 
 
 def check_run_size(hp: PPOHyperparams, plant: Plant) -> None:
@@ -463,15 +478,7 @@ def train_trigger(
                 state.next_eval = 0  # the initial network is scored first
 
         session_start = time.perf_counter()
-        train_dt = float(EnvConfig(**hp.train_env).resolved(plant).dt)  # type: ignore[arg-type]
-        metadata = {
-            "plant": plant.name,
-            "seed": seed,
-            "update_cost": hp.update_cost,
-            "train_env": hp.train_env,
-            "train_dt": train_dt,
-            "shield_rho": hp.shield_rho,
-        }
+        metadata = run_metadata(plant, seed, hp)
         if hp.decisions == "event":  # one decision per update: the holds the actions stand for
             metadata.update(event_metadata(hp, venv))
         if hp.train_scenarios is not None:  # robust training (nominal runs keep their metadata as before)

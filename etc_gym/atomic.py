@@ -19,6 +19,7 @@ import re
 import shutil
 import stat
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -157,22 +158,21 @@ def _check_output_folder(path: Path, option: str, written_by: str | None) -> Non
         raise OutputFolderError(f"{option} {path} is not writable ({_reason(exc)})") from exc
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically; returns the path.
-
-    The file is readable by everyone (``0o644``): results are meant to be shared.
-    """
-    path = Path(path)
+def _temporary_beside(path: Path, suffix: str) -> tuple[int, str]:
+    """A new temporary file in ``path``'s folder (created if missing), named as
+    :func:`remove_stale_temp_files` finds it: ``(descriptor, name)``."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     except OSError as exc:
         raise OutputWriteError(f"cannot write {path}: {_reason(exc)}") from exc
+
+
+def _fill_and_replace(path: Path, tmp: str, fill: Callable[[], None]) -> Path:
+    """``fill()`` writes the temporary file ``tmp``, which then replaces ``path`` (mode ``0o644``);
+    on any failure ``tmp`` is removed and the previous file kept."""
     try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
+        fill()
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException as exc:
@@ -182,6 +182,23 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             raise OutputWriteError(f"cannot write {path}: {_reason(exc)} (the previous file is kept)") from exc
         raise
     return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path.
+
+    The file is readable by everyone (``0o644``): results are meant to be shared.
+    """
+    path = Path(path)
+    fd, tmp = _temporary_beside(path, ".tmp")
+
+    def fill() -> None:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    return _fill_and_replace(path, tmp, fill)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -192,20 +209,6 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def atomic_savefig(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Path:
     """Save a matplotlib figure to ``path`` atomically (format from the suffix); returns the path."""
     path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    except OSError as exc:
-        raise OutputWriteError(f"cannot write {path}: {_reason(exc)}") from exc
+    fd, tmp = _temporary_beside(path, path.suffix)
     os.close(fd)
-    try:
-        fig.savefig(tmp, **savefig_kwargs)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError) and not isinstance(exc, OutputWriteError):
-            raise OutputWriteError(f"cannot write {path}: {_reason(exc)} (the previous file is kept)") from exc
-        raise
-    return path
+    return _fill_and_replace(path, tmp, lambda: fig.savefig(tmp, **savefig_kwargs))

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from etc_gym.errors import InvalidInputError, InvalidTypeError
@@ -125,22 +125,8 @@ def positive_number(
     alternatives: str | None = None,
 ) -> float:
     """``value`` as a finite float ``> 0`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
-    if maximum is None:
-        try:
-            return real_number(value, name, minimum=0.0, low_open=True, error=error, kind="a positive finite number")
-        except error:
-            allowed = "a positive finite number" + _or(alternatives)
-            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
-    return real_number(
-        value,
-        name,
-        minimum=0.0,
-        maximum=maximum,
-        low_open=True,
-        error=error,
-        kind="a number",
-        alternatives=alternatives,
-    )
+    bounds = {"minimum": 0.0, "low_open": True, "kind": "a number"}
+    return _at_most("a positive finite number", real_number, value, name, maximum, error, alternatives, bounds)
 
 
 def non_negative_number(
@@ -152,15 +138,8 @@ def non_negative_number(
     alternatives: str | None = None,
 ) -> float:
     """``value`` as a finite float ``>= 0`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
-    if maximum is None:
-        try:
-            return real_number(value, name, minimum=0.0, error=error)
-        except error:
-            allowed = "a non-negative finite number" + _or(alternatives)
-            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
-    return real_number(
-        value, name, minimum=0.0, maximum=maximum, error=error, kind="a number", alternatives=alternatives
-    )
+    bounds = {"minimum": 0.0, "kind": "a number"}
+    return _at_most("a non-negative finite number", real_number, value, name, maximum, error, alternatives, bounds)
 
 
 def integer(
@@ -195,13 +174,27 @@ def positive_integer(
     alternatives: str | None = None,
 ) -> int:
     """``value`` as an ``int >= 1`` (and ``<= maximum``); ``alternatives`` as for :func:`real_number`."""
+    return _at_most("a positive integer", integer, value, name, maximum, error, alternatives, {"minimum": 1})
+
+
+def _at_most(
+    unbounded: str,
+    check: Callable[..., Any],
+    value: Any,
+    name: str,
+    maximum: float | None,
+    error: type[Exception],
+    alternatives: str | None,
+    bounds: dict[str, Any],
+) -> Any:
+    """``check(value, name, **bounds)`` (:func:`real_number` or :func:`integer`) with ``maximum``, if
+    any; without one a refusal names the range as ``unbounded`` ("a positive integer", ...)."""
     if maximum is None:
         try:
-            return integer(value, name, minimum=1, error=error)
+            return check(value, name, error=error, **bounds)
         except error:
-            allowed = "a positive integer" + _or(alternatives)
-            raise error(f"{name} must be {allowed}, got {short_repr(value)}") from None
-    return integer(value, name, minimum=1, maximum=maximum, error=error, alternatives=alternatives)
+            raise error(f"{name} must be {unbounded}{_or(alternatives)}, got {short_repr(value)}") from None
+    return check(value, name, maximum=maximum, error=error, alternatives=alternatives, **bounds)
 
 
 def refuse_moved_keywords(function: str, given: Mapping[str, Any], moved: Mapping[str, str]) -> None:

@@ -286,6 +286,15 @@ def read_checkpoint_run_state(
     return dict(read_object(meta.get("run_state", {}), f"{w} 'run_state'"))
 
 
+def _restore_running_statistics(venv: Any, stats: dict[str, np.ndarray]) -> None:
+    """A VecNormalize's running mean, variance and count of the observations and the returns,
+    set from ``stats`` (``obs_mean``, ..., ``ret_count``; copies)."""
+    for rms, prefix in ((venv.obs_rms, "obs"), (venv.ret_rms, "ret")):
+        rms.mean = stats[f"{prefix}_mean"].copy()
+        rms.var = stats[f"{prefix}_var"].copy()
+        rms.count = float(stats[f"{prefix}_count"])
+
+
 def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_envs: int, where: str) -> dict:
     w = f"{where} 'vec_normalize'"
     s = read_object(settings, w)
@@ -314,12 +323,7 @@ def _restore_vec_normalize(venv: Any, settings: dict, stats: dict, d: int, n_env
     }
     if np.any(out["obs_var"] < 0) or out["ret_var"] < 0 or out["obs_count"] <= 0 or out["ret_count"] <= 0:
         raise SchemaError(f"{nw}: variances must be >= 0 and counts > 0")
-    venv.obs_rms.mean = out["obs_mean"].copy()
-    venv.obs_rms.var = out["obs_var"].copy()
-    venv.obs_rms.count = float(out["obs_count"])
-    venv.ret_rms.mean = out["ret_mean"].copy()
-    venv.ret_rms.var = out["ret_var"].copy()
-    venv.ret_rms.count = float(out["ret_count"])
+    _restore_running_statistics(venv, out)
     venv.training = read_bool(s.get("training", True), f"{w} 'training'")
     if out["returns"].shape == (n_envs,):
         venv.returns = out["returns"].copy()
@@ -555,11 +559,6 @@ def _load_checkpoint_with_pickle(
         normalization = load_npz(members["normalization.npz"], f"{where}:normalization.npz", max_member, max_total)
         vn: Any = unwrap_vec_normalize(model.env) if model.env is not None else None
         if vn is not None:
-            vn.obs_rms.mean = normalization["obs_mean"].copy()
-            vn.obs_rms.var = normalization["obs_var"].copy()
-            vn.obs_rms.count = float(normalization["obs_count"])
-            vn.ret_rms.mean = normalization["ret_mean"].copy()
-            vn.ret_rms.var = normalization["ret_var"].copy()
-            vn.ret_rms.count = float(normalization["ret_count"])
+            _restore_running_statistics(vn, normalization)
     state.pop("format", None)
     return CheckpointArchive(model, state, normalization, {}, "legacy-pickle")

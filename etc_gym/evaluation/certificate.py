@@ -30,7 +30,7 @@ from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.rollouts import CertifiedModel, check_rho
 from etc_gym.errors import InvalidInputError
 from etc_gym.evaluation.results import EvaluationResult
-from etc_gym.evaluation.runner import evaluate, resolve_initial_states
+from etc_gym.evaluation.runner import evaluate, reset_policy_counters, resolve_initial_states
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
@@ -56,8 +56,7 @@ def evaluate_certified(
     :raises ShieldError: ``rho`` outside ``[0, 1)`` (a ``ValueError``).
     """
     rho = check_rho(rho)
-    if callable(getattr(policy, "reset_counters", None)):
-        policy.reset_counters()  # type: ignore[attr-defined]
+    reset_policy_counters(policy)
     result = evaluate(
         policy,
         initial_states,

@@ -66,7 +66,7 @@ from etc_gym.evaluation.results import EvaluationResult
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
 
-__all__ = ["evaluate", "resolve_initial_states", "policy_description", "policy_plant"]
+__all__ = ["evaluate", "resolve_initial_states", "policy_description", "policy_plant", "reset_policy_counters"]
 
 
 def policy_description(policy: Any) -> dict[str, Any]:
@@ -77,6 +77,13 @@ def policy_description(policy: Any) -> dict[str, Any]:
         except Exception:  # a user object with an unrelated describe()
             pass
     return {"policy": type(policy).__name__}
+
+
+def reset_policy_counters(policy: Any) -> None:
+    """``policy.reset_counters()`` where the policy keeps counters (a planner's planning time, a
+    shield's breaches), so that one evaluation's figures are its own."""
+    if callable(getattr(policy, "reset_counters", None)):
+        policy.reset_counters()
 
 
 def policy_plant(policy: Any, plant: Plant | None) -> Plant:

@@ -22,7 +22,7 @@ import numpy as np
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.scenario import Scenario, as_scenario
 from etc_gym.evaluation.results import EvaluationResult
-from etc_gym.evaluation.runner import evaluate, policy_plant
+from etc_gym.evaluation.runner import evaluate, policy_plant, reset_policy_counters
 from etc_gym.evaluation.statistics import Interval, mean_ci
 from etc_gym.plants.numeric import Plant
 from etc_gym.protocols import Trigger
@@ -72,8 +72,7 @@ def evaluate_scenarios(
     rows = []
     for item in scenarios:
         scenario = as_scenario(item, plant)
-        if callable(getattr(policy, "reset_counters", None)):
-            policy.reset_counters()  # type: ignore[attr-defined]
+        reset_policy_counters(policy)
         result = evaluate(
             policy,
             initial_states,

@@ -115,13 +115,7 @@ def trusted_folder(name: str) -> Path:
     root = cache_dir()
     root.mkdir(mode=0o700, parents=True, exist_ok=True)
     _check_owned(root, follow=True)
-    folder = root / name
-    try:
-        folder.mkdir(mode=0o700)
-    except FileExistsError:
-        pass
-    _check_owned(folder, follow=False)
-    return folder
+    return trusted_subfolder(root, name)
 
 
 def trusted_subfolder(folder: Path, name: str) -> Path:
