@@ -72,6 +72,11 @@ MOVED: dict[str, str] = {
         for n in ("BatchState", "StepOutput", "validate_actions", "RESET_OPTIONS")
     },
     "etc_gym.envs.reward.REWARD_TERMS": "etc_gym.envs.step.REWARD_TERMS",
+    # the observation's encoding beside the step (etc_gym.envs.step under 600 lines)
+    **{
+        f"etc_gym.envs.step.{n}": f"etc_gym.envs.step_observation.{n}"
+        for n in ("LOG_FLOOR", "LOG_LOW", "LOG_HIGH", "log10_values", "log_features", "write_observation")
+    },
     "etc_gym.envs.jit.jit_threads": "etc_gym.variables.jit_threads",
     # names imported from a module that does not define them (issue 29: no silent re-exports)
     **{f"etc_gym.plants.spec.{n}": f"etc_gym.plants.errors.{n}" for n in _PLANT_ERRORS},

@@ -19,7 +19,7 @@ import numpy as np
 
 from etc_gym.envs.config import EnvConfig
 from etc_gym.envs.scenario import Scenario
-from etc_gym.envs.step import log10_values
+from etc_gym.envs.step_observation import log10_values
 from etc_gym.plants.numeric import Plant
 
 LOG_FLOOR, LOG_LOW, LOG_HIGH = 1e-12, -12.0, 6.0
@@ -107,7 +107,7 @@ def diagnostics(plant: Plant, x: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
 
 def observation(plant: Plant, seen: np.ndarray, z: np.ndarray, since: np.ndarray) -> np.ndarray:
     """The float32 observation (the log features with the step's ``log10``,
-    :func:`etc_gym.envs.step.log10_values`, tested against libm's in tests/test_step.py; clipped)."""
+    :func:`etc_gym.envs.step_observation.log10_values`, tested against libm's in tests/test_step.py; clipped)."""
     _, _, ev, ts, yw = diagnostics(plant, seen, z)
 
     def feature(values: np.ndarray) -> np.ndarray:

@@ -271,9 +271,9 @@ def test_the_interpreted_step_gives_the_compiled_bits(name, tmp_path):
 
 
 def test_the_step_s_log10_is_libm_s_to_two_ulp_and_keeps_nan():
-    """The observation's logarithm (:func:`etc_gym.envs.step.log10_values`: fdlibm's kernel in plain
+    """The observation's logarithm (:func:`etc_gym.envs.step_observation.log10_values`: fdlibm's kernel in plain
     arithmetic) against ``math.log10`` over the features' range, the clipping's ends included."""
-    from etc_gym.envs.step import log10_values
+    from etc_gym.envs.step_observation import log10_values
 
     rng = np.random.default_rng(0)
     values = np.concatenate([10 ** rng.uniform(-13, 7, 100_000), [1e-12, 1.0, 10.0, 1e6, 2.0**-40, np.nan, np.inf]])

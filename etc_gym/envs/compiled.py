@@ -1,9 +1,10 @@
-"""A plant's compiled step: :mod:`etc_gym.envs.step` and :mod:`etc_gym.envs.loops` compiled by numba
+"""A plant's compiled step: :mod:`etc_gym.envs.step`, :mod:`etc_gym.envs.step_observation` and
+:mod:`etc_gym.envs.loops` compiled by numba
 with the plant's generated kernels, one module per plant.
 
 :func:`compiled_plant` returns the loops of :mod:`etc_gym.envs.loops` (numba dispatchers) for a
 plant (and, under a model mismatch, the plant it integrates).  The module's text is the source of
-the two modules, written once, followed by the plant's kernel source
+the three modules, written once, followed by the plant's kernel source
 (:meth:`~etc_gym.plants.kernels.PlantKernels.scalar_source`: the vector field ``_f``, the
 controller ``_control``, ``_lyapunov``, ``_diagnostics``, ``_inside``), which replaces the stand-ins
 of :mod:`etc_gym.envs.step`; the integrated plant's vector field becomes ``_true_f`` (the plant's
@@ -33,7 +34,7 @@ import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from etc_gym.envs import loops, step
+from etc_gym.envs import loops, step, step_observation
 from etc_gym.envs.jit_module import run_module
 from etc_gym.plants.codegen import compiled_function_source
 
@@ -157,6 +158,8 @@ def module_text(plant: Plant, true_plant: Plant | None = None) -> str:
             "",
             "# -- the step (etc_gym/envs/step.py) and its loops (etc_gym/envs/loops.py), as written there",
             _source(step),
+            "",
+            _source(step_observation),
             "",
             _source(loops),
             "",

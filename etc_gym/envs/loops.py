@@ -39,14 +39,13 @@ if TYPE_CHECKING:  # in the compiled module these are the same module's function
         decode_observation,
         flag,
         hold_test,
-        log_features,
         lyapunov,
         measure,
         observation_features,
         read,
         tuple_setitem,
-        write_observation,
     )
+    from etc_gym.envs.step_observation import log_features, write_observation
 
 __all__ = [
     "step_rows",

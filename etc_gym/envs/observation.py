@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from etc_gym.envs.step import LOG_HIGH, LOG_LOW
+from etc_gym.envs.step_observation import LOG_HIGH, LOG_LOW
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
 
@@ -109,7 +109,7 @@ class ObservationCodec:
 
     def encode(self, state: np.ndarray, held_state: np.ndarray, time_since_update: np.ndarray) -> np.ndarray:
         """Observation(s) of shape ``(..., 2 n + 4)`` as float32: what the environments observe at
-        these states (the step's own encoding, :func:`etc_gym.envs.step.write_observation`, compiled)."""
+        these states (the step's own encoding, :func:`etc_gym.envs.step_observation.write_observation`, compiled)."""
         from etc_gym.envs.compiled import compiled_plant
         from etc_gym.envs.config import EnvConfig
 

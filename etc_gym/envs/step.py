@@ -16,7 +16,8 @@ order.  Nothing here knows a plant: a state is a tuple of ``n`` floats, an input
   (leaving the domain, or a non-finite state), the state cost on the way;
 * :func:`hold_test`: the certificate's test, ``V`` after one check period with the input held
   against the target ``V - rho (V - V_cont(t + dt))``, with a margin;
-* :func:`reward_terms` (:data:`REWARD_TERMS`), :func:`violation`, :func:`write_observation`.
+* :func:`reward_terms` (:data:`REWARD_TERMS`), :func:`violation`; the observation's encoding
+  (:func:`~etc_gym.envs.step_observation.write_observation`) is in :mod:`etc_gym.envs.step_observation`.
 
 The functions named ``_f``, ``_true_f``, ``_control``, ``_lyapunov``, ``_diagnostics`` and
 ``_inside`` below are stand-ins: they document what a plant provides, and the compiled module
@@ -30,12 +31,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from etc_gym.moved import module_getattr
+
 __all__ = [
     "REWARD_TERMS",
     "INFO_FIELDS",
-    "LOG_FLOOR",
-    "LOG_LOW",
-    "LOG_HIGH",
     "NO_DISTURBANCE",
     "PIECEWISE_CONSTANT",
     "BAND_LIMITED",
@@ -53,18 +53,10 @@ __all__ = [
     "total",
     "violation",
     "observation_features",
-    "log10_values",
-    "log_features",
-    "write_observation",
 ]
 
 REWARD_TERMS = ("update", "state", "failure", "error")
 """Names of the reward terms reported in ``info["reward_terms"]``, in the order :func:`reward_terms` returns them."""
-
-LOG_FLOOR = 1e-12
-"""Added to the quantities of the observation's logarithmic features before ``log10``."""
-LOG_LOW, LOG_HIGH = -12.0, 6.0
-"""The range the logarithmic features are clipped to."""
 
 NO_DISTURBANCE, PIECEWISE_CONSTANT, BAND_LIMITED = 0, 1, 2
 """The kinds of input disturbance (:attr:`StepSettings.disturbance_kind`)."""
@@ -439,81 +431,6 @@ def observation_features(seen: tuple, held: tuple) -> tuple[float, float, float]
     return diag[2], diag[3], diag[4]
 
 
-# fdlibm's logarithm (e_log.c): the coefficients of its minimax polynomial in s^2, s = f / (2 + f)
-_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
-_LG4, _LG5, _LG6 = 2.222219843214978396e-01, 1.818357216161805012e-01, 1.531383769920937332e-01
-_LG7 = 1.479819860511658591e-01
-_LOG10_2_HI, _LOG10_2_LO = 3.01029995663611771306e-01, 3.69423907715893078616e-13
-_INV_LN10 = 4.34294481903251816668e-01
-_SQRT2 = 1.4142135623730951
-_MANTISSA, _EXPONENT_ONE = 0x000FFFFFFFFFFFFF, 0x3FF0000000000000
-
-
-def log10_values(values: Any, out: Any) -> None:
-    """``out[i] = log10(values[i])`` for positive (or NaN) ``values``, to 2 ulp of libm's ``log10``,
-    with the same bits on every CPU: fdlibm's logarithm written out in ``+ - * /`` and integer
-    operations (no library call), which the compiler turns into vector instructions, eight to ten
-    times faster than libm's ``log10`` (the observation's three features of every row, each step).
-
-    ``x = m 2^e`` with ``m`` in ``[sqrt(1/2), sqrt(2))``; ``log(m)`` from fdlibm's kernel;
-    ``log10(x) = e log10(2) + log(m) / ln(10)``."""
-    bits = values.view(np.int64)
-    count = values.shape[0]
-    mantissa = np.empty(count)
-    mantissa_bits = mantissa.view(np.int64)
-    exponent = np.empty(count)
-    for i in range(count):
-        b = bits[i]
-        mantissa_bits[i] = (b & _MANTISSA) | _EXPONENT_ONE
-        exponent[i] = float(((b >> 52) & 0x7FF) - 1023)
-    for i in range(count):
-        m, e = mantissa[i], exponent[i]
-        if m > _SQRT2:
-            m, e = m * 0.5, e + 1.0
-        f = m - 1.0
-        s = f / (2.0 + f)
-        z = s * s
-        w = z * z
-        r = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7))) + w * (_LG2 + w * (_LG4 + w * _LG6))
-        half_square = 0.5 * f * f
-        log_m = f - (half_square - s * (half_square + r))
-        x = values[i]
-        out[i] = e * _LOG10_2_HI + (e * _LOG10_2_LO + log_m * _INV_LN10) if x == x else x
-
-
-def log_features(raw: Any, obs: Any, first: int) -> None:
-    """``obs[b, first + j] = log10(raw[b, j] + LOG_FLOOR)`` clipped to ``[LOG_LOW, LOG_HIGH]`` (NaN
-    stays NaN), for the ``(B, 3)`` raw features (:func:`log10_values`, in one pass over the batch)."""
-    rows = raw.shape[0]
-    values = np.empty(3 * rows)
-    for b in range(rows):  # the three features unrolled, no division by the width: twice as fast
-        values[3 * b] = raw[b, 0] + LOG_FLOOR
-        values[3 * b + 1] = raw[b, 1] + LOG_FLOOR
-        values[3 * b + 2] = raw[b, 2] + LOG_FLOOR
-    logs = np.empty(3 * rows)
-    log10_values(values, logs)
-    for b in range(rows):
-        for j in range(3):
-            v = logs[3 * b + j]
-            obs[b, first + j] = LOG_LOW if v < LOG_LOW else (LOG_HIGH if v > LOG_HIGH else v)
-
-
-def write_observation(
-    obs: Any, b: int, seen: tuple, held: tuple, since_update: float, features: tuple, raw: Any
-) -> None:
-    """Row ``b`` of the float32 observations: the observed state, the error ``held - seen`` and the
-    time since the last update (layout: :mod:`etc_gym.envs.observation`); the three features of the
-    logarithmic entries go to ``raw[b]`` (:func:`log_features` writes those entries for the batch)."""
-    n = len(seen)
-    for i in range(n):
-        obs[b, i] = seen[i]
-        obs[b, n + i] = held[i] - seen[i]
-    obs[b, 2 * n] = since_update
-    raw[b, 0] = features[0]
-    raw[b, 1] = features[1]
-    raw[b, 2] = features[2]
-
-
 # -- the scenario's effects --------------------------------------------------------------------------
 def next_disturbance(d: tuple, first: bool, draws: tuple, s: StepSettings) -> tuple[tuple, int]:
     """The input disturbance over the coming check period from the episode's next draws ``draws``
@@ -627,3 +544,6 @@ def check_period(
     )
     after = Episode(x, z, u, seen, d, t, t_last, ep.steps + 1, v_after)
     return after, info, terms, features, (noise_used, dist_used, loss_used)
+
+
+__getattr__ = module_getattr(__name__)
