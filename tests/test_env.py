@@ -144,7 +144,8 @@ def test_info_reports_every_term_and_the_reward_is_their_sum():
     assert info["updated"] and "inter_event_time" in info
     assert info["inter_event_time"] == 0.0  # reset at t0 is an event; update again at t0
     terms = info["reward_terms"]
-    assert set(terms) == {"update", "state", "failure", "error"}
+    # the paper's terms (a term added to the step joins them)
+    assert {"update", "state", "failure", "error"} <= set(terms)
     from etc_gym.envs.step import REWARD_TERMS
 
     assert tuple(terms) == REWARD_TERMS  # the step's terms, in their order
