@@ -360,18 +360,22 @@ class EventTriggeredCore:
     def _outputs(self, rows: int, nominal_measured: bool) -> dict[str, np.ndarray]:
         # The float64 outputs as consecutive C-ordered pieces of one block (one allocation, not nine).
         widths = self._output_widths
-        block = np.empty(rows * sum(widths.values()))
+        block = np.empty(rows * self._output_columns)
         out: dict[str, np.ndarray] = {}
         at = 0
         for name, width in widths.items():
             piece = block[at : at + rows * width]
-            out[name] = piece.reshape(rows, width) if width > 1 or name in _TWO_D_OUTPUTS else piece
+            out[name] = piece.reshape(rows, width) if name in _TWO_D_OUTPUTS else piece
             at += rows * width
-        out["disturbance"][...] = 0.0
+        out["disturbance"].fill(0.0)
         out["steps"] = np.empty(rows, dtype=np.int64)
         out["observation"] = np.empty((rows, self.codec.dim), dtype=np.float32)
         out["measured"] = out["state"] if nominal_measured else np.empty((rows, self.plant.n))
         return out
+
+    @functools.cached_property
+    def _output_columns(self) -> int:
+        return sum(self._output_widths.values())
 
     @functools.cached_property
     def _output_widths(self) -> dict[str, int]:
@@ -410,7 +414,8 @@ class EventTriggeredCore:
         self._run(self._arguments(batch, update, out))
         self._commit(batch, out)
         record = out["record"].T  # (R, B): the fields' values (strided views)
-        flags = (out["record"][:, _FLAG_COLUMNS] != 0).T  # the flags at once, (F, B)
+        # the flags at once, (F, B) (take: faster than indexing with the list)
+        flags = (out["record"].take(_FLAG_COLUMNS, axis=1) != 0).T
         failed = flags[_FLAG["failed"]]
         observation = out["observation"]
         if failed.any():
