@@ -21,7 +21,7 @@ from etc_gym.plants.builtin import BuiltinPlant
 from etc_gym.plants.spec import PlantSpec
 from etc_gym.plants.task import TaskDefaults
 
-__all__ = ["PLANT", "PPO", "PPO_EVENTS", "example2_spec", "example2_task", "PAPER_P1", "PAPER_P2"]
+__all__ = ["PLANT", "PPO", "PPO_EVENTS", "IMITATION", "example2_spec", "example2_task", "PAPER_P1", "PAPER_P2"]
 
 PAPER_P1 = np.array([0.04, 0.01, 0.01])
 """The paper's sample initial condition from the set P1 (close to the origin)."""
@@ -160,6 +160,36 @@ PPO_EVENTS: dict[str, Any] = dict(
     notes="event level: one decision per update (a fraction of the certified hold), behind the shield, at 2 ms / 20 s.",
 )
 
+# Learning the event-level trigger from a planner (etc_gym.agents.imitation.train_imitation;
+# etc_gym.agents.hyperparams.imitation.ImitationSettings keywords): Example 1's recipe
+# (plants/builtin/example1.py, IMITATION) on this plant's event-level settings.
+IMITATION: dict[str, Any] = dict(
+    expert="robust_planner",
+    expert_settings={"copies": 0, "fine_integrator": False},
+    episodes=200,
+    epochs=200,
+    batch_size=256,
+    learning_rate=1e-3,
+    value_epochs=100,
+    finetune=True,
+    ppo=dict(
+        PPO_EVENTS,
+        hold_grid="edge",
+        hold_count=40,
+        refine=16,
+        certified_feature=True,
+        total_timesteps=20_000,
+        learning_rate=1e-4,
+        ent_coef=0.0,
+        n_epochs=4,
+        clip_range=0.1,
+        normalize_reward=False,
+        eval_freq=5_000,
+        checkpoint_freq=5_000,
+        notes="event level, learned from the planner (clone, then PPO), behind the shield, at 2 ms / 20 s.",
+    ),
+)
+
 PLANT = BuiltinPlant(
     name="example2",
     env_name="CenterManifoldExample2",
@@ -167,5 +197,6 @@ PLANT = BuiltinPlant(
     task=example2_task,
     ppo=PPO,
     ppo_events=PPO_EVENTS,
+    imitation=IMITATION,
 )
 """Example 2's declaration: what the registry, the ids, the hyperparameters and the renderer read."""
