@@ -34,8 +34,15 @@ from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.checks import integer, real_number, short_repr
 from etc_gym.envs.config import MAX_STEPS, EnvConfig
-from etc_gym.envs.event_env import EventLevelVectorEnv, check_grid, decision_inputs, refine_holds
-from etc_gym.envs.rollouts import CertifiedModel, ShieldError
+from etc_gym.envs.event_env import (
+    EventLevelVectorEnv,
+    _with_features,
+    check_grid,
+    decision_inputs,
+    fraction_holds,
+    refine_holds,
+)
+from etc_gym.envs.rollouts import CertifiedModel, ShieldError, certified_hold_limits
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
 from etc_gym.plants.numeric import Plant
@@ -281,19 +288,74 @@ class EventLevelTrigger(HoldTrigger):
         return self.trigger.metadata
 
     def choose_holds(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        seen, holds = decision_inputs(self, np.asarray(observation))
-        if deterministic:  # the forward pass alone: the arg-max of the logits is the probabilities'
-            picks = np.argmax(self.trigger.action_logits(seen), axis=1)
-        else:
-            probs = self.trigger.action_probabilities(seen)
-            cumulative = np.cumsum(probs, axis=1)
-            picks = np.minimum(
-                (self.trigger.rng.random((probs.shape[0], 1)) > cumulative).sum(axis=1), probs.shape[1] - 1
-            )
+        obs = np.asarray(observation)
+        if self.hold_mode == "fraction" and self.lookahead:
+            return self._choose_along_paths(obs, deterministic)
+        seen, holds = decision_inputs(self, obs)
+        picks = self._picks(seen, deterministic)
         chosen = holds[np.arange(picks.size), picks]
         if self.refine:
-            chosen = refine_holds(self, np.asarray(observation), chosen)
+            chosen = refine_holds(self, obs, chosen)
         return chosen, np.zeros(picks.size, dtype=bool)
+
+    def _picks(self, seen: np.ndarray, deterministic: bool) -> np.ndarray:
+        """The network's action at each agent observation (the arg-max, or a draw)."""
+        if deterministic:  # the forward pass alone: the arg-max of the logits is the probabilities'
+            return np.argmax(self.trigger.action_logits(seen), axis=1)
+        probs = self.trigger.action_probabilities(seen)
+        cumulative = np.cumsum(probs, axis=1)
+        return np.minimum((self.trigger.rng.random((probs.shape[0], 1)) > cumulative).sum(axis=1), probs.shape[1] - 1)
+
+    def _choose_along_paths(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~etc_gym.envs.event_env.decision_inputs` (fractions, lookahead), the network and
+        :func:`~etc_gym.envs.event_env.refine_holds`, computed once: the held trajectory after the
+        update to the end of the certified hold ``m`` (one rollout: every hold of the grid and of
+        the refinement's window is at most ``m``), the certified hold ``m`` once, and the certified
+        hold after the next update once per distinct state (the refinement's window mostly
+        overlaps the grid's holds near ``m``).  The same rollouts of the same states as those
+        functions (bit for bit: tested), so the same holds, with fewer rollouts."""
+        model, window = self.model, self.longest_hold
+        states = np.asarray(obs[:, : self.plant.n], dtype=np.float64)
+        rows = states.shape[0]
+        limits = certified_hold_limits(model, states, window)
+        holds = fraction_holds(self.fractions, self.offsets, limits)
+        x = np.ascontiguousarray(states.reshape(-1, self.plant.n))
+        u = model.control(x)
+        after, _ = model.step(x, u)
+        paths = model.states_at(after, u, np.ones(rows, dtype=np.int64), [np.arange(1, m + 1) for m in limits.tolist()])
+        grid = [np.unique(h) for h in holds]  # the states at these checks are paths[b][j - 1]
+        next_limits = certified_hold_limits(model, np.concatenate([p[g - 1] for p, g in zip(paths, grid)]), window)
+        known: list[dict[int, int]] = []
+        following = np.empty_like(holds)
+        at = 0
+        for b, g in enumerate(grid):
+            values = next_limits[at : at + g.size]
+            following[b] = values[np.searchsorted(g, holds[b])]
+            known.append(dict(zip(g.tolist(), values.tolist())))
+            at += g.size
+        seen = _with_features(obs, limits if self.certified_feature else None, following)
+        picks = self._picks(seen, deterministic)
+        chosen = holds[np.arange(picks.size), picks]
+        if not self.refine or not chosen.size:
+            return chosen, np.zeros(picks.size, dtype=bool)
+        delta = int(self.refine)
+        lows = np.maximum(1, np.minimum(chosen, limits) - delta)
+        highs = np.maximum(lows, np.minimum(limits, chosen + delta))
+        spans = [np.arange(lo, hi + 1) for lo, hi in zip(lows.tolist(), highs.tolist())]
+        missing = [
+            np.array([j for j in js.tolist() if j not in known[b]], dtype=np.int64) for b, js in enumerate(spans)
+        ]
+        if any(m.size for m in missing):
+            fresh = certified_hold_limits(model, np.concatenate([p[m - 1] for p, m in zip(paths, missing)]), window)
+            at = 0
+            for b, m in enumerate(missing):
+                known[b].update(zip(m.tolist(), fresh[at : at + m.size].tolist()))
+                at += m.size
+        out = np.empty_like(chosen)
+        for b, js in enumerate(spans):  # the longest reach j + n(j), the latest on ties
+            reach = js + np.fromiter((known[b][j] for j in js.tolist()), dtype=np.int64, count=js.size)
+            out[b] = js[js.size - 1 - int(np.argmax(reach[::-1]))]
+        return out, np.zeros(picks.size, dtype=bool)
 
     def save(self, path: Path | str) -> Path:
         """Save the network (its metadata record the holds and the shield's ``rho``)."""

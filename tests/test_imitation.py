@@ -135,6 +135,54 @@ def test_a_cloned_trigger_saved_and_loaded_acts_the_same(tmp_path, edge_data, ed
     assert [r.event_times.tolist() for r in a.records] == [r.event_times.tolist() for r in b.records]
 
 
+def test_the_triggers_decision_along_one_path_is_that_of_the_env_functions_with_fewer_rollouts(
+    edge_data, edge_settings
+):
+    """The learned trigger computes its features, network and refinement along one held trajectory:
+    the holds and the episodes of ``decision_inputs`` + arg-max + ``refine_holds``, with fewer
+    certified-hold rollouts."""
+    from etc_gym.agents.events import event_metadata
+    from etc_gym.envs.event_env import decision_inputs
+
+    venv = EventLevelVectorEnv(EX1, num_envs=1, **edge_settings)
+    hp = imitation_settings_for(EX1).ppo
+    assert hp.lookahead and hp.refine and hp.hold_mode == "fraction"
+    norm = Normalization.of(edge_data.observations)
+    policy = new_policy(hp, venv.single_observation_space, venv.single_action_space, 0)
+    clone_policy(policy, norm.apply(edge_data.observations), edge_data.actions, epochs=5, seed=0)
+    meta = {"plant": EX1.name, "train_dt": EX1.task.dt, "shield_rho": 0.0, **event_metadata(hp, venv)}
+    fused = event_trigger_from_metadata(clone_trigger(policy, EX1, norm, meta))
+    generic = event_trigger_from_metadata(clone_trigger(policy, EX1, norm, meta))
+
+    def by_the_env_functions(observation, deterministic=True, trigger=generic):
+        seen, holds = decision_inputs(trigger, np.asarray(observation))
+        picks = np.argmax(trigger.trigger.action_logits(seen), axis=1)
+        chosen = refine_holds(trigger, np.asarray(observation), holds[np.arange(picks.size), picks])
+        return chosen, np.zeros(picks.size, dtype=bool)
+
+    generic.choose_holds = by_the_env_functions
+    rolled = {}
+    for name, trigger in (("fused", fused), ("generic", generic)):
+        rolled[name] = 0
+        inner = trigger.model.certified_holds
+
+        def counted(x, window, inner=inner, name=name):
+            rolled[name] += len(x)
+            return inner(x, window)
+
+        trigger.model.certified_holds = counted
+    raw = edge_data.raw_observations
+    assert np.array_equal(fused.choose_holds(raw)[0], generic.choose_holds(raw)[0])
+    for row in raw:  # one decision at a time, as in an episode
+        assert fused.choose_holds(row[None])[0].tolist() == generic.choose_holds(row[None])[0].tolist()
+    assert rolled["fused"] < rolled["generic"]
+    starts = np.array([e["start"] for e in edge_data.info["episodes"]])
+    config = EnvConfig(horizon=HORIZON)
+    a = evaluate(fused, starts, config=config, reference=False, deviation=False)
+    b = evaluate(generic, starts, config=config, reference=False, deviation=False)
+    assert [r.event_times.tolist() for r in a.records] == [r.event_times.tolist() for r in b.records]
+
+
 def test_the_edge_grid_holds_the_certified_hold_and_its_last_check_periods():
     fractions, offsets = edge_choices(40)
     assert fractions.size == offsets.size == 40
