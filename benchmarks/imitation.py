@@ -24,7 +24,9 @@ starts never used in training: ``in`` (the reference set plus draws of the train
 20 in all) and ``out`` (draws scaled by 2, inside the domain: ``certified_ppo.ood_initial_states``).
 The verdicts are paired: ratios of mean updates and differences of mean D with 95 % intervals of a
 bootstrap over training seeds and the shared starts
-(:func:`etc_gym.evaluation.statistics.paired_seeds_starts_ci`).
+(:func:`etc_gym.evaluation.statistics.paired_seeds_starts_ci`); the last column is the mean
+per-start ratio to the robust planner's updates (``mean_ratio``: on starts as uneven as Example 2's,
+where one start needs ten times the others' updates, the ratio of means is that start's).
 
 The cost per decision (:func:`etc_gym.evaluation.cost.decision_cost`) of every row is measured side
 by side in one run, one episode at a time (a deployed trigger decides for one plant), from the
@@ -246,7 +248,8 @@ def report(
         lines.append(f"\n{plant.name}, starts '{set_name}' ({len(sets[set_name])}), rho = 0, strict breach counting")
         lines.append(
             f"{'row':<26} {'seeds':>5} {'updates':>7} {'D':>8} {'avoid.':>6} "
-            f"{'upd / robust_planner':>24} {'upd / certified_planner':>24} {'upd / greedy':>24} {'D - greedy':>30}"
+            f"{'upd / robust_planner':>24} {'upd / certified_planner':>24} {'upd / greedy':>24} {'D - greedy':>30} "
+            f"{'per start / robust_planner':>26}"
         )
         table = {name: [rows[name][set_name]] for name in REFERENCES}
         table.update({v: [evals[v][s][set_name] for s in sorted(evals[v])] for v in evals if evals[v]})
@@ -264,13 +267,16 @@ def report(
                 entry[key] = (
                     None if name == ref else paired(upd, [rows[ref][set_name]["updates"]], "ratio_of_means", boot)
                 )
+            limit_upd = [rows[LIMIT][set_name]["updates"]]
+            entry["vs_limit_per_start"] = None if name == LIMIT else paired(upd, limit_upd, "mean_ratio", boot)
             g_dev = [rows[GREEDY][set_name]["deviation"]]
             entry["d_minus_greedy"] = None if name == GREEDY else paired(dev, g_dev, "difference", boot)
             summary["rows"].setdefault(name, {})[set_name] = entry
             lines.append(
                 f"{name:<26} {entry['seeds']:>5} {entry['updates_mean']:>7.2f} {entry['deviation_mean']:>8.4f} "
                 f"{entry['breaches_avoidable']:>6d} {_cell(entry['vs_limit']):>24} {_cell(entry['vs_planner']):>24} "
-                f"{_cell(entry['vs_greedy']):>24} {_cell(entry['d_minus_greedy'], '.4f'):>30}"
+                f"{_cell(entry['vs_greedy']):>24} {_cell(entry['d_minus_greedy'], '.4f'):>30} "
+                f"{_cell(entry['vs_limit_per_start']):>26}"
             )
     lines.append("\ncost per decision (one episode at a time, one run; ms): decision, shield per check, all per update")
     for name, c in costs.items():

@@ -162,7 +162,12 @@ PPO_EVENTS: dict[str, Any] = dict(
 
 # Learning the event-level trigger from a planner (etc_gym.agents.imitation.train_imitation;
 # etc_gym.agents.hyperparams.imitation.ImitationSettings keywords): Example 1's recipe
-# (plants/builtin/example1.py, IMITATION) on this plant's event-level settings.
+# (plants/builtin/example1.py, IMITATION, where each choice is explained) on this plant's
+# event-level settings, unchanged. Measured (docs/imitation.md, benchmarks/imitation.py, five
+# seeds): 34.7 updates from the 20 'in' starts against the robust planner's 33.4 (paired ratio
+# 1.04 [1.00, 1.15]), greedy's 44.9; 75.8 from the 'out' starts against 72.3 (1.05 [1.01, 1.25]).
+# 200 expert episodes are about 7,000-11,500 labelled decisions, 1.5-3.5 min of planning on a
+# loaded 2-core machine; the first seed's run met the planner in and out, so nothing was tuned.
 IMITATION: dict[str, Any] = dict(
     expert="robust_planner",
     expert_settings={"copies": 0, "fine_integrator": False},
