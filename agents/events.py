@@ -34,14 +34,7 @@ from etc_gym.agents.serialization.schema import MAX_TRAIN_DT
 from etc_gym.baselines.planner import HoldTrigger
 from etc_gym.checks import integer, real_number, short_repr
 from etc_gym.envs.config import MAX_STEPS, EnvConfig
-from etc_gym.envs.event_env import (
-    EventLevelVectorEnv,
-    _with_features,
-    check_grid,
-    decision_inputs,
-    fraction_holds,
-    refine_holds,
-)
+from etc_gym.envs.event_env import EventLevelVectorEnv, check_grid, decision_inputs, fraction_holds, refine_holds
 from etc_gym.envs.rollouts import CertifiedModel, ShieldError, certified_hold_limits
 from etc_gym.envs.sb3_adapter import SharedBatchVecEnv
 from etc_gym.errors import InvalidInputError
@@ -315,6 +308,7 @@ class EventLevelTrigger(HoldTrigger):
         overlaps the grid's holds near ``m``).  The same rollouts of the same states as those
         functions (bit for bit: tested), so the same holds, with fewer rollouts."""
         model, window = self.model, self.longest_hold
+        assert self.fractions is not None  # hold_mode "fraction"
         states = np.asarray(obs[:, : self.plant.n], dtype=np.float64)
         rows = states.shape[0]
         limits = certified_hold_limits(model, states, window)
@@ -333,7 +327,11 @@ class EventLevelTrigger(HoldTrigger):
             following[b] = values[np.searchsorted(g, holds[b])]
             known.append(dict(zip(g.tolist(), values.tolist())))
             at += g.size
-        seen = _with_features(obs, limits if self.certified_feature else None, following)
+        parts = [np.asarray(obs, dtype=np.float32)]  # as decision_inputs: log10 of the holds (float32)
+        if self.certified_feature:
+            parts.append(np.log10(limits.astype(np.float64)).astype(np.float32)[:, None])
+        parts.append(np.log10(following.astype(np.float64)).astype(np.float32))
+        seen = np.concatenate(parts, axis=1)
         picks = self._picks(seen, deterministic)
         chosen = holds[np.arange(picks.size), picks]
         if not self.refine or not chosen.size:
