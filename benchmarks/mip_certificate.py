@@ -142,6 +142,7 @@ def greedy(
     both = np.zeros(B, np.int64)
     forced = np.zeros(B, np.int64)
     num, den = np.zeros(B), np.zeros(S)
+    low = np.full(B, np.inf)  # min V(x) / |x|^2 over the visited states (positivity, on the trajectory)
     relative = np.repeat([r for _, r in forms], S)
     blocks = [slice(f * S, (f + 1) * S) for f in range(F)]
 
@@ -171,6 +172,8 @@ def greedy(
         num += alive * 0.5 * loop.dt * (e0 + e1)
         den += 0.5 * loop.dt * (np.sum(Xc**2, axis=1) + np.sum(Xcn**2, axis=1))
         X, Xc = Xn, Xcn
+        with np.errstate(invalid="ignore", divide="ignore"):
+            low = np.where(alive, np.fmin(low, v / np.sum(X**2, axis=1)), low)
         out = alive & ~model.inside(X)
         if out.any():  # frozen at the start (their counts are final)
             failed[out] = k
@@ -189,6 +192,7 @@ def greedy(
                 "unavoidable": np.zeros(S, np.int64) if rel else both[b],
                 "D": num[b] / np.where(den > 0, den, np.nan),
                 "failed": failed[b],
+                "min_V_ratio": low[b],
             }
         )
     return out
@@ -313,6 +317,7 @@ def summarise(counts: dict[str, np.ndarray]) -> dict[str, Any]:
         "forced_share": float(counts["unavoidable"].sum() / max(upd.sum(), 1.0)),
         "D": ci(counts["D"]),
         "failures": int(np.sum(counts["failed"] >= 0)),
+        "min_V_over_x2": float(np.min(counts["min_V_ratio"])) if "min_V_ratio" in counts else None,
         "per_start_unavoidable": [int(v) for v in counts["unavoidable"]],
         "per_start_updates": [int(v) for v in counts["updates"]],
     }
@@ -467,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:
             f"  {label}: "
             + "; ".join(
                 f"{n} unavoidable {sets[n]['unavoidable'][0]:.1f} updates {sets[n]['updates'][0]:.1f} "
-                f"both {sets[n]['both_grow'][0]:.1f} D {sets[n]['D'][0]:.3g} fail {sets[n]['failures']}"
+                f"both {sets[n]['both_grow'][0]:.1f} D {sets[n]['D'][0]:.3g} fail {sets[n]['failures']} "
+                f"min V/|x|^2 {sets[n]['min_V_over_x2']:.3g}"
                 for n in starts
             )
         )
