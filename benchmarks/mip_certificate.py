@@ -380,6 +380,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g.add_argument("--fit", action="store_true", help="fit form b first (about 40 min) and save it to --load's file")
     g.add_argument("--no-fit-form", action="store_true", help="skip form b")
     p.add_argument("--load", default=str(FIT_FILE), help="form b's coefficient file (written by --fit)")
+    p.add_argument(
+        "--fit-settings",
+        default="{}",
+        help='with --fit: JSON of mip_certificate_fit.Settings fields, e.g. \'{"starts": "grid", "grid": 9, "edge": 0.995}\'',
+    )
     p.add_argument("--steps", type=int, default=None, help="check periods per episode (default: the plant's 25000)")
     p.add_argument("--sets", nargs="+", choices=SETS, default=list(SETS))
     p.add_argument("--out", default=str(RESULTS / "mip_certificate.md"))
@@ -402,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.fit:
         t = time.time()
         log("form b: fitting (mip_certificate_fit.construct) ...")
-        cert = fit.construct(plant, log=lambda m: log("    " + m))
+        cert = fit.construct(plant, fit.Settings(**json.loads(args.fit_settings)), log=lambda m: log("    " + m))
         timings["fit"] = time.time() - t
         atomic_write(Path(args.load), cert.to_json())
         log(f"wrote {args.load} ({timings['fit']:.0f} s)")
