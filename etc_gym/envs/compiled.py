@@ -32,7 +32,7 @@ import ast
 import inspect
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from etc_gym.envs import loops, step, step_observation
 from etc_gym.envs.jit_module import run_module
@@ -212,7 +212,9 @@ def _compile(plant: Plant, true_plant: Plant | None) -> CompiledPlant:
     for name, function in python.items():
         if name == "_true_f" and true_plant is None:
             continue
-        inline = "always" if name in INLINED else "never"
+        # numba's own inlining (inline="always"): LLVM's (forceinline=True) keeps the hold loop's
+        # member tuples on the stack, a fifth slower for the schedule search
+        inline: Literal["always", "never"] = "always" if name in INLINED else "never"
         compiled[name] = numba.njit(cache=on_disk, inline=inline, **NUMBA_OPTIONS)(function)
     if true_plant is None:
         compiled["_true_f"] = compiled["_f"]
