@@ -8,9 +8,15 @@ started here with two CPUs; both must give the same merged table.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -534,3 +540,55 @@ def test_cli_bad_input_exits_2_with_a_message(argv, message, capsys, tmp_path):
 def test_unknown_trial_fields_are_refused():
     with pytest.raises(ValueError, match="unknown trial fields"):
         Trial.from_dict(Trial("ppo", "example1", seed=0, update_cost=0.1, timesteps=5).to_dict() | {"lr": 1})
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_ray_watcher_ends_a_marked_orphan_of_a_killed_sweep(tmp_path):
+    """A process that left the sweep's tree before the watcher could note it (a Ray worker whose
+    raylet died with the sweep) carries the sweep's marker in its environment, and is ended."""
+    script = f"""
+import os, subprocess, sys
+from etc_gym.experiments.sweep.reaper import start_reaper
+start_reaper()
+orphan = "import os, sys, time\\nif os.fork(): os._exit(0)\\nopen(sys.argv[1], 'w').write(str(os.getpid()))\\ntime.sleep(60)"
+subprocess.run([sys.executable, "-c", orphan, {str(tmp_path / "orphan")!r}], check=True)
+while not os.path.exists({str(tmp_path / "orphan")!r}):
+    pass
+os.kill(os.getpid(), 9)
+"""
+    assert subprocess.run([sys.executable, "-c", script], timeout=120).returncode == -signal.SIGKILL
+    orphan = int((tmp_path / "orphan").read_text())
+    try:
+        deadline = time.monotonic() + 30
+        while _alive(orphan) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(orphan), "the sweep's orphan outlived the watcher"
+    finally:
+        with contextlib.suppress(OSError):
+            os.kill(orphan, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_ray_watcher_finds_exactly_the_processes_with_the_sweep_s_marker():
+    from etc_gym.experiments.sweep import reaper
+
+    sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+    plain = {k: v for k, v in os.environ.items() if k != reaper.MARKER}
+    with_marker = subprocess.Popen(sleeper, env={**plain, reaper.MARKER: "token-1"})
+    other_token = subprocess.Popen(sleeper, env={**plain, reaper.MARKER: "token-12"})
+    without = subprocess.Popen(sleeper, env=plain)
+    try:
+        found = reaper.marked("token-1")
+        assert with_marker.pid in found
+        assert other_token.pid not in found and without.pid not in found
+    finally:
+        for process in (with_marker, other_token, without):
+            process.kill()
+            process.wait()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

@@ -9,14 +9,26 @@ the raylet (which end with it) and, under the raylet, ``ray::DashboardAgent`` an
 :data:`POLL_S` seconds, every descendant of the sweep process (pid and start time, from
 ``/proc``), and waits on a pipe whose other end only the sweep holds.  When the pipe closes (the
 sweep ended, however it ended) it sends SIGTERM, then after :data:`GRACE_S` seconds SIGKILL, to
-each noted process that still runs; the start time guards against a pid reused meanwhile.  Only
-processes that descend from the sweep and started after the watcher are touched.  Linux only
+each noted process that still runs; the start time guards against a pid reused meanwhile.
+
+A process started in the last instant before a ``kill -9`` (a Ray worker the raylet was spawning)
+may not have been noted yet, and the raylet dies with the sweep, so it is no longer a descendant
+either.  Every Ray process inherits the sweep's environment, so :func:`start_reaper` puts a
+one-off token in it (:data:`MARKER`); at the end the watcher also notes every process whose
+initial environment (``/proc/<pid>/environ``) carries that token.  Only processes that started
+after the watcher and either descend from the sweep or carry its token are touched.  Linux only
 (elsewhere no watcher starts).
+
+The watcher runs this file by its path in Python's isolated mode, so it imports the standard
+library only (importing the package took 2-4 s, long enough under load for a sweep killed early to
+leave Ray's helpers unnoted), and :func:`start_reaper` waits for its first note (a byte on its
+stdout) before it returns, so Ray starts only once the watcher is watching.
 """
 
 from __future__ import annotations
 
 import os
+import secrets
 import select
 import signal
 import subprocess
@@ -24,7 +36,17 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["start_reaper", "stop_reaper", "descendants", "POLL_S", "GRACE_S"]
+__all__ = [
+    "start_reaper",
+    "stop_reaper",
+    "descendants",
+    "POLL_S",
+    "GRACE_S",
+    "READY",
+    "READY_TIMEOUT_S",
+    "MARKER",
+    "marked",
+]
 
 POLL_S = 0.2
 """Seconds between two notes of the sweep's descendants."""
@@ -84,38 +106,94 @@ def _end(noted: dict[int, int]) -> None:
             time.sleep(0.05)
 
 
-def watch(sweep_pid: int, pipe_fd: int = 0) -> None:
-    """The watcher's loop (see the module docstring); returns once the noted processes are ended."""
+MARKER = "ETC_GYM_RAY_SWEEP"
+"""The environment variable whose one-off value marks the processes Ray starts for one sweep."""
+READY = b"r"
+"""The byte the watcher writes once it has made its first note."""
+READY_TIMEOUT_S = 60.0
+"""Seconds :func:`start_reaper` waits for the watcher's first note before it gives up on it."""
+
+
+def marked(token: str) -> dict[int, int]:
+    """Every live process whose initial environment sets :data:`MARKER` to ``token``: pid -> start time."""
+    needle = f"{MARKER}={token}".encode()
+    found: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            environ = (entry / "environ").read_bytes()
+        except OSError:  # gone, or another user's
+            continue
+        info = _stat(int(entry.name))
+        if info is not None and info[2] != "Z" and needle in environ.split(b"\0"):
+            found[int(entry.name)] = info[1]
+    return found
+
+
+def watch(sweep_pid: int, pipe_fd: int = 0, ready_fd: int | None = None, token: str | None = None) -> None:
+    """The watcher's loop (see the module docstring); returns once the noted processes are ended.
+
+    ``ready_fd``, if given, receives :data:`READY` after the first note and is then closed; with a
+    ``token``, the processes marked with it are noted at the end too.
+    """
     me = os.getpid()
     own = _stat(me)
     born = own[1] if own is not None else 0  # only processes started after the watcher are Ray's
     noted: dict[int, int] = {}
     while True:
         noted.update({pid: start for pid, start in descendants(sweep_pid).items() if pid != me and start >= born})
+        if ready_fd is not None:
+            os.write(ready_fd, READY)
+            os.close(ready_fd)
+            ready_fd = None
         readable, _, _ = select.select([pipe_fd], [], [], POLL_S)
         if readable and not os.read(pipe_fd, 1024):  # end of file: the sweep is gone or done
             break
         if os.getppid() != sweep_pid:  # the sweep is gone (this process was handed to another parent)
             break
+    if token is not None:
+        noted.update({pid: start for pid, start in marked(token).items() if pid != me and start >= born})
     _end(noted)
 
 
 def start_reaper() -> subprocess.Popen | None:
-    """Start the watcher of this process's descendants (None where ``/proc`` is missing)."""
+    """Start the watcher of this process's descendants (None where ``/proc`` is missing).
+
+    Sets :data:`MARKER` in this process's environment, for the processes it starts from now on
+    (:func:`stop_reaper` removes it).
+    """
     if not sys.platform.startswith("linux"):
         return None
-    return subprocess.Popen(
-        [sys.executable, "-m", "etc_gym.experiments.sweep.reaper", str(os.getpid())],
+    token = f"{os.getpid()}-{secrets.token_hex(8)}"
+    os.environ[MARKER] = token
+    reaper = subprocess.Popen(
+        [sys.executable, "-I", str(Path(__file__).resolve()), str(os.getpid()), token],  # the standard library only
         stdin=subprocess.PIPE,
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         start_new_session=True,  # Ctrl-C of the terminal stops the sweep, not its watcher
     )
+    assert reaper.stdout is not None
+    readable, _, _ = select.select([reaper.stdout], [], [], READY_TIMEOUT_S)
+    first = os.read(reaper.stdout.fileno(), 1) if readable else b""
+    reaper.stdout.close()
+    if first != READY:
+        # imported here, not at the top: the watcher runs this file with the standard library only
+        from etc_gym.errors import EtcGymError
+
+        stop_reaper(reaper)
+        raise EtcGymError(
+            f"the watcher of Ray's helper processes did not start within {READY_TIMEOUT_S:.0f} s "
+            f"(exit code {reaper.returncode}); without it a killed sweep would leave Ray's processes running"
+        )
+    return reaper
 
 
 def stop_reaper(reaper: subprocess.Popen | None, timeout: float = 10.0) -> None:
     """Close the watcher's pipe (it ends what is left of Ray's processes) and wait for it."""
     if reaper is None:
         return
+    os.environ.pop(MARKER, None)
     if reaper.stdin is not None:
         reaper.stdin.close()
     try:
@@ -127,4 +205,4 @@ def stop_reaper(reaper: subprocess.Popen | None, timeout: float = 10.0) -> None:
 
 if __name__ == "__main__":
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    watch(int(sys.argv[1]))
+    watch(int(sys.argv[1]), ready_fd=1, token=sys.argv[2] if len(sys.argv) > 2 else None)
