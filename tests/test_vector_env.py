@@ -237,3 +237,46 @@ def test_a_plant_object_and_its_name_give_the_same_episodes():
         EventTriggeredVectorEnv(42, num_envs=2)
     with pytest.raises(ValueError, match="unknown environment setting"):
         EventTriggeredVectorEnv(plant, num_envs=2, plant_name="example2")
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "disturbed", "noisy", "lossy"])
+def test_stepping_in_place_equals_stepping_into_new_arrays_across_resets_and_threads(monkeypatch, scenario):
+    """The batched env steps its private batch in place (``in_place=True``); the evaluator gets new
+    arrays each step.  Both, serial and in blocks on two threads (256 rows: above the threaded
+    loop's minimum), give the same numbers, through partial resets of rows, and the arrays read
+    before an ordinary step keep their values."""
+    from etc_gym.envs.config import EnvConfig
+    from etc_gym.envs.core import EventTriggeredCore
+
+    plant = get_plant("example1")
+    rows, steps = 256, 40
+    rng = np.random.default_rng(7)
+    low, high = 0.3 * np.asarray(plant.domain_low), 0.3 * np.asarray(plant.domain_high)
+    x0 = rng.uniform(low, high, size=(rows, plant.n))
+    restarts = rng.uniform(low, high, size=(steps, 8, plant.n))
+    actions = (rng.random((steps, rows)) < 0.3).astype(np.int64)
+    runs = {}
+    for threads, in_place in (("1", False), ("1", True), ("2", True), ("2", False)):
+        monkeypatch.setenv("ETC_GYM_JIT_THREADS", threads)
+        core = EventTriggeredCore(plant, EnvConfig(scenario=scenario))
+        assert core.jit_threads == int(threads)
+        generators = [np.random.default_rng(1000 + i) for i in range(rows)]
+        batch = core.initial_batch(x0, generators if not core.nominal else None)
+        outputs = []
+        for t in range(steps):
+            before = batch.state
+            kept = before.copy()
+            out = core.step(batch, actions[t], in_place=in_place)
+            if not in_place:
+                assert np.array_equal(before, kept), "an ordinary step changed an array read before it"
+            outputs.append((out.observation, out.reward, out.terminated, out.info, batch.state.copy()))
+            if t % 5 == 4:  # restart 8 rows in place (as the batched env's autoreset does)
+                index = (np.arange(8) * 31 + t) % rows
+                fresh = [np.random.default_rng(5000 + 10 * t + i) for i in range(8)]
+                core.reset_episodes(batch, index, restarts[t], fresh if not core.nominal else None)
+        runs[threads, in_place] = outputs
+    reference = runs["1", False]
+    for key, outputs in runs.items():
+        for t, (expected, got) in enumerate(zip(reference, outputs)):
+            for name, x, y in zip(("obs", "reward", "terminated", "info", "state"), expected, got):
+                assert_identical(x, y, f"{key} step {t} {name}")

@@ -12,6 +12,7 @@ one (the single env, :meth:`EventTriggeredCore.step_single`) as for a thousand.
 from __future__ import annotations
 
 import functools
+import operator
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -104,6 +105,7 @@ class EventTriggeredCore:
         self._jit_threads = jit_threads()
         self._loops: CompiledPlant | None = None
         self._single: dict[str, Any] | None = None  # the single env's reused buffers (step_single)
+        self._batched: dict[str, Any] | None = None  # the same for step(in_place=True)
         self._no_draws: tuple[np.ndarray, ...] | None = None  # the nominal step's empty draws (_draws)
 
     @property
@@ -120,7 +122,8 @@ class EventTriggeredCore:
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_loops"] = state["_single"] = None  # compiled code and buffers: made again at the next step
+        # compiled code and buffers: made again at the next step
+        state["_loops"] = state["_single"] = state["_batched"] = None
         return state
 
     # -- initial states ----------------------------------------------------------------------
@@ -339,9 +342,12 @@ class EventTriggeredCore:
             out["observation"],
         )  # fmt: skip
 
-    def _run(self, arguments: tuple[Any, ...]) -> None:
-        """The compiled loop over the rows (in blocks on ``ETC_GYM_JIT_THREADS`` threads for a large batch)."""
-        step = self.loops.step_rows
+    def _run(self, arguments: tuple[Any, ...], step: Any = None) -> None:
+        """The compiled loop over the rows (in blocks on ``ETC_GYM_JIT_THREADS`` threads for a large
+        batch); ``step``: its compiled entry for exactly these arguments' types (default: the
+        dispatcher, which types them)."""
+        if step is None:
+            step = self.loops.step_rows
         rows = arguments[0].shape[0]
         if self._jit_threads < 2 or rows < 128:
             step(*arguments)
@@ -400,24 +406,33 @@ class EventTriggeredCore:
         rows = np.flatnonzero(failed)
         observation[rows] = np.clip(np.nan_to_num(observation[rows], nan=0.0), space.low, space.high)
 
-    def step(self, batch: batch_state.BatchState, actions: np.ndarray) -> batch_state.StepOutput:
+    def step(
+        self, batch: batch_state.BatchState, actions: np.ndarray, in_place: bool = False
+    ) -> batch_state.StepOutput:
         """Advance every episode by one check period; mutates ``batch`` in place.
 
         Action 1 recomputes ``u = K(x(t_k))`` before integrating; action 0 keeps the held value
         (:func:`etc_gym.envs.step.check_period`).
 
+        :param in_place: write the new state into ``batch``'s own arrays (as the single env does),
+            for a caller that keeps no reference to them across steps (the batched env's private
+            batch); by default ``batch`` gets new arrays, and arrays read from it before the step
+            keep their values.  The numbers are the same either way.
         :raises ValueError: actions that are not 0 or 1, or of the wrong shape.
         """
         rows = batch.state.shape[0]
         update = batch_state.update_mask(actions, rows)
-        out = self._outputs(rows, batch.measured is None)
-        self._run(self._arguments(batch, update, out))
-        self._commit(batch, out)
-        record = out["record"].T  # (R, B): the fields' values (strided views)
+        if in_place:
+            record_rows, observation = self._step_in_place(batch, update)
+        else:
+            out = self._outputs(rows, batch.measured is None)
+            self._run(self._arguments(batch, update, out))
+            self._commit(batch, out)
+            record_rows, observation = out["record"], out["observation"]
+        record = record_rows.T  # (R, B): the fields' values (strided views)
         # the flags at once, (F, B) (take: faster than indexing with the list)
-        flags = (out["record"].take(_FLAG_COLUMNS, axis=1) != 0).T
+        flags = (record_rows.take(_FLAG_COLUMNS, axis=1) != 0).T
         failed = flags[_FLAG["failed"]]
-        observation = out["observation"]
         if failed.any():
             self._keep_in_space(observation, failed)
         info: dict[str, Any] = {"updated": update, "time": record[_C["time"]]}
@@ -442,11 +457,17 @@ class EventTriggeredCore:
             info=info,
         )
 
-    def _single_run(self, batch: batch_state.BatchState) -> dict[str, Any]:
-        """The single env's loop: ``batch``'s arrays become the loop's outputs too (stepping in place,
-        each row read before it is written), so its arguments are built once per episode."""
-        out: dict[str, Any] = self._outputs(1, batch.measured is None)
-        out["update"] = np.zeros(1, dtype=bool)
+    def _in_place_run(self, batch: batch_state.BatchState) -> dict[str, Any]:
+        """The loop stepping ``batch`` in place: copies of its arrays become the loop's inputs and
+        outputs at once (each row read before it is written), so its arguments are built once.
+
+        Returns those arrays, ``"arguments"`` (a list; the ``"slots"`` of the update mask, the
+        record and the observation in it), the loop's compiled ``"step"`` for exactly these
+        arguments' types, and ``"key"``: the arrays that must still be the batch's for the run to
+        be reused (:meth:`_same_run`)."""
+        rows = batch.state.shape[0]
+        out: dict[str, Any] = self._outputs(rows, batch.measured is None)
+        out["update"] = np.zeros(rows, dtype=bool)
         for name in ("state", "held_state", "held_input", "time", "last_event_time", "steps"):
             out[name][...] = getattr(batch, name)
         if batch.measured is not None:
@@ -454,10 +475,44 @@ class EventTriggeredCore:
             out["disturbance"][...] = batch.disturbance
         out["lyapunov"][...] = self.lyapunov(batch)
         self._commit(batch, out)
-        out["arguments"] = self._arguments(batch, out["update"], out)
-        out["step"] = entry_point(self.loops.step_rows, out["arguments"])
-        out["batch"] = batch
+        arguments = self._arguments(batch, out["update"], out)
+        out["step"] = entry_point(self.loops.step_rows, arguments)
+        out["arguments"] = list(arguments)
+        out["slots"] = tuple(
+            next(j for j, value in enumerate(arguments) if value is out[name])
+            for name in ("update", "record", "observation")
+        )
+        out["key"] = self._run_key(batch)
         return out
+
+    def _run_key(self, batch: batch_state.BatchState) -> tuple[Any, ...]:
+        """The batch and the arrays an in-place run reads and writes (compared by identity)."""
+        fields = (batch.state, batch.held_state, batch.held_input, batch.time, batch.last_event_time, batch.steps)
+        return (batch, *fields, batch.measured, batch.disturbance, *self._draws(batch))
+
+    def _same_run(self, run: dict[str, Any] | None, batch: batch_state.BatchState) -> bool:
+        """Whether ``run`` (:meth:`_in_place_run`) still steps ``batch``: its arrays are the same
+        objects (a reset of rows writes into them; a new batch or a dropped row makes new ones)."""
+        return run is not None and all(map(operator.is_, self._run_key(batch), run["key"]))
+
+    def _step_in_place(self, batch: batch_state.BatchState, update: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`step`'s loop on ``batch``'s own arrays; returns the new record and observation."""
+        run = self._batched
+        if not self._same_run(run, batch):
+            run = self._batched = self._in_place_run(batch)
+        assert run is not None
+        lyapunov = self.lyapunov(batch)
+        if lyapunov is not run["lyapunov"]:  # a reset of rows gave the cache new values
+            run["lyapunov"][...] = lyapunov
+            batch.cache["lyapunov"] = (batch.state, run["lyapunov"])
+        rows = batch.state.shape[0]
+        record = np.empty((rows, len(RECORD_ROWS)))  # new each step: the caller keeps views of them
+        observation = np.empty((rows, self.codec.dim), dtype=np.float32)
+        arguments = run["arguments"]
+        at_update, at_record, at_observation = run["slots"]
+        arguments[at_update], arguments[at_record], arguments[at_observation] = update, record, observation
+        self._run(tuple(arguments), run["step"])
+        return record, observation
 
     def step_single(
         self, batch: batch_state.BatchState, action: int
@@ -469,8 +524,8 @@ class EventTriggeredCore:
         :param action: 0 (hold) or 1 (update), already validated.
         """
         single = self._single
-        if single is None or single["batch"] is not batch or single["state"] is not batch.state:
-            single = self._single = self._single_run(batch)
+        if single is None or single["key"][0] is not batch or single["state"] is not batch.state:
+            single = self._single = self._in_place_run(batch)
         single["update"][0] = action
         if batch.streams is not None:
             self._draws(batch)  # refill the draws' buffers in place where a period's worth is not left

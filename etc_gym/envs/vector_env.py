@@ -300,7 +300,7 @@ class EventTriggeredVectorEnv(VectorEnv):
         if any_pending:
             # NEXT_STEP: these sub-envs are reset instead of stepped; their action is not used.
             actions = np.where(pending, 0, validate_actions(actions, n_envs))
-        out = self.core.step(batch, actions)
+        out = self.core.step(batch, actions, in_place=True)  # the batch is private: no array of it is kept
         obs, reward, terminated, truncated = out.observation, out.reward, out.terminated, out.truncated
         if self.max_episode_steps is not None:
             truncated = truncated | (batch.steps >= self.max_episode_steps)
