@@ -8,8 +8,8 @@ Prints, in one run on the same machine:
 * the first step of a new process on the default path: ``import etc_gym``, ``gymnasium.make_vec``
   of the paper's id at N = 1024 (the native vector env) and its first ``reset`` and ``step``,
   *cold* (an empty cache folder: the analysis, the plant's snapshot and the JIT's compilation are
-  all done) and *warm* (a second process on the same cache: everything is read back), with the
-  numpy step (``ETC_GYM_JIT=0``) beside it, and the single env's first step (``gymnasium.make``).
+  all done) and *warm* (a second process on the same cache: everything is read back), and the
+  single env's first step (``gymnasium.make``).
 
 Each figure is the best of ``--rounds`` new processes (load from other processes only slows a
 round down); every cold round has a new cache folder.  It measures whatever etc-gym the running
@@ -78,12 +78,12 @@ def help_time(rounds: int, env: dict[str, str]) -> float:
     return min(_run([str(script), "--help"], env)[0] for _ in range(rounds))
 
 
-def first_steps(env_id: str, n_envs: int, jit: str, rounds: int, env: dict[str, str]) -> dict[str, dict]:
+def first_steps(env_id: str, n_envs: int, rounds: int, env: dict[str, str]) -> dict[str, dict]:
     """Best cold and warm first-step figures of ``env_id`` (each a new process; a new cache per cold round)."""
     best: dict[str, dict] = {}
     for _ in range(rounds):
         with tempfile.TemporaryDirectory(prefix="etc_gym_startup_") as folder:
-            environ = {**env, "ETC_GYM_CACHE": folder, "ETC_GYM_JIT": jit}
+            environ = {**env, "ETC_GYM_CACHE": folder}
             for kind in ("cold", "warm"):
                 wall, out = _run([sys.executable, "-c", FIRST_STEP, env_id, str(n_envs)], environ)
                 figures = {**json.loads(out.stdout), "process": wall}
@@ -113,18 +113,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"etc-gym --help (wall time of the console script): {help_time(args.rounds, env):.3f} s (goal < 0.5 s)")
     ids = {plant: env_id for env_id, plant in etc_gym.PLANT_OF_ID.items()}
-    print(
-        f"\n{'plant':<10}{'N':>6}  {'path':<14}{'cache':<6}{'import':>8}{'make':>8}{'1st step':>10}{'process':>9}  imported"
-    )
+    print(f"\n{'plant':<10}{'N':>6}  {'cache':<6}{'import':>8}{'make':>8}{'1st step':>10}{'process':>9}  imported")
     for n_envs in (int(s) for s in args.sizes.split(",") if s):
         for plant in (p for p in args.plants.split(",") if p):
-            paths = [("default", "")] + ([("numpy (JIT=0)", "0")] if n_envs > 1 else [])
-            for label, jit in paths:
-                for kind, f in first_steps(ids[plant], n_envs, jit, args.rounds, env).items():
-                    print(
-                        f"{plant:<10}{n_envs:>6}  {label:<14}{kind:<6}{f['import']:>8.3f}{f['make']:>8.3f}"
-                        f"{f['first step']:>10.3f}{f['process']:>9.3f}  {','.join(f['modules']) or '-'}"
-                    )
+            for kind, f in first_steps(ids[plant], n_envs, args.rounds, env).items():
+                print(
+                    f"{plant:<10}{n_envs:>6}  {kind:<6}{f['import']:>8.3f}{f['make']:>8.3f}"
+                    f"{f['first step']:>10.3f}{f['process']:>9.3f}  {','.join(f['modules']) or '-'}"
+                )
     load = os.getloadavg()
     print(
         f"\nload average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the end (seconds; 'process': the whole new process)"
