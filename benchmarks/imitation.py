@@ -28,6 +28,12 @@ bootstrap over training seeds and the shared starts
 per-start ratio to the robust planner's updates (``mean_ratio``: on starts as uneven as Example 2's,
 where one start needs ten times the others' updates, the ratio of means is that start's).
 
+With ``--robustness EPS ...`` every row is also evaluated from 8 perturbed copies of every start at
+each relative size ``EPS`` and with 2 RK4 substeps per check
+(:func:`etc_gym.evaluation.robustness.check_robustness`; cached per row, set and size): updates,
+avoidable breaches and failures, a row that breaches or fails flagged, as in the certified tables'
+robustness column.
+
 The cost per decision (:func:`etc_gym.evaluation.cost.decision_cost`) of every row is measured side
 by side in one run, one episode at a time (a deployed trigger decides for one plant), from the
 first ``--cost-starts`` ``in`` starts: a hold trigger's decision is its ``choose_holds`` (the
@@ -88,6 +94,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="JSON object of learner settings (PPOHyperparams fields: hold grid, features, refine) for every variant",
     )
     parser.add_argument("--tag", default="", help="suffix of the run folders (a variant of the settings)")
+    parser.add_argument(
+        "--robustness",
+        nargs="*",
+        type=float,
+        default=[],
+        metavar="EPS",
+        help="also check every row from 8 perturbed copies per start at each EPS and with 2 substeps "
+        "(etc_gym.evaluation.robustness.check_robustness; e.g. --robustness 1e-6 1e-9)",
+    )
     parser.add_argument("--train-only", action="store_true")
     parser.add_argument(
         "--existing-only", action="store_true", help="train nothing: report the runs of these seeds already trained"
@@ -214,6 +229,64 @@ def cached(path: Path, make: Any) -> Any:
     return value
 
 
+def robustness_rows(
+    plant: Any, sets: dict[str, np.ndarray], makers: dict[str, list[tuple[Path, Any]]], sizes: list[float], key: str
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Every row's :func:`~etc_gym.evaluation.robustness.check_robustness` summary per set and
+    perturbation size, pooled over its seeds (``makers``: per row, a cache folder and a maker of
+    the trigger for each seed)."""
+    from etc_gym.evaluation.robustness import Perturbation, check_robustness
+
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name, seeds in makers.items():
+        for set_name, states in sets.items():
+            for eps in sizes:
+                summaries = [
+                    cached(
+                        folder / f"robustness_{set_name}_{eps:g}_{key}.json",
+                        lambda m=make, x=states, e=eps: check_robustness(
+                            m(), plant, x, perturbation=Perturbation(eps=e)
+                        ).summary(),
+                    )
+                    for folder, make in seeds
+                ]
+                out.setdefault(name, {})[f"{set_name} {eps:g}"] = {
+                    "seeds": len(summaries),
+                    "perturbed_updates": float(np.mean([s["perturbed"]["updates_mean"] for s in summaries])),
+                    "spread_max": max(s["perturbed"]["updates_spread_max"] for s in summaries),
+                    "perturbed_avoidable": sum(s["perturbed"]["breaches_avoidable"] for s in summaries),
+                    "perturbed_failures": sum(s["perturbed"]["failures"] for s in summaries),
+                    "perturbed_episodes": sum(s["perturbed"]["episodes"] for s in summaries),
+                    "finer_updates": float(np.mean([s["finer"]["updates_mean"] for s in summaries])),
+                    "finer_avoidable": sum(s["finer"]["breaches_avoidable"] for s in summaries),
+                    "finer_failures": sum(s["finer"]["failures"] for s in summaries),
+                    "finer_episodes": sum(s["finer"]["episodes"] for s in summaries),
+                    "flagged": sum(bool(s["flagged"]) for s in summaries),
+                }
+    return out
+
+
+def robustness_lines(robust: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """The robustness table: per row, set and perturbation size."""
+    lines = [
+        "\nrobustness (8 perturbed copies per start at eps, and 2 RK4 substeps; strict counting): updates, the "
+        "largest spread of a start's copies, avoidable breaches, failures / episodes; flagged: seeds that breach or fail"
+    ]
+    lines.append(
+        f"{'row':<26} {'set, eps':<10} {'seeds':>5} {'perturbed':>9} {'spread':>6} {'avoid.':>6} {'failed':>9} "
+        f"{'2 substeps':>10} {'avoid.':>6} {'failed':>7} {'flagged':>7}"
+    )
+    for name, cells in robust.items():
+        for cell_name, c in cells.items():
+            lines.append(
+                f"{name:<26} {cell_name:<10} {c['seeds']:>5} {c['perturbed_updates']:>9.2f} {c['spread_max']:>6d} "
+                f"{c['perturbed_avoidable']:>6d} {c['perturbed_failures']:>4d}/{c['perturbed_episodes']:<4d} "
+                f"{c['finer_updates']:>10.2f} {c['finer_avoidable']:>6d} {c['finer_failures']:>3d}/{c['finer_episodes']:<3d} "
+                f"{c['flagged']:>7d}"
+            )
+    return lines
+
+
 def measure_costs(plant: Any, triggers: dict[str, Any], states: np.ndarray) -> dict[str, dict[str, float]]:
     """Every trigger's cost per decision, side by side in one run (module docstring)."""
     from etc_gym.evaluation.cost import decision_cost
@@ -338,6 +411,18 @@ def main(argv: list[str] | None = None) -> int:
         triggers[f"{variant} (seed {infos[0]['seed']})"] = load_trigger(infos[0]["best"], plant=plant)
     costs = measure_costs(plant, triggers, sets["in"][: args.cost_starts])
     summary, text = report(plant, sets, rows, runs, evals, costs, args.boot)
+    if args.robustness:
+        makers: dict[str, list[tuple[Path, Any]]] = {
+            name: [(plant_dir, lambda r=rule, s=kw: make_rule(r, plant, rho=0.0, **s))]
+            for name, (rule, kw) in REFERENCES.items()
+        }
+        for variant, infos in runs.items():
+            makers[variant] = [
+                (Path(i["best"]).parent, lambda p=i["best"]: load_trigger(p, plant=plant)) for i in infos
+            ]
+        robust = robustness_rows(plant, sets, makers, args.robustness, key)
+        summary["robustness"] = robust
+        text += "\n" + "\n".join(robustness_lines(robust))
     summary["command"] = " ".join(sys.argv)
     atomic_write_text(plant_dir / f"imitation{args.tag}.json", json.dumps(summary, indent=1, default=float))
     atomic_write_text(plant_dir / f"table{args.tag}.txt", text + "\n")
