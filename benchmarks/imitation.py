@@ -95,6 +95,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--tag", default="", help="suffix of the run folders (a variant of the settings)")
     parser.add_argument(
+        "--skip-planner",
+        action="store_true",
+        help="leave out the certified_planner row (on the MIP it plans for about 0.4 s per decision: "
+        "hours for the 40 evaluation episodes); its ratio column shows '-'",
+    )
+    parser.add_argument(
         "--robustness",
         nargs="*",
         type=float,
@@ -324,7 +330,7 @@ def report(
             f"{'upd / robust_planner':>24} {'upd / certified_planner':>24} {'upd / greedy':>24} {'D - greedy':>30} "
             f"{'per start / robust_planner':>26}"
         )
-        table = {name: [rows[name][set_name]] for name in REFERENCES}
+        table = {name: [rows[name][set_name]] for name in REFERENCES if name in rows}
         table.update({v: [evals[v][s][set_name] for s in sorted(evals[v])] for v in evals if evals[v]})
         for name, per_seed in table.items():
             upd = [r["updates"] for r in per_seed]
@@ -338,7 +344,9 @@ def report(
             }
             for ref, key in ((LIMIT, "vs_limit"), (PLANNER, "vs_planner"), (GREEDY, "vs_greedy")):
                 entry[key] = (
-                    None if name == ref else paired(upd, [rows[ref][set_name]["updates"]], "ratio_of_means", boot)
+                    None
+                    if name == ref or ref not in rows
+                    else paired(upd, [rows[ref][set_name]["updates"]], "ratio_of_means", boot)
                 )
             limit_upd = [rows[LIMIT][set_name]["updates"]]
             entry["vs_limit_per_start"] = None if name == LIMIT else paired(upd, limit_upd, "mean_ratio", boot)
@@ -395,9 +403,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.train_only:
         return 0
     key = f"{args.in_starts}-{args.ood_starts}-{args.ood_scale:g}"
+    references = {name: ref for name, ref in REFERENCES.items() if not (args.skip_planner and name == PLANNER)}
     rows = {
         name: cached(plant_dir / f"reference_{rule}_{key}.json", lambda r=rule, s=kw: evaluate_rows(make_rule(r, plant, rho=0.0, **s), plant, sets))
-        for name, (rule, kw) in REFERENCES.items()
+        for name, (rule, kw) in references.items()
     }  # fmt: skip
     evals: dict[str, dict[int, Any]] = {}
     for variant, infos in runs.items():
@@ -406,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
             evals.setdefault(variant, {})[info["seed"]] = cached(
                 path, lambda p=info["best"]: evaluate_rows(load_trigger(p, plant=plant), plant, sets)
             )
-    triggers = {name: make_rule(rule, plant, rho=0.0, **kw) for name, (rule, kw) in REFERENCES.items()}
+    triggers = {name: make_rule(rule, plant, rho=0.0, **kw) for name, (rule, kw) in references.items()}
     for variant, infos in runs.items():
         triggers[f"{variant} (seed {infos[0]['seed']})"] = load_trigger(infos[0]["best"], plant=plant)
     costs = measure_costs(plant, triggers, sets["in"][: args.cost_starts])
@@ -414,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.robustness:
         makers: dict[str, list[tuple[Path, Any]]] = {
             name: [(plant_dir, lambda r=rule, s=kw: make_rule(r, plant, rho=0.0, **s))]
-            for name, (rule, kw) in REFERENCES.items()
+            for name, (rule, kw) in references.items()
         }
         for variant, infos in runs.items():
             makers[variant] = [
