@@ -248,8 +248,8 @@ def robustness_rows(
         for set_name, states in sets.items():
             for eps in sizes:
                 summaries = [
-                    cached(
-                        folder / f"robustness_{set_name}_{eps:g}_{key}.json",
+                    cached(  # one file per row (the reference rows share a folder), set and size
+                        folder / f"robustness_{name.split()[0]}_{set_name}_{eps:g}_{key}.json",
                         lambda m=make, x=states, e=eps: check_robustness(
                             m(), plant, x, perturbation=Perturbation(eps=e)
                         ).summary(),
